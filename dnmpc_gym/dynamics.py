@@ -1,0 +1,185 @@
+"""Agent dynamics models, each defined once for both numpy and CasADi.
+
+A model writes its vector field ``f(x, u)`` once, in :meth:`Dynamics.rhs`, as
+a list of state-derivative components built from the components of ``x`` and
+``u`` with the math functions of a backend (``numpy`` or ``casadi``).  The
+same code then serves
+
+* the simulator (``f_numpy``: ``x`` of shape ``(..., state_dim)``, vectorised
+  over agents), and
+* the controller and the env's compiled step (``f_casadi``: CasADi column
+  vectors, SX or MX).
+
+Adding a model is one subclass of :class:`Dynamics`.
+
+States are in SI units: positions in metres, headings in radians. The first
+``position_dim`` components of the state are the agent's position, which is
+what every safety specification is about.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+__all__ = ["Dynamics", "Unicycle", "SingleIntegrator", "make_dynamics", "DYNAMICS_REGISTRY"]
+
+
+class _NumpyOps:
+    cos = staticmethod(np.cos)
+    sin = staticmethod(np.sin)
+
+
+class _CasadiOps:
+    cos = staticmethod(ca.cos)
+    sin = staticmethod(ca.sin)
+
+
+class Dynamics(ABC):
+    """A control-affine or general nonlinear model ``x' = f(x, u)``.
+
+    Attributes:
+        name: registry name, used in scenario files.
+        state_dim: n_x, length of the state vector.
+        input_dim: m, length of the input vector.
+        position_dim: the first ``position_dim`` state components are the
+            position in the workspace (metres).
+        angle_indices: state components that are angles (radians), wrapped to
+            [-pi, pi) by the simulator and compared modulo 2 pi by controllers.
+    """
+
+    name: str = ""
+    state_dim: int
+    input_dim: int
+    position_dim: int
+    angle_indices: tuple[int, ...] = ()
+
+    @abstractmethod
+    def rhs(self, x: list[Any], u: list[Any], ops: Any) -> list[Any]:
+        """Components of ``f(x, u)``; ``x`` and ``u`` are lists of components."""
+
+    # -- the two backends -------------------------------------------------
+    def f_numpy(self, x: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """Vector field for arrays of shape ``(..., state_dim)`` and ``(..., input_dim)``."""
+        xs = [x[..., k] for k in range(self.state_dim)]
+        us = [u[..., k] for k in range(self.input_dim)]
+        comps = self.rhs(xs, us, _NumpyOps)
+        shape = np.broadcast(x[..., 0], u[..., 0]).shape
+        return np.stack([np.broadcast_to(c, shape) for c in comps], axis=-1)
+
+    def f_casadi(self, x: Any, u: Any) -> Any:
+        """Vector field for CasADi column vectors (SX or MX)."""
+        xs = [x[k] for k in range(self.state_dim)]
+        us = [u[k] for k in range(self.input_dim)]
+        return ca.vertcat(*self.rhs(xs, us, _CasadiOps))
+
+    def rk4_casadi(self, x: Any, u: Any, dt: float, steps: int = 1) -> Any:
+        """Nominal state after ``dt`` seconds of constant input ``u`` (RK4, ``steps`` sub-steps)."""
+        h = dt / steps
+        for _ in range(steps):
+            k1 = self.f_casadi(x, u)
+            k2 = self.f_casadi(x + h / 2 * k1, u)
+            k3 = self.f_casadi(x + h / 2 * k2, u)
+            k4 = self.f_casadi(x + h * k3, u)
+            x = x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+        return x
+
+    def rk4_numpy(self, x: np.ndarray, u: np.ndarray, dt: float) -> np.ndarray:
+        """One RK4 step of the nominal model for arrays of shape ``(..., state_dim)``."""
+        k1 = self.f_numpy(x, u)
+        k2 = self.f_numpy(x + dt / 2 * k1, u)
+        k3 = self.f_numpy(x + dt / 2 * k2, u)
+        k4 = self.f_numpy(x + dt * k3, u)
+        return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+    # -- angles -----------------------------------------------------------
+    def wrap(self, x: np.ndarray) -> np.ndarray:
+        """Wrap the angle components of ``x`` (``(..., state_dim)``) to [-pi, pi)."""
+        if not self.angle_indices:
+            return x
+        x = np.array(x, dtype=float, copy=True)
+        idx = list(self.angle_indices)
+        x[..., idx] = (x[..., idx] + np.pi) % (2 * np.pi) - np.pi
+        return x
+
+    def state_error(self, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """``x - goal`` with angle components taken modulo 2 pi into [-pi, pi)."""
+        e = np.asarray(x, dtype=float) - np.asarray(goal, dtype=float)
+        return self.wrap(e)
+
+    def nearest_goal(self, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """The copy of ``goal`` (angles shifted by multiples of 2 pi) nearest to ``x``."""
+        return np.asarray(x, dtype=float) - self.state_error(x, goal)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name}
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Dynamics) and self.to_dict() == other.to_dict()
+
+    def __hash__(self) -> int:
+        return hash(tuple(sorted(self.to_dict().items())))
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.to_dict().items() if k != "name")
+        return f"{type(self).__name__}({args})"
+
+
+class Unicycle(Dynamics):
+    """The paper's unicycle: ``x = [x, y, theta]``, ``u = [v, omega]``.
+
+    ``x' = v cos(theta)``, ``y' = v sin(theta)``, ``theta' = omega``; metres,
+    radians, metres per second and radians per second.
+    """
+
+    name = "unicycle"
+    state_dim = 3
+    input_dim = 2
+    position_dim = 2
+    angle_indices = (2,)
+
+    def rhs(self, x: list[Any], u: list[Any], ops: Any) -> list[Any]:
+        return [u[0] * ops.cos(x[2]), u[0] * ops.sin(x[2]), u[1]]
+
+
+class SingleIntegrator(Dynamics):
+    """``x' = u`` in R^dim: position in metres, velocity input in metres per second."""
+
+    name = "single_integrator"
+    input_dim: int
+
+    def __init__(self, dim: int = 2) -> None:
+        if int(dim) != dim or dim < 1:
+            raise ValueError(f"SingleIntegrator dim must be a positive integer, got {dim!r}")
+        self.dim = int(dim)
+        self.state_dim = self.input_dim = self.position_dim = self.dim
+
+    def rhs(self, x: list[Any], u: list[Any], ops: Any) -> list[Any]:
+        return list(u)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "dim": self.dim}
+
+
+DYNAMICS_REGISTRY: dict[str, type[Dynamics]] = {
+    Unicycle.name: Unicycle,
+    SingleIntegrator.name: SingleIntegrator,
+}
+
+
+def make_dynamics(spec: Dynamics | str | dict[str, Any]) -> Dynamics:
+    """Build a model from an instance, a registry name or a ``to_dict()`` mapping."""
+    if isinstance(spec, Dynamics):
+        return spec
+    if isinstance(spec, str):
+        spec = {"name": spec}
+    spec = dict(spec)
+    name = spec.pop("name", None)
+    if name not in DYNAMICS_REGISTRY:
+        raise ValueError(
+            f"unknown dynamics {name!r}; known models: {sorted(DYNAMICS_REGISTRY)}"
+        )
+    return DYNAMICS_REGISTRY[name](**spec)

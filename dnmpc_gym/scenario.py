@@ -1,0 +1,467 @@
+"""The scenario model: agents, goals, obstacles, workspace and neighbour sets.
+
+A :class:`Scenario` is validated when it is built.  Every failure raises
+:class:`ScenarioError` (a ``ValueError``) whose message names the agents or
+obstacles and the numbers, e.g. ``"agent_0 and agent_1 start 0.80 m apart,
+not more than r_0 + r_1 = 1.00 m (Def. 1, agent-agent collision)"``.
+
+Checks (paper references in brackets):
+
+* every number finite, radii / sensing ranges / input bounds positive,
+  disturbance bounds non-negative, cost matrices symmetric positive definite;
+* the start configuration is collision-free [Def. 1]: agent-agent,
+  agent-obstacle, and inside the workspace;
+* the goal configuration is feasible [Def. 4]: collision-free and every
+  neighbour pair within the sensing range;
+* every agent has at least one neighbour [Assumption 3], and explicitly given
+  neighbours are in range at t = 0 (otherwise connectivity fails at once);
+* Assumption 2: ``d_i > r_i + r_j`` for every pair is *required* (an agent must
+  see another before they can touch, since collision constraints only cover
+  agents in range); ``d_i > r_i + r_O`` only *warns*, because obstacles are
+  known to every agent a priori (paper Sec. III).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dnmpc_gym.dynamics import Dynamics, make_dynamics
+
+__all__ = ["AgentSpec", "Obstacle", "Workspace", "Scenario", "ScenarioError"]
+
+
+class ScenarioError(ValueError):
+    """An infeasible or malformed scenario."""
+
+
+def _vec(value: Any, what: str, length: int | None = None) -> np.ndarray:
+    arr = np.asarray(value, dtype=float).reshape(-1)
+    if length is not None and arr.shape != (length,):
+        raise ScenarioError(f"{what} must have length {length}, got shape {np.shape(value)}")
+    if not np.all(np.isfinite(arr)):
+        raise ScenarioError(f"{what} must be finite, got {arr.tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
+def _positive(value: Any, what: str, allow_zero: bool = False) -> float:
+    v = float(value)
+    if not np.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        sign = "non-negative" if allow_zero else "positive"
+        raise ScenarioError(f"{what} must be finite and {sign}, got {value!r}")
+    return v
+
+
+def _spd(value: Any, size: int, what: str) -> np.ndarray:
+    mat = np.asarray(value, dtype=float)
+    if mat.ndim == 0:
+        mat = float(mat) * np.eye(size)
+    elif mat.ndim == 1:
+        mat = np.diag(mat)
+    if mat.shape != (size, size):
+        raise ScenarioError(f"{what} must be {size}x{size}, got shape {mat.shape}")
+    if not np.all(np.isfinite(mat)):
+        raise ScenarioError(f"{what} must be finite")
+    if not np.allclose(mat, mat.T, atol=1e-12):
+        raise ScenarioError(f"{what} must be symmetric")
+    lam = float(np.linalg.eigvalsh(mat).min())
+    if lam <= 0:
+        raise ScenarioError(f"{what} must be positive definite, smallest eigenvalue {lam:.3g}")
+    mat = mat.copy()
+    mat.setflags(write=False)
+    return mat
+
+
+@dataclass(frozen=True, eq=False)
+class AgentSpec:
+    """One agent.
+
+    Args:
+        name: PettingZoo agent id, e.g. ``"agent_0"``.
+        start: initial state x_i(0) (length ``dynamics.state_dim``; metres, radians).
+        goal: desired state x_i,des.
+        radius: r_i, metres.
+        sensing_range: d_i, metres.
+        input_bound: u~_i, bound on the Euclidean norm of the input.
+        disturbance_bound: w~_i, bound on ``||w_i||`` assumed by the controller.
+        dynamics: a :class:`~dnmpc_gym.dynamics.Dynamics` or its name.
+        Q, R, P: running-state, running-input and terminal cost weights
+            (``F = e'Qe + u'Ru``, ``V = e'Pe``); scalars or diagonals allowed.
+    """
+
+    name: str
+    start: Any
+    goal: Any
+    radius: float = 0.5
+    sensing_range: float = 2.0
+    input_bound: float = 15.0
+    disturbance_bound: float = 0.0
+    dynamics: Any = "unicycle"
+    Q: Any = None
+    R: Any = None
+    P: Any = None
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        dyn = make_dynamics(self.dynamics)
+        set_(self, "dynamics", dyn)
+        nx, nu = dyn.state_dim, dyn.input_dim
+        set_(self, "start", _vec(self.start, f"{self.name} start", nx))
+        set_(self, "goal", _vec(self.goal, f"{self.name} goal", nx))
+        set_(self, "radius", _positive(self.radius, f"{self.name} radius r_i"))
+        set_(self, "sensing_range", _positive(self.sensing_range, f"{self.name} sensing range d_i"))
+        set_(self, "input_bound", _positive(self.input_bound, f"{self.name} input bound u~_i"))
+        set_(
+            self,
+            "disturbance_bound",
+            _positive(self.disturbance_bound, f"{self.name} disturbance bound w~_i", allow_zero=True),
+        )
+        set_(self, "Q", _spd(1.0 if self.Q is None else self.Q, nx, f"{self.name} Q"))
+        set_(self, "R", _spd(0.01 if self.R is None else self.R, nu, f"{self.name} R"))
+        set_(self, "P", _spd(1.0 if self.P is None else self.P, nx, f"{self.name} P"))
+
+    @property
+    def position(self) -> np.ndarray:
+        return self.start[: self.dynamics.position_dim]
+
+    @property
+    def goal_position(self) -> np.ndarray:
+        return self.goal[: self.dynamics.position_dim]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "start": self.start.tolist(),
+            "goal": self.goal.tolist(),
+            "radius": self.radius,
+            "sensing_range": self.sensing_range,
+            "input_bound": self.input_bound,
+            "disturbance_bound": self.disturbance_bound,
+            "dynamics": self.dynamics.to_dict(),
+            "Q": np.asarray(self.Q).tolist(),
+            "R": np.asarray(self.R).tolist(),
+            "P": np.asarray(self.P).tolist(),
+        }
+
+
+@dataclass(frozen=True, eq=False)
+class Obstacle:
+    """A static ball obstacle B(centre, radius), metres."""
+
+    centre: Any
+    radius: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", _vec(self.centre, "obstacle centre"))
+        object.__setattr__(self, "radius", _positive(self.radius, "obstacle radius r_O"))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"centre": self.centre.tolist(), "radius": self.radius}
+
+
+@dataclass(frozen=True, eq=False)
+class Workspace:
+    """The workspace ball B(x_D, r_D), metres."""
+
+    centre: Any
+    radius: float
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", _vec(self.centre, "workspace centre"))
+        object.__setattr__(self, "radius", _positive(self.radius, "workspace radius r_D"))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"centre": self.centre.tolist(), "radius": self.radius}
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A validated multi-agent navigation task (paper Sec. III).
+
+    Args:
+        agents: the agents, in the order of the round-robin.
+        obstacles: static ball obstacles (may be empty).
+        workspace: the workspace ball.
+        margin: the constraint margin eps > 0 of the set Z_i, metres.
+        neighbours: ``{agent: [agents]}``, the fixed sets N_i. ``None`` takes
+            the paper's default N_i = R_i(0), the agents within d_i at t = 0.
+        sampling_time: the control period h, seconds.
+        duration: the episode length, seconds (the paper runs 10 s).
+        goal_tolerance: an agent within this distance (metres) of its goal
+            position counts as arrived.
+        disturbance: the default disturbance model name for the environment
+            (``"paper"``, ``"ball"``, ``"zero"``).
+        name: a label for results and figures.
+        metadata: free-form extra data kept in the JSON file.
+    """
+
+    agents: Sequence[AgentSpec]
+    obstacles: Sequence[Obstacle] = ()
+    workspace: Workspace | None = None
+    margin: float = 0.01
+    neighbours: Mapping[str, Sequence[str]] | None = None
+    sampling_time: float = 0.1
+    duration: float = 10.0
+    goal_tolerance: float = 0.1
+    disturbance: str = "zero"
+    name: str = "custom"
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        set_ = object.__setattr__
+        agents = tuple(a if isinstance(a, AgentSpec) else AgentSpec(**a) for a in self.agents)
+        set_(self, "agents", agents)
+        set_(
+            self,
+            "obstacles",
+            tuple(o if isinstance(o, Obstacle) else Obstacle(**o) for o in self.obstacles),
+        )
+        if self.workspace is None:
+            raise ScenarioError("a scenario needs a workspace ball (Workspace(centre, radius))")
+        if not isinstance(self.workspace, Workspace):
+            set_(self, "workspace", Workspace(**self.workspace))
+        set_(self, "margin", _positive(self.margin, "margin eps"))
+        set_(self, "sampling_time", _positive(self.sampling_time, "sampling time h"))
+        set_(self, "duration", _positive(self.duration, "duration"))
+        set_(self, "goal_tolerance", _positive(self.goal_tolerance, "goal tolerance"))
+        set_(self, "metadata", dict(self.metadata))
+        self._validate_shapes()
+        set_(self, "neighbours", self._resolve_neighbours(self.neighbours))
+        self._validate_geometry()
+
+    # -- derived ----------------------------------------------------------
+    @property
+    def n_agents(self) -> int:
+        return len(self.agents)
+
+    @property
+    def agent_names(self) -> tuple[str, ...]:
+        return tuple(a.name for a in self.agents)
+
+    @property
+    def position_dim(self) -> int:
+        return self.agents[0].dynamics.position_dim
+
+    @property
+    def neighbour_sets(self) -> dict[str, tuple[str, ...]]:
+        """N_i for every agent (resolved, tuples of names)."""
+        return dict(self.neighbours)  # type: ignore[arg-type]
+
+    def agent(self, name: str) -> AgentSpec:
+        for a in self.agents:
+            if a.name == name:
+                return a
+        raise KeyError(f"no agent {name!r} in scenario {self.name!r}; agents: {list(self.agent_names)}")
+
+    def start_positions(self) -> np.ndarray:
+        return np.array([a.position for a in self.agents])
+
+    def goal_positions(self) -> np.ndarray:
+        return np.array([a.goal_position for a in self.agents])
+
+    def constraint_set(self):
+        """The :class:`~dnmpc_gym.constraints.ConstraintSet` of this scenario (cached)."""
+        cs = self.__dict__.get("_constraint_set")
+        if cs is None:
+            from dnmpc_gym.constraints import ConstraintSet
+
+            cs = ConstraintSet(self)
+            object.__setattr__(self, "_constraint_set", cs)
+        return cs
+
+    def replace(self, **changes: Any) -> Scenario:
+        """A copy with some fields changed (validated again)."""
+        data = {
+            "agents": self.agents,
+            "obstacles": self.obstacles,
+            "workspace": self.workspace,
+            "margin": self.margin,
+            "neighbours": self.neighbours if "agents" not in changes else None,
+            "sampling_time": self.sampling_time,
+            "duration": self.duration,
+            "goal_tolerance": self.goal_tolerance,
+            "disturbance": self.disturbance,
+            "name": self.name,
+            "metadata": self.metadata,
+        }
+        data.update(changes)
+        return Scenario(**data)
+
+    # -- validation -------------------------------------------------------
+    def _validate_shapes(self) -> None:
+        if len(self.agents) < 2:
+            raise ScenarioError(f"a scenario needs N >= 2 agents, got {len(self.agents)}")
+        names = [a.name for a in self.agents]
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ScenarioError(f"agent names must be unique, repeated: {dup}")
+        dims = {a.dynamics.position_dim for a in self.agents}
+        if len(dims) != 1:
+            raise ScenarioError(f"all agents must share one position dimension, got {sorted(dims)}")
+        dim = dims.pop()
+        if self.workspace.centre.shape != (dim,):
+            raise ScenarioError(
+                f"workspace centre has {self.workspace.centre.size} coordinates, agents move in R^{dim}"
+            )
+        for k, o in enumerate(self.obstacles):
+            if o.centre.shape != (dim,):
+                raise ScenarioError(f"obstacle_{k} centre has {o.centre.size} coordinates, agents move in R^{dim}")
+        if not 0 < self.sampling_time < self.duration:
+            raise ScenarioError(
+                f"sampling time h = {self.sampling_time} s must be shorter than the duration {self.duration} s"
+            )
+
+    def _resolve_neighbours(self, given: Mapping[str, Sequence[str]] | None) -> dict[str, tuple[str, ...]]:
+        names = self.agent_names
+        pos = self.start_positions()
+        out: dict[str, tuple[str, ...]] = {}
+        if given is None:
+            for i, a in enumerate(self.agents):
+                d = np.linalg.norm(pos - pos[i], axis=1)
+                out[a.name] = tuple(names[j] for j in range(len(names)) if j != i and d[j] < a.sensing_range)
+        else:
+            unknown = sorted(set(given) - set(names))
+            if unknown:
+                raise ScenarioError(f"neighbour sets name unknown agents {unknown}; agents: {list(names)}")
+            for i, a in enumerate(self.agents):
+                neigh = tuple(given.get(a.name, ()))
+                for other in neigh:
+                    if other not in names:
+                        raise ScenarioError(f"{a.name}'s neighbour {other!r} is not an agent; agents: {list(names)}")
+                    if other == a.name:
+                        raise ScenarioError(f"{a.name} cannot be its own neighbour")
+                    j = names.index(other)
+                    dist = float(np.linalg.norm(pos[i] - pos[j]))
+                    if dist >= a.sensing_range:
+                        raise ScenarioError(
+                            f"{a.name} and its neighbour {other} start {dist:.2f} m apart, not less than "
+                            f"{a.name}'s sensing range d = {a.sensing_range:.2f} m (connectivity fails at t = 0)"
+                        )
+                out[a.name] = neigh
+        lonely = [n for n, s in out.items() if not s]
+        if lonely:
+            raise ScenarioError(
+                f"{', '.join(lonely)} {'has' if len(lonely) == 1 else 'have'} no neighbour "
+                f"(Assumption 3: every N_i must be non-empty; N_i = agents within d_i at t = 0)"
+            )
+        return out
+
+    def _validate_geometry(self) -> None:
+        agents = self.agents
+        ws = self.workspace
+        for which, attr in (("start", "position"), ("goal", "goal_position")):
+            pos = np.array([getattr(a, attr) for a in agents])
+            for i, a in enumerate(agents):
+                dist = float(np.linalg.norm(pos[i] - ws.centre))
+                lim = ws.radius - a.radius
+                if dist >= lim:
+                    raise ScenarioError(
+                        f"{a.name}'s {which} is {dist:.2f} m from the workspace centre, not less than "
+                        f"r_D - r_i = {lim:.2f} m (Def. 1, boundary)"
+                    )
+                for j in range(i + 1, len(agents)):
+                    b = agents[j]
+                    dist = float(np.linalg.norm(pos[i] - pos[j]))
+                    lim = a.radius + b.radius
+                    if dist <= lim:
+                        raise ScenarioError(
+                            f"{a.name} and {b.name} {which} {dist:.2f} m apart, not more than "
+                            f"r_i + r_j = {lim:.2f} m (Def. 1, agent-agent collision)"
+                        )
+                for k, o in enumerate(self.obstacles):
+                    dist = float(np.linalg.norm(pos[i] - o.centre))
+                    lim = a.radius + o.radius
+                    if dist <= lim:
+                        raise ScenarioError(
+                            f"{a.name}'s {which} is {dist:.2f} m from obstacle_{k}, not more than "
+                            f"r_i + r_O = {lim:.2f} m (Def. 1, obstacle collision)"
+                        )
+        # Def. 4 item 2: neighbours within range at the goals.
+        goals = self.goal_positions()
+        names = self.agent_names
+        for i, a in enumerate(agents):
+            for other in self.neighbours[a.name]:  # type: ignore[index]
+                j = names.index(other)
+                dist = float(np.linalg.norm(goals[i] - goals[j]))
+                if dist >= a.sensing_range:
+                    raise ScenarioError(
+                        f"goals of {a.name} and its neighbour {other} are {dist:.2f} m apart, not less than "
+                        f"d = {a.sensing_range:.2f} m (Def. 4: infeasible desired configuration)"
+                    )
+        # Assumption 2.
+        for i, a in enumerate(agents):
+            for b in agents:
+                if b is a:
+                    continue
+                if a.sensing_range <= a.radius + b.radius:
+                    raise ScenarioError(
+                        f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
+                        f"r_i + r_j = {a.radius + b.radius:.2f} m with {b.name} (Assumption 2): "
+                        f"it could touch {b.name} before seeing it"
+                    )
+            for k, o in enumerate(self.obstacles):
+                if a.sensing_range <= a.radius + o.radius:
+                    warnings.warn(
+                        f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
+                        f"r_i + r_O = {a.radius + o.radius:.2f} m for obstacle_{k} (Assumption 2); "
+                        f"accepted because obstacles are known to every agent a priori",
+                        stacklevel=3,
+                    )
+
+    # -- serialisation ----------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "agents": [a.to_dict() for a in self.agents],
+            "obstacles": [o.to_dict() for o in self.obstacles],
+            "workspace": self.workspace.to_dict(),
+            "margin": self.margin,
+            "neighbours": {k: list(v) for k, v in self.neighbours.items()},  # type: ignore[union-attr]
+            "sampling_time": self.sampling_time,
+            "duration": self.duration,
+            "goal_tolerance": self.goal_tolerance,
+            "disturbance": self.disturbance,
+            "metadata": dict(self.metadata),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
+        data = dict(data)
+        data["agents"] = [AgentSpec(**a) for a in data["agents"]]
+        data["obstacles"] = [Obstacle(**o) for o in data.get("obstacles", [])]
+        data["workspace"] = Workspace(**data["workspace"])
+        return cls(**data)
+
+    def save(self, path: str | Path) -> Path:
+        """Write the scenario as JSON."""
+        path = Path(path)
+        path.write_text(json.dumps(self.to_dict(), indent=2))
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> Scenario:
+        """Read a scenario written by :meth:`save`."""
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Scenario) and self.to_dict() == other.to_dict()
+
+    def __hash__(self) -> int:
+        return hash(json.dumps(self.to_dict(), sort_keys=True))
+
+    def __repr__(self) -> str:
+        return (
+            f"Scenario(name={self.name!r}, agents={self.n_agents}, obstacles={len(self.obstacles)}, "
+            f"dim={self.position_dim}, h={self.sampling_time} s, duration={self.duration} s)"
+        )
+
+    @property
+    def dynamics(self) -> tuple[Dynamics, ...]:
+        return tuple(a.dynamics for a in self.agents)

@@ -1,0 +1,249 @@
+"""Scenario presets: the paper's simulation (Sec. V) and a seeded random generator.
+
+``paper()`` is SPEC section 3 exactly, plus the one thing the paper never
+gives: the workspace.  We take the ball centred at (0, 3.5) with radius 10 m:
+it contains every start and goal with 3.4 m to spare and never comes near the
+action, so the boundary spec is active in the model but not in the run.
+
+The paper's ``Q = 0.7 (I + 0.5 D)``, ``P = 0.5 (I + 0.5 D)`` use a uniformly
+random matrix D in [0, 1]; we draw its upper triangle from
+``numpy.random.default_rng(seed)`` (seed 0 by default) and mirror it, so the
+matrices are symmetric, positive definite (eigenvalues of I + 0.5 D are at
+least 0.5 for 3x3 D with entries in [0, 1]... checked anyway) and reproducible.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dnmpc_gym.scenario import AgentSpec, Obstacle, Scenario, ScenarioError, Workspace
+
+__all__ = ["paper", "random", "PAPER_CONSTANTS", "make_scenario"]
+
+#: The paper's constants (Sec. V) that are not part of the scenario itself.
+PAPER_CONSTANTS = {
+    "L_f": 10.7354,
+    "L_V": 0.0471,
+    "eps_Psi": 0.0654,
+    "eps_Omega": 0.0035,
+    "horizon": 0.6,
+    "wall_time_s": 1340.0,
+}
+
+
+def _paper_weights(seed: int) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    upper = np.triu(rng.uniform(0.0, 1.0, size=(3, 3)))
+    dagger = upper + np.triu(upper, 1).T
+    base = np.eye(3) + 0.5 * dagger
+    return 0.7 * base, 0.5 * base
+
+
+def paper(seed: int = 0, disturbance: str = "paper") -> Scenario:
+    """The paper's three-unicycle scenario (Sec. V), workspace B((0, 3.5), 10 m)."""
+    Q, P = _paper_weights(seed)
+    R = 0.005 * np.eye(2)
+    starts = ([-6.0, 3.5, 0.0], [-6.0, 2.3, 0.0], [-6.0, 4.7, 0.0])
+    goals = ([6.0, 3.5, 0.0], [6.0, 2.3, 0.0], [6.0, 4.7, 0.0])
+    agents = [
+        AgentSpec(
+            name=f"agent_{i}",
+            start=s,
+            goal=g,
+            radius=0.5,
+            sensing_range=2.0,
+            input_bound=15.0,
+            disturbance_bound=0.1,
+            dynamics="unicycle",
+            Q=Q,
+            R=R,
+            P=P,
+        )
+        for i, (s, g) in enumerate(zip(starts, goals, strict=True))
+    ]
+    return Scenario(
+        agents=agents,
+        obstacles=[Obstacle([0.0, 2.0], 1.0), Obstacle([0.0, 5.5], 1.0)],
+        workspace=Workspace([0.0, 3.5], 10.0),
+        margin=0.01,
+        # Paper: N_1 = {2, 3}, N_2 = N_3 = {1}; our agent_0 is the paper's agent 1.
+        neighbours={"agent_0": ["agent_1", "agent_2"], "agent_1": ["agent_0"], "agent_2": ["agent_0"]},
+        sampling_time=0.1,
+        duration=10.0,
+        goal_tolerance=0.1,
+        disturbance=disturbance,
+        name="paper",
+        metadata={"source": "Filotheou, Nikou, Dimarogonas, Sec. V", "weights_seed": seed,
+                  "agent_numbering": "agent_k is the paper's agent k+1"},
+    )
+
+
+def random(
+    n_agents: int = 3,
+    n_obstacles: int = 2,
+    seed: int | None = None,
+    *,
+    dim: int = 2,
+    dynamics: str | None = None,
+    radius: float = 0.4,
+    sensing_range: float = 2.5,
+    input_bound: float = 3.0,
+    disturbance_bound: float = 0.05,
+    disturbance: str = "ball",
+    obstacle_radius: tuple[float, float] = (0.5, 1.2),
+    sampling_time: float = 0.1,
+    duration: float | None = None,
+    max_tries: int = 1000,
+) -> Scenario:
+    """A seeded random scenario that is feasible by construction and validated.
+
+    The agents start in a connected cluster on one side of the workspace and
+    must reach the same formation, rotated by up to 45 degrees, on the other
+    side; obstacles stand in between.  Generation rules (so that every task is
+    navigable with room, not just feasible at its two ends):
+
+    * consecutive agents are placed ``[r_i + r_j + 0.3, 0.75 d]`` apart from an
+      already placed agent, and at least ``r_i + r_j + 0.3`` from all others, so
+      every agent has a neighbour and the neighbour graph is connected;
+    * obstacles do not overlap each other, and any two obstacles leave a gap of
+      at least ``2 (2 r + 0.3)`` metres (two agents side by side can pass);
+    * every obstacle is at least ``r + 0.6`` m clear of every start and goal,
+      and ``2 r + 0.6`` m inside the workspace.
+
+    Args:
+        n_agents, n_obstacles: N >= 2 and L >= 0.
+        seed: seeds ``numpy.random.default_rng``; equal seeds give equal scenarios.
+        dim: position dimension (2 or 3). ``dynamics`` defaults to the
+            unicycle in 2-D and the single integrator in 3-D.
+        duration: episode length (s); default ``10 + 2 N``.
+    """
+    if n_agents < 2:
+        raise ScenarioError(f"random scenarios need n_agents >= 2, got {n_agents}")
+    if n_obstacles < 0:
+        raise ScenarioError(f"n_obstacles must be >= 0, got {n_obstacles}")
+    if dynamics is None:
+        dynamics = "unicycle" if dim == 2 else "single_integrator"
+    if dynamics == "unicycle" and dim != 2:
+        raise ScenarioError(f"the unicycle moves in 2-D, got dim={dim}")
+    dyn_spec: str | dict = dynamics if dynamics == "unicycle" else {"name": dynamics, "dim": dim}
+    rng = np.random.default_rng(seed)
+    r_ws = 6.0 + 1.2 * n_agents + 0.8 * n_obstacles
+    centre = np.zeros(dim)
+    min_gap = radius * 2 + 0.3
+    for _ in range(max_tries):
+        direction = rng.standard_normal(dim)
+        direction /= np.linalg.norm(direction)
+        formation = _formation(rng, n_agents, dim, radius, sensing_range, min_gap)
+        if formation is None:
+            continue
+        rot = _rotation(rng, dim, max_angle=np.pi / 4)
+        start_c = centre - 0.55 * r_ws * direction
+        goal_c = centre + 0.55 * r_ws * direction
+        starts = start_c + formation
+        goals = goal_c + formation @ rot.T
+        extent = max(np.linalg.norm(formation, axis=1).max(), 0.0) + radius
+        if 0.55 * r_ws + extent >= r_ws - 0.5:
+            continue
+        obstacles = _obstacles(rng, n_obstacles, dim, r_ws, radius, obstacle_radius, starts, goals, min_gap)
+        if obstacles is None:
+            continue
+        agents = []
+        heading = float(np.arctan2(direction[1], direction[0])) if dim == 2 else 0.0
+        for i in range(n_agents):
+            if dynamics == "unicycle":
+                s = [*starts[i], heading + rng.uniform(-0.5, 0.5)]
+                g = [*goals[i], heading]
+            else:
+                s, g = starts[i], goals[i]
+            agents.append(
+                AgentSpec(
+                    name=f"agent_{i}",
+                    start=s,
+                    goal=g,
+                    radius=radius,
+                    sensing_range=sensing_range,
+                    input_bound=input_bound,
+                    disturbance_bound=disturbance_bound,
+                    dynamics=dyn_spec,
+                    Q=np.diag([1.0] * dim + ([0.1] if dynamics == "unicycle" else [])),
+                    R=0.05,
+                    P=np.diag([2.0] * dim + ([0.2] if dynamics == "unicycle" else [])),
+                )
+            )
+        try:
+            return Scenario(
+                agents=agents,
+                obstacles=obstacles,
+                workspace=Workspace(centre, r_ws),
+                margin=0.01,
+                sampling_time=sampling_time,
+                duration=duration if duration is not None else 10.0 + 2.0 * n_agents,
+                goal_tolerance=0.1,
+                disturbance=disturbance,
+                name=f"random-n{n_agents}-l{n_obstacles}-d{dim}-s{seed}",
+                metadata={"generator": "dnmpc_gym.scenarios.random", "seed": seed},
+            )
+        except ScenarioError:
+            continue
+    raise ScenarioError(
+        f"could not generate a feasible random scenario with {n_agents} agents and "
+        f"{n_obstacles} obstacles in {max_tries} tries (seed {seed})"
+    )
+
+
+def _formation(rng, n, dim, radius, sensing, min_gap):
+    pts = [np.zeros(dim)]
+    for _ in range(n - 1):
+        for _ in range(200):
+            anchor = pts[rng.integers(len(pts))]
+            d = rng.standard_normal(dim)
+            d /= np.linalg.norm(d)
+            cand = anchor + d * rng.uniform(min_gap, 0.75 * sensing)
+            if all(np.linalg.norm(cand - p) >= min_gap for p in pts):
+                pts.append(cand)
+                break
+        else:
+            return None
+    pts = np.array(pts)
+    return pts - pts.mean(axis=0)
+
+
+def _rotation(rng, dim, max_angle):
+    a = rng.uniform(-max_angle, max_angle)
+    c, s = np.cos(a), np.sin(a)
+    rot = np.eye(dim)
+    rot[:2, :2] = [[c, -s], [s, c]]
+    return rot
+
+
+def _obstacles(rng, n_obs, dim, r_ws, radius, r_range, starts, goals, min_gap):
+    obs: list[Obstacle] = []
+    points = np.vstack([starts, goals])
+    for _ in range(n_obs):
+        for _ in range(500):
+            c = rng.uniform(-0.45 * r_ws, 0.45 * r_ws, size=dim)
+            r = rng.uniform(*r_range)
+            if np.linalg.norm(c) + r > r_ws - 2 * radius - 0.6:
+                continue
+            if np.min(np.linalg.norm(points - c, axis=1)) < r + radius + 0.6:
+                continue
+            if any(np.linalg.norm(c - o.centre) < r + o.radius + 2 * min_gap for o in obs):
+                continue
+            obs.append(Obstacle(c, r))
+            break
+        else:
+            return None
+    return obs
+
+
+def make_scenario(spec, seed: int | None = None) -> Scenario:
+    """``"paper"``, ``"random"`` (with ``seed``), a JSON path, or a :class:`Scenario`."""
+    if isinstance(spec, Scenario):
+        return spec
+    if spec == "paper":
+        return paper()
+    if spec == "random":
+        return random(seed=seed)
+    if isinstance(spec, str) and spec.endswith(".json"):
+        return Scenario.load(spec)
+    raise ValueError(f"unknown scenario {spec!r}: use 'paper', 'random', a .json path or a Scenario")
