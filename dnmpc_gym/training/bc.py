@@ -1,0 +1,259 @@
+"""Behaviour cloning from DNMPC demonstrations: record them, pre-train an SB3 actor on them.
+
+``dnmpc-gym demos --episodes N --out FILE.npz`` runs the DNMPC (or any
+:mod:`~dnmpc_gym.training.policies` policy) on ``navigation_v0`` and stores,
+per agent and step, the observation the RL policy would see and the action
+the reference chose, in the RL policy's scaled units (``action / high``,
+``high = min(u~, action_limit)``, clipped to ``[-1, 1]``). The env is driven
+by that clipped action, i.e. the reference as the RL policy could express it,
+so the demonstrations only visit states the student can reach.
+
+File format (``numpy.savez_compressed``):
+
+=============  ===============  =================================================
+key            shape            content
+=============  ===============  =================================================
+obs            (M, obs_dim)     float32 observations (unnormalised)
+actions        (M, m)           float32 scaled actions in [-1, 1]
+raw_actions    (M, m)           the reference's actions, env units (before clipping)
+episode        (M,)             episode index
+agent          (M,)             agent index (``possible_agents`` order)
+step           (M,)             step within the episode
+rewards        (M,)             env reward of that agent and step
+success        (episodes,)      1 if the episode ended in success
+meta           ()               JSON: scenario, policy, action_limit, seed, clip fraction
+=============  ===============  =================================================
+
+``train --init bc:FILE`` calls :func:`pretrain` before RL: the observation
+normaliser's statistics are initialised on the demo observations, then the
+actor is fitted by MSE between its *mean* action and the demo action (PPO:
+the Gaussian mean; SAC: the tanh-squashed mean). The log-std is left alone,
+so RL still explores. MSE on the mean rather than log-likelihood: the
+likelihood would also shrink the std to the demos' spread and starve PPO of
+exploration.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = ["record_demos", "load_demos", "pretrain"]
+
+
+def record_demos(
+    out: str | Path,
+    episodes: int = 10,
+    scenario: str = "paper",
+    seed: int = 0,
+    policy: Any = None,
+    action_limit: float | None = 4.0,
+    env_kwargs: dict[str, Any] | None = None,
+    random_kwargs: dict[str, Any] | None = None,
+    dnmpc_config: dict[str, Any] | None = None,
+    only_success: bool = False,
+    verbose: bool = True,
+) -> dict[str, Any]:
+    """Record ``episodes`` episodes of ``policy`` (default the DNMPC) to ``out`` (.npz).
+
+    Episode ``e`` is ``env.reset(seed=seed + e)``, the same seeding as
+    evaluation. With ``only_success`` failed episodes are dropped.
+    Returns the metadata (also stored in the file).
+    """
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.training.policies import DNMPCPolicy, _action_box
+
+    env_kwargs = dict(env_kwargs or {})
+    if scenario == "random":
+        env_kwargs.setdefault("random_kwargs", dict(random_kwargs or {"n_agents": 3, "n_obstacles": 2}))
+    env = navigation_v0.parallel_env(scenario=scenario, **env_kwargs)
+    if policy is None:
+        policy = DNMPCPolicy(**(dnmpc_config or {}))
+    cols: dict[str, list] = {k: [] for k in ("obs", "actions", "raw_actions", "episode", "agent", "step", "rewards")}
+    successes = []
+    clipped = 0
+    total = 0
+    t0 = time.time()
+    kept = 0
+    for e in range(episodes):
+        obs, _ = env.reset(seed=seed + e)
+        policy.reset(env, seed=seed + e)
+        ep: dict[str, list] = {k: [] for k in cols}
+        step = 0
+        info: dict[str, Any] = {}
+        while env.agents:
+            raw = policy.act(env, obs)
+            act = {}
+            for k, a in enumerate(env.possible_agents):
+                high = _action_box(env, a, action_limit)
+                u = np.asarray(raw[a], dtype=float)
+                scaled = u / high
+                clipped += int(np.any(np.abs(scaled) > 1.0 + 1e-9))
+                total += 1
+                scaled = np.clip(scaled, -1.0, 1.0)
+                act[a] = scaled * high
+                ep["obs"].append(obs[a])
+                ep["actions"].append(scaled.astype(np.float32))
+                ep["raw_actions"].append(u)
+                ep["episode"].append(e)
+                ep["agent"].append(k)
+                ep["step"].append(step)
+            obs, rewards, terms, truncs, infos = env.step(act)
+            ep["rewards"].extend(float(rewards[a]) for a in env.possible_agents)
+            info = infos[env.possible_agents[0]]
+            step += 1
+        ok = bool(info.get("success"))
+        successes.append(ok)
+        if verbose:
+            print(f"demo episode {e}: {step} steps, success={ok}, {time.time() - t0:.1f} s")
+        if only_success and not ok:
+            continue
+        kept += 1
+        for k in cols:
+            cols[k].extend(ep[k])
+    meta = {
+        "scenario": scenario,
+        "policy": getattr(policy, "name", type(policy).__name__),
+        "episodes": episodes,
+        "kept_episodes": kept,
+        "seed": seed,
+        "action_limit": action_limit,
+        "agents": list(env.possible_agents),
+        "obs_dim": int(env.observation_space(env.possible_agents[0]).shape[0]),
+        "clip_fraction": clipped / max(total, 1),
+        "success_rate": float(np.mean(successes)) if successes else 0.0,
+        "samples": len(cols["obs"]),
+        "wall_time_s": time.time() - t0,
+        "env_kwargs": {k: v for k, v in env_kwargs.items() if isinstance(v, (int, float, str, dict, list))},
+        "policy_stats": _jsonable(policy.stats()),
+    }
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    obs_dim = meta["obs_dim"]
+    m = int(env.action_space(env.possible_agents[0]).shape[0])
+    np.savez_compressed(
+        out,
+        obs=np.asarray(cols["obs"], dtype=np.float32).reshape(-1, obs_dim),
+        actions=np.asarray(cols["actions"], dtype=np.float32).reshape(-1, m),
+        raw_actions=np.asarray(cols["raw_actions"], dtype=np.float64).reshape(-1, m),
+        episode=np.asarray(cols["episode"], dtype=np.int32),
+        agent=np.asarray(cols["agent"], dtype=np.int32),
+        step=np.asarray(cols["step"], dtype=np.int32),
+        rewards=np.asarray(cols["rewards"], dtype=np.float64),
+        success=np.asarray(successes, dtype=np.int8),
+        meta=np.array(json.dumps(meta)),
+    )
+    env.close()
+    return meta
+
+
+def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
+    return json.loads(json.dumps(d, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+
+
+def load_demos(path: str | Path) -> dict[str, Any]:
+    """The arrays of a demo file plus ``meta`` as a dict."""
+    with np.load(path, allow_pickle=False) as data:
+        out = {k: data[k] for k in data.files}
+    out["meta"] = json.loads(str(out["meta"]))
+    return out
+
+
+def _actor_mean(model: Any, obs: Any) -> Any:
+    """The actor's mean action for a batch of (normalised) observations, differentiable."""
+    policy = model.policy
+    if hasattr(policy, "actor"):  # SAC: tanh-squashed mean
+        return policy.actor(obs, deterministic=True)
+    return policy.get_distribution(obs).distribution.mean  # PPO: Gaussian mean
+
+
+def _actor_parameters(model: Any) -> list:
+    policy = model.policy
+    if hasattr(policy, "actor"):
+        return list(policy.actor.parameters())
+    params = list(policy.action_net.parameters())
+    params += list(policy.mlp_extractor.policy_net.parameters())
+    if not policy.share_features_extractor:
+        params += list(policy.pi_features_extractor.parameters())
+    return params
+
+
+def pretrain(
+    model: Any,
+    path: str | Path,
+    venv: Any = None,
+    epochs: int = 30,
+    batch_size: int = 256,
+    learning_rate: float = 1e-3,
+    val_fraction: float = 0.1,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Fit ``model``'s actor to the demos in ``path`` (MSE on the mean action).
+
+    Args:
+        model: an SB3 PPO or SAC model whose action space is the scaled ``[-1, 1]^m``.
+        path: a demo ``.npz`` from :func:`record_demos`.
+        venv: the training ``VecNormalize``, if any: its observation
+            statistics are first updated with the demo observations, and the
+            actor is trained on normalised observations, as RL will feed it.
+        epochs, batch_size, learning_rate: Adam on the actor's parameters only.
+        val_fraction: episodes held out to report a validation MSE.
+
+    Returns:
+        ``{"samples", "epochs", "train_mse", "val_mse", "val_mse_before", "demo_meta"}``.
+    """
+    import torch
+
+    demos = load_demos(path)
+    obs, act = demos["obs"], demos["actions"]
+    if obs.shape[0] == 0:
+        raise ValueError(f"{path} holds no demonstrations")
+    obs_dim = model.observation_space.shape[0]
+    if obs.shape[1] != obs_dim or act.shape[1] != model.action_space.shape[0]:
+        raise ValueError(f"demos in {path} have obs/action dims {obs.shape[1]}/{act.shape[1]}, the model "
+                         f"{obs_dim}/{model.action_space.shape[0]}")
+    if venv is not None and hasattr(venv, "obs_rms"):
+        venv.obs_rms.update(obs.astype(np.float64))
+        obs_in = venv.normalize_obs(obs)
+    else:
+        obs_in = obs
+    rng = np.random.default_rng(seed)
+    eps = np.unique(demos["episode"])
+    n_val = int(round(val_fraction * len(eps))) if len(eps) > 1 else 0
+    val_eps = set(rng.choice(eps, size=n_val, replace=False).tolist()) if n_val else set()
+    is_val = np.isin(demos["episode"], list(val_eps))
+    x_tr = torch.as_tensor(obs_in[~is_val], dtype=torch.float32)
+    y_tr = torch.as_tensor(act[~is_val], dtype=torch.float32)
+    x_va = torch.as_tensor(obs_in[is_val], dtype=torch.float32)
+    y_va = torch.as_tensor(act[is_val], dtype=torch.float32)
+    model.policy.set_training_mode(True)
+    opt = torch.optim.Adam(_actor_parameters(model), lr=learning_rate)
+    gen = torch.Generator().manual_seed(seed)
+
+    def val_mse() -> float | None:
+        if len(x_va) == 0:
+            return None
+        with torch.no_grad():
+            return float(torch.mean((_actor_mean(model, x_va) - y_va) ** 2))
+
+    before = val_mse()
+    train_mse = float("nan")
+    for _ in range(int(epochs)):
+        perm = torch.randperm(len(x_tr), generator=gen)
+        total, count = 0.0, 0
+        for start in range(0, len(x_tr), batch_size):
+            idx = perm[start : start + batch_size]
+            loss = torch.mean((_actor_mean(model, x_tr[idx]) - y_tr[idx]) ** 2)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            total += float(loss) * len(idx)
+            count += len(idx)
+        train_mse = total / max(count, 1)
+    model.policy.set_training_mode(False)
+    return {"samples": int(len(obs)), "epochs": int(epochs), "train_mse": train_mse, "val_mse": val_mse(),
+            "val_mse_before": before, "demo_meta": demos["meta"], "path": str(path)}

@@ -1,0 +1,106 @@
+"""SB3 callbacks: per-episode training statistics to TensorBoard and ``episodes.csv``."""
+
+from __future__ import annotations
+
+import csv
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback
+
+__all__ = ["InfoStatsCallback", "EPISODE_COLUMNS"]
+
+#: columns of ``episodes.csv`` (one row per finished episode of an env copy).
+EPISODE_COLUMNS = (
+    "timesteps", "copy", "return", "mpc_cost", "success", "violated",
+    "violated_agents", "violated_neighbours", "violated_obstacles", "violated_boundary",
+    "interventions", "length",
+)
+
+
+class InfoStatsCallback(BaseCallback):
+    """Logs success / violation / intervention rates of finished training episodes.
+
+    Reads ``infos[slot]["episode_summary"]`` written by
+    :class:`dnmpc_gym.training.wrappers.EpisodeSummary` on the last step of an
+    episode. Every agent slot of an env copy carries the same summary, so only
+    the first slot of each copy counts. Appends one row per episode to
+    ``csv_path`` (kept across ``--resume``; ``timesteps`` is SB3's
+    ``num_timesteps``, i.e. agent-steps) and records rolling means over the
+    last ``window`` episodes as ``rollout/success_rate``,
+    ``rollout/violation_rate``, ``rollout/intervention_rate``,
+    ``rollout/ep_mpc_cost`` (team ``sum F h``).
+
+    Args:
+        n_agents: agents per env copy (slots per copy).
+        csv_path: where to append episode rows, or ``None``.
+        window: episodes in the rolling mean.
+    """
+
+    def __init__(self, n_agents: int, csv_path: str | Path | None = None, window: int = 100, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.n_agents = int(n_agents)
+        self.csv_path = Path(csv_path) if csv_path else None
+        self.window = int(window)
+        self._recent: dict[str, deque] = {k: deque(maxlen=self.window) for k in EPISODE_COLUMNS}
+        self._returns: np.ndarray | None = None
+        self._costs: np.ndarray | None = None
+        self._file = None
+        self._writer = None
+
+    def _on_training_start(self) -> None:
+        n = self.training_env.num_envs
+        self._returns = np.zeros(n)
+        self._costs = np.zeros(n)
+        if self.csv_path is not None:
+            new = not self.csv_path.exists()
+            self.csv_path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = open(self.csv_path, "a", newline="")  # noqa: SIM115
+            self._writer = csv.DictWriter(self._file, fieldnames=EPISODE_COLUMNS)
+            if new:
+                self._writer.writeheader()
+
+    def _on_step(self) -> bool:
+        infos = self.locals["infos"]
+        dones = self.locals["dones"]
+        rewards = self.locals.get("rewards")
+        assert self._returns is not None and self._costs is not None
+        if rewards is not None:
+            # VecNormalize scales the rewards the algorithm sees; log the raw ones.
+            raw = self.model.get_vec_normalize_env()
+            raw_r = raw.get_original_reward() if raw is not None else rewards
+            self._returns += np.asarray(raw_r, dtype=float)
+        self._costs += np.array([float(i.get("mpc_cost", 0.0)) for i in infos])
+        for slot in np.flatnonzero(dones):
+            if slot % self.n_agents != 0:
+                continue
+            base = int(slot)
+            summary = infos[base].get("episode_summary")
+            if summary is None:
+                continue
+            copy_slots = slice(base, base + self.n_agents)
+            row = {
+                "timesteps": int(self.num_timesteps),
+                "copy": base // self.n_agents,
+                "return": float(self._returns[copy_slots].mean()),
+                "mpc_cost": float(self._costs[copy_slots].sum()),
+                **{k: summary.get(k, 0.0) for k in EPISODE_COLUMNS[4:]},
+            }
+            self._returns[copy_slots] = 0.0
+            self._costs[copy_slots] = 0.0
+            for k, v in row.items():
+                self._recent[k].append(v)
+            if self._writer is not None:
+                self._writer.writerow(row)
+        if self._recent["success"]:
+            self.logger.record("rollout/success_rate", float(np.mean(self._recent["success"])))
+            self.logger.record("rollout/violation_rate", float(np.mean(self._recent["violated"])))
+            self.logger.record("rollout/intervention_rate", float(np.mean(self._recent["interventions"])))
+            self.logger.record("rollout/ep_mpc_cost", float(np.mean(self._recent["mpc_cost"])))
+        return True
+
+    def _on_training_end(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None

@@ -1,0 +1,419 @@
+"""Train an SB3 policy (PPO or SAC) on ``navigation_v0`` with parameter sharing.
+
+Read top to bottom: a :class:`TrainConfig`, :func:`make_env` (one env copy
+with the training wrappers), :func:`make_vec_env` (copies -> one SB3 VecEnv
+with a slot per agent, monitored and normalised), :func:`build_model`, and
+:func:`train`, which optionally pre-trains the actor on DNMPC demonstrations
+(:mod:`dnmpc_gym.training.bc`), then learns with a progress bar, TensorBoard
+logs and periodic checkpoints, and saves beside the model everything needed
+to reload it (``config.json``, ``vecnormalize.pkl``).
+
+Output directory layout (``--out DIR``)::
+
+    DIR/model.zip            the final SB3 model
+    DIR/vecnormalize.pkl     observation / reward normalisation statistics
+    DIR/config.json          the full TrainConfig, versions, timing, final stats
+    DIR/episodes.csv         one row per training episode (learning curves)
+    DIR/checkpoints/         model_<steps>_steps.zip + model_vecnormalize_<steps>_steps.pkl
+    DIR/tb/                  TensorBoard logs (``tensorboard --logdir DIR/tb``)
+    DIR/progress*.csv        SB3's logger in CSV (one file per run segment)
+
+**Timesteps** are SB3 timesteps: one per agent per env step (a sample for the
+shared policy). With N agents, ``timesteps / N`` env steps are simulated.
+
+**Default hyperparameters** (:data:`DEFAULT_HYPERPARAMS`), chosen for this env
+on a 2-core CPU and documented per key there: PPO with 4 env copies (12
+slots for 3 agents), 256-step rollouts per slot (3072 samples per update),
+minibatches of 512, 10 epochs, ``gamma = 0.99`` (a 10 s episode is 100
+steps), GAE 0.95, two 128-unit tanh layers for actor and critic, initial
+action std ``exp(-1) = 0.37`` of the policy's action box, which is capped at
+4 (m/s, rad/s; ``action_limit``) instead of the paper's ``u~ = 15``. Observations and
+rewards are normalised by ``VecNormalize`` (clip 10), saved beside the model.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import platform
+import re
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+__all__ = [
+    "TrainConfig",
+    "DEFAULT_HYPERPARAMS",
+    "make_env",
+    "make_vec_env",
+    "build_model",
+    "train",
+    "load_config",
+    "latest_checkpoint",
+]
+
+#: Default algorithm hyperparameters (SB3 keyword arguments); ``--hp`` overrides keys.
+DEFAULT_HYPERPARAMS: dict[str, dict[str, Any]] = {
+    "ppo": {
+        "n_steps": 256,  # per slot; x 12 slots = 3072 samples per update
+        "batch_size": 512,
+        "n_epochs": 10,
+        "learning_rate": 3e-4,
+        "gamma": 0.99,  # horizon ~100 steps = one 10 s episode
+        "gae_lambda": 0.95,
+        "clip_range": 0.2,
+        "ent_coef": 0.0,
+        "vf_coef": 0.5,
+        "max_grad_norm": 0.5,
+        "policy_kwargs": {"net_arch": {"pi": [128, 128], "vf": [128, 128]}, "activation_fn": "tanh",
+                          "log_std_init": -1.0},
+    },
+    "sac": {
+        "learning_rate": 3e-4,
+        "buffer_size": 300_000,
+        "learning_starts": 5_000,
+        "batch_size": 256,
+        "tau": 0.005,
+        "gamma": 0.99,
+        "train_freq": 1,  # every vec step (12 samples with 4 copies x 3 agents)
+        "gradient_steps": 2,  # 2 updates per 12 samples: CPU-bound compromise
+        "ent_coef": "auto",
+        "policy_kwargs": {"net_arch": [256, 256], "activation_fn": "relu"},
+    },
+}
+
+_ACTIVATIONS = {"tanh": "Tanh", "relu": "ReLU", "elu": "ELU"}
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Everything a training run depends on; saved as ``config.json``.
+
+    Args:
+        algo: ``"ppo"`` or ``"sac"``.
+        scenario: ``"paper"`` or ``"random"`` (a new random scenario every
+            episode, :func:`dnmpc_gym.scenarios.random` with ``random_kwargs``).
+        timesteps: total SB3 timesteps (agent-steps), see module docstring.
+        seed: seeds torch, numpy and env copy ``c`` with ``seed + c``.
+        n_envs: env copies (each contributes one slot per agent).
+        subprocess: run copies in worker processes (``None``: only with the filter).
+        out: output directory.
+        safety_filter: wrap each copy in ``SafetyFilterWrapper`` (filter in the loop).
+        filter_config: keyword arguments for ``SafetyFilterWrapper``.
+        reward: ``"shaped"`` or ``"mpc"``, see :class:`~dnmpc_gym.training.wrappers.TrainingReward`.
+        reward_kwargs: coefficients for ``TrainingReward`` (progress, mpc_coef,
+            success_bonus, violation_penalty, correction_penalty).
+        env_kwargs: keyword arguments for ``navigation_v0.parallel_env``.
+        random_kwargs: keyword arguments for the random scenario generator.
+        init: ``None`` or ``"bc:PATH"`` (behaviour cloning from demos first).
+        bc_kwargs: options for :func:`dnmpc_gym.training.bc.pretrain`.
+        hyperparams: overrides of :data:`DEFAULT_HYPERPARAMS`.
+        action_limit: cap (env units) on the policy's action box, see
+            :class:`~dnmpc_gym.training.wrappers.ScaleActions`; ``None`` for
+            the env's full ``u~`` box. 4.0 keeps the paper's agents below
+            4 m/s (0.4 m per step) and leaves the random scenarios' 3.0 alone.
+        normalize: ``VecNormalize`` observations and rewards.
+        checkpoint_freq: checkpoint every this many timesteps.
+        progress_bar: tqdm/rich progress bar.
+        torch_threads: ``torch.set_num_threads`` (1 on a shared machine).
+    """
+
+    algo: str = "ppo"
+    scenario: str = "paper"
+    timesteps: int = 300_000
+    seed: int = 0
+    n_envs: int = 4
+    subprocess: bool | None = None
+    out: str = "runs/ppo_paper"
+    safety_filter: bool = False
+    filter_config: dict[str, Any] = dataclasses.field(default_factory=dict)
+    reward: str = "shaped"
+    reward_kwargs: dict[str, float] = dataclasses.field(default_factory=dict)
+    env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    random_kwargs: dict[str, Any] = dataclasses.field(default_factory=lambda: {"n_agents": 3, "n_obstacles": 2})
+    init: str | None = None
+    bc_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
+    hyperparams: dict[str, Any] = dataclasses.field(default_factory=dict)
+    action_limit: float | None = 4.0
+    normalize: bool = True
+    checkpoint_freq: int = 50_000
+    progress_bar: bool = True
+    torch_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.algo not in DEFAULT_HYPERPARAMS:
+            raise ValueError(f"algo must be one of {sorted(DEFAULT_HYPERPARAMS)}, got {self.algo!r}")
+        if self.scenario not in ("paper", "random") and not str(self.scenario).endswith(".json"):
+            raise ValueError(f"scenario must be 'paper', 'random' or a .json path, got {self.scenario!r}")
+        if self.timesteps <= 0 or self.n_envs <= 0:
+            raise ValueError(f"timesteps and n_envs must be positive, got {self.timesteps}, {self.n_envs}")
+        if self.init is not None and not str(self.init).startswith("bc:"):
+            raise ValueError(f"init must be 'bc:PATH', got {self.init!r}")
+
+    def resolved_hyperparams(self) -> dict[str, Any]:
+        """Defaults for ``algo`` updated with ``hyperparams`` (``policy_kwargs`` merged)."""
+        hp = json.loads(json.dumps(DEFAULT_HYPERPARAMS[self.algo]))
+        for key, value in self.hyperparams.items():
+            if key == "policy_kwargs" and isinstance(value, dict):
+                hp.setdefault("policy_kwargs", {}).update(value)
+            else:
+                hp[key] = value
+        return hp
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def load_config(run_dir: str | Path) -> dict[str, Any]:
+    """The ``config.json`` of a run directory (or of the directory holding a model file)."""
+    p = Path(run_dir)
+    if p.is_file():
+        p = p.parent
+    if not (p / "config.json").exists() and (p.parent / "config.json").exists():
+        p = p.parent  # a checkpoint inside DIR/checkpoints/
+    with open(p / "config.json") as f:
+        return json.load(f)
+
+
+def _safety_filter_wrapper():
+    try:
+        from dnmpc_gym.envs.wrappers import SafetyFilterWrapper  # noqa: PLC0415
+    except ImportError as exc:  # pragma: no cover - depends on the filter landing
+        raise RuntimeError(
+            "--safety-filter needs dnmpc_gym.envs.wrappers.SafetyFilterWrapper, which is not "
+            "available in this checkout"
+        ) from exc
+    return SafetyFilterWrapper
+
+
+def has_safety_filter() -> bool:
+    """Whether ``SafetyFilterWrapper`` can be imported (it is built in parallel)."""
+    try:
+        _safety_filter_wrapper()
+    except RuntimeError:
+        return False
+    return True
+
+
+def make_env(config: TrainConfig | dict[str, Any], training: bool = True) -> Any:
+    """One env copy with the training wrappers (see :mod:`dnmpc_gym.training.wrappers`).
+
+    With ``training=False`` the reward is the env's own (no ``TrainingReward``),
+    used by evaluation; actions are still scaled to ``[-1, 1]``.
+    """
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.training.wrappers import EpisodeSummary, ScaleActions, TrainingReward
+
+    cfg = config if isinstance(config, dict) else config.to_dict()
+    env_kwargs = dict(cfg.get("env_kwargs") or {})
+    if cfg["scenario"] == "random":
+        env_kwargs.setdefault("random_kwargs", dict(cfg.get("random_kwargs") or {}))
+    env = navigation_v0.parallel_env(scenario=cfg["scenario"], **env_kwargs)
+    if cfg.get("safety_filter"):
+        env = _safety_filter_wrapper()(env, **dict(cfg.get("filter_config") or {}))
+    if training:
+        env = TrainingReward(env, kind=cfg.get("reward", "shaped"), **dict(cfg.get("reward_kwargs") or {}))
+    env = EpisodeSummary(env)
+    return ScaleActions(env, limit=cfg.get("action_limit"))
+
+
+class _EnvFactory:
+    """Picklable ``make_env`` closure (for subprocess workers)."""
+
+    def __init__(self, cfg: dict[str, Any]) -> None:
+        self.cfg = cfg
+
+    def __call__(self) -> Any:
+        return make_env(self.cfg)
+
+
+def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
+    """``config.n_envs`` copies as one SB3 VecEnv (monitored, optionally normalised).
+
+    Returns ``(vec_env, monitor_env, n_agents)``; ``vec_env`` is the
+    ``VecNormalize`` (or the monitor when ``normalize`` is off).
+    """
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    from dnmpc_gym.training.vec_env import MultiAgentVecEnv
+
+    subprocess = config.subprocess if config.subprocess is not None else config.safety_filter
+    venv = MultiAgentVecEnv([_EnvFactory(config.to_dict()) for _ in range(config.n_envs)],
+                            subprocess=bool(subprocess) and config.n_envs > 1)
+    n_agents = venv.n_agents
+    monitor = VecMonitor(venv)
+    gamma = float(config.resolved_hyperparams().get("gamma", 0.99))
+    if config.normalize:
+        return VecNormalize(monitor, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=gamma), monitor, n_agents
+    return monitor, monitor, n_agents
+
+
+def _policy_kwargs(hp: dict[str, Any]) -> dict[str, Any]:
+    import torch
+
+    pk = dict(hp.get("policy_kwargs") or {})
+    act = pk.get("activation_fn")
+    if isinstance(act, str):
+        pk["activation_fn"] = getattr(torch.nn, _ACTIVATIONS.get(act, act))
+    return pk
+
+
+def _algo_class(algo: str):
+    from stable_baselines3 import PPO, SAC
+
+    return {"ppo": PPO, "sac": SAC}[algo]
+
+
+def build_model(config: TrainConfig, venv: Any, tensorboard_log: str | None = None) -> Any:
+    """A fresh SB3 model for ``config`` on ``venv``."""
+    hp = config.resolved_hyperparams()
+    hp["policy_kwargs"] = _policy_kwargs(hp)
+    return _algo_class(config.algo)("MlpPolicy", venv, seed=config.seed, device="cpu",
+                                    tensorboard_log=tensorboard_log, verbose=0, **hp)
+
+
+_CKPT = re.compile(r"model_(\d+)_steps\.zip$")
+
+
+def latest_checkpoint(out: str | Path) -> tuple[Path, Path | None, int] | None:
+    """The newest ``(model.zip, vecnormalize.pkl or None, timesteps)`` in ``out/checkpoints``."""
+    ckpt_dir = Path(out) / "checkpoints"
+    found = []
+    for p in ckpt_dir.glob("model_*_steps.zip"):
+        m = _CKPT.search(p.name)
+        if m:
+            found.append((int(m.group(1)), p))
+    if not found:
+        return None
+    steps, path = max(found)
+    vn = ckpt_dir / f"model_vecnormalize_{steps}_steps.pkl"
+    return path, (vn if vn.exists() else None), steps
+
+
+def _versions() -> dict[str, str]:
+    import gymnasium
+    import pettingzoo
+    import stable_baselines3
+    import torch
+
+    return {"python": platform.python_version(), "stable_baselines3": stable_baselines3.__version__,
+            "torch": torch.__version__, "gymnasium": gymnasium.__version__,
+            "pettingzoo": pettingzoo.__version__, "numpy": np.__version__}
+
+
+def _write_json(path: Path, data: dict[str, Any]) -> None:
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(data, indent=2, default=str))
+    tmp.replace(path)
+
+
+def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
+    """Train, checkpoint and save; returns the saved ``config.json`` content.
+
+    With ``resume=True`` the newest checkpoint in ``out/checkpoints`` (or the
+    final ``out/model.zip``) is loaded with its ``VecNormalize`` statistics
+    and training continues until ``config.timesteps`` in total.
+    """
+    import torch
+    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.logger import configure
+    from stable_baselines3.common.utils import set_random_seed
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from dnmpc_gym.training.callbacks import InfoStatsCallback
+
+    torch.set_num_threads(int(config.torch_threads))
+    set_random_seed(config.seed)
+    out = Path(config.out)
+    out.mkdir(parents=True, exist_ok=True)
+    venv, monitor, n_agents = make_vec_env(config)
+    record: dict[str, Any] = {"config": config.to_dict(), "hyperparams": config.resolved_hyperparams(),
+                              "versions": _versions(), "command": sys.argv, "n_agents": n_agents,
+                              "num_envs": venv.num_envs, "segments": []}
+    prev = out / "config.json"
+    if resume and prev.exists():
+        old = json.loads(prev.read_text())
+        record["segments"] = old.get("segments", [])
+        if old.get("bc") is not None:
+            record["bc"] = old["bc"]
+
+    model = None
+    start_steps = 0
+    if resume:
+        ckpt = latest_checkpoint(out)
+        final = out / "model.zip"
+        if final.exists() and (ckpt is None or final.stat().st_mtime >= ckpt[0].stat().st_mtime):
+            ckpt = (final, out / "vecnormalize.pkl" if (out / "vecnormalize.pkl").exists() else None, -1)
+        if ckpt is None:
+            raise FileNotFoundError(f"--resume: no checkpoint in {out / 'checkpoints'} and no {final}")
+        model_path, vn_path, _ = ckpt
+        if config.normalize:
+            if vn_path is None:
+                raise FileNotFoundError(f"--resume: no VecNormalize statistics beside {model_path}")
+            venv = VecNormalize.load(str(vn_path), monitor)
+            venv.training = True
+            venv.norm_reward = True
+        model = _algo_class(config.algo).load(str(model_path), env=venv, device="cpu",
+                                              tensorboard_log=str(out / "tb"))
+        start_steps = int(model.num_timesteps)
+        print(f"resuming from {model_path} at {start_steps} timesteps")
+    else:
+        model = build_model(config, venv, tensorboard_log=str(out / "tb"))
+        if config.init:
+            from dnmpc_gym.training.bc import pretrain
+
+            t0 = time.time()
+            record["bc"] = pretrain(model, config.init[3:], venv=venv if config.normalize else None,
+                                    **dict(config.bc_kwargs))
+            record["bc"]["wall_time_s"] = time.time() - t0
+            print(f"behaviour cloning: {record['bc']}")
+
+    segment = len(record["segments"])
+    model.set_logger(configure(str(out / "tb" / f"{config.algo}_{segment}"), ["tensorboard", "csv"]))
+    remaining = int(config.timesteps) - start_steps
+    _write_json(out / "config.json", {**record, "status": "running"})
+    callbacks = CallbackList([
+        CheckpointCallback(save_freq=max(int(config.checkpoint_freq) // venv.num_envs, 1),
+                           save_path=str(out / "checkpoints"), name_prefix="model",
+                           save_vecnormalize=config.normalize),
+        InfoStatsCallback(n_agents, csv_path=out / "episodes.csv"),
+    ])
+    t0 = time.time()
+    if remaining > 0:
+        model.learn(total_timesteps=remaining, callback=callbacks, progress_bar=config.progress_bar,
+                    reset_num_timesteps=not resume, tb_log_name=f"{config.algo}_{segment}")
+    wall = time.time() - t0
+    model.save(str(out / "model.zip"))
+    if config.normalize:
+        venv.save(str(out / "vecnormalize.pkl"))
+    venv.close()
+    stats = _episode_stats(out / "episodes.csv")
+    record["segments"].append({"start_timesteps": start_steps, "end_timesteps": int(model.num_timesteps),
+                               "wall_time_s": wall,
+                               "timesteps_per_s": (int(model.num_timesteps) - start_steps) / max(wall, 1e-9)})
+    record.update(status="done", num_timesteps=int(model.num_timesteps),
+                  wall_time_s=sum(s["wall_time_s"] for s in record["segments"]), final_stats=stats)
+    _write_json(out / "config.json", record)
+    return record
+
+
+def _episode_stats(path: Path, last: int = 100) -> dict[str, Any]:
+    if not path.exists():
+        return {}
+    import csv
+
+    with open(path) as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        return {"episodes": 0}
+    tail = rows[-last:]
+
+    def mean(key: str) -> float:
+        return float(np.mean([float(r[key]) for r in tail]))
+
+    return {"episodes": len(rows), f"last{len(tail)}_success_rate": mean("success"),
+            f"last{len(tail)}_violation_rate": mean("violated"), f"last{len(tail)}_return": mean("return"),
+            f"last{len(tail)}_mpc_cost": mean("mpc_cost")}
