@@ -34,6 +34,12 @@ class Disturbance:
 
     name = "base"
 
+    #: ``True`` when the model depends on the state: the simulator then samples
+    #: it at every sub-step from the current state with :meth:`sample`. The
+    #: built-in state-independent models set it to ``False`` so that a whole
+    #: control period is drawn at once with :meth:`sample_period`.
+    state_dependent: bool = True
+
     def norm_bound(self, w_tilde: float, state_dim: int) -> float:
         """Largest ``||w_i||`` this model produces for an agent with bound ``w_tilde``."""
         return float(w_tilde)
@@ -48,6 +54,21 @@ class Disturbance:
     ) -> np.ndarray:
         """Disturbance for every agent at time ``t`` (s), states ``x`` of shape ``(N, n_x)``."""
         raise NotImplementedError
+
+    def sample_period(
+        self,
+        rng: np.random.Generator,
+        times: np.ndarray,
+        x: np.ndarray,
+        w_tilde: np.ndarray,
+        agent_names: tuple[str, ...] = (),
+    ) -> np.ndarray:
+        """Disturbances at several times ``(S,)`` (s) with the states ``x`` ``(N, n_x)`` held.
+
+        Returns ``(S, N, n_x)``. The default calls :meth:`sample` once per
+        time; state-independent models override it with one vectorised draw.
+        """
+        return np.stack([self.sample(rng, float(t), x, w_tilde, agent_names) for t in np.asarray(times)])
 
     def __repr__(self) -> str:
         return f"{type(self).__name__}()"
@@ -64,14 +85,22 @@ class PaperSinusoid(Disturbance):
     def norm_bound(self, w_tilde: float, state_dim: int) -> float:
         return float(w_tilde) * float(np.sqrt(state_dim))
 
+    state_dependent = False
+
     def sample(self, rng, t, x, w_tilde, agent_names=()):  # noqa: D102
         return (np.asarray(w_tilde, dtype=float) * np.sin(self.frequency * t))[:, None] * np.ones_like(x)
+
+    def sample_period(self, rng, times, x, w_tilde, agent_names=()):  # noqa: D102
+        s = np.sin(self.frequency * np.asarray(times, dtype=float))
+        amp = np.asarray(w_tilde, dtype=float)[None, :] * s[:, None]
+        return amp[:, :, None] * np.ones((1, *np.shape(x)))
 
 
 class UniformBall(Disturbance):
     """Uniform in the ball ``||w_i|| <= w~_i``, drawn from the env's seeded RNG."""
 
     name = "ball"
+    state_dependent = False
 
     def sample(self, rng, t, x, w_tilde, agent_names=()):  # noqa: D102
         n, d = x.shape
@@ -80,17 +109,29 @@ class UniformBall(Disturbance):
         radius = np.asarray(w_tilde, dtype=float) * rng.random(n) ** (1.0 / d)
         return g * radius[:, None]
 
+    def sample_period(self, rng, times, x, w_tilde, agent_names=()):  # noqa: D102
+        n, d = x.shape
+        S = len(times)
+        g = rng.standard_normal((S, n, d))
+        g /= np.maximum(np.sqrt(np.einsum("snd,snd->sn", g, g))[..., None], 1e-300)
+        radius = np.asarray(w_tilde, dtype=float) * rng.random((S, n)) ** (1.0 / d)
+        return g * radius[..., None]
+
 
 class ZeroDisturbance(Disturbance):
     """No disturbance (the nominal system)."""
 
     name = "zero"
+    state_dependent = False
 
     def norm_bound(self, w_tilde: float, state_dim: int) -> float:
         return 0.0
 
     def sample(self, rng, t, x, w_tilde, agent_names=()):  # noqa: D102
         return np.zeros_like(x)
+
+    def sample_period(self, rng, times, x, w_tilde, agent_names=()):  # noqa: D102
+        return np.zeros((len(times), *np.shape(x)))
 
 
 class CallableDisturbance(Disturbance):
