@@ -83,11 +83,14 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from dnmpc_gym.constraints import SAFETY_SPECS, Spec
+from dnmpc_gym.envs.checks import PeriodChecker
 from dnmpc_gym.envs.simulator import Simulator
 from dnmpc_gym.scenario import Scenario
 from dnmpc_gym.scenarios import make_scenario
 
 __all__ = ["env", "parallel_env", "raw_env", "NavigationEnv"]
+
+_SPEC_NAMES: tuple[str, ...] = tuple(s.value for s in SAFETY_SPECS)
 
 
 def _terminate_set(terminate_on: Any) -> frozenset[Spec]:
@@ -106,13 +109,42 @@ def _terminate_set(terminate_on: Any) -> frozenset[Spec]:
         ) from exc
 
 
+class _Group:
+    """Agents sharing one dynamics model: index arrays and stacked constants."""
+
+    def __init__(self, env: NavigationEnv, members: list[int]) -> None:
+        sc = env.scenario
+        sim = env.sim
+        dyn = sc.dynamics[members[0]]
+        self.dyn = dyn
+        self.idx = np.array(members, dtype=int)
+        self.xidx = np.array([sim.offsets[i] + np.arange(dyn.state_dim) for i in members], dtype=int)
+        self.uidx = np.array([sim.uoffsets[i] + np.arange(dyn.input_dim) for i in members], dtype=int)
+        self.ang = np.array(dyn.angle_indices, dtype=int)
+        self.rest = np.array(
+            [k for k in range(dyn.position_dim, dyn.state_dim) if k not in dyn.angle_indices], dtype=int
+        )
+        self.n = dyn.position_dim
+        self.goals = np.array([sc.agents[i].goal for i in members], dtype=float)
+        self.Q = np.array([sc.agents[i].Q for i in members], dtype=float)
+        self.R = np.array([sc.agents[i].R for i in members], dtype=float)
+
+    def errors(self, x: np.ndarray) -> np.ndarray:
+        """``x_i - x_i,des`` with angles wrapped, ``(G, n_x)``."""
+        e = x[self.xidx] - self.goals
+        if self.ang.size:
+            e[:, self.ang] = (e[:, self.ang] + np.pi) % (2 * np.pi) - np.pi
+        return e
+
+
 class NavigationEnv(ParallelEnv):
     """The ``navigation_v0`` parallel environment (see the module docstring).
 
     Args:
         scenario: ``"paper"``, ``"random"`` (a new random scenario at every
-            ``reset(seed=...)``, from :func:`dnmpc_gym.scenarios.random` with
-            ``random_kwargs``), a path to a scenario JSON, or a :class:`Scenario`.
+            ``reset()``, from :func:`dnmpc_gym.scenarios.random` with
+            ``random_kwargs`` and a seed drawn from the env's RNG), a path to a
+            scenario JSON, or a :class:`Scenario`.
         render_mode: ``None``, ``"rgb_array"`` or ``"human"``.
         max_steps: control periods before truncation (default
             ``round(duration / h)``). ``max_cycles`` is accepted as an alias
@@ -125,6 +157,14 @@ class NavigationEnv(ParallelEnv):
         terminate_on: which violated specs end the episode (see module doc).
         violation_penalty: reward subtracted per violated step, per agent.
         random_kwargs: keyword arguments for the random generator.
+
+    Attributes set for wrappers, controllers and the renderer:
+        render_overlays: a dict drawn on top of every frame, see
+            :meth:`dnmpc_gym.envs.rendering.Renderer.draw` (``{"plans": {agent:
+            (K, n)}, "arrows": [(start, vec, colour, label)]}``).
+        trails: positions ``(N, n)`` at every control sample of the episode.
+        last_actions, last_violations: the applied actions and the violations
+            of the last step, per agent.
     """
 
     metadata = {
@@ -154,7 +194,7 @@ class NavigationEnv(ParallelEnv):
         if max_steps is not None and max_cycles is not None and max_steps != max_cycles:
             raise ValueError(f"max_steps={max_steps} and max_cycles={max_cycles} disagree")
         self.render_mode = render_mode
-        self._random = scenario == "random"
+        self._random = isinstance(scenario, str) and scenario == "random"
         self._random_kwargs = dict(random_kwargs or {})
         if self._random:
             from dnmpc_gym.scenarios import random as random_scenario
@@ -162,59 +202,108 @@ class NavigationEnv(ParallelEnv):
             self._make_random = functools.partial(random_scenario, **self._random_kwargs)
             scenario = self._make_random(seed=0)
         self._max_steps_arg = max_steps if max_steps is not None else max_cycles
-        if self._max_steps_arg is not None and (int(self._max_steps_arg) != self._max_steps_arg or self._max_steps_arg < 1):
+        if self._max_steps_arg is not None and (
+            int(self._max_steps_arg) != self._max_steps_arg or self._max_steps_arg < 1
+        ):
             raise ValueError(f"max_steps must be a positive integer, got {self._max_steps_arg!r}")
-        self.substeps = substeps
+        if int(substeps) != substeps or substeps < 1:
+            raise ValueError(f"substeps must be a positive integer, got {substeps!r}")
+        self.substeps = int(substeps)
         self.disturbance_arg = disturbance
         self.terminate_on = _terminate_set(terminate_on)
         self.violation_penalty = float(violation_penalty)
+        self.render_overlays: dict[str, Any] = {}
         self._renderer = None
+        self._obs_spaces: dict[str, gymnasium.spaces.Box] = {}
+        self._act_spaces: dict[str, gymnasium.spaces.Box] = {}
         self._set_scenario(make_scenario(scenario))
         self._np_random = np.random.default_rng()
         self.agents: list[str] = []
-        self._built = False
+        self.t = 0.0
+        self.steps = 0
+        self.x = self.sim.wrap_flat(self.sim.flat([a.start for a in self.scenario.agents]))
+        self.trails: list[np.ndarray] = [self.positions().copy()]
+        self.last_actions: dict[str, np.ndarray] = {}
+        self.last_violations: dict[str, list[dict[str, Any]]] = {}
 
     # -- scenario-dependent set-up ---------------------------------------
     def _set_scenario(self, scenario: Scenario) -> None:
-        old = getattr(self, "scenario", None)
         self.scenario = scenario
         self.constraints = scenario.constraint_set()
+        self.checker = PeriodChecker(self.constraints)
         self.sim = Simulator(scenario, self.substeps, self.disturbance_arg)
         self.h = scenario.sampling_time
         self.max_steps = int(self._max_steps_arg or round(scenario.duration / self.h))
         self.possible_agents = list(scenario.agent_names)
-        if old is None or len(old.agents) != len(scenario.agents) or old.position_dim != scenario.position_dim \
-                or len(old.obstacles) != len(scenario.obstacles) or old.dynamics != scenario.dynamics:
-            self._build_spaces()
+        self._build_spaces()
         self._precompute()
 
     def _build_spaces(self) -> None:
+        """Observation and action spaces; existing space objects are kept when equal (and stay seeded)."""
         sc = self.scenario
         n, N, L = sc.position_dim, sc.n_agents, len(sc.obstacles)
         big = 4.0 * float(sc.workspace.radius) + 10.0
-        self._obs_spaces: dict[str, gymnasium.spaces.Box] = {}
-        self._act_spaces: dict[str, gymnasium.spaces.Box] = {}
+        obs_spaces: dict[str, gymnasium.spaces.Box] = {}
+        act_spaces: dict[str, gymnasium.spaces.Box] = {}
         for a in sc.agents:
             dyn = a.dynamics
             n_ang = len(dyn.angle_indices)
-            n_other = dyn.state_dim - n - n_ang
-            size = n + 2 * n_ang + n_other + dyn.state_dim + (N - 1) * (n + 2) + (N - 1) + L * (n + 1) + 1
-            self._obs_spaces[a.name] = gymnasium.spaces.Box(-big, big, (size,), dtype=np.float32)
+            n_rest = dyn.state_dim - n - n_ang
+            size = n + 2 * n_ang + n_rest + dyn.state_dim + (N - 1) * (n + 2) + (N - 1) + L * (n + 1) + 1
+            obs = gymnasium.spaces.Box(-big, big, (size,), dtype=np.float32)
             ub = np.full(dyn.input_dim, a.input_bound, dtype=np.float32)
-            self._act_spaces[a.name] = gymnasium.spaces.Box(-ub, ub, dtype=np.float32)
+            act = gymnasium.spaces.Box(-ub, ub, dtype=np.float32)
+            old_obs, old_act = self._obs_spaces.get(a.name), self._act_spaces.get(a.name)
+            obs_spaces[a.name] = old_obs if old_obs == obs else obs
+            act_spaces[a.name] = old_act if old_act == act else act
+        self._obs_spaces, self._act_spaces = obs_spaces, act_spaces
         nxt = int(sum(a.dynamics.state_dim for a in sc.agents))
         self.state_space = gymnasium.spaces.Box(-np.inf, np.inf, (nxt + 1,), dtype=np.float64)
         self._obs_bound = big
 
     def _precompute(self) -> None:
         sc = self.scenario
-        self._goals = [a.goal.copy() for a in sc.agents]
-        self._Q = [np.asarray(a.Q) for a in sc.agents]
-        self._R = [np.asarray(a.R) for a in sc.agents]
-        self._u_bound = np.array([a.input_bound for a in sc.agents])
+        cs = self.constraints
+        N = sc.n_agents
+        self._names = tuple(self.possible_agents)
+        self._alive_all = frozenset(self._names)
+        self._u_bound = np.array([a.input_bound for a in sc.agents], dtype=float)
+        self._u_bound_tol = self._u_bound * (1 + 1e-9)
+        self._u_shapes = [(d.input_dim,) for d in sc.dynamics]
+        self._u_split = self.sim.uoffsets[1:-1]
+        self._u_homog = len(set(self._u_shapes)) == 1
         self._neigh_idx = [
             [self.possible_agents.index(j) for j in sc.neighbour_sets[a.name]] for a in sc.agents
         ]
+        kinds: dict[str, list[int]] = {}
+        for i, d in enumerate(sc.dynamics):
+            kinds.setdefault(repr(d.to_dict()), []).append(i)
+        self._groups = [_Group(self, m) for m in kinds.values()]
+        # Observation helpers (the common, dynamics-independent part).
+        K = N - 1
+        nidx = np.zeros((N, K), dtype=int)
+        nvalid = np.zeros((N, K), dtype=bool)
+        for i, neigh in enumerate(self._neigh_idx):
+            nidx[i, : len(neigh)] = neigh
+            nvalid[i, : len(neigh)] = True
+        chk = self.checker
+        T = chk.T
+        rows = np.arange(N)[:, None]
+        self._rows = rows
+        self._rowsT = rows * T  # flat offsets of the rows of an (N, T) distance matrix
+        self._rowsN = rows * N
+        self._diag_inf = np.where(np.eye(N, dtype=bool), np.inf, 0.0)
+        self._nb_take = (rows * T + nidx).ravel()
+        # Connectivity slack d_i - ||x_i - x_j|| = offset - distance (0 in empty slots).
+        self._nb_off = np.where(nvalid, chk.offset[rows, chk.blocks[Spec.NEIGHBOURS].start + nidx], 0.0)
+        self._nvalid_f = nvalid.astype(float)
+        self._ob_off = chk.offset[:, chk.blocks[Spec.OBSTACLES]]  # -(r_i + r_O)
+        self._bd_off = chk.offset[:, chk.blocks[Spec.BOUNDARY].start]  # r_D - r_i
+        self._mask_flat = cs.neighbour_mask.ravel()
+        self._sensing = cs.sensing_ranges[:, None]
+        self._ws_centre = cs.workspace_centre
+        self._obst_centres = cs.obstacle_centres
+        self._single_group = len(self._groups) == 1
 
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         return self._obs_spaces[agent]
@@ -226,198 +315,267 @@ class NavigationEnv(ParallelEnv):
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is not None:
             self._np_random = np.random.default_rng(seed)
-            for k, a in enumerate(self.possible_agents):
-                self._act_spaces[a].seed(seed + 1 + k)
-                self._obs_spaces[a].seed(seed + 1001 + k)
         options = options or {}
         if "scenario" in options:
             self._set_scenario(make_scenario(options["scenario"]))
         elif self._random:
             self._set_scenario(self._make_random(seed=int(self._np_random.integers(2**31 - 1))))
+        if seed is not None:
+            for k, a in enumerate(self.possible_agents):
+                self._act_spaces[a].seed(seed + 1 + k)
+                self._obs_spaces[a].seed(seed + 1001 + k)
         self.agents = list(self.possible_agents)
         self.t = 0.0
         self.steps = 0
-        self.x = self.sim.flat([self.scenario.dynamics[i].wrap(a.start) for i, a in enumerate(self.scenario.agents)])
+        self.x = self.sim.wrap_flat(self.sim.flat([a.start for a in self.scenario.agents]))
         self.trails = [self.positions().copy()]
-        self.last_actions: dict[str, np.ndarray] = {}
-        self.episode_violations: dict[str, int] = {s.value: 0 for s in SAFETY_SPECS}
-        clear = self.constraints.clearances(self.positions())
-        infos = {a: self._base_info(i, clear) for i, a in enumerate(self.agents)}
+        self.last_actions = {}
+        self.last_violations = {}
+        self.episode_violations: dict[str, int] = dict.fromkeys(_SPEC_NAMES, 0)
+        coords = self.sim.coords_of(self.x[None])
+        clear, _, D_last, _ = self.checker.period(coords)
+        obs, errors = self._observations(coords[:, -1, :], D_last)
+        zeros = [np.zeros(m) for (m,) in self._u_shapes]
+        infos, _ = self._infos(errors, clear, {}, [False] * len(self._names), zeros)
         if self.render_mode == "human":
             self.render()
-        return self._observations(), infos
+        return obs, infos
 
     def positions(self) -> np.ndarray:
         """Current positions ``(N, n)``, metres."""
         return self.sim.positions_of(self.x)
 
     def agent_states(self) -> list[np.ndarray]:
+        """Current state of every agent (copies), in ``possible_agents`` order."""
         return self.sim.split(self.x)
 
     def state(self) -> np.ndarray:
         return np.concatenate([self.x, [self.t]])
 
-    def _check_actions(self, actions: dict[str, Any]) -> tuple[np.ndarray, dict[str, bool]]:
-        extra = sorted(set(actions) - set(self.agents))
-        if extra:
-            raise ValueError(f"actions given for agents that are not alive: {extra}; alive: {self.agents}")
-        missing = [a for a in self.agents if a not in actions]
-        if missing:
-            raise ValueError(f"no action for alive agents {missing}")
-        flat = []
-        projected = {}
-        for i, a in enumerate(self.possible_agents):
-            m = self.scenario.dynamics[i].input_dim
-            u = np.asarray(actions[a], dtype=float)
-            if u.shape != (m,):
-                raise ValueError(f"action for {a} has shape {u.shape}, expected ({m},)")
-            if not np.all(np.isfinite(u)):
-                raise ValueError(f"action for {a} is not finite: {u.tolist()}")
-            norm = float(np.linalg.norm(u))
-            bound = self._u_bound[i]
-            projected[a] = norm > bound * (1 + 1e-9)
-            if projected[a]:
-                u = u * (bound / norm)
-            flat.append(u)
-        return np.concatenate(flat), projected
+    def _check_actions(self, actions: dict[str, Any]) -> tuple[np.ndarray, list[bool]]:
+        """Validate the actions; returns the flat applied input and the projected flags."""
+        if actions.keys() != self._alive_all:
+            extra = sorted(set(actions) - set(self.agents))
+            if extra:
+                raise ValueError(f"actions given for agents that are not alive: {extra}; alive: {self.agents}")
+            missing = [a for a in self.agents if a not in actions]
+            if missing:
+                raise ValueError(f"no action for alive agents {missing}")
+        U = None
+        if self._u_homog:
+            try:
+                U = np.array([actions[a] for a in self._names], dtype=float)
+            except (TypeError, ValueError):
+                U = None
+            if U is not None and U.shape != (len(self._names), *self._u_shapes[0]):
+                U = None
+        if U is None:  # the slow path: find the faulty agent, or a heterogeneous team
+            parts = []
+            for a, shape in zip(self._names, self._u_shapes, strict=True):
+                try:
+                    u = np.asarray(actions[a], dtype=float)
+                except (TypeError, ValueError) as exc:
+                    raise ValueError(f"action for {a} is not a numeric array: {actions[a]!r}") from exc
+                if u.shape != shape:
+                    raise ValueError(f"action for {a} has shape {u.shape}, expected {shape}")
+                parts.append(u)
+            if self._u_homog:
+                U = np.array(parts)
+        if U is not None:
+            finite = np.isfinite(U).all(axis=1)
+            if not finite.all():
+                bad = int(np.flatnonzero(~finite)[0])
+                raise ValueError(f"action for {self._names[bad]} is not finite: {U[bad].tolist()}")
+            norms = np.sqrt(np.einsum("ij,ij->i", U, U))
+            proj = norms > self._u_bound_tol
+            if proj.any():
+                U[proj] *= (self._u_bound[proj] / norms[proj])[:, None]
+            return U.reshape(-1), proj.tolist()
+        u = np.concatenate(parts)
+        for a, p in zip(self._names, parts, strict=True):
+            if not np.isfinite(p).all():
+                raise ValueError(f"action for {a} is not finite: {p.tolist()}")
+        norms = np.sqrt(np.add.reduceat(u * u, self.sim.uoffsets[:-1]))
+        proj = norms > self._u_bound_tol
+        if proj.any():
+            u *= np.repeat(np.where(proj, self._u_bound / np.where(proj, norms, 1.0), 1.0), self.sim.nu)
+        return u, proj.tolist()
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
         u, projected = self._check_actions(actions)
-        states0 = self.agent_states()
-        us = [u[self.sim.uoffsets[i] : self.sim.uoffsets[i + 1]] for i in range(len(states0))]
-        x_next, traj, _ = self.sim.step(self.x, u, self.t, self._np_random)
-        positions = self.sim.positions_of(traj)  # (S, N, n)
-        clear_sub = self.constraints.clearances(positions)
+        x0 = self.x
         t0 = self.t
-        self.x = self._wrap_flat(x_next)
+        x_next, traj, _ = self.sim.step(x0, u, t0, self._np_random)
+        coords = self.sim.coords_of(traj)  # (n, S, N)
+        clear, _, D_last, D2 = self.checker.period(coords)
+        self.x = self.sim.wrap_flat(x_next)
         self.steps += 1
         self.t = self.steps * self.h
-        self.trails.append(self.positions().copy())
+        P = coords[:, -1, :]  # (n, N)
+        self.trails.append(P.T.copy())
 
-        names = self.possible_agents
-        violated_any = False
-        term_spec = False
-        violations: dict[str, list[dict[str, Any]]] = {a: [] for a in names}
-        step_clear: dict[Spec, tuple[np.ndarray, np.ndarray]] = {}
-        for spec, (c, other) in clear_sub.items():
-            worst_s = np.argmin(c, axis=0)  # (N,)
-            idx = np.arange(len(names))
-            step_clear[spec] = (c[worst_s, idx], other[worst_s, idx])
-            bad = c <= 0.0
-            if bad.any():
-                for i in np.flatnonzero(bad.any(axis=0)):
-                    s_first = int(np.argmax(bad[:, i]))
-                    violations[names[i]].append(
-                        {
-                            "spec": spec.value,
-                            "other": self.constraints.other_name(spec, int(other[s_first, i])),
-                            "clearance": float(c[:, i].min()),
-                            "time": t0 + (s_first + 1) * self.sim.dt,
-                        }
-                    )
-                    violated_any = True
+        names = self._names
+        violations: dict[str, list[dict[str, Any]]] = {}
+        terminated = False
+        if clear.min() <= 0.0:
+            s_first, party = self.checker.first_violations(D2, clear)
+            violations, counts = self.checker.violations(clear, s_first, party, t0, self.sim.dt, names)
+            for k, spec in enumerate(SAFETY_SPECS):
+                if counts[k]:
+                    self.episode_violations[spec.value] += int(counts[k])
                     if spec in self.terminate_on:
-                        term_spec = True
-                self.episode_violations[spec.value] += int(bad.any(axis=0).sum())
+                        terminated = True
 
-        rewards = {}
-        for i, a in enumerate(names):
-            e = self.scenario.dynamics[i].state_error(states0[i], self._goals[i])
-            F = float(e @ self._Q[i] @ e + us[i] @ self._R[i] @ us[i])
-            rewards[a] = -F * self.h - (self.violation_penalty if violations[a] else 0.0)
+        # Reward: minus the running cost at the start of the period, times h.
+        if self._single_group:
+            g = self._groups[0]
+            e = g.errors(x0)
+            ug = u.reshape(len(names), -1)
+            F = np.einsum("gi,gij,gj->g", e, g.Q, e) + np.einsum("gi,gij,gj->g", ug, g.R, ug)
+            us = list(ug)
+        else:
+            F = np.empty(len(names))
+            for g in self._groups:
+                e = g.errors(x0)
+                ug = u[g.uidx]
+                F[g.idx] = np.einsum("gi,gij,gj->g", e, g.Q, e) + np.einsum("gi,gij,gj->g", ug, g.R, ug)
+            us = np.split(u, self._u_split)
+        rew = (F * -self.h).tolist()
+        if violations:
+            for i, a in enumerate(names):
+                if a in violations:
+                    rew[i] -= self.violation_penalty
+        rewards = dict(zip(names, rew, strict=True))
 
-        infos = {a: self._base_info(i, step_clear) for i, a in enumerate(names)}
-        success = all(inf["arrived"] for inf in infos.values())
-        for i, a in enumerate(names):
-            infos[a].update(
-                violations=violations[a],
-                action_projected=bool(projected[a]),
-                applied_action=us[i].copy(),
-                cost=1.0 if violations[a] else 0.0,
-                success=success,
-            )
-        self.last_actions = {a: us[i].copy() for i, a in enumerate(names)}
-        terminated = term_spec or success
+        obs, errors = self._observations(P, D_last)
+        infos, success = self._infos(errors, clear, violations, projected, us)
+        self.last_actions = dict(zip(names, us, strict=True))
+        self.last_violations = violations
+        terminated = terminated or success
         truncated = (not terminated) and self.steps >= self.max_steps
-        terminations = {a: terminated for a in names}
-        truncations = {a: truncated for a in names}
-        obs = self._observations()
+        terminations = dict.fromkeys(names, terminated)
+        truncations = dict.fromkeys(names, truncated)
         if terminated or truncated:
             self.agents = []
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terminations, truncations, infos
 
-    def _wrap_flat(self, flat: np.ndarray) -> np.ndarray:
-        parts = self.sim.split(flat)
-        return np.concatenate([self.scenario.dynamics[i].wrap(p) for i, p in enumerate(parts)])
+    def _infos(
+        self,
+        errors: list[np.ndarray],
+        clear: np.ndarray,
+        violations: dict[str, list[dict[str, Any]]],
+        projected: list[bool],
+        applied: list[np.ndarray],
+    ) -> tuple[dict[str, dict[str, Any]], bool]:
+        if self._single_group:
+            g = self._groups[0]
+            e = errors[0]
+            ep = e[:, : g.n]
+            pos_err = np.sqrt(np.einsum("gi,gi->g", ep, ep))
+            head = np.abs(e[:, g.ang]).max(axis=1).tolist() if g.ang.size else None
+            head_err = dict(enumerate(head)) if head is not None else {}
+        else:
+            pos_err = np.empty(len(self._names))
+            head_err = {}
+            for g, e in zip(self._groups, errors, strict=True):
+                ep = e[:, : g.n]
+                pos_err[g.idx] = np.sqrt(np.einsum("gi,gi->g", ep, ep))
+                if g.ang.size:
+                    head_err.update(zip(g.idx.tolist(), np.abs(e[:, g.ang]).max(axis=1).tolist(), strict=True))
+        arrived = (pos_err <= self.scenario.goal_tolerance).tolist()
+        success = all(arrived)
+        pe = pos_err.tolist()
+        cl = clear.T.tolist()
+        t = self.t
+        infos = {}
+        empty: list[dict[str, Any]] = []
+        for i, a in enumerate(self._names):
+            v = violations.get(a, empty)
+            c = cl[i]
+            info = {
+                "time": t,
+                "position_error": pe[i],
+                "arrived": arrived[i],
+                "clearance": {"agents": c[0], "neighbours": c[1], "obstacles": c[2], "boundary": c[3]},
+                "violations": v if v else [],
+                "cost": 1.0 if v else 0.0,
+                "action_projected": projected[i],
+                "applied_action": applied[i],
+                "success": success,
+            }
+            if i in head_err:
+                info["heading_error"] = head_err[i]
+            infos[a] = info
+        return infos, success
 
-    def _base_info(self, i: int, clear: dict[Spec, tuple[np.ndarray, np.ndarray]]) -> dict[str, Any]:
-        dyn = self.scenario.dynamics[i]
-        x = self.x[self.sim.offsets[i] : self.sim.offsets[i + 1]]
-        e = dyn.state_error(x, self._goals[i])
-        pos_err = float(np.linalg.norm(e[: dyn.position_dim]))
-        info: dict[str, Any] = {
-            "time": self.t,
-            "position_error": pos_err,
-            "arrived": pos_err <= self.scenario.goal_tolerance,
-            "clearance": {spec.value: float(c[i]) for spec, (c, _) in clear.items()},
-            "violations": [],
-            "cost": 0.0,
-            "action_projected": False,
-        }
-        if dyn.angle_indices:
-            info["heading_error"] = float(np.abs(e[list(dyn.angle_indices)]).max())
-        return info
+    def _observations(self, P: np.ndarray, D_last: np.ndarray) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
+        """Observations from coordinate-major positions ``(n, N)`` and the last distances ``(N, T)``.
 
-    def _observations(self) -> dict[str, np.ndarray]:
-        sc = self.scenario
-        cs = self.constraints
-        P = self.positions()
-        N = len(P)
-        dist = cs.distances(P)
-        pair = dist["pairs"]
-        obs_out = {}
-        for i, a in enumerate(self.possible_agents):
-            dyn = sc.dynamics[i]
-            x = self.x[self.sim.offsets[i] : self.sim.offsets[i + 1]]
-            ang = list(dyn.angle_indices)
-            other_idx = [k for k in range(dyn.position_dim, dyn.state_dim) if k not in ang]
-            own = [P[i] - cs.workspace_centre, np.cos(x[ang]), np.sin(x[ang]), x[other_idx],
-                   dyn.state_error(x, self._goals[i])]
-            order = [j for j in np.argsort(pair[i]) if j != i]
-            slots = np.zeros((N - 1, dyn.position_dim + 2))
-            k = 0
-            for j in order:
-                if pair[i, j] < cs.sensing_ranges[i]:
-                    slots[k, : dyn.position_dim] = P[j] - P[i]
-                    slots[k, -2] = float(cs.neighbour_mask[i, j])
-                    slots[k, -1] = 1.0
-                    k += 1
-            neigh = np.zeros(N - 1)
-            for k, j in enumerate(self._neigh_idx[i]):
-                neigh[k] = cs.sensing_ranges[i] - pair[i, j]
-            obst = np.concatenate(
-                [cs.obstacle_centres - P[i], (dist["obstacles"][i] - cs.radii[i] - cs.obstacle_radii)[:, None]],
-                axis=1,
-            ).reshape(-1)
-            bnd = [cs.workspace_radius - cs.radii[i] - dist["boundary"][i]]
-            vec = np.concatenate([*own, slots.reshape(-1), neigh, obst, bnd])
-            obs_out[a] = np.clip(vec, -self._obs_bound, self._obs_bound).astype(np.float32)
-        return obs_out
+        Returns the observation dict and the goal errors per dynamics group.
+        """
+        n, N = P.shape
+        pair = D_last[:, :N] + self._diag_inf
+        order = np.argsort(pair, axis=1, kind="stable")[:, : N - 1]  # nearest first, ties by index; self dropped
+        flat = self._rowsN + order
+        present = pair.ravel().take(flat) < self._sensing
+        rel = (P[:, order] - P[:, :, None]) * present  # (n, N, K)
+        nflag = self._mask_flat.take(flat) & present
+        slots = np.concatenate([np.moveaxis(rel, 0, -1), nflag[..., None], present[..., None]], axis=2)
+        neigh = (self._nb_off - D_last.ravel().take(self._nb_take).reshape(N, -1)) * self._nvalid_f
+        Pt = P.T  # (N, n)
+        obst = np.concatenate(
+            [self._obst_centres[None, :, :] - Pt[:, None, :], (D_last[:, N:-1] + self._ob_off)[..., None]], axis=2
+        )
+        bnd = self._bd_off - D_last[:, -1]
+        common = np.concatenate([slots.reshape(N, -1), neigh, obst.reshape(N, -1), bnd[:, None]], axis=1)
+        x = self.x
+        errors = []
+        obs: dict[str, np.ndarray] = {}
+        b = self._obs_bound
+        for g in self._groups:
+            xg = x[g.xidx]
+            e = g.errors(x)
+            errors.append(e)
+            if self._single_group:
+                own = [Pt - self._ws_centre]
+                cm = common
+            else:
+                own = [Pt[g.idx] - self._ws_centre]
+                cm = common[g.idx]
+            if g.ang.size:
+                ang = xg[:, g.ang]
+                own += [np.cos(ang), np.sin(ang)]
+            if g.rest.size:
+                own.append(xg[:, g.rest])
+            own.append(e)
+            vec = np.concatenate([*own, cm], axis=1)
+            np.clip(vec, -b, b, out=vec)
+            vec = vec.astype(np.float32)
+            if self._single_group:
+                obs = dict(zip(self._names, vec, strict=True))
+            else:
+                for k, i in enumerate(g.idx.tolist()):
+                    obs[self._names[i]] = vec[k]
+        if not self._single_group:
+            obs = {a: obs[a] for a in self._names}
+        return obs, errors
 
     # -- rendering --------------------------------------------------------
     def render(self):
+        """``rgb_array``: an ``(H, W, 3)`` uint8 frame; ``human``: draws in a window if
+        matplotlib's backend is interactive (else nothing) and returns ``None``."""
         if self.render_mode is None:
             gymnasium.logger.warn("render() called without a render_mode; pass render_mode='rgb_array'")
             return None
         from dnmpc_gym.envs.rendering import Renderer
 
         if self._renderer is None:
-            self._renderer = Renderer(self.scenario, human=self.render_mode == "human")
-        frame = self._renderer.draw(self)
+            self._renderer = Renderer(self.scenario, human=self.render_mode == "human", fps=self.metadata["render_fps"])
+        frame = self._renderer.draw(self, overlays=self.render_overlays)
         return frame if self.render_mode == "rgb_array" else None
 
     def close(self) -> None:
