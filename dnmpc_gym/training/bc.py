@@ -201,7 +201,8 @@ def pretrain(
             statistics are first updated with the demo observations, and the
             actor is trained on normalised observations, as RL will feed it.
         epochs, batch_size, learning_rate: Adam on the actor's parameters only.
-        val_fraction: episodes held out to report a validation MSE.
+        val_fraction: fraction of episodes (at least one if there are two or
+            more) held out to report a validation MSE.
 
     Returns:
         ``{"samples", "epochs", "train_mse", "val_mse", "val_mse_before", "demo_meta"}``.
@@ -223,7 +224,7 @@ def pretrain(
         obs_in = obs
     rng = np.random.default_rng(seed)
     eps = np.unique(demos["episode"])
-    n_val = int(round(val_fraction * len(eps))) if len(eps) > 1 else 0
+    n_val = max(1, int(round(val_fraction * len(eps)))) if len(eps) > 1 and val_fraction > 0 else 0
     val_eps = set(rng.choice(eps, size=n_val, replace=False).tolist()) if n_val else set()
     is_val = np.isin(demos["episode"], list(val_eps))
     x_tr = torch.as_tensor(obs_in[~is_val], dtype=torch.float32)
@@ -251,7 +252,7 @@ def pretrain(
             opt.zero_grad()
             loss.backward()
             opt.step()
-            total += float(loss) * len(idx)
+            total += loss.item() * len(idx)
             count += len(idx)
         train_mse = total / max(count, 1)
     model.policy.set_training_mode(False)

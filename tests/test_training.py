@@ -1,0 +1,151 @@
+"""End to end: train a few thousand steps, reload, evaluate; resume; demos + BC; filter/DNMPC when present."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("torch")
+
+from dnmpc_gym.cli import main  # noqa: E402
+from dnmpc_gym.training.policies import GreedyPolicy, SB3Policy, has_dnmpc  # noqa: E402
+from dnmpc_gym.training.train import TrainConfig, has_safety_filter, latest_checkpoint, train  # noqa: E402
+
+SHORT = {"max_steps": 40}
+
+
+def _cfg(tmp_path, **kw) -> TrainConfig:
+    base = dict(algo="ppo", scenario="paper", timesteps=3072, seed=0, n_envs=2, out=str(tmp_path / "run"),
+                env_kwargs=SHORT, checkpoint_freq=1536, progress_bar=False,
+                hyperparams={"n_steps": 256, "batch_size": 256, "n_epochs": 2})
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_train_saves_a_model_that_evaluate_loads_and_scores(tmp_path) -> None:
+    rec = train(_cfg(tmp_path))
+    run = tmp_path / "run"
+    for name in ("model.zip", "vecnormalize.pkl", "config.json", "episodes.csv"):
+        assert (run / name).exists(), name
+    assert rec["num_timesteps"] >= 3072 and rec["status"] == "done"
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["config"]["algo"] == "ppo" and saved["hyperparams"]["n_steps"] == 256
+    assert saved["num_envs"] == 2 * 3 and saved["n_agents"] == 3
+    ckpt = latest_checkpoint(run)
+    assert ckpt is not None and ckpt[1] is not None and ckpt[2] >= 1536
+    assert list((run / "tb").rglob("events.out.tfevents*"))
+
+    out = tmp_path / "eval"
+    rc = main(["evaluate", "--policies", f"ppo:{run},random,greedy", "--scenarios", "paper",
+               "--episodes", "2", "--seed", "3", "--out", str(out), "--env-config", json.dumps(SHORT)])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    rows = {r["policy"]: r for r in res["summary"]}
+    assert set(rows) == {f"ppo:{run}", "random", "greedy"}
+    ppo = rows[f"ppo:{run}"]["summary"]
+    assert ppo["success"]["n"] == 2 and 0.0 <= ppo["success"]["value"] <= 1.0
+    assert ppo["compute_ms"]["value"] > 0
+    eps = [e for e in res["episodes"] if e["policy"] == f"ppo:{run}"]
+    assert [e["seed"] for e in eps] == [3, 4]
+    for f in ("summary.md", "summary.csv", "rates.png", "trajectories_paper.png", "learning_curves.png"):
+        assert (out / f).exists(), f
+    # a checkpoint loads as a policy too (with its own VecNormalize statistics)
+    pol = SB3Policy(ckpt[0])
+    from dnmpc_gym.envs import navigation_v0
+
+    env = navigation_v0.parallel_env(scenario="paper")
+    obs, _ = env.reset(seed=0)
+    acts = pol.act(env, obs)
+    assert all(np.all(np.abs(a) <= 4.0 + 1e-9) for a in acts.values())
+
+
+def test_resume_continues_from_the_last_checkpoint(tmp_path) -> None:
+    cfg = _cfg(tmp_path, timesteps=1536, checkpoint_freq=768)
+    train(cfg)
+    rc = main(["train", "--out", cfg.out, "--resume", "--timesteps", "3072", "--no-progress"])
+    assert rc == 0
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["num_timesteps"] >= 3072
+    assert len(saved["segments"]) == 2
+    assert saved["segments"][1]["start_timesteps"] >= 1536
+
+
+def test_sac_short_run(tmp_path) -> None:
+    rec = train(_cfg(tmp_path, algo="sac", timesteps=600, n_envs=1,
+                     hyperparams={"learning_starts": 300, "batch_size": 64, "buffer_size": 5000}))
+    assert rec["num_timesteps"] >= 600
+    assert SB3Policy(tmp_path / "run").algo == "sac"
+
+
+def test_demos_and_behaviour_cloning(tmp_path) -> None:
+    from dnmpc_gym.training.bc import load_demos, pretrain, record_demos
+    from dnmpc_gym.training.train import build_model, make_vec_env
+
+    path = tmp_path / "demos.npz"
+    meta = record_demos(path, episodes=20, scenario="random", seed=0, policy=GreedyPolicy(), env_kwargs=SHORT,
+                        verbose=False)
+    d = load_demos(path)
+    assert d["obs"].shape[0] == meta["samples"] == d["actions"].shape[0] > 0
+    assert np.all(np.abs(d["actions"]) <= 1.0)
+    assert d["meta"]["policy"] == "greedy" and len(d["success"]) == 20
+
+    cfg = _cfg(tmp_path, scenario="random")
+    venv, _, _ = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    info = pretrain(model, path, venv=venv, epochs=15, seed=0)
+    venv.close()
+    assert info["samples"] == meta["samples"]
+    # held-out episodes (other random scenarios): the clone generalises
+    assert info["train_mse"] < 0.5 * info["val_mse_before"]
+    assert info["val_mse"] < 0.5 * info["val_mse_before"]
+
+    # and through the CLI: train --init bc:FILE records the BC result in config.json
+    out = tmp_path / "bc_run"
+    rc = main(["train", "--scenario", "random", "--timesteps", "1536", "--n-envs", "2", "--out", str(out),
+               "--init", f"bc:{path}", "--bc-epochs", "2", "--env-config", json.dumps(SHORT), "--no-progress",
+               "--hp", "n_steps=256", "--hp", "batch_size=256", "--hp", "n_epochs=1"])
+    assert rc == 0
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["bc"]["samples"] == meta["samples"]
+
+
+def test_demos_cli_with_greedy(tmp_path) -> None:
+    out = tmp_path / "d.npz"
+    assert main(["demos", "--policy", "greedy", "--episodes", "1", "--out", str(out),
+                 "--env-config", json.dumps({"max_steps": 5})]) == 0
+    assert load_meta(out)["episodes"] == 1
+
+
+def load_meta(path):
+    from dnmpc_gym.training.bc import load_demos
+
+    return load_demos(path)["meta"]
+
+
+def test_dnmpc_demos_when_available(tmp_path) -> None:
+    if not has_dnmpc():
+        pytest.skip("dnmpc_gym.controllers.DNMPC not available yet")
+    from dnmpc_gym.training.bc import record_demos
+
+    meta = record_demos(tmp_path / "dnmpc.npz", episodes=1, scenario="paper", env_kwargs={"max_steps": 3},
+                        verbose=False)
+    assert meta["samples"] == 3 * 3 and meta["policy"] == "dnmpc"
+
+
+def test_filter_in_the_loop_when_available(tmp_path) -> None:
+    if not has_safety_filter():
+        pytest.skip("dnmpc_gym.envs.wrappers.SafetyFilterWrapper not available yet")
+    rec = train(_cfg(tmp_path, timesteps=256, n_envs=1, safety_filter=True, env_kwargs={"max_steps": 10},
+                     reward_kwargs={"correction_penalty": 0.5}, hyperparams={"n_steps": 64, "batch_size": 64,
+                                                                              "n_epochs": 1}))
+    assert rec["num_timesteps"] >= 256
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--policies", "filter:random", "--scenarios", "paper", "--episodes", "1",
+                 "--out", str(out), "--env-config", json.dumps({"max_steps": 5}), "--no-plots"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    ep = res["episodes"][0]
+    assert ep["interventions"] is not None and 0.0 <= ep["interventions"] <= 1.0
+    assert ep["correction"] is not None and ep["correction"] >= 0.0
