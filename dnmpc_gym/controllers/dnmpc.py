@@ -1,0 +1,370 @@
+"""The decentralized robust NMPC (paper Sec. IV) as a policy.
+
+Usage::
+
+    from dnmpc_gym import scenarios
+    from dnmpc_gym.controllers import DNMPC
+    from dnmpc_gym.envs import navigation_v0
+
+    sc = scenarios.paper()
+    env = navigation_v0.parallel_env(scenario=sc)
+    ctrl = DNMPC(sc)                      # tightening="lipschitz:L=1" by default
+    env.reset(seed=0); ctrl.reset()
+    while env.agents:
+        actions = ctrl.act(env.state(), env.t)
+        env.step(actions)
+    print(ctrl.stats())
+
+Per agent and sampling time, in the round-robin order of the scenario (paper
+Fig. 3) or concurrently:
+
+1. **Information** (Assumption 4): the agent sees the agents in its sensing
+   range R_i(t_k) and its neighbours N_i (measured positions from the state
+   vector), and their latest *published* plans: agents earlier in the round
+   have published for t_k, later ones still hold the plan of t_{k-1}, shifted
+   and corrected by the measured offset. The nearest ``slots`` of them enter
+   the FHOCP, neighbours first.
+2. **FHOCP** (:class:`~dnmpc_gym.controllers.ocp.AgentOCP`): the paper's cost
+   with the reference from :mod:`~dnmpc_gym.controllers.guidance` (the goal
+   itself once the reference has arrived, or always with ``guidance=False``),
+   the tightened constraint set at 10 points of the applied interval and 2 of
+   each later one, the input ball, optional terminal set.
+3. **Unseen agents.** An agent out of range at t_k is farther than d_i, and
+   nothing is known of its plan. If some agent is unseen, the displacement
+   over the applied interval is bounded by ``delta = (d_min - r_i - r_max -
+   eps) / 2 - w h``, so two unseen agents cannot meet within one period even if
+   both move (a gap in the paper's scheme at u~ = 15, where one period moves
+   1.5 m).
+4. **Status and fallbacks.** The solver's status is checked on every solve.
+   Level 0: converged. Level 1: the previous plan shifted by one period and
+   completed with a stop (the paper's feasibility construction, with the
+   stop in place of the terminal feedback kappa that the unicycle lacks, SPEC
+   4.4), used only if it satisfies the current rows. Level 2: safe stop
+   (``u = 0``: both kinematic models stand still). Every failure and level is
+   counted in :meth:`stats`, and the applied plan is published.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dnmpc_gym.constraints import Spec
+from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
+from dnmpc_gym.controllers.ocp import FAR, AgentOCP
+from dnmpc_gym.controllers.tightening import (
+    EmptyTightenedSetError,
+    certificate,
+    describe_empty,
+    make_tightening,
+)
+from dnmpc_gym.disturbances import make_disturbance
+from dnmpc_gym.scenario import Scenario
+
+__all__ = ["DNMPC", "DNMPCConfig", "Plan"]
+
+
+@dataclass
+class DNMPCConfig:
+    """DNMPC settings (every field is recorded in results).
+
+    Args:
+        horizon: prediction horizon T_p, seconds (paper 0.6).
+        tightening: ``"lipschitz:L=1"`` (default), ``"lipschitz:L=10.7354"``
+            (the paper's, refused: empty set), ``"constant:c=0.02"``, ``"none"``.
+        disturbance: model whose norm bound the tightening uses (default the
+            scenario's; the paper's sinusoid has ``||w|| = sqrt(3) w~``).
+        scheme: ``"round_robin"`` (paper) or ``"concurrent"``.
+        solver: ``"sqp"`` (sqpmethod + qpOASES) or ``"ipopt"``.
+        terminal_set: ``"off"`` (default, SPEC 4.4), ``"soft"`` or ``"hard"``.
+        eps_omega: terminal level eps_Omega (paper 0.0035).
+        points_first, points_later: constraint points per interval.
+        slots: other agents held by each FHOCP (default min(N - 1, 6)).
+        guidance: use reference paths and schedule (see guidance module).
+        unseen_guard: bound the displacement when some agent is out of range.
+        allow_empty_tightened_set: run even if the certificate finds an
+            empty tightened set (every solve will then fail and fall back).
+    """
+
+    horizon: float = 0.6
+    tightening: Any = "lipschitz:L=1"
+    disturbance: Any = None
+    scheme: str = "round_robin"
+    solver: str = "sqp"
+    terminal_set: str = "off"
+    eps_omega: float = 0.0035
+    points_first: int = 10
+    points_later: int = 2
+    slots: int | None = None
+    guidance: bool = True
+    guidance_config: GuidanceConfig = field(default_factory=GuidanceConfig)
+    unseen_guard: bool = True
+    allow_empty_tightened_set: bool = False
+    max_iter: int = 30
+    solver_options: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = asdict(self)
+        d["tightening"] = make_tightening(self.tightening).to_dict()
+        d["disturbance"] = None if self.disturbance is None else str(self.disturbance)
+        return d
+
+
+@dataclass
+class Plan:
+    """A published plan: absolute times ``(P+1,)`` from the solve time, positions ``(P+1, n)``,
+    the inputs ``(K, m)`` and the states at the nodes ``(K+1, n_x)``."""
+
+    times: np.ndarray
+    positions: np.ndarray
+    inputs: np.ndarray
+    nodes: np.ndarray
+
+    def positions_at(self, t: np.ndarray) -> np.ndarray:
+        """Linear interpolation; held constant after the end (the stop)."""
+        return np.stack(
+            [np.interp(t, self.times, self.positions[:, k]) for k in range(self.positions.shape[1])], axis=-1
+        )
+
+
+class DNMPC:
+    """The decentralized NMPC policy: ``act(state, t) -> {agent: input}``.
+
+    Args:
+        scenario: the :class:`~dnmpc_gym.scenario.Scenario` (or ``"paper"``).
+        config: a :class:`DNMPCConfig`; keyword arguments override its fields.
+
+    Raises:
+        EmptyTightenedSetError: the tightened set is empty at some horizon
+            step (the message names agent, step and numbers), unless
+            ``allow_empty_tightened_set=True``.
+    """
+
+    def __init__(self, scenario: Scenario | str, config: DNMPCConfig | None = None, **overrides: Any) -> None:
+        from dnmpc_gym.scenarios import make_scenario
+
+        self.scenario = sc = make_scenario(scenario)
+        cfg = config or DNMPCConfig()
+        for k, v in overrides.items():
+            if not hasattr(cfg, k):
+                raise TypeError(f"DNMPC got an unknown option {k!r}; options: {sorted(asdict(cfg))}")
+            setattr(cfg, k, v)
+        self.config = cfg
+        if cfg.scheme not in ("round_robin", "concurrent"):
+            raise ValueError(f"scheme must be 'round_robin' or 'concurrent', got {cfg.scheme!r}")
+        h = sc.sampling_time
+        self.K = int(round(cfg.horizon / h))
+        if self.K < 1 or abs(self.K * h - cfg.horizon) > 1e-9:
+            raise ValueError(f"horizon {cfg.horizon} s must be a positive multiple of h = {h} s")
+        self.tightening = make_tightening(cfg.tightening)
+        self.disturbance = make_disturbance(cfg.disturbance if cfg.disturbance is not None else sc.disturbance)
+        self.certificate = certificate(sc, self.tightening, cfg.horizon, h, self.disturbance)
+        if not self.certificate["feasible"] and not cfg.allow_empty_tightened_set:
+            raise EmptyTightenedSetError(describe_empty(self.certificate))
+        self.cs = sc.constraint_set()
+        N = sc.n_agents
+        self.slots = int(cfg.slots if cfg.slots is not None else min(N - 1, 6))
+        t0 = time.perf_counter()
+        self.ocps = [
+            AgentOCP(sc, i, self.K, cfg.points_first, cfg.points_later, self.slots, "track", cfg.terminal_set,
+                     cfg.eps_omega, solver=cfg.solver, solver_options=cfg.solver_options, max_iter=cfg.max_iter)
+            for i in range(N)
+        ]
+        self.build_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        self.guidance = Guidance(sc, cfg.guidance_config) if cfg.guidance else None
+        self.guidance_s = time.perf_counter() - t0
+        self.w_norm = np.array(
+            [self.disturbance.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in sc.agents]
+        )
+        ocp = self.ocps[0]
+        self.c = [np.asarray(self.tightening(o.point_times, w=self.w_norm[i]), float) for i, o in enumerate(self.ocps)]
+        b = self.cs.bounds(sc.margin)
+        self.b_agents = b[Spec.AGENTS]
+        self.b_neigh = b[Spec.NEIGHBOURS]
+        r_max = float(self.cs.radii.max())
+        d_min = float(self.cs.sensing_ranges.min())
+        self.delta = np.maximum(
+            (d_min - self.cs.radii - r_max - sc.margin) / 2 - self.w_norm * h, 1e-3
+        )
+        self.offsets = np.concatenate([[0], np.cumsum([a.dynamics.state_dim for a in sc.agents])])
+        self.n = sc.position_dim
+        del ocp
+        self.reset()
+
+    # -- lifecycle ---------------------------------------------------------
+    def reset(self) -> None:
+        """Forget plans, warm starts and statistics (call with ``env.reset``)."""
+        N = self.scenario.n_agents
+        self.plans: list[Plan | None] = [None] * N
+        # A small first input component avoids the unicycle's rank-deficient linearisation at v = 0.
+        self.warm = [np.tile(np.eye(a.dynamics.input_dim)[0] * 1e-2 * a.input_bound, (self.K, 1))
+                     for a in self.scenario.agents]
+        self.solve_ms: list[float] = []
+        self.iterations: list[int] = []
+        self.failures = 0
+        self.fallbacks = {1: 0, 2: 0}
+        self.status_counts: dict[str, int] = {}
+        self.slot_overflows = 0
+        self.last_info: dict[str, dict[str, Any]] = {}
+        for o in self.ocps:
+            o._lam = None
+
+    # -- helpers -----------------------------------------------------------
+    def split_state(self, state: np.ndarray) -> list[np.ndarray]:
+        """Per-agent states from ``env.state()`` (the trailing time is ignored)."""
+        state = np.asarray(state, dtype=float)
+        return [state[self.offsets[i] : self.offsets[i + 1]] for i in range(self.scenario.n_agents)]
+
+    def reference(self, i: int, x: np.ndarray, t: float) -> np.ndarray:
+        """Reference states at the K + 1 nodes ``(K+1, n_x)`` for agent i at time t."""
+        a = self.scenario.agents[i]
+        dyn = a.dynamics
+        h = self.scenario.sampling_time
+        times = t + h * np.arange(self.K + 1)
+        goal = dyn.nearest_goal(x, a.goal)
+        ref = np.tile(goal, (self.K + 1, 1))
+        if self.guidance is not None:
+            path = self.guidance.paths[i]
+            moving = times < path.arrival
+            if moving.any():
+                pos, tangent = self.guidance.reference(i, times)
+                ref[:, : dyn.position_dim] = pos
+                if dyn.angle_indices and dyn.position_dim == 2:
+                    heading = np.arctan2(tangent[:, 1], tangent[:, 0])
+                    k = dyn.angle_indices[0]
+                    # nearest copy of the path heading to the current heading
+                    heading = x[k] + (heading - x[k] + np.pi) % (2 * np.pi) - np.pi
+                    ref[moving, k] = heading[moving]
+        return ref
+
+    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None]):
+        """Slot positions ``(S, P, n)``, bounds, and whether some agent is unseen."""
+        ocp = self.ocps[i]
+        S, P, n = self.slots, ocp.n_points, self.n
+        dist = np.linalg.norm(positions - positions[i], axis=1)
+        neigh = self.cs.neighbour_mask[i]
+        seen = (dist < self.cs.sensing_ranges[i]) | neigh
+        seen[i] = False
+        cand = np.flatnonzero(seen)
+        cand = cand[np.lexsort((dist[cand], ~neigh[cand]))]  # neighbours first, then nearest
+        if len(cand) > S:
+            self.slot_overflows += 1
+        chosen = cand[:S]
+        unseen = bool(np.sum(~seen) - 1 > 0) or len(cand) > S
+        q = np.zeros((S, P, n))
+        q[:] = positions[i] + FAR  # parked far away: inactive
+        b_out = np.zeros(S)
+        b_in = np.full(S, 10 * FAR)
+        times = t + ocp.point_times
+        for s, j in enumerate(chosen):
+            plan = published[j]
+            if plan is None:
+                q[s] = positions[j]
+            else:
+                pred = plan.positions_at(times)
+                offset = positions[j] - plan.positions_at(np.array([t]))[0]
+                q[s] = pred + offset
+            b_out[s] = self.b_agents[i, j]
+            if neigh[j]:
+                b_in[s] = self.b_neigh[i]
+        return q, b_out, b_in, unseen, chosen
+
+    # -- the policy ----------------------------------------------------------
+    def act(self, state: np.ndarray, t: float | None = None) -> dict[str, np.ndarray]:
+        """Inputs for every agent from the global state ``env.state()`` at time ``t`` (s)."""
+        states = self.split_state(state)
+        if t is None:
+            t = float(np.asarray(state)[-1])
+        positions = np.array([x[: self.n] for x in states])
+        published = list(self.plans)
+        snapshot = list(self.plans) if self.config.scheme == "concurrent" else None
+        actions: dict[str, np.ndarray] = {}
+        for i, a in enumerate(self.scenario.agents):
+            source = snapshot if snapshot is not None else published
+            u, plan, info = self.solve_agent(i, states[i], positions, t, source)
+            published[i] = plan
+            actions[a.name] = u
+            self.last_info[a.name] = info
+        self.plans = published
+        return actions
+
+    def solve_agent(self, i: int, x: np.ndarray, positions: np.ndarray, t: float, published: list[Plan | None]):
+        """One agent's FHOCP with fallbacks: ``(u_0, published plan, info)``."""
+        ocp = self.ocps[i]
+        a = self.scenario.agents[i]
+        q, b_out, b_in, unseen, chosen = self._slot_data(i, positions, t, published)
+        delta = float(self.delta[i]) if (unseen and self.config.unseen_guard) else FAR
+        ref = self.reference(i, x, t)
+        p = ocp.params(x, ref, q, b_out, b_in, self.c[i], delta)
+        res = ocp.solve(p, self.warm[i])
+        self.solve_ms.append(res.solve_ms)
+        self.iterations.append(res.iterations)
+        self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
+        level = 0
+        inputs = res.inputs
+        if not res.success:
+            self.failures += 1
+            if getattr(self, "debug", False):
+                print(f"t={t:.2f} {a.name} failed: {res.status} iters={res.iterations}")
+            shifted = np.vstack([self.warm[i][1:], np.zeros((1, ocp.nu))]) if self.plans[i] is not None else None
+            prev = self._previous_inputs(i)
+            if prev is not None and ocp.is_feasible(prev, p):
+                inputs, level = prev, 1
+            elif ocp.is_feasible(res.inputs, p):
+                inputs, level = res.inputs, 1
+            else:
+                inputs, level = np.zeros_like(res.inputs), 2
+            del shifted
+            self.fallbacks[level] += 1
+        pts, nodes = ocp.trajectory(x, inputs)
+        plan = Plan(
+            times=np.concatenate([[t], t + ocp.point_times]),
+            positions=np.vstack([x[: self.n], pts]),
+            inputs=inputs,
+            nodes=nodes,
+        )
+        # warm start for the next period: shift by one interval, repeat the last input
+        self.warm[i] = np.vstack([inputs[1:], inputs[-1:]]) if level < 2 else np.zeros_like(inputs)
+        self._prev_inputs = getattr(self, "_prev_inputs", {})
+        self._prev_inputs[i] = np.vstack([inputs[1:], np.zeros((1, ocp.nu))])
+        info = {
+            "solver_status": res.status,
+            "success": res.success,
+            "fallback_level": level,
+            "solve_ms": res.solve_ms,
+            "iterations": res.iterations,
+            "in_problem": [self.scenario.agent_names[j] for j in chosen],
+            "unseen_guard": delta < FAR,
+        }
+        return inputs[0].copy(), plan, info
+
+    def _previous_inputs(self, i: int) -> np.ndarray | None:
+        prev = getattr(self, "_prev_inputs", {})
+        return prev.get(i)
+
+    # -- reporting -----------------------------------------------------------
+    def predicted_positions(self) -> dict[str, np.ndarray]:
+        """The latest published plans, ``{agent: (P+1, n)}``, for rendering."""
+        return {a: p.positions.copy() for a, p in zip(self.scenario.agent_names, self.plans, strict=True) if p is not None}
+
+    def stats(self) -> dict[str, Any]:
+        """Solve-time and failure statistics since :meth:`reset`."""
+        ms = np.array(self.solve_ms) if self.solve_ms else np.zeros(1)
+        return {
+            "solves": len(self.solve_ms),
+            "median_ms": float(np.median(ms)),
+            "p95_ms": float(np.percentile(ms, 95)),
+            "p99_ms": float(np.percentile(ms, 99)),
+            "max_ms": float(ms.max()),
+            "mean_iterations": float(np.mean(self.iterations)) if self.iterations else 0.0,
+            "failures": self.failures,
+            "fallbacks": {f"level_{k}": v for k, v in self.fallbacks.items()},
+            "status_counts": dict(self.status_counts),
+            "slot_overflows": self.slot_overflows,
+            "build_s": self.build_s,
+            "guidance_s": self.guidance_s,
+        }

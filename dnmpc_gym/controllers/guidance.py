@@ -1,0 +1,255 @@
+"""Guidance: collision-free reference paths and a schedule, so the myopic FHOCP does not deadlock.
+
+The paper's FHOCP tracks the goal with a 0.6 s horizon. In front of an
+obstacle that is a local minimum: agents stall (SPEC 4.6, "deadlock in front
+of the gap"). A guidance layer gives each agent a *moving reference* instead
+of its far-away goal; once the reference has reached the goal the FHOCP is
+exactly the paper's. The guidance never enters the constraints: safety is the
+FHOCP's, liveness is the guidance's.
+
+* **Paths.** A roadmap in R^n: the start, the goal, and points on spheres
+  around every obstacle (radius ``r_i + r_O + clearance``), joined when the
+  straight segment keeps ``r_i + r_O + clearance/2`` from every obstacle and
+  stays inside the workspace; shortest path by Dijkstra (scipy).
+* **Schedule.** Every agent travels its path at ``speed`` (m/s) after a start
+  delay. Delays are chosen greedily, in a priority order, so that the timed
+  paths keep every pair ``r_i + r_j + separation`` apart; several orders are
+  tried (all permutations for N <= 4, else the given order and a few seeded random ones) and the one
+  whose timed paths keep the most neighbours connected, then the shortest
+  makespan, wins. This is computed once, from the scenario that every agent
+  knows (starts, goals, obstacles): it is the shared plan, like a traffic rule,
+  not run-time communication.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass
+
+import numpy as np
+
+from dnmpc_gym.scenario import Scenario
+
+__all__ = ["Guidance", "GuidanceConfig", "shortest_path"]
+
+
+@dataclass(frozen=True)
+class GuidanceConfig:
+    """Guidance settings.
+
+    Args:
+        speed: reference speed along the path, m/s (``None``: 0.25 u~).
+        clearance: extra distance from obstacles for the path, metres.
+        separation: extra pairwise distance the schedule keeps, metres.
+        samples_per_obstacle: roadmap points around each obstacle.
+        delay_step: granularity of start delays, seconds.
+        max_orders: priority orders tried when N > 4.
+        max_delay: longest start delay considered, seconds.
+        seed: seeds the sampling (3-D sphere points, random orders).
+    """
+
+    speed: float | None = None
+    clearance: float = 0.25
+    separation: float = 0.35
+    samples_per_obstacle: int = 24
+    delay_step: float = 0.1
+    max_orders: int = 4
+    max_delay: float = 10.0
+    seed: int = 0
+
+
+def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """For segments a[k]->b[k] (K, n): True where every obstacle ball is avoided."""
+    if len(radii) == 0:
+        return np.ones(len(a), dtype=bool)
+    d = b - a  # (K, n)
+    dd = np.maximum(np.einsum("kn,kn->k", d, d), 1e-12)
+    rel = centres[None, :, :] - a[:, None, :]  # (K, L, n)
+    t = np.clip(np.einsum("kln,kn->kl", rel, d) / dd[:, None], 0.0, 1.0)
+    closest = a[:, None, :] + t[..., None] * d[:, None, :]
+    dist = np.linalg.norm(closest - centres[None], axis=-1)
+    return np.all(dist > radii[None, :], axis=1)
+
+
+def _sphere_points(n_dim: int, count: int, rng: np.random.Generator) -> np.ndarray:
+    if n_dim == 2:
+        ang = np.linspace(0, 2 * np.pi, count, endpoint=False)
+        return np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    if n_dim == 3:
+        k = np.arange(count) + 0.5
+        phi = np.arccos(1 - 2 * k / count)
+        theta = np.pi * (1 + 5**0.5) * k
+        return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+    g = rng.standard_normal((count, n_dim))
+    return g / np.linalg.norm(g, axis=1, keepdims=True)
+
+
+def shortest_path(
+    start: np.ndarray,
+    goal: np.ndarray,
+    obstacle_centres: np.ndarray,
+    obstacle_radii: np.ndarray,
+    workspace_centre: np.ndarray,
+    workspace_radius: float,
+    clearance: float,
+    samples_per_obstacle: int = 24,
+    rng: np.random.Generator | None = None,
+) -> np.ndarray:
+    """Waypoints ``(K, n)`` of a short collision-free polyline from ``start`` to ``goal``.
+
+    ``obstacle_radii`` are the already inflated radii (``r_i + r_O``) and
+    ``workspace_radius`` the already deflated one (``r_D - r_i``); the path keeps
+    ``clearance / 2`` more from obstacles than the roadmap points' ``clearance``.
+    Falls back to the straight segment when no roadmap path exists.
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.csgraph import dijkstra
+
+    rng = rng or np.random.default_rng(0)
+    start = np.asarray(start, float)
+    goal = np.asarray(goal, float)
+    n_dim = start.size
+    centres = np.asarray(obstacle_centres, float).reshape(-1, n_dim)
+    radii = np.asarray(obstacle_radii, float)
+    if _segment_clear(start[None], goal[None], centres, radii + clearance / 2)[0]:
+        return np.stack([start, goal])
+    dirs = _sphere_points(n_dim, samples_per_obstacle, rng)
+    pts = [start, goal]
+    for c, r in zip(centres, radii, strict=True):
+        ring = c + dirs * (r + clearance) / np.cos(np.pi / samples_per_obstacle)
+        pts.extend(ring)
+    pts = np.array(pts)
+    inside_ws = np.linalg.norm(pts - workspace_centre, axis=1) < workspace_radius - clearance / 2
+    inside_obs = (np.linalg.norm(pts[:, None] - centres[None], axis=-1) < radii[None] + clearance / 2).any(axis=1) \
+        if len(radii) else np.zeros(len(pts), bool)
+    ok = inside_ws & ~inside_obs
+    ok[:2] = True
+    pts = pts[ok]
+    n = len(pts)
+    ii, jj = np.triu_indices(n, 1)
+    clear = _segment_clear(pts[ii], pts[jj], centres, radii + clearance / 2)
+    # Segments must stay inside the workspace ball: it is convex, so the endpoints suffice.
+    ii, jj = ii[clear], jj[clear]
+    w = np.linalg.norm(pts[ii] - pts[jj], axis=1)
+    graph = csr_matrix((np.concatenate([w, w]), (np.concatenate([ii, jj]), np.concatenate([jj, ii]))), shape=(n, n))
+    dist, pred = dijkstra(graph, indices=0, return_predecessors=True)
+    if not np.isfinite(dist[1]):
+        return np.stack([start, goal])
+    path = [1]
+    while path[-1] != 0:
+        path.append(pred[path[-1]])
+    return pts[path[::-1]]
+
+
+class _TimedPath:
+    def __init__(self, waypoints: np.ndarray, speed: float, delay: float) -> None:
+        self.waypoints = waypoints
+        seg = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
+        self.cum = np.concatenate([[0.0], np.cumsum(seg)])
+        self.length = float(self.cum[-1])
+        self.speed = speed
+        self.delay = delay
+
+    @property
+    def arrival(self) -> float:
+        return self.delay + self.length / self.speed
+
+    def position(self, t: np.ndarray) -> np.ndarray:
+        s = np.clip((np.asarray(t, float) - self.delay) * self.speed, 0.0, self.length)
+        return np.stack([np.interp(s, self.cum, self.waypoints[:, k]) for k in range(self.waypoints.shape[1])], -1)
+
+    def tangent(self, t: np.ndarray) -> np.ndarray:
+        s = np.clip((np.asarray(t, float) - self.delay) * self.speed, 0.0, self.length - 1e-9)
+        k = np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.cum) - 2)
+        d = self.waypoints[k + 1] - self.waypoints[k]
+        return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+
+
+class Guidance:
+    """Reference paths and schedule for every agent of a scenario.
+
+    ``reference(i, times)`` gives agent i's reference position ``(len(times), n)``
+    and unit direction of travel at absolute times (seconds).
+    """
+
+    def __init__(self, scenario: Scenario, config: GuidanceConfig | None = None) -> None:
+        self.scenario = scenario
+        self.config = cfg = config or GuidanceConfig()
+        rng = np.random.default_rng(cfg.seed)
+        cs = scenario.constraint_set()
+        self.speeds = np.array(
+            [cfg.speed if cfg.speed is not None else 0.25 * a.input_bound for a in scenario.agents]
+        )
+        self.waypoints = []
+        for i, a in enumerate(scenario.agents):
+            self.waypoints.append(
+                shortest_path(
+                    a.position, a.goal_position, cs.obstacle_centres, cs.obstacle_radii + a.radius + scenario.margin,
+                    cs.workspace_centre, cs.workspace_radius - a.radius - scenario.margin, cfg.clearance,
+                    cfg.samples_per_obstacle, rng,
+                )
+            )
+        self.order, delays, self.schedule_report = self._schedule(rng)
+        self.paths = [_TimedPath(w, s, d) for w, s, d in zip(self.waypoints, self.speeds, delays, strict=True)]
+
+    @property
+    def delays(self) -> np.ndarray:
+        return np.array([p.delay for p in self.paths])
+
+    def reference(self, i: int, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        p = self.paths[i]
+        return p.position(times), p.tangent(times)
+
+    def _schedule(self, rng: np.random.Generator):
+        sc = self.scenario
+        cs = sc.constraint_set()
+        N = sc.n_agents
+        cfg = self.config
+        untimed = [_TimedPath(w, s, 0.0) for w, s in zip(self.waypoints, self.speeds, strict=True)]
+        dt = cfg.delay_step / 2
+        max_delay = min(sum(p.length / p.speed for p in untimed) + 2.0, cfg.max_delay)
+        horizon = max(p.arrival for p in untimed) + max_delay + 1.0
+        times = np.arange(0.0, horizon, dt)
+        base = [p.position(times) for p in untimed]  # (T, n) each, no delay
+        shifts = np.arange(0, int(max_delay / cfg.delay_step) + 1) * 2  # delay k*delay_step = 2k samples
+        idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
+        start_d = np.linalg.norm(sc.start_positions()[:, None] - sc.start_positions()[None], axis=-1)
+        goal_d = np.linalg.norm(sc.goal_positions()[:, None] - sc.goal_positions()[None], axis=-1)
+        need = cs.radii[:, None] + cs.radii[None, :] + sc.margin + cfg.separation
+        # The ends are given: never ask for more than they have (less a little, since paths
+        # leaving side by side may close in briefly; the FHOCP holds the real limit).
+        floor = cs.radii[:, None] + cs.radii[None, :] + sc.margin + 0.05
+        need = np.maximum(np.minimum(need, np.minimum(start_d, goal_d) - 0.1), floor)
+        if N <= 4:
+            orders = list(itertools.permutations(range(N)))
+        else:
+            orders = [tuple(range(N))] + [tuple(rng.permutation(N)) for _ in range(cfg.max_orders - 1)]
+        best = None
+        for order in orders:
+            delays = np.zeros(N)
+            traj: dict[int, np.ndarray] = {}
+            for i in order:
+                k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
+                for lo in range(0, len(shifts), 16):  # search delays in chunks, shortest first
+                    cand = base[i][idx[lo : lo + 16]]  # (D, T, n)
+                    ok = np.ones(len(cand), dtype=bool)
+                    for j, pj in traj.items():
+                        gap = np.linalg.norm(cand - pj[None], axis=-1).min(axis=1)
+                        ok &= gap >= need[i, j]
+                    if ok.any():
+                        k = lo + int(np.argmax(ok))
+                        break
+                delays[i] = k * cfg.delay_step
+                traj[i] = base[i][idx[k]]
+            P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
+            dist = np.linalg.norm(P[:, :, None] - P[:, None, :], axis=-1)
+            slack = cs.sensing_ranges[:, None] - sc.margin - cfg.separation / 2 - dist
+            broken = float(np.sum(np.maximum(-slack, 0.0)[:, cs.neighbour_mask]) * dt)
+            makespan = max(delays[i] + untimed[i].length / untimed[i].speed for i in range(N))
+            key = (round(broken, 3), makespan)
+            if best is None or key < best[0]:
+                best = (key, order, delays.copy())
+        (broken, makespan), order, delays = best
+        report = {"order": [sc.agent_names[i] for i in order], "delays_s": [float(d) for d in delays],
+                  "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken}
+        return list(order), delays, report

@@ -1,0 +1,290 @@
+"""The per-agent finite-horizon optimal control problem (paper eq. (5)), built once with CasADi.
+
+One :class:`AgentOCP` per agent is built at construction and solved at every
+sampling time with new parameters (CasADi's ``direct_multiple_shooting``
+habit: build the NLP once, call it many times). The decision variables are
+the piecewise-constant inputs ``u_0 .. u_{K-1}`` (single shooting: the nominal
+states are RK4 expressions of them, from the shared dynamics model).
+
+Constraint points. The first control interval, the one that is applied, is
+checked at ``points_first`` sub-points (default: the environment's 10
+sub-steps, so the controller sees what the environment checks); later
+intervals at ``points_later`` sub-points. At each point the *tightened* rows
+of :mod:`dnmpc_gym.constraints` hold: obstacles and boundary (constants of the
+scenario) and, per slot, the other agent's keep-out row and, for neighbours,
+the keep-in row, against that agent's published prediction at the same time.
+
+Parameters (``p``): current state, reference states at the K + 1 interval
+nodes, the slots' predicted positions and bounds, the tightening ``c`` at each
+point, the unseen-agent displacement bound, and (for the safety filter) the
+proposed first input.
+
+Costs: ``"track"`` is the paper's ``sum F(e_k, u_k) h + V(e_K)``;
+``"filter"`` is ``||u_0 - u_RL||^2 + reg * sum_k ||u_k||^2`` (the safety
+filter of :mod:`dnmpc_gym.controllers.safety_filter`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from dnmpc_gym.constraints import Spec, row
+from dnmpc_gym.scenario import Scenario
+
+__all__ = ["AgentOCP", "SolveResult", "FAR"]
+
+#: distance (m) at which unused slots are parked; their rows are then inactive.
+FAR = 1.0e3
+
+
+@dataclass
+class SolveResult:
+    """One solve: inputs ``(K, m)``, success flag, solver status, time (ms), iterations."""
+
+    inputs: np.ndarray
+    success: bool
+    status: str
+    solve_ms: float
+    iterations: int
+    lam_g: np.ndarray | None = None
+
+
+class AgentOCP:
+    """The FHOCP of one agent.
+
+    Args:
+        scenario: the scenario; ``index`` selects the agent.
+        horizon_steps: K = T_p / h.
+        points_first, points_later: constraint points per interval.
+        slots: how many other agents (in range or neighbours) the problem holds.
+        cost: ``"track"`` (DNMPC) or ``"filter"`` (safety filter).
+        terminal_set: ``"off"``, ``"soft"`` or ``"hard"``; V(e_K) <= eps_omega.
+        eps_omega: terminal level.
+        solver: ``"sqp"`` (CasADi sqpmethod + qpOASES) or ``"ipopt"``.
+        solver_options: extra options merged into the solver's.
+        filter_regularisation: weight of the later inputs in the filter cost.
+    """
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        index: int,
+        horizon_steps: int,
+        points_first: int = 10,
+        points_later: int = 2,
+        slots: int = 2,
+        cost: str = "track",
+        terminal_set: str = "off",
+        eps_omega: float = 0.0035,
+        terminal_penalty: float = 100.0,
+        solver: str = "sqp",
+        solver_options: dict[str, Any] | None = None,
+        filter_regularisation: float = 1e-3,
+        max_iter: int = 30,
+    ) -> None:
+        if terminal_set not in ("off", "soft", "hard"):
+            raise ValueError(f"terminal_set must be 'off', 'soft' or 'hard', got {terminal_set!r}")
+        if cost not in ("track", "filter"):
+            raise ValueError(f"cost must be 'track' or 'filter', got {cost!r}")
+        self.scenario = scenario
+        self.index = index
+        agent = scenario.agents[index]
+        self.agent = agent
+        dyn = self.dyn = agent.dynamics
+        nx, nu, n = dyn.state_dim, dyn.input_dim, dyn.position_dim
+        self.K = K = int(horizon_steps)
+        h = scenario.sampling_time
+        self.slots = S = int(slots)
+        cs = scenario.constraint_set()
+        eps = scenario.margin
+        self.point_times = np.concatenate(
+            [h / points_first * np.arange(1, points_first + 1)]
+            + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)]
+        )
+        P = self.n_points = len(self.point_times)
+        self.n_first = points_first
+
+        U = ca.SX.sym("u", nu, K)
+        x0 = ca.SX.sym("x0", nx)
+        ref = ca.SX.sym("ref", nx, K + 1)
+        q = ca.SX.sym("q", n, S * P)  # slot s, point p at column s * P + p
+        b_out = ca.SX.sym("b_out", S)
+        b_in = ca.SX.sym("b_in", S)
+        c = ca.SX.sym("c", P)
+        delta = ca.SX.sym("delta")
+        u_prop = ca.SX.sym("u_prop", nu)
+
+        Q, R, Pm = ca.DM(agent.Q), ca.DM(agent.R), ca.DM(agent.P)
+        x = x0
+        J = 0
+        pts = []
+        nodes = [x0]
+        for k in range(K):
+            m = points_first if k == 0 else points_later
+            if cost == "track":
+                e = x - ref[:, k]
+                J += (ca.bilin(Q, e, e) + ca.bilin(R, U[:, k], U[:, k])) * h
+            for _ in range(m):
+                x = dyn.rk4_casadi(x, U[:, k], h / m, 1)
+                pts.append(x[:n])
+            nodes.append(x)
+        e_T = x - ref[:, K]
+        V = ca.bilin(Pm, e_T, e_T)
+        if cost == "track":
+            J += V
+        else:
+            J = ca.sumsqr(U[:, 0] - u_prop) + filter_regularisation * ca.sumsqr(U[:, 1:])
+
+        b = cs.bounds(eps)
+        obst_b = b[Spec.OBSTACLES][index]
+        bnd_b = float(b[Spec.BOUNDARY][index])
+        g = []
+        kinds = []
+        for p_i, pt in enumerate(pts):
+            for l_i in range(len(obst_b)):
+                g.append(row(Spec.OBSTACLES, pt - cs.obstacle_centres[l_i], obst_b[l_i] + c[p_i]))
+                kinds.append((Spec.OBSTACLES, p_i, l_i))
+            g.append(row(Spec.BOUNDARY, pt - cs.workspace_centre, bnd_b - c[p_i]))
+            kinds.append((Spec.BOUNDARY, p_i, -1))
+            for s in range(S):
+                qq = q[:, s * P + p_i]
+                g.append(row(Spec.AGENTS, pt - qq, b_out[s] + c[p_i]))
+                kinds.append((Spec.AGENTS, p_i, s))
+                g.append(row(Spec.NEIGHBOURS, pt - qq, b_in[s] - c[p_i]))
+                kinds.append((Spec.NEIGHBOURS, p_i, s))
+        # Unseen agents (Assumption 2 gives no information about them): bound the
+        # displacement over the applied interval, see DNMPC docs.
+        for p_i in range(points_first):
+            g.append(delta * delta - ca.sumsqr(pts[p_i] - x0[:n]))
+            kinds.append(("unseen", p_i, -1))
+        ub = agent.input_bound
+        for k in range(K):
+            g.append(ub * ub - ca.sumsqr(U[:, k]))
+            kinds.append(("input", k, -1))
+        w = [ca.vec(U)]
+        self.n_slack = 0
+        if terminal_set == "hard":
+            g.append(eps_omega - V)
+            kinds.append(("terminal", K, -1))
+        elif terminal_set == "soft":
+            sigma = ca.SX.sym("sigma")
+            w.append(sigma)
+            self.n_slack = 1
+            g.append(eps_omega + sigma - V)
+            kinds.append(("terminal", K, -1))
+            g.append(sigma)
+            kinds.append(("slack", K, -1))
+            J += terminal_penalty * sigma
+        self.kinds = kinds
+        gv = ca.vertcat(*g)
+        self.n_g = gv.numel()
+        wv = ca.vertcat(*w)
+        pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), b_out, b_in, c, delta, u_prop)
+        self.n_p = pv.numel()
+        self.nu, self.nx, self.n = nu, nx, n
+        nlp = {"x": wv, "p": pv, "f": J, "g": gv}
+        t0 = time.perf_counter()
+        self.solver_name = solver
+        if solver == "ipopt":
+            opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.max_iter": 200,
+                    "ipopt.tol": 1e-6, "ipopt.warm_start_init_point": "yes"}
+            self.solver = ca.nlpsol(f"fhocp_{agent.name}", "ipopt", nlp, {**opts, **(solver_options or {})})
+        elif solver == "sqp":
+            opts = {
+                "qpsol": "qpoases",
+                "qpsol_options": {"printLevel": "none", "error_on_fail": False},
+                "print_header": False,
+                "print_iteration": False,
+                "print_time": 0,
+                "print_status": False,
+                "error_on_fail": False,
+                "convexify_strategy": "eigen-reflect",
+                "tol_du": 1e-3,
+                "tol_pr": 1e-6,
+                "max_iter": max_iter,
+            }
+            self.solver = ca.nlpsol(f"fhocp_{agent.name}", "sqpmethod", nlp, {**opts, **(solver_options or {})})
+        else:
+            raise ValueError(f"solver must be 'sqp' or 'ipopt', got {solver!r}")
+        self.build_s = time.perf_counter() - t0
+        self.g_fun = ca.Function("g", [wv, pv], [gv])
+        self.traj_fun = ca.Function("traj", [x0, ca.vec(U)], [ca.horzcat(*pts), ca.horzcat(*nodes)])
+        self.lbx = np.concatenate([np.full(nu * K, -ub), np.zeros(self.n_slack)])
+        self.ubx = np.concatenate([np.full(nu * K, ub), np.full(self.n_slack, np.inf)])
+        self.lbg = np.zeros(self.n_g)
+        self.ubg = np.full(self.n_g, np.inf)
+        self._lam = None
+
+    # -- parameters ------------------------------------------------------
+    def params(
+        self,
+        x0: np.ndarray,
+        ref: np.ndarray,
+        slot_positions: np.ndarray,
+        b_out: np.ndarray,
+        b_in: np.ndarray,
+        c: np.ndarray,
+        delta: float,
+        u_prop: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Pack the parameter vector. ``ref`` ``(K+1, n_x)``, ``slot_positions``
+        ``(S, P, n)``, ``b_out``/``b_in`` ``(S,)``, ``c`` ``(P,)``."""
+        q = np.transpose(slot_positions, (2, 0, 1)).reshape(self.n, -1)  # (n, S*P)
+        return np.concatenate(
+            [x0, ref.reshape(-1), q.reshape(-1, order="F"), b_out, b_in, c, [delta],
+             np.zeros(self.nu) if u_prop is None else u_prop]
+        )
+
+    def constraint_values(self, inputs: np.ndarray, p: np.ndarray) -> np.ndarray:
+        w = np.concatenate([inputs.reshape(-1), np.full(self.n_slack, 1e9)])
+        return np.asarray(self.g_fun(w, p)).reshape(-1)
+
+    def is_feasible(self, inputs: np.ndarray, p: np.ndarray, tol: float = 1e-7) -> bool:
+        """Whether ``inputs`` ``(K, m)`` satisfy every row (terminal rows excepted) for ``p``."""
+        g = self.constraint_values(inputs, p)
+        keep = np.array([k[0] not in ("terminal", "slack") for k in self.kinds])
+        return bool(np.all(g[keep] >= -tol))
+
+    def trajectory(self, x0: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nominal positions at the constraint points ``(P, n)`` and states at the nodes ``(K+1, n_x)``."""
+        pts, nodes = self.traj_fun(x0, inputs.reshape(-1))
+        return np.asarray(pts).T, np.asarray(nodes).T
+
+    def solve(self, p: np.ndarray, warm: np.ndarray) -> SolveResult:
+        """Solve for parameters ``p`` from the warm start ``warm`` ``(K, m)``."""
+        x_init = np.concatenate([warm.reshape(-1), np.zeros(self.n_slack)])
+        args = {"x0": x_init, "p": p, "lbx": self.lbx, "ubx": self.ubx, "lbg": self.lbg, "ubg": self.ubg}
+        if self._lam is not None:
+            args["lam_g0"] = self._lam
+        t0 = time.perf_counter()
+        try:
+            out = self.solver(**args)
+        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
+            ms = (time.perf_counter() - t0) * 1e3
+            return SolveResult(warm.copy(), False, f"exception: {exc}", ms, -1)
+        ms = (time.perf_counter() - t0) * 1e3
+        try:
+            stats = self.solver.stats()
+        except RuntimeError:  # sqpmethod can leave return_status unset after a failed QP
+            stats = {"success": False, "return_status": "QP_failed_no_status", "iter_count": -1}
+        status = str(stats.get("return_status", "unknown"))
+        # sqpmethod reports success=False when the warm start already meets the tolerances
+        # (iteration 0), with return_status "Solve_Succeeded": accept that, then verify.
+        ok = bool(stats.get("success", False)) or status == "Solve_Succeeded"
+        sol = np.asarray(out["x"]).reshape(-1)
+        inputs = sol[: self.nu * self.K].reshape(self.K, self.nu)
+        lam = np.asarray(out["lam_g"]).reshape(-1)
+        if not np.all(np.isfinite(inputs)):
+            ok, status = False, f"non-finite iterate ({status})"
+        elif ok and not self.is_feasible(inputs, p, tol=1e-6):
+            ok, status = False, f"infeasible iterate ({status})"  # never apply an unchecked iterate
+        if ok:
+            self._lam = lam
+        else:
+            self._lam = None
+        return SolveResult(inputs, ok, status, ms, int(stats.get("iter_count", -1)), lam)
