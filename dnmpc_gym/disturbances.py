@@ -92,8 +92,9 @@ class PaperSinusoid(Disturbance):
 
     def sample_period(self, rng, times, x, w_tilde, agent_names=()):  # noqa: D102
         s = np.sin(self.frequency * np.asarray(times, dtype=float))
-        amp = np.asarray(w_tilde, dtype=float)[None, :] * s[:, None]
-        return amp[:, :, None] * np.ones((1, *np.shape(x)))
+        amp = np.multiply.outer(s, np.asarray(w_tilde, dtype=float))  # (S, N): w~_i sin(omega t_s)
+        n, d = np.shape(x)
+        return np.repeat(amp, d, axis=1).reshape(len(s), n, d)
 
 
 class UniformBall(Disturbance):

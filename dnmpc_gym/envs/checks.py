@@ -30,6 +30,8 @@ from dnmpc_gym.constraints import SAFETY_SPECS, SIGN, ConstraintSet, Spec
 
 __all__ = ["PeriodChecker"]
 
+_SPEC_VALUES: tuple[str, ...] = tuple(s.value for s in SAFETY_SPECS)
+
 
 class PeriodChecker:
     """Clearances of every spec at every sub-step, for one scenario's constraint set.
@@ -94,6 +96,13 @@ class PeriodChecker:
             [cs.obstacle_centres.reshape(L, n), cs.workspace_centre.reshape(1, n)], axis=0
         ).T.copy()  # (n, L + 1)
         self._buf: dict[int, np.ndarray] = {}
+        # other-party names per spec, indexed by party (index -1, the last entry, is None).
+        self._other_names = [
+            [cs.other_name(spec, j) for j in range(N if spec in (Spec.AGENTS, Spec.NEIGHBOURS) else L)] + [None]
+            if spec is not Spec.BOUNDARY
+            else [None]
+            for spec in SAFETY_SPECS
+        ]
 
     # -- evaluation -------------------------------------------------------
     def _targets(self, S: int) -> np.ndarray:
@@ -211,28 +220,31 @@ class PeriodChecker:
         ``{"spec", "other", "clearance", "time"}`` (the other party at the
         first violating sub-step, the smallest clearance over the period in
         metres, the end time of the first violating sub-step in seconds) and
-        ``counts`` ``(4,)`` is the number of violating agents per spec. Only
+        ``counts`` (a list of 4 ints) the number of violating agents per spec. Only
         agents with a violation appear in the dict; their violations are in
         ``SAFETY_SPECS`` order.
         """
-        cs = self.constraints
-        bad_spec = clear <= 0.0  # (4, N)
-        counts = bad_spec.sum(axis=1)
-        times = (t0 + (s_first + 1) * dt).tolist()
         cl = clear.tolist()
+        sf = s_first.tolist()
         pt = party.tolist()
+        names = self._other_names
+        counts = [0, 0, 0, 0]
         out: dict[str, list[dict[str, Any]]] = {}
-        for i in np.flatnonzero(bad_spec.any(axis=0)).tolist():
-            vs = []
-            for k, spec in enumerate(SAFETY_SPECS):
-                if bad_spec[k, i]:
-                    vs.append(
-                        {
-                            "spec": spec.value,
-                            "other": cs.other_name(spec, pt[k][i]),
-                            "clearance": cl[k][i],
-                            "time": times[k][i],
-                        }
-                    )
-            out[agent_names[i]] = vs
+        for k in range(4):
+            clk = cl[k]
+            for i in range(self.N):
+                c = clk[i]
+                if c <= 0.0:
+                    counts[k] += 1
+                    v = {
+                        "spec": _SPEC_VALUES[k],
+                        "other": names[k][pt[k][i]],
+                        "clearance": c,
+                        "time": t0 + (sf[k][i] + 1) * dt,
+                    }
+                    vs = out.get(agent_names[i])
+                    if vs is None:
+                        out[agent_names[i]] = [v]
+                    else:
+                        vs.append(v)
         return out, counts

@@ -83,6 +83,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from dnmpc_gym.constraints import SAFETY_SPECS, Spec
+from dnmpc_gym.envs import _accel
 from dnmpc_gym.envs.checks import PeriodChecker
 from dnmpc_gym.envs.simulator import Simulator
 from dnmpc_gym.scenario import Scenario
@@ -125,9 +126,28 @@ class _Group:
             [k for k in range(dyn.position_dim, dyn.state_dim) if k not in dyn.angle_indices], dtype=int
         )
         self.n = dyn.position_dim
+        flat_ang = {int(k): q for q, k in enumerate(sim.angle_index)}
+        #: ``(G, a)`` positions of the group's angle components in ``sim.angle_index``.
+        self.ang_pos = np.array(
+            [[flat_ang[int(sim.offsets[i]) + k] for k in dyn.angle_indices] for i in members], dtype=int
+        ).reshape(len(members), len(dyn.angle_indices))
         self.goals = np.array([sc.agents[i].goal for i in members], dtype=float)
         self.Q = np.array([sc.agents[i].Q for i in members], dtype=float)
         self.R = np.array([sc.agents[i].R for i in members], dtype=float)
+        nx, m = dyn.state_dim, dyn.input_dim
+        self.W = np.zeros((len(members), nx + m, nx + m))
+        self.W[:, :nx, :nx] = self.Q
+        self.W[:, nx:, nx:] = self.R
+        #: the common ``W`` when every member has the same weights (W is symmetric, so z W = (W z)').
+        self.W_shared = self.W[0].copy() if np.all(self.W == self.W[0]) else None
+
+    def cost(self, e: np.ndarray, u: np.ndarray) -> np.ndarray:
+        """The running cost ``F = e'Qe + u'Ru`` per agent, ``(G,)``, as ``z'Wz`` with
+        ``z = [e, u]`` and ``W = blockdiag(Q, R)``."""
+        z = np.concatenate([e, u], axis=1)
+        if self.W_shared is not None:
+            return np.add.reduce(z * (z @ self.W_shared), axis=1)
+        return np.add.reduce(z * np.matmul(self.W, z[:, :, None])[:, :, 0], axis=1)
 
     def errors(self, x: np.ndarray) -> np.ndarray:
         """``x_i - x_i,des`` with angles wrapped, ``(G, n_x)``."""
@@ -157,6 +177,10 @@ class NavigationEnv(ParallelEnv):
         terminate_on: which violated specs end the episode (see module doc).
         violation_penalty: reward subtracted per violated step, per agent.
         random_kwargs: keyword arguments for the random generator.
+        accelerator: ``"auto"`` (default: numba kernels for the geometry if
+            numba is importable, else numpy), ``"numba"`` or ``"numpy"``; both
+            paths give identical results (see :mod:`dnmpc_gym.envs._accel`).
+            The chosen path is in ``env.accelerator``.
 
     Attributes set for wrappers, controllers and the renderer:
         render_overlays: a dict drawn on top of every frame, see
@@ -185,8 +209,10 @@ class NavigationEnv(ParallelEnv):
         violation_penalty: float = 100.0,
         random_kwargs: dict[str, Any] | None = None,
         max_cycles: int | None = None,
+        accelerator: str | None = None,
     ) -> None:
         super().__init__()
+        self.accelerator = _accel.resolve_accelerator(accelerator)
         if render_mode is not None and render_mode not in self.metadata["render_modes"]:
             raise ValueError(
                 f"render_mode must be None or one of {self.metadata['render_modes']}, got {render_mode!r}"
@@ -211,6 +237,7 @@ class NavigationEnv(ParallelEnv):
         self.substeps = int(substeps)
         self.disturbance_arg = disturbance
         self.terminate_on = _terminate_set(terminate_on)
+        self._terminating = tuple(spec in self.terminate_on for spec in SAFETY_SPECS)
         self.violation_penalty = float(violation_penalty)
         self.render_overlays: dict[str, Any] = {}
         self._renderer = None
@@ -269,6 +296,8 @@ class NavigationEnv(ParallelEnv):
         self._alive_all = frozenset(self._names)
         self._u_bound = np.array([a.input_bound for a in sc.agents], dtype=float)
         self._u_bound_tol = self._u_bound * (1 + 1e-9)
+        self._u_bound_tol_sq = self._u_bound_tol**2
+        self._no_projection = [False] * N
         self._u_shapes = [(d.input_dim,) for d in sc.dynamics]
         self._u_split = self.sim.uoffsets[1:-1]
         self._u_homog = len(set(self._u_shapes)) == 1
@@ -304,6 +333,53 @@ class NavigationEnv(ParallelEnv):
         self._ws_centre = cs.workspace_centre
         self._obst_centres = cs.obstacle_centres
         self._single_group = len(self._groups) == 1
+        # Arguments of the numba kernels (contiguous, fixed dtypes: one compiled signature).
+        blk = [chk.blocks[sp] for sp in SAFETY_SPECS]
+        self._k_period = (
+            np.ascontiguousarray(self.sim.coord_index, dtype=np.int64),
+            np.ascontiguousarray(chk._fixed, dtype=float),
+            np.ascontiguousarray(chk.offset, dtype=float),
+            np.ascontiguousarray(chk.sign, dtype=float),
+            np.ascontiguousarray(chk.source, dtype=np.int64),
+            np.array([b.start for b in blk], dtype=np.int64),
+            np.array([b.stop for b in blk], dtype=np.int64),
+            np.ascontiguousarray(chk.party, dtype=np.int64),
+        )
+        self._k_obs = (
+            np.ascontiguousarray(cs.sensing_ranges, dtype=float),
+            np.ascontiguousarray(cs.neighbour_mask, dtype=np.bool_),
+            np.ascontiguousarray(nidx, dtype=np.int64),
+            np.ascontiguousarray(self._nb_off, dtype=float),
+            np.ascontiguousarray(self._nvalid_f, dtype=float),
+            np.ascontiguousarray(cs.obstacle_centres.reshape(-1, chk.n), dtype=float),
+            np.ascontiguousarray(self._ob_off, dtype=float),
+            np.ascontiguousarray(self._bd_off, dtype=float),
+        )
+        self._numba = self.accelerator == "numba"
+        self._fused = self._numba and self._single_group
+        self._err_cache: tuple[np.ndarray, list[np.ndarray]] | None = None
+        self._start = self.sim.flat([a.start for a in sc.agents]).astype(float)
+        g0 = self._groups[0]
+        self._obs_width = self._obs_spaces[self._names[0]].shape[0]
+        self._k_own = (
+            np.ascontiguousarray(self.sim.angle_index, dtype=np.int64),
+            np.ascontiguousarray(g0.xidx, dtype=np.int64),
+            np.ascontiguousarray(g0.goals, dtype=float),
+            np.ascontiguousarray(g0.ang, dtype=np.int64),
+            np.ascontiguousarray(g0.rest, dtype=np.int64),
+            np.ascontiguousarray(cs.workspace_centre, dtype=float),
+            float(self._obs_bound),
+            int(g0.n),
+        )
+        self._k_out = (
+            np.empty((4, N)),
+            np.empty((4, N), dtype=np.int64),
+            np.empty((4, N), dtype=np.int64),
+            np.empty((chk.n, N)),
+            np.empty(N),
+            np.empty(N),
+        )
+        self._nbad = -1
 
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         return self._obs_spaces[agent]
@@ -327,14 +403,12 @@ class NavigationEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self.t = 0.0
         self.steps = 0
-        self.x = self.sim.wrap_flat(self.sim.flat([a.start for a in self.scenario.agents]))
-        self.trails = [self.positions().copy()]
+        start = self._start.copy()
+        clear, P, _, _, obs, errors = self._advance(start[None], start.copy())
+        self.trails = [P.T.copy()]
         self.last_actions = {}
         self.last_violations = {}
         self.episode_violations: dict[str, int] = dict.fromkeys(_SPEC_NAMES, 0)
-        coords = self.sim.coords_of(self.x[None])
-        clear, _, D_last, _ = self.checker.period(coords)
-        obs, errors = self._observations(coords[:, -1, :], D_last)
         zeros = [np.zeros(m) for (m,) in self._u_shapes]
         infos, _ = self._infos(errors, clear, {}, [False] * len(self._names), zeros)
         if self.render_mode == "human":
@@ -382,15 +456,21 @@ class NavigationEnv(ParallelEnv):
             if self._u_homog:
                 U = np.array(parts)
         if U is not None:
-            finite = np.isfinite(U).all(axis=1)
-            if not finite.all():
-                bad = int(np.flatnonzero(~finite)[0])
-                raise ValueError(f"action for {self._names[bad]} is not finite: {U[bad].tolist()}")
-            norms = np.sqrt(np.einsum("ij,ij->i", U, U))
-            proj = norms > self._u_bound_tol
-            if proj.any():
+            sq = np.add.reduce(U * U, axis=1)
+            if not np.isfinite(sq).all():  # NaN/inf somewhere (or a finite action whose square overflows)
+                finite = np.isfinite(U).all(axis=1)
+                if not finite.all():
+                    bad = int(np.flatnonzero(~finite)[0])
+                    raise ValueError(f"action for {self._names[bad]} is not finite: {U[bad].tolist()}")
+                norms = np.hypot.reduce(U, axis=1)  # no overflow
+                proj = norms > self._u_bound_tol
                 U[proj] *= (self._u_bound[proj] / norms[proj])[:, None]
-            return U.reshape(-1), proj.tolist()
+                return U.reshape(-1), proj.tolist()
+            proj = sq > self._u_bound_tol_sq
+            if proj.any():
+                U[proj] *= (self._u_bound[proj] / np.sqrt(sq[proj]))[:, None]
+                return U.reshape(-1), proj.tolist()
+            return U.reshape(-1), self._no_projection
         u = np.concatenate(parts)
         for a, p in zip(self._names, parts, strict=True):
             if not np.isfinite(p).all():
@@ -407,40 +487,38 @@ class NavigationEnv(ParallelEnv):
         u, projected = self._check_actions(actions)
         x0 = self.x
         t0 = self.t
+        errs0 = self._errors_at(x0)  # before _advance replaces the cached errors
         x_next, traj, _ = self.sim.step(x0, u, t0, self._np_random)
-        coords = self.sim.coords_of(traj)  # (n, S, N)
-        clear, _, D_last, D2 = self.checker.period(coords)
-        self.x = self.sim.wrap_flat(x_next)
+        clear, P, s_first, party, obs, errors = self._advance(traj, x_next)
         self.steps += 1
         self.t = self.steps * self.h
-        P = coords[:, -1, :]  # (n, N)
         self.trails.append(P.T.copy())
 
         names = self._names
         violations: dict[str, list[dict[str, Any]]] = {}
         terminated = False
-        if clear.min() <= 0.0:
-            s_first, party = self.checker.first_violations(D2, clear)
+        if self._nbad > 0 or (self._nbad < 0 and clear.min() <= 0.0):
+            if s_first is None:
+                s_first, party = self.checker.first_violations(party, clear)
             violations, counts = self.checker.violations(clear, s_first, party, t0, self.sim.dt, names)
-            for k, spec in enumerate(SAFETY_SPECS):
-                if counts[k]:
-                    self.episode_violations[spec.value] += int(counts[k])
-                    if spec in self.terminate_on:
-                        terminated = True
+            ev = self.episode_violations
+            for name, c, stop in zip(_SPEC_NAMES, counts, self._terminating, strict=True):
+                if c:
+                    ev[name] += c
+                    terminated = terminated or stop
 
         # Reward: minus the running cost at the start of the period, times h.
         if self._single_group:
             g = self._groups[0]
-            e = g.errors(x0)
+            e = errs0[0]
             ug = u.reshape(len(names), -1)
-            F = np.einsum("gi,gij,gj->g", e, g.Q, e) + np.einsum("gi,gij,gj->g", ug, g.R, ug)
+            F = g.cost(e, ug)
             us = list(ug)
         else:
             F = np.empty(len(names))
-            for g in self._groups:
-                e = g.errors(x0)
+            for g, e in zip(self._groups, errs0, strict=True):
                 ug = u[g.uidx]
-                F[g.idx] = np.einsum("gi,gij,gj->g", e, g.Q, e) + np.einsum("gi,gij,gj->g", ug, g.R, ug)
+                F[g.idx] = g.cost(e, ug)
             us = np.split(u, self._u_split)
         rew = (F * -self.h).tolist()
         if violations:
@@ -449,7 +527,6 @@ class NavigationEnv(ParallelEnv):
                     rew[i] -= self.violation_penalty
         rewards = dict(zip(names, rew, strict=True))
 
-        obs, errors = self._observations(P, D_last)
         infos, success = self._infos(errors, clear, violations, projected, us)
         self.last_actions = dict(zip(names, us, strict=True))
         self.last_violations = violations
@@ -463,6 +540,48 @@ class NavigationEnv(ParallelEnv):
             self.render()
         return obs, rewards, terminations, truncations, infos
 
+    def _advance(self, traj: np.ndarray, x_next: np.ndarray):
+        """Move to the state ``x_next`` reached through the sub-step states ``traj`` ``(S, sum n_x)``.
+
+        Wraps the angles of ``x_next`` (in place) and makes it ``self.x``,
+        checks the specs at every sub-step and builds the observations.
+
+        Returns ``(clear, P, s_first, party, obs, errors)``: the per-spec
+        minimum clearances over the period ``(4, N)``, the coordinate-major
+        positions at the last sub-step ``(n, N)``, the first violating
+        sub-step and other party per spec ``(4, N)`` (numpy path: ``None`` and
+        the squared distances, for :meth:`PeriodChecker.first_violations`),
+        the observation dict and the goal errors per dynamics group.
+        """
+        ai = self.sim.angle_index
+        # Heading features from the angles as integrated (numpy's cos/sin on both paths).
+        cosv = np.cos(x_next[ai])
+        sinv = np.sin(x_next[ai])
+        if self._fused:
+            N = len(self._names)
+            out_obs = np.empty((N, self._obs_width), dtype=np.float32)
+            out_e = np.empty((N, self._groups[0].xidx.shape[1]))
+            self._nbad = _accel.fused_kernel(
+                traj, x_next, cosv.reshape(N, -1), sinv.reshape(N, -1), *self._k_period, *self._k_obs,
+                *self._k_own, *self._k_out, out_obs, out_e,
+            )
+            self.x = x_next
+            errors = [out_e]
+            self._err_cache = (x_next, errors)
+            obs = dict(zip(self._names, out_obs, strict=True))
+            return self._k_out[0], self._k_out[3], self._k_out[1], self._k_out[2], obs, errors
+        self.x = self.sim.wrap_flat(x_next, inplace=True)
+        self._nbad = -1  # unknown: step() checks clear itself
+        if self._numba:
+            clear, s_first, party, P, geo = _accel.step_kernel(traj, *self._k_period, *self._k_obs)
+        else:
+            coords = self.sim.coords_of(traj)  # (n, S, N)
+            clear, _, geo, party = self.checker.period(coords)
+            P = coords[:, -1, :]
+            s_first = None
+        obs, errors = self._observations(P, geo, cosv, sinv)
+        return clear, P, s_first, party, obs, errors
+
     def _infos(
         self,
         errors: list[np.ndarray],
@@ -471,21 +590,25 @@ class NavigationEnv(ParallelEnv):
         projected: list[bool],
         applied: list[np.ndarray],
     ) -> tuple[dict[str, dict[str, Any]], bool]:
-        if self._single_group:
+        if self._fused:
+            pos_err = self._k_out[4]
+            head_err = dict(enumerate(self._k_out[5].tolist())) if self._groups[0].ang.size else {}
+        elif self._single_group:
             g = self._groups[0]
             e = errors[0]
             ep = e[:, : g.n]
-            pos_err = np.sqrt(np.einsum("gi,gi->g", ep, ep))
-            head = np.abs(e[:, g.ang]).max(axis=1).tolist() if g.ang.size else None
+            pos_err = np.sqrt(np.add.reduce(ep * ep, axis=1))
+            head = np.maximum.reduce(np.abs(e[:, g.ang]), axis=1).tolist() if g.ang.size else None
             head_err = dict(enumerate(head)) if head is not None else {}
         else:
             pos_err = np.empty(len(self._names))
             head_err = {}
             for g, e in zip(self._groups, errors, strict=True):
                 ep = e[:, : g.n]
-                pos_err[g.idx] = np.sqrt(np.einsum("gi,gi->g", ep, ep))
+                pos_err[g.idx] = np.sqrt(np.add.reduce(ep * ep, axis=1))
                 if g.ang.size:
-                    head_err.update(zip(g.idx.tolist(), np.abs(e[:, g.ang]).max(axis=1).tolist(), strict=True))
+                    head = np.maximum.reduce(np.abs(e[:, g.ang]), axis=1)
+                    head_err.update(zip(g.idx.tolist(), head.tolist(), strict=True))
         arrived = (pos_err <= self.scenario.goal_tolerance).tolist()
         success = all(arrived)
         pe = pos_err.tolist()
@@ -512,34 +635,54 @@ class NavigationEnv(ParallelEnv):
             infos[a] = info
         return infos, success
 
-    def _observations(self, P: np.ndarray, D_last: np.ndarray) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
-        """Observations from coordinate-major positions ``(n, N)`` and the last distances ``(N, T)``.
+    def _errors_at(self, x: np.ndarray) -> list[np.ndarray]:
+        """Goal errors per dynamics group at the flat state ``x`` (cached for the current state)."""
+        cached = self._err_cache
+        if cached is not None and cached[0] is x:
+            return cached[1]
+        errors = [g.errors(x) for g in self._groups]
+        self._err_cache = (x, errors)
+        return errors
+
+    def _observations(
+        self, P: np.ndarray, geo: np.ndarray, cosv: np.ndarray, sinv: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], list[np.ndarray]]:
+        """Observations (the numpy assembly; the fused numba kernel does the same).
+
+        Args:
+            P: coordinate-major positions ``(n, N)``.
+            geo: numba path: the dynamics-independent part ``(N, C)``; numpy
+                path: the distances at the last sub-step ``(N, T)``.
+            cosv, sinv: cos and sin of the flat state's angle components.
 
         Returns the observation dict and the goal errors per dynamics group.
         """
         n, N = P.shape
-        pair = D_last[:, :N] + self._diag_inf
-        order = np.argsort(pair, axis=1, kind="stable")[:, : N - 1]  # nearest first, ties by index; self dropped
-        flat = self._rowsN + order
-        present = pair.ravel().take(flat) < self._sensing
-        rel = (P[:, order] - P[:, :, None]) * present  # (n, N, K)
-        nflag = self._mask_flat.take(flat) & present
-        slots = np.concatenate([np.moveaxis(rel, 0, -1), nflag[..., None], present[..., None]], axis=2)
-        neigh = (self._nb_off - D_last.ravel().take(self._nb_take).reshape(N, -1)) * self._nvalid_f
         Pt = P.T  # (N, n)
-        obst = np.concatenate(
-            [self._obst_centres[None, :, :] - Pt[:, None, :], (D_last[:, N:-1] + self._ob_off)[..., None]], axis=2
-        )
-        bnd = self._bd_off - D_last[:, -1]
-        common = np.concatenate([slots.reshape(N, -1), neigh, obst.reshape(N, -1), bnd[:, None]], axis=1)
+        if self._numba:
+            common = geo
+        else:
+            D_last = geo
+            pair = D_last[:, :N] + self._diag_inf
+            order = np.argsort(pair, axis=1, kind="stable")[:, : N - 1]  # nearest first, ties by index
+            flat = self._rowsN + order
+            present = pair.ravel().take(flat) < self._sensing
+            rel = (P[:, order] - P[:, :, None]) * present  # (n, N, K)
+            nflag = self._mask_flat.take(flat) & present
+            slots = np.concatenate([np.moveaxis(rel, 0, -1), nflag[..., None], present[..., None]], axis=2)
+            neigh = (self._nb_off - D_last.ravel().take(self._nb_take).reshape(N, -1)) * self._nvalid_f
+            obst = np.concatenate(
+                [self._obst_centres[None, :, :] - Pt[:, None, :], (D_last[:, N:-1] + self._ob_off)[..., None]],
+                axis=2,
+            )
+            bnd = self._bd_off - D_last[:, -1]
+            common = np.concatenate([slots.reshape(N, -1), neigh, obst.reshape(N, -1), bnd[:, None]], axis=1)
         x = self.x
-        errors = []
+        errors = self._errors_at(x)
         obs: dict[str, np.ndarray] = {}
         b = self._obs_bound
-        for g in self._groups:
+        for g, e in zip(self._groups, errors, strict=True):
             xg = x[g.xidx]
-            e = g.errors(x)
-            errors.append(e)
             if self._single_group:
                 own = [Pt - self._ws_centre]
                 cm = common
@@ -547,8 +690,7 @@ class NavigationEnv(ParallelEnv):
                 own = [Pt[g.idx] - self._ws_centre]
                 cm = common[g.idx]
             if g.ang.size:
-                ang = xg[:, g.ang]
-                own += [np.cos(ang), np.sin(ang)]
+                own += [cosv[g.ang_pos], sinv[g.ang_pos]]
             if g.rest.size:
                 own.append(xg[:, g.rest])
             own.append(e)

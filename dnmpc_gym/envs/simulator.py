@@ -158,9 +158,9 @@ class Simulator:
         """Coordinate-major positions ``(n, S, N)`` from flat states ``(S, sum n_x)``."""
         return flat[:, self.coord_index].transpose(1, 0, 2)
 
-    def wrap_flat(self, flat: np.ndarray) -> np.ndarray:
-        """Flat states with the angle components wrapped to [-pi, pi) (a copy)."""
-        out = np.array(flat, dtype=float, copy=True)
+    def wrap_flat(self, flat: np.ndarray, inplace: bool = False) -> np.ndarray:
+        """Flat states with the angle components wrapped to [-pi, pi) (a copy unless ``inplace``)."""
+        out = flat if inplace else np.array(flat, dtype=float, copy=True)
         if self.angle_index.size:
             idx = self.angle_index
             out[..., idx] = (out[..., idx] + np.pi) % (2 * np.pi) - np.pi
