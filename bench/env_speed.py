@@ -1,0 +1,155 @@
+"""Steps per second of ``navigation_v0`` next to mpe2's ``simple_spread_v3``, in the same run.
+
+Usage::
+
+    python bench/env_speed.py                    # N = 3 and 10, default settings
+    python bench/env_speed.py --accelerator numpy   # the pure numpy/CasADi path
+    python bench/env_speed.py --render           # also ms per rgb_array frame
+
+What is measured: ``env.step(actions)`` of the parallel API with random
+actions (a bank of 256 joint actions sampled beforehand from each env's
+action spaces, cycled, so the action sampling is not timed), no rendering,
+default sub-steps (10 RK4 sub-steps per 0.1 s period, specs checked at each).
+Episodes run with each env's defaults and are reset when they end; the time
+of ``reset`` is included. Two settings of ours:
+
+* ``default``: ``terminate_on="any"`` (an episode ends at the first violated
+  spec, which random actions cause within a few steps, so resets are
+  frequent);
+* ``no-term``: ``terminate_on=None`` (specs are checked and reported but do not
+  end the episode: the agents drift apart and nearly every step reports
+  violations, the slowest path of ``step``).
+
+mpe2 is ``simple_spread_v3.parallel_env(N=N, continuous_actions=True)`` with
+its default ``max_cycles=25``. Our scenarios: the paper's (N = 3) and
+``scenarios.random(N, n_obstacles=2, seed=0)``.
+
+The two envs are timed in alternation, ``--repeats`` times each, and the
+median rate is reported, so load on the machine affects both alike. Nothing
+here passes or fails on time: it prints figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import statistics
+import time
+from typing import Any
+
+import numpy as np
+
+
+def _action_bank(env: Any, size: int, seed: int) -> list[dict[str, np.ndarray]]:
+    for k, a in enumerate(env.possible_agents):
+        env.action_space(a).seed(seed + k)
+    return [{a: env.action_space(a).sample() for a in env.possible_agents} for _ in range(size)]
+
+
+def _rate(env: Any, bank: list[dict[str, np.ndarray]], steps: int, seed: int) -> float:
+    """Steps per second over ``steps`` steps, resets included."""
+    env.reset(seed=seed)
+    nb = len(bank)
+    t0 = time.perf_counter()
+    for k in range(steps):
+        if not env.agents:
+            env.reset()
+        env.step(bank[k % nb])
+    return steps / (time.perf_counter() - t0)
+
+
+def _ours(scenario: Any, accelerator: str, **kwargs: Any):
+    from dnmpc_gym.envs import navigation_v0
+
+    return navigation_v0.parallel_env(scenario=scenario, accelerator=accelerator, **kwargs)
+
+
+def _mpe(n: int):
+    from mpe2 import simple_spread_v3
+
+    return simple_spread_v3.parallel_env(N=n, continuous_actions=True)
+
+
+def _render_ms(scenario: Any, frames: int = 100) -> tuple[float, tuple[int, int]]:
+    from dnmpc_gym.envs import navigation_v0
+
+    env = navigation_v0.parallel_env(scenario=scenario, render_mode="rgb_array", terminate_on=None)
+    env.reset(seed=0)
+    bank = _action_bank(env, 64, 0)
+    env.render()
+    total = 0.0
+    shape = (0, 0)
+    for k in range(frames):
+        env.step({a: 0.2 * u for a, u in bank[k % 64].items()})
+        t0 = time.perf_counter()
+        frame = env.render()
+        total += time.perf_counter() - t0
+        shape = frame.shape[:2]
+    env.close()
+    return 1e3 * total / frames, shape
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, nargs="+", default=[3, 10], help="team sizes (default 3 10)")
+    parser.add_argument("--steps", type=int, default=2000, help="steps per timing (default 2000)")
+    parser.add_argument("--repeats", type=int, default=5, help="alternating timings per env (default 5)")
+    parser.add_argument(
+        "--accelerator", default="auto", choices=["auto", "numba", "numpy"], help="navigation_v0 geometry path"
+    )
+    parser.add_argument("--render", action="store_true", help="also time rgb_array frames")
+    args = parser.parse_args(argv)
+
+    from dnmpc_gym import scenarios
+    from dnmpc_gym.envs import _accel
+
+    path = _accel.resolve_accelerator(args.accelerator)
+    import casadi
+    import mpe2  # noqa: F401
+    import pettingzoo
+
+    print(
+        f"python {platform.python_version()}, numpy {np.__version__}, casadi {casadi.__version__}, "
+        f"pettingzoo {pettingzoo.__version__}; navigation_v0 geometry path: {path}"
+    )
+    print(f"{args.repeats} alternating timings of {args.steps} steps each, median steps/s\n")
+    rows = []
+    for n in args.n:
+        cases = [("paper", scenarios.paper())] if n == 3 else []
+        cases.append((f"random(N={n}, L=2, seed=0)", scenarios.random(n, 2, seed=0)))
+        mpe = _mpe(n)
+        mpe_bank = _action_bank(mpe, 256, 0)
+        for label, sc in cases:
+            envs = {
+                "default": _ours(sc, path),
+                "no-term": _ours(sc, path, terminate_on=None),
+            }
+            banks = {k: _action_bank(e, 256, 0) for k, e in envs.items()}
+            for k, e in envs.items():  # warm-up (numba compile, caches)
+                _rate(e, banks[k], 200, 0)
+            _rate(mpe, mpe_bank, 200, 0)
+            rates: dict[str, list[float]] = {k: [] for k in envs}
+            rates["mpe2"] = []
+            for r in range(args.repeats):
+                for k, e in envs.items():
+                    rates[k].append(_rate(e, banks[k], args.steps, r))
+                rates["mpe2"].append(_rate(mpe, mpe_bank, args.steps, r))
+            med = {k: statistics.median(v) for k, v in rates.items()}
+            rows.append((n, label, med))
+    print(f"{'N':>3}  {'navigation_v0 scenario':<26} {'ours default':>13} {'ours no-term':>13} "
+          f"{'mpe2 spread':>12} {'ratio default':>14} {'ratio no-term':>14}")
+    for n, label, med in rows:
+        print(
+            f"{n:>3}  {label:<26} {med['default']:>13,.0f} {med['no-term']:>13,.0f} {med['mpe2']:>12,.0f} "
+            f"{med['default'] / med['mpe2']:>13.1f}x {med['no-term'] / med['mpe2']:>13.1f}x"
+        )
+    if args.render:
+        print()
+        for label, sc in [("paper", scenarios.paper()), ("random(N=10, L=2, seed=0)", scenarios.random(10, 2, seed=0))]:
+            ms, shape = _render_ms(sc)
+            print(f"rgb_array frame, {label}: {ms:.1f} ms per frame ({shape[1]}x{shape[0]} px)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
