@@ -110,6 +110,13 @@ class TrainingReward(BaseParallelWrapper):
       large and negative, so ending the episode early by a violation looks
       attractive unless the penalty exceeds the cost still to come.
 
+    ``progress_metric`` chooses ``d``: ``"geodesic"`` (default) is the
+    obstacle-aware shortest-path distance of
+    :class:`~dnmpc_gym.training.geodesic.GeodesicField` (recomputed when the
+    scenario changes), whose progress never points into an obstacle;
+    ``"euclidean"`` is ``infos[agent]["position_error"]``, which has a local
+    optimum in front of every obstacle between an agent and its goal.
+
     Adds ``infos[agent]["mpc_cost"]`` (``F h``) and ``["train_reward"]``.
     """
 
@@ -122,10 +129,16 @@ class TrainingReward(BaseParallelWrapper):
         success_bonus: float = 10.0,
         violation_penalty: float = 10.0,
         correction_penalty: float = 0.0,
+        progress_metric: str = "geodesic",
     ) -> None:
         super().__init__(env)
         if kind not in REWARD_KINDS:
             raise ValueError(f"reward kind must be one of {REWARD_KINDS}, got {kind!r}")
+        if progress_metric not in ("geodesic", "euclidean"):
+            raise ValueError(f"progress_metric must be 'geodesic' or 'euclidean', got {progress_metric!r}")
+        self.progress_metric = progress_metric
+        self._field: Any = None
+        self._field_scenario: Any = None
         self.kind = kind
         self.progress = float(progress)
         self.mpc_coef = float(mpc_coef)
@@ -136,14 +149,30 @@ class TrainingReward(BaseParallelWrapper):
 
     def reset(self, seed: int | None = None, options: dict | None = None):
         obs, infos = self.env.reset(seed=seed, options=options)
-        self._prev_error = {a: float(infos[a]["position_error"]) for a in infos}
+        if self.progress_metric == "geodesic":
+            sc = self.env.unwrapped.scenario
+            if self._field is None or self._field_scenario is not sc:
+                from dnmpc_gym.training.geodesic import GeodesicField
+
+                self._field = GeodesicField(sc)
+                self._field_scenario = sc
+        self._prev_error = self._distances(infos)
         return obs, infos
+
+    def _distances(self, infos: dict[str, dict[str, Any]]) -> dict[str, float]:
+        """Distance to goal (m) per agent under ``progress_metric``."""
+        if self.progress_metric == "euclidean":
+            return {a: float(infos[a]["position_error"]) for a in infos}
+        base = self.env.unwrapped
+        P = base.positions()
+        return {a: self._field.distance(i, P[i]) for i, a in enumerate(base.possible_agents) if a in infos}
 
     def step(self, actions: dict[str, Any]):
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         env_penalty = float(getattr(self.env.unwrapped, "violation_penalty", 0.0))
         bounds = {a: float(np.max(self.env.unwrapped.action_space(a).high)) for a in rewards}
         out = {}
+        dist = self._distances(infos) if self.kind == "shaped" else {}
         for a, r in rewards.items():
             info = infos[a]
             viol = 1.0 if info.get("violations") else 0.0
@@ -152,7 +181,7 @@ class TrainingReward(BaseParallelWrapper):
             if self.kind == "mpc":
                 rew = -mpc_cost
             else:
-                d = float(info["position_error"])
+                d = dist[a]
                 rew = self.progress * (self._prev_error.get(a, d) - d) - self.mpc_coef * mpc_cost
                 rew += self.success_bonus * float(bool(info.get("success")))
                 self._prev_error[a] = d

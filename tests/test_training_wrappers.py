@@ -1,0 +1,96 @@
+"""Training wrappers and the geodesic progress field."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+pytest.importorskip("scipy")
+
+from dnmpc_gym.envs import navigation_v0  # noqa: E402
+from dnmpc_gym.scenarios import paper  # noqa: E402
+from dnmpc_gym.training.geodesic import GeodesicField  # noqa: E402
+from dnmpc_gym.training.wrappers import (  # noqa: E402
+    EpisodeSummary,
+    ScaleActions,
+    TrainingReward,
+    correction_norm,
+)
+
+
+def test_geodesic_field_on_the_paper_scenario() -> None:
+    sc = paper()
+    g = GeodesicField(sc)
+    for i, a in enumerate(sc.agents):
+        assert g.distance(i, a.goal[:2]) == pytest.approx(0.0, abs=0.02)
+    # free line of sight behind the obstacles: geodesic ~ Euclidean (8-connected grid: <= 8 % longer)
+    p = np.array([3.0, 3.5])
+    assert 3.0 <= g.distance(0, p) <= 3.0 * 1.09
+    # agent_1 (goal y = 2.3) must pass through the gap or round an obstacle: longer than straight
+    start = np.asarray(sc.agents[1].start[:2])
+    euclid = float(np.linalg.norm(start - sc.agents[1].goal[:2]))
+    assert g.distance(1, start) > euclid + 0.3
+    # finite and continuous inside an obstacle and outside the grid
+    assert np.isfinite(g.distance(0, np.array([0.0, 2.0])))
+    assert np.isfinite(g.distance(0, np.array([50.0, 50.0])))
+    a, b = g.distance(0, np.array([-2.0, 3.0])), g.distance(0, np.array([-2.0, 3.01]))
+    assert abs(a - b) < 0.02
+
+
+def test_scale_actions_maps_the_unit_box_to_the_capped_input_box() -> None:
+    env = ScaleActions(navigation_v0.parallel_env(scenario="paper"), limit=4.0)
+    assert env.action_space("agent_0").low.tolist() == [-1.0, -1.0]
+    np.testing.assert_allclose(env.to_env("agent_0", [0.5, -2.0]), [2.0, -4.0])
+    np.testing.assert_allclose(env.from_env("agent_0", [2.0, 100.0]), [0.5, 1.0])
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: np.array([0.5, 0.0]) for a in env.agents})
+    np.testing.assert_allclose(infos["agent_0"]["applied_action"], [2.0, 0.0])
+    full = ScaleActions(navigation_v0.parallel_env(scenario="paper"))
+    np.testing.assert_allclose(full.high("agent_0"), [15.0, 15.0])
+
+
+@pytest.mark.parametrize("metric", ["geodesic", "euclidean"])
+def test_training_reward_terms(metric: str) -> None:
+    base = navigation_v0.parallel_env(scenario="paper")
+    env = TrainingReward(base, progress=1.0, mpc_coef=0.0, success_bonus=0.0, violation_penalty=0.0,
+                         progress_metric=metric)
+    env.reset(seed=0)
+    before = env._prev_error.copy()
+    obs, rew, _, _, infos = env.step({a: np.array([2.0, 0.0]) for a in env.agents})
+    after = env._distances(infos)
+    for a in env.possible_agents:
+        assert rew[a] == pytest.approx(before[a] - after[a])
+        assert infos[a]["mpc_cost"] > 0 and infos[a]["train_reward"] == rew[a]
+    # driving 0.2 m straight at the goal is ~0.2 m of progress for agent_0 (clear line to the gap)
+    assert rew["agent_0"] == pytest.approx(0.2, abs=0.03)
+    # pure MPC reward: -F h, i.e. the env reward when nothing is violated
+    env2 = TrainingReward(navigation_v0.parallel_env(scenario="paper"), kind="mpc")
+    ref = navigation_v0.parallel_env(scenario="paper")
+    env2.reset(seed=0)
+    ref.reset(seed=0)
+    act = {a: np.array([1.0, 0.1]) for a in ref.agents}
+    _, r2, *_ = env2.step(act)
+    _, r_ref, *_ = ref.step(act)
+    assert r2 == pytest.approx(r_ref)
+
+
+def test_violation_penalty_and_episode_summary() -> None:
+    env = EpisodeSummary(TrainingReward(navigation_v0.parallel_env(scenario="paper"), violation_penalty=7.0,
+                                        progress=0.0, mpc_coef=0.0))
+    env.reset(seed=0)
+    # agent_1 drives into agent_0 (turn towards it, then forward)
+    infos = {}
+    while env.agents:
+        obs, rew, terms, truncs, infos = env.step({"agent_0": np.zeros(2), "agent_1": np.array([3.0, 3.0]),
+                                                  "agent_2": np.zeros(2)})
+    s = infos["agent_1"]["episode_summary"]
+    assert s["violated"] == 1.0 and s["success"] == 0.0 and s["length"] >= 1
+    assert sum(s[f"violated_{k}"] for k in ("agents", "neighbours", "obstacles", "boundary")) >= 1
+    assert rew["agent_1"] == pytest.approx(-7.0)
+
+
+def test_correction_norm() -> None:
+    assert correction_norm(None) == 0.0
+    assert correction_norm({"correction": [3.0, 4.0]}) == pytest.approx(5.0)
+    assert correction_norm({"correction": 2.5}) == pytest.approx(2.5)
+    assert correction_norm({"applied": [1.0, 1.0], "proposed": [1.0, 0.0]}) == pytest.approx(1.0)
