@@ -137,8 +137,9 @@ class ConstraintSet:
 
         Returns ``agents``: ``(N, N)``, ``neighbours``: ``(N,)`` (for j in N_i),
         ``obstacles``: ``(N, L)``, ``boundary``: ``(N,)``. ``margin`` may be an
-        array broadcasting against the leading axes (e.g. a tightening per
-        prediction step, shape ``(K, 1)``), in which case those axes lead.
+        array, whose axes then lead: a tightening per prediction step of shape
+        ``(K,)`` gives ``agents`` ``(K, N, N)``, ``neighbours`` ``(K, N)`` and
+        so on (a ``(K, 1)`` margin gives ``(K, 1, N, N)``).
         """
         m = np.asarray(margin, dtype=float)
         r = self.radii

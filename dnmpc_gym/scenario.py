@@ -412,7 +412,7 @@ class Scenario:
                         f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
                         f"r_i + r_O = {a.radius + o.radius:.2f} m for obstacle_{k} (Assumption 2); "
                         f"accepted because obstacles are known to every agent a priori",
-                        stacklevel=3,
+                        stacklevel=4,  # _validate_geometry < __post_init__ < __init__ < the caller
                     )
 
     # -- serialisation ----------------------------------------------------
