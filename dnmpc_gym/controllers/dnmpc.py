@@ -54,7 +54,7 @@ import numpy as np
 
 from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
-from dnmpc_gym.controllers.ocp import FAR, AgentOCP
+from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
 from dnmpc_gym.controllers.tightening import (
     EmptyTightenedSetError,
     certificate,
@@ -107,10 +107,15 @@ class DNMPCConfig:
     solver_options: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        d = asdict(self)
-        d["tightening"] = make_tightening(self.tightening).to_dict()
-        d["disturbance"] = None if self.disturbance is None else str(self.disturbance)
-        return d
+        return config_dict(self)
+
+
+def config_dict(cfg: Any) -> dict[str, Any]:
+    """A coordinator config as a JSON-ready dict (the tightening and disturbance spelled out)."""
+    d = asdict(cfg)
+    d["tightening"] = make_tightening(cfg.tightening).to_dict()
+    d["disturbance"] = None if cfg.disturbance is None else str(cfg.disturbance)
+    return d
 
 
 @dataclass
@@ -130,27 +135,36 @@ class Plan:
         )
 
 
-class DNMPC:
-    """The decentralized NMPC policy: ``act(state, t) -> {agent: input}``.
+class _Coordinator:
+    """The per-agent loop shared by :class:`DNMPC` and the safety filter
+    (:class:`~dnmpc_gym.controllers.safety_filter.SafetyFilter`).
 
-    Args:
-        scenario: the :class:`~dnmpc_gym.scenario.Scenario` (or ``"paper"``).
-        config: a :class:`DNMPCConfig`; keyword arguments override its fields.
-
-    Raises:
-        EmptyTightenedSetError: the tightened set is empty at some horizon
-            step (the message names agent, step and numbers), unless
-            ``allow_empty_tightened_set=True``.
+    Everything except the cost lives here, written once: the certificate
+    check, the per-agent :class:`AgentOCP` built with ``cost=self.cost``, the
+    tightening, the round-robin (or concurrent) exchange of published plans,
+    the slots, the unseen-agent guard, the fallback chain and the statistics.
+    Subclasses choose the cost and override the hooks :meth:`reference` (the
+    tracking reference, unused by the filter cost), :meth:`_solve` (how the
+    FHOCP is solved, e.g. the filter's pass-through check) and
+    :meth:`_ocp_options` (cost-specific :class:`AgentOCP` arguments).
     """
 
-    def __init__(self, scenario: Scenario | str, config: DNMPCConfig | None = None, **overrides: Any) -> None:
+    #: the :class:`AgentOCP` cost, ``"track"`` or ``"filter"``.
+    cost: str = "track"
+    #: the config dataclass; keyword arguments of ``__init__`` override its fields.
+    config_class: type = DNMPCConfig
+    #: whether a failed solve's iterate may be applied (fallback level 1) when it
+    #: passes the feasibility check; the previous plan is tried first either way.
+    accept_failed_iterate: bool = True
+
+    def __init__(self, scenario: Scenario | str, config: Any = None, **overrides: Any) -> None:
         from dnmpc_gym.scenarios import make_scenario
 
         self.scenario = sc = make_scenario(scenario)
-        cfg = config or DNMPCConfig()
+        cfg = config or self.config_class()
         for k, v in overrides.items():
             if not hasattr(cfg, k):
-                raise TypeError(f"DNMPC got an unknown option {k!r}; options: {sorted(asdict(cfg))}")
+                raise TypeError(f"{type(self).__name__} got an unknown option {k!r}; options: {sorted(asdict(cfg))}")
             setattr(cfg, k, v)
         self.config = cfg
         if cfg.scheme not in ("round_robin", "concurrent"):
@@ -169,18 +183,15 @@ class DNMPC:
         self.slots = int(cfg.slots if cfg.slots is not None else min(N - 1, 6))
         t0 = time.perf_counter()
         self.ocps = [
-            AgentOCP(sc, i, self.K, cfg.points_first, cfg.points_later, self.slots, "track", cfg.terminal_set,
-                     cfg.eps_omega, solver=cfg.solver, solver_options=cfg.solver_options, max_iter=cfg.max_iter)
+            AgentOCP(sc, i, self.K, cfg.points_first, cfg.points_later, self.slots, self.cost,
+                     solver=cfg.solver, solver_options=cfg.solver_options, max_iter=cfg.max_iter,
+                     **self._ocp_options())
             for i in range(N)
         ]
         self.build_s = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        self.guidance = Guidance(sc, cfg.guidance_config) if cfg.guidance else None
-        self.guidance_s = time.perf_counter() - t0
         self.w_norm = np.array(
             [self.disturbance.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in sc.agents]
         )
-        ocp = self.ocps[0]
         self.c = [np.asarray(self.tightening(o.point_times, w=self.w_norm[i]), float) for i, o in enumerate(self.ocps)]
         b = self.cs.bounds(sc.margin)
         self.b_agents = b[Spec.AGENTS]
@@ -192,8 +203,11 @@ class DNMPC:
         )
         self.offsets = np.concatenate([[0], np.cumsum([a.dynamics.state_dim for a in sc.agents])])
         self.n = sc.position_dim
-        del ocp
         self.reset()
+
+    def _ocp_options(self) -> dict[str, Any]:
+        """Cost-specific keyword arguments of :class:`AgentOCP`."""
+        return {}
 
     # -- lifecycle ---------------------------------------------------------
     def reset(self) -> None:
@@ -203,6 +217,8 @@ class DNMPC:
         # A small first input component avoids the unicycle's rank-deficient linearisation at v = 0.
         self.warm = [np.tile(np.eye(a.dynamics.input_dim)[0] * 1e-2 * a.input_bound, (self.K, 1))
                      for a in self.scenario.agents]
+        #: per agent, the inputs of its last applied plan shifted by one period and completed with a stop.
+        self._prev_inputs: dict[int, np.ndarray] = {}
         self.solve_ms: list[float] = []
         self.iterations: list[int] = []
         self.failures = 0
@@ -220,26 +236,9 @@ class DNMPC:
         return [state[self.offsets[i] : self.offsets[i + 1]] for i in range(self.scenario.n_agents)]
 
     def reference(self, i: int, x: np.ndarray, t: float) -> np.ndarray:
-        """Reference states at the K + 1 nodes ``(K+1, n_x)`` for agent i at time t."""
-        a = self.scenario.agents[i]
-        dyn = a.dynamics
-        h = self.scenario.sampling_time
-        times = t + h * np.arange(self.K + 1)
-        goal = dyn.nearest_goal(x, a.goal)
-        ref = np.tile(goal, (self.K + 1, 1))
-        if self.guidance is not None:
-            path = self.guidance.paths[i]
-            moving = times < path.arrival
-            if moving.any():
-                pos, tangent = self.guidance.reference(i, times)
-                ref[:, : dyn.position_dim] = pos
-                if dyn.angle_indices and dyn.position_dim == 2:
-                    heading = np.arctan2(tangent[:, 1], tangent[:, 0])
-                    k = dyn.angle_indices[0]
-                    # nearest copy of the path heading to the current heading
-                    heading = x[k] + (heading - x[k] + np.pi) % (2 * np.pi) - np.pi
-                    ref[moving, k] = heading[moving]
-        return ref
+        """Reference states at the K + 1 nodes ``(K+1, n_x)``; here the current state
+        (costs without a reference ignore it)."""
+        return np.tile(np.asarray(x, dtype=float), (self.K + 1, 1))
 
     def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None]):
         """Slot positions ``(S, P, n)``, bounds, and whether some agent is unseen."""
@@ -273,9 +272,12 @@ class DNMPC:
                 b_in[s] = self.b_neigh[i]
         return q, b_out, b_in, unseen, chosen
 
-    # -- the policy ----------------------------------------------------------
-    def act(self, state: np.ndarray, t: float | None = None) -> dict[str, np.ndarray]:
-        """Inputs for every agent from the global state ``env.state()`` at time ``t`` (s)."""
+    # -- the per-agent loop --------------------------------------------------
+    def _round(
+        self, state: np.ndarray, t: float | None, proposed: dict[str, np.ndarray] | None = None
+    ) -> dict[str, np.ndarray]:
+        """One sampling time: every agent in the scenario order solves its FHOCP and
+        publishes its plan; ``proposed`` gives the filter cost's ``u_prop`` per agent."""
         states = self.split_state(state)
         if t is None:
             t = float(np.asarray(state)[-1])
@@ -285,22 +287,35 @@ class DNMPC:
         actions: dict[str, np.ndarray] = {}
         for i, a in enumerate(self.scenario.agents):
             source = snapshot if snapshot is not None else published
-            u, plan, info = self.solve_agent(i, states[i], positions, t, source)
+            u_prop = None if proposed is None else proposed[a.name]
+            u, plan, info = self.solve_agent(i, states[i], positions, t, source, u_prop)
             published[i] = plan
             actions[a.name] = u
             self.last_info[a.name] = info
         self.plans = published
         return actions
 
-    def solve_agent(self, i: int, x: np.ndarray, positions: np.ndarray, t: float, published: list[Plan | None]):
+    def _solve(self, i: int, p: np.ndarray, u_prop: np.ndarray | None) -> SolveResult:
+        """Solve agent i's FHOCP for the parameters ``p`` (warm start: the shifted plan)."""
+        return self.ocps[i].solve(p, self.warm[i])
+
+    def solve_agent(
+        self,
+        i: int,
+        x: np.ndarray,
+        positions: np.ndarray,
+        t: float,
+        published: list[Plan | None],
+        u_prop: np.ndarray | None = None,
+    ):
         """One agent's FHOCP with fallbacks: ``(u_0, published plan, info)``."""
         ocp = self.ocps[i]
         a = self.scenario.agents[i]
         q, b_out, b_in, unseen, chosen = self._slot_data(i, positions, t, published)
         delta = float(self.delta[i]) if (unseen and self.config.unseen_guard) else FAR
         ref = self.reference(i, x, t)
-        p = ocp.params(x, ref, q, b_out, b_in, self.c[i], delta)
-        res = ocp.solve(p, self.warm[i])
+        p = ocp.params(x, ref, q, b_out, b_in, self.c[i], delta, u_prop)
+        res = self._solve(i, p, u_prop)
         self.solve_ms.append(res.solve_ms)
         self.iterations.append(res.iterations)
         self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
@@ -310,15 +325,13 @@ class DNMPC:
             self.failures += 1
             if getattr(self, "debug", False):
                 print(f"t={t:.2f} {a.name} failed: {res.status} iters={res.iterations}")
-            shifted = np.vstack([self.warm[i][1:], np.zeros((1, ocp.nu))]) if self.plans[i] is not None else None
-            prev = self._previous_inputs(i)
+            prev = self._prev_inputs.get(i)
             if prev is not None and ocp.is_feasible(prev, p):
                 inputs, level = prev, 1
-            elif ocp.is_feasible(res.inputs, p):
+            elif self.accept_failed_iterate and ocp.is_feasible(res.inputs, p):
                 inputs, level = res.inputs, 1
             else:
                 inputs, level = np.zeros_like(res.inputs), 2
-            del shifted
             self.fallbacks[level] += 1
         pts, nodes = ocp.trajectory(x, inputs)
         plan = Plan(
@@ -329,7 +342,6 @@ class DNMPC:
         )
         # warm start for the next period: shift by one interval, repeat the last input
         self.warm[i] = np.vstack([inputs[1:], inputs[-1:]]) if level < 2 else np.zeros_like(inputs)
-        self._prev_inputs = getattr(self, "_prev_inputs", {})
         self._prev_inputs[i] = np.vstack([inputs[1:], np.zeros((1, ocp.nu))])
         info = {
             "solver_status": res.status,
@@ -343,8 +355,7 @@ class DNMPC:
         return inputs[0].copy(), plan, info
 
     def _previous_inputs(self, i: int) -> np.ndarray | None:
-        prev = getattr(self, "_prev_inputs", {})
-        return prev.get(i)
+        return self._prev_inputs.get(i)
 
     # -- reporting -----------------------------------------------------------
     def predicted_positions(self) -> dict[str, np.ndarray]:
@@ -366,5 +377,63 @@ class DNMPC:
             "status_counts": dict(self.status_counts),
             "slot_overflows": self.slot_overflows,
             "build_s": self.build_s,
-            "guidance_s": self.guidance_s,
         }
+
+
+class DNMPC(_Coordinator):
+    """The decentralized NMPC policy: ``act(state, t) -> {agent: input}``.
+
+    Args:
+        scenario: the :class:`~dnmpc_gym.scenario.Scenario` (or ``"paper"``).
+        config: a :class:`DNMPCConfig`; keyword arguments override its fields.
+
+    Raises:
+        EmptyTightenedSetError: the tightened set is empty at some horizon
+            step (the message names agent, step and numbers), unless
+            ``allow_empty_tightened_set=True``.
+    """
+
+    cost = "track"
+    config_class = DNMPCConfig
+
+    def __init__(self, scenario: Scenario | str, config: DNMPCConfig | None = None, **overrides: Any) -> None:
+        super().__init__(scenario, config, **overrides)
+        t0 = time.perf_counter()
+        self.guidance = Guidance(self.scenario, self.config.guidance_config) if self.config.guidance else None
+        self.guidance_s = time.perf_counter() - t0
+
+    def _ocp_options(self) -> dict[str, Any]:
+        return {"terminal_set": self.config.terminal_set, "eps_omega": self.config.eps_omega}
+
+    def reference(self, i: int, x: np.ndarray, t: float) -> np.ndarray:
+        """Reference states at the K + 1 nodes ``(K+1, n_x)`` for agent i at time t."""
+        a = self.scenario.agents[i]
+        dyn = a.dynamics
+        h = self.scenario.sampling_time
+        times = t + h * np.arange(self.K + 1)
+        goal = dyn.nearest_goal(x, a.goal)
+        ref = np.tile(goal, (self.K + 1, 1))
+        if self.guidance is not None:
+            path = self.guidance.paths[i]
+            moving = times < path.arrival
+            if moving.any():
+                pos, tangent = self.guidance.reference(i, times)
+                ref[:, : dyn.position_dim] = pos
+                if dyn.angle_indices and dyn.position_dim == 2:
+                    heading = np.arctan2(tangent[:, 1], tangent[:, 0])
+                    k = dyn.angle_indices[0]
+                    # nearest copy of the path heading to the current heading
+                    heading = x[k] + (heading - x[k] + np.pi) % (2 * np.pi) - np.pi
+                    ref[moving, k] = heading[moving]
+        return ref
+
+    # -- the policy ----------------------------------------------------------
+    def act(self, state: np.ndarray, t: float | None = None) -> dict[str, np.ndarray]:
+        """Inputs for every agent from the global state ``env.state()`` at time ``t`` (s)."""
+        return self._round(state, t)
+
+    def stats(self) -> dict[str, Any]:
+        """Solve-time and failure statistics since :meth:`reset`."""
+        out = super().stats()
+        out["guidance_s"] = self.guidance_s
+        return out
