@@ -330,6 +330,13 @@ class _Coordinator:
                 inputs, level = prev, 1
             elif self.accept_failed_iterate and ocp.is_feasible(res.inputs, p):
                 inputs, level = res.inputs, 1
+            elif prev is not None and ocp.is_feasible(
+                prev, ocp.params(x, ref, q, b_out, b_in, np.zeros_like(self.c[i]), delta, u_prop)
+            ):
+                # The shifted plan is what the agents earlier in the round assumed this agent
+                # does; if it keeps the margin eps (not the whole tube) it is safer than a stop,
+                # which deviates from what they planned against.
+                inputs, level = prev, 1
             else:
                 inputs, level = np.zeros_like(res.inputs), 2
             self.fallbacks[level] += 1
