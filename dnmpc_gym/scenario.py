@@ -396,7 +396,7 @@ class Scenario:
                         f"d = {a.sensing_range:.2f} m (Def. 4: infeasible desired configuration)"
                     )
         # Assumption 2.
-        for i, a in enumerate(agents):
+        for a in agents:
             for b in agents:
                 if b is a:
                     continue
