@@ -87,7 +87,7 @@ def random(
     dynamics: str | None = None,
     radius: float = 0.4,
     sensing_range: float = 2.5,
-    input_bound: float = 3.0,
+    input_bound: float = 5.0,
     disturbance_bound: float = 0.05,
     disturbance: str = "ball",
     obstacle_radius: tuple[float, float] = (0.5, 1.2),
@@ -104,7 +104,9 @@ def random(
 
     * consecutive agents are placed ``[r_i + r_j + 0.3, 0.75 d]`` apart from an
       already placed agent, and at least ``r_i + r_j + 0.3`` from all others, so
-      every agent has a neighbour and the neighbour graph is connected;
+      every agent has a neighbour and the neighbour graph is connected; no pair
+      is between ``0.75 d`` and ``d + 0.3`` apart, so every neighbour starts
+      with at least ``0.25 d`` of connectivity slack;
     * obstacles do not overlap each other, and any two obstacles leave a gap of
       at least ``2 (2 r + 0.3)`` metres (two agents side by side can pass);
     * every obstacle is at least ``r + 0.6`` m clear of every start and goal,
@@ -115,7 +117,7 @@ def random(
         seed: seeds ``numpy.random.default_rng``; equal seeds give equal scenarios.
         dim: position dimension (2 or 3). ``dynamics`` defaults to the
             unicycle in 2-D and the single integrator in 3-D.
-        duration: episode length (s); default ``10 + 2 N``.
+        duration: episode length (s); default ``20 + 2 N``.
     """
     if n_agents < 2:
         raise ScenarioError(f"random scenarios need n_agents >= 2, got {n_agents}")
@@ -177,7 +179,7 @@ def random(
                 workspace=Workspace(centre, r_ws),
                 margin=0.01,
                 sampling_time=sampling_time,
-                duration=duration if duration is not None else 10.0 + 2.0 * n_agents,
+                duration=duration if duration is not None else 20.0 + 2.0 * n_agents,
                 goal_tolerance=0.1,
                 disturbance=disturbance,
                 name=f"random-n{n_agents}-l{n_obstacles}-d{dim}-s{seed}",
@@ -199,7 +201,10 @@ def _formation(rng, n, dim, radius, sensing, min_gap):
             d = rng.standard_normal(dim)
             d /= np.linalg.norm(d)
             cand = anchor + d * rng.uniform(min_gap, 0.75 * sensing)
-            if all(np.linalg.norm(cand - p) >= min_gap for p in pts):
+            dists = [np.linalg.norm(cand - p) for p in pts]
+            # every pair is a clear neighbour (<= 0.75 d) or clearly out of range (>= d + 0.3):
+            # N_i = R_i(0) then has room for the margin and the tightening
+            if all(d >= min_gap and (d <= 0.75 * sensing or d >= sensing + 0.3) for d in dists):
                 pts.append(cand)
                 break
         else:

@@ -142,26 +142,34 @@ def shortest_path(
 
 
 class _TimedPath:
-    def __init__(self, waypoints: np.ndarray, speed: float, delay: float) -> None:
-        self.waypoints = waypoints
+    """A polyline with a time at every vertex (seconds); held at its ends."""
+
+    def __init__(self, times: np.ndarray, points: np.ndarray) -> None:
+        self.times = np.asarray(times, float)
+        self.points = np.asarray(points, float)
+
+    @classmethod
+    def at_speed(cls, waypoints: np.ndarray, speed: float, delay: float) -> _TimedPath:
         seg = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
-        self.cum = np.concatenate([[0.0], np.cumsum(seg)])
-        self.length = float(self.cum[-1])
-        self.speed = speed
-        self.delay = delay
+        return cls(delay + np.concatenate([[0.0], np.cumsum(seg)]) / speed, waypoints)
+
+    @property
+    def delay(self) -> float:
+        return float(self.times[0])
 
     @property
     def arrival(self) -> float:
-        return self.delay + self.length / self.speed
+        return float(self.times[-1])
 
     def position(self, t: np.ndarray) -> np.ndarray:
-        s = np.clip((np.asarray(t, float) - self.delay) * self.speed, 0.0, self.length)
-        return np.stack([np.interp(s, self.cum, self.waypoints[:, k]) for k in range(self.waypoints.shape[1])], -1)
+        t = np.asarray(t, float)
+        return np.stack([np.interp(t, self.times, self.points[:, k]) for k in range(self.points.shape[1])], -1)
 
     def tangent(self, t: np.ndarray) -> np.ndarray:
-        s = np.clip((np.asarray(t, float) - self.delay) * self.speed, 0.0, self.length - 1e-9)
-        k = np.clip(np.searchsorted(self.cum, s, side="right") - 1, 0, len(self.cum) - 2)
-        d = self.waypoints[k + 1] - self.waypoints[k]
+        if len(self.times) < 2:
+            return np.zeros((*np.shape(t), self.points.shape[1]))
+        k = np.clip(np.searchsorted(self.times, np.asarray(t, float), side="right") - 1, 0, len(self.times) - 2)
+        d = self.points[k + 1] - self.points[k]
         return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
 
 
@@ -190,7 +198,14 @@ class Guidance:
                 )
             )
         self.order, delays, self.schedule_report = self._schedule(rng)
-        self.paths = [_TimedPath(w, s, d) for w, s, d in zip(self.waypoints, self.speeds, delays, strict=True)]
+        self.mode = "individual"
+        self.paths = [_TimedPath.at_speed(w, s, d) for w, s, d in zip(self.waypoints, self.speeds, delays, strict=True)]
+        if self.schedule_report["connectivity_shortfall_m_s"] > 0:
+            formation = self._formation_paths(rng)
+            if formation is not None:
+                self.mode = "formation"
+                self.paths = formation
+        self.schedule_report["mode"] = self.mode
 
     @property
     def delays(self) -> np.ndarray:
@@ -205,9 +220,9 @@ class Guidance:
         cs = sc.constraint_set()
         N = sc.n_agents
         cfg = self.config
-        untimed = [_TimedPath(w, s, 0.0) for w, s in zip(self.waypoints, self.speeds, strict=True)]
+        untimed = [_TimedPath.at_speed(w, s, 0.0) for w, s in zip(self.waypoints, self.speeds, strict=True)]
         dt = cfg.delay_step / 2
-        max_delay = min(sum(p.length / p.speed for p in untimed) + 2.0, cfg.max_delay)
+        max_delay = min(sum(p.arrival for p in untimed) + 2.0, cfg.max_delay)
         horizon = max(p.arrival for p in untimed) + max_delay + 1.0
         times = np.arange(0.0, horizon, dt)
         base = [p.position(times) for p in untimed]  # (T, n) each, no delay
@@ -245,7 +260,7 @@ class Guidance:
             dist = np.linalg.norm(P[:, :, None] - P[:, None, :], axis=-1)
             slack = cs.sensing_ranges[:, None] - sc.margin - cfg.separation / 2 - dist
             broken = float(np.sum(np.maximum(-slack, 0.0)[:, cs.neighbour_mask]) * dt)
-            makespan = max(delays[i] + untimed[i].length / untimed[i].speed for i in range(N))
+            makespan = max(delays[i] + untimed[i].arrival for i in range(N))
             key = (round(broken, 3), makespan)
             if best is None or key < best[0]:
                 best = (key, order, delays.copy())
@@ -253,3 +268,43 @@ class Guidance:
         report = {"order": [sc.agent_names[i] for i in order], "delays_s": [float(d) for d in delays],
                   "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken}
         return list(order), delays, report
+
+    def _formation_paths(self, rng: np.random.Generator) -> list[_TimedPath] | None:
+        """Move as one (morphing) formation: the centroid follows a path that clears the
+        obstacles by the formation's radius; each agent keeps its offset, blended from
+        the start formation to the goal formation. ``None`` if no such path exists or the
+        blend brings two agents too close."""
+        sc = self.scenario
+        cs = sc.constraint_set()
+        cfg = self.config
+        S, G = sc.start_positions(), sc.goal_positions()
+        c0, c1 = S.mean(axis=0), G.mean(axis=0)
+        o0, o1 = S - c0, G - c1
+        lam = np.linspace(0.0, 1.0, 41)
+        offs = (1 - lam)[:, None, None] * o0[None] + lam[:, None, None] * o1[None]  # (41, N, n)
+        d = np.linalg.norm(offs[:, :, None] - offs[:, None, :], axis=-1)
+        need = cs.radii[:, None] + cs.radii[None, :] + sc.margin + 0.05
+        np.fill_diagonal(need, 0.0)
+        if np.any(d < need[None]):
+            return None
+        full = float(np.max(np.linalg.norm(offs, axis=-1) + cs.radii[None, :])) + sc.margin
+        # Clear the obstacles by the whole formation if possible, else by part of it (the
+        # FHOCP's constraints then bend the formation round the obstacle, on one side).
+        for factor in (1.0, 0.75, 0.5, 0.25):
+            radius = factor * full
+            path = shortest_path(c0, c1, cs.obstacle_centres, cs.obstacle_radii + radius, cs.workspace_centre,
+                                 cs.workspace_radius - radius, cfg.clearance, cfg.samples_per_obstacle, rng)
+            if _segment_clear(path[:-1], path[1:], cs.obstacle_centres, cs.obstacle_radii + radius).all():
+                break
+        else:
+            return None
+        seg = np.linalg.norm(np.diff(path, axis=0), axis=1)
+        cum = np.concatenate([[0.0], np.cumsum(seg)])
+        length = float(cum[-1])
+        s_k = np.linspace(0.0, length, max(2, int(length / 0.1) + 1))
+        centre = np.stack([np.interp(s_k, cum, path[:, k]) for k in range(path.shape[1])], -1)
+        lam_k = s_k / max(length, 1e-9)
+        speed = 0.7 * float(self.speeds.min())
+        times = s_k / speed
+        return [_TimedPath(times, centre + (1 - lam_k)[:, None] * o0[i] + lam_k[:, None] * o1[i])
+                for i in range(sc.n_agents)]
