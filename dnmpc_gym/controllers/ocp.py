@@ -36,7 +36,36 @@ import numpy as np
 from dnmpc_gym.constraints import Spec, row
 from dnmpc_gym.scenario import Scenario
 
-__all__ = ["AgentOCP", "SolveResult", "FAR"]
+__all__ = ["AgentOCP", "SolveResult", "FAR", "quiet_stdout"]
+
+
+class quiet_stdout:  # noqa: N801 - used like contextlib helpers
+    """Silence C-level stdout for a block (qpOASES prints its errors and banner with
+    printf whatever ``printLevel`` says: casadi/casadi#3522). Costs a few microseconds."""
+
+    _libc = None
+
+    def __enter__(self):
+        import ctypes
+        import os
+        import sys
+
+        if quiet_stdout._libc is None:
+            quiet_stdout._libc = ctypes.CDLL(None)
+        sys.stdout.flush()
+        self._saved = os.dup(1)
+        self._null = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(self._null, 1)
+        return self
+
+    def __exit__(self, *exc):
+        import os
+
+        quiet_stdout._libc.fflush(None)
+        os.dup2(self._saved, 1)
+        os.close(self._saved)
+        os.close(self._null)
+        return False
 
 #: distance (m) at which unused slots are parked; their rows are then inactive.
 FAR = 1.0e3
@@ -208,10 +237,13 @@ class AgentOCP:
                 "tol_pr": 1e-6,
                 "max_iter": max_iter,
             }
-            self.solver = ca.nlpsol(f"fhocp_{agent.name}", "sqpmethod", nlp, {**opts, **(solver_options or {})})
+            with quiet_stdout():  # qpOASES' licence banner
+                self.solver = ca.nlpsol(f"fhocp_{agent.name}", "sqpmethod", nlp, {**opts, **(solver_options or {})})
         else:
             raise ValueError(f"solver must be 'sqp' or 'ipopt', got {solver!r}")
         self.build_s = time.perf_counter() - t0
+        #: silence qpOASES' printf output during solves (set False to debug the QP solver)
+        self.quiet = solver == "sqp"
         self.g_fun = ca.Function("g", [wv, pv], [gv])
         self.traj_fun = ca.Function("traj", [x0, ca.vec(U)], [ca.horzcat(*pts), ca.horzcat(*nodes)])
         self.lbx = np.concatenate([np.full(nu * K, -ub), np.zeros(self.n_slack)])
@@ -263,7 +295,11 @@ class AgentOCP:
             args["lam_g0"] = self._lam
         t0 = time.perf_counter()
         try:
-            out = self.solver(**args)
+            if self.quiet:
+                with quiet_stdout():
+                    out = self.solver(**args)
+            else:
+                out = self.solver(**args)
         except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
             ms = (time.perf_counter() - t0) * 1e3
             return SolveResult(warm.copy(), False, f"exception: {exc}", ms, -1)
