@@ -130,9 +130,11 @@ class Plan:
 
     def positions_at(self, t: np.ndarray) -> np.ndarray:
         """Linear interpolation; held constant after the end (the stop)."""
-        return np.stack(
-            [np.interp(t, self.times, self.positions[:, k]) for k in range(self.positions.shape[1])], axis=-1
-        )
+        t = np.asarray(t, dtype=float)
+        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
+        t0, t1 = self.times[k], self.times[k + 1]
+        w = np.clip((t - t0) / (t1 - t0), 0.0, 1.0)[..., None]
+        return self.positions[k] * (1.0 - w) + self.positions[k + 1] * w
 
 
 class _Coordinator:

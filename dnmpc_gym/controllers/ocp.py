@@ -210,6 +210,8 @@ class AgentOCP:
             kinds.append(("slack", K, -1))
             J += terminal_penalty * sigma
         self.kinds = kinds
+        #: rows that must hold for an input sequence to be applied (all but the terminal set)
+        self._keep = np.array([k[0] not in ("terminal", "slack") for k in kinds])
         gv = ca.vertcat(*g)
         self.n_g = gv.numel()
         wv = ca.vertcat(*w)
@@ -278,9 +280,10 @@ class AgentOCP:
 
     def is_feasible(self, inputs: np.ndarray, p: np.ndarray, tol: float = 1e-7) -> bool:
         """Whether ``inputs`` ``(K, m)`` satisfy every row (terminal rows excepted) for ``p``."""
-        g = self.constraint_values(inputs, p)
-        keep = np.array([k[0] not in ("terminal", "slack") for k in self.kinds])
-        return bool(np.all(g[keep] >= -tol))
+        return self._rows_hold(self.constraint_values(inputs, p), tol)
+
+    def _rows_hold(self, g: np.ndarray, tol: float) -> bool:
+        return bool(np.all(g[self._keep] >= -tol))
 
     def trajectory(self, x0: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nominal positions at the constraint points ``(P, n)`` and states at the nodes ``(K+1, n_x)``."""
@@ -312,12 +315,12 @@ class AgentOCP:
         # sqpmethod reports success=False when the warm start already meets the tolerances
         # (iteration 0), with return_status "Solve_Succeeded": accept that, then verify.
         ok = bool(stats.get("success", False)) or status == "Solve_Succeeded"
-        sol = np.asarray(out["x"]).reshape(-1)
+        sol = np.array(out["x"].elements())
         inputs = sol[: self.nu * self.K].reshape(self.K, self.nu)
-        lam = np.asarray(out["lam_g"]).reshape(-1)
+        lam = np.array(out["lam_g"].elements())
         if not np.all(np.isfinite(inputs)):
             ok, status = False, f"non-finite iterate ({status})"
-        elif ok and not self.is_feasible(inputs, p, tol=1e-6):
+        elif ok and not self._rows_hold(np.array(out["g"].elements()), tol=1e-6):
             ok, status = False, f"infeasible iterate ({status})"  # never apply an unchecked iterate
         if ok:
             self._lam = lam
