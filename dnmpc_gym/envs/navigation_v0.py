@@ -12,7 +12,9 @@ Usage::
 The true system (paper Sec. III) is integrated with RK4 at ``substeps`` per
 control period ``h``; the four safety specs (agent-agent, connectivity to N_i,
 obstacles, workspace boundary, untightened) are checked at every sub-step
-through :mod:`dnmpc_gym.constraints`, so nothing slips between samples.
+through :mod:`dnmpc_gym.constraints`, so nothing slips between samples
+(with ``substeps=1`` only the samples are checked and a fast crossing between
+them goes unnoticed; keep the default unless you want exactly that).
 
 **Actions.** ``Box(-u~, u~, (m,))`` per agent (``[v, omega]`` for the
 unicycle, a velocity for the single integrator). The paper's input set is the
@@ -20,6 +22,7 @@ ball ``||u|| <= u~``: an action outside it is projected radially onto it and
 ``infos[agent]["action_projected"]`` is ``True``. A NaN/inf action, a wrong
 shape or an action for an agent that is not alive raises ``ValueError``
 naming the agent; a live agent without an action raises ``ValueError``.
+``infos[agent]["applied_action"]`` is the input actually applied.
 
 **Observations.** A float32 vector per agent, local to it (its own state, the
 agents within its sensing range, the obstacles known a priori). With ``n`` the
@@ -29,13 +32,14 @@ position dimension, ``K = N - 1`` slots for other agents, ``L`` obstacles:
 part                  size    content
 ====================  ======  ================================================
 own position          n       ``x_i - x_D`` (metres)
-own heading           2 a     ``cos, sin`` of each angle component (a angles)
+own heading           2 a     ``cos`` of each angle component (a angles), then
+                              their ``sin``
 other own state       s       remaining non-position, non-angle components
 goal error            n_x     ``x_i - x_i,des`` (angles wrapped to [-pi, pi))
-other agents          K(n+2)  per slot, nearest first: relative position
-                              ``x_j - x_i``, ``1`` if j is in N_i, ``1`` if
-                              present (zeros when the slot is empty: j out of
-                              range)
+other agents          K(n+2)  per slot, nearest first (ties by agent index):
+                              relative position ``x_j - x_i``, ``1`` if j is
+                              in N_i, ``1`` if present (zeros when the slot is
+                              empty: j out of range ``d_i``)
 neighbour distances   K       for j in N_i (in N_i order, zero padded):
                               ``d_i - ||x_i - x_j||`` (connectivity slack)
 obstacles             L(n+1)  relative centre ``x_O - x_i`` and clearance
@@ -43,7 +47,7 @@ obstacles             L(n+1)  relative centre ``x_O - x_i`` and clearance
 boundary              1       ``r_D - r_i - ||x_i - x_D||``
 ====================  ======  ================================================
 
-Values are clipped to the observation bounds (``+-4 r_D`` for lengths), which
+Values are clipped to the observation bounds (``+-(4 r_D + 10)``), which
 only matters when terminations are off and an agent has left the workspace.
 
 **State.** ``state()`` is the flat float64 vector of all agents' states
@@ -51,10 +55,11 @@ only matters when terminations are off and an agent has left the workspace.
 seconds; controllers read it (``DNMPC.act(env.state(), t)``).
 
 **Reward.** Minus the MPC running cost over the period, ``-F_i(e_i, u_i) h``
-with ``F = e'Q e + u'R u`` evaluated at the start of the period with the
-applied (projected) input, so an episode's return is minus the DNMPC's
-closed-loop cost; minus ``violation_penalty`` for each agent involved in a
-violated spec during the step.
+with ``F = e'Q e + u'R u`` (the agent's ``Q``, ``R``; ``e`` with angles
+wrapped) evaluated at the start of the period with the applied (projected)
+input, so an episode's return is minus the DNMPC's closed-loop cost (rectangle
+rule); minus ``violation_penalty`` (default 100) for each agent with a violated
+spec during the step.
 
 **Terminations.** By default (``terminate_on="any"``) a violated spec ends the
 episode for all agents; ``terminate_on`` may be a set of spec names, or
@@ -69,7 +74,17 @@ smallest signed clearance over the period per spec, metres), ``position_error``
 (m), ``heading_error`` (rad, for models with angles), ``time`` (s),
 ``action_projected``, ``applied_action``, ``cost`` (1.0 if any spec was
 violated during the step, else 0.0, as in safety-gymnasium), ``arrived``,
-``success`` (every agent arrived).
+``success`` (every agent arrived). ``env.episode_violations`` counts the
+violating agent-steps per spec over the episode.
+
+**Rendering.** ``rgb_array`` and ``human`` with matplotlib, see
+:mod:`dnmpc_gym.envs.rendering`; wrappers and controllers draw plans and
+arrows on top by setting ``env.render_overlays``.
+
+**Speed.** The dynamics are one CasADi function per period (called through
+CasADi's buffer interface); the spec checks and the observations are numpy,
+or numba kernels when numba is importable (``accelerator="auto"``, results
+bit-identical to numpy). Figures and the command in ``BENCHMARKS.md``.
 """
 
 from __future__ import annotations
@@ -669,7 +684,7 @@ class NavigationEnv(ParallelEnv):
             present = pair.ravel().take(flat) < self._sensing
             rel = (P[:, order] - P[:, :, None]) * present  # (n, N, K)
             nflag = self._mask_flat.take(flat) & present
-            slots = np.concatenate([np.moveaxis(rel, 0, -1), nflag[..., None], present[..., None]], axis=2)
+            slots = np.concatenate([rel.transpose(1, 2, 0), nflag[..., None], present[..., None]], axis=2)
             neigh = (self._nb_off - D_last.ravel().take(self._nb_take).reshape(N, -1)) * self._nvalid_f
             obst = np.concatenate(
                 [self._obst_centres[None, :, :] - Pt[:, None, :], (D_last[:, N:-1] + self._ob_off)[..., None]],
