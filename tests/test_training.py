@@ -85,31 +85,39 @@ def test_demos_and_behaviour_cloning(tmp_path) -> None:
     from dnmpc_gym.training.train import build_model, make_vec_env
 
     path = tmp_path / "demos.npz"
-    meta = record_demos(path, episodes=20, scenario="random", seed=0, policy=GreedyPolicy(), env_kwargs=SHORT,
-                        verbose=False)
+    meta = record_demos(path, episodes=20, scenario="paper", seed=0, policy=GreedyPolicy(),
+                        env_kwargs={**SHORT, "disturbance": "ball"}, verbose=False)
     d = load_demos(path)
     assert d["obs"].shape[0] == meta["samples"] == d["actions"].shape[0] > 0
     assert np.all(np.abs(d["actions"]) <= 1.0)
     assert d["meta"]["policy"] == "greedy" and len(d["success"]) == 20
 
-    cfg = _cfg(tmp_path, scenario="random")
+    cfg = _cfg(tmp_path)
     venv, _, _ = make_vec_env(cfg)
     model = build_model(cfg, venv)
     info = pretrain(model, path, venv=venv, epochs=15, seed=0)
     venv.close()
     assert info["samples"] == meta["samples"]
-    # held-out episodes (other random scenarios): the clone generalises
+    # held-out episodes (other disturbance draws): the clone generalises
     assert info["train_mse"] < 0.5 * info["val_mse_before"]
     assert info["val_mse"] < 0.5 * info["val_mse_before"]
 
     # and through the CLI: train --init bc:FILE records the BC result in config.json
     out = tmp_path / "bc_run"
-    rc = main(["train", "--scenario", "random", "--timesteps", "1536", "--n-envs", "2", "--out", str(out),
+    rc = main(["train", "--scenario", "paper", "--timesteps", "1536", "--n-envs", "2", "--out", str(out),
                "--init", f"bc:{path}", "--bc-epochs", "2", "--env-config", json.dumps(SHORT), "--no-progress",
                "--hp", "n_steps=256", "--hp", "batch_size=256", "--hp", "n_epochs=1"])
     assert rc == 0
     saved = json.loads((out / "config.json").read_text())
     assert saved["bc"]["samples"] == meta["samples"]
+    assert saved["bc"]["critic_warmup"] == 30_000  # default, capped by the 1536 timesteps here
+
+    # --timesteps 0 saves the behaviour-cloned policy as it is, loadable by evaluate
+    out0 = tmp_path / "bc_only"
+    assert main(["train", "--scenario", "paper", "--timesteps", "0", "--n-envs", "1", "--out", str(out0),
+                 "--init", f"bc:{path}", "--bc-epochs", "1", "--bc-log-std", "-2.0", "--no-progress"]) == 0
+    pol = SB3Policy(out0)
+    assert float(pol.model.policy.log_std.detach().mean()) == pytest.approx(-2.0)
 
 
 def test_demos_cli_with_greedy(tmp_path) -> None:
@@ -130,9 +138,14 @@ def test_dnmpc_demos_when_available(tmp_path) -> None:
         pytest.skip("dnmpc_gym.controllers.DNMPC not available yet")
     from dnmpc_gym.training.bc import record_demos
 
-    meta = record_demos(tmp_path / "dnmpc.npz", episodes=1, scenario="paper", env_kwargs={"max_steps": 3},
-                        verbose=False)
-    assert meta["samples"] == 3 * 3 and meta["policy"] == "dnmpc"
+    meta = record_demos(tmp_path / "dnmpc.npz", episodes=2, scenario="paper", env_kwargs={"max_steps": 3},
+                        action_noise=0.05, verbose=False)
+    assert meta["samples"] == 2 * 3 * 3 and meta["policy"] == "dnmpc" and meta["action_noise"] == 0.05
+    from dnmpc_gym.training.bc import load_demos
+
+    d = load_demos(tmp_path / "dnmpc.npz")
+    # labels are the reference's clean actions (scaled, clipped), not the noisy executed ones
+    np.testing.assert_allclose(d["actions"], np.clip(d["raw_actions"] / 4.0, -1, 1), atol=1e-6)
 
 
 def test_filter_in_the_loop_when_available(tmp_path) -> None:

@@ -6,7 +6,12 @@ per agent and step, the observation the RL policy would see and the action
 the reference chose, in the RL policy's scaled units (``action / high``,
 ``high = min(u~, action_limit)``, clipped to ``[-1, 1]``). The env is driven
 by that clipped action, i.e. the reference as the RL policy could express it,
-so the demonstrations only visit states the student can reach.
+so the demonstrations only visit states the student can reach. With
+``action_noise = sigma`` the *executed* action is perturbed by Gaussian noise
+of std ``sigma`` (scaled units) while the *recorded* label stays the
+reference's clean action (DART-style noise injection): the closed-loop
+reference then demonstrates how to recover from the small errors a clone
+makes, which plain BC never sees.
 
 File format (``numpy.savez_compressed``):
 
@@ -56,12 +61,15 @@ def record_demos(
     random_kwargs: dict[str, Any] | None = None,
     dnmpc_config: dict[str, Any] | None = None,
     only_success: bool = False,
+    action_noise: float = 0.0,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Record ``episodes`` episodes of ``policy`` (default the DNMPC) to ``out`` (.npz).
 
     Episode ``e`` is ``env.reset(seed=seed + e)``, the same seeding as
-    evaluation. With ``only_success`` failed episodes are dropped.
+    evaluation. With ``only_success`` failed episodes are dropped;
+    ``action_noise`` perturbs the executed (not the recorded) action, see the
+    module docstring.
     Returns the metadata (also stored in the file).
     """
     from dnmpc_gym.envs import navigation_v0
@@ -79,6 +87,7 @@ def record_demos(
     total = 0
     t0 = time.time()
     kept = 0
+    noise_rng = np.random.default_rng(seed + 10_000)
     for e in range(episodes):
         obs, _ = env.reset(seed=seed + e)
         policy.reset(env, seed=seed + e)
@@ -95,7 +104,10 @@ def record_demos(
                 clipped += int(np.any(np.abs(scaled) > 1.0 + 1e-9))
                 total += 1
                 scaled = np.clip(scaled, -1.0, 1.0)
-                act[a] = scaled * high
+                executed = scaled
+                if action_noise > 0:
+                    executed = np.clip(scaled + noise_rng.normal(0.0, action_noise, scaled.shape), -1.0, 1.0)
+                act[a] = executed * high
                 ep["obs"].append(obs[a])
                 ep["actions"].append(scaled.astype(np.float32))
                 ep["raw_actions"].append(u)
@@ -125,6 +137,7 @@ def record_demos(
         "agents": list(env.possible_agents),
         "obs_dim": int(env.observation_space(env.possible_agents[0]).shape[0]),
         "clip_fraction": clipped / max(total, 1),
+        "action_noise": action_noise,
         "success_rate": float(np.mean(successes)) if successes else 0.0,
         "samples": len(cols["obs"]),
         "wall_time_s": time.time() - t0,

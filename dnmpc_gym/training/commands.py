@@ -73,6 +73,9 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
                    help='JSON kwargs for the random scenario generator (default {"n_agents": 3, "n_obstacles": 2})')
     t.add_argument("--init", default=None, help="bc:DEMOS.npz to pre-train the actor by behaviour cloning")
     t.add_argument("--bc-epochs", type=int, default=30)
+    t.add_argument("--critic-warmup", type=int, default=None,
+                   help="timesteps of RL with the actor frozen after BC (default 30000)")
+    t.add_argument("--bc-log-std", type=float, default=None, help="reset PPO's action log-std after BC")
     t.add_argument("--hp", action="append", default=[], metavar="KEY=VALUE",
                    help="override an algorithm hyperparameter (JSON value), repeatable")
     t.add_argument("--action-limit", type=_limit, default=4.0,
@@ -96,6 +99,8 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--env-config", type=_json, default={})
     d.add_argument("--random-config", type=_json, default=None)
     d.add_argument("--only-success", action="store_true", help="keep successful episodes only")
+    d.add_argument("--action-noise", type=float, default=0.0,
+                   help="std of Gaussian noise on the executed (not recorded) scaled action (DART)")
     d.set_defaults(func=_demos)
 
     e = sub.add_parser("evaluate", help="compare policies on the same seeded episodes")
@@ -143,7 +148,9 @@ def _train(args: argparse.Namespace) -> int:
             seed=args.seed, n_envs=args.n_envs, subprocess=args.subprocess, out=args.out,
             safety_filter=args.safety_filter, filter_config=args.filter_config, reward=args.reward,
             reward_kwargs=reward_kwargs, env_kwargs=args.env_config, init=args.init,
-            bc_kwargs={"epochs": args.bc_epochs}, hyperparams=_hp(args.hp), action_limit=args.action_limit,
+            bc_kwargs={"epochs": args.bc_epochs,
+                       **({"critic_warmup": args.critic_warmup} if args.critic_warmup is not None else {}),
+                       **({"log_std": args.bc_log_std} if args.bc_log_std is not None else {})}, hyperparams=_hp(args.hp), action_limit=args.action_limit,
             normalize=not args.no_normalize, checkpoint_freq=args.checkpoint_freq,
             progress_bar=not args.no_progress, **kwargs,
         )
@@ -161,7 +168,8 @@ def _demos(args: argparse.Namespace) -> int:
     policy = make_policy(args.policy, action_limit=args.action_limit, dnmpc_config=args.dnmpc_config)
     meta = record_demos(args.out, episodes=args.episodes, scenario=args.scenario, seed=args.seed,
                         policy=policy, action_limit=args.action_limit, env_kwargs=args.env_config,
-                        random_kwargs=args.random_config, only_success=args.only_success)
+                        random_kwargs=args.random_config, only_success=args.only_success,
+                        action_noise=args.action_noise)
     print(f"wrote {args.out}: {meta['samples']} samples from {meta['kept_episodes']} episodes, "
           f"success rate {meta['success_rate']:.2f}, clipped {100 * meta['clip_fraction']:.1f} % of actions")
     return 0

@@ -96,7 +96,8 @@ class TrainConfig:
         algo: ``"ppo"`` or ``"sac"``.
         scenario: ``"paper"`` or ``"random"`` (a new random scenario every
             episode, :func:`dnmpc_gym.scenarios.random` with ``random_kwargs``).
-        timesteps: total SB3 timesteps (agent-steps), see module docstring.
+        timesteps: total SB3 timesteps (agent-steps), see module docstring;
+            0 with ``init`` saves the behaviour-cloned policy without RL.
         seed: seeds torch, numpy and env copy ``c`` with ``seed + c``.
         n_envs: env copies (each contributes one slot per agent).
         subprocess: run copies in worker processes (``None``: only with the filter).
@@ -109,7 +110,10 @@ class TrainConfig:
         env_kwargs: keyword arguments for ``navigation_v0.parallel_env``.
         random_kwargs: keyword arguments for the random scenario generator.
         init: ``None`` or ``"bc:PATH"`` (behaviour cloning from demos first).
-        bc_kwargs: options for :func:`dnmpc_gym.training.bc.pretrain`.
+        bc_kwargs: options for :func:`dnmpc_gym.training.bc.pretrain`, plus
+            ``critic_warmup`` (timesteps of RL with the actor frozen after BC,
+            default :data:`DEFAULT_CRITIC_WARMUP`) and ``log_std`` (reset the
+            PPO action log-std after BC; default: keep the initial value).
         hyperparams: overrides of :data:`DEFAULT_HYPERPARAMS`.
         action_limit: cap (env units) on the policy's action box, see
             :class:`~dnmpc_gym.training.wrappers.ScaleActions`; ``None`` for
@@ -148,8 +152,9 @@ class TrainConfig:
             raise ValueError(f"algo must be one of {sorted(DEFAULT_HYPERPARAMS)}, got {self.algo!r}")
         if self.scenario not in ("paper", "random") and not str(self.scenario).endswith(".json"):
             raise ValueError(f"scenario must be 'paper', 'random' or a .json path, got {self.scenario!r}")
-        if self.timesteps <= 0 or self.n_envs <= 0:
-            raise ValueError(f"timesteps and n_envs must be positive, got {self.timesteps}, {self.n_envs}")
+        if self.n_envs <= 0 or self.timesteps < 0 or (self.timesteps == 0 and not self.init):
+            raise ValueError(f"n_envs must be positive and timesteps positive (or 0 with --init: BC only), "
+                             f"got {self.n_envs}, {self.timesteps}")
         if self.init is not None and not str(self.init).startswith("bc:"):
             raise ValueError(f"init must be 'bc:PATH', got {self.init!r}")
 
@@ -275,6 +280,24 @@ def build_model(config: TrainConfig, venv: Any, tensorboard_log: str | None = No
                                     tensorboard_log=tensorboard_log, verbose=0, **hp)
 
 
+#: timesteps of critic-only learning after behaviour cloning (``bc_kwargs["critic_warmup"]``).
+DEFAULT_CRITIC_WARMUP = 30_000
+
+
+def _actor_parameters(model: Any) -> list:
+    """The parameters that define the policy's actions (actor network, log-std)."""
+    from dnmpc_gym.training.bc import _actor_parameters as actor_params
+
+    params = actor_params(model)
+    if hasattr(model.policy, "log_std"):
+        params.append(model.policy.log_std)
+    return params
+
+
+def _brief(d: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in d.items() if k != "demo_meta"}
+
+
 _CKPT = re.compile(r"model_(\d+)_steps\.zip$")
 
 
@@ -366,10 +389,15 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
             from dnmpc_gym.training.bc import pretrain
 
             t0 = time.time()
-            record["bc"] = pretrain(model, config.init[3:], venv=venv if config.normalize else None,
-                                    **dict(config.bc_kwargs))
-            record["bc"]["wall_time_s"] = time.time() - t0
-            print(f"behaviour cloning: {record['bc']}")
+            bc_kwargs = dict(config.bc_kwargs)
+            warmup = int(bc_kwargs.pop("critic_warmup", DEFAULT_CRITIC_WARMUP))
+            log_std = bc_kwargs.pop("log_std", None)
+            record["bc"] = pretrain(model, config.init[3:], venv=venv if config.normalize else None, **bc_kwargs)
+            if log_std is not None and hasattr(model.policy, "log_std"):
+                with torch.no_grad():
+                    model.policy.log_std.fill_(float(log_std))
+            record["bc"].update(wall_time_s=time.time() - t0, critic_warmup=warmup, log_std=log_std)
+            print(f"behaviour cloning: {_brief(record['bc'])}")
 
     segment = len(record["segments"])
     model.set_logger(configure(str(out / "tb" / f"{config.algo}_{segment}"), ["tensorboard", "csv"]))
@@ -382,9 +410,21 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
         InfoStatsCallback(n_agents, csv_path=out / "episodes.csv"),
     ])
     t0 = time.time()
+    warmup = min(int(record.get("bc", {}).get("critic_warmup", 0)), remaining) if config.init and not resume else 0
+    if warmup > 0:
+        # Critic warm-up after BC: learn with the actor frozen, so PPO's first
+        # updates use a fitted value function instead of undoing the clone.
+        frozen = _actor_parameters(model)
+        for p in frozen:
+            p.requires_grad_(False)
+        model.learn(total_timesteps=warmup, callback=callbacks, progress_bar=config.progress_bar,
+                    reset_num_timesteps=True, tb_log_name=f"{config.algo}_{segment}")
+        for p in frozen:
+            p.requires_grad_(True)
+        remaining -= int(model.num_timesteps)
     if remaining > 0:
         model.learn(total_timesteps=remaining, callback=callbacks, progress_bar=config.progress_bar,
-                    reset_num_timesteps=not resume, tb_log_name=f"{config.algo}_{segment}")
+                    reset_num_timesteps=not (resume or warmup > 0), tb_log_name=f"{config.algo}_{segment}")
     wall = time.time() - t0
     model.save(str(out / "model.zip"))
     if config.normalize:

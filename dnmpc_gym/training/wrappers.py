@@ -102,9 +102,15 @@ class TrainingReward(BaseParallelWrapper):
     correction ``||u_applied - u_proposed|| / u~`` (0 without a filter):
 
     * ``kind="shaped"`` (default): ``progress (d_prev - d) - mpc_coef F h
-      + success_bonus success - violation_penalty viol - correction_penalty c``.
-      Dense progress makes the task learnable in minutes; the small MPC term
-      keeps the DNMPC's preference for low effort and small heading error.
+      + arrival_bonus arrived + success_bonus' success - violation_penalty viol
+      - correction_penalty c``. Dense progress makes the task learnable in
+      minutes; the small MPC term keeps the DNMPC's preference for low effort
+      and small heading error; ``arrived`` (1 while the agent is within the
+      goal tolerance) pulls every agent the last few centimetres, which the
+      team success needs. Success ends the episode, so it pays
+      ``success_bonus' = success_bonus + arrival_bonus x (steps left)``: an
+      agent never gains by postponing the team's success to collect arrival
+      bonuses.
     * ``kind="mpc"``: ``-F h - violation_penalty viol - correction_penalty c``,
       the DNMPC's own objective. Hard to learn from scratch: the return is
       large and negative, so ending the episode early by a violation looks
@@ -130,6 +136,7 @@ class TrainingReward(BaseParallelWrapper):
         violation_penalty: float = 10.0,
         correction_penalty: float = 0.0,
         progress_metric: str = "geodesic",
+        arrival_bonus: float = 0.2,
     ) -> None:
         super().__init__(env)
         if kind not in REWARD_KINDS:
@@ -145,6 +152,7 @@ class TrainingReward(BaseParallelWrapper):
         self.success_bonus = float(success_bonus)
         self.violation_penalty = float(violation_penalty)
         self.correction_penalty = float(correction_penalty)
+        self.arrival_bonus = float(arrival_bonus)
         self._prev_error: dict[str, float] = {}
 
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -183,7 +191,11 @@ class TrainingReward(BaseParallelWrapper):
             else:
                 d = dist[a]
                 rew = self.progress * (self._prev_error.get(a, d) - d) - self.mpc_coef * mpc_cost
-                rew += self.success_bonus * float(bool(info.get("success")))
+                rew += self.arrival_bonus * float(bool(info.get("arrived")))
+                if info.get("success"):
+                    base = self.env.unwrapped
+                    left = max(int(getattr(base, "max_steps", 0)) - int(getattr(base, "steps", 0)), 0)
+                    rew += self.success_bonus + self.arrival_bonus * left
                 self._prev_error[a] = d
             rew -= self.violation_penalty * viol + self.correction_penalty * corr
             info["mpc_cost"] = mpc_cost
