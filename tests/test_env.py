@@ -603,3 +603,22 @@ def test_save_video_checks_its_input(tmp_path):
 
 def test_accelerators_list_is_consistent():
     assert "numpy" in ACCELERATORS
+
+
+@pytest.mark.filterwarnings("ignore:.*non-interactive.*:UserWarning")
+def test_human_mode_draws_into_a_pyplot_figure_when_interactive(monkeypatch):
+    # Agg stands in for an interactive backend: the window code path runs, nothing is shown.
+    import matplotlib.pyplot as plt
+
+    from dnmpc_gym.envs import rendering
+
+    monkeypatch.setattr(rendering, "backend_is_interactive", lambda: True)
+    env = navigation_v0.parallel_env(scenario="paper", render_mode="human")
+    env.metadata = {**env.metadata, "render_fps": 1000}
+    env.reset(seed=0)  # renders
+    env.step({a: np.array([5.0, 0.0]) for a in env.agents})  # renders again
+    number = env._renderer.fig.number
+    assert plt.fignum_exists(number)
+    assert env.render() is None
+    env.close()
+    assert not plt.fignum_exists(number)

@@ -70,9 +70,16 @@ def test_render(case):
 
 
 def test_raw_env_is_the_unwrapped_aec():
+    from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+    from pettingzoo.utils.wrappers import OrderEnforcingWrapper
+
     raw = navigation_v0.raw_env(scenario="paper")
+    assert isinstance(raw, parallel_to_aec_wrapper)
     raw.reset(seed=0)
     assert raw.possible_agents == ["agent_0", "agent_1", "agent_2"]
+    wrapped = navigation_v0.env(scenario="paper")
+    assert isinstance(wrapped, OrderEnforcingWrapper)
+    assert isinstance(wrapped.unwrapped, navigation_v0.NavigationEnv)
     assert navigation_v0.parallel_env().metadata["name"] == "navigation_v0"
     assert navigation_v0.parallel_env().metadata["is_parallelizable"] is True
 

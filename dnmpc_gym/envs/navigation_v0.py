@@ -95,7 +95,8 @@ from typing import Any
 import gymnasium
 import numpy as np
 from pettingzoo import ParallelEnv
-from pettingzoo.utils.conversions import parallel_to_aec
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
 
 from dnmpc_gym.constraints import SAFETY_SPECS, Spec
 from dnmpc_gym.envs import _accel
@@ -747,10 +748,10 @@ def parallel_env(**kwargs: Any) -> NavigationEnv:
 
 
 def raw_env(**kwargs: Any):
-    """The AEC version without extra wrappers (PettingZoo's converter)."""
-    return parallel_to_aec(NavigationEnv(**kwargs))
+    """The AEC version without wrappers (PettingZoo's ``parallel_to_aec_wrapper``)."""
+    return parallel_to_aec_wrapper(NavigationEnv(**kwargs))
 
 
 def env(**kwargs: Any):
-    """The AEC version (``parallel_to_aec``, order enforcing)."""
-    return raw_env(**kwargs)
+    """The AEC version, order enforcing (what ``pettingzoo.utils.conversions.parallel_to_aec`` gives)."""
+    return OrderEnforcingWrapper(raw_env(**kwargs))
