@@ -287,7 +287,12 @@ class Guidance:
         np.fill_diagonal(need, 0.0)
         if np.any(d < need[None]):
             return None
-        full = float(np.max(np.linalg.norm(offs, axis=-1) + cs.radii[None, :])) + sc.margin
+        # Travel compressed: scale the offsets by sigma (as tight as the agents' sizes allow,
+        # plus 0.1 m) between the first and last 20 % of the way, so the formation fits
+        # between obstacles instead of straddling them.
+        off = ~np.eye(sc.n_agents, dtype=bool)
+        sigma = float(min(1.0, np.max((need[None] + 0.1)[:, off] / d[:, off])))
+        full = sigma * float(np.max(np.linalg.norm(offs, axis=-1))) + float(cs.radii.max()) + sc.margin
         # Clear the obstacles by the whole formation if possible, else by part of it (the
         # FHOCP's constraints then bend the formation round the obstacle, on one side).
         for factor in (1.0, 0.75, 0.5, 0.25):
@@ -306,5 +311,47 @@ class Guidance:
         lam_k = s_k / max(length, 1e-9)
         speed = 0.7 * float(self.speeds.min())
         times = s_k / speed
-        return [_TimedPath(times, centre + (1 - lam_k)[:, None] * o0[i] + lam_k[:, None] * o1[i])
-                for i in range(sc.n_agents)]
+        scale = 1.0 - (1.0 - sigma) * np.minimum(1.0, np.minimum(lam_k, 1.0 - lam_k) / 0.2)
+        paths = []
+        for i in range(sc.n_agents):
+            pts = centre + scale[:, None] * ((1 - lam_k)[:, None] * o0[i] + lam_k[:, None] * o1[i])
+            paths.append(self._detour(i, times, pts, rng))
+        return paths
+
+    def _detour(self, i: int, times: np.ndarray, pts: np.ndarray, rng: np.random.Generator) -> _TimedPath:
+        """Replace every run of reference points inside an (inflated) obstacle by the shortest
+        way round it between the points just before and after, in the same time."""
+        sc = self.scenario
+        cs = sc.constraint_set()
+        cfg = self.config
+        radii = cs.obstacle_radii + cs.radii[i] + sc.margin
+        if len(radii) == 0:
+            return _TimedPath(times, pts)
+        inside = (np.linalg.norm(pts[:, None] - cs.obstacle_centres[None], axis=-1) < radii + cfg.clearance / 2).any(1)
+        if not inside.any():
+            return _TimedPath(times, pts)
+        out_t, out_p = [], []
+        k, n = 0, len(pts)
+        while k < n:
+            if not inside[k]:
+                out_t.append(times[k])
+                out_p.append(pts[k])
+                k += 1
+                continue
+            a = k
+            while k < n and inside[k]:
+                k += 1
+            if a == 0 or k == n:  # starts or ends inside: keep as is (the FHOCP copes)
+                out_t.extend(times[a:k])
+                out_p.extend(pts[a:k])
+                continue
+            p0, p1, t0, t1 = pts[a - 1], pts[k], times[a - 1], times[k]
+            way = shortest_path(p0, p1, cs.obstacle_centres, radii, cs.workspace_centre,
+                                cs.workspace_radius - cs.radii[i] - sc.margin, cfg.clearance,
+                                cfg.samples_per_obstacle, rng)
+            seg = np.linalg.norm(np.diff(way, axis=0), axis=1)
+            frac = np.cumsum(seg) / max(seg.sum(), 1e-12)
+            for f, w in zip(frac[:-1], way[1:-1], strict=True):
+                out_t.append(t0 + f * (t1 - t0))
+                out_p.append(w)
+        return _TimedPath(np.array(out_t), np.array(out_p))
