@@ -10,15 +10,25 @@ FHOCP's, liveness is the guidance's.
 * **Paths.** A roadmap in R^n: the start, the goal, and points on spheres
   around every obstacle (radius ``r_i + r_O + clearance``), joined when the
   straight segment keeps ``r_i + r_O + clearance/2`` from every obstacle and
-  stays inside the workspace; shortest path by Dijkstra (scipy).
+  stays inside the workspace; shortest path by Dijkstra.
 * **Schedule.** Every agent travels its path at ``speed`` (m/s) after a start
   delay. Delays are chosen greedily, in a priority order, so that the timed
   paths keep every pair ``r_i + r_j + separation`` apart; several orders are
   tried (all permutations for N <= 4, else the given order and a few seeded random ones) and the one
   whose timed paths keep the most neighbours connected, then the shortest
-  makespan, wins. This is computed once, from the scenario that every agent
-  knows (starts, goals, obstacles): it is the shared plan, like a traffic rule,
-  not run-time communication.
+  makespan, wins.
+* **Formation mode.** If those timed paths would still break a neighbour link
+  (two neighbours passing an obstacle on different sides), the agents move as
+  one formation instead: the centroid follows a path that clears the obstacles
+  by the formation's radius (or by part of it, if the whole does not fit), the
+  offsets blend from the start formation to the goal formation and are
+  compressed (as tight as the agents' radii allow, plus 0.1 m) between the
+  first and last 20 % of the way; every agent's reference that would still
+  cross an obstacle takes the shortest way round it, in the same time.
+
+Everything is computed once, from the scenario that every agent
+knows (starts, goals, obstacles): it is a shared plan, like a traffic rule,
+not run-time communication.
 """
 
 from __future__ import annotations
@@ -84,6 +94,26 @@ def _sphere_points(n_dim: int, count: int, rng: np.random.Generator) -> np.ndarr
     return g / np.linalg.norm(g, axis=1, keepdims=True)
 
 
+def _dijkstra(weights: np.ndarray, source: int) -> tuple[np.ndarray, np.ndarray]:
+    """Dense Dijkstra on an ``(n, n)`` matrix of edge lengths (``inf``: no edge).
+    Roadmaps here have at most a few hundred nodes, so O(n^2) numpy is enough."""
+    n = len(weights)
+    dist = np.full(n, np.inf)
+    pred = np.full(n, -1)
+    done = np.zeros(n, dtype=bool)
+    dist[source] = 0.0
+    for _ in range(n):
+        u = int(np.argmin(np.where(done, np.inf, dist)))
+        if not np.isfinite(dist[u]):
+            break
+        done[u] = True
+        cand = dist[u] + weights[u]
+        better = (cand < dist) & ~done
+        dist[better] = cand[better]
+        pred[better] = u
+    return dist, pred
+
+
 def shortest_path(
     start: np.ndarray,
     goal: np.ndarray,
@@ -102,9 +132,6 @@ def shortest_path(
     ``clearance / 2`` more from obstacles than the roadmap points' ``clearance``.
     Falls back to the straight segment when no roadmap path exists.
     """
-    from scipy.sparse import csr_matrix
-    from scipy.sparse.csgraph import dijkstra
-
     rng = rng or np.random.default_rng(0)
     start = np.asarray(start, float)
     goal = np.asarray(goal, float)
@@ -130,9 +157,9 @@ def shortest_path(
     clear = _segment_clear(pts[ii], pts[jj], centres, radii + clearance / 2)
     # Segments must stay inside the workspace ball: it is convex, so the endpoints suffice.
     ii, jj = ii[clear], jj[clear]
-    w = np.linalg.norm(pts[ii] - pts[jj], axis=1)
-    graph = csr_matrix((np.concatenate([w, w]), (np.concatenate([ii, jj]), np.concatenate([jj, ii]))), shape=(n, n))
-    dist, pred = dijkstra(graph, indices=0, return_predecessors=True)
+    weights = np.full((n, n), np.inf)
+    weights[ii, jj] = weights[jj, ii] = np.linalg.norm(pts[ii] - pts[jj], axis=1)
+    dist, pred = _dijkstra(weights, 0)
     if not np.isfinite(dist[1]):
         return np.stack([start, goal])
     path = [1]
