@@ -622,3 +622,18 @@ def test_human_mode_draws_into_a_pyplot_figure_when_interactive(monkeypatch):
     assert env.render() is None
     env.close()
     assert not plt.fignum_exists(number)
+
+
+def test_env_pickles_and_deep_copies_mid_episode(accelerator):
+    import copy
+    import pickle
+
+    env = navigation_v0.parallel_env(scenario=scenarios.random(3, 1, seed=2), render_mode="rgb_array",
+                                     terminate_on=None, accelerator=accelerator)
+    env.reset(seed=0)
+    env.step({a: env.action_space(a).sample() for a in env.agents})
+    env.render()
+    for clone in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
+        acts = {a: np.array([0.5, -0.2]) for a in env.agents}
+        assert data_equivalence(clone.step(acts), copy.deepcopy(env).step(acts))
+        assert clone.render().shape == env.render().shape

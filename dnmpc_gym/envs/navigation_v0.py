@@ -397,6 +397,12 @@ class NavigationEnv(ParallelEnv):
         )
         self._nbad = -1
 
+    def __getstate__(self) -> dict:
+        # The renderer (a matplotlib figure, FreeType fonts) is rebuilt on demand, not copied.
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
+
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
         return self._obs_spaces[agent]
 

@@ -129,8 +129,13 @@ class Simulator:
         self.angle_index = np.array(
             [self.offsets[i] + k for i, d in enumerate(self.dyn) for k in d.angle_indices], dtype=int
         )
+        self._bind_buffers()
+        # Sub-step start times relative to the period start.
+        self._offsets_t = np.arange(self.substeps) * self.dt
+
+    def _bind_buffers(self) -> None:
+        """Preallocated arrays bound to CasADi's buffer interface (column-major matrices)."""
         nxt, nut = int(self.offsets[-1]), int(self.uoffsets[-1])
-        # Preallocated buffers for CasADi's buffer interface (column-major matrices).
         self._xbuf = np.zeros(nxt)
         self._ubuf = np.zeros(nut)
         self._wbuf = np.zeros((nxt, self.substeps), order="F")
@@ -140,8 +145,17 @@ class Simulator:
         self._buffer.set_arg(1, memoryview(self._ubuf))
         self._buffer.set_arg(2, memoryview(self._wbuf.reshape(-1, order="F")))
         self._buffer.set_res(0, memoryview(self._obuf.reshape(-1, order="F")))
-        # Sub-step start times relative to the period start.
-        self._offsets_t = np.arange(self.substeps) * self.dt
+
+    # -- pickling (the buffer interface holds raw pointers) ---------------
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        for key in ("_buffer", "_eval", "_xbuf", "_ubuf", "_wbuf", "_obuf"):
+            state.pop(key, None)
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._bind_buffers()
 
     # -- state layout -----------------------------------------------------
     def flat(self, states: list[np.ndarray]) -> np.ndarray:
