@@ -190,7 +190,12 @@ class _TimedPath:
 
     def position(self, t: np.ndarray) -> np.ndarray:
         t = np.asarray(t, float)
-        return np.stack([np.interp(t, self.times, self.points[:, k]) for k in range(self.points.shape[1])], -1)
+        if len(self.times) < 2:
+            return np.broadcast_to(self.points[0], (*t.shape, self.points.shape[1])).copy()
+        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
+        dt = np.maximum(self.times[k + 1] - self.times[k], 1e-12)
+        w = np.clip((t - self.times[k]) / dt, 0.0, 1.0)[..., None]
+        return self.points[k] * (1.0 - w) + self.points[k + 1] * w
 
     def tangent(self, t: np.ndarray) -> np.ndarray:
         if len(self.times) < 2:

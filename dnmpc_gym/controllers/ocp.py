@@ -293,7 +293,9 @@ class AgentOCP:
     def solve(self, p: np.ndarray, warm: np.ndarray) -> SolveResult:
         """Solve for parameters ``p`` from the warm start ``warm`` ``(K, m)``."""
         x_init = np.concatenate([warm.reshape(-1), np.zeros(self.n_slack)])
-        args = {"x0": x_init, "p": p, "lbx": self.lbx, "ubx": self.ubx, "lbg": self.lbg, "ubg": self.ubg}
+        if getattr(self, "_bounds_dm", None) is None:  # converted once: numpy -> DM costs ~10 us a call
+            self._bounds_dm = {k: ca.DM(getattr(self, k)) for k in ("lbx", "ubx", "lbg", "ubg")}
+        args = {"x0": x_init, "p": p, **self._bounds_dm}
         if self._lam is not None:
             args["lam_g0"] = self._lam
         t0 = time.perf_counter()
