@@ -43,7 +43,7 @@ from typing import Any
 import matplotlib
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
-from matplotlib.collections import EllipseCollection, LineCollection
+from matplotlib.collections import EllipseCollection, LineCollection, PolyCollection
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, FancyArrow
@@ -252,7 +252,8 @@ class Renderer:
             2 * cs.radii, 2 * cs.radii, np.zeros(N), units="xy", offsets=zeros, offset_transform=ax.transData,
             facecolors=self._alpha(0.85), edgecolors="k", linewidths=0.8, zorder=6, animated=True,
         )
-        self._headings = LineCollection([], colors="k", linewidths=1.8, zorder=7, animated=True)
+        self._headings = LineCollection([], colors="k", linewidths=1.6, zorder=7, animated=True)
+        self._heads = PolyCollection([], facecolors="k", edgecolors="none", zorder=7, animated=True)
         self._text = ax.text(
             0.01, 0.985, "", transform=ax.transAxes, ha="left", va="top", fontsize=8, zorder=10, animated=True,
         )
@@ -260,7 +261,7 @@ class Renderer:
             0.99, 0.985, "", transform=ax.transAxes, ha="right", va="top", fontsize=8, color="#c00000",
             zorder=10, animated=True,
         )
-        for art in (self._sensing, self._links, self._bodies, self._headings):
+        for art in (self._sensing, self._links, self._bodies, self._headings, self._heads):
             ax.add_collection(art, autolim=False)
         for line in self._trails:
             ax.add_line(line)
@@ -373,8 +374,11 @@ class Renderer:
         self._bodies.set_edgecolors(["#d00000" if n in violating else "k" for n in names])
         self._bodies.set_linewidths([2.0 if n in violating else 0.8 for n in names])
         ax.draw_artist(self._bodies)
-        self._headings.set_segments(self._heading_segments(env, P))
+        shafts, heads = self._heading_arrows(env, P)
+        self._headings.set_segments(shafts)
         ax.draw_artist(self._headings)
+        self._heads.set_verts(heads)
+        ax.draw_artist(self._heads)
 
         # Overlays.
         temporary = self._draw_overlays(overlays)
@@ -424,23 +428,36 @@ class Renderer:
                 fast.paste(frame, vline, int(round(x1 * W)) - 6, top, "#c00000", align="right")
         return frame
 
-    def _heading_segments(self, env: Any, P: np.ndarray) -> np.ndarray:
-        segs = np.repeat(P[:, None, :], 2, axis=1)
+    def _heading_arrows(self, env: Any, P: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """Shafts ``(N, 2, 2)`` and arrowheads (triangles) from each centre to its rim.
+
+        Unicycle-like models (an angle in 2-D): the heading; other models: the
+        direction of the last applied input (nothing before the first step).
+        """
+        shafts = np.repeat(P[:, None, :], 2, axis=1)
+        heads: list[np.ndarray] = []
         states = env.agent_states()
         last = getattr(env, "last_actions", {}) or {}
         for i, (dyn, x) in enumerate(zip(self.scenario.dynamics, states, strict=True)):
             r = self.cs.radii[i]
+            direction = None
             if dyn.angle_indices and dyn.position_dim == 2:
                 th = float(x[dyn.angle_indices[0]])
-                segs[i, 1] = P[i] + r * np.array([np.cos(th), np.sin(th)])
+                direction = np.array([np.cos(th), np.sin(th)])
             else:
                 u = last.get(self.scenario.agent_names[i])
                 if u is not None and dyn.input_dim >= 2:
                     v = np.asarray(u, dtype=float)[:2]
                     nv = float(np.linalg.norm(v))
                     if nv > 1e-9:
-                        segs[i, 1] = P[i] + r * v / nv
-        return segs
+                        direction = v / nv
+            if direction is None:
+                continue
+            normal = np.array([-direction[1], direction[0]])
+            base = P[i] + 0.45 * r * direction
+            shafts[i, 1] = base
+            heads.append(np.array([P[i] + r * direction, base + 0.28 * r * normal, base - 0.28 * r * normal]))
+        return shafts, heads
 
     def _draw_overlays(self, overlays: Mapping[str, Any]) -> list[Any]:
         ax = self.ax
