@@ -168,11 +168,19 @@ def _common_obs_kernel(P, D_last, sensing, mask, nb_idx, nb_off, nvalid, obst_ce
     return out
 
 
-if HAVE_NUMBA:  # pragma: no cover - depends on the environment
-    period_kernel = numba.njit(cache=True, nogil=True)(_period_kernel)
-    common_obs_kernel = numba.njit(cache=True, nogil=True)(_common_obs_kernel)
+def _jit(fn):  # pragma: no cover - depends on the environment
+    """``numba.njit`` with an on-disk cache where one can be written (else compile per process)."""
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # "cannot cache function ...: no locator available" (read-only install)
+        return numba.njit(cache=False, nogil=True)(fn)
 
-    @numba.njit(cache=True, nogil=True)
+
+if HAVE_NUMBA:  # pragma: no cover - depends on the environment
+    period_kernel = _jit(_period_kernel)
+    common_obs_kernel = _jit(_common_obs_kernel)
+
+    @_jit
     def step_kernel(
         traj, cidx, fixed, offset, sign, source, starts, ends, party,
         sensing, mask, nb_idx, nb_off, nvalid, obst_centres, ob_off, bd_off,
@@ -181,7 +189,7 @@ if HAVE_NUMBA:  # pragma: no cover - depends on the environment
         clear, D_last, s_first, who, P = period_kernel(traj, cidx, fixed, offset, sign, source, starts, ends, party)
         common = common_obs_kernel(P, D_last, sensing, mask, nb_idx, nb_off, nvalid, obst_centres, ob_off, bd_off)
         return clear, s_first, who, P, common
-    @numba.njit(cache=True, nogil=True)
+    @_jit
     def fused_kernel(
         traj, x, cosv, sinv,
         cidx, fixed, offset, sign, source, starts, ends, party,
