@@ -334,9 +334,7 @@ class NavigationEnv(ParallelEnv):
         chk = self.checker
         T = chk.T
         rows = np.arange(N)[:, None]
-        self._rows = rows
-        self._rowsT = rows * T  # flat offsets of the rows of an (N, T) distance matrix
-        self._rowsN = rows * N
+        self._rowsN = rows * N  # flat offsets of the rows of an (N, N) matrix
         self._diag_inf = np.where(np.eye(N, dtype=bool), np.inf, 0.0)
         self._nb_take = (rows * T + nidx).ravel()
         # Connectivity slack d_i - ||x_i - x_j|| = offset - distance (0 in empty slots).
