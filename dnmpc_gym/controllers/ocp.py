@@ -287,45 +287,71 @@ class AgentOCP:
 
     def trajectory(self, x0: np.ndarray, inputs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Nominal positions at the constraint points ``(P, n)`` and states at the nodes ``(K+1, n_x)``."""
-        pts, nodes = self.traj_fun(x0, inputs.reshape(-1))
-        return np.asarray(pts).T, np.asarray(nodes).T
+        if "_tev" not in self.__dict__:
+            self._bind()
+        self._tin[0][:] = x0
+        self._tin[1][:] = inputs.reshape(-1)
+        self._tev()
+        return self._tout[0].T.copy(), self._tout[1].T.copy()
+
+    # -- CasADi's buffer interface: preallocated numpy arrays, no conversions -------------
+    def _bind(self) -> None:
+        nw = self.lbx.size
+        self._in = {"x0": np.zeros(nw), "p": np.zeros(self.n_p), "lbx": self.lbx.copy(), "ubx": self.ubx.copy(),
+                    "lbg": self.lbg.copy(), "ubg": self.ubg.copy(), "lam_x0": np.zeros(nw),
+                    "lam_g0": np.zeros(self.n_g)}
+        self._out = {"x": np.zeros(nw), "f": np.zeros(1), "g": np.zeros(self.n_g), "lam_x": np.zeros(nw),
+                     "lam_g": np.zeros(self.n_g), "lam_p": np.zeros(self.n_p)}
+        with quiet_stdout():  # a new solver memory: qpOASES prints its banner again
+            self._buf, self._ev = self.solver.buffer()
+        for k, name in enumerate(self.solver.name_in()):
+            self._buf.set_arg(k, memoryview(self._in[name]))
+        for k, name in enumerate(self.solver.name_out()):
+            self._buf.set_res(k, memoryview(self._out[name]))
+        P, K = self.n_points, self.K
+        self._tin = (np.zeros(self.nx), np.zeros(self.nu * K))
+        self._tout = (np.zeros((self.n, P), order="F"), np.zeros((self.nx, K + 1), order="F"))
+        self._tbuf, self._tev = self.traj_fun.buffer()
+        for k, a in enumerate(self._tin):
+            self._tbuf.set_arg(k, memoryview(a))
+        for k, a in enumerate(self._tout):
+            self._tbuf.set_res(k, memoryview(a.reshape(-1, order="F")))
+
+    def __getstate__(self) -> dict:  # the buffers hold raw pointers
+        state = self.__dict__.copy()
+        for key in ("_in", "_out", "_buf", "_ev", "_tin", "_tout", "_tbuf", "_tev"):
+            state.pop(key, None)
+        return state
 
     def solve(self, p: np.ndarray, warm: np.ndarray) -> SolveResult:
         """Solve for parameters ``p`` from the warm start ``warm`` ``(K, m)``."""
-        x_init = np.concatenate([warm.reshape(-1), np.zeros(self.n_slack)])
-        if getattr(self, "_bounds_dm", None) is None:  # converted once: numpy -> DM costs ~10 us a call
-            self._bounds_dm = {k: ca.DM(getattr(self, k)) for k in ("lbx", "ubx", "lbg", "ubg")}
-        args = {"x0": x_init, "p": p, **self._bounds_dm}
-        if self._lam is not None:
-            args["lam_g0"] = self._lam
+        if "_ev" not in self.__dict__:
+            self._bind()
+        args, out = self._in, self._out
+        args["x0"][: self.nu * self.K] = warm.reshape(-1)
+        args["x0"][self.nu * self.K :] = 0.0
+        args["p"][:] = p
+        args["lam_g0"][:] = 0.0 if self._lam is None else self._lam
         t0 = time.perf_counter()
-        try:
-            if self.quiet:
-                with quiet_stdout():
-                    out = self.solver(**args)
-            else:
-                out = self.solver(**args)
-        except RuntimeError as exc:  # CasADi raises on evaluation errors (NaN etc.)
-            ms = (time.perf_counter() - t0) * 1e3
-            return SolveResult(warm.copy(), False, f"exception: {exc}", ms, -1)
+        if self.quiet:
+            with quiet_stdout():
+                self._ev()
+        else:
+            self._ev()
         ms = (time.perf_counter() - t0) * 1e3
         try:
-            stats = self.solver.stats()
+            stats = self._buf.stats()  # the buffer evaluates in its own memory: its stats, not solver.stats()
         except RuntimeError:  # sqpmethod can leave return_status unset after a failed QP
             stats = {"success": False, "return_status": "QP_failed_no_status", "iter_count": -1}
         status = str(stats.get("return_status", "unknown"))
         # sqpmethod reports success=False when the warm start already meets the tolerances
         # (iteration 0), with return_status "Solve_Succeeded": accept that, then verify.
         ok = bool(stats.get("success", False)) or status == "Solve_Succeeded"
-        sol = np.array(out["x"].elements())
-        inputs = sol[: self.nu * self.K].reshape(self.K, self.nu)
-        lam = np.array(out["lam_g"].elements())
+        inputs = out["x"][: self.nu * self.K].reshape(self.K, self.nu).copy()
+        lam = out["lam_g"].copy()
         if not np.all(np.isfinite(inputs)):
             ok, status = False, f"non-finite iterate ({status})"
-        elif ok and not self._rows_hold(np.array(out["g"].elements()), tol=1e-6):
+        elif ok and not self._rows_hold(out["g"], tol=1e-6):
             ok, status = False, f"infeasible iterate ({status})"  # never apply an unchecked iterate
-        if ok:
-            self._lam = lam
-        else:
-            self._lam = None
+        self._lam = lam if ok else None
         return SolveResult(inputs, ok, status, ms, int(stats.get("iter_count", -1)), lam)
