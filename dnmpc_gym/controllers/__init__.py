@@ -1,6 +1,7 @@
 """Controllers: the DNMPC reference policy, its tightening/certificate checks, the safety filter."""
 
 from dnmpc_gym.controllers.dnmpc import DNMPC, DNMPCConfig
+from dnmpc_gym.controllers.safety_filter import SafetyFilter, SafetyFilterConfig
 from dnmpc_gym.controllers.tightening import (
     ConstantTube,
     EmptyTightenedSetError,
@@ -17,6 +18,8 @@ __all__ = [
     "EmptyTightenedSetError",
     "LipschitzTube",
     "NoTightening",
+    "SafetyFilter",
+    "SafetyFilterConfig",
     "certificate",
     "make_tightening",
 ]

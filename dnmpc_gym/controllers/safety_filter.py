@@ -1,0 +1,301 @@
+"""The safety filter: proposed actions projected through the DNMPC's tightened constraints.
+
+Usage (a policy wrapper, outside any env; the env wrapper is
+:class:`dnmpc_gym.envs.wrappers.SafetyFilterWrapper`)::
+
+    from dnmpc_gym import scenarios
+    from dnmpc_gym.controllers import SafetyFilter
+    from dnmpc_gym.envs import navigation_v0
+
+    sc = scenarios.paper()
+    env = navigation_v0.parallel_env(scenario=sc)
+    sf = SafetyFilter(sc)                 # same defaults as DNMPC: tightening="lipschitz:L=1"
+    env.reset(seed=0); sf.reset()
+    while env.agents:
+        proposed = {a: env.action_space(a).sample() for a in env.agents}
+        env.step(sf.filter(env.state(), env.t, proposed))
+    print(sf.stats())
+
+Per agent and sampling time, in the scenario's order (the DNMPC's round
+robin; agents publish the *filter's* plans, so agents later in the round see
+the plans of the earlier ones for this period), the filter solves the DNMPC's
+FHOCP with the cost replaced (:class:`~dnmpc_gym.controllers.ocp.AgentOCP`,
+``cost="filter"``)::
+
+    min  ||u_0 - u_prop||^2 + filter_regularisation * sum_{k>=1} ||u_k||^2
+
+subject to the nominal dynamics, the input ball ``||u_k|| <= u~``, and the
+tightened constraint set of the DNMPC (same tightening, slots, published
+plans, unseen-agent guard; :class:`~dnmpc_gym.controllers.dnmpc._Coordinator`
+holds that machinery once for both). The small regularisation of the later
+inputs (default ``1e-3``) makes the optimum unique and prefers slow, easily
+continued plans; it never competes with the first term in practice.
+
+**Pass-through** (``pass_through=True``, the default). Before solving, the
+proposal (projected radially onto the input ball, as the env would) is tried
+as the first input of two candidate plans: (a) followed by a stop (``u = 0``,
+both kinematic models stand still), (b) followed by the rest of the previous
+plan, shifted. If (a) satisfies every row it is the exact optimum (cost
+``||proj(u_prop) - u_prop||^2``, the least any admissible ``u_0`` can have, and
+zero regularisation). If only (b) does, ``u_0 = proj(u_prop)`` is the first
+input the problem tends to as ``filter_regularisation -> 0`` (the solver
+would trade a tiny change of ``u_0`` for smaller later inputs). Either way the
+action is applied unchanged, without a solve: ``applied == proposed`` exactly
+for any admissible proposal, and the filter costs two constraint evaluations
+when far from every constraint. ``solver_status`` is then ``"pass_through"``.
+
+**Solve and fallbacks.** Otherwise the FHOCP is solved (sqpmethod + qpOASES
+by default), warm started from the previous plan shifted by one period; if
+that solve fails, once more from the same plan with ``proj(u_prop)`` in slot
+0 (``warm_start="previous_then_proposal"``). The shifted plan is the better
+first start: it is (nearly) feasible, whereas the proposal in slot 0 is, by
+construction, infeasible whenever a solve is needed, and the SQP's linearised
+QP then often fails. Measured on the paper scenario, 8 episodes of uniformly
+random actions: proposal-first 509 failed solves, 95 stops and violations in
+one episode; previous-first 195 and 8 (all at t = 0), no violation; previous
+then proposal 99 and 1, no violation. The solution is applied only if the solver reports success *and* the iterate
+satisfies every row (checked in :meth:`AgentOCP.solve`). Else the DNMPC's
+chain: level 1, the previous plan shifted and completed with a stop, if it
+satisfies the current rows; level 2, the stop ``u = 0``. Unlike the DNMPC, a
+failed solve's iterate is never applied, even if it happens to be feasible.
+No unchecked action is passed through (safe-control-gym's MPSC does pass the
+RL action when its solve fails; this filter does not).
+
+**Reporting.** ``last_info[agent]``: ``proposed`` and ``applied`` actions,
+``intervened`` (``||applied - proposed|| > intervention_tol * u~``, default
+``1e-4 u~``, 1.5e-3 for the paper's ``u~ = 15``), ``correction`` (that norm),
+``input_projected`` (the proposal was outside the input ball),
+``pass_through``, ``solver_status``, ``fallback_level``, ``solve_ms`` (the
+projection: pass-through checks plus the solve) and ``filter_ms`` (everything
+for this agent: slots, projection, fallbacks, the published plan), plus the
+DNMPC's keys (``in_problem``, ``unseen_guard``, ``iterations``, ``success``).
+:meth:`stats` aggregates them since :meth:`reset`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from dnmpc_gym.controllers.dnmpc import DNMPCConfig, _Coordinator, config_dict
+from dnmpc_gym.controllers.ocp import SolveResult
+
+__all__ = ["SafetyFilter", "SafetyFilterConfig"]
+
+
+@dataclass
+class SafetyFilterConfig:
+    """Safety-filter settings; the shared ones default to :class:`DNMPCConfig`'s.
+
+    Args:
+        horizon, tightening, disturbance, scheme, solver, points_first,
+            points_later, slots, unseen_guard, allow_empty_tightened_set,
+            max_iter, solver_options: as :class:`DNMPCConfig`.
+        filter_regularisation: weight of ``sum_{k>=1} ||u_k||^2`` in the cost.
+        intervention_tol: ``intervened`` when ``||applied - proposed||`` exceeds
+            ``intervention_tol * u~`` (relative to the agent's input bound).
+        pass_through: try the proposal as the first input of a checked plan
+            before solving (see the module docstring).
+        warm_start: ``"previous_then_proposal"`` (default: solve from the
+            previous plan shifted; if that fails, once more with
+            ``proj(u_prop)`` in slot 0), ``"previous"`` or ``"proposal"``
+            (only the one start).
+    """
+
+    horizon: float = DNMPCConfig.horizon
+    tightening: Any = DNMPCConfig.tightening
+    disturbance: Any = None
+    scheme: str = DNMPCConfig.scheme
+    solver: str = DNMPCConfig.solver
+    points_first: int = DNMPCConfig.points_first
+    points_later: int = DNMPCConfig.points_later
+    slots: int | None = None
+    unseen_guard: bool = DNMPCConfig.unseen_guard
+    allow_empty_tightened_set: bool = False
+    max_iter: int = DNMPCConfig.max_iter
+    solver_options: dict[str, Any] = field(default_factory=dict)
+    filter_regularisation: float = 1e-3
+    intervention_tol: float = 1e-4
+    pass_through: bool = True
+    warm_start: str = "previous_then_proposal"
+
+    def to_dict(self) -> dict[str, Any]:
+        return config_dict(self)
+
+
+_WARM_STARTS = ("previous_then_proposal", "previous", "proposal")
+
+
+def _ball(u: np.ndarray, bound: float) -> np.ndarray:
+    """Radial projection onto ``||u|| <= bound`` (the env's projection)."""
+    nrm = float(np.linalg.norm(u))
+    return u * (bound / nrm) if nrm > bound * (1 + 1e-9) else u
+
+
+class SafetyFilter(_Coordinator):
+    """Proposed actions in, safe actions out: ``filter(state, t, proposed) -> {agent: input}``.
+
+    Args:
+        scenario: the :class:`~dnmpc_gym.scenario.Scenario` (or ``"paper"``).
+        config: a :class:`SafetyFilterConfig`; keyword arguments override its fields.
+
+    Attributes:
+        last_info: per agent, the report of the last :meth:`filter` call
+            (see the module docstring).
+        plans: the published plans (:class:`~dnmpc_gym.controllers.dnmpc.Plan`),
+            the filter's own, as the other agents see them.
+        certificate: the tightening certificate (as the DNMPC's).
+
+    Raises:
+        EmptyTightenedSetError: as :class:`~dnmpc_gym.controllers.DNMPC`.
+    """
+
+    cost = "filter"
+    config_class = SafetyFilterConfig
+    accept_failed_iterate = False
+
+    def __init__(self, scenario: Any, config: SafetyFilterConfig | None = None, **overrides: Any) -> None:
+        super().__init__(scenario, config, **overrides)
+        if self.config.warm_start not in _WARM_STARTS:
+            raise ValueError(f"warm_start must be one of {_WARM_STARTS}, got {self.config.warm_start!r}")
+
+    def _ocp_options(self) -> dict[str, Any]:
+        return {"filter_regularisation": float(self.config.filter_regularisation)}
+
+    def reset(self) -> None:
+        """Forget plans, warm starts and statistics (call with ``env.reset``)."""
+        super().reset()
+        self.filter_ms: list[float] = []
+        self.corrections: list[float] = []
+        self._intervened: list[bool] = []
+        self.agent_steps = 0
+        self.interventions = 0
+        self.interventions_beyond_input_ball = 0
+        self.input_projections = 0
+        self.pass_throughs = 0
+
+    # -- the filter ----------------------------------------------------------
+    def filter(self, state: np.ndarray, t: float | None, proposed: dict[str, Any]) -> dict[str, np.ndarray]:
+        """Safe inputs for every agent.
+
+        Args:
+            state: the global state ``env.state()`` (flat states, then time).
+            t: time in seconds (``None``: the state's trailing time).
+            proposed: ``{agent: action (m,)}`` for every agent of the scenario.
+
+        Raises:
+            ValueError: an agent has no proposal, or a proposal of the wrong
+                shape or with non-finite entries (the message names the agent).
+        """
+        clean: dict[str, np.ndarray] = {}
+        for a in self.scenario.agents:
+            if a.name not in proposed:
+                raise ValueError(f"no proposed action for {a.name}; got actions for {sorted(proposed)}")
+            try:
+                u = np.asarray(proposed[a.name], dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"proposed action for {a.name} is not numeric: {proposed[a.name]!r}") from exc
+            if u.shape != (a.dynamics.input_dim,):
+                raise ValueError(f"proposed action for {a.name} has shape {u.shape}, expected ({a.dynamics.input_dim},)")
+            if not np.all(np.isfinite(u)):
+                raise ValueError(f"proposed action for {a.name} is not finite: {u.tolist()}")
+            clean[a.name] = u
+        return self._round(state, t, clean)
+
+    def _solve(self, i: int, p: np.ndarray, u_prop: np.ndarray | None) -> SolveResult:
+        ocp = self.ocps[i]
+        assert u_prop is not None
+        u0 = _ball(u_prop, self.scenario.agents[i].input_bound)
+        t0 = time.perf_counter()
+        if self.config.pass_through:
+            tails = [np.zeros((self.K - 1, ocp.nu))]
+            prev = self._prev_inputs.get(i)
+            if prev is not None and np.any(prev[1:]):
+                tails.append(prev[1:])
+            for tail in tails:
+                cand = np.vstack([u0[None], tail])
+                if ocp.is_feasible(cand, p):
+                    return SolveResult(cand, True, "pass_through", (time.perf_counter() - t0) * 1e3, 0)
+        check_ms = (time.perf_counter() - t0) * 1e3
+        mode = self.config.warm_start
+        with_prop = self.warm[i].copy()
+        with_prop[0] = u0
+        res = ocp.solve(p, with_prop if mode == "proposal" else self.warm[i])
+        if not res.success and mode == "previous_then_proposal":
+            first = res
+            res = ocp.solve(p, with_prop)
+            res.solve_ms += first.solve_ms
+            res.iterations += max(first.iterations, 0)
+            if not res.success:
+                res.status = f"{first.status}; retry: {res.status}"
+        res.solve_ms += check_ms
+        return res
+
+    def solve_agent(self, i, x, positions, t, published, u_prop=None):
+        """One agent's projection with fallbacks: ``(applied u_0, published plan, info)``."""
+        t0 = time.perf_counter()
+        a = self.scenario.agents[i]
+        u_prop = np.asarray(u_prop, dtype=float)
+        u, plan, info = super().solve_agent(i, x, positions, t, published, u_prop)
+        ms = (time.perf_counter() - t0) * 1e3
+        correction = float(np.linalg.norm(u - u_prop))
+        tol = self.config.intervention_tol * a.input_bound
+        projected = bool(np.linalg.norm(u_prop) > a.input_bound * (1 + 1e-9))
+        intervened = correction > tol
+        beyond_ball = float(np.linalg.norm(u - _ball(u_prop, a.input_bound))) > tol
+        passed = info["solver_status"] == "pass_through"
+        info.update(
+            proposed=u_prop.copy(),
+            applied=u.copy(),
+            intervened=intervened,
+            correction=correction,
+            input_projected=projected,
+            pass_through=passed,
+            filter_ms=ms,
+        )
+        self.agent_steps += 1
+        self.filter_ms.append(ms)
+        self.corrections.append(correction)
+        self._intervened.append(intervened)
+        self.interventions += intervened
+        self.interventions_beyond_input_ball += beyond_ball
+        self.input_projections += projected
+        self.pass_throughs += passed
+        return u, plan, info
+
+    # -- reporting -----------------------------------------------------------
+    def stats(self) -> dict[str, Any]:
+        """Counts since :meth:`reset` (an episode, when reset with the env).
+
+        Keys, besides the solver statistics of the DNMPC (``solves`` counts
+        pass-throughs too; ``median_ms``/``p99_ms`` are of ``solve_ms``):
+        ``agent_steps``; ``interventions`` and ``intervention_rate`` (per
+        agent-step); ``interventions_beyond_input_ball`` (those not explained
+        by the radial projection onto the input ball alone); ``input_projections``;
+        ``pass_throughs``; ``mean_correction`` (over all agent-steps) and
+        ``mean_correction_intervened``; ``fallbacks`` (levels 1 and 2);
+        ``filter_median_ms``, ``filter_p99_ms``, ``filter_max_ms`` (the whole
+        per-agent filter time).
+        """
+        out = super().stats()
+        n = max(self.agent_steps, 1)
+        corr = np.array(self.corrections) if self.corrections else np.zeros(1)
+        hit = np.array(self._intervened, dtype=bool) if self._intervened else np.zeros(1, dtype=bool)
+        ms = np.array(self.filter_ms) if self.filter_ms else np.zeros(1)
+        out.update(
+            agent_steps=self.agent_steps,
+            interventions=self.interventions,
+            intervention_rate=self.interventions / n,
+            interventions_beyond_input_ball=self.interventions_beyond_input_ball,
+            input_projections=self.input_projections,
+            pass_throughs=self.pass_throughs,
+            mean_correction=float(corr.mean()),
+            mean_correction_intervened=float(corr[hit].mean()) if hit.any() else 0.0,
+            filter_median_ms=float(np.median(ms)),
+            filter_p99_ms=float(np.percentile(ms, 99)),
+            filter_max_ms=float(ms.max()),
+        )
+        return out

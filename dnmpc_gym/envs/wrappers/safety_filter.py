@@ -1,0 +1,154 @@
+"""``SafetyFilterWrapper``: every action of a PettingZoo parallel env goes through the safety filter.
+
+Usage::
+
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
+
+    env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario="paper"))
+    observations, infos = env.reset(seed=0)
+    while env.agents:
+        actions = {a: env.action_space(a).sample() for a in env.agents}
+        observations, rewards, terminations, truncations, infos = env.step(actions)
+        print(infos["agent_0"]["safety_filter"]["intervened"])
+    print(env.episode_stats())
+
+On ``step(actions)`` the wrapper reads the true state of the wrapped env
+(``env.unwrapped.state()`` and ``env.unwrapped.t``), projects the actions
+through :class:`~dnmpc_gym.controllers.SafetyFilter` (the DNMPC's per-agent
+problem with the cost ``||u_0 - u_RL||^2``; see that module for the pass-through
+rule, the fallback chain and the reported keys), steps the env with the safe
+actions and adds ``infos[agent]["safety_filter"]``: ``proposed``, ``applied``,
+``intervened``, ``correction``, ``solver_status``, ``fallback_level``,
+``solve_ms`` and the rest of the filter's ``last_info`` entry. The env's own
+``applied_action`` / ``action_projected`` then describe the filtered action.
+Spaces, agents, ``state()`` and everything else are the wrapped env's.
+
+The filter is built for the env's scenario. Without a ``config``, the
+tightening uses the env's disturbance model (unless ``disturbance`` is given)
+and the applied interval gets one constraint point per env sub-step (unless
+``points_first`` is given); a ``config`` is used as it is. If ``reset()`` brings a new scenario (``scenario="random"`` draws one
+per reset, or ``options={"scenario": ...}``) the filter is rebuilt (about
+0.1 s per agent).
+
+Rendering: ``env.unwrapped.render_overlays`` gets the filter's published plans
+(``"plans"``), two arrows per agent from where the action was chosen
+(``"arrows"``: the proposed action in orange, the applied one in green, as the
+displacement they command over one period ``h``, labelled ``RL`` / ``safe``
+when the filter intervened) and a ``"text"`` line with the agents corrected.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+import numpy as np
+from pettingzoo.utils import BaseParallelWrapper
+
+from dnmpc_gym.controllers.safety_filter import SafetyFilter, SafetyFilterConfig
+
+__all__ = ["SafetyFilterWrapper"]
+
+#: arrow colours: the proposed (RL) action and the applied (filtered) one.
+PROPOSED_COLOUR = "#ff7f0e"
+APPLIED_COLOUR = "#2ca02c"
+
+
+class SafetyFilterWrapper(BaseParallelWrapper):
+    """Filter every action through the tightened MPC constraints before the env sees it.
+
+    Args:
+        env: a ``navigation_v0`` parallel env (or a wrapper of one).
+        config: a :class:`~dnmpc_gym.controllers.safety_filter.SafetyFilterConfig`.
+        **overrides: its fields, e.g. ``tightening="lipschitz:L=1"``,
+            ``solver="sqp"``, ``intervention_tol=1e-4``.
+
+    Attributes:
+        filter: the :class:`~dnmpc_gym.controllers.SafetyFilter` in use.
+    """
+
+    def __init__(self, env: Any, config: SafetyFilterConfig | None = None, **overrides: Any) -> None:
+        super().__init__(env)
+        self._config = config
+        self._overrides = dict(overrides)
+        self.filter = self._build()
+
+    # -- the filter ------------------------------------------------------------
+    def _build(self) -> SafetyFilter:
+        base = self.env.unwrapped
+        kw = dict(self._overrides)
+        config = None
+        if self._config is not None:
+            config = replace(self._config)  # a copy: the overrides must not change the caller's config
+        else:
+            kw.setdefault("points_first", int(getattr(base, "substeps", SafetyFilterConfig.points_first)))
+            if getattr(base, "disturbance_arg", None) is not None:
+                kw.setdefault("disturbance", base.disturbance_arg)
+        self._scenario = base.scenario
+        return SafetyFilter(base.scenario, config, **kw)
+
+    # -- PettingZoo API ----------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, infos = self.env.reset(seed=seed, options=options)
+        base = self.env.unwrapped
+        if base.scenario is not self._scenario:
+            self.filter = self._build()
+        self.filter.reset()
+        if getattr(base, "render_mode", None) is not None:
+            self._clear_overlays(base)
+        return obs, infos
+
+    def step(self, actions: dict[str, Any]):
+        base = self.env.unwrapped
+        if not base.agents:
+            return self.env.step(actions)  # the env raises its own error
+        extra = sorted(set(actions) - set(base.agents))
+        if extra:
+            raise ValueError(f"actions given for agents that are not alive: {extra}; alive: {base.agents}")
+        state = base.state()
+        applied = self.filter.filter(state, base.t, actions)
+        if getattr(base, "render_mode", None) is not None:
+            self._set_overlays(base, state)
+        obs, rewards, terminations, truncations, infos = self.env.step(applied)
+        for a, info in infos.items():
+            if a in self.filter.last_info:
+                info["safety_filter"] = self.filter.last_info[a]
+        return obs, rewards, terminations, truncations, infos
+
+    # -- reporting ---------------------------------------------------------------
+    def episode_stats(self) -> dict[str, Any]:
+        """The filter's counts since the last ``reset()`` (see :meth:`SafetyFilter.stats`)."""
+        return self.filter.stats()
+
+    # -- rendering ---------------------------------------------------------------
+    def _clear_overlays(self, base: Any) -> None:
+        ov = dict(getattr(base, "render_overlays", {}) or {})
+        for k in ("plans", "arrows", "text"):
+            ov.pop(k, None)
+        base.render_overlays = ov
+
+    def _set_overlays(self, base: Any, state: np.ndarray) -> None:
+        sf = self.filter
+        sc = sf.scenario
+        h = sc.sampling_time
+        arrows = []
+        corrected = []
+        for a, x in zip(sc.agents, sf.split_state(state), strict=True):
+            info = sf.last_info.get(a.name)
+            if info is None:
+                continue
+            dyn = a.dynamics
+            n = dyn.position_dim
+            start = x[:n]
+            vel = [np.asarray(dyn.f_numpy(x, u), float)[:n] * h for u in (info["proposed"], info["applied"])]
+            hit = bool(info["intervened"])
+            arrows.append((start, vel[0], PROPOSED_COLOUR, "RL" if hit else None))
+            arrows.append((start, vel[1], APPLIED_COLOUR, "safe" if hit else None))
+            if hit:
+                corrected.append(f"{a.name} ({info['correction']:.2f}, level {info['fallback_level']})")
+        ov = dict(getattr(base, "render_overlays", {}) or {})
+        ov["plans"] = sf.predicted_positions()
+        ov["arrows"] = arrows
+        ov["text"] = "filter: " + (", ".join(corrected) if corrected else "no correction")
+        base.render_overlays = ov
