@@ -162,3 +162,30 @@ def test_filter_in_the_loop_when_available(tmp_path) -> None:
     ep = res["episodes"][0]
     assert ep["interventions"] is not None and 0.0 <= ep["interventions"] <= 1.0
     assert ep["correction"] is not None and ep["correction"] >= 0.0
+
+
+def test_wall_time_budget_stops_and_saves(tmp_path) -> None:
+    rec = train(_cfg(tmp_path, timesteps=10**7, max_minutes=0.05))
+    assert rec["status"] == "stopped at max_minutes"
+    assert 0 < rec["num_timesteps"] < 10**7
+    assert (tmp_path / "run" / "model.zip").exists()
+
+
+def test_dagger_demos_record_reference_labels_on_student_states(tmp_path) -> None:
+    from dnmpc_gym.training.bc import load_demos, merge_demos, record_demos
+    from dnmpc_gym.training.policies import RandomPolicy
+
+    a = tmp_path / "a.npz"
+    b = tmp_path / "b.npz"
+    record_demos(a, episodes=2, policy=GreedyPolicy(), env_kwargs={"max_steps": 5}, verbose=False)
+    meta = record_demos(b, episodes=2, policy=GreedyPolicy(), student=RandomPolicy(), student_prob=1.0,
+                        env_kwargs={"max_steps": 5}, verbose=False)
+    assert meta["student"] == "random" and meta["student_prob"] == 1.0
+    da, db = load_demos(a), load_demos(b)
+    # same first observation, then the random student takes the agents elsewhere
+    np.testing.assert_allclose(da["obs"][:3], db["obs"][:3])
+    assert not np.allclose(da["obs"][3:6], db["obs"][3:6])
+    merged = merge_demos([a, b], tmp_path / "m.npz")
+    dm = load_demos(tmp_path / "m.npz")
+    assert merged["samples"] == len(da["obs"]) + len(db["obs"]) == len(dm["obs"])
+    assert sorted(set(dm["episode"].tolist())) == [0, 1, 2, 3]

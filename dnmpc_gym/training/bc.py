@@ -11,7 +11,9 @@ so the demonstrations only visit states the student can reach. With
 of std ``sigma`` (scaled units) while the *recorded* label stays the
 reference's clean action (DART-style noise injection): the closed-loop
 reference then demonstrates how to recover from the small errors a clone
-makes, which plain BC never sees.
+makes, which plain BC never sees. ``--dagger RUN`` goes one step further
+(DAgger): a trained policy drives part of the time and the reference labels
+the states *it* reaches; merge files with ``--merge`` and clone again.
 
 File format (``numpy.savez_compressed``):
 
@@ -47,7 +49,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["record_demos", "load_demos", "pretrain"]
+__all__ = ["record_demos", "load_demos", "merge_demos", "pretrain"]
 
 
 def record_demos(
@@ -62,6 +64,8 @@ def record_demos(
     dnmpc_config: dict[str, Any] | None = None,
     only_success: bool = False,
     action_noise: float = 0.0,
+    student: Any = None,
+    student_prob: float = 0.5,
     verbose: bool = True,
 ) -> dict[str, Any]:
     """Record ``episodes`` episodes of ``policy`` (default the DNMPC) to ``out`` (.npz).
@@ -69,7 +73,10 @@ def record_demos(
     Episode ``e`` is ``env.reset(seed=seed + e)``, the same seeding as
     evaluation. With ``only_success`` failed episodes are dropped;
     ``action_noise`` perturbs the executed (not the recorded) action, see the
-    module docstring.
+    module docstring. With a ``student`` policy (DAgger), each step executes
+    the student's action with probability ``student_prob`` (the reference's
+    otherwise) while always recording the reference's label, so the demos
+    cover the states the student visits.
     Returns the metadata (also stored in the file).
     """
     from dnmpc_gym.envs import navigation_v0
@@ -96,6 +103,8 @@ def record_demos(
         info: dict[str, Any] = {}
         while env.agents:
             raw = policy.act(env, obs)
+            use_student = student is not None and noise_rng.uniform() < student_prob
+            student_act = student.act(env, obs) if use_student else {}
             act = {}
             for k, a in enumerate(env.possible_agents):
                 high = _action_box(env, a, action_limit)
@@ -108,6 +117,8 @@ def record_demos(
                 if action_noise > 0:
                     executed = np.clip(scaled + noise_rng.normal(0.0, action_noise, scaled.shape), -1.0, 1.0)
                 act[a] = executed * high
+                if use_student:
+                    act[a] = np.clip(np.asarray(student_act[a], dtype=float), -high, high)
                 ep["obs"].append(obs[a])
                 ep["actions"].append(scaled.astype(np.float32))
                 ep["raw_actions"].append(u)
@@ -138,6 +149,8 @@ def record_demos(
         "obs_dim": int(env.observation_space(env.possible_agents[0]).shape[0]),
         "clip_fraction": clipped / max(total, 1),
         "action_noise": action_noise,
+        "student": getattr(student, "name", None) if student is not None else None,
+        "student_prob": student_prob if student is not None else 0.0,
         "success_rate": float(np.mean(successes)) if successes else 0.0,
         "samples": len(cols["obs"]),
         "wall_time_s": time.time() - t0,
@@ -166,6 +179,23 @@ def record_demos(
 
 def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
     return json.loads(json.dumps(d, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
+
+
+def merge_demos(paths: list[str | Path], out: str | Path) -> dict[str, Any]:
+    """Concatenate demo files (episode indices renumbered); returns the merged metadata."""
+    parts = [load_demos(p) for p in paths]
+    keys = ("obs", "actions", "raw_actions", "agent", "step", "rewards")
+    merged = {k: np.concatenate([d[k] for d in parts]) for k in keys}
+    offset, eps = 0, []
+    for d in parts:
+        eps.append(d["episode"] + offset)
+        offset += int(d["episode"].max()) + 1 if len(d["episode"]) else 0
+    merged["episode"] = np.concatenate(eps).astype(np.int32)
+    merged["success"] = np.concatenate([d["success"] for d in parts])
+    meta = {**parts[0]["meta"], "merged_from": [str(p) for p in paths], "parts": [d["meta"] for d in parts],
+            "samples": int(len(merged["obs"]))}
+    np.savez_compressed(out, **merged, meta=np.array(json.dumps(meta)))
+    return meta
 
 
 def load_demos(path: str | Path) -> dict[str, Any]:

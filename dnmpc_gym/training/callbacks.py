@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import csv
+import time
 from collections import deque
 from pathlib import Path
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-__all__ = ["InfoStatsCallback", "EPISODE_COLUMNS"]
+__all__ = ["InfoStatsCallback", "StopOnWallTime", "EPISODE_COLUMNS"]
 
 #: columns of ``episodes.csv`` (one row per finished episode of an env copy).
 EPISODE_COLUMNS = (
@@ -104,3 +105,29 @@ class InfoStatsCallback(BaseCallback):
         if self._file is not None:
             self._file.close()
             self._file = None
+
+
+class StopOnWallTime(BaseCallback):
+    """Stops ``learn`` once ``seconds`` of wall time have passed since ``start`` (``time.time()``).
+
+    The check runs every step; SB3 then finishes cleanly and the caller saves
+    the model, so a time budget ("at most 30 minutes on this machine") is met
+    whatever the machine's load.
+    """
+
+    def __init__(self, seconds: float, start: float | None = None, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        self.seconds = float(seconds)
+        self.start = start
+        self.stopped = False
+
+    def _on_training_start(self) -> None:
+        if self.start is None:
+            self.start = time.time()
+
+    def _on_step(self) -> bool:
+        assert self.start is not None
+        if time.time() - self.start >= self.seconds:
+            self.stopped = True
+            return False
+        return True

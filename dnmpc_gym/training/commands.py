@@ -83,6 +83,8 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--no-normalize", action="store_true", help="no VecNormalize")
     t.add_argument("--checkpoint-freq", type=int, default=50_000, help="timesteps between checkpoints")
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
+    t.add_argument("--max-minutes", type=float, default=None,
+                   help="wall-time budget (BC included); stop early and save when used up")
     t.add_argument("--out", default="runs/ppo_paper")
     t.add_argument("--resume", action="store_true",
                    help="continue OUT from its last checkpoint with its saved config (--timesteps may raise the total)")
@@ -101,6 +103,10 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--only-success", action="store_true", help="keep successful episodes only")
     d.add_argument("--action-noise", type=float, default=0.0,
                    help="std of Gaussian noise on the executed (not recorded) scaled action (DART)")
+    d.add_argument("--dagger", default=None, metavar="RUN",
+                   help="DAgger: a trained SB3 run drives with probability --student-prob, the reference labels")
+    d.add_argument("--student-prob", type=float, default=0.5)
+    d.add_argument("--merge", default=None, help="comma list of demo files to merge with the new one into --out")
     d.set_defaults(func=_demos)
 
     e = sub.add_parser("evaluate", help="compare policies on the same seeded episodes")
@@ -134,6 +140,8 @@ def _train(args: argparse.Namespace) -> int:
         if args.timesteps is not None:
             saved["timesteps"] = args.timesteps
         saved["progress_bar"] = not args.no_progress
+        if args.max_minutes is not None:
+            saved["max_minutes"] = args.max_minutes
         cfg = TrainConfig(**saved)
     else:
         reward_kwargs = dict(args.reward_config)
@@ -152,7 +160,7 @@ def _train(args: argparse.Namespace) -> int:
                        **({"critic_warmup": args.critic_warmup} if args.critic_warmup is not None else {}),
                        **({"log_std": args.bc_log_std} if args.bc_log_std is not None else {})}, hyperparams=_hp(args.hp), action_limit=args.action_limit,
             normalize=not args.no_normalize, checkpoint_freq=args.checkpoint_freq,
-            progress_bar=not args.no_progress, **kwargs,
+            progress_bar=not args.no_progress, max_minutes=args.max_minutes, **kwargs,
         )
     record = train(cfg, resume=args.resume)
     seg = record["segments"][-1]
@@ -166,10 +174,18 @@ def _demos(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.policies import make_policy
 
     policy = make_policy(args.policy, action_limit=args.action_limit, dnmpc_config=args.dnmpc_config)
-    meta = record_demos(args.out, episodes=args.episodes, scenario=args.scenario, seed=args.seed,
+    student = make_policy(f"sb3:{args.dagger}") if args.dagger else None
+    new_path = args.out if not args.merge else str(Path(args.out).with_suffix("")) + ".new.npz"
+    meta = record_demos(new_path, episodes=args.episodes, scenario=args.scenario, seed=args.seed,
                         policy=policy, action_limit=args.action_limit, env_kwargs=args.env_config,
                         random_kwargs=args.random_config, only_success=args.only_success,
-                        action_noise=args.action_noise)
+                        action_noise=args.action_noise, student=student, student_prob=args.student_prob)
+    if args.merge:
+        from dnmpc_gym.training.bc import merge_demos
+
+        merged = merge_demos([*args.merge.split(","), new_path], args.out)
+        Path(new_path).unlink()
+        print(f"merged into {args.out}: {merged['samples']} samples")
     print(f"wrote {args.out}: {meta['samples']} samples from {meta['kept_episodes']} episodes, "
           f"success rate {meta['success_rate']:.2f}, clipped {100 * meta['clip_fraction']:.1f} % of actions")
     return 0

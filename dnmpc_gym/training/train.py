@@ -123,6 +123,8 @@ class TrainConfig:
         checkpoint_freq: checkpoint every this many timesteps.
         progress_bar: tqdm/rich progress bar.
         torch_threads: ``torch.set_num_threads`` (1 on a shared machine).
+        max_minutes: wall-time budget for the whole run segment (BC included);
+            training stops early and saves when it is used up.
     """
 
     algo: str = "ppo"
@@ -146,6 +148,7 @@ class TrainConfig:
     checkpoint_freq: int = 50_000
     progress_bar: bool = True
     torch_threads: int = 1
+    max_minutes: float | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in DEFAULT_HYPERPARAMS:
@@ -346,8 +349,9 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import VecNormalize
 
-    from dnmpc_gym.training.callbacks import InfoStatsCallback
+    from dnmpc_gym.training.callbacks import InfoStatsCallback, StopOnWallTime
 
+    run_start = time.time()
     torch.set_num_threads(int(config.torch_threads))
     set_random_seed(config.seed)
     out = Path(config.out)
@@ -409,6 +413,10 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
                            save_vecnormalize=config.normalize),
         InfoStatsCallback(n_agents, csv_path=out / "episodes.csv"),
     ])
+    stopper = None
+    if config.max_minutes is not None:
+        stopper = StopOnWallTime(60.0 * float(config.max_minutes), start=run_start)
+        callbacks.callbacks.append(stopper)
     t0 = time.time()
     warmup = min(int(record.get("bc", {}).get("critic_warmup", 0)), remaining) if config.init and not resume else 0
     if warmup > 0:
@@ -422,7 +430,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
         for p in frozen:
             p.requires_grad_(True)
         remaining -= int(model.num_timesteps)
-    if remaining > 0:
+    if remaining > 0 and not (stopper is not None and stopper.stopped):
         model.learn(total_timesteps=remaining, callback=callbacks, progress_bar=config.progress_bar,
                     reset_num_timesteps=not (resume or warmup > 0), tb_log_name=f"{config.algo}_{segment}")
     wall = time.time() - t0
@@ -434,7 +442,8 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     record["segments"].append({"start_timesteps": start_steps, "end_timesteps": int(model.num_timesteps),
                                "wall_time_s": wall,
                                "timesteps_per_s": (int(model.num_timesteps) - start_steps) / max(wall, 1e-9)})
-    record.update(status="done", num_timesteps=int(model.num_timesteps),
+    record.update(status="stopped at max_minutes" if stopper is not None and stopper.stopped else "done",
+                  num_timesteps=int(model.num_timesteps),
                   wall_time_s=sum(s["wall_time_s"] for s in record["segments"]), final_stats=stats)
     _write_json(out / "config.json", record)
     return record
