@@ -155,3 +155,16 @@ def test_solvers_agree_on_first_step(paper, solver):
     acts = ctrl.act(state, 0.0)
     assert all(np.linalg.norm(u) <= 15.0 + 1e-6 for u in acts.values())
     assert acts["agent_1"][0] > 0  # agent_1 leads through the gap: it moves forward at once
+
+
+def test_hard_terminal_set_is_unreachable_from_far_away(paper):
+    """SPEC 4.4: V(e) <= 0.0035 cannot be reached in 0.6 s from 12 m: every solve fails
+    and the fallback chain takes over. The soft version always returns admissible inputs."""
+    state = np.concatenate([np.concatenate([a.start for a in paper.agents]), [0.0]])
+    hard = DNMPC(paper, terminal_set="hard", guidance=False)
+    hard.act(state, 0.0)
+    assert all(not i["success"] and i["fallback_level"] >= 1 for i in hard.last_info.values())
+    soft = DNMPC(paper, terminal_set="soft")
+    actions = soft.act(state, 0.0)
+    assert all(np.all(np.isfinite(u)) and np.linalg.norm(u) <= 15.0 + 1e-9 for u in actions.values())
+    assert any(i["success"] for i in soft.last_info.values())
