@@ -33,16 +33,23 @@ continued plans; it never competes with the first term in practice.
 
 **Pass-through** (``pass_through=True``, the default). Before solving, the
 proposal (projected radially onto the input ball, as the env would) is tried
-as the first input of two candidate plans: (a) followed by a stop (``u = 0``,
-both kinematic models stand still), (b) followed by the rest of the previous
-plan, shifted. If (a) satisfies every row it is the exact optimum (cost
-``||proj(u_prop) - u_prop||^2``, the least any admissible ``u_0`` can have, and
-zero regularisation). If only (b) does, ``u_0 = proj(u_prop)`` is the first
-input the problem tends to as ``filter_regularisation -> 0`` (the solver
-would trade a tiny change of ``u_0`` for smaller later inputs). Either way the
-action is applied unchanged, without a solve: ``applied == proposed`` exactly
-for any admissible proposal, and the filter costs two constraint evaluations
-when far from every constraint. ``solver_status`` is then ``"pass_through"``.
+as the first input of up to three candidate plans, in this order: (c) followed
+by the proposer's own later inputs, if it gave a plan (``filter(...,
+plans=...)``, e.g. the DNMPC's); (a) followed by a stop (``u = 0``, both
+kinematic models stand still); (b) followed by the rest of the filter's
+previous plan, shifted. The first candidate whose rows all hold (to
+``PASS_THROUGH_TOL``, the tolerance the solver's iterates are checked with) is
+applied and published, without a solve. If (a) holds it is the exact optimum
+(cost ``||proj(u_prop) - u_prop||^2``, the least any admissible ``u_0`` can
+have, and zero regularisation). If only (b) or (c) does, ``u_0 =
+proj(u_prop)`` is the first input the problem tends to as
+``filter_regularisation -> 0`` (the solver would trade a tiny change of
+``u_0`` for smaller later inputs). The candidates differ only in the tail that
+is published: (c) first, so a proposer's plan is published as the proposer's
+other agents assumed it. So ``applied == proposed`` exactly for any
+admissible proposal, the DNMPC's own first input passes (with its plan), and
+the filter costs one or two constraint evaluations when far from every
+constraint. ``solver_status`` is then ``"pass_through"``.
 
 **Solve and fallbacks.** Otherwise the FHOCP is solved (sqpmethod + qpOASES
 by default), warm started from the previous plan shifted by one period; if
@@ -126,6 +133,10 @@ class SafetyFilterConfig:
         return config_dict(self)
 
 
+#: row tolerance (m^2, on the squared-distance rows) of the pass-through check: the same as the
+#: check of a solver's iterate in :meth:`AgentOCP.solve`, so a plan the DNMPC's solver returned passes.
+PASS_THROUGH_TOL = 1e-6
+
 _WARM_STARTS = ("previous_then_proposal", "previous", "proposal")
 
 
@@ -178,18 +189,42 @@ class SafetyFilter(_Coordinator):
         self.pass_throughs = 0
 
     # -- the filter ----------------------------------------------------------
-    def filter(self, state: np.ndarray, t: float | None, proposed: dict[str, Any]) -> dict[str, np.ndarray]:
+    def filter(
+        self,
+        state: np.ndarray,
+        t: float | None,
+        proposed: dict[str, Any],
+        plans: dict[str, Any] | None = None,
+    ) -> dict[str, np.ndarray]:
         """Safe inputs for every agent.
 
         Args:
             state: the global state ``env.state()`` (flat states, then time).
             t: time in seconds (``None``: the state's trailing time).
             proposed: ``{agent: action (m,)}`` for every agent of the scenario.
+            plans: optional ``{agent: inputs (K, m)}``, the proposer's own plan
+                over the horizon (e.g. ``DNMPC.plans[i].inputs``). Its later
+                inputs are the first tail tried for the pass-through, so a
+                proposer whose plan meets the tightened rows is passed
+                through *and* published as it planned (what its other agents
+                assumed). Row 0 is ignored: ``proposed`` is the first input.
 
         Raises:
-            ValueError: an agent has no proposal, or a proposal of the wrong
-                shape or with non-finite entries (the message names the agent).
+            ValueError: an agent has no proposal, or a proposal (or plan) of
+                the wrong shape or with non-finite entries (the message names
+                the agent).
         """
+        self._proposed_tails: dict[int, np.ndarray] = {}
+        for i, a in enumerate(self.scenario.agents):
+            if plans is None or plans.get(a.name) is None:
+                continue
+            plan = np.asarray(plans[a.name], dtype=float)
+            if plan.shape != (self.K, a.dynamics.input_dim) or not np.all(np.isfinite(plan)):
+                raise ValueError(
+                    f"proposed plan for {a.name} must be a finite ({self.K}, {a.dynamics.input_dim}) array, "
+                    f"got shape {plan.shape}"
+                )
+            self._proposed_tails[i] = plan[1:]
         clean: dict[str, np.ndarray] = {}
         for a in self.scenario.agents:
             if a.name not in proposed:
@@ -212,12 +247,15 @@ class SafetyFilter(_Coordinator):
         t0 = time.perf_counter()
         if self.config.pass_through:
             tails = [np.zeros((self.K - 1, ocp.nu))]
+            own = getattr(self, "_proposed_tails", {}).get(i)
+            if own is not None:
+                tails.insert(0, own)
             prev = self._prev_inputs.get(i)
             if prev is not None and np.any(prev[1:]):
                 tails.append(prev[1:])
             for tail in tails:
                 cand = np.vstack([u0[None], tail])
-                if ocp.is_feasible(cand, p):
+                if ocp.is_feasible(cand, p, tol=PASS_THROUGH_TOL):
                     return SolveResult(cand, True, "pass_through", (time.perf_counter() - t0) * 1e3, 0)
         check_ms = (time.perf_counter() - t0) * 1e3
         mode = self.config.warm_start

@@ -20,7 +20,11 @@ problem with the cost ``||u_0 - u_RL||^2``; see that module for the pass-through
 rule, the fallback chain and the reported keys), steps the env with the safe
 actions and adds ``infos[agent]["safety_filter"]``: ``proposed``, ``applied``,
 ``intervened``, ``correction``, ``solver_status``, ``fallback_level``,
-``solve_ms`` and the rest of the filter's ``last_info`` entry. The env's own
+``solve_ms`` and the rest of the filter's ``last_info`` entry. Wall-clock times (``solve_ms``,
+``filter_ms``) are left out of the infos by default, so that the wrapped env
+stays deterministic for a given seed (PettingZoo's ``parallel_seed_test``
+compares infos); pass ``timing_in_infos=True`` to have them there, or read
+them from ``wrapper.filter.last_info`` and :meth:`episode_stats`. The env's own
 ``applied_action`` / ``action_projected`` then describe the filtered action.
 Spaces, agents, ``state()`` and everything else are the wrapped env's.
 
@@ -33,7 +37,7 @@ per reset, or ``options={"scenario": ...}``) the filter is rebuilt (about
 
 Rendering: ``env.unwrapped.render_overlays`` gets the filter's published plans
 (``"plans"``), two arrows per agent from where the action was chosen
-(``"arrows"``: the proposed action in orange, the applied one in green, as the
+(``"arrows"``: the proposed action in red, the applied one in dark green, as the
 displacement they command over one period ``h``, labelled ``RL`` / ``safe``
 when the filter intervened) and a ``"text"`` line with the agents corrected.
 """
@@ -51,8 +55,10 @@ from dnmpc_gym.controllers.safety_filter import SafetyFilter, SafetyFilterConfig
 __all__ = ["SafetyFilterWrapper"]
 
 #: arrow colours: the proposed (RL) action and the applied (filtered) one.
-PROPOSED_COLOUR = "#ff7f0e"
-APPLIED_COLOUR = "#2ca02c"
+PROPOSED_COLOUR = "#d62728"
+APPLIED_COLOUR = "#006400"
+#: wall-clock entries of the filter's report, kept out of the infos unless ``timing_in_infos``.
+TIMING_KEYS = ("solve_ms", "filter_ms")
 
 
 class SafetyFilterWrapper(BaseParallelWrapper):
@@ -61,6 +67,8 @@ class SafetyFilterWrapper(BaseParallelWrapper):
     Args:
         env: a ``navigation_v0`` parallel env (or a wrapper of one).
         config: a :class:`~dnmpc_gym.controllers.safety_filter.SafetyFilterConfig`.
+        timing_in_infos: include ``solve_ms``/``filter_ms`` in
+            ``infos[agent]["safety_filter"]`` (makes infos non-deterministic).
         **overrides: its fields, e.g. ``tightening="lipschitz:L=1"``,
             ``solver="sqp"``, ``intervention_tol=1e-4``.
 
@@ -68,8 +76,11 @@ class SafetyFilterWrapper(BaseParallelWrapper):
         filter: the :class:`~dnmpc_gym.controllers.SafetyFilter` in use.
     """
 
-    def __init__(self, env: Any, config: SafetyFilterConfig | None = None, **overrides: Any) -> None:
+    def __init__(
+        self, env: Any, config: SafetyFilterConfig | None = None, timing_in_infos: bool = False, **overrides: Any
+    ) -> None:
         super().__init__(env)
+        self.timing_in_infos = bool(timing_in_infos)
         self._config = config
         self._overrides = dict(overrides)
         self.filter = self._build()
@@ -112,8 +123,11 @@ class SafetyFilterWrapper(BaseParallelWrapper):
             self._set_overlays(base, state)
         obs, rewards, terminations, truncations, infos = self.env.step(applied)
         for a, info in infos.items():
-            if a in self.filter.last_info:
-                info["safety_filter"] = self.filter.last_info[a]
+            rep = self.filter.last_info.get(a)
+            if rep is not None:
+                if not self.timing_in_infos:
+                    rep = {k: v for k, v in rep.items() if k not in TIMING_KEYS}
+                info["safety_filter"] = rep
         return obs, rewards, terminations, truncations, infos
 
     # -- reporting ---------------------------------------------------------------

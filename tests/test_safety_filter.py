@@ -1,0 +1,224 @@
+"""Safety filter: PettingZoo API of the wrapper, pass-through, random actions kept safe, fallback chain."""
+
+from __future__ import annotations
+
+import functools
+
+import numpy as np
+import pytest
+from conftest import tiny_scenario
+from pettingzoo.test import parallel_api_test, parallel_seed_test
+
+from dnmpc_gym import scenarios
+from dnmpc_gym.controllers import DNMPC, SafetyFilter
+from dnmpc_gym.controllers.ocp import SolveResult
+from dnmpc_gym.envs import navigation_v0
+from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
+
+REPORT_KEYS = {"proposed", "applied", "intervened", "correction", "solver_status", "fallback_level"}
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return scenarios.paper()
+
+
+def _wrapped(scenario="paper", **kw):
+    return SafetyFilterWrapper(navigation_v0.parallel_env(scenario=scenario, **kw))
+
+
+def _far_scenario():
+    """Two single integrators 5 m apart in a 50 m workspace, u~ = 1 m/s: nothing is within reach of a period."""
+    return tiny_scenario([(0.0, 0.0), (5.0, 0.0)], [(0.0, 20.0), (5.0, 20.0)], radius=0.2, sensing_range=10.0,
+                         input_bound=1.0, workspace=((2.5, 0.0), 50.0))
+
+
+# -- PettingZoo API ------------------------------------------------------------------
+def test_wrapper_passes_parallel_api_test():
+    env = _wrapped(max_steps=40)
+    parallel_api_test(env, num_cycles=40)
+    assert env.observation_space("agent_0") is env.unwrapped.observation_space("agent_0")
+    assert env.action_space("agent_1") is env.unwrapped.action_space("agent_1")
+
+
+def test_wrapper_passes_parallel_seed_test():
+    parallel_seed_test(functools.partial(_wrapped, max_steps=30), num_cycles=30)
+    env = _wrapped(max_steps=2)
+    env.reset(seed=0)
+    _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+    assert REPORT_KEYS <= set(infos["agent_0"]["safety_filter"])
+    assert "solve_ms" not in infos["agent_0"]["safety_filter"]  # wall-clock: off by default
+
+
+def test_wrapper_reports_and_renders():
+    env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario="paper", render_mode="rgb_array"),
+                              timing_in_infos=True)
+    env.reset(seed=1)
+    for _ in range(3):
+        acts = {a: env.action_space(a).sample() for a in env.agents}
+        _, _, _, _, infos = env.step(acts)
+    for a in env.possible_agents:
+        rep = infos[a]["safety_filter"]
+        assert REPORT_KEYS | {"solve_ms", "filter_ms"} <= set(rep)
+        np.testing.assert_array_equal(rep["applied"], infos[a]["applied_action"])
+        assert rep["intervened"] == (rep["correction"] > 1e-4 * 15.0)
+    ov = env.unwrapped.render_overlays
+    assert set(ov["plans"]) == set(env.possible_agents) and len(ov["arrows"]) == 2 * len(env.possible_agents)
+    frame = env.render()
+    assert frame.ndim == 3 and frame.dtype == np.uint8
+    stats = env.episode_stats()
+    assert stats["agent_steps"] == 9 and 0.0 <= stats["intervention_rate"] <= 1.0
+    env.reset(seed=1)
+    assert env.episode_stats()["agent_steps"] == 0  # reset with the env
+    env.close()
+
+
+def test_wrapper_rebuilds_filter_for_a_new_scenario():
+    env = _wrapped(scenario=_far_scenario())
+    env.reset(seed=0)
+    old = env.filter
+    env.reset(seed=0, options={"scenario": _far_scenario()})
+    assert env.filter is not old and env.filter.scenario is env.unwrapped.scenario
+
+
+def test_bad_proposals_name_the_agent(paper):
+    sf = SafetyFilter(paper)
+    state = np.concatenate([np.concatenate([a.start for a in paper.agents]), [0.0]])
+    ok = {a: np.zeros(2) for a in paper.agent_names}
+    with pytest.raises(ValueError, match="agent_1 is not finite"):
+        sf.filter(state, 0.0, {**ok, "agent_1": np.array([np.nan, 0.0])})
+    with pytest.raises(ValueError, match="no proposed action for agent_2"):
+        sf.filter(state, 0.0, {k: v for k, v in ok.items() if k != "agent_2"})
+    with pytest.raises(ValueError, match="agent_0 has shape"):
+        sf.filter(state, 0.0, {**ok, "agent_0": np.zeros(3)})
+
+
+# -- pass-through ----------------------------------------------------------------------
+def test_any_action_far_from_every_constraint_passes_through():
+    sc = _far_scenario()
+    env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario=sc, disturbance="zero", max_steps=30))
+    env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    while env.agents:
+        acts = {a: rng.uniform(-1, 1, 2) / np.sqrt(2) for a in env.agents}  # inside the ball ||u|| <= 1
+        _, _, _, _, infos = env.step(acts)
+        for a in env.possible_agents:
+            rep = infos[a]["safety_filter"]
+            assert rep["solver_status"] == "pass_through"
+            assert not rep["intervened"] and rep["fallback_level"] == 0
+            np.testing.assert_allclose(rep["applied"], acts[a], atol=1e-6, rtol=0)
+    s = env.episode_stats()
+    assert s["interventions"] == 0 and s["pass_throughs"] == s["agent_steps"] == 60
+
+
+def test_dnmpc_first_input_passes_through(paper):
+    """DNMPC -> filter -> env: the DNMPC's own first input (with its plan) is applied unchanged."""
+    ctrl, sf = DNMPC(paper), SafetyFilter(paper)
+    env = navigation_v0.parallel_env(scenario=paper, terminate_on=None, max_steps=25)
+    env.reset(seed=0)
+    checked = 0
+    while env.agents:
+        proposed = ctrl.act(env.state(), env.t)
+        plans = {a: p.inputs for a, p in zip(paper.agent_names, ctrl.plans, strict=True)}
+        applied = sf.filter(env.state(), env.t, proposed, plans=plans)
+        for a in paper.agent_names:
+            if ctrl.last_info[a]["fallback_level"] == 0:  # a solved, verified DNMPC plan
+                np.testing.assert_allclose(applied[a], proposed[a], atol=1e-6, rtol=0)
+                assert not sf.last_info[a]["intervened"] and sf.last_info[a]["solver_status"] == "pass_through"
+                checked += 1
+        env.step(applied)
+    assert checked >= 60
+
+
+def test_infeasible_proposal_is_corrected(paper):
+    env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
+    env.reset(seed=0)
+    sf = SafetyFilter(paper)
+    # agent_1 backs away from its neighbour agent_0 at full speed: 1.5 m in one period breaks d = 2 m
+    proposed = {"agent_0": np.zeros(2), "agent_1": np.array([-15.0, 0.0]), "agent_2": np.zeros(2)}
+    applied = sf.filter(env.state(), env.t, proposed)
+    rep = sf.last_info["agent_1"]
+    assert rep["intervened"] and rep["correction"] > 1.0 and rep["fallback_level"] == 0
+    assert np.linalg.norm(applied["agent_1"]) <= 15.0 + 1e-6
+    _, _, _, _, infos = env.step(applied)
+    assert all(not infos[a]["violations"] for a in infos)
+    assert infos["agent_1"]["clearance"]["neighbours"] > 0
+
+
+# -- random actions are kept safe ------------------------------------------------------------
+def test_random_actions_filtered_have_no_violation(paper):
+    env = _wrapped(scenario=paper, terminate_on=None, max_steps=60)
+    total = {"violations": 0, "interventions": 0, "agent_steps": 0}
+    for ep in range(3):
+        env.reset(seed=ep)
+        while env.agents:
+            acts = {a: env.action_space(a).sample() for a in env.agents}
+            _, _, _, _, infos = env.step(acts)
+            total["violations"] += sum(len(infos[a]["violations"]) for a in infos)
+        s = env.episode_stats()
+        total["interventions"] += s["interventions"]
+        total["agent_steps"] += s["agent_steps"]
+    assert total["violations"] == 0
+    assert total["interventions"] > 0.3 * total["agent_steps"]  # the filter is doing the work
+
+
+def test_random_actions_unfiltered_violate(paper):
+    env = navigation_v0.parallel_env(scenario=paper, terminate_on=None, max_steps=60)
+    env.reset(seed=0)
+    violated = False
+    while env.agents:
+        _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+        violated = violated or any(infos[a]["violations"] for a in infos)
+    assert violated
+
+
+# -- fallback chain --------------------------------------------------------------------------
+def test_failed_projection_falls_back_to_previous_plan_then_stop(paper, monkeypatch):
+    env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
+    env.reset(seed=0)
+    sf = SafetyFilter(paper)
+    zeros = {a: np.zeros(2) for a in paper.agent_names}
+    forward = {**zeros, "agent_1": np.array([3.0, 0.0])}
+    env.step(sf.filter(env.state(), env.t, forward))  # a first plan for everyone
+    plan_1 = sf.plans[1].inputs.copy()
+    state, t = env.state(), env.t
+    infeasible = {**zeros, "agent_1": np.array([-15.0, 0.0])}  # needs a solve (see above)
+
+    ocp = sf.ocps[1]
+
+    def failing(p, warm):
+        return SolveResult(np.full_like(warm, np.nan), False, "forced failure", 0.1, 3)
+
+    monkeypatch.setattr(ocp, "solve", failing)
+    before = sf.stats()
+    applied = sf.filter(state, t, infeasible)
+    rep = sf.last_info["agent_1"]
+    assert rep["fallback_level"] == 1 and "forced failure" in rep["solver_status"] and rep["intervened"]
+    np.testing.assert_array_equal(applied["agent_1"], plan_1[1])  # the previous plan, shifted
+    np.testing.assert_array_equal(rep["applied"], plan_1[1])
+    after = sf.stats()
+    assert after["fallbacks"]["level_1"] == before["fallbacks"]["level_1"] + 1
+    assert after["failures"] == before["failures"] + 1
+
+    # the previous plan fails its check too: the stop
+    monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: False)
+    applied = sf.filter(state, t, infeasible)
+    rep = sf.last_info["agent_1"]
+    assert rep["fallback_level"] == 2
+    np.testing.assert_array_equal(applied["agent_1"], np.zeros(2))
+    assert sf.stats()["fallbacks"]["level_2"] == after["fallbacks"]["level_2"] + 1
+    assert not sf.plans[1].inputs.any()  # the published plan is the stop
+
+
+def test_failed_iterate_is_never_applied(paper, monkeypatch):
+    """A solve that fails is not used even when its iterate happens to be feasible (the DNMPC would use it)."""
+    env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
+    env.reset(seed=0)
+    sf = SafetyFilter(paper)
+    zeros = {a: np.zeros(2) for a in paper.agent_names}
+    ocp = sf.ocps[1]
+    feasible_but_failed = SolveResult(np.zeros((sf.K, 2)), False, "forced failure", 0.1, 3)
+    monkeypatch.setattr(ocp, "solve", lambda p, warm: feasible_but_failed)
+    # first period: no previous plan, so the chain goes straight to the stop
+    sf.filter(env.state(), env.t, {**zeros, "agent_1": np.array([-15.0, 0.0])})
+    assert sf.last_info["agent_1"]["fallback_level"] == 2
