@@ -24,9 +24,10 @@ mpe2 is ``simple_spread_v3.parallel_env(N=N, continuous_actions=True)`` with
 its default ``max_cycles=25``. Our scenarios: the paper's (N = 3) and
 ``scenarios.random(N, n_obstacles=2, seed=0)``.
 
-The two envs are timed in alternation, ``--repeats`` times each, and the
-median rate is reported, so load on the machine affects both alike. Nothing
-here passes or fails on time: it prints figures.
+The two envs are timed in alternation, ``--repeats`` times each, and the best
+rate of each is reported (``--stat median`` for the median), so load from
+other processes affects both alike and as little as possible. Nothing here
+passes or fails on time: it prints figures.
 """
 
 from __future__ import annotations
@@ -98,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
         "--accelerator", default="auto", choices=["auto", "numba", "numpy"], help="navigation_v0 geometry path"
     )
     parser.add_argument("--render", action="store_true", help="also time rgb_array frames")
+    parser.add_argument("--stat", default="best", choices=["best", "median"], help="statistic over the repeats")
     args = parser.parse_args(argv)
 
     from dnmpc_gym import scenarios
@@ -112,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
         f"python {platform.python_version()}, numpy {np.__version__}, casadi {casadi.__version__}, "
         f"pettingzoo {pettingzoo.__version__}; navigation_v0 geometry path: {path}"
     )
-    print(f"{args.repeats} alternating timings of {args.steps} steps each, median steps/s\n")
+    print(f"{args.repeats} alternating timings of {args.steps} steps each, {args.stat} steps/s\n")
+    stat = max if args.stat == "best" else statistics.median
     rows = []
     for n in args.n:
         cases = [("paper", scenarios.paper())] if n == 3 else []
@@ -134,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
                 for k, e in envs.items():
                     rates[k].append(_rate(e, banks[k], args.steps, r))
                 rates["mpe2"].append(_rate(mpe, mpe_bank, args.steps, r))
-            med = {k: statistics.median(v) for k, v in rates.items()}
+            med = {k: stat(v) for k, v in rates.items()}
             rows.append((n, label, med))
     print(f"{'N':>3}  {'navigation_v0 scenario':<26} {'ours default':>13} {'ours no-term':>13} "
           f"{'mpe2 spread':>12} {'ratio default':>14} {'ratio no-term':>14}")
