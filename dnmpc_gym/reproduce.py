@@ -134,7 +134,6 @@ def run_closed_loop(
 
 def summarise(scenario: Scenario, run: dict[str, Any], controller: Any) -> dict[str, Any]:
     """The results.json content for a run."""
-    names = scenario.agent_names
     final = run["states"][-1]
     env = run["env"]
     per_agent = env.sim.split(final) if hasattr(env.sim, "split") else None

@@ -221,7 +221,7 @@ class Guidance:
             [cfg.speed if cfg.speed is not None else 0.25 * a.input_bound for a in scenario.agents]
         )
         self.waypoints = []
-        for i, a in enumerate(scenario.agents):
+        for _i, a in enumerate(scenario.agents):
             self.waypoints.append(
                 shortest_path(
                     a.position, a.goal_position, cs.obstacle_centres, cs.obstacle_radii + a.radius + scenario.margin,

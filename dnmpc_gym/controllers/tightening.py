@@ -190,7 +190,7 @@ def certificate(
             ],
         }
     a2 = []
-    for i, a in enumerate(scenario.agents):
+    for a in scenario.agents:
         need = max([a.radius + b.radius for b in scenario.agents if b is not a]
                    + [a.radius + float(r) for r in cs.obstacle_radii])
         a2.append({"agent": a.name, "d": a.sensing_range, "required_more_than": need,
