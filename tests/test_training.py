@@ -52,6 +52,19 @@ def test_train_saves_a_model_that_evaluate_loads_and_scores(tmp_path) -> None:
     assert [e["seed"] for e in eps] == [3, 4]
     for f in ("summary.md", "summary.csv", "rates.png", "trajectories_paper.png", "learning_curves.png"):
         assert (out / f).exists(), f
+    # a second evaluation merges into one table without re-running
+    out2 = tmp_path / "eval2"
+    assert main(["evaluate", "--policies", "greedy", "--scenarios", "random", "--episodes", "2", "--seed", "3",
+                 "--out", str(out2), "--env-config", json.dumps({"max_steps": 3}), "--no-plots"]) == 0
+    merged = tmp_path / "merged"
+    assert main(["evaluate", "--merge", f"{out},{out2}", "--out", str(merged)]) == 0
+    mres = json.loads((merged / "results.json").read_text())
+    assert [(r["scenario"], r["policy"]) for r in mres["summary"]] == [
+        ("paper", f"ppo:{run}"), ("paper", "random"), ("paper", "greedy"), ("random", "greedy")]
+    assert mres["summary"][0]["summary"]["success"] == ppo["success"]
+    assert (merged / "trajectories_random.png").exists() and (merged / "summary.md").exists()
+    with pytest.raises(ValueError, match="in both"):
+        main(["evaluate", "--merge", f"{out},{out}", "--out", str(tmp_path / "bad")])
     # a checkpoint loads as a policy too (with its own VecNormalize statistics)
     pol = SB3Policy(ckpt[0])
     from dnmpc_gym.envs import navigation_v0

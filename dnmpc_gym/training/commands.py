@@ -110,8 +110,10 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     d.set_defaults(func=_demos)
 
     e = sub.add_parser("evaluate", help="compare policies on the same seeded episodes")
-    e.add_argument("--policies", required=True,
+    e.add_argument("--policies", default=None,
                    help="comma list: dnmpc, random, greedy, ppo:PATH, sac:PATH, each optionally filter:...")
+    e.add_argument("--merge", default=None, metavar="DIRS",
+                   help="instead of running: re-tabulate these comma-separated evaluate outputs into --out")
     e.add_argument("--scenarios", default="paper", help="comma list: paper, random, X.json")
     e.add_argument("--episodes", type=int, default=100)
     e.add_argument("--seed", type=int, default=0)
@@ -192,8 +194,14 @@ def _demos(args: argparse.Namespace) -> int:
 
 
 def _evaluate(args: argparse.Namespace) -> int:
-    from dnmpc_gym.training.evaluate import evaluate, parse_policies
+    from dnmpc_gym.training.evaluate import evaluate, merge_results, parse_policies
 
+    if args.merge:
+        merge_results([d for d in args.merge.split(",") if d], args.out, plots=not args.no_plots)
+        print(Path(args.out, "summary.md").read_text())
+        return 0
+    if not args.policies:
+        raise SystemExit("evaluate: --policies (or --merge) is required")
     env_kwargs = dict(args.env_config)
     if args.disturbance:
         env_kwargs["disturbance"] = args.disturbance

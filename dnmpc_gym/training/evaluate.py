@@ -57,7 +57,7 @@ from dnmpc_gym.training.policies import Timed, make_policy
 from dnmpc_gym.training.stats import mean_summary, rate_summary
 from dnmpc_gym.training.wrappers import correction_norm
 
-__all__ = ["evaluate", "run_episode", "summarise", "RATE_METRICS", "MEAN_METRICS", "write_tables",
+__all__ = ["evaluate", "merge_results", "run_episode", "summarise", "RATE_METRICS", "MEAN_METRICS", "write_tables",
            "parse_policies"]
 
 SPECS = ("agents", "neighbours", "obstacles", "boundary")
@@ -292,26 +292,83 @@ def evaluate(
         "episodes": all_episodes,
     }
     (out / "results.json").write_text(json.dumps(_jsonable(result), indent=1))
+    (out / "trajectories.json").write_text(json.dumps(_jsonable(trajectories)))
     if plots:
-        from dnmpc_gym.training import plots as P
-
-        P.plot_rates(rows, out / "rates.png")
-        for scenario, trajs in trajectories.items():
-            P.plot_trajectories(trajs, out / f"trajectories_{scenario}.png", title=scenario)
-        runs = {}
-        for spec in policies:
-            inner = spec.split("filter:", 1)[-1]
-            kind, _, path = inner.partition(":")
-            if kind in ("ppo", "sac") and path:
-                p = Path(path)
-                run_dir = p if p.is_dir() else p.parent
-                if run_dir.name == "checkpoints":
-                    run_dir = run_dir.parent
-                if (run_dir / "episodes.csv").exists():
-                    runs[inner] = run_dir
-        if runs:
-            P.plot_learning_curves(runs, out / "learning_curves.png")
+        _plots(rows, trajectories, policies, out)
     return result
+
+
+def _plots(rows: list[dict[str, Any]], trajectories: dict[str, dict[str, Any]], policies: list[str],
+           out: Path) -> None:
+    from dnmpc_gym.training import plots as P
+
+    P.plot_rates(rows, out / "rates.png")
+    for scenario, trajs in trajectories.items():
+        if trajs:
+            P.plot_trajectories(trajs, out / f"trajectories_{scenario}.png", title=scenario)
+    runs = {}
+    for spec in policies:
+        inner = spec.split("filter:", 1)[-1]
+        kind, _, path = inner.partition(":")
+        if kind in ("ppo", "sac") and path:
+            p = Path(path)
+            run_dir = p if p.is_dir() else p.parent
+            if run_dir.name == "checkpoints":
+                run_dir = run_dir.parent
+            if (run_dir / "episodes.csv").exists():
+                runs[inner] = run_dir
+    if runs:
+        P.plot_learning_curves(runs, out / "learning_curves.png")
+
+
+def merge_results(dirs: list[str | Path], out: str | Path, plots: bool = True) -> dict[str, Any]:
+    """Re-tabulate several ``evaluate`` output directories as one (no episode is re-run).
+
+    Episodes are grouped by (scenario, policy) in the order first seen; a
+    (scenario, policy) pair present in two directories is an error (the
+    episodes would not be the same seeded set).
+    """
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    results = [json.loads((Path(d) / "results.json").read_text()) for d in dirs]
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    origin: dict[tuple[str, str], str] = {}
+    rows_by_key: dict[tuple[str, str], dict[str, Any]] = {}
+    trajectories: dict[str, dict[str, Any]] = {}
+    for d, res in zip(dirs, results, strict=True):
+        for row in res["summary"]:
+            key = (row["scenario"], row["policy"])
+            if key in origin:
+                raise ValueError(f"{key} is in both {origin[key]} and {d}")
+            origin[key] = str(d)
+            rows_by_key[key] = row
+            groups[key] = []
+        for ep in res["episodes"]:
+            groups[(ep["scenario"], ep["policy"])].append(
+                {k: (math.nan if v is None else v) for k, v in ep.items()})
+        tpath = Path(d) / "trajectories.json"
+        if tpath.exists():
+            for scenario, trajs in json.loads(tpath.read_text()).items():
+                trajectories.setdefault(scenario, {}).update(trajs)
+    seed = int(results[0]["config"]["seed"])
+    rows = []
+    for key, eps in groups.items():
+        row = dict(rows_by_key[key])
+        row["summary"] = summarise(eps, seed=seed)
+        row["source"] = origin[key]
+        rows.append(row)
+    configs = [r["config"] for r in results]
+    note = (f"Merged from {', '.join(str(d) for d in dirs)}; episodes `env.reset(seed={seed} + i)`, "
+            f"i < {max(r['episodes'] for r in rows)}, identical for every policy of a scenario.")
+    write_tables(rows, out, header_note=note)
+    merged = {"config": {"merged_from": [str(d) for d in dirs], "configs": configs},
+              "ci_method": results[0]["ci_method"], "summary": rows,
+              "episodes": [e for res in results for e in res["episodes"]]}
+    (out / "results.json").write_text(json.dumps(_jsonable(merged), indent=1))
+    (out / "trajectories.json").write_text(json.dumps(_jsonable(trajectories)))
+    if plots:
+        _plots(rows, trajectories, [r["policy"] for r in rows], out)
+    return merged
 
 
 def _jsonable(obj: Any) -> Any:
