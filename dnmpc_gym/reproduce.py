@@ -48,7 +48,7 @@ PAPER_DEVIATIONS = {
     "deadlocks in front of the 0.48 m gap (SPEC 4.6)",
     "inter_sample_safety": "constraints held at 10 points of the applied interval (the env's "
     "sub-steps) and 2 of each later one; the paper holds them at the samples only (SPEC 4.5)",
-    "unseen_agents": "displacement over one period bounded by ~0.41 m while some agent is out "
+    "unseen_agents": "displacement over one period bounded by 0.48 m while some agent is out "
     "of range (one period at u~ = 15 moves 1.5 m, more than d - r_i - r_j = 1 m)",
     "weights": "D_3 drawn from numpy default_rng(seed) and symmetrised",
 }
