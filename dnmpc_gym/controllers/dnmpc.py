@@ -46,6 +46,7 @@ Fig. 3) or concurrently:
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -63,6 +64,8 @@ from dnmpc_gym.controllers.tightening import (
 )
 from dnmpc_gym.disturbances import make_disturbance
 from dnmpc_gym.scenario import Scenario
+
+_log = logging.getLogger(__name__)
 
 __all__ = ["DNMPC", "DNMPCConfig", "Plan"]
 
@@ -325,8 +328,7 @@ class _Coordinator:
         inputs = res.inputs
         if not res.success:
             self.failures += 1
-            if getattr(self, "debug", False):
-                print(f"t={t:.2f} {a.name} failed: {res.status} iters={res.iterations}")
+            _log.debug("t=%.2f s %s: solve failed (%s, %d iterations)", t, a.name, res.status, res.iterations)
             prev = self._prev_inputs.get(i)
             if prev is not None and ocp.is_feasible(prev, p):
                 inputs, level = prev, 1
