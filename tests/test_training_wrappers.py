@@ -94,3 +94,51 @@ def test_correction_norm() -> None:
     assert correction_norm({"correction": [3.0, 4.0]}) == pytest.approx(5.0)
     assert correction_norm({"correction": 2.5}) == pytest.approx(2.5)
     assert correction_norm({"applied": [1.0, 1.0], "proposed": [1.0, 0.0]}) == pytest.approx(1.0)
+
+
+class _FakeNav:
+    """Minimal stand-in for navigation_v0: one agent arrives at step 2, team success at step 3."""
+
+    possible_agents = ["a", "b"]
+    violation_penalty = 0.0
+    max_steps = 10
+
+    def __init__(self) -> None:
+        import gymnasium
+
+        self._space = gymnasium.spaces.Box(-1, 1, (2,))
+        self.unwrapped = self
+        self.metadata = {}
+        self.render_mode = None
+
+    def action_space(self, agent):
+        return self._space
+
+    def reset(self, seed=None, options=None):
+        self.steps = 0
+        self.agents = list(self.possible_agents)
+        return {a: 0 for a in self.agents}, {a: {"position_error": 1.0} for a in self.agents}
+
+    def step(self, actions):
+        self.steps += 1
+        arrived = {"a": self.steps >= 2, "b": self.steps >= 3}
+        success = self.steps >= 3
+        infos = {a: {"position_error": 1.0, "arrived": arrived[a], "success": success, "violations": []}
+                 for a in self.possible_agents}
+        done = dict.fromkeys(self.possible_agents, success)
+        return ({a: 0 for a in self.agents}, dict.fromkeys(self.possible_agents, 0.0), done,
+                dict.fromkeys(self.possible_agents, False), infos)
+
+
+def test_success_pays_the_arrival_bonus_it_forgoes() -> None:
+    env = TrainingReward(_FakeNav(), progress=0.0, mpc_coef=0.0, success_bonus=10.0, arrival_bonus=0.5,
+                         progress_metric="euclidean")
+    env.reset()
+    r1 = env.step({})[1]
+    r2 = env.step({})[1]
+    r3 = env.step({})[1]
+    assert r1 == {"a": 0.0, "b": 0.0}
+    assert r2 == {"a": 0.5, "b": 0.0}
+    # step 3 of 10: both arrived (0.5 each) + success 10 + 0.5 x 7 steps left
+    assert r3["a"] == pytest.approx(0.5 + 10.0 + 0.5 * 7)
+    assert r3["b"] == pytest.approx(r3["a"])

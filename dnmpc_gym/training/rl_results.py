@@ -1,0 +1,96 @@
+"""The RL results of RESULTS.md in one command: ``python -m dnmpc_gym.training.rl_results``.
+
+Runs, in order, the ``dnmpc-gym`` commands listed in :data:`STEPS` (printing
+each before it runs) and writes everything under ``runs/`` (models, demos;
+gitignored) and ``results/rl/`` (tables, JSON, figures). About 75 minutes on
+the 2-core reference machine: the paper PPO run has a 29-minute budget, the
+two random-scenario runs 8 minutes each, the evaluations the rest.
+
+``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
+the commands only. Every step is an ordinary CLI call, so any of them can be
+rerun by hand.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shlex
+import time
+
+__all__ = ["STEPS", "main"]
+
+_BALL = json.dumps({"disturbance": "ball"})
+#: evaluation seeds start here: disjoint from the demo seeds (0-59, 1000-1059)
+#: and from the training copies' first resets (0 .. n_envs - 1).
+EVAL_SEED = "10000"
+
+STEPS: list[tuple[str, list[str]]] = [
+    # -- paper scenario: DNMPC demos -> BC -> PPO (the 30-minute run) -------------------------
+    ("demos_paper", ["demos", "--scenario", "paper", "--episodes", "60", "--out", "runs/demos_paper.npz",
+                     "--env-config", _BALL, "--action-noise", "0.1", "--only-success", "--seed", "0"]),
+    ("train_paper", ["train", "--algo", "ppo", "--scenario", "paper", "--init", "bc:runs/demos_paper.npz",
+                     "--bc-epochs", "50", "--bc-log-std", "-2.5", "--env-config", _BALL,
+                     "--timesteps", "20000000", "--max-minutes", "29", "--seed", "0", "--out", "runs/ppo_paper"]),
+    ("eval_paper_a", ["evaluate", "--policies", "ppo:runs/ppo_paper,dnmpc,random", "--scenarios", "paper",
+                      "--episodes", "100", "--seed", EVAL_SEED, "--out", "results/rl/paper_a"]),
+    ("eval_paper_b", ["evaluate", "--policies", "filter:ppo:runs/ppo_paper,filter:random", "--scenarios", "paper",
+                      "--episodes", "100", "--seed", EVAL_SEED, "--out", "results/rl/paper_b"]),
+    ("merge_paper", ["evaluate", "--merge", "results/rl/paper_a,results/rl/paper_b", "--out", "results/rl/paper"]),
+    ("eval_ball_a", ["evaluate", "--policies", "ppo:runs/ppo_paper,dnmpc,random", "--scenarios", "paper",
+                     "--disturbance", "ball", "--episodes", "100", "--seed", EVAL_SEED,
+                     "--out", "results/rl/paper_ball_a"]),
+    ("eval_ball_b", ["evaluate", "--policies", "filter:ppo:runs/ppo_paper,filter:random", "--scenarios", "paper",
+                     "--disturbance", "ball", "--episodes", "100", "--seed", EVAL_SEED,
+                     "--out", "results/rl/paper_ball_b"]),
+    ("merge_ball", ["evaluate", "--merge", "results/rl/paper_ball_a,results/rl/paper_ball_b",
+                    "--out", "results/rl/paper_ball"]),
+    # -- random scenarios (N = 3): filter in the loop, BC vs from scratch ------------------------
+    ("demos_random", ["demos", "--scenario", "random", "--episodes", "60", "--out", "runs/demos_random.npz",
+                      "--action-noise", "0.1", "--only-success", "--seed", "1000"]),
+    ("train_random_scratch", ["train", "--algo", "ppo", "--scenario", "random", "--safety-filter",
+                              "--correction-penalty", "0.5", "--timesteps", "20000000", "--max-minutes", "8",
+                              "--seed", "0", "--out", "runs/ppo_random_filter"]),
+    ("train_random_bc", ["train", "--algo", "ppo", "--scenario", "random", "--safety-filter",
+                         "--correction-penalty", "0.5", "--init", "bc:runs/demos_random.npz", "--bc-epochs", "50",
+                         "--bc-log-std", "-2.5", "--timesteps", "20000000", "--max-minutes", "8", "--seed", "0",
+                         "--out", "runs/ppo_random_filter_bc"]),
+    ("curves_random", ["curves", "--runs", "scratch=runs/ppo_random_filter,BC=runs/ppo_random_filter_bc",
+                       "--window", "50", "--out", "results/rl/random_bc_vs_scratch.png"]),
+    ("eval_random_a", ["evaluate", "--policies", "ppo:runs/ppo_random_filter,ppo:runs/ppo_random_filter_bc,dnmpc,random",
+                       "--scenarios", "random", "--episodes", "100", "--seed", EVAL_SEED,
+                       "--out", "results/rl/random_a"]),
+    ("eval_random_b", ["evaluate", "--policies", "filter:ppo:runs/ppo_random_filter,filter:ppo:runs/ppo_random_filter_bc",
+                       "--scenarios", "random", "--episodes", "100", "--seed", EVAL_SEED,
+                       "--out", "results/rl/random_b"]),
+    ("merge_random", ["evaluate", "--merge", "results/rl/random_a,results/rl/random_b", "--out", "results/rl/random"]),
+]
+
+
+def main(argv: list[str] | None = None) -> int:
+    from dnmpc_gym.cli import main as cli
+
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--only", default=None, help="comma list of step names")
+    p.add_argument("--dry-run", action="store_true")
+    args = p.parse_args(argv)
+    names = set(args.only.split(",")) if args.only else None
+    unknown = (names or set()) - {n for n, _ in STEPS}
+    if unknown:
+        raise SystemExit(f"unknown steps {sorted(unknown)}; steps: {[n for n, _ in STEPS]}")
+    for name, step in STEPS:
+        if names is not None and name not in names:
+            continue
+        print(f"# {name}\ndnmpc-gym {shlex.join(step)}", flush=True)
+        if args.dry_run:
+            continue
+        t0 = time.time()
+        rc = cli(list(step))
+        print(f"# {name}: exit {rc}, {time.time() - t0:.0f} s", flush=True)
+        if rc:
+            return rc
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
