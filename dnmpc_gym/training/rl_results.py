@@ -36,7 +36,10 @@ STEPS: list[tuple[str, list[str]]] = [
                       "--episodes", "100", "--seed", EVAL_SEED, "--out", "results/rl/paper_a"]),
     ("eval_paper_b", ["evaluate", "--policies", "filter:ppo:runs/ppo_paper,filter:random", "--scenarios", "paper",
                       "--episodes", "100", "--seed", EVAL_SEED, "--out", "results/rl/paper_b"]),
-    ("merge_paper", ["evaluate", "--merge", "results/rl/paper_a,results/rl/paper_b", "--out", "results/rl/paper"]),
+    ("eval_paper_c", ["evaluate", "--policies", "filter:dnmpc", "--scenarios", "paper",
+                      "--episodes", "100", "--seed", EVAL_SEED, "--out", "results/rl/paper_c"]),
+    ("merge_paper", ["evaluate", "--merge", "results/rl/paper_a,results/rl/paper_b,results/rl/paper_c",
+                     "--out", "results/rl/paper"]),
     ("eval_ball_a", ["evaluate", "--policies", "ppo:runs/ppo_paper,dnmpc,random", "--scenarios", "paper",
                      "--disturbance", "ball", "--episodes", "100", "--seed", EVAL_SEED,
                      "--out", "results/rl/paper_ball_a"]),
@@ -60,10 +63,14 @@ STEPS: list[tuple[str, list[str]]] = [
     ("eval_random_a", ["evaluate", "--policies", "ppo:runs/ppo_random_filter,ppo:runs/ppo_random_filter_bc,dnmpc,random",
                        "--scenarios", "random", "--episodes", "100", "--seed", EVAL_SEED,
                        "--out", "results/rl/random_a"]),
-    ("eval_random_b", ["evaluate", "--policies", "filter:ppo:runs/ppo_random_filter,filter:ppo:runs/ppo_random_filter_bc",
+    ("eval_random_b", ["evaluate", "--policies", "filter:ppo:runs/ppo_random_filter",
                        "--scenarios", "random", "--episodes", "100", "--seed", EVAL_SEED,
                        "--out", "results/rl/random_b"]),
-    ("merge_random", ["evaluate", "--merge", "results/rl/random_a,results/rl/random_b", "--out", "results/rl/random"]),
+    ("eval_random_c", ["evaluate", "--policies", "filter:ppo:runs/ppo_random_filter_bc",
+                       "--scenarios", "random", "--episodes", "100", "--seed", EVAL_SEED,
+                       "--out", "results/rl/random_c"]),
+    ("merge_random", ["evaluate", "--merge", "results/rl/random_a,results/rl/random_b,results/rl/random_c",
+                      "--out", "results/rl/random"]),
 ]
 
 
