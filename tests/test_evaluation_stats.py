@@ -75,7 +75,8 @@ def _episode(success: float, violated_spec: str | None, ret: float, cost: float,
         ep["violated"] = 1.0
         ep[f"violated_{violated_spec}"] = 1.0
     ep.update({"return": ret, "mpc_cost": cost, "time_to_goal": t_goal, "interventions": math.nan,
-               "correction": math.nan, "compute_ms": 1.0, "length": 10, "min_clearance": 0.2})
+               "correction": math.nan, "compute_ms": 1.0, "length": 10, "min_clearance": 0.2,
+               "final_position_error": 0.05 if success else 2.0})
     return ep
 
 
@@ -89,6 +90,7 @@ def test_summarise_and_tables_known_answers(tmp_path) -> None:
     assert s["violated_agents"]["value"] == 0.0 and s["violated_agents"]["high"] > 0.0
     assert s["return"]["value"] == pytest.approx(-54.0)
     assert s["mpc_cost"]["value"] == pytest.approx(14.0)
+    assert s["final_position_error"]["value"] == pytest.approx(0.6 * 0.05 + 0.4 * 2.0)
     assert s["time_to_goal"] == {"value": 4.0, "low": 4.0, "high": 4.0, "n": 6}
     assert math.isnan(s["interventions"]["value"])
     assert set(s) == set(RATE_METRICS) | set(MEAN_METRICS)

@@ -9,26 +9,27 @@ shaping). ``filter:NAME`` runs ``NAME`` inside ``SafetyFilterWrapper``.
 
 Per-episode metrics (``episodes`` in ``results.json``):
 
-==================  =========================================================
-success             every agent within ``goal_tolerance`` of its goal (0/1)
-violated            any spec violated by any agent during the episode (0/1)
-violated_<spec>     the same per spec: agents, neighbours, obstacles, boundary
-return              sum over agents and steps of the env reward (m^2 s units
-                    of F h, minus ``violation_penalty`` per violating agent-step)
-mpc_cost            sum over agents and steps of ``F_i(e_i, u_i) h``, the
-                    DNMPC's cost = -return without the penalties. A policy
-                    that crashes early stops paying, so compare costs only
-                    between policies with equal violation rates
-time_to_goal        seconds until success (successful episodes only)
-interventions       fraction of agent-steps the filter changed the action
-correction          mean ``||u_applied - u_proposed||`` per agent-step (env units)
-compute_ms          policy wall time + filter solve time per env step (ms);
-                    the filter's time is the sum over agents of
-                    ``safety_filter["solve_ms"]`` (or the wrapped step's wall
-                    time if the filter does not report it)
-length              env steps
-min_clearance       smallest signed clearance over the episode, any spec (m)
-==================  =========================================================
+======================  =========================================================
+success                 every agent within ``goal_tolerance`` of its goal (0/1)
+violated                any spec violated by any agent during the episode (0/1)
+violated_<spec>         the same per spec: agents, neighbours, obstacles, boundary
+return                  sum over agents and steps of the env reward (m^2 s units
+                        of F h, minus ``violation_penalty`` per violating agent-step)
+mpc_cost                sum over agents and steps of ``F_i(e_i, u_i) h``, the
+                        DNMPC's cost = -return without the penalties. A policy
+                        that crashes early stops paying, so compare costs only
+                        between policies with equal violation rates
+time_to_goal            seconds until success (successful episodes only)
+interventions           fraction of agent-steps the filter changed the action
+correction              mean ``||u_applied - u_proposed||`` per agent-step (env units)
+compute_ms              policy wall time + filter solve time per env step (ms);
+                        the filter's time is the sum over agents of
+                        ``safety_filter["solve_ms"]`` (or the wrapped step's wall
+                        time if the filter does not report it)
+final_position_error    mean over agents of the distance to the goal at the end (m)
+length                  env steps
+min_clearance           smallest signed clearance over the episode, any spec (m)
+======================  =========================================================
 
 Summary (``summary.md`` / ``summary.csv`` / ``results.json``): rates with
 Wilson 95 % intervals, means with BCa bootstrap 95 % intervals (see
@@ -62,13 +63,13 @@ __all__ = ["evaluate", "merge_results", "run_episode", "summarise", "RATE_METRIC
 
 SPECS = ("agents", "neighbours", "obstacles", "boundary")
 RATE_METRICS = ("success", "violated", *(f"violated_{s}" for s in SPECS))
-MEAN_METRICS = ("return", "mpc_cost", "time_to_goal", "interventions", "correction", "compute_ms",
-                "length", "min_clearance")
+MEAN_METRICS = ("return", "mpc_cost", "time_to_goal", "final_position_error", "interventions", "correction",
+                "compute_ms", "length", "min_clearance")
 _LABELS = {
     "success": "success", "violated": "violation (any)", "violated_agents": "viol. agents",
     "violated_neighbours": "viol. connectivity", "violated_obstacles": "viol. obstacles",
     "violated_boundary": "viol. boundary", "return": "return", "mpc_cost": "MPC cost",
-    "time_to_goal": "time to goal (s)", "interventions": "filter interventions",
+    "time_to_goal": "time to goal (s)", "final_position_error": "final dist. (m)", "interventions": "filter interventions",
     "correction": "mean correction", "compute_ms": "compute / step (ms)", "length": "steps",
     "min_clearance": "min clearance (m)",
 }
@@ -213,8 +214,8 @@ def write_tables(rows: list[dict[str, Any]], out: Path, header_note: str = "") -
                 vals += [s["value"], s["low"], s["high"]]
             w.writerow([r["scenario"], r["policy"], r["episodes"], *vals])
     shown = ["success", "violated", "violated_agents", "violated_neighbours", "violated_obstacles",
-             "violated_boundary", "return", "mpc_cost", "time_to_goal", "interventions", "correction",
-             "compute_ms"]
+             "violated_boundary", "return", "mpc_cost", "time_to_goal", "final_position_error", "interventions",
+             "correction", "compute_ms"]
     lines = []
     if header_note:
         lines += [header_note, ""]

@@ -118,22 +118,28 @@ def rolling(x: np.ndarray, window: int) -> np.ndarray:
 
 def plot_learning_curves(runs: dict[str, str | Path], path: str | Path, window: int = 200,
                          x: str = "timesteps") -> Path:
-    """Rolling success rate, violation rate, return and episode length vs SB3 timesteps.
+    """Rolling success and violation rates, return, MPC cost, episode length (and filter
+    interventions, if any) vs SB3 timesteps.
 
     ``runs`` maps a label to a run directory holding ``episodes.csv``. The
     rolling window is in episodes (all env copies pooled).
     """
+    datas = {label: read_episodes(run) for label, run in runs.items()}
     panels = [("success", "success rate"), ("violated", "violation rate"),
-              ("return", "training return (per agent)"), ("length", "episode length (steps)")]
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.2))
-    for label, run in runs.items():
-        data = read_episodes(run)
+              ("return", "training return (per agent)"), ("mpc_cost", "MPC cost (team sum F h)"),
+              ("length", "episode length (steps)")]
+    if any(d and np.any(d.get("interventions", 0) > 0) for d in datas.values()):
+        panels.append(("interventions", "filter intervention rate"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2))
+    for label, data in datas.items():
         if not data:
             continue
         xs = data[x]
         for ax, (key, _) in zip(axes, panels, strict=True):
             ax.plot(xs, rolling(data[key], window), label=_short(label), lw=1.2)
-    for ax, (_, name) in zip(axes, panels, strict=True):
+    for ax, (key, name) in zip(axes, panels, strict=True):
+        if key in ("success", "violated", "interventions"):
+            ax.set_ylim(-0.03, 1.03)
         ax.set_title(name, fontsize=10)
         ax.set_xlabel("SB3 timesteps (agent-steps)")
         ax.tick_params(labelsize=7)
