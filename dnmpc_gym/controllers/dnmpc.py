@@ -232,7 +232,7 @@ class _Coordinator:
         self.slot_overflows = 0
         self.last_info: dict[str, dict[str, Any]] = {}
         for o in self.ocps:
-            o._lam = None
+            o.reset_memory()  # fresh solver state: an episode does not depend on the ones before it
 
     # -- helpers -----------------------------------------------------------
     def split_state(self, state: np.ndarray) -> list[np.ndarray]:

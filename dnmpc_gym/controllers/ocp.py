@@ -224,7 +224,8 @@ class AgentOCP:
         if solver == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.max_iter": 200,
                     "ipopt.tol": 1e-6, "ipopt.warm_start_init_point": "yes"}
-            self.solver = ca.nlpsol(f"fhocp_{agent.name}", "ipopt", nlp, {**opts, **(solver_options or {})})
+            self._plugin, self._opts = "ipopt", {**opts, **(solver_options or {})}
+            self.solver = ca.nlpsol(f"fhocp_{agent.name}", "ipopt", nlp, self._opts)
         elif solver == "sqp":
             opts = {
                 "qpsol": "qpoases",
@@ -239,8 +240,9 @@ class AgentOCP:
                 "tol_pr": 1e-6,
                 "max_iter": max_iter,
             }
+            self._plugin, self._opts = "sqpmethod", {**opts, **(solver_options or {})}
             with quiet_stdout():  # qpOASES' licence banner
-                self.solver = ca.nlpsol(f"fhocp_{agent.name}", "sqpmethod", nlp, {**opts, **(solver_options or {})})
+                self.solver = ca.nlpsol(f"fhocp_{agent.name}", "sqpmethod", nlp, self._opts)
         else:
             raise ValueError(f"solver must be 'sqp' or 'ipopt', got {solver!r}")
         self.build_s = time.perf_counter() - t0
@@ -253,6 +255,7 @@ class AgentOCP:
         self.lbg = np.zeros(self.n_g)
         self.ubg = np.full(self.n_g, np.inf)
         self._lam = None
+        self._retired: list[Any] = []
 
     # -- parameters ------------------------------------------------------
     def params(
@@ -319,9 +322,37 @@ class AgentOCP:
 
     def __getstate__(self) -> dict:  # the buffers hold raw pointers
         state = self.__dict__.copy()
-        for key in ("_in", "_out", "_buf", "_ev", "_tin", "_tout", "_tbuf", "_tev"):
+        for key in ("_in", "_out", "_buf", "_ev", "_tin", "_tout", "_tbuf", "_tev", "_retired"):
             state.pop(key, None)
         return state
+
+    #: retired solver memories kept before the solver is rebuilt (about 0.1 MB each).
+    MAX_RETIRED = 32
+
+    def reset_memory(self) -> None:
+        """Make the next solve start from a fresh solver memory.
+
+        sqpmethod's qpOASES hot-starts every QP from the state the previous
+        solve left in the same memory. After some failed solves that state is
+        broken and every later solve fails too (measured: the safety filter
+        on the paper scenario, one solver object reused for 22 episodes,
+        fallbacks grew from ~10 to ~150 per episode; a fresh memory solved
+        the same problems). :meth:`solve` calls this after every failure, the
+        coordinators on ``reset()`` (so an episode does not depend on the
+        ones before it). CasADi hands a released memory out again as it is,
+        so retired memories are kept alive, and the solver is rebuilt from its
+        own NLP (``solver.oracle()``) once ``MAX_RETIRED`` have piled up.
+        """
+        retired = self.__dict__.setdefault("_retired", [])
+        if "_buf" in self.__dict__:
+            retired.append((self._buf, self._ev))
+        for key in ("_in", "_out", "_buf", "_ev", "_tin", "_tout", "_tbuf", "_tev"):
+            self.__dict__.pop(key, None)
+        self._lam = None
+        if len(retired) >= self.MAX_RETIRED:
+            with quiet_stdout():
+                self.solver = ca.nlpsol(self.solver.name(), self._plugin, self.solver.oracle(), self._opts)
+            retired.clear()  # released into the old solver's pool, which goes with it
 
     def solve(self, p: np.ndarray, warm: np.ndarray) -> SolveResult:
         """Solve for parameters ``p`` from the warm start ``warm`` ``(K, m)``."""
@@ -354,4 +385,6 @@ class AgentOCP:
         elif ok and not self._rows_hold(out["g"], tol=1e-6):
             ok, status = False, f"infeasible iterate ({status})"  # never apply an unchecked iterate
         self._lam = lam if ok else None
+        if not ok:
+            self.reset_memory()  # a failed solve can leave qpOASES' hot-start state broken
         return SolveResult(inputs, ok, status, ms, int(stats.get("iter_count", -1)), lam)
