@@ -222,3 +222,44 @@ def test_failed_iterate_is_never_applied(paper, monkeypatch):
     # first period: no previous plan, so the chain goes straight to the stop
     sf.filter(env.state(), env.t, {**zeros, "agent_1": np.array([-15.0, 0.0])})
     assert sf.last_info["agent_1"]["fallback_level"] == 2
+
+
+# -- solver state -------------------------------------------------------------------------
+def _episode_actions(env, seed):
+    env.reset(seed=seed)
+    out = []
+    while env.agents:
+        _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+        out.append(np.concatenate([infos[a]["safety_filter"]["applied"] for a in env.possible_agents]))
+    return np.array(out)
+
+
+def test_an_episode_does_not_depend_on_the_ones_before():
+    env = _wrapped(terminate_on=None, max_steps=30)
+    first = _episode_actions(env, 7)
+    for seed in range(3):
+        _episode_actions(env, seed)
+    np.testing.assert_array_equal(_episode_actions(env, 7), first)
+
+
+def test_failed_solve_gets_a_fresh_solver_memory(paper, monkeypatch):
+    sf = SafetyFilter(paper)
+    ocp = sf.ocps[0]
+    monkeypatch.setattr(ocp, "MAX_RETIRED", 3)
+    state = np.concatenate([np.concatenate([a.start for a in paper.agents]), [0.0]])
+    x0 = state[:3]
+    q, b_out, b_in, _, _ = sf._slot_data(0, np.array([a.start[:2] for a in paper.agents]), 0.0, sf.plans)
+    good = ocp.params(x0, sf.reference(0, x0, 0.0), q, b_out, b_in, sf.c[0], 1e3, np.array([2.0, 0.0]))
+    bad = good.copy()
+    bad[-2:] = np.nan  # a NaN proposal: the solve fails
+    assert ocp.solve(good, sf.warm[0]).success
+    solver, buf = ocp.solver, ocp._buf
+    assert not ocp.solve(bad, sf.warm[0]).success
+    assert "_buf" not in ocp.__dict__ and len(ocp._retired) == 1  # retired, kept alive
+    assert ocp.solve(good, sf.warm[0]).success and ocp._buf is not buf
+    for _ in range(2):
+        ocp.solve(bad, sf.warm[0])
+    assert ocp.solver is not solver and ocp._retired == []  # rebuilt from its own NLP
+    res = ocp.solve(good, sf.warm[0])
+    assert res.success
+    np.testing.assert_allclose(res.inputs[0], [2.0, 0.0], atol=1e-6)
