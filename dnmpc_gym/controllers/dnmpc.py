@@ -161,6 +161,9 @@ class _Coordinator:
     #: whether a failed solve's iterate may be applied (fallback level 1) when it
     #: passes the feasibility check; the previous plan is tried first either way.
     accept_failed_iterate: bool = True
+    #: start the round again when an agent falls back to the stop after others planned
+    #: against its previous plan (see :meth:`_round`).
+    repass_on_stop: bool = False
 
     def __init__(self, scenario: Scenario | str, config: Any = None, **overrides: Any) -> None:
         from dnmpc_gym.scenarios import make_scenario
@@ -282,19 +285,63 @@ class _Coordinator:
         self, state: np.ndarray, t: float | None, proposed: dict[str, np.ndarray] | None = None
     ) -> dict[str, np.ndarray]:
         """One sampling time: every agent in the scenario order solves its FHOCP and
-        publishes its plan; ``proposed`` gives the filter cost's ``u_prop`` per agent."""
+        publishes its plan; ``proposed`` gives the filter cost's ``u_prop`` per agent.
+
+        With ``repass_on_stop`` (the safety filter's default; off for the
+        DNMPC), an agent that falls back to the stop (level 2) after another
+        agent planned against its *previous* plan (one earlier in the round,
+        or any with the concurrent scheme) makes the round start again: the
+        stopped agents keep the stop, which is now published, and every other
+        agent solves again from the same warm start against the plans
+        published so far. Without it, the earlier agent would execute a plan
+        made for a neighbour that is no longer following its plan (the
+        collisions seen with random actions under the filter). At most N
+        passes: each one adds a stopped agent. Fallbacks are counted for the
+        applied results; solves, failures and solver statuses for every solve.
+        """
         states = self.split_state(state)
         if t is None:
             t = float(np.asarray(state)[-1])
         positions = np.array([x[: self.n] for x in states])
+        agents = self.scenario.agents
+        names = self.scenario.agent_names
         published = list(self.plans)
-        snapshot = list(self.plans) if self.config.scheme == "concurrent" else None
+        concurrent = self.config.scheme == "concurrent"
+        saved = ([w.copy() for w in self.warm], dict(self._prev_inputs)) if self.repass_on_stop else None
+        frozen: set[int] = set()
+        results: dict[int, tuple[np.ndarray, dict[str, Any]]] = {}
+        for n_pass in range(1, len(agents) + 1):
+            snapshot = list(published) if concurrent else None
+            stops = []
+            for i, a in enumerate(agents):
+                if i in frozen:
+                    continue
+                if n_pass > 1 and saved is not None:  # the same starting point as the first pass
+                    self.warm[i] = saved[0][i].copy()
+                    self._prev_inputs.pop(i, None)
+                    if i in saved[1]:
+                        self._prev_inputs[i] = saved[1][i]
+                source = snapshot if snapshot is not None else published
+                u_prop = None if proposed is None else proposed[a.name]
+                u, plan, info = self.solve_agent(i, states[i], positions, t, source, u_prop)
+                published[i] = plan
+                results[i] = (u, info)
+                if info["fallback_level"] == 2:
+                    stops.append(i)
+            # agents that planned against the previous plan of an agent that has now stopped
+            affected = [
+                i for i in results if i not in frozen and i not in stops
+                and any(names[j] in results[i][1]["in_problem"] and (concurrent or i < j) for j in stops)
+            ]
+            if not (self.repass_on_stop and affected):
+                break
+            frozen.update(stops)
         actions: dict[str, np.ndarray] = {}
-        for i, a in enumerate(self.scenario.agents):
-            source = snapshot if snapshot is not None else published
-            u_prop = None if proposed is None else proposed[a.name]
-            u, plan, info = self.solve_agent(i, states[i], positions, t, source, u_prop)
-            published[i] = plan
+        for i, a in enumerate(agents):
+            u, info = results[i]
+            info["passes"] = n_pass
+            if info["fallback_level"]:
+                self.fallbacks[info["fallback_level"]] += 1
             actions[a.name] = u
             self.last_info[a.name] = info
         self.plans = published
@@ -343,7 +390,6 @@ class _Coordinator:
                 inputs, level = prev, 1
             else:
                 inputs, level = np.zeros_like(res.inputs), 2
-            self.fallbacks[level] += 1
         pts, nodes = ocp.trajectory(x, inputs)
         plan = Plan(
             times=np.concatenate([[t], t + ocp.point_times]),
