@@ -263,3 +263,35 @@ def test_failed_solve_gets_a_fresh_solver_memory(paper, monkeypatch):
     res = ocp.solve(good, sf.warm[0])
     assert res.success
     np.testing.assert_allclose(res.inputs[0], [2.0, 0.0], atol=1e-6)
+
+
+def test_stop_of_a_later_agent_makes_the_round_start_again(paper, monkeypatch):
+    """agent_2 (last in the round) stops after agent_0 planned against its previous plan:
+    agent_0 solves again, against the stop."""
+    env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
+    env.reset(seed=0)
+    sf = SafetyFilter(paper)
+    forward = {a: np.array([3.0, 0.0]) for a in paper.agent_names}
+    env.step(sf.filter(env.state(), env.t, forward))
+    seen = []
+    original = sf._slot_data
+
+    def spy(i, positions, t, published):
+        if i == 0:
+            seen.append(published[2])
+        return original(i, positions, t, published)
+
+    monkeypatch.setattr(sf, "_slot_data", spy)
+    ocp = sf.ocps[2]
+    monkeypatch.setattr(ocp, "solve", lambda p, warm: SolveResult(warm.copy(), False, "forced failure", 0.1, 1))
+    monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: False)
+    old_plan_2 = sf.plans[2]
+    sf.filter(env.state(), env.t, forward)
+    assert sf.last_info["agent_2"]["fallback_level"] == 2
+    assert sf.last_info["agent_0"]["passes"] == 2 and "agent_2" in sf.last_info["agent_0"]["in_problem"]
+    assert seen[0] is old_plan_2 and not seen[1].inputs.any()  # first pass: the old plan; second: the stop
+    assert sf.stats()["repasses"] == 3 and sf.stats()["fallbacks"]["level_2"] == 1  # counted once, as applied
+
+    monkeypatch.setattr(sf, "repass_on_stop", False)
+    sf.filter(env.state(), env.t, forward)
+    assert sf.last_info["agent_0"]["passes"] == 1
