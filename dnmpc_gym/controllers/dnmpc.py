@@ -329,9 +329,11 @@ class _Coordinator:
                 if info["fallback_level"] == 2:
                     stops.append(i)
             # agents that planned against the previous plan of an agent that has now stopped
+            # (a missing plan, or one that stood still after this period, predicted the stop already)
+            changed = [j for j in stops if self.plans[j] is not None and np.any(self.plans[j].inputs[1:])]
             affected = [
                 i for i in results if i not in frozen and i not in stops
-                and any(names[j] in results[i][1]["in_problem"] and (concurrent or i < j) for j in stops)
+                and any(names[j] in results[i][1]["in_problem"] and (concurrent or i < j) for j in changed)
             ]
             if not (self.repass_on_stop and affected):
                 break
