@@ -179,6 +179,7 @@ def _git_commit() -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--paper-episodes", type=int, default=100)
+    ap.add_argument("--first-seed", type=int, default=0, help="first env / scenario seed")
     ap.add_argument("--seeds", type=int, default=50, help="random scenarios per N")
     ap.add_argument("--agents", type=int, nargs="+", default=[3, 4, 5, 6])
     ap.add_argument("--mixed", action="store_true", help="N = 3 + seed %% 4 instead of every N per seed")
@@ -190,7 +191,7 @@ def main() -> None:
     results = {
         "command": "python bench/safety_filter.py "
         + f"--paper-episodes {args.paper_episodes} --seeds {args.seeds} --agents {' '.join(map(str, args.agents))}"
-        + (" --mixed" if args.mixed else "") + (f" --max-steps {args.max_steps}" if args.max_steps else ""),
+        + (f" --first-seed {args.first_seed}" if args.first_seed else "") + (" --mixed" if args.mixed else "") + (f" --max-steps {args.max_steps}" if args.max_steps else ""),
         "commit": _git_commit(),
         "machine": {"python": platform.python_version(), "cpus": os.cpu_count(),
                     "load_average_start": os.getloadavg()},
@@ -198,13 +199,14 @@ def main() -> None:
     }
     paper = scenarios.paper()
     if args.paper_episodes:
-        results["sets"].append(run_set("paper", [(paper, s) for s in range(args.paper_episodes)], args.max_steps))
+        results["sets"].append(run_set("paper", [(paper, s) for s in range(args.first_seed, args.first_seed + args.paper_episodes)],
+                                       args.max_steps))
     if args.seeds and args.mixed:
-        cases = [(scenarios.random(3 + s % 4, 2 + s % 3, s), s) for s in range(args.seeds)]
+        cases = [(scenarios.random(3 + s % 4, 2 + s % 3, s), s) for s in range(args.first_seed, args.first_seed + args.seeds)]
         results["sets"].append(run_set("random", cases, args.max_steps))
     elif args.seeds:
         for n in args.agents:
-            cases = [(scenarios.random(n, 2 + s % 3, s), s) for s in range(args.seeds)]
+            cases = [(scenarios.random(n, 2 + s % 3, s), s) for s in range(args.first_seed, args.first_seed + args.seeds)]
             results["sets"].append(run_set(f"random N={n}", cases, args.max_steps))
     results["machine"]["load_average_end"] = os.getloadavg()
     results["wall_s"] = time.perf_counter() - t0

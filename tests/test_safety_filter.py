@@ -271,8 +271,10 @@ def test_stop_of_a_later_agent_makes_the_round_start_again(paper, monkeypatch):
     env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
     env.reset(seed=0)
     sf = SafetyFilter(paper)
-    forward = {a: np.array([3.0, 0.0]) for a in paper.agent_names}
-    env.step(sf.filter(env.state(), env.t, forward))
+    forward = {"agent_0": np.zeros(2), "agent_1": np.zeros(2), "agent_2": np.array([1.0, 0.0])}
+    moving = {"agent_2": np.tile([1.0, 0.0], (sf.K, 1))}  # agent_2 publishes a plan that keeps moving
+    env.step(sf.filter(env.state(), env.t, forward, plans=moving))
+    assert sf.last_info["agent_2"]["pass_through"] and sf.plans[2].inputs[1:].any()
     seen = []
     original = sf._slot_data
 
@@ -292,6 +294,6 @@ def test_stop_of_a_later_agent_makes_the_round_start_again(paper, monkeypatch):
     assert seen[0] is old_plan_2 and not seen[1].inputs.any()  # first pass: the old plan; second: the stop
     assert sf.stats()["repasses"] == 3 and sf.stats()["fallbacks"]["level_2"] == 1  # counted once, as applied
 
-    monkeypatch.setattr(sf, "repass_on_stop", False)
+    # agent_2's published plan is now the stop: stopping again changes nothing for the others
     sf.filter(env.state(), env.t, forward)
-    assert sf.last_info["agent_0"]["passes"] == 1
+    assert sf.last_info["agent_2"]["fallback_level"] == 2 and sf.last_info["agent_0"]["passes"] == 1
