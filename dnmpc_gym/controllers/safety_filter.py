@@ -57,21 +57,32 @@ that solve fails, once more from the same plan with ``proj(u_prop)`` in slot
 0 (``warm_start="previous_then_proposal"``). The shifted plan is the better
 first start: it is (nearly) feasible, whereas the proposal in slot 0 is, by
 construction, infeasible whenever a solve is needed, and the SQP's linearised
-QP then often fails. Measured on the paper scenario, 8 episodes of uniformly
-random actions: proposal-first 509 failed solves, 95 stops and violations in
-one episode; previous-first 195 and 8 (all at t = 0), no violation; previous
-then proposal 99 and 1, no violation. The solution is applied only if the solver reports success *and* the iterate
-satisfies every row (checked in :meth:`AgentOCP.solve`). Else the DNMPC's
-chain: level 1, the previous plan shifted and completed with a stop, if it
-satisfies the current rows; level 2, the stop ``u = 0``. Unlike the DNMPC, a
-failed solve's iterate is never applied, even if it happens to be feasible.
-If an agent ends at the stop after agents earlier in the round planned
-against its previous plan, the round is solved again with the stop published
-(``repass_on_stop``, see ``_Coordinator._round``): otherwise an earlier agent
-would follow a plan made for a neighbour that has stopped (measured: 3 of 100
-random-action episodes on the paper scenario collided or broke connectivity
-that way). No unchecked action is passed through (safe-control-gym's MPSC does pass the
-RL action when its solve fails; this filter does not).
+QP then often fails. Measured with the real filter on the paper scenario, 8
+episodes of uniformly random actions (before the solver-memory fix of
+:meth:`AgentOCP.reset_memory`): proposal-first 491 failed solves, 6 stops and
+a violating episode; previous-first 176 and 8; previous then proposal 51 and
+1, no violation. The solution is applied only if the solver reports success
+*and* the iterate satisfies every row (checked in :meth:`AgentOCP.solve`).
+Else the DNMPC's chain: level 1, the previous plan shifted and completed
+with a stop, if it satisfies the current rows (or, the DNMPC's last resort
+before the stop, the rows at margin eps without the tube); level 2, the stop
+``u = 0``. Unlike the DNMPC, a failed solve's iterate is never applied, even
+if it happens to be feasible. If an agent ends at the stop after agents
+earlier in the round planned against its previous plan, the round is solved
+again with the stop published (``repass_on_stop``, see
+``_Coordinator._round``): otherwise an earlier agent would follow a plan made
+for a neighbour that has stopped (measured: 3 of 100 random-action episodes
+on the paper scenario collided or broke connectivity that way). No unchecked
+action is passed through (safe-control-gym's MPSC does pass the RL action
+when its solve fails; this filter does not).
+
+**What is and is not guaranteed.** Every applied input other than the stop
+satisfies the tightened rows of the nominal model at 10 points of the applied
+interval. The stop itself is not checked: it is the last resort. The
+true system stays safe only as far as the tube covers the disturbance. The
+default ``lipschitz:L=1`` is not a certified Lipschitz constant of the
+unicycle (see ``dnmpc_gym.reproduce.PAPER_DEVIATIONS``), so safety is measured
+in ``bench/safety_filter.py``, not proven.
 
 **Reporting.** ``last_info[agent]``: ``proposed`` and ``applied`` actions,
 ``intervened`` (``||applied - proposed|| > intervention_tol * u~``, default
