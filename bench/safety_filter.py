@@ -20,7 +20,7 @@ random ones):
 
 Every episode runs ``navigation_v0`` with ``terminate_on=None`` (violations
 are reported, they do not end the episode) for the scenario's full duration
-(``duration / h`` steps: 100 for the paper, 10 + 2N seconds for the random
+(``duration / h`` steps: 100 for the paper, 20 + 2N seconds for the random
 ones) unless ``--max-steps`` is given. The actions are
 ``env.action_space(agent).sample()`` (uniform in the box ``[-u~, u~]^m``;
 the env projects the corners radially onto the ball ``||u|| <= u~``), the
