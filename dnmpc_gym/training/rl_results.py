@@ -2,9 +2,10 @@
 
 Runs, in order, the ``dnmpc-gym`` commands listed in :data:`STEPS` (printing
 each before it runs) and writes everything under ``runs/`` (models, demos;
-gitignored) and ``results/rl/`` (tables, JSON, figures). About 75 minutes on
-the 2-core reference machine: the paper PPO run has a 29-minute budget, the
-two random-scenario runs 8 minutes each, the evaluations the rest.
+gitignored) and ``results/rl/`` (tables, JSON, figures). About 85 minutes on
+the 2-core reference machine: the paper PPO run has a 29-minute budget, a
+follow-up paper run and the two random-scenario runs 8 minutes each, the
+evaluations the rest.
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
 the commands only. Every step is an ordinary CLI call, so any of them can be
@@ -48,6 +49,17 @@ STEPS: list[tuple[str, list[str]]] = [
                      "--out", "results/rl/paper_ball_b"]),
     ("merge_ball", ["evaluate", "--merge", "results/rl/paper_ball_a,results/rl/paper_ball_b",
                     "--out", "results/rl/paper_ball"]),
+    # -- follow-up (8 min): the same BC + PPO trained under the paper's own sinusoidal disturbance
+    ("train_paper_sin", ["train", "--algo", "ppo", "--scenario", "paper", "--init", "bc:runs/demos_paper.npz",
+                         "--bc-epochs", "50", "--bc-log-std", "-2.5", "--timesteps", "20000000",
+                         "--max-minutes", "8", "--seed", "0", "--out", "runs/ppo_paper_sin"]),
+    ("eval_paper_sin", ["evaluate", "--policies", "ppo:runs/ppo_paper_sin", "--scenarios", "paper",
+                        "--episodes", "100", "--seed", EVAL_SEED, "--out", "results/rl/paper_sin"]),
+    ("eval_paper_sin_ball", ["evaluate", "--policies", "ppo:runs/ppo_paper_sin", "--scenarios", "paper",
+                             "--disturbance", "ball", "--episodes", "100", "--seed", EVAL_SEED,
+                             "--out", "results/rl/paper_sin_ball"]),
+    ("curves_paper", ["curves", "--runs", "ball (29 min)=runs/ppo_paper,paper sinusoid (8 min)=runs/ppo_paper_sin",
+                      "--window", "200", "--out", "results/rl/paper_curves.png"]),
     # -- random scenarios (N = 3): filter in the loop, BC vs from scratch ------------------------
     ("demos_random", ["demos", "--scenario", "random", "--episodes", "60", "--out", "runs/demos_random.npz",
                       "--action-noise", "0.1", "--only-success", "--seed", "1000"]),
