@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.jsonutil import jsonable as _jsonable
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["run_closed_loop", "reproduce_paper", "add_subcommands", "PAPER_DEVIATIONS"]
@@ -330,18 +331,6 @@ def reproduce_paper(out: Path, seed: int = 0, video: bool = True, **dnmpc_option
             results["animation_error"] = str(exc)
     (out / "results.json").write_text(json.dumps(_jsonable(results), indent=2))
     return results
-
-
-def _jsonable(x: Any) -> Any:
-    if isinstance(x, dict):
-        return {str(k): _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, np.ndarray):
-        return x.tolist()
-    if isinstance(x, (np.floating, np.integer, np.bool_)):
-        return x.item()
-    return x
 
 
 def _print_summary(res: dict[str, Any]) -> None:

@@ -49,6 +49,8 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.jsonutil import jsonable as _jsonable
+
 __all__ = ["record_demos", "load_demos", "merge_demos", "pretrain"]
 
 
@@ -175,10 +177,6 @@ def record_demos(
     )
     env.close()
     return meta
-
-
-def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
-    return json.loads(json.dumps(d, default=lambda o: o.tolist() if hasattr(o, "tolist") else str(o)))
 
 
 def merge_demos(paths: list[str | Path], out: str | Path) -> dict[str, Any]:

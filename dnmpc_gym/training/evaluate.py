@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.jsonutil import jsonable as _jsonable
 from dnmpc_gym.training.policies import Timed, make_policy
 from dnmpc_gym.training.stats import mean_summary, rate_summary
 from dnmpc_gym.training.wrappers import correction_norm
@@ -372,18 +373,3 @@ def merge_results(dirs: list[str | Path], out: str | Path, plots: bool = True) -
     return merged
 
 
-def _jsonable(obj: Any) -> Any:
-    if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return obj.tolist()
-    if isinstance(obj, (np.floating, float)):
-        f = float(obj)
-        return f if math.isfinite(f) else None
-    if isinstance(obj, np.integer):
-        return int(obj)
-    if isinstance(obj, (str, int, bool)) or obj is None:
-        return obj
-    return str(obj)
