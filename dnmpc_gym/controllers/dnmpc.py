@@ -39,7 +39,10 @@ Fig. 3) or concurrently:
    Level 0: converged. Level 1: the previous plan shifted by one period and
    completed with a stop (the paper's feasibility construction, with the
    stop in place of the terminal feedback kappa that the unicycle lacks, SPEC
-   4.4), used only if it satisfies the current rows. Level 2: safe stop
+   4.4), used if it satisfies the current rows, or else the verified
+   iterate of the failed solve, or else the shifted plan if it keeps the
+   margin eps without the tube (it is what the agents earlier in the round
+   planned against). Level 2: safe stop
    (``u = 0``: both kinematic models stand still). Every failure and level is
    counted in :meth:`stats`, and the applied plan is published.
 """
