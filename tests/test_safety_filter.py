@@ -297,3 +297,25 @@ def test_stop_of_a_later_agent_makes_the_round_start_again(paper, monkeypatch):
     # agent_2's published plan is now the stop: stopping again changes nothing for the others
     sf.filter(env.state(), env.t, forward)
     assert sf.last_info["agent_2"]["fallback_level"] == 2 and sf.last_info["agent_0"]["passes"] == 1
+
+
+def test_wrapper_passes_a_planning_policy_through_with_its_plans():
+    """A DNMPC behind the wrapper, handing over its plans: nothing is corrected."""
+    from dnmpc_gym import scenarios
+    from dnmpc_gym.controllers import DNMPC
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
+
+    sc = scenarios.paper()
+    env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario=sc))
+    env.reset(seed=0)
+    ctrl = DNMPC(sc)
+    for _ in range(25):
+        actions = ctrl.act(env.unwrapped.state(), env.unwrapped.t)
+        env.proposed_plans = {a: p.inputs for a, p in zip(sc.agent_names, ctrl.plans, strict=True)}
+        _, _, _, _, infos = env.step(actions)
+        assert env.proposed_plans is None  # consumed by the step
+        for a in sc.agent_names:
+            rep = infos[a]["safety_filter"]
+            assert not rep["intervened"], (a, rep)
+            np.testing.assert_allclose(rep["applied"], actions[a], atol=1e-6)

@@ -153,6 +153,11 @@ class DNMPCPolicy(Policy):
         state = env.state()
         t = float(env.unwrapped.t)
         actions = self.controller.act(state, t)
+        if hasattr(env, "proposed_plans"):  # behind a SafetyFilterWrapper: hand over the whole plans
+            env.proposed_plans = {
+                a: p.inputs for a, p in zip(env.unwrapped.possible_agents, self.controller.plans, strict=True)
+                if p is not None
+            }
         return {a: np.asarray(actions[a], dtype=float) for a in env.agents}
 
     def _controller_stats(self) -> dict[str, Any]:

@@ -81,6 +81,11 @@ class SafetyFilterWrapper(BaseParallelWrapper):
     ) -> None:
         super().__init__(env)
         self.timing_in_infos = bool(timing_in_infos)
+        #: A policy that plans over the horizon (e.g. the DNMPC) may set
+        #: ``{agent: inputs (K, m)}`` here before ``step``; the plans go to
+        #: ``SafetyFilter.filter(plans=...)`` (so a feasible plan passes through as planned)
+        #: and are cleared by the step.
+        self.proposed_plans: dict[str, Any] | None = None
         self._config = config
         self._overrides = dict(overrides)
         self.filter = self._build()
@@ -118,7 +123,8 @@ class SafetyFilterWrapper(BaseParallelWrapper):
         if extra:
             raise ValueError(f"actions given for agents that are not alive: {extra}; alive: {base.agents}")
         state = base.state()
-        applied = self.filter.filter(state, base.t, actions)
+        plans, self.proposed_plans = self.proposed_plans, None
+        applied = self.filter.filter(state, base.t, actions, plans=plans)
         if getattr(base, "render_mode", None) is not None:
             self._set_overlays(base, state)
         obs, rewards, terminations, truncations, infos = self.env.step(applied)
