@@ -416,9 +416,6 @@ class _Coordinator:
         }
         return inputs[0].copy(), plan, info
 
-    def _previous_inputs(self, i: int) -> np.ndarray | None:
-        return self._prev_inputs.get(i)
-
     # -- reporting -----------------------------------------------------------
     def predicted_positions(self) -> dict[str, np.ndarray]:
         """The latest published plans, ``{agent: (P+1, n)}``, for rendering."""
