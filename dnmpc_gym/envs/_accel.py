@@ -176,7 +176,13 @@ def _jit(fn):  # pragma: no cover - depends on the environment
         return numba.njit(cache=False, nogil=True)(fn)
 
 
+def _clip32(v, bound):  # pragma: no cover - jitted
+    """``v`` clipped to ``[-bound, bound]`` as float32 (the observation bounds)."""
+    return np.float32(-bound if v < -bound else (bound if v > bound else v))
+
+
 if HAVE_NUMBA:  # pragma: no cover - depends on the environment
+    clip32 = _jit(_clip32)
     period_kernel = _jit(_period_kernel)
     common_obs_kernel = _jit(_common_obs_kernel)
 
@@ -249,27 +255,27 @@ if HAVE_NUMBA:  # pragma: no cover - depends on the environment
             col = 0
             for k in range(n):
                 v = P[k, i] - ws_centre[k]
-                out_obs[i, col] = np.float32(-bound if v < -bound else (bound if v > bound else v))
+                out_obs[i, col] = clip32(v, bound)
                 col += 1
             for q in range(a):
                 v = cosv[i, q]
-                out_obs[i, col] = np.float32(-bound if v < -bound else (bound if v > bound else v))
+                out_obs[i, col] = clip32(v, bound)
                 col += 1
             for q in range(a):
                 v = sinv[i, q]
-                out_obs[i, col] = np.float32(-bound if v < -bound else (bound if v > bound else v))
+                out_obs[i, col] = clip32(v, bound)
                 col += 1
             for q in range(r):
                 v = x[xidx[i, rest[q]]]
-                out_obs[i, col] = np.float32(-bound if v < -bound else (bound if v > bound else v))
+                out_obs[i, col] = clip32(v, bound)
                 col += 1
             for k in range(nx):
                 v = out_e[i, k]
-                out_obs[i, col] = np.float32(-bound if v < -bound else (bound if v > bound else v))
+                out_obs[i, col] = clip32(v, bound)
                 col += 1
             for c in range(C):
                 v = common[i, c]
-                out_obs[i, col] = np.float32(-bound if v < -bound else (bound if v > bound else v))
+                out_obs[i, col] = clip32(v, bound)
                 col += 1
         return nbad
 else:  # pragma: no cover
