@@ -30,20 +30,34 @@ has the sign of the clearance and no square root.
 
 The controller's collision rows cover the agents in range, ``R_i(t_k) = {j :
 ||x_i - x_j|| < d_i}`` (paper Sec. III); the environment checks every pair.
+
+Every bound of the package comes from :class:`ConstraintSet` (built from plain
+arrays; ``scenario.constraint_set()`` gives a scenario's), and every margin or
+tube is applied with :func:`tighten` (``bound + sign * margin``): scenario
+validation, the FHOCP rows, the certificate, the guidance, the renderer and
+the reports read it; none writes ``r_i + r_j`` by hand.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import Enum
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
+import casadi as ca
 import numpy as np
 
-if TYPE_CHECKING:  # pragma: no cover
-    from dnmpc_gym.scenario import Scenario
-
-__all__ = ["Spec", "SAFETY_SPECS", "SIGN", "ConstraintSet", "row", "clearance_from_distance"]
+__all__ = [
+    "Spec",
+    "SAFETY_SPECS",
+    "SIGN",
+    "ConstraintSet",
+    "row",
+    "tighten",
+    "clearance_from_distance",
+    "distance_from_clearance",
+]
 
 
 class Spec(str, Enum):
@@ -64,9 +78,24 @@ SAFETY_SPECS: tuple[Spec, ...] = (Spec.AGENTS, Spec.NEIGHBOURS, Spec.OBSTACLES, 
 SIGN: dict[Spec, int] = {Spec.AGENTS: 1, Spec.NEIGHBOURS: -1, Spec.OBSTACLES: 1, Spec.BOUNDARY: -1}
 
 
+def tighten(spec: Spec, bound: Any, margin: Any) -> Any:
+    """``bound`` moved by ``margin`` metres to the safe side: ``bound + sign * margin``.
+
+    Keep-out bounds grow, keep-in bounds shrink. Works on numbers, numpy
+    arrays and CasADi expressions alike; every tube and margin of the package
+    is applied through this one function.
+    """
+    return bound + margin if SIGN[spec] > 0 else bound - margin
+
+
 def clearance_from_distance(spec: Spec, distance: Any, bound: Any) -> Any:
     """Signed clearance in metres: positive when ``spec`` holds."""
     return SIGN[spec] * (distance - bound)
+
+
+def distance_from_clearance(spec: Spec, clearance: Any, bound: Any) -> Any:
+    """The distance (metres) whose signed clearance against ``bound`` is ``clearance``."""
+    return bound + SIGN[spec] * clearance
 
 
 def row(spec: Spec, delta: Any, bound: Any) -> Any:
@@ -76,12 +105,7 @@ def row(spec: Spec, delta: Any, bound: Any) -> Any:
     array with the coordinates on the last axis). No square root, so the row is
     smooth everywhere, including at ``delta = 0``.
     """
-    if isinstance(delta, np.ndarray):
-        sq = np.sum(delta * delta, axis=-1)
-    else:
-        import casadi as ca
-
-        sq = ca.sumsqr(delta)
+    sq = np.sum(delta * delta, axis=-1) if isinstance(delta, np.ndarray) else ca.sumsqr(delta)
     return SIGN[spec] * (sq - bound * bound)
 
 
@@ -95,41 +119,66 @@ class SpecViolation:
     clearance: float
 
 
+def _array(value: Any, what: str, shape: tuple[int, ...] | None = None, dtype: Any = float) -> np.ndarray:
+    arr = np.array(value, dtype=dtype)
+    if shape is not None and arr.shape != shape:
+        raise ValueError(f"ConstraintSet {what} must have shape {shape}, got {arr.shape}")
+    if dtype is float and not np.all(np.isfinite(arr)):
+        raise ValueError(f"ConstraintSet {what} must be finite, got {arr.tolist()}")
+    arr.setflags(write=False)
+    return arr
+
+
 class ConstraintSet:
-    """The geometric data of a scenario's specs, as arrays, with numeric checks.
+    """The geometric data of a scenario's specs, as arrays, and every bound derived from it.
 
-    Args:
-        scenario: the :class:`~dnmpc_gym.scenario.Scenario`.
+    Built from plain arrays (no :class:`~dnmpc_gym.scenario.Scenario` needed);
+    ``scenario.constraint_set()`` builds (and caches) the one of a scenario.
 
-    Attributes (N agents, L obstacles, n position dimensions):
+    Args (N agents, L obstacles, n position dimensions):
         radii: ``(N,)`` r_i, metres.
         sensing_ranges: ``(N,)`` d_i, metres.
         neighbour_mask: ``(N, N)`` bool, ``[i, j]`` true when j is in N_i.
-        obstacle_centres: ``(L, n)``; obstacle_radii: ``(L,)``.
-        workspace_centre: ``(n,)``; workspace_radius: float.
+        obstacle_centres: ``(L, n)``; obstacle_radii: ``(L,)`` r_O, metres.
+        workspace_centre: ``(n,)``; workspace_radius: r_D, metres.
+        agent_names: ``(N,)`` names for messages (default ``agent_0`` ...).
     """
 
-    def __init__(self, scenario: Scenario) -> None:
-        self.agent_names: tuple[str, ...] = scenario.agent_names
-        self.radii = np.array([a.radius for a in scenario.agents], dtype=float)
-        self.sensing_ranges = np.array([a.sensing_range for a in scenario.agents], dtype=float)
-        n = len(self.radii)
-        index = {name: k for k, name in enumerate(self.agent_names)}
-        mask = np.zeros((n, n), dtype=bool)
-        for name, neigh in scenario.neighbour_sets.items():
-            for other in neigh:
-                mask[index[name], index[other]] = True
-        self.neighbour_mask = mask
-        dim = scenario.position_dim
-        self.obstacle_centres = np.array(
-            [o.centre for o in scenario.obstacles], dtype=float
-        ).reshape(-1, dim)
-        self.obstacle_radii = np.array([o.radius for o in scenario.obstacles], dtype=float)
-        self.workspace_centre = np.asarray(scenario.workspace.centre, dtype=float)
-        self.workspace_radius = float(scenario.workspace.radius)
-        self.obstacle_names: tuple[str, ...] = tuple(
-            f"obstacle_{k}" for k in range(len(self.obstacle_radii))
+    def __init__(
+        self,
+        radii: Any,
+        sensing_ranges: Any,
+        neighbour_mask: Any,
+        obstacle_centres: Any,
+        obstacle_radii: Any,
+        workspace_centre: Any,
+        workspace_radius: float,
+        agent_names: Sequence[str] | None = None,
+    ) -> None:
+        self.radii = _array(radii, "radii").reshape(-1)
+        n_agents = len(self.radii)
+        self.sensing_ranges = _array(sensing_ranges, "sensing_ranges", (n_agents,))
+        self.neighbour_mask = _array(neighbour_mask, "neighbour_mask", (n_agents, n_agents), dtype=bool)
+        self.workspace_centre = _array(workspace_centre, "workspace_centre").reshape(-1)
+        dim = len(self.workspace_centre)
+        self.obstacle_radii = _array(obstacle_radii, "obstacle_radii").reshape(-1)
+        self.obstacle_centres = _array(
+            np.asarray(obstacle_centres, dtype=float).reshape(-1, dim), "obstacle_centres",
+            (len(self.obstacle_radii), dim),
         )
+        self.workspace_radius = float(workspace_radius)
+        if not np.isfinite(self.workspace_radius):
+            raise ValueError(f"ConstraintSet workspace_radius must be finite, got {workspace_radius!r}")
+        names = tuple(agent_names) if agent_names is not None else tuple(f"agent_{k}" for k in range(n_agents))
+        if len(names) != n_agents:
+            raise ValueError(f"ConstraintSet got {len(names)} agent_names for {n_agents} radii")
+        self.agent_names: tuple[str, ...] = names
+        self.obstacle_names: tuple[str, ...] = tuple(f"obstacle_{k}" for k in range(len(self.obstacle_radii)))
+        self._base = self.bounds(0.0)
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.radii)
 
     # -- bounds -----------------------------------------------------------
     def bounds(self, margin: float | np.ndarray = 0.0) -> dict[Spec, np.ndarray]:
@@ -144,11 +193,41 @@ class ConstraintSet:
         m = np.asarray(margin, dtype=float)
         r = self.radii
         return {
-            Spec.AGENTS: (r[:, None] + r[None, :]) + m[..., None, None],
-            Spec.NEIGHBOURS: self.sensing_ranges - m[..., None],
-            Spec.OBSTACLES: (r[:, None] + self.obstacle_radii[None, :]) + m[..., None, None],
-            Spec.BOUNDARY: (self.workspace_radius - r) - m[..., None],
+            Spec.AGENTS: tighten(Spec.AGENTS, r[:, None] + r[None, :], m[..., None, None]),
+            Spec.NEIGHBOURS: tighten(Spec.NEIGHBOURS, self.sensing_ranges, m[..., None]),
+            Spec.OBSTACLES: tighten(Spec.OBSTACLES, r[:, None] + self.obstacle_radii[None, :], m[..., None, None]),
+            Spec.BOUNDARY: tighten(Spec.BOUNDARY, self.workspace_radius - r, m[..., None]),
         }
+
+    def pair_bounds(self, i: int, j: int, margin: Any = 0.0) -> tuple[Any, Any]:
+        """Agent i's keep-out and keep-in bounds against agent j (metres), tightened by ``margin``.
+
+        ``margin`` (a number or an array, e.g. one value per prediction point)
+        is the whole tightening of the pair's row, for instance ``eps + c_i(s)
+        + c_j(s)``. The keep-in bound is ``d_i - margin`` when j is in N_i,
+        else ``inf`` (no connectivity row).
+        """
+        keep_out = tighten(Spec.AGENTS, self._base[Spec.AGENTS][i, j], margin)
+        if self.neighbour_mask[i, j]:
+            keep_in = tighten(Spec.NEIGHBOURS, self._base[Spec.NEIGHBOURS][i], margin)
+        else:
+            keep_in = np.full(np.shape(margin), np.inf) if np.ndim(margin) else np.inf
+        return keep_out, keep_in
+
+    def disc_bounds(self, radius: float | np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Obstacle bounds ``(..., L)`` and boundary bound ``(...)`` for a disc of ``radius`` metres.
+
+        The static specs of any body (an agent with its margin, a formation's
+        centroid with its extent): ``r_O + radius`` and ``r_D - radius``.
+        """
+        rad = np.asarray(radius, dtype=float)
+        return (tighten(Spec.OBSTACLES, self.obstacle_radii, rad[..., None]),
+                tighten(Spec.BOUNDARY, self.workspace_radius, rad))
+
+    def band_width(self, i: int, j: int) -> float:
+        """``d_i - (r_i + r_j)``, metres: the room of agent i's neighbour band for j before tightening
+        (Assumption 2 asks it to be positive for every pair)."""
+        return float(self._base[Spec.NEIGHBOURS][i] - self._base[Spec.AGENTS][i, j])
 
     # -- distances --------------------------------------------------------
     def distances(self, positions: np.ndarray) -> dict[str, np.ndarray]:

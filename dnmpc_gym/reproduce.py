@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.constraints import SAFETY_SPECS, Spec, distance_from_clearance
 from dnmpc_gym.jsonutil import jsonable as _jsonable
 from dnmpc_gym.scenario import Scenario
 
@@ -148,7 +148,10 @@ def summarise(scenario: Scenario, run: dict[str, Any], controller: Any) -> dict[
     cl = run["clearance"]
     cs = scenario.constraint_set()
     neigh_clear = cl["neighbours"]
-    max_neigh = float(np.max(cs.sensing_ranges[None, :] - neigh_clear)) if neigh_clear.size else None
+    max_neigh = (
+        float(np.max(distance_from_clearance(Spec.NEIGHBOURS, neigh_clear, cs.bounds(0.0)[Spec.NEIGHBOURS])))
+        if neigh_clear.size else None
+    )
     stats = controller.stats() if hasattr(controller, "stats") else {}
     horizon_steps = len(run["inputs"])
     arrived_all = all(v is not None for v in run["arrival_time"].values())

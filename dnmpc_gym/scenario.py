@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.constraints import ConstraintSet, Spec, clearance_from_distance
 from dnmpc_gym.dynamics import Dynamics, make_dynamics
 
 __all__ = ["AgentSpec", "Obstacle", "Workspace", "Scenario", "ScenarioError"]
@@ -266,13 +267,28 @@ class Scenario:
     def goal_positions(self) -> np.ndarray:
         return np.array([a.goal_position for a in self.agents])
 
-    def constraint_set(self):
-        """The :class:`~dnmpc_gym.constraints.ConstraintSet` of this scenario (cached)."""
+    def constraint_set(self) -> ConstraintSet:
+        """The :class:`~dnmpc_gym.constraints.ConstraintSet` of this scenario (built once, cached)."""
         cs = self.__dict__.get("_constraint_set")
         if cs is None:
-            from dnmpc_gym.constraints import ConstraintSet
-
-            cs = ConstraintSet(self)
+            names = self.agent_names
+            index = {name: k for k, name in enumerate(names)}
+            mask = np.zeros((self.n_agents, self.n_agents), dtype=bool)
+            for name, neigh in self.neighbour_sets.items():
+                for other in neigh:
+                    mask[index[name], index[other]] = True
+            cs = ConstraintSet(
+                radii=[a.radius for a in self.agents],
+                sensing_ranges=[a.sensing_range for a in self.agents],
+                neighbour_mask=mask,
+                obstacle_centres=np.array([o.centre for o in self.obstacles], dtype=float).reshape(
+                    -1, self.position_dim
+                ),
+                obstacle_radii=[o.radius for o in self.obstacles],
+                workspace_centre=self.workspace.centre,
+                workspace_radius=self.workspace.radius,
+                agent_names=names,
+            )
             object.__setattr__(self, "_constraint_set", cs)
         return cs
 
@@ -354,66 +370,56 @@ class Scenario:
         return out
 
     def _validate_geometry(self) -> None:
+        """Def. 1 at the starts and goals, Def. 4 and Assumption 2, all from the constraint set's bounds."""
+        cs = self.constraint_set()
         agents = self.agents
-        ws = self.workspace
-        for which, attr in (("start", "position"), ("goal", "goal_position")):
-            pos = np.array([getattr(a, attr) for a in agents])
+        b = cs.bounds(0.0)
+        for which, pos in (("start", self.start_positions()), ("goal", self.goal_positions())):
+            d = cs.distances(pos)
+            bnd = clearance_from_distance(Spec.BOUNDARY, d["boundary"], b[Spec.BOUNDARY])
+            pair = clearance_from_distance(Spec.AGENTS, d["pairs"], b[Spec.AGENTS])
+            obst = clearance_from_distance(Spec.OBSTACLES, d["obstacles"], b[Spec.OBSTACLES])
             for i, a in enumerate(agents):
-                dist = float(np.linalg.norm(pos[i] - ws.centre))
-                lim = ws.radius - a.radius
-                if dist >= lim:
+                if bnd[i] <= 0:
                     raise ScenarioError(
-                        f"{a.name}'s {which} is {dist:.2f} m from the workspace centre, not less than "
-                        f"r_D - r_i = {lim:.2f} m (Def. 1, boundary)"
+                        f"{a.name}'s {which} is {d['boundary'][i]:.2f} m from the workspace centre, not less than "
+                        f"r_D - r_i = {b[Spec.BOUNDARY][i]:.2f} m (Def. 1, boundary)"
                     )
                 for j in range(i + 1, len(agents)):
-                    b = agents[j]
-                    dist = float(np.linalg.norm(pos[i] - pos[j]))
-                    lim = a.radius + b.radius
-                    if dist <= lim:
+                    if pair[i, j] <= 0:
                         raise ScenarioError(
-                            f"{a.name} and {b.name} {which} {dist:.2f} m apart, not more than "
-                            f"r_i + r_j = {lim:.2f} m (Def. 1, agent-agent collision)"
+                            f"{a.name} and {agents[j].name} {which} {d['pairs'][i, j]:.2f} m apart, not more than "
+                            f"r_i + r_j = {b[Spec.AGENTS][i, j]:.2f} m (Def. 1, agent-agent collision)"
                         )
-                for k, o in enumerate(self.obstacles):
-                    dist = float(np.linalg.norm(pos[i] - o.centre))
-                    lim = a.radius + o.radius
-                    if dist <= lim:
-                        raise ScenarioError(
-                            f"{a.name}'s {which} is {dist:.2f} m from obstacle_{k}, not more than "
-                            f"r_i + r_O = {lim:.2f} m (Def. 1, obstacle collision)"
-                        )
+                for k in np.flatnonzero(obst[i] <= 0):
+                    raise ScenarioError(
+                        f"{a.name}'s {which} is {d['obstacles'][i, k]:.2f} m from {cs.obstacle_names[k]}, not more "
+                        f"than r_i + r_O = {b[Spec.OBSTACLES][i, k]:.2f} m (Def. 1, obstacle collision)"
+                    )
         # Def. 4 item 2: neighbours within range at the goals.
-        goals = self.goal_positions()
-        names = self.agent_names
+        goal_pairs = cs.distances(self.goal_positions())["pairs"]
+        neigh = clearance_from_distance(Spec.NEIGHBOURS, goal_pairs, b[Spec.NEIGHBOURS][:, None])
+        for i, j in zip(*np.nonzero(cs.neighbour_mask & (neigh <= 0)), strict=True):
+            raise ScenarioError(
+                f"goals of {agents[i].name} and its neighbour {agents[j].name} are {goal_pairs[i, j]:.2f} m apart, "
+                f"not less than d = {b[Spec.NEIGHBOURS][i]:.2f} m (Def. 4: infeasible desired configuration)"
+            )
+        # Assumption 2: the neighbour band of every pair and every obstacle is non-empty.
         for i, a in enumerate(agents):
-            for other in self.neighbours[a.name]:  # type: ignore[index]
-                j = names.index(other)
-                dist = float(np.linalg.norm(goals[i] - goals[j]))
-                if dist >= a.sensing_range:
-                    raise ScenarioError(
-                        f"goals of {a.name} and its neighbour {other} are {dist:.2f} m apart, not less than "
-                        f"d = {a.sensing_range:.2f} m (Def. 4: infeasible desired configuration)"
-                    )
-        # Assumption 2.
-        for a in agents:
-            for b in agents:
-                if b is a:
-                    continue
-                if a.sensing_range <= a.radius + b.radius:
+            for j, other in enumerate(agents):
+                if j != i and cs.band_width(i, j) <= 0:
                     raise ScenarioError(
                         f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
-                        f"r_i + r_j = {a.radius + b.radius:.2f} m with {b.name} (Assumption 2): "
-                        f"it could touch {b.name} before seeing it"
+                        f"r_i + r_j = {b[Spec.AGENTS][i, j]:.2f} m with {other.name} (Assumption 2): "
+                        f"it could touch {other.name} before seeing it"
                     )
-            for k, o in enumerate(self.obstacles):
-                if a.sensing_range <= a.radius + o.radius:
-                    warnings.warn(
-                        f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
-                        f"r_i + r_O = {a.radius + o.radius:.2f} m for obstacle_{k} (Assumption 2); "
-                        f"accepted because obstacles are known to every agent a priori",
-                        stacklevel=4,  # _validate_geometry < __post_init__ < __init__ < the caller
-                    )
+            for k in np.flatnonzero(b[Spec.NEIGHBOURS][i] <= b[Spec.OBSTACLES][i]):
+                warnings.warn(
+                    f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
+                    f"r_i + r_O = {b[Spec.OBSTACLES][i, k]:.2f} m for {cs.obstacle_names[k]} (Assumption 2); "
+                    f"accepted because obstacles are known to every agent a priori",
+                    stacklevel=4,  # _validate_geometry < __post_init__ < __init__ < the caller
+                )
 
     # -- serialisation ----------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

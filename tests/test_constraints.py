@@ -167,3 +167,76 @@ def test_period_checker_first_violations():
     (v,) = viols["agent_1"]
     assert v["spec"] == "obstacles" and v["other"] == "obstacle_0"
     assert v["time"] == pytest.approx(1.03) and v["clearance"] == pytest.approx(clear[k, 1])
+
+
+# -- the constraint set as data: built from arrays, every bound derived from it --------------
+
+
+def _arrays_set(**over):
+    """Two agents r = (0.5, 0.3), d = (2.0, 1.5), agent_0 -> agent_1 neighbours only one way,
+    one obstacle B((4, 0), 1), workspace B(0, 10)."""
+    from dnmpc_gym.constraints import ConstraintSet
+
+    kw = dict(radii=[0.5, 0.3], sensing_ranges=[2.0, 1.5], neighbour_mask=[[False, True], [False, False]],
+              obstacle_centres=[[4.0, 0.0]], obstacle_radii=[1.0], workspace_centre=[0.0, 0.0],
+              workspace_radius=10.0, agent_names=["a", "b"])
+    kw.update(over)
+    return ConstraintSet(**kw)
+
+
+def test_constraint_set_from_plain_arrays_by_hand():
+    from dnmpc_gym.constraints import tighten
+
+    cs = _arrays_set()
+    b = cs.bounds(0.1)
+    assert b[Spec.AGENTS][0, 1] == pytest.approx(0.5 + 0.3 + 0.1)
+    assert b[Spec.NEIGHBOURS].tolist() == pytest.approx([1.9, 1.4])
+    assert b[Spec.OBSTACLES][:, 0].tolist() == pytest.approx([1.6, 1.4])
+    assert b[Spec.BOUNDARY].tolist() == pytest.approx([9.4, 9.6])
+    # one pair, a tube per point: keep-out grows, keep-in shrinks; b is not a's neighbour's neighbour
+    out, keep_in = cs.pair_bounds(0, 1, np.array([0.0, 0.05]))
+    assert out.tolist() == pytest.approx([0.8, 0.85]) and keep_in.tolist() == pytest.approx([2.0, 1.95])
+    out, keep_in = cs.pair_bounds(1, 0, 0.05)
+    assert out == pytest.approx(0.85) and keep_in == np.inf
+    obst, bnd = cs.disc_bounds(2.0)
+    assert obst.tolist() == [3.0] and bnd == 8.0
+    assert cs.band_width(0, 1) == pytest.approx(1.2) and cs.band_width(1, 0) == pytest.approx(0.7)
+    assert tighten(Spec.AGENTS, 1.0, 0.25) == 1.25 and tighten(Spec.BOUNDARY, 1.0, 0.25) == 0.75
+    c, other = cs.clearances(np.array([[0.0, 0.0], [0.9, 0.0]]))[Spec.AGENTS]
+    assert c.tolist() == pytest.approx([0.1, 0.1]) and other.tolist() == [1, 0]
+    assert cs.violations(np.array([[0.0, 0.0], [0.7, 0.0]]))[0].agent in ("a", "b")
+
+
+@pytest.mark.parametrize(
+    "field,value,message",
+    [("sensing_ranges", [2.0], "sensing_ranges must have shape"),
+     ("radii", [0.5, np.nan], "radii must be finite"),
+     ("obstacle_radii", [1.0, 2.0], "obstacle_centres must have shape"),
+     ("neighbour_mask", [[True]], "neighbour_mask must have shape"),
+     ("agent_names", ["a"], "agent_names")],
+)
+def test_constraint_set_refuses_malformed_arrays(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        _arrays_set(**{field: value})
+
+
+def test_scenario_constraint_set_is_cached_and_matches_the_scenario():
+    sc = scenarios.paper()
+    cs = sc.constraint_set()
+    assert sc.constraint_set() is cs
+    assert cs.agent_names == sc.agent_names
+    assert cs.radii.tolist() == [a.radius for a in sc.agents]
+    assert cs.neighbour_mask[0].tolist() == [n in sc.neighbour_sets[sc.agent_names[0]] for n in sc.agent_names]
+    with pytest.raises(ValueError):
+        cs.radii[0] = 1.0  # read-only: the one geometry cannot drift
+
+
+def test_constraints_module_does_not_import_the_scenario():
+    import ast
+
+    import dnmpc_gym.constraints as mod
+
+    tree = ast.parse(open(mod.__file__).read())
+    imported = {n.module for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+    imported |= {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+    assert not {m for m in imported if m and m.startswith("dnmpc_gym")}, imported

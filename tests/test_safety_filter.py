@@ -278,10 +278,10 @@ def test_stop_of_a_later_agent_makes_the_round_start_again(paper, monkeypatch):
     seen = []
     original = sf._slot_data
 
-    def spy(i, positions, t, published):
-        if i == 0:
+    def spy(i, positions, t, published, **kw):
+        if i == 0 and kw.get("tube", True):
             seen.append(published[2])
-        return original(i, positions, t, published)
+        return original(i, positions, t, published, **kw)
 
     monkeypatch.setattr(sf, "_slot_data", spy)
     ocp = sf.ocps[2]

@@ -56,7 +56,7 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import Spec
+from dnmpc_gym.constraints import Spec, tighten
 from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
 from dnmpc_gym.controllers.tightening import (
@@ -251,8 +251,9 @@ class _Coordinator:
         (costs without a reference ignore it)."""
         return np.tile(np.asarray(x, dtype=float), (self.K + 1, 1))
 
-    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None]):
-        """Slot positions ``(S, P, n)``, bounds, and whether some agent is unseen."""
+    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True):
+        """Slot positions ``(S, P, n)``, their keep-out and keep-in bounds ``(S, P)`` (tightened by
+        eps and, with ``tube``, the tube), whether some agent is unseen, and the chosen agents."""
         ocp = self.ocps[i]
         S, P, n = self.slots, ocp.n_points, self.n
         dist = np.linalg.norm(positions - positions[i], axis=1)
@@ -261,14 +262,15 @@ class _Coordinator:
         seen[i] = False
         cand = np.flatnonzero(seen)
         cand = cand[np.lexsort((dist[cand], ~neigh[cand]))]  # neighbours first, then nearest
-        if len(cand) > S:
+        if len(cand) > S and tube:  # counted once per solve (the tube-free call is a fallback check)
             self.slot_overflows += 1
         chosen = cand[:S]
         unseen = bool(np.sum(~seen) - 1 > 0) or len(cand) > S
+        c = self.c[i] if tube else np.zeros(P)
         q = np.zeros((S, P, n))
         q[:] = positions[i] + FAR  # parked far away: inactive
-        b_out = np.zeros(S)
-        b_in = np.full(S, 10 * FAR)
+        b_out = np.tile(tighten(Spec.AGENTS, 0.0, c), (S, 1))
+        b_in = np.tile(tighten(Spec.NEIGHBOURS, 10 * FAR, c), (S, 1))
         times = t + ocp.point_times
         for s, j in enumerate(chosen):
             plan = published[j]
@@ -278,9 +280,9 @@ class _Coordinator:
                 pred = plan.positions_at(times)
                 offset = positions[j] - plan.positions_at(np.array([t]))[0]
                 q[s] = pred + offset
-            b_out[s] = self.b_agents[i, j]
+            b_out[s] = tighten(Spec.AGENTS, self.b_agents[i, j], c)
             if neigh[j]:
-                b_in[s] = self.b_neigh[i]
+                b_in[s] = tighten(Spec.NEIGHBOURS, self.b_neigh[i], c)
         return q, b_out, b_in, unseen, chosen
 
     # -- the per-agent loop --------------------------------------------------
@@ -387,7 +389,8 @@ class _Coordinator:
             elif self.accept_failed_iterate and ocp.is_feasible(res.inputs, p):
                 inputs, level = res.inputs, 1
             elif prev is not None and ocp.is_feasible(
-                prev, ocp.params(x, ref, q, b_out, b_in, np.zeros_like(self.c[i]), delta, u_prop)
+                prev, ocp.params(x, ref, *self._slot_data(i, positions, t, published, tube=False)[:3],
+                                 np.zeros_like(self.c[i]), delta, u_prop)
             ):
                 # The shifted plan is what the agents earlier in the round assumed this agent
                 # does; if it keeps the margin eps (not the whole tube) it is safer than a stop,

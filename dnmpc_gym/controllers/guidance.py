@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dnmpc_gym.constraints import Spec, clearance_from_distance
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["Guidance", "GuidanceConfig", "shortest_path"]
@@ -220,12 +221,13 @@ class Guidance:
         self.speeds = np.array(
             [cfg.speed if cfg.speed is not None else 0.25 * a.input_bound for a in scenario.agents]
         )
+        b = cs.bounds(scenario.margin)
         self.waypoints = []
-        for _i, a in enumerate(scenario.agents):
+        for i, a in enumerate(scenario.agents):
             self.waypoints.append(
                 shortest_path(
-                    a.position, a.goal_position, cs.obstacle_centres, cs.obstacle_radii + a.radius + scenario.margin,
-                    cs.workspace_centre, cs.workspace_radius - a.radius - scenario.margin, cfg.clearance,
+                    a.position, a.goal_position, cs.obstacle_centres, b[Spec.OBSTACLES][i],
+                    cs.workspace_centre, float(b[Spec.BOUNDARY][i]), cfg.clearance,
                     cfg.samples_per_obstacle, rng,
                 )
             )
@@ -262,10 +264,10 @@ class Guidance:
         idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
         start_d = np.linalg.norm(sc.start_positions()[:, None] - sc.start_positions()[None], axis=-1)
         goal_d = np.linalg.norm(sc.goal_positions()[:, None] - sc.goal_positions()[None], axis=-1)
-        need = cs.radii[:, None] + cs.radii[None, :] + sc.margin + cfg.separation
+        need = cs.bounds(sc.margin + cfg.separation)[Spec.AGENTS]
         # The ends are given: never ask for more than they have (less a little, since paths
         # leaving side by side may close in briefly; the FHOCP holds the real limit).
-        floor = cs.radii[:, None] + cs.radii[None, :] + sc.margin + 0.05
+        floor = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
         need = np.maximum(np.minimum(need, np.minimum(start_d, goal_d) - 0.1), floor)
         if N <= 4:
             orders = list(itertools.permutations(range(N)))
@@ -290,7 +292,9 @@ class Guidance:
                 traj[i] = base[i][idx[k]]
             P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
             dist = np.linalg.norm(P[:, :, None] - P[:, None, :], axis=-1)
-            slack = cs.sensing_ranges[:, None] - sc.margin - cfg.separation / 2 - dist
+            slack = clearance_from_distance(
+                Spec.NEIGHBOURS, dist, cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][:, None]
+            )
             broken = float(np.sum(np.maximum(-slack, 0.0)[:, cs.neighbour_mask]) * dt)
             makespan = max(delays[i] + untimed[i].arrival for i in range(N))
             key = (round(broken, 3), makespan)
@@ -315,7 +319,7 @@ class Guidance:
         lam = np.linspace(0.0, 1.0, 41)
         offs = (1 - lam)[:, None, None] * o0[None] + lam[:, None, None] * o1[None]  # (41, N, n)
         d = np.linalg.norm(offs[:, :, None] - offs[:, None, :], axis=-1)
-        need = cs.radii[:, None] + cs.radii[None, :] + sc.margin + 0.05
+        need = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
         np.fill_diagonal(need, 0.0)
         if np.any(d < need[None]):
             return None
@@ -328,10 +332,10 @@ class Guidance:
         # Clear the obstacles by the whole formation if possible, else by part of it (the
         # FHOCP's constraints then bend the formation round the obstacle, on one side).
         for factor in (1.0, 0.75, 0.5, 0.25):
-            radius = factor * full
-            path = shortest_path(c0, c1, cs.obstacle_centres, cs.obstacle_radii + radius, cs.workspace_centre,
-                                 cs.workspace_radius - radius, cfg.clearance, cfg.samples_per_obstacle, rng)
-            if _segment_clear(path[:-1], path[1:], cs.obstacle_centres, cs.obstacle_radii + radius).all():
+            obstacle_b, boundary_b = cs.disc_bounds(factor * full)  # the formation's disc about its centroid
+            path = shortest_path(c0, c1, cs.obstacle_centres, obstacle_b, cs.workspace_centre,
+                                 float(boundary_b), cfg.clearance, cfg.samples_per_obstacle, rng)
+            if _segment_clear(path[:-1], path[1:], cs.obstacle_centres, obstacle_b).all():
                 break
         else:
             return None
@@ -356,7 +360,8 @@ class Guidance:
         sc = self.scenario
         cs = sc.constraint_set()
         cfg = self.config
-        radii = cs.obstacle_radii + cs.radii[i] + sc.margin
+        b = cs.bounds(sc.margin)
+        radii = b[Spec.OBSTACLES][i]
         if len(radii) == 0:
             return _TimedPath(times, pts)
         inside = (np.linalg.norm(pts[:, None] - cs.obstacle_centres[None], axis=-1) < radii + cfg.clearance / 2).any(1)
@@ -379,7 +384,7 @@ class Guidance:
                 continue
             p0, p1, t0, t1 = pts[a - 1], pts[k], times[a - 1], times[k]
             way = shortest_path(p0, p1, cs.obstacle_centres, radii, cs.workspace_centre,
-                                cs.workspace_radius - cs.radii[i] - sc.margin, cfg.clearance,
+                                float(b[Spec.BOUNDARY][i]), cfg.clearance,
                                 cfg.samples_per_obstacle, rng)
             seg = np.linalg.norm(np.diff(way, axis=0), axis=1)
             frac = np.cumsum(seg) / max(seg.sum(), 1e-12)

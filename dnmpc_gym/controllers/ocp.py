@@ -15,9 +15,12 @@ scenario) and, per slot, the other agent's keep-out row and, for neighbours,
 the keep-in row, against that agent's published prediction at the same time.
 
 Parameters (``p``): current state, reference states at the K + 1 interval
-nodes, the slots' predicted positions and bounds, the tightening ``c`` at each
-point, the unseen-agent displacement bound, and (for the safety filter) the
-proposed first input.
+nodes, the slots' predicted positions and their keep-out / keep-in bounds at
+each point (already tightened for the pair by the coordinator, from
+:meth:`~dnmpc_gym.constraints.ConstraintSet.pair_bounds`), the agent's own
+tube ``c`` at each point (for the obstacle and boundary rows, applied with
+:func:`~dnmpc_gym.constraints.tighten`), the unseen-agent displacement bound,
+and (for the safety filter) the proposed first input.
 
 Costs: ``"track"`` is the paper's ``sum F(e_k, u_k) h + V(e_K)``;
 ``"filter"`` is ``||u_0 - u_RL||^2 + reg * sum_k ||u_k||^2`` (the safety
@@ -33,7 +36,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from dnmpc_gym.constraints import Spec, row
+from dnmpc_gym.constraints import Spec, row, tighten
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["AgentOCP", "SolveResult", "FAR", "quiet_stdout"]
@@ -142,8 +145,8 @@ class AgentOCP:
         x0 = ca.SX.sym("x0", nx)
         ref = ca.SX.sym("ref", nx, K + 1)
         q = ca.SX.sym("q", n, S * P)  # slot s, point p at column s * P + p
-        b_out = ca.SX.sym("b_out", S)
-        b_in = ca.SX.sym("b_in", S)
+        b_out = ca.SX.sym("b_out", S, P)  # slot s's tightened keep-out bound at point p, metres
+        b_in = ca.SX.sym("b_in", S, P)  # and its keep-in bound (parked slots: far, inactive)
         c = ca.SX.sym("c", P)
         delta = ca.SX.sym("delta")
         u_prop = ca.SX.sym("u_prop", nu)
@@ -176,15 +179,15 @@ class AgentOCP:
         kinds = []
         for p_i, pt in enumerate(pts):
             for l_i in range(len(obst_b)):
-                g.append(row(Spec.OBSTACLES, pt - cs.obstacle_centres[l_i], obst_b[l_i] + c[p_i]))
+                g.append(row(Spec.OBSTACLES, pt - cs.obstacle_centres[l_i], tighten(Spec.OBSTACLES, obst_b[l_i], c[p_i])))
                 kinds.append((Spec.OBSTACLES, p_i, l_i))
-            g.append(row(Spec.BOUNDARY, pt - cs.workspace_centre, bnd_b - c[p_i]))
+            g.append(row(Spec.BOUNDARY, pt - cs.workspace_centre, tighten(Spec.BOUNDARY, bnd_b, c[p_i])))
             kinds.append((Spec.BOUNDARY, p_i, -1))
             for s in range(S):
                 qq = q[:, s * P + p_i]
-                g.append(row(Spec.AGENTS, pt - qq, b_out[s] + c[p_i]))
+                g.append(row(Spec.AGENTS, pt - qq, b_out[s, p_i]))
                 kinds.append((Spec.AGENTS, p_i, s))
-                g.append(row(Spec.NEIGHBOURS, pt - qq, b_in[s] - c[p_i]))
+                g.append(row(Spec.NEIGHBOURS, pt - qq, b_in[s, p_i]))
                 kinds.append((Spec.NEIGHBOURS, p_i, s))
         # Unseen agents (Assumption 2 gives no information about them): bound the
         # displacement over the applied interval, see DNMPC docs.
@@ -215,7 +218,7 @@ class AgentOCP:
         gv = ca.vertcat(*g)
         self.n_g = gv.numel()
         wv = ca.vertcat(*w)
-        pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), b_out, b_in, c, delta, u_prop)
+        pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), ca.vec(b_out), ca.vec(b_in), c, delta, u_prop)
         self.n_p = pv.numel()
         self.nu, self.nx, self.n = nu, nx, n
         nlp = {"x": wv, "p": pv, "f": J, "g": gv}
@@ -270,10 +273,19 @@ class AgentOCP:
         u_prop: np.ndarray | None = None,
     ) -> np.ndarray:
         """Pack the parameter vector. ``ref`` ``(K+1, n_x)``, ``slot_positions``
-        ``(S, P, n)``, ``b_out``/``b_in`` ``(S,)``, ``c`` ``(P,)``."""
+        ``(S, P, n)``; ``b_out``/``b_in`` ``(S, P)``: each slot's keep-out and keep-in
+        bounds at each constraint point, already tightened for the pair (see
+        ``_Coordinator._slot_data``); ``c`` ``(P,)``: the agent's own tube for the
+        obstacle and boundary rows; ``delta``: the unseen-agent displacement bound."""
+        shape = (self.slots, self.n_points)
+        for what, arr in (("b_out", b_out), ("b_in", b_in)):
+            if np.shape(arr) != shape:
+                raise ValueError(f"{self.agent.name}'s FHOCP: {what} must have shape {shape} "
+                                 f"(slots x constraint points), got {np.shape(arr)}")
         q = np.transpose(slot_positions, (2, 0, 1)).reshape(self.n, -1)  # (n, S*P)
         return np.concatenate(
-            [x0, ref.reshape(-1), q.reshape(-1, order="F"), b_out, b_in, c, [delta],
+            [x0, ref.reshape(-1), q.reshape(-1, order="F"), np.ravel(b_out, order="F"), np.ravel(b_in, order="F"),
+             c, [delta],
              np.zeros(self.nu) if u_prop is None else u_prop]
         )
 

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import Spec
+from dnmpc_gym.constraints import Spec, tighten
 from dnmpc_gym.disturbances import make_disturbance
 from dnmpc_gym.scenario import Scenario
 
@@ -157,10 +157,10 @@ def certificate(
             band = []
             for j_name in scenario.neighbour_sets[a.name]:
                 j = scenario.agent_names.index(j_name)
-                lo = float(bounds0[Spec.AGENTS][i, j]) + c
-                hi = float(bounds0[Spec.NEIGHBOURS][i]) - c
+                lo = float(tighten(Spec.AGENTS, bounds0[Spec.AGENTS][i, j], c))
+                hi = float(tighten(Spec.NEIGHBOURS, bounds0[Spec.NEIGHBOURS][i], c))
                 band.append({"neighbour": j_name, "lower": lo, "upper": hi, "empty": bool(lo >= hi)})
-            boundary = float(bounds0[Spec.BOUNDARY][i]) - c
+            boundary = float(tighten(Spec.BOUNDARY, bounds0[Spec.BOUNDARY][i], c))
             is_empty = any(b["empty"] for b in band) or boundary <= 0
             if is_empty:
                 empty.append({"agent": a.name, "step": k, "c": c})
@@ -190,11 +190,12 @@ def certificate(
             ],
         }
     a2 = []
-    for a in scenario.agents:
-        need = max([a.radius + b.radius for b in scenario.agents if b is not a]
-                   + [a.radius + float(r) for r in cs.obstacle_radii])
-        a2.append({"agent": a.name, "d": a.sensing_range, "required_more_than": need,
-                   "holds": bool(a.sensing_range > need)})
+    b = cs.bounds(0.0)
+    others = ~np.eye(scenario.n_agents, dtype=bool)
+    for i, a in enumerate(scenario.agents):
+        need = float(np.max(np.concatenate([b[Spec.AGENTS][i, others[i]], b[Spec.OBSTACLES][i]])))
+        d = float(b[Spec.NEIGHBOURS][i])
+        a2.append({"agent": a.name, "d": d, "required_more_than": need, "holds": bool(d > need)})
     out["assumption2"] = a2
     return out
 

@@ -241,12 +241,11 @@ class Renderer:
                 j = scenario.agent_names.index(b)
                 pairs.add((min(i, j), max(i, j)))
         self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 2)
-        mask = cs.neighbour_mask
-        d = cs.sensing_ranges
+        # colour scale of a link: from the pair's keep-out bound to the nearer of its keep-in bounds
         self._pair_limit = np.array(
-            [min(d[i] if mask[i, j] else np.inf, d[j] if mask[j, i] else np.inf) for i, j in self._pairs]
+            [min(cs.pair_bounds(i, j)[1], cs.pair_bounds(j, i)[1]) for i, j in self._pairs], dtype=float
         )
-        self._pair_floor = np.array([cs.radii[i] + cs.radii[j] for i, j in self._pairs])
+        self._pair_floor = np.array([cs.pair_bounds(i, j)[0] for i, j in self._pairs], dtype=float)
         self._links = LineCollection([], linewidths=1.6, zorder=5, animated=True)
         self._bodies = EllipseCollection(
             2 * cs.radii, 2 * cs.radii, np.zeros(N), units="xy", offsets=zeros, offset_transform=ax.transData,

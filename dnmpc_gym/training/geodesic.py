@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.constraints import Spec, clearance_from_distance
+
 __all__ = ["GeodesicField"]
 
 
@@ -50,28 +52,30 @@ class GeodesicField:
         if self.dim != 2:
             self.fields = [None] * scenario.n_agents
             return
-        ws_c = np.asarray(scenario.workspace.centre, dtype=float)
-        ws_r = float(scenario.workspace.radius)
+        cs = scenario.constraint_set()
+        ws_c = cs.workspace_centre
+        ws_r = cs.workspace_radius
         self.origin = ws_c - ws_r
         n = int(np.ceil(2 * ws_r / self.res)) + 1
         self.shape = (n, n)
         xs = self.origin[0] + self.res * np.arange(n)
         ys = self.origin[1] + self.res * np.arange(n)
         X, Y = np.meshgrid(xs, ys, indexing="ij")
-        cache: dict[tuple[float, tuple[float, ...]], np.ndarray] = {}
-        graphs: dict[float, tuple[Any, np.ndarray]] = {}
-        for agent in scenario.agents:
-            r = float(agent.radius) + clearance
+        cache: dict[tuple[tuple[float, ...], tuple[float, ...]], np.ndarray] = {}
+        graphs: dict[tuple[float, ...], tuple[Any, np.ndarray]] = {}
+        b = cs.bounds(clearance)  # the agent's static specs, tightened by the clearance
+        for i, agent in enumerate(scenario.agents):
+            obstacle_b, boundary_b = b[Spec.OBSTACLES][i], float(b[Spec.BOUNDARY][i])
+            r = (boundary_b, *obstacle_b.tolist())
             goal = np.asarray(agent.goal, dtype=float)[:2]
             key = (r, tuple(np.round(goal, 6)))
             if key in cache:
                 self.fields.append(cache[key])
                 continue
             if r not in graphs:
-                free = np.hypot(X - ws_c[0], Y - ws_c[1]) < ws_r - r
-                for o in scenario.obstacles:
-                    oc = np.asarray(o.centre, dtype=float)
-                    free &= np.hypot(X - oc[0], Y - oc[1]) > float(o.radius) + r
+                free = clearance_from_distance(Spec.BOUNDARY, np.hypot(X - ws_c[0], Y - ws_c[1]), boundary_b) > 0
+                for oc, bound in zip(cs.obstacle_centres, obstacle_b, strict=True):
+                    free &= clearance_from_distance(Spec.OBSTACLES, np.hypot(X - oc[0], Y - oc[1]), bound) > 0
                 graphs[r] = (self._graph(free, coo_matrix), free)
             graph, free = graphs[r]
             gi = np.clip(np.round((goal - self.origin) / self.res).astype(int), 0, n - 1)
