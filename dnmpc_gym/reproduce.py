@@ -21,14 +21,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.jsonutil import jsonable as _jsonable
+from dnmpc_gym.policies import as_policy
+from dnmpc_gym.rollout import arrival_times, rollout
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["run_closed_loop", "reproduce_paper", "add_subcommands", "PAPER_DEVIATIONS"]
@@ -64,69 +65,44 @@ def run_closed_loop(
     substeps: int = 10,
     disturbance: Any = None,
 ) -> dict[str, Any]:
-    """Run ``controller`` (``act(state, t)``) on ``scenario`` in navigation_v0.
+    """Run ``controller`` (a :class:`~dnmpc_gym.policies.Policy` or a controller with
+    ``act(state, t)``) on ``scenario`` in navigation_v0, through :func:`~dnmpc_gym.rollout.rollout`.
 
     With ``full_duration`` the episode runs to ``scenario.duration`` even after
     every agent has arrived (the paper's fixed 10 s run).
 
     Returns a dict of time series (``times``, ``positions`` ``(T+1, N, n)``,
     ``states``, ``inputs`` ``(T, N, m)``, per-step minimum clearances per spec
-    over the sub-steps ``(T, N)``, violation counts) and the wall time.
+    over the sub-steps ``(T, N)``, violation counts), the wall time and the
+    :class:`~dnmpc_gym.rollout.Episode` itself (``"episode"``).
     """
-    from dnmpc_gym.envs import navigation_v0
-
     run_scenario = scenario.replace(goal_tolerance=1e-9) if full_duration else scenario
     env = navigation_v0.parallel_env(
         scenario=run_scenario, terminate_on=None, substeps=substeps, disturbance=disturbance,
         render_mode="rgb_array" if record_frames else None,
     )
-    env.reset(seed=seed)
-    if hasattr(controller, "reset"):
-        controller.reset()
-    names = env.possible_agents
-    clear = {s.value: [] for s in SAFETY_SPECS}
-    violations = {s.value: 0 for s in SAFETY_SPECS}
-    violation_log: list[dict[str, Any]] = []
-    inputs, states = [], [env.state()[:-1].copy()]
-    frames = []
-    arrival_time: dict[str, float | None] = dict.fromkeys(names)
-    t_wall = time.perf_counter()
-    control_s = 0.0
-    while env.agents:
-        t0 = time.perf_counter()
-        actions = controller.act(env.state(), env.t)
-        control_s += time.perf_counter() - t0
-        _, _, _, _, infos = env.step(actions)
-        inputs.append([np.asarray(infos[a]["applied_action"], float) for a in names])
-        states.append(env.state()[:-1].copy())
-        for s in clear:
-            clear[s].append([infos[a]["clearance"][s] for a in names])
-        for a in names:
-            for v in infos[a]["violations"]:
-                violations[v["spec"]] += 1
-                violation_log.append({"agent": a, **v})
-            if infos[a]["position_error"] <= scenario.goal_tolerance:
-                if arrival_time[a] is None:
-                    arrival_time[a] = env.t
-            else:
-                arrival_time[a] = None
-        if record_frames:
-            if hasattr(controller, "predicted_positions"):
-                env.render_overlays = {"plans": controller.predicted_positions()}
-            frames.append(env.render())
-    wall = time.perf_counter() - t_wall
+    policy = as_policy(controller)
+    on_step = None
+    if record_frames and hasattr(policy, "predicted_positions"):
+        def on_step(env: Any, record: dict[str, Any], infos: dict[str, Any]) -> None:
+            env.unwrapped.render_overlays = {"plans": policy.predicted_positions()}
+
+    ep = rollout(env, policy, on_step=on_step, seed=seed)
+    # The paper's tolerance decides the arrival times (the env ran with a tolerance of 1e-9).
+    arrival = arrival_times(ep.times, ep.position_error, ep.agents, scenario.goal_tolerance)
     out = {
-        "times": np.arange(len(states)) * scenario.sampling_time,
-        "positions": np.array([[env.sim.positions_of(s)] for s in states])[:, 0],
-        "states": np.array(states),
-        "inputs": np.array(inputs),
-        "clearance": {k: np.array(v) for k, v in clear.items()},
-        "violations": violations,
-        "violation_log": violation_log,
-        "wall_time_s": wall,
-        "control_time_s": control_s,
-        "arrival_time": arrival_time,
-        "frames": frames,
+        "times": ep.times,
+        "positions": ep.positions,
+        "states": ep.states,
+        "inputs": ep.applied,
+        "clearance": ep.clearance,
+        "violations": ep.violations,
+        "violation_log": ep.violation_log,
+        "wall_time_s": ep.wall_time_s,
+        "control_time_s": float(np.sum(ep.policy_ms)) / 1e3,
+        "arrival_time": arrival,
+        "frames": ep.frames[1:],  # the frames after each step, as the animation always had
+        "episode": ep,
         "env": env,
     }
     env.close()

@@ -71,7 +71,7 @@ def test_train_saves_a_model_that_evaluate_loads_and_scores(tmp_path) -> None:
 
     env = navigation_v0.parallel_env(scenario="paper")
     obs, _ = env.reset(seed=0)
-    acts = pol.act(env, obs)
+    acts = pol(obs, env)
     assert all(np.all(np.abs(a) <= 4.0 + 1e-9) for a in acts.values())
 
 

@@ -8,14 +8,14 @@ import pytest
 pytest.importorskip("scipy")
 
 from dnmpc_gym.envs import navigation_v0  # noqa: E402
-from dnmpc_gym.scenarios import paper  # noqa: E402
-from dnmpc_gym.training.geodesic import GeodesicField  # noqa: E402
-from dnmpc_gym.training.wrappers import (  # noqa: E402
+from dnmpc_gym.envs.wrappers import (  # noqa: E402
     EpisodeSummary,
     ScaleActions,
     TrainingReward,
     correction_norm,
 )
+from dnmpc_gym.geodesic import GeodesicField  # noqa: E402
+from dnmpc_gym.scenarios import paper  # noqa: E402
 
 
 def test_geodesic_field_on_the_paper_scenario() -> None:

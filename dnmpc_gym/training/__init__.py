@@ -4,11 +4,14 @@ Modules (imported lazily; they need the ``train`` extra: torch, stable-baselines
 
 * :mod:`~dnmpc_gym.training.vec_env` — ``MultiAgentVecEnv``, one SB3 VecEnv slot per agent
   (parameter sharing), and why it replaces SuperSuit here;
-* :mod:`~dnmpc_gym.training.wrappers` — action scaling, the training reward, episode summaries;
+* :mod:`~dnmpc_gym.envs.wrappers` (not here: they wrap the env) — action scaling, the
+  training reward, episode summaries;
 * :mod:`~dnmpc_gym.training.train` — ``TrainConfig`` and ``train`` (``dnmpc-gym train``);
 * :mod:`~dnmpc_gym.training.bc` — DNMPC demonstrations and behaviour cloning
   (``dnmpc-gym demos``, ``train --init bc:FILE``);
-* :mod:`~dnmpc_gym.training.policies` — DNMPC, SB3, random and greedy policies in env units;
+* :mod:`~dnmpc_gym.training.policies` — policies by name, and learned SB3 policies (all answer
+  :class:`dnmpc_gym.policies.Policy`; episodes run through :func:`dnmpc_gym.rollout.rollout`);
+* :mod:`~dnmpc_gym.training.run_files` — a run directory's ``config.json`` and checkpoints;
 * :mod:`~dnmpc_gym.training.evaluate` — ``dnmpc-gym evaluate``: seeded episodes, tables, plots;
 * :mod:`~dnmpc_gym.training.stats` — Wilson and BCa-bootstrap confidence intervals;
 * :mod:`~dnmpc_gym.training.plots` — figures;

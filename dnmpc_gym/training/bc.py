@@ -49,9 +49,72 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.jsonutil import jsonable as _jsonable
+from dnmpc_gym.policies import DNMPCPolicy, PolicyBase, action_box, as_policy
+from dnmpc_gym.rollout import rollout
 
-__all__ = ["record_demos", "load_demos", "merge_demos", "pretrain"]
+__all__ = ["record_demos", "load_demos", "merge_demos", "pretrain", "DemoRecorder", "actor_parameters"]
+
+
+class DemoRecorder(PolicyBase):
+    """Runs a reference policy and records, per agent and step, the observation and its label.
+
+    The label is the reference's action in the RL policy's scaled units
+    (``action / high``, ``high = min(u~, action_limit)``, clipped to
+    ``[-1, 1]``); the executed action is that label times ``high``, plus
+    Gaussian noise of std ``action_noise`` (scaled units, DART), or the
+    ``student``'s action with probability ``student_prob`` (DAgger). ``rows``
+    holds the current episode's ``obs``, ``actions`` (labels), ``raw_actions``
+    (the reference's, env units), ``agent`` and ``step``.
+    """
+
+    def __init__(self, reference: Any, action_limit: float | None = 4.0, action_noise: float = 0.0,
+                 student: Any = None, student_prob: float = 0.5, rng: np.random.Generator | None = None) -> None:
+        self.reference = as_policy(reference)
+        self.student = as_policy(student) if student is not None else None
+        self.name = getattr(self.reference, "name", type(self.reference).__name__)
+        self.action_limit, self.action_noise, self.student_prob = action_limit, float(action_noise), student_prob
+        self.rng = rng if rng is not None else np.random.default_rng()
+        self.rows: dict[str, list] = {k: [] for k in ("obs", "actions", "raw_actions", "agent", "step")}
+        self.clipped = 0
+        self.total = 0
+        self._step = 0
+
+    def reset(self, env: Any, seed: int | None = None) -> None:
+        self.reference.reset(env, seed=seed)
+        if self.student is not None:
+            self.student.reset(env, seed=seed)
+        self._step = 0
+
+    def __call__(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
+        raw = self.reference(observations, env)
+        use_student = self.student is not None and self.rng.uniform() < self.student_prob
+        student_act = self.student(observations, env) if use_student else {}
+        act = {}
+        for k, a in enumerate(env.possible_agents):
+            high = action_box(env, a, self.action_limit)
+            u = np.asarray(raw[a], dtype=float)
+            scaled = u / high
+            self.clipped += int(np.any(np.abs(scaled) > 1.0 + 1e-9))
+            self.total += 1
+            scaled = np.clip(scaled, -1.0, 1.0)
+            executed = scaled
+            if self.action_noise > 0:
+                executed = np.clip(scaled + self.rng.normal(0.0, self.action_noise, scaled.shape), -1.0, 1.0)
+            act[a] = executed * high
+            if use_student:
+                act[a] = np.clip(np.asarray(student_act[a], dtype=float), -high, high)
+            self.rows["obs"].append(observations[a])
+            self.rows["actions"].append(scaled.astype(np.float32))
+            self.rows["raw_actions"].append(u)
+            self.rows["agent"].append(k)
+            self.rows["step"].append(self._step)
+        self._step += 1
+        return act
+
+    def stats(self) -> dict[str, Any]:
+        return dict(self.reference.stats()) if callable(getattr(self.reference, "stats", None)) else {}
 
 
 def record_demos(
@@ -81,68 +144,35 @@ def record_demos(
     cover the states the student visits.
     Returns the metadata (also stored in the file).
     """
-    from dnmpc_gym.envs import navigation_v0
-    from dnmpc_gym.training.policies import DNMPCPolicy, _action_box
-
     env_kwargs = dict(env_kwargs or {})
     if scenario == "random":
         env_kwargs.setdefault("random_kwargs", dict(random_kwargs or {"n_agents": 3, "n_obstacles": 2}))
     env = navigation_v0.parallel_env(scenario=scenario, **env_kwargs)
     if policy is None:
         policy = DNMPCPolicy(**(dnmpc_config or {}))
+    recorder = DemoRecorder(policy, action_limit=action_limit, action_noise=action_noise, student=student,
+                            student_prob=student_prob, rng=np.random.default_rng(seed + 10_000))
     cols: dict[str, list] = {k: [] for k in ("obs", "actions", "raw_actions", "episode", "agent", "step", "rewards")}
     successes = []
-    clipped = 0
-    total = 0
     t0 = time.time()
     kept = 0
-    noise_rng = np.random.default_rng(seed + 10_000)
     for e in range(episodes):
-        obs, _ = env.reset(seed=seed + e)
-        policy.reset(env, seed=seed + e)
-        ep: dict[str, list] = {k: [] for k in cols}
-        step = 0
-        info: dict[str, Any] = {}
-        while env.agents:
-            raw = policy.act(env, obs)
-            use_student = student is not None and noise_rng.uniform() < student_prob
-            student_act = student.act(env, obs) if use_student else {}
-            act = {}
-            for k, a in enumerate(env.possible_agents):
-                high = _action_box(env, a, action_limit)
-                u = np.asarray(raw[a], dtype=float)
-                scaled = u / high
-                clipped += int(np.any(np.abs(scaled) > 1.0 + 1e-9))
-                total += 1
-                scaled = np.clip(scaled, -1.0, 1.0)
-                executed = scaled
-                if action_noise > 0:
-                    executed = np.clip(scaled + noise_rng.normal(0.0, action_noise, scaled.shape), -1.0, 1.0)
-                act[a] = executed * high
-                if use_student:
-                    act[a] = np.clip(np.asarray(student_act[a], dtype=float), -high, high)
-                ep["obs"].append(obs[a])
-                ep["actions"].append(scaled.astype(np.float32))
-                ep["raw_actions"].append(u)
-                ep["episode"].append(e)
-                ep["agent"].append(k)
-                ep["step"].append(step)
-            obs, rewards, terms, truncs, infos = env.step(act)
-            ep["rewards"].extend(float(rewards[a]) for a in env.possible_agents)
-            info = infos[env.possible_agents[0]]
-            step += 1
-        ok = bool(info.get("success"))
-        successes.append(ok)
+        recorder.rows = {k: [] for k in ("obs", "actions", "raw_actions", "agent", "step")}
+        ep = rollout(env, recorder, seed=seed + e)
+        successes.append(ep.success)
         if verbose:
-            print(f"demo episode {e}: {step} steps, success={ok}, {time.time() - t0:.1f} s")
-        if only_success and not ok:
+            print(f"demo episode {e}: {ep.length} steps, success={ep.success}, {time.time() - t0:.1f} s")
+        if only_success and not ep.success:
             continue
         kept += 1
-        for k in cols:
-            cols[k].extend(ep[k])
+        for k, v in recorder.rows.items():
+            cols[k].extend(v)
+        cols["episode"].extend([e] * len(recorder.rows["obs"]))
+        cols["rewards"].extend(ep.rewards.reshape(-1).tolist())
+    clipped, total = recorder.clipped, recorder.total
     meta = {
         "scenario": scenario,
-        "policy": getattr(policy, "name", type(policy).__name__),
+        "policy": recorder.name,
         "episodes": episodes,
         "kept_episodes": kept,
         "seed": seed,
@@ -157,7 +187,7 @@ def record_demos(
         "samples": len(cols["obs"]),
         "wall_time_s": time.time() - t0,
         "env_kwargs": {k: v for k, v in env_kwargs.items() if isinstance(v, (int, float, str, dict, list))},
-        "policy_stats": _jsonable(policy.stats()),
+        "policy_stats": _jsonable(recorder.stats()),
     }
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -212,7 +242,8 @@ def _actor_mean(model: Any, obs: Any) -> Any:
     return policy.get_distribution(obs).distribution.mean  # PPO: Gaussian mean
 
 
-def _actor_parameters(model: Any) -> list:
+def actor_parameters(model: Any) -> list:
+    """The parameters of ``model``'s actor network (PPO: policy MLP and action head; SAC: the actor)."""
     policy = model.policy
     if hasattr(policy, "actor"):
         return list(policy.actor.parameters())
@@ -273,7 +304,7 @@ def pretrain(
     x_va = torch.as_tensor(obs_in[is_val], dtype=torch.float32)
     y_va = torch.as_tensor(act[is_val], dtype=torch.float32)
     model.policy.set_training_mode(True)
-    opt = torch.optim.Adam(_actor_parameters(model), lr=learning_rate)
+    opt = torch.optim.Adam(actor_parameters(model), lr=learning_rate)
     gen = torch.Generator().manual_seed(seed)
 
     def val_mse() -> float | None:

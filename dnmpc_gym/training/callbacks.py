@@ -24,7 +24,7 @@ class InfoStatsCallback(BaseCallback):
     """Logs success / violation / intervention rates of finished training episodes.
 
     Reads ``infos[slot]["episode_summary"]`` written by
-    :class:`dnmpc_gym.training.wrappers.EpisodeSummary` on the last step of an
+    :class:`dnmpc_gym.envs.wrappers.EpisodeSummary` on the last step of an
     episode. Every agent slot of an env copy carries the same summary, so only
     the first slot of each copy counts. Appends one row per episode to
     ``csv_path`` (kept across ``--resume``; ``timesteps`` is SB3's

@@ -15,8 +15,8 @@ violated                any spec violated by any agent during the episode (0/1)
 violated_<spec>         the same per spec: agents, neighbours, obstacles, boundary
 return                  sum over agents and steps of the env reward (m^2 s units
                         of F h, minus ``violation_penalty`` per violating agent-step)
-mpc_cost                sum over agents and steps of ``F_i(e_i, u_i) h``, the
-                        DNMPC's cost = -return without the penalties. A policy
+mpc_cost                sum over agents and steps of ``infos[agent]["mpc_cost"]``,
+                        ``F_i(e_i, u_i) h``, the DNMPC's closed-loop cost. A policy
                         that crashes early stops paying, so compare costs only
                         between policies with equal violation rates
 time_to_goal            seconds until success (successful episodes only)
@@ -55,14 +55,13 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym.jsonutil import jsonable as _jsonable
-from dnmpc_gym.training.policies import Timed, make_policy
+from dnmpc_gym.rollout import SPECS, rollout
+from dnmpc_gym.training.policies import make_policy
 from dnmpc_gym.training.stats import mean_summary, rate_summary
-from dnmpc_gym.training.wrappers import correction_norm
 
 __all__ = ["evaluate", "merge_results", "run_episode", "summarise", "RATE_METRICS", "MEAN_METRICS", "write_tables",
            "parse_policies"]
 
-SPECS = ("agents", "neighbours", "obstacles", "boundary")
 RATE_METRICS = ("success", "violated", *(f"violated_{s}" for s in SPECS))
 MEAN_METRICS = ("return", "mpc_cost", "time_to_goal", "final_position_error", "interventions", "correction",
                 "compute_ms", "length", "min_clearance")
@@ -103,77 +102,32 @@ def _make_env(scenario: str, filtered: bool, env_kwargs: dict[str, Any], random_
 
 
 def run_episode(env: Any, policy: Any, seed: int, keep_trajectory: bool = False) -> dict[str, Any]:
-    """One episode ``env.reset(seed=seed)`` of ``policy``; returns its metrics (see module doc)."""
-    obs, _ = env.reset(seed=seed)
-    policy.reset(env, seed=seed)
-    base = env.unwrapped
-    agents = list(base.possible_agents)
-    penalty = float(getattr(base, "violation_penalty", 0.0))
-    ret = cost = 0.0
-    violated = dict.fromkeys(SPECS, False)
-    policy_ms: list[float] = []
-    filter_ms: list[float] = []
-    interventions: list[float] = []
-    corrections: list[float] = []
-    min_clear = math.inf
-    traj = [base.positions().copy()] if keep_trajectory else None
-    steps = 0
-    success = False
-    t_goal = math.nan
-    filtered = False
-    while env.agents:
-        with Timed() as tp:
-            actions = policy.act(env, obs)
-        with Timed() as ts:
-            obs, rewards, terms, truncs, infos = env.step(actions)
-        steps += 1
-        policy_ms.append(tp.ms)
-        step_filter_ms = 0.0
-        have_solve_ms = False
-        for a in agents:
-            info = infos[a]
-            r = float(rewards[a])
-            viol = bool(info.get("violations"))
-            ret += r
-            cost += -(r + penalty * viol)
-            for v in info.get("violations", []):
-                violated[str(v["spec"])] = True
-            for c in info.get("clearance", {}).values():
-                min_clear = min(min_clear, float(c))
-            sf = info.get("safety_filter")
-            if sf is not None:
-                filtered = True
-                interventions.append(float(bool(sf.get("intervened"))))
-                corrections.append(correction_norm(sf))
-                if sf.get("solve_ms") is not None:
-                    have_solve_ms = True
-                    step_filter_ms += float(sf["solve_ms"])
-        if filtered:
-            filter_ms.append(step_filter_ms if have_solve_ms else ts.ms)
-        if traj is not None:
-            traj.append(base.positions().copy())
-        if any(bool(infos[a].get("success")) for a in agents):
-            success = True
-            t_goal = float(infos[agents[0]]["time"])
+    """One episode ``env.reset(seed=seed)`` of ``policy`` (:func:`~dnmpc_gym.rollout.rollout`); its metrics.
+
+    See the module docstring for the metrics; ``mpc_cost`` is the sum of the
+    env's ``infos[agent]["mpc_cost"]``.
+    """
+    ep = rollout(env, policy, seed=seed)
+    filtered = ep.interventions is not None
     out: dict[str, Any] = {
         "seed": seed,
-        "success": float(success),
-        "violated": float(any(violated.values())),
-        **{f"violated_{s}": float(violated[s]) for s in SPECS},
-        "return": ret,
-        "mpc_cost": cost,
-        "time_to_goal": t_goal,
-        "interventions": float(np.mean(interventions)) if interventions else math.nan,
-        "correction": float(np.mean(corrections)) if corrections else math.nan,
-        "compute_ms": float(np.mean(policy_ms) + (np.mean(filter_ms) if filter_ms else 0.0)),
-        "policy_ms": float(np.mean(policy_ms)),
-        "filter_ms": float(np.mean(filter_ms)) if filter_ms else math.nan,
-        "length": steps,
-        "min_clearance": min_clear if math.isfinite(min_clear) else math.nan,
-        "final_position_error": float(np.mean([infos[a]["position_error"] for a in agents])),
+        "success": float(ep.success),
+        "violated": float(any(ep.violated.values())),
+        **{f"violated_{s}": float(ep.violated[s]) for s in SPECS},
+        "return": ep.total_return,
+        "mpc_cost": ep.total_mpc_cost,
+        "time_to_goal": ep.success_time if ep.success_time is not None else math.nan,
+        "interventions": float(np.mean(ep.interventions)) if filtered and ep.length else math.nan,
+        "correction": float(np.mean(ep.corrections)) if filtered and ep.length else math.nan,
+        "compute_ms": float(np.mean(ep.policy_ms) + (np.mean(ep.filter_ms) if filtered else 0.0)),
+        "policy_ms": float(np.mean(ep.policy_ms)),
+        "filter_ms": float(np.mean(ep.filter_ms)) if filtered else math.nan,
+        "length": ep.length,
+        "min_clearance": ep.min_clearance,
+        "final_position_error": float(np.mean(ep.position_error[-1])),
     }
-    if traj is not None:
-        out["trajectory"] = np.stack(traj).tolist()
+    if keep_trajectory:
+        out["trajectory"] = ep.positions.tolist()
     return out
 
 

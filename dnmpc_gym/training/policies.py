@@ -1,22 +1,17 @@
-"""Policies that act on ``navigation_v0`` in env units, for evaluation and demos.
+"""Policies by name for ``dnmpc-gym evaluate --policies`` and ``demos``, and learned SB3 policies.
 
-Every policy has ``reset(env, seed)`` (called after ``env.reset``),
-``act(env, observations) -> {agent: action}`` (raw env units, e.g. ``[v,
-omega]`` in m/s and rad/s) and ``stats() -> dict``. ``env`` is the (possibly
-wrapped) PettingZoo env; controllers read ``env.state()`` and the scenario
-through ``env.unwrapped`` and never its internals.
+All of them answer :class:`dnmpc_gym.policies.Policy` (``reset(env, seed)``,
+``policy(observations, env) -> {agent: action}`` in env units, ``stats()``).
+Names used by :func:`make_policy`:
 
-Names used by ``dnmpc-gym evaluate --policies`` (:func:`make_policy`):
-
-* ``dnmpc`` — :class:`DNMPCPolicy`, the reference controller
-  (``dnmpc_gym.controllers.DNMPC``, imported lazily);
+* ``dnmpc`` — :class:`~dnmpc_gym.policies.DNMPCPolicy`, the reference controller;
 * ``ppo:PATH`` / ``sac:PATH`` — :class:`SB3Policy`, a trained run directory
   (or its ``model.zip`` / a checkpoint), deterministic (mean action);
-* ``random`` — :class:`RandomPolicy`, uniform on the RL policy's action box
-  (``u~`` capped at ``action_limit``, 4 by default, as in training);
-* ``greedy`` — :class:`GreedyPolicy`, a go-to-goal proportional controller
-  that ignores every constraint (a sanity baseline and a demo source that
-  needs no solver).
+* ``random`` — :class:`~dnmpc_gym.policies.RandomPolicy`, uniform on the RL
+  policy's action box (``u~`` capped at ``action_limit``, 4 by default, as in training);
+* ``greedy`` — :class:`~dnmpc_gym.policies.GreedyPolicy`, a go-to-goal
+  proportional controller that ignores every constraint (a sanity baseline
+  and a demo source that needs no solver).
 
 ``filter:NAME`` is not a policy: the evaluator runs ``NAME`` inside
 ``SafetyFilterWrapper``.
@@ -25,158 +20,41 @@ Names used by ``dnmpc-gym evaluate --policies`` (:func:`make_policy`):
 from __future__ import annotations
 
 import pickle
-import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["Policy", "RandomPolicy", "GreedyPolicy", "DNMPCPolicy", "SB3Policy", "make_policy",
-           "has_dnmpc"]
+from dnmpc_gym.policies import (
+    DNMPCPolicy,
+    GreedyPolicy,
+    Policy,
+    PolicyBase,
+    RandomPolicy,
+    Timed,
+    action_box,
+)
+from dnmpc_gym.training.run_files import load_config, vecnormalize_path
 
-
-class Policy:
-    """Base class: a decentralised policy over all agents of one env."""
-
-    name = "policy"
-
-    def reset(self, env: Any, seed: int | None = None) -> None:
-        """Called after every ``env.reset``."""
-
-    def act(self, env: Any, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        raise NotImplementedError
-
-    def stats(self) -> dict[str, Any]:
-        return {}
-
-
-def _action_box(env: Any, agent: str, limit: float | None) -> np.ndarray:
-    high = np.asarray(env.action_space(agent).high, dtype=float)
-    return high if limit is None else np.minimum(high, float(limit))
-
-
-class RandomPolicy(Policy):
-    """Uniform actions on ``[-high, high]``, ``high = min(u~, action_limit)``; seeded per episode."""
-
-    name = "random"
-
-    def __init__(self, action_limit: float | None = 4.0) -> None:
-        self.action_limit = action_limit
-        self.rng = np.random.default_rng(0)
-
-    def reset(self, env: Any, seed: int | None = None) -> None:
-        self.rng = np.random.default_rng(seed)
-
-    def act(self, env: Any, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        out = {}
-        for a in env.agents:
-            high = _action_box(env, a, self.action_limit)
-            out[a] = self.rng.uniform(-high, high)
-        return out
-
-
-class GreedyPolicy(Policy):
-    """Drive straight at the goal, ignoring every constraint (unicycle or single integrator).
-
-    Unicycle: ``v = k_v d cos(alpha)``, ``omega = k_w alpha`` with ``d`` the
-    distance to the goal and ``alpha`` the bearing error; single integrator:
-    ``u = -k_v e``. Saturated at ``action_limit``.
-    """
-
-    name = "greedy"
-
-    def __init__(self, k_v: float = 1.0, k_w: float = 3.0, action_limit: float | None = 4.0) -> None:
-        self.k_v, self.k_w, self.action_limit = float(k_v), float(k_w), action_limit
-
-    def act(self, env: Any, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        base = env.unwrapped
-        sc = base.scenario
-        out = {}
-        for i, a in enumerate(base.possible_agents):
-            if a not in env.agents:
-                continue
-            x = base.agent_states()[i]
-            dyn = sc.dynamics[i]
-            goal = sc.agents[i].goal
-            high = _action_box(env, a, self.action_limit)
-            n = dyn.position_dim
-            delta = np.asarray(goal[:n]) - x[:n]
-            if dyn.input_dim == 2 and dyn.state_dim == 3:  # unicycle
-                d = float(np.linalg.norm(delta))
-                alpha = float(np.arctan2(delta[1], delta[0]) - x[2]) if d > 1e-9 else 0.0
-                alpha = (alpha + np.pi) % (2 * np.pi) - np.pi
-                u = np.array([self.k_v * d * np.cos(alpha), self.k_w * alpha])
-            else:
-                u = self.k_v * delta
-            out[a] = np.clip(u, -high, high)
-        return out
+__all__ = ["Policy", "RandomPolicy", "GreedyPolicy", "DNMPCPolicy", "SB3Policy", "make_policy", "has_dnmpc",
+           "Timed"]
 
 
 def has_dnmpc() -> bool:
-    """Whether ``dnmpc_gym.controllers.DNMPC`` exists yet (it is built in parallel)."""
-    try:
-        import dnmpc_gym.controllers as c
-    except ImportError:  # pragma: no cover
-        return False
-    return hasattr(c, "DNMPC")
+    """Whether the DNMPC reference is available (always, since the controllers landed)."""
+    return True
 
 
-class DNMPCPolicy(Policy):
-    """The reference DNMPC (``dnmpc_gym.controllers.DNMPC(scenario, **config)``).
-
-    The controller is rebuilt when the env's scenario changes (the random
-    scenario draws a new one every episode) and ``reset()`` otherwise.
-    """
-
-    name = "dnmpc"
-
-    def __init__(self, **config: Any) -> None:
-        if not has_dnmpc():
-            raise RuntimeError("dnmpc_gym.controllers.DNMPC is not available in this checkout")
-        self.config = config
-        self.controller: Any = None
-        self._scenario: Any = None
-        self._stats: list[dict[str, Any]] = []
-
-    def reset(self, env: Any, seed: int | None = None) -> None:
-        from dnmpc_gym.controllers import DNMPC
-
-        sc = env.unwrapped.scenario
-        if self.controller is None or not (sc is self._scenario or sc == self._scenario):
-            if self.controller is not None:
-                self._stats.append(self._controller_stats())
-            self.controller = DNMPC(sc, **self.config)
-            self._scenario = sc
-        self.controller.reset()
-
-    def act(self, env: Any, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        state = env.state()
-        t = float(env.unwrapped.t)
-        actions = self.controller.act(state, t)
-        if hasattr(env, "proposed_plans"):  # behind a SafetyFilterWrapper: hand over the whole plans
-            env.proposed_plans = {
-                a: p.inputs for a, p in zip(env.unwrapped.possible_agents, self.controller.plans, strict=True)
-                if p is not None
-            }
-        return {a: np.asarray(actions[a], dtype=float) for a in env.agents}
-
-    def _controller_stats(self) -> dict[str, Any]:
-        try:
-            return dict(self.controller.stats())
-        except Exception:  # pragma: no cover - optional API
-            return {}
-
-    def stats(self) -> dict[str, Any]:
-        return self._controller_stats() if self.controller is not None else {}
-
-
-class SB3Policy(Policy):
+class SB3Policy(PolicyBase):
     """A trained SB3 policy from a run directory (``model.zip``, ``vecnormalize.pkl``, ``config.json``).
 
     Observations are normalised with the saved statistics (not updated), the
     mean action is taken (``deterministic=True``) and scaled back to env
     units with the run's ``action_limit``. One batched forward pass serves all
-    agents (parameter sharing).
+    agents (parameter sharing). An in-memory model: :meth:`from_model`.
+
+    ``model.zip`` and ``vecnormalize.pkl`` are pickles (SB3's format): loading
+    one runs code from the file, so load only run directories you trust.
 
     Args:
         path: run directory, its ``model.zip``, or a checkpoint
@@ -190,8 +68,6 @@ class SB3Policy(Policy):
         import torch
         from stable_baselines3 import PPO, SAC
 
-        from dnmpc_gym.training.train import load_config
-
         torch.set_num_threads(1)
         p = Path(path)
         model_path = p / "model.zip" if p.is_dir() else p
@@ -203,28 +79,40 @@ class SB3Policy(Policy):
         self.model = {"ppo": PPO, "sac": SAC}[algo].load(str(model_path), device="cpu")
         self.algo = algo
         self.name = f"{algo}:{p}"
-        vn_path = model_path.parent / "vecnormalize.pkl"
-        m = __import__("re").search(r"model_(\d+)_steps\.zip$", model_path.name)
-        if m:
-            vn_path = model_path.parent / f"model_vecnormalize_{m.group(1)}_steps.pkl"
+        vn_path = vecnormalize_path(model_path)
         self.vecnorm = None
         if self.config.get("normalize", True):
             if not vn_path.exists():
                 raise FileNotFoundError(f"model {model_path} was trained with VecNormalize but {vn_path} is missing")
             with open(vn_path, "rb") as f:
-                self.vecnorm = pickle.load(f)
+                self.vecnorm = pickle.load(f)  # a pickle from the run directory (see the class docstring)
             self.vecnorm.training = False
         self.action_limit = self.config.get("action_limit")
         self.deterministic = deterministic
 
-    def act(self, env: Any, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    @classmethod
+    def from_model(cls, model: Any, vecnorm: Any = None, action_limit: float | None = 4.0,
+                   deterministic: bool = True) -> SB3Policy:
+        """A policy from an SB3 model in memory (acting in ``[-1, 1]^m``) and its ``VecNormalize``, if any.
+
+        ``action_limit`` is the cap used in training (env units), as in
+        :class:`~dnmpc_gym.envs.wrappers.ScaleActions`.
+        """
+        self = cls.__new__(cls)
+        self.model, self.vecnorm, self.action_limit, self.deterministic = model, vecnorm, action_limit, deterministic
+        self.algo = type(model).__name__.lower()
+        self.config = {"algo": self.algo, "action_limit": action_limit, "normalize": vecnorm is not None}
+        self.name = f"{self.algo}:memory"
+        return self
+
+    def __call__(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
         agents = [a for a in env.unwrapped.possible_agents if a in observations and a in env.agents]
         obs = np.stack([observations[a] for a in agents]).astype(np.float32)
         if self.vecnorm is not None:
             obs = self.vecnorm.normalize_obs(obs)
         act, _ = self.model.predict(obs, deterministic=self.deterministic)
         act = np.clip(act, -1.0, 1.0)
-        return {a: act[k].astype(float) * _action_box(env, a, self.action_limit) for k, a in enumerate(agents)}
+        return {a: act[k].astype(float) * action_box(env, a, self.action_limit) for k, a in enumerate(agents)}
 
 
 def make_policy(spec: str, action_limit: float | None = 4.0, dnmpc_config: dict[str, Any] | None = None) -> Policy:
@@ -247,12 +135,3 @@ def make_policy(spec: str, action_limit: float | None = 4.0, dnmpc_config: dict[
                      "(each optionally prefixed by filter:)")
 
 
-class Timed:
-    """Wall-clock of a block, in milliseconds (``with Timed() as t: ...; t.ms``)."""
-
-    def __enter__(self) -> Timed:
-        self._t0 = time.perf_counter()
-        return self
-
-    def __exit__(self, *exc: Any) -> None:
-        self.ms = (time.perf_counter() - self._t0) * 1e3

@@ -36,13 +36,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import platform
-import re
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from dnmpc_gym.training.run_files import latest_checkpoint, load_config
 
 __all__ = [
     "TrainConfig",
@@ -104,7 +105,7 @@ class TrainConfig:
         out: output directory.
         safety_filter: wrap each copy in ``SafetyFilterWrapper`` (filter in the loop).
         filter_config: keyword arguments for ``SafetyFilterWrapper``.
-        reward: ``"shaped"`` or ``"mpc"``, see :class:`~dnmpc_gym.training.wrappers.TrainingReward`.
+        reward: ``"shaped"`` or ``"mpc"``, see :class:`~dnmpc_gym.envs.wrappers.TrainingReward`.
         reward_kwargs: coefficients for ``TrainingReward`` (progress, mpc_coef,
             success_bonus, violation_penalty, correction_penalty).
         env_kwargs: keyword arguments for ``navigation_v0.parallel_env``.
@@ -116,7 +117,7 @@ class TrainConfig:
             PPO action log-std after BC; default: keep the initial value).
         hyperparams: overrides of :data:`DEFAULT_HYPERPARAMS`.
         action_limit: cap (env units) on the policy's action box, see
-            :class:`~dnmpc_gym.training.wrappers.ScaleActions`; ``None`` for
+            :class:`~dnmpc_gym.envs.wrappers.ScaleActions`; ``None`` for
             the env's full ``u~`` box. 4.0 keeps the paper's agents below
             4 m/s (0.4 m per step) and leaves the random scenarios' 3.0 alone.
         normalize: ``VecNormalize`` observations and rewards.
@@ -175,17 +176,6 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
-def load_config(run_dir: str | Path) -> dict[str, Any]:
-    """The ``config.json`` of a run directory (or of the directory holding a model file)."""
-    p = Path(run_dir)
-    if p.is_file():
-        p = p.parent
-    if not (p / "config.json").exists() and (p.parent / "config.json").exists():
-        p = p.parent  # a checkpoint inside DIR/checkpoints/
-    with open(p / "config.json") as f:
-        return json.load(f)
-
-
 def _safety_filter_wrapper():
     try:
         from dnmpc_gym.envs.wrappers import SafetyFilterWrapper  # noqa: PLC0415
@@ -207,13 +197,13 @@ def has_safety_filter() -> bool:
 
 
 def make_env(config: TrainConfig | dict[str, Any], training: bool = True) -> Any:
-    """One env copy with the training wrappers (see :mod:`dnmpc_gym.training.wrappers`).
+    """One env copy with the training wrappers (see :mod:`dnmpc_gym.envs.wrappers`).
 
     With ``training=False`` the reward is the env's own (no ``TrainingReward``),
     used by evaluation; actions are still scaled to ``[-1, 1]``.
     """
     from dnmpc_gym.envs import navigation_v0
-    from dnmpc_gym.training.wrappers import EpisodeSummary, ScaleActions, TrainingReward
+    from dnmpc_gym.envs.wrappers import EpisodeSummary, ScaleActions, TrainingReward
 
     cfg = config if isinstance(config, dict) else config.to_dict()
     env_kwargs = dict(cfg.get("env_kwargs") or {})
@@ -289,7 +279,7 @@ DEFAULT_CRITIC_WARMUP = 30_000
 
 def _actor_parameters(model: Any) -> list:
     """The parameters that define the policy's actions (actor network, log-std)."""
-    from dnmpc_gym.training.bc import _actor_parameters as actor_params
+    from dnmpc_gym.training.bc import actor_parameters as actor_params
 
     params = actor_params(model)
     if hasattr(model.policy, "log_std"):
@@ -299,24 +289,6 @@ def _actor_parameters(model: Any) -> list:
 
 def _brief(d: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in d.items() if k != "demo_meta"}
-
-
-_CKPT = re.compile(r"model_(\d+)_steps\.zip$")
-
-
-def latest_checkpoint(out: str | Path) -> tuple[Path, Path | None, int] | None:
-    """The newest ``(model.zip, vecnormalize.pkl or None, timesteps)`` in ``out/checkpoints``."""
-    ckpt_dir = Path(out) / "checkpoints"
-    found = []
-    for p in ckpt_dir.glob("model_*_steps.zip"):
-        m = _CKPT.search(p.name)
-        if m:
-            found.append((int(m.group(1)), p))
-    if not found:
-        return None
-    steps, path = max(found)
-    vn = ckpt_dir / f"model_vecnormalize_{steps}_steps.pkl"
-    return path, (vn if vn.exists() else None), steps
 
 
 def _versions() -> dict[str, str]:

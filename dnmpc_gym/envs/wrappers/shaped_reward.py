@@ -1,29 +1,65 @@
-"""PettingZoo parallel-env wrappers used for training (one concern each).
+"""``TrainingReward``: the reward an RL learner sees (dense shaping or the MPC cost), env terms kept in infos.
 
-The training stack, innermost first::
+The training stack, innermost first (built by
+:func:`dnmpc_gym.training.train.make_env`)::
 
     navigation_v0.parallel_env(...)          # true system, -F h reward, specs
     SafetyFilterWrapper(env, ...)            # optional: project actions (raw units)
     TrainingReward(env, kind="shaped", ...)  # the reward the learner sees
     EpisodeSummary(env)                      # per-episode success / violation flags
-    ScaleActions(env)                        # policy acts in [-1, 1]^m
+    ScaleActions(env, limit=4.0)             # policy acts in [-1, 1]^m
 
-:func:`dnmpc_gym.training.train.make_env` builds it from a config. The
-evaluation never uses :class:`TrainingReward`: it scores on the env's own
-reward and MPC cost, so shaping cannot flatter a policy.
+Evaluation never uses :class:`TrainingReward`: it scores on the env's own
+reward and ``infos[agent]["mpc_cost"]``, so shaping cannot flatter a policy.
+
+Usage::
+
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.envs.wrappers import TrainingReward
+
+    env = TrainingReward(navigation_v0.parallel_env(scenario="paper"), kind="shaped")
+    env.reset(seed=0)
+    _, rewards, *_ , infos = env.step({a: [1.0, 0.0] for a in env.agents})
+    infos["agent_0"]["train_reward"] == rewards["agent_0"]
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-import gymnasium
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-__all__ = ["ScaleActions", "TrainingReward", "EpisodeSummary", "correction_norm", "REWARD_KINDS"]
+from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.geodesic import GeodesicField
+
+__all__ = ["TrainingReward", "correction_norm", "violation_specs", "REWARD_KINDS", "SPECS"]
 
 REWARD_KINDS = ("shaped", "mpc")
+SPECS: tuple[str, ...] = tuple(s.value for s in SAFETY_SPECS)
+
+
+def violation_specs(info: dict[str, Any]) -> set[str]:
+    """The specs an agent violated during the step, from its info.
+
+    Reads the list of ``{"spec", ...}`` records, or fixed per-spec flags
+    (``violated`` in ``SPECS`` order), whichever the env reports.
+    """
+    v = info.get("violations")
+    if isinstance(v, list):
+        return {str(e["spec"]) for e in v}
+    flags = info.get("violated")
+    if flags is not None:
+        return {s for s, f in zip(SPECS, np.asarray(flags).reshape(-1), strict=False) if f}
+    return set()
+
+
+def env_mpc_cost(env: Any, info: dict[str, Any], reward: float) -> float:
+    """``F_i h`` of the step: ``info["mpc_cost"]`` (the env's), for envs without it minus the unpenalised reward."""
+    if "mpc_cost" in info:
+        return float(info["mpc_cost"])
+    penalty = float(getattr(env.unwrapped, "violation_penalty", 0.0))
+    return -(float(reward) + penalty * float(bool(violation_specs(info))))
 
 
 def correction_norm(filter_info: dict[str, Any] | None) -> float:
@@ -41,55 +77,6 @@ def correction_norm(filter_info: dict[str, Any] | None) -> float:
         return 0.0
     arr = np.asarray(corr, dtype=float)
     return float(np.linalg.norm(arr)) if arr.ndim else float(abs(arr))
-
-
-class ScaleActions(BaseParallelWrapper):
-    """The policy acts in ``[-1, 1]^m``; the env receives ``a * high`` per agent.
-
-    ``high = min(u~, limit)`` per component: the wrapped env's action-space
-    bound (``u~``, 15 for the paper), optionally capped at ``limit`` (env
-    units, e.g. m/s and rad/s for the unicycle). The paper's ``u~ = 15`` lets
-    an agent move 1.5 m per step while its clearances are 0.2 m, so a policy
-    exploring the full input box violates a spec in one or two steps; capping
-    the policy's own action set at a few m/s makes exploration survivable (the
-    env's bound is unchanged). Actions outside ``[-1, 1]`` are clipped first
-    (SB3 already clips PPO actions).
-
-    Usage::
-
-        env = ScaleActions(navigation_v0.parallel_env(scenario="paper"), limit=4.0)
-        env.action_space("agent_0")  # Box(-1, 1, (2,)); a = [1, 0] drives at 4 m/s
-    """
-
-    def __init__(self, env: Any, limit: float | None = None) -> None:
-        super().__init__(env)
-        self.limit = None if limit is None else float(limit)
-        self._high = {}
-        for a in env.possible_agents:
-            high = np.asarray(env.action_space(a).high, dtype=np.float64)
-            self._high[a] = high if limit is None else np.minimum(high, float(limit))
-        self._spaces = {
-            a: gymnasium.spaces.Box(-1.0, 1.0, shape=env.action_space(a).shape, dtype=np.float32)
-            for a in env.possible_agents
-        }
-
-    def action_space(self, agent: str) -> gymnasium.spaces.Box:
-        return self._spaces[agent]
-
-    def high(self, agent: str) -> np.ndarray:
-        """Env action for the scaled action ``[1, ..., 1]`` (env units)."""
-        return self._high[agent].copy()
-
-    def to_env(self, agent: str, action: Any) -> np.ndarray:
-        """Scaled action ``[-1, 1]^m`` -> env action (raw units)."""
-        return np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0) * self._high[agent]
-
-    def from_env(self, agent: str, action: Any) -> np.ndarray:
-        """Env action (raw units) -> scaled action, clipped to ``[-1, 1]^m``."""
-        return np.clip(np.asarray(action, dtype=np.float64) / self._high[agent], -1.0, 1.0).astype(np.float32)
-
-    def step(self, actions: dict[str, Any]):
-        return self.env.step({a: self.to_env(a, u) for a, u in actions.items()})
 
 
 class TrainingReward(BaseParallelWrapper):
@@ -118,12 +105,12 @@ class TrainingReward(BaseParallelWrapper):
 
     ``progress_metric`` chooses ``d``: ``"geodesic"`` (default) is the
     obstacle-aware shortest-path distance of
-    :class:`~dnmpc_gym.training.geodesic.GeodesicField` (recomputed when the
+    :class:`~dnmpc_gym.geodesic.GeodesicField` (recomputed when the
     scenario changes), whose progress never points into an obstacle;
     ``"euclidean"`` is ``infos[agent]["position_error"]``, which has a local
     optimum in front of every obstacle between an agent and its goal.
 
-    Adds ``infos[agent]["mpc_cost"]`` (``F h``) and ``["train_reward"]``.
+    Keeps ``infos[agent]["mpc_cost"]`` (``F h``) and adds ``["train_reward"]``.
     """
 
     def __init__(
@@ -160,8 +147,6 @@ class TrainingReward(BaseParallelWrapper):
         if self.progress_metric == "geodesic":
             sc = self.env.unwrapped.scenario
             if self._field is None or self._field_scenario is not sc:
-                from dnmpc_gym.training.geodesic import GeodesicField
-
                 self._field = GeodesicField(sc)
                 self._field_scenario = sc
         self._prev_error = self._distances(infos)
@@ -177,14 +162,13 @@ class TrainingReward(BaseParallelWrapper):
 
     def step(self, actions: dict[str, Any]):
         obs, rewards, terms, truncs, infos = self.env.step(actions)
-        env_penalty = float(getattr(self.env.unwrapped, "violation_penalty", 0.0))
         bounds = {a: float(np.max(self.env.unwrapped.action_space(a).high)) for a in rewards}
         out = {}
         dist = self._distances(infos) if self.kind == "shaped" else {}
         for a, r in rewards.items():
             info = infos[a]
-            viol = 1.0 if info.get("violations") else 0.0
-            mpc_cost = -(float(r) + env_penalty * viol)
+            viol = 1.0 if violation_specs(info) else 0.0
+            mpc_cost = env_mpc_cost(self.env, info, r)
             corr = correction_norm(info.get("safety_filter")) / bounds[a]
             if self.kind == "mpc":
                 rew = -mpc_cost
@@ -202,44 +186,3 @@ class TrainingReward(BaseParallelWrapper):
             info["train_reward"] = rew
             out[a] = rew
         return obs, out, terms, truncs, infos
-
-
-class EpisodeSummary(BaseParallelWrapper):
-    """Adds per-episode flags to every agent's infos on the episode's last step.
-
-    ``infos[agent]["episode_summary"] = {"success", "violated", "violated_<spec>",
-    "interventions", "length"}``: team success, whether any spec was violated
-    by any agent (and per spec), the fraction of agent-steps the safety
-    filter changed the action, and the episode length in steps. SB3's
-    ``VecMonitor(info_keywords=...)`` records them through
-    :class:`dnmpc_gym.training.callbacks.InfoStatsCallback`.
-    """
-
-    def reset(self, seed: int | None = None, options: dict | None = None):
-        self._violated: dict[str, bool] = {}
-        self._interventions = 0
-        self._agent_steps = 0
-        self._length = 0
-        return self.env.reset(seed=seed, options=options)
-
-    def step(self, actions: dict[str, Any]):
-        obs, rewards, terms, truncs, infos = self.env.step(actions)
-        self._length += 1
-        for info in infos.values():
-            for v in info.get("violations", []):
-                self._violated[str(v["spec"])] = True
-            sf = info.get("safety_filter")
-            self._agent_steps += 1
-            self._interventions += int(bool(sf and sf.get("intervened")))
-        if any(terms.values()) or any(truncs.values()):
-            summary = {
-                "success": float(any(bool(i.get("success")) for i in infos.values())),
-                "violated": float(bool(self._violated)),
-                "interventions": self._interventions / max(self._agent_steps, 1),
-                "length": self._length,
-            }
-            for spec in ("agents", "neighbours", "obstacles", "boundary"):
-                summary[f"violated_{spec}"] = float(self._violated.get(spec, False))
-            for info in infos.values():
-                info["episode_summary"] = dict(summary)
-        return obs, rewards, terms, truncs, infos
