@@ -1,0 +1,150 @@
+"""Real third-party clients on navigation_v0: TorchRL, SuperSuit + Stable-Baselines3, RLlib."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dnmpc_gym.envs import navigation_v0
+from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
+
+# -- TorchRL ----------------------------------------------------------------------------------
+
+
+def _torchrl():
+    torch = pytest.importorskip("torch")
+    pz = pytest.importorskip("torchrl.envs.libs.pettingzoo")
+    utils = pytest.importorskip("torchrl.envs.utils")
+    torch.set_num_threads(1)
+    return torch, pz.PettingZooWrapper, utils.check_env_specs
+
+
+def _constant_policy(torch, action):
+    def policy(td):
+        shape = td["agent", "observation"].shape[:-1]
+        td["agent", "action"] = torch.as_tensor(action, dtype=torch.float32).expand(*shape, len(action)).clone()
+        return td
+
+    return policy
+
+
+_DICT_INFOS = ("navigation_v0's infos hold dicts and lists (clearance, violations): PettingZooWrapper "
+               "raises 'Could not infer dtype of dict' at construction until the engine's fixed-shape infos land")
+
+
+@pytest.mark.xfail(strict=True, reason=_DICT_INFOS)
+@pytest.mark.parametrize("filtered", [False, True], ids=["parallel_env", "SafetyFilterWrapper"])
+def test_torchrl_pettingzoo_wrapper(filtered: bool) -> None:
+    """PettingZooWrapper builds its specs from our spaces and infos, check_env_specs passes,
+    and a rollout through TorchRL is the episode stepped by hand."""
+    torch, PettingZooWrapper, check_env_specs = _torchrl()
+
+    def make():
+        env = navigation_v0.parallel_env(scenario="paper", max_steps=12)
+        return SafetyFilterWrapper(env) if filtered else env
+
+    env = PettingZooWrapper(make(), return_state=True, use_mask=False, seed=0)
+    assert env.group_map == {"agent": ["agent_0", "agent_1", "agent_2"]}
+    check_env_specs(env, seed=0)
+    env.set_seed(0)
+    action = [3.0, 0.5]
+    td = env.rollout(20, policy=_constant_policy(torch, action), break_when_any_done=True)
+    # the paper's disturbance is deterministic: the same episode stepped by hand
+    ref = make()
+    ref.reset(seed=0)
+    rewards = []
+    while ref.agents:
+        _, rew, *_ = ref.step({a: np.array(action) for a in ref.agents})
+        rewards.append([rew[a] for a in ref.possible_agents])
+    T = len(rewards)
+    assert td.batch_size == torch.Size([T])
+    obs_dim = ref.observation_space("agent_0").shape[0]
+    assert td["agent", "observation"].shape == (T, 3, obs_dim)
+    np.testing.assert_allclose(td["next", "agent", "reward"][..., 0].numpy(), np.array(rewards, np.float32),
+                               rtol=1e-6)
+    assert bool(td["next", "done"][-1]) and not td["next", "done"][:-1].any()
+    assert td["state"].shape == (T, ref.state().shape[0])
+    infos = td["next", "agent", "info"]
+    assert "position_error" in infos.keys()
+    if filtered:
+        assert "safety_filter" in infos.keys(True) or any("safety_filter" in str(k) for k in infos.keys(True))
+
+
+# -- SuperSuit + SB3 --------------------------------------------------------------------------
+
+
+def _supersuit_venv(n_copies: int, **env_kwargs):
+    ss = pytest.importorskip("supersuit")
+    pytest.importorskip("stable_baselines3")
+    env = navigation_v0.parallel_env(**env_kwargs)
+    venv = ss.pettingzoo_env_to_vec_env_v1(env)
+    return ss.concat_vec_envs_v1(venv, n_copies, num_cpus=0, base_class="stable_baselines3")
+
+
+@pytest.mark.xfail(strict=True, reason="a cloudpickled navigation_v0 carries its RNG state, so SuperSuit's "
+                   "copies draw identical random scenarios until the engine gives copies independent streams")
+def test_supersuit_copies_draw_their_own_random_scenarios_and_disturbances() -> None:
+    """concat_vec_envs_v1 clones one env with cloudpickle: the clones must not share RNG draws."""
+    N = 3
+    venv = _supersuit_venv(3, scenario="random", random_kwargs={"n_agents": N, "n_obstacles": 2})
+    obs = venv.reset()
+    assert obs.shape[0] == 3 * N
+    firsts = [obs[c * N] for c in range(3)]
+    assert not np.allclose(firsts[0], firsts[1]) and not np.allclose(firsts[1], firsts[2])
+    venv.close()
+    # the paper scenario with a random bounded disturbance: same start, same actions, different draws
+    venv = _supersuit_venv(2, scenario="paper", disturbance="ball")
+    obs0 = venv.reset()
+    np.testing.assert_array_equal(obs0[:N], obs0[N:])
+    obs, *_ = venv.step(np.zeros((2 * N, 2), np.float32))
+    assert not np.allclose(obs[:N], obs[N:])
+    venv.close()
+
+
+def test_supersuit_seeded_copies_are_reproducible() -> None:
+    """ConcatVecEnv.reset(seed=s) resets copy c with s + c: two stacks seeded alike agree."""
+    N = 3
+    runs = []
+    for _ in range(2):
+        venv = _supersuit_venv(2, scenario="random", random_kwargs={"n_agents": N, "n_obstacles": 2},
+                               disturbance="ball")
+        obs, _ = venv.venv.reset(seed=11)
+        step_obs, *_ = venv.step(np.full((2 * N, 2), 0.3, np.float32))
+        runs.append((obs, step_obs))
+        venv.close()
+    np.testing.assert_array_equal(runs[0][0], runs[1][0])
+    np.testing.assert_array_equal(runs[0][1], runs[1][1])
+    assert not np.allclose(runs[0][0][:N], runs[0][0][N:])  # seeds 11 and 12: different scenarios
+
+
+def test_supersuit_stack_trains_with_sb3_ppo() -> None:
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.vec_env import VecMonitor
+
+    pytest.importorskip("torch").set_num_threads(1)
+    venv = VecMonitor(_supersuit_venv(2, scenario="paper", max_steps=20, disturbance="ball"))
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, device="cpu", verbose=0)
+    model.learn(total_timesteps=2 * 3 * 32 * 2)
+    assert model.num_timesteps >= 2 * 3 * 32 * 2
+    venv.close()
+
+
+# -- RLlib ------------------------------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_rllib_parallel_pettingzoo_env() -> None:
+    """RLlib's ParallelPettingZooEnv (the ``dist`` extra) steps the env through its MultiAgentEnv API."""
+    wrappers = pytest.importorskip("ray.rllib.env.wrappers.pettingzoo_env")
+    env = wrappers.ParallelPettingZooEnv(navigation_v0.parallel_env(scenario="paper", max_steps=5))
+    obs, infos = env.reset(seed=0)
+    assert set(obs) == {"agent_0", "agent_1", "agent_2"}
+    assert env.observation_space["agent_0"].contains(obs["agent_0"])
+    done = False
+    steps = 0
+    while not done:
+        obs, rew, terms, truncs, infos = env.step({a: np.array([1.0, 0.0], np.float32) for a in obs})
+        steps += 1
+        done = terms["__all__"] or truncs["__all__"]
+    assert steps == 5 and truncs["__all__"] and not terms["__all__"]
+    assert all(np.isfinite(r) for r in rew.values())
