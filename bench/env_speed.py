@@ -1,4 +1,4 @@
-"""Steps per second of ``navigation_v0`` next to mpe2's ``simple_spread_v3``, in the same run.
+"""Steps per second of ``navigation_v0`` next to mpe2's ``simple_spread_v4``, in the same run.
 
 Usage::
 
@@ -20,7 +20,7 @@ of ``reset`` is included. Two settings of ours:
   end the episode: the agents drift apart and nearly every step reports
   violations, the slowest path of ``step``).
 
-mpe2 is ``simple_spread_v3.parallel_env(N=N, continuous_actions=True)`` with
+mpe2 is ``simple_spread_v4.parallel_env(N=N, continuous_actions=True)`` with
 its default ``max_cycles=25``. Our scenarios: the paper's (N = 3) and
 ``scenarios.random(N, n_obstacles=2, seed=0)``.
 
@@ -66,9 +66,9 @@ def _ours(scenario: Any, accelerator: str, **kwargs: Any):
 
 
 def _mpe(n: int):
-    from mpe2 import simple_spread_v3
+    from mpe2 import simple_spread_v4
 
-    return simple_spread_v3.parallel_env(N=n, continuous_actions=True)
+    return simple_spread_v4.parallel_env(N=n, continuous_actions=True)
 
 
 def _render_ms(scenario: Any, frames: int = 100) -> tuple[float, tuple[int, int]]:

@@ -51,6 +51,7 @@ import numpy as np
 from dnmpc_gym import scenarios
 from dnmpc_gym.constraints import SAFETY_SPECS
 from dnmpc_gym.envs import navigation_v0
+from dnmpc_gym.envs.infos import violated_specs
 from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
 
 SPECS = [s.value for s in SAFETY_SPECS]
@@ -67,10 +68,11 @@ def run_episode(env: Any, seed: int, filtered: bool) -> dict[str, Any]:
         _, _, _, _, infos = env.step(actions)
         steps += 1
         for info in infos.values():
-            if info["violations"]:
+            specs = violated_specs(info)
+            if specs:
                 agent_steps_violating += 1
-            for v in info["violations"]:
-                per_spec[v["spec"]] += 1
+            for s in specs:
+                per_spec[s] += 1
     out: dict[str, Any] = {"seed": seed, "steps": steps, "violations": sum(per_spec.values()),
                            "violations_per_spec": per_spec, "agent_steps_violating": agent_steps_violating}
     if filtered:

@@ -236,3 +236,92 @@ def _min_with_arg(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     val = np.take_along_axis(values, arg[..., None], axis=-1)[..., 0]
     arg = np.where(np.isfinite(val), arg, -1)
     return val, arg
+
+
+@dataclass(frozen=True)
+class ClearanceLayout:
+    """The flat clearance layout of a constraint set: every (agent, constraint) pair as one column.
+
+    Built by :meth:`ConstraintSet.layout`. With N agents, L obstacles and
+    ``T = N + L + 1`` distance *targets* (the other agents, the obstacle
+    centres, the workspace centre), each agent has ``M = 2N + L + 1``
+    constraint columns, in :data:`SAFETY_SPECS` order: N agent-agent, N
+    connectivity (j in N_i), L obstacle, 1 boundary. The clearance of column
+    ``c`` for agent ``i`` at distance ``D[i, source[c]]`` (metres) is
+    ``sign[c] * D[i, source[c]] + offset[i, c]``; ``offset`` is ``+inf`` where
+    nothing is checked (``i = j``, ``j`` not in ``N_i``). ``sign * D + (-sign *
+    bound)`` equals ``sign * (D - bound)`` exactly for ``sign = +-1``, so the
+    numbers agree with :meth:`ConstraintSet.clearances` up to the rounding of
+    the distance itself.
+
+    Attributes:
+        offset: ``(N, M)`` float, ``-sign * bound`` (``+inf``: nothing to check).
+        sign: ``(M,)`` float, +1 keep out, -1 keep in.
+        source: ``(M,)`` int, the distance target each column reads.
+        starts, ends: ``(4,)`` int, the column range of each spec.
+        party: ``(M,)`` int, the other party of each column (agent or obstacle
+            index, -1 for the boundary).
+        targets: ``(L + 1, n)`` the fixed targets (obstacle centres, then the
+            workspace centre).
+        margin: the margin added to every bound on the safe side (metres).
+    """
+
+    offset: np.ndarray
+    sign: np.ndarray
+    source: np.ndarray
+    starts: np.ndarray
+    ends: np.ndarray
+    party: np.ndarray
+    targets: np.ndarray
+    margin: float
+
+    @property
+    def n_agents(self) -> int:
+        return int(self.offset.shape[0])
+
+    @property
+    def n_obstacles(self) -> int:
+        return int(self.targets.shape[0]) - 1
+
+    def block(self, spec: Spec) -> slice:
+        """The columns of ``spec``."""
+        k = SAFETY_SPECS.index(Spec(spec))
+        return slice(int(self.starts[k]), int(self.ends[k]))
+
+
+def _layout(cs: ConstraintSet, margin: float = 0.0) -> ClearanceLayout:
+    N = len(cs.radii)
+    L = len(cs.obstacle_radii)
+    n = cs.workspace_centre.size
+    b = cs.bounds(margin)
+    off_a = -SIGN[Spec.AGENTS] * b[Spec.AGENTS]
+    np.fill_diagonal(off_a, np.inf)
+    off_n = np.broadcast_to(-SIGN[Spec.NEIGHBOURS] * b[Spec.NEIGHBOURS][:, None], (N, N)).copy()
+    off_n[~cs.neighbour_mask] = np.inf
+    off_o = -SIGN[Spec.OBSTACLES] * b[Spec.OBSTACLES].reshape(N, L)
+    off_b = -SIGN[Spec.BOUNDARY] * b[Spec.BOUNDARY][:, None]
+    sizes = [N, N, L, 1]
+    signs = [SIGN[s] for s in SAFETY_SPECS]
+    ends = np.cumsum(sizes).astype(np.int64)
+    return ClearanceLayout(
+        offset=np.ascontiguousarray(np.concatenate([off_a, off_n, off_o, off_b], axis=1), dtype=float),
+        sign=np.concatenate([np.full(k, float(s)) for k, s in zip(sizes, signs, strict=True)]),
+        source=np.concatenate([np.arange(N), np.arange(N), N + np.arange(L), [N + L]]).astype(np.int64),
+        starts=(ends - np.array(sizes)).astype(np.int64),
+        ends=ends,
+        party=np.concatenate([np.arange(N), np.arange(N), np.arange(L), [-1]]).astype(np.int64),
+        targets=np.ascontiguousarray(
+            np.concatenate([cs.obstacle_centres.reshape(L, n), cs.workspace_centre.reshape(1, n)], axis=0),
+            dtype=float,
+        ),
+        margin=float(margin),
+    )
+
+
+def _constraint_set_layout(self: ConstraintSet, margin: float = 0.0) -> ClearanceLayout:
+    """The flat clearance layout (:class:`ClearanceLayout`) with ``margin`` added on the safe side."""
+    return _layout(self, margin)
+
+
+ConstraintSet.layout = _constraint_set_layout  # type: ignore[attr-defined]
+__all__ += ["ClearanceLayout"]

@@ -7,8 +7,11 @@ same code then serves
 
 * the simulator (``f_numpy``: ``x`` of shape ``(..., state_dim)``, vectorised
   over agents), and
-* the controller and the env's compiled step (``f_casadi``: CasADi column
-  vectors, SX or MX).
+* the controller (``f_casadi``: CasADi column vectors, SX or MX), and
+* the env's compiled (numba) RK4 (``rhs_source``: the same ``rhs`` traced
+  into Python source with ``math.cos``/``math.sin``, compiled by
+  :mod:`dnmpc_gym.envs._integrate`; the traced expressions keep ``rhs``'s
+  operation order, so the compiled and numpy paths agree bit for bit).
 
 Adding a model is one subclass of :class:`Dynamics`.
 
@@ -26,6 +29,60 @@ import casadi as ca
 import numpy as np
 
 __all__ = ["Dynamics", "Unicycle", "SingleIntegrator", "make_dynamics", "DYNAMICS_REGISTRY"]
+
+
+class _Sym:
+    """A traced scalar expression: arithmetic builds fully parenthesised Python source."""
+
+    __slots__ = ("src",)
+
+    def __init__(self, src: str) -> None:
+        self.src = src
+
+    @staticmethod
+    def _s(v: Any) -> str:
+        return v.src if isinstance(v, _Sym) else repr(float(v))
+
+    def _bin(self, op: str, other: Any, rev: bool = False) -> _Sym:
+        a, b = (self._s(other), self.src) if rev else (self.src, self._s(other))
+        return _Sym(f"({a} {op} {b})")
+
+    def __add__(self, o: Any) -> _Sym:
+        return self._bin("+", o)
+
+    def __radd__(self, o: Any) -> _Sym:
+        return self._bin("+", o, True)
+
+    def __sub__(self, o: Any) -> _Sym:
+        return self._bin("-", o)
+
+    def __rsub__(self, o: Any) -> _Sym:
+        return self._bin("-", o, True)
+
+    def __mul__(self, o: Any) -> _Sym:
+        return self._bin("*", o)
+
+    def __rmul__(self, o: Any) -> _Sym:
+        return self._bin("*", o, True)
+
+    def __truediv__(self, o: Any) -> _Sym:
+        return self._bin("/", o)
+
+    def __rtruediv__(self, o: Any) -> _Sym:
+        return self._bin("/", o, True)
+
+    def __neg__(self) -> _Sym:
+        return _Sym(f"(-{self.src})")
+
+
+class _SourceOps:
+    @staticmethod
+    def cos(v: Any) -> _Sym:
+        return _Sym(f"math.cos({_Sym._s(v)})")
+
+    @staticmethod
+    def sin(v: Any) -> _Sym:
+        return _Sym(f"math.sin({_Sym._s(v)})")
 
 
 class _NumpyOps:
@@ -75,6 +132,12 @@ class Dynamics(ABC):
         xs = [x[k] for k in range(self.state_dim)]
         us = [u[k] for k in range(self.input_dim)]
         return ca.vertcat(*self.rhs(xs, us, _CasadiOps))
+
+    def rhs_source(self, x_names: list[str], u_names: list[str]) -> list[str]:
+        """``rhs`` traced into Python expressions (one per state component) over the
+        given variable names, with ``math.cos``/``math.sin`` (for numba)."""
+        comps = self.rhs([_Sym(v) for v in x_names], [_Sym(v) for v in u_names], _SourceOps)
+        return [_Sym._s(c) for c in comps]
 
     def rk4_casadi(self, x: Any, u: Any, dt: float, steps: int = 1) -> Any:
         """Nominal state after ``dt`` seconds of constant input ``u`` (RK4, ``steps`` sub-steps)."""

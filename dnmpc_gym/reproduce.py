@@ -31,6 +31,8 @@ from dnmpc_gym.constraints import SAFETY_SPECS
 from dnmpc_gym.jsonutil import jsonable as _jsonable
 from dnmpc_gym.scenario import Scenario
 
+_SPEC_INDEX = {s.value: k for k, s in enumerate(SAFETY_SPECS)}
+
 __all__ = ["run_closed_loop", "reproduce_paper", "add_subcommands", "PAPER_DEVIATIONS"]
 
 #: Where our reproduction differs from the paper, and why (also in REPRODUCTION.md).
@@ -100,9 +102,10 @@ def run_closed_loop(
         inputs.append([np.asarray(infos[a]["applied_action"], float) for a in names])
         states.append(env.state()[:-1].copy())
         for s in clear:
-            clear[s].append([infos[a]["clearance"][s] for a in names])
+            k = _SPEC_INDEX[s]
+            clear[s].append([float(infos[a]["clearance"][k]) for a in names])
         for a in names:
-            for v in infos[a]["violations"]:
+            for v in env.unwrapped.last_violations.get(a, []):
                 violations[v["spec"]] += 1
                 violation_log.append({"agent": a, **v})
             if infos[a]["position_error"] <= scenario.goal_tolerance:

@@ -31,14 +31,14 @@ def _one_step(accelerator, starts, targets, **kw):
 def test_agent_agent_limit_through_env(accelerator, delta):
     env, rew, term, infos = _one_step(accelerator, [(0, 0), (1.5, 0)], {"agent_1": (1.0 + delta, 0.0)})
     np.testing.assert_allclose(env.positions()[1], [1.0 + delta, 0.0], atol=1e-12)
-    c = infos["agent_1"]["clearance"]["agents"]
+    c = infos["agent_1"]["clearance"][0]
     assert c == pytest.approx(delta, abs=1e-9)
     if delta > 0:
-        assert infos["agent_1"]["violations"] == [] and not any(term.values())
+        assert env.last_violations.get("agent_1", []) == [] and not any(term.values())
         assert infos["agent_1"]["cost"] == 0.0
     else:
         for me, other in (("agent_0", "agent_1"), ("agent_1", "agent_0")):
-            (v,) = infos[me]["violations"]
+            (v,) = env.last_violations.get(me, [])
             assert (v["spec"], v["other"]) == ("agents", other)
             assert v["time"] == pytest.approx(0.1) and v["clearance"] == pytest.approx(delta, abs=1e-9)
             assert infos[me]["cost"] == 1.0
@@ -49,13 +49,13 @@ def test_agent_agent_limit_through_env(accelerator, delta):
 @pytest.mark.parametrize("delta", [-EPS, +EPS])
 def test_connectivity_limit_through_env(accelerator, delta):
     env, rew, term, infos = _one_step(accelerator, [(0, 0), (1.5, 0)], {"agent_1": (2.0 + delta, 0.0)})
-    c = infos["agent_0"]["clearance"]["neighbours"]
+    c = infos["agent_0"]["clearance"][1]
     assert c == pytest.approx(-delta, abs=1e-9)
     if delta < 0:
-        assert not any(term.values()) and infos["agent_0"]["violations"] == []
+        assert not any(term.values()) and env.last_violations.get("agent_0", []) == []
     else:
-        assert [v["spec"] for v in infos["agent_0"]["violations"]] == ["neighbours"]
-        assert infos["agent_0"]["violations"][0]["other"] == "agent_1"
+        assert [v["spec"] for v in env.last_violations.get("agent_0", [])] == ["neighbours"]
+        assert env.last_violations.get("agent_0", [])[0]["other"] == "agent_1"
         assert all(term.values())
 
 
@@ -67,14 +67,14 @@ def test_obstacle_limit_through_env(accelerator, delta):
         accelerator, [(0, 0), (1.5, 0)], {"agent_0": (x1 - 1.5, 0.0), "agent_1": (x1, 0.0)},
         obstacles=[((4.0, 0.0), 1.0)], goals=[(0.0, 6.0), (1.5, 6.0)],
     )
-    assert infos["agent_1"]["clearance"]["obstacles"] == pytest.approx(delta, abs=1e-9)
-    assert infos["agent_0"]["clearance"]["neighbours"] == pytest.approx(0.5, abs=1e-9)
+    assert infos["agent_1"]["clearance"][2] == pytest.approx(delta, abs=1e-9)
+    assert infos["agent_0"]["clearance"][1] == pytest.approx(0.5, abs=1e-9)
     if delta > 0:
         assert not any(term.values())
     else:
-        (v,) = infos["agent_1"]["violations"]
+        (v,) = env.last_violations.get("agent_1", [])
         assert (v["spec"], v["other"]) == ("obstacles", "obstacle_0") and all(term.values())
-        assert infos["agent_0"]["violations"] == []
+        assert env.last_violations.get("agent_0", []) == []
 
 
 @pytest.mark.parametrize("delta", [-EPS, +EPS])
@@ -84,11 +84,11 @@ def test_boundary_limit_through_env(accelerator, delta):
         accelerator, [(0, 1.0), (0, 2.5)], {"agent_0": (0.0, y1 - 1.5), "agent_1": (0.0, y1)},
         workspace=((0.0, 0.0), 5.0), goals=[(-1.0, 0.0), (0.5, 0.0)],
     )
-    assert infos["agent_1"]["clearance"]["boundary"] == pytest.approx(-delta, abs=1e-9)
+    assert infos["agent_1"]["clearance"][3] == pytest.approx(-delta, abs=1e-9)
     if delta < 0:
         assert not any(term.values())
     else:
-        (v,) = infos["agent_1"]["violations"]
+        (v,) = env.last_violations.get("agent_1", [])
         assert (v["spec"], v["other"]) == ("boundary", None) and all(term.values())
 
 
@@ -112,19 +112,19 @@ def test_substeps_catch_a_crossing_between_samples(accelerator):
     ends = np.array([[-3.0, 1.4], [0.0, 5.0]]), env.positions()
     assert all(not env.constraints.violations(p) for p in ends)
     # ... the sub-step check catches the middle
-    (v,) = infos["agent_0"]["violations"]
+    (v,) = env.last_violations.get("agent_0", [])
     assert (v["spec"], v["other"]) == ("obstacles", "obstacle_0")
     assert v["time"] == pytest.approx(0.05)
     assert v["clearance"] == pytest.approx(1.4 - 1.5, abs=1e-9)
-    assert infos["agent_0"]["clearance"]["obstacles"] == pytest.approx(-0.1, abs=1e-9)
+    assert infos["agent_0"]["clearance"][2] == pytest.approx(-0.1, abs=1e-9)
     assert all(term.values())
 
 
 def test_substeps_1_misses_the_crossing_documented(accelerator):
     env = _corner_env(accelerator, substeps=1)
     _, _, term, _, infos = env.step({"agent_0": np.array([60.0, 0.0]), "agent_1": np.zeros(2)})
-    assert infos["agent_0"]["violations"] == [] and not any(term.values())
-    assert infos["agent_0"]["clearance"]["obstacles"] == pytest.approx(np.hypot(3.0, 1.4) - 1.5)
+    assert env.last_violations.get("agent_0", []) == [] and not any(term.values())
+    assert infos["agent_0"]["clearance"][2] == pytest.approx(np.hypot(3.0, 1.4) - 1.5)
 
 
 def test_head_on_pass_between_samples_is_caught(accelerator):
@@ -132,7 +132,7 @@ def test_head_on_pass_between_samples_is_caught(accelerator):
     env = make_env(sc, accelerator=accelerator)
     env.reset(seed=0)
     _, _, _, _, infos = env.step({"agent_0": np.array([40.0, 0.0]), "agent_1": np.array([-40.0, 0.0])})
-    (v,) = infos["agent_0"]["violations"]
+    (v,) = env.last_violations.get("agent_0", [])
     # sub-step 4 (t = 0.04 s) is the first inside (0.82 m apart), sub-step 5 the deepest (0.2 m)
     assert v["spec"] == "agents" and v["other"] == "agent_1"
     assert v["time"] == pytest.approx(0.04)
@@ -147,7 +147,7 @@ def test_crossing_in_3d(accelerator):
     env = make_env(sc, accelerator=accelerator)
     env.reset(seed=0)
     _, _, _, _, infos = env.step({"agent_0": np.array([60.0, 0.0, 0.0]), "agent_1": np.zeros(3)})
-    (v,) = infos["agent_0"]["violations"]
+    (v,) = env.last_violations.get("agent_0", [])
     assert v["spec"] == "obstacles" and v["time"] == pytest.approx(0.05)
     assert v["clearance"] == pytest.approx(1.4 - 1.5, abs=1e-9)
 
@@ -256,7 +256,7 @@ def test_reward_wraps_the_heading_error():
 
 def test_violation_penalty(accelerator):
     env, rew, term, infos = _one_step(accelerator, [(0, 0), (1.5, 0)], {"agent_1": (0.9, 0.0)})
-    assert infos["agent_1"]["violations"]
+    assert env.last_violations.get("agent_1", [])
     base = make_env(tiny_scenario([(0, 0), (1.5, 0)], FAR), violation_penalty=0.0, accelerator=accelerator)
     base.reset(seed=0)
     _, rew0, _, _, _ = base.step(velocity_to(base, {"agent_1": (0.9, 0.0)}))
@@ -268,7 +268,7 @@ def test_terminate_on_subsets(accelerator):
     env = make_env(sc, terminate_on="agents", accelerator=accelerator)
     env.reset(seed=0)
     _, _, term, _, infos = env.step(velocity_to(env, {"agent_1": (2.5, 0.0)}))  # breaks connectivity only
-    assert infos["agent_0"]["violations"][0]["spec"] == "neighbours" and not any(term.values())
+    assert env.last_violations.get("agent_0", [])[0]["spec"] == "neighbours" and not any(term.values())
     _, _, term, _, _ = env.step(velocity_to(env, {"agent_1": (0.5, 0.0)}))  # now they touch
     assert all(term.values())
     with pytest.raises(ValueError, match=r"terminate_on must be 'any', 'none', None or a subset of"):
@@ -452,13 +452,13 @@ def test_state_is_global_and_wrapped(paper_env):
 
 def test_infos_have_the_documented_keys(paper_env):
     _, _, _, _, infos = paper_env.step({a: np.zeros(2) for a in paper_env.agents})
-    keys = {"time", "position_error", "arrived", "clearance", "violations", "cost", "action_projected",
-            "applied_action", "success", "heading_error"}
+    keys = {"time", "position_error", "arrived", "clearance", "violated", "violation_time", "cost", "mpc_cost",
+            "action_projected", "applied_action", "success", "heading_error", "numerical_error"}
     for info in infos.values():
-        assert keys <= set(info)
-        assert set(info["clearance"]) == {"agents", "neighbours", "obstacles", "boundary"}
-    assert infos["agent_0"]["clearance"]["agents"] == pytest.approx(1.2 - 1.0, abs=0.02)
-    assert infos["agent_1"]["clearance"]["neighbours"] == pytest.approx(0.8, abs=0.02)
+        assert keys == set(info)
+        assert info["clearance"].shape == (4,) and info["violated"].shape == (4,)
+    assert infos["agent_0"]["clearance"][0] == pytest.approx(1.2 - 1.0, abs=0.02)
+    assert infos["agent_1"]["clearance"][1] == pytest.approx(0.8, abs=0.02)
 
 
 def test_reset_with_another_scenario_rebuilds_changed_spaces():
@@ -633,7 +633,15 @@ def test_env_pickles_and_deep_copies_mid_episode(accelerator):
     env.reset(seed=0)
     env.step({a: env.action_space(a).sample() for a in env.agents})
     env.render()
+    acts = {a: np.array([0.5, -0.2]) for a in env.agents}
     for clone in (copy.deepcopy(env), pickle.loads(pickle.dumps(env))):
-        acts = {a: np.array([0.5, -0.2]) for a in env.agents}
-        assert data_equivalence(clone.step(acts), copy.deepcopy(env).step(acts))
+        # the state is copied ...
+        np.testing.assert_array_equal(clone.state(), env.state())
         assert clone.render().shape == env.render().shape
+        # ... the RNG stream is not: a copy draws its own ("ball") disturbances
+        assert not np.array_equal(clone.step(acts)[0]["agent_0"], copy.deepcopy(env).step(acts)[0]["agent_0"])
+        # a seeded reset makes copies equal again
+        other = copy.deepcopy(env)
+        clone.reset(seed=7)
+        other.reset(seed=7)
+        assert data_equivalence(clone.step(acts), other.step(acts))

@@ -141,8 +141,8 @@ def test_infeasible_proposal_is_corrected(paper):
     assert rep["intervened"] and rep["correction"] > 1.0 and rep["fallback_level"] == 0
     assert np.linalg.norm(applied["agent_1"]) <= 15.0 + 1e-6
     _, _, _, _, infos = env.step(applied)
-    assert all(not infos[a]["violations"] for a in infos)
-    assert infos["agent_1"]["clearance"]["neighbours"] > 0
+    assert all(not infos[a]["violated"].any() for a in infos)
+    assert infos["agent_1"]["clearance"][1] > 0
 
 
 # -- random actions are kept safe ------------------------------------------------------------
@@ -154,7 +154,7 @@ def test_random_actions_filtered_have_no_violation(paper):
         while env.agents:
             acts = {a: env.action_space(a).sample() for a in env.agents}
             _, _, _, _, infos = env.step(acts)
-            total["violations"] += sum(len(infos[a]["violations"]) for a in infos)
+            total["violations"] += sum(int(infos[a]["violated"].sum()) for a in infos)
         s = env.episode_stats()
         total["interventions"] += s["interventions"]
         total["agent_steps"] += s["agent_steps"]
@@ -168,7 +168,7 @@ def test_random_actions_unfiltered_violate(paper):
     violated = False
     while env.agents:
         _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
-        violated = violated or any(infos[a]["violations"] for a in infos)
+        violated = violated or any(infos[a]["violated"].any() for a in infos)
     assert violated
 
 

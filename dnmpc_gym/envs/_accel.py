@@ -1,34 +1,29 @@
-"""Optional numba kernels for the environment's per-step geometry.
+"""The compiled (numba) back-end of the engine's per-period geometry.
 
-Numba is *not* a dependency: when it is importable these kernels replace the
-numpy code of :class:`~dnmpc_gym.envs.checks.PeriodChecker` (the spec check
-over the sub-steps) and of the observations' neighbour/obstacle part, with
-bit-identical results (same floating-point operations in the same order; the
-tests compare both paths with ``np.array_equal``). The dynamics stay in
-CasADi (their single definition); only model-independent geometry is here.
+:func:`period_check` is the per-copy spec check (one separable function of
+the period's sub-step states, see :mod:`dnmpc_gym.envs.checks` for its
+numpy twin); :func:`post_kernel` runs it for a batch of copies and builds
+the observations, the goal errors and the running cost in the same loop.
+Same floating-point operations in the same order as the numpy reference
+(:mod:`dnmpc_gym.envs._reference`), so the results are bit-identical (the
+tests compare them with ``np.array_equal``). Compiled on first use and cached
+on disk where a cache can be written.
 
-Select the path with ``navigation_v0.parallel_env(accelerator=...)``:
-``"auto"`` (numba if importable, the default), ``"numba"`` (required) or
-``"numpy"``; the environment variable ``DNMPC_GYM_ACCELERATOR`` sets the
-default. Kernels are compiled on first use and cached on disk
-(``cache=True``), so only the first process pays the compile time.
+``accelerator="numba"`` (the default; numba is a core dependency) or
+``"numpy"`` (the reference) selects the back-end; the environment variable
+``DNMPC_GYM_ACCELERATOR`` sets the default.
 """
 
 from __future__ import annotations
 
 import os
 
+import numba
 import numpy as np
 
-__all__ = ["HAVE_NUMBA", "resolve_accelerator", "period_kernel", "common_obs_kernel", "step_kernel", "fused_kernel"]
+__all__ = ["HAVE_NUMBA", "resolve_accelerator", "period_check", "post_kernel"]
 
-try:  # pragma: no cover - exercised when numba is installed
-    import numba
-
-    HAVE_NUMBA = True
-except ImportError:  # pragma: no cover
-    numba = None
-    HAVE_NUMBA = False
+HAVE_NUMBA = True
 
 
 def resolve_accelerator(choice: str | None) -> str:
@@ -38,29 +33,50 @@ def resolve_accelerator(choice: str | None) -> str:
     choice = str(choice).lower()
     if choice not in ("auto", "numba", "numpy"):
         raise ValueError(f"accelerator must be 'auto', 'numba' or 'numpy', got {choice!r}")
-    if choice == "auto":
-        return "numba" if HAVE_NUMBA else "numpy"
-    if choice == "numba" and not HAVE_NUMBA:
-        raise ImportError("accelerator='numba' needs numba: pip install numba (or use accelerator='numpy')")
-    return choice
+    return "numba" if choice == "auto" else choice
 
 
-def _period_kernel(traj, cidx, fixed, offset, sign, source, starts, ends, party):  # pragma: no cover - jitted
-    """See :meth:`PeriodChecker.period` and :meth:`PeriodChecker.first_violations`.
+def _jit(fn):  # pragma: no cover - depends on the environment
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # no cache locator (read-only install)
+        return numba.njit(cache=False, nogil=True)(fn)
 
-    Returns ``(clear (4, N), D_last (N, T), s_first (4, N), party (4, N), coords_last (n, N))``.
+
+@_jit
+def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party, D_last, P):  # pragma: no cover
+    """Spec check of one copy over one period.
+
+    Args:
+        traj: ``(S + 1, sum n_x)`` flat states at the sub-step boundaries (row
+            0 the period's start, which the previous period checked).
+        cidx: ``(n, N)`` flat index of coordinate k of agent i.
+        targets, offset, sign, source, starts, ends, party: the
+            :class:`~dnmpc_gym.constraints.ClearanceLayout`.
+        D_last, P: outputs, the distances at the last sub-step ``(N, T)`` and
+            the last positions coordinate-major ``(n, N)``.
+
+    Returns ``(clear (4, N), s_first (4, N), who (4, N), finite)``: per-spec
+    minimum clearance over the sub-steps 1..S (metres, ``+inf`` where
+    nothing is checked), the first violating sub-step (1-based: the breach
+    is at ``t0 + s dt``) and the other party there (-1 where the spec holds),
+    and whether every state of the period is finite.
     """
-    S = traj.shape[0]
+    S = traj.shape[0] - 1
     n = cidx.shape[0]
     N = cidx.shape[1]
-    T = N + fixed.shape[1]
+    T = N + targets.shape[0]
     M = offset.shape[1]
+    finite = True
+    for s in range(1, S + 1):
+        for c in range(traj.shape[1]):
+            if not np.isfinite(traj[s, c]):
+                finite = False
     D2 = np.empty((S, N, T))
-    P = np.empty((n, N))
     for s in range(S):
         for k in range(n):
             for i in range(N):
-                P[k, i] = traj[s, cidx[k, i]]
+                P[k, i] = traj[s + 1, cidx[k, i]]
         for i in range(N):
             for t in range(T):
                 acc = 0.0
@@ -68,25 +84,22 @@ def _period_kernel(traj, cidx, fixed, offset, sign, source, starts, ends, party)
                     if t < N:
                         d = P[k, i] - P[k, t]
                     else:
-                        d = P[k, i] - fixed[k, t - N]
+                        d = P[k, i] - targets[t - N, k]
                     if k == 0:
                         acc = d * d
                     else:
                         acc = acc + d * d
                 D2[s, i, t] = acc
-    # Per-column period minima of the clearance: keep-out columns from the smallest
-    # squared distance, keep-in columns from the largest.
     clear = np.full((4, N), np.inf)
     for i in range(N):
         for c in range(M):
             src = source[c]
+            v = D2[0, i, src]
             if sign[c] > 0:
-                v = D2[0, i, src]
                 for s in range(1, S):
                     if D2[s, i, src] < v:
                         v = D2[s, i, src]
             else:
-                v = D2[0, i, src]
                 for s in range(1, S):
                     if D2[s, i, src] > v:
                         v = D2[s, i, src]
@@ -95,7 +108,9 @@ def _period_kernel(traj, cidx, fixed, offset, sign, source, starts, ends, party)
                 if starts[b] <= c < ends[b]:
                     if cval < clear[b, i]:
                         clear[b, i] = cval
-    D_last = np.sqrt(D2[S - 1])
+    for i in range(N):
+        for t in range(T):
+            D_last[i, t] = np.sqrt(D2[S - 1, i, t])
     s_first = np.full((4, N), -1, dtype=np.int64)
     who = np.full((4, N), -1, dtype=np.int64)
     for b in range(4):
@@ -111,175 +126,154 @@ def _period_kernel(traj, cidx, fixed, offset, sign, source, starts, ends, party)
                         best = cval
                         arg = c
                 if best <= 0.0:
-                    s_first[b, i] = s
+                    s_first[b, i] = s + 1
                     who[b, i] = party[arg]
                     break
-    return clear, D_last, s_first, who, P
+    return clear, s_first, who, finite
 
 
-def _common_obs_kernel(P, D_last, sensing, mask, nb_idx, nb_off, nvalid, obst_centres, ob_off, bd_off):  # pragma: no cover
-    """The dynamics-independent part of the observations, see ``NavigationEnv._observations``.
+@_jit
+def _clip32(v, lo, hi):  # pragma: no cover
+    return np.float32(lo if v < lo else (hi if v > hi else v))
 
-    ``P`` ``(n, N)`` positions, ``D_last`` ``(N, T)`` distances. Returns ``(N, K (n + 2) + K + L (n + 1) + 1)``.
+
+@_jit
+def post_kernel(
+    idx, traj, U,
+    cidx, sign, source, starts, ends, party,
+    xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
+    offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
+    X, clear_o, sfirst_o, who_o, obs_o, err_o, perr_o, herr_o, F_o, finite_o,
+):  # pragma: no cover
+    """Check, observe and cost a batch of copies after their integration.
+
+    For copy ``b = idx[j]`` with sub-step states ``traj[j]`` and held input
+    ``U[j]``: the running cost ``F = z' W z`` (``z = [e, u]``) at the
+    period's start state ``traj[j, 0]``; the spec check over the sub-steps;
+    the heading features (cos, sin of the angles as integrated); the wrapped
+    end state into ``X[b]``; the goal errors, position/heading errors and
+    the float32 observations (clipped to ``[lo, hi]``) at the end state.
     """
-    n = P.shape[0]
-    N = P.shape[1]
+    two_pi = 2 * np.pi
+    N = cidx.shape[1]
+    n = cidx.shape[0]
     K = N - 1
-    L = obst_centres.shape[0]
-    width = K * (n + 2) + K + L * (n + 1) + 1
-    out = np.empty((N, width))
+    S = traj.shape[1] - 1
+    T = N + targets.shape[1]
+    L = targets.shape[1] - 1
+    D_last = np.empty((N, T))
+    P = np.empty((n, N))
     order = np.empty(N, dtype=np.int64)
     key = np.empty(N)
-    for i in range(N):
-        # Stable insertion sort of the others by distance (ties by index), as numpy's stable argsort.
-        m = 0
-        for j in range(N):
-            if j == i:
-                continue
-            dj = D_last[i, j]
-            pos = m
-            while pos > 0 and key[pos - 1] > dj:
-                key[pos] = key[pos - 1]
-                order[pos] = order[pos - 1]
-                pos -= 1
-            key[pos] = dj
-            order[pos] = j
-            m += 1
-        col = 0
-        for q in range(K):
-            j = order[q]
-            pres = 1.0 if key[q] < sensing[i] else 0.0
-            for k in range(n):
-                out[i, col] = (P[k, j] - P[k, i]) * pres
-                col += 1
-            out[i, col] = 1.0 if (mask[i, j] and pres > 0.0) else 0.0
-            out[i, col + 1] = pres
-            col += 2
-        for q in range(K):
-            out[i, col] = (nb_off[i, q] - D_last[i, nb_idx[i, q]]) * nvalid[i, q]
-            col += 1
-        for o in range(L):
-            for k in range(n):
-                out[i, col] = obst_centres[o, k] - P[k, i]
-                col += 1
-            out[i, col] = D_last[i, N + o] + ob_off[i, o]
-            col += 1
-        out[i, col] = bd_off[i] - D_last[i, N + L]
-    return out
-
-
-def _jit(fn):  # pragma: no cover - depends on the environment
-    """``numba.njit`` with an on-disk cache where one can be written (else compile per process)."""
-    try:
-        return numba.njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # "cannot cache function ...: no locator available" (read-only install)
-        return numba.njit(cache=False, nogil=True)(fn)
-
-
-def _clip32(v, bound):  # pragma: no cover - jitted
-    """``v`` clipped to ``[-bound, bound]`` as float32 (the observation bounds)."""
-    return np.float32(-bound if v < -bound else (bound if v > bound else v))
-
-
-if HAVE_NUMBA:  # pragma: no cover - depends on the environment
-    clip32 = _jit(_clip32)
-    period_kernel = _jit(_period_kernel)
-    common_obs_kernel = _jit(_common_obs_kernel)
-
-    @_jit
-    def step_kernel(
-        traj, cidx, fixed, offset, sign, source, starts, ends, party,
-        sensing, mask, nb_idx, nb_off, nvalid, obst_centres, ob_off, bd_off,
-    ):
-        """Both kernels in one call: ``(clear, s_first, party, P, common)``."""
-        clear, D_last, s_first, who, P = period_kernel(traj, cidx, fixed, offset, sign, source, starts, ends, party)
-        common = common_obs_kernel(P, D_last, sensing, mask, nb_idx, nb_off, nvalid, obst_centres, ob_off, bd_off)
-        return clear, s_first, who, P, common
-    @_jit
-    def fused_kernel(
-        traj, x, cosv, sinv,
-        cidx, fixed, offset, sign, source, starts, ends, party,
-        sensing, mask, nb_idx, nb_off, nvalid, obst_centres, ob_off, bd_off,
-        ang_flat, xidx, goals, ang, rest, ws_centre, bound, npos,
-        out_clear, out_sfirst, out_party, out_P, out_perr, out_herr, out_obs, out_e,
-    ):
-        """One call per step for a team with one dynamics model.
-
-        Wraps the angles of the flat state ``x`` in place, checks the specs
-        over ``traj`` and writes the clearances, first violations, last
-        positions, position errors (norm of the first ``npos`` error
-        components), heading errors (largest absolute angle error, 0 without
-        angles), the float32 observations (clipped to ``+-bound``) and the
-        goal errors into the ``out_*`` arrays. ``cosv``/``sinv`` ``(N, a)``
-        are the heading features computed by numpy (so both paths use the
-        same trigonometric functions). Returns the number of violated
-        (spec, agent) pairs.
-        """
-        two_pi = 2 * np.pi
-        for q in range(ang_flat.shape[0]):
-            k = ang_flat[q]
-            x[k] = (x[k] + np.pi) % two_pi - np.pi
-        clear, D_last, s_first, who, P = period_kernel(traj, cidx, fixed, offset, sign, source, starts, ends, party)
-        common = common_obs_kernel(P, D_last, sensing, mask, nb_idx, nb_off, nvalid, obst_centres, ob_off, bd_off)
-        out_clear[:, :] = clear
-        nbad = 0
-        for b in range(4):
-            for i in range(clear.shape[1]):
-                if clear[b, i] <= 0.0:
-                    nbad += 1
-        out_sfirst[:, :] = s_first
-        out_party[:, :] = who
-        out_P[:, :] = P
-        N = xidx.shape[0]
-        nx = xidx.shape[1]
-        n = P.shape[0]
-        a = ang.shape[0]
-        r = rest.shape[0]
-        C = common.shape[1]
+    z = np.empty(Wc.shape[2])
+    for j in range(idx.shape[0]):
+        b = idx[j]
+        # running cost at the start of the period
         for i in range(N):
-            for k in range(nx):
-                out_e[i, k] = x[xidx[i, k]] - goals[i, k]
-            for q in range(a):
-                k = ang[q]
-                out_e[i, k] = (out_e[i, k] + np.pi) % two_pi - np.pi
+            nz = 0
+            for k in range(nxs[i]):
+                e = traj[j, 0, xidx[i, k]] - goals[b, i, k]
+                z[k] = e
+            for q in range(nas[i]):
+                k = angl[i, q]
+                z[k] = (z[k] + np.pi) % two_pi - np.pi
+            nz = nxs[i]
+            for k in range(ms[i]):
+                z[nz + k] = U[j, uidx[i, k]]
+            nz += ms[i]
+            F = 0.0
+            for k in range(nz):
+                acc = Wc[b, i, k, 0] * z[0]
+                for m in range(1, nz):
+                    acc = acc + Wc[b, i, k, m] * z[m]
+                if k == 0:
+                    F = z[k] * acc
+                else:
+                    F = F + z[k] * acc
+            F_o[b, i] = F
+        clear, s_first, who, finite = period_check(
+            traj[j], cidx, targets[b], offset[b], sign, source, starts, ends, party, D_last, P
+        )
+        clear_o[b] = clear
+        sfirst_o[b] = s_first
+        who_o[b] = who
+        finite_o[b] = finite
+        for c in range(traj.shape[2]):
+            X[b, c] = traj[j, S, c]
+        for i in range(N):
+            for q in range(nas[i]):
+                k = angf[i, q]
+                X[b, k] = (X[b, k] + np.pi) % two_pi - np.pi
+        for i in range(N):
+            for k in range(nxs[i]):
+                err_o[b, i, k] = X[b, xidx[i, k]] - goals[b, i, k]
+            for q in range(nas[i]):
+                k = angl[i, q]
+                err_o[b, i, k] = (err_o[b, i, k] + np.pi) % two_pi - np.pi
             acc = 0.0
             for k in range(npos):
-                acc += out_e[i, k] * out_e[i, k]
-            out_perr[i] = np.sqrt(acc)
-            h = 0.0
-            for q in range(a):
-                v = abs(out_e[i, ang[q]])
-                if q == 0 or v > h:
-                    h = v
-            out_herr[i] = h
+                acc += err_o[b, i, k] * err_o[b, i, k]
+            perr_o[b, i] = np.sqrt(acc)
+            hmax = 0.0
+            for q in range(nas[i]):
+                v = abs(err_o[b, i, angl[i, q]])
+                if q == 0 or v > hmax:
+                    hmax = v
+            herr_o[b, i] = hmax
+            # -- the observation of agent i
             col = 0
             for k in range(n):
-                v = P[k, i] - ws_centre[k]
-                out_obs[i, col] = clip32(v, bound)
+                obs_o[b, i, col] = _clip32(P[k, i] - targets[b, L, k], lo[i, col], hi[i, col])
                 col += 1
-            for q in range(a):
-                v = cosv[i, q]
-                out_obs[i, col] = clip32(v, bound)
+            for q in range(nas[i]):
+                obs_o[b, i, col] = _clip32(np.cos(traj[j, S, angf[i, q]]), lo[i, col], hi[i, col])
                 col += 1
-            for q in range(a):
-                v = sinv[i, q]
-                out_obs[i, col] = clip32(v, bound)
+            for q in range(nas[i]):
+                obs_o[b, i, col] = _clip32(np.sin(traj[j, S, angf[i, q]]), lo[i, col], hi[i, col])
                 col += 1
-            for q in range(r):
-                v = x[xidx[i, rest[q]]]
-                out_obs[i, col] = clip32(v, bound)
+            for q in range(nrs[i]):
+                obs_o[b, i, col] = _clip32(X[b, restf[i, q]], lo[i, col], hi[i, col])
                 col += 1
-            for k in range(nx):
-                v = out_e[i, k]
-                out_obs[i, col] = clip32(v, bound)
+            for k in range(nxs[i]):
+                obs_o[b, i, col] = _clip32(err_o[b, i, k], lo[i, col], hi[i, col])
                 col += 1
-            for c in range(C):
-                v = common[i, c]
-                out_obs[i, col] = clip32(v, bound)
+            # others, nearest first (stable insertion sort: ties by index, as numpy's stable argsort)
+            m = 0
+            for jj in range(N):
+                if jj == i:
+                    continue
+                dj = D_last[i, jj]
+                pos = m
+                while pos > 0 and key[pos - 1] > dj:
+                    key[pos] = key[pos - 1]
+                    order[pos] = order[pos - 1]
+                    pos -= 1
+                key[pos] = dj
+                order[pos] = jj
+                m += 1
+            for q in range(K):
+                jj = order[q]
+                pres = 1.0 if key[q] < sensing[b, i] else 0.0
+                for k in range(n):
+                    obs_o[b, i, col] = _clip32((P[k, jj] - P[k, i]) * pres, lo[i, col], hi[i, col])
+                    col += 1
+                v = 1.0 if (mask[b, i, jj] and pres > 0.0) else 0.0
+                obs_o[b, i, col] = _clip32(v, lo[i, col], hi[i, col])
+                obs_o[b, i, col + 1] = _clip32(pres, lo[i, col + 1], hi[i, col + 1])
+                col += 2
+            for q in range(K):
+                v = (nb_off[b, i, q] - D_last[i, nb_idx[b, i, q]]) * nvalid[b, i, q]
+                obs_o[b, i, col] = _clip32(v, lo[i, col], hi[i, col])
                 col += 1
-        return nbad
-else:  # pragma: no cover
-    period_kernel = None
-    common_obs_kernel = None
-    step_kernel = None
-    fused_kernel = None
+            for o in range(L):
+                for k in range(n):
+                    obs_o[b, i, col] = _clip32(targets[b, o, k] - P[k, i], lo[i, col], hi[i, col])
+                    col += 1
+                v = D_last[i, N + o] + offset[b, i, starts[2] + o]
+                obs_o[b, i, col] = _clip32(v, lo[i, col], hi[i, col])
+                col += 1
+            v = offset[b, i, starts[3]] - D_last[i, N + L]
+            obs_o[b, i, col] = _clip32(v, lo[i, col], hi[i, col])
+            col += 1
+            for c in range(col, obs_o.shape[2]):
+                obs_o[b, i, c] = 0.0

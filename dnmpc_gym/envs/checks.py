@@ -26,9 +26,9 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import SAFETY_SPECS, SIGN, ConstraintSet, Spec
+from dnmpc_gym.constraints import SAFETY_SPECS, ConstraintSet, Spec
 
-__all__ = ["PeriodChecker"]
+__all__ = ["PeriodChecker", "period_check"]
 
 _SPEC_VALUES: tuple[str, ...] = tuple(s.value for s in SAFETY_SPECS)
 
@@ -51,50 +51,30 @@ class PeriodChecker:
     def __init__(self, constraints: ConstraintSet, margin: float = 0.0) -> None:
         cs = constraints
         self.constraints = cs
-        N = len(cs.radii)
-        L = len(cs.obstacle_radii)
+        lay = cs.layout(margin)
+        self.layout = lay
+        N = lay.n_agents
+        L = lay.n_obstacles
         n = cs.workspace_centre.size
         self.N, self.L, self.n = N, L, n
         T = N + L + 1
         self.T = T
-        b = cs.bounds(margin)
-        inf = np.inf
-        off_a = -SIGN[Spec.AGENTS] * b[Spec.AGENTS]
-        np.fill_diagonal(off_a, inf)
-        off_n = np.broadcast_to(-SIGN[Spec.NEIGHBOURS] * b[Spec.NEIGHBOURS][:, None], (N, N)).copy()
-        off_n[~cs.neighbour_mask] = inf
-        off_o = -SIGN[Spec.OBSTACLES] * b[Spec.OBSTACLES].reshape(N, L)
-        off_b = -SIGN[Spec.BOUNDARY] * b[Spec.BOUNDARY][:, None]
         #: ``(N, M)`` offsets: clearance = sign * distance + offset (+inf: nothing to check).
-        self.offset = np.concatenate([off_a, off_n, off_o, off_b], axis=1)
+        self.offset = lay.offset
         #: ``(M,)`` +1 keep-out, -1 keep-in.
-        self.sign = np.concatenate(
-            [
-                np.full(N, SIGN[Spec.AGENTS], float),
-                np.full(N, SIGN[Spec.NEIGHBOURS], float),
-                np.full(L, SIGN[Spec.OBSTACLES], float),
-                [float(SIGN[Spec.BOUNDARY])],
-            ]
-        )
+        self.sign = lay.sign
         #: column of the distance matrix (targets) each constraint column reads.
-        self.source = np.concatenate([np.arange(N), np.arange(N), N + np.arange(L), [N + L]]).astype(int)
+        self.source = lay.source
         #: column ranges of the four specs, in SAFETY_SPECS order.
-        self.blocks: dict[Spec, slice] = {
-            Spec.AGENTS: slice(0, N),
-            Spec.NEIGHBOURS: slice(N, 2 * N),
-            Spec.OBSTACLES: slice(2 * N, 2 * N + L),
-            Spec.BOUNDARY: slice(2 * N + L, 2 * N + L + 1),
-        }
-        self._starts = np.array([self.blocks[s].start for s in SAFETY_SPECS])
+        self.blocks: dict[Spec, slice] = {spec: lay.block(spec) for spec in SAFETY_SPECS}
+        self._starts = lay.starts
         #: index of the other party of each column (agent, obstacle, -1 for the boundary).
-        self.party = np.concatenate([np.arange(N), np.arange(N), np.arange(L), [-1]]).astype(int)
+        self.party = lay.party
         # Where the period minimum of each column comes from in [min_s D, max_s D]: keep-out
         # columns take the smallest distance, keep-in columns the largest.
         self._minmax_source = np.where(self.sign > 0, self.source, T + self.source)
         # Targets, coordinate-major ``(n, T)``: agents (filled per call), obstacles, workspace centre.
-        self._fixed = np.concatenate(
-            [cs.obstacle_centres.reshape(L, n), cs.workspace_centre.reshape(1, n)], axis=0
-        ).T.copy()  # (n, L + 1)
+        self._fixed = lay.targets.T.copy()  # (n, L + 1)
         self._buf: dict[int, np.ndarray] = {}
         # other-party names per spec, indexed by party (index -1, the last entry, is None).
         self._other_names = [
@@ -248,3 +228,63 @@ class PeriodChecker:
                     else:
                         vs.append(v)
         return out, counts
+
+
+def period_check(
+    traj: np.ndarray, cidx: np.ndarray, targets: np.ndarray, offset: np.ndarray, sign: np.ndarray,
+    source: np.ndarray, starts: np.ndarray, ends: np.ndarray, party: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool, np.ndarray, np.ndarray]:
+    """The per-copy spec check over one period (numpy reference of :func:`dnmpc_gym.envs._accel.period_check`).
+
+    Args:
+        traj: ``(S + 1, sum n_x)`` flat states at the sub-step boundaries; row
+            0 is the period's start (checked by the previous period), rows
+            1..S are checked.
+        cidx: ``(n, N)`` flat index of coordinate k of agent i.
+        targets, offset, sign, source, starts, ends, party: the
+            :class:`~dnmpc_gym.constraints.ClearanceLayout` of the copy.
+
+    Returns ``(clear, s_first, who, finite, D_last, P)``: per-spec minimum
+    clearance over the sub-steps ``(4, N)`` (metres, ``+inf`` where nothing
+    is checked), the first violating sub-step (1-based, the breach is at
+    ``t0 + s dt``; -1 where the spec holds) and the other party there
+    ``(4, N)``, whether every state is finite, the distances at the last
+    sub-step ``(N, T)`` and the last positions ``(n, N)``.
+    """
+    coords = traj[1:, cidx].transpose(1, 0, 2)  # (n, S, N)
+    n, S, N = coords.shape
+    T = N + targets.shape[0]
+    tg = np.empty((n, S, T))
+    tg[:, :, :N] = coords
+    tg[:, :, N:] = targets.T[:, None, :]
+    d = coords[:, :, :, None] - tg[:, :, None, :]
+    d *= d
+    D2 = d[0] + d[1] if n == 2 else (d[0] if n == 1 else np.add.reduce(d, axis=0))
+    if n > 2:  # the kernel's order: ((d0 + d1) + d2) + ...
+        D2 = d[0] + d[1]
+        for k in range(2, n):
+            D2 = D2 + d[k]
+    ext = np.sqrt(np.concatenate([D2.min(axis=0), D2.max(axis=0)], axis=1))  # (N, 2T)
+    col = np.where(sign > 0, source, T + source)
+    C_min = ext[:, col] * sign + offset
+    clear = np.full((4, N), np.inf)
+    for b in range(4):
+        if ends[b] > starts[b]:
+            clear[b] = C_min[:, starts[b] : ends[b]].min(axis=1)
+    s_first = np.full((4, N), -1, dtype=np.int64)
+    who = np.full((4, N), -1, dtype=np.int64)
+    bad = clear <= 0.0
+    if bad.any():
+        C = np.sqrt(D2)[:, :, source] * sign + offset  # (S, N, M)
+        rows = np.arange(N)
+        for b in range(4):
+            if not bad[b].any():
+                continue
+            blk = C[:, :, starts[b] : ends[b]]
+            per_s = blk.min(axis=2)
+            sf = np.argmax(per_s <= 0.0, axis=0)
+            pt = party[starts[b] + np.argmin(blk[sf, rows], axis=1)]
+            s_first[b] = np.where(bad[b], sf + 1, -1)
+            who[b] = np.where(bad[b], pt, -1)
+    finite = bool(np.isfinite(traj[1:]).all())
+    return clear, s_first, who, finite, np.sqrt(D2[-1]), coords[:, -1, :]

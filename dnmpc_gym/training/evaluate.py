@@ -54,6 +54,7 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.envs.infos import violated_specs
 from dnmpc_gym.jsonutil import jsonable as _jsonable
 from dnmpc_gym.training.policies import Timed, make_policy
 from dnmpc_gym.training.stats import mean_summary, rate_summary
@@ -133,13 +134,14 @@ def run_episode(env: Any, policy: Any, seed: int, keep_trajectory: bool = False)
         for a in agents:
             info = infos[a]
             r = float(rewards[a])
-            viol = bool(info.get("violations"))
+            specs = violated_specs(info)
+            viol = bool(specs)
             ret += r
             cost += -(r + penalty * viol)
-            for v in info.get("violations", []):
-                violated[str(v["spec"])] = True
-            for c in info.get("clearance", {}).values():
-                min_clear = min(min_clear, float(c))
+            for s in specs:
+                violated[s] = True
+            for c in np.asarray(info.get("clearance", ()), float).tolist():
+                min_clear = min(min_clear, c)
             sf = info.get("safety_filter")
             if sf is not None:
                 filtered = True

@@ -21,6 +21,8 @@ import gymnasium
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
+from dnmpc_gym.envs.infos import violated_specs
+
 __all__ = ["ScaleActions", "TrainingReward", "EpisodeSummary", "correction_norm", "REWARD_KINDS"]
 
 REWARD_KINDS = ("shaped", "mpc")
@@ -183,7 +185,7 @@ class TrainingReward(BaseParallelWrapper):
         dist = self._distances(infos) if self.kind == "shaped" else {}
         for a, r in rewards.items():
             info = infos[a]
-            viol = 1.0 if info.get("violations") else 0.0
+            viol = 1.0 if violated_specs(info) else 0.0
             mpc_cost = -(float(r) + env_penalty * viol)
             corr = correction_norm(info.get("safety_filter")) / bounds[a]
             if self.kind == "mpc":
@@ -226,8 +228,8 @@ class EpisodeSummary(BaseParallelWrapper):
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._length += 1
         for info in infos.values():
-            for v in info.get("violations", []):
-                self._violated[str(v["spec"])] = True
+            for s in violated_specs(info):
+                self._violated[s] = True
             sf = info.get("safety_filter")
             self._agent_steps += 1
             self._interventions += int(bool(sf and sf.get("intervened")))

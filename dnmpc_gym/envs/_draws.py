@@ -1,0 +1,59 @@
+"""Disturbance draws for a batch of copies, each from its own RNG stream.
+
+Copy ``b`` draws exactly what :class:`~dnmpc_gym.envs.simulator.Simulator`
+draws for a single env from the same generator state, so copy b of a vector
+env equals a single env with the same seed, bit for bit. The paper's
+sinusoid and zero disturbance use no RNG and are evaluated for all copies at
+once (same element-wise operations as their ``sample_period``); other models
+are sampled copy by copy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dnmpc_gym.disturbances import Disturbance, PaperSinusoid, ZeroDisturbance
+
+__all__ = ["draw_period", "draw_substep"]
+
+
+def draw_period(dist: Disturbance, rngs: list[np.random.Generator], t0: np.ndarray, offsets_t: np.ndarray,
+                X: np.ndarray, w_tilde: np.ndarray, xo: np.ndarray, names: tuple[str, ...],
+                homogeneous: bool, out: np.ndarray) -> None:
+    """Disturbances of every sub-step of the period starting at ``t0`` ``(B,)`` into ``out`` ``(B, S, sum n_x)``."""
+    B, S, nxt = out.shape
+    N = len(names)
+    if type(dist) is ZeroDisturbance:
+        out[...] = 0.0
+        return
+    if type(dist) is PaperSinusoid and homogeneous:
+        times = t0[:, None] + offsets_t[None, :]  # (B, S), as t + offsets in Simulator
+        s = np.sin(dist.frequency * times)
+        amp = s[:, :, None] * w_tilde[:, None, :]  # (B, S, N)
+        out[...] = np.repeat(amp, nxt // N, axis=2)
+        return
+    for b in range(B):
+        times = t0[b] + offsets_t
+        if homogeneous:
+            x = X[b].reshape(N, -1)
+            out[b] = dist.sample_period(rngs[b], times, x, w_tilde[b], names).reshape(S, -1)
+            continue
+        for i in range(N):
+            xi = X[b, xo[i] : xo[i + 1]][None, :]
+            out[b, :, xo[i] : xo[i + 1]] = dist.sample_period(rngs[b], times, xi, w_tilde[b, i : i + 1],
+                                                              names[i : i + 1])[:, 0]
+
+
+def draw_substep(dist: Disturbance, rngs: list[np.random.Generator], t: np.ndarray, X: np.ndarray,
+                 w_tilde: np.ndarray, xo: np.ndarray, names: tuple[str, ...], homogeneous: bool,
+                 out: np.ndarray) -> None:
+    """A state-dependent disturbance at times ``t`` ``(B,)`` and states ``X`` ``(B, sum n_x)`` into ``out``."""
+    N = len(names)
+    for b in range(X.shape[0]):
+        if homogeneous:
+            out[b] = dist.sample(rngs[b], float(t[b]), X[b].reshape(N, -1), w_tilde[b], names).reshape(-1)
+            continue
+        for i in range(N):
+            xi = X[b, xo[i] : xo[i + 1]][None, :]
+            out[b, xo[i] : xo[i + 1]] = dist.sample(rngs[b], float(t[b]), xi, w_tilde[b, i : i + 1],
+                                                    names[i : i + 1])[0]

@@ -1,0 +1,111 @@
+"""Infos of ``navigation_v0``: the same keys at ``reset`` and ``step``, fixed shapes, numbers and arrays only.
+
+Per agent (parallel env) or per copy and agent (vector env, arrays with
+leading ``(B, N)``):
+
+=====================  ==========  ===================================================
+key                    type        content
+=====================  ==========  ===================================================
+``time``               float       seconds since the episode start
+``position_error``     float       ``||p_i - p_i,des||`` (m)
+``heading_error``      float       largest absolute angle error (rad; 0 without angles)
+``arrived``            bool        within ``goal_tolerance`` of the goal
+``success``            bool        every agent arrived
+``clearance``          (4,) float  smallest clearance over the period per spec, in
+                                   ``SAFETY_SPECS`` order (agents, neighbours,
+                                   obstacles, boundary), metres; ``inf`` where a
+                                   spec has nothing to check
+``violated``           (4,) bool   the spec was violated during the step
+``violation_time``     (4,) float  end time of the first violating sub-step (s), ``inf``
+                                   where none (not nan: nan != nan breaks equality
+                                   checks such as PettingZoo's seed test)
+``cost``               float       1.0 if any spec was violated during the step (as in
+                                   safety-gymnasium), else 0.0
+``mpc_cost``           float       the MPC running cost of the period ``F_i h`` (so the
+                                   reward need not be inverted)
+``action_projected``   bool        the action was outside the input ball
+``applied_action``     (m,) float  the input actually applied
+``numerical_error``    bool        a state became non-finite (the episode ends)
+=====================  ==========  ===================================================
+
+The detailed list of the step's violations (spec, other party, clearance,
+time) is ``env.last_violations`` (``{agent: [{"spec", "other", "clearance",
+"time"}, ...]}``), and ``env.episode_violations`` counts the violating
+agent-steps per spec over the episode.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.envs._params import StepGeometry
+
+__all__ = ["INFO_KEYS", "agent_infos", "violation_list", "violated_specs"]
+
+INFO_KEYS = ("time", "position_error", "heading_error", "arrived", "success", "clearance", "violated",
+             "violation_time", "cost", "mpc_cost", "action_projected", "applied_action", "numerical_error")
+
+_SPEC_VALUES = tuple(s.value for s in SAFETY_SPECS)
+
+
+def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, tolerance: float,
+                projected: Any, applied: list[np.ndarray], numerical_error: bool) -> tuple[dict, bool]:
+    """The infos of copy ``b`` per agent, and whether every agent arrived."""
+    pe = geo.position_error[b]
+    arrived = (pe <= tolerance).tolist()
+    success = all(arrived)
+    clear = geo.clearance[b].T  # (N, 4) views
+    bad = clear <= 0.0
+    vt = geo.violation_time[b].T
+    pel = pe.tolist()
+    he = geo.heading_error[b].tolist()
+    mc = geo.mpc_cost[b].tolist()
+    cost = bad.any(axis=1).tolist()
+    proj = projected.tolist() if isinstance(projected, np.ndarray) else list(projected)
+    infos = {}
+    for i, a in enumerate(names):
+        infos[a] = {
+            "time": t,
+            "position_error": pel[i],
+            "heading_error": he[i],
+            "arrived": arrived[i],
+            "success": success,
+            "clearance": clear[i].copy(),
+            "violated": bad[i].copy(),
+            "violation_time": vt[i].copy(),
+            "cost": 1.0 if cost[i] else 0.0,
+            "mpc_cost": mc[i],
+            "action_projected": proj[i],
+            "applied_action": applied[i],
+            "numerical_error": numerical_error,
+        }
+    return infos, success
+
+
+def violation_list(names: tuple[str, ...], geo: StepGeometry, b: int, other_names: list[list[str | None]]
+                   ) -> dict[str, list[dict[str, Any]]]:
+    """``{agent: [{"spec", "other", "clearance", "time"}, ...]}`` of copy ``b``'s violated specs
+    (SAFETY_SPECS order; only agents with a violation appear)."""
+    clear = geo.clearance[b]
+    out: dict[str, list[dict[str, Any]]] = {}
+    for k, i in np.argwhere(clear <= 0.0).tolist():
+        out.setdefault(names[i], []).append({
+            "spec": _SPEC_VALUES[k],
+            "other": other_names[k][int(geo.other[b, k, i])],
+            "clearance": float(clear[k, i]),
+            "time": float(geo.violation_time[b, k, i]),
+        })
+    for v in out.values():
+        v.sort(key=lambda d: _SPEC_VALUES.index(d["spec"]))
+    return out
+
+
+def violated_specs(info: dict[str, Any]) -> list[str]:
+    """The names of the specs an agent's info reports as violated during the step (SAFETY_SPECS order)."""
+    flags = info.get("violated")
+    if flags is None:
+        return []
+    return [_SPEC_VALUES[k] for k in np.flatnonzero(np.asarray(flags))]
