@@ -28,12 +28,12 @@ def _constant_policy(torch, action):
     return policy
 
 
-_DICT_INFOS = ("navigation_v0's infos hold dicts and lists (clearance, violations): PettingZooWrapper "
-               "raises 'Could not infer dtype of dict' at construction until the engine's fixed-shape infos land")
+_FILTER_INFO = ("SafetyFilterWrapper's infos[agent]['safety_filter'] is a dict (with a str solver_status and a "
+                "variable-length in_problem list): PettingZooWrapper raises 'Could not infer dtype of dict'")
 
 
-@pytest.mark.xfail(strict=True, reason=_DICT_INFOS)
-@pytest.mark.parametrize("filtered", [False, True], ids=["parallel_env", "SafetyFilterWrapper"])
+@pytest.mark.parametrize("filtered", [False, pytest.param(True, marks=pytest.mark.xfail(strict=True, reason=_FILTER_INFO))],
+                         ids=["parallel_env", "SafetyFilterWrapper"])
 def test_torchrl_pettingzoo_wrapper(filtered: bool) -> None:
     """PettingZooWrapper builds its specs from our spaces and infos, check_env_specs passes,
     and a rollout through TorchRL is the episode stepped by hand."""
@@ -81,8 +81,6 @@ def _supersuit_venv(n_copies: int, **env_kwargs):
     return ss.concat_vec_envs_v1(venv, n_copies, num_cpus=0, base_class="stable_baselines3")
 
 
-@pytest.mark.xfail(strict=True, reason="a cloudpickled navigation_v0 carries its RNG state, so SuperSuit's "
-                   "copies draw identical random scenarios until the engine gives copies independent streams")
 def test_supersuit_copies_draw_their_own_random_scenarios_and_disturbances() -> None:
     """concat_vec_envs_v1 clones one env with cloudpickle: the clones must not share RNG draws."""
     N = 3

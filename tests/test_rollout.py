@@ -32,7 +32,7 @@ def _manual(env, policy, seed, steps):
     while env.agents and len(out) < steps:
         act = policy(obs, env)
         obs, rew, term, trunc, infos = env.step(act)
-        out.append((act, rew, infos, env.positions().copy()))
+        out.append((act, rew, infos, env.positions().copy(), dict(env.last_violations)))
     return out
 
 
@@ -46,16 +46,18 @@ def test_rollout_records_what_the_env_reports(scenario: str) -> None:
     N = len(ep.agents)
     assert ep.positions.shape == (ep.length + 1, N, 2) and ep.rewards.shape == (ep.length, N)
     assert ep.actions.shape == ep.applied.shape == (ep.length, N, 2)
-    for t, (act, rew, infos, pos) in enumerate(ref):
+    for t, (act, rew, infos, pos, _) in enumerate(ref):
         for k, a in enumerate(ep.agents):
             np.testing.assert_array_equal(ep.actions[t, k], act[a])
             np.testing.assert_array_equal(ep.applied[t, k], infos[a]["applied_action"])
             assert ep.rewards[t, k] == rew[a]
-            assert [ep.clearance[s][t, k] for s in SPECS] == [infos[a]["clearance"][s] for s in SPECS]
+            assert [ep.clearance[s][t, k] for s in SPECS] == list(infos[a]["clearance"])
+            assert ep.mpc_cost[t, k] == infos[a]["mpc_cost"]
         np.testing.assert_array_equal(ep.positions[t + 1], pos)
     assert ep.times[-1] == pytest.approx(ep.length * env.scenario.sampling_time)
-    viol = sum(len(infos[a]["violations"]) for _, _, infos, _ in ref for a in infos)
-    assert sum(ep.violations.values()) == viol == len(ep.violation_log)
+    viol = sum(len(v) for *_, last in ref for v in last.values())
+    flags = sum(int(np.sum(infos[a]["violated"])) for _, _, infos, _, _ in ref for a in infos)
+    assert sum(ep.violations.values()) == viol == flags == len(ep.violation_log)
     assert ep.min_clearance == pytest.approx(min(float(np.min(v)) for v in ep.clearance.values()))
 
 
