@@ -1,23 +1,27 @@
-"""Training throughput: env steps per second during PPO, without and with the safety filter.
+"""Training throughput: env steps per second during PPO, the engine's VecEnv next to the per-copy stack.
 
-Prints, for the paper scenario (3 agents):
+Prints, for the paper scenario (3 agents), in one run:
 
-* ``bare env``: ``navigation_v0`` stepped in a loop with fixed actions (no RL);
-* ``vec env``: the ``MultiAgentVecEnv`` + VecMonitor + VecNormalize stack with
-  random actions (what PPO's rollout costs without the network);
+* ``bare env``: ``navigation_v0.parallel_env`` stepped in a loop with fixed actions (no RL);
+* ``vec env``: the training VecEnv + VecMonitor + VecNormalize with random
+  actions (what PPO's rollout costs without the network), for the per-copy
+  stack (``MultiAgentVecEnv`` over ``make_env`` copies, the old path) and for
+  the engine (``EngineVecEnv`` over ``navigation_v0.vector_env``);
 * ``PPO``: ``model.learn`` wall time, rollouts *and* updates, with the default
-  hyperparameters of :mod:`dnmpc_gym.training.train`;
-* the same with ``SafetyFilterWrapper`` in the loop, when it exists.
+  hyperparameters of :mod:`dnmpc_gym.training.train` for both stacks, then the
+  engine with more copies and a larger minibatch (``--batched-*``; the update
+  cost per sample, 10 epochs of a 2 x 128 MLP, bounds PPO at the defaults);
+* the per-copy stack with ``SafetyFilterWrapper`` in the loop (the engine has no filter).
 
 One *env step* advances every agent of one env copy by ``h``; SB3 counts one
-*timestep* per agent, so ``timesteps/s = N x env steps/s``. Timings are
-wall-clock on whatever machine runs this (never pass/fail). torch uses one
-thread.
+*timestep* per agent, so ``timesteps/s = N x env steps/s``. Ratios are against
+the per-copy stack measured in the same run. Wall-clock on whatever machine
+runs this (never pass/fail); torch uses one thread.
 
 Usage::
 
-    python bench/train_throughput.py                 # ~1 min
-    python bench/train_throughput.py --timesteps 60000 --n-envs 4 --filter-timesteps 3000
+    python bench/train_throughput.py                 # ~2 min
+    python bench/train_throughput.py --timesteps 30720 --batched-n-envs 64 --no-filter
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from typing import Any
 
 import numpy as np
 
@@ -45,11 +50,13 @@ def bare_env(steps: int) -> float:
     return n / (time.perf_counter() - t0)
 
 
-def vec_env(steps: int, n_envs: int, safety_filter: bool, subprocess: bool | None) -> float:
+def vec_env(steps: int, n_envs: int, engine: bool, safety_filter: bool = False,
+            subprocess: bool | None = None) -> float:
     from dnmpc_gym.training.train import TrainConfig, make_vec_env
 
-    cfg = TrainConfig(n_envs=n_envs, safety_filter=safety_filter, subprocess=subprocess, progress_bar=False)
-    venv, _, n_agents = make_vec_env(cfg)
+    cfg = TrainConfig(n_envs=n_envs, safety_filter=safety_filter, subprocess=subprocess, progress_bar=False,
+                      engine=engine)
+    venv, _, _ = make_vec_env(cfg)
     venv.seed(0)
     venv.reset()
     rng = np.random.default_rng(0)
@@ -63,12 +70,14 @@ def vec_env(steps: int, n_envs: int, safety_filter: bool, subprocess: bool | Non
     return rate
 
 
-def ppo(timesteps: int, n_envs: int, safety_filter: bool, subprocess: bool | None) -> tuple[float, float]:
+def ppo(timesteps: int, n_envs: int, engine: bool, safety_filter: bool = False, subprocess: bool | None = None,
+        hyperparams: dict[str, Any] | None = None) -> tuple[float, float]:
     from dnmpc_gym.training.train import TrainConfig, train
 
     with tempfile.TemporaryDirectory() as out:
         cfg = TrainConfig(timesteps=timesteps, n_envs=n_envs, safety_filter=safety_filter, subprocess=subprocess,
-                          out=out, progress_bar=False, checkpoint_freq=10**9)
+                          out=out, progress_bar=False, checkpoint_freq=10**9, engine=engine,
+                          hyperparams=dict(hyperparams or {}))
         rec = train(cfg)
     seg = rec["segments"][-1]
     ts = seg["end_timesteps"] - seg["start_timesteps"]
@@ -78,32 +87,46 @@ def ppo(timesteps: int, n_envs: int, safety_filter: bool, subprocess: bool | Non
 def main() -> None:
     import torch
 
-    from dnmpc_gym.training.train import has_safety_filter
-
     torch.set_num_threads(1)
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--timesteps", type=int, default=61_440, help="PPO timesteps without the filter")
+    p.add_argument("--timesteps", type=int, default=61_440, help="PPO timesteps per configuration without the filter")
     p.add_argument("--filter-timesteps", type=int, default=3_072, help="PPO timesteps with the filter")
-    p.add_argument("--n-envs", type=int, default=4)
-    p.add_argument("--subprocess", action=argparse.BooleanOptionalAction, default=None,
-                   help="env copies in worker processes (default: only with the filter)")
+    p.add_argument("--n-envs", type=int, default=4, help="copies at the default hyperparameters")
+    p.add_argument("--batched-n-envs", type=int, default=64, help="engine copies in the batched configuration")
+    p.add_argument("--batched-n-steps", type=int, default=64, help="rollout steps per slot, batched configuration")
+    p.add_argument("--batched-batch-size", type=int, default=4096, help="minibatch, batched configuration")
+    p.add_argument("--batched-n-epochs", type=int, default=10, help="epochs per update, batched configuration")
+    p.add_argument("--no-filter", action="store_true", help="skip the safety-filter rows")
     args = p.parse_args()
     N = 3
-    print(f"paper scenario, {N} agents, n_envs={args.n_envs} ({args.n_envs * N} slots), torch threads=1")
-    print(f"{'configuration':<40} {'env steps/s':>12} {'timesteps/s':>12}")
-    r = bare_env(3000)
-    print(f"{'bare env (no RL)':<40} {r:>12.0f} {r * N:>12.0f}")
-    r = vec_env(6000, args.n_envs, False, args.subprocess)
-    print(f"{'vec env stack, random actions':<40} {r:>12.0f} {r * N:>12.0f}")
-    ts, es = ppo(args.timesteps, args.n_envs, False, args.subprocess)
-    print(f"{'PPO learn (rollouts + updates)':<40} {es:>12.0f} {ts:>12.0f}")
-    if has_safety_filter():
-        r = vec_env(max(args.filter_timesteps // N, 60), args.n_envs, True, args.subprocess)
-        print(f"{'vec env stack + safety filter':<40} {r:>12.1f} {r * N:>12.1f}")
-        ts, es = ppo(args.filter_timesteps, args.n_envs, True, args.subprocess)
-        print(f"{'PPO learn + safety filter':<40} {es:>12.1f} {ts:>12.1f}")
-    else:
-        print("safety filter: dnmpc_gym.envs.wrappers.SafetyFilterWrapper not available, skipped")
+    B = args.batched_n_envs
+    batched = {"n_steps": args.batched_n_steps, "batch_size": args.batched_batch_size,
+               "n_epochs": args.batched_n_epochs}
+    print(f"paper scenario, {N} agents, torch threads=1; default PPO: n_envs={args.n_envs} "
+          f"({args.n_envs * N} slots), n_steps=256, batch 512, 10 epochs")
+    print(f"{'configuration':<58} {'env steps/s':>12} {'timesteps/s':>12} {'vs per-copy':>12}")
+
+    def row(label: str, env_steps: float, ref: float | None = None) -> None:
+        ratio = f"{env_steps / ref:>11.1f}x" if ref else f"{'':>12}"
+        print(f"{label:<58} {env_steps:>12.0f} {env_steps * N:>12.0f} {ratio}")
+
+    row("bare parallel_env (no RL)", bare_env(3000))
+    old = vec_env(6000, args.n_envs, engine=False)
+    row(f"vec env, per-copy stack, n_envs={args.n_envs}, random actions", old)
+    row(f"vec env, engine, n_envs={args.n_envs}, random actions", vec_env(6000, args.n_envs, engine=True), old)
+    row(f"vec env, engine, n_envs={B}, random actions", vec_env(60 * B, B, engine=True), old)
+    _, old_ppo = ppo(args.timesteps, args.n_envs, engine=False)
+    row(f"PPO learn, per-copy stack, n_envs={args.n_envs}, defaults", old_ppo)
+    _, es = ppo(args.timesteps, args.n_envs, engine=True)
+    row(f"PPO learn, engine, n_envs={args.n_envs}, defaults", es, old_ppo)
+    _, es = ppo(max(args.timesteps, 2 * B * N * args.batched_n_steps), B, engine=True, hyperparams=batched)
+    row(f"PPO learn, engine, n_envs={B}, n_steps={args.batched_n_steps}, batch {args.batched_batch_size}, "
+        f"{args.batched_n_epochs} ep", es, old_ppo)
+    if not args.no_filter:
+        r = vec_env(max(args.filter_timesteps // N, 60), args.n_envs, engine=False, safety_filter=True)
+        print(f"{'vec env, per-copy stack + safety filter':<58} {r:>12.1f} {r * N:>12.1f}")
+        ts, es = ppo(args.filter_timesteps, args.n_envs, engine=False, safety_filter=True)
+        print(f"{'PPO learn, per-copy stack + safety filter':<58} {es:>12.1f} {ts:>12.1f}")
 
 
 if __name__ == "__main__":

@@ -108,6 +108,31 @@ class GeodesicField:
         return coo_matrix((np.concatenate([ww, ww]), (np.concatenate([r, c]), np.concatenate([c, r]))),
                           shape=(N, N)).tocsr()
 
+    def distances(self, positions: np.ndarray) -> np.ndarray:
+        """Every agent's geodesic distance (m) to its goal, positions ``(..., N, n)`` -> ``(..., N)``.
+
+        The same bilinear interpolation as :meth:`distance`, vectorised over the leading axes.
+        """
+        P = np.asarray(positions, dtype=float)[..., : self.dim]
+        out = np.empty(P.shape[:-1])
+        for i, field in enumerate(self.fields):
+            p = P[..., i, :]
+            if field is None:
+                goal = np.asarray(self.scenario.agents[i].goal, dtype=float)[: self.dim]
+                out[..., i] = np.linalg.norm(p - goal, axis=-1)
+                continue
+            u = (p - self.origin) / self.res
+            n0, n1 = self.shape
+            u0 = np.clip(u, 0.0, [n0 - 1.000001, n1 - 1.000001])
+            ij = u0.astype(int)
+            f = u0 - ij
+            i0, j0 = ij[..., 0], ij[..., 1]
+            fx, fy = f[..., 0], f[..., 1]
+            val = ((1 - fx) * (1 - fy) * field[i0, j0] + fx * (1 - fy) * field[i0 + 1, j0]
+                   + (1 - fx) * fy * field[i0, j0 + 1] + fx * fy * field[i0 + 1, j0 + 1])
+            out[..., i] = val + np.linalg.norm(u - u0, axis=-1) * self.res
+        return out
+
     def distance(self, i: int, position: np.ndarray) -> float:
         """Agent ``i``'s geodesic distance to its goal from ``position`` (m)."""
         field = self.fields[i]

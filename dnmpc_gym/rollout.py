@@ -134,20 +134,9 @@ def arrival_times(times: np.ndarray, position_error: np.ndarray, agents: list[st
     return out
 
 
-def _clearance_of(info: dict[str, Any]) -> list[float]:
-    """Per-spec clearance (m) from an agent's info: a ``{spec: value}`` dict or a vector in ``SPECS`` order."""
-    c = info["clearance"]
-    if isinstance(c, dict):
-        return [float(c[s]) for s in SPECS]
-    return [float(v) for v in np.asarray(c, dtype=float).reshape(-1)[: len(SPECS)]]
-
-
-def _violations_of(env: Any, infos: dict[str, dict[str, Any]], agent: str) -> list[dict[str, Any]]:
-    """The detailed violations of ``agent`` in the last step: the info's list, else the env's record."""
-    v = infos[agent].get("violations")
-    if isinstance(v, list):
-        return v
-    return list((getattr(env.unwrapped, "last_violations", None) or {}).get(agent, []))
+def _violations_of(env: Any, agent: str) -> list[dict[str, Any]]:
+    """The detailed violations of ``agent`` in the last step (``env.unwrapped.last_violations``)."""
+    return list(env.unwrapped.last_violations.get(agent, []))
 
 
 def rollout(
@@ -210,14 +199,14 @@ def rollout(
         rec["actions"].append([np.asarray(actions.get(a, zero[a]), dtype=float) for a in names])
         rec["applied"].append([np.asarray(infos[a]["applied_action"], dtype=float) for a in names])
         rec["rewards"].append([float(rewards[a]) for a in names])
-        rec["mpc_cost"].append([env_mpc_cost(env, infos[a], rewards[a]) for a in names])
-        rec["clearance"].append([_clearance_of(infos[a]) for a in names])
+        rec["mpc_cost"].append([env_mpc_cost(infos[a]) for a in names])
+        rec["clearance"].append([infos[a]["clearance"] for a in names])
         states.append(np.asarray(env.state(), dtype=float)[:-1].copy())
         positions.append(np.asarray(base.positions(), dtype=float).copy())
         pos_err.append([float(infos[a]["position_error"]) for a in names])
         t = float(infos[names[0]]["time"])
         for a in names:
-            for v in _violations_of(env, infos, a):
+            for v in _violations_of(env, a):
                 violations[str(v["spec"])] += 1
                 log.append({"agent": a, **v})
         if not success and any(bool(infos[a].get("success")) for a in names):

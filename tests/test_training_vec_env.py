@@ -218,3 +218,79 @@ class SingleAgentView(gymnasium.Env):
 def test_sb3_check_env_on_single_agent_view() -> None:
     with pytest.warns(UserWarning):  # SB3 recommends a symmetric [-1, 1] box; ours is [-u~, u~]
         check_env(SingleAgentView(), warn=True)
+
+
+# -- the engine's VecEnv ------------------------------------------------------------------------
+
+
+def _stacks(n_envs: int, **cfg_kw):
+    from dnmpc_gym.training.train import TrainConfig, make_engine_vec_env
+
+    cfg = TrainConfig(n_envs=n_envs, progress_bar=False, **cfg_kw).to_dict()
+    old = MultiAgentVecEnv([lambda: __import__("dnmpc_gym.training.train", fromlist=["make_env"]).make_env(cfg)]
+                           * n_envs)
+    return make_engine_vec_env(cfg), old
+
+
+@pytest.mark.parametrize("scenario,reward", [("paper", "shaped"), ("random", "shaped"), ("paper", "mpc")])
+def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str) -> None:
+    """Same slots, observations, training rewards, dones, terminal observations and episode
+    summaries as MultiAgentVecEnv over make_env copies, through episode ends and auto-resets."""
+    kw = dict(scenario=scenario, reward=reward, env_kwargs={"max_steps": 15, "disturbance": "ball"},
+              random_kwargs={"n_agents": 3, "n_obstacles": 2})
+    new, old = _stacks(3, **kw)
+    assert new.num_envs == old.num_envs == 9 and new.n_agents == old.n_agents == 3
+    assert new.observation_space == old.observation_space and new.action_space == old.action_space
+    new.seed(4)
+    old.seed(4)
+    np.testing.assert_array_equal(new.reset(), old.reset())
+    rng = np.random.default_rng(0)
+    ends = 0
+    for _ in range(40):
+        acts = rng.uniform(-1.2, 1.2, size=(9, 2)).astype(np.float32)  # some outside [-1, 1]: clipped
+        o1, r1, d1, i1 = new.step(acts)
+        o2, r2, d2, i2 = old.step(acts)
+        np.testing.assert_array_equal(o1, o2)
+        np.testing.assert_array_equal(d1, d2)
+        np.testing.assert_allclose(r1, r2, rtol=1e-5, atol=2e-5)  # geodesic from float32 obs positions
+        for i in np.flatnonzero(d2):
+            ends += 1
+            np.testing.assert_array_equal(i1[i]["terminal_observation"], i2[i]["terminal_observation"])
+            assert i1[i]["TimeLimit.truncated"] == i2[i]["TimeLimit.truncated"]
+            assert i1[i]["episode_summary"] == i2[i]["episode_summary"]
+    assert ends >= 9  # every copy ended at least once (violations or the 15-step limit)
+    new.close()
+    old.close()
+
+
+def test_engine_vec_env_seeding_attrs_and_sb3_wrappers() -> None:
+    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
+
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.training.engine_vec_env import EngineVecEnv
+
+    def make():
+        return EngineVecEnv(navigation_v0.vector_env(num_envs=4, scenario="random", max_steps=5), action_limit=2.0)
+
+    a, b = make(), make()
+    a.seed(9)
+    b.seed(9)
+    np.testing.assert_array_equal(a.reset(), b.reset())
+    o = a.reset()  # unseeded: each copy continues its own stream
+    assert not np.allclose(o[:3], o[3:6])
+    assert a.get_attr("num_agents") == [3] * 12 and a.get_attr("num_agents", indices=[2]) == [3]
+    assert a.env_method("state", indices=[0, 1])[0].shape == (4, a.venv.state_dim)
+    assert a.env_is_wrapped(gymnasium.Wrapper) == [False] * 12
+    with pytest.raises(ValueError, match="expected 12 actions"):
+        a.step(np.zeros((3, 2), np.float32))
+    venv = VecNormalize(VecMonitor(VecCheckNan(make(), raise_exception=True)))
+    venv.seed(0)
+    venv.reset()
+    episodes = 0
+    for _ in range(6):
+        _, _, dones, infos = venv.step(np.zeros((12, 2), np.float32))
+        for i in np.flatnonzero(dones):
+            assert infos[i]["episode"]["l"] == 5 and infos[i]["TimeLimit.truncated"]
+            episodes += 1
+    assert episodes == 12
+    venv.close()

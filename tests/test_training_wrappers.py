@@ -123,7 +123,8 @@ class _FakeNav:
         self.steps += 1
         arrived = {"a": self.steps >= 2, "b": self.steps >= 3}
         success = self.steps >= 3
-        infos = {a: {"position_error": 1.0, "arrived": arrived[a], "success": success, "violations": []}
+        infos = {a: {"position_error": 1.0, "arrived": arrived[a], "success": success,
+                     "violated": np.zeros(4, bool), "mpc_cost": 0.0}
                  for a in self.possible_agents}
         done = dict.fromkeys(self.possible_agents, success)
         return ({a: 0 for a in self.agents}, dict.fromkeys(self.possible_agents, 0.0), done,

@@ -50,6 +50,7 @@ __all__ = [
     "DEFAULT_HYPERPARAMS",
     "make_env",
     "make_vec_env",
+    "make_engine_vec_env",
     "build_model",
     "train",
     "load_config",
@@ -101,7 +102,14 @@ class TrainConfig:
             0 with ``init`` saves the behaviour-cloned policy without RL.
         seed: seeds torch, numpy and env copy ``c`` with ``seed + c``.
         n_envs: env copies (each contributes one slot per agent).
-        subprocess: run copies in worker processes (``None``: only with the filter).
+        subprocess: run copies in worker processes (``None``: only with the filter;
+            per-copy stack only).
+        engine: step the copies in one batched engine call
+            (:class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv` over
+            ``navigation_v0.vector_env``); ``None``: the engine unless the safety
+            filter is in the loop, which runs per copy
+            (:class:`~dnmpc_gym.training.vec_env.MultiAgentVecEnv`). Both give the
+            same slots, spaces, rewards and episode summaries.
         out: output directory.
         safety_filter: wrap each copy in ``SafetyFilterWrapper`` (filter in the loop).
         filter_config: keyword arguments for ``SafetyFilterWrapper``.
@@ -134,6 +142,7 @@ class TrainConfig:
     seed: int = 0
     n_envs: int = 4
     subprocess: bool | None = None
+    engine: bool | None = None
     out: str = "runs/ppo_paper"
     safety_filter: bool = False
     filter_config: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -228,6 +237,22 @@ class _EnvFactory:
         return make_env(self.cfg)
 
 
+def make_engine_vec_env(config: TrainConfig | dict[str, Any], training: bool = True) -> Any:
+    """``n_envs`` copies in one ``navigation_v0.vector_env`` as an SB3 VecEnv with the training reward."""
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.envs.wrappers.shaped_reward import RewardConfig
+    from dnmpc_gym.training.engine_vec_env import EngineVecEnv
+
+    cfg = config if isinstance(config, dict) else config.to_dict()
+    env_kwargs = dict(cfg.get("env_kwargs") or {})
+    if cfg["scenario"] == "random":
+        env_kwargs.setdefault("random_kwargs", dict(cfg.get("random_kwargs") or {}))
+    venv = navigation_v0.vector_env(num_envs=int(cfg["n_envs"]), scenario=cfg["scenario"], **env_kwargs)
+    reward = (RewardConfig(kind=cfg.get("reward", "shaped"), **dict(cfg.get("reward_kwargs") or {}))
+              if training else None)
+    return EngineVecEnv(venv, action_limit=cfg.get("action_limit"), reward=reward)
+
+
 def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
     """``config.n_envs`` copies as one SB3 VecEnv (monitored, optionally normalised).
 
@@ -238,9 +263,15 @@ def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
 
     from dnmpc_gym.training.vec_env import MultiAgentVecEnv
 
-    subprocess = config.subprocess if config.subprocess is not None else config.safety_filter
-    venv = MultiAgentVecEnv([_EnvFactory(config.to_dict()) for _ in range(config.n_envs)],
-                            subprocess=bool(subprocess) and config.n_envs > 1)
+    use_engine = config.engine if config.engine is not None else not config.safety_filter
+    if use_engine:
+        if config.safety_filter:
+            raise ValueError("engine=True cannot run the safety filter (it runs per copy); use engine=False")
+        venv = make_engine_vec_env(config.to_dict())
+    else:
+        subprocess = config.subprocess if config.subprocess is not None else config.safety_filter
+        venv = MultiAgentVecEnv([_EnvFactory(config.to_dict()) for _ in range(config.n_envs)],
+                                subprocess=bool(subprocess) and config.n_envs > 1)
     n_agents = venv.n_agents
     monitor = VecMonitor(venv)
     gamma = float(config.resolved_hyperparams().get("gamma", 0.99))

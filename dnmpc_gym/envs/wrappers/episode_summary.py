@@ -18,7 +18,8 @@ from typing import Any
 
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
-from dnmpc_gym.envs.wrappers.shaped_reward import SPECS, violation_specs
+from dnmpc_gym.envs.infos import violated_specs
+from dnmpc_gym.envs.wrappers.shaped_reward import SPECS
 
 __all__ = ["EpisodeSummary"]
 
@@ -45,7 +46,7 @@ class EpisodeSummary(BaseParallelWrapper):
         obs, rewards, terms, truncs, infos = self.env.step(actions)
         self._length += 1
         for info in infos.values():
-            for spec in violation_specs(info):
+            for spec in violated_specs(info):
                 self._violated[spec] = True
             sf = info.get("safety_filter")
             self._agent_steps += 1

@@ -25,41 +25,29 @@ Usage::
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from pettingzoo.utils.wrappers import BaseParallelWrapper
 
 from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.envs.infos import violated_specs
 from dnmpc_gym.geodesic import GeodesicField
 
-__all__ = ["TrainingReward", "correction_norm", "violation_specs", "REWARD_KINDS", "SPECS"]
+__all__ = ["TrainingReward", "RewardConfig", "correction_norm", "env_mpc_cost", "REWARD_KINDS", "SPECS"]
 
 REWARD_KINDS = ("shaped", "mpc")
 SPECS: tuple[str, ...] = tuple(s.value for s in SAFETY_SPECS)
 
 
-def violation_specs(info: dict[str, Any]) -> set[str]:
-    """The specs an agent violated during the step, from its info.
-
-    Reads the list of ``{"spec", ...}`` records, or fixed per-spec flags
-    (``violated`` in ``SPECS`` order), whichever the env reports.
-    """
-    v = info.get("violations")
-    if isinstance(v, list):
-        return {str(e["spec"]) for e in v}
-    flags = info.get("violated")
-    if flags is not None:
-        return {s for s, f in zip(SPECS, np.asarray(flags).reshape(-1), strict=False) if f}
-    return set()
-
-
-def env_mpc_cost(env: Any, info: dict[str, Any], reward: float) -> float:
-    """``F_i h`` of the step: ``info["mpc_cost"]`` (the env's), for envs without it minus the unpenalised reward."""
-    if "mpc_cost" in info:
+def env_mpc_cost(info: dict[str, Any]) -> float:
+    """``F_i h`` of the step, from the env's ``info["mpc_cost"]`` (never the reward inverted)."""
+    try:
         return float(info["mpc_cost"])
-    penalty = float(getattr(env.unwrapped, "violation_penalty", 0.0))
-    return -(float(reward) + penalty * float(bool(violation_specs(info))))
+    except KeyError:
+        raise KeyError(f"the env's info has no 'mpc_cost' (keys: {sorted(info)}); TrainingReward and the "
+                       "evaluation need navigation_v0's infos") from None
 
 
 def correction_norm(filter_info: dict[str, Any] | None) -> float:
@@ -77,6 +65,45 @@ def correction_norm(filter_info: dict[str, Any] | None) -> float:
         return 0.0
     arr = np.asarray(corr, dtype=float)
     return float(np.linalg.norm(arr)) if arr.ndim else float(abs(arr))
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """The coefficients of the training reward (see :class:`TrainingReward`); one formula for
+    the PettingZoo wrapper and for the batched SB3 VecEnv on the engine."""
+
+    kind: str = "shaped"
+    progress: float = 1.0
+    mpc_coef: float = 0.01
+    success_bonus: float = 10.0
+    violation_penalty: float = 10.0
+    correction_penalty: float = 0.0
+    progress_metric: str = "geodesic"
+    arrival_bonus: float = 0.2
+
+    def __post_init__(self) -> None:
+        if self.kind not in REWARD_KINDS:
+            raise ValueError(f"reward kind must be one of {REWARD_KINDS}, got {self.kind!r}")
+        if self.progress_metric not in ("geodesic", "euclidean"):
+            raise ValueError(f"progress_metric must be 'geodesic' or 'euclidean', got {self.progress_metric!r}")
+
+    def __call__(self, d_prev: np.ndarray, d: np.ndarray, mpc_cost: np.ndarray, arrived: np.ndarray,
+                 success: np.ndarray, violated: np.ndarray, correction: np.ndarray,
+                 steps_left: np.ndarray) -> np.ndarray:
+        """Rewards ``(B, N)`` from per-agent arrays ``(B, N)`` and per-copy ``success``, ``steps_left`` ``(B,)``.
+
+        ``d_prev``, ``d``: distance to the goal before / after the step (m);
+        ``mpc_cost``: ``F h``; ``arrived``, ``violated``: 0/1; ``correction``:
+        the filter's ``||u_applied - u_proposed|| / u~``.
+        """
+        if self.kind == "mpc":
+            rew = -np.asarray(mpc_cost, float)
+        else:
+            rew = self.progress * (d_prev - d) - self.mpc_coef * mpc_cost
+            rew = rew + self.arrival_bonus * np.asarray(arrived, float)
+            bonus = np.where(success, self.success_bonus + self.arrival_bonus * np.maximum(steps_left, 0), 0.0)
+            rew = rew + bonus[:, None]
+        return rew - self.violation_penalty * np.asarray(violated, float) - self.correction_penalty * correction
 
 
 class TrainingReward(BaseParallelWrapper):
@@ -113,33 +140,13 @@ class TrainingReward(BaseParallelWrapper):
     Keeps ``infos[agent]["mpc_cost"]`` (``F h``) and adds ``["train_reward"]``.
     """
 
-    def __init__(
-        self,
-        env: Any,
-        kind: str = "shaped",
-        progress: float = 1.0,
-        mpc_coef: float = 0.01,
-        success_bonus: float = 10.0,
-        violation_penalty: float = 10.0,
-        correction_penalty: float = 0.0,
-        progress_metric: str = "geodesic",
-        arrival_bonus: float = 0.2,
-    ) -> None:
+    def __init__(self, env: Any, kind: str = "shaped", **coefficients: Any) -> None:
         super().__init__(env)
-        if kind not in REWARD_KINDS:
-            raise ValueError(f"reward kind must be one of {REWARD_KINDS}, got {kind!r}")
-        if progress_metric not in ("geodesic", "euclidean"):
-            raise ValueError(f"progress_metric must be 'geodesic' or 'euclidean', got {progress_metric!r}")
-        self.progress_metric = progress_metric
+        self.config = RewardConfig(kind=kind, **coefficients)
+        self.kind = kind
+        self.progress_metric = self.config.progress_metric
         self._field: Any = None
         self._field_scenario: Any = None
-        self.kind = kind
-        self.progress = float(progress)
-        self.mpc_coef = float(mpc_coef)
-        self.success_bonus = float(success_bonus)
-        self.violation_penalty = float(violation_penalty)
-        self.correction_penalty = float(correction_penalty)
-        self.arrival_bonus = float(arrival_bonus)
         self._prev_error: dict[str, float] = {}
 
     def reset(self, seed: int | None = None, options: dict | None = None):
@@ -162,27 +169,24 @@ class TrainingReward(BaseParallelWrapper):
 
     def step(self, actions: dict[str, Any]):
         obs, rewards, terms, truncs, infos = self.env.step(actions)
-        bounds = {a: float(np.max(self.env.unwrapped.action_space(a).high)) for a in rewards}
+        base = self.env.unwrapped
+        agents = list(rewards)
+        dist = self._distances(infos) if self.kind == "shaped" else dict.fromkeys(agents, 0.0)
+        mpc_cost = np.array([[env_mpc_cost(infos[a]) for a in agents]])
+        arrived = np.array([[bool(infos[a].get("arrived")) for a in agents]])
+        success = np.array([any(bool(infos[a].get("success")) for a in agents)])
+        violated = np.array([[bool(violated_specs(infos[a])) for a in agents]])
+        corr = np.array([[correction_norm(infos[a].get("safety_filter"))
+                          / float(np.max(base.action_space(a).high)) for a in agents]])
+        left = np.array([int(getattr(base, "max_steps", 0)) - int(getattr(base, "steps", 0))])
+        d = np.array([[dist[a] for a in agents]])
+        d_prev = np.array([[self._prev_error.get(a, dist[a]) for a in agents]])
+        rew = self.config(d_prev, d, mpc_cost, arrived, success, violated, corr, left)[0]
+        if self.kind == "shaped":
+            self._prev_error.update(dist)
         out = {}
-        dist = self._distances(infos) if self.kind == "shaped" else {}
-        for a, r in rewards.items():
-            info = infos[a]
-            viol = 1.0 if violation_specs(info) else 0.0
-            mpc_cost = env_mpc_cost(self.env, info, r)
-            corr = correction_norm(info.get("safety_filter")) / bounds[a]
-            if self.kind == "mpc":
-                rew = -mpc_cost
-            else:
-                d = dist[a]
-                rew = self.progress * (self._prev_error.get(a, d) - d) - self.mpc_coef * mpc_cost
-                rew += self.arrival_bonus * float(bool(info.get("arrived")))
-                if info.get("success"):
-                    base = self.env.unwrapped
-                    left = max(int(getattr(base, "max_steps", 0)) - int(getattr(base, "steps", 0)), 0)
-                    rew += self.success_bonus + self.arrival_bonus * left
-                self._prev_error[a] = d
-            rew -= self.violation_penalty * viol + self.correction_penalty * corr
-            info["mpc_cost"] = mpc_cost
-            info["train_reward"] = rew
-            out[a] = rew
+        for k, a in enumerate(agents):
+            infos[a]["mpc_cost"] = float(mpc_cost[0, k])
+            infos[a]["train_reward"] = float(rew[k])
+            out[a] = float(rew[k])
         return obs, out, terms, truncs, infos
