@@ -1,4 +1,9 @@
-"""An SB3 ``VecEnv`` over copies of a PettingZoo parallel env, one slot per agent.
+"""An SB3 ``VecEnv`` over copies of a PettingZoo parallel env, one slot per agent (the per-copy stack).
+
+Training on ``navigation_v0`` without the safety filter uses the batched
+engine instead (:class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv`, same
+slots and conventions); this per-copy adapter serves any PettingZoo parallel
+env, and the filter in the loop (``SafetyFilterWrapper`` runs per copy).
 
 Parameter sharing: every agent of every env copy is one slot of a single
 Stable-Baselines3 ``VecEnv``, so one policy sees each agent's observation as a
@@ -19,16 +24,17 @@ base_class="stable_baselines3")``, with SuperSuit 3.11, SB3 2.9, PettingZoo
    ``SB3VecEnvWrapper`` forwards to ``ConcatVecEnv``, which has no ``seed``
    (``AttributeError: 'ConcatVecEnv' object has no attribute 'seed'``);
    ``SB3VecEnvWrapper.reset`` also drops SB3's stored seeds and options.
-2. Copies are made by ``cloudpickle``-cloning one env instance, RNG state
-   included, so unseeded copies produce *identical* episodes (same random
-   scenario, same disturbance draws): ``n_envs`` copies give one copy's data.
+2. Copies are made by ``cloudpickle``-cloning one env instance. (This used to
+   clone the RNG state too, so unseeded copies drew identical episodes;
+   ``navigation_v0`` now gives an unpickled copy a fresh stream, and
+   ``tests/test_clients.py`` checks that SuperSuit's copies differ.)
 3. ``SB3VecEnvWrapper.step_wait`` folds truncation into ``done`` without
    setting ``infos[i]["TimeLimit.truncated"]``, so SB3 never bootstraps at a
    time limit and treats every truncation as a true termination (the bias
    discussed in PettingZoo #1126; the terminal observation itself only
    arrived with SuperSuit PR #233, after the SB3 2.0 fixes of PR #218).
 
-Each is patchable, but the patches would sit on private SuperSuit classes
+1 and 3 are patchable, but the patches would sit on private SuperSuit classes
 that have broken with every SB3/Gymnasium major release (SuperSuit #217,
 #220, PR #206, PR #226). This module is ~200 lines we test ourselves
 (``tests/test_training_vec_env.py``) instead.
