@@ -14,8 +14,8 @@ returned observation and infos of that copy are those of the new episode,
 flagged in ``infos["_final_obs"]`` / ``infos["_final_info"]`` ``(B,)``
 (rows of other copies are zeros). ``metadata["autoreset_mode"]`` says so.
 
-**Infos**: a dict of arrays with leading ``(B, N)`` (per agent) or ``(B,)``
-(per copy), the keys of :mod:`dnmpc_gym.envs.infos` (``clearance`` ``(B, N, 4)``
+**Infos**: a dict of arrays with leading ``(B, N)`` (per agent; per-copy
+values such as ``time`` and ``success`` repeated over the agents), the keys of :mod:`dnmpc_gym.envs.infos` (``clearance`` ``(B, N, 4)``
 ...), at reset and at every step.
 
 **Seeding**: ``reset(seed=s)`` seeds copy b with ``s + b``; copy b then equals
@@ -134,7 +134,7 @@ class NavigationVectorEnv:
             mask = np.zeros(B, bool)
             mask[done] = True
             final_info = {k: np.zeros_like(v) for k, v in infos.items()}
-            for k, v in self._infos_from(fin, projected[done], U.reshape(B, N, -1)[done],
+            for k, v in self._infos_from(fin, done, projected[done], U.reshape(B, N, -1)[done],
                                          res["numerical_error"][done], res["success"][done]).items():
                 final_info[k][done] = v
             infos["final_obs"] = final_obs
@@ -142,9 +142,8 @@ class NavigationVectorEnv:
             infos["final_info"] = final_info
             infos["_final_info"] = mask.copy()
             # the reset copies' infos describe the new episode's start
-            start = self._infos_from(eng.snapshot(done), np.zeros((done.size, N), bool),
-                                     np.zeros((done.size, N, self._m)), np.zeros(done.size, bool),
-                                     None)
+            start = self._infos_from(eng.snapshot(done), done, np.zeros((done.size, N), bool),
+                                     np.zeros((done.size, N, self._m)), np.zeros(done.size, bool))
             for k, v in start.items():
                 infos[k][done] = v
         return eng.geo.observations.copy(), res["rewards"], term, trunc, infos
@@ -154,26 +153,24 @@ class NavigationVectorEnv:
         snap = {k: getattr(eng.geo, k) for k in ("clearance", "violation_time", "position_error",
                                                   "heading_error", "mpc_cost")}
         snap["time"] = eng.t
-        return self._infos_from(snap, projected, applied, numerical, None)
+        return self._infos_from(snap, np.arange(eng.B), projected, applied, numerical)
 
-    def _infos_from(self, g: dict[str, np.ndarray], projected, applied, numerical, success) -> dict[str, Any]:
-        eng = self.engine
-        idx = slice(None) if len(g["time"]) == eng.B else None
-        tol = eng.params.goal_tolerance if idx is not None else None
-        clear = np.swapaxes(g["clearance"], 1, 2).copy()  # (B, N, 4)
+    def _infos_from(self, g: dict[str, np.ndarray], idx: np.ndarray, projected, applied, numerical,
+                    success: np.ndarray | None = None) -> dict[str, Any]:
+        """Infos ``(J, N, ...)`` of the copies ``idx`` from geometry rows ``g`` (all per agent)."""
+        N = self.engine.N
+        clear = np.swapaxes(g["clearance"], 1, 2).copy()  # (J, N, 4)
         pe = g["position_error"].copy()
-        if tol is None:
-            tol = np.array([s.goal_tolerance for s in eng.scenarios])[: len(pe)] if False else \
-                np.full(len(pe), eng.params.goal_tolerance[0])
-        arrived = pe <= tol[:, None]
+        arrived = pe <= self.engine.params.goal_tolerance[idx][:, None]
         violated = clear <= 0.0
-        N = eng.N
+        if success is None:
+            success = arrived.all(axis=1)
         return {
-            "time": g["time"].astype(float),
+            "time": np.repeat(np.asarray(g["time"], float)[:, None], N, axis=1),
             "position_error": pe,
             "heading_error": g["heading_error"].copy(),
             "arrived": arrived,
-            "success": arrived.all(axis=1) if success is None else success.copy(),
+            "success": np.repeat(np.asarray(success, bool)[:, None], N, axis=1),
             "clearance": clear,
             "violated": violated,
             "violation_time": np.swapaxes(g["violation_time"], 1, 2).copy(),
