@@ -202,3 +202,27 @@ def test_dagger_demos_record_reference_labels_on_student_states(tmp_path) -> Non
     dm = load_demos(tmp_path / "m.npz")
     assert merged["samples"] == len(da["obs"]) + len(db["obs"]) == len(dm["obs"])
     assert sorted(set(dm["episode"].tolist())) == [0, 1, 2, 3]
+
+
+def test_an_sb3_model_in_memory_answers_the_policy_protocol(tmp_path) -> None:
+    """SB3Policy.from_model: the model's mean action on normalised observations, times the action cap."""
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.policies import Policy
+    from dnmpc_gym.rollout import rollout
+    from dnmpc_gym.training.train import build_model, make_vec_env
+
+    cfg = _cfg(tmp_path)
+    venv, _, _ = make_vec_env(cfg)
+    venv.reset()
+    model = build_model(cfg, venv)
+    pol = SB3Policy.from_model(model, vecnorm=venv, action_limit=4.0)
+    assert isinstance(pol, Policy)
+    env = navigation_v0.parallel_env(scenario="paper", max_steps=5)
+    ep = rollout(env, pol, seed=0)
+    ref = navigation_v0.parallel_env(scenario="paper", max_steps=5)
+    obs, _ = ref.reset(seed=0)
+    x = venv.normalize_obs(np.stack([obs[a] for a in ref.possible_agents]))
+    mean, _ = model.predict(x, deterministic=True)
+    np.testing.assert_allclose(ep.actions[0], np.clip(mean, -1, 1) * 4.0, rtol=1e-6)
+    assert ep.length == 5 and np.all(np.abs(ep.actions) <= 4.0)
+    venv.close()

@@ -59,6 +59,8 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
                    help="total SB3 timesteps = agent-steps (default 300000)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--n-envs", type=int, default=4, help="env copies (slots = copies x agents)")
+    t.add_argument("--engine", action=argparse.BooleanOptionalAction, default=None,
+                   help="step the copies in one batched engine call (default: yes, unless --safety-filter)")
     t.add_argument("--subprocess", action=argparse.BooleanOptionalAction, default=None,
                    help="env copies in worker processes (default: only with --safety-filter)")
     t.add_argument("--safety-filter", action="store_true", help="train with SafetyFilterWrapper in the loop")
@@ -155,7 +157,7 @@ def _train(args: argparse.Namespace) -> int:
         cfg = TrainConfig(
             algo=args.algo, scenario=args.scenario,
             timesteps=args.timesteps if args.timesteps is not None else 300_000,
-            seed=args.seed, n_envs=args.n_envs, subprocess=args.subprocess, out=args.out,
+            seed=args.seed, n_envs=args.n_envs, subprocess=args.subprocess, engine=args.engine, out=args.out,
             safety_filter=args.safety_filter, filter_config=args.filter_config, reward=args.reward,
             reward_kwargs=reward_kwargs, env_kwargs=args.env_config, init=args.init,
             bc_kwargs={"epochs": args.bc_epochs,

@@ -167,8 +167,10 @@ class EngineVecEnv(VecEnv):
 
     def step_async(self, actions: np.ndarray) -> None:
         actions = np.asarray(actions)
-        if actions.shape[0] != self.num_envs:
-            raise ValueError(f"expected {self.num_envs} actions (copies x agents), got shape {actions.shape}")
+        want = (self.num_envs, *self.action_space.shape)
+        if actions.shape != want:
+            raise ValueError(f"expected {self.num_envs} actions (copies x agents) of shape {want}, "
+                             f"got shape {actions.shape}")
         self._actions = actions
 
     def step_wait(self) -> VecEnvStepReturn:
