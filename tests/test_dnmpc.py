@@ -33,17 +33,19 @@ def test_certificate_reproduces_paper_numbers(paper):
     np.testing.assert_allclose(c, [0.018, 0.070, 0.224, 0.673, 1.988, 5.833], atol=1e-3)
     assert not cert["feasible"]
     assert cert["empty_steps"][0]["step"] == 4
-    # band at step 4 for agent_0 / agent_1: [1.01 + c, 1.99 - c]
+    # band at step 4 for agent_0 / agent_1: [1.01 + c + c_1, 1.99 - c - c_1], with agent_1's tube for its
+    # plan of the previous period (agent_1 solves after agent_0): c_1 = c(h + h) = 0.070 m
     band = cert["agents"][0]["steps"][3]["neighbour_band"][0]
-    assert band["lower"] == pytest.approx(1.01 + c[3]) and band["upper"] == pytest.approx(1.99 - c[3])
+    assert band["c_other"] == pytest.approx(c[1])
+    assert band["lower"] == pytest.approx(1.01 + c[3] + c[1]) and band["upper"] == pytest.approx(1.99 - c[3] - c[1])
     # Theorem 2 condition (3): w <= 0.034 with the paper's constants (SPEC 4.3)
     assert cert["theorem2_condition3"]["w_max"] == pytest.approx(0.0342, abs=5e-4)
     assert not any(a["holds"] for a in cert["theorem2_condition3"]["per_agent"])
-    assert cert["agents"][0]["largest_feasible_c"] == pytest.approx((1.99 - 1.01) / 2)
+    assert cert["agents"][0]["largest_feasible_pair_c"] == pytest.approx((1.99 - 1.01) / 2)
 
 
 def test_dnmpc_refuses_paper_exact_tightening_with_numbers(paper):
-    with pytest.raises(EmptyTightenedSetError, match=r"agent_0 at horizon step 4 .*c = 0\.673 m.*\[1\.683, 1\.317\]"):
+    with pytest.raises(EmptyTightenedSetError, match=r"agent_0 at horizon step 4 .*c = 0\.673 m.*\[1\.754, 1\.246\]"):
         DNMPC(paper, tightening="lipschitz:L=10.7354,w=0.1")
     # explicit opt-out builds
     DNMPC(paper, tightening="lipschitz:L=10.7354,w=0.1", allow_empty_tightened_set=True, guidance=False)

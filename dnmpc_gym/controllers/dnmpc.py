@@ -29,12 +29,17 @@ Fig. 3) or concurrently:
    itself once the reference has arrived, or always with ``guidance=False``),
    the tightened constraint set at 10 points of the applied interval and 2 of
    each later one, the input ball, optional terminal set.
+   Every agent-agent row (collision and connectivity) is tightened by the
+   tubes of *both* agents, ``eps + c_i(s) + c_j(a_j + s)``, with ``a_j`` the
+   age of j's plan (see :meth:`_Coordinator._slot_data` for the derivation).
 3. **Unseen agents.** An agent out of range at t_k is farther than d_i, and
-   nothing is known of its plan. If some agent is unseen, the displacement
-   over the applied interval is bounded by ``delta = (d_min - r_i - r_max -
-   eps) / 2 - w h``, so two unseen agents cannot meet within one period even if
-   both move (a gap in the paper's scheme at u~ = 15, where one period moves
-   1.5 m).
+   nothing is known of its plan. If some agent is unseen (or does not see
+   agent i), the nominal displacement over the applied interval is bounded by
+   ``delta_i = (d_min - max_j (r_i + r_j + eps)) / 2 - dev_i`` with ``dev_i =
+   max(c_i(h), w_i h)`` the agent's own deviation over one period, so the pair
+   closes in by at most ``delta_i + dev_i + delta_j + dev_j <= d_min - (r_i +
+   r_j + eps)`` in one period even if both move: two unseen agents cannot meet
+   (a gap in the paper's scheme at u~ = 15, where one period moves 1.5 m).
 4. **Status and fallbacks.** The solver's status is checked on every solve.
    Level 0: converged. Level 1: the previous plan shifted by one period and
    completed with a stop (the paper's feasibility construction, with the
@@ -186,7 +191,7 @@ class _Coordinator:
             raise ValueError(f"horizon {cfg.horizon} s must be a positive multiple of h = {h} s")
         self.tightening = make_tightening(cfg.tightening)
         self.disturbance = make_disturbance(cfg.disturbance if cfg.disturbance is not None else sc.disturbance)
-        self.certificate = certificate(sc, self.tightening, cfg.horizon, h, self.disturbance)
+        self.certificate = certificate(sc, self.tightening, cfg.horizon, h, self.disturbance, scheme=cfg.scheme)
         if not self.certificate["feasible"] and not cfg.allow_empty_tightened_set:
             raise EmptyTightenedSetError(describe_empty(self.certificate))
         self.cs = sc.constraint_set()
@@ -203,15 +208,26 @@ class _Coordinator:
         self.w_norm = np.array(
             [self.disturbance.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in sc.agents]
         )
+        #: the agent's own tube c_i(s) at its constraint points, metres
         self.c = [np.asarray(self.tightening(o.point_times, w=self.w_norm[i]), float) for i, o in enumerate(self.ocps)]
+        self._other_tube: dict[tuple[int, float], np.ndarray] = {}
         b = self.cs.bounds(sc.margin)
         self.b_agents = b[Spec.AGENTS]
         self.b_neigh = b[Spec.NEIGHBOURS]
-        r_max = float(self.cs.radii.max())
-        d_min = float(self.cs.sensing_ranges.min())
-        self.delta = np.maximum(
-            (d_min - self.cs.radii - r_max - sc.margin) / 2 - self.w_norm * h, 1e-3
+        # Unseen agents: the pair's keep-out bound with eps, worst over the others, against the
+        # smallest sensing range; each agent keeps half the room less its own deviation in a period.
+        others = ~np.eye(N, dtype=bool)
+        worst_pair = np.array([self.b_agents[i, others[i]].max() for i in range(N)])
+        d_min = float(self.cs.bounds(0.0)[Spec.NEIGHBOURS].min())
+        #: deviation of each agent from its plan over one period: its tube c_i(h), at least w_i h
+        self.period_deviation = np.maximum(
+            [float(self.tightening(np.array(h), w=self.w_norm[i])) for i in range(N)], self.w_norm * h
         )
+        delta = (d_min - worst_pair) / 2 - self.period_deviation
+        for i in np.flatnonzero(delta < 1e-3):
+            _log.warning("%s: the unseen-agent displacement bound (d_min - (r_i + r_j + eps)) / 2 - c_i(h) = "
+                         "%.4f m is not positive; using 1e-3 m", sc.agent_names[i], delta[i])
+        self.delta = np.maximum(delta, 1e-3)
         self.offsets = np.concatenate([[0], np.cumsum([a.dynamics.state_dim for a in sc.agents])])
         self.n = sc.position_dim
         self.reset()
@@ -251,38 +267,78 @@ class _Coordinator:
         (costs without a reference ignore it)."""
         return np.tile(np.asarray(x, dtype=float), (self.K + 1, 1))
 
+    def other_tube(self, j: int, age: float) -> np.ndarray:
+        """Agent j's tube ``c_j(age + s)`` at the constraint points ``s`` (metres): how far j's true
+        position can be from a plan j published ``age`` seconds ago (corrected by the measured offset)."""
+        key = (j, round(float(age), 9))
+        tube = self._other_tube.get(key)
+        if tube is None:
+            if age < 0:
+                raise ValueError(f"the plan of {self.scenario.agent_names[j]} is from the future (age {age} s)")
+            s = np.minimum(self.ocps[j].point_times, self.scenario.sampling_time)  # held after the applied interval
+            tube = np.asarray(self.tightening(age + s, w=self.w_norm[j]), float)
+            self._other_tube[key] = tube
+        return tube
+
     def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True):
-        """Slot positions ``(S, P, n)``, their keep-out and keep-in bounds ``(S, P)`` (tightened by
-        eps and, with ``tube``, the tube), whether some agent is unseen, and the chosen agents."""
+        """Slot positions ``(S, P, n)``, their keep-out and keep-in bounds ``(S, P)``, whether the
+        unseen-agent guard applies, and the chosen agents.
+
+        **The tube of a pair covers both agents.** Agent i's row against agent j at
+        prediction time s (after t_k) is tightened by ``eps + c_i(s) + c_j(a_j + s)``:
+        c_i(s) bounds i's true position from its own nominal prediction (made at t_k
+        from its measured state); j's published plan was made ``a_j`` seconds ago
+        (``a_j = 0`` for agents earlier in the round robin or after a repass, ``a_j = h``
+        for later ones and in the concurrent scheme) and is shifted here by j's measured
+        offset. For dynamics whose right-hand side does not depend on the position (both
+        shipped models) the shifted plan is the nominal solution from j's true position
+        with the plan's other state components (e.g. heading), which are off by at most
+        ``c_j(a_j)``; Grönwall's inequality with the disturbance then bounds the distance
+        of j's true position from it by ``c_j(a_j) exp(L s) + c_j(s) = c_j(a_j + s)`` for
+        the Lipschitz tube (``(w/L)(exp(L a) - 1) exp(L s) + (w/L)(exp(L s) - 1)``), as
+        long as j applies that plan (it does when it falls back to it, and an agent
+        earlier in the round has applied it). So the true distance is at least the
+        nominal one less ``c_i(s) + c_j(a_j + s)``, and a row that holds keeps the true
+        pair ``eps`` clear; the keep-in row likewise. Without ``tube``, the rows keep eps.
+        The bounds come from :meth:`~dnmpc_gym.constraints.ConstraintSet.pair_bounds`.
+        """
         ocp = self.ocps[i]
         S, P, n = self.slots, ocp.n_points, self.n
         dist = np.linalg.norm(positions - positions[i], axis=1)
         neigh = self.cs.neighbour_mask[i]
         seen = (dist < self.cs.sensing_ranges[i]) | neigh
         seen[i] = False
+        # the agents that do not see i (their problems do not hold i): the pair needs the guard too
+        seen_by = (dist < self.cs.sensing_ranges) | self.cs.neighbour_mask[:, i]
+        seen_by[i] = True
         cand = np.flatnonzero(seen)
         cand = cand[np.lexsort((dist[cand], ~neigh[cand]))]  # neighbours first, then nearest
         if len(cand) > S and tube:  # counted once per solve (the tube-free call is a fallback check)
             self.slot_overflows += 1
         chosen = cand[:S]
-        unseen = bool(np.sum(~seen) - 1 > 0) or len(cand) > S
+        unseen = bool(np.sum(~seen) - 1 > 0) or bool(np.any(~seen_by)) or len(cand) > S
         c = self.c[i] if tube else np.zeros(P)
         q = np.zeros((S, P, n))
         q[:] = positions[i] + FAR  # parked far away: inactive
         b_out = np.tile(tighten(Spec.AGENTS, 0.0, c), (S, 1))
         b_in = np.tile(tighten(Spec.NEIGHBOURS, 10 * FAR, c), (S, 1))
         times = t + ocp.point_times
+        eps = self.scenario.margin
         for s, j in enumerate(chosen):
             plan = published[j]
             if plan is None:
-                q[s] = positions[j]
+                q[s] = positions[j]  # no plan yet: standing where it is measured
+                age = 0.0
             else:
                 pred = plan.positions_at(times)
                 offset = positions[j] - plan.positions_at(np.array([t]))[0]
                 q[s] = pred + offset
-            b_out[s] = tighten(Spec.AGENTS, self.b_agents[i, j], c)
+                age = t - float(plan.times[0])
+            margin = eps + c + self.other_tube(j, age) if tube else np.full(P, eps)
+            out, keep_in = self.cs.pair_bounds(i, j, margin)
+            b_out[s] = out
             if neigh[j]:
-                b_in[s] = tighten(Spec.NEIGHBOURS, self.b_neigh[i], c)
+                b_in[s] = keep_in
         return q, b_out, b_in, unseen, chosen
 
     # -- the per-agent loop --------------------------------------------------

@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import Spec, tighten
+from dnmpc_gym.constraints import Spec
 from dnmpc_gym.disturbances import make_disturbance
 from dnmpc_gym.scenario import Scenario
 
@@ -42,6 +42,18 @@ __all__ = [
 
 class EmptyTightenedSetError(ValueError):
     """The tightened constraint set of some agent is empty at some horizon step."""
+
+
+class InvalidTighteningError(ValueError):
+    """A tightening with a negative, non-finite or malformed parameter or value."""
+
+
+def _check_param(model: str, field: str, value: Any, positive: bool = False) -> None:
+    ok = isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value)
+    ok = ok and (value > 0 if positive else value >= 0)
+    if not ok:
+        need = "finite and > 0" if positive else "finite and >= 0"
+        raise InvalidTighteningError(f"tightening {model!r}: {field} must be {need}, got {value!r}")
 
 
 class Tightening:
@@ -62,6 +74,11 @@ class LipschitzTube(Tightening):
     L: float = 1.0
     w: float | None = None
 
+    def __post_init__(self) -> None:
+        _check_param("lipschitz", "L (1/s)", self.L, positive=True)
+        if self.w is not None:
+            _check_param("lipschitz", "w (m/s)", self.w)
+
     def __call__(self, s, w: float | None = None):
         w_ = self.w if self.w is not None else w
         if w_ is None:
@@ -78,6 +95,9 @@ class ConstantTube(Tightening):
     """``c(s) = c`` metres at every prediction time."""
 
     c: float = 0.02
+
+    def __post_init__(self) -> None:
+        _check_param("constant", "c (m)", self.c)
 
     def __call__(self, s, w: float | None = None):
         return np.full(np.shape(s), float(self.c))
@@ -109,13 +129,22 @@ def make_tightening(spec: Tightening | str | dict | None) -> Tightening:
         kw = {}
         for part in filter(None, rest.split(",")):
             k, _, v = part.partition("=")
-            kw[k.strip()] = float(v)
+            try:
+                kw[k.strip()] = float(v)
+            except ValueError:
+                raise InvalidTighteningError(
+                    f"tightening {spec!r}: {k.strip()!r} needs a number, got {v.strip()!r}"
+                ) from None
         spec = {"model": name.strip(), **kw}
     spec = dict(spec)
     model = spec.pop("model", None)
     table = {"lipschitz": LipschitzTube, "constant": ConstantTube, "none": NoTightening}
     if model not in table:
         raise ValueError(f"unknown tightening {model!r}; choose one of {sorted(table)}")
+    fields = set(table[model].__dataclass_fields__)
+    unknown = sorted(set(spec) - fields)
+    if unknown:
+        raise InvalidTighteningError(f"tightening {model!r} has no parameter {unknown}; parameters: {sorted(fields)}")
     return table[model](**spec)
 
 
@@ -128,56 +157,94 @@ def certificate(
     L_V: float | None = None,
     eps_Psi: float | None = None,
     eps_Omega: float | None = None,
+    scheme: str = "round_robin",
 ) -> dict[str, Any]:
     """What holds for a scenario and a controller configuration.
 
-    Returns a JSON-ready dict with, per agent and horizon step k = 1..K:
-    the tightening ``c(kh)``, the neighbour band ``[lower, upper]``
-    (``lower = r_i + r_j + eps + c``, ``upper = d_i - eps - c``) and whether it
-    is empty; the boundary bound ``r_D - r_i - eps - c``; the largest
-    tightening that keeps every band non-empty; Theorem 2's condition (3)
-    ``w <= (eps_Psi - eps_Omega) / ((L_V / L)(exp(L h) - 1) exp(L (T_p - h)))``
+    Returns a JSON-ready dict with, per agent and horizon step k = 1..K: the
+    agent's own tube ``c = c_i(kh)``; per neighbour j the tube of j's plan
+    ``c_other = c_j(a_ij + min(kh, h))`` (``a_ij`` the age of j's plan when i
+    solves: 0 for agents earlier in the round robin, h for later ones and in the
+    concurrent scheme; see ``_Coordinator._slot_data``) and the neighbour band
+    ``[lower, upper]`` of the pair's rows, ``lower = r_i + r_j + m``, ``upper =
+    d_i - m`` with ``m = eps + c + c_other``, and whether it is empty; the boundary
+    bound ``r_D - r_i - eps - c``; the largest combined tube ``c_i + c_j`` that keeps
+    every band non-empty; whether the goal configuration lies in the tightened
+    set at step K (else the agents cannot rest at their goals); Theorem 2's
+    condition (3) ``w <= (eps_Psi - eps_Omega) / ((L_V / L)(exp(L h) - 1) exp(L (T_p - h)))``
     when its constants are given; and Assumption 2. ``empty_steps`` lists the
-    (agent, step) pairs whose tightened set is empty.
+    (agent, step) pairs whose tightened set is empty. All bounds come from the
+    scenario's :class:`~dnmpc_gym.constraints.ConstraintSet`.
+
+    Raises:
+        InvalidTighteningError: the tube is negative or not finite somewhere.
     """
     tight = make_tightening(tightening)
+    if scheme not in ("round_robin", "concurrent"):
+        raise ValueError(f"scheme must be 'round_robin' or 'concurrent', got {scheme!r}")
     h = float(sampling_time or scenario.sampling_time)
     K = int(round(horizon / h))
     dist = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
     cs = scenario.constraint_set()
     eps = scenario.margin
-    bounds0 = cs.bounds(eps)
+    names = scenario.agent_names
+    steps_s = h * np.arange(1, K + 1)
+    w_norm = [dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in scenario.agents]
+    own, other = [], []  # c_i(kh); c_j(a + min(kh, h)) for a = 0 and a = h
+    for a, w in zip(scenario.agents, w_norm, strict=True):
+        c = np.asarray(tight(steps_s, w=w), dtype=float)
+        c_other = {age: np.asarray(tight(age + np.minimum(steps_s, h), w=w), dtype=float) for age in (0.0, h)}
+        for what, values in (("c", c), ("c_other", np.concatenate(list(c_other.values())))):
+            bad = ~np.isfinite(values) | (values < 0)
+            if bad.any():
+                raise InvalidTighteningError(
+                    f"tightening {tight.to_dict()} gives {a.name} a tube {what} = {values[bad][0]!r} m "
+                    f"(must be finite and >= 0)"
+                )
+        own.append(c)
+        other.append(c_other)
+    goals = cs.distances(scenario.goal_positions())["pairs"]
     agents_out = []
     empty = []
+    goal_outside = []
     for i, a in enumerate(scenario.agents):
-        w = dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim)
+        neighbours = [names.index(j_name) for j_name in scenario.neighbour_sets[a.name]]
+        ages = {j: 0.0 if (scheme == "round_robin" and j < i) else h for j in neighbours}
         steps = []
-        for k in range(1, K + 1):
-            c = float(tight(np.array(k * h), w=w))
+        for k in range(K):
+            c = float(own[i][k])
             band = []
-            for j_name in scenario.neighbour_sets[a.name]:
-                j = scenario.agent_names.index(j_name)
-                lo = float(tighten(Spec.AGENTS, bounds0[Spec.AGENTS][i, j], c))
-                hi = float(tighten(Spec.NEIGHBOURS, bounds0[Spec.NEIGHBOURS][i], c))
-                band.append({"neighbour": j_name, "lower": lo, "upper": hi, "empty": bool(lo >= hi)})
-            boundary = float(tighten(Spec.BOUNDARY, bounds0[Spec.BOUNDARY][i], c))
+            for j in neighbours:
+                c_j = float(other[j][ages[j]][k])
+                lo, hi = (float(v) for v in cs.pair_bounds(i, j, eps + c + c_j))
+                band.append({"neighbour": names[j], "c_other": c_j, "lower": lo, "upper": hi,
+                             "empty": bool(lo >= hi)})
+            boundary = float(cs.bounds(eps + c)[Spec.BOUNDARY][i])
             is_empty = any(b["empty"] for b in band) or boundary <= 0
             if is_empty:
-                empty.append({"agent": a.name, "step": k, "c": c})
-            steps.append({"step": k, "time": k * h, "c": c, "neighbour_band": band,
+                empty.append({"agent": a.name, "step": k + 1, "c": c})
+            steps.append({"step": k + 1, "time": (k + 1) * h, "c": c, "neighbour_band": band,
                           "boundary_bound": boundary, "empty": is_empty})
-        # largest c keeping every neighbour band non-empty: lo + c < hi - c
-        widths = [float(bounds0[Spec.NEIGHBOURS][i] - bounds0[Spec.AGENTS][i, scenario.agent_names.index(j)])
-                  for j in scenario.neighbour_sets[a.name]]
-        agents_out.append({"agent": a.name, "w_norm_bound": w, "steps": steps,
-                           "largest_feasible_c": 0.5 * min(widths) if widths else None})
+        # largest combined tube c_i + c_j keeping every neighbour band non-empty: lo + m < hi - m
+        widths = [cs.band_width(i, j) - 2 * eps for j in neighbours]
+        goal_rows = []
+        for j, b in zip(neighbours, steps[-1]["neighbour_band"], strict=True):
+            inside = bool(b["lower"] < goals[i, j] < b["upper"])
+            goal_rows.append({"neighbour": names[j], "goal_distance": float(goals[i, j]), "inside": inside})
+            if not inside:
+                goal_outside.append({"agent": a.name, "neighbour": names[j]})
+        agents_out.append({"agent": a.name, "w_norm_bound": w_norm[i], "steps": steps,
+                           "largest_feasible_pair_c": 0.5 * min(widths) if widths else None,
+                           "goal_rows_at_K": goal_rows})
     out: dict[str, Any] = {
         "tightening": tight.to_dict(),
         "horizon_s": horizon,
         "sampling_time_s": h,
+        "scheme": scheme,
         "agents": agents_out,
         "empty_steps": empty,
         "feasible": not empty,
+        "goal_outside_tightened_set": goal_outside,
     }
     if isinstance(tight, LipschitzTube) and None not in (L_V, eps_Psi, eps_Omega):
         L = tight.L
@@ -215,8 +282,8 @@ def describe_empty(cert: dict[str, Any]) -> str:
     return (
         f"tightened constraint set is empty: {first['agent']} at horizon step {first['step']} "
         f"(s = {step['time']:.2f} s) has c = {step['c']:.3f} m with tightening {t}, so {detail}; "
-        f"the largest tightening that keeps its neighbour bands non-empty is "
-        f"c = {agent['largest_feasible_c']:.3f} m. Every FHOCP would be infeasible. "
+        f"the largest combined tube c_i + c_j of a neighbour pair that keeps its bands non-empty is "
+        f"{agent['largest_feasible_pair_c']:.3f} m. Every FHOCP would be infeasible. "
         f"Use a smaller Lipschitz constant (e.g. tightening='lipschitz:L=1'), a constant tube, "
         f"tightening='none', or pass allow_empty_tightened_set=True to run anyway."
     )
