@@ -144,6 +144,33 @@ class Unicycle(Dynamics):
     def rhs(self, x: list[Any], u: list[Any], ops: Any) -> list[Any]:
         return [u[0] * ops.cos(x[2]), u[0] * ops.sin(x[2]), u[1]]
 
+    # -- exact motion within one sub-step (continuous-time checks) --------
+    def substep_position(self, x0: np.ndarray, u: np.ndarray, w: np.ndarray, tau: Any) -> np.ndarray:
+        """Exact position ``tau`` seconds into a sub-step with ``u`` and ``w`` held.
+
+        The heading turns at the constant rate ``Omega = omega + w3`` and the
+        position is an arc plus the drift ``(w1, w2) tau``:
+        ``p(tau) = p0 + (w1, w2) tau + v tau sinc(Omega tau / 2) (cos, sin)(theta0 + Omega tau / 2)``
+        (``sinc(a) = sin(a) / a``, exact for ``Omega = 0`` too). ``x0`` ``(..., 3)``,
+        ``u`` ``(..., 2)``, ``w`` ``(..., 3)``, ``tau`` in seconds (broadcast);
+        returns ``(..., 2)`` metres.
+        """
+        x0, u, w = (np.asarray(a, dtype=float) for a in (x0, u, w))
+        tau = np.asarray(tau, dtype=float)
+        rate = u[..., 1] + w[..., 2]
+        half = 0.5 * rate * tau
+        chord = u[..., 0] * tau * np.sinc(half / np.pi)  # numpy's sinc is sin(pi a) / (pi a)
+        ang = x0[..., 2] + half
+        return np.stack(
+            [x0[..., 0] + w[..., 0] * tau + chord * np.cos(ang), x0[..., 1] + w[..., 1] * tau + chord * np.sin(ang)],
+            axis=-1,
+        )
+
+    def position_acceleration_bound(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Bound on ``|p''|`` (m/s^2) within a sub-step with ``u`` and ``w`` held: ``|v| |omega + w3|``."""
+        u, w = np.asarray(u, dtype=float), np.asarray(w, dtype=float)
+        return np.abs(u[..., 0]) * np.abs(u[..., 1] + w[..., 2])
+
 
 class SingleIntegrator(Dynamics):
     """``x' = u`` in R^dim: position in metres, velocity input in metres per second."""
@@ -162,6 +189,17 @@ class SingleIntegrator(Dynamics):
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "dim": self.dim}
+
+    # -- exact motion within one sub-step (continuous-time checks) --------
+    def substep_position(self, x0: np.ndarray, u: np.ndarray, w: np.ndarray, tau: Any) -> np.ndarray:
+        """Exact position ``tau`` seconds into a sub-step with ``u`` and ``w`` held: the segment
+        ``p0 + (u + w) tau`` (arrays ``(..., dim)``, ``tau`` in seconds, metres)."""
+        x0, u, w = (np.asarray(a, dtype=float) for a in (x0, u, w))
+        return x0 + (u + w) * np.asarray(tau, dtype=float)[..., None]
+
+    def position_acceleration_bound(self, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """Bound on ``|p''|`` (m/s^2) within a sub-step with ``u`` and ``w`` held: 0 (a segment)."""
+        return np.zeros(np.broadcast(np.asarray(u)[..., 0], np.asarray(w)[..., 0]).shape)
 
 
 DYNAMICS_REGISTRY: dict[str, type[Dynamics]] = {
