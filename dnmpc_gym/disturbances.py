@@ -10,14 +10,22 @@ actually guarantees; the tightening uses it.  For the paper's sinusoid
 unicycle with w~ = 0.1), *not* w~: the paper's own disturbance exceeds the
 bound it assumes.  We simulate the paper's disturbance as written and tighten
 with the bound it really has (see REPRODUCTION.md).
+
+The adversarial models (:class:`Adversarial`; ``"worst_case"`` and
+``"adversarial:<mode>"``) depend on the scenario's geometry: the simulator
+calls :meth:`Disturbance.bind` with the scenario once, before sampling
+(a no-op for the other models).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+
+if TYPE_CHECKING:  # pragma: no cover
+    from dnmpc_gym.scenario import Scenario
 
 __all__ = [
     "Disturbance",
@@ -25,6 +33,9 @@ __all__ = [
     "UniformBall",
     "ZeroDisturbance",
     "CallableDisturbance",
+    "Adversarial",
+    "ADVERSARIAL_MODES",
+    "DISTURBANCE_NAMES",
     "make_disturbance",
 ]
 
@@ -43,6 +54,14 @@ class Disturbance:
     def norm_bound(self, w_tilde: float, state_dim: int) -> float:
         """Largest ``||w_i||`` this model produces for an agent with bound ``w_tilde``."""
         return float(w_tilde)
+
+    def bind(self, scenario: Scenario) -> None:
+        """Called once by the simulator with the scenario before any sample (a no-op by default).
+
+        Models that need the geometry (obstacles, workspace, neighbour sets,
+        radii) keep what they need here; a new scenario (e.g. a fresh random
+        one at reset) calls it again.
+        """
 
     def sample(
         self,
@@ -173,6 +192,191 @@ class CallableDisturbance(Disturbance):
         return f"CallableDisturbance({getattr(self.fn, '__name__', repr(self.fn))})"
 
 
+#: Directions of :class:`Adversarial`: which clearance each agent's push decreases.
+ADVERSARIAL_MODES: tuple[str, ...] = (
+    "toward_agents",
+    "toward_obstacles",
+    "toward_boundary",
+    "away_from_neighbours",
+    "lateral",
+    "rotation",
+    "worst_case",
+)
+
+_MODE_SPECS: dict[str, tuple[int, ...]] = {
+    "toward_agents": (0,),
+    "away_from_neighbours": (1,),
+    "toward_obstacles": (2,),
+    "toward_boundary": (3,),
+    "lateral": (0, 1, 2, 3),
+    "rotation": (0, 1, 2, 3),
+    "worst_case": (0, 1, 2, 3),
+}
+
+# Shrinks a unit direction times w~ so that rounding can never put ||w|| above w~.
+_INSIDE = 1.0 - 8 * np.finfo(float).eps
+
+
+class Adversarial(Disturbance):
+    """State-dependent worst-case pushes of norm ``w~_i`` (exactly at the bound, never above).
+
+    Each agent's disturbance has norm ``w~_i`` (up to a relative ``1e-15``
+    below it) and points where it decreases a clearance fastest: the
+    position gradient of the smallest clearance among the chosen specs
+    (``clearance = sign * (distance - bound)`` of
+    :mod:`dnmpc_gym.constraints`, evaluated on the current states of all
+    agents):
+
+    * ``toward_agents``: toward the agent with the smallest collision clearance;
+    * ``toward_obstacles``: toward the obstacle with the smallest clearance;
+    * ``toward_boundary``: outward, toward the workspace boundary;
+    * ``away_from_neighbours``: away from the neighbour with the smallest
+      connectivity clearance;
+    * ``worst_case``: per agent, the direction of its smallest clearance over
+      all four specs;
+    * ``lateral`` (models with a heading): perpendicular to the heading, on the
+      side of the worst-case direction (a unicycle cannot resist it by braking);
+    * ``rotation`` (models with a heading): all of ``w~`` on the heading rate,
+      turning the agent toward its worst-case direction.
+
+    When the chosen specs have nothing to check for an agent (no obstacle, no
+    neighbour) it is pushed in the ``worst_case`` direction instead. Pushes
+    act on the position components (``lateral``, the first ``n``) or the
+    first angle (``rotation``).
+
+    Needs :meth:`bind` (the simulator calls it) and the whole team in one
+    call, i.e. agents with one dynamics model (``ValueError`` otherwise).
+    Vectorised over agents.
+    """
+
+    name = "adversarial"
+    state_dependent = True
+
+    def __init__(self, mode: str = "worst_case") -> None:
+        if mode not in ADVERSARIAL_MODES:
+            raise ValueError(f"unknown adversarial mode {mode!r}; choose one of {list(ADVERSARIAL_MODES)}")
+        self.mode = mode
+        self._geometry: dict[str, Any] | None = None
+
+    def bind(self, scenario: Scenario) -> None:
+        cs = scenario.constraint_set()
+        dyn = scenario.dynamics
+        if len({repr(d.to_dict()) for d in dyn}) != 1:
+            raise ValueError(
+                f"disturbance 'adversarial:{self.mode}' needs agents with one dynamics model "
+                f"(it pushes from the whole team's state), got {sorted({repr(d) for d in dyn})}"
+            )
+        angles = dyn[0].angle_indices
+        if self.mode in ("lateral", "rotation") and not angles:
+            raise ValueError(
+                f"disturbance 'adversarial:{self.mode}' pushes on the heading, but {scenario.agent_names[0]} "
+                f"has {dyn[0]!r}, which has no heading"
+            )
+        self._geometry = {
+            "n": scenario.position_dim,
+            "names": scenario.agent_names,
+            "radii": cs.radii,
+            "sensing": cs.sensing_ranges,
+            "mask": cs.neighbour_mask,
+            "obst": cs.obstacle_centres,
+            "obst_r": cs.obstacle_radii,
+            "centre": cs.workspace_centre,
+            "ws_r": cs.workspace_radius,
+            "angle": angles[0] if angles else None,
+        }
+
+    def directions(self, x: np.ndarray, mode: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(clearance, direction)``: each agent's smallest clearance among the mode's specs (m)
+        and the unit position direction ``(N, n)`` that decreases it fastest."""
+        g = self._geometry
+        if g is None:
+            raise RuntimeError(
+                f"disturbance 'adversarial:{self.mode}' is not bound to a scenario: call bind(scenario) first "
+                "(the simulator does)"
+            )
+        mode = mode or self.mode
+        n = g["n"]
+        x = np.asarray(x, dtype=float)
+        N = x.shape[0]
+        if N != len(g["radii"]):
+            raise ValueError(
+                f"disturbance 'adversarial:{self.mode}' got {N} agent states, the bound scenario has "
+                f"{len(g['radii'])} agents"
+            )
+        P = x[:, :n]
+        r = g["radii"]
+        cols_c, cols_d = [], []
+        inf = np.inf
+        # agents (keep out): toward j
+        D = P[:, None, :] - P[None, :, :]
+        d = np.sqrt(np.einsum("ijk,ijk->ij", D, D))
+        ca = d - (r[:, None] + r[None, :])
+        np.fill_diagonal(ca, inf)
+        cols_c.append(ca)
+        cols_d.append(-D)
+        # neighbours (keep in): away from j
+        cn = np.where(g["mask"], g["sensing"][:, None] - d, inf)
+        cols_c.append(cn)
+        cols_d.append(D)
+        # obstacles (keep out): toward the centre
+        DO = P[:, None, :] - g["obst"][None, :, :]
+        do = np.sqrt(np.einsum("ijk,ijk->ij", DO, DO))
+        cols_c.append(do - (r[:, None] + g["obst_r"][None, :]))
+        cols_d.append(-DO)
+        # boundary (keep in): outward
+        DB = P - g["centre"]
+        cols_c.append(((g["ws_r"] - r) - np.sqrt(np.einsum("ik,ik->i", DB, DB)))[:, None])
+        cols_d.append(DB[:, None, :])
+        specs = _MODE_SPECS[mode]
+        C = np.concatenate([cols_c[k] for k in specs], axis=1)
+        V = np.concatenate([cols_d[k] for k in specs], axis=1)
+        if C.shape[1] == 0 or not np.isfinite(C).any(axis=1).all():
+            if mode != "worst_case":  # nothing to push toward for some agent: worst case for those
+                cw, vw = self.directions(x, "worst_case")
+                if C.shape[1] == 0:
+                    return cw, vw
+                cm, vm = self._pick(C, V)
+                none = ~np.isfinite(C).any(axis=1)
+                return np.where(none, cw, cm), np.where(none[:, None], vw, vm)
+        return self._pick(C, V)
+
+    @staticmethod
+    def _pick(C: np.ndarray, V: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        N = C.shape[0]
+        arg = np.argmin(C, axis=1)
+        rows = np.arange(N)
+        v = V[rows, arg]
+        norm = np.sqrt(np.einsum("ik,ik->i", v, v))
+        unit = np.zeros_like(v)
+        ok = norm > 0
+        unit[ok] = v[ok] / norm[ok, None]
+        unit[~ok, 0] = 1.0  # coincident points: any direction decreases the clearance equally
+        return C[rows, arg], unit
+
+    def sample(self, rng, t, x, w_tilde, agent_names=()):  # noqa: D102
+        x = np.asarray(x, dtype=float)
+        wt = np.asarray(w_tilde, dtype=float) * _INSIDE
+        _, u = self.directions(x)
+        out = np.zeros_like(x)
+        n = self._geometry["n"]
+        if self.mode in ("lateral", "rotation"):
+            a = self._geometry["angle"]
+            heading = np.stack([np.cos(x[:, a]), np.sin(x[:, a])], axis=1)
+            cross = heading[:, 0] * u[:, 1] - heading[:, 1] * u[:, 0]
+            side = np.where(cross >= 0, 1.0, -1.0)
+            if self.mode == "rotation":
+                out[:, a] = side * wt
+            else:
+                out[:, 0] = -heading[:, 1] * side * wt
+                out[:, 1] = heading[:, 0] * side * wt
+            return out
+        out[:, :n] = u * wt[:, None]
+        return out
+
+    def __repr__(self) -> str:
+        return f"Adversarial({self.mode!r})"
+
+
 _NAMED: dict[str, type[Disturbance]] = {
     "paper": PaperSinusoid,
     "ball": UniformBall,
@@ -182,15 +386,26 @@ _NAMED: dict[str, type[Disturbance]] = {
 }
 
 
+#: Every disturbance name :func:`make_disturbance` accepts.
+DISTURBANCE_NAMES: tuple[str, ...] = (*sorted(_NAMED), "worst_case", *(f"adversarial:{m}" for m in ADVERSARIAL_MODES))
+
+
 def make_disturbance(spec: Disturbance | str | Callable | None) -> Disturbance:
-    """``"paper"``, ``"ball"``, ``"zero"``/``None``, a :class:`Disturbance`, or a callable."""
+    """``"paper"``, ``"ball"``, ``"zero"``/``None``, ``"worst_case"``, ``"adversarial:<mode>"``
+    (:data:`ADVERSARIAL_MODES`), a :class:`Disturbance`, or a callable."""
     if spec is None:
         return ZeroDisturbance()
     if isinstance(spec, Disturbance):
         return spec
     if isinstance(spec, str):
+        if spec == "worst_case":
+            return Adversarial("worst_case")
+        if spec.startswith("adversarial:") and spec.split(":", 1)[1] in ADVERSARIAL_MODES:
+            return Adversarial(spec.split(":", 1)[1])
         if spec not in _NAMED:
-            raise ValueError(f"unknown disturbance {spec!r}; choose one of {sorted(_NAMED)} or pass a callable")
+            raise ValueError(
+                f"unknown disturbance {spec!r}; choose one of {list(DISTURBANCE_NAMES)} or pass a callable"
+            )
         return _NAMED[spec]()
     if callable(spec):
         return CallableDisturbance(spec)

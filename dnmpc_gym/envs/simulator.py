@@ -109,6 +109,7 @@ class Simulator:
         self.substeps = int(substeps)
         self.dt = scenario.sampling_time / self.substeps
         self.disturbance = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
+        self.disturbance.bind(scenario)  # geometry-dependent models (adversarial) read the scenario
         self.dyn = scenario.dynamics
         self.n_agents = len(self.dyn)
         self.nx = np.array([d.state_dim for d in self.dyn])
