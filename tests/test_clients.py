@@ -146,3 +146,29 @@ def test_rllib_parallel_pettingzoo_env() -> None:
         done = terms["__all__"] or truncs["__all__"]
     assert steps == 5 and truncs["__all__"] and not terms["__all__"]
     assert all(np.isfinite(r) for r in rew.values())
+
+
+@pytest.mark.slow
+def test_rllib_ppo_trains_on_the_env() -> None:
+    """RLlib's PPO (new API stack, one shared policy) runs training iterations on navigation_v0."""
+    ray = pytest.importorskip("ray")
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+    from ray.tune.registry import register_env
+
+    from dnmpc_gym.envs.wrappers import ScaleActions
+
+    register_env("navigation_v0_test", lambda cfg: ParallelPettingZooEnv(
+        ScaleActions(navigation_v0.parallel_env(scenario="paper", max_steps=20), limit=4.0)))
+    ray.init(num_cpus=1, include_dashboard=False, log_to_driver=False)
+    try:
+        algo = (PPOConfig().environment("navigation_v0_test").env_runners(num_env_runners=0)
+                .multi_agent(policies={"shared"}, policy_mapping_fn=lambda agent_id, episode, **kw: "shared")
+                .training(train_batch_size_per_learner=240, minibatch_size=120, num_epochs=1)
+                .build_algo())
+        res = algo.train()
+        assert res["env_runners"]["num_env_steps_sampled_lifetime"] >= 240
+        assert np.isfinite(res["env_runners"]["episode_return_mean"])
+        algo.stop()
+    finally:
+        ray.shutdown()
