@@ -28,8 +28,9 @@ def _constant_policy(torch, action):
     return policy
 
 
-_FILTER_INFO = ("SafetyFilterWrapper's infos[agent]['safety_filter'] is a dict (with a str solver_status and a "
-                "variable-length in_problem list): PettingZooWrapper raises 'Could not infer dtype of dict'")
+_FILTER_INFO = ("SafetyFilterWrapper's infos[agent]['safety_filter'] is a dict (with str solver_status and "
+                "applied_plan and a variable-length in_problem list): PettingZooWrapper raises "
+                "'Could not infer dtype of dict' at construction")
 
 
 @pytest.mark.parametrize("filtered", [False, pytest.param(True, marks=pytest.mark.xfail(strict=True, reason=_FILTER_INFO))],
