@@ -250,6 +250,8 @@ def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str) -
         acts = rng.uniform(-1.2, 1.2, size=(9, 2)).astype(np.float32)  # some outside [-1, 1]: clipped
         o1, r1, d1, i1 = new.step(acts)
         o2, r2, d2, i2 = old.step(acts)
+        assert (o1.dtype, r1.dtype, d1.dtype) == (np.float32, np.float32, np.bool_) and len(i1) == 9
+        assert o1.shape == (9, *new.observation_space.shape) and r1.shape == d1.shape == (9,)
         np.testing.assert_array_equal(o1, o2)
         np.testing.assert_array_equal(d1, d2)
         np.testing.assert_allclose(r1, r2, rtol=1e-5, atol=2e-5)  # geodesic from float32 obs positions
