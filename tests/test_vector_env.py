@@ -295,3 +295,23 @@ def test_memory_of_a_large_engine_is_counted():
     nbytes = venv.engine.memory_bytes()
     assert nbytes >= venv.engine.traj.nbytes + venv.engine.geo.observations.nbytes
     assert nbytes / 64 < 200e6 / 4096  # per copy: under the 200 MB budget for 4096 copies
+
+
+@pytest.mark.parametrize("d", [1, 2, 3, 4])
+def test_compiled_ball_draws_equal_numpy_generators(d):
+    from dnmpc_gym.disturbances import UniformBall
+    from dnmpc_gym.envs import _pcg
+
+    B, S, N = 9, 10, 4
+    rngs = [np.random.default_rng(100 + b) for b in range(B)]
+    ref = [np.random.default_rng(100 + b) for b in range(B)]
+    st = np.zeros((B, 4), np.uint64)
+    _pcg.load_states(rngs, np.arange(B), st)
+    wt = np.random.default_rng(1).uniform(0.01, 0.3, (B, N))
+    for _ in range(30):  # enough draws to take the ziggurat's rare branches too
+        out = np.empty((B, S, N * d))
+        _pcg.ball_period(st, wt, np.empty((B, S, N, d)), np.empty((B, S, N)), out)
+        expect = [UniformBall().sample_period(ref[b], np.zeros(S), np.zeros((N, d)), wt[b]) for b in range(B)]
+        assert _eq(out, np.stack(expect).reshape(B, S, -1))
+    _pcg.store_states(rngs, np.arange(B), st)
+    assert [r.integers(2**31) for r in rngs] == [r.integers(2**31) for r in ref]  # the streams continue alike

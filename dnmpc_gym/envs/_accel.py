@@ -21,7 +21,7 @@ import os
 import numba
 import numpy as np
 
-__all__ = ["HAVE_NUMBA", "resolve_accelerator", "period_check", "post_kernel"]
+__all__ = ["HAVE_NUMBA", "resolve_accelerator", "period_check", "post_kernel", "finish_kernel", "sinusoid_kernel"]
 
 HAVE_NUMBA = True
 
@@ -277,3 +277,67 @@ def post_kernel(
             col += 1
             for c in range(col, obs_o.shape[2]):
                 obs_o[b, i, c] = 0.0
+
+
+@_jit
+def finish_kernel(
+    t0, h, dt, penalty, terminating, goal_tol, max_steps, F, clear, sfirst, finite, perr, obs,
+    steps, t, ep_viol, vt, mpc, rewards, violated, arrived, success, numerr, terminated, truncated,
+):  # pragma: no cover
+    """Times, violation times, rewards, terminations of every copy after :func:`post_kernel`.
+
+    See :meth:`dnmpc_gym.envs.engine.Engine.step`; numpy twin
+    :func:`dnmpc_gym.envs._reference.finish_numpy`.
+    """
+    B = F.shape[0]
+    N = F.shape[1]
+    for b in range(B):
+        steps[b] += 1
+        t[b] = steps[b] * h
+        stop = False
+        for k in range(4):
+            for i in range(N):
+                s = sfirst[b, k, i]
+                vt[b, k, i] = t0[b] + s * dt if s > 0 else np.inf
+                if clear[b, k, i] <= 0.0:
+                    ep_viol[b, k] += 1
+                    if terminating[k]:
+                        stop = True
+        ok = True
+        for i in range(N):
+            bad = False
+            for k in range(4):
+                if clear[b, k, i] <= 0.0:
+                    bad = True
+            violated[b, i] = bad
+            mpc[b, i] = F[b, i] * h
+            r = F[b, i] * -h
+            if bad:
+                r = r - penalty
+            rewards[b, i] = r
+            arrived[b, i] = perr[b, i] <= goal_tol[b]
+            if not arrived[b, i]:
+                ok = False
+        success[b] = ok
+        numerr[b] = not finite[b]
+        if not finite[b]:
+            for i in range(N):
+                rewards[b, i] = -penalty
+                mpc[b, i] = np.nan
+                for c in range(obs.shape[2]):
+                    if np.isnan(obs[b, i, c]):
+                        obs[b, i, c] = 0.0
+        terminated[b] = stop or ok or not finite[b]
+        truncated[b] = (not terminated[b]) and steps[b] >= max_steps[b]
+
+
+@_jit
+def sinusoid_kernel(t0, offsets_t, frequency, w_tilde, d, out):  # pragma: no cover
+    """The paper's ``w~_i sin(omega t) [1, ..., 1]`` for every copy, sub-step and agent (``d`` = n_x)."""
+    for b in range(out.shape[0]):
+        for s in range(out.shape[1]):
+            v = np.sin(frequency * (t0[b] + offsets_t[s]))
+            for i in range(w_tilde.shape[1]):
+                a = v * w_tilde[b, i]
+                for k in range(d):
+                    out[b, s, i * d + k] = a

@@ -10,6 +10,8 @@ are sampled copy by copy.
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 
 from dnmpc_gym.disturbances import Disturbance, PaperSinusoid, ZeroDisturbance
@@ -19,14 +21,20 @@ __all__ = ["draw_period", "draw_substep"]
 
 def draw_period(dist: Disturbance, rngs: list[np.random.Generator], t0: np.ndarray, offsets_t: np.ndarray,
                 X: np.ndarray, w_tilde: np.ndarray, xo: np.ndarray, names: tuple[str, ...],
-                homogeneous: bool, out: np.ndarray) -> None:
-    """Disturbances of every sub-step of the period starting at ``t0`` ``(B,)`` into ``out`` ``(B, S, sum n_x)``."""
+                homogeneous: bool, out: np.ndarray, sinusoid: Any = None) -> None:
+    """Disturbances of every sub-step of the period starting at ``t0`` ``(B,)`` into ``out`` ``(B, S, sum n_x)``.
+
+    ``sinusoid``: the compiled twin of the paper sinusoid's vectorised draw (numba back-end), or ``None``.
+    """
     B, S, nxt = out.shape
     N = len(names)
     if type(dist) is ZeroDisturbance:
         out[...] = 0.0
         return
     if type(dist) is PaperSinusoid and homogeneous:
+        if sinusoid is not None:
+            sinusoid(t0, offsets_t, dist.frequency, w_tilde, nxt // N, out)
+            return
         times = t0[:, None] + offsets_t[None, :]  # (B, S), as t + offsets in Simulator
         s = np.sin(dist.frequency * times)
         amp = s[:, :, None] * w_tilde[:, None, :]  # (B, S, N)

@@ -12,7 +12,7 @@ import numpy as np
 
 from dnmpc_gym.envs.checks import period_check
 
-__all__ = ["post_numpy"]
+__all__ = ["post_numpy", "finish_numpy"]
 
 _TWO_PI = 2 * np.pi
 
@@ -117,3 +117,29 @@ def post_numpy(
             obs_o[b, i, :w] = _clip32(vec, lo[i, :w], hi[i, :w])
             obs_o[b, i, w:] = 0.0
         del C
+
+
+def finish_numpy(
+    t0, h, dt, penalty, terminating, goal_tol, max_steps, F, clear, sfirst, finite, perr, obs,
+    steps, t, ep_viol, vt, mpc, rewards, violated, arrived, success, numerr, terminated, truncated,
+) -> None:
+    """See :func:`dnmpc_gym.envs._accel.finish_kernel`."""
+    steps += 1
+    t[...] = steps * h
+    vt[...] = np.where(sfirst > 0, t0[:, None, None] + sfirst * dt, np.inf)
+    bad = clear <= 0.0  # (B, 4, N)
+    ep_viol += bad.sum(axis=2)
+    violated[...] = bad.any(axis=1)
+    mpc[...] = F * h
+    r = F * -h
+    r[violated] -= penalty
+    rewards[...] = r
+    arrived[...] = perr <= goal_tol[:, None]
+    success[...] = arrived.all(axis=1)
+    numerr[...] = ~finite
+    if numerr.any():
+        rewards[numerr] = -penalty
+        mpc[numerr] = np.nan
+        obs[numerr] = np.nan_to_num(obs[numerr], nan=0.0)
+    terminated[...] = (bad & terminating[None, :, None]).any(axis=(1, 2)) | success | numerr
+    truncated[...] = ~terminated & (steps >= max_steps)

@@ -62,6 +62,9 @@ class ActionChecker:
         self.homogeneous = len(set(self.shapes)) == 1
         self.uo = np.concatenate([[0], np.cumsum(input_dims)]).astype(int)
         self.alive = frozenset(self.names)
+        self._tol_sq = (self.bounds * (1 + _TOL)) ** 2
+        self._no_proj = np.zeros(len(self.names), dtype=bool)
+        self._m = self.shapes[0] if self.homogeneous else None
 
     # -- parallel API: a dict of actions ----------------------------------
     def from_dict(self, actions: dict[str, Any], alive: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -79,8 +82,18 @@ class ActionChecker:
                 U = np.array([actions[a] for a in self.names], dtype=float)
             except (TypeError, ValueError):
                 U = None
-            if U is not None and U.shape == (len(self.names), *self.shapes[0]) and np.isfinite(U).all():
-                parts = None
+            if U is not None and U.shape == (len(self.names), *self._m):
+                V = U * self.bounds[:, None] if self.normalize else U
+                sq = np.add.reduce(V * V, axis=1)
+                inside = sq <= self._tol_sq
+                if inside.all():  # the common case: finite, in the ball
+                    return V.reshape(-1), self._no_proj
+                if np.isfinite(sq).all():  # finite, some outside: project them
+                    proj = ~inside
+                    V[proj] *= (self.bounds[proj] / np.sqrt(sq[proj]))[:, None]
+                    return V.reshape(-1), proj
+                if np.isfinite(U).all():
+                    parts = None
         if parts is not None:
             for a, shape in zip(self.names, self.shapes, strict=True):
                 try:

@@ -35,12 +35,12 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym.constraints import SAFETY_SPECS, Spec
-from dnmpc_gym.disturbances import make_disturbance
-from dnmpc_gym.envs import _accel
+from dnmpc_gym.disturbances import UniformBall, make_disturbance
+from dnmpc_gym.envs import _accel, _pcg
 from dnmpc_gym.envs._draws import draw_period, draw_substep
 from dnmpc_gym.envs._integrate import TeamLayout, rk4_numba, rk4_numpy
 from dnmpc_gym.envs._params import CopyParams, StepGeometry, scenario_params, shape_key
-from dnmpc_gym.envs._reference import post_numpy
+from dnmpc_gym.envs._reference import finish_numpy, post_numpy
 from dnmpc_gym.envs.observations import ObservationLayout
 from dnmpc_gym.scenario import Scenario
 
@@ -123,7 +123,11 @@ class Engine:
         self.t = np.zeros(B)
         self.steps = np.zeros(B, dtype=np.int64)
         self.episode_violations = np.zeros((B, 4), dtype=np.int64)
-        self.rngs = [np.random.default_rng(s) for s in np.random.SeedSequence().spawn(B)]
+        self._rngs = [np.random.default_rng(s) for s in np.random.SeedSequence().spawn(B)]
+        #: compiled "ball" draws: the copies' PCG64 states (authoritative where ``_hot``)
+        self._st = np.zeros((B, 4), np.uint64)
+        self._hot = np.zeros(B, bool)
+        self._ball_bufs: tuple[np.ndarray, np.ndarray] | None = None
         # preallocated outputs
         self.traj = np.zeros((B, S + 1, nxt))
         self.W = np.zeros((B, S, nxt))
@@ -138,12 +142,21 @@ class Engine:
             finite=np.ones(B, bool), trajectory=self.traj, disturbances=self.W, inputs=self.U, dt=self.dt,
         )
         self._F = np.zeros((B, N))
+        self._U0 = np.zeros((B, self.nut))
+        self._start_cache: np.ndarray | None = None
+        self._out = {"rewards": np.zeros((B, N)), "violated": np.zeros((B, N), bool),
+                     "arrived": np.zeros((B, N), bool), "success": np.zeros(B, bool),
+                     "numerical_error": np.zeros(B, bool), "terminated": np.zeros(B, bool),
+                     "truncated": np.zeros(B, bool)}
         self._bind()
 
     # -- back-end ------------------------------------------------------------
     def _bind(self) -> None:
         numba = self.accelerator == "numba"
         self._post = _accel.post_kernel if numba else post_numpy
+        self._finish = _accel.finish_kernel if numba else finish_numpy
+        self._sinusoid = _accel.sinusoid_kernel if numba else None
+        self._args()
         if numba:
             self._rk4 = rk4_numba(self.team)
         else:
@@ -154,9 +167,42 @@ class Engine:
 
             self._rk4 = rk4
 
+    @property
+    def rngs(self) -> list[np.random.Generator]:
+        """The copies' generators (brought up to date with the compiled draws)."""
+        self._cool(np.flatnonzero(self._hot))
+        return self._rngs
+
+    @rngs.setter
+    def rngs(self, value: list[np.random.Generator]) -> None:
+        self._rngs = list(value)
+        self._hot[...] = False
+
+    def _cool(self, idx: np.ndarray) -> None:
+        if idx.size:
+            _pcg.store_states(self._rngs, idx, self._st)
+            self._hot[idx] = False
+
+    def _ball_draw(self) -> bool:
+        """The "ball" draws of every copy in one compiled loop (numba back-end); False if not applicable."""
+        if self.accelerator != "numba" or type(self.disturbance) is not UniformBall or not self.homogeneous:
+            return False
+        cold = np.flatnonzero(~self._hot)
+        if cold.size:
+            if not all(_pcg.usable(self._rngs[b]) for b in cold.tolist()):
+                return False
+            _pcg.load_states(self._rngs, cold, self._st)
+            self._hot[cold] = True
+        if self._ball_bufs is None:
+            d = self.nxt // self.N
+            self._ball_bufs = (np.empty((self.B, self.S, self.N, d)), np.empty((self.B, self.S, self.N)))
+        _pcg.ball_period(self._st, self.params.w_tilde, *self._ball_bufs, self.W)
+        return True
+
     def __getstate__(self) -> dict:
+        self._cool(np.flatnonzero(self._hot))
         state = self.__dict__.copy()
-        for k in ("_post", "_rk4"):
+        for k in ("_post", "_rk4", "_finish", "_sinusoid", "_post_args", "_finish_args"):
             state.pop(k, None)
         return state
 
@@ -167,13 +213,25 @@ class Engine:
     def fresh_streams(self) -> None:
         """Independent generators for every copy (a copied engine calls this: copies must not share draws)."""
         self.rngs = [np.random.default_rng(s) for s in np.random.SeedSequence().spawn(self.B)]
+        self._hot[...] = False
 
     # -- the geometry kernel -----------------------------------------------------
-    def _run_post(self, idx: np.ndarray, traj: np.ndarray, U: np.ndarray) -> None:
+    def _args(self) -> None:
+        """The kernels' fixed arguments (the arrays are updated in place, so the tuples stay valid)."""
         g = self.geo
-        self._post(idx, traj, U, *self._team_args, *self.obs_layout.kernel_args, *self.params.kernel_args(),
-                   self.X, g.clearance, g.first_substep, g.other, g.observations, g.errors, g.position_error,
-                   g.heading_error, self._F, g.finite)
+        pt = self.params
+        self._post_args = (*self._team_args, *self.obs_layout.kernel_args, *pt.kernel_args(), self.X, g.clearance,
+                           g.first_substep, g.other, g.observations, g.errors, g.position_error, g.heading_error,
+                           self._F, g.finite)
+        o = self._out
+        self._finish_args = (pt.goal_tolerance, pt.max_steps, self._F, g.clearance, g.first_substep, g.finite,
+                             g.position_error, g.observations, self.steps, self.t, self.episode_violations,
+                             g.violation_time, g.mpc_cost, o["rewards"], o["violated"], o["arrived"], o["success"],
+                             o["numerical_error"], o["terminated"], o["truncated"])
+        self._all = np.arange(self.B)
+
+    def _run_post(self, idx: np.ndarray, traj: np.ndarray, U: np.ndarray) -> None:
+        self._post(idx, traj, U, *self._post_args)
 
     # -- reset -----------------------------------------------------------------
     def set_scenario(self, b: int, scenario: Scenario) -> None:
@@ -186,24 +244,44 @@ class Engine:
             )
         self.params.set(b, scenario_params(scenario, self._max_steps_arg))
         self.scenarios[b] = scenario
+        self._start_cache = None
 
     def reset(self, idx: np.ndarray | None = None, seeds: list[int] | None = None) -> None:
         """Reset the copies ``idx`` (default all), reseeding copy ``idx[j]`` with ``seeds[j]`` if given."""
         idx = np.arange(self.B) if idx is None else np.asarray(idx, dtype=np.int64)
         for j, b in enumerate(idx.tolist()):
             if seeds is not None:
-                self.rngs[b] = np.random.default_rng(seeds[j])
+                self._rngs[b] = np.random.default_rng(seeds[j])
+                self._hot[b] = False
             if self.factory is not None:
-                self.set_scenario(b, self.factory(seed=int(self.rngs[b].integers(2**31 - 1))))
-        start = self.params.start[idx]
-        traj = np.stack([start, start], axis=1)  # S = 1: the check of the start state alone
-        self.t[idx] = 0.0
-        self.steps[idx] = 0
-        self.episode_violations[idx] = 0
-        self._run_post(idx, traj, np.zeros((idx.size, self.nut)))
+                if self._hot[b]:
+                    self._cool(np.array([b]))
+                self.set_scenario(b, self.factory(seed=int(self._rngs[b].integers(2**31 - 1))))
+        if idx.size == self.B:
+            traj = self._start_traj()
+            self.t[...] = 0.0
+            self.steps[...] = 0
+            self.episode_violations[...] = 0
+            U0 = self._U0
+        else:
+            traj = self._start_traj()[idx]
+            self.t[idx] = 0.0
+            self.steps[idx] = 0
+            self.episode_violations[idx] = 0
+            U0 = self._U0[: idx.size]
+        self._post(idx, traj, U0, *self._post_args)  # S = 1: the check of the start state alone
         g = self.geo
-        g.violation_time[idx] = np.where(g.first_substep[idx] > 0, 0.0, np.inf)
+        g.violation_time[idx] = np.inf
+        if (g.first_substep[idx] > 0).any():  # a start that violates a spec (validation forbids it)
+            g.violation_time[idx] = np.where(g.first_substep[idx] > 0, 0.0, np.inf)
         g.mpc_cost[idx] = 0.0
+
+    def _start_traj(self) -> np.ndarray:
+        """``(B, 2, sum n_x)``: every copy's start state twice (a period of one sub-step that stays put)."""
+        if self._start_cache is None:
+            start = self.params.start
+            self._start_cache = np.stack([start, start], axis=1)
+        return self._start_cache
 
     # -- step ------------------------------------------------------------------
     def integrate(self, U: np.ndarray) -> None:
@@ -214,8 +292,9 @@ class Engine:
         pt = self.params
         xo = self.team.xo
         if not self.state_dependent:
-            draw_period(self.disturbance, self.rngs, self.t, self._offsets_t, self.X, pt.w_tilde, xo, self.names,
-                        self.homogeneous, self.W)
+            if not self._ball_draw():
+                draw_period(self.disturbance, self.rngs, self.t, self._offsets_t, self.X, pt.w_tilde, xo, self.names,
+                            self.homogeneous, self.W, self._sinusoid)
             self._rk4(traj, self.U, self.W, self.dt, 0, self.S)
             return
         for s in range(self.S):
@@ -227,7 +306,8 @@ class Engine:
         """Advance every copy one period with the flat inputs ``U`` ``(B, sum m)`` (validated, projected).
 
         Returns ``{"rewards" (B, N), "terminated" (B,), "truncated" (B,),
-        "success" (B,), "numerical_error" (B,), "violated" (B, N)}``; the
+        "success" (B,), "numerical_error" (B,), "violated" (B, N), "arrived" (B, N)}`` (the
+        engine's output buffers: overwritten by the next step, copy to keep); the
         geometry is in :attr:`geo` (a :class:`StepGeometry`). With
         ``autoreset``, ``"final"`` holds a copy of the geometry of the copies
         that ended and ``"reset"`` their indices (their rows of :attr:`geo`
@@ -235,31 +315,11 @@ class Engine:
         """
         t0 = self.t.copy()
         self.integrate(U)
-        idx = np.arange(self.B)
-        self._run_post(idx, self.traj, self.U)
-        g = self.geo
-        self.steps += 1
-        self.t = self.steps * self.h
-        g.violation_time[...] = np.where(g.first_substep > 0, t0[:, None, None] + g.first_substep * self.dt,
-                                         np.inf)
-        bad = g.clearance <= 0.0  # (B, 4, N)
-        self.episode_violations += bad.sum(axis=2)
-        violated = bad.any(axis=1)  # (B, N)
-        g.mpc_cost[...] = self._F * self.h
-        rewards = self._F * -self.h
-        rewards[violated] -= self.violation_penalty
-        success = (g.position_error <= self.params.goal_tolerance[:, None]).all(axis=1)
-        numerical_error = ~g.finite
-        if numerical_error.any():
-            rewards[numerical_error] = -self.violation_penalty
-            g.mpc_cost[numerical_error] = np.nan
-            g.observations[numerical_error] = np.nan_to_num(g.observations[numerical_error], nan=0.0)
-        terminated = (bad & self._terminating[None, :, None]).any(axis=(1, 2)) | success | numerical_error
-        truncated = ~terminated & (self.steps >= self.params.max_steps)
-        out = {"rewards": rewards, "terminated": terminated, "truncated": truncated, "success": success,
-               "numerical_error": numerical_error, "violated": violated}
+        self._post(self._all, self.traj, self.U, *self._post_args)
+        out = dict(self._out)
+        self._finish(t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args)
         if self.autoreset:
-            done = np.flatnonzero(terminated | truncated)
+            done = np.flatnonzero(out["terminated"] | out["truncated"])
             out["reset"] = done
             if done.size:
                 out["final"] = self.snapshot(done)

@@ -51,19 +51,19 @@ INFO_KEYS = ("time", "position_error", "heading_error", "arrived", "success", "c
 _SPEC_VALUES = tuple(s.value for s in SAFETY_SPECS)
 
 
-def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, tolerance: float,
-                projected: Any, applied: list[np.ndarray], numerical_error: bool) -> tuple[dict, bool]:
-    """The infos of copy ``b`` per agent, and whether every agent arrived."""
+def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, arrived: list[bool],
+                projected: Any, applied: list[np.ndarray], numerical_error: bool,
+                violated: list[bool] | None = None) -> tuple[dict, bool]:
+    """The infos of copy ``b`` per agent (``arrived``: per agent), and whether every agent arrived."""
     pe = geo.position_error[b]
-    arrived = (pe <= tolerance).tolist()
     success = all(arrived)
-    clear = geo.clearance[b].T  # (N, 4) views
+    clear = geo.clearance[b].T.copy()  # (N, 4): one fresh array, rows handed out as views
     bad = clear <= 0.0
-    vt = geo.violation_time[b].T
+    vt = geo.violation_time[b].T.copy()
     pel = pe.tolist()
     he = geo.heading_error[b].tolist()
     mc = geo.mpc_cost[b].tolist()
-    cost = bad.any(axis=1).tolist()
+    cost = violated if violated is not None else [True in row for row in bad.tolist()]
     proj = projected.tolist() if isinstance(projected, np.ndarray) else list(projected)
     infos = {}
     for i, a in enumerate(names):
@@ -73,9 +73,9 @@ def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, tol
             "heading_error": he[i],
             "arrived": arrived[i],
             "success": success,
-            "clearance": clear[i].copy(),
-            "violated": bad[i].copy(),
-            "violation_time": vt[i].copy(),
+            "clearance": clear[i],
+            "violated": bad[i],
+            "violation_time": vt[i],
             "cost": 1.0 if cost[i] else 0.0,
             "mpc_cost": mc[i],
             "action_projected": proj[i],
@@ -85,21 +85,21 @@ def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, tol
     return infos, success
 
 
-def violation_list(names: tuple[str, ...], geo: StepGeometry, b: int, other_names: list[list[str | None]]
-                   ) -> dict[str, list[dict[str, Any]]]:
-    """``{agent: [{"spec", "other", "clearance", "time"}, ...]}`` of copy ``b``'s violated specs
-    (SAFETY_SPECS order; only agents with a violation appear)."""
-    clear = geo.clearance[b]
+def violation_list(names: tuple[str, ...], clearance: np.ndarray, other: np.ndarray, time: np.ndarray,
+                   other_names: list[list[str | None]]) -> dict[str, list[dict[str, Any]]]:
+    """``{agent: [{"spec", "other", "clearance", "time"}, ...]}`` from one copy's ``(4, N)`` clearances,
+    other parties and violation times (SAFETY_SPECS order; only agents with a violation appear)."""
+    cl = clearance.tolist()
+    ot = other.tolist()
+    tm = time.tolist()
     out: dict[str, list[dict[str, Any]]] = {}
-    for k, i in np.argwhere(clear <= 0.0).tolist():
-        out.setdefault(names[i], []).append({
-            "spec": _SPEC_VALUES[k],
-            "other": other_names[k][int(geo.other[b, k, i])],
-            "clearance": float(clear[k, i]),
-            "time": float(geo.violation_time[b, k, i]),
-        })
-    for v in out.values():
-        v.sort(key=lambda d: _SPEC_VALUES.index(d["spec"]))
+    for i, a in enumerate(names):
+        for k in range(4):
+            c = cl[k][i]
+            if c <= 0.0:
+                out.setdefault(a, []).append(
+                    {"spec": _SPEC_VALUES[k], "other": other_names[k][ot[k][i]], "clearance": c, "time": tm[k][i]}
+                )
     return out
 
 

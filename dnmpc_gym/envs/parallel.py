@@ -114,7 +114,7 @@ class NavigationEnv(ParallelEnv):
         self.agents: list[str] = []
         self.trails: list[np.ndarray] = [self.positions().copy()]
         self.last_actions: dict[str, np.ndarray] = {}
-        self.last_violations: dict[str, list[dict[str, Any]]] = {}
+        self._pending: tuple | None = None
         self.episode_violations: dict[str, int] = dict.fromkeys(_SPEC_NAMES, 0)
 
     # -- scenario-dependent set-up ---------------------------------------------
@@ -147,7 +147,20 @@ class NavigationEnv(ParallelEnv):
         self._widths = self.engine.obs_layout.widths.tolist()
         self._same_width = len(set(self._widths)) == 1
         self._u_split = self.engine.team.uo[1:-1]
+        self._m_list = [d.input_dim for d in scenario.dynamics]
         self._sim = None
+
+    @property
+    def last_violations(self) -> dict[str, list[dict[str, Any]]]:
+        """The violations of the last step: ``{agent: [{"spec", "other", "clearance", "time"}, ...]}``
+        (SAFETY_SPECS order; the other party at the first violating sub-step, the smallest clearance
+        over the period in metres, the end time of the first violating sub-step in seconds); only
+        agents with a violation appear. Built on first access."""
+        if self._pending is None:
+            return {}
+        if not isinstance(self._pending, dict):
+            self._pending = violation_list(self._names, *self._pending, self._others)
+        return self._pending
 
     @property
     def sim(self):
@@ -222,11 +235,11 @@ class NavigationEnv(ParallelEnv):
         self.agents = list(self.possible_agents)
         self.trails = [self.positions()]
         self.last_actions = {}
-        self.last_violations = {}
+        self._pending = None
         self.episode_violations = dict.fromkeys(_SPEC_NAMES, 0)
-        zeros = [np.zeros(d.input_dim) for d in self.scenario.dynamics]
-        infos, _ = agent_infos(self._names, eng.geo, 0, 0.0, self.scenario.goal_tolerance,
-                               [False] * len(self._names), zeros, False)
+        zeros = [np.zeros(m) for m in self._m_list]
+        arrived = (eng.geo.position_error[0] <= eng.params.goal_tolerance[0]).tolist()
+        infos, _ = agent_infos(self._names, eng.geo, 0, 0.0, arrived, [False] * len(self._names), zeros, False)
         obs = self._obs()
         if self.render_mode == "human":
             self.render()
@@ -248,16 +261,17 @@ class NavigationEnv(ParallelEnv):
         geo = eng.geo
         us = list(u.reshape(len(names), -1)) if self._actions.homogeneous else np.split(u, self._u_split)
         numerical = bool(res["numerical_error"][0])
-        infos, _ = agent_infos(names, geo, 0, self.t, self.scenario.goal_tolerance, projected, us, numerical)
+        viol = res["violated"][0].tolist()
+        infos, _ = agent_infos(names, geo, 0, float(eng.t[0]), res["arrived"][0].tolist(), projected, us,
+                               numerical, viol)
         rewards = dict(zip(names, res["rewards"][0].tolist(), strict=True))
-        violations = violation_list(names, geo, 0, self._others) if res["violated"][0].any() else {}
-        if violations:
-            ev = self.episode_violations
-            for k, c in enumerate(eng.episode_violations[0].tolist()):
-                ev[_SPEC_NAMES[k]] = c
+        if True in viol:
+            self._pending = (geo.clearance[0].copy(), geo.other[0].copy(), geo.violation_time[0].copy())
+            self.episode_violations = dict(zip(_SPEC_NAMES, eng.episode_violations[0].tolist(), strict=True))
+        else:
+            self._pending = None
         self.trails.append(self.positions())
         self.last_actions = dict(zip(names, us, strict=True))
-        self.last_violations = violations
         terminated = bool(res["terminated"][0])
         truncated = bool(res["truncated"][0])
         terminations = dict.fromkeys(names, terminated)

@@ -146,7 +146,7 @@ class NavigationVectorEnv:
                                      np.zeros((done.size, N, self._m)), np.zeros(done.size, bool))
             for k, v in start.items():
                 infos[k][done] = v
-        return eng.geo.observations.copy(), res["rewards"], term, trunc, infos
+        return eng.geo.observations.copy(), res["rewards"].copy(), term, trunc, infos
 
     def _infos(self, projected: np.ndarray, applied: np.ndarray, numerical: np.ndarray) -> dict[str, Any]:
         eng = self.engine

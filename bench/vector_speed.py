@@ -1,0 +1,147 @@
+"""Env-steps per second of ``navigation_v0.vector_env`` next to VMAS's ``navigation``, in the same run.
+
+Usage::
+
+    python bench/vector_speed.py                          # num_envs = 1, 64, 1024
+    python bench/vector_speed.py --sizes 1 64 1024 4096 --seconds 2
+    python bench/vector_speed.py --accelerator numpy      # the numpy reference engine
+
+What is measured: env-steps per second = copies x ``step`` calls per second,
+with random actions (a bank of 8 batches drawn beforehand, cycled; a third of
+them outside the input ball, so projected), default settings: 10 RK4
+sub-steps per period and all four specs checked at every sub-step,
+``terminate_on="any"`` (random actions break a spec within a few steps, so
+copies auto-reset often; the resets are timed). Our scenarios: the paper's
+(N = 3, L = 0) and ``scenarios.random(10, 2, seed=0)`` (N = 10, L = 2,
+"ball" disturbances drawn per copy from its own RNG stream).
+
+VMAS: ``vmas.make_env("navigation", num_envs=B, device="cpu",
+continuous_actions=True, seed=0)`` with its defaults (4 agents, LIDAR
+observations), ``torch.set_num_threads(1)``, uniform random actions in
+``[-1, 1]``, no resets (VMAS does not auto-reset; its episodes do not end
+within the run). Our engine is single-threaded (no ``prange``), so the
+comparison is one core against one core.
+
+The envs are timed in alternation, ``--repeats`` times each, for about
+``--seconds`` each, and the best rate is reported. Memory: the bytes held by
+the engine's arrays (``Engine.memory_bytes()``: state, per-copy parameters,
+buffers, outputs) and the peak ``tracemalloc`` growth of building, resetting
+and stepping a vector env of ``--memory-envs`` copies of ``random(10, 2)``.
+Nothing passes or fails on time: it prints figures.
+"""
+
+from __future__ import annotations
+
+import argparse
+import platform
+import time
+import tracemalloc
+from typing import Any
+
+import numpy as np
+
+
+def _ours(scenario: Any, num_envs: int, accelerator: str):
+    from dnmpc_gym.envs import navigation_v0
+
+    venv = navigation_v0.vector_env(num_envs=num_envs, scenario=scenario, accelerator=accelerator)
+    venv.reset(seed=0)
+    rng = np.random.default_rng(0)
+    hi = venv.single_action_space.high
+    bank = [rng.uniform(-1, 1, (num_envs, venv.num_agents, hi.size)) * hi * 1.1 for _ in range(8)]
+
+    def step(k: int) -> None:
+        venv.step(bank[k % 8])
+
+    return step
+
+
+def _vmas(num_envs: int):
+    import torch
+    import vmas
+
+    torch.set_num_threads(1)
+    env = vmas.make_env("navigation", num_envs=num_envs, device="cpu", continuous_actions=True, seed=0)
+    env.reset()
+    g = torch.Generator().manual_seed(0)
+    bank = [[torch.rand((num_envs, 2), generator=g) * 2 - 1 for _ in env.agents] for _ in range(8)]
+
+    def step(k: int) -> None:
+        env.step(bank[k % 8])
+
+    return step
+
+
+def _rate(step, num_envs: int, seconds: float) -> float:
+    step(0)
+    n = 0
+    t0 = time.perf_counter()
+    while True:
+        step(n)
+        n += 1
+        el = time.perf_counter() - t0
+        if el >= seconds and n >= 3:
+            return n * num_envs / el
+
+
+def _memory(num_envs: int, accelerator: str) -> tuple[float, float]:
+    from dnmpc_gym import scenarios
+    from dnmpc_gym.envs import navigation_v0
+
+    sc = scenarios.random(10, 2, seed=0)
+    navigation_v0.vector_env(num_envs=2, scenario=sc, accelerator=accelerator).reset(seed=0)  # compile first
+    tracemalloc.start()
+    venv = navigation_v0.vector_env(num_envs=num_envs, scenario=sc, accelerator=accelerator)
+    venv.reset(seed=0)
+    venv.step(np.zeros((num_envs, 10, 2)))
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    return venv.engine.memory_bytes() / 1e6, peak / 1e6
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[1, 64, 1024])
+    ap.add_argument("--seconds", type=float, default=1.0)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--accelerator", default="numba")
+    ap.add_argument("--memory-envs", type=int, default=4096)
+    ap.add_argument("--no-vmas", action="store_true")
+    args = ap.parse_args()
+
+    import numba
+
+    from dnmpc_gym import scenarios
+
+    print(f"python {platform.python_version()}, numpy {np.__version__}, numba {numba.__version__}, "
+          f"engine back-end {args.accelerator} (single thread)")
+    if not args.no_vmas:
+        import torch
+        import vmas
+
+        print(f"vmas {vmas.__version__}, torch {torch.__version__}, torch threads 1, device cpu")
+    print(f"best of {args.repeats} alternating timings of ~{args.seconds:.1f} s each; env-steps/s = copies x steps/s\n")
+    cases = [("paper (N=3)", scenarios.paper()), ("random(10, 2)", scenarios.random(10, 2, seed=0))]
+    head = f"{'num_envs':>8}  " + "  ".join(f"{name:>15}" for name, _ in cases)
+    if not args.no_vmas:
+        head += f"  {'VMAS navigation':>15}  " + "  ".join(f"{'ratio ' + name.split()[0]:>15}" for name, _ in cases)
+    print(head)
+    for B in args.sizes:
+        steps = [_ours(sc, B, args.accelerator) for _, sc in cases]
+        if not args.no_vmas:
+            steps.append(_vmas(B))
+        best = [0.0] * len(steps)
+        for _ in range(args.repeats):
+            for k, st in enumerate(steps):
+                best[k] = max(best[k], _rate(st, B, args.seconds))
+        row = f"{B:>8}  " + "  ".join(f"{r:>15,.0f}" for r in best[: len(cases)])
+        if not args.no_vmas:
+            row += f"  {best[-1]:>15,.0f}  " + "  ".join(f"{r / best[-1]:>14.1f}x" for r in best[: len(cases)])
+        print(row, flush=True)
+    held, peak = _memory(args.memory_envs, args.accelerator)
+    print(f"\nmemory, random(10, 2) x {args.memory_envs} copies: engine arrays {held:.1f} MB "
+          f"(Engine.memory_bytes), tracemalloc peak of build + reset + step {peak:.1f} MB")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,155 @@
+"""numpy's PCG64 generator and the uniform-ball draw in numba, on raw per-copy states.
+
+The ``"ball"`` disturbance (:class:`~dnmpc_gym.disturbances.UniformBall`)
+draws, per copy and period, ``S N d`` standard normals (numpy's ziggurat)
+and then ``S N`` uniforms from the copy's ``numpy.random.Generator``. Calling
+numpy once per copy costs a few microseconds each, which dominates a step of
+a thousand copies; :func:`ball_draw_kernel` does the same draws for every
+copy in one compiled loop, on the copies' PCG64 states held as ``(B, 4)``
+``uint64`` arrays (state and increment, high and low words). Same algorithm
+as numpy (PCG64 XSL-RR 128/64, ``next_double = (x >> 11) 2^-53``, the
+256-level ziggurat with numpy's tables as numba ships them), same float
+operations as ``UniformBall.sample_period``: the results are equal bit for
+bit (``tests/test_vector_env.py`` compares them with numpy's own draws).
+:func:`load_states` / :func:`store_states` move the states between the
+``Generator`` objects and the arrays.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+from numba.np.random._constants import (
+    fi_double,
+    ki_double,
+    wi_double,
+    ziggurat_nor_inv_r,
+    ziggurat_nor_r,
+)
+
+__all__ = ["load_states", "store_states", "ball_draw_kernel", "ball_period", "usable"]
+
+_M64 = (1 << 64) - 1
+_MULT = 0x2360ED051FC65DA44385DF649FCCF645
+_MULT_HI = np.uint64(_MULT >> 64)
+_MULT_LO = np.uint64(_MULT & _M64)
+_KI = np.ascontiguousarray(ki_double, dtype=np.uint64)
+_WI = np.ascontiguousarray(wi_double, dtype=np.float64)
+_FI = np.ascontiguousarray(fi_double, dtype=np.float64)
+
+
+def usable(rng: np.random.Generator) -> bool:
+    """Whether the generator is numpy's PCG64 (what ``default_rng`` gives)."""
+    return type(rng.bit_generator) is np.random.PCG64
+
+
+def load_states(rngs: list[np.random.Generator], idx: np.ndarray, st: np.ndarray) -> None:
+    """Copy the PCG64 states of ``rngs[b]`` (``b`` in ``idx``) into ``st[b]``."""
+    for b in idx.tolist():
+        s = rngs[b].bit_generator.state["state"]
+        st[b, 0] = s["state"] >> 64
+        st[b, 1] = s["state"] & _M64
+        st[b, 2] = s["inc"] >> 64
+        st[b, 3] = s["inc"] & _M64
+
+
+def store_states(rngs: list[np.random.Generator], idx: np.ndarray, st: np.ndarray) -> None:
+    """Write ``st[b]`` back into ``rngs[b]`` (the 32-bit buffer of the generator is kept)."""
+    for b in idx.tolist():
+        bg = rngs[b].bit_generator
+        full = bg.state
+        row = [int(v) for v in st[b]]
+        full["state"] = {"state": (row[0] << 64) | row[1], "inc": (row[2] << 64) | row[3]}
+        bg.state = full
+
+
+@numba.njit(cache=True, inline="always")
+def _mul64(a, b):  # pragma: no cover - jitted
+    """Full 64 x 64 -> 128 bit product ``(hi, lo)``."""
+    m32 = np.uint64(0xFFFFFFFF)
+    s32 = np.uint64(32)
+    a_lo = a & m32
+    a_hi = a >> s32
+    b_lo = b & m32
+    b_hi = b >> s32
+    p0 = a_lo * b_lo
+    p1 = a_lo * b_hi
+    p2 = a_hi * b_lo
+    p3 = a_hi * b_hi
+    mid = (p0 >> s32) + (p1 & m32) + (p2 & m32)
+    lo = (p0 & m32) | ((mid & m32) << s32)
+    hi = p3 + (p1 >> s32) + (p2 >> s32) + (mid >> s32)
+    return hi, lo
+
+
+@numba.njit(cache=True)
+def _next_uint64(st, b):  # pragma: no cover - jitted
+    s_hi = st[b, 0]
+    s_lo = st[b, 1]
+    hi, lo = _mul64(s_lo, _MULT_LO)
+    hi = hi + s_lo * _MULT_HI + s_hi * _MULT_LO
+    lo2 = lo + st[b, 3]
+    carry = np.uint64(1) if lo2 < lo else np.uint64(0)
+    hi = hi + st[b, 2] + carry
+    st[b, 0] = hi
+    st[b, 1] = lo2
+    x = hi ^ lo2
+    rot = hi >> np.uint64(58)
+    return (x >> rot) | (x << ((np.uint64(64) - rot) & np.uint64(63)))
+
+
+@numba.njit(cache=True)
+def _next_double(st, b):  # pragma: no cover - jitted
+    return np.float64(_next_uint64(st, b) >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@numba.njit(cache=True)
+def _standard_normal(st, b):  # pragma: no cover - jitted
+    while True:
+        r = _next_uint64(st, b)
+        idx = np.int64(r & np.uint64(0xFF))
+        r = r >> np.uint64(8)
+        sign = r & np.uint64(1)
+        rabs = (r >> np.uint64(1)) & np.uint64(0x000FFFFFFFFFFFFF)
+        x = np.float64(rabs) * _WI[idx]
+        if sign & np.uint64(1):
+            x = -x
+        if rabs < _KI[idx]:
+            return x
+        if idx == 0:
+            while True:
+                xx = -ziggurat_nor_inv_r * np.log1p(-_next_double(st, b))
+                yy = -np.log1p(-_next_double(st, b))
+                if yy + yy > xx * xx:
+                    if (rabs >> np.uint64(8)) & np.uint64(1):
+                        return -(ziggurat_nor_r + xx)
+                    return ziggurat_nor_r + xx
+        else:
+            if (_FI[idx - 1] - _FI[idx]) * _next_double(st, b) + _FI[idx] < np.exp(-0.5 * x * x):
+                return x
+
+
+@numba.njit(cache=True, nogil=True)
+def ball_draw_kernel(st, g, u):  # pragma: no cover - jitted
+    """The random numbers of ``UniformBall.sample_period`` for every copy: standard normals
+    ``g`` ``(B, S, N, d)`` then uniforms ``u`` ``(B, S, N)``, in numpy's order; ``st`` advanced."""
+    B, S, N, d = g.shape
+    for b in range(B):
+        for s in range(S):
+            for i in range(N):
+                for k in range(d):
+                    g[b, s, i, k] = _standard_normal(st, b)
+        for s in range(S):
+            for i in range(N):
+                u[b, s, i] = _next_double(st, b)
+
+
+def ball_period(st: np.ndarray, w_tilde: np.ndarray, g: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
+    """``UniformBall.sample_period`` for every copy into ``out`` ``(B, S, N d)``: the draws compiled,
+    the arithmetic numpy's own (vectorised over the copies, element by element the same operations)."""
+    ball_draw_kernel(st, g, u)
+    d = g.shape[3]
+    ss = np.einsum("bsnd,bsnd->bsn", g, g)
+    g /= np.maximum(np.sqrt(ss)[..., None], 1e-300)
+    radius = w_tilde[:, None, :] * u ** (1.0 / d)
+    np.multiply(g, radius[..., None], out=out.reshape(g.shape))
