@@ -9,13 +9,16 @@ Prints, for the paper scenario (3 agents), in one run:
   the engine (``EngineVecEnv`` over ``navigation_v0.vector_env``);
 * ``PPO``: ``model.learn`` wall time, rollouts *and* updates, with the default
   hyperparameters of :mod:`dnmpc_gym.training.train` for both stacks, then the
-  engine with more copies and a larger minibatch (``--batched-*``; the update
-  cost per sample, 10 epochs of a 2 x 128 MLP, bounds PPO at the defaults);
+  engine with more copies and a larger minibatch (``--batched-*``), and the same
+  with 3 epochs instead of 10: the update cost per sample (10 epochs of two
+  2 x 128 MLPs) bounds PPO, not the env;
 * the per-copy stack with ``SafetyFilterWrapper`` in the loop (the engine has no filter).
 
 One *env step* advances every agent of one env copy by ``h``; SB3 counts one
-*timestep* per agent, so ``timesteps/s = N x env steps/s``. Ratios are against
-the per-copy stack measured in the same run. Wall-clock on whatever machine
+*timestep* per agent (``timesteps = N x env steps``). Rates are per wall second
+and per CPU second of this process (torch with one thread, the in-process
+rows are single-threaded, so CPU time is the robust figure on a shared
+machine); ratios are CPU-time ratios against the per-copy stack in the same run. Wall-clock on whatever machine
 runs this (never pass/fail); torch uses one thread.
 
 Usage::
@@ -51,7 +54,8 @@ def bare_env(steps: int) -> float:
 
 
 def vec_env(steps: int, n_envs: int, engine: bool, safety_filter: bool = False,
-            subprocess: bool | None = None) -> float:
+            subprocess: bool | None = None) -> tuple[float, float]:
+    """(env steps per wall second, env steps per CPU second of this process)."""
     from dnmpc_gym.training.train import TrainConfig, make_vec_env
 
     cfg = TrainConfig(n_envs=n_envs, safety_filter=safety_filter, subprocess=subprocess, progress_bar=False,
@@ -60,28 +64,31 @@ def vec_env(steps: int, n_envs: int, engine: bool, safety_filter: bool = False,
     venv.seed(0)
     venv.reset()
     rng = np.random.default_rng(0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     n = 0
     while n < steps:
         venv.step(rng.uniform(-0.3, 0.3, size=(venv.num_envs, 2)).astype(np.float32))
         n += n_envs
-    rate = n / (time.perf_counter() - t0)
+    rate, cpu_rate = n / (time.perf_counter() - t0), n / (time.process_time() - c0)
     venv.close()
-    return rate
+    return rate, cpu_rate
 
 
 def ppo(timesteps: int, n_envs: int, engine: bool, safety_filter: bool = False, subprocess: bool | None = None,
         hyperparams: dict[str, Any] | None = None) -> tuple[float, float]:
+    """(env steps per wall second, env steps per CPU second of this process) of ``model.learn``."""
     from dnmpc_gym.training.train import TrainConfig, train
 
     with tempfile.TemporaryDirectory() as out:
         cfg = TrainConfig(timesteps=timesteps, n_envs=n_envs, safety_filter=safety_filter, subprocess=subprocess,
                           out=out, progress_bar=False, checkpoint_freq=10**9, engine=engine,
                           hyperparams=dict(hyperparams or {}))
+        c0 = time.process_time()
         rec = train(cfg)
+        cpu = time.process_time() - c0
     seg = rec["segments"][-1]
-    ts = seg["end_timesteps"] - seg["start_timesteps"]
-    return ts / seg["wall_time_s"], ts / rec["n_agents"] / seg["wall_time_s"]
+    env_steps = (seg["end_timesteps"] - seg["start_timesteps"]) / rec["n_agents"]
+    return env_steps / seg["wall_time_s"], env_steps / cpu
 
 
 def main() -> None:
@@ -104,29 +111,33 @@ def main() -> None:
                "n_epochs": args.batched_n_epochs}
     print(f"paper scenario, {N} agents, torch threads=1; default PPO: n_envs={args.n_envs} "
           f"({args.n_envs * N} slots), n_steps=256, batch 512, 10 epochs")
-    print(f"{'configuration':<58} {'env steps/s':>12} {'timesteps/s':>12} {'vs per-copy':>12}")
+    print(f"{'configuration':<58} {'env steps/s':>12} {'per CPU s':>10} {'vs per-copy (CPU)':>18}")
 
-    def row(label: str, env_steps: float, ref: float | None = None) -> None:
-        ratio = f"{env_steps / ref:>11.1f}x" if ref else f"{'':>12}"
-        print(f"{label:<58} {env_steps:>12.0f} {env_steps * N:>12.0f} {ratio}")
+    def row(label: str, rates: tuple[float, float], ref: tuple[float, float] | None = None) -> None:
+        ratio = f"{rates[1] / ref[1]:>17.1f}x" if ref else f"{'':>18}"
+        print(f"{label:<58} {rates[0]:>12.0f} {rates[1]:>10.0f} {ratio}")
 
-    row("bare parallel_env (no RL)", bare_env(3000))
+    bare = bare_env(3000)
+    print(f"{'bare parallel_env (no RL)':<58} {bare:>12.0f}")
     old = vec_env(6000, args.n_envs, engine=False)
     row(f"vec env, per-copy stack, n_envs={args.n_envs}, random actions", old)
     row(f"vec env, engine, n_envs={args.n_envs}, random actions", vec_env(6000, args.n_envs, engine=True), old)
     row(f"vec env, engine, n_envs={B}, random actions", vec_env(60 * B, B, engine=True), old)
-    _, old_ppo = ppo(args.timesteps, args.n_envs, engine=False)
+    old_ppo = ppo(args.timesteps, args.n_envs, engine=False)
     row(f"PPO learn, per-copy stack, n_envs={args.n_envs}, defaults", old_ppo)
-    _, es = ppo(args.timesteps, args.n_envs, engine=True)
-    row(f"PPO learn, engine, n_envs={args.n_envs}, defaults", es, old_ppo)
-    _, es = ppo(max(args.timesteps, 2 * B * N * args.batched_n_steps), B, engine=True, hyperparams=batched)
+    row(f"PPO learn, engine, n_envs={args.n_envs}, defaults", ppo(args.timesteps, args.n_envs, engine=True), old_ppo)
+    rates = ppo(max(args.timesteps, 2 * B * N * args.batched_n_steps), B, engine=True, hyperparams=batched)
     row(f"PPO learn, engine, n_envs={B}, n_steps={args.batched_n_steps}, batch {args.batched_batch_size}, "
-        f"{args.batched_n_epochs} ep", es, old_ppo)
-    if not args.no_filter:
-        r = vec_env(max(args.filter_timesteps // N, 60), args.n_envs, engine=False, safety_filter=True)
-        print(f"{'vec env, per-copy stack + safety filter':<58} {r:>12.1f} {r * N:>12.1f}")
-        ts, es = ppo(args.filter_timesteps, args.n_envs, engine=False, safety_filter=True)
-        print(f"{'PPO learn, per-copy stack + safety filter':<58} {es:>12.1f} {ts:>12.1f}")
+        f"{args.batched_n_epochs} ep", rates, old_ppo)
+    few = {**batched, "n_epochs": 3}
+    rates = ppo(max(args.timesteps, 2 * B * N * args.batched_n_steps), B, engine=True, hyperparams=few)
+    row(f"PPO learn, engine, n_envs={B}, n_steps={args.batched_n_steps}, batch {args.batched_batch_size}, 3 ep",
+        rates, old_ppo)
+    if not args.no_filter:  # worker processes: wall time only
+        r, _ = vec_env(max(args.filter_timesteps // N, 60), args.n_envs, engine=False, safety_filter=True)
+        print(f"{'vec env, per-copy stack + safety filter':<58} {r:>12.1f}")
+        r, _ = ppo(args.filter_timesteps, args.n_envs, engine=False, safety_filter=True)
+        print(f"{'PPO learn, per-copy stack + safety filter':<58} {r:>12.1f}")
 
 
 if __name__ == "__main__":
