@@ -2,8 +2,10 @@
 
 Modules (imported lazily; they need the ``train`` extra: torch, stable-baselines3, scipy):
 
-* :mod:`~dnmpc_gym.training.vec_env` — ``MultiAgentVecEnv``, one SB3 VecEnv slot per agent
-  (parameter sharing), and why it replaces SuperSuit here;
+* :mod:`~dnmpc_gym.training.engine_vec_env` — ``EngineVecEnv``, the batched engine as an SB3
+  VecEnv with one slot per agent (parameter sharing; what ``train`` uses without the filter);
+* :mod:`~dnmpc_gym.training.vec_env` — ``MultiAgentVecEnv``, the same slots over per-copy
+  PettingZoo envs (the filter in the loop), and why not SuperSuit's;
 * :mod:`~dnmpc_gym.envs.wrappers` (not here: they wrap the env) — action scaling, the
   training reward, episode summaries;
 * :mod:`~dnmpc_gym.training.train` — ``TrainConfig`` and ``train`` (``dnmpc-gym train``);
