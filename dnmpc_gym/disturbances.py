@@ -51,6 +51,10 @@ class Disturbance:
     #: control period is drawn at once with :meth:`sample_period`.
     state_dependent: bool = True
 
+    #: ``True`` when :meth:`bind` must see each copy's own scenario before sampling it (a batched
+    #: engine whose copies draw their own scenarios then binds copy by copy).
+    needs_scenario: bool = False
+
     def norm_bound(self, w_tilde: float, state_dim: int) -> float:
         """Largest ``||w_i||`` this model produces for an agent with bound ``w_tilde``."""
         return float(w_tilde)
@@ -251,14 +255,31 @@ class Adversarial(Disturbance):
 
     name = "adversarial"
     state_dependent = True
+    needs_scenario = True
 
     def __init__(self, mode: str = "worst_case") -> None:
         if mode not in ADVERSARIAL_MODES:
             raise ValueError(f"unknown adversarial mode {mode!r}; choose one of {list(ADVERSARIAL_MODES)}")
         self.mode = mode
         self._geometry: dict[str, Any] | None = None
+        self._cache: dict[int, tuple[Any, dict[str, Any]]] = {}
 
     def bind(self, scenario: Scenario) -> None:
+        hit = self._cache.get(id(scenario))
+        if hit is not None and hit[0] is scenario:
+            self._geometry = hit[1]
+            return
+        self._bind(scenario)
+        if len(self._cache) >= 256:
+            self._cache.clear()
+        self._cache[id(scenario)] = (scenario, self._geometry)
+
+    def __getstate__(self) -> dict[str, Any]:
+        state = self.__dict__.copy()
+        state["_cache"] = {}
+        return state
+
+    def _bind(self, scenario: Scenario) -> None:
         cs = scenario.constraint_set()
         dyn = scenario.dynamics
         if len({repr(d.to_dict()) for d in dyn}) != 1:

@@ -246,7 +246,7 @@ def test_adversarial_in_the_env_closes_in_faster_than_zero():
         env.reset(seed=0)
         for _ in range(5):
             _, _, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})
-        gaps[name] = infos["agent_0"]["clearance"]["agents"]
+        gaps[name] = infos["agent_0"]["clearance"][0]
     # standing agents pushed toward each other at 0.5 m/s each: 2 * 0.5 * 0.5 s = 0.5 m closer
     assert gaps["zero"] == pytest.approx(2.0)
     assert gaps["adversarial:toward_agents"] == pytest.approx(1.5, abs=1e-9)

@@ -40,7 +40,10 @@ def test_agent_agent_limit_through_env(accelerator, delta):
         for me, other in (("agent_0", "agent_1"), ("agent_1", "agent_0")):
             (v,) = env.last_violations.get(me, [])
             assert (v["spec"], v["other"]) == ("agents", other)
-            assert v["time"] == pytest.approx(0.1) and v["clearance"] == pytest.approx(delta, abs=1e-9)
+            # continuous time: the gap closes at 5.00001 m/s and reaches r_1 + r_2 at t = 0.1 * 0.5 / (0.5 + 1e-6)
+            t_contact = 0.1 * 0.5 / (0.5 - delta)
+            assert v["time"] == pytest.approx(t_contact, abs=1e-8)
+            assert v["clearance"] == pytest.approx(delta, abs=1e-9)
             assert infos[me]["cost"] == 1.0
         assert all(term.values()) and env.agents == []
         assert env.episode_violations["agents"] == 2
@@ -111,20 +114,23 @@ def test_substeps_catch_a_crossing_between_samples(accelerator):
     # both samples are clear ...
     ends = np.array([[-3.0, 1.4], [0.0, 5.0]]), env.positions()
     assert all(not env.constraints.violations(p) for p in ends)
-    # ... the sub-step check catches the middle
+    # ... the check catches the middle, from the first contact: x^2 + 1.4^2 = 1.5^2 at x = -sqrt(0.29)
     (v,) = env.last_violations.get("agent_0", [])
     assert (v["spec"], v["other"]) == ("obstacles", "obstacle_0")
-    assert v["time"] == pytest.approx(0.05)
+    assert v["time"] == pytest.approx((3.0 - np.sqrt(0.29)) / 60.0, abs=1e-8)
     assert v["clearance"] == pytest.approx(1.4 - 1.5, abs=1e-9)
     assert infos["agent_0"]["clearance"][2] == pytest.approx(-0.1, abs=1e-9)
     assert all(term.values())
 
 
-def test_substeps_1_misses_the_crossing_documented(accelerator):
+def test_substeps_1_still_catches_the_crossing_in_continuous_time(accelerator):
+    # one sub-step: both samples 3.3 m from the centre, yet the continuous check finds the pass at 1.4 m
     env = _corner_env(accelerator, substeps=1)
     _, _, term, _, infos = env.step({"agent_0": np.array([60.0, 0.0]), "agent_1": np.zeros(2)})
-    assert env.last_violations.get("agent_0", []) == [] and not any(term.values())
-    assert infos["agent_0"]["clearance"][2] == pytest.approx(np.hypot(3.0, 1.4) - 1.5)
+    (v,) = env.last_violations.get("agent_0", [])
+    assert (v["spec"], v["other"]) == ("obstacles", "obstacle_0") and all(term.values())
+    assert infos["agent_0"]["clearance"][2] == pytest.approx(1.4 - 1.5, abs=1e-9)
+    assert v["time"] == pytest.approx((3.0 - np.sqrt(0.29)) / 60.0, abs=1e-8)
 
 
 def test_head_on_pass_between_samples_is_caught(accelerator):
@@ -133,9 +139,9 @@ def test_head_on_pass_between_samples_is_caught(accelerator):
     env.reset(seed=0)
     _, _, _, _, infos = env.step({"agent_0": np.array([40.0, 0.0]), "agent_1": np.array([-40.0, 0.0])})
     (v,) = env.last_violations.get("agent_0", [])
-    # sub-step 4 (t = 0.04 s) is the first inside (0.82 m apart), sub-step 5 the deepest (0.2 m)
+    # first contact when the 80 m/s closing gap leaves sqrt(1 - 0.2^2) m along x; deepest (0.2 m) at t = 0.05 s
     assert v["spec"] == "agents" and v["other"] == "agent_1"
-    assert v["time"] == pytest.approx(0.04)
+    assert v["time"] == pytest.approx((4.0 - np.sqrt(0.96)) / 80.0, abs=1e-8)
     assert v["clearance"] == pytest.approx(0.2 - 1.0, abs=1e-9)
 
 
@@ -148,7 +154,7 @@ def test_crossing_in_3d(accelerator):
     env.reset(seed=0)
     _, _, _, _, infos = env.step({"agent_0": np.array([60.0, 0.0, 0.0]), "agent_1": np.zeros(3)})
     (v,) = env.last_violations.get("agent_0", [])
-    assert v["spec"] == "obstacles" and v["time"] == pytest.approx(0.05)
+    assert v["spec"] == "obstacles" and v["time"] == pytest.approx((3.0 - np.sqrt(0.29)) / 60.0, abs=1e-8)
     assert v["clearance"] == pytest.approx(1.4 - 1.5, abs=1e-9)
 
 

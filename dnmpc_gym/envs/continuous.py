@@ -61,12 +61,12 @@ import math
 import types
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import SAFETY_SPECS, ConstraintSet
+from dnmpc_gym.constraints import ConstraintSet
 from dnmpc_gym.dynamics import Dynamics, SingleIntegrator, Unicycle
-from dnmpc_gym.envs.checks import PeriodChecker
 
 try:  # pragma: no cover - exercised when numba is installed
     import numba
@@ -87,6 +87,8 @@ __all__ = [
     "PeriodClearances",
     "ColumnLayout",
     "ContinuousChecker",
+    "batch_clearances",
+    "column_blocks",
     "HAVE_NUMBA",
 ]
 
@@ -644,6 +646,46 @@ def _jit(fn, inline: bool = False):  # pragma: no cover - depends on the environ
         return numba.njit(cache=False, nogil=True, **opts)(fn)
 
 
+def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
+                ttol, clear_o, tfirst_o, whofirst_o, whomin_o):
+    """The fast path for a batch of copies of a homogeneous team (numba).
+
+    ``traj`` ``(J, S + 1, N nx)``, ``U`` ``(J, N nu)``, ``W`` ``(J, S, N nx)``
+    for the copies ``idx`` ``(J,)``; ``targets`` ``(B, L + 1, n)`` and
+    ``offset`` ``(B, N, M)`` per copy; results into rows ``idx`` of the
+    ``(B, 4, N)`` outputs. Copies with a non-finite entry are skipped
+    (their rows keep what the caller put there).
+    """
+    N = offset.shape[1]
+    S = W.shape[1]
+    for j in range(idx.shape[0]):
+        b = idx[j]
+        ok = True
+        for s in range(S + 1):
+            for q in range(traj.shape[2]):
+                if not math.isfinite(traj[j, s, q]):
+                    ok = False
+        for q in range(U.shape[1]):
+            if not math.isfinite(U[j, q]):
+                ok = False
+        for s in range(S):
+            for q in range(W.shape[2]):
+                if not math.isfinite(W[j, s, q]):
+                    ok = False
+        if not ok:
+            continue
+        states = traj[j].reshape((S + 1, N, nx))
+        inputs = U[j].reshape((N, nu))
+        dists = W[j].reshape((S, N, nx))
+        fixed = np.ascontiguousarray(targets[b].T)
+        clear, t_first, who_first, who = _period_loop(model, states, inputs, dists, dt, fixed, offset[b], sign,
+                                                      source, block, starts, ends, party, tol, ttol)
+        clear_o[b] = clear
+        tfirst_o[b] = t_first
+        whofirst_o[b] = who_first
+        whomin_o[b] = who
+
+
 _SCALARS = ("_sinc", "_position", "_accel_bound", "_speed_bounds", "_relative", "_norm", "_chord_lower", "_pair_accel", "_screen",
             "_push", "_refine", "_first_time", "_violation_times", "_closed_form_ends")
 #: small helpers inlined into their callers on the fast path (a call with array arguments costs more than they do)
@@ -664,11 +706,71 @@ def _fast():
         if not HAVE_NUMBA:  # pragma: no cover
             raise ImportError("backend='numba' needs numba: pip install numba (or use backend='numpy')")
         ns = dict(globals())
-        for name in (*_SCALARS, "_period_loop"):
+        for name in (*_SCALARS, "_period_loop", "_batch_loop"):
             fn = globals()[name]
             ns[name] = _jit(types.FunctionType(fn.__code__, ns, name), inline=name in _INLINE)
         _FAST = ns["_period_loop"]
+        _FAST_BATCH.append(ns["_batch_loop"])
     return _FAST
+
+
+_FAST_BATCH: list = []
+
+
+def batch_clearances(idx: np.ndarray, traj: np.ndarray, U: np.ndarray, W: np.ndarray, dt: float, model: np.ndarray,
+                     layout: Any, offset: np.ndarray, targets: np.ndarray, out: PeriodClearances,
+                     tol: float = TOLERANCE, backend: str = "numba", xo: np.ndarray | None = None,
+                     uo: np.ndarray | None = None) -> None:
+    """:func:`period_clearances` for the copies ``idx`` of a batched engine (a homogeneous team).
+
+    Args:
+        idx: ``(J,)`` copy indices; ``traj`` ``(J, S + 1, N n_x)``, ``U`` ``(J, N m)``,
+            ``W`` ``(J, S, N n_x)``: the flat per-copy arrays of those copies.
+        model: ``(N,)`` model codes; ``layout``: the team's
+            :class:`~dnmpc_gym.constraints.ClearanceLayout` (signs, sources,
+            blocks, parties); ``offset`` ``(B, N, M)`` and ``targets``
+            ``(B, L + 1, n)``: every copy's own geometry.
+        out: ``(B, 4, N)`` arrays, rows ``idx`` overwritten (copies with a
+            non-finite entry are left as they are).
+        xo, uo: ``(N + 1,)`` state and input offsets of the agents in the
+            flat arrays; when the agents' sizes differ the states are padded
+            per copy (a slower path).
+    """
+    N = offset.shape[1]
+    if xo is not None and uo is not None and (len(set(np.diff(xo).tolist())) > 1 or len(set(np.diff(uo).tolist())) > 1):
+        nxm, num = int(np.diff(xo).max()), int(np.diff(uo).max())
+        J, S1 = traj.shape[:2]
+        tp = np.zeros((J, S1, N * nxm))
+        up = np.zeros((J, N * num))
+        wp = np.zeros((J, S1 - 1, N * nxm))
+        for i in range(N):
+            a, b = int(xo[i]), int(xo[i + 1])
+            tp[:, :, i * nxm : i * nxm + b - a] = traj[:, :, a:b]
+            wp[:, :, i * nxm : i * nxm + b - a] = W[:, :, a:b]
+            c, d = int(uo[i]), int(uo[i + 1])
+            up[:, i * num : i * num + d - c] = U[:, c:d]
+        traj, U, W = tp, up, wp
+    nx = traj.shape[2] // N
+    nu = U.shape[1] // N
+    block = column_blocks(layout.starts, layout.ends)
+    if backend == "numba":
+        _fast()
+        _FAST_BATCH[0](np.ascontiguousarray(idx, dtype=np.int64), np.ascontiguousarray(traj), np.ascontiguousarray(U),
+                       np.ascontiguousarray(W), float(dt), model, nx, nu, targets, offset, layout.sign,
+                       layout.source, block, layout.starts, layout.ends, layout.party, float(tol), TIME_TOLERANCE,
+                       out.clearance, out.first_violation_time, out.first_violation_party, out.minimum_party)
+        return
+    S = W.shape[1]
+    for j, b in enumerate(np.asarray(idx).tolist()):
+        if not (np.isfinite(traj[j]).all() and np.isfinite(U[j]).all() and np.isfinite(W[j]).all()):
+            continue
+        lay_b = ColumnLayout.from_layout(layout, offset[b], targets[b])
+        r = period_clearances(traj[j].reshape(S + 1, N, nx), U[j].reshape(N, nu), W[j].reshape(S, N, nx), dt,
+                              model, lay_b, tol, "numpy")
+        out.clearance[b] = r.clearance
+        out.first_violation_time[b] = r.first_violation_time
+        out.first_violation_party[b] = r.first_violation_party
+        out.minimum_party[b] = r.minimum_party
 
 
 # ---------------------------------------------------------------------------
@@ -707,22 +809,35 @@ class ColumnLayout:
 
     @classmethod
     def from_constraints(cls, constraints: ConstraintSet, margin: float = 0.0) -> ColumnLayout:
-        """The layout of a :class:`~dnmpc_gym.constraints.ConstraintSet` (``margin`` added on the safe side)."""
-        chk = PeriodChecker(constraints, margin)
-        blk = [chk.blocks[sp] for sp in SAFETY_SPECS]
-        block = np.empty(chk.offset.shape[1], dtype=np.int64)
-        for b, sl in enumerate(blk):
-            block[sl] = b
+        """The layout of a :class:`~dnmpc_gym.constraints.ConstraintSet` (``margin`` added on the safe side),
+        from its :meth:`~dnmpc_gym.constraints.ConstraintSet.layout`."""
+        return cls.from_layout(constraints.layout(margin))
+
+    @classmethod
+    def from_layout(cls, lay: Any, offset: np.ndarray | None = None, targets: np.ndarray | None = None
+                    ) -> ColumnLayout:
+        """From a :class:`~dnmpc_gym.constraints.ClearanceLayout` (optionally another copy's ``offset``
+        ``(N, M)`` and ``targets`` ``(L + 1, n)``)."""
+        offset = lay.offset if offset is None else offset
+        targets = lay.targets if targets is None else targets
         return cls(
-            fixed=np.ascontiguousarray(chk._fixed, dtype=float),
-            offset=np.ascontiguousarray(chk.offset, dtype=float),
-            sign=np.ascontiguousarray(chk.sign, dtype=float),
-            source=np.ascontiguousarray(chk.source, dtype=np.int64),
-            block=block,
-            starts=np.array([b.start for b in blk], dtype=np.int64),
-            ends=np.array([b.stop for b in blk], dtype=np.int64),
-            party=np.ascontiguousarray(chk.party, dtype=np.int64),
+            fixed=np.ascontiguousarray(np.asarray(targets, dtype=float).T),
+            offset=np.ascontiguousarray(offset, dtype=float),
+            sign=np.ascontiguousarray(lay.sign, dtype=float),
+            source=np.ascontiguousarray(lay.source, dtype=np.int64),
+            block=column_blocks(lay.starts, lay.ends),
+            starts=np.ascontiguousarray(lay.starts, dtype=np.int64),
+            ends=np.ascontiguousarray(lay.ends, dtype=np.int64),
+            party=np.ascontiguousarray(lay.party, dtype=np.int64),
         )
+
+
+def column_blocks(starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+    """``(M,)`` int64: the spec (0..3) of each column, from the specs' column ranges."""
+    block = np.empty(int(ends[-1]), dtype=np.int64)
+    for b in range(4):
+        block[int(starts[b]) : int(ends[b])] = b
+    return block
 
 
 @dataclass(frozen=True)

@@ -14,7 +14,13 @@ validated flat inputs ``(B, sum m)`` and, for every copy:
    (:meth:`dnmpc_gym.constraints.ConstraintSet.layout`), builds the
    observations, goal errors and running cost (one kernel,
    :mod:`dnmpc_gym.envs._accel`, or its numpy reference
-   :mod:`dnmpc_gym.envs._reference`: same interface, bit-identical);
+   :mod:`dnmpc_gym.envs._reference`: same interface, bit-identical), then
+   decides the specs over the continuous period
+   (:mod:`dnmpc_gym.envs.continuous`: the minimum clearance between the
+   sub-steps to 1e-6 m, the time of the first violation to 1e-9 s; same two
+   back-ends, bit-identical). A team with a model that has no closed-form
+   sub-step motion keeps the sub-step check (``continuous_time`` is then
+   ``False``);
 4. rewards ``-F_i h`` minus ``violation_penalty`` per agent with a violated
    spec; terminations (``terminate_on``, success when every agent is within
    the goal tolerance, a non-finite state: ``numerical_error``), truncation
@@ -41,6 +47,12 @@ from dnmpc_gym.envs._draws import draw_period, draw_substep
 from dnmpc_gym.envs._integrate import TeamLayout, rk4_numba, rk4_numpy
 from dnmpc_gym.envs._params import CopyParams, StepGeometry, scenario_params, shape_key
 from dnmpc_gym.envs._reference import post_numpy
+from dnmpc_gym.envs.continuous import (
+    ContinuousTimeUnavailable,
+    PeriodClearances,
+    batch_clearances,
+    model_codes,
+)
 from dnmpc_gym.envs.observations import ObservationLayout
 from dnmpc_gym.scenario import Scenario
 
@@ -113,6 +125,14 @@ class Engine:
         self.nxt = nxt = int(self.team.xo[-1])
         self.nut = int(self.team.uo[-1])
         lay = scenario.constraint_set().layout()
+        self._layout = lay
+        try:
+            self._cont_model: np.ndarray | None = model_codes(scenario.dynamics, scenario.agent_names)
+        except ContinuousTimeUnavailable:
+            self._cont_model = None
+        #: the specs are decided over the continuous period (False: at the sub-steps only, for a
+        #: team with a model without closed-form sub-step motion).
+        self.continuous_time = self._cont_model is not None
         n = scenario.position_dim
         cidx = (self.team.xo[:-1][:, None] + np.arange(n)).T.copy()
         self._team_args = (cidx, lay.sign, lay.source, lay.starts, lay.ends, lay.party)
@@ -138,6 +158,9 @@ class Engine:
             finite=np.ones(B, bool), trajectory=self.traj, disturbances=self.W, inputs=self.U, dt=self.dt,
         )
         self._F = np.zeros((B, N))
+        self._cont = PeriodClearances(self.geo.clearance, np.full((B, 4, N), -1.0), self.geo.other,
+                                      np.full((B, 4, N), -1, np.int64))
+        self.disturbance.bind(scenario)
         self._bind()
 
     # -- back-end ------------------------------------------------------------
@@ -218,9 +241,17 @@ class Engine:
                         self.homogeneous, self.W)
             self._rk4(traj, self.U, self.W, self.dt, 0, self.S)
             return
+        per_copy = getattr(self.disturbance, "needs_scenario", False) and self.factory is not None
         for s in range(self.S):
-            draw_substep(self.disturbance, self.rngs, self.t + s * self.dt, traj[:, s], pt.w_tilde, xo,
-                         self.names, self.homogeneous, self.W[:, s])
+            if per_copy:  # a geometry-dependent model, copies with their own scenarios
+                for b in range(self.B):
+                    self.disturbance.bind(self.scenarios[b])
+                    draw_substep(self.disturbance, self.rngs[b : b + 1], self.t[b : b + 1] + s * self.dt,
+                                 traj[b : b + 1, s], pt.w_tilde[b : b + 1], xo, self.names, self.homogeneous,
+                                 self.W[b : b + 1, s])
+            else:
+                draw_substep(self.disturbance, self.rngs, self.t + s * self.dt, traj[:, s], pt.w_tilde, xo,
+                             self.names, self.homogeneous, self.W[:, s])
             self._rk4(traj, self.U, self.W, self.dt, s, s + 1)
 
     def step(self, U: np.ndarray) -> dict[str, np.ndarray]:
@@ -242,6 +273,8 @@ class Engine:
         self.t = self.steps * self.h
         g.violation_time[...] = np.where(g.first_substep > 0, t0[:, None, None] + g.first_substep * self.dt,
                                          np.inf)
+        if self._cont_model is not None:
+            self._continuous_check(idx, t0)
         bad = g.clearance <= 0.0  # (B, 4, N)
         self.episode_violations += bad.sum(axis=2)
         violated = bad.any(axis=1)  # (B, N)
@@ -265,6 +298,23 @@ class Engine:
                 out["final"] = self.snapshot(done)
                 self.reset(done)
         return out
+
+    def _continuous_check(self, idx: np.ndarray, t0: np.ndarray) -> None:
+        """Replace the sub-step check's clearances, other parties and violation times by the continuous ones.
+
+        Copies with a non-finite state keep the sub-step results (they end with ``numerical_error``).
+        """
+        g = self.geo
+        cont = self._cont
+        cont.first_violation_time[idx] = -1.0
+        pt = self.params
+        batch_clearances(idx, self.traj[idx], self.U[idx], self.W[idx], self.dt, self._cont_model, self._layout,
+                         pt.offset, pt.targets, cont, backend=self.accelerator, xo=self.team.xo, uo=self.team.uo)
+        ok = idx[g.finite[idx]]
+        tf = cont.first_violation_time[ok]
+        hit = tf >= 0.0
+        g.violation_time[ok] = np.where(hit, t0[ok, None, None] + tf, np.inf)
+        g.first_substep[ok] = np.where(hit, np.minimum(np.floor(tf / self.dt).astype(np.int64) + 1, self.S), -1)
 
     def snapshot(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """Copies of the geometry rows ``idx`` (for final observations and infos)."""

@@ -11,14 +11,18 @@ key                    type        content
 ``heading_error``      float       largest absolute angle error (rad; 0 without angles)
 ``arrived``            bool        within ``goal_tolerance`` of the goal
 ``success``            bool        every agent arrived
-``clearance``          (4,) float  smallest clearance over the period per spec, in
+``clearance``          (4,) float  smallest clearance over the continuous period per
+                                   spec (between the sub-steps too, to 1e-6 m, never
+                                   above the true minimum by more), in
                                    ``SAFETY_SPECS`` order (agents, neighbours,
                                    obstacles, boundary), metres; ``inf`` where a
                                    spec has nothing to check
 ``violated``           (4,) bool   the spec was violated during the step
-``violation_time``     (4,) float  end time of the first violating sub-step (s), ``inf``
+``violation_time``     (4,) float  time of the first violation (s, to 1e-9 s), ``inf``
                                    where none (not nan: nan != nan breaks equality
-                                   checks such as PettingZoo's seed test)
+                                   checks such as PettingZoo's seed test); for a model
+                                   without closed-form sub-step motion (sub-step
+                                   checks only) the end of the first violating sub-step
 ``cost``               float       1.0 if any spec was violated during the step (as in
                                    safety-gymnasium), else 0.0
 ``mpc_cost``           float       the MPC running cost of the period ``F_i h`` (so the

@@ -18,17 +18,22 @@ parallel env is B = 1, the vector env B copies. The true system (paper
 Sec. III) is integrated with RK4 at ``substeps`` per control period ``h``;
 the four safety specs (agent-agent, connectivity to N_i, obstacles,
 workspace boundary, untightened) are checked at every sub-step from the flat
-clearance layout of :mod:`dnmpc_gym.constraints`, so nothing slips between
-samples (with ``substeps=1`` only the samples are checked).
+clearance layout of :mod:`dnmpc_gym.constraints` and then decided over the
+continuous period (:mod:`dnmpc_gym.envs.continuous`: the exact motion between
+the sub-steps, with the input and the sub-step's disturbance held, bounded by
+chords and refined to 1e-6 m), so nothing slips between samples. Models
+without a closed-form sub-step motion (user ``Dynamics`` subclasses) are
+checked at the sub-steps only (``env.engine.continuous_time`` is ``False``).
 
 **Arguments** (both creators): ``scenario`` (``"paper"``, ``"random"`` — a new
 random scenario at every reset from :func:`dnmpc_gym.scenarios.random` with
 ``random_kwargs`` and a seed drawn from the env's RNG — a JSON path or a
 :class:`~dnmpc_gym.scenario.Scenario`), ``render_mode`` (parallel env),
 ``max_steps`` (alias ``max_cycles``; default ``duration / h``), ``substeps``
-(10), ``disturbance`` (``"paper"``, ``"ball"``, ``"zero"``, a callable ``w(x_i,
-t, agent)`` or a :class:`~dnmpc_gym.disturbances.Disturbance`; default the
-scenario's), ``terminate_on`` (``"any"``, ``None``/``"none"`` or spec names),
+(10), ``disturbance`` (``"paper"``, ``"ball"``, ``"zero"``, ``"worst_case"``,
+``"adversarial:<mode>"`` (:data:`~dnmpc_gym.disturbances.ADVERSARIAL_MODES`),
+a callable ``w(x_i, t, agent)`` or a
+:class:`~dnmpc_gym.disturbances.Disturbance`; default the scenario's), ``terminate_on`` (``"any"``, ``None``/``"none"`` or spec names),
 ``violation_penalty`` (100), ``accelerator`` (``"numba"``, the default, or
 ``"numpy"``, the bit-identical reference), ``normalize_actions`` (False).
 

@@ -1,0 +1,295 @@
+"""Safety under worst-case disturbances, checked in continuous time by an independent dense check.
+
+Usage::
+
+    python bench/safety_worst_case.py --quick                  # paper + 2 random scenarios, 40 steps
+    python bench/safety_worst_case.py                          # paper + 50 random scenarios, full episodes
+    python bench/safety_worst_case.py --out results/safety_worst_case.json --overwrite
+
+For every scenario, every policy and every worst-case disturbance model
+(``dnmpc_gym.disturbances.ADVERSARIAL_MODES``: ``worst_case``,
+``adversarial:toward_agents``, ``toward_obstacles``, ``toward_boundary``,
+``away_from_neighbours``, and for the unicycle ``lateral`` and ``rotation``)
+at the scenario's own bound ``w~_i``, one episode of ``navigation_v0`` with
+``terminate_on=None`` (violations are counted, they do not end the episode):
+
+* ``dnmpc``: ``DNMPC(scenario, disturbance=<model>)`` (tightened with the
+  model's norm bound);
+* ``dnmpc+filter``: the DNMPC's actions and plans through ``SafetyFilterWrapper``;
+* ``random+filter``: ``env.action_space(agent).sample()`` through the filter;
+* ``adversarial+filter``: each agent proposes the full-norm input that drives
+  it into its nearest constraint (the ``worst_case`` direction of
+  :class:`~dnmpc_gym.disturbances.Adversarial`; the unicycle turns toward it
+  and drives forward or in reverse), through the filter.
+
+Scenarios: ``scenarios.paper()`` and ``scenarios.random(N, L, seed)`` for seeds
+0 .. ``--random`` - 1 with ``N = 3 + seed % 6`` (3 to 8), ``L = 1 + seed % 4``,
+the unicycle for even seeds and the 2-D single integrator for odd ones.
+
+**Violations are counted at continuous-time resolution by a check independent
+of the env's own checker**: every control period is rebuilt from the
+engine's sub-step states, input and disturbances (``engine.geo``), each sub-step sampled at ``--points`` (default 100) times
+of the model's exact closed-form motion (``Dynamics.substep_position``: 1,000
+points per period with 10 sub-steps) plus the RK4 states, and the clearances
+evaluated with ``ConstraintSet.clearances``. A violation is one (agent, spec,
+period) with a clearance ``<= 0``; the env's own count is reported beside it.
+
+Also the drift case: an agent starts 1 m from an obstacle, ``adversarial:
+toward_obstacles`` pushes it there at ``w~ = 0.1``, the default filter, with
+standing (zero) proposals, random and adversarial proposals.
+
+Reported per (scenario set, policy, model): episodes, successes (all agents
+within the goal tolerance before the end), dense violations, env-reported
+violations, the smallest dense clearance, fallbacks (level 1 / level 2 of the
+DNMPC or the filter) and recoveries (steps with ``recovering`` in the infos,
+where the filter reports it; ``null`` where it does not exist). Prints a table,
+saves JSON (an existing output is refused unless ``--overwrite``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dnmpc_gym import AgentSpec, Obstacle, Scenario, Workspace, scenarios
+from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.controllers import DNMPC
+from dnmpc_gym.disturbances import ADVERSARIAL_MODES, Adversarial
+from dnmpc_gym.envs import navigation_v0
+from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
+from dnmpc_gym.jsonutil import jsonable
+
+SPECS = [s.value for s in SAFETY_SPECS]
+POLICIES = ("dnmpc", "dnmpc+filter", "random+filter", "adversarial+filter")
+MODELS = tuple("worst_case" if m == "worst_case" else f"adversarial:{m}" for m in ADVERSARIAL_MODES)
+
+
+# -- the independent dense check ----------------------------------------------------------
+def last_period(env: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(start state, input, sub-step states, disturbances) of the period the env just stepped (its engine's
+    record of copy 0: ``geo.trajectory``, ``geo.inputs``, ``geo.disturbances``)."""
+    g = env.unwrapped.engine.geo
+    traj = g.trajectory[0]
+    return traj[0].copy(), g.inputs[0].copy(), traj[1:].copy(), g.disturbances[0].copy()
+
+
+def dense_period_clearances(sim: Any, constraints: Any, period: tuple, points: int) -> np.ndarray:
+    """``(4, N)`` smallest clearance per spec over one period, from ``points`` samples per sub-step
+    of each agent's exact motion (``Dynamics.substep_position``) and the RK4 states."""
+    x0, u, traj, ws = period
+    S = traj.shape[0]
+    starts = np.concatenate([x0[None], traj[:-1]])  # (S, sum n_x)
+    taus = np.linspace(0.0, sim.dt, points + 1)
+    N = sim.n_agents
+    n = sim.pos_dim
+    P = np.empty((S, points + 1, N, n))
+    for i, dyn in enumerate(sim.dyn):
+        xs = starts[:, sim.offsets[i] : sim.offsets[i + 1]]
+        wi = ws[:, sim.offsets[i] : sim.offsets[i + 1]]
+        ui = u[sim.uoffsets[i] : sim.uoffsets[i + 1]]
+        P[:, :, i] = dyn.substep_position(xs[:, None, :], ui, wi[:, None, :], taus[None, :])
+    pos = np.concatenate([P.reshape(-1, N, n), sim.positions_of(traj), sim.positions_of(x0[None])])
+    cl = constraints.clearances(pos)
+    return np.stack([cl[s][0].min(axis=0) for s in SAFETY_SPECS])
+
+
+# -- policies --------------------------------------------------------------------------------
+def adversarial_actions(env: Any, pusher: Adversarial) -> dict[str, np.ndarray]:
+    """Full-norm inputs that drive each agent into its nearest constraint."""
+    base = env.unwrapped
+    sc = base.scenario
+    x = np.stack(base.sim.split(base.x))
+    _, direction = pusher.directions(x)
+    out = {}
+    for i, a in enumerate(sc.agents):
+        ub = a.input_bound
+        if a.dynamics.angle_indices:  # unicycle: turn toward the direction, drive forward or in reverse
+            err = math.atan2(direction[i, 1], direction[i, 0]) - x[i, 2]
+            err = (err + math.pi) % (2 * math.pi) - math.pi
+            sign = 1.0
+            if abs(err) > math.pi / 2:
+                sign = -1.0
+                err = (err + 2 * math.pi) % (2 * math.pi) - math.pi - math.copysign(math.pi, err)
+            out[a.name] = ub * np.array([sign * math.cos(err), math.sin(err)]) * (1 - 1e-9)
+        else:
+            out[a.name] = ub * direction[i] * (1 - 1e-9)
+    return {k: v for k, v in out.items() if k in env.agents}
+
+
+def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int | None, points: int) -> dict[str, Any]:
+    base = navigation_v0.parallel_env(scenario=sc, disturbance=model, terminate_on=None, max_steps=max_steps)
+    env = SafetyFilterWrapper(base) if policy.endswith("+filter") else base
+    env.reset(seed=seed)
+    ctrl = DNMPC(sc, disturbance=model) if policy.startswith("dnmpc") else None
+    pusher = Adversarial("worst_case")
+    pusher.bind(sc)
+    names = list(base.possible_agents)
+    dense_viol = dict.fromkeys(SPECS, 0)
+    env_viol = dict.fromkeys(SPECS, 0)
+    min_clear = dict.fromkeys(SPECS, math.inf)
+    recovering = 0
+    recovering_reported = False
+    steps = 0
+    success = False
+    cs = base.constraints
+    t0 = time.perf_counter()
+    while env.agents:
+        if ctrl is not None:
+            actions = ctrl.act(base.state(), base.t)
+            if policy == "dnmpc+filter":
+                env.proposed_plans = {a: p.inputs for a, p in zip(names, ctrl.plans, strict=True) if p is not None}
+        elif policy == "random+filter":
+            actions = {a: env.action_space(a).sample() for a in env.agents}
+        elif policy == "adversarial+filter":
+            actions = adversarial_actions(env, pusher)
+        elif policy == "standing+filter":
+            actions = {a: np.zeros(env.action_space(a).shape) for a in env.agents}
+        else:
+            raise ValueError(f"unknown policy {policy!r}")
+        _, _, _, _, infos = env.step(actions)
+        steps += 1
+        dense = dense_period_clearances(base.sim, cs, last_period(base), points)
+        for k, s in enumerate(SPECS):
+            dense_viol[s] += int(np.sum(dense[k] <= 0.0))
+            min_clear[s] = min(min_clear[s], float(dense[k].min()))
+        for a in names:
+            info = infos.get(a, {})
+            for v in info.get("violations", []):
+                env_viol[v["spec"]] += 1
+            sf = info.get("safety_filter", {})
+            if "recovering" in sf or "recovering" in info:
+                recovering_reported = True
+                recovering += int(bool(sf.get("recovering", info.get("recovering", False))))
+        success = all(infos[a]["success"] for a in infos) if infos else success
+    wall = time.perf_counter() - t0
+    if policy.endswith("+filter"):
+        st = env.episode_stats()
+        fallbacks = [st["fallbacks"]["level_1"], st["fallbacks"]["level_2"]]
+    else:
+        fallbacks = [ctrl.fallbacks.get(1, 0), ctrl.fallbacks.get(2, 0)]
+    return {
+        "scenario": sc.name, "n_agents": sc.n_agents, "dynamics": sc.agents[0].dynamics.name, "policy": policy,
+        "disturbance": model, "seed": seed, "steps": steps, "success": bool(success),
+        "dense_violations": dense_viol, "env_violations": env_viol, "min_clearance": min_clear,
+        "fallbacks": fallbacks, "recovering": recovering if recovering_reported else None, "wall_s": wall,
+    }
+
+
+def drift_scenario() -> Scenario:
+    """agent_0 starts 1 m clear of an obstacle (centres 2.5 m apart), its goal behind it; its neighbour agent_1
+    1.5 m behind it."""
+    agents = [
+        AgentSpec(name="agent_0", start=[-2.5, 0.0, 0.0], goal=[-6.0, 0.0, 0.0], radius=0.5, sensing_range=2.0,
+                  input_bound=5.0, disturbance_bound=0.1, dynamics="unicycle", Q=1.0, R=0.01),
+        AgentSpec(name="agent_1", start=[-4.0, 0.0, 0.0], goal=[-7.5, 0.0, 0.0], radius=0.5, sensing_range=2.0,
+                  input_bound=5.0, disturbance_bound=0.1, dynamics="unicycle", Q=1.0, R=0.01),
+    ]
+    return Scenario(agents=agents, obstacles=[Obstacle([0.0, 0.0], 1.0)], workspace=Workspace([-3.0, 0.0], 10.0),
+                    neighbours={"agent_0": ["agent_1"], "agent_1": ["agent_0"]}, duration=10.0, name="drift")
+
+
+def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    groups: dict[tuple, list[dict[str, Any]]] = {}
+    for r in rows:
+        key = ("paper" if r["scenario"] == "paper" else ("drift" if r["scenario"] == "drift" else "random"),
+               r["policy"], r["disturbance"])
+        groups.setdefault(key, []).append(r)
+    out = []
+    for (sset, pol, model), rs in groups.items():
+        rec = [r["recovering"] for r in rs if r["recovering"] is not None]
+        out.append({
+            "set": sset, "policy": pol, "disturbance": model, "episodes": len(rs),
+            "successes": sum(r["success"] for r in rs),
+            "dense_violations": sum(sum(r["dense_violations"].values()) for r in rs),
+            "dense_violations_per_spec": {s: sum(r["dense_violations"][s] for r in rs) for s in SPECS},
+            "episodes_with_violation": sum(sum(r["dense_violations"].values()) > 0 for r in rs),
+            "env_violations": sum(sum(r["env_violations"].values()) for r in rs),
+            "min_clearance_m": min(min(r["min_clearance"].values()) for r in rs),
+            "fallback_level_1": sum(r["fallbacks"][0] for r in rs),
+            "fallback_level_2": sum(r["fallbacks"][1] for r in rs),
+            "recovering_steps": sum(rec) if rec else None,
+        })
+    return out
+
+
+def print_table(summary: list[dict[str, Any]]) -> None:
+    hdr = (f"{'set':7} {'policy':19} {'disturbance':34} {'ep':>3} {'succ':>4} {'viol':>5} {'ep_v':>4} "
+           f"{'env_v':>5} {'min clear m':>11} {'fb1':>4} {'fb2':>4} {'recov':>5}")
+    print(hdr)
+    print("-" * len(hdr))
+    for s in summary:
+        rec = "n/a" if s["recovering_steps"] is None else str(s["recovering_steps"])
+        print(f"{s['set']:7} {s['policy']:19} {s['disturbance']:34} {s['episodes']:>3} {s['successes']:>4} "
+              f"{s['dense_violations']:>5} {s['episodes_with_violation']:>4} {s['env_violations']:>5} "
+              f"{s['min_clearance_m']:>11.4f} {s['fallback_level_1']:>4} {s['fallback_level_2']:>4} {rec:>5}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="paper + 2 random scenarios, 40 steps per episode")
+    ap.add_argument("--random", type=int, default=None, help="number of random scenarios (default 50; quick 2)")
+    ap.add_argument("--max-steps", type=int, default=None, help="steps per episode (default: the scenario's)")
+    ap.add_argument("--points", type=int, default=100, help="dense samples per sub-step (default 100)")
+    ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
+    ap.add_argument("--models", nargs="*", default=list(MODELS), choices=list(MODELS))
+    ap.add_argument("--no-drift", action="store_true", help="skip the drift case")
+    ap.add_argument("--out", default="results/safety_worst_case.json")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    args = ap.parse_args()
+    n_random = args.random if args.random is not None else (2 if args.quick else 50)
+    max_steps = args.max_steps if args.max_steps is not None else (40 if args.quick else None)
+    if n_random < 0 or (max_steps is not None and max_steps < 1) or args.points < 1:
+        ap.error(f"--random must be >= 0, --max-steps >= 1 and --points >= 1 (got {n_random}, {max_steps}, "
+                 f"{args.points})")
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        ap.error(f"{out} exists; pass --overwrite to replace it or choose another --out")
+
+    cases: list[tuple[Scenario, int]] = [(scenarios.paper(), 0)]
+    for seed in range(n_random):
+        n, L = 3 + seed % 6, 1 + seed % 4
+        dyn = "unicycle" if seed % 2 == 0 else "single_integrator"
+        cases.append((scenarios.random(n, L, seed, dynamics=dyn), seed))
+    rows = []
+    t0 = time.perf_counter()
+    for sc, seed in cases:
+        for model in args.models:
+            try:
+                Adversarial(model.split(":")[-1]).bind(sc)
+            except ValueError as exc:  # heading modes on the single integrator
+                print(f"skip {sc.name} {model}: {exc}")
+                continue
+            for pol in args.policies:
+                r = run_episode(sc, pol, model, seed, max_steps, args.points)
+                rows.append(r)
+                print(f"{sc.name:24} {pol:19} {model:34} steps {r['steps']:3d} success {r['success']!s:5} "
+                      f"dense violations {sum(r['dense_violations'].values()):3d} (env {sum(r['env_violations'].values())})"
+                      f" min clearance {min(r['min_clearance'].values()):+.4f} m fallbacks {r['fallbacks']}"
+                      f" {r['wall_s']:.1f} s", flush=True)
+    if not args.no_drift:
+        sc = drift_scenario()
+        for pol in ("standing+filter", "random+filter", "adversarial+filter"):
+            r = run_episode(sc, pol, "adversarial:toward_obstacles", 0, max_steps or 100, args.points)
+            rows.append(r)
+            print(f"drift {pol:19} dense violations {sum(r['dense_violations'].values())} "
+                  f"min clearance {min(r['min_clearance'].values()):+.4f} m fallbacks {r['fallbacks']}", flush=True)
+    summary = summarise(rows)
+    print()
+    print_table(summary)
+    total = sum(s["dense_violations"] for s in summary)
+    print(f"\n{len(rows)} episodes, {total} dense violations in total, {time.perf_counter() - t0:.0f} s")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not args.overwrite:  # appeared while running
+        raise SystemExit(f"{out} appeared while running; not overwritten (pass --overwrite)")
+    out.write_text(json.dumps(jsonable({"args": vars(args), "summary": summary, "episodes": rows}), indent=2))
+    print(f"saved {out}")
+
+
+if __name__ == "__main__":
+    main()
