@@ -40,7 +40,7 @@ standing (zero) proposals, random and adversarial proposals.
 
 Reported per (scenario set, policy, model): episodes, successes (all agents
 within the goal tolerance before the end), dense violations, env-reported
-violations, the smallest dense clearance, fallbacks (level 1 / level 2 of the
+violations (``infos[agent]["violated"]``, the env's own continuous-time check), the smallest dense clearance, fallbacks (level 1 / level 2 of the
 DNMPC or the filter) and recoveries (steps with ``recovering`` in the infos,
 where the filter reports it; ``null`` where it does not exist). Prints a table,
 saves JSON (an existing output is refused unless ``--overwrite``).
@@ -160,8 +160,8 @@ def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int
             min_clear[s] = min(min_clear[s], float(dense[k].min()))
         for a in names:
             info = infos.get(a, {})
-            for v in info.get("violations", []):
-                env_viol[v["spec"]] += 1
+            for k, s in enumerate(SPECS):
+                env_viol[s] += int(bool(info["violated"][k])) if "violated" in info else 0
             sf = info.get("safety_filter", {})
             if "recovering" in sf or "recovering" in info:
                 recovering_reported = True

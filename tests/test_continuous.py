@@ -293,3 +293,53 @@ def test_bad_arguments_are_named():
         ch.period(X, u, W[:5], 0.01)
     with pytest.raises(ValueError, match="tol"):
         period_clearances(X, u, W, 0.01, ch.model, ch.layout, tol=0.0)
+
+
+# -- through the env ------------------------------------------------------------------------
+ACCELERATORS = BACKENDS
+
+
+@pytest.mark.parametrize("accelerator", ACCELERATORS)
+def test_env_reports_the_head_on_violation_between_substeps(accelerator):
+    from dnmpc_gym.envs import navigation_v0
+
+    sc, _, _, _, b = _head_on()
+    env = navigation_v0.parallel_env(scenario=sc, disturbance="zero", accelerator=accelerator)
+    env.reset(seed=0)
+    _, _, term, _, infos = env.step({"agent_0": np.array([15.0, 0.0]), "agent_1": np.array([15.0, 0.0])})
+    assert env.engine.continuous_time
+    for me, other in (("agent_0", "agent_1"), ("agent_1", "agent_0")):
+        assert infos[me]["clearance"][0] == pytest.approx(b - 1, abs=TOLERANCE)  # -11.2 mm, not +0.1 mm
+        assert infos[me]["violated"][0] and infos[me]["cost"] == 1.0
+        assert infos[me]["violation_time"][0] == pytest.approx((1.65 - math.sqrt(1 - b * b)) / 30.0, abs=1e-8)
+        (v,) = env.last_violations[me]
+        assert (v["spec"], v["other"]) == ("agents", other)
+        assert v["clearance"] == pytest.approx(b - 1, abs=TOLERANCE)
+    assert all(term.values())
+
+
+@settings(max_examples=8, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(st.sampled_from(["unicycle", "si2", "si3"]), st.integers(0, 10_000), st.sampled_from(ACCELERATORS))
+def test_env_clearance_matches_dense_independent_integration(kind, seed, accelerator):
+    from dnmpc_gym import scenarios
+    from dnmpc_gym.envs import navigation_v0
+
+    dim = 3 if kind == "si3" else 2
+    dyn_name = "unicycle" if kind == "unicycle" else "single_integrator"
+    sc = scenarios.random(3, 2, seed, dim=dim, dynamics=dyn_name, disturbance_bound=0.5, input_bound=15.0)
+    env = navigation_v0.parallel_env(scenario=sc, disturbance="ball", terminate_on=None, accelerator=accelerator)
+    env.reset(seed=seed)
+    dyn = sc.agents[0].dynamics
+    lay = ColumnLayout.from_constraints(sc.constraint_set())
+    N, nx = sc.n_agents, dyn.state_dim
+    for _ in range(2):
+        _, _, _, _, infos = env.step({a: env.action_space(a).sample() for a in env.agents})
+        g = env.engine.geo
+        X = g.trajectory[0].reshape(-1, N, nx)
+        u = g.inputs[0].reshape(N, -1)
+        W = g.disturbances[0].reshape(-1, N, nx)
+        ref, _ = _dense_reference(dyn, X, u, W, g.dt, lay)
+        got = np.stack([infos[a]["clearance"] for a in env.possible_agents], axis=1)  # (4, N)
+        finite = np.isfinite(ref)
+        assert np.array_equal(np.isfinite(got), finite)
+        np.testing.assert_allclose(got[finite], ref[finite], atol=TOLERANCE + 1e-9, rtol=0)

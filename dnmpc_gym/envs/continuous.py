@@ -87,7 +87,7 @@ __all__ = [
     "PeriodClearances",
     "ColumnLayout",
     "ContinuousChecker",
-    "batch_clearances",
+    "BatchChecker",
     "column_blocks",
     "HAVE_NUMBA",
 ]
@@ -280,20 +280,6 @@ def _pair_accel(model, inputs, dists, s, i, src, N):
     return A
 
 
-def _screen(model, n, N, states, P1, inputs, dists, fixed, dt, s, i, src, sgn, off, wk):
-    """The chord bound of one (sub-step, agent, column) over the whole sub-step (rows 3, 4 of ``wk``)."""
-    for k in range(n):
-        if src < N:
-            wk[3, k] = states[s, i, k] - states[s, src, k]
-            wk[4, k] = P1[s, i, k] - P1[s, src, k]
-        else:
-            wk[3, k] = states[s, i, k] - fixed[k, src - N]
-            wk[4, k] = P1[s, i, k] - fixed[k, src - N]
-    A = _pair_accel(model, inputs, dists, s, i, src, N)
-    lb, lam = _chord_lower(wk, 3, 4, n, sgn, off, dt * dt * 0.5 * A)
-    return lb
-
-
 def _push(stk_t, stk_r, top, a, b, wk, row_a, row_b, n):
     stk_t[top, 0] = a
     stk_t[top, 1] = b
@@ -448,11 +434,78 @@ def _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source
                 who_first[b, i] = -1
 
 
-def _closed_form_ends(model, n, states, inputs, dists, dt, P1):
-    """``P1[s, i]``: exact position of agent ``i`` at the end of sub-step ``s`` ``(S, N, n)``."""
-    for s in range(P1.shape[0]):
-        for i in range(P1.shape[1]):
+def _column(model, n, N, states, inputs, dists, fixed, dt, i, src, sg, off, tol, U, tU, vpair, P1, P1done, vals,
+            stk_t, stk_r, wk):
+    """One (agent, column) over the period, merged into the running minimum ``U`` of its (agent, spec).
+
+    ``vals[0]`` holds the column's clearance at the period's start. Adds the
+    RK4 states ``x_1 .. x_S``, then screens every sub-step: skipped if its
+    start value minus ``vpair * dt`` (the speed bound) or the chord bound
+    cannot go below ``U - tol``, refined otherwise. ``P1`` ``(S, N, n)`` holds
+    the closed-form sub-step end positions, computed on demand (``P1done``).
+    Returns ``(U, tU, improved)``.
+    """
+    S = dists.shape[0]
+    improved = False
+    for s in range(1, S + 1):
+        acc = 0.0
+        for k in range(n):
+            qk = states[s, src, k] if src < N else fixed[k, src - N]
+            d = states[s, i, k] - qk
+            if k == 0:
+                acc = d * d
+            else:
+                acc = acc + d * d
+        v = sg * math.sqrt(acc) + off
+        vals[s] = v
+        if v < U:
+            U = v
+            tU = s * dt
+            improved = True
+    for s in range(S):
+        if vals[s] - vpair * dt >= U - tol:
+            continue
+        if not P1done[s, i]:
             _position(model, n, states, inputs, dists, s, i, dt, P1[s], i)
+            P1done[s, i] = True
+        if src < N and not P1done[s, src]:
+            _position(model, n, states, inputs, dists, s, src, dt, P1[s], src)
+            P1done[s, src] = True
+        for k in range(n):
+            if src < N:
+                wk[3, k] = states[s, i, k] - states[s, src, k]
+                wk[4, k] = P1[s, i, k] - P1[s, src, k]
+            else:
+                wk[3, k] = states[s, i, k] - fixed[k, src - N]
+                wk[4, k] = P1[s, i, k] - fixed[k, src - N]
+        A = _pair_accel(model, inputs, dists, s, i, src, N)
+        lb, lam = _chord_lower(wk, 3, 4, n, sg, off, dt * dt * 0.5 * A)
+        if lb < U - tol:
+            U, tU, imp = _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sg, off, tol, U, tU,
+                                 stk_t, stk_r, wk)
+            if imp:
+                improved = True
+    return U, tU, improved
+
+
+def _start_values(n, N, states, fixed, offset, sign, source, V0):
+    """``V0[i, c]``: every column's clearance at the period's start (``+inf`` where inactive)."""
+    for i in range(N):
+        for c in range(offset.shape[1]):
+            off = offset[i, c]
+            if off == math.inf:
+                V0[i, c] = math.inf
+                continue
+            src = source[c]
+            acc = 0.0
+            for k in range(n):
+                qk = states[0, src, k] if src < N else fixed[k, src - N]
+                d = states[0, i, k] - qk
+                if k == 0:
+                    acc = d * d
+                else:
+                    acc = acc + d * d
+            V0[i, c] = sign[c] * math.sqrt(acc) + off
 
 
 def _period_loop(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol):
@@ -464,41 +517,21 @@ def _period_loop(model, states, inputs, dists, dt, fixed, offset, sign, source, 
     clear = np.full((4, N), np.inf)
     tmin = np.full((4, N), -1.0)
     who = np.full((4, N), -1, dtype=np.int64)
-    # Sample points: the RK4 states x_0 .. x_S; cstart: each column's minimum over the sub-step starts.
-    cstart = np.full((N, M), math.inf)
+    V0 = np.empty((N, M))
+    _start_values(n, N, states, fixed, offset, sign, source, V0)
     for i in range(N):
         for c in range(M):
-            off = offset[i, c]
-            if off == math.inf:
-                continue
-            src = source[c]
-            sg = sign[c]
             b = block[c]
-            cmin = math.inf
-            carg = 0
-            for s in range(S + 1):
-                acc = 0.0
-                for k in range(n):
-                    qk = states[s, src, k] if src < N else fixed[k, src - N]
-                    d = states[s, i, k] - qk
-                    if k == 0:
-                        acc = d * d
-                    else:
-                        acc = acc + d * d
-                v = sg * math.sqrt(acc) + off
-                if v < cmin:
-                    cmin = v
-                    carg = s
-                if s == S - 1:
-                    cstart[i, c] = cmin
-            if cmin < clear[b, i]:
-                clear[b, i] = cmin
-                tmin[b, i] = carg * dt
+            if V0[i, c] < clear[b, i]:
+                clear[b, i] = V0[i, c]
+                tmin[b, i] = 0.0
                 who[b, i] = party[c]
     vmax = np.empty(N)
     _speed_bounds(model, n, inputs, dists, vmax)
+    h = S * dt
     P1 = np.empty((S, N, n))
-    _closed_form_ends(model, n, states, inputs, dists, dt, P1)
+    P1done = np.zeros((S, N), dtype=np.bool_)
+    vals = np.empty(S + 1)
     cap = 2 * _MAX_DEPTH + 4
     stk_t = np.empty((cap, 2))
     stk_r = np.empty((cap, 2, n))
@@ -510,30 +543,16 @@ def _period_loop(model, states, inputs, dists, dt, fixed, offset, sign, source, 
                 continue
             src = source[c]
             b = block[c]
-            sg = sign[c]
-            coarse = cstart[i, c] - (vmax[i] + vmax[src] if src < N else vmax[i]) * dt
-            for s in range(S):
-                if coarse >= clear[b, i] - tol:  # no sub-step of this column can lower the minimum
-                    break
-                # _screen written out (a call with array arguments costs more than the bound)
-                A = abs(inputs[i, 0]) * abs(inputs[i, 1] + dists[s, i, 2]) if model[i] == 1 else 0.0
-                if src < N:
-                    A = A + (abs(inputs[src, 0]) * abs(inputs[src, 1] + dists[s, src, 2]) if model[src] == 1 else 0.0)
-                for k in range(n):
-                    if src < N:
-                        wk[3, k] = states[s, i, k] - states[s, src, k]
-                        wk[4, k] = P1[s, i, k] - P1[s, src, k]
-                    else:
-                        wk[3, k] = states[s, i, k] - fixed[k, src - N]
-                        wk[4, k] = P1[s, i, k] - fixed[k, src - N]
-                lb, lam = _chord_lower(wk, 3, 4, n, sg, off, dt * dt * 0.5 * A)
-                if lb < clear[b, i] - tol:
-                    u_new, t_new, improved = _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sg,
-                                                     off, tol, clear[b, i], tmin[b, i], stk_t, stk_r, wk)
-                    if improved:
-                        clear[b, i] = u_new
-                        tmin[b, i] = t_new
-                        who[b, i] = party[c]
+            vpair = vmax[i] + vmax[src] if src < N else vmax[i]
+            if V0[i, c] - vpair * h >= clear[b, i] - tol:  # the whole period cannot lower the minimum
+                continue
+            vals[0] = V0[i, c]
+            u_new, t_new, improved = _column(model, n, N, states, inputs, dists, fixed, dt, i, src, sign[c], off, tol,
+                                             clear[b, i], tmin[b, i], vpair, P1, P1done, vals, stk_t, stk_r, wk)
+            if improved:
+                clear[b, i] = u_new
+                tmin[b, i] = t_new
+                who[b, i] = party[c]
     t_first = np.full((4, N), -1.0)
     who_first = np.full((4, N), -1, dtype=np.int64)
     _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source, offset, starts, ends, party, clear,
@@ -542,36 +561,22 @@ def _period_loop(model, states, inputs, dists, dt, fixed, offset, sign, source, 
 
 
 def _period_numpy(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol):
-    """The reference path: vectorised screening, the scalar refinement as plain Python."""
+    """The reference path: the start values and the period bound vectorised, the rest as plain Python
+    (the same scalar functions as the fast path, so the results are bit-identical)."""
     S = dists.shape[0]
     N = states.shape[1]
     n = fixed.shape[0]
     M = offset.shape[1]
-    P0 = states[:, :, :n]  # (S + 1, N, n)
     agent_cols = source < N
-    fixed_T = fixed.T  # (L + 1, n)
-
-    def rel(P):  # positions (K, N, n) -> relative positions p_i - q_c (K, N, M, n)
-        Q = np.empty((P.shape[0], M, n))
-        Q[:, agent_cols] = P[:, source[agent_cols]]
-        Q[:, ~agent_cols] = fixed_T[source[~agent_cols] - N]
-        return P[:, :, None, :] - Q[:, None, :, :]
-
-    def norm(R):  # same order of operations as _norm
-        acc = R[..., 0] * R[..., 0]
-        for k in range(1, n):
-            acc = acc + R[..., k] * R[..., k]
-        return np.sqrt(acc)
-
-    active = np.isfinite(offset)  # (N, M)
-    V = sign * norm(rel(P0)) + offset  # (S + 1, N, M), +inf where inactive
-    colmin = V.min(axis=0)  # (N, M)
-    colarg = V.argmin(axis=0)
-    vmax = np.empty(N)
-    _speed_bounds(model, n, inputs, dists, vmax)
-    vcol = np.broadcast_to(vmax[:, None], (N, M)).copy()
-    vcol[:, agent_cols] = vmax[:, None] + vmax[source[agent_cols]][None, :]
-    coarse = V[:S].min(axis=0) - vcol * dt  # (N, M), the fast path's per-column bound
+    P0 = states[0, :, :n]  # (N, n)
+    Q = np.empty((M, n))
+    Q[agent_cols] = P0[source[agent_cols]]
+    Q[~agent_cols] = fixed.T[source[~agent_cols] - N]
+    R = P0[:, None, :] - Q[None, :, :]  # (N, M, n)
+    acc = R[..., 0] * R[..., 0]
+    for k in range(1, n):
+        acc = acc + R[..., k] * R[..., k]
+    V0 = sign * np.sqrt(acc) + offset  # (N, M), +inf where inactive
     clear = np.full((4, N), np.inf)
     tmin = np.full((4, N), -1.0)
     who = np.full((4, N), -1, dtype=np.int64)
@@ -579,53 +584,34 @@ def _period_numpy(model, states, inputs, dists, dt, fixed, offset, sign, source,
     for b in range(4):
         lo, hi = int(starts[b]), int(ends[b])
         if hi > lo:
-            blk = colmin[:, lo:hi]
-            arg = blk.argmin(axis=1)
-            val = blk[rows, arg]
+            arg = V0[:, lo:hi].argmin(axis=1)
+            val = V0[rows, lo + arg]
             ok = val < np.inf
             clear[b] = val
-            tmin[b] = np.where(ok, colarg[rows, lo + arg] * dt, -1.0)
+            tmin[b] = np.where(ok, 0.0, -1.0)
             who[b] = np.where(ok, party[lo + arg], -1)
+    vmax = np.empty(N)
+    _speed_bounds(model, n, inputs, dists, vmax)
+    vcol = np.broadcast_to(vmax[:, None], (N, M)).copy()
+    vcol[:, agent_cols] = vmax[:, None] + vmax[source[agent_cols]][None, :]
+    h = S * dt
+    coarse = V0 - vcol * h
+    cand = np.isfinite(offset) & (coarse < clear[block].T - tol)  # with the initial minimum: a superset
     P1 = np.empty((S, N, n))
-    _closed_form_ends(model, n, states, inputs, dists, dt, P1)  # the scalar closed form, as on the fast path
-    # Screening: chord bounds for all (sub-step, agent, column) at once.
-    Acc = np.zeros((S, N))
-    uni = model == MODEL_UNICYCLE
-    if uni.any():
-        Acc[:, uni] = np.abs(inputs[uni, 0]) * np.abs(inputs[uni, 1] + dists[:, uni, 2])
-    Acol = np.broadcast_to(Acc[:, :, None], (S, N, M)).copy()
-    Acol[:, :, agent_cols] += Acc[:, source[agent_cols]][:, None, :]
-    e = dt * dt / 8.0 * Acol
-    Ra = rel(P0[:S])
-    Rb = rel(P1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        D = Rb - Ra
-        dd = norm(D) ** 2
-        rd = np.einsum("snmk,snmk->snm", Ra, D)
-        lam = np.clip(np.where(dd > 0, -rd / np.where(dd > 0, dd, 1.0), 0.0), 0.0, 1.0)
-        lb_out = (norm(Ra + lam[..., None] * D) - e) + offset
-        lb_in = -(np.maximum(norm(Ra), norm(Rb)) + e) + offset
-        lb = np.where(sign > 0, lb_out, lb_in)
-    # Prefilter with a little slack for rounding; the candidates are re-screened with the fast path's
-    # scalar arithmetic against the running minimum, so both paths refine the same triples in the same order.
-    thr = clear[block].T[None, :, :]  # (1, N, M)
-    cand = active[None] & (lb < thr - tol + 1e-9 * (1.0 + np.abs(thr))) & (coarse < thr[0] - tol)[None]
-    ii, cc, ss = np.nonzero(cand.transpose(1, 2, 0))  # order: agent, column, sub-step
+    P1done = np.zeros((S, N), dtype=bool)
+    vals = np.empty(S + 1)
     cap = 2 * _MAX_DEPTH + 4
     stk_t = np.empty((cap, 2))
     stk_r = np.empty((cap, 2, n))
     wk = np.empty((5, n))
-    for i, c, s in zip(ii.tolist(), cc.tolist(), ss.tolist(), strict=True):
+    for i, c in zip(*(a.tolist() for a in np.nonzero(cand)), strict=True):  # order: agent, column
         b = int(block[c])
-        src = int(source[c])
-        sg = float(sign[c])
-        off = float(offset[i, c])
-        if coarse[i, c] >= clear[b, i] - tol:
+        if not coarse[i, c] < clear[b, i] - tol:  # the fast path's test with the running minimum
             continue
-        if not _screen(model, n, N, states, P1, inputs, dists, fixed, dt, s, i, src, sg, off, wk) < clear[b, i] - tol:
-            continue
-        u_new, t_new, improved = _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sg, off, tol,
-                                         float(clear[b, i]), float(tmin[b, i]), stk_t, stk_r, wk)
+        vals[0] = V0[i, c]
+        u_new, t_new, improved = _column(model, n, N, states, inputs, dists, fixed, dt, i, int(source[c]),
+                                         float(sign[c]), float(offset[i, c]), tol, float(clear[b, i]),
+                                         float(tmin[b, i]), float(vcol[i, c]), P1, P1done, vals, stk_t, stk_r, wk)
         if improved:
             clear[b, i] = u_new
             tmin[b, i] = t_new
@@ -647,14 +633,16 @@ def _jit(fn, inline: bool = False):  # pragma: no cover - depends on the environ
 
 
 def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
-                ttol, clear_o, tfirst_o, whofirst_o, whomin_o):
+                ttol, t0, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o):
     """The fast path for a batch of copies of a homogeneous team (numba).
 
     ``traj`` ``(J, S + 1, N nx)``, ``U`` ``(J, N nu)``, ``W`` ``(J, S, N nx)``
     for the copies ``idx`` ``(J,)``; ``targets`` ``(B, L + 1, n)`` and
     ``offset`` ``(B, N, M)`` per copy; results into rows ``idx`` of the
-    ``(B, 4, N)`` outputs. Copies with a non-finite entry are skipped
-    (their rows keep what the caller put there).
+    ``(B, 4, N)`` outputs, with ``vtime_o`` the absolute time of the first
+    violation (``t0[b]`` + the time in the period, ``inf`` where none) and
+    ``fsub_o`` its sub-step (1..S, -1 where none). Copies with a non-finite
+    entry are skipped (their rows keep what the caller put there).
     """
     N = offset.shape[1]
     S = W.shape[1]
@@ -684,13 +672,23 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
         tfirst_o[b] = t_first
         whofirst_o[b] = who_first
         whomin_o[b] = who
+        for q in range(4):
+            for i in range(N):
+                tf = t_first[q, i]
+                if tf >= 0.0:
+                    vtime_o[b, q, i] = t0[b] + tf
+                    k = int(math.floor(tf / dt)) + 1
+                    fsub_o[b, q, i] = k if k < S else S
+                else:
+                    vtime_o[b, q, i] = math.inf
+                    fsub_o[b, q, i] = -1
 
 
-_SCALARS = ("_sinc", "_position", "_accel_bound", "_speed_bounds", "_relative", "_norm", "_chord_lower", "_pair_accel", "_screen",
-            "_push", "_refine", "_first_time", "_violation_times", "_closed_form_ends")
+_SCALARS = ("_sinc", "_position", "_accel_bound", "_speed_bounds", "_relative", "_norm", "_chord_lower", "_pair_accel",
+            "_push", "_refine", "_first_time", "_violation_times", "_column", "_start_values")
 #: small helpers inlined into their callers on the fast path (a call with array arguments costs more than they do)
 _INLINE = frozenset(("_sinc", "_position", "_accel_bound", "_relative", "_norm", "_chord_lower", "_pair_accel",
-                     "_screen", "_push"))
+                     "_push", "_column", "_start_values", "_speed_bounds"))
 _FAST = None
 
 
@@ -717,60 +715,103 @@ def _fast():
 _FAST_BATCH: list = []
 
 
-def batch_clearances(idx: np.ndarray, traj: np.ndarray, U: np.ndarray, W: np.ndarray, dt: float, model: np.ndarray,
-                     layout: Any, offset: np.ndarray, targets: np.ndarray, out: PeriodClearances,
-                     tol: float = TOLERANCE, backend: str = "numba", xo: np.ndarray | None = None,
-                     uo: np.ndarray | None = None) -> None:
-    """:func:`period_clearances` for the copies ``idx`` of a batched engine (a homogeneous team).
+class BatchChecker:
+    """The continuous-time check of a batched engine's copies (one team, each copy its own geometry).
 
     Args:
-        idx: ``(J,)`` copy indices; ``traj`` ``(J, S + 1, N n_x)``, ``U`` ``(J, N m)``,
-            ``W`` ``(J, S, N n_x)``: the flat per-copy arrays of those copies.
-        model: ``(N,)`` model codes; ``layout``: the team's
-            :class:`~dnmpc_gym.constraints.ClearanceLayout` (signs, sources,
-            blocks, parties); ``offset`` ``(B, N, M)`` and ``targets``
-            ``(B, L + 1, n)``: every copy's own geometry.
-        out: ``(B, 4, N)`` arrays, rows ``idx`` overwritten (copies with a
-            non-finite entry are left as they are).
-        xo, uo: ``(N + 1,)`` state and input offsets of the agents in the
-            flat arrays; when the agents' sizes differ the states are padded
-            per copy (a slower path).
+        dynamics: the agents' models (:class:`ContinuousTimeUnavailable` if one
+            has no closed form).
+        layout: the team's :class:`~dnmpc_gym.constraints.ClearanceLayout`
+            (signs, sources, spec blocks, parties; the per-copy offsets and
+            targets are given to :meth:`check`).
+        xo, uo: ``(N + 1,)`` offsets of the agents' states and inputs in the
+            flat arrays (agents of different sizes are padded per call).
+        backend: ``"numba"`` or ``"numpy"`` (bit-identical).
+        tol: clearance tolerance (m).
     """
-    N = offset.shape[1]
-    if xo is not None and uo is not None and (len(set(np.diff(xo).tolist())) > 1 or len(set(np.diff(uo).tolist())) > 1):
-        nxm, num = int(np.diff(xo).max()), int(np.diff(uo).max())
+
+    def __init__(self, dynamics: Sequence[Dynamics], layout: Any, xo: np.ndarray, uo: np.ndarray,
+                 backend: str = "numba", agent_names: Sequence[str] | None = None, tol: float = TOLERANCE) -> None:
+        if backend not in ("numpy", "numba"):
+            raise ValueError(f"backend must be 'numpy' or 'numba', got {backend!r}")
+        self.model = model_codes(dynamics, agent_names)
+        self.layout = layout
+        self.block = column_blocks(layout.starts, layout.ends)
+        self.xo = np.asarray(xo, dtype=np.int64)
+        self.uo = np.asarray(uo, dtype=np.int64)
+        self.N = len(dynamics)
+        self.padded = len(set(np.diff(self.xo).tolist())) > 1 or len(set(np.diff(self.uo).tolist())) > 1
+        self.nx = int(np.diff(self.xo).max())
+        self.nu = int(np.diff(self.uo).max())
+        self.backend = backend
+        self.tol = float(tol)
+        self._args = (self.model, self.nx, self.nu, None, None, np.ascontiguousarray(layout.sign, dtype=float),
+                      np.ascontiguousarray(layout.source, dtype=np.int64), self.block,
+                      np.ascontiguousarray(layout.starts, dtype=np.int64),
+                      np.ascontiguousarray(layout.ends, dtype=np.int64),
+                      np.ascontiguousarray(layout.party, dtype=np.int64), self.tol, TIME_TOLERANCE)
+        if backend == "numba":
+            _fast()
+
+    def _pad(self, traj: np.ndarray, U: np.ndarray, W: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        N, nxm, num = self.N, self.nx, self.nu
         J, S1 = traj.shape[:2]
         tp = np.zeros((J, S1, N * nxm))
         up = np.zeros((J, N * num))
         wp = np.zeros((J, S1 - 1, N * nxm))
         for i in range(N):
-            a, b = int(xo[i]), int(xo[i + 1])
+            a, b = int(self.xo[i]), int(self.xo[i + 1])
             tp[:, :, i * nxm : i * nxm + b - a] = traj[:, :, a:b]
             wp[:, :, i * nxm : i * nxm + b - a] = W[:, :, a:b]
-            c, d = int(uo[i]), int(uo[i + 1])
+            c, d = int(self.uo[i]), int(self.uo[i + 1])
             up[:, i * num : i * num + d - c] = U[:, c:d]
-        traj, U, W = tp, up, wp
-    nx = traj.shape[2] // N
-    nu = U.shape[1] // N
-    block = column_blocks(layout.starts, layout.ends)
-    if backend == "numba":
-        _fast()
-        _FAST_BATCH[0](np.ascontiguousarray(idx, dtype=np.int64), np.ascontiguousarray(traj), np.ascontiguousarray(U),
-                       np.ascontiguousarray(W), float(dt), model, nx, nu, targets, offset, layout.sign,
-                       layout.source, block, layout.starts, layout.ends, layout.party, float(tol), TIME_TOLERANCE,
-                       out.clearance, out.first_violation_time, out.first_violation_party, out.minimum_party)
-        return
-    S = W.shape[1]
-    for j, b in enumerate(np.asarray(idx).tolist()):
-        if not (np.isfinite(traj[j]).all() and np.isfinite(U[j]).all() and np.isfinite(W[j]).all()):
-            continue
-        lay_b = ColumnLayout.from_layout(layout, offset[b], targets[b])
-        r = period_clearances(traj[j].reshape(S + 1, N, nx), U[j].reshape(N, nu), W[j].reshape(S, N, nx), dt,
-                              model, lay_b, tol, "numpy")
-        out.clearance[b] = r.clearance
-        out.first_violation_time[b] = r.first_violation_time
-        out.first_violation_party[b] = r.first_violation_party
-        out.minimum_party[b] = r.minimum_party
+        return tp, up, wp
+
+    def check(self, idx: np.ndarray, traj: np.ndarray, U: np.ndarray, W: np.ndarray, dt: float, t0: np.ndarray,
+              offset: np.ndarray, targets: np.ndarray, clearance: np.ndarray, other: np.ndarray,
+              violation_time: np.ndarray, first_substep: np.ndarray) -> None:
+        """Decide the copies ``idx`` over their continuous period; write rows ``idx`` of the outputs.
+
+        Args:
+            idx: ``(J,)`` copy indices; ``traj`` ``(J, S + 1, sum n_x)``,
+                ``U`` ``(J, sum m)``, ``W`` ``(J, S, sum n_x)``: those copies'
+                sub-step states (row 0 the start), inputs and disturbances.
+            dt: sub-step (s); ``t0`` ``(B,)`` period start times (s).
+            offset ``(B, N, M)``, targets ``(B, L + 1, n)``: every copy's geometry.
+            clearance, other, violation_time, first_substep: ``(B, 4, N)``
+                outputs: the continuous minimum (m), the other party of the
+                first violation (-1 where none), its absolute time (s, ``inf``
+                where none) and sub-step (1..S, -1). Copies with a non-finite
+                entry are left as they are.
+        """
+        if self.padded:
+            traj, U, W = self._pad(traj, U, W)
+        B = clearance.shape[0]
+        N = self.N
+        tfirst = np.empty((B, 4, N))
+        whomin = np.empty((B, 4, N), dtype=np.int64)
+        a = self._args
+        if self.backend == "numba":
+            if not _FAST_BATCH:  # e.g. unpickled in a new process
+                _fast()
+            _FAST_BATCH[0](np.ascontiguousarray(idx, dtype=np.int64), np.ascontiguousarray(traj),
+                           np.ascontiguousarray(U), np.ascontiguousarray(W), float(dt), a[0], a[1], a[2], targets,
+                           offset, *a[5:], np.ascontiguousarray(t0, dtype=float), clearance, tfirst, other, whomin,
+                           violation_time, first_substep)
+            return
+        S = W.shape[1]
+        for j, b in enumerate(np.asarray(idx).tolist()):
+            if not (np.isfinite(traj[j]).all() and np.isfinite(U[j]).all() and np.isfinite(W[j]).all()):
+                continue
+            fixed = np.ascontiguousarray(targets[b].T)
+            clear, tf, who_first, _ = _period_numpy(a[0], traj[j].reshape(S + 1, N, self.nx),
+                                                    U[j].reshape(N, self.nu), W[j].reshape(S, N, self.nx), float(dt),
+                                                    fixed, offset[b], *a[5:])
+            clearance[b] = clear
+            other[b] = who_first
+            hit = tf >= 0.0
+            violation_time[b] = np.where(hit, t0[b] + tf, np.inf)
+            first_substep[b] = np.where(hit, np.minimum(np.floor(tf / dt).astype(np.int64) + 1, S), -1)
 
 
 # ---------------------------------------------------------------------------

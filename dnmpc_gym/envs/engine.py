@@ -47,12 +47,7 @@ from dnmpc_gym.envs._draws import draw_period, draw_substep
 from dnmpc_gym.envs._integrate import TeamLayout, rk4_numba, rk4_numpy
 from dnmpc_gym.envs._params import CopyParams, StepGeometry, scenario_params, shape_key
 from dnmpc_gym.envs._reference import post_numpy
-from dnmpc_gym.envs.continuous import (
-    ContinuousTimeUnavailable,
-    PeriodClearances,
-    batch_clearances,
-    model_codes,
-)
+from dnmpc_gym.envs.continuous import BatchChecker, ContinuousTimeUnavailable
 from dnmpc_gym.envs.observations import ObservationLayout
 from dnmpc_gym.scenario import Scenario
 
@@ -125,14 +120,14 @@ class Engine:
         self.nxt = nxt = int(self.team.xo[-1])
         self.nut = int(self.team.uo[-1])
         lay = scenario.constraint_set().layout()
-        self._layout = lay
         try:
-            self._cont_model: np.ndarray | None = model_codes(scenario.dynamics, scenario.agent_names)
+            self._continuous: BatchChecker | None = BatchChecker(
+                scenario.dynamics, lay, self.team.xo, self.team.uo, self.accelerator, scenario.agent_names)
         except ContinuousTimeUnavailable:
-            self._cont_model = None
+            self._continuous = None
         #: the specs are decided over the continuous period (False: at the sub-steps only, for a
         #: team with a model without closed-form sub-step motion).
-        self.continuous_time = self._cont_model is not None
+        self.continuous_time = self._continuous is not None
         n = scenario.position_dim
         cidx = (self.team.xo[:-1][:, None] + np.arange(n)).T.copy()
         self._team_args = (cidx, lay.sign, lay.source, lay.starts, lay.ends, lay.party)
@@ -158,8 +153,6 @@ class Engine:
             finite=np.ones(B, bool), trajectory=self.traj, disturbances=self.W, inputs=self.U, dt=self.dt,
         )
         self._F = np.zeros((B, N))
-        self._cont = PeriodClearances(self.geo.clearance, np.full((B, 4, N), -1.0), self.geo.other,
-                                      np.full((B, 4, N), -1, np.int64))
         self.disturbance.bind(scenario)
         self._bind()
 
@@ -273,8 +266,10 @@ class Engine:
         self.t = self.steps * self.h
         g.violation_time[...] = np.where(g.first_substep > 0, t0[:, None, None] + g.first_substep * self.dt,
                                          np.inf)
-        if self._cont_model is not None:
-            self._continuous_check(idx, t0)
+        if self._continuous is not None:  # the continuous period replaces the sub-step check's answers
+            pt = self.params
+            self._continuous.check(idx, self.traj, self.U, self.W, self.dt, t0, pt.offset, pt.targets, g.clearance,
+                                   g.other, g.violation_time, g.first_substep)
         bad = g.clearance <= 0.0  # (B, 4, N)
         self.episode_violations += bad.sum(axis=2)
         violated = bad.any(axis=1)  # (B, N)
@@ -298,23 +293,6 @@ class Engine:
                 out["final"] = self.snapshot(done)
                 self.reset(done)
         return out
-
-    def _continuous_check(self, idx: np.ndarray, t0: np.ndarray) -> None:
-        """Replace the sub-step check's clearances, other parties and violation times by the continuous ones.
-
-        Copies with a non-finite state keep the sub-step results (they end with ``numerical_error``).
-        """
-        g = self.geo
-        cont = self._cont
-        cont.first_violation_time[idx] = -1.0
-        pt = self.params
-        batch_clearances(idx, self.traj[idx], self.U[idx], self.W[idx], self.dt, self._cont_model, self._layout,
-                         pt.offset, pt.targets, cont, backend=self.accelerator, xo=self.team.xo, uo=self.team.uo)
-        ok = idx[g.finite[idx]]
-        tf = cont.first_violation_time[ok]
-        hit = tf >= 0.0
-        g.violation_time[ok] = np.where(hit, t0[ok, None, None] + tf, np.inf)
-        g.first_substep[ok] = np.where(hit, np.minimum(np.floor(tf / self.dt).astype(np.int64) + 1, self.S), -1)
 
     def snapshot(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """Copies of the geometry rows ``idx`` (for final observations and infos)."""
