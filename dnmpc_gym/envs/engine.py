@@ -14,7 +14,13 @@ validated flat inputs ``(B, sum m)`` and, for every copy:
    (:meth:`dnmpc_gym.constraints.ConstraintSet.layout`), builds the
    observations, goal errors and running cost (one kernel,
    :mod:`dnmpc_gym.envs._accel`, or its numpy reference
-   :mod:`dnmpc_gym.envs._reference`: same interface, bit-identical);
+   :mod:`dnmpc_gym.envs._reference`: same interface, bit-identical), then
+   decides the specs over the continuous period
+   (:mod:`dnmpc_gym.envs.continuous`: the minimum clearance between the
+   sub-steps to 1e-6 m, the time of the first violation to 1e-9 s; same two
+   back-ends, bit-identical). A team with a model that has no closed-form
+   sub-step motion keeps the sub-step check (``continuous_time`` is then
+   ``False``);
 4. rewards ``-F_i h`` minus ``violation_penalty`` per agent with a violated
    spec; terminations (``terminate_on``, success when every agent is within
    the goal tolerance, a non-finite state: ``numerical_error``), truncation
@@ -41,6 +47,7 @@ from dnmpc_gym.envs._draws import draw_period, draw_substep
 from dnmpc_gym.envs._integrate import TeamLayout, rk4_numba, rk4_numpy
 from dnmpc_gym.envs._params import CopyParams, StepGeometry, scenario_params, shape_key
 from dnmpc_gym.envs._reference import finish_numpy, post_numpy
+from dnmpc_gym.envs.continuous import BatchChecker, ContinuousTimeUnavailable
 from dnmpc_gym.envs.observations import ObservationLayout
 from dnmpc_gym.scenario import Scenario
 
@@ -113,6 +120,14 @@ class Engine:
         self.nxt = nxt = int(self.team.xo[-1])
         self.nut = int(self.team.uo[-1])
         lay = scenario.constraint_set().layout()
+        try:
+            self._continuous: BatchChecker | None = BatchChecker(
+                scenario.dynamics, lay, self.team.xo, self.team.uo, self.accelerator, scenario.agent_names)
+        except ContinuousTimeUnavailable:
+            self._continuous = None
+        #: the specs are decided over the continuous period (False: at the sub-steps only, for a
+        #: team with a model without closed-form sub-step motion).
+        self.continuous_time = self._continuous is not None
         n = scenario.position_dim
         cidx = (self.team.xo[:-1][:, None] + np.arange(n)).T.copy()
         self._team_args = (cidx, lay.sign, lay.source, lay.starts, lay.ends, lay.party)
@@ -148,6 +163,7 @@ class Engine:
                      "arrived": np.zeros((B, N), bool), "success": np.zeros(B, bool),
                      "numerical_error": np.zeros(B, bool), "terminated": np.zeros(B, bool),
                      "truncated": np.zeros(B, bool)}
+        self.disturbance.bind(scenario)
         self._bind()
 
     # -- back-end ------------------------------------------------------------
@@ -297,9 +313,17 @@ class Engine:
                             self.homogeneous, self.W, self._sinusoid)
             self._rk4(traj, self.U, self.W, self.dt, 0, self.S)
             return
+        per_copy = getattr(self.disturbance, "needs_scenario", False) and self.factory is not None
         for s in range(self.S):
-            draw_substep(self.disturbance, self.rngs, self.t + s * self.dt, traj[:, s], pt.w_tilde, xo,
-                         self.names, self.homogeneous, self.W[:, s])
+            if per_copy:  # a geometry-dependent model, copies with their own scenarios
+                for b in range(self.B):
+                    self.disturbance.bind(self.scenarios[b])
+                    draw_substep(self.disturbance, self.rngs[b : b + 1], self.t[b : b + 1] + s * self.dt,
+                                 traj[b : b + 1, s], pt.w_tilde[b : b + 1], xo, self.names, self.homogeneous,
+                                 self.W[b : b + 1, s])
+            else:
+                draw_substep(self.disturbance, self.rngs, self.t + s * self.dt, traj[:, s], pt.w_tilde, xo,
+                             self.names, self.homogeneous, self.W[:, s])
             self._rk4(traj, self.U, self.W, self.dt, s, s + 1)
 
     def step(self, U: np.ndarray) -> dict[str, np.ndarray]:
@@ -316,8 +340,18 @@ class Engine:
         t0 = self.t.copy()
         self.integrate(U)
         self._post(self._all, self.traj, self.U, *self._post_args)
+        cont = self._continuous
+        if cont is not None:  # the continuous period replaces the sub-step check's answers
+            g, pt = self.geo, self.params
+            g.violation_time[...] = np.where(g.first_substep > 0, t0[:, None, None] + g.first_substep * self.dt,
+                                             np.inf)
+            cont.check(self._all, self.traj, self.U, self.W, self.dt, t0, pt.offset, pt.targets, g.clearance,
+                       g.other, g.violation_time, g.first_substep)
+            vt = g.violation_time.copy()
         out = dict(self._out)
         self._finish(t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args)
+        if cont is not None:  # the finish kernel writes sub-step end times; keep the continuous ones
+            g.violation_time[...] = vt
         if self.autoreset:
             done = np.flatnonzero(out["terminated"] | out["truncated"])
             out["reset"] = done
