@@ -57,3 +57,76 @@ def test_formation_mode_keeps_neighbours_connected(seed):
     d = np.linalg.norm(P[:, :, None] - P[:, None, :], axis=-1)
     assert np.all(d[:, cs.neighbour_mask] < cs.sensing_ranges.min())
     np.testing.assert_allclose(P[-1], sc.goal_positions(), atol=1e-9)
+
+
+def _dense_reference_path(start, goal, centres, radii, ws_c, ws_r, clearance, samples=24):
+    """The roadmap search as it was: every pair's segment checked at once, a dense matrix, Dijkstra."""
+    from dnmpc_gym.controllers.guidance import _sphere_points
+
+    dirs = _sphere_points(2, samples, np.random.default_rng(0))
+    pts = np.array([start, goal, *[c + dirs * (r + clearance) / np.cos(np.pi / samples)
+                                   for c, r in zip(centres, radii, strict=True)]], dtype=object)
+    pts = np.vstack([np.atleast_2d(p) for p in pts]).astype(float)
+    ok = np.linalg.norm(pts - ws_c, axis=1) < ws_r - clearance / 2
+    ok &= ~(np.linalg.norm(pts[:, None] - centres[None], axis=-1) < radii[None] + clearance / 2).any(axis=1)
+    ok[:2] = True
+    pts = pts[ok]
+    n = len(pts)
+    ii, jj = np.triu_indices(n, 1)
+    clear = _segment_clear(pts[ii], pts[jj], centres, radii + clearance / 2)
+    w = np.full((n, n), np.inf)
+    w[ii[clear], jj[clear]] = w[jj[clear], ii[clear]] = np.linalg.norm(pts[ii] - pts[jj], axis=1)[clear]
+    dist, pred, done = np.full(n, np.inf), np.full(n, -1), np.zeros(n, bool)
+    dist[0] = 0.0
+    for _ in range(n):
+        u = int(np.argmin(np.where(done, np.inf, dist)))
+        if not np.isfinite(dist[u]):
+            break
+        done[u] = True
+        cand = dist[u] + w[u]
+        better = (cand < dist) & ~done
+        dist[better], pred[better] = cand[better], u
+    path = [1]
+    while path[-1] != 0:
+        path.append(pred[path[-1]])
+    return pts[path[::-1]]
+
+
+def _obstacle_field(n_obstacles: int, seed: int):
+    rng = np.random.default_rng(seed)
+    ws_r = 3.0 * np.sqrt(n_obstacles) + 10.0
+    centres, radii = [], []
+    while len(centres) < n_obstacles:
+        c, r = rng.uniform(-ws_r + 3, ws_r - 3, 2), rng.uniform(0.5, 1.2)
+        if np.linalg.norm(c) > ws_r - 3 or any(np.linalg.norm(c - q) < r + s + 2.2 for q, s in zip(centres, radii, strict=True)):
+            continue
+        if min(np.linalg.norm(c - [-ws_r + 2, 0]), np.linalg.norm(c - [ws_r - 2, 0])) < r + 1.5:
+            continue
+        centres.append(c)
+        radii.append(r)
+    return np.array([-ws_r + 2, 0.0]), np.array([ws_r - 2, 0.0]), np.array(centres), np.array(radii) + 0.41, ws_r - 0.41
+
+
+@pytest.mark.parametrize("n_obstacles,seed", [(3, 9), (8, 0), (8, 1), (12, 2), (16, 0)])
+def test_lazy_roadmap_search_equals_the_dense_one(n_obstacles, seed):
+    start, goal, centres, radii, ws_r = _obstacle_field(n_obstacles, seed)
+    lazy = shortest_path(start, goal, centres, radii, np.zeros(2), ws_r, 0.25)
+    dense = _dense_reference_path(start, goal, centres, radii, np.zeros(2), ws_r, 0.25)
+    np.testing.assert_array_equal(lazy, dense)
+    assert len(lazy) > 2  # the straight line is blocked: the roadmap was searched
+
+
+def test_roadmap_memory_stays_small_with_many_obstacles():
+    """60 obstacles: about 1,400 roadmap points; the dense search held ~(1,400^2 / 2) x 60 segment-obstacle
+    pairs at once (several GB). The lazy one stays within a few chunks."""
+    import tracemalloc
+
+    start, goal, centres, radii, ws_r = _obstacle_field(60, 4)
+    tracemalloc.start()
+    try:
+        path = shortest_path(start, goal, centres, radii, np.zeros(2), ws_r, 0.25)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak < 16 * 2**20, f"peak {peak / 2**20:.1f} MiB"
+    assert _segment_clear(path[:-1], path[1:], centres, radii).all()

@@ -95,23 +95,67 @@ def _sphere_points(n_dim: int, count: int, rng: np.random.Generator) -> np.ndarr
     return g / np.linalg.norm(g, axis=1, keepdims=True)
 
 
-def _dijkstra(weights: np.ndarray, source: int) -> tuple[np.ndarray, np.ndarray]:
-    """Dense Dijkstra on an ``(n, n)`` matrix of edge lengths (``inf``: no edge).
-    Roadmaps here have at most a few hundred nodes, so O(n^2) numpy is enough."""
-    n = len(weights)
+#: upper bound on the elements of one temporary array (segments x obstacles) in the roadmap search
+_CHUNK = 1 << 16
+
+
+def _points_clear(pts: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """``(K,)`` True where a point is outside every ball (in chunks: memory ``O(K + L)``)."""
+    out = np.ones(len(pts), dtype=bool)
+    if len(radii) == 0:
+        return out
+    step = max(1, _CHUNK // len(radii))
+    for k in range(0, len(pts), step):
+        d = np.linalg.norm(pts[k : k + step, None] - centres[None], axis=-1)
+        out[k : k + step] = ~(d < radii[None]).any(axis=1)
+    return out
+
+
+def _roadmap_dijkstra(pts: np.ndarray, centres: np.ndarray, radii: np.ndarray, source: int, target: int):
+    """Dijkstra from ``source`` on the visibility graph of ``pts`` (an edge where the straight
+    segment avoids every ball), with edges checked lazily: only those that would improve a
+    tentative distance, against the obstacles nearest the popped node first, dropping
+    segments as soon as one blocks them. Memory ``O(n + L)`` plus bounded chunks (the
+    dense graph was ``O(n^2 L)``: 537 GiB at 500 obstacles); stops when ``target`` is
+    settled, and once the target has a tentative distance D skips the edges after which
+    even the straight line to the target exceeds D (they cannot lie on a shortest path).
+    Same edge lengths and relaxation order on every shortest path as a dense Dijkstra."""
+    n = len(pts)
     dist = np.full(n, np.inf)
     pred = np.full(n, -1)
     done = np.zeros(n, dtype=bool)
     dist[source] = 0.0
+    to_target = np.linalg.norm(pts - pts[target], axis=1)  # straight-line lower bound to the target
     for _ in range(n):
         u = int(np.argmin(np.where(done, np.inf, dist)))
         if not np.isfinite(dist[u]):
             break
         done[u] = True
-        cand = dist[u] + weights[u]
-        better = (cand < dist) & ~done
-        dist[better] = cand[better]
-        pred[better] = u
+        if u == target:
+            break
+        cand = np.flatnonzero(~done)
+        lo, hi = np.minimum(cand, u), np.maximum(cand, u)
+        length = np.linalg.norm(pts[lo] - pts[hi], axis=1)  # as the dense graph: from the lower index
+        better = dist[u] + length < dist[cand]
+        if np.isfinite(dist[target]):  # no path through v can beat the target's tentative distance
+            better &= dist[u] + length + to_target[cand] <= dist[target] * (1 + 1e-12)
+        cand, lo, hi, length = cand[better], lo[better], hi[better], length[better]
+        if len(cand) and len(radii):
+            gap = np.linalg.norm(centres - pts[u], axis=1) - radii  # obstacles nearest u block most
+            order = np.argsort(gap)
+            order = order[gap[order] < length.max() + 1e-9]  # farther than every segment is long: cannot block
+            clear = np.ones(len(cand), dtype=bool)
+            step = max(1, _CHUNK // max(len(cand), 1))
+            for k in range(0, len(order), step):
+                alive = np.flatnonzero(clear)
+                if not len(alive):
+                    break
+                block = order[k : k + step]
+                clear[alive] = _segment_clear(pts[lo[alive]], pts[hi[alive]], centres[block], radii[block])
+            cand, length = cand[clear], length[clear]
+        cand_d = dist[u] + length
+        dist[cand] = cand_d
+        pred[cand] = u
     return dist, pred
 
 
@@ -128,10 +172,12 @@ def shortest_path(
 ) -> np.ndarray:
     """Waypoints ``(K, n)`` of a short collision-free polyline from ``start`` to ``goal``.
 
-    ``obstacle_radii`` are the already inflated radii (``r_i + r_O``) and
-    ``workspace_radius`` the already deflated one (``r_D - r_i``); the path keeps
-    ``clearance / 2`` more from obstacles than the roadmap points' ``clearance``.
-    Falls back to the straight segment when no roadmap path exists.
+    ``obstacle_radii`` are the already inflated radii (``r_i + r_O``, the
+    agent's obstacle bounds) and ``workspace_radius`` the already deflated one
+    (``r_D - r_i``); the path keeps ``clearance / 2`` more from obstacles than
+    the roadmap points' ``clearance``. Falls back to the straight segment when
+    no roadmap path exists. Memory grows linearly with the number of obstacles
+    (about 24 roadmap points each; see :func:`_roadmap_dijkstra`).
     """
     rng = rng or np.random.default_rng(0)
     start = np.asarray(start, float)
@@ -148,19 +194,11 @@ def shortest_path(
         pts.extend(ring)
     pts = np.array(pts)
     inside_ws = np.linalg.norm(pts - workspace_centre, axis=1) < workspace_radius - clearance / 2
-    inside_obs = (np.linalg.norm(pts[:, None] - centres[None], axis=-1) < radii[None] + clearance / 2).any(axis=1) \
-        if len(radii) else np.zeros(len(pts), bool)
-    ok = inside_ws & ~inside_obs
+    ok = inside_ws & _points_clear(pts, centres, radii + clearance / 2)
     ok[:2] = True
     pts = pts[ok]
-    n = len(pts)
-    ii, jj = np.triu_indices(n, 1)
-    clear = _segment_clear(pts[ii], pts[jj], centres, radii + clearance / 2)
     # Segments must stay inside the workspace ball: it is convex, so the endpoints suffice.
-    ii, jj = ii[clear], jj[clear]
-    weights = np.full((n, n), np.inf)
-    weights[ii, jj] = weights[jj, ii] = np.linalg.norm(pts[ii] - pts[jj], axis=1)
-    dist, pred = _dijkstra(weights, 0)
+    dist, pred = _roadmap_dijkstra(pts, centres, radii + clearance / 2, 0, 1)
     if not np.isfinite(dist[1]):
         return np.stack([start, goal])
     path = [1]

@@ -1,0 +1,265 @@
+"""The tube of an agent pair covers both agents; the certificate; tubes that must be refused.
+
+The worst case of issue 9: every agent pushed toward its nearest neighbour with
+``||w|| = w~`` (no heading component). The closed loop is re-integrated here with
+an independent RK4 at 200 points per control period (the env's law: the push is
+held over each of its 10 sub-steps), and every spec is checked on that dense
+trajectory with the geometry written out by hand from the scenario's fields.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dnmpc_gym import scenarios
+from dnmpc_gym.controllers import DNMPC, SafetyFilter
+from dnmpc_gym.controllers.tightening import (
+    InvalidTighteningError,
+    LipschitzTube,
+    Tightening,
+    certificate,
+    make_tightening,
+)
+from dnmpc_gym.disturbances import Disturbance
+from dnmpc_gym.envs import navigation_v0
+
+H = 0.1  # the paper's sampling time, s
+
+
+@pytest.fixture(scope="module")
+def paper():
+    return scenarios.paper()
+
+
+# -- the certificate, by hand ----------------------------------------------------------------------
+
+
+def test_certificate_pair_band_holds_both_tubes_by_hand(paper):
+    """Paper scenario, c(s) = 0.1 (e^s - 1): agent_0 solves first, so its neighbours' plans are one
+    period old (c_j(h + min(s, h)) = c(0.2)); agent_1 sees agent_0's fresh plan (c(min(s, h)) = c(0.1))."""
+    c = lambda s: 0.1 * np.expm1(s)  # noqa: E731
+    cert = certificate(paper, "lipschitz:L=1,w=0.1", 0.6)
+    assert cert["feasible"] and cert["scheme"] == "round_robin"
+    for k, step in enumerate(cert["agents"][0]["steps"], start=1):
+        for band in step["neighbour_band"]:
+            m = 0.01 + c(k * H) + c(2 * H)
+            assert band["c_other"] == pytest.approx(c(2 * H), abs=1e-12)
+            assert band["lower"] == pytest.approx(0.5 + 0.5 + m, abs=1e-12)
+            assert band["upper"] == pytest.approx(2.0 - m, abs=1e-12)
+    for k, step in enumerate(cert["agents"][1]["steps"], start=1):
+        (band,) = step["neighbour_band"]
+        assert band["neighbour"] == "agent_0" and band["c_other"] == pytest.approx(c(H), abs=1e-12)
+        assert band["lower"] == pytest.approx(1.01 + c(k * H) + c(H), abs=1e-12)
+    # concurrent: every plan is one period old
+    conc = certificate(paper, "lipschitz:L=1,w=0.1", 0.6, scheme="concurrent")
+    assert conc["agents"][1]["steps"][0]["neighbour_band"][0]["c_other"] == pytest.approx(c(2 * H), abs=1e-12)
+    # the goals (neighbours 1.2 m apart) stay inside the tightened set at step K
+    assert cert["goal_outside_tightened_set"] == []
+    assert cert["agents"][0]["largest_feasible_pair_c"] == pytest.approx((1.99 - 1.01) / 2)
+
+
+def test_certificate_flags_goals_outside_the_pair_tube(paper):
+    """A constant tube of 0.1 m per agent: lower bound 1.01 + 0.2 = 1.21 m > the 1.2 m between the goals."""
+    cert = certificate(paper, "constant:c=0.1", 0.6)
+    assert cert["feasible"]  # bands [1.21, 1.79] are not empty ...
+    assert {"agent": "agent_0", "neighbour": "agent_1"} in cert["goal_outside_tightened_set"]  # ... but miss the goals
+
+
+@pytest.mark.parametrize(
+    "spec,field",
+    [("constant:c=-0.6", "c (m)"), ("constant:c=nan", "c (m)"), ("lipschitz:L=0", "L (1/s)"),
+     ("lipschitz:L=1,w=-1", "w (m/s)"), ("lipschitz:L=inf", "L (1/s)"), ("constant:c=abc", "'c' needs a number"),
+     ("constant:size=1", "no parameter ['size']")],
+)
+def test_bad_tightenings_are_refused_by_name(paper, spec, field):
+    with pytest.raises(InvalidTighteningError, match=__import__("re").escape(field)):
+        make_tightening(spec)
+    with pytest.raises(InvalidTighteningError):
+        DNMPC(paper, tightening=spec)
+
+
+def test_certificate_refuses_a_tube_subclass_that_returns_nan(paper):
+    class Broken(Tightening):
+        def __call__(self, s, w=None):
+            return np.where(np.asarray(s) > 0.3, np.nan, 0.01)
+
+        def to_dict(self):
+            return {"model": "broken"}
+
+    with pytest.raises(InvalidTighteningError, match=r"agent_0 a tube c = .*nan.* m"):
+        certificate(paper, Broken(), 0.6)
+
+
+# -- the FHOCP's pair rows, by hand ------------------------------------------------------------------
+
+
+def test_slot_bounds_add_the_other_agents_tube_for_the_age_of_its_plan(paper):
+    ctrl = DNMPC(paper)
+    env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
+    env.reset(seed=0)
+    ctrl.act(env.state(), env.t)  # every agent publishes a plan at t = 0
+    positions = np.array([a.start[:2] for a in paper.agents])
+    tube = LipschitzTube(L=1.0)
+    w = np.sqrt(3) * 0.1  # the paper sinusoid's norm bound
+    s = ctrl.ocps[0].point_times
+    for t, age in ((0.0, 0.0), (H, H)):  # plans of this period, or of the one before
+        q, b_out, b_in, _, chosen = ctrl._slot_data(0, positions, t, ctrl.plans)
+        m = 0.01 + tube(s, w=w) + tube(age + np.minimum(s, H), w=w)
+        assert [paper.agent_names[j] for j in chosen] == ["agent_1", "agent_2"]
+        np.testing.assert_allclose(b_out, np.tile(1.0 + m, (2, 1)), atol=1e-12)
+        np.testing.assert_allclose(b_in, np.tile(2.0 - m, (2, 1)), atol=1e-12)
+    # the tube-free variant (a fallback check) keeps eps only
+    _, b_out, b_in, _, _ = ctrl._slot_data(0, positions, H, ctrl.plans, tube=False)
+    np.testing.assert_allclose(b_out, 1.01, atol=1e-12)
+    np.testing.assert_allclose(b_in, 1.99, atol=1e-12)
+
+
+# -- the worst case: a push toward the nearest agent -------------------------------------------------
+
+
+def _toward_nearest(x: np.ndarray, w: float) -> np.ndarray:
+    """``w (p_j - p_i) / |p_j - p_i|`` toward the nearest other agent j, zero heading component."""
+    p = x[:, :2]
+    d = p[None, :, :] - p[:, None, :]
+    n = np.linalg.norm(d, axis=-1)
+    np.fill_diagonal(n, np.inf)
+    j = np.argmin(n, axis=1)
+    out = np.zeros_like(x)
+    idx = np.arange(len(x))
+    out[:, :2] = w * d[idx, j] / n[idx, j][:, None]
+    return out
+
+
+class TowardNearest(Disturbance):
+    """The push as a disturbance model for the env (and the controllers' tube: norm bound ``w``)."""
+
+    state_dependent = True
+
+    def __init__(self, w: float) -> None:
+        self.w = float(w)
+
+    def norm_bound(self, w_tilde: float, state_dim: int) -> float:
+        return self.w
+
+    def sample(self, rng, t, x, w_tilde, agent_names=()):
+        return _toward_nearest(np.asarray(x, float), self.w)
+
+
+def _unicycle(x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
+    return np.stack([u[:, 0] * np.cos(x[:, 2]), u[:, 0] * np.sin(x[:, 2]), u[:, 1]], axis=1) + w
+
+
+def _dense_clearances(sc, x0: np.ndarray, inputs: np.ndarray, w: float, per_substep: int = 20):
+    """Smallest clearance of each spec (m) along an RK4 re-integration with 10 x ``per_substep``
+    points per period, and the final state. Geometry by hand from the scenario's fields."""
+    r = np.array([a.radius for a in sc.agents])
+    d = np.array([a.sensing_range for a in sc.agents])
+    names = sc.agent_names
+    neigh = [(i, names.index(j)) for i, a in enumerate(names) for j in sc.neighbour_sets[a]]
+    oc = np.array([o.centre for o in sc.obstacles])
+    orad = np.array([o.radius for o in sc.obstacles])
+    wc, wr = np.asarray(sc.workspace.centre), sc.workspace.radius
+    dt = sc.sampling_time / 10 / per_substep
+    worst = dict.fromkeys(("agents", "neighbours", "obstacles", "boundary"), np.inf)
+    off = ~np.eye(len(r), dtype=bool)
+    x = x0.copy()
+    for u in inputs:
+        for _ in range(10):
+            push = _toward_nearest(x, w)
+            for _ in range(per_substep):
+                k1 = _unicycle(x, u, push)
+                k2 = _unicycle(x + dt / 2 * k1, u, push)
+                k3 = _unicycle(x + dt / 2 * k2, u, push)
+                k4 = _unicycle(x + dt * k3, u, push)
+                x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+                p = x[:, :2]
+                dist = np.linalg.norm(p[:, None] - p[None], axis=-1)
+                worst["agents"] = min(worst["agents"], float((dist - r[:, None] - r[None])[off].min()))
+                worst["neighbours"] = min(worst["neighbours"], min(d[i] - dist[i, j] for i, j in neigh))
+                od = np.linalg.norm(p[:, None] - oc[None], axis=-1) - r[:, None] - orad[None]
+                worst["obstacles"] = min(worst["obstacles"], float(od.min()))
+                worst["boundary"] = min(worst["boundary"], float((wr - r - np.linalg.norm(p - wc, axis=1)).min()))
+    return worst, x
+
+
+def _pushed_episode(sc, make_policy, w: float, steps: int | None = None):
+    """Run ``policy(state, t) -> actions`` against the push; return the dense clearances."""
+    env = navigation_v0.parallel_env(scenario=sc, disturbance=TowardNearest(w), terminate_on=None)
+    env.reset(seed=0)
+    assert env.sim.homogeneous  # the push sees every agent's state at once
+    x0 = env.state()[:-1].reshape(sc.n_agents, -1).copy()
+    policy = make_policy()
+    inputs = []
+    while env.agents and (steps is None or len(inputs) < steps):
+        actions = policy(env.state(), env.t)
+        inputs.append(np.array([actions[a] for a in sc.agent_names]))
+        env.step(actions)
+    worst, x_end = _dense_clearances(sc, x0, np.array(inputs), w)
+    # the independent integration follows the env (so it checks the env's trajectory, densely)
+    np.testing.assert_allclose(x_end, env.state()[:-1].reshape(sc.n_agents, -1), atol=1e-6)
+    return worst
+
+
+def _dnmpc(w: float):
+    def make():
+        return DNMPC(scenarios.paper(), disturbance=TowardNearest(w)).act
+
+    return make
+
+
+def test_dnmpc_keeps_every_spec_under_the_push_toward_the_nearest_agent(paper, monkeypatch):
+    """Issue 9: with the agent's own tube only the DNMPC collided 6.4 mm deep at w~ = 0.173."""
+    worst = _pushed_episode(paper, _dnmpc(0.173), 0.173)
+    assert min(worst.values()) > 0, worst
+    assert worst["agents"] > 0.01  # at least eps: measured +22 mm
+    # the same loop with the other agent's tube left out collides: the check can fail
+    monkeypatch.setattr(DNMPC, "other_tube", lambda self, j, age: np.zeros(self.ocps[j].n_points))
+    one_sided = _pushed_episode(paper, _dnmpc(0.173), 0.173)
+    assert one_sided["agents"] < 0, one_sided
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("w", [0.1, 0.12, 0.14, 0.15, 0.16, 0.172, 0.1731])
+def test_dnmpc_keeps_every_spec_under_the_push_at_other_bounds(paper, w):
+    worst = _pushed_episode(paper, _dnmpc(w), w)
+    assert min(worst.values()) > 0, worst
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="issue 9 item 3: here the solves fail once a pair has come down to eps (the "
+                          "fallback keeps eps without the tube), and the unchecked stop lets the push through",
+                   strict=False)
+@pytest.mark.parametrize("w", [0.17, float(np.sqrt(3) * 0.1)])
+def test_dnmpc_under_the_push_where_its_solves_fail(paper, w):
+    worst = _pushed_episode(paper, _dnmpc(w), w)
+    assert min(worst.values()) > 0, worst
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("w", [0.1, float(np.sqrt(3) * 0.1)])
+def test_filter_keeps_standing_agents_apart_under_the_push(paper, w):
+    """The filter with every agent proposing to stand still, pushed toward each other (ipopt: the sqp
+    solve fails at v = 0, see the next test)."""
+    zeros = {a: np.zeros(2) for a in paper.agent_names}
+
+    def filt():
+        sf = SafetyFilter(paper, disturbance=TowardNearest(w), solver="ipopt")
+        return lambda state, t: sf.filter(state, t, zeros)
+
+    worst = _pushed_episode(paper, filt, w)
+    assert min(worst["agents"], worst["neighbours"], worst["obstacles"], worst["boundary"]) > 0, worst
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(reason="issue 9 item 3: the sqp filter's QP fails for a standing unicycle (no lateral "
+                          "motion at v = 0) and the unchecked stop lets the push through", strict=False)
+def test_sqp_filter_keeps_standing_agents_apart_under_the_push(paper):
+    zeros = {a: np.zeros(2) for a in paper.agent_names}
+
+    def filt():
+        sf = SafetyFilter(paper, disturbance=TowardNearest(0.1))
+        return lambda state, t: sf.filter(state, t, zeros)
+
+    worst = _pushed_episode(paper, filt, 0.1, steps=30)
+    assert worst["agents"] > 0, worst
