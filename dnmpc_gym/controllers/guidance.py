@@ -111,23 +111,31 @@ def _points_clear(pts: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np
     return out
 
 
-def _roadmap_dijkstra(pts: np.ndarray, centres: np.ndarray, radii: np.ndarray, source: int, target: int):
-    """Dijkstra from ``source`` on the visibility graph of ``pts`` (an edge where the straight
-    segment avoids every ball), with edges checked lazily: only those that would improve a
-    tentative distance, against the obstacles nearest the popped node first, dropping
-    segments as soon as one blocks them. Memory ``O(n + L)`` plus bounded chunks (the
-    dense graph was ``O(n^2 L)``: 537 GiB at 500 obstacles); stops when ``target`` is
-    settled, and once the target has a tentative distance D skips the edges after which
-    even the straight line to the target exceeds D (they cannot lie on a shortest path).
-    Same edge lengths and relaxation order on every shortest path as a dense Dijkstra."""
+def _roadmap_search(
+    pts: np.ndarray, centres: np.ndarray, radii: np.ndarray, source: int, target: int,
+    a_star: bool = False, bound: float = np.inf,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shortest paths from ``source`` on the visibility graph of ``pts`` (an edge where the
+    straight segment avoids every ball), with edges checked lazily: only those that would
+    improve a tentative distance, against the obstacles nearest the popped node first,
+    dropping segments as soon as one blocks them. Memory ``O(n + L)`` plus bounded chunks
+    (the dense graph was ``O(n^2 L)``: 537 GiB at 500 obstacles). Stops when ``target`` is
+    settled and skips every edge after which even the straight line to the target exceeds
+    ``bound`` or the target's tentative distance (it cannot lie on a shortest path).
+
+    ``a_star`` pops by distance plus the straight line to the target (fewer pops, the same
+    length); without it the pops are Dijkstra's, in the order of a dense Dijkstra on the
+    same graph, with the same edge lengths, so the path is the dense search's.
+    """
     n = len(pts)
     dist = np.full(n, np.inf)
     pred = np.full(n, -1)
     done = np.zeros(n, dtype=bool)
     dist[source] = 0.0
     to_target = np.linalg.norm(pts - pts[target], axis=1)  # straight-line lower bound to the target
+    key_offset = to_target if a_star else np.zeros(n)
     for _ in range(n):
-        u = int(np.argmin(np.where(done, np.inf, dist)))
+        u = int(np.argmin(np.where(done, np.inf, dist + key_offset)))
         if not np.isfinite(dist[u]):
             break
         done[u] = True
@@ -137,8 +145,9 @@ def _roadmap_dijkstra(pts: np.ndarray, centres: np.ndarray, radii: np.ndarray, s
         lo, hi = np.minimum(cand, u), np.maximum(cand, u)
         length = np.linalg.norm(pts[lo] - pts[hi], axis=1)  # as the dense graph: from the lower index
         better = dist[u] + length < dist[cand]
-        if np.isfinite(dist[target]):  # no path through v can beat the target's tentative distance
-            better &= dist[u] + length + to_target[cand] <= dist[target] * (1 + 1e-12)
+        limit = min(bound, dist[target])
+        if np.isfinite(limit):  # no path through v can beat it
+            better &= dist[u] + length + to_target[cand] <= limit * (1 + 1e-12)
         cand, lo, hi, length = cand[better], lo[better], hi[better], length[better]
         if len(cand) and len(radii):
             gap = np.linalg.norm(centres - pts[u], axis=1) - radii  # obstacles nearest u block most
@@ -153,8 +162,7 @@ def _roadmap_dijkstra(pts: np.ndarray, centres: np.ndarray, radii: np.ndarray, s
                 block = order[k : k + step]
                 clear[alive] = _segment_clear(pts[lo[alive]], pts[hi[alive]], centres[block], radii[block])
             cand, length = cand[clear], length[clear]
-        cand_d = dist[u] + length
-        dist[cand] = cand_d
+        dist[cand] = dist[u] + length
         pred[cand] = u
     return dist, pred
 
@@ -177,7 +185,7 @@ def shortest_path(
     (``r_D - r_i``); the path keeps ``clearance / 2`` more from obstacles than
     the roadmap points' ``clearance``. Falls back to the straight segment when
     no roadmap path exists. Memory grows linearly with the number of obstacles
-    (about 24 roadmap points each; see :func:`_roadmap_dijkstra`).
+    (about 24 roadmap points each; see :func:`_roadmap_search`).
     """
     rng = rng or np.random.default_rng(0)
     start = np.asarray(start, float)
@@ -198,9 +206,13 @@ def shortest_path(
     ok[:2] = True
     pts = pts[ok]
     # Segments must stay inside the workspace ball: it is convex, so the endpoints suffice.
-    dist, pred = _roadmap_dijkstra(pts, centres, radii + clearance / 2, 0, 1)
-    if not np.isfinite(dist[1]):
+    inflated = radii + clearance / 2
+    # A* finds the shortest length fast; Dijkstra within that length then picks the path the
+    # dense search would (the same among equally short ones).
+    length = _roadmap_search(pts, centres, inflated, 0, 1, a_star=True)[0][1]
+    if not np.isfinite(length):
         return np.stack([start, goal])
+    dist, pred = _roadmap_search(pts, centres, inflated, 0, 1, bound=length)
     path = [1]
     while path[-1] != 0:
         path.append(pred[path[-1]])
