@@ -3,7 +3,14 @@
 At prediction time ``s`` (seconds after the sampling time t_k) every state
 constraint of agent i is shrunk by ``c(s)``, the radius of a ball that covers
 the deviation of the true state from the nominal prediction (Pontryagin
-difference, Lemma 3). Keep-out bounds grow by ``c(s)``, keep-in bounds shrink.
+difference, Lemma 3). Keep-out bounds grow by ``c(s)``, keep-in bounds shrink
+(:func:`~dnmpc_gym.constraints.tighten`). A row between two agents is
+tightened by both agents' tubes, ``c_i(s) + c_j(a_j + min(s, h))`` with
+``a_j`` the age of j's published plan (see ``_Coordinator._slot_data``), and
+:func:`certificate` checks the bands with that sum.
+
+Tubes are refused with :class:`InvalidTighteningError` when a parameter or a
+value is negative or not finite (``"constant:c=-0.6"``, ``"constant:c=nan"``).
 
 Models:
 
@@ -37,6 +44,7 @@ __all__ = [
     "make_tightening",
     "certificate",
     "EmptyTightenedSetError",
+    "InvalidTighteningError",
 ]
 
 
