@@ -263,3 +263,25 @@ def test_sqp_filter_keeps_standing_agents_apart_under_the_push(paper):
 
     worst = _pushed_episode(paper, filt, 0.1, steps=30)
     assert worst["agents"] > 0, worst
+
+
+def test_unseen_guard_also_when_another_agent_does_not_see_this_one():
+    """agent_0 (d = 4 m) sees both others; agent_1 (d = 1.5 m) is 2 m away and does not see agent_0,
+    so its problem has no row for agent_0: agent_0's displacement must be bounded as well."""
+    from dnmpc_gym.scenario import AgentSpec, Scenario, Workspace
+
+    starts = [(0.0, 0.0), (2.0, 0.0), (3.2, 0.0)]
+    agents = [AgentSpec(name=f"agent_{i}", start=s, goal=s, radius=0.5, sensing_range=d, input_bound=5.0,
+                        disturbance_bound=0.05, dynamics="single_integrator")
+              for i, (s, d) in enumerate(zip(starts, (4.0, 1.5, 2.0), strict=True))]
+    sc = Scenario(agents=agents, workspace=Workspace((0.0, 0.0), 20.0), disturbance="ball")
+    ctrl = DNMPC(sc, guidance=False)
+    positions = np.array(starts)
+    _, _, _, unseen, chosen = ctrl._slot_data(0, positions, 0.0, ctrl.plans)
+    assert sorted(chosen.tolist()) == [1, 2] and unseen
+    # agent_2 sees agent_1 (1.2 m < 2 m) but not agent_0 (3.2 m): guarded as before
+    assert ctrl._slot_data(2, positions, 0.0, ctrl.plans)[3]
+    # the bound: (d_min - (r_i + r_j + eps)) / 2 - max(c_i(h), w h), by hand
+    w, eps = 0.05, sc.margin
+    c_h = w * np.expm1(0.1)  # lipschitz:L=1 at h = 0.1 s
+    assert ctrl.delta[0] == pytest.approx((1.5 - (1.0 + eps)) / 2 - max(c_h, w * 0.1), abs=1e-12)
