@@ -24,8 +24,9 @@ mpe2 is ``simple_spread_v4.parallel_env(N=N, continuous_actions=True)`` with
 its default ``max_cycles=25``. Our scenarios: the paper's (N = 3) and
 ``scenarios.random(N, n_obstacles=2, seed=0)``.
 
-The two envs are timed in alternation, ``--repeats`` times each, and the best
-rate of each is reported (``--stat median`` for the median), so load from
+The two envs are timed in alternation, ``--repeats`` times each, on this
+process's CPU time by default (``--clock cpu``; ``--clock wall`` for wall
+time), and the best rate of each is reported (``--stat median`` for the median), so load from
 other processes affects both alike and as little as possible. Nothing here
 passes or fails on time: it prints figures.
 """
@@ -47,16 +48,20 @@ def _action_bank(env: Any, size: int, seed: int) -> list[dict[str, np.ndarray]]:
     return [{a: env.action_space(a).sample() for a in env.possible_agents} for _ in range(size)]
 
 
+_CLOCK = {"cpu": time.process_time, "wall": time.perf_counter}
+clock = time.process_time
+
+
 def _rate(env: Any, bank: list[dict[str, np.ndarray]], steps: int, seed: int) -> float:
     """Steps per second over ``steps`` steps, resets included."""
     env.reset(seed=seed)
     nb = len(bank)
-    t0 = time.perf_counter()
+    t0 = clock()
     for k in range(steps):
         if not env.agents:
             env.reset()
         env.step(bank[k % nb])
-    return steps / (time.perf_counter() - t0)
+    return steps / (clock() - t0)
 
 
 def _ours(scenario: Any, accelerator: str, **kwargs: Any):
@@ -100,7 +105,11 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--render", action="store_true", help="also time rgb_array frames")
     parser.add_argument("--stat", default="best", choices=["best", "median"], help="statistic over the repeats")
+    parser.add_argument("--clock", default="cpu", choices=["cpu", "wall"],
+                        help="cpu: this process's CPU time (steadier on a shared machine; default); wall")
     args = parser.parse_args(argv)
+    global clock
+    clock = _CLOCK[args.clock]
 
     from dnmpc_gym import scenarios
     from dnmpc_gym.envs import _accel
@@ -114,7 +123,8 @@ def main(argv: list[str] | None = None) -> int:
         f"python {platform.python_version()}, numpy {np.__version__}, casadi {casadi.__version__}, "
         f"pettingzoo {pettingzoo.__version__}; navigation_v0 geometry path: {path}"
     )
-    print(f"{args.repeats} alternating timings of {args.steps} steps each, {args.stat} steps/s\n")
+    print(f"{args.repeats} alternating timings of {args.steps} steps each, {args.stat} steps/s, "
+          f"{args.clock} clock\n")
     stat = max if args.stat == "best" else statistics.median
     rows = []
     for n in args.n:

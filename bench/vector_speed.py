@@ -16,14 +16,17 @@ copies auto-reset often; the resets are timed). Our scenarios: the paper's
 "ball" disturbances drawn per copy from its own RNG stream).
 
 VMAS: ``vmas.make_env("navigation", num_envs=B, device="cpu",
-continuous_actions=True, seed=0)`` with its defaults (4 agents, LIDAR
-observations), ``torch.set_num_threads(1)``, uniform random actions in
+continuous_actions=True, seed=0, n_agents=...)`` with its defaults otherwise
+(LIDAR observations), at its default 4 agents and at our N, ``torch.set_num_threads(1)``, uniform random actions in
 ``[-1, 1]``, no resets (VMAS does not auto-reset; its episodes do not end
 within the run). Our engine is single-threaded (no ``prange``), so the
 comparison is one core against one core.
 
 The envs are timed in alternation, ``--repeats`` times each, for about
-``--seconds`` each, and the best rate is reported. Memory: the bytes held by
+``--seconds`` each, and the best rate is reported; by default on this
+process's CPU time (``--clock cpu``: both peers run single-threaded in this
+process, so other load on a shared machine affects the figures less),
+``--clock wall`` for wall time. Memory: the bytes held by
 the engine's arrays (``Engine.memory_bytes()``: state, per-copy parameters,
 buffers, outputs) and the peak ``tracemalloc`` growth of building, resetting
 and stepping a vector env of ``--memory-envs`` copies of ``random(10, 2)``.
@@ -56,12 +59,13 @@ def _ours(scenario: Any, num_envs: int, accelerator: str):
     return step
 
 
-def _vmas(num_envs: int):
+def _vmas(num_envs: int, n_agents: int):
     import torch
     import vmas
 
     torch.set_num_threads(1)
-    env = vmas.make_env("navigation", num_envs=num_envs, device="cpu", continuous_actions=True, seed=0)
+    env = vmas.make_env("navigation", num_envs=num_envs, device="cpu", continuous_actions=True, seed=0,
+                        n_agents=n_agents)
     env.reset()
     g = torch.Generator().manual_seed(0)
     bank = [[torch.rand((num_envs, 2), generator=g) * 2 - 1 for _ in env.agents] for _ in range(8)]
@@ -72,14 +76,14 @@ def _vmas(num_envs: int):
     return step
 
 
-def _rate(step, num_envs: int, seconds: float) -> float:
+def _rate(step, num_envs: int, seconds: float, clock) -> float:
     step(0)
     n = 0
-    t0 = time.perf_counter()
+    t0 = clock()
     while True:
         step(n)
         n += 1
-        el = time.perf_counter() - t0
+        el = clock() - t0
         if el >= seconds and n >= 3:
             return n * num_envs / el
 
@@ -107,6 +111,8 @@ def main() -> None:
     ap.add_argument("--accelerator", default="numba")
     ap.add_argument("--memory-envs", type=int, default=4096)
     ap.add_argument("--no-vmas", action="store_true")
+    ap.add_argument("--clock", choices=["cpu", "wall"], default="cpu",
+                    help="cpu: this process's CPU time (time.process_time; steadier on a shared machine); wall")
     args = ap.parse_args()
 
     import numba
@@ -121,23 +127,26 @@ def main() -> None:
 
         print(f"vmas {vmas.__version__}, torch {torch.__version__}, torch threads 1, device cpu")
     print(f"best of {args.repeats} alternating timings of ~{args.seconds:.1f} s each; env-steps/s = copies x steps/s\n")
-    cases = [("paper (N=3)", scenarios.paper()), ("random(10, 2)", scenarios.random(10, 2, seed=0))]
-    head = f"{'num_envs':>8}  " + "  ".join(f"{name:>15}" for name, _ in cases)
-    if not args.no_vmas:
-        head += f"  {'VMAS navigation':>15}  " + "  ".join(f"{'ratio ' + name.split()[0]:>15}" for name, _ in cases)
+    clock = time.process_time if args.clock == "cpu" else time.perf_counter
+    print(f"clock: {args.clock}\n")
+    cases = [("paper", 3, scenarios.paper()), ("random(10, 2)", 10, scenarios.random(10, 2, seed=0))]
+    head = f"{'num_envs':>8}  {'N':>3}  {'ours':>12}  {'VMAS (4 ag.)':>12}  {'VMAS (N ag.)':>12}  "
+    head += f"{'vs VMAS 4':>9}  {'vs VMAS N':>9}  scenario"
     print(head)
     for B in args.sizes:
-        steps = [_ours(sc, B, args.accelerator) for _, sc in cases]
-        if not args.no_vmas:
-            steps.append(_vmas(B))
-        best = [0.0] * len(steps)
-        for _ in range(args.repeats):
-            for k, st in enumerate(steps):
-                best[k] = max(best[k], _rate(st, B, args.seconds))
-        row = f"{B:>8}  " + "  ".join(f"{r:>15,.0f}" for r in best[: len(cases)])
-        if not args.no_vmas:
-            row += f"  {best[-1]:>15,.0f}  " + "  ".join(f"{r / best[-1]:>14.1f}x" for r in best[: len(cases)])
-        print(row, flush=True)
+        vm4 = None if args.no_vmas else _vmas(B, 4)
+        for name, N, sc in cases:
+            steps = [_ours(sc, B, args.accelerator)]
+            if not args.no_vmas:
+                steps += [vm4, _vmas(B, N)]
+            best = [0.0] * len(steps)
+            for _ in range(args.repeats):
+                for k, st in enumerate(steps):
+                    best[k] = max(best[k], _rate(st, B, args.seconds, clock))
+            row = f"{B:>8}  {N:>3}  {best[0]:>12,.0f}  "
+            if not args.no_vmas:
+                row += f"{best[1]:>12,.0f}  {best[2]:>12,.0f}  {best[0] / best[1]:>8.1f}x  {best[0] / best[2]:>8.1f}x  "
+            print(row + name, flush=True)
     held, peak = _memory(args.memory_envs, args.accelerator)
     print(f"\nmemory, random(10, 2) x {args.memory_envs} copies: engine arrays {held:.1f} MB "
           f"(Engine.memory_bytes), tracemalloc peak of build + reset + step {peak:.1f} MB")

@@ -63,6 +63,21 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
     and whether every state of the period is finite.
     """
     S = traj.shape[0] - 1
+    N = cidx.shape[1]
+    T = N + targets.shape[0]
+    clear = np.empty((4, N))
+    s_first = np.empty((4, N), dtype=np.int64)
+    who = np.empty((4, N), dtype=np.int64)
+    finite = period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, party, D_last, P,
+                               np.empty((S, N, T)), clear, s_first, who)
+    return clear, s_first, who, finite
+
+
+@_jit
+def period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, party, D_last, P, D2,
+                      clear, s_first, who):  # pragma: no cover
+    """:func:`period_check` writing into preallocated outputs (``D2`` ``(S, N, T)`` scratch); returns ``finite``."""
+    S = traj.shape[0] - 1
     n = cidx.shape[0]
     N = cidx.shape[1]
     T = N + targets.shape[0]
@@ -72,7 +87,6 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
         for c in range(traj.shape[1]):
             if not np.isfinite(traj[s, c]):
                 finite = False
-    D2 = np.empty((S, N, T))
     for s in range(S):
         for k in range(n):
             for i in range(N):
@@ -90,7 +104,7 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
                     else:
                         acc = acc + d * d
                 D2[s, i, t] = acc
-    clear = np.full((4, N), np.inf)
+    clear[...] = np.inf
     for i in range(N):
         for c in range(M):
             src = source[c]
@@ -111,8 +125,8 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
     for i in range(N):
         for t in range(T):
             D_last[i, t] = np.sqrt(D2[S - 1, i, t])
-    s_first = np.full((4, N), -1, dtype=np.int64)
-    who = np.full((4, N), -1, dtype=np.int64)
+    s_first[...] = -1
+    who[...] = -1
     for b in range(4):
         for i in range(N):
             if not clear[b, i] <= 0.0:
@@ -129,7 +143,7 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
                     s_first[b, i] = s + 1
                     who[b, i] = party[arg]
                     break
-    return clear, s_first, who, finite
+    return finite
 
 
 @_jit
@@ -163,6 +177,7 @@ def post_kernel(
     L = targets.shape[1] - 1
     D_last = np.empty((N, T))
     P = np.empty((n, N))
+    D2 = np.empty((S, N, T))
     order = np.empty(N, dtype=np.int64)
     key = np.empty(N)
     z = np.empty(Wc.shape[2])
@@ -191,12 +206,8 @@ def post_kernel(
                 else:
                     F = F + z[k] * acc
             F_o[b, i] = F
-        clear, s_first, who, finite = period_check(
-            traj[j], cidx, targets[b], offset[b], sign, source, starts, ends, party, D_last, P
-        )
-        clear_o[b] = clear
-        sfirst_o[b] = s_first
-        who_o[b] = who
+        finite = period_check_into(traj[j], cidx, targets[b], offset[b], sign, source, starts, ends, party,
+                                   D_last, P, D2, clear_o[b], sfirst_o[b], who_o[b])
         finite_o[b] = finite
         for c in range(traj.shape[2]):
             X[b, c] = traj[j, S, c]

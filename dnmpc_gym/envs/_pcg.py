@@ -144,11 +144,33 @@ def ball_draw_kernel(st, g, u):  # pragma: no cover - jitted
                 u[b, s, i] = _next_double(st, b)
 
 
-def ball_period(st: np.ndarray, w_tilde: np.ndarray, g: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
-    """``UniformBall.sample_period`` for every copy into ``out`` ``(B, S, N d)``: the draws compiled,
-    the arithmetic numpy's own (vectorised over the copies, element by element the same operations)."""
+@numba.njit(cache=True, nogil=True)
+def _ball_low_dim(st, w_tilde, g, u, out):  # pragma: no cover - jitted
+    """d = 1, 2: the arithmetic compiled as well (numpy's ``u ** 0.5`` is its ``sqrt``, ``u ** 1.0`` is ``u``,
+    and its ``einsum`` over 1 or 2 terms adds them in order)."""
     ball_draw_kernel(st, g, u)
+    B, S, N, d = g.shape
+    for b in range(B):
+        for s in range(S):
+            for i in range(N):
+                acc = 0.0
+                for k in range(d):
+                    acc = acc + g[b, s, i, k] * g[b, s, i, k]
+                nrm = max(np.sqrt(acc), 1e-300)
+                radius = w_tilde[b, i] * (np.sqrt(u[b, s, i]) if d == 2 else u[b, s, i])
+                for k in range(d):
+                    out[b, s, i * d + k] = (g[b, s, i, k] / nrm) * radius
+
+
+def ball_period(st: np.ndarray, w_tilde: np.ndarray, g: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
+    """``UniformBall.sample_period`` for every copy into ``out`` ``(B, S, N d)``: the draws compiled;
+    for d > 2 the arithmetic is numpy's own (its ``einsum`` and ``power`` round differently from a
+    scalar loop), vectorised over the copies, element by element the same operations."""
     d = g.shape[3]
+    if d <= 2:
+        _ball_low_dim(st, w_tilde, g, u, out)
+        return
+    ball_draw_kernel(st, g, u)
     ss = np.einsum("bsnd,bsnd->bsn", g, g)
     g /= np.maximum(np.sqrt(ss)[..., None], 1e-300)
     radius = w_tilde[:, None, :] * u ** (1.0 / d)

@@ -248,8 +248,8 @@ class Engine:
 
     def reset(self, idx: np.ndarray | None = None, seeds: list[int] | None = None) -> None:
         """Reset the copies ``idx`` (default all), reseeding copy ``idx[j]`` with ``seeds[j]`` if given."""
-        idx = np.arange(self.B) if idx is None else np.asarray(idx, dtype=np.int64)
-        for j, b in enumerate(idx.tolist()):
+        idx = self._all if idx is None else np.asarray(idx, dtype=np.int64)
+        for j, b in enumerate(idx.tolist() if seeds is not None or self.factory is not None else ()):
             if seeds is not None:
                 self._rngs[b] = np.random.default_rng(seeds[j])
                 self._hot[b] = False
@@ -257,12 +257,18 @@ class Engine:
                 if self._hot[b]:
                     self._cool(np.array([b]))
                 self.set_scenario(b, self.factory(seed=int(self._rngs[b].integers(2**31 - 1))))
+        g = self.geo
         if idx.size == self.B:
             traj = self._start_traj()
             self.t[...] = 0.0
             self.steps[...] = 0
             self.episode_violations[...] = 0
-            U0 = self._U0
+            self._post(idx, traj, self._U0, *self._post_args)  # S = 1: the check of the start state alone
+            g.violation_time[...] = np.inf
+            g.mpc_cost[...] = 0.0
+            if (g.first_substep > 0).any():  # a start that violates a spec (validation forbids it)
+                g.violation_time[...] = np.where(g.first_substep > 0, 0.0, np.inf)
+            return
         else:
             traj = self._start_traj()[idx]
             self.t[idx] = 0.0

@@ -218,8 +218,7 @@ class NavigationEnv(ParallelEnv):
     # -- gym API -----------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         seed = check_seed(seed)
-        options = options or {}
-        new = make_scenario(options["scenario"]) if "scenario" in options else None
+        new = make_scenario(options["scenario"]) if options and "scenario" in options else None
         if new is not None:
             self._new_engine(new, use_factory=False)  # this episode uses the given scenario
         elif self._random and self.engine.factory is None:

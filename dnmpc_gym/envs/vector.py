@@ -129,11 +129,11 @@ class NavigationVectorEnv:
         done = res["reset"]
         if done.size:
             fin = res["final"]
-            final_obs = np.zeros_like(eng.geo.observations)
+            final_obs = np.zeros(eng.geo.observations.shape, np.float32)
             final_obs[done] = fin["observations"]
             mask = np.zeros(B, bool)
             mask[done] = True
-            final_info = {k: np.zeros_like(v) for k, v in infos.items()}
+            final_info = {k: np.zeros(v.shape, v.dtype) for k, v in infos.items()}
             for k, v in self._infos_from(fin, done, projected[done], U.reshape(B, N, -1)[done],
                                          res["numerical_error"][done], res["success"][done]).items():
                 final_info[k][done] = v
