@@ -315,3 +315,36 @@ def test_compiled_ball_draws_equal_numpy_generators(d):
         assert _eq(out, np.stack(expect).reshape(B, S, -1))
     _pcg.store_states(rngs, np.arange(B), st)
     assert [r.integers(2**31) for r in rngs] == [r.integers(2**31) for r in ref]  # the streams continue alike
+
+
+def _push(x, t, agent):
+    """A state-dependent user disturbance (norm <= 0.05 sqrt(2) < w~ = 0.1 of the paper's agents)."""
+    return 0.05 * np.array([np.sin(x[0] + t), np.cos(x[1]), 0.0])
+
+
+def test_state_dependent_callable_disturbance_batched():
+    runs = []
+    for acc in ("numba", "numpy"):
+        venv = navigation_v0.vector_env(num_envs=3, scenario="paper", disturbance=_push, terminate_on=None,
+                                        accelerator=acc)
+        rng = np.random.default_rng(4)
+        out = [venv.reset(seed=2)]
+        for _ in range(8):
+            out.append(venv.step(_actions(rng, venv, 0.5)))
+        runs.append(out)
+    _assert_same(runs[0], runs[1])
+    env = navigation_v0.parallel_env(scenario="paper", disturbance=_push, terminate_on=None)
+    env.reset(seed=3)  # copy 1 of the vector env (seed 2 + 1)
+    rng = np.random.default_rng(4)
+    for k in range(8):
+        acts = _actions(rng, venv, 0.5)
+        obs, *_ = env.step({a: acts[1, i] for i, a in enumerate(env.possible_agents)})
+        assert _eq(runs[0][k + 1][0][1], np.stack([obs[a] for a in env.possible_agents]))
+    # the disturbance did act: the state differs from the undisturbed run
+    calm = navigation_v0.parallel_env(scenario="paper", disturbance="zero", terminate_on=None)
+    calm.reset(seed=3)
+    rng = np.random.default_rng(4)
+    for _ in range(8):
+        acts = _actions(rng, venv, 0.5)
+        calm.step({a: acts[1, i] for i, a in enumerate(calm.possible_agents)})
+    assert not np.allclose(calm.state(), env.state())
