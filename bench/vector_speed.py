@@ -11,7 +11,9 @@ with random actions (a bank of 8 batches drawn beforehand, cycled; a third of
 them outside the input ball, so projected), default settings: 10 RK4
 sub-steps per period and all four specs checked at every sub-step,
 ``terminate_on="any"`` (random actions break a spec within a few steps, so
-copies auto-reset often; the resets are timed). Our scenarios: the paper's
+copies auto-reset often — with random(10, 2) nearly every copy at every step
+— and the resets are timed) and ``terminate_on=None`` ("no-term": specs are
+checked and reported, episodes run to ``max_steps``). Our scenarios: the paper's
 (N = 3, L = 0) and ``scenarios.random(10, 2, seed=0)`` (N = 10, L = 2,
 "ball" disturbances drawn per copy from its own RNG stream).
 
@@ -44,10 +46,10 @@ from typing import Any
 import numpy as np
 
 
-def _ours(scenario: Any, num_envs: int, accelerator: str):
+def _ours(scenario: Any, num_envs: int, accelerator: str, **kwargs: Any):
     from dnmpc_gym.envs import navigation_v0
 
-    venv = navigation_v0.vector_env(num_envs=num_envs, scenario=scenario, accelerator=accelerator)
+    venv = navigation_v0.vector_env(num_envs=num_envs, scenario=scenario, accelerator=accelerator, **kwargs)
     venv.reset(seed=0)
     rng = np.random.default_rng(0)
     hi = venv.single_action_space.high
@@ -129,14 +131,16 @@ def main() -> None:
     print(f"best of {args.repeats} alternating timings of ~{args.seconds:.1f} s each; env-steps/s = copies x steps/s\n")
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
     print(f"clock: {args.clock}\n")
-    cases = [("paper", 3, scenarios.paper()), ("random(10, 2)", 10, scenarios.random(10, 2, seed=0))]
+    paper, r10 = scenarios.paper(), scenarios.random(10, 2, seed=0)
+    cases = [("paper", 3, paper, {}), ("paper, no-term", 3, paper, {"terminate_on": None}),
+             ("random(10, 2)", 10, r10, {}), ("random(10, 2), no-term", 10, r10, {"terminate_on": None})]
     head = f"{'num_envs':>8}  {'N':>3}  {'ours':>12}  {'VMAS (4 ag.)':>12}  {'VMAS (N ag.)':>12}  "
     head += f"{'vs VMAS 4':>9}  {'vs VMAS N':>9}  scenario"
     print(head)
     for B in args.sizes:
         vm4 = None if args.no_vmas else _vmas(B, 4)
-        for name, N, sc in cases:
-            steps = [_ours(sc, B, args.accelerator)]
+        for name, N, sc, kw in cases:
+            steps = [_ours(sc, B, args.accelerator, **kw)]
             if not args.no_vmas:
                 steps += [vm4, _vmas(B, N)]
             best = [0.0] * len(steps)
