@@ -24,7 +24,11 @@ validated flat inputs ``(B, sum m)`` and, for every copy:
 Seeding: ``reset(seed=s)`` seeds copy b with ``s + b``
 (``numpy.random.default_rng(s + b)``); copy b then draws exactly what a
 single ``parallel_env`` reset with seed ``s + b`` draws. Unseeded engines get
-independent streams from a fresh ``SeedSequence`` (also after pickling).
+independent streams from a fresh ``SeedSequence``; the env views call
+:meth:`Engine.fresh_streams` when they are unpickled or deep-copied, so copies
+draw independently unless seeded. With the numba back-end the ``"ball"``
+draws run on the copies' raw PCG64 states (:mod:`dnmpc_gym.envs._pcg`);
+:attr:`Engine.rngs` brings the ``Generator`` objects up to date on access.
 """
 
 from __future__ import annotations
