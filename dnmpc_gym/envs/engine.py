@@ -30,7 +30,11 @@ validated flat inputs ``(B, sum m)`` and, for every copy:
 Seeding: ``reset(seed=s)`` seeds copy b with ``s + b``
 (``numpy.random.default_rng(s + b)``); copy b then draws exactly what a
 single ``parallel_env`` reset with seed ``s + b`` draws. Unseeded engines get
-independent streams from a fresh ``SeedSequence`` (also after pickling).
+independent streams from a fresh ``SeedSequence``; the env views call
+:meth:`Engine.fresh_streams` when they are unpickled or deep-copied, so copies
+draw independently unless seeded. With the numba back-end the ``"ball"``
+draws run on the copies' raw PCG64 states (:mod:`dnmpc_gym.envs._pcg`);
+:attr:`Engine.rngs` brings the ``Generator`` objects up to date on access.
 """
 
 from __future__ import annotations
@@ -264,8 +268,8 @@ class Engine:
 
     def reset(self, idx: np.ndarray | None = None, seeds: list[int] | None = None) -> None:
         """Reset the copies ``idx`` (default all), reseeding copy ``idx[j]`` with ``seeds[j]`` if given."""
-        idx = np.arange(self.B) if idx is None else np.asarray(idx, dtype=np.int64)
-        for j, b in enumerate(idx.tolist()):
+        idx = self._all if idx is None else np.asarray(idx, dtype=np.int64)
+        for j, b in enumerate(idx.tolist() if seeds is not None or self.factory is not None else ()):
             if seeds is not None:
                 self._rngs[b] = np.random.default_rng(seeds[j])
                 self._hot[b] = False
@@ -273,12 +277,18 @@ class Engine:
                 if self._hot[b]:
                     self._cool(np.array([b]))
                 self.set_scenario(b, self.factory(seed=int(self._rngs[b].integers(2**31 - 1))))
+        g = self.geo
         if idx.size == self.B:
             traj = self._start_traj()
             self.t[...] = 0.0
             self.steps[...] = 0
             self.episode_violations[...] = 0
-            U0 = self._U0
+            self._post(idx, traj, self._U0, *self._post_args)  # S = 1: the check of the start state alone
+            g.violation_time[...] = np.inf
+            g.mpc_cost[...] = 0.0
+            if (g.first_substep > 0).any():  # a start that violates a spec (validation forbids it)
+                g.violation_time[...] = np.where(g.first_substep > 0, 0.0, np.inf)
+            return
         else:
             traj = self._start_traj()[idx]
             self.t[idx] = 0.0
