@@ -343,3 +343,72 @@ def test_env_clearance_matches_dense_independent_integration(kind, seed, acceler
         finite = np.isfinite(ref)
         assert np.array_equal(np.isfinite(got), finite)
         np.testing.assert_allclose(got[finite], ref[finite], atol=TOLERANCE + 1e-9, rtol=0)
+
+
+def _turning_encounter(seed: int):
+    """Two turning unicycles whose closest approach (about 1 m) falls inside a sub-step."""
+    rng = np.random.default_rng(seed)
+    dyn = Unicycle()
+    S, dt = 5, 0.02
+    u = np.stack([rng.uniform(3.0, 15.0, 2) * rng.choice([1, -1], 2), rng.uniform(-10.0, 10.0, 2)], axis=1)
+    W = rng.normal(size=(S, 2, 3)) * 0.2
+    t_star = (rng.integers(0, S) + rng.uniform(0.2, 0.8)) * dt
+    k = int(t_star // dt)
+    x0 = np.array([0.0, 0.0, rng.uniform(-np.pi, np.pi)])
+    X0 = rk4_period(dyn, np.stack([x0, x0]), u, W, dt)[:, 0]
+    p_star = dyn.substep_position(X0[k], u[0], W[k, 0], t_star - k * dt)
+    ang = rng.uniform(0, 2 * np.pi)
+    meet = np.array([*(p_star + rng.uniform(0.97, 1.03) * np.array([np.cos(ang), np.sin(ang)])),
+                     rng.uniform(-np.pi, np.pi)])
+    # agent_1 backwards from the meeting point to the period's start (fine RK4 steps, w held per sub-step)
+    x1 = meet.copy()
+    times = np.concatenate([np.arange(k + 1) * dt, [t_star]])
+    for j in range(k, -1, -1):
+        span = times[j + 1] - times[j]
+        for _ in range(200):
+            h = -span / 200
+            f = lambda z, j=j: dyn.f_numpy(z, u[1]) + W[j, 1]  # noqa: E731
+            k1 = f(x1)
+            k2 = f(x1 + h / 2 * k1)
+            k3 = f(x1 + h / 2 * k2)
+            k4 = f(x1 + h * k3)
+            x1 = x1 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    X = rk4_period(dyn, np.stack([x0, x1]), u, W, dt)
+    cs = ConstraintSet.__new__(ConstraintSet)
+    cs.agent_names = ("agent_0", "agent_1")
+    cs.radii = np.array([0.5, 0.5])
+    cs.sensing_ranges = np.array([1.5, 1.5])
+    cs.neighbour_mask = np.array([[False, True], [True, False]])
+    cs.obstacle_centres = np.zeros((0, 2))
+    cs.obstacle_radii = np.zeros(0)
+    cs.workspace_centre = np.zeros(2)
+    cs.workspace_radius = 50.0
+    cs.obstacle_names = ()
+    return dyn, X, u, W, dt, cs
+
+
+def _interior_encounter(seed: int):
+    """The first of the encounters ``seed * 1000 + j`` whose closest approach lies between two samples,
+    clearly below the sampled one (decided on a 2,000-point sampling of the exact motion, not the code under test)."""
+    for j in range(1000):
+        dyn, X, u, W, dt, cs = _turning_encounter(seed * 1000 + j)
+        d_samples = np.linalg.norm(X[:, 0, :2] - X[:, 1, :2], axis=1).min()
+        taus = np.linspace(0.0, dt, 400)
+        d_dense = min(np.linalg.norm(dyn.substep_position(X[s, 0], u[0], W[s, 0], taus)
+                                     - dyn.substep_position(X[s, 1], u[1], W[s, 1], taus), axis=1).min()
+                      for s in range(W.shape[0]))
+        if d_samples - d_dense > 1e-3 and abs(d_dense - 1.0) < 0.05:
+            return dyn, X, u, W, dt, cs
+    raise AssertionError("no interior encounter found")
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_turning_encounter_inside_a_substep_matches_dense_reference(seed):
+    dyn, X, u, W, dt, cs = _interior_encounter(seed)
+    lay = ColumnLayout.from_constraints(cs)
+    ref, _ = _dense_reference(dyn, X, u, W, dt, lay)
+    results = [period_clearances(X, u, W, dt, model_codes([dyn] * 2), lay, backend=b) for b in BACKENDS]
+    np.testing.assert_allclose(results[0].clearance[:2], ref[:2], atol=TOLERANCE + 1e-9, rtol=0)
+    assert abs(ref[0, 0]) < 0.1  # the encounter is close: the agent-agent minimum is what is tested
+    for other in results[1:]:
+        assert np.array_equal(results[0].clearance, other.clearance)

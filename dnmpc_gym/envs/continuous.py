@@ -272,12 +272,37 @@ def _speed_bounds(model, n, inputs, dists, vmax):
         vmax[i] = best
 
 
-def _pair_accel(model, inputs, dists, s, i, src, N):
-    """``A_i + A_j``: bound on the second derivative of the relative position over sub-step ``s``."""
-    A = _accel_bound(model, inputs, dists, s, i)
-    if src < N:
-        A = A + _accel_bound(model, inputs, dists, s, src)
-    return A
+def _pair_accel(model, states, inputs, dists, s, i, src, N, dt):
+    """Bound on the second derivative of the relative position ``p_i - q`` over sub-step ``s`` (m/s^2).
+
+    ``A_i`` against a fixed target. Against agent ``j`` the smaller of
+    ``A_i + A_j`` and ``|a_i(0) - a_j(0)| + dt (|v_i| Omega_i^2 + |v_j| Omega_j^2)``:
+    the unicycle's ``p'' = v Omega (-sin, cos)(theta)`` turns at ``Omega``, so it
+    moves by at most ``|v| Omega^2 t`` (two agents turning alike have almost no
+    relative curvature).
+    """
+    Ai = _accel_bound(model, inputs, dists, s, i)
+    if src >= N:
+        return Ai
+    Aj = _accel_bound(model, inputs, dists, s, src)
+    tri = Ai + Aj
+    ax = 0.0
+    ay = 0.0
+    drift = 0.0
+    if model[i] == 1:
+        om = inputs[i, 1] + dists[s, i, 2]
+        c = inputs[i, 0] * om
+        ax = -c * math.sin(states[s, i, 2])
+        ay = c * math.cos(states[s, i, 2])
+        drift = abs(inputs[i, 0]) * om * om
+    if model[src] == 1:
+        om = inputs[src, 1] + dists[s, src, 2]
+        c = inputs[src, 0] * om
+        ax = ax + c * math.sin(states[s, src, 2])
+        ay = ay - c * math.cos(states[s, src, 2])
+        drift = drift + abs(inputs[src, 0]) * om * om
+    rot = math.sqrt(ax * ax + ay * ay) + dt * drift
+    return rot if rot < tri else tri
 
 
 def _push(stk_t, stk_r, top, a, b, wk, row_a, row_b, n):
@@ -301,7 +326,7 @@ def _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, off, 
     stack (interval ends and relative positions there), ``wk`` ``(5, n)``
     scratch.
     """
-    A = _pair_accel(model, inputs, dists, s, i, src, N)
+    A = _pair_accel(model, states, inputs, dists, s, i, src, N, dt)
     t0 = s * dt
     improved = False
     _relative(model, n, N, states, inputs, dists, fixed, s, i, src, 0.0, wk, 3)
@@ -373,7 +398,7 @@ def _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, o
     end of the first interval shorter than ``ttol`` whose end is violated, so
     at most ``ttol`` late). ``-1.0`` if there is none in the sub-step.
     """
-    A = _pair_accel(model, inputs, dists, s, i, src, N)
+    A = _pair_accel(model, states, inputs, dists, s, i, src, N, dt)
     _relative(model, n, N, states, inputs, dists, fixed, s, i, src, 0.0, wk, 3)
     if sgn * _norm(wk, 3, n) + off <= 0.0:
         return 0.0
@@ -403,9 +428,14 @@ def _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, o
 
 
 def _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source, offset, starts, ends, party, clear,
-                     tmin, ttol, t_first, who_first, stk_t, stk_r, wk):
-    """Fills ``t_first`` / ``who_first`` ``(4, N)`` for every violated (spec, agent) (``clear <= 0``)."""
+                     tmin, ttol, t_first, who_first, stk_t, stk_r, wk, V0, vmax):
+    """Fills ``t_first`` / ``who_first`` ``(4, N)`` for every violated (spec, agent) (``clear <= 0``).
+
+    ``V0`` ``(N, M)`` start clearances and ``vmax`` ``(N,)`` speed bounds skip
+    the columns that cannot reach 0 within the period.
+    """
     S = dists.shape[0]
+    h = S * dt
     for b in range(4):
         for i in range(N):
             if not clear[b, i] <= 0.0:
@@ -417,6 +447,9 @@ def _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source
                 for c in range(starts[b], ends[b]):
                     off = offset[i, c]
                     if off == math.inf:
+                        continue
+                    src = source[c]
+                    if V0[i, c] - (vmax[i] + vmax[src] if src < N else vmax[i]) * h > 0.0:
                         continue
                     tf = _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, source[c], sign[c], off,
                                      ttol, stk_t, stk_r, wk)
@@ -478,8 +511,14 @@ def _column(model, n, N, states, inputs, dists, fixed, dt, i, src, sg, off, tol,
             else:
                 wk[3, k] = states[s, i, k] - fixed[k, src - N]
                 wk[4, k] = P1[s, i, k] - fixed[k, src - N]
-        A = _pair_accel(model, inputs, dists, s, i, src, N)
+        # The cheap curvature bound A_i + A_j first; the tighter one (trigonometry) only if it is needed.
+        A = _accel_bound(model, inputs, dists, s, i)
+        if src < N:
+            A = A + _accel_bound(model, inputs, dists, s, src)
         lb, lam = _chord_lower(wk, 3, 4, n, sg, off, dt * dt * 0.5 * A)
+        if lb < U - tol and src < N and A > 0.0:
+            A = _pair_accel(model, states, inputs, dists, s, i, src, N, dt)
+            lb, lam = _chord_lower(wk, 3, 4, n, sg, off, dt * dt * 0.5 * A)
         if lb < U - tol:
             U, tU, imp = _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sg, off, tol, U, tU,
                                  stk_t, stk_r, wk)
@@ -556,7 +595,7 @@ def _period_loop(model, states, inputs, dists, dt, fixed, offset, sign, source, 
     t_first = np.full((4, N), -1.0)
     who_first = np.full((4, N), -1, dtype=np.int64)
     _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source, offset, starts, ends, party, clear,
-                     tmin, ttol, t_first, who_first, stk_t, stk_r, wk)
+                     tmin, ttol, t_first, who_first, stk_t, stk_r, wk, V0, vmax)
     return clear, t_first, who_first, who
 
 
@@ -620,7 +659,7 @@ def _period_numpy(model, states, inputs, dists, dt, fixed, offset, sign, source,
     who_first = np.full((4, N), -1, dtype=np.int64)
     if (clear <= 0.0).any():
         _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source, offset, starts, ends, party,
-                         clear, tmin, ttol, t_first, who_first, stk_t, stk_r, wk)
+                         clear, tmin, ttol, t_first, who_first, stk_t, stk_r, wk, V0, vmax)
     return clear, t_first, who_first, who
 
 
