@@ -36,7 +36,7 @@ period) with a clearance ``<= 0``; the env's own count is reported beside it.
 
 Also the drift case: an agent starts 1 m from an obstacle, ``adversarial:
 toward_obstacles`` pushes it there at ``w~ = 0.1``, the default filter, with
-standing (zero) proposals, random and adversarial proposals.
+standing (zero) proposals, random and adversarial proposals, 100 steps.
 
 Reported per (scenario set, policy, model): episodes, successes (all agents
 within the goal tolerance before the end), dense violations, env-reported
@@ -275,7 +275,7 @@ def main() -> None:
     if not args.no_drift:
         sc = drift_scenario()
         for pol in ("standing+filter", "random+filter", "adversarial+filter"):
-            r = run_episode(sc, pol, "adversarial:toward_obstacles", 0, max_steps or 100, args.points)
+            r = run_episode(sc, pol, "adversarial:toward_obstacles", 0, 100, args.points)  # the 100 steps
             rows.append(r)
             print(f"drift {pol:19} dense violations {sum(r['dense_violations'].values())} "
                   f"min clearance {min(r['min_clearance'].values()):+.4f} m fallbacks {r['fallbacks']}", flush=True)
