@@ -412,3 +412,48 @@ def test_turning_encounter_inside_a_substep_matches_dense_reference(seed):
     assert abs(ref[0, 0]) < 0.1  # the encounter is close: the agent-agent minimum is what is tested
     for other in results[1:]:
         assert np.array_equal(results[0].clearance, other.clearance)
+
+
+# -- teams the closed form does not cover, mixed teams ---------------------------------------
+class _DoubleIntegrator1D(Dynamics):
+    name = "test_continuous_double_integrator"
+    state_dim, input_dim, position_dim = 2, 1, 1
+
+    def rhs(self, x, u, ops):
+        return [x[1], u[0]]
+
+
+def test_env_with_a_model_without_closed_form_keeps_the_substep_check():
+    from dnmpc_gym.envs import navigation_v0
+
+    agents = [AgentSpec(f"agent_{i}", [1.5 * i, 0.0], [1.5 * i + 3.0, 0.0], dynamics=_DoubleIntegrator1D(),
+                        input_bound=5.0) for i in range(2)]
+    sc = Scenario(agents=agents, workspace=Workspace([0.0], 20.0))
+    env = navigation_v0.parallel_env(scenario=sc, disturbance="zero")
+    env.reset(seed=0)
+    assert not env.engine.continuous_time
+    _, _, _, _, infos = env.step({"agent_0": np.array([1.0]), "agent_1": np.array([0.0])})
+    # p_0 = t^2 / 2 = 5 mm after 0.1 s: the gap 1.5 - 0.005 - 1.0 at the last sub-step
+    assert infos["agent_0"]["clearance"][0] == pytest.approx(0.5 - 0.005, abs=1e-12)
+
+
+@pytest.mark.parametrize("accelerator", ACCELERATORS)
+def test_mixed_team_unicycle_and_integrator_is_checked_in_continuous_time(accelerator):
+    from dnmpc_gym.envs import navigation_v0
+
+    # a unicycle and a 2-D integrator pass head-on at 30 m/s relative, closest halfway between sub-steps 5 and 6
+    b = math.sqrt(1.0001**2 - 0.15**2)
+    agents = [
+        AgentSpec("agent_0", [-0.825, b / 2, 0.0], [-0.825, b / 2, 0.0], dynamics="unicycle", input_bound=15.0,
+                  sensing_range=5.0, Q=1.0, R=0.1),
+        AgentSpec("agent_1", [0.825, -b / 2], [0.825, -b / 2], dynamics="single_integrator", input_bound=15.0,
+                  sensing_range=5.0, Q=1.0, R=0.1),
+    ]
+    sc = Scenario(agents=agents, workspace=Workspace([0.0, 0.0], 20.0))
+    env = navigation_v0.parallel_env(scenario=sc, disturbance="zero", accelerator=accelerator)
+    env.reset(seed=0)
+    assert env.engine.continuous_time
+    _, _, _, _, infos = env.step({"agent_0": np.array([15.0, 0.0]), "agent_1": np.array([-15.0, 0.0])})
+    assert infos["agent_0"]["clearance"][0] == pytest.approx(b - 1, abs=TOLERANCE)
+    assert infos["agent_1"]["clearance"][0] == pytest.approx(b - 1, abs=TOLERANCE)
+    assert infos["agent_1"]["violated"][0]

@@ -28,9 +28,17 @@ single integrator, ``|v| |omega + w3|`` for the unicycle; 0 for an obstacle or
 the workspace centre). So a keep-out column's distance over the sub-step is at
 least (distance from the origin to the chord segment) - ``e``, and a keep-in
 column's is at most max(end-point distances) + ``e`` (the norm is convex on
-the chord). A sub-step whose bound cannot beat the current minimum of the
-(agent, spec) minus the tolerance is skipped; the others are bisected (the
-exact closed-form positions are evaluated at the split times and at the
+the chord); both are sharpened with the deviation profile ``lam (1 - lam) K``
+(``K = dt^2 A / 2``, zero at the ends) and the tangents of the chord's norm at
+its ends, so a sub-step over which the clearance moves monotonically is
+decided by its end points. For two unicycles the relative curvature bound is
+the smaller of ``A_i + A_j`` and ``|a_i(0) - a_j(0)| + dt (|v_i| Omega_i^2 +
+|v_j| Omega_j^2)`` (agents turning alike curve alike). Before any chord, a
+column is skipped when its start value minus the period's speed bound
+(``|v| + |(w1, w2)|``, ``|u + w|``) times ``h`` cannot reach the current
+minimum of the (agent, spec) minus the tolerance, and a sub-step when its
+start value minus the speed bound times ``dt`` cannot. The rest are bisected
+(the exact closed-form positions are evaluated at the split times and at the
 chord's closest point) until the minimum is known to ``tol`` (1e-6 m). When
 both parties move on segments (``e = 0``) the chord *is* the motion and its
 closest point is exact.
