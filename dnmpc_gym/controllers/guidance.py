@@ -38,6 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from dnmpc_gym.constraints import Spec, clearance_from_distance
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["Guidance", "GuidanceConfig", "shortest_path"]
@@ -94,23 +95,75 @@ def _sphere_points(n_dim: int, count: int, rng: np.random.Generator) -> np.ndarr
     return g / np.linalg.norm(g, axis=1, keepdims=True)
 
 
-def _dijkstra(weights: np.ndarray, source: int) -> tuple[np.ndarray, np.ndarray]:
-    """Dense Dijkstra on an ``(n, n)`` matrix of edge lengths (``inf``: no edge).
-    Roadmaps here have at most a few hundred nodes, so O(n^2) numpy is enough."""
-    n = len(weights)
+#: upper bound on the elements of one temporary array (segments x obstacles) in the roadmap search
+_CHUNK = 1 << 16
+
+
+def _points_clear(pts: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """``(K,)`` True where a point is outside every ball (in chunks: memory ``O(K + L)``)."""
+    out = np.ones(len(pts), dtype=bool)
+    if len(radii) == 0:
+        return out
+    step = max(1, _CHUNK // len(radii))
+    for k in range(0, len(pts), step):
+        d = np.linalg.norm(pts[k : k + step, None] - centres[None], axis=-1)
+        out[k : k + step] = ~(d < radii[None]).any(axis=1)
+    return out
+
+
+def _roadmap_search(
+    pts: np.ndarray, centres: np.ndarray, radii: np.ndarray, source: int, target: int,
+    a_star: bool = False, bound: float = np.inf,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shortest paths from ``source`` on the visibility graph of ``pts`` (an edge where the
+    straight segment avoids every ball), with edges checked lazily: only those that would
+    improve a tentative distance, against the obstacles nearest the popped node first,
+    dropping segments as soon as one blocks them. Memory ``O(n + L)`` plus bounded chunks
+    (the dense graph was ``O(n^2 L)``: 537 GiB at 500 obstacles). Stops when ``target`` is
+    settled and skips every edge after which even the straight line to the target exceeds
+    ``bound`` or the target's tentative distance (it cannot lie on a shortest path).
+
+    ``a_star`` pops by distance plus the straight line to the target (fewer pops, the same
+    length); without it the pops are Dijkstra's, in the order of a dense Dijkstra on the
+    same graph, with the same edge lengths, so the path is the dense search's.
+    """
+    n = len(pts)
     dist = np.full(n, np.inf)
     pred = np.full(n, -1)
     done = np.zeros(n, dtype=bool)
     dist[source] = 0.0
+    to_target = np.linalg.norm(pts - pts[target], axis=1)  # straight-line lower bound to the target
+    key_offset = to_target if a_star else np.zeros(n)
     for _ in range(n):
-        u = int(np.argmin(np.where(done, np.inf, dist)))
+        u = int(np.argmin(np.where(done, np.inf, dist + key_offset)))
         if not np.isfinite(dist[u]):
             break
         done[u] = True
-        cand = dist[u] + weights[u]
-        better = (cand < dist) & ~done
-        dist[better] = cand[better]
-        pred[better] = u
+        if u == target:
+            break
+        cand = np.flatnonzero(~done)
+        lo, hi = np.minimum(cand, u), np.maximum(cand, u)
+        length = np.linalg.norm(pts[lo] - pts[hi], axis=1)  # as the dense graph: from the lower index
+        better = dist[u] + length < dist[cand]
+        limit = min(bound, dist[target])
+        if np.isfinite(limit):  # no path through v can beat it
+            better &= dist[u] + length + to_target[cand] <= limit * (1 + 1e-12)
+        cand, lo, hi, length = cand[better], lo[better], hi[better], length[better]
+        if len(cand) and len(radii):
+            gap = np.linalg.norm(centres - pts[u], axis=1) - radii  # obstacles nearest u block most
+            order = np.argsort(gap)
+            order = order[gap[order] < length.max() + 1e-9]  # farther than every segment is long: cannot block
+            clear = np.ones(len(cand), dtype=bool)
+            step = max(1, _CHUNK // max(len(cand), 1))
+            for k in range(0, len(order), step):
+                alive = np.flatnonzero(clear)
+                if not len(alive):
+                    break
+                block = order[k : k + step]
+                clear[alive] = _segment_clear(pts[lo[alive]], pts[hi[alive]], centres[block], radii[block])
+            cand, length = cand[clear], length[clear]
+        dist[cand] = dist[u] + length
+        pred[cand] = u
     return dist, pred
 
 
@@ -127,10 +180,12 @@ def shortest_path(
 ) -> np.ndarray:
     """Waypoints ``(K, n)`` of a short collision-free polyline from ``start`` to ``goal``.
 
-    ``obstacle_radii`` are the already inflated radii (``r_i + r_O``) and
-    ``workspace_radius`` the already deflated one (``r_D - r_i``); the path keeps
-    ``clearance / 2`` more from obstacles than the roadmap points' ``clearance``.
-    Falls back to the straight segment when no roadmap path exists.
+    ``obstacle_radii`` are the already inflated radii (``r_i + r_O``, the
+    agent's obstacle bounds) and ``workspace_radius`` the already deflated one
+    (``r_D - r_i``); the path keeps ``clearance / 2`` more from obstacles than
+    the roadmap points' ``clearance``. Falls back to the straight segment when
+    no roadmap path exists. Memory grows linearly with the number of obstacles
+    (about 24 roadmap points each; see :func:`_roadmap_search`).
     """
     rng = rng or np.random.default_rng(0)
     start = np.asarray(start, float)
@@ -147,21 +202,17 @@ def shortest_path(
         pts.extend(ring)
     pts = np.array(pts)
     inside_ws = np.linalg.norm(pts - workspace_centre, axis=1) < workspace_radius - clearance / 2
-    inside_obs = (np.linalg.norm(pts[:, None] - centres[None], axis=-1) < radii[None] + clearance / 2).any(axis=1) \
-        if len(radii) else np.zeros(len(pts), bool)
-    ok = inside_ws & ~inside_obs
+    ok = inside_ws & _points_clear(pts, centres, radii + clearance / 2)
     ok[:2] = True
     pts = pts[ok]
-    n = len(pts)
-    ii, jj = np.triu_indices(n, 1)
-    clear = _segment_clear(pts[ii], pts[jj], centres, radii + clearance / 2)
     # Segments must stay inside the workspace ball: it is convex, so the endpoints suffice.
-    ii, jj = ii[clear], jj[clear]
-    weights = np.full((n, n), np.inf)
-    weights[ii, jj] = weights[jj, ii] = np.linalg.norm(pts[ii] - pts[jj], axis=1)
-    dist, pred = _dijkstra(weights, 0)
-    if not np.isfinite(dist[1]):
+    inflated = radii + clearance / 2
+    # A* finds the shortest length fast; Dijkstra within that length then picks the path the
+    # dense search would (the same among equally short ones).
+    length = _roadmap_search(pts, centres, inflated, 0, 1, a_star=True)[0][1]
+    if not np.isfinite(length):
         return np.stack([start, goal])
+    dist, pred = _roadmap_search(pts, centres, inflated, 0, 1, bound=length)
     path = [1]
     while path[-1] != 0:
         path.append(pred[path[-1]])
@@ -220,12 +271,13 @@ class Guidance:
         self.speeds = np.array(
             [cfg.speed if cfg.speed is not None else 0.25 * a.input_bound for a in scenario.agents]
         )
+        b = cs.bounds(scenario.margin)
         self.waypoints = []
-        for _i, a in enumerate(scenario.agents):
+        for i, a in enumerate(scenario.agents):
             self.waypoints.append(
                 shortest_path(
-                    a.position, a.goal_position, cs.obstacle_centres, cs.obstacle_radii + a.radius + scenario.margin,
-                    cs.workspace_centre, cs.workspace_radius - a.radius - scenario.margin, cfg.clearance,
+                    a.position, a.goal_position, cs.obstacle_centres, b[Spec.OBSTACLES][i],
+                    cs.workspace_centre, float(b[Spec.BOUNDARY][i]), cfg.clearance,
                     cfg.samples_per_obstacle, rng,
                 )
             )
@@ -262,10 +314,10 @@ class Guidance:
         idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
         start_d = np.linalg.norm(sc.start_positions()[:, None] - sc.start_positions()[None], axis=-1)
         goal_d = np.linalg.norm(sc.goal_positions()[:, None] - sc.goal_positions()[None], axis=-1)
-        need = cs.radii[:, None] + cs.radii[None, :] + sc.margin + cfg.separation
+        need = cs.bounds(sc.margin + cfg.separation)[Spec.AGENTS]
         # The ends are given: never ask for more than they have (less a little, since paths
         # leaving side by side may close in briefly; the FHOCP holds the real limit).
-        floor = cs.radii[:, None] + cs.radii[None, :] + sc.margin + 0.05
+        floor = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
         need = np.maximum(np.minimum(need, np.minimum(start_d, goal_d) - 0.1), floor)
         if N <= 4:
             orders = list(itertools.permutations(range(N)))
@@ -290,7 +342,9 @@ class Guidance:
                 traj[i] = base[i][idx[k]]
             P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
             dist = np.linalg.norm(P[:, :, None] - P[:, None, :], axis=-1)
-            slack = cs.sensing_ranges[:, None] - sc.margin - cfg.separation / 2 - dist
+            slack = clearance_from_distance(
+                Spec.NEIGHBOURS, dist, cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][:, None]
+            )
             broken = float(np.sum(np.maximum(-slack, 0.0)[:, cs.neighbour_mask]) * dt)
             makespan = max(delays[i] + untimed[i].arrival for i in range(N))
             key = (round(broken, 3), makespan)
@@ -315,7 +369,7 @@ class Guidance:
         lam = np.linspace(0.0, 1.0, 41)
         offs = (1 - lam)[:, None, None] * o0[None] + lam[:, None, None] * o1[None]  # (41, N, n)
         d = np.linalg.norm(offs[:, :, None] - offs[:, None, :], axis=-1)
-        need = cs.radii[:, None] + cs.radii[None, :] + sc.margin + 0.05
+        need = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
         np.fill_diagonal(need, 0.0)
         if np.any(d < need[None]):
             return None
@@ -328,10 +382,10 @@ class Guidance:
         # Clear the obstacles by the whole formation if possible, else by part of it (the
         # FHOCP's constraints then bend the formation round the obstacle, on one side).
         for factor in (1.0, 0.75, 0.5, 0.25):
-            radius = factor * full
-            path = shortest_path(c0, c1, cs.obstacle_centres, cs.obstacle_radii + radius, cs.workspace_centre,
-                                 cs.workspace_radius - radius, cfg.clearance, cfg.samples_per_obstacle, rng)
-            if _segment_clear(path[:-1], path[1:], cs.obstacle_centres, cs.obstacle_radii + radius).all():
+            obstacle_b, boundary_b = cs.disc_bounds(factor * full)  # the formation's disc about its centroid
+            path = shortest_path(c0, c1, cs.obstacle_centres, obstacle_b, cs.workspace_centre,
+                                 float(boundary_b), cfg.clearance, cfg.samples_per_obstacle, rng)
+            if _segment_clear(path[:-1], path[1:], cs.obstacle_centres, obstacle_b).all():
                 break
         else:
             return None
@@ -356,7 +410,8 @@ class Guidance:
         sc = self.scenario
         cs = sc.constraint_set()
         cfg = self.config
-        radii = cs.obstacle_radii + cs.radii[i] + sc.margin
+        b = cs.bounds(sc.margin)
+        radii = b[Spec.OBSTACLES][i]
         if len(radii) == 0:
             return _TimedPath(times, pts)
         inside = (np.linalg.norm(pts[:, None] - cs.obstacle_centres[None], axis=-1) < radii + cfg.clearance / 2).any(1)
@@ -379,7 +434,7 @@ class Guidance:
                 continue
             p0, p1, t0, t1 = pts[a - 1], pts[k], times[a - 1], times[k]
             way = shortest_path(p0, p1, cs.obstacle_centres, radii, cs.workspace_centre,
-                                cs.workspace_radius - cs.radii[i] - sc.margin, cfg.clearance,
+                                float(b[Spec.BOUNDARY][i]), cfg.clearance,
                                 cfg.samples_per_obstacle, rng)
             seg = np.linalg.norm(np.diff(way, axis=0), axis=1)
             frac = np.cumsum(seg) / max(seg.sum(), 1e-12)

@@ -36,7 +36,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import platform
-import re
 import sys
 import time
 from pathlib import Path
@@ -44,11 +43,14 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.training.run_files import latest_checkpoint, load_config
+
 __all__ = [
     "TrainConfig",
     "DEFAULT_HYPERPARAMS",
     "make_env",
     "make_vec_env",
+    "make_engine_vec_env",
     "build_model",
     "train",
     "load_config",
@@ -100,11 +102,18 @@ class TrainConfig:
             0 with ``init`` saves the behaviour-cloned policy without RL.
         seed: seeds torch, numpy and env copy ``c`` with ``seed + c``.
         n_envs: env copies (each contributes one slot per agent).
-        subprocess: run copies in worker processes (``None``: only with the filter).
+        subprocess: run copies in worker processes (``None``: only with the filter;
+            per-copy stack only).
+        engine: step the copies in one batched engine call
+            (:class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv` over
+            ``navigation_v0.vector_env``); ``None``: the engine unless the safety
+            filter is in the loop, which runs per copy
+            (:class:`~dnmpc_gym.training.vec_env.MultiAgentVecEnv`). Both give the
+            same slots, spaces, rewards and episode summaries.
         out: output directory.
         safety_filter: wrap each copy in ``SafetyFilterWrapper`` (filter in the loop).
         filter_config: keyword arguments for ``SafetyFilterWrapper``.
-        reward: ``"shaped"`` or ``"mpc"``, see :class:`~dnmpc_gym.training.wrappers.TrainingReward`.
+        reward: ``"shaped"`` or ``"mpc"``, see :class:`~dnmpc_gym.envs.wrappers.TrainingReward`.
         reward_kwargs: coefficients for ``TrainingReward`` (progress, mpc_coef,
             success_bonus, violation_penalty, correction_penalty).
         env_kwargs: keyword arguments for ``navigation_v0.parallel_env``.
@@ -116,7 +125,7 @@ class TrainConfig:
             PPO action log-std after BC; default: keep the initial value).
         hyperparams: overrides of :data:`DEFAULT_HYPERPARAMS`.
         action_limit: cap (env units) on the policy's action box, see
-            :class:`~dnmpc_gym.training.wrappers.ScaleActions`; ``None`` for
+            :class:`~dnmpc_gym.envs.wrappers.ScaleActions`; ``None`` for
             the env's full ``u~`` box. 4.0 keeps the paper's agents below
             4 m/s (0.4 m per step) and leaves the random scenarios' 3.0 alone.
         normalize: ``VecNormalize`` observations and rewards.
@@ -133,6 +142,7 @@ class TrainConfig:
     seed: int = 0
     n_envs: int = 4
     subprocess: bool | None = None
+    engine: bool | None = None
     out: str = "runs/ppo_paper"
     safety_filter: bool = False
     filter_config: dict[str, Any] = dataclasses.field(default_factory=dict)
@@ -175,17 +185,6 @@ class TrainConfig:
         return dataclasses.asdict(self)
 
 
-def load_config(run_dir: str | Path) -> dict[str, Any]:
-    """The ``config.json`` of a run directory (or of the directory holding a model file)."""
-    p = Path(run_dir)
-    if p.is_file():
-        p = p.parent
-    if not (p / "config.json").exists() and (p.parent / "config.json").exists():
-        p = p.parent  # a checkpoint inside DIR/checkpoints/
-    with open(p / "config.json") as f:
-        return json.load(f)
-
-
 def _safety_filter_wrapper():
     try:
         from dnmpc_gym.envs.wrappers import SafetyFilterWrapper  # noqa: PLC0415
@@ -207,13 +206,13 @@ def has_safety_filter() -> bool:
 
 
 def make_env(config: TrainConfig | dict[str, Any], training: bool = True) -> Any:
-    """One env copy with the training wrappers (see :mod:`dnmpc_gym.training.wrappers`).
+    """One env copy with the training wrappers (see :mod:`dnmpc_gym.envs.wrappers`).
 
     With ``training=False`` the reward is the env's own (no ``TrainingReward``),
     used by evaluation; actions are still scaled to ``[-1, 1]``.
     """
     from dnmpc_gym.envs import navigation_v0
-    from dnmpc_gym.training.wrappers import EpisodeSummary, ScaleActions, TrainingReward
+    from dnmpc_gym.envs.wrappers import EpisodeSummary, ScaleActions, TrainingReward
 
     cfg = config if isinstance(config, dict) else config.to_dict()
     env_kwargs = dict(cfg.get("env_kwargs") or {})
@@ -238,6 +237,22 @@ class _EnvFactory:
         return make_env(self.cfg)
 
 
+def make_engine_vec_env(config: TrainConfig | dict[str, Any], training: bool = True) -> Any:
+    """``n_envs`` copies in one ``navigation_v0.vector_env`` as an SB3 VecEnv with the training reward."""
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.envs.wrappers.shaped_reward import RewardConfig
+    from dnmpc_gym.training.engine_vec_env import EngineVecEnv
+
+    cfg = config if isinstance(config, dict) else config.to_dict()
+    env_kwargs = dict(cfg.get("env_kwargs") or {})
+    if cfg["scenario"] == "random":
+        env_kwargs.setdefault("random_kwargs", dict(cfg.get("random_kwargs") or {}))
+    venv = navigation_v0.vector_env(num_envs=int(cfg["n_envs"]), scenario=cfg["scenario"], **env_kwargs)
+    reward = (RewardConfig(kind=cfg.get("reward", "shaped"), **dict(cfg.get("reward_kwargs") or {}))
+              if training else None)
+    return EngineVecEnv(venv, action_limit=cfg.get("action_limit"), reward=reward)
+
+
 def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
     """``config.n_envs`` copies as one SB3 VecEnv (monitored, optionally normalised).
 
@@ -248,9 +263,15 @@ def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
 
     from dnmpc_gym.training.vec_env import MultiAgentVecEnv
 
-    subprocess = config.subprocess if config.subprocess is not None else config.safety_filter
-    venv = MultiAgentVecEnv([_EnvFactory(config.to_dict()) for _ in range(config.n_envs)],
-                            subprocess=bool(subprocess) and config.n_envs > 1)
+    use_engine = config.engine if config.engine is not None else not config.safety_filter
+    if use_engine:
+        if config.safety_filter:
+            raise ValueError("engine=True cannot run the safety filter (it runs per copy); use engine=False")
+        venv = make_engine_vec_env(config.to_dict())
+    else:
+        subprocess = config.subprocess if config.subprocess is not None else config.safety_filter
+        venv = MultiAgentVecEnv([_EnvFactory(config.to_dict()) for _ in range(config.n_envs)],
+                                subprocess=bool(subprocess) and config.n_envs > 1)
     n_agents = venv.n_agents
     monitor = VecMonitor(venv)
     gamma = float(config.resolved_hyperparams().get("gamma", 0.99))
@@ -289,7 +310,7 @@ DEFAULT_CRITIC_WARMUP = 30_000
 
 def _actor_parameters(model: Any) -> list:
     """The parameters that define the policy's actions (actor network, log-std)."""
-    from dnmpc_gym.training.bc import _actor_parameters as actor_params
+    from dnmpc_gym.training.bc import actor_parameters as actor_params
 
     params = actor_params(model)
     if hasattr(model.policy, "log_std"):
@@ -299,24 +320,6 @@ def _actor_parameters(model: Any) -> list:
 
 def _brief(d: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in d.items() if k != "demo_meta"}
-
-
-_CKPT = re.compile(r"model_(\d+)_steps\.zip$")
-
-
-def latest_checkpoint(out: str | Path) -> tuple[Path, Path | None, int] | None:
-    """The newest ``(model.zip, vecnormalize.pkl or None, timesteps)`` in ``out/checkpoints``."""
-    ckpt_dir = Path(out) / "checkpoints"
-    found = []
-    for p in ckpt_dir.glob("model_*_steps.zip"):
-        m = _CKPT.search(p.name)
-        if m:
-            found.append((int(m.group(1)), p))
-    if not found:
-        return None
-    steps, path = max(found)
-    vn = ckpt_dir / f"model_vecnormalize_{steps}_steps.pkl"
-    return path, (vn if vn.exists() else None), steps
 
 
 def _versions() -> dict[str, str]:

@@ -23,6 +23,8 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.constraints import Spec, clearance_from_distance
+
 __all__ = ["GeodesicField"]
 
 
@@ -50,28 +52,30 @@ class GeodesicField:
         if self.dim != 2:
             self.fields = [None] * scenario.n_agents
             return
-        ws_c = np.asarray(scenario.workspace.centre, dtype=float)
-        ws_r = float(scenario.workspace.radius)
+        cs = scenario.constraint_set()
+        ws_c = cs.workspace_centre
+        ws_r = cs.workspace_radius
         self.origin = ws_c - ws_r
         n = int(np.ceil(2 * ws_r / self.res)) + 1
         self.shape = (n, n)
         xs = self.origin[0] + self.res * np.arange(n)
         ys = self.origin[1] + self.res * np.arange(n)
         X, Y = np.meshgrid(xs, ys, indexing="ij")
-        cache: dict[tuple[float, tuple[float, ...]], np.ndarray] = {}
-        graphs: dict[float, tuple[Any, np.ndarray]] = {}
-        for agent in scenario.agents:
-            r = float(agent.radius) + clearance
+        cache: dict[tuple[tuple[float, ...], tuple[float, ...]], np.ndarray] = {}
+        graphs: dict[tuple[float, ...], tuple[Any, np.ndarray]] = {}
+        b = cs.bounds(clearance)  # the agent's static specs, tightened by the clearance
+        for i, agent in enumerate(scenario.agents):
+            obstacle_b, boundary_b = b[Spec.OBSTACLES][i], float(b[Spec.BOUNDARY][i])
+            r = (boundary_b, *obstacle_b.tolist())
             goal = np.asarray(agent.goal, dtype=float)[:2]
             key = (r, tuple(np.round(goal, 6)))
             if key in cache:
                 self.fields.append(cache[key])
                 continue
             if r not in graphs:
-                free = np.hypot(X - ws_c[0], Y - ws_c[1]) < ws_r - r
-                for o in scenario.obstacles:
-                    oc = np.asarray(o.centre, dtype=float)
-                    free &= np.hypot(X - oc[0], Y - oc[1]) > float(o.radius) + r
+                free = clearance_from_distance(Spec.BOUNDARY, np.hypot(X - ws_c[0], Y - ws_c[1]), boundary_b) > 0
+                for oc, bound in zip(cs.obstacle_centres, obstacle_b, strict=True):
+                    free &= clearance_from_distance(Spec.OBSTACLES, np.hypot(X - oc[0], Y - oc[1]), bound) > 0
                 graphs[r] = (self._graph(free, coo_matrix), free)
             graph, free = graphs[r]
             gi = np.clip(np.round((goal - self.origin) / self.res).astype(int), 0, n - 1)
@@ -107,6 +111,31 @@ class GeodesicField:
         N = n0 * n1
         return coo_matrix((np.concatenate([ww, ww]), (np.concatenate([r, c]), np.concatenate([c, r]))),
                           shape=(N, N)).tocsr()
+
+    def distances(self, positions: np.ndarray) -> np.ndarray:
+        """Every agent's geodesic distance (m) to its goal, positions ``(..., N, n)`` -> ``(..., N)``.
+
+        The same bilinear interpolation as :meth:`distance`, vectorised over the leading axes.
+        """
+        P = np.asarray(positions, dtype=float)[..., : self.dim]
+        out = np.empty(P.shape[:-1])
+        for i, field in enumerate(self.fields):
+            p = P[..., i, :]
+            if field is None:
+                goal = np.asarray(self.scenario.agents[i].goal, dtype=float)[: self.dim]
+                out[..., i] = np.linalg.norm(p - goal, axis=-1)
+                continue
+            u = (p - self.origin) / self.res
+            n0, n1 = self.shape
+            u0 = np.clip(u, 0.0, [n0 - 1.000001, n1 - 1.000001])
+            ij = u0.astype(int)
+            f = u0 - ij
+            i0, j0 = ij[..., 0], ij[..., 1]
+            fx, fy = f[..., 0], f[..., 1]
+            val = ((1 - fx) * (1 - fy) * field[i0, j0] + fx * (1 - fy) * field[i0 + 1, j0]
+                   + (1 - fx) * fy * field[i0, j0 + 1] + fx * fy * field[i0 + 1, j0 + 1])
+            out[..., i] = val + np.linalg.norm(u - u0, axis=-1) * self.res
+        return out
 
     def distance(self, i: int, position: np.ndarray) -> float:
         """Agent ``i``'s geodesic distance to its goal from ``position`` (m)."""
