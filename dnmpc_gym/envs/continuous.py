@@ -108,6 +108,9 @@ TIME_TOLERANCE = 1e-9
 MODEL_SINGLE_INTEGRATOR = 0
 MODEL_UNICYCLE = 1
 
+#: margin (m) of the sub-step screen of the first-violation search: far above the rounding of the
+#: positions (~1e-14 m), so a screened sub-step is one the bisection would find no violation in
+_SCREEN_MARGIN = 1e-9
 _MAX_DEPTH = 60  # bisection depth guard (never reached with finite data: e shrinks by 4 per level)
 
 
@@ -457,7 +460,20 @@ def _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source
                     if off == math.inf:
                         continue
                     src = source[c]
-                    if V0[i, c] - (vmax[i] + vmax[src] if src < N else vmax[i]) * h > 0.0:
+                    vp = vmax[i] + vmax[src] if src < N else vmax[i]
+                    if V0[i, c] - vp * h > 0.0:
+                        continue
+                    # The sub-step's start value (the exact motion's value at tau = 0) minus the speed
+                    # bound over dt: clear of 0 by more than rounding, _first_time would find nothing.
+                    acc = 0.0
+                    for k in range(n):
+                        qk = states[s, src, k] if src < N else fixed[k, src - N]
+                        d = states[s, i, k] - qk
+                        if k == 0:
+                            acc = d * d
+                        else:
+                            acc = acc + d * d
+                    if sign[c] * math.sqrt(acc) + off - vp * dt > _SCREEN_MARGIN:
                         continue
                     tf = _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, source[c], sign[c], off,
                                      ttol, stk_t, stk_r, wk)
@@ -835,16 +851,22 @@ class BatchChecker:
             traj, U, W = self._pad(traj, U, W)
         B = clearance.shape[0]
         N = self.N
-        tfirst = np.empty((B, 4, N))
-        whomin = np.empty((B, 4, N), dtype=np.int64)
         a = self._args
         if self.backend == "numba":
             if not _FAST_BATCH:  # e.g. unpickled in a new process
                 _fast()
-            _FAST_BATCH[0](np.ascontiguousarray(idx, dtype=np.int64), np.ascontiguousarray(traj),
-                           np.ascontiguousarray(U), np.ascontiguousarray(W), float(dt), a[0], a[1], a[2], targets,
-                           offset, *a[5:], np.ascontiguousarray(t0, dtype=float), clearance, tfirst, other, whomin,
-                           violation_time, first_substep)
+            scratch = self.__dict__.get("_scratch")
+            if scratch is None or scratch[0].shape[0] != B:  # the kernel's unused outputs, kept between calls
+                scratch = self._scratch = (np.empty((B, 4, N)), np.empty((B, 4, N), dtype=np.int64))
+            if not (type(idx) is np.ndarray and type(t0) is np.ndarray and idx.dtype == np.int64
+                    and idx.flags.c_contiguous and traj.flags.c_contiguous
+                    and U.flags.c_contiguous and W.flags.c_contiguous and t0.dtype == np.float64
+                    and t0.flags.c_contiguous):
+                idx, traj, U, W = (np.ascontiguousarray(idx, dtype=np.int64), np.ascontiguousarray(traj),
+                                   np.ascontiguousarray(U), np.ascontiguousarray(W))
+                t0 = np.ascontiguousarray(t0, dtype=float)
+            _FAST_BATCH[0](idx, traj, U, W, float(dt), a[0], a[1], a[2], targets, offset, *a[5:], t0, clearance,
+                           scratch[0], other, scratch[1], violation_time, first_substep)
             return
         S = W.shape[1]
         for j, b in enumerate(np.asarray(idx).tolist()):

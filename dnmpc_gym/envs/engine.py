@@ -45,7 +45,7 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym.constraints import SAFETY_SPECS, Spec
-from dnmpc_gym.disturbances import UniformBall, make_disturbance
+from dnmpc_gym.disturbances import PaperSinusoid, UniformBall, ZeroDisturbance, make_disturbance
 from dnmpc_gym.envs import _accel, _pcg
 from dnmpc_gym.envs._draws import draw_period, draw_substep
 from dnmpc_gym.envs._integrate import TeamLayout, rk4_numba, rk4_numpy
@@ -161,6 +161,9 @@ class Engine:
             finite=np.ones(B, bool), trajectory=self.traj, disturbances=self.W, inputs=self.U, dt=self.dt,
         )
         self._F = np.zeros((B, N))
+        self._t0 = np.zeros(B)
+        #: the finish kernel's sub-step violation times when the continuous check decides them
+        self._vt_sub = np.full((B, 4, N), np.inf)
         self._U0 = np.zeros((B, self.nut))
         self._start_cache: np.ndarray | None = None
         self._out = {"rewards": np.zeros((B, N)), "violated": np.zeros((B, N), bool),
@@ -222,7 +225,7 @@ class Engine:
     def __getstate__(self) -> dict:
         self._cool(np.flatnonzero(self._hot))
         state = self.__dict__.copy()
-        for k in ("_post", "_rk4", "_finish", "_sinusoid", "_post_args", "_finish_args"):
+        for k in ("_post", "_rk4", "_finish", "_sinusoid", "_post_args", "_finish_args", "_finish_args_cont"):
             state.pop(k, None)
         return state
 
@@ -249,6 +252,11 @@ class Engine:
                              g.violation_time, g.mpc_cost, o["rewards"], o["violated"], o["arrived"], o["success"],
                              o["numerical_error"], o["terminated"], o["truncated"])
         self._all = np.arange(self.B)
+        # with the continuous check, the finish kernel writes its sub-step times into a scratch array
+        self._finish_args_cont = tuple(self._vt_sub if a is g.violation_time else a for a in self._finish_args)
+        d = self.disturbance
+        #: draws that use no RNG, evaluated for all copies at once (no generator bookkeeping)
+        self._rng_free = type(d) is ZeroDisturbance or (type(d) is PaperSinusoid and self.homogeneous)
 
     def _run_post(self, idx: np.ndarray, traj: np.ndarray, U: np.ndarray) -> None:
         self._post(idx, traj, U, *self._post_args)
@@ -318,7 +326,10 @@ class Engine:
         pt = self.params
         xo = self.team.xo
         if not self.state_dependent:
-            if not self._ball_draw():
+            if self._rng_free:
+                draw_period(self.disturbance, self._rngs, self.t, self._offsets_t, self.X, pt.w_tilde, xo, self.names,
+                            self.homogeneous, self.W, self._sinusoid)
+            elif not self._ball_draw():
                 draw_period(self.disturbance, self.rngs, self.t, self._offsets_t, self.X, pt.w_tilde, xo, self.names,
                             self.homogeneous, self.W, self._sinusoid)
             self._rk4(traj, self.U, self.W, self.dt, 0, self.S)
@@ -347,21 +358,25 @@ class Engine:
         that ended and ``"reset"`` their indices (their rows of :attr:`geo`
         then describe the new episode's start).
         """
-        t0 = self.t.copy()
+        t0 = self._t0
+        t0[...] = self.t
         self.integrate(U)
         self._post(self._all, self.traj, self.U, *self._post_args)
         cont = self._continuous
+        out = dict(self._out)
         if cont is not None:  # the continuous period replaces the sub-step check's answers
             g, pt = self.geo, self.params
-            g.violation_time[...] = np.where(g.first_substep > 0, t0[:, None, None] + g.first_substep * self.dt,
-                                             np.inf)
+            vt = g.violation_time
+            vt.fill(np.nan)  # rows the check leaves (copies with a non-finite entry) stay nan
             cont.check(self._all, self.traj, self.U, self.W, self.dt, t0, pt.offset, pt.targets, g.clearance,
-                       g.other, g.violation_time, g.first_substep)
-            vt = g.violation_time.copy()
-        out = dict(self._out)
-        self._finish(t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args)
-        if cont is not None:  # the finish kernel writes sub-step end times; keep the continuous ones
-            g.violation_time[...] = vt
+                       g.other, vt, g.first_substep)
+            # the finish kernel writes sub-step end times into a scratch array; the skipped copies take them
+            self._finish(t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args_cont)
+            nan = np.isnan(vt)
+            if nan.any():
+                np.copyto(vt, self._vt_sub, where=nan)
+        else:
+            self._finish(t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args)
         if self.autoreset:
             done = np.flatnonzero(out["terminated"] | out["truncated"])
             out["reset"] = done
