@@ -12,8 +12,9 @@ input, about 1 m/s, no violation) and ``random`` (``action_space.sample() *
 0.2``, with contacts, which adds the first-violation search). Reports the
 best of 7 repetitions of: the env step with and without the continuous
 check, and the continuous check call alone (``BatchChecker.check`` on the
-last period), as a share of the step. Figures on a shared machine are noisy;
-the ratios are what to compare.
+last period), as a share of the step. Times are process CPU time
+(``time.process_time``), steadier than wall time on a shared machine; the
+ratios are what to compare.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def goal_actions(env: Any) -> dict[str, np.ndarray]:
     return {k: v for k, v in out.items() if k in env.agents}
 
 
-def measure(label: str, make: Any, policy: str, steps: int = 100, reps: int = 7) -> None:
+def measure(label: str, make: Any, policy: str, steps: int = 300, reps: int = 7) -> None:
     envs = {}
     for mode in ("continuous", "sub-step"):
         env = make()
@@ -62,7 +63,7 @@ def measure(label: str, make: Any, policy: str, steps: int = 100, reps: int = 7)
             env.reset(seed=0)
             if vector:
                 acts = [env.action_space.sample() * 0.2 for _ in range(steps)]
-            t0 = time.perf_counter()
+            t0 = time.process_time()
             for k in range(steps):
                 if vector:
                     env.step(acts[k])
@@ -72,16 +73,16 @@ def measure(label: str, make: Any, policy: str, steps: int = 100, reps: int = 7)
                     env.step({a: env.action_space(a).sample() * 0.2 for a in env.agents})
                 if not vector and not env.agents:
                     env.reset(seed=0)
-            best[mode] = min(best[mode], (time.perf_counter() - t0) / steps * 1e6)
+            best[mode] = min(best[mode], (time.process_time() - t0) / steps * 1e6)
         eng = ref.engine
         c, pt, g = eng._continuous, eng.params, eng.geo
         idx = np.arange(eng.B)
         t0s = eng.t.copy()
-        t0 = time.perf_counter()
+        t0 = time.process_time()
         for _ in range(steps):
             c.check(idx, eng.traj, eng.U, eng.W, eng.dt, t0s, pt.offset, pt.targets, g.clearance, g.other,
                     g.violation_time, g.first_substep)
-        best["check"] = min(best["check"], (time.perf_counter() - t0) / steps * 1e6)
+        best["check"] = min(best["check"], (time.process_time() - t0) / steps * 1e6)
     print(f"{label:28} {policy:7} step {best['continuous']:8.1f} us (sub-step check only {best['sub-step']:8.1f} us, "
           f"{best['continuous'] / best['sub-step'] - 1:+6.1%}); continuous check {best['check']:7.1f} us "
           f"= {best['check'] / best['continuous']:5.1%} of the step")
@@ -95,7 +96,7 @@ def main() -> None:
         measure("random(10, 2)", lambda: navigation_v0.parallel_env(scenario=rnd, terminate_on=None), policy)
     if hasattr(navigation_v0, "vector_env"):
         measure("vector_env paper B=64", lambda: navigation_v0.vector_env(num_envs=64, scenario=paper,
-                                                                           terminate_on=None), "random", steps=30)
+                                                                           terminate_on=None), "random", steps=60)
 
 
 if __name__ == "__main__":
