@@ -79,7 +79,7 @@ def test_paper_closed_loop_meets_the_specs(paper):
     assert ctrl.stats()["fallbacks"]["level_2"] == 0
 
 
-def test_solver_failure_falls_back_to_previous_plan_then_stop(paper, monkeypatch):
+def test_solver_failure_falls_back_to_previous_plan_then_checked_stop_then_recovery(paper, monkeypatch):
     from dnmpc_gym.envs import navigation_v0
 
     env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
@@ -102,12 +102,24 @@ def test_solver_failure_falls_back_to_previous_plan_then_stop(paper, monkeypatch
     assert ctrl.stats()["failures"] == before["failures"] + len(failed)
     level1 = sum(i["fallback_level"] == 1 for i in ctrl.last_info.values())
     assert ctrl.stats()["fallbacks"]["level_1"] == before["fallbacks"]["level_1"] + level1
-    # make the previous plan infeasible too: the stop is applied
-    monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: False)
+    # make the previous plan infeasible too, only the stop passes its check: the checked stop
+    monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: not np.any(inputs))
     actions = ctrl.act(state, env.t)
-    assert ctrl.last_info["agent_1"]["fallback_level"] == 2
+    info = ctrl.last_info["agent_1"]
+    assert info["fallback_level"] == 2 and info["applied_plan"] == "stop" and info["checked"]
+    assert not info["recovering"]
     np.testing.assert_array_equal(actions["agent_1"], np.zeros(2))
     assert ctrl.stats()["fallbacks"]["level_2"] >= before["fallbacks"]["level_2"] + 1
+    # nothing passes: the recovery problem, reported and counted
+    monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: False)
+    rec_before = ctrl.stats()["recoveries"]
+    actions = ctrl.act(state, env.t)
+    info = ctrl.last_info["agent_1"]
+    assert info["fallback_level"] == 3 and info["recovering"]
+    assert info["checked"] == (info["row_violation"] == 0)  # the rows really hold here: is_feasible lied
+    assert info["applied_plan"].startswith("recovery")
+    assert ctrl.stats()["recoveries"] == rec_before + 1 and ctrl.stats()["fallbacks"]["level_3"] >= 1
+    assert np.linalg.norm(actions["agent_1"]) <= paper.agents[1].input_bound + 1e-6
 
 
 def _line_scenario(gap: float) -> Scenario:

@@ -173,7 +173,7 @@ def test_random_actions_unfiltered_violate(paper):
 
 
 # -- fallback chain --------------------------------------------------------------------------
-def test_failed_projection_falls_back_to_previous_plan_then_stop(paper, monkeypatch):
+def test_failed_projection_falls_back_to_previous_plan_then_checked_stop(paper, monkeypatch):
     env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
     env.reset(seed=0)
     sf = SafetyFilter(paper)
@@ -200,11 +200,12 @@ def test_failed_projection_falls_back_to_previous_plan_then_stop(paper, monkeypa
     assert after["fallbacks"]["level_1"] == before["fallbacks"]["level_1"] + 1
     assert after["failures"] == before["failures"] + 1
 
-    # the previous plan fails its check too: the stop
-    monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: False)
+    # the previous plan fails its check too, only the stop passes: the checked stop
+    prev = sf._prev_inputs[1]
+    monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: inputs is not prev and not np.any(inputs))
     applied = sf.filter(state, t, infeasible)
     rep = sf.last_info["agent_1"]
-    assert rep["fallback_level"] == 2
+    assert rep["fallback_level"] == 2 and rep["applied_plan"] == "stop" and rep["checked"]
     np.testing.assert_array_equal(applied["agent_1"], np.zeros(2))
     assert sf.stats()["fallbacks"]["level_2"] == after["fallbacks"]["level_2"] + 1
     assert not sf.plans[1].inputs.any()  # the published plan is the stop
@@ -219,9 +220,10 @@ def test_failed_iterate_is_never_applied(paper, monkeypatch):
     ocp = sf.ocps[1]
     feasible_but_failed = SolveResult(np.zeros((sf.K, 2)), False, "forced failure", 0.1, 3)
     monkeypatch.setattr(ocp, "solve", lambda p, warm: feasible_but_failed)
-    # first period: no previous plan, so the chain goes straight to the stop
+    # first period: no previous plan, so the chain goes straight to the checked backups
     sf.filter(env.state(), env.t, {**zeros, "agent_1": np.array([-15.0, 0.0])})
     assert sf.last_info["agent_1"]["fallback_level"] == 2
+    assert sf.last_info["agent_1"]["applied_plan"] == "stop"
 
 
 # -- solver state -------------------------------------------------------------------------
@@ -286,7 +288,7 @@ def test_stop_of_a_later_agent_makes_the_round_start_again(paper, monkeypatch):
     monkeypatch.setattr(sf, "_slot_data", spy)
     ocp = sf.ocps[2]
     monkeypatch.setattr(ocp, "solve", lambda p, warm: SolveResult(warm.copy(), False, "forced failure", 0.1, 1))
-    monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: False)
+    monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: not np.any(inputs))  # only the stop
     old_plan_2 = sf.plans[2]
     sf.filter(env.state(), env.t, forward)
     assert sf.last_info["agent_2"]["fallback_level"] == 2
@@ -296,7 +298,8 @@ def test_stop_of_a_later_agent_makes_the_round_start_again(paper, monkeypatch):
 
     # agent_2's published plan is now the stop: stopping again changes nothing for the others
     sf.filter(env.state(), env.t, forward)
-    assert sf.last_info["agent_2"]["fallback_level"] == 2 and sf.last_info["agent_0"]["passes"] == 1
+    assert sf.last_info["agent_2"]["fallback_level"] >= 1 and not sf.plans[2].inputs.any()  # the stop again
+    assert sf.last_info["agent_0"]["passes"] == 1
 
 
 def test_wrapper_passes_a_planning_policy_through_with_its_plans():

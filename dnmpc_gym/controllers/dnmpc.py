@@ -36,14 +36,21 @@ Fig. 3) or concurrently:
    both move (a gap in the paper's scheme at u~ = 15, where one period moves
    1.5 m).
 4. **Status and fallbacks.** The solver's status is checked on every solve.
-   Level 0: converged. Level 1: the previous plan shifted by one period and
-   completed with a stop (the paper's feasibility construction, with the
-   stop in place of the terminal feedback kappa that the unicycle lacks, SPEC
-   4.4), used if it satisfies the current rows, or else the verified
-   iterate of the failed solve, or else the shifted plan if it keeps the
-   margin eps without the tube (it is what the agents earlier in the round
-   planned against). Level 2: safe stop
-   (``u = 0``: both kinematic models stand still). Every failure and level is
+   Level 0: converged (and the iterate verified). Level 1: the previous plan
+   shifted by one period and completed with a stop (the paper's feasibility
+   construction, with the stop in place of the terminal feedback kappa that
+   the unicycle lacks, SPEC 4.4), used if it satisfies the current rows, or
+   else the verified iterate of the failed solve. Level 2: the first *checked
+   backup* (:mod:`~dnmpc_gym.controllers.backup`: the stop, then plans that
+   turn and move away from the nearest constraints) whose rows all hold with
+   the tube over the whole horizon. Level 3: no plan meets the tightened rows
+   (the true state has left the tightened set, or is about to): the
+   *recovery problem* (:mod:`~dnmpc_gym.controllers.recovery`, soft rows with
+   an exact L1 penalty) drives the clearance back up; the applied plan is the
+   one with the least violation among its optimum, the backups and the
+   previous plan. No applied input is unchecked. ``last_info[agent]`` says
+   which plan was applied (``applied_plan``), whether it met every tightened
+   row (``checked``) and ``recovering``; every failure, level and source is
    counted in :meth:`stats`, and the applied plan is published.
 """
 
@@ -57,8 +64,15 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym.constraints import Spec
+from dnmpc_gym.controllers.backup import (
+    Backup,
+    away_directions,
+    backup_candidates,
+    constraint_normals,
+)
 from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
+from dnmpc_gym.controllers.recovery import RecoveryOCP
 from dnmpc_gym.controllers.tightening import (
     EmptyTightenedSetError,
     certificate,
@@ -212,6 +226,8 @@ class _Coordinator:
         self.delta = np.maximum(
             (d_min - self.cs.radii - r_max - sc.margin) / 2 - self.w_norm * h, 1e-3
         )
+        #: per agent, the recovery problem, built at its first use.
+        self._recovery: dict[int, RecoveryOCP] = {}
         self.offsets = np.concatenate([[0], np.cumsum([a.dynamics.state_dim for a in sc.agents])])
         self.n = sc.position_dim
         self.reset()
@@ -233,7 +249,11 @@ class _Coordinator:
         self.solve_ms: list[float] = []
         self.iterations: list[int] = []
         self.failures = 0
-        self.fallbacks = {1: 0, 2: 0}
+        self.fallbacks = {1: 0, 2: 0, 3: 0}
+        #: agent-steps solved by the recovery problem (level 3) since reset.
+        self.recoveries = 0
+        #: applied plans by where they came from (``"solve"``, ``"previous_plan"``, ``"stop"``, ...).
+        self.sources: dict[str, int] = {}
         self.status_counts: dict[str, int] = {}
         self.slot_overflows = 0
         self.last_info: dict[str, dict[str, Any]] = {}
@@ -329,11 +349,12 @@ class _Coordinator:
                 u, plan, info = self.solve_agent(i, states[i], positions, t, source, u_prop)
                 published[i] = plan
                 results[i] = (u, info)
-                if info["fallback_level"] == 2:
+                if info["fallback_level"] >= 2:
                     stops.append(i)
-            # agents that planned against the previous plan of an agent that has now stopped
-            # (a missing plan, or one that stood still after this period, predicted the stop already)
-            changed = [j for j in stops if self.plans[j] is not None and np.any(self.plans[j].inputs[1:])]
+            # agents that planned against the previous plan of an agent that now follows a backup
+            # or recovery plan (a missing plan, or one that predicted this plan already, changes nothing)
+            changed = [j for j in stops if self.plans[j] is not None and not np.allclose(
+                published[j].inputs, np.vstack([self.plans[j].inputs[1:], np.zeros_like(self.plans[j].inputs[:1])]))]
             affected = [
                 i for i in results if i not in frozen and i not in stops
                 and any(names[j] in results[i][1]["in_problem"] and (concurrent or i < j) for j in changed)
@@ -378,23 +399,28 @@ class _Coordinator:
         self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
         level = 0
         inputs = res.inputs
+        source = "solve" if res.status != "pass_through" else "pass_through"
+        violation = 0.0
         if not res.success:
             self.failures += 1
             _log.debug("t=%.2f s %s: solve failed (%s, %d iterations)", t, a.name, res.status, res.iterations)
             prev = self._prev_inputs.get(i)
             if prev is not None and ocp.is_feasible(prev, p):
-                inputs, level = prev, 1
+                inputs, level, source = prev, 1, "previous_plan"
             elif self.accept_failed_iterate and ocp.is_feasible(res.inputs, p):
-                inputs, level = res.inputs, 1
-            elif prev is not None and ocp.is_feasible(
-                prev, ocp.params(x, ref, q, b_out, b_in, np.zeros_like(self.c[i]), delta, u_prop)
-            ):
-                # The shifted plan is what the agents earlier in the round assumed this agent
-                # does; if it keeps the margin eps (not the whole tube) it is safer than a stop,
-                # which deviates from what they planned against.
-                inputs, level = prev, 1
+                inputs, level, source = res.inputs, 1, "failed_iterate"
             else:
-                inputs, level = np.zeros_like(res.inputs), 2
+                backups = self._backups(i, x, q, b_out, b_in)
+                passed = next((b for b in backups if ocp.is_feasible(b.inputs, p)), None)
+                if passed is not None:
+                    inputs, level, source = passed.inputs, 2, passed.name
+                else:
+                    inputs, violation, source = self._recover(i, p, prev, res, backups)
+                    level = 3
+        recovering = level == 3
+        if recovering:
+            self.recoveries += 1
+        self.sources[source] = self.sources.get(source, 0) + 1
         pts, nodes = ocp.trajectory(x, inputs)
         plan = Plan(
             times=np.concatenate([[t], t + ocp.point_times]),
@@ -403,7 +429,7 @@ class _Coordinator:
             nodes=nodes,
         )
         # warm start for the next period: shift by one interval, repeat the last input
-        self.warm[i] = np.vstack([inputs[1:], inputs[-1:]]) if level < 2 else np.zeros_like(inputs)
+        self.warm[i] = np.vstack([inputs[1:], inputs[-1:]])
         self._prev_inputs[i] = np.vstack([inputs[1:], np.zeros((1, ocp.nu))])
         info = {
             "solver_status": res.status,
@@ -413,8 +439,49 @@ class _Coordinator:
             "iterations": res.iterations,
             "in_problem": [self.scenario.agent_names[j] for j in chosen],
             "unseen_guard": delta < FAR,
+            "applied_plan": source,
+            "checked": violation <= 0.0,
+            "recovering": recovering,
+            "row_violation": violation,
         }
         return inputs[0].copy(), plan, info
+
+    def _backups(self, i: int, x: np.ndarray, q: np.ndarray, b_out: np.ndarray, b_in: np.ndarray) -> list[Backup]:
+        """Agent i's candidate backup plans (:mod:`~dnmpc_gym.controllers.backup`), in the order tried."""
+        a = self.scenario.agents[i]
+        n = self.n
+        b = self.cs.bounds(self.scenario.margin)
+        normals, clear = constraint_normals(
+            x[:n], self.cs.obstacle_centres, b[Spec.OBSTACLES][i], self.cs.workspace_centre,
+            float(b[Spec.BOUNDARY][i]), q[:, 0, :], b_out, b_in,
+        )
+        dirs = away_directions(x[:n], normals, clear)
+        return backup_candidates(a.dynamics, x, a.input_bound, self.K, self.scenario.sampling_time, dirs)
+
+    def _recover(self, i: int, p: np.ndarray, prev: np.ndarray | None, res: SolveResult,
+                 backups: list[Backup]) -> tuple[np.ndarray, float, str]:
+        """The recovery problem (level 3): the plan with the least violation of the soft rows
+        among the recovery optimum, the backups, the previous plan and the failed iterate.
+        Returns ``(inputs, violation in m^2, source)``."""
+        rec = self._recovery.get(i)
+        if rec is None:
+            rec = self._recovery[i] = RecoveryOCP(self.ocps[i])
+        cands: list[tuple[str, np.ndarray]] = [(bk.name, bk.inputs) for bk in backups]
+        if prev is not None:
+            cands.append(("previous_plan", prev))
+        if self.accept_failed_iterate and np.all(np.isfinite(res.inputs)):
+            cands.append(("failed_iterate", res.inputs))
+        scored = [(rec.violation(u, p), name, u) for name, u in cands if rec.hard_ok(u, p)]
+        scored.sort(key=lambda c: c[0])
+        best = scored[0]  # the stop always meets the hard rows (input ball, displacement bound)
+        sol = rec.solve(p, best[2])
+        self.solve_ms.append(sol.solve_ms)
+        self.status_counts[sol.status] = self.status_counts.get(sol.status, 0) + 1
+        if np.all(np.isfinite(sol.inputs)) and rec.hard_ok(sol.inputs, p):
+            v = rec.violation(sol.inputs, p)
+            if v <= best[0]:
+                return sol.inputs, v, "recovery"
+        return best[2], best[0], f"recovery:{best[1]}"
 
     # -- reporting -----------------------------------------------------------
     def predicted_positions(self) -> dict[str, np.ndarray]:
@@ -433,6 +500,8 @@ class _Coordinator:
             "mean_iterations": float(np.mean(self.iterations)) if self.iterations else 0.0,
             "failures": self.failures,
             "fallbacks": {f"level_{k}": v for k, v in self.fallbacks.items()},
+            "recoveries": self.recoveries,
+            "applied_plans": dict(self.sources),
             "status_counts": dict(self.status_counts),
             "slot_overflows": self.slot_overflows,
             "build_s": self.build_s,

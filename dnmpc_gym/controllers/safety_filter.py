@@ -63,32 +63,43 @@ episodes of uniformly random actions (before the solver-memory fix of
 a violating episode; previous-first 176 and 8; previous then proposal 51 and
 1, no violation. The solution is applied only if the solver reports success
 *and* the iterate satisfies every row (checked in :meth:`AgentOCP.solve`).
-Else the DNMPC's chain: level 1, the previous plan shifted and completed
-with a stop, if it satisfies the current rows (or, the DNMPC's last resort
-before the stop, the rows at margin eps without the tube); level 2, the stop
-``u = 0``. Unlike the DNMPC, a failed solve's iterate is never applied, even
-if it happens to be feasible. If an agent ends at the stop after agents
-earlier in the round planned against its previous plan, the round is solved
-again with the stop published (``repass_on_stop``, see
-``_Coordinator._round``): otherwise an earlier agent would follow a plan made
-for a neighbour that has stopped (measured: 3 of 100 random-action episodes
-on the paper scenario collided or broke connectivity that way). No unchecked
+Else the DNMPC's chain (see :class:`~dnmpc_gym.controllers.DNMPC`): level 1,
+the previous plan shifted and completed with a stop, if it satisfies the
+current rows; level 2, the first checked backup of
+:mod:`~dnmpc_gym.controllers.backup` (the stop, then turn-and-move-away plans)
+whose rows all hold with the tube; level 3, the recovery problem of
+:mod:`~dnmpc_gym.controllers.recovery` (soft rows, exact L1 penalty) when no
+plan meets the tightened rows. Unlike the DNMPC, a failed solve's iterate is
+never applied, even if it happens to be feasible. If an agent ends on a
+backup or recovery plan after agents earlier in the round planned against its
+previous plan, the round is solved again with that plan published
+(``repass_on_stop``, see ``_Coordinator._round``): otherwise an earlier agent
+would follow a plan made for a neighbour that no longer follows it (measured:
+3 of 100 random-action episodes on the paper scenario collided or broke
+connectivity that way). No unchecked
 action is passed through (safe-control-gym's MPSC does pass the RL action
 when its solve fails; this filter does not).
 
-**What is and is not guaranteed.** Every applied input other than the stop
-satisfies the tightened rows of the nominal model at 10 points of the applied
-interval. The stop itself is not checked: it is the last resort. The
-true system stays safe only as far as the tube covers the disturbance. The
-default ``lipschitz:L=1`` is not a certified Lipschitz constant of the
-unicycle (see ``dnmpc_gym.reproduce.PAPER_DEVIATIONS``), so safety is measured
-in ``bench/safety_filter.py``, not proven.
+**What is and is not guaranteed.** Every applied input of levels 0 to 2
+satisfies the tightened rows of the nominal model at the constraint points of
+the whole horizon (10 points of the applied interval, ``points_later`` of each
+later one): the true system stays safe as far as the tube covers the
+disturbance. The default ``lipschitz:L=1`` is not a certified Lipschitz
+constant of the unicycle (see ``dnmpc_gym.reproduce.PAPER_DEVIATIONS``), so
+safety is measured in ``bench/safety_filter.py``, not proven. A level-3
+(recovery) input is checked too, but it does not meet every tightened row by
+definition: it is the plan with the least violation found, reported with
+``recovering=True`` and its ``row_violation``.
 
 **Reporting.** ``last_info[agent]``: ``proposed`` and ``applied`` actions,
 ``intervened`` (``||applied - proposed|| > intervention_tol * u~``, default
 ``1e-4 u~``, 1.5e-3 for the paper's ``u~ = 15``), ``correction`` (that norm),
 ``input_projected`` (the proposal was outside the input ball),
-``pass_through``, ``solver_status``, ``fallback_level``, ``solve_ms`` (the
+``pass_through``, ``solver_status``, ``fallback_level`` (0 to 3),
+``applied_plan`` (``"pass_through"``, ``"solve"``, ``"previous_plan"``,
+``"stop"``, ``"move_away"``, ``"recovery"``...), ``checked`` (the applied plan
+meets every tightened row), ``recovering`` (level 3) and ``row_violation``
+(m^2, the recovery plan's summed row violation), ``solve_ms`` (the
 projection: pass-through checks plus the solve) and ``filter_ms`` (everything
 for this agent in this round, summed over its passes: slots, projection,
 fallbacks, the published plan), ``passes`` (1 unless the round was solved
@@ -336,6 +347,20 @@ class SafetyFilter(_Coordinator):
             _beyond_ball=beyond_ball,
         )
         return u, plan, info
+
+    def blank_report(self, agent: str) -> dict[str, Any]:
+        """The report of an agent before its first :meth:`filter` call: the keys of
+        ``last_info[agent]`` with neutral values (no proposal yet, nothing applied), so that
+        infos have the same keys at reset and at every step."""
+        a = self.scenario.agent(agent)
+        zero = np.zeros(a.dynamics.input_dim)
+        return {
+            "solver_status": "reset", "success": True, "fallback_level": 0, "solve_ms": 0.0, "iterations": 0,
+            "in_problem": [], "unseen_guard": False, "applied_plan": "none", "checked": True,
+            "recovering": False, "row_violation": 0.0, "passes": 0, "proposed": zero.copy(),
+            "applied": zero.copy(), "intervened": False, "correction": 0.0, "input_projected": False,
+            "pass_through": False, "filter_ms": 0.0,
+        }
 
     # -- reporting -----------------------------------------------------------
     def stats(self) -> dict[str, Any]:

@@ -113,6 +113,8 @@ class SafetyFilterWrapper(BaseParallelWrapper):
         self.filter.reset()
         if getattr(base, "render_mode", None) is not None:
             self._clear_overlays(base)
+        for a, info in infos.items():  # the same keys at reset as at every step
+            info["safety_filter"] = self._report(self.filter.blank_report(a))
         return obs, infos
 
     def step(self, actions: dict[str, Any]):
@@ -131,10 +133,11 @@ class SafetyFilterWrapper(BaseParallelWrapper):
         for a, info in infos.items():
             rep = self.filter.last_info.get(a)
             if rep is not None:
-                if not self.timing_in_infos:
-                    rep = {k: v for k, v in rep.items() if k not in TIMING_KEYS}
-                info["safety_filter"] = rep
+                info["safety_filter"] = self._report(rep)
         return obs, rewards, terminations, truncations, infos
+
+    def _report(self, rep: dict[str, Any]) -> dict[str, Any]:
+        return rep if self.timing_in_infos else {k: v for k, v in rep.items() if k not in TIMING_KEYS}
 
     # -- reporting ---------------------------------------------------------------
     def episode_stats(self) -> dict[str, Any]:

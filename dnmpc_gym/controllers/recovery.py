@@ -1,0 +1,118 @@
+"""The recovery problem: soft state constraints with an exact (L1) penalty.
+
+Once the true state has left the tightened set (a disturbance beyond what
+the tube covers, or a start at its edge), every FHOCP is infeasible and no
+checked backup (:mod:`dnmpc_gym.controllers.backup`) passes. Refusing every
+input then blocks the escape: the agent stands still while it is pushed
+further in. The recovery problem keeps the FHOCP's model, horizon, input ball,
+unseen-agent guard and tightened rows, but makes every state row soft::
+
+    min  rho * sum_r s_r + mu * J(u)
+    s.t. g_r(u) + s_r >= 0,  s_r >= 0      (state rows: obstacles, boundary, agents, neighbours)
+         hard rows (input ball, unseen-agent displacement)
+
+``g_r`` are the FHOCP's squared-distance rows (m^2) at every constraint point
+of the horizon, so the optimum drives the clearance back up as fast as the
+model allows, the worst violation first. With ``rho`` above the largest
+multiplier of the hard problem the L1 penalty is exact: whenever some plan
+satisfies every row, the recovery optimum does, so the problem never refuses
+an escape that the tightened problem would accept. ``J`` is the FHOCP's own
+cost (tracking for the DNMPC, ``||u_0 - u_prop||^2`` for the filter), scaled
+down by ``mu`` to a tie-breaker among equally violating plans.
+
+The problem is built lazily (at the first recovery) from the FHOCP's own
+CasADi functions, so both always have the same rows.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import casadi as ca
+import numpy as np
+
+from dnmpc_gym.constraints import Spec
+from dnmpc_gym.controllers.ocp import AgentOCP, SolveResult
+
+__all__ = ["RecoveryOCP", "SOFT_KINDS"]
+
+#: the row kinds made soft in the recovery problem (the state constraints).
+SOFT_KINDS = (Spec.OBSTACLES, Spec.BOUNDARY, Spec.AGENTS, Spec.NEIGHBOURS)
+
+
+class RecoveryOCP:
+    """The recovery problem of one agent, from its :class:`AgentOCP`.
+
+    Args:
+        ocp: the agent's FHOCP (rows, parameters and cost are taken from it).
+        rho: weight of the L1 violation (per m^2 of squared-distance row).
+        mu: weight of the FHOCP's cost (a tie-breaker).
+        max_iter: IPOPT iterations.
+    """
+
+    def __init__(self, ocp: AgentOCP, rho: float = 100.0, mu: float = 1e-4, max_iter: int = 100) -> None:
+        self.ocp = ocp
+        K, nu = ocp.K, ocp.nu
+        U = ca.SX.sym("u", nu * K)
+        p = ca.SX.sym("p", ocp.n_p)
+        w_full = ca.vertcat(U, ca.DM.ones(ocp.n_slack) * 1e9) if ocp.n_slack else U
+        g = ocp.g_fun(w_full, p)
+        keep = np.flatnonzero(ocp._keep)
+        soft = np.array([i for i in keep if ocp.kinds[i][0] in SOFT_KINDS])
+        hard = np.array([i for i in keep if ocp.kinds[i][0] not in SOFT_KINDS])
+        self.soft_rows, self.hard_rows = soft, hard
+        s = ca.SX.sym("s", len(soft))
+        if ocp.n_slack == 0:
+            J = ocp.solver.oracle()(U, p)[0]  # the FHOCP's own cost
+        else:
+            J = ca.sumsqr(U)
+        f = rho * ca.sum1(s) + 1e-3 * rho * ca.sumsqr(s) + mu * J  # the small quadratic keeps the QP strictly convex in s
+        gs = ca.vertcat(g[soft.tolist()] + s, g[hard.tolist()]) if len(hard) else g[soft.tolist()] + s
+        nlp = {"x": ca.vertcat(U, s), "p": p, "f": f, "g": gs}
+        # IPOPT: the interior point method handles the many slacks robustly (sqpmethod's
+        # qpOASES fails on this problem's first QP); recovery is rare, so its cost matters little.
+        opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.max_iter": int(max_iter),
+                "ipopt.tol": 1e-6}
+        self.solver = ca.nlpsol(f"recovery_{ocp.agent.name}", "ipopt", nlp, opts)
+        ub = ocp.agent.input_bound
+        self.lbx = np.concatenate([np.full(nu * K, -ub), np.zeros(len(soft))])
+        self.ubx = np.concatenate([np.full(nu * K, ub), np.full(len(soft), np.inf)])
+        self.n_g = len(soft) + len(hard)
+
+    def violation(self, inputs: np.ndarray, p: np.ndarray) -> float:
+        """Sum of the state-row violations (m^2) of ``inputs`` ``(K, m)``; 0 when every row holds."""
+        g = self.ocp.constraint_values(inputs, p)
+        return float(np.sum(np.maximum(-g[self.soft_rows], 0.0)))
+
+    def hard_ok(self, inputs: np.ndarray, p: np.ndarray, tol: float = 1e-6) -> bool:
+        """Whether the hard rows (input ball, unseen-agent guard) hold."""
+        if len(self.hard_rows) == 0:
+            return True
+        g = self.ocp.constraint_values(inputs, p)
+        return bool(np.all(g[self.hard_rows] >= -tol))
+
+    def solve(self, p: np.ndarray, warm: np.ndarray) -> SolveResult:
+        """Solve from the warm start ``warm`` ``(K, m)``; ``success`` when the solver converged
+        and the hard rows hold (the soft ones may not)."""
+        K, nu = self.ocp.K, self.ocp.nu
+        warm = np.asarray(warm, dtype=float).copy()
+        # a small first input component avoids the unicycle's rank-deficient linearisation at v = 0
+        warm[:, 0] = np.where(np.abs(warm[:, 0]) < 1e-3 * self.ocp.agent.input_bound,
+                              1e-2 * self.ocp.agent.input_bound, warm[:, 0])
+        g0 = self.ocp.constraint_values(warm, p)[self.soft_rows]
+        x0 = np.concatenate([warm.reshape(-1), np.maximum(-g0, 0.0)])
+        t0 = time.perf_counter()
+        sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=np.zeros(self.n_g),
+                          ubg=np.full(self.n_g, np.inf))
+        ms = (time.perf_counter() - t0) * 1e3
+        try:
+            st: dict[str, Any] = self.solver.stats()
+        except RuntimeError:
+            st = {"success": False, "return_status": "no_status", "iter_count": -1}
+        inputs = np.asarray(sol["x"]).reshape(-1)[: nu * K].reshape(K, nu)
+        status = str(st.get("return_status", "unknown"))
+        ok = (bool(st.get("success", False)) or status == "Solve_Succeeded") and bool(np.all(np.isfinite(inputs)))
+        if ok and not self.hard_ok(inputs, p):
+            ok, status = False, f"hard rows violated ({status})"
+        return SolveResult(inputs, ok, f"recovery: {status}", ms, int(st.get("iter_count", -1)))
