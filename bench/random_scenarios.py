@@ -1,13 +1,20 @@
-"""DNMPC on the seeded random scenarios: success rate, violations, failures per seed.
+"""DNMPC on seeded random scenarios, N = 2 to 10: success rate, violations, deadlocks per seed.
 
-Usage: python bench/random_scenarios.py [--seeds 50] [--out results/random]
+Usage::
 
-Scenarios: ``dnmpc_gym.scenarios.random(N, L, seed)`` with N = 3 + seed % 4
-(3..6 agents), L = 2 + seed % 3 (2..4 obstacles), the ball disturbance on.
-An episode succeeds when every agent is within the goal tolerance (0.1 m)
-with no violation of any spec at any sub-step before the scenario's duration.
-Prints one line per seed and a summary; every deadlock or failure is listed
-with its seed.
+    python bench/random_scenarios.py                 # 100 scenarios, seeds 20000..20099
+    python bench/random_scenarios.py --quick         # 12 scenarios, for development
+    python bench/random_scenarios.py --out results/random [--overwrite]
+
+Scenario k (k = 0, 1, ...) is ``dnmpc_gym.scenarios.random(N, L, seed)`` with
+``N = 2 + k % 9`` (2..10 agents), ``L = 1 + (k // 9) % 5`` (1..5 obstacles) and
+``seed = first_seed + k``; the generator's ball disturbance is on and its
+episode length fits the task (see ``scenarios.random``). The default seeds
+(from 20000) were not used while tuning the controller. An episode succeeds
+when every agent is within the goal tolerance (0.1 m) with no violation of any
+spec at any sub-step before the scenario's duration. Prints one JSON line per
+scenario and a summary; every failure is listed with its seed, and the
+deadlock detections and guidance replans are counted.
 """
 
 from __future__ import annotations
@@ -21,45 +28,64 @@ import numpy as np
 
 from dnmpc_gym import scenarios
 from dnmpc_gym.controllers import DNMPC
-from dnmpc_gym.reproduce import _jsonable, run_closed_loop, summarise
+from dnmpc_gym.jsonutil import jsonable
+from dnmpc_gym.reproduce import run_closed_loop, summarise
+
+
+def scenario_spec(k: int, first_seed: int) -> tuple[int, int, int]:
+    """``(N, L, seed)`` of the k-th scenario."""
+    return 2 + k % 9, 1 + (k // 9) % 5, first_seed + k
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=int, default=50)
-    ap.add_argument("--first-seed", type=int, default=0)
+    ap.add_argument("--scenarios", type=int, default=100, help="how many scenarios (default 100)")
+    ap.add_argument("--first-seed", type=int, default=20000)
+    ap.add_argument("--quick", action="store_true", help="12 scenarios (N = 2..10 and three more)")
     ap.add_argument("--solver", default="sqp")
-    ap.add_argument("--out", default=None)
+    ap.add_argument("--out", default=None, help="directory for random_scenarios.json")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing random_scenarios.json")
     args = ap.parse_args()
+    if args.scenarios < 1:
+        ap.error(f"--scenarios must be at least 1, got {args.scenarios}")
+    out_file = Path(args.out) / "random_scenarios.json" if args.out else None
+    if out_file is not None and out_file.exists() and not args.overwrite:
+        ap.error(f"{out_file} exists; pass --overwrite to replace it")
+    count = 12 if args.quick else args.scenarios
     rows = []
-    for seed in range(args.first_seed, args.first_seed + args.seeds):
-        n, L = 3 + seed % 4, 2 + seed % 3
-        sc = scenarios.random(n, L, seed)
+    for k in range(count):
+        n, L, seed = scenario_spec(k, args.first_seed)
+        sc = scenarios.random(n, n_obstacles=L, seed=seed)
         t0 = time.perf_counter()
         ctrl = DNMPC(sc, solver=args.solver)
         run = run_closed_loop(sc, ctrl, seed=seed, full_duration=False)
         res = summarise(sc, run, ctrl)
+        st = ctrl.stats()
         viol = sum(res["violations"].values())
         worst = max(res["final_position_error"].values())
         row = {"seed": seed, "n_agents": n, "n_obstacles": L, "success": res["success"], "violations": viol,
-               "sim_time_s": res["sim_time_s"], "max_final_error_m": worst, "failures": res["solver"]["failures"],
-               "fallbacks": res["solver"]["fallbacks"], "median_ms": res["solver"]["median_ms"],
+               "sim_time_s": res["sim_time_s"], "duration_s": sc.duration, "max_final_error_m": worst,
+               "failures": st["failures"], "fallbacks": st["fallbacks"], "recoveries": st["recoveries"],
+               "deadlocks": st["deadlocks"], "replans": len(st["replans"]), "median_ms": st["median_ms"],
                "wall_s": time.perf_counter() - t0}
         rows.append(row)
-        print(json.dumps(_jsonable(row)), flush=True)
+        print(json.dumps(jsonable(row)), flush=True)
     ok = [r for r in rows if r["success"]]
-    print(f"\nsuccess {len(ok)}/{len(rows)} = {len(ok) / len(rows):.0%}; "
+    print(f"\nsuccess {len(ok)}/{len(rows)} = {len(ok) / len(rows):.1%}; "
           f"episodes with a violation: {sum(r['violations'] > 0 for r in rows)}; "
           f"solver failures: {sum(r['failures'] for r in rows)}; "
+          f"recoveries: {sum(r['recoveries'] for r in rows)}; "
+          f"episodes with a deadlock detected: {sum(r['deadlocks'] > 0 for r in rows)}; "
           f"median solve {np.median([r['median_ms'] for r in rows]):.3f} ms")
     for r in rows:
         if not r["success"]:
             kind = "violation" if r["violations"] else "deadlock/timeout"
             print(f"  seed {r['seed']} (N={r['n_agents']}, L={r['n_obstacles']}): {kind}, "
-                  f"max final error {r['max_final_error_m']:.2f} m, failures {r['failures']}")
-    if args.out:
-        Path(args.out).mkdir(parents=True, exist_ok=True)
-        (Path(args.out) / "random_scenarios.json").write_text(json.dumps(_jsonable(rows), indent=2))
+                  f"max final error {r['max_final_error_m']:.2f} m after {r['sim_time_s']:.1f} s, "
+                  f"failures {r['failures']}, replans {r['replans']}")
+    if out_file is not None:
+        out_file.parent.mkdir(parents=True, exist_ok=True)
+        out_file.write_text(json.dumps(jsonable(rows), indent=2))
 
 
 if __name__ == "__main__":

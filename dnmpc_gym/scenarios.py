@@ -117,7 +117,11 @@ def random(
         seed: seeds ``numpy.random.default_rng``; equal seeds give equal scenarios.
         dim: position dimension (2 or 3). ``dynamics`` defaults to the
             unicycle in 2-D and the single integrator in 3-D.
-        duration: episode length (s); default ``20 + 2 N``.
+        duration: episode length (s); default one that fits the task:
+            ``1.5 D / v + 2 N + 10`` with ``D`` the distance between the start and
+            goal formations' centres and ``v = 0.175 u~`` the guidance's slowest
+            (formation) speed, so a detour round the obstacles and waiting for
+            the others still fit.
     """
     if n_agents < 2:
         raise ScenarioError(f"random scenarios need n_agents >= 2, got {n_agents}")
@@ -179,7 +183,8 @@ def random(
                 workspace=Workspace(centre, r_ws),
                 margin=0.01,
                 sampling_time=sampling_time,
-                duration=duration if duration is not None else 20.0 + 2.0 * n_agents,
+                duration=duration if duration is not None else fitting_duration(
+                    starts, goals, input_bound, n_agents),
                 goal_tolerance=0.1,
                 disturbance=disturbance,
                 name=f"random-n{n_agents}-l{n_obstacles}-d{dim}-s{seed}",
@@ -191,6 +196,14 @@ def random(
         f"could not generate a feasible random scenario with {n_agents} agents and "
         f"{n_obstacles} obstacles in {max_tries} tries (seed {seed})"
     )
+
+
+def fitting_duration(starts: np.ndarray, goals: np.ndarray, input_bound: float, n_agents: int) -> float:
+    """Episode length (s, rounded up to whole seconds) that fits a formation task: 1.5 times the
+    centres' distance at 0.175 u~ (the guidance's formation speed, 0.7 x 0.25 u~), plus 2 s per
+    agent and 10 s."""
+    dist = float(np.linalg.norm(np.mean(goals, axis=0) - np.mean(starts, axis=0)))
+    return float(np.ceil(1.5 * dist / (0.175 * input_bound) + 2.0 * n_agents + 10.0))
 
 
 def _formation(rng, n, dim, radius, sensing, min_gap):

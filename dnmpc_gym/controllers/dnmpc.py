@@ -58,7 +58,9 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
+from dataclasses import replace as dc_replace
 from typing import Any
 
 import numpy as np
@@ -70,7 +72,7 @@ from dnmpc_gym.controllers.backup import (
     backup_candidates,
     constraint_normals,
 )
-from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
+from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig, _TimedPath, shortest_path
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
 from dnmpc_gym.controllers.recovery import RecoveryOCP
 from dnmpc_gym.controllers.tightening import (
@@ -80,7 +82,7 @@ from dnmpc_gym.controllers.tightening import (
     make_tightening,
 )
 from dnmpc_gym.disturbances import make_disturbance
-from dnmpc_gym.scenario import Scenario
+from dnmpc_gym.scenario import Scenario, ScenarioError
 
 _log = logging.getLogger(__name__)
 
@@ -104,6 +106,11 @@ class DNMPCConfig:
         points_first, points_later: constraint points per interval.
         slots: other agents held by each FHOCP (default min(N - 1, 6)).
         guidance: use reference paths and schedule (see guidance module).
+        deadlock_window: seconds without progress after which an agent that
+            has not arrived counts as stalled (a deadlock); ``None`` turns the
+            detection off.
+        deadlock_progress: metres the distance to the goal must shrink by
+            within the window to count as progress.
         unseen_guard: bound the displacement when some agent is out of range.
         allow_empty_tightened_set: run even if the certificate finds an
             empty tightened set (every solve will then fail and fall back).
@@ -121,6 +128,8 @@ class DNMPCConfig:
     slots: int | None = None
     guidance: bool = True
     guidance_config: GuidanceConfig = field(default_factory=GuidanceConfig)
+    deadlock_window: float | None = 3.0
+    deadlock_progress: float = 0.1
     unseen_guard: bool = True
     allow_empty_tightened_set: bool = False
     max_iter: int = 30
@@ -128,6 +137,21 @@ class DNMPCConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
+
+
+def _check_config(cfg: Any, scenario: Scenario) -> None:
+    """Refuse settings that cannot make an FHOCP (the message names the field and the value)."""
+    for name in ("points_first", "points_later", "max_iter"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    if cfg.slots is not None:
+        v = cfg.slots
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"slots must be a non-negative integer (other agents per FHOCP) or None, got {v!r}")
+    h = cfg.horizon
+    if not isinstance(h, (int, float, np.floating)) or not np.isfinite(h) or h <= 0:
+        raise ValueError(f"horizon must be a positive number of seconds, got {h!r}")
 
 
 def config_dict(cfg: Any) -> dict[str, Any]:
@@ -192,6 +216,7 @@ class _Coordinator:
                 raise TypeError(f"{type(self).__name__} got an unknown option {k!r}; options: {sorted(asdict(cfg))}")
             setattr(cfg, k, v)
         self.config = cfg
+        _check_config(cfg, sc)
         if cfg.scheme not in ("round_robin", "concurrent"):
             raise ValueError(f"scheme must be 'round_robin' or 'concurrent', got {cfg.scheme!r}")
         h = sc.sampling_time
@@ -262,9 +287,27 @@ class _Coordinator:
 
     # -- helpers -----------------------------------------------------------
     def split_state(self, state: np.ndarray) -> list[np.ndarray]:
-        """Per-agent states from ``env.state()`` (the trailing time is ignored)."""
+        """Per-agent states from ``env.state()``: the agents' states in the scenario's order,
+        then the time (s).
+
+        Raises:
+            ValueError: the state is not a flat vector of that length (e.g. without the
+                trailing time), or an agent's state is not finite (the message names it).
+        """
         state = np.asarray(state, dtype=float)
-        return [state[self.offsets[i] : self.offsets[i + 1]] for i in range(self.scenario.n_agents)]
+        n = int(self.offsets[-1])
+        if state.shape != (n + 1,):
+            raise ValueError(
+                f"state must be env.state(): the {self.scenario.n_agents} agents' states ({n} numbers) "
+                f"then the time, shape ({n + 1},); got shape {state.shape}"
+            )
+        parts = [state[self.offsets[i] : self.offsets[i + 1]] for i in range(self.scenario.n_agents)]
+        for a, x in zip(self.scenario.agents, parts, strict=True):
+            if not np.all(np.isfinite(x)):
+                raise ValueError(f"state of {a.name} is not finite: {x.tolist()}")
+        if not np.isfinite(state[-1]):
+            raise ValueError(f"the state's trailing time is not finite: {state[-1]!r}")
+        return parts
 
     def reference(self, i: int, x: np.ndarray, t: float) -> np.ndarray:
         """Reference states at the K + 1 nodes ``(K+1, n_x)``; here the current state
@@ -526,9 +569,126 @@ class DNMPC(_Coordinator):
 
     def __init__(self, scenario: Scenario | str, config: DNMPCConfig | None = None, **overrides: Any) -> None:
         super().__init__(scenario, config, **overrides)
+        cfg = self.config
+        if cfg.deadlock_window is not None and not (np.isfinite(cfg.deadlock_window) and cfg.deadlock_window > 0):
+            raise ValueError(f"deadlock_window must be a positive number of seconds or None, got {cfg.deadlock_window!r}")
+        if not (np.isfinite(cfg.deadlock_progress) and cfg.deadlock_progress > 0):
+            raise ValueError(f"deadlock_progress must be a positive distance in metres, got {cfg.deadlock_progress!r}")
         t0 = time.perf_counter()
-        self.guidance = Guidance(self.scenario, self.config.guidance_config) if self.config.guidance else None
+        self._initial_guidance = Guidance(self.scenario, cfg.guidance_config) if cfg.guidance else None
+        self.guidance = self._initial_guidance
         self.guidance_s = time.perf_counter() - t0
+        self._reset_progress()
+
+    def reset(self) -> None:
+        """Forget plans, warm starts, statistics and replanned guidance (call with ``env.reset``)."""
+        super().reset()
+        if "_initial_guidance" in self.__dict__:
+            self.guidance = self._initial_guidance
+            self._reset_progress()
+
+    def _reset_progress(self) -> None:
+        N = self.scenario.n_agents
+        #: the time (s) the current guidance starts at (0, or the time of the last replan).
+        self.guidance_t0 = 0.0
+        self._best = np.full(N, np.inf)
+        self._last_progress = np.zeros(N)
+        self.deadlocks = 0
+        self.replans: list[dict[str, Any]] = []
+
+    # -- deadlocks ------------------------------------------------------------
+    def _check_progress(self, states: list[np.ndarray], t: float) -> None:
+        """Deadlock detection and the way out.
+
+        An agent that is not at its goal and whose distance to the goal has
+        not shrunk by ``deadlock_progress`` within ``deadlock_window`` seconds
+        is stalled. Then the guidance is planned again (:class:`Guidance`)
+        from the measured states of all agents, with another seed for its
+        roadmap and priority orders at each replan, and its schedule starts
+        now: the myopic FHOCP gets reference paths round the obstacle that
+        holds it (or the formation that holds it) instead of the goal behind
+        it. Safety is untouched (the guidance never enters the constraints).
+        """
+        cfg = self.config
+        if cfg.deadlock_window is None:
+            return
+        sc = self.scenario
+        dist = np.array([
+            float(np.linalg.norm(a.dynamics.state_error(x, a.goal)[: a.dynamics.position_dim]))
+            for a, x in zip(sc.agents, states, strict=True)
+        ])
+        better = dist < self._best - cfg.deadlock_progress
+        self._best = np.where(better, dist, self._best)
+        self._last_progress = np.where(better, t, self._last_progress)
+        arrived = dist <= sc.goal_tolerance
+        stalled = ~arrived & (t - self._last_progress >= cfg.deadlock_window)
+        if not stalled.any():
+            return
+        self.deadlocks += 1
+        stalled_names = [sc.agent_names[i] for i in np.flatnonzero(stalled)]
+        _log.debug("t=%.2f s: deadlock, %s made no progress for %.1f s; replanning the guidance",
+                   t, stalled_names, cfg.deadlock_window)
+        replan = {"time_s": t, "stalled": stalled_names, "distances_m": dist[stalled].round(3).tolist()}
+        if cfg.guidance:
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    now = sc.replace(
+                        agents=[dc_replace(a, start=x) for a, x in zip(sc.agents, states, strict=True)],
+                        neighbours=sc.neighbours,
+                    )
+                    gcfg = dc_replace(cfg.guidance_config, seed=cfg.guidance_config.seed + len(self.replans) + 1)
+                    self.guidance = Guidance(now, gcfg)
+                    replan["followers"] = self._follow_leaders(stalled, dist, states)
+                self.guidance_t0 = t
+                replan["mode"] = self.guidance.mode
+            except ScenarioError as exc:  # the measured states do not make a valid task: keep the old guidance
+                replan["error"] = str(exc)
+        self.replans.append(replan)
+        self._last_progress[:] = t  # a fresh window for everyone
+        self._best = dist.copy()
+
+    def _follow_leaders(self, stalled: np.ndarray, dist: np.ndarray, states: list[np.ndarray]) -> dict[str, str]:
+        """Stalled neighbours that hold each other (typically on two sides of an obstacle, too far
+        apart to pass it on both sides and stay connected): in each connected group of stalled
+        agents one leads (in turn, nearest to its goal first) and every other one's path goes
+        through the leader's position first, so the group passes on one side. Returns
+        ``{follower: leader}``."""
+        sc = self.scenario
+        cs = self.cs
+        g = self.guidance
+        mask = cs.neighbour_mask | cs.neighbour_mask.T
+        todo = set(np.flatnonzero(stalled).tolist())
+        out: dict[str, str] = {}
+        rng = np.random.default_rng(self.config.guidance_config.seed + len(self.replans))
+        gc = self.config.guidance_config
+        while todo:
+            group, stack = [], [todo.pop()]
+            while stack:
+                k = stack.pop()
+                group.append(k)
+                for j in np.flatnonzero(mask[k]):
+                    if j in todo:
+                        todo.discard(j)
+                        stack.append(j)
+            if len(group) < 2:
+                continue
+            group.sort(key=lambda k: dist[k])
+            leader = group[len(self.replans) % len(group)]
+            p_lead = states[leader][: self.n]
+            for k in group:
+                if k == leader:
+                    continue
+                a = sc.agents[k]
+                radii = cs.obstacle_radii + a.radius + sc.margin
+                ws_r = cs.workspace_radius - a.radius - sc.margin
+                to_leader = shortest_path(states[k][: self.n], p_lead, cs.obstacle_centres, radii,
+                                          cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
+                to_goal = shortest_path(p_lead, a.goal_position, cs.obstacle_centres, radii,
+                                        cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
+                g.paths[k] = _TimedPath.at_speed(np.vstack([to_leader, to_goal[1:]]), float(g.speeds[k]), 0.0)
+                out[a.name] = sc.agent_names[leader]
+        return out
 
     def _ocp_options(self) -> dict[str, Any]:
         return {"terminal_set": self.config.terminal_set, "eps_omega": self.config.eps_omega}
@@ -543,9 +703,10 @@ class DNMPC(_Coordinator):
         ref = np.tile(goal, (self.K + 1, 1))
         if self.guidance is not None:
             path = self.guidance.paths[i]
-            moving = times < path.arrival
+            gt = times - self.guidance_t0  # the guidance's own clock
+            moving = gt < path.arrival
             if moving.any():
-                pos, tangent = self.guidance.reference(i, times)
+                pos, tangent = self.guidance.reference(i, gt)
                 ref[:, : dyn.position_dim] = pos
                 if dyn.angle_indices and dyn.position_dim == 2:
                     heading = np.arctan2(tangent[:, 1], tangent[:, 0])
@@ -558,10 +719,15 @@ class DNMPC(_Coordinator):
     # -- the policy ----------------------------------------------------------
     def act(self, state: np.ndarray, t: float | None = None) -> dict[str, np.ndarray]:
         """Inputs for every agent from the global state ``env.state()`` at time ``t`` (s)."""
+        if t is None:
+            t = float(np.asarray(state)[-1])
+        self._check_progress(self.split_state(state), float(t))
         return self._round(state, t)
 
     def stats(self) -> dict[str, Any]:
         """Solve-time and failure statistics since :meth:`reset`."""
         out = super().stats()
         out["guidance_s"] = self.guidance_s
+        out["deadlocks"] = self.deadlocks
+        out["replans"] = list(self.replans)
         return out
