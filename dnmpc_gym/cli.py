@@ -11,6 +11,8 @@ import argparse
 import importlib
 import sys
 
+from dnmpc_gym.outputs import OutputExistsError
+
 #: modules that define ``add_subcommands(subparsers)``; each subcommand sets ``func``.
 COMMAND_MODULES = ("dnmpc_gym.reproduce", "dnmpc_gym.training.commands")
 
@@ -32,7 +34,10 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except OutputExistsError as exc:  # refused before anything was written
+        parser.exit(2, f"dnmpc-gym: error: {exc}\n")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -29,6 +29,7 @@ import numpy as np
 
 from dnmpc_gym.constraints import SAFETY_SPECS
 from dnmpc_gym.jsonutil import jsonable as _jsonable
+from dnmpc_gym.outputs import refuse_existing
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["run_closed_loop", "reproduce_paper", "add_subcommands", "PAPER_DEVIATIONS"]
@@ -344,6 +345,7 @@ def _print_summary(res: dict[str, Any]) -> None:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
+    refuse_existing([Path(args.out) / "results.json"], args.overwrite, "reproduce")
     opts: dict[str, Any] = {"solver": args.solver}
     if args.tightening:
         opts["tightening"] = args.tightening
@@ -357,6 +359,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     from dnmpc_gym import scenarios
     from dnmpc_gym.controllers import DNMPC
 
+    if args.out:
+        refuse_existing([Path(args.out) / "results.json"], args.overwrite, "simulate")
     if args.scenario == "random":
         sc = scenarios.random(args.n_agents, args.n_obstacles, args.seed)
     else:
@@ -382,6 +386,7 @@ def add_subcommands(sub: Any) -> None:
     p.add_argument("--solver", choices=["sqp", "ipopt"], default="sqp")
     p.add_argument("--tightening", default=None, help="e.g. lipschitz:L=1 (default), constant:c=0.02, none")
     p.add_argument("--no-video", action="store_true", help="skip the animation")
+    p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier run in --out")
     p.set_defaults(func=_cmd_reproduce)
 
     s = sub.add_parser("simulate", help="run the DNMPC on a scenario and print a summary")
@@ -392,4 +397,5 @@ def add_subcommands(sub: Any) -> None:
     s.add_argument("--solver", choices=["sqp", "ipopt"], default="sqp")
     s.add_argument("--tightening", default=None)
     s.add_argument("--out", default=None)
+    s.add_argument("--overwrite", action="store_true", help="replace an existing OUT/results.json")
     s.set_defaults(func=_cmd_simulate)

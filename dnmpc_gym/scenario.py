@@ -32,6 +32,7 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.disturbances import make_disturbance
 from dnmpc_gym.dynamics import Dynamics, make_dynamics
 
 __all__ = ["AgentSpec", "Obstacle", "Workspace", "Scenario", "ScenarioError"]
@@ -39,6 +40,34 @@ __all__ = ["AgentSpec", "Obstacle", "Workspace", "Scenario", "ScenarioError"]
 
 class ScenarioError(ValueError):
     """An infeasible or malformed scenario."""
+
+
+_SCENARIO_KEYS = {"name", "agents", "obstacles", "workspace", "margin", "neighbours", "sampling_time", "duration",
+                  "goal_tolerance", "disturbance", "metadata"}
+_AGENT_KEYS = {"name", "start", "goal", "radius", "sensing_range", "input_bound", "disturbance_bound", "dynamics",
+               "Q", "R", "P"}
+
+
+def _keys(entry: Any, what: str, required: set[str], allowed: set[str]) -> None:
+    """Check that ``entry`` is a mapping with the ``required`` keys and no key outside ``allowed``."""
+    if not isinstance(entry, Mapping):
+        raise ScenarioError(f"{what} must be a JSON object (mapping), got {type(entry).__name__}")
+    missing = sorted(required - set(entry))
+    if missing:
+        raise ScenarioError(f"{what} is missing required key(s) {missing}; it has {sorted(map(str, entry))}")
+    unknown = sorted(set(map(str, entry)) - allowed)
+    if unknown:
+        raise ScenarioError(f"{what} has unknown key(s) {unknown}; allowed: {sorted(allowed)}")
+
+
+def _build(cls: type, entry: Mapping[str, Any], what: str) -> Any:
+    """``cls(**entry)`` with malformed values reported as :class:`ScenarioError` naming ``what``."""
+    try:
+        return cls(**entry)
+    except ScenarioError:
+        raise
+    except (TypeError, ValueError, AttributeError, KeyError) as exc:
+        raise ScenarioError(f"{what}: {exc}") from exc
 
 
 def _vec(value: Any, what: str, length: int | None = None) -> np.ndarray:
@@ -232,6 +261,7 @@ class Scenario:
         set_(self, "duration", _positive(self.duration, "duration"))
         set_(self, "goal_tolerance", _positive(self.goal_tolerance, "goal tolerance"))
         set_(self, "metadata", dict(self.metadata))
+        self._validate_disturbance()
         self._validate_shapes()
         set_(self, "neighbours", self._resolve_neighbours(self.neighbours))
         self._validate_geometry()
@@ -318,6 +348,18 @@ class Scenario:
                 f"sampling time h = {self.sampling_time} s must be shorter than the duration {self.duration} s"
             )
 
+    def _validate_disturbance(self) -> None:
+        """The ``disturbance`` field must name a model :func:`make_disturbance` knows."""
+        if not isinstance(self.disturbance, str):
+            raise ScenarioError(
+                f"disturbance must be a model name (e.g. 'paper', 'ball', 'zero'), got {self.disturbance!r}; "
+                f"pass a Disturbance object to the env or the controller instead"
+            )
+        try:
+            make_disturbance(self.disturbance)
+        except (ValueError, TypeError) as exc:
+            raise ScenarioError(f"scenario {self.name!r}: disturbance: {exc}") from exc
+
     def _resolve_neighbours(self, given: Mapping[str, Sequence[str]] | None) -> dict[str, tuple[str, ...]]:
         names = self.agent_names
         pos = self.start_positions()
@@ -331,7 +373,13 @@ class Scenario:
             if unknown:
                 raise ScenarioError(f"neighbour sets name unknown agents {unknown}; agents: {list(names)}")
             for i, a in enumerate(self.agents):
-                neigh = tuple(given.get(a.name, ()))
+                raw = given.get(a.name, ())
+                if isinstance(raw, (str, bytes)) or not isinstance(raw, Sequence):
+                    raise ScenarioError(f"{a.name}'s neighbours must be a list of agent names, got {raw!r}")
+                neigh = tuple(raw)
+                repeated = sorted({o for o in neigh if neigh.count(o) > 1})
+                if repeated:
+                    raise ScenarioError(f"{a.name}'s neighbours name {repeated} more than once: {list(neigh)}")
                 for other in neigh:
                     if other not in names:
                         raise ScenarioError(f"{a.name}'s neighbour {other!r} is not an agent; agents: {list(names)}")
@@ -433,11 +481,36 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> Scenario:
+        """A scenario from :meth:`to_dict`'s layout.
+
+        Raises:
+            ScenarioError: not a mapping, a required key missing (``agents``,
+                ``workspace``; per agent ``name``, ``start``, ``goal``; per
+                obstacle ``centre``, ``radius``), an unknown key, or any check of
+                the scenario failing. The message names the entry and the key.
+        """
+        if not isinstance(data, Mapping):
+            raise ScenarioError(f"a scenario must be a JSON object (mapping), got {type(data).__name__}")
         data = dict(data)
-        data["agents"] = [AgentSpec(**a) for a in data["agents"]]
-        data["obstacles"] = [Obstacle(**o) for o in data.get("obstacles", [])]
-        data["workspace"] = Workspace(**data["workspace"])
-        return cls(**data)
+        _keys(data, "scenario", {"agents", "workspace"}, _SCENARIO_KEYS)
+        agents = data["agents"]
+        if isinstance(agents, (str, bytes, Mapping)) or not isinstance(agents, Sequence):
+            raise ScenarioError(f"scenario 'agents' must be a list of agent objects, got {type(agents).__name__}")
+        parsed = []
+        for k, a in enumerate(agents):
+            what = f"agents[{k}]" + (f" ({a.get('name')!r})" if isinstance(a, Mapping) and "name" in a else "")
+            _keys(a, what, {"name", "start", "goal"}, _AGENT_KEYS)
+            parsed.append(_build(AgentSpec, a, what))
+        data["agents"] = parsed
+        obstacles = data.get("obstacles", [])
+        if isinstance(obstacles, (str, bytes, Mapping)) or not isinstance(obstacles, Sequence):
+            raise ScenarioError(f"scenario 'obstacles' must be a list, got {type(obstacles).__name__}")
+        for k, o in enumerate(obstacles):
+            _keys(o, f"obstacles[{k}]", {"centre", "radius"}, {"centre", "radius"})
+        data["obstacles"] = [_build(Obstacle, o, f"obstacles[{k}]") for k, o in enumerate(obstacles)]
+        _keys(data["workspace"], "workspace", {"centre", "radius"}, {"centre", "radius"})
+        data["workspace"] = _build(Workspace, data["workspace"], "workspace")
+        return _build(cls, data, "scenario")
 
     def save(self, path: str | Path) -> Path:
         """Write the scenario as JSON."""
@@ -447,8 +520,23 @@ class Scenario:
 
     @classmethod
     def load(cls, path: str | Path) -> Scenario:
-        """Read a scenario written by :meth:`save`."""
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """Read a scenario written by :meth:`save`.
+
+        Raises:
+            ScenarioError: the file is not JSON, is nested too deeply to parse, or
+                does not describe a valid scenario (see :meth:`from_dict`).
+        """
+        text = Path(path).read_text()
+        try:
+            data = json.loads(text)
+        except RecursionError as exc:
+            raise ScenarioError(f"{path}: JSON nested too deeply to be a scenario") from exc
+        except json.JSONDecodeError as exc:
+            raise ScenarioError(f"{path}: not valid JSON: {exc}") from exc
+        try:
+            return cls.from_dict(data)
+        except RecursionError as exc:
+            raise ScenarioError(f"{path}: a value is nested too deeply") from exc
 
     def __eq__(self, other: object) -> bool:
         return isinstance(other, Scenario) and self.to_dict() == other.to_dict()

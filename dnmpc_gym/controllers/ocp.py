@@ -222,7 +222,7 @@ class AgentOCP:
         t0 = time.perf_counter()
         self.solver_name = solver
         if solver == "ipopt":
-            opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.max_iter": 200,
+            opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.max_iter": int(max_iter),
                     "ipopt.tol": 1e-6, "ipopt.warm_start_init_point": "yes"}
             self._plugin, self._opts = "ipopt", {**opts, **(solver_options or {})}
             self.solver = ca.nlpsol(f"fhocp_{agent.name}", "ipopt", nlp, self._opts)

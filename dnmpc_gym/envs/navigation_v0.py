@@ -255,6 +255,8 @@ class NavigationEnv(ParallelEnv):
         self.terminate_on = _terminate_set(terminate_on)
         self._terminating = tuple(spec in self.terminate_on for spec in SAFETY_SPECS)
         self.violation_penalty = float(violation_penalty)
+        if not (np.isfinite(self.violation_penalty) and self.violation_penalty >= 0):
+            raise ValueError(f"violation_penalty must be a finite reward >= 0, got {violation_penalty!r}")
         self.render_overlays: dict[str, Any] = {}
         self._renderer = None
         self._obs_spaces: dict[str, gymnasium.spaces.Box] = {}

@@ -19,6 +19,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from dnmpc_gym.outputs import positive_int, refuse_existing
+
 __all__ = ["add_subcommands"]
 
 
@@ -88,11 +90,14 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--out", default="runs/ppo_paper")
     t.add_argument("--resume", action="store_true",
                    help="continue OUT from its last checkpoint with its saved config (--timesteps may raise the total)")
+    t.add_argument("--overwrite", action="store_true",
+                   help="without --resume: replace an earlier run in OUT (refused otherwise)")
     t.set_defaults(func=_train)
 
     d = sub.add_parser("demos", help="record DNMPC demonstrations for behaviour cloning")
-    d.add_argument("--episodes", type=int, default=10)
+    d.add_argument("--episodes", type=positive_int, default=10)
     d.add_argument("--out", required=True, help="output .npz")
+    d.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     d.add_argument("--scenario", default="paper")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--policy", default="dnmpc", help="dnmpc (default) or greedy")
@@ -109,15 +114,24 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--merge", default=None, help="comma list of demo files to merge with the new one into --out")
     d.set_defaults(func=_demos)
 
-    e = sub.add_parser("evaluate", help="compare policies on the same seeded episodes")
+    e = sub.add_parser(
+        "evaluate", help="compare policies on the same seeded episodes",
+        description="Compare policies on the same seeded episodes. Trusted files: ppo:PATH / sac:PATH load "
+                    "PATH/model.zip with SB3, whose weights are read with torch.load(weights_only=True) but whose "
+                    "'data' entry holds cloudpickled Python objects (spaces, schedules, the policy class) that SB3 "
+                    "unpickles: a model.zip can run code, so evaluate only run directories you trust. The "
+                    "observation statistics are read from PATH/vecnormalize.npz (plain arrays, no pickle); "
+                    "vecnormalize.pkl is never loaded.")
     e.add_argument("--policies", default=None,
-                   help="comma list: dnmpc, random, greedy, ppo:PATH, sac:PATH, each optionally filter:...")
+                   help="comma list: dnmpc, random, greedy, ppo:PATH, sac:PATH, each optionally filter:... "
+                        "(PATH/model.zip must be trusted: see above)")
     e.add_argument("--merge", default=None, metavar="DIRS",
                    help="instead of running: re-tabulate these comma-separated evaluate outputs into --out")
     e.add_argument("--scenarios", default="paper", help="comma list: paper, random, X.json")
-    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--episodes", type=positive_int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--out", default="results/eval")
+    e.add_argument("--overwrite", action="store_true", help="replace the results of an earlier evaluation in OUT")
     e.add_argument("--disturbance", default=None, help="override the scenario's disturbance (paper, ball, zero)")
     e.add_argument("--env-config", type=_json, default={})
     e.add_argument("--random-config", type=_json, default=None)
@@ -137,6 +151,9 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
 def _train(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.train import TrainConfig, load_config, train
 
+    if not args.resume:
+        out = Path(args.out)
+        refuse_existing([out / "model.zip", out / "config.json", out / "checkpoints"], args.overwrite, "train")
     if args.resume:
         saved = load_config(args.out)["config"]
         if args.timesteps is not None:
@@ -175,6 +192,7 @@ def _demos(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.bc import record_demos
     from dnmpc_gym.training.policies import make_policy
 
+    refuse_existing([args.out], args.overwrite, "demos")
     policy = make_policy(args.policy, action_limit=args.action_limit, dnmpc_config=args.dnmpc_config)
     student = make_policy(f"sb3:{args.dagger}") if args.dagger else None
     new_path = args.out if not args.merge else str(Path(args.out).with_suffix("")) + ".new.npz"
@@ -196,6 +214,7 @@ def _demos(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.evaluate import evaluate, merge_results, parse_policies
 
+    refuse_existing([Path(args.out) / "summary.md", Path(args.out) / "results.json"], args.overwrite, "evaluate")
     if args.merge:
         merge_results([d for d in args.merge.split(",") if d], args.out, plots=not args.no_plots)
         print(Path(args.out, "summary.md").read_text())

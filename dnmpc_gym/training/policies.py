@@ -24,12 +24,13 @@ Names used by ``dnmpc-gym evaluate --policies`` (:func:`make_policy`):
 
 from __future__ import annotations
 
-import pickle
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from dnmpc_gym.training.normalization import load_normalization
 
 __all__ = ["Policy", "RandomPolicy", "GreedyPolicy", "DNMPCPolicy", "SB3Policy", "make_policy",
            "has_dnmpc"]
@@ -171,7 +172,15 @@ class DNMPCPolicy(Policy):
 
 
 class SB3Policy(Policy):
-    """A trained SB3 policy from a run directory (``model.zip``, ``vecnormalize.pkl``, ``config.json``).
+    """A trained SB3 policy from a run directory (``model.zip``, ``vecnormalize.npz``, ``config.json``).
+
+    Trust: the normalisation statistics are read from ``vecnormalize.npz``
+    (arrays, ``allow_pickle=False``); a ``vecnormalize.pkl`` is never loaded
+    (convert a trusted one with
+    :func:`dnmpc_gym.training.normalization.convert_pickle`). ``model.zip`` is
+    loaded by SB3: the weights with ``torch.load(weights_only=True)``, but the
+    zip's ``data`` JSON holds cloudpickled objects that SB3 unpickles, so a
+    ``model.zip`` from an untrusted directory can run code.
 
     Observations are normalised with the saved statistics (not updated), the
     mean action is taken (``deterministic=True``) and scaled back to env
@@ -203,17 +212,20 @@ class SB3Policy(Policy):
         self.model = {"ppo": PPO, "sac": SAC}[algo].load(str(model_path), device="cpu")
         self.algo = algo
         self.name = f"{algo}:{p}"
-        vn_path = model_path.parent / "vecnormalize.pkl"
+        vn_path = model_path.parent / "vecnormalize.npz"
         m = __import__("re").search(r"model_(\d+)_steps\.zip$", model_path.name)
         if m:
-            vn_path = model_path.parent / f"model_vecnormalize_{m.group(1)}_steps.pkl"
+            vn_path = model_path.parent / f"model_vecnormalize_{m.group(1)}_steps.npz"
         self.vecnorm = None
         if self.config.get("normalize", True):
             if not vn_path.exists():
-                raise FileNotFoundError(f"model {model_path} was trained with VecNormalize but {vn_path} is missing")
-            with open(vn_path, "rb") as f:
-                self.vecnorm = pickle.load(f)
-            self.vecnorm.training = False
+                pkl = vn_path.with_suffix(".pkl")
+                hint = (f"; only the pickle {pkl} exists, which is never loaded here (a pickle runs code). "
+                        f"If you trust it, convert it once with "
+                        f"dnmpc_gym.training.normalization.convert_pickle({str(pkl)!r})") if pkl.exists() else ""
+                raise FileNotFoundError(
+                    f"model {model_path} was trained with VecNormalize but {vn_path} is missing{hint}")
+            self.vecnorm = load_normalization(vn_path)
         self.action_limit = self.config.get("action_limit")
         self.deterministic = deterministic
 

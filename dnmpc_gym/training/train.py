@@ -44,6 +44,8 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.training.normalization import checkpoint_callback, save_normalization
+
 __all__ = [
     "TrainConfig",
     "DEFAULT_HYPERPARAMS",
@@ -344,7 +346,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     and training continues until ``config.timesteps`` in total.
     """
     import torch
-    from stable_baselines3.common.callbacks import CallbackList, CheckpointCallback
+    from stable_baselines3.common.callbacks import CallbackList
     from stable_baselines3.common.logger import configure
     from stable_baselines3.common.utils import set_random_seed
     from stable_baselines3.common.vec_env import VecNormalize
@@ -408,7 +410,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     remaining = int(config.timesteps) - start_steps
     _write_json(out / "config.json", {**record, "status": "running"})
     callbacks = CallbackList([
-        CheckpointCallback(save_freq=max(int(config.checkpoint_freq) // venv.num_envs, 1),
+        checkpoint_callback(save_freq=max(int(config.checkpoint_freq) // venv.num_envs, 1),
                            save_path=str(out / "checkpoints"), name_prefix="model",
                            save_vecnormalize=config.normalize),
         InfoStatsCallback(n_agents, csv_path=out / "episodes.csv"),
@@ -436,7 +438,8 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     wall = time.time() - t0
     model.save(str(out / "model.zip"))
     if config.normalize:
-        venv.save(str(out / "vecnormalize.pkl"))
+        venv.save(str(out / "vecnormalize.pkl"))  # for --resume (SB3's format, a pickle)
+        save_normalization(venv, out / "vecnormalize.npz")  # for evaluation: data, no pickle
     venv.close()
     stats = _episode_stats(out / "episodes.csv")
     record["segments"].append({"start_timesteps": start_steps, "end_timesteps": int(model.num_timesteps),
