@@ -174,6 +174,6 @@ def constraint_normals(
         d = p - q
         dist = float(np.linalg.norm(d))
         add(d, dist - float(bo), True)
-        if bi < 1e6:
+        if bi < 1e3:  # parked (unused) slots have a huge keep-in bound
             add(d, float(bi) - dist, False)
     return np.array(normals).reshape(-1, len(p)), np.array(clear)
