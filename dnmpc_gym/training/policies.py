@@ -209,9 +209,6 @@ class SB3Policy(Policy):
         record = load_config(model_path)
         self.config: dict[str, Any] = record.get("config", record)
         algo = self.config.get("algo", "ppo")
-        self.model = {"ppo": PPO, "sac": SAC}[algo].load(str(model_path), device="cpu")
-        self.algo = algo
-        self.name = f"{algo}:{p}"
         vn_path = model_path.parent / "vecnormalize.npz"
         m = __import__("re").search(r"model_(\d+)_steps\.zip$", model_path.name)
         if m:
@@ -226,6 +223,9 @@ class SB3Policy(Policy):
                 raise FileNotFoundError(
                     f"model {model_path} was trained with VecNormalize but {vn_path} is missing{hint}")
             self.vecnorm = load_normalization(vn_path)
+        self.model = {"ppo": PPO, "sac": SAC}[algo].load(str(model_path), device="cpu")
+        self.algo = algo
+        self.name = f"{algo}:{p}"
         self.action_limit = self.config.get("action_limit")
         self.deterministic = deterministic
 
