@@ -107,8 +107,21 @@ def _unicycle_plan(dyn: Dynamics, x: np.ndarray, direction: np.ndarray, speed: f
         v = speed * max(np.cos(err), 0.0)
         v = min(v, float(np.sqrt(max(bound * bound - omega * omega, 0.0))))
         u[k] = (sign * v, omega)
-        xk = dyn.rk4_numpy(xk, u[k], h)
+        xk = _unicycle_step(xk, sign * v, omega, h)
     return u
+
+
+def _unicycle_step(x: np.ndarray, v: float, omega: float, h: float) -> np.ndarray:
+    """The unicycle's exact motion over ``h`` with constant ``(v, omega)`` (an arc, or a segment).
+    Only used to schedule the candidate's next input: the candidate itself is checked with the
+    FHOCP's own integration."""
+    th = x[2]
+    if abs(omega) > 1e-9:
+        dx = v / omega * (np.sin(th + omega * h) - np.sin(th))
+        dy = -v / omega * (np.cos(th + omega * h) - np.cos(th))
+    else:
+        dx, dy = v * h * np.cos(th), v * h * np.sin(th)
+    return np.array([x[0] + dx, x[1] + dy, th + omega * h])
 
 
 def backup_candidates(

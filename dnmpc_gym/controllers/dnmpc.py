@@ -45,7 +45,9 @@ Fig. 3) or concurrently:
    shifted by one period and completed with a stop (the paper's feasibility
    construction, with the stop in place of the terminal feedback kappa that
    the unicycle lacks, SPEC 4.4), used if it satisfies the current rows, or
-   else the verified iterate of the failed solve. Level 2: the first *checked
+   else the verified iterate of the failed solve, or else (when no backup
+   passes as it is) a second solve started from the least violating
+   move-away backup, if it converges and its rows are verified. Level 2: the first *checked
    backup* (:mod:`~dnmpc_gym.controllers.backup`: the stop, then plans that
    turn and move away from the nearest constraints) whose rows all hold with
    the tube over the whole horizon. Level 3: no plan meets the tightened rows
@@ -513,8 +515,11 @@ class _Coordinator:
             else:
                 backups = self._backups(i, x, q, b_out, b_in)
                 passed = next((b for b in backups if ocp.is_feasible(b.inputs, p)), None)
+                reseeded = None if passed is not None else self._reseed(i, p, backups)
                 if passed is not None:
                     inputs, level, source = passed.inputs, 2, passed.name
+                elif reseeded is not None:
+                    inputs, level, source = reseeded, 1, "resolve_from_backup"  # a verified FHOCP solution
                 else:
                     inputs, violation, source = self._recover(i, p, prev, res, backups)
                     level = 3
@@ -559,6 +564,23 @@ class _Coordinator:
         )
         dirs = away_directions(x[:n], normals, clear)
         return backup_candidates(a.dynamics, x, a.input_bound, self.K, self.scenario.sampling_time, dirs)
+
+    def _reseed(self, i: int, p: np.ndarray, backups: list[Backup]) -> np.ndarray | None:
+        """No backup passes as it is: solve the FHOCP once more from the move-away backup that
+        violates the rows least (a start on the right side of the constraint often converges
+        where the shifted plan did not). The result is applied only if the solve succeeds and
+        its rows are verified (:meth:`AgentOCP.solve`)."""
+        ocp = self.ocps[i]
+        moving = [b for b in backups if b.name != "stop"]
+        if not moving:
+            return None
+        g = [ocp.constraint_values(b.inputs, p)[ocp._keep] for b in moving]
+        best = moving[int(np.argmin([float(np.sum(np.maximum(-v, 0.0))) for v in g]))]
+        res = ocp.solve(p, best.inputs)
+        self.solve_ms.append(res.solve_ms)
+        self.iterations.append(res.iterations)
+        self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
+        return res.inputs if res.success else None
 
     def _recover(self, i: int, p: np.ndarray, prev: np.ndarray | None, res: SolveResult,
                  backups: list[Backup]) -> tuple[np.ndarray, float, str]:
