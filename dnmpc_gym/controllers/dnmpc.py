@@ -521,7 +521,9 @@ class _Coordinator:
                 elif reseeded is not None:
                     inputs, level, source = reseeded, 1, "resolve_from_backup"  # a verified FHOCP solution
                 else:
-                    inputs, violation, source = self._recover(i, p, prev, res, backups)
+                    q0, bo0, bi0 = self._slot_data(i, positions, t, published, tube=False)[:3]
+                    p_eps = ocp.params(x, ref, q0, bo0, bi0, np.zeros_like(self.c[i]), delta, u_prop)
+                    inputs, violation, source = self._recover(i, p, p_eps, prev, res, backups)
                     level = 3
         recovering = level == 3
         if recovering:
@@ -582,11 +584,12 @@ class _Coordinator:
         self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
         return res.inputs if res.success else None
 
-    def _recover(self, i: int, p: np.ndarray, prev: np.ndarray | None, res: SolveResult,
+    def _recover(self, i: int, p: np.ndarray, p_eps: np.ndarray, prev: np.ndarray | None, res: SolveResult,
                  backups: list[Backup]) -> tuple[np.ndarray, float, str]:
-        """The recovery problem (level 3): the plan with the least violation of the soft rows
-        among the recovery optimum, the backups, the previous plan and the failed iterate.
-        Returns ``(inputs, violation in m^2, source)``."""
+        """The recovery problem (level 3): among the recovery optimum, the backups, the previous
+        plan and the failed iterate, the plan with the least violation of the rows at margin eps
+        (``p_eps``: the true specs' side), then of the tube-tightened rows (``p``).
+        Returns ``(inputs, tube violation in m^2, source)``."""
         rec = self._recovery.get(i)
         if rec is None:
             rec = self._recovery[i] = RecoveryOCP(self.ocps[i])
@@ -595,17 +598,17 @@ class _Coordinator:
             cands.append(("previous_plan", prev))
         if self.accept_failed_iterate and np.all(np.isfinite(res.inputs)):
             cands.append(("failed_iterate", res.inputs))
-        scored = [(rec.violation(u, p), name, u) for name, u in cands if rec.hard_ok(u, p)]
+        scored = [(rec.violations(u, p, p_eps), name, u) for name, u in cands if rec.hard_ok(u, p)]
         scored.sort(key=lambda c: c[0])
         best = scored[0]  # the stop always meets the hard rows (input ball, displacement bound)
-        sol = rec.solve(p, best[2])
+        sol = rec.solve(p, p_eps, best[2])
         self.solve_ms.append(sol.solve_ms)
         self.status_counts[sol.status] = self.status_counts.get(sol.status, 0) + 1
         if np.all(np.isfinite(sol.inputs)) and rec.hard_ok(sol.inputs, p):
-            v = rec.violation(sol.inputs, p)
+            v = rec.violations(sol.inputs, p, p_eps)
             if v <= best[0]:
-                return sol.inputs, v, "recovery"
-        return best[2], best[0], f"recovery:{best[1]}"
+                return sol.inputs, v[1], "recovery"
+        return best[2], best[0][1], f"recovery:{best[1]}"
 
     # -- reporting -----------------------------------------------------------
     def predicted_positions(self) -> dict[str, np.ndarray]:

@@ -7,13 +7,17 @@ input then blocks the escape: the agent stands still while it is pushed
 further in. The recovery problem keeps the FHOCP's model, horizon, input ball,
 unseen-agent guard and tightened rows, but makes every state row soft::
 
-    min  rho * sum_r s_r + mu * J(u)
-    s.t. g_r(u) + s_r >= 0,  s_r >= 0      (state rows: obstacles, boundary, agents, neighbours)
+    min  rho * sum_r (s_r + W s0_r) + mu * J(u)
+    s.t. g_r(u) + s_r >= 0,  s_r >= 0      (state rows with the tube: obstacles, boundary, agents, neighbours)
+         g0_r(u) + s0_r >= 0, s0_r >= 0    (the same rows at margin eps only, W = EPS_WEIGHT = 100)
          hard rows (input ball, unseen-agent displacement)
 
 ``g_r`` are the FHOCP's squared-distance rows (m^2) at every constraint point
 of the horizon, so the optimum drives the clearance back up as fast as the
-model allows, the worst violation first. With ``rho`` above the largest
+model allows. A plain sum would trade a deep violation of one row for
+relief of others (measured: an agent pressed into an obstacle to keep its
+neighbours' tube rows); the eps tier makes the problem give up tube before
+it gives up the margin that keeps the true specs. With ``rho`` above the largest
 multiplier of the hard problem the L1 penalty is exact: whenever some plan
 satisfies every row, the recovery optimum does, so the problem never refuses
 an escape that the tightened problem would accept. ``J`` is the FHOCP's own
@@ -35,7 +39,11 @@ import numpy as np
 from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers.ocp import AgentOCP, SolveResult
 
-__all__ = ["RecoveryOCP", "SOFT_KINDS"]
+__all__ = ["RecoveryOCP", "SOFT_KINDS", "EPS_WEIGHT"]
+
+#: weight of a violation of the rows at margin eps relative to the tube-tightened rows: the
+#: recovery gives up tube before it gives up the margin that keeps the true specs.
+EPS_WEIGHT = 100.0
 
 #: the row kinds made soft in the recovery problem (the state constraints).
 SOFT_KINDS = (Spec.OBSTACLES, Spec.BOUNDARY, Spec.AGENTS, Spec.NEIGHBOURS)
@@ -56,34 +64,45 @@ class RecoveryOCP:
         K, nu = ocp.K, ocp.nu
         U = ca.SX.sym("u", nu * K)
         p = ca.SX.sym("p", ocp.n_p)
+        p0 = ca.SX.sym("p0", ocp.n_p)  # the same problem with the rows at margin eps only (no tube)
         w_full = ca.vertcat(U, ca.DM.ones(ocp.n_slack) * 1e9) if ocp.n_slack else U
         g = ocp.g_fun(w_full, p)
+        g0 = ocp.g_fun(w_full, p0)
         keep = np.flatnonzero(ocp._keep)
         soft = np.array([i for i in keep if ocp.kinds[i][0] in SOFT_KINDS])
         hard = np.array([i for i in keep if ocp.kinds[i][0] not in SOFT_KINDS])
         self.soft_rows, self.hard_rows = soft, hard
-        s = ca.SX.sym("s", len(soft))
+        ns = len(soft)
+        s = ca.SX.sym("s", ns)  # violation of the tube-tightened rows
+        s0 = ca.SX.sym("s0", ns)  # violation of the rows at margin eps: the true specs' side, weighted far more
         if ocp.n_slack == 0:
             J = ocp.solver.oracle()(U, p)[0]  # the FHOCP's own cost
         else:
             J = ca.sumsqr(U)
-        f = rho * ca.sum1(s) + 1e-3 * rho * ca.sumsqr(s) + mu * J  # the small quadratic keeps the QP strictly convex in s
-        gs = ca.vertcat(g[soft.tolist()] + s, g[hard.tolist()]) if len(hard) else g[soft.tolist()] + s
-        nlp = {"x": ca.vertcat(U, s), "p": p, "f": f, "g": gs}
+        f = (rho * (ca.sum1(s) + EPS_WEIGHT * ca.sum1(s0)) + 1e-3 * rho * (ca.sumsqr(s) + ca.sumsqr(s0))
+             + mu * J)  # the small quadratic keeps the problem strictly convex in the slacks
+        parts = [g[soft.tolist()] + s, g0[soft.tolist()] + s0]
+        if len(hard):
+            parts.append(g[hard.tolist()])
+        nlp = {"x": ca.vertcat(U, s, s0), "p": ca.vertcat(p, p0), "f": f, "g": ca.vertcat(*parts)}
         # IPOPT: the interior point method handles the many slacks robustly (sqpmethod's
         # qpOASES fails on this problem's first QP); recovery is rare, so its cost matters little.
         opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.max_iter": int(max_iter),
                 "ipopt.tol": 1e-6}
         self.solver = ca.nlpsol(f"recovery_{ocp.agent.name}", "ipopt", nlp, opts)
         ub = ocp.agent.input_bound
-        self.lbx = np.concatenate([np.full(nu * K, -ub), np.zeros(len(soft))])
-        self.ubx = np.concatenate([np.full(nu * K, ub), np.full(len(soft), np.inf)])
-        self.n_g = len(soft) + len(hard)
+        self.lbx = np.concatenate([np.full(nu * K, -ub), np.zeros(2 * ns)])
+        self.ubx = np.concatenate([np.full(nu * K, ub), np.full(2 * ns, np.inf)])
+        self.n_g = 2 * ns + len(hard)
 
     def violation(self, inputs: np.ndarray, p: np.ndarray) -> float:
         """Sum of the state-row violations (m^2) of ``inputs`` ``(K, m)``; 0 when every row holds."""
         g = self.ocp.constraint_values(inputs, p)
         return float(np.sum(np.maximum(-g[self.soft_rows], 0.0)))
+
+    def violations(self, inputs: np.ndarray, p: np.ndarray, p_eps: np.ndarray) -> tuple[float, float]:
+        """``(violation at margin eps, violation with the tube)``, m^2: the order plans are ranked in."""
+        return self.violation(inputs, p_eps), self.violation(inputs, p)
 
     def hard_ok(self, inputs: np.ndarray, p: np.ndarray, tol: float = 1e-6) -> bool:
         """Whether the hard rows (input ball, unseen-agent guard) hold."""
@@ -92,18 +111,21 @@ class RecoveryOCP:
         g = self.ocp.constraint_values(inputs, p)
         return bool(np.all(g[self.hard_rows] >= -tol))
 
-    def solve(self, p: np.ndarray, warm: np.ndarray) -> SolveResult:
-        """Solve from the warm start ``warm`` ``(K, m)``; ``success`` when the solver converged
-        and the hard rows hold (the soft ones may not)."""
+    def solve(self, p: np.ndarray, p_eps: np.ndarray, warm: np.ndarray) -> SolveResult:
+        """Solve from the warm start ``warm`` ``(K, m)``; ``p`` the FHOCP's parameters, ``p_eps``
+        the same with the rows at margin eps only. ``success`` when the solver converged and the
+        hard rows hold (the soft ones may not)."""
         K, nu = self.ocp.K, self.ocp.nu
         warm = np.asarray(warm, dtype=float).copy()
         # a small first input component avoids the unicycle's rank-deficient linearisation at v = 0
         warm[:, 0] = np.where(np.abs(warm[:, 0]) < 1e-3 * self.ocp.agent.input_bound,
                               1e-2 * self.ocp.agent.input_bound, warm[:, 0])
-        g0 = self.ocp.constraint_values(warm, p)[self.soft_rows]
-        x0 = np.concatenate([warm.reshape(-1), np.maximum(-g0, 0.0)])
+        g_t = self.ocp.constraint_values(warm, p)[self.soft_rows]
+        g_0 = self.ocp.constraint_values(warm, p_eps)[self.soft_rows]
+        x0 = np.concatenate([warm.reshape(-1), np.maximum(-g_t, 0.0), np.maximum(-g_0, 0.0)])
+        both = np.concatenate([p, p_eps])
         t0 = time.perf_counter()
-        sol = self.solver(x0=x0, p=p, lbx=self.lbx, ubx=self.ubx, lbg=np.zeros(self.n_g),
+        sol = self.solver(x0=x0, p=both, lbx=self.lbx, ubx=self.ubx, lbg=np.zeros(self.n_g),
                           ubg=np.full(self.n_g, np.inf))
         ms = (time.perf_counter() - t0) * 1e3
         try:
