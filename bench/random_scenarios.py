@@ -5,6 +5,7 @@ Usage::
     python bench/random_scenarios.py                 # 100 scenarios, seeds 20000..20099
     python bench/random_scenarios.py --quick         # 12 scenarios, for development
     python bench/random_scenarios.py --out results/random [--overwrite]
+    python bench/random_scenarios.py --start 50 --scenarios 50    # the second half only
 
 Scenario k (k = 0, 1, ...) is ``dnmpc_gym.scenarios.random(N, L, seed)`` with
 ``N = 2 + k % 9`` (2..10 agents), ``L = 1 + (k // 9) % 5`` (1..5 obstacles) and
@@ -41,6 +42,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenarios", type=int, default=100, help="how many scenarios (default 100)")
     ap.add_argument("--first-seed", type=int, default=20000)
+    ap.add_argument("--start", type=int, default=0,
+                    help="index k of the first scenario (to split a run over processes)")
     ap.add_argument("--quick", action="store_true", help="12 scenarios (N = 2..10 and three more)")
     ap.add_argument("--solver", default="sqp")
     ap.add_argument("--out", default=None, help="directory for random_scenarios.json")
@@ -53,7 +56,7 @@ def main() -> None:
         ap.error(f"{out_file} exists; pass --overwrite to replace it")
     count = 12 if args.quick else args.scenarios
     rows = []
-    for k in range(count):
+    for k in range(args.start, args.start + count):
         n, L, seed = scenario_spec(k, args.first_seed)
         sc = scenarios.random(n, n_obstacles=L, seed=seed)
         t0 = time.perf_counter()
