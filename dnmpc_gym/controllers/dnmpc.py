@@ -41,14 +41,23 @@ Fig. 3) or concurrently:
    r_j + eps)`` in one period even if both move: two unseen agents cannot meet
    (a gap in the paper's scheme at u~ = 15, where one period moves 1.5 m).
 4. **Status and fallbacks.** The solver's status is checked on every solve.
-   Level 0: converged. Level 1: the previous plan shifted by one period and
-   completed with a stop (the paper's feasibility construction, with the
-   stop in place of the terminal feedback kappa that the unicycle lacks, SPEC
-   4.4), used if it satisfies the current rows, or else the verified
-   iterate of the failed solve, or else the shifted plan if it keeps the
-   margin eps without the tube (it is what the agents earlier in the round
-   planned against). Level 2: safe stop
-   (``u = 0``: both kinematic models stand still). Every failure and level is
+   Level 0: converged (and the iterate verified). Level 1: the previous plan
+   shifted by one period and completed with a stop (the paper's feasibility
+   construction, with the stop in place of the terminal feedback kappa that
+   the unicycle lacks, SPEC 4.4), used if it satisfies the current rows, or
+   else the verified iterate of the failed solve, or else (when no backup
+   passes as it is) a second solve started from the least violating
+   move-away backup, if it converges and its rows are verified. Level 2: the first *checked
+   backup* (:mod:`~dnmpc_gym.controllers.backup`: the stop, then plans that
+   turn and move away from the nearest constraints) whose rows all hold with
+   the tube over the whole horizon. Level 3: no plan meets the tightened rows
+   (the true state has left the tightened set, or is about to): the
+   *recovery problem* (:mod:`~dnmpc_gym.controllers.recovery`, soft rows with
+   an exact L1 penalty) drives the clearance back up; the applied plan is the
+   one with the least violation among its optimum, the backups and the
+   previous plan. No applied input is unchecked. ``last_info[agent]`` says
+   which plan was applied (``applied_plan``), whether it met every tightened
+   row (``checked``) and ``recovering``; every failure, level and source is
    counted in :meth:`stats`, and the applied plan is published.
 """
 
@@ -56,14 +65,23 @@ from __future__ import annotations
 
 import logging
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
+from dataclasses import replace as dc_replace
 from typing import Any
 
 import numpy as np
 
 from dnmpc_gym.constraints import Spec, tighten
-from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
+from dnmpc_gym.controllers.backup import (
+    Backup,
+    away_directions,
+    backup_candidates,
+    constraint_normals,
+)
+from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig, _TimedPath, shortest_path
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
+from dnmpc_gym.controllers.recovery import RecoveryOCP
 from dnmpc_gym.controllers.tightening import (
     EmptyTightenedSetError,
     certificate,
@@ -71,7 +89,7 @@ from dnmpc_gym.controllers.tightening import (
     make_tightening,
 )
 from dnmpc_gym.disturbances import make_disturbance
-from dnmpc_gym.scenario import Scenario
+from dnmpc_gym.scenario import Scenario, ScenarioError
 
 _log = logging.getLogger(__name__)
 
@@ -95,6 +113,11 @@ class DNMPCConfig:
         points_first, points_later: constraint points per interval.
         slots: other agents held by each FHOCP (default min(N - 1, 6)).
         guidance: use reference paths and schedule (see guidance module).
+        deadlock_window: seconds without progress after which an agent that
+            has not arrived counts as stalled (a deadlock); ``None`` turns the
+            detection off.
+        deadlock_progress: metres the distance to the goal must shrink by
+            within the window to count as progress.
         unseen_guard: bound the displacement when some agent is out of range.
         allow_empty_tightened_set: run even if the certificate finds an
             empty tightened set (every solve will then fail and fall back).
@@ -112,6 +135,8 @@ class DNMPCConfig:
     slots: int | None = None
     guidance: bool = True
     guidance_config: GuidanceConfig = field(default_factory=GuidanceConfig)
+    deadlock_window: float | None = 3.0
+    deadlock_progress: float = 0.1
     unseen_guard: bool = True
     allow_empty_tightened_set: bool = False
     max_iter: int = 30
@@ -119,6 +144,21 @@ class DNMPCConfig:
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
+
+
+def _check_config(cfg: Any, scenario: Scenario) -> None:
+    """Refuse settings that cannot make an FHOCP (the message names the field and the value)."""
+    for name in ("points_first", "points_later", "max_iter"):
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    if cfg.slots is not None:
+        v = cfg.slots
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
+            raise ValueError(f"slots must be a non-negative integer (other agents per FHOCP) or None, got {v!r}")
+    h = cfg.horizon
+    if not isinstance(h, (int, float, np.floating)) or not np.isfinite(h) or h <= 0:
+        raise ValueError(f"horizon must be a positive number of seconds, got {h!r}")
 
 
 def config_dict(cfg: Any) -> dict[str, Any]:
@@ -183,6 +223,7 @@ class _Coordinator:
                 raise TypeError(f"{type(self).__name__} got an unknown option {k!r}; options: {sorted(asdict(cfg))}")
             setattr(cfg, k, v)
         self.config = cfg
+        _check_config(cfg, sc)
         if cfg.scheme not in ("round_robin", "concurrent"):
             raise ValueError(f"scheme must be 'round_robin' or 'concurrent', got {cfg.scheme!r}")
         h = sc.sampling_time
@@ -228,6 +269,8 @@ class _Coordinator:
             _log.warning("%s: the unseen-agent displacement bound (d_min - (r_i + r_j + eps)) / 2 - c_i(h) = "
                          "%.4f m is not positive; using 1e-3 m", sc.agent_names[i], delta[i])
         self.delta = np.maximum(delta, 1e-3)
+        #: per agent, the recovery problem, built at its first use.
+        self._recovery: dict[int, RecoveryOCP] = {}
         self.offsets = np.concatenate([[0], np.cumsum([a.dynamics.state_dim for a in sc.agents])])
         self.n = sc.position_dim
         self.reset()
@@ -249,7 +292,11 @@ class _Coordinator:
         self.solve_ms: list[float] = []
         self.iterations: list[int] = []
         self.failures = 0
-        self.fallbacks = {1: 0, 2: 0}
+        self.fallbacks = {1: 0, 2: 0, 3: 0}
+        #: agent-steps solved by the recovery problem (level 3) since reset.
+        self.recoveries = 0
+        #: applied plans by where they came from (``"solve"``, ``"previous_plan"``, ``"stop"``, ...).
+        self.sources: dict[str, int] = {}
         self.status_counts: dict[str, int] = {}
         self.slot_overflows = 0
         self.last_info: dict[str, dict[str, Any]] = {}
@@ -258,9 +305,27 @@ class _Coordinator:
 
     # -- helpers -----------------------------------------------------------
     def split_state(self, state: np.ndarray) -> list[np.ndarray]:
-        """Per-agent states from ``env.state()`` (the trailing time is ignored)."""
+        """Per-agent states from ``env.state()``: the agents' states in the scenario's order,
+        then the time (s).
+
+        Raises:
+            ValueError: the state is not a flat vector of that length (e.g. without the
+                trailing time), or an agent's state is not finite (the message names it).
+        """
         state = np.asarray(state, dtype=float)
-        return [state[self.offsets[i] : self.offsets[i + 1]] for i in range(self.scenario.n_agents)]
+        n = int(self.offsets[-1])
+        if state.shape != (n + 1,):
+            raise ValueError(
+                f"state must be env.state(): the {self.scenario.n_agents} agents' states ({n} numbers) "
+                f"then the time, shape ({n + 1},); got shape {state.shape}"
+            )
+        parts = [state[self.offsets[i] : self.offsets[i + 1]] for i in range(self.scenario.n_agents)]
+        for a, x in zip(self.scenario.agents, parts, strict=True):
+            if not np.all(np.isfinite(x)):
+                raise ValueError(f"state of {a.name} is not finite: {x.tolist()}")
+        if not np.isfinite(state[-1]):
+            raise ValueError(f"the state's trailing time is not finite: {state[-1]!r}")
+        return parts
 
     def reference(self, i: int, x: np.ndarray, t: float) -> np.ndarray:
         """Reference states at the K + 1 nodes ``(K+1, n_x)``; here the current state
@@ -387,11 +452,12 @@ class _Coordinator:
                 u, plan, info = self.solve_agent(i, states[i], positions, t, source, u_prop)
                 published[i] = plan
                 results[i] = (u, info)
-                if info["fallback_level"] == 2:
+                if info["fallback_level"] >= 2:
                     stops.append(i)
-            # agents that planned against the previous plan of an agent that has now stopped
-            # (a missing plan, or one that stood still after this period, predicted the stop already)
-            changed = [j for j in stops if self.plans[j] is not None and np.any(self.plans[j].inputs[1:])]
+            # agents that planned against the previous plan of an agent that now follows a backup
+            # or recovery plan (a missing plan, or one that predicted this plan already, changes nothing)
+            changed = [j for j in stops if self.plans[j] is not None and not np.allclose(
+                published[j].inputs, np.vstack([self.plans[j].inputs[1:], np.zeros_like(self.plans[j].inputs[:1])]))]
             affected = [
                 i for i in results if i not in frozen and i not in stops
                 and any(names[j] in results[i][1]["in_problem"] and (concurrent or i < j) for j in changed)
@@ -436,24 +502,33 @@ class _Coordinator:
         self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
         level = 0
         inputs = res.inputs
+        source = "solve" if res.status != "pass_through" else "pass_through"
+        violation = 0.0
         if not res.success:
             self.failures += 1
             _log.debug("t=%.2f s %s: solve failed (%s, %d iterations)", t, a.name, res.status, res.iterations)
             prev = self._prev_inputs.get(i)
             if prev is not None and ocp.is_feasible(prev, p):
-                inputs, level = prev, 1
+                inputs, level, source = prev, 1, "previous_plan"
             elif self.accept_failed_iterate and ocp.is_feasible(res.inputs, p):
-                inputs, level = res.inputs, 1
-            elif prev is not None and ocp.is_feasible(
-                prev, ocp.params(x, ref, *self._slot_data(i, positions, t, published, tube=False)[:3],
-                                 np.zeros_like(self.c[i]), delta, u_prop)
-            ):
-                # The shifted plan is what the agents earlier in the round assumed this agent
-                # does; if it keeps the margin eps (not the whole tube) it is safer than a stop,
-                # which deviates from what they planned against.
-                inputs, level = prev, 1
+                inputs, level, source = res.inputs, 1, "failed_iterate"
             else:
-                inputs, level = np.zeros_like(res.inputs), 2
+                backups = self._backups(i, x, q, b_out, b_in)
+                passed = next((b for b in backups if ocp.is_feasible(b.inputs, p)), None)
+                reseeded = None if passed is not None else self._reseed(i, p, backups)
+                if passed is not None:
+                    inputs, level, source = passed.inputs, 2, passed.name
+                elif reseeded is not None:
+                    inputs, level, source = reseeded, 1, "resolve_from_backup"  # a verified FHOCP solution
+                else:
+                    q0, bo0, bi0 = self._slot_data(i, positions, t, published, tube=False)[:3]
+                    p_eps = ocp.params(x, ref, q0, bo0, bi0, np.zeros_like(self.c[i]), delta, u_prop)
+                    inputs, violation, source = self._recover(i, p, p_eps, prev, res, backups)
+                    level = 3
+        recovering = level == 3
+        if recovering:
+            self.recoveries += 1
+        self.sources[source] = self.sources.get(source, 0) + 1
         pts, nodes = ocp.trajectory(x, inputs)
         plan = Plan(
             times=np.concatenate([[t], t + ocp.point_times]),
@@ -462,7 +537,7 @@ class _Coordinator:
             nodes=nodes,
         )
         # warm start for the next period: shift by one interval, repeat the last input
-        self.warm[i] = np.vstack([inputs[1:], inputs[-1:]]) if level < 2 else np.zeros_like(inputs)
+        self.warm[i] = np.vstack([inputs[1:], inputs[-1:]])
         self._prev_inputs[i] = np.vstack([inputs[1:], np.zeros((1, ocp.nu))])
         info = {
             "solver_status": res.status,
@@ -472,8 +547,68 @@ class _Coordinator:
             "iterations": res.iterations,
             "in_problem": [self.scenario.agent_names[j] for j in chosen],
             "unseen_guard": delta < FAR,
+            "applied_plan": source,
+            "checked": violation <= 0.0,
+            "recovering": recovering,
+            "row_violation": violation,
         }
         return inputs[0].copy(), plan, info
+
+    def _backups(self, i: int, x: np.ndarray, q: np.ndarray, b_out: np.ndarray, b_in: np.ndarray) -> list[Backup]:
+        """Agent i's candidate backup plans (:mod:`~dnmpc_gym.controllers.backup`), in the order tried."""
+        a = self.scenario.agents[i]
+        n = self.n
+        b = self.cs.bounds(self.scenario.margin)
+        normals, clear = constraint_normals(
+            x[:n], self.cs.obstacle_centres, b[Spec.OBSTACLES][i], self.cs.workspace_centre,
+            float(b[Spec.BOUNDARY][i]), q[:, 0, :], np.asarray(b_out).reshape(len(q), -1)[:, 0],
+            np.asarray(b_in).reshape(len(q), -1)[:, 0],
+        )
+        dirs = away_directions(x[:n], normals, clear)
+        return backup_candidates(a.dynamics, x, a.input_bound, self.K, self.scenario.sampling_time, dirs)
+
+    def _reseed(self, i: int, p: np.ndarray, backups: list[Backup]) -> np.ndarray | None:
+        """No backup passes as it is: solve the FHOCP once more from the move-away backup that
+        violates the rows least (a start on the right side of the constraint often converges
+        where the shifted plan did not). The result is applied only if the solve succeeds and
+        its rows are verified (:meth:`AgentOCP.solve`)."""
+        ocp = self.ocps[i]
+        moving = [b for b in backups if b.name != "stop"]
+        if not moving:
+            return None
+        g = [ocp.constraint_values(b.inputs, p)[ocp._keep] for b in moving]
+        best = moving[int(np.argmin([float(np.sum(np.maximum(-v, 0.0))) for v in g]))]
+        res = ocp.solve(p, best.inputs)
+        self.solve_ms.append(res.solve_ms)
+        self.iterations.append(res.iterations)
+        self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
+        return res.inputs if res.success else None
+
+    def _recover(self, i: int, p: np.ndarray, p_eps: np.ndarray, prev: np.ndarray | None, res: SolveResult,
+                 backups: list[Backup]) -> tuple[np.ndarray, float, str]:
+        """The recovery problem (level 3): among the recovery optimum, the backups, the previous
+        plan and the failed iterate, the plan with the least violation of the rows at margin eps
+        (``p_eps``: the true specs' side), then of the tube-tightened rows (``p``).
+        Returns ``(inputs, tube violation in m^2, source)``."""
+        rec = self._recovery.get(i)
+        if rec is None:
+            rec = self._recovery[i] = RecoveryOCP(self.ocps[i])
+        cands: list[tuple[str, np.ndarray]] = [(bk.name, bk.inputs) for bk in backups]
+        if prev is not None:
+            cands.append(("previous_plan", prev))
+        if self.accept_failed_iterate and np.all(np.isfinite(res.inputs)):
+            cands.append(("failed_iterate", res.inputs))
+        scored = [(rec.violations(u, p, p_eps), name, u) for name, u in cands if rec.hard_ok(u, p)]
+        scored.sort(key=lambda c: c[0])
+        best = scored[0]  # the stop always meets the hard rows (input ball, displacement bound)
+        sol = rec.solve(p, p_eps, best[2])
+        self.solve_ms.append(sol.solve_ms)
+        self.status_counts[sol.status] = self.status_counts.get(sol.status, 0) + 1
+        if np.all(np.isfinite(sol.inputs)) and rec.hard_ok(sol.inputs, p):
+            v = rec.violations(sol.inputs, p, p_eps)
+            if v <= best[0]:
+                return sol.inputs, v[1], "recovery"
+        return best[2], best[0][1], f"recovery:{best[1]}"
 
     # -- reporting -----------------------------------------------------------
     def predicted_positions(self) -> dict[str, np.ndarray]:
@@ -492,6 +627,8 @@ class _Coordinator:
             "mean_iterations": float(np.mean(self.iterations)) if self.iterations else 0.0,
             "failures": self.failures,
             "fallbacks": {f"level_{k}": v for k, v in self.fallbacks.items()},
+            "recoveries": self.recoveries,
+            "applied_plans": dict(self.sources),
             "status_counts": dict(self.status_counts),
             "slot_overflows": self.slot_overflows,
             "build_s": self.build_s,
@@ -516,9 +653,126 @@ class DNMPC(_Coordinator):
 
     def __init__(self, scenario: Scenario | str, config: DNMPCConfig | None = None, **overrides: Any) -> None:
         super().__init__(scenario, config, **overrides)
+        cfg = self.config
+        if cfg.deadlock_window is not None and not (np.isfinite(cfg.deadlock_window) and cfg.deadlock_window > 0):
+            raise ValueError(f"deadlock_window must be a positive number of seconds or None, got {cfg.deadlock_window!r}")
+        if not (np.isfinite(cfg.deadlock_progress) and cfg.deadlock_progress > 0):
+            raise ValueError(f"deadlock_progress must be a positive distance in metres, got {cfg.deadlock_progress!r}")
         t0 = time.perf_counter()
-        self.guidance = Guidance(self.scenario, self.config.guidance_config) if self.config.guidance else None
+        self._initial_guidance = Guidance(self.scenario, cfg.guidance_config) if cfg.guidance else None
+        self.guidance = self._initial_guidance
         self.guidance_s = time.perf_counter() - t0
+        self._reset_progress()
+
+    def reset(self) -> None:
+        """Forget plans, warm starts, statistics and replanned guidance (call with ``env.reset``)."""
+        super().reset()
+        if "_initial_guidance" in self.__dict__:
+            self.guidance = self._initial_guidance
+            self._reset_progress()
+
+    def _reset_progress(self) -> None:
+        N = self.scenario.n_agents
+        #: the time (s) the current guidance starts at (0, or the time of the last replan).
+        self.guidance_t0 = 0.0
+        self._best = np.full(N, np.inf)
+        self._last_progress = np.zeros(N)
+        self.deadlocks = 0
+        self.replans: list[dict[str, Any]] = []
+
+    # -- deadlocks ------------------------------------------------------------
+    def _check_progress(self, states: list[np.ndarray], t: float) -> None:
+        """Deadlock detection and the way out.
+
+        An agent that is not at its goal and whose distance to the goal has
+        not shrunk by ``deadlock_progress`` within ``deadlock_window`` seconds
+        is stalled. Then the guidance is planned again (:class:`Guidance`)
+        from the measured states of all agents, with another seed for its
+        roadmap and priority orders at each replan, and its schedule starts
+        now: the myopic FHOCP gets reference paths round the obstacle that
+        holds it (or the formation that holds it) instead of the goal behind
+        it. Safety is untouched (the guidance never enters the constraints).
+        """
+        cfg = self.config
+        if cfg.deadlock_window is None:
+            return
+        sc = self.scenario
+        dist = np.array([
+            float(np.linalg.norm(a.dynamics.state_error(x, a.goal)[: a.dynamics.position_dim]))
+            for a, x in zip(sc.agents, states, strict=True)
+        ])
+        better = dist < self._best - cfg.deadlock_progress
+        self._best = np.where(better, dist, self._best)
+        self._last_progress = np.where(better, t, self._last_progress)
+        arrived = dist <= sc.goal_tolerance
+        stalled = ~arrived & (t - self._last_progress >= cfg.deadlock_window)
+        if not stalled.any():
+            return
+        self.deadlocks += 1
+        stalled_names = [sc.agent_names[i] for i in np.flatnonzero(stalled)]
+        _log.debug("t=%.2f s: deadlock, %s made no progress for %.1f s; replanning the guidance",
+                   t, stalled_names, cfg.deadlock_window)
+        replan = {"time_s": t, "stalled": stalled_names, "distances_m": dist[stalled].round(3).tolist()}
+        if cfg.guidance:
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    now = sc.replace(
+                        agents=[dc_replace(a, start=x) for a, x in zip(sc.agents, states, strict=True)],
+                        neighbours=sc.neighbours,
+                    )
+                    gcfg = dc_replace(cfg.guidance_config, seed=cfg.guidance_config.seed + len(self.replans) + 1)
+                    self.guidance = Guidance(now, gcfg)
+                    replan["followers"] = self._follow_leaders(stalled, dist, states)
+                self.guidance_t0 = t
+                replan["mode"] = self.guidance.mode
+            except ScenarioError as exc:  # the measured states do not make a valid task: keep the old guidance
+                replan["error"] = str(exc)
+        self.replans.append(replan)
+        self._last_progress[:] = t  # a fresh window for everyone
+        self._best = dist.copy()
+
+    def _follow_leaders(self, stalled: np.ndarray, dist: np.ndarray, states: list[np.ndarray]) -> dict[str, str]:
+        """Stalled neighbours that hold each other (typically on two sides of an obstacle, too far
+        apart to pass it on both sides and stay connected): in each connected group of stalled
+        agents one leads (in turn, nearest to its goal first) and every other one's path goes
+        through the leader's position first, so the group passes on one side. Returns
+        ``{follower: leader}``."""
+        sc = self.scenario
+        cs = self.cs
+        g = self.guidance
+        mask = cs.neighbour_mask | cs.neighbour_mask.T
+        todo = set(np.flatnonzero(stalled).tolist())
+        out: dict[str, str] = {}
+        rng = np.random.default_rng(self.config.guidance_config.seed + len(self.replans))
+        gc = self.config.guidance_config
+        while todo:
+            group, stack = [], [todo.pop()]
+            while stack:
+                k = stack.pop()
+                group.append(k)
+                for j in np.flatnonzero(mask[k]):
+                    if j in todo:
+                        todo.discard(j)
+                        stack.append(j)
+            if len(group) < 2:
+                continue
+            group.sort(key=lambda k: dist[k])
+            leader = group[len(self.replans) % len(group)]
+            p_lead = states[leader][: self.n]
+            for k in group:
+                if k == leader:
+                    continue
+                a = sc.agents[k]
+                radii = cs.obstacle_radii + a.radius + sc.margin
+                ws_r = cs.workspace_radius - a.radius - sc.margin
+                to_leader = shortest_path(states[k][: self.n], p_lead, cs.obstacle_centres, radii,
+                                          cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
+                to_goal = shortest_path(p_lead, a.goal_position, cs.obstacle_centres, radii,
+                                        cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
+                g.paths[k] = _TimedPath.at_speed(np.vstack([to_leader, to_goal[1:]]), float(g.speeds[k]), 0.0)
+                out[a.name] = sc.agent_names[leader]
+        return out
 
     def _ocp_options(self) -> dict[str, Any]:
         return {"terminal_set": self.config.terminal_set, "eps_omega": self.config.eps_omega}
@@ -533,9 +787,10 @@ class DNMPC(_Coordinator):
         ref = np.tile(goal, (self.K + 1, 1))
         if self.guidance is not None:
             path = self.guidance.paths[i]
-            moving = times < path.arrival
+            gt = times - self.guidance_t0  # the guidance's own clock
+            moving = gt < path.arrival
             if moving.any():
-                pos, tangent = self.guidance.reference(i, times)
+                pos, tangent = self.guidance.reference(i, gt)
                 ref[:, : dyn.position_dim] = pos
                 if dyn.angle_indices and dyn.position_dim == 2:
                     heading = np.arctan2(tangent[:, 1], tangent[:, 0])
@@ -548,10 +803,15 @@ class DNMPC(_Coordinator):
     # -- the policy ----------------------------------------------------------
     def act(self, state: np.ndarray, t: float | None = None) -> dict[str, np.ndarray]:
         """Inputs for every agent from the global state ``env.state()`` at time ``t`` (s)."""
+        if t is None:
+            t = float(np.asarray(state)[-1])
+        self._check_progress(self.split_state(state), float(t))
         return self._round(state, t)
 
     def stats(self) -> dict[str, Any]:
         """Solve-time and failure statistics since :meth:`reset`."""
         out = super().stats()
         out["guidance_s"] = self.guidance_s
+        out["deadlocks"] = self.deadlocks
+        out["replans"] = list(self.replans)
         return out

@@ -114,6 +114,8 @@ class Engine:
         self.terminate_on = terminate_set(terminate_on)
         self._terminating = np.array([s in self.terminate_on for s in SAFETY_SPECS])
         self.violation_penalty = float(violation_penalty)
+        if not (np.isfinite(self.violation_penalty) and self.violation_penalty >= 0):
+            raise ValueError(f"violation_penalty must be a finite reward >= 0, got {violation_penalty!r}")
         self.h = float(scenario.sampling_time)
         self.dt = self.h / S
         self.names = tuple(scenario.agent_names)

@@ -19,7 +19,6 @@ Names used by :func:`make_policy`:
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +33,7 @@ from dnmpc_gym.policies import (
     Timed,
     action_box,
 )
+from dnmpc_gym.training.normalization import load_normalization
 from dnmpc_gym.training.run_files import load_config, vecnormalize_path
 
 __all__ = ["Policy", "RandomPolicy", "GreedyPolicy", "DNMPCPolicy", "SB3Policy", "make_policy", "has_dnmpc",
@@ -46,15 +46,20 @@ def has_dnmpc() -> bool:
 
 
 class SB3Policy(PolicyBase):
-    """A trained SB3 policy from a run directory (``model.zip``, ``vecnormalize.pkl``, ``config.json``).
+    """A trained SB3 policy from a run directory (``model.zip``, ``vecnormalize.npz``, ``config.json``).
+
+    Trust: the normalisation statistics are read from ``vecnormalize.npz``
+    (arrays, ``allow_pickle=False``); a ``vecnormalize.pkl`` is never loaded
+    (convert a trusted one with
+    :func:`dnmpc_gym.training.normalization.convert_pickle`). ``model.zip`` is
+    loaded by SB3: the weights with ``torch.load(weights_only=True)``, but the
+    zip's ``data`` JSON holds cloudpickled objects that SB3 unpickles, so a
+    ``model.zip`` from an untrusted directory can run code.
 
     Observations are normalised with the saved statistics (not updated), the
     mean action is taken (``deterministic=True``) and scaled back to env
     units with the run's ``action_limit``. One batched forward pass serves all
     agents (parameter sharing). An in-memory model: :meth:`from_model`.
-
-    ``model.zip`` and ``vecnormalize.pkl`` are pickles (SB3's format): loading
-    one runs code from the file, so load only run directories you trust.
 
     Args:
         path: run directory, its ``model.zip``, or a checkpoint
@@ -76,17 +81,20 @@ class SB3Policy(PolicyBase):
         record = load_config(model_path)
         self.config: dict[str, Any] = record.get("config", record)
         algo = self.config.get("algo", "ppo")
-        self.model = {"ppo": PPO, "sac": SAC}[algo].load(str(model_path), device="cpu")
-        self.algo = algo
-        self.name = f"{algo}:{p}"
-        vn_path = vecnormalize_path(model_path)
+        vn_path = vecnormalize_path(model_path).with_suffix(".npz")
         self.vecnorm = None
         if self.config.get("normalize", True):
             if not vn_path.exists():
-                raise FileNotFoundError(f"model {model_path} was trained with VecNormalize but {vn_path} is missing")
-            with open(vn_path, "rb") as f:
-                self.vecnorm = pickle.load(f)  # a pickle from the run directory (see the class docstring)
-            self.vecnorm.training = False
+                pkl = vn_path.with_suffix(".pkl")
+                hint = (f"; only the pickle {pkl} exists, which is never loaded here (a pickle runs code). "
+                        f"If you trust it, convert it once with "
+                        f"dnmpc_gym.training.normalization.convert_pickle({str(pkl)!r})") if pkl.exists() else ""
+                raise FileNotFoundError(
+                    f"model {model_path} was trained with VecNormalize but {vn_path} is missing{hint}")
+            self.vecnorm = load_normalization(vn_path)
+        self.model = {"ppo": PPO, "sac": SAC}[algo].load(str(model_path), device="cpu")
+        self.algo = algo
+        self.name = f"{algo}:{p}"
         self.action_limit = self.config.get("action_limit")
         self.deterministic = deterministic
 
