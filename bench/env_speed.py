@@ -5,6 +5,7 @@ Usage::
     python bench/env_speed.py                    # N = 3 and 10, default settings
     python bench/env_speed.py --accelerator numpy   # the pure numpy/CasADi path
     python bench/env_speed.py --render           # also ms per rgb_array frame
+    python bench/env_speed.py --continuous-share # also the default env without the continuous-time check
 
 What is measured: ``env.step(actions)`` of the parallel API with random
 actions (a bank of 256 joint actions sampled beforehand from each env's
@@ -104,6 +105,8 @@ def main(argv: list[str] | None = None) -> int:
         "--accelerator", default="auto", choices=["auto", "numba", "numpy"], help="navigation_v0 geometry path"
     )
     parser.add_argument("--render", action="store_true", help="also time rgb_array frames")
+    parser.add_argument("--continuous-share", action="store_true",
+                        help="also time the default env without the continuous-time check (sub-step check only)")
     parser.add_argument("--stat", default="best", choices=["best", "median"], help="statistic over the repeats")
     parser.add_argument("--clock", default="cpu", choices=["cpu", "wall"],
                         help="cpu: this process's CPU time (steadier on a shared machine; default); wall")
@@ -137,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
                 "default": _ours(sc, path),
                 "no-term": _ours(sc, path, terminate_on=None),
             }
+            if args.continuous_share:  # this measurement only: the sub-step check alone
+                envs["no-cont"] = _ours(sc, path)
+                envs["no-cont"].engine._continuous = None
             banks = {k: _action_bank(e, 256, 0) for k, e in envs.items()}
             for k, e in envs.items():  # warm-up (numba compile, caches)
                 _rate(e, banks[k], 200, 0)
@@ -156,6 +162,11 @@ def main(argv: list[str] | None = None) -> int:
             f"{n:>3}  {label:<26} {med['default']:>13,.0f} {med['no-term']:>13,.0f} {med['mpe2']:>12,.0f} "
             f"{med['default'] / med['mpe2']:>13.1f}x {med['no-term'] / med['mpe2']:>13.1f}x"
         )
+    if args.continuous_share:
+        print("\ncontinuous-time check, share of the default step (same run):")
+        for n, label, med in rows:
+            print(f"{n:>3}  {label:<26} with {med['default']:>9,.0f}/s, without {med['no-cont']:>9,.0f}/s: "
+                  f"{1 - med['default'] / med['no-cont']:.0%}")
     if args.render:
         print()
         for label, sc in [("paper", scenarios.paper()), ("random(N=10, L=2, seed=0)", scenarios.random(10, 2, seed=0))]:

@@ -5,6 +5,7 @@ Usage::
     python bench/vector_speed.py                          # num_envs = 1, 64, 1024
     python bench/vector_speed.py --sizes 1 64 1024 4096 --seconds 2
     python bench/vector_speed.py --accelerator numpy      # the numpy reference engine
+    python bench/vector_speed.py --sizes 1024 --policy zero --continuous-share   # benign inputs; check's share
 
 What is measured: env-steps per second = copies x ``step`` calls per second,
 with random actions (a bank of 8 batches drawn beforehand, cycled; a third of
@@ -46,14 +47,18 @@ from typing import Any
 import numpy as np
 
 
-def _ours(scenario: Any, num_envs: int, accelerator: str, **kwargs: Any):
+def _ours(scenario: Any, num_envs: int, accelerator: str, policy: str = "random", continuous: bool = True,
+          **kwargs: Any):
     from dnmpc_gym.envs import navigation_v0
 
     venv = navigation_v0.vector_env(num_envs=num_envs, scenario=scenario, accelerator=accelerator, **kwargs)
+    if not continuous:  # this measurement only: the sub-step check alone (what the continuous check costs)
+        venv.engine._continuous = None
     venv.reset(seed=0)
     rng = np.random.default_rng(0)
     hi = venv.single_action_space.high
-    bank = [rng.uniform(-1, 1, (num_envs, venv.num_agents, hi.size)) * hi * 1.1 for _ in range(8)]
+    scale = 1.1 if policy == "random" else 0.0
+    bank = [rng.uniform(-1, 1, (num_envs, venv.num_agents, hi.size)) * hi * scale for _ in range(8)]
 
     def step(k: int) -> None:
         venv.step(bank[k % 8])
@@ -113,6 +118,11 @@ def main() -> None:
     ap.add_argument("--accelerator", default="numba")
     ap.add_argument("--memory-envs", type=int, default=4096)
     ap.add_argument("--no-vmas", action="store_true")
+    ap.add_argument("--policy", choices=["random", "zero"], default="random",
+                    help="random: uniform in 1.1x the input bound (projected); zero: zero inputs (benign: the "
+                         "disturbance alone moves the agents, few violations and resets)")
+    ap.add_argument("--continuous-share", action="store_true",
+                    help="also time ours without the continuous-time check (sub-step check only) and print its share")
     ap.add_argument("--clock", choices=["cpu", "wall"], default="cpu",
                     help="cpu: this process's CPU time (time.process_time; steadier on a shared machine); wall")
     args = ap.parse_args()
@@ -130,7 +140,7 @@ def main() -> None:
         print(f"vmas {vmas.__version__}, torch {torch.__version__}, torch threads 1, device cpu")
     print(f"best of {args.repeats} alternating timings of ~{args.seconds:.1f} s each; env-steps/s = copies x steps/s\n")
     clock = time.process_time if args.clock == "cpu" else time.perf_counter
-    print(f"clock: {args.clock}\n")
+    print(f"clock: {args.clock}, policy: {args.policy}\n")
     paper, r10 = scenarios.paper(), scenarios.random(10, 2, seed=0)
     cases = [("paper", 3, paper, {}), ("paper, no-term", 3, paper, {"terminate_on": None}),
              ("random(10, 2)", 10, r10, {}), ("random(10, 2), no-term", 10, r10, {"terminate_on": None})]
@@ -140,9 +150,11 @@ def main() -> None:
     for B in args.sizes:
         vm4 = None if args.no_vmas else _vmas(B, 4)
         for name, N, sc, kw in cases:
-            steps = [_ours(sc, B, args.accelerator, **kw)]
+            steps = [_ours(sc, B, args.accelerator, args.policy, **kw)]
             if not args.no_vmas:
                 steps += [vm4, _vmas(B, N)]
+            if args.continuous_share:
+                steps.append(_ours(sc, B, args.accelerator, args.policy, continuous=False, **kw))
             best = [0.0] * len(steps)
             for _ in range(args.repeats):
                 for k, st in enumerate(steps):
@@ -150,6 +162,8 @@ def main() -> None:
             row = f"{B:>8}  {N:>3}  {best[0]:>12,.0f}  "
             if not args.no_vmas:
                 row += f"{best[1]:>12,.0f}  {best[2]:>12,.0f}  {best[0] / best[1]:>8.1f}x  {best[0] / best[2]:>8.1f}x  "
+            if args.continuous_share:
+                row += f"[w/o continuous check {best[-1]:,.0f}: the check is {1 - best[0] / best[-1]:.0%} of the step]  "
             print(row + name, flush=True)
     held, peak = _memory(args.memory_envs, args.accelerator)
     print(f"\nmemory, random(10, 2) x {args.memory_envs} copies: engine arrays {held:.1f} MB "

@@ -374,9 +374,8 @@ class Engine:
                        g.other, vt, g.first_substep)
             # the finish kernel writes sub-step end times into a scratch array; the skipped copies take them
             self._finish(t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args_cont)
-            nan = np.isnan(vt)
-            if nan.any():
-                np.copyto(vt, self._vt_sub, where=nan)
+            if not g.finite.all():  # (a finite period has finite states, inputs and disturbances: all checked)
+                np.copyto(vt, self._vt_sub, where=np.isnan(vt))
         else:
             self._finish(t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args)
         if self.autoreset:
