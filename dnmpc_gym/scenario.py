@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from dnmpc_gym.dynamics import Dynamics, make_dynamics
 
@@ -77,6 +78,24 @@ def _spd(value: Any, size: int, what: str) -> np.ndarray:
     mat = mat.copy()
     mat.setflags(write=False)
     return mat
+
+
+def _pairs_closer(
+    pos: np.ndarray, radius: np.ndarray, reach: np.ndarray | None = None, strict: bool = True
+) -> list[list[int]]:
+    """Per agent i, the agents j != i (increasing) with ``||p_i - p_j|| < radius_i + reach_j``
+    (``<=`` when not ``strict``; ``reach`` 0 by default), found with a k-d tree."""
+    reach = np.zeros(len(pos)) if reach is None else reach
+    tree = cKDTree(pos)
+    balls = tree.query_ball_point(pos, r=radius + float(np.max(reach)))
+    out = []
+    for i, ball in enumerate(balls):
+        ball = np.asarray(sorted(ball), dtype=np.intp)
+        d = np.linalg.norm(pos[ball] - pos[i], axis=1)
+        lim = radius[i] + reach[ball]
+        keep = (d < lim) if strict else (d <= lim)
+        out.append([int(j) for j in ball[keep] if j != i])
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -320,12 +339,13 @@ class Scenario:
 
     def _resolve_neighbours(self, given: Mapping[str, Sequence[str]] | None) -> dict[str, tuple[str, ...]]:
         names = self.agent_names
+        index = {name: k for k, name in enumerate(names)}
         pos = self.start_positions()
         out: dict[str, tuple[str, ...]] = {}
         if given is None:
+            within = _pairs_closer(pos, np.array([a.sensing_range for a in self.agents]), strict=True)
             for i, a in enumerate(self.agents):
-                d = np.linalg.norm(pos - pos[i], axis=1)
-                out[a.name] = tuple(names[j] for j in range(len(names)) if j != i and d[j] < a.sensing_range)
+                out[a.name] = tuple(names[j] for j in within[i])
         else:
             unknown = sorted(set(given) - set(names))
             if unknown:
@@ -333,11 +353,11 @@ class Scenario:
             for i, a in enumerate(self.agents):
                 neigh = tuple(given.get(a.name, ()))
                 for other in neigh:
-                    if other not in names:
+                    if other not in index:
                         raise ScenarioError(f"{a.name}'s neighbour {other!r} is not an agent; agents: {list(names)}")
                     if other == a.name:
                         raise ScenarioError(f"{a.name} cannot be its own neighbour")
-                    j = names.index(other)
+                    j = index[other]
                     dist = float(np.linalg.norm(pos[i] - pos[j]))
                     if dist >= a.sensing_range:
                         raise ScenarioError(
@@ -354,58 +374,70 @@ class Scenario:
         return out
 
     def _validate_geometry(self) -> None:
+        # Vectorised (a k-d tree for the pairs), so validation costs O(N log N); the first
+        # failure found is the one the loop "for i: boundary, agents j > i, obstacles" meets first.
         agents = self.agents
         ws = self.workspace
+        radii = np.array([a.radius for a in agents])
+        obst_c = np.array([o.centre for o in self.obstacles], dtype=float).reshape(len(self.obstacles), self.position_dim)
+        obst_r = np.array([o.radius for o in self.obstacles], dtype=float)
         for which, attr in (("start", "position"), ("goal", "goal_position")):
             pos = np.array([getattr(a, attr) for a in agents])
-            for i, a in enumerate(agents):
-                dist = float(np.linalg.norm(pos[i] - ws.centre))
-                lim = ws.radius - a.radius
-                if dist >= lim:
-                    raise ScenarioError(
-                        f"{a.name}'s {which} is {dist:.2f} m from the workspace centre, not less than "
-                        f"r_D - r_i = {lim:.2f} m (Def. 1, boundary)"
-                    )
-                for j in range(i + 1, len(agents)):
-                    b = agents[j]
-                    dist = float(np.linalg.norm(pos[i] - pos[j]))
-                    lim = a.radius + b.radius
-                    if dist <= lim:
-                        raise ScenarioError(
-                            f"{a.name} and {b.name} {which} {dist:.2f} m apart, not more than "
-                            f"r_i + r_j = {lim:.2f} m (Def. 1, agent-agent collision)"
-                        )
-                for k, o in enumerate(self.obstacles):
-                    dist = float(np.linalg.norm(pos[i] - o.centre))
-                    lim = a.radius + o.radius
-                    if dist <= lim:
-                        raise ScenarioError(
-                            f"{a.name}'s {which} is {dist:.2f} m from obstacle_{k}, not more than "
-                            f"r_i + r_O = {lim:.2f} m (Def. 1, obstacle collision)"
-                        )
+            ws_d = np.linalg.norm(pos - ws.centre, axis=1)
+            bad_ws = ws_d >= ws.radius - radii
+            close = _pairs_closer(pos, radii, reach=radii, strict=False)  # j > i with d <= r_i + r_j listed
+            od = np.linalg.norm(pos[:, None, :] - obst_c[None], axis=-1) if len(obst_r) else np.zeros((len(pos), 0))
+            bad_obs = od <= radii[:, None] + obst_r[None, :]
+            bad = bad_ws | np.array([any(j > i for j in close[i]) for i in range(len(pos))]) | bad_obs.any(axis=1)
+            if not bad.any():
+                continue
+            i = int(np.argmax(bad))
+            a = agents[i]
+            if bad_ws[i]:
+                raise ScenarioError(
+                    f"{a.name}'s {which} is {ws_d[i]:.2f} m from the workspace centre, not less than "
+                    f"r_D - r_i = {ws.radius - a.radius:.2f} m (Def. 1, boundary)"
+                )
+            later = [j for j in close[i] if j > i]
+            if later:
+                j = min(later)
+                b = agents[j]
+                dist = float(np.linalg.norm(pos[i] - pos[j]))
+                raise ScenarioError(
+                    f"{a.name} and {b.name} {which} {dist:.2f} m apart, not more than "
+                    f"r_i + r_j = {a.radius + b.radius:.2f} m (Def. 1, agent-agent collision)"
+                )
+            k = int(np.argmax(bad_obs[i]))
+            raise ScenarioError(
+                f"{a.name}'s {which} is {od[i, k]:.2f} m from obstacle_{k}, not more than "
+                f"r_i + r_O = {a.radius + obst_r[k]:.2f} m (Def. 1, obstacle collision)"
+            )
         # Def. 4 item 2: neighbours within range at the goals.
         goals = self.goal_positions()
         names = self.agent_names
+        index = {name: k for k, name in enumerate(names)}
         for i, a in enumerate(agents):
             for other in self.neighbours[a.name]:  # type: ignore[index]
-                j = names.index(other)
+                j = index[other]
                 dist = float(np.linalg.norm(goals[i] - goals[j]))
                 if dist >= a.sensing_range:
                     raise ScenarioError(
                         f"goals of {a.name} and its neighbour {other} are {dist:.2f} m apart, not less than "
                         f"d = {a.sensing_range:.2f} m (Def. 4: infeasible desired configuration)"
                     )
-        # Assumption 2.
-        for a in agents:
-            for b in agents:
-                if b is a:
-                    continue
-                if a.sensing_range <= a.radius + b.radius:
-                    raise ScenarioError(
-                        f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
-                        f"r_i + r_j = {a.radius + b.radius:.2f} m with {b.name} (Assumption 2): "
-                        f"it could touch {b.name} before seeing it"
-                    )
+        # Assumption 2: d_i > r_i + r_j for every j != i (checked against the largest other radius).
+        order = np.argsort(-radii, kind="stable")
+        for i, a in enumerate(agents):
+            j = int(order[0] if order[0] != i else order[1])
+            if a.sensing_range <= a.radius + radii[j]:
+                # the first agent (scenario order) that violates it, as the pairwise loop reports
+                j = next(k for k, b in enumerate(agents) if k != i and a.sensing_range <= a.radius + b.radius)
+                b = agents[j]
+                raise ScenarioError(
+                    f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
+                    f"r_i + r_j = {a.radius + b.radius:.2f} m with {b.name} (Assumption 2): "
+                    f"it could touch {b.name} before seeing it"
+                )
             for k, o in enumerate(self.obstacles):
                 if a.sensing_range <= a.radius + o.radius:
                     warnings.warn(

@@ -194,22 +194,36 @@ def random(
 
 
 def _formation(rng, n, dim, radius, sensing, min_gap):
-    pts = [np.zeros(dim)]
+    # Only points closer than d + 0.3 can break the rule below, so candidates are checked
+    # against the points of the neighbouring cells of a grid with that cell size (O(1) each).
+    pts = np.zeros((n, dim))
+    cell = sensing + 0.3
+    grid: dict[tuple[int, ...], list[int]] = {}
+    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim)
+
+    def key(x):
+        return tuple(int(v) for v in np.floor(x / cell))
+
+    grid[key(pts[0])] = [0]
+    count = 1
     for _ in range(n - 1):
         for _ in range(200):
-            anchor = pts[rng.integers(len(pts))]
+            anchor = pts[rng.integers(count)]
             d = rng.standard_normal(dim)
             d /= np.linalg.norm(d)
             cand = anchor + d * rng.uniform(min_gap, 0.75 * sensing)
-            dists = [np.linalg.norm(cand - p) for p in pts]
+            k = np.array(key(cand))
+            near = [j for off in offsets for j in grid.get(tuple(k + off), ())]
+            dists = np.sqrt(np.sum((pts[near] - cand) ** 2, axis=1))
             # every pair is a clear neighbour (<= 0.75 d) or clearly out of range (>= d + 0.3):
             # N_i = R_i(0) then has room for the margin and the tightening
-            if all(d >= min_gap and (d <= 0.75 * sensing or d >= sensing + 0.3) for d in dists):
-                pts.append(cand)
+            if np.all((dists >= min_gap) & ((dists <= 0.75 * sensing) | (dists >= sensing + 0.3))):
+                pts[count] = cand
+                grid.setdefault(key(cand), []).append(count)
+                count += 1
                 break
         else:
             return None
-    pts = np.array(pts)
     return pts - pts.mean(axis=0)
 
 
