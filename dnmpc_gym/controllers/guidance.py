@@ -168,6 +168,29 @@ def shortest_path(
     return pts[path[::-1]]
 
 
+def _close_pairs(paths: list[np.ndarray], reach: float) -> list[list[int]]:
+    """Per agent i, the agents j (increasing) some point of whose sampled path ``(T, n)`` is
+    within ``reach`` metres of some point of i's (a superset: points of cells that are not
+    adjacent in a grid of cell size ``reach`` are farther apart). O(N T) with a hash grid."""
+    cells: dict[tuple[int, ...], set[int]] = {}
+    own = []
+    for i, pts in enumerate(paths):
+        keys = np.unique(np.floor(pts / reach).astype(np.int64), axis=0)
+        own.append(keys)
+        for k in map(tuple, keys.tolist()):
+            cells.setdefault(k, set()).add(i)
+    dim = paths[0].shape[1] if paths else 2
+    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim)
+    out = []
+    for i, keys in enumerate(own):
+        near: set[int] = set()
+        for k in np.unique((keys[:, None, :] + offsets[None]).reshape(-1, dim), axis=0).tolist():
+            near |= cells.get(tuple(k), set())
+        near.discard(i)
+        out.append(sorted(near))
+    return out
+
+
 class _TimedPath:
     """A polyline with a time at every vertex (seconds); held at its ends."""
 
@@ -267,6 +290,8 @@ class Guidance:
         # leaving side by side may close in briefly; the FHOCP holds the real limit).
         floor = cs.radii[:, None] + cs.radii[None, :] + sc.margin + 0.05
         need = np.maximum(np.minimum(need, np.minimum(start_d, goal_d) - 0.1), floor)
+        close = _close_pairs(base, float(need.max()))  # agents whose paths come within need at all
+        ii, jj = np.nonzero(cs.neighbour_mask)
         if N <= 4:
             orders = list(itertools.permutations(range(N)))
         else:
@@ -277,21 +302,27 @@ class Guidance:
             traj: dict[int, np.ndarray] = {}
             for i in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
-                for lo in range(0, len(shifts), 16):  # search delays in chunks, shortest first
-                    cand = base[i][idx[lo : lo + 16]]  # (D, T, n)
+                # the shortest clear delay: no delay alone first, then chunks of 16
+                for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
+                    cand = base[i][idx[lo:hi]]  # (D, T, n)
                     ok = np.ones(len(cand), dtype=bool)
-                    for j, pj in traj.items():
+                    for j in close[i]:
+                        if j not in traj:
+                            continue
+                        pj = traj[j]
                         gap = np.linalg.norm(cand - pj[None], axis=-1).min(axis=1)
                         ok &= gap >= need[i, j]
+                        if not ok.any():
+                            break
                     if ok.any():
                         k = lo + int(np.argmax(ok))
                         break
                 delays[i] = k * cfg.delay_step
                 traj[i] = base[i][idx[k]]
             P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
-            dist = np.linalg.norm(P[:, :, None] - P[:, None, :], axis=-1)
-            slack = cs.sensing_ranges[:, None] - sc.margin - cfg.separation / 2 - dist
-            broken = float(np.sum(np.maximum(-slack, 0.0)[:, cs.neighbour_mask]) * dt)
+            dist = np.linalg.norm(P[:, ii] - P[:, jj], axis=-1)  # (T, E): the neighbour pairs only
+            slack = cs.sensing_ranges[ii] - sc.margin - cfg.separation / 2 - dist
+            broken = float(np.sum(np.maximum(-slack, 0.0)) * dt)
             makespan = max(delays[i] + untimed[i].arrival for i in range(N))
             key = (round(broken, 3), makespan)
             if best is None or key < best[0]:
