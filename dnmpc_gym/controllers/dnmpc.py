@@ -50,15 +50,19 @@ Fig. 3) or concurrently:
 from __future__ import annotations
 
 import logging
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
 
 from dnmpc_gym.constraints import Spec
+from dnmpc_gym.controllers.colouring import colour_classes, constraint_edges, greedy_colouring
 from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
-from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
+from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
+from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult, quiet_stdout
 from dnmpc_gym.controllers.tightening import (
     EmptyTightenedSetError,
     certificate,
@@ -83,12 +87,28 @@ class DNMPCConfig:
             (the paper's, refused: empty set), ``"constant:c=0.02"``, ``"none"``.
         disturbance: model whose norm bound the tightening uses (default the
             scenario's; the paper's sinusoid has ``||w|| = sqrt(3) w~``).
-        scheme: ``"round_robin"`` (paper) or ``"concurrent"``.
+        scheme: ``"round_robin"`` (paper: agents in the scenario's order, each
+            against the plans just published), ``"colouring"`` (colours of the
+            constraint graph in sequence, the agents of one colour solved in
+            parallel: the round robin's result in a colour-sorted order, so the
+            same guarantee; see :mod:`~dnmpc_gym.controllers.colouring`) or
+            ``"concurrent"`` (every agent against the previous period's plans, in
+            parallel: no recursive-feasibility guarantee, since two agents may
+            plan into the same free space).
         solver: ``"sqp"`` (sqpmethod + qpOASES) or ``"ipopt"``.
         terminal_set: ``"off"`` (default, SPEC 4.4), ``"soft"`` or ``"hard"``.
         eps_omega: terminal level eps_Omega (paper 0.0035).
         points_first, points_later: constraint points per interval.
-        slots: other agents held by each FHOCP (default min(N - 1, 6)).
+        slots: the most other agents an FHOCP holds. Default: the most that can
+            be in an agent's sensing range at once given the radii
+            (:func:`~dnmpc_gym.controllers.neighbourhood.packing_bound`), so no
+            agent in range is ever left out. FHOCPs are built for slot classes
+            4, 8, 16, ... up to it, shared by all agents of a structure, and each
+            agent solves, every period, the smallest class that holds the agents
+            it sees (classes are built when first needed).
+        workers: threads for the parallel schemes (default: the CPU count).
+        share_solvers: agents of one structure share one compiled FHOCP
+            (default; ``False`` builds one per agent and slot class, as a reference).
         guidance: use reference paths and schedule (see guidance module).
         unseen_guard: bound the displacement when some agent is out of range.
         allow_empty_tightened_set: run even if the certificate finds an
@@ -111,9 +131,25 @@ class DNMPCConfig:
     allow_empty_tightened_set: bool = False
     max_iter: int = 30
     solver_options: dict[str, Any] = field(default_factory=dict)
+    workers: int | None = None
+    share_solvers: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
+
+
+#: the coordinator's schemes (see :class:`DNMPCConfig`).
+SCHEMES = ("round_robin", "colouring", "concurrent")
+
+
+def slot_classes(slots: int) -> list[int]:
+    """The slot counts FHOCPs are built for: 4, 8, 16, ... below ``slots``, then ``slots``."""
+    out = []
+    c = 4
+    while c < slots:
+        out.append(c)
+        c *= 2
+    return [*out, int(slots)]
 
 
 def config_dict(cfg: Any) -> dict[str, Any]:
@@ -178,8 +214,8 @@ class _Coordinator:
                 raise TypeError(f"{type(self).__name__} got an unknown option {k!r}; options: {sorted(asdict(cfg))}")
             setattr(cfg, k, v)
         self.config = cfg
-        if cfg.scheme not in ("round_robin", "concurrent"):
-            raise ValueError(f"scheme must be 'round_robin' or 'concurrent', got {cfg.scheme!r}")
+        if cfg.scheme not in SCHEMES:
+            raise ValueError(f"scheme must be one of {SCHEMES}, got {cfg.scheme!r}")
         h = sc.sampling_time
         self.K = int(round(cfg.horizon / h))
         if self.K < 1 or abs(self.K * h - cfg.horizon) > 1e-9:
@@ -191,15 +227,24 @@ class _Coordinator:
             raise EmptyTightenedSetError(describe_empty(self.certificate))
         self.cs = sc.constraint_set()
         N = sc.n_agents
-        self.slots = int(cfg.slots if cfg.slots is not None else min(N - 1, 6))
+        self.n = sc.position_dim
+        self._neighbour_lists = neighbour_lists(self.cs.neighbour_mask)
+        if cfg.slots is not None:
+            self.slots = int(cfg.slots)
+        else:
+            self.slots = int(packing_bound(self.cs.radii, self.cs.sensing_ranges, self.n).max())
+        self.slot_classes = slot_classes(self.slots)
+        # Build once, solve many: one compiled FHOCP per structure (dynamics, slot class, options),
+        # shared by every agent; per agent only a solver memory, bounds and warm starts.
+        self._shared: dict = {}
+        self._ocp_table: dict[tuple[int, int], AgentOCP] = {}
         t0 = time.perf_counter()
-        self.ocps = [
-            AgentOCP(sc, i, self.K, cfg.points_first, cfg.points_later, self.slots, self.cost,
-                     solver=cfg.solver, solver_options=cfg.solver_options, max_iter=cfg.max_iter,
-                     **self._ocp_options())
-            for i in range(N)
-        ]
+        start = Neighbourhood(sc.start_positions(), self.cs.sensing_ranges, self._neighbour_lists)
+        self.ocps = [self._ocp_for(i, len(start.seen(i)[0])) for i in range(N)]
         self.build_s = time.perf_counter() - t0
+        #: seconds spent building slot classes first needed after construction (see stats())
+        self.lazy_build_s = 0.0
+        self._pool: ThreadPoolExecutor | None = None
         self.w_norm = np.array(
             [self.disturbance.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in sc.agents]
         )
@@ -213,12 +258,48 @@ class _Coordinator:
             (d_min - self.cs.radii - r_max - sc.margin) / 2 - self.w_norm * h, 1e-3
         )
         self.offsets = np.concatenate([[0], np.cumsum([a.dynamics.state_dim for a in sc.agents])])
-        self.n = sc.position_dim
         self.reset()
 
     def _ocp_options(self) -> dict[str, Any]:
         """Cost-specific keyword arguments of :class:`AgentOCP`."""
         return {}
+
+    def _ocp_for(self, i: int, n_seen: int) -> AgentOCP:
+        """Agent i's FHOCP of the smallest slot class holding ``n_seen`` agents (made on first use)."""
+        S = next((c for c in self.slot_classes if c >= n_seen), self.slot_classes[-1])
+        ocp = self._ocp_table.get((i, S))
+        if ocp is None:
+            cfg = self.config
+            t0 = time.perf_counter()
+            ocp = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, S, self.cost,
+                           solver=cfg.solver, solver_options=cfg.solver_options, max_iter=cfg.max_iter,
+                           shared=self._shared if getattr(cfg, "share_solvers", True) else None,
+                           **self._ocp_options())
+            self._ocp_table[(i, S)] = ocp
+            if "lazy_build_s" in self.__dict__:
+                self.lazy_build_s += time.perf_counter() - t0
+        return ocp
+
+    def _select_ocp(self, i: int, n_seen: int) -> AgentOCP:
+        """Make ``self.ocps[i]`` the class for ``n_seen`` seen agents; a changed class starts
+        without multipliers (they belong to the other class's rows)."""
+        ocp = self._ocp_for(i, n_seen)
+        if ocp is not self.ocps[i]:
+            ocp._lam = None
+            self.ocps[i] = ocp
+        return ocp
+
+    def __getstate__(self) -> dict:  # a thread pool does not pickle; it is made again on use
+        state = self.__dict__.copy()
+        state["_pool"] = None
+        state.pop("_nb", None)
+        state.pop("_presolved", None)
+        return state
+
+    @property
+    def n_structures(self) -> int:
+        """Compiled FHOCPs (one per structure and slot class) built so far."""
+        return len({id(o.structure) for o in self._ocp_table.values()})
 
     # -- lifecycle ---------------------------------------------------------
     def reset(self) -> None:
@@ -237,7 +318,7 @@ class _Coordinator:
         self.status_counts: dict[str, int] = {}
         self.slot_overflows = 0
         self.last_info: dict[str, dict[str, Any]] = {}
-        for o in self.ocps:
+        for o in self._ocp_table.values():
             o.reset_memory()  # fresh solver state: an episode does not depend on the ones before it
 
     # -- helpers -----------------------------------------------------------
@@ -251,20 +332,24 @@ class _Coordinator:
         (costs without a reference ignore it)."""
         return np.tile(np.asarray(x, dtype=float), (self.K + 1, 1))
 
+    def _neighbourhood(self, positions: np.ndarray) -> Neighbourhood:
+        """Who sees whom at ``positions`` (one k-d tree per configuration, reused within a round)."""
+        nb = self.__dict__.get("_nb")
+        if nb is None or not (nb.positions is positions or np.array_equal(nb.positions, positions)):
+            nb = self._nb = Neighbourhood(positions, self.cs.sensing_ranges, self._neighbour_lists)
+        return nb
+
     def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None]):
-        """Slot positions ``(S, P, n)``, bounds, and whether some agent is unseen."""
+        """Slot positions ``(S, P, n)``, bounds, and whether some agent is unseen; O(slots)
+        given the round's :class:`~dnmpc_gym.controllers.neighbourhood.Neighbourhood`."""
         ocp = self.ocps[i]
-        S, P, n = self.slots, ocp.n_points, self.n
-        dist = np.linalg.norm(positions - positions[i], axis=1)
-        neigh = self.cs.neighbour_mask[i]
-        seen = (dist < self.cs.sensing_ranges[i]) | neigh
-        seen[i] = False
-        cand = np.flatnonzero(seen)
-        cand = cand[np.lexsort((dist[cand], ~neigh[cand]))]  # neighbours first, then nearest
+        S, P, n = ocp.slots, ocp.n_points, self.n
+        nb = self._neighbourhood(positions)
+        cand, _, neigh = nb.seen(i)  # neighbours first, then nearest
         if len(cand) > S:
             self.slot_overflows += 1
         chosen = cand[:S]
-        unseen = bool(np.sum(~seen) - 1 > 0) or len(cand) > S
+        unseen = nb.n_unseen(i) > 0 or len(cand) > S
         q = np.zeros((S, P, n))
         q[:] = positions[i] + FAR  # parked far away: inactive
         b_out = np.zeros(S)
@@ -279,9 +364,57 @@ class _Coordinator:
                 offset = positions[j] - plan.positions_at(np.array([t]))[0]
                 q[s] = pred + offset
             b_out[s] = self.b_agents[i, j]
-            if neigh[j]:
+            if neigh[s]:
                 b_in[s] = self.b_neigh[i]
         return q, b_out, b_in, unseen, chosen
+
+    def _groups(self, nb: Neighbourhood) -> list[np.ndarray]:
+        """The round's solve order as groups solved together: one agent each (round robin),
+        the colour classes (colouring), or everyone (concurrent)."""
+        N = self.scenario.n_agents
+        scheme = self.config.scheme
+        if scheme == "round_robin":
+            return [np.array([i]) for i in range(N)]
+        if scheme == "concurrent":
+            return [np.arange(N)]
+        edges = constraint_edges([nb.seen(i)[0] for i in range(N)])
+        self.last_colouring = greedy_colouring(N, edges)
+        return colour_classes(self.last_colouring)
+
+    def _presolve(self, group: np.ndarray, states, positions, t, source, proposed) -> None:
+        """Solve the FHOCPs of one group in parallel threads (CasADi releases the GIL in a
+        solve; each agent has its own solver memory). :meth:`solve_agent` then picks the
+        result up if its parameters are the same (they are: the group's agents see none of
+        each other's new plans)."""
+        jobs = []
+        overflows = self.slot_overflows  # counted when solve_agent builds the same slots
+        for i in group.tolist():
+            x = states[i]
+            u_prop = None if proposed is None else proposed[self.scenario.agents[i].name]
+            q, b_out, b_in, unseen, _ = self._slot_data(i, positions, t, source)
+            delta = float(self.delta[i]) if (unseen and self.config.unseen_guard) else FAR
+            p = self.ocps[i].params(x, self.reference(i, x, t), q, b_out, b_in, self.c[i], delta, u_prop)
+            jobs.append((i, p, u_prop))
+        self.slot_overflows = overflows
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=self.config.workers or os.cpu_count() or 1)
+        quiet = [self.ocps[i].quiet for i, _, _ in jobs]
+        with quiet_stdout():  # once for the batch: redirecting fd 1 is not thread-safe
+            for i, _, _ in jobs:
+                self.ocps[i].quiet = False
+            try:
+                results = list(self._pool.map(lambda job: self._solve(*job), jobs))
+            finally:
+                for (i, _, _), qt in zip(jobs, quiet, strict=True):
+                    self.ocps[i].quiet = qt
+        self._presolved = {i: (p, res) for (i, p, _), res in zip(jobs, results, strict=True)}
+
+    def _solve_presolved(self, i: int, p: np.ndarray, u_prop: np.ndarray | None) -> SolveResult:
+        """The parallel pass's result for agent i if it solved these parameters, else a solve."""
+        hit = self.__dict__.get("_presolved", {}).pop(i, None)
+        if hit is not None and np.array_equal(hit[0], p, equal_nan=True):
+            return hit[1]
+        return self._solve(i, p, u_prop)
 
     # -- the per-agent loop --------------------------------------------------
     def _round(
@@ -309,34 +442,45 @@ class _Coordinator:
         agents = self.scenario.agents
         names = self.scenario.agent_names
         published = list(self.plans)
-        concurrent = self.config.scheme == "concurrent"
         saved = ([w.copy() for w in self.warm], dict(self._prev_inputs)) if self.repass_on_stop else None
         frozen: set[int] = set()
         results: dict[int, tuple[np.ndarray, dict[str, Any]]] = {}
+        nb = self._neighbourhood(positions)
+        for i in range(len(agents)):
+            self._select_ocp(i, len(nb.seen(i)[0]))
+        groups = self._groups(nb)
+        rank = np.empty(len(agents), dtype=int)
+        for g, group in enumerate(groups):
+            rank[group] = g
         for n_pass in range(1, len(agents) + 1):
-            snapshot = list(published) if concurrent else None
             stops = []
-            for i, a in enumerate(agents):
-                if i in frozen:
-                    continue
+            for group in groups:
+                todo = [i for i in group.tolist() if i not in frozen]
                 if n_pass > 1 and saved is not None:  # the same starting point as the first pass
-                    self.warm[i] = saved[0][i].copy()
-                    self._prev_inputs.pop(i, None)
-                    if i in saved[1]:
-                        self._prev_inputs[i] = saved[1][i]
-                source = snapshot if snapshot is not None else published
-                u_prop = None if proposed is None else proposed[a.name]
-                u, plan, info = self.solve_agent(i, states[i], positions, t, source, u_prop)
-                published[i] = plan
-                results[i] = (u, info)
-                if info["fallback_level"] == 2:
-                    stops.append(i)
+                    for i in todo:
+                        self.warm[i] = saved[0][i].copy()
+                        self._prev_inputs.pop(i, None)
+                        if i in saved[1]:
+                            self._prev_inputs[i] = saved[1][i]
+                # a group's agents plan against the plans published before the group
+                source = published if len(todo) == 1 else list(published)
+                if len(todo) > 1 and (self.config.workers or os.cpu_count() or 1) > 1:
+                    self._presolve(np.array(todo), states, positions, t, source, proposed)
+                for i in todo:
+                    u_prop = None if proposed is None else proposed[agents[i].name]
+                    u, plan, info = self.solve_agent(i, states[i], positions, t, source, u_prop)
+                    published[i] = plan
+                    results[i] = (u, info)
+                    if info["fallback_level"] == 2:
+                        stops.append(i)
+                self._presolved = {}
             # agents that planned against the previous plan of an agent that has now stopped
             # (a missing plan, or one that stood still after this period, predicted the stop already)
+            # before it in the round, or in its group (concurrent: everyone)
             changed = [j for j in stops if self.plans[j] is not None and np.any(self.plans[j].inputs[1:])]
             affected = [
                 i for i in results if i not in frozen and i not in stops
-                and any(names[j] in results[i][1]["in_problem"] and (concurrent or i < j) for j in changed)
+                and any(names[j] in results[i][1]["in_problem"] and rank[i] <= rank[j] for j in changed)
             ]
             if not (self.repass_on_stop and affected):
                 break
@@ -372,7 +516,7 @@ class _Coordinator:
         delta = float(self.delta[i]) if (unseen and self.config.unseen_guard) else FAR
         ref = self.reference(i, x, t)
         p = ocp.params(x, ref, q, b_out, b_in, self.c[i], delta, u_prop)
-        res = self._solve(i, p, u_prop)
+        res = self._solve_presolved(i, p, u_prop)
         self.solve_ms.append(res.solve_ms)
         self.iterations.append(res.iterations)
         self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
@@ -436,6 +580,9 @@ class _Coordinator:
             "status_counts": dict(self.status_counts),
             "slot_overflows": self.slot_overflows,
             "build_s": self.build_s,
+            "lazy_build_s": self.lazy_build_s,
+            "structures": self.n_structures,
+            "slot_classes": list(self.slot_classes),
         }
 
 

@@ -16,8 +16,18 @@ the keep-in row, against that agent's published prediction at the same time.
 
 Parameters (``p``): current state, reference states at the K + 1 interval
 nodes, the slots' predicted positions and bounds, the tightening ``c`` at each
-point, the unseen-agent displacement bound, and (for the safety filter) the
-proposed first input.
+point, the unseen-agent displacement bound, the agent's own constants (its
+obstacle and boundary bounds, input bound u~ and the weights Q, R, P), and
+(for the safety filter) the proposed first input.
+
+Build once, solve many: everything agent-specific is a parameter, so agents
+with the same dynamics, horizon, constraint points, slot count and options
+share one compiled solver. Pass the same ``shared`` dict to their
+:class:`AgentOCP` constructors: the first builds the NLP and the solver
+(:class:`FHOCPStructure`), the others reuse it. Each agent keeps its own solver
+*memory* (a CasADi buffer: qpOASES' hot-start state, about 0.1 MB), its own
+multipliers and bounds, so a shared solver gives bit-for-bit the plans of
+per-agent solvers (same expression graph, same options, separate memories).
 
 Costs: ``"track"`` is the paper's ``sum F(e_k, u_k) h + V(e_K)``;
 ``"filter"`` is ``||u_0 - u_RL||^2 + reg * sum_k ||u_k||^2`` (the safety
@@ -36,7 +46,7 @@ import numpy as np
 from dnmpc_gym.constraints import Spec, row
 from dnmpc_gym.scenario import Scenario
 
-__all__ = ["AgentOCP", "SolveResult", "FAR", "quiet_stdout"]
+__all__ = ["AgentOCP", "FHOCPStructure", "SolveResult", "FAR", "quiet_stdout", "structure_key"]
 
 
 class quiet_stdout:  # noqa: N801 - used like contextlib helpers
@@ -83,6 +93,38 @@ class SolveResult:
     lam_g: np.ndarray | None = None
 
 
+@dataclass
+class FHOCPStructure:
+    """What agents of one structure share: the NLP, the compiled solver and helper functions."""
+
+    solver: Any
+    plugin: str
+    opts: dict[str, Any]
+    g_fun: Any
+    traj_fun: Any
+    kinds: list
+    keep: np.ndarray
+    point_times: np.ndarray
+    n_g: int
+    n_p: int
+    n_slack: int
+    build_s: float
+
+
+def structure_key(scenario: Scenario, index: int, **options: Any) -> tuple:
+    """The key under which agent ``index``'s FHOCP is shared: its dynamics, the scenario's
+    obstacle and workspace centres, the sampling time and every :class:`AgentOCP` option."""
+    cs = scenario.constraint_set()
+    dyn = scenario.agents[index].dynamics
+    return (
+        repr(sorted(dyn.to_dict().items())),
+        scenario.sampling_time,
+        cs.obstacle_centres.tobytes(),
+        cs.workspace_centre.tobytes(),
+        repr(sorted((k, repr(v)) for k, v in options.items())),
+    )
+
+
 class AgentOCP:
     """The FHOCP of one agent.
 
@@ -97,6 +139,8 @@ class AgentOCP:
         solver: ``"sqp"`` (CasADi sqpmethod + qpOASES) or ``"ipopt"``.
         solver_options: extra options merged into the solver's.
         filter_regularisation: weight of the later inputs in the filter cost.
+        shared: a dict of compiled structures (see the module docstring); ``None``
+            builds a solver for this agent alone.
     """
 
     def __init__(
@@ -115,6 +159,7 @@ class AgentOCP:
         solver_options: dict[str, Any] | None = None,
         filter_regularisation: float = 1e-3,
         max_iter: int = 30,
+        shared: dict | None = None,
     ) -> None:
         if terminal_set not in ("off", "soft", "hard"):
             raise ValueError(f"terminal_set must be 'off', 'soft' or 'hard', got {terminal_set!r}")
@@ -135,9 +180,57 @@ class AgentOCP:
             [h / points_first * np.arange(1, points_first + 1)]
             + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)]
         )
-        P = self.n_points = len(self.point_times)
+        self.n_points = len(self.point_times)
         self.n_first = points_first
 
+        self.nu, self.nx, self.n = nu, nx, n
+        self.solver_name = solver
+        b = cs.bounds(eps)
+        L = len(cs.obstacle_radii)
+        #: this agent's constants in ``p``: obstacle bounds (L,), boundary bound, u~, vec Q, R, P
+        self.constants = np.concatenate([
+            np.asarray(b[Spec.OBSTACLES][index], float).reshape(L), [float(b[Spec.BOUNDARY][index])],
+            [agent.input_bound], np.asarray(agent.Q, float).reshape(-1, order="F"),
+            np.asarray(agent.R, float).reshape(-1, order="F"), np.asarray(agent.P, float).reshape(-1, order="F"),
+        ])
+        options = dict(K=K, points_first=points_first, points_later=points_later, slots=S, cost=cost,
+                       terminal_set=terminal_set, eps_omega=eps_omega, terminal_penalty=terminal_penalty,
+                       solver=solver, solver_options=solver_options or {},
+                       filter_regularisation=filter_regularisation, max_iter=max_iter)
+        key = structure_key(scenario, index, **options)
+        st = None if shared is None else shared.get(key)
+        #: seconds this constructor spent building the solver (0 when it reused a shared one)
+        self.build_s = 0.0
+        if st is None:
+            st = self._build(**options)
+            self.build_s = st.build_s
+            if shared is not None:
+                shared[key] = st
+        self.structure = st
+        self._plugin, self._opts = st.plugin, st.opts
+        self.g_fun, self.traj_fun = st.g_fun, st.traj_fun
+        self.kinds = st.kinds
+        #: rows that must hold for an input sequence to be applied (all but the terminal set)
+        self._keep = st.keep
+        self.n_g, self.n_p, self.n_slack = st.n_g, st.n_p, st.n_slack
+        #: silence qpOASES' printf output during solves (set False to debug the QP solver)
+        self.quiet = solver == "sqp"
+        ub = agent.input_bound
+        self.lbx = np.concatenate([np.full(nu * K, -ub), np.zeros(self.n_slack)])
+        self.ubx = np.concatenate([np.full(nu * K, ub), np.full(self.n_slack, np.inf)])
+        self.lbg = np.zeros(self.n_g)
+        self.ubg = np.full(self.n_g, np.inf)
+        self._lam = None
+        self._retired: list[Any] = []
+
+    def _build(self, K, points_first, points_later, slots, cost, terminal_set, eps_omega, terminal_penalty,
+               solver, solver_options, filter_regularisation, max_iter) -> FHOCPStructure:
+        """Build the NLP (agent constants as parameters) and its solver."""
+        t0 = time.perf_counter()
+        dyn, cs = self.dyn, self.scenario.constraint_set()
+        nx, nu, n, S, P = self.nx, self.nu, self.n, slots, self.n_points
+        h = self.scenario.sampling_time
+        L = len(cs.obstacle_radii)
         U = ca.SX.sym("u", nu, K)
         x0 = ca.SX.sym("x0", nx)
         ref = ca.SX.sym("ref", nx, K + 1)
@@ -146,9 +239,12 @@ class AgentOCP:
         b_in = ca.SX.sym("b_in", S)
         c = ca.SX.sym("c", P)
         delta = ca.SX.sym("delta")
+        obst_b = ca.SX.sym("b_obstacles", L)
+        bnd_b = ca.SX.sym("b_boundary")
+        ub = ca.SX.sym("u_bound")
+        Q, R, Pm = ca.SX.sym("Q", nx, nx), ca.SX.sym("R", nu, nu), ca.SX.sym("P", nx, nx)
         u_prop = ca.SX.sym("u_prop", nu)
 
-        Q, R, Pm = ca.DM(agent.Q), ca.DM(agent.R), ca.DM(agent.P)
         x = x0
         J = 0
         pts = []
@@ -169,13 +265,10 @@ class AgentOCP:
         else:
             J = ca.sumsqr(U[:, 0] - u_prop) + filter_regularisation * ca.sumsqr(U[:, 1:])
 
-        b = cs.bounds(eps)
-        obst_b = b[Spec.OBSTACLES][index]
-        bnd_b = float(b[Spec.BOUNDARY][index])
         g = []
         kinds = []
         for p_i, pt in enumerate(pts):
-            for l_i in range(len(obst_b)):
+            for l_i in range(L):
                 g.append(row(Spec.OBSTACLES, pt - cs.obstacle_centres[l_i], obst_b[l_i] + c[p_i]))
                 kinds.append((Spec.OBSTACLES, p_i, l_i))
             g.append(row(Spec.BOUNDARY, pt - cs.workspace_centre, bnd_b - c[p_i]))
@@ -191,41 +284,35 @@ class AgentOCP:
         for p_i in range(points_first):
             g.append(delta * delta - ca.sumsqr(pts[p_i] - x0[:n]))
             kinds.append(("unseen", p_i, -1))
-        ub = agent.input_bound
         for k in range(K):
             g.append(ub * ub - ca.sumsqr(U[:, k]))
             kinds.append(("input", k, -1))
         w = [ca.vec(U)]
-        self.n_slack = 0
+        n_slack = 0
         if terminal_set == "hard":
             g.append(eps_omega - V)
             kinds.append(("terminal", K, -1))
         elif terminal_set == "soft":
             sigma = ca.SX.sym("sigma")
             w.append(sigma)
-            self.n_slack = 1
+            n_slack = 1
             g.append(eps_omega + sigma - V)
             kinds.append(("terminal", K, -1))
             g.append(sigma)
             kinds.append(("slack", K, -1))
             J += terminal_penalty * sigma
-        self.kinds = kinds
-        #: rows that must hold for an input sequence to be applied (all but the terminal set)
-        self._keep = np.array([k[0] not in ("terminal", "slack") for k in kinds])
+        keep = np.array([k[0] not in ("terminal", "slack") for k in kinds])
         gv = ca.vertcat(*g)
-        self.n_g = gv.numel()
         wv = ca.vertcat(*w)
-        pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), b_out, b_in, c, delta, u_prop)
-        self.n_p = pv.numel()
-        self.nu, self.nx, self.n = nu, nx, n
+        pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), b_out, b_in, c, delta,
+                        obst_b, bnd_b, ub, ca.vec(Q), ca.vec(R), ca.vec(Pm), u_prop)
         nlp = {"x": wv, "p": pv, "f": J, "g": gv}
-        t0 = time.perf_counter()
-        self.solver_name = solver
+        name = f"fhocp_{self.agent.name}"
         if solver == "ipopt":
             opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.max_iter": 200,
                     "ipopt.tol": 1e-6, "ipopt.warm_start_init_point": "yes"}
-            self._plugin, self._opts = "ipopt", {**opts, **(solver_options or {})}
-            self.solver = ca.nlpsol(f"fhocp_{agent.name}", "ipopt", nlp, self._opts)
+            plugin, opts = "ipopt", {**opts, **(solver_options or {})}
+            nlp_solver = ca.nlpsol(name, "ipopt", nlp, opts)
         elif solver == "sqp":
             opts = {
                 "qpsol": "qpoases",
@@ -240,22 +327,15 @@ class AgentOCP:
                 "tol_pr": 1e-6,
                 "max_iter": max_iter,
             }
-            self._plugin, self._opts = "sqpmethod", {**opts, **(solver_options or {})}
+            plugin, opts = "sqpmethod", {**opts, **(solver_options or {})}
             with quiet_stdout():  # qpOASES' licence banner
-                self.solver = ca.nlpsol(f"fhocp_{agent.name}", "sqpmethod", nlp, self._opts)
+                nlp_solver = ca.nlpsol(name, "sqpmethod", nlp, opts)
         else:
             raise ValueError(f"solver must be 'sqp' or 'ipopt', got {solver!r}")
-        self.build_s = time.perf_counter() - t0
-        #: silence qpOASES' printf output during solves (set False to debug the QP solver)
-        self.quiet = solver == "sqp"
-        self.g_fun = ca.Function("g", [wv, pv], [gv])
-        self.traj_fun = ca.Function("traj", [x0, ca.vec(U)], [ca.horzcat(*pts), ca.horzcat(*nodes)])
-        self.lbx = np.concatenate([np.full(nu * K, -ub), np.zeros(self.n_slack)])
-        self.ubx = np.concatenate([np.full(nu * K, ub), np.full(self.n_slack, np.inf)])
-        self.lbg = np.zeros(self.n_g)
-        self.ubg = np.full(self.n_g, np.inf)
-        self._lam = None
-        self._retired: list[Any] = []
+        g_fun = ca.Function("g", [wv, pv], [gv])
+        traj_fun = ca.Function("traj", [x0, ca.vec(U)], [ca.horzcat(*pts), ca.horzcat(*nodes)])
+        return FHOCPStructure(nlp_solver, plugin, opts, g_fun, traj_fun, kinds, keep, self.point_times,
+                              int(gv.numel()), int(pv.numel()), n_slack, time.perf_counter() - t0)
 
     # -- parameters ------------------------------------------------------
     def params(
@@ -273,7 +353,7 @@ class AgentOCP:
         ``(S, P, n)``, ``b_out``/``b_in`` ``(S,)``, ``c`` ``(P,)``."""
         q = np.transpose(slot_positions, (2, 0, 1)).reshape(self.n, -1)  # (n, S*P)
         return np.concatenate(
-            [x0, ref.reshape(-1), q.reshape(-1, order="F"), b_out, b_in, c, [delta],
+            [x0, ref.reshape(-1), q.reshape(-1, order="F"), b_out, b_in, c, [delta], self.constants,
              np.zeros(self.nu) if u_prop is None else u_prop]
         )
 
@@ -305,8 +385,9 @@ class AgentOCP:
                     "lam_g0": np.zeros(self.n_g)}
         self._out = {"x": np.zeros(nw), "f": np.zeros(1), "g": np.zeros(self.n_g), "lam_x": np.zeros(nw),
                      "lam_g": np.zeros(self.n_g), "lam_p": np.zeros(self.n_p)}
+        self._bound_solver = self.structure.solver
         with quiet_stdout():  # a new solver memory: qpOASES prints its banner again
-            self._buf, self._ev = self.solver.buffer()
+            self._buf, self._ev = self._bound_solver.buffer()
         for k, name in enumerate(self.solver.name_in()):
             self._buf.set_arg(k, memoryview(self._in[name]))
         for k, name in enumerate(self.solver.name_out()):
@@ -322,9 +403,14 @@ class AgentOCP:
 
     def __getstate__(self) -> dict:  # the buffers hold raw pointers
         state = self.__dict__.copy()
-        for key in ("_in", "_out", "_buf", "_ev", "_tin", "_tout", "_tbuf", "_tev", "_retired"):
+        for key in ("_in", "_out", "_buf", "_ev", "_tin", "_tout", "_tbuf", "_tev", "_retired", "_bound_solver"):
             state.pop(key, None)
         return state
+
+    @property
+    def solver(self) -> Any:
+        """The compiled solver (shared by the agents of this structure)."""
+        return self.structure.solver
 
     #: retired solver memories kept before the solver is rebuilt (about 0.1 MB each).
     MAX_RETIRED = 32
@@ -340,19 +426,24 @@ class AgentOCP:
         the same problems). :meth:`solve` calls this after every failure, the
         coordinators on ``reset()`` (so an episode does not depend on the
         ones before it). CasADi hands a released memory out again as it is,
-        so retired memories are kept alive, and the solver is rebuilt from its
-        own NLP (``solver.oracle()``) once ``MAX_RETIRED`` have piled up.
+        so retired memories are kept alive while their solver hands out new
+        ones; once ``MAX_RETIRED`` of this agent's have piled up, the shared
+        solver is rebuilt from its own NLP (``solver.oracle()``) for every
+        agent of the structure, and memories of replaced solvers (which hand
+        out no more) are let go.
         """
         retired = self.__dict__.setdefault("_retired", [])
         if "_buf" in self.__dict__:
-            retired.append((self._buf, self._ev))
-        for key in ("_in", "_out", "_buf", "_ev", "_tin", "_tout", "_tbuf", "_tev"):
+            retired.append((self._buf, self._ev, self._bound_solver))
+        for key in ("_in", "_out", "_buf", "_ev", "_tin", "_tout", "_tbuf", "_tev", "_bound_solver"):
             self.__dict__.pop(key, None)
         self._lam = None
-        if len(retired) >= self.MAX_RETIRED:
+        st = self.structure
+        if sum(r[2] is st.solver for r in retired) >= self.MAX_RETIRED:
             with quiet_stdout():
-                self.solver = ca.nlpsol(self.solver.name(), self._plugin, self.solver.oracle(), self._opts)
-            retired.clear()  # released into the old solver's pool, which goes with it
+                st.solver = ca.nlpsol(st.solver.name(), st.plugin, st.solver.oracle(), st.opts)
+        # a buffer keeps its solver alive; only memories of the current solver must stay checked out
+        retired[:] = [r for r in retired if r[2] is st.solver]
 
     def solve(self, p: np.ndarray, warm: np.ndarray) -> SolveResult:
         """Solve for parameters ``p`` from the warm start ``warm`` ``(K, m)``."""
