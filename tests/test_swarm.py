@@ -1,0 +1,221 @@
+"""Swarm scale: shared solvers, slot classes, the k-d tree neighbourhood, the colouring scheme,
+the sub-quadratic pair check and the swarm scenario generators."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dnmpc_gym import scenarios, swarms
+from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.controllers import DNMPC
+from dnmpc_gym.controllers.colouring import constraint_edges, greedy_colouring, is_proper
+from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
+from dnmpc_gym.envs import navigation_v0
+from dnmpc_gym.envs.pair_check import all_pairs_agent_clearances, swept_agent_clearances
+from dnmpc_gym.reproduce import run_closed_loop, summarise
+
+
+def _closed_loop_actions(sc, ctrl, steps, seed=0):
+    env = navigation_v0.parallel_env(scenario=sc, terminate_on=None)
+    env.reset(seed=seed)
+    ctrl.reset()
+    out = []
+    for _ in range(steps):
+        acts = ctrl.act(env.state(), env.t)
+        out.append(np.concatenate([acts[a] for a in sc.agent_names]))
+        env.step(acts)
+    return np.array(out)
+
+
+# -- build once, solve many ----------------------------------------------------------------
+def test_shared_solver_gives_the_plans_of_per_agent_solvers_bit_for_bit():
+    """Same expression graph, same options, one memory per agent: the same floating-point
+    operations, so equal to the last bit (not only to a tolerance)."""
+    sc = scenarios.random(5, 1, seed=11)
+    shared = DNMPC(sc)
+    alone = DNMPC(sc, share_solvers=False)
+    a = _closed_loop_actions(sc, shared, 12)
+    b = _closed_loop_actions(sc, alone, 12)
+    assert shared.n_structures < alone.n_structures  # really shared vs really separate
+    assert alone.n_structures >= sc.n_agents
+    np.testing.assert_array_equal(a, b)
+    for pa, pb in zip(shared.plans, alone.plans, strict=True):
+        np.testing.assert_array_equal(pa.inputs, pb.inputs)
+
+
+def test_agents_of_one_structure_share_one_compiled_solver():
+    sc = scenarios.random(12, 2, seed=3)
+    ctrl = DNMPC(sc)
+    by_class = {}
+    for (_i, S), ocp in ctrl._ocp_table.items():
+        by_class.setdefault(S, set()).add(id(ocp.solver))
+        assert ocp.slots == S
+    assert all(len(ids) == 1 for ids in by_class.values())
+    assert len({id(o._in["p"]) if "_in" in o.__dict__ else id(o) for o in ctrl.ocps}) == sc.n_agents
+
+
+def test_packing_bound_by_hand():
+    # r = 0.4, d = 2.5 in the plane: ((2.5 + 0.4)^2 - 0.4^2) / 0.4^2 = 51.56 -> 51
+    assert packing_bound(np.full(100, 0.4), np.full(100, 2.5), 2).tolist() == [51] * 100
+    assert packing_bound(np.full(10, 0.4), np.full(10, 2.5), 2).tolist() == [9] * 10  # capped at N - 1
+    # in 3-D: (2.9^3 - 0.4^3) / 0.4^3 = 380.1 -> 380
+    assert packing_bound(np.full(500, 0.4), np.full(500, 2.5), 3)[0] == 380
+    # the smallest *other* radius counts: agent 0 (r = 0.1) against agents of r = 0.5
+    b = packing_bound(np.array([0.1, 0.5, 0.5, 0.5] + [0.5] * 200), np.full(204, 2.0), 2)
+    assert b[0] == int(((2.0 + 0.5) ** 2 - 0.1**2) / 0.5**2) and b[1] == min(203, int(((2.0 + 0.1) ** 2 - 0.25) / 0.01))
+
+
+def test_default_slots_hold_every_agent_in_range():
+    sc = scenarios.random(30, 2, seed=7)
+    ctrl = DNMPC(sc)
+    assert ctrl.slots == 29 and ctrl.slot_classes == [4, 8, 16, 29]
+    _closed_loop_actions(sc, ctrl, 3)
+    assert ctrl.stats()["slot_overflows"] == 0
+
+
+# -- the neighbourhood -----------------------------------------------------------------------
+@settings(max_examples=40, deadline=None)
+@given(st.integers(2, 40), st.integers(0, 10_000), st.floats(0.5, 4.0))
+def test_neighbourhood_matches_all_pairs(n, seed, d):
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-5, 5, size=(n, 2))
+    ranges = rng.uniform(0.5, 1.5, n) * d
+    mask = rng.random((n, n)) < 0.1
+    np.fill_diagonal(mask, False)
+    nb = Neighbourhood(pos, ranges, neighbour_lists(mask))
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    for i in range(n):
+        seen = (dist[i] < ranges[i]) | mask[i]
+        seen[i] = False
+        cand = np.flatnonzero(seen)
+        expect = cand[np.lexsort((dist[i, cand], ~mask[i, cand]))]
+        got, gd, gn = nb.seen(i)
+        np.testing.assert_array_equal(got, expect)
+        np.testing.assert_array_equal(gn, mask[i, expect])
+        assert nb.n_unseen(i) == n - 1 - seen.sum()
+
+
+# -- the colouring ---------------------------------------------------------------------------
+@settings(max_examples=60, deadline=None)
+@given(st.integers(2, 60), st.integers(0, 10_000), st.floats(0.3, 3.0))
+def test_colouring_never_puts_two_constrained_agents_in_one_colour(n, seed, d):
+    """Constrained: one sees the other (in its sensing range, by brute force here) or is its neighbour."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(-4, 4, size=(n, 2))
+    ranges = rng.uniform(0.5, 1.5, n) * d
+    mask = rng.random((n, n)) < 0.05
+    np.fill_diagonal(mask, False)
+    nb = Neighbourhood(pos, ranges, neighbour_lists(mask))
+    colour = greedy_colouring(n, constraint_edges([nb.seen(i)[0] for i in range(n)]))
+    dist = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    for i in range(n):
+        for j in range(n):
+            if i != j and (dist[i, j] < ranges[i] or mask[i, j]):
+                assert colour[i] != colour[j], (i, j)
+    degree = max(int(((dist[i] < ranges[i]) | mask[i] | (dist[:, i] < ranges) | mask[:, i]).sum()) - 1
+                 for i in range(n))
+    assert colour.max() <= degree  # greedy: at most max degree + 1 colours
+
+
+def test_is_proper_detects_a_clash():
+    edges = np.array([[0, 1], [1, 2]])
+    assert is_proper(np.array([0, 1, 0]), edges) and not is_proper(np.array([0, 0, 1]), edges)
+
+
+def test_colouring_scheme_parallel_equals_sequential_and_meets_the_specs():
+    """Parallel solves inside a colour give exactly the sequential result in the same order
+    (the agents of one colour see none of each other), and the closed loop violates nothing."""
+    sc = scenarios.random(8, 1, seed=2).replace(duration=3.0)
+    par = DNMPC(sc, scheme="colouring", workers=2)
+    seq = DNMPC(sc, scheme="colouring", workers=1)
+    np.testing.assert_array_equal(_closed_loop_actions(sc, par, 15), _closed_loop_actions(sc, seq, 15))
+    assert par.last_colouring.max() >= 1  # more than one colour: some agents do constrain each other
+    ctrl = DNMPC(sc, scheme="colouring", workers=2)
+    res = summarise(sc, run_closed_loop(sc, ctrl, seed=1, full_duration=False, disturbance="ball"), ctrl)
+    assert res["violations"] == {s.value: 0 for s in SAFETY_SPECS}
+    assert ctrl.stats()["fallbacks"]["level_2"] == 0
+
+
+def test_unknown_scheme_is_refused():
+    with pytest.raises(ValueError, match="scheme must be one of"):
+        DNMPC(scenarios.paper(), scheme="random_order")
+
+
+# -- the pair check ----------------------------------------------------------------------------
+@settings(max_examples=40, deadline=None)
+@given(st.integers(2, 60), st.integers(0, 10_000), st.floats(0.0, 2.0), st.sampled_from([2, 3]))
+def test_swept_pair_check_equals_all_pairs(n, seed, spread, dim):
+    rng = np.random.default_rng(seed)
+    radii = rng.uniform(0.1, 0.6, n)
+    starts = rng.uniform(-6, 6, size=(n, dim))
+    steps = rng.normal(scale=spread / 10, size=(10, n, dim)).cumsum(axis=0)
+    P = starts[None] + steps
+    if n > 3:  # a collision and an exact tie now and then
+        P[:, 1] = P[:, 0] + (radii[0] + radii[1]) * 0.5
+    sc = scenarios.random(2, 0, seed=0)  # only for a ConstraintSet of the right size
+    cs = sc.constraint_set()
+    cs.radii = radii
+    cs.sensing_ranges = np.full(n, 3.0)
+    cs.neighbour_mask = np.zeros((n, n), bool)
+    cs.obstacle_centres = np.zeros((0, dim))
+    cs.obstacle_radii = np.zeros(0)
+    cs.workspace_centre = np.zeros(dim)
+    cs.agent_names = tuple(f"agent_{i}" for i in range(n))
+    ref = all_pairs_agent_clearances(cs, P, margin=0.01)
+    got = swept_agent_clearances(P, radii, margin=0.01)
+    np.testing.assert_array_equal(got[0], ref[0])
+    np.testing.assert_array_equal(got[1], ref[1])
+    np.testing.assert_array_equal(got[2], ref[2])
+
+
+# -- swarm scenarios -----------------------------------------------------------------------------
+@pytest.mark.parametrize("name", sorted(swarms.SWARMS))
+@pytest.mark.parametrize("n", [50, 137])
+def test_swarm_scenarios_are_feasible_by_construction(name, n):
+    sc = swarms.SWARMS[name](n, seed=4)  # validation passed, or this raised
+    assert sc.n_agents == n and sc == swarms.SWARMS[name](n, seed=4)
+    assert sc != swarms.SWARMS[name](n, seed=5)
+    cs = sc.constraint_set()
+    d = cs.sensing_ranges
+    for which in (sc.start_positions(), sc.goal_positions()):
+        dist = np.linalg.norm(which[:, None] - which[None], axis=-1)
+        np.fill_diagonal(dist, np.inf)
+        assert dist.min() > 2 * cs.radii.max() + 0.3  # 0.3 m between any two agents
+        assert np.all(dist[cs.neighbour_mask] <= 0.75 * d[0])  # connectivity slack
+        for k, o in enumerate(sc.obstacles):
+            assert np.linalg.norm(which - o.centre, axis=1).min() >= o.radius + cs.radii.max() + 0.6, k
+    assert all(len(v) >= 1 for v in sc.neighbour_sets.values())
+    if name == "crossing_flows":  # flows are out of each other's sensing range at the start
+        flow = np.repeat([0, 1], [n - n // 2, n // 2])
+        s = sc.start_positions()
+        cross = np.linalg.norm(s[flow == 0][:, None] - s[flow == 1][None], axis=-1)
+        assert cross.min() >= d[0] + 0.3
+    if name == "obstacle_field":
+        c = np.array([o.centre for o in sc.obstacles])
+        r = np.array([o.radius for o in sc.obstacles])
+        gap = np.linalg.norm(c[:, None] - c[None], axis=-1) - r[:, None] - r[None]
+        np.fill_diagonal(gap, np.inf)
+        assert len(sc.obstacles) == n // 4 and gap.min() >= 2 * 0.4 + 1.5 + 0.3 - 1e-9
+
+
+def test_swarm_scenario_at_500_agents():
+    sc = swarms.formation_swap(500, seed=1)
+    assert sc.n_agents == 500 and len(set(sc.agent_names)) == 500
+
+
+def test_swarm_errors_name_the_rule():
+    with pytest.raises(ValueError, match=r"more than 0.75 d = 1.88 m"):
+        swarms.formation_swap(20, spacing=1.9)
+    with pytest.raises(ValueError, match=r"not more than 2 r \+ 0.3 = 1.10 m"):
+        swarms.crossing_flows(20, spacing=1.2)
+
+
+def test_random_scenarios_keep_their_formation_rule_at_200():
+    sc = scenarios.random(200, 3, seed=5)
+    s = sc.start_positions()
+    dist = np.linalg.norm(s[:, None] - s[None], axis=-1)[np.triu_indices(200, 1)]
+    assert dist.min() >= 2 * 0.4 + 0.3
+    assert not np.any((dist > 0.75 * 2.5) & (dist < 2.5 + 0.3))
