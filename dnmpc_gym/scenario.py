@@ -33,6 +33,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dnmpc_gym.constraints import ConstraintSet, Spec, clearance_from_distance
 from dnmpc_gym.dynamics import Dynamics, make_dynamics
 
 __all__ = ["AgentSpec", "Obstacle", "Workspace", "Scenario", "ScenarioError"]
@@ -285,13 +286,28 @@ class Scenario:
     def goal_positions(self) -> np.ndarray:
         return np.array([a.goal_position for a in self.agents])
 
-    def constraint_set(self):
-        """The :class:`~dnmpc_gym.constraints.ConstraintSet` of this scenario (cached)."""
+    def constraint_set(self) -> ConstraintSet:
+        """The :class:`~dnmpc_gym.constraints.ConstraintSet` of this scenario (built once, cached)."""
         cs = self.__dict__.get("_constraint_set")
         if cs is None:
-            from dnmpc_gym.constraints import ConstraintSet
-
-            cs = ConstraintSet(self)
+            names = self.agent_names
+            index = {name: k for k, name in enumerate(names)}
+            mask = np.zeros((self.n_agents, self.n_agents), dtype=bool)
+            for name, neigh in self.neighbour_sets.items():
+                for other in neigh:
+                    mask[index[name], index[other]] = True
+            cs = ConstraintSet(
+                radii=[a.radius for a in self.agents],
+                sensing_ranges=[a.sensing_range for a in self.agents],
+                neighbour_mask=mask,
+                obstacle_centres=np.array([o.centre for o in self.obstacles], dtype=float).reshape(
+                    -1, self.position_dim
+                ),
+                obstacle_radii=[o.radius for o in self.obstacles],
+                workspace_centre=self.workspace.centre,
+                workspace_radius=self.workspace.radius,
+                agent_names=names,
+            )
             object.__setattr__(self, "_constraint_set", cs)
         return cs
 
@@ -374,78 +390,76 @@ class Scenario:
         return out
 
     def _validate_geometry(self) -> None:
-        # Vectorised (a k-d tree for the pairs), so validation costs O(N log N); the first
-        # failure found is the one the loop "for i: boundary, agents j > i, obstacles" meets first.
+        """Def. 1 at the starts and goals, Def. 4 and Assumption 2, all from the constraint set's bounds.
+
+        O(N log N): the agent pairs that can collide are found with a k-d tree, the neighbour
+        pairs are listed; the error raised is the first one the loop "for i: boundary, agents
+        j > i, obstacles" would meet."""
+        cs = self.constraint_set()
         agents = self.agents
-        ws = self.workspace
-        radii = np.array([a.radius for a in agents])
-        obst_c = np.array([o.centre for o in self.obstacles], dtype=float).reshape(len(self.obstacles), self.position_dim)
-        obst_r = np.array([o.radius for o in self.obstacles], dtype=float)
-        for which, attr in (("start", "position"), ("goal", "goal_position")):
-            pos = np.array([getattr(a, attr) for a in agents])
-            ws_d = np.linalg.norm(pos - ws.centre, axis=1)
-            bad_ws = ws_d >= ws.radius - radii
-            close = _pairs_closer(pos, radii, reach=radii, strict=False)  # j > i with d <= r_i + r_j listed
-            od = np.linalg.norm(pos[:, None, :] - obst_c[None], axis=-1) if len(obst_r) else np.zeros((len(pos), 0))
-            bad_obs = od <= radii[:, None] + obst_r[None, :]
-            bad = bad_ws | np.array([any(j > i for j in close[i]) for i in range(len(pos))]) | bad_obs.any(axis=1)
+        b = cs.bounds(0.0)
+        reach = 2.0 * float(cs.radii.max())  # r_i + r_j <= reach
+        for which, pos in (("start", self.start_positions()), ("goal", self.goal_positions())):
+            bd = np.linalg.norm(pos - cs.workspace_centre, axis=1)
+            bnd = clearance_from_distance(Spec.BOUNDARY, bd, b[Spec.BOUNDARY])
+            od = np.linalg.norm(pos[:, None, :] - cs.obstacle_centres[None], axis=-1)
+            obst = clearance_from_distance(Spec.OBSTACLES, od, b[Spec.OBSTACLES])
+            pi, pj = cKDTree(pos).query_pairs(reach, output_type="ndarray").reshape(-1, 2).T
+            pd = np.linalg.norm(pos[pi] - pos[pj], axis=1)
+            hit = clearance_from_distance(Spec.AGENTS, pd, b[Spec.AGENTS][pi, pj]) <= 0
+            bad = (bnd <= 0) | (obst <= 0).any(axis=1)
+            bad[pi[hit]] = True
             if not bad.any():
                 continue
             i = int(np.argmax(bad))
             a = agents[i]
-            if bad_ws[i]:
+            if bnd[i] <= 0:
                 raise ScenarioError(
-                    f"{a.name}'s {which} is {ws_d[i]:.2f} m from the workspace centre, not less than "
-                    f"r_D - r_i = {ws.radius - a.radius:.2f} m (Def. 1, boundary)"
+                    f"{a.name}'s {which} is {bd[i]:.2f} m from the workspace centre, not less than "
+                    f"r_D - r_i = {b[Spec.BOUNDARY][i]:.2f} m (Def. 1, boundary)"
                 )
-            later = [j for j in close[i] if j > i]
-            if later:
-                j = min(later)
-                b = agents[j]
-                dist = float(np.linalg.norm(pos[i] - pos[j]))
+            mine = hit & (pi == i)
+            if mine.any():
+                k = int(np.argmin(np.where(mine, pj, len(agents))))
+                j = int(pj[k])
                 raise ScenarioError(
-                    f"{a.name} and {b.name} {which} {dist:.2f} m apart, not more than "
-                    f"r_i + r_j = {a.radius + b.radius:.2f} m (Def. 1, agent-agent collision)"
+                    f"{a.name} and {agents[j].name} {which} {pd[k]:.2f} m apart, not more than "
+                    f"r_i + r_j = {b[Spec.AGENTS][i, j]:.2f} m (Def. 1, agent-agent collision)"
                 )
-            k = int(np.argmax(bad_obs[i]))
+            k = int(np.argmax(obst[i] <= 0))
             raise ScenarioError(
-                f"{a.name}'s {which} is {od[i, k]:.2f} m from obstacle_{k}, not more than "
-                f"r_i + r_O = {a.radius + obst_r[k]:.2f} m (Def. 1, obstacle collision)"
+                f"{a.name}'s {which} is {od[i, k]:.2f} m from {cs.obstacle_names[k]}, not more "
+                f"than r_i + r_O = {b[Spec.OBSTACLES][i, k]:.2f} m (Def. 1, obstacle collision)"
             )
-        # Def. 4 item 2: neighbours within range at the goals.
+        # Def. 4 item 2: neighbours within range at the goals (the neighbour pairs only).
         goals = self.goal_positions()
-        names = self.agent_names
-        index = {name: k for k, name in enumerate(names)}
+        ni, nj = np.nonzero(cs.neighbour_mask)
+        gd = np.linalg.norm(goals[ni] - goals[nj], axis=1)
+        neigh = clearance_from_distance(Spec.NEIGHBOURS, gd, b[Spec.NEIGHBOURS][ni])
+        for k in np.flatnonzero(neigh <= 0)[:1]:
+            i, j = int(ni[k]), int(nj[k])
+            raise ScenarioError(
+                f"goals of {agents[i].name} and its neighbour {agents[j].name} are {gd[k]:.2f} m apart, "
+                f"not less than d = {b[Spec.NEIGHBOURS][i]:.2f} m (Def. 4: infeasible desired configuration)"
+            )
+        # Assumption 2: the neighbour band of every pair and every obstacle is non-empty.
+        band = b[Spec.NEIGHBOURS][:, None] - b[Spec.AGENTS]  # cs.band_width(i, j) for every pair
+        np.fill_diagonal(band, np.inf)
+        for i, j in zip(*np.nonzero(band <= 0), strict=True):
+            a, other = agents[i], agents[j]
+            raise ScenarioError(
+                f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
+                f"r_i + r_j = {b[Spec.AGENTS][i, j]:.2f} m with {other.name} (Assumption 2): "
+                f"it could touch {other.name} before seeing it"
+            )
         for i, a in enumerate(agents):
-            for other in self.neighbours[a.name]:  # type: ignore[index]
-                j = index[other]
-                dist = float(np.linalg.norm(goals[i] - goals[j]))
-                if dist >= a.sensing_range:
-                    raise ScenarioError(
-                        f"goals of {a.name} and its neighbour {other} are {dist:.2f} m apart, not less than "
-                        f"d = {a.sensing_range:.2f} m (Def. 4: infeasible desired configuration)"
-                    )
-        # Assumption 2: d_i > r_i + r_j for every j != i (checked against the largest other radius).
-        order = np.argsort(-radii, kind="stable")
-        for i, a in enumerate(agents):
-            j = int(order[0] if order[0] != i else order[1])
-            if a.sensing_range <= a.radius + radii[j]:
-                # the first agent (scenario order) that violates it, as the pairwise loop reports
-                j = next(k for k, b in enumerate(agents) if k != i and a.sensing_range <= a.radius + b.radius)
-                b = agents[j]
-                raise ScenarioError(
+            for k in np.flatnonzero(b[Spec.NEIGHBOURS][i] <= b[Spec.OBSTACLES][i]):
+                warnings.warn(
                     f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
-                    f"r_i + r_j = {a.radius + b.radius:.2f} m with {b.name} (Assumption 2): "
-                    f"it could touch {b.name} before seeing it"
+                    f"r_i + r_O = {b[Spec.OBSTACLES][i, k]:.2f} m for {cs.obstacle_names[k]} (Assumption 2); "
+                    f"accepted because obstacles are known to every agent a priori",
+                    stacklevel=4,  # _validate_geometry < __post_init__ < __init__ < the caller
                 )
-            for k, o in enumerate(self.obstacles):
-                if a.sensing_range <= a.radius + o.radius:
-                    warnings.warn(
-                        f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
-                        f"r_i + r_O = {a.radius + o.radius:.2f} m for obstacle_{k} (Assumption 2); "
-                        f"accepted because obstacles are known to every agent a priori",
-                        stacklevel=4,  # _validate_geometry < __post_init__ < __init__ < the caller
-                    )
 
     # -- serialisation ----------------------------------------------------
     def to_dict(self) -> dict[str, Any]:

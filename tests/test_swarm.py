@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dnmpc_gym import scenarios, swarms
-from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.constraints import SAFETY_SPECS, ConstraintSet
 from dnmpc_gym.controllers import DNMPC
 from dnmpc_gym.controllers.colouring import constraint_edges, greedy_colouring, is_proper
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
@@ -155,15 +155,8 @@ def test_swept_pair_check_equals_all_pairs(n, seed, spread, dim):
     P = starts[None] + steps
     if n > 3:  # a collision and an exact tie now and then
         P[:, 1] = P[:, 0] + (radii[0] + radii[1]) * 0.5
-    sc = scenarios.random(2, 0, seed=0)  # only for a ConstraintSet of the right size
-    cs = sc.constraint_set()
-    cs.radii = radii
-    cs.sensing_ranges = np.full(n, 3.0)
-    cs.neighbour_mask = np.zeros((n, n), bool)
-    cs.obstacle_centres = np.zeros((0, dim))
-    cs.obstacle_radii = np.zeros(0)
-    cs.workspace_centre = np.zeros(dim)
-    cs.agent_names = tuple(f"agent_{i}" for i in range(n))
+    cs = ConstraintSet(radii, np.full(n, 3.0), np.zeros((n, n), bool), np.zeros((0, dim)), np.zeros(0),
+                       np.zeros(dim), 100.0)
     ref = all_pairs_agent_clearances(cs, P, margin=0.01)
     got = swept_agent_clearances(P, radii, margin=0.01)
     np.testing.assert_array_equal(got[0], ref[0])

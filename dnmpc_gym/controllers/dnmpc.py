@@ -58,7 +58,7 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import Spec
+from dnmpc_gym.constraints import Spec, tighten
 from dnmpc_gym.controllers.colouring import colour_classes, constraint_edges, greedy_colouring
 from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
@@ -339,21 +339,23 @@ class _Coordinator:
             nb = self._nb = Neighbourhood(positions, self.cs.sensing_ranges, self._neighbour_lists)
         return nb
 
-    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None]):
-        """Slot positions ``(S, P, n)``, bounds, and whether some agent is unseen; O(slots)
-        given the round's :class:`~dnmpc_gym.controllers.neighbourhood.Neighbourhood`."""
+    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True):
+        """Slot positions ``(S, P, n)``, their keep-out and keep-in bounds ``(S, P)`` (tightened by
+        eps and, with ``tube``, the tube), whether some agent is unseen, and the chosen agents;
+        O(slots) given the round's :class:`~dnmpc_gym.controllers.neighbourhood.Neighbourhood`."""
         ocp = self.ocps[i]
         S, P, n = ocp.slots, ocp.n_points, self.n
         nb = self._neighbourhood(positions)
         cand, _, neigh = nb.seen(i)  # neighbours first, then nearest
-        if len(cand) > S:
+        if len(cand) > S and tube:  # counted once per solve (the tube-free call is a fallback check)
             self.slot_overflows += 1
         chosen = cand[:S]
         unseen = nb.n_unseen(i) > 0 or len(cand) > S
+        c = self.c[i] if tube else np.zeros(P)
         q = np.zeros((S, P, n))
         q[:] = positions[i] + FAR  # parked far away: inactive
-        b_out = np.zeros(S)
-        b_in = np.full(S, 10 * FAR)
+        b_out = np.tile(tighten(Spec.AGENTS, 0.0, c), (S, 1))
+        b_in = np.tile(tighten(Spec.NEIGHBOURS, 10 * FAR, c), (S, 1))
         times = t + ocp.point_times
         for s, j in enumerate(chosen):
             plan = published[j]
@@ -363,9 +365,9 @@ class _Coordinator:
                 pred = plan.positions_at(times)
                 offset = positions[j] - plan.positions_at(np.array([t]))[0]
                 q[s] = pred + offset
-            b_out[s] = self.b_agents[i, j]
+            b_out[s] = tighten(Spec.AGENTS, self.b_agents[i, j], c)
             if neigh[s]:
-                b_in[s] = self.b_neigh[i]
+                b_in[s] = tighten(Spec.NEIGHBOURS, self.b_neigh[i], c)
         return q, b_out, b_in, unseen, chosen
 
     def _groups(self, nb: Neighbourhood) -> list[np.ndarray]:
@@ -531,7 +533,8 @@ class _Coordinator:
             elif self.accept_failed_iterate and ocp.is_feasible(res.inputs, p):
                 inputs, level = res.inputs, 1
             elif prev is not None and ocp.is_feasible(
-                prev, ocp.params(x, ref, q, b_out, b_in, np.zeros_like(self.c[i]), delta, u_prop)
+                prev, ocp.params(x, ref, *self._slot_data(i, positions, t, published, tube=False)[:3],
+                                 np.zeros_like(self.c[i]), delta, u_prop)
             ):
                 # The shifted plan is what the agents earlier in the round assumed this agent
                 # does; if it keeps the margin eps (not the whole tube) it is safer than a stop,
