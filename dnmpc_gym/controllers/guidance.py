@@ -169,24 +169,48 @@ def shortest_path(
     return pts[path[::-1]]
 
 
+def _clear(cand: np.ndarray, others: np.ndarray, need: np.ndarray, step: np.ndarray, stride: int = 10) -> np.ndarray:
+    """Whether ``min_t ||cand[d, t] - others[j, t]|| >= need[j]`` for every j, per row d of
+    ``cand`` ``(D, T, n)``; ``others`` ``(J, T, n)``.
+
+    Coarse first: the samples ``t = 0, stride, 2 stride, ...`` are a subset (a gap below
+    ``need`` there fails), and the distance to j moves at most ``step[j]`` metres per sample
+    (the two speeds times the sample time), so every sample is within ``(stride - 1) step``
+    of the coarse gap (a coarse gap that large passes). Only the rest is checked sample by sample.
+    """
+    coarse = np.linalg.norm(cand[:, None, ::stride] - others[None, :, ::stride], axis=-1).min(axis=2)  # (D, J)
+    ok = coarse >= need[None]
+    rows = ok.all(axis=1)
+    unsure = ok & (coarse - (stride - 1) * step[None] < need[None]) & rows[:, None]
+    for j in np.flatnonzero(unsure.any(axis=0)):
+        d = np.flatnonzero(unsure[:, j] & rows)
+        if len(d):
+            rows[d] &= np.linalg.norm(cand[d] - others[j][None], axis=-1).min(axis=1) >= need[j]
+    return rows
+
+
 def _close_pairs(paths: list[np.ndarray], reach: float) -> list[list[int]]:
     """Per agent i, the agents j (increasing) some point of whose sampled path ``(T, n)`` is
     within ``reach`` metres of some point of i's (a superset: points of cells that are not
     adjacent in a grid of cell size ``reach`` are farther apart). O(N T) with a hash grid."""
-    cells: dict[tuple[int, ...], set[int]] = {}
-    own = []
-    for i, pts in enumerate(paths):
-        keys = np.unique(np.floor(pts / reach).astype(np.int64), axis=0)
-        own.append(keys)
-        for k in map(tuple, keys.tolist()):
-            cells.setdefault(k, set()).add(i)
-    dim = paths[0].shape[1] if paths else 2
-    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim)
+    if not paths:
+        return []
+    dim = paths[0].shape[1]
+    cells = [np.floor(p / reach).astype(np.int64) for p in paths]
+    lo = np.min([c.min(axis=0) for c in cells], axis=0) - 1
+    extent = np.max([c.max(axis=0) for c in cells], axis=0) - lo + 2
+    strides = np.cumprod(np.concatenate([[1], extent[:-1]]))  # a cell's integer key: sum (c - lo) * stride
+    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim) @ strides
+    keys = [np.unique((c - lo) @ strides) for c in cells]
+    owner: dict[int, list[int]] = {}
+    for i, k in enumerate(keys):
+        for key in k.tolist():
+            owner.setdefault(key, []).append(i)
     out = []
-    for i, keys in enumerate(own):
+    for i, k in enumerate(keys):
         near: set[int] = set()
-        for k in np.unique((keys[:, None, :] + offsets[None]).reshape(-1, dim), axis=0).tolist():
-            near |= cells.get(tuple(k), set())
+        for key in np.unique((k[:, None] + offsets[None]).ravel()).tolist():
+            near.update(owner.get(key, ()))
         near.discard(i)
         out.append(sorted(near))
     return out
@@ -304,21 +328,16 @@ class Guidance:
             traj: dict[int, np.ndarray] = {}
             for i in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
-                # the shortest clear delay: no delay alone first, then chunks of 16
-                for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
-                    cand = base[i][idx[lo:hi]]  # (D, T, n)
-                    ok = np.ones(len(cand), dtype=bool)
-                    for j in close[i]:
-                        if j not in traj:
-                            continue
-                        pj = traj[j]
-                        gap = np.linalg.norm(cand - pj[None], axis=-1).min(axis=1)
-                        ok &= gap >= need[i, j]
-                        if not ok.any():
+                placed = [j for j in close[i] if j in traj]
+                if placed:
+                    others = np.stack([traj[j] for j in placed])  # (J, T, n)
+                    step = (self.speeds[i] + self.speeds[placed]) * dt
+                    # the shortest clear delay: no delay alone first, then chunks of 16
+                    for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
+                        ok = _clear(base[i][idx[lo:hi]], others, need[i, placed], step)
+                        if ok.any():
+                            k = lo + int(np.argmax(ok))
                             break
-                    if ok.any():
-                        k = lo + int(np.argmax(ok))
-                        break
                 delays[i] = k * cfg.delay_step
                 traj[i] = base[i][idx[k]]
             P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
