@@ -229,6 +229,7 @@ class _Coordinator:
         N = sc.n_agents
         self.n = sc.position_dim
         self._neighbour_lists = neighbour_lists(self.cs.neighbour_mask)
+        self._names = sc.agent_names
         if cfg.slots is not None:
             self.slots = int(cfg.slots)
         else:
@@ -356,15 +357,14 @@ class _Coordinator:
         q[:] = positions[i] + FAR  # parked far away: inactive
         b_out = np.tile(tighten(Spec.AGENTS, 0.0, c), (S, 1))
         b_in = np.tile(tighten(Spec.NEIGHBOURS, 10 * FAR, c), (S, 1))
-        times = t + ocp.point_times
+        times = np.concatenate([[t], t + ocp.point_times])  # now, then the constraint points
         for s, j in enumerate(chosen):
             plan = published[j]
             if plan is None:
                 q[s] = positions[j]
             else:
                 pred = plan.positions_at(times)
-                offset = positions[j] - plan.positions_at(np.array([t]))[0]
-                q[s] = pred + offset
+                q[s] = pred[1:] + (positions[j] - pred[0])  # shifted by the measured offset
             b_out[s] = tighten(Spec.AGENTS, self.b_agents[i, j], c)
             if neigh[s]:
                 b_in[s] = tighten(Spec.NEIGHBOURS, self.b_neigh[i], c)
@@ -558,7 +558,7 @@ class _Coordinator:
             "fallback_level": level,
             "solve_ms": res.solve_ms,
             "iterations": res.iterations,
-            "in_problem": [self.scenario.agent_names[j] for j in chosen],
+            "in_problem": [self._names[j] for j in chosen],
             "unseen_guard": delta < FAR,
         }
         return inputs[0].copy(), plan, info

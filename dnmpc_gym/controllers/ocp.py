@@ -57,6 +57,7 @@ class quiet_stdout:  # noqa: N801 - used like contextlib helpers
     printf whatever ``printLevel`` says: casadi/casadi#3522). Costs a few microseconds."""
 
     _libc = None
+    _devnull = -1  # one descriptor of os.devnull, opened on first use and kept
 
     def __enter__(self):
         import ctypes
@@ -65,10 +66,10 @@ class quiet_stdout:  # noqa: N801 - used like contextlib helpers
 
         if quiet_stdout._libc is None:
             quiet_stdout._libc = ctypes.CDLL(None)
+            quiet_stdout._devnull = os.open(os.devnull, os.O_WRONLY)
         sys.stdout.flush()
         self._saved = os.dup(1)
-        self._null = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(self._null, 1)
+        os.dup2(quiet_stdout._devnull, 1)
         return self
 
     def __exit__(self, *exc):
@@ -77,7 +78,6 @@ class quiet_stdout:  # noqa: N801 - used like contextlib helpers
         quiet_stdout._libc.fflush(None)
         os.dup2(self._saved, 1)
         os.close(self._saved)
-        os.close(self._null)
         return False
 
 #: distance (m) at which unused slots are parked; their rows are then inactive.

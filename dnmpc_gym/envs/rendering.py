@@ -65,6 +65,10 @@ def backend_is_interactive() -> bool:
     return backend not in non_interactive and backend not in _NON_INTERACTIVE
 
 
+#: above this many agents (obstacles) the renderer leaves out sensing discs (obstacle labels).
+SWARM_SIZE = 20
+
+
 class _FastText:
     """Status text pasted into finished frames, rendered with FreeType directly.
 
@@ -215,15 +219,22 @@ class Renderer:
         # Static artists (part of the background).
         wc = cs.workspace_centre[:2]
         ax.add_patch(Circle(wc, cs.workspace_radius, facecolor="#f7f7f2", edgecolor="0.25", lw=1.5, zorder=0))
+        # A swarm stays readable: above SWARM_SIZE agents no sensing discs, thinner lines and
+        # smaller goal marks; above SWARM_SIZE obstacles no obstacle labels.
+        dense = N > SWARM_SIZE
+        label_obstacles = len(cs.obstacle_radii) <= SWARM_SIZE
         for k, (c, r) in enumerate(zip(cs.obstacle_centres, cs.obstacle_radii, strict=True)):
             ax.add_patch(Circle(c[:2], r, facecolor="0.55", edgecolor="0.3", lw=1.0, zorder=1))
-            ax.text(c[0], c[1], f"O{k}", ha="center", va="center", fontsize=7, color="white", zorder=1.1)
+            if label_obstacles:
+                ax.text(c[0], c[1], f"O{k}", ha="center", va="center", fontsize=7, color="white", zorder=1.1)
         goals = scenario.goal_positions()[:, :2]
         for i in range(N):
             ax.add_patch(
-                Circle(goals[i], cs.radii[i], fill=False, ls="--", lw=0.8, edgecolor=self.colours[i], zorder=2)
+                Circle(goals[i], cs.radii[i], fill=False, ls="--", lw=0.4 if dense else 0.8,
+                       edgecolor=self.colours[i], zorder=2)
             )
-        ax.scatter(goals[:, 0], goals[:, 1], marker="x", s=25, c=self.colours, zorder=2, linewidths=1.2)
+        ax.scatter(goals[:, 0], goals[:, 1], marker="x", s=8 if dense else 25, c=self.colours, zorder=2,
+                   linewidths=0.8 if dense else 1.2)
 
         # Moving artists (animated: left out of the background, drawn per frame).
         zeros = np.zeros((N, 2))
@@ -232,13 +243,15 @@ class Renderer:
             offset_transform=ax.transData, facecolors=self._alpha(0.05), edgecolors=self._alpha(0.3),
             linewidths=0.6, zorder=3, animated=True,
         )
+        self._sensing.set_visible(not dense)
         self._trails = [
             Line2D([], [], color=self.colours[i], lw=1.0, alpha=0.7, zorder=4, animated=True) for i in range(N)
         ]
         pairs = set()
+        index = {a: k for k, a in enumerate(scenario.agent_names)}
         for i, a in enumerate(scenario.agent_names):
             for b in scenario.neighbour_sets[a]:
-                j = scenario.agent_names.index(b)
+                j = index[b]
                 pairs.add((min(i, j), max(i, j)))
         self._pairs = np.array(sorted(pairs), dtype=int).reshape(-1, 2)
         # colour scale of a link: from the pair's keep-out bound to the nearer of its keep-in bounds
@@ -249,7 +262,7 @@ class Renderer:
         self._links = LineCollection([], linewidths=1.6, zorder=5, animated=True)
         self._bodies = EllipseCollection(
             2 * cs.radii, 2 * cs.radii, np.zeros(N), units="xy", offsets=zeros, offset_transform=ax.transData,
-            facecolors=self._alpha(0.85), edgecolors="k", linewidths=0.8, zorder=6, animated=True,
+            facecolors=self._alpha(0.85), edgecolors="k", linewidths=0.4 if dense else 0.8, zorder=6, animated=True,
         )
         self._headings = LineCollection([], colors="k", linewidths=1.6, zorder=7, animated=True)
         self._heads = PolyCollection([], facecolors="k", edgecolors="none", zorder=7, animated=True)
