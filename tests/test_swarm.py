@@ -96,6 +96,10 @@ def test_neighbourhood_matches_all_pairs(n, seed, d):
         np.testing.assert_array_equal(got, expect)
         np.testing.assert_array_equal(gn, mask[i, expect])
         assert nb.n_unseen(i) == n - 1 - seen.sum()
+        by = (dist[:, i] < ranges) | mask[:, i]
+        by[i] = False
+        np.testing.assert_array_equal(nb.seen_by(i), np.flatnonzero(by))
+        assert nb.n_unseen_by(i) == n - 1 - by.sum()
 
 
 # -- the colouring ---------------------------------------------------------------------------

@@ -70,6 +70,25 @@ class Neighbourhood:
         """How many other agents agent i does not see."""
         return self.n_agents - 1 - len(self.seen(i)[0])
 
+    def seen_by(self, i: int) -> np.ndarray:
+        """The agents that see agent i (i in their range, or i one of their neighbours), increasing."""
+        if "_reverse" not in self.__dict__:
+            rev: list[list[int]] = [[] for _ in range(self.n_agents)]
+            for j, nbrs in enumerate(self.neighbours):
+                for k in np.asarray(nbrs).tolist():
+                    rev[k].append(j)
+            self._reverse = [np.array(r, dtype=np.intp) for r in rev]
+            self._d_max = float(self.sensing_ranges.max()) if self.n_agents else 0.0
+        p = self.positions
+        ball = np.asarray(self._tree.query_ball_point(p[i], r=self._d_max), dtype=np.intp)
+        dist = np.sqrt(np.sum((p[ball] - p[i]) ** 2, axis=1))
+        see = ball[(dist < self.sensing_ranges[ball]) & (ball != i)]
+        return np.union1d(see, self._reverse[i])
+
+    def n_unseen_by(self, i: int) -> int:
+        """How many other agents do not see agent i."""
+        return self.n_agents - 1 - len(self.seen_by(i))
+
     def pairs_within(self, r: float) -> np.ndarray:
         """``(E, 2)`` index pairs ``i < j`` closer than or at ``r`` metres."""
         return self._tree.query_pairs(r, output_type="ndarray")
