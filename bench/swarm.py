@@ -27,6 +27,7 @@ import numpy as np
 from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.controllers import DNMPC, SafetyFilter
 from dnmpc_gym.envs import navigation_v0
+from dnmpc_gym.envs.pair_check import all_pairs_agent_clearances, swept_agent_clearances
 
 
 def _final_errors(sc, ctrl, state) -> np.ndarray:
@@ -144,6 +145,24 @@ def main() -> None:
     for N in (100, 500):
         ms = time_env(navigation_v0.parallel_env(scenario=swarms.formation_swap(N, seed=0), terminate_on=None), steps)
         print(f"  navigation_v0 formation_swap N={N}: {ms:.2f} ms/step ({ms / mpe:.2f} x mpe2 at N=100)")
+
+    print("\nAgent-pair check of one period (10 sub-steps), k-d tree vs all pairs (same result):")
+    rng = np.random.default_rng(0)
+    for N in (100, 500):
+        sc = swarms.formation_swap(N, seed=0)
+        cs = sc.constraint_set()
+        P = sc.start_positions()[None] + rng.normal(scale=0.05, size=(10, N, 2)).cumsum(axis=0)
+        reps = 20
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            fast = swept_agent_clearances(P, cs.radii)
+        t_fast = (time.perf_counter() - t0) * 1e3 / reps
+        t0 = time.perf_counter()
+        for _ in range(reps):
+            ref = all_pairs_agent_clearances(cs, P)
+        t_ref = (time.perf_counter() - t0) * 1e3 / reps
+        same = all(np.array_equal(a, b) for a, b in zip(fast, ref, strict=True))
+        print(f"  N={N}: k-d tree {t_fast:.2f} ms, all pairs {t_ref:.2f} ms ({t_ref / t_fast:.1f} x), equal: {same}")
 
 
 if __name__ == "__main__":

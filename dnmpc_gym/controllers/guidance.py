@@ -169,6 +169,15 @@ def shortest_path(
     return pts[path[::-1]]
 
 
+def _norm(diff: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(diff, axis=-1)`` for a short last axis, the same floating-point
+    operations (squares summed in order, then the root) without a reduction over it."""
+    sq = diff[..., 0] * diff[..., 0]
+    for k in range(1, diff.shape[-1]):
+        sq += diff[..., k] * diff[..., k]
+    return np.sqrt(sq)
+
+
 def _clear(cand: np.ndarray, others: np.ndarray, need: np.ndarray, step: np.ndarray, stride: int = 10) -> np.ndarray:
     """Whether ``min_t ||cand[d, t] - others[j, t]|| >= need[j]`` for every j, per row d of
     ``cand`` ``(D, T, n)``; ``others`` ``(J, T, n)``.
@@ -178,14 +187,14 @@ def _clear(cand: np.ndarray, others: np.ndarray, need: np.ndarray, step: np.ndar
     (the two speeds times the sample time), so every sample is within ``(stride - 1) step``
     of the coarse gap (a coarse gap that large passes). Only the rest is checked sample by sample.
     """
-    coarse = np.linalg.norm(cand[:, None, ::stride] - others[None, :, ::stride], axis=-1).min(axis=2)  # (D, J)
+    coarse = _norm(cand[:, None, ::stride] - others[None, :, ::stride]).min(axis=2)  # (D, J)
     ok = coarse >= need[None]
     rows = ok.all(axis=1)
     unsure = ok & (coarse - (stride - 1) * step[None] < need[None]) & rows[:, None]
     for j in np.flatnonzero(unsure.any(axis=0)):
         d = np.flatnonzero(unsure[:, j] & rows)
         if len(d):
-            rows[d] &= np.linalg.norm(cand[d] - others[j][None], axis=-1).min(axis=1) >= need[j]
+            rows[d] &= _norm(cand[d] - others[j][None]).min(axis=1) >= need[j]
     return rows
 
 
@@ -334,14 +343,15 @@ class Guidance:
                     step = (self.speeds[i] + self.speeds[placed]) * dt
                     # the shortest clear delay: no delay alone first, then chunks of 16
                     for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
-                        ok = _clear(base[i][idx[lo:hi]], others, need[i, placed], step)
+                        cand = base[i][None] if lo == 0 else base[i][idx[lo:hi]]  # idx[0] is 0..T-1
+                        ok = _clear(cand, others, need[i, placed], step)
                         if ok.any():
                             k = lo + int(np.argmax(ok))
                             break
                 delays[i] = k * cfg.delay_step
                 traj[i] = base[i][idx[k]]
             P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
-            dist = np.linalg.norm(P[:, ii] - P[:, jj], axis=-1)  # (T, E): the neighbour pairs only
+            dist = _norm(P[:, ii] - P[:, jj])  # (T, E): the neighbour pairs only
             slack = clearance_from_distance(
                 Spec.NEIGHBOURS, dist, cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][ii]
             )
