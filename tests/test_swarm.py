@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.constraints import SAFETY_SPECS, ConstraintSet
-from dnmpc_gym.controllers import DNMPC
+from dnmpc_gym.controllers import DNMPC, SafetyFilter
 from dnmpc_gym.controllers.colouring import constraint_edges, greedy_colouring, is_proper
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
 from dnmpc_gym.envs import navigation_v0
@@ -216,3 +216,24 @@ def test_random_scenarios_keep_their_formation_rule_at_200():
     dist = np.linalg.norm(s[:, None] - s[None], axis=-1)[np.triu_indices(200, 1)]
     assert dist.min() >= 2 * 0.4 + 0.3
     assert not np.any((dist > 0.75 * 2.5) & (dist < 2.5 + 0.3))
+
+
+def test_safety_filter_colouring_parallel_equals_sequential_without_violations():
+    sc = scenarios.random(12, 1, seed=4)
+
+    def run(workers):
+        sf = SafetyFilter(sc, scheme="colouring", workers=workers)
+        env = navigation_v0.parallel_env(scenario=sc, terminate_on=None)
+        env.reset(seed=0)
+        sf.reset()
+        rng = np.random.default_rng(0)
+        out = []
+        for _ in range(15):
+            acts = sf.filter(env.state(), env.t, {a: rng.uniform(-1, 1, 2) * 5 for a in env.agents})
+            out.append(np.concatenate([acts[a] for a in sc.agent_names]))
+            env.step(acts)
+        return np.array(out), sum(env.episode_violations.values())
+
+    (a, va), (b, vb) = run(1), run(2)
+    np.testing.assert_array_equal(a, b)
+    assert va == vb == 0

@@ -251,6 +251,7 @@ class _Coordinator:
         #: seconds spent building slot classes first needed after construction (see stats())
         self.lazy_build_s = 0.0
         self._pool: ThreadPoolExecutor | None = None
+        self._workers = int(getattr(cfg, "workers", None) or os.cpu_count() or 1)
         self.w_norm = np.array(
             [self.disturbance.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in sc.agents]
         )
@@ -454,7 +455,7 @@ class _Coordinator:
             jobs.append((i, p, u_prop))
         self.slot_overflows = overflows
         if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=self.config.workers or os.cpu_count() or 1)
+            self._pool = ThreadPoolExecutor(max_workers=self._workers or os.cpu_count() or 1)
         quiet = [self.ocps[i].quiet for i, _, _ in jobs]
         with quiet_stdout():  # once for the batch: redirecting fd 1 is not thread-safe
             for i, _, _ in jobs:
@@ -521,7 +522,7 @@ class _Coordinator:
                             self._prev_inputs[i] = saved[1][i]
                 # a group's agents plan against the plans published before the group
                 source = published if len(todo) == 1 else list(published)
-                if len(todo) > 1 and (self.config.workers or os.cpu_count() or 1) > 1:
+                if len(todo) > 1 and self._workers > 1:
                     self._presolve(np.array(todo), states, positions, t, source, proposed)
                 for i in todo:
                     u_prop = None if proposed is None else proposed[agents[i].name]

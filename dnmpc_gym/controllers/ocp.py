@@ -39,6 +39,7 @@ filter of :mod:`dnmpc_gym.controllers.safety_filter`).
 
 from __future__ import annotations
 
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -79,6 +80,10 @@ class quiet_stdout:  # noqa: N801 - used like contextlib helpers
         os.dup2(self._saved, 1)
         os.close(self._saved)
         return False
+
+#: held while a shared solver hands out a memory or is rebuilt (the coordinators may solve
+#: agents of one structure in parallel threads)
+_SHARED_LOCK = threading.Lock()
 
 #: distance (m) at which unused slots are parked; their rows are then inactive.
 FAR = 1.0e3
@@ -397,8 +402,8 @@ class AgentOCP:
                     "lam_g0": np.zeros(self.n_g)}
         self._out = {"x": np.zeros(nw), "f": np.zeros(1), "g": np.zeros(self.n_g), "lam_x": np.zeros(nw),
                      "lam_g": np.zeros(self.n_g), "lam_p": np.zeros(self.n_p)}
-        self._bound_solver = self.structure.solver
-        with quiet_stdout():  # a new solver memory: qpOASES prints its banner again
+        with _SHARED_LOCK, quiet_stdout():  # a new solver memory: qpOASES prints its banner again
+            self._bound_solver = self.structure.solver
             self._buf, self._ev = self._bound_solver.buffer()
         for k, name in enumerate(self.solver.name_in()):
             self._buf.set_arg(k, memoryview(self._in[name]))
@@ -452,7 +457,7 @@ class AgentOCP:
         self._lam = None
         st = self.structure
         if sum(r[2] is st.solver for r in retired) >= self.MAX_RETIRED:
-            with quiet_stdout():
+            with _SHARED_LOCK, quiet_stdout():
                 st.solver = ca.nlpsol(st.solver.name(), st.plugin, st.solver.oracle(), st.opts)
         # a buffer keeps its solver alive; only memories of the current solver must stay checked out
         retired[:] = [r for r in retired if r[2] is st.solver]

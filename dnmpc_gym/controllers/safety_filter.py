@@ -118,7 +118,7 @@ class SafetyFilterConfig:
     Args:
         horizon, tightening, disturbance, scheme, solver, points_first,
             points_later, slots, unseen_guard, allow_empty_tightened_set,
-            max_iter, solver_options: as :class:`DNMPCConfig`.
+            max_iter, solver_options, workers, share_solvers: as :class:`DNMPCConfig`.
         filter_regularisation: weight of ``sum_{k>=1} ||u_k||^2`` in the cost.
         intervention_tol: ``intervened`` when ``||applied - proposed||`` exceeds
             ``intervention_tol * u~`` (relative to the agent's input bound).
@@ -145,6 +145,8 @@ class SafetyFilterConfig:
     allow_empty_tightened_set: bool = False
     max_iter: int = DNMPCConfig.max_iter
     solver_options: dict[str, Any] = field(default_factory=dict)
+    workers: int | None = None
+    share_solvers: bool = True
     filter_regularisation: float = 1e-3
     intervention_tol: float = 1e-4
     pass_through: bool = True
