@@ -178,19 +178,25 @@ def _norm(diff: np.ndarray) -> np.ndarray:
     return np.sqrt(sq)
 
 
-def _clear(cand: np.ndarray, others: np.ndarray, need: np.ndarray, step: np.ndarray, stride: int = 10) -> np.ndarray:
-    """Whether ``min_t ||cand[d, t] - others[j, t]|| >= need[j]`` for every j, per row d of
-    ``cand`` ``(D, T, n)``; ``others`` ``(J, T, n)``.
+#: every how many samples the schedule's coarse gap check looks first
+_STRIDE = 10
 
-    Coarse first: the samples ``t = 0, stride, 2 stride, ...`` are a subset (a gap below
-    ``need`` there fails), and the distance to j moves at most ``step[j]`` metres per sample
-    (the two speeds times the sample time), so every sample is within ``(stride - 1) step``
-    of the coarse gap (a coarse gap that large passes). Only the rest is checked sample by sample.
+
+def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need: np.ndarray,
+           step: np.ndarray) -> np.ndarray:
+    """Whether ``min_t ||cand[d, t] - others[j][t]|| >= need[j]`` for every j, per row d of
+    ``cand`` ``(D, T, n)``; ``others[j]`` ``(T, n)``, ``coarse`` their samples
+    ``0, _STRIDE, 2 _STRIDE, ...`` stacked ``(J, T', n)``.
+
+    Coarse first: those samples are a subset (a gap below ``need`` there fails), and the
+    distance to j moves at most ``step[j]`` metres per sample (the two speeds times the
+    sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
+    coarse gap that large passes). Only the rest is checked sample by sample.
     """
-    coarse = _norm(cand[:, None, ::stride] - others[None, :, ::stride]).min(axis=2)  # (D, J)
-    ok = coarse >= need[None]
+    gap = _norm(cand[:, None, ::_STRIDE] - coarse[None]).min(axis=2)  # (D, J)
+    ok = gap >= need[None]
     rows = ok.all(axis=1)
-    unsure = ok & (coarse - (stride - 1) * step[None] < need[None]) & rows[:, None]
+    unsure = ok & (gap - (_STRIDE - 1) * step[None] < need[None]) & rows[:, None]
     for j in np.flatnonzero(unsure.any(axis=0)):
         d = np.flatnonzero(unsure[:, j] & rows)
         if len(d):
@@ -335,21 +341,24 @@ class Guidance:
         for order in orders:
             delays = np.zeros(N)
             traj: dict[int, np.ndarray] = {}
+            coarse_traj: dict[int, np.ndarray] = {}
             for i in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
                 placed = [j for j in close[i] if j in traj]
                 if placed:
-                    others = np.stack([traj[j] for j in placed])  # (J, T, n)
+                    others = [traj[j] for j in placed]
+                    coarse = np.stack([coarse_traj[j] for j in placed])  # (J, T / stride, n)
                     step = (self.speeds[i] + self.speeds[placed]) * dt
                     # the shortest clear delay: no delay alone first, then chunks of 16
                     for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
                         cand = base[i][None] if lo == 0 else base[i][idx[lo:hi]]  # idx[0] is 0..T-1
-                        ok = _clear(cand, others, need[i, placed], step)
+                        ok = _clear(cand, others, coarse, need[i, placed], step)
                         if ok.any():
                             k = lo + int(np.argmax(ok))
                             break
                 delays[i] = k * cfg.delay_step
                 traj[i] = base[i][idx[k]]
+                coarse_traj[i] = traj[i][::_STRIDE]
             P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
             dist = _norm(P[:, ii] - P[:, jj])  # (T, E): the neighbour pairs only
             slack = clearance_from_distance(
