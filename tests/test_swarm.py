@@ -54,6 +54,7 @@ def test_agents_of_one_structure_share_one_compiled_solver():
         by_class.setdefault(S, set()).add(id(ocp.solver))
         assert ocp.slots == S
     assert all(len(ids) == 1 for ids in by_class.values())
+    assert ctrl.n_structures <= len(ctrl.slot_classes)  # per structure and class, not per agent
     assert len({id(o._in["p"]) if "_in" in o.__dict__ else id(o) for o in ctrl.ocps}) == sc.n_agents
 
 
