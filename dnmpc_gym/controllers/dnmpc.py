@@ -16,14 +16,18 @@ Usage::
     print(ctrl.stats())
 
 Per agent and sampling time, in the round-robin order of the scenario (paper
-Fig. 3) or concurrently:
+Fig. 3), in the order of a colouring of the constraint graph (one colour
+solved in parallel threads; the same guarantee, see
+:mod:`~dnmpc_gym.controllers.colouring`) or concurrently (no guarantee):
 
 1. **Information** (Assumption 4): the agent sees the agents in its sensing
    range R_i(t_k) and its neighbours N_i (measured positions from the state
    vector), and their latest *published* plans: agents earlier in the round
    have published for t_k, later ones still hold the plan of t_{k-1}, shifted
    and corrected by the measured offset. The nearest ``slots`` of them enter
-   the FHOCP, neighbours first.
+   the FHOCP, neighbours first (by default every agent that can be in range:
+   FHOCPs of slot classes 4, 8, 16, ... shared by all agents, see
+   :class:`DNMPCConfig`). Who sees whom comes from one k-d tree per period.
 2. **FHOCP** (:class:`~dnmpc_gym.controllers.ocp.AgentOCP`): the paper's cost
    with the reference from :mod:`~dnmpc_gym.controllers.guidance` (the goal
    itself once the reference has arrived, or always with ``guidance=False``),
