@@ -238,3 +238,21 @@ def test_safety_filter_colouring_parallel_equals_sequential_without_violations()
     (a, va), (b, vb) = run(1), run(2)
     np.testing.assert_array_equal(a, b)
     assert va == vb == 0
+
+
+def test_retired_memories_of_a_shared_solver_are_bounded(monkeypatch):
+    """Every reset retires each agent's solver memory; over a swarm that must not pile up."""
+    from dnmpc_gym.controllers.ocp import AgentOCP
+
+    monkeypatch.setattr(AgentOCP, "MAX_RETIRED_SHARED", 5)
+    sc = scenarios.random(6, 1, seed=8)
+    ctrl = DNMPC(sc)
+    first = _closed_loop_actions(sc, ctrl, 3)
+    solver = ctrl.ocps[0].solver
+    for _ in range(4):
+        _closed_loop_actions(sc, ctrl, 1)
+    st = ctrl.ocps[0].structure
+    assert st.solver is not solver  # rebuilt
+    alive = sum(r[2] is st.solver for o in ctrl._ocp_table.values() for r in o._retired)
+    assert alive <= 5 and st.n_retired <= 5
+    np.testing.assert_array_equal(_closed_loop_actions(sc, ctrl, 3), first)  # fresh memories, same episode

@@ -117,6 +117,8 @@ class FHOCPStructure:
     n_p: int
     n_slack: int
     build_s: float
+    #: retired memories of the current solver, over all agents sharing it (see AgentOCP.reset_memory)
+    n_retired: int = 0
 
 
 def structure_key(scenario: Scenario, index: int, **options: Any) -> tuple:
@@ -429,8 +431,12 @@ class AgentOCP:
         """The compiled solver (shared by the agents of this structure)."""
         return self.structure.solver
 
-    #: retired solver memories kept before the solver is rebuilt (about 0.1 MB each).
+    #: retired solver memories of one agent kept before the solver is rebuilt (0.1 to 0.6 MB each,
+    #: 4 to 51 slots).
     MAX_RETIRED = 32
+    #: retired memories of all the agents of a structure kept before it is rebuilt: bounds the
+    #: memory of a swarm (500 agents x 32 would be gigabytes).
+    MAX_RETIRED_SHARED = 128
 
     def reset_memory(self) -> None:
         """Make the next solve start from a fresh solver memory.
@@ -444,21 +450,26 @@ class AgentOCP:
         coordinators on ``reset()`` (so an episode does not depend on the
         ones before it). CasADi hands a released memory out again as it is,
         so retired memories are kept alive while their solver hands out new
-        ones; once ``MAX_RETIRED`` of this agent's have piled up, the shared
-        solver is rebuilt from its own NLP (``solver.oracle()``) for every
-        agent of the structure, and memories of replaced solvers (which hand
-        out no more) are let go.
+        ones; once ``MAX_RETIRED`` of this agent's, or ``MAX_RETIRED_SHARED``
+        of all the structure's agents, have piled up, the shared solver is
+        rebuilt from its own NLP (``solver.oracle()``) for every agent of the
+        structure, and memories of replaced solvers (which hand out no more) are
+        let go, each agent's at its next reset.
         """
         retired = self.__dict__.setdefault("_retired", [])
+        st = self.structure
         if "_buf" in self.__dict__:
             retired.append((self._buf, self._ev, self._bound_solver))
+            if self._bound_solver is st.solver:
+                st.n_retired += 1
         for key in ("_in", "_out", "_buf", "_ev", "_tin", "_tout", "_tbuf", "_tev", "_bound_solver"):
             self.__dict__.pop(key, None)
         self._lam = None
-        st = self.structure
-        if sum(r[2] is st.solver for r in retired) >= self.MAX_RETIRED:
+        mine = sum(r[2] is st.solver for r in retired)
+        if mine >= self.MAX_RETIRED or st.n_retired >= self.MAX_RETIRED_SHARED:
             with _SHARED_LOCK, quiet_stdout():
                 st.solver = ca.nlpsol(st.solver.name(), st.plugin, st.solver.oracle(), st.opts)
+                st.n_retired = 0
         # a buffer keeps its solver alive; only memories of the current solver must stay checked out
         retired[:] = [r for r in retired if r[2] is st.solver]
 
