@@ -95,23 +95,75 @@ def _sphere_points(n_dim: int, count: int, rng: np.random.Generator) -> np.ndarr
     return g / np.linalg.norm(g, axis=1, keepdims=True)
 
 
-def _dijkstra(weights: np.ndarray, source: int) -> tuple[np.ndarray, np.ndarray]:
-    """Dense Dijkstra on an ``(n, n)`` matrix of edge lengths (``inf``: no edge).
-    Roadmaps here have at most a few hundred nodes, so O(n^2) numpy is enough."""
-    n = len(weights)
+#: upper bound on the elements of one temporary array (segments x obstacles) in the roadmap search
+_CHUNK = 1 << 16
+
+
+def _points_clear(pts: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
+    """``(K,)`` True where a point is outside every ball (in chunks: memory ``O(K + L)``)."""
+    out = np.ones(len(pts), dtype=bool)
+    if len(radii) == 0:
+        return out
+    step = max(1, _CHUNK // len(radii))
+    for k in range(0, len(pts), step):
+        d = np.linalg.norm(pts[k : k + step, None] - centres[None], axis=-1)
+        out[k : k + step] = ~(d < radii[None]).any(axis=1)
+    return out
+
+
+def _roadmap_search(
+    pts: np.ndarray, centres: np.ndarray, radii: np.ndarray, source: int, target: int,
+    a_star: bool = False, bound: float = np.inf,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Shortest paths from ``source`` on the visibility graph of ``pts`` (an edge where the
+    straight segment avoids every ball), with edges checked lazily: only those that would
+    improve a tentative distance, against the obstacles nearest the popped node first,
+    dropping segments as soon as one blocks them. Memory ``O(n + L)`` plus bounded chunks
+    (the dense graph was ``O(n^2 L)``: 537 GiB at 500 obstacles). Stops when ``target`` is
+    settled and skips every edge after which even the straight line to the target exceeds
+    ``bound`` or the target's tentative distance (it cannot lie on a shortest path).
+
+    ``a_star`` pops by distance plus the straight line to the target (fewer pops, the same
+    length); without it the pops are Dijkstra's, in the order of a dense Dijkstra on the
+    same graph, with the same edge lengths, so the path is the dense search's.
+    """
+    n = len(pts)
     dist = np.full(n, np.inf)
     pred = np.full(n, -1)
     done = np.zeros(n, dtype=bool)
     dist[source] = 0.0
+    to_target = np.linalg.norm(pts - pts[target], axis=1)  # straight-line lower bound to the target
+    key_offset = to_target if a_star else np.zeros(n)
     for _ in range(n):
-        u = int(np.argmin(np.where(done, np.inf, dist)))
+        u = int(np.argmin(np.where(done, np.inf, dist + key_offset)))
         if not np.isfinite(dist[u]):
             break
         done[u] = True
-        cand = dist[u] + weights[u]
-        better = (cand < dist) & ~done
-        dist[better] = cand[better]
-        pred[better] = u
+        if u == target:
+            break
+        cand = np.flatnonzero(~done)
+        lo, hi = np.minimum(cand, u), np.maximum(cand, u)
+        length = np.linalg.norm(pts[lo] - pts[hi], axis=1)  # as the dense graph: from the lower index
+        better = dist[u] + length < dist[cand]
+        limit = min(bound, dist[target])
+        if np.isfinite(limit):  # no path through v can beat it
+            better &= dist[u] + length + to_target[cand] <= limit * (1 + 1e-12)
+        cand, lo, hi, length = cand[better], lo[better], hi[better], length[better]
+        if len(cand) and len(radii):
+            gap = np.linalg.norm(centres - pts[u], axis=1) - radii  # obstacles nearest u block most
+            order = np.argsort(gap)
+            order = order[gap[order] < length.max() + 1e-9]  # farther than every segment is long: cannot block
+            clear = np.ones(len(cand), dtype=bool)
+            step = max(1, _CHUNK // max(len(cand), 1))
+            for k in range(0, len(order), step):
+                alive = np.flatnonzero(clear)
+                if not len(alive):
+                    break
+                block = order[k : k + step]
+                clear[alive] = _segment_clear(pts[lo[alive]], pts[hi[alive]], centres[block], radii[block])
+            cand, length = cand[clear], length[clear]
+        dist[cand] = dist[u] + length
+        pred[cand] = u
     return dist, pred
 
 
@@ -128,10 +180,12 @@ def shortest_path(
 ) -> np.ndarray:
     """Waypoints ``(K, n)`` of a short collision-free polyline from ``start`` to ``goal``.
 
-    ``obstacle_radii`` are the already inflated radii (``r_i + r_O``) and
-    ``workspace_radius`` the already deflated one (``r_D - r_i``); the path keeps
-    ``clearance / 2`` more from obstacles than the roadmap points' ``clearance``.
-    Falls back to the straight segment when no roadmap path exists.
+    ``obstacle_radii`` are the already inflated radii (``r_i + r_O``, the
+    agent's obstacle bounds) and ``workspace_radius`` the already deflated one
+    (``r_D - r_i``); the path keeps ``clearance / 2`` more from obstacles than
+    the roadmap points' ``clearance``. Falls back to the straight segment when
+    no roadmap path exists. Memory grows linearly with the number of obstacles
+    (about 24 roadmap points each; see :func:`_roadmap_search`).
     """
     rng = rng or np.random.default_rng(0)
     start = np.asarray(start, float)
@@ -148,21 +202,17 @@ def shortest_path(
         pts.extend(ring)
     pts = np.array(pts)
     inside_ws = np.linalg.norm(pts - workspace_centre, axis=1) < workspace_radius - clearance / 2
-    inside_obs = (np.linalg.norm(pts[:, None] - centres[None], axis=-1) < radii[None] + clearance / 2).any(axis=1) \
-        if len(radii) else np.zeros(len(pts), bool)
-    ok = inside_ws & ~inside_obs
+    ok = inside_ws & _points_clear(pts, centres, radii + clearance / 2)
     ok[:2] = True
     pts = pts[ok]
-    n = len(pts)
-    ii, jj = np.triu_indices(n, 1)
-    clear = _segment_clear(pts[ii], pts[jj], centres, radii + clearance / 2)
     # Segments must stay inside the workspace ball: it is convex, so the endpoints suffice.
-    ii, jj = ii[clear], jj[clear]
-    weights = np.full((n, n), np.inf)
-    weights[ii, jj] = weights[jj, ii] = np.linalg.norm(pts[ii] - pts[jj], axis=1)
-    dist, pred = _dijkstra(weights, 0)
-    if not np.isfinite(dist[1]):
+    inflated = radii + clearance / 2
+    # A* finds the shortest length fast; Dijkstra within that length then picks the path the
+    # dense search would (the same among equally short ones).
+    length = _roadmap_search(pts, centres, inflated, 0, 1, a_star=True)[0][1]
+    if not np.isfinite(length):
         return np.stack([start, goal])
+    dist, pred = _roadmap_search(pts, centres, inflated, 0, 1, bound=length)
     path = [1]
     while path[-1] != 0:
         path.append(pred[path[-1]])
