@@ -20,12 +20,9 @@ calls :meth:`Disturbance.bind` with the scenario once, before sampling
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
-
-if TYPE_CHECKING:  # pragma: no cover
-    from dnmpc_gym.scenario import Scenario
 
 __all__ = [
     "Disturbance",
@@ -59,7 +56,7 @@ class Disturbance:
         """Largest ``||w_i||`` this model produces for an agent with bound ``w_tilde``."""
         return float(w_tilde)
 
-    def bind(self, scenario: Scenario) -> None:
+    def bind(self, scenario: Any) -> None:
         """Called once by the simulator with the scenario before any sample (a no-op by default).
 
         Models that need the geometry (obstacles, workspace, neighbour sets,
@@ -264,7 +261,7 @@ class Adversarial(Disturbance):
         self._geometry: dict[str, Any] | None = None
         self._cache: dict[int, tuple[Any, dict[str, Any]]] = {}
 
-    def bind(self, scenario: Scenario) -> None:
+    def bind(self, scenario: Any) -> None:
         hit = self._cache.get(id(scenario))
         if hit is not None and hit[0] is scenario:
             self._geometry = hit[1]
@@ -279,7 +276,7 @@ class Adversarial(Disturbance):
         state["_cache"] = {}
         return state
 
-    def _bind(self, scenario: Scenario) -> None:
+    def _bind(self, scenario: Any) -> None:
         cs = scenario.constraint_set()
         dyn = scenario.dynamics
         if len({repr(d.to_dict()) for d in dyn}) != 1:

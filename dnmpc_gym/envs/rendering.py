@@ -28,16 +28,13 @@ come from a private Agg canvas; ``human`` mode opens a pyplot window only when
 the current backend is interactive and is a silent no-op otherwise (e.g. on a
 headless machine, where matplotlib picks Agg).
 
-Videos: :func:`save_video` writes GIF (Pillow, through imageio) or MP4
-(needs ``imageio-ffmpeg`` or ``av``); :func:`record_episode` runs and records
-one episode.
+Videos (:func:`save_video`, :func:`record_episode`) live in
+:mod:`dnmpc_gym.envs.video` and are re-exported here.
 """
 
 from __future__ import annotations
 
-from collections import OrderedDict
-from collections.abc import Callable, Iterable, Mapping
-from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 import matplotlib
@@ -48,85 +45,15 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Circle, FancyArrow
 
+from dnmpc_gym.envs._raster import FastText as _FastText
+from dnmpc_gym.envs._raster import agent_colours as _agent_colours
+from dnmpc_gym.envs._raster import backend_is_interactive
+from dnmpc_gym.envs.video import record_episode, save_video
+
 __all__ = ["Renderer", "save_video", "record_episode", "backend_is_interactive"]
-
-_NON_INTERACTIVE = {"agg", "cairo", "pdf", "pgf", "ps", "svg", "template", "module://matplotlib_inline.backend_inline"}
-
-
-def backend_is_interactive() -> bool:
-    """Whether matplotlib's current backend can open a window."""
-    try:
-        from matplotlib.backends import BackendFilter, backend_registry
-
-        non_interactive = set(backend_registry.list_builtin(BackendFilter.NON_INTERACTIVE))
-    except ImportError:  # matplotlib < 3.9
-        non_interactive = set(_NON_INTERACTIVE)
-    backend = str(matplotlib.get_backend()).lower()
-    return backend not in non_interactive and backend not in _NON_INTERACTIVE
-
 
 #: above this many agents (obstacles) the renderer leaves out sensing discs (obstacle labels).
 SWARM_SIZE = 20
-
-
-class _FastText:
-    """Status text pasted into finished frames, rendered with FreeType directly.
-
-    Matplotlib's Text artist costs about 2-3 ms per short line per frame; one
-    FreeType call costs about 0.4 ms and repeated strings come from a cache.
-    Used for the status lines of ``rgb_array`` frames only; if FreeType is not
-    usable the renderer falls back to Text artists.
-    """
-
-    def __init__(self, size: float = 8.0, dpi: float = 100.0) -> None:
-        from matplotlib import font_manager, ft2font
-
-        path = font_manager.findfont(font_manager.FontProperties(size=size))
-        self.font = ft2font.FT2Font(path)  # a private instance: matplotlib's own is shared
-        self.size, self.dpi = float(size), float(dpi)
-        self.cache: OrderedDict[str, np.ndarray] = OrderedDict()
-        self.mask("t = 0.00 s")  # fail now, not while drawing, if FreeType is unusable
-
-    def mask(self, line: str) -> np.ndarray:
-        """``(h, w)`` float coverage in [0, 1] of one line of text."""
-        hit = self.cache.get(line)
-        if hit is not None:
-            self.cache.move_to_end(line)
-            return hit
-        font = self.font
-        font.set_size(self.size, self.dpi)
-        font.set_text(line, 0.0)
-        font.draw_glyphs_to_bitmap(antialiased=True)
-        m = np.asarray(font.get_image(), dtype=float) / 255.0
-        self.cache[line] = m
-        if len(self.cache) > 512:
-            self.cache.popitem(last=False)
-        return m
-
-    def paste(self, frame: np.ndarray, text: str, x: int, y: int, colour: Any, align: str = "left") -> None:
-        """Blend ``text`` into ``frame`` (in place), top edge at row ``y``, left (or right) edge at ``x``."""
-        rgb = np.asarray(matplotlib.colors.to_rgb(colour)) * 255.0
-        H, W = frame.shape[:2]
-        line_h = int(round(self.size * self.dpi / 72.0 * 1.3))
-        for k, line in enumerate(text.split("\n")):
-            if not line:
-                continue
-            m = self.mask(line)
-            h, w = m.shape
-            x0 = x - w if align == "right" else x
-            y0 = y + k * line_h
-            xa, ya = max(x0, 0), max(y0, 0)
-            xb, yb = min(x0 + w, W), min(y0 + h, H)
-            if xb <= xa or yb <= ya:
-                continue
-            a = m[ya - y0 : yb - y0, xa - x0 : xb - x0, None]
-            region = frame[ya:yb, xa:xb]
-            region[...] = (region * (1.0 - a) + rgb * a + 0.5).astype(np.uint8)
-
-
-def _agent_colours(n: int) -> np.ndarray:
-    cmap = matplotlib.colormaps["tab10"]
-    return np.array([cmap(k % 10) for k in range(n)])
 
 
 class Renderer:
@@ -520,115 +447,3 @@ class Renderer:
             plt.close(self.fig)
         self.fig = None
         self._background = None
-
-
-# -- videos ---------------------------------------------------------------
-def save_video(frames: Iterable[np.ndarray], path: str | Path, fps: float = 10) -> Path:
-    """Write frames ``(H, W, 3)`` uint8 as a GIF or an MP4, chosen by ``path``'s extension.
-
-    GIF needs imageio (``pip install dnmpc-gym[video]``); MP4 also needs
-    ``imageio-ffmpeg`` (or PyAV). Returns the path written.
-    """
-    path = Path(path)
-    ext = path.suffix.lower()
-    if ext not in (".gif", ".mp4"):
-        raise ValueError(f"save_video writes .gif or .mp4, got {path.name!r}")
-    frames = [np.asarray(f) for f in frames]
-    if not frames:
-        raise ValueError("save_video needs at least one frame")
-    shape = frames[0].shape
-    for k, f in enumerate(frames):
-        if f.shape != shape or f.ndim != 3 or f.shape[2] != 3:
-            raise ValueError(f"frame {k} has shape {f.shape}; every frame must be (H, W, 3) like frame 0 {shape}")
-        if f.dtype != np.uint8:
-            raise ValueError(f"frame {k} has dtype {f.dtype}, expected uint8")
-    if fps <= 0:
-        raise ValueError(f"fps must be positive, got {fps}")
-    try:
-        import imageio.v3 as iio
-    except ImportError as exc:  # pragma: no cover - imageio is in the test and video extras
-        raise ImportError("save_video needs imageio: pip install 'dnmpc-gym[video]'") from exc
-    path.parent.mkdir(parents=True, exist_ok=True)
-    stack = np.stack(frames)
-    if ext == ".gif":
-        iio.imwrite(path, stack, extension=".gif", duration=1000.0 / fps, loop=0)
-        return path
-    try:
-        import imageio.v2 as iio2
-        import imageio_ffmpeg  # noqa: F401
-
-        iio2.mimwrite(path, stack, fps=fps, codec="libx264", macro_block_size=16)
-        return path
-    except ImportError:
-        pass
-    try:
-        import av  # noqa: F401
-    except ImportError as exc:
-        raise RuntimeError(
-            f"writing {path.name} needs an MP4 encoder: pip install imageio-ffmpeg (or av), "
-            f"or save a .gif instead"
-        ) from exc
-    iio.imwrite(path, stack, plugin="pyav", codec="libx264", fps=fps)
-    return path
-
-
-def record_episode(
-    env: Any,
-    policy_fn: Callable[[dict[str, np.ndarray], Any], dict[str, Any]] | None = None,
-    path: str | Path | None = None,
-    seed: int | None = None,
-    fps: float | None = None,
-    max_steps: int | None = None,
-) -> dict[str, Any]:
-    """Run one episode with ``render_mode="rgb_array"``, collect a frame per step, optionally save it.
-
-    Args:
-        env: a parallel env (or a wrapper of one) created with
-            ``render_mode="rgb_array"``.
-        policy_fn: ``policy_fn(observations, env) -> {agent: action}``;
-            ``None`` samples random actions from the action spaces.
-        path: where to save the video (``.gif`` or ``.mp4``); ``None`` keeps
-            the frames in memory only.
-        seed: passed to ``env.reset``.
-        fps: video frame rate (default the env's ``render_fps``).
-        max_steps: stop after this many steps even if the episode goes on.
-
-    Returns:
-        ``{"frames", "path", "steps", "returns" (per agent), "terminated",
-        "truncated", "infos" (of the last step)}``.
-    """
-    if getattr(env, "render_mode", None) != "rgb_array":
-        raise ValueError(
-            f"record_episode needs an env made with render_mode='rgb_array', got {getattr(env, 'render_mode', None)!r}"
-        )
-    observations, infos = env.reset(seed=seed)
-    frames = [env.render()]
-    returns = dict.fromkeys(env.possible_agents, 0.0)
-    steps = 0
-    terminated = truncated = False
-    while env.agents and (max_steps is None or steps < max_steps):
-        if policy_fn is None:
-            actions = {a: env.action_space(a).sample() for a in env.agents}
-        else:
-            actions = policy_fn(observations, env)
-        observations, rewards, terms, truncs, infos = env.step(actions)
-        for a, r in rewards.items():
-            returns[a] += float(r)
-        steps += 1
-        frames.append(env.render())
-        terminated = any(terms.values())
-        truncated = any(truncs.values())
-    if fps is None:
-        fps = getattr(env, "metadata", {}).get("render_fps", 10)
-    if path is not None:
-        path = save_video(frames, path, fps)
-    return {
-        "frames": frames,
-        "path": path,
-        "steps": steps,
-        "returns": returns,
-        "terminated": terminated,
-        "truncated": truncated,
-        "infos": infos,
-    }
-
