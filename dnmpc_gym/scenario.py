@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import ConstraintSet, Spec, clearance_from_distance
 from dnmpc_gym.disturbances import make_disturbance
@@ -107,6 +108,24 @@ def _spd(value: Any, size: int, what: str) -> np.ndarray:
     mat = mat.copy()
     mat.setflags(write=False)
     return mat
+
+
+def _pairs_closer(
+    pos: np.ndarray, radius: np.ndarray, reach: np.ndarray | None = None, strict: bool = True
+) -> list[list[int]]:
+    """Per agent i, the agents j != i (increasing) with ``||p_i - p_j|| < radius_i + reach_j``
+    (``<=`` when not ``strict``; ``reach`` 0 by default), found with a k-d tree."""
+    reach = np.zeros(len(pos)) if reach is None else reach
+    tree = cKDTree(pos)
+    balls = tree.query_ball_point(pos, r=radius + float(np.max(reach)))
+    out = []
+    for i, ball in enumerate(balls):
+        ball = np.asarray(sorted(ball), dtype=np.intp)
+        d = np.linalg.norm(pos[ball] - pos[i], axis=1)
+        lim = radius[i] + reach[ball]
+        keep = (d < lim) if strict else (d <= lim)
+        out.append([int(j) for j in ball[keep] if j != i])
+    return out
 
 
 @dataclass(frozen=True, eq=False)
@@ -378,12 +397,13 @@ class Scenario:
 
     def _resolve_neighbours(self, given: Mapping[str, Sequence[str]] | None) -> dict[str, tuple[str, ...]]:
         names = self.agent_names
+        index = {name: k for k, name in enumerate(names)}
         pos = self.start_positions()
         out: dict[str, tuple[str, ...]] = {}
         if given is None:
+            within = _pairs_closer(pos, np.array([a.sensing_range for a in self.agents]), strict=True)
             for i, a in enumerate(self.agents):
-                d = np.linalg.norm(pos - pos[i], axis=1)
-                out[a.name] = tuple(names[j] for j in range(len(names)) if j != i and d[j] < a.sensing_range)
+                out[a.name] = tuple(names[j] for j in within[i])
         else:
             unknown = sorted(set(given) - set(names))
             if unknown:
@@ -397,11 +417,11 @@ class Scenario:
                 if repeated:
                     raise ScenarioError(f"{a.name}'s neighbours name {repeated} more than once: {list(neigh)}")
                 for other in neigh:
-                    if other not in names:
+                    if other not in index:
                         raise ScenarioError(f"{a.name}'s neighbour {other!r} is not an agent; agents: {list(names)}")
                     if other == a.name:
                         raise ScenarioError(f"{a.name} cannot be its own neighbour")
-                    j = names.index(other)
+                    j = index[other]
                     dist = float(np.linalg.norm(pos[i] - pos[j]))
                     if dist >= a.sensing_range:
                         raise ScenarioError(
@@ -418,49 +438,69 @@ class Scenario:
         return out
 
     def _validate_geometry(self) -> None:
-        """Def. 1 at the starts and goals, Def. 4 and Assumption 2, all from the constraint set's bounds."""
+        """Def. 1 at the starts and goals, Def. 4 and Assumption 2, all from the constraint set's bounds.
+
+        O(N log N): the agent pairs that can collide are found with a k-d tree, the neighbour
+        pairs are listed; the error raised is the first one the loop "for i: boundary, agents
+        j > i, obstacles" would meet."""
         cs = self.constraint_set()
         agents = self.agents
         b = cs.bounds(0.0)
+        reach = 2.0 * float(cs.radii.max())  # r_i + r_j <= reach
         for which, pos in (("start", self.start_positions()), ("goal", self.goal_positions())):
-            d = cs.distances(pos)
-            bnd = clearance_from_distance(Spec.BOUNDARY, d["boundary"], b[Spec.BOUNDARY])
-            pair = clearance_from_distance(Spec.AGENTS, d["pairs"], b[Spec.AGENTS])
-            obst = clearance_from_distance(Spec.OBSTACLES, d["obstacles"], b[Spec.OBSTACLES])
-            for i, a in enumerate(agents):
-                if bnd[i] <= 0:
-                    raise ScenarioError(
-                        f"{a.name}'s {which} is {d['boundary'][i]:.2f} m from the workspace centre, not less than "
-                        f"r_D - r_i = {b[Spec.BOUNDARY][i]:.2f} m (Def. 1, boundary)"
-                    )
-                for j in range(i + 1, len(agents)):
-                    if pair[i, j] <= 0:
-                        raise ScenarioError(
-                            f"{a.name} and {agents[j].name} {which} {d['pairs'][i, j]:.2f} m apart, not more than "
-                            f"r_i + r_j = {b[Spec.AGENTS][i, j]:.2f} m (Def. 1, agent-agent collision)"
-                        )
-                for k in np.flatnonzero(obst[i] <= 0):
-                    raise ScenarioError(
-                        f"{a.name}'s {which} is {d['obstacles'][i, k]:.2f} m from {cs.obstacle_names[k]}, not more "
-                        f"than r_i + r_O = {b[Spec.OBSTACLES][i, k]:.2f} m (Def. 1, obstacle collision)"
-                    )
-        # Def. 4 item 2: neighbours within range at the goals.
-        goal_pairs = cs.distances(self.goal_positions())["pairs"]
-        neigh = clearance_from_distance(Spec.NEIGHBOURS, goal_pairs, b[Spec.NEIGHBOURS][:, None])
-        for i, j in zip(*np.nonzero(cs.neighbour_mask & (neigh <= 0)), strict=True):
+            bd = np.linalg.norm(pos - cs.workspace_centre, axis=1)
+            bnd = clearance_from_distance(Spec.BOUNDARY, bd, b[Spec.BOUNDARY])
+            od = np.linalg.norm(pos[:, None, :] - cs.obstacle_centres[None], axis=-1)
+            obst = clearance_from_distance(Spec.OBSTACLES, od, b[Spec.OBSTACLES])
+            pi, pj = cKDTree(pos).query_pairs(reach, output_type="ndarray").reshape(-1, 2).T
+            pd = np.linalg.norm(pos[pi] - pos[pj], axis=1)
+            hit = clearance_from_distance(Spec.AGENTS, pd, b[Spec.AGENTS][pi, pj]) <= 0
+            bad = (bnd <= 0) | (obst <= 0).any(axis=1)
+            bad[pi[hit]] = True
+            if not bad.any():
+                continue
+            i = int(np.argmax(bad))
+            a = agents[i]
+            if bnd[i] <= 0:
+                raise ScenarioError(
+                    f"{a.name}'s {which} is {bd[i]:.2f} m from the workspace centre, not less than "
+                    f"r_D - r_i = {b[Spec.BOUNDARY][i]:.2f} m (Def. 1, boundary)"
+                )
+            mine = hit & (pi == i)
+            if mine.any():
+                k = int(np.argmin(np.where(mine, pj, len(agents))))
+                j = int(pj[k])
+                raise ScenarioError(
+                    f"{a.name} and {agents[j].name} {which} {pd[k]:.2f} m apart, not more than "
+                    f"r_i + r_j = {b[Spec.AGENTS][i, j]:.2f} m (Def. 1, agent-agent collision)"
+                )
+            k = int(np.argmax(obst[i] <= 0))
             raise ScenarioError(
-                f"goals of {agents[i].name} and its neighbour {agents[j].name} are {goal_pairs[i, j]:.2f} m apart, "
+                f"{a.name}'s {which} is {od[i, k]:.2f} m from {cs.obstacle_names[k]}, not more "
+                f"than r_i + r_O = {b[Spec.OBSTACLES][i, k]:.2f} m (Def. 1, obstacle collision)"
+            )
+        # Def. 4 item 2: neighbours within range at the goals (the neighbour pairs only).
+        goals = self.goal_positions()
+        ni, nj = np.nonzero(cs.neighbour_mask)
+        gd = np.linalg.norm(goals[ni] - goals[nj], axis=1)
+        neigh = clearance_from_distance(Spec.NEIGHBOURS, gd, b[Spec.NEIGHBOURS][ni])
+        for k in np.flatnonzero(neigh <= 0)[:1]:
+            i, j = int(ni[k]), int(nj[k])
+            raise ScenarioError(
+                f"goals of {agents[i].name} and its neighbour {agents[j].name} are {gd[k]:.2f} m apart, "
                 f"not less than d = {b[Spec.NEIGHBOURS][i]:.2f} m (Def. 4: infeasible desired configuration)"
             )
         # Assumption 2: the neighbour band of every pair and every obstacle is non-empty.
+        band = b[Spec.NEIGHBOURS][:, None] - b[Spec.AGENTS]  # cs.band_width(i, j) for every pair
+        np.fill_diagonal(band, np.inf)
+        for i, j in zip(*np.nonzero(band <= 0), strict=True):
+            a, other = agents[i], agents[j]
+            raise ScenarioError(
+                f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
+                f"r_i + r_j = {b[Spec.AGENTS][i, j]:.2f} m with {other.name} (Assumption 2): "
+                f"it could touch {other.name} before seeing it"
+            )
         for i, a in enumerate(agents):
-            for j, other in enumerate(agents):
-                if j != i and cs.band_width(i, j) <= 0:
-                    raise ScenarioError(
-                        f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "
-                        f"r_i + r_j = {b[Spec.AGENTS][i, j]:.2f} m with {other.name} (Assumption 2): "
-                        f"it could touch {other.name} before seeing it"
-                    )
             for k in np.flatnonzero(b[Spec.NEIGHBOURS][i] <= b[Spec.OBSTACLES][i]):
                 warnings.warn(
                     f"{a.name}'s sensing range d = {a.sensing_range:.2f} m is not more than "

@@ -219,6 +219,68 @@ def shortest_path(
     return pts[path[::-1]]
 
 
+def _norm(diff: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(diff, axis=-1)`` for a short last axis, the same floating-point
+    operations (squares summed in order, then the root) without a reduction over it."""
+    sq = diff[..., 0] * diff[..., 0]
+    for k in range(1, diff.shape[-1]):
+        sq += diff[..., k] * diff[..., k]
+    return np.sqrt(sq)
+
+
+#: every how many samples the schedule's coarse gap check looks first
+_STRIDE = 10
+
+
+def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need: np.ndarray,
+           step: np.ndarray) -> np.ndarray:
+    """Whether ``min_t ||cand[d, t] - others[j][t]|| >= need[j]`` for every j, per row d of
+    ``cand`` ``(D, T, n)``; ``others[j]`` ``(T, n)``, ``coarse`` their samples
+    ``0, _STRIDE, 2 _STRIDE, ...`` stacked ``(J, T', n)``.
+
+    Coarse first: those samples are a subset (a gap below ``need`` there fails), and the
+    distance to j moves at most ``step[j]`` metres per sample (the two speeds times the
+    sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
+    coarse gap that large passes). Only the rest is checked sample by sample.
+    """
+    gap = _norm(cand[:, None, ::_STRIDE] - coarse[None]).min(axis=2)  # (D, J)
+    ok = gap >= need[None]
+    rows = ok.all(axis=1)
+    unsure = ok & (gap - (_STRIDE - 1) * step[None] < need[None]) & rows[:, None]
+    for j in np.flatnonzero(unsure.any(axis=0)):
+        d = np.flatnonzero(unsure[:, j] & rows)
+        if len(d):
+            rows[d] &= _norm(cand[d] - others[j][None]).min(axis=1) >= need[j]
+    return rows
+
+
+def _close_pairs(paths: list[np.ndarray], reach: float) -> list[list[int]]:
+    """Per agent i, the agents j (increasing) some point of whose sampled path ``(T, n)`` is
+    within ``reach`` metres of some point of i's (a superset: points of cells that are not
+    adjacent in a grid of cell size ``reach`` are farther apart). O(N T) with a hash grid."""
+    if not paths:
+        return []
+    dim = paths[0].shape[1]
+    cells = [np.floor(p / reach).astype(np.int64) for p in paths]
+    lo = np.min([c.min(axis=0) for c in cells], axis=0) - 1
+    extent = np.max([c.max(axis=0) for c in cells], axis=0) - lo + 2
+    strides = np.cumprod(np.concatenate([[1], extent[:-1]]))  # a cell's integer key: sum (c - lo) * stride
+    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim) @ strides
+    keys = [np.unique((c - lo) @ strides) for c in cells]
+    owner: dict[int, list[int]] = {}
+    for i, k in enumerate(keys):
+        for key in k.tolist():
+            owner.setdefault(key, []).append(i)
+    out = []
+    for i, k in enumerate(keys):
+        near: set[int] = set()
+        for key in np.unique((k[:, None] + offsets[None]).ravel()).tolist():
+            near.update(owner.get(key, ()))
+        near.discard(i)
+        out.append(sorted(near))
+    return out
+
+
 class _TimedPath:
     """A polyline with a time at every vertex (seconds); held at its ends."""
 
@@ -319,6 +381,8 @@ class Guidance:
         # leaving side by side may close in briefly; the FHOCP holds the real limit).
         floor = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
         need = np.maximum(np.minimum(need, np.minimum(start_d, goal_d) - 0.1), floor)
+        close = _close_pairs(base, float(need.max()))  # agents whose paths come within need at all
+        ii, jj = np.nonzero(cs.neighbour_mask)
         if N <= 4:
             orders = list(itertools.permutations(range(N)))
         else:
@@ -327,25 +391,30 @@ class Guidance:
         for order in orders:
             delays = np.zeros(N)
             traj: dict[int, np.ndarray] = {}
+            coarse_traj: dict[int, np.ndarray] = {}
             for i in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
-                for lo in range(0, len(shifts), 16):  # search delays in chunks, shortest first
-                    cand = base[i][idx[lo : lo + 16]]  # (D, T, n)
-                    ok = np.ones(len(cand), dtype=bool)
-                    for j, pj in traj.items():
-                        gap = np.linalg.norm(cand - pj[None], axis=-1).min(axis=1)
-                        ok &= gap >= need[i, j]
-                    if ok.any():
-                        k = lo + int(np.argmax(ok))
-                        break
+                placed = [j for j in close[i] if j in traj]
+                if placed:
+                    others = [traj[j] for j in placed]
+                    coarse = np.stack([coarse_traj[j] for j in placed])  # (J, T / stride, n)
+                    step = (self.speeds[i] + self.speeds[placed]) * dt
+                    # the shortest clear delay: no delay alone first, then chunks of 16
+                    for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
+                        cand = base[i][None] if lo == 0 else base[i][idx[lo:hi]]  # idx[0] is 0..T-1
+                        ok = _clear(cand, others, coarse, need[i, placed], step)
+                        if ok.any():
+                            k = lo + int(np.argmax(ok))
+                            break
                 delays[i] = k * cfg.delay_step
                 traj[i] = base[i][idx[k]]
+                coarse_traj[i] = traj[i][::_STRIDE]
             P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
-            dist = np.linalg.norm(P[:, :, None] - P[:, None, :], axis=-1)
+            dist = _norm(P[:, ii] - P[:, jj])  # (T, E): the neighbour pairs only
             slack = clearance_from_distance(
-                Spec.NEIGHBOURS, dist, cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][:, None]
+                Spec.NEIGHBOURS, dist, cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][ii]
             )
-            broken = float(np.sum(np.maximum(-slack, 0.0)[:, cs.neighbour_mask]) * dt)
+            broken = float(np.sum(np.maximum(-slack, 0.0)) * dt)
             makespan = max(delays[i] + untimed[i].arrival for i in range(N))
             key = (round(broken, 3), makespan)
             if best is None or key < best[0]:

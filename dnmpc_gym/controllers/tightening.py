@@ -173,7 +173,8 @@ def certificate(
     agent's own tube ``c = c_i(kh)``; per neighbour j the tube of j's plan
     ``c_other = c_j(a_ij + min(kh, h))`` (``a_ij`` the age of j's plan when i
     solves: 0 for agents earlier in the round robin, h for later ones and in the
-    concurrent scheme; see ``_Coordinator._slot_data``) and the neighbour band
+    concurrent scheme; h for every agent in the colouring scheme, whose order changes
+    every period, so the certificate holds for any order; see ``_Coordinator._slot_data``) and the neighbour band
     ``[lower, upper]`` of the pair's rows, ``lower = r_i + r_j + m``, ``upper =
     d_i - m`` with ``m = eps + c + c_other``, and whether it is empty; the boundary
     bound ``r_D - r_i - eps - c``; the largest combined tube ``c_i + c_j`` that keeps
@@ -188,14 +189,15 @@ def certificate(
         InvalidTighteningError: the tube is negative or not finite somewhere.
     """
     tight = make_tightening(tightening)
-    if scheme not in ("round_robin", "concurrent"):
-        raise ValueError(f"scheme must be 'round_robin' or 'concurrent', got {scheme!r}")
+    if scheme not in ("round_robin", "colouring", "concurrent"):
+        raise ValueError(f"scheme must be 'round_robin', 'colouring' or 'concurrent', got {scheme!r}")
     h = float(sampling_time or scenario.sampling_time)
     K = int(round(horizon / h))
     dist = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
     cs = scenario.constraint_set()
     eps = scenario.margin
     names = scenario.agent_names
+    index = {name: k for k, name in enumerate(names)}
     steps_s = h * np.arange(1, K + 1)
     w_norm = [dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in scenario.agents]
     own, other = [], []  # c_i(kh); c_j(a + min(kh, h)) for a = 0 and a = h
@@ -216,7 +218,7 @@ def certificate(
     empty = []
     goal_outside = []
     for i, a in enumerate(scenario.agents):
-        neighbours = [names.index(j_name) for j_name in scenario.neighbour_sets[a.name]]
+        neighbours = [index[j_name] for j_name in scenario.neighbour_sets[a.name]]
         ages = {j: 0.0 if (scheme == "round_robin" and j < i) else h for j in neighbours}
         steps = []
         for k in range(K):
