@@ -240,6 +240,24 @@ def test_clearance_matches_dense_independent_integration(case):
             assert np.array_equal(getattr(got, f), getattr(other, f)), f
 
 
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(trajectories())
+def test_first_violation_screen_changes_nothing(case):
+    """The sub-step screen of the first-violation search only skips sub-steps where the bisection finds
+    nothing: with the screen off (margin +inf) the reference path returns the same numbers bit for bit."""
+    from unittest import mock
+
+    dyn, X, u, W, dt, cs = case
+    N = X.shape[1]
+    lay = ColumnLayout.from_constraints(cs)
+    model = model_codes([dyn] * N)
+    got = period_clearances(X, u, W, dt, model, lay, backend="numpy")
+    with mock.patch.object(continuous, "_SCREEN_MARGIN", math.inf):
+        plain = period_clearances(X, u, W, dt, model, lay, backend="numpy")
+    for f in ("clearance", "first_violation_time", "first_violation_party", "minimum_party"):
+        assert np.array_equal(getattr(got, f), getattr(plain, f)), f
+
+
 def test_closed_form_motion_matches_an_ode_solver():
     rng = np.random.default_rng(3)
     for dyn in (Unicycle(), SingleIntegrator(2), SingleIntegrator(3)):
