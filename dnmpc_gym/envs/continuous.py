@@ -402,12 +402,16 @@ def _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, off, 
     return U, tU, improved
 
 
-def _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, off, ttol, stk_t, stk_r, wk):
+def _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, off, ttol, stk_t, stk_r, wk, vp):
     """Earliest time (s, from the start of sub-step ``s``) at which the column's clearance is ``<= 0``.
 
     Left-first bisection with the chord bound, to ``ttol`` seconds (the right
     end of the first interval shorter than ``ttol`` whose end is violated, so
     at most ``ttol`` late). ``-1.0`` if there is none in the sub-step.
+
+    ``vp`` bounds the speed of the relative position (m/s): an interval whose end values
+    ``v_a``, ``v_b`` give ``(v_a + v_b - vp w) / 2 > _SCREEN_MARGIN`` (the lowest the clearance
+    can reach between them) holds no violation and is not bisected (the same result).
     """
     A = _pair_accel(model, states, inputs, dists, s, i, src, N, dt)
     _relative(model, n, N, states, inputs, dists, fixed, s, i, src, 0.0, wk, 3)
@@ -424,6 +428,8 @@ def _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, o
             wk[3, k] = stk_r[top, 0, k]
             wk[4, k] = stk_r[top, 1, k]
         w = b - a
+        if (sgn * _norm(wk, 3, n) + off) + (sgn * _norm(wk, 4, n) + off) - vp * w > 2.0 * _SCREEN_MARGIN:
+            continue
         lb, lam = _chord_lower(wk, 3, 4, n, sgn, off, w * w * 0.5 * A)
         if lb > 0.0:
             continue
@@ -473,10 +479,11 @@ def _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source
                             acc = d * d
                         else:
                             acc = acc + d * d
-                    if sign[c] * math.sqrt(acc) + off - vp * dt > _SCREEN_MARGIN:
+                    # (once a column of the spec is violated at best_t, only an earlier crossing matters)
+                    if sign[c] * math.sqrt(acc) + off - vp * (best_t if best_c >= 0 else dt) > _SCREEN_MARGIN:
                         continue
                     tf = _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, source[c], sign[c], off,
-                                     ttol, stk_t, stk_r, wk)
+                                     ttol, stk_t, stk_r, wk, vp)
                     if tf >= 0.0 and (best_c < 0 or tf < best_t):
                         best_t = tf
                         best_c = c
