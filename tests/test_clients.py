@@ -28,13 +28,8 @@ def _constant_policy(torch, action):
     return policy
 
 
-_FILTER_INFO = ("SafetyFilterWrapper's infos[agent]['safety_filter'] is a dict (with str solver_status and "
-                "applied_plan and a variable-length in_problem list): PettingZooWrapper raises "
-                "'Could not infer dtype of dict' at construction")
 
-
-@pytest.mark.parametrize("filtered", [False, pytest.param(True, marks=pytest.mark.xfail(strict=True, reason=_FILTER_INFO))],
-                         ids=["parallel_env", "SafetyFilterWrapper"])
+@pytest.mark.parametrize("filtered", [False, True], ids=["parallel_env", "SafetyFilterWrapper(flat_infos=True)"])
 def test_torchrl_pettingzoo_wrapper(filtered: bool) -> None:
     """PettingZooWrapper builds its specs from our spaces and infos, check_env_specs passes,
     and a rollout through TorchRL is the episode stepped by hand."""
@@ -42,7 +37,7 @@ def test_torchrl_pettingzoo_wrapper(filtered: bool) -> None:
 
     def make():
         env = navigation_v0.parallel_env(scenario="paper", max_steps=12)
-        return SafetyFilterWrapper(env) if filtered else env
+        return SafetyFilterWrapper(env, flat_infos=True) if filtered else env
 
     env = PettingZooWrapper(make(), return_state=True, use_mask=False, seed=0)
     assert env.group_map == {"agent": ["agent_0", "agent_1", "agent_2"]}
@@ -67,8 +62,9 @@ def test_torchrl_pettingzoo_wrapper(filtered: bool) -> None:
     assert td["state"].shape == (T, ref.state().shape[0])
     infos = td["next", "agent", "info"]
     assert "position_error" in infos.keys()
-    if filtered:
-        assert "safety_filter" in infos.keys(True) or any("safety_filter" in str(k) for k in infos.keys(True))
+    if filtered:  # the filter's report as flat numeric keys, e.g. whether it intervened, per step and agent
+        assert infos["safety_filter_intervened"].shape[:2] == (T, 3)
+        assert infos["safety_filter_applied"].shape[:2] == (T, 3)
 
 
 # -- SuperSuit + SB3 --------------------------------------------------------------------------

@@ -69,6 +69,13 @@ class SafetyFilterWrapper(BaseParallelWrapper):
         config: a :class:`~dnmpc_gym.controllers.safety_filter.SafetyFilterConfig`.
         timing_in_infos: include ``solve_ms``/``filter_ms`` in
             ``infos[agent]["safety_filter"]`` (makes infos non-deterministic).
+        flat_infos: instead of the ``"safety_filter"`` dict, put the report's
+            numeric entries into the agent's info as flat keys
+            ``safety_filter_<key>`` (numbers and fixed-shape arrays only; the
+            strings ``solver_status``/``applied_plan`` are left out and
+            ``in_problem`` becomes its count ``safety_filter_n_in_problem``):
+            what TorchRL's ``PettingZooWrapper`` needs, which turns every info
+            value into a tensor. The full report stays in ``filter.last_info``.
         **overrides: its fields, e.g. ``tightening="lipschitz:L=1"``,
             ``solver="sqp"``, ``intervention_tol=1e-4``.
 
@@ -77,10 +84,12 @@ class SafetyFilterWrapper(BaseParallelWrapper):
     """
 
     def __init__(
-        self, env: Any, config: SafetyFilterConfig | None = None, timing_in_infos: bool = False, **overrides: Any
+        self, env: Any, config: SafetyFilterConfig | None = None, timing_in_infos: bool = False,
+        flat_infos: bool = False, **overrides: Any
     ) -> None:
         super().__init__(env)
         self.timing_in_infos = bool(timing_in_infos)
+        self.flat_infos = bool(flat_infos)
         #: A policy that plans over the horizon (e.g. the DNMPC) may set
         #: ``{agent: inputs (K, m)}`` here before ``step``; the plans go to
         #: ``SafetyFilter.filter(plans=...)`` (so a feasible plan passes through as planned)
@@ -114,7 +123,7 @@ class SafetyFilterWrapper(BaseParallelWrapper):
         if getattr(base, "render_mode", None) is not None:
             self._clear_overlays(base)
         for a, info in infos.items():  # the same keys at reset as at every step
-            info["safety_filter"] = self._report(self.filter.blank_report(a))
+            self._put(info, self.filter.blank_report(a))
         return obs, infos
 
     def step(self, actions: dict[str, Any]):
@@ -133,11 +142,22 @@ class SafetyFilterWrapper(BaseParallelWrapper):
         for a, info in infos.items():
             rep = self.filter.last_info.get(a)
             if rep is not None:
-                info["safety_filter"] = self._report(rep)
+                self._put(info, rep)
         return obs, rewards, terminations, truncations, infos
 
     def _report(self, rep: dict[str, Any]) -> dict[str, Any]:
         return rep if self.timing_in_infos else {k: v for k, v in rep.items() if k not in TIMING_KEYS}
+
+    def _put(self, info: dict[str, Any], rep: dict[str, Any]) -> None:
+        rep = self._report(rep)
+        if not self.flat_infos:
+            info["safety_filter"] = rep
+            return
+        for k, v in rep.items():
+            if k == "in_problem":
+                info["safety_filter_n_in_problem"] = len(v)
+            elif not isinstance(v, str):
+                info[f"safety_filter_{k}"] = np.asarray(v, dtype=float) if isinstance(v, (list, tuple)) else v
 
     # -- reporting ---------------------------------------------------------------
     def episode_stats(self) -> dict[str, Any]:
