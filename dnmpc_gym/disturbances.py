@@ -34,6 +34,7 @@ __all__ = [
     "ZeroDisturbance",
     "CallableDisturbance",
     "Adversarial",
+    "EpisodeMixture",
     "ADVERSARIAL_MODES",
     "DISTURBANCE_NAMES",
     "make_disturbance",
@@ -377,6 +378,66 @@ class Adversarial(Disturbance):
         return f"Adversarial({self.mode!r})"
 
 
+class EpisodeMixture(Disturbance):
+    """One of several models per episode: ``"mix:paper,ball,worst_case"``.
+
+    At the start of every episode (the first draw at ``t = 0``) each env copy
+    picks one component with probabilities ``weights`` (uniform by default)
+    from its own generator, and uses it until its next episode, so a seeded
+    env is reproducible and the copies of a vector env draw independently.
+    ``norm_bound`` is the largest of the components' (the filter and the DNMPC
+    tighten for it); :meth:`bind` binds every component; ``current(rng)`` is
+    the model a copy uses now. For training under several models (the
+    ``random`` presets of :mod:`dnmpc_gym.training.presets`).
+    """
+
+    name = "mix"
+    state_dependent = True
+
+    def __init__(self, models: list[Any], weights: list[float] | None = None) -> None:
+        if not models:
+            raise ValueError("EpisodeMixture needs at least one disturbance model")
+        self.models = [make_disturbance(m) for m in models]
+        w = np.ones(len(self.models)) if weights is None else np.asarray(weights, dtype=float)
+        if w.shape != (len(self.models),) or not np.all(np.isfinite(w)) or np.any(w < 0) or w.sum() <= 0:
+            raise ValueError(f"EpisodeMixture weights must be {len(self.models)} non-negative numbers with a "
+                             f"positive sum, got {weights!r}")
+        self.weights = w / w.sum()
+        self.state_dependent = any(getattr(m, "state_dependent", True) for m in self.models)
+        self.needs_scenario = any(getattr(m, "needs_scenario", False) or isinstance(m, Adversarial)
+                                  for m in self.models)
+        self._choice: dict[int, int] = {}
+
+    def norm_bound(self, w_tilde: float, state_dim: int) -> float:
+        return max(m.norm_bound(w_tilde, state_dim) for m in self.models)
+
+    def bind(self, scenario: Scenario) -> None:
+        for m in self.models:
+            m.bind(scenario)
+
+    def _pick(self, rng: np.random.Generator, t: float) -> Disturbance:
+        key = id(rng)
+        if t == 0.0 or key not in self._choice:
+            if len(self._choice) > 4096:  # generators of finished envs
+                self._choice.clear()
+            self._choice[key] = int(rng.choice(len(self.models), p=self.weights))
+        return self.models[self._choice[key]]
+
+    def current(self, rng: np.random.Generator) -> Disturbance | None:
+        """The component the copy drawing from ``rng`` uses in its current episode (``None``: none yet)."""
+        k = self._choice.get(id(rng))
+        return None if k is None else self.models[k]
+
+    def sample(self, rng, t, x, w_tilde, agent_names=()):  # noqa: D102
+        return self._pick(rng, float(t)).sample(rng, t, x, w_tilde, agent_names)
+
+    def sample_period(self, rng, times, x, w_tilde, agent_names=()):  # noqa: D102
+        return self._pick(rng, float(np.asarray(times)[0])).sample_period(rng, times, x, w_tilde, agent_names)
+
+    def __repr__(self) -> str:
+        return f"EpisodeMixture({[getattr(m, 'name', repr(m)) for m in self.models]})"
+
+
 _NAMED: dict[str, type[Disturbance]] = {
     "paper": PaperSinusoid,
     "ball": UniformBall,
@@ -392,7 +453,8 @@ DISTURBANCE_NAMES: tuple[str, ...] = (*sorted(_NAMED), "worst_case", *(f"adversa
 
 def make_disturbance(spec: Disturbance | str | Callable | None) -> Disturbance:
     """``"paper"``, ``"ball"``, ``"zero"``/``None``, ``"worst_case"``, ``"adversarial:<mode>"``
-    (:data:`ADVERSARIAL_MODES`), a :class:`Disturbance`, or a callable."""
+    (:data:`ADVERSARIAL_MODES`), ``"mix:NAME,NAME,..."`` (:class:`EpisodeMixture`), a
+    :class:`Disturbance`, or a callable."""
     if spec is None:
         return ZeroDisturbance()
     if isinstance(spec, Disturbance):
@@ -400,6 +462,8 @@ def make_disturbance(spec: Disturbance | str | Callable | None) -> Disturbance:
     if isinstance(spec, str):
         if spec == "worst_case":
             return Adversarial("worst_case")
+        if spec.startswith("mix:"):
+            return EpisodeMixture([part.strip() for part in spec[4:].split(",") if part.strip()])
         if spec.startswith("adversarial:") and spec.split(":", 1)[1] in ADVERSARIAL_MODES:
             return Adversarial(spec.split(":", 1)[1])
         if spec not in _NAMED:

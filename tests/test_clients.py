@@ -146,3 +146,30 @@ def test_rllib_parallel_pettingzoo_env() -> None:
         done = terms["__all__"] or truncs["__all__"]
     assert steps == 5 and truncs["__all__"] and not terms["__all__"]
     assert all(np.isfinite(r) for r in rew.values())
+
+
+@pytest.mark.slow
+def test_rllib_ppo_trains_a_shared_policy(tmp_path) -> None:
+    """examples/rllib_ppo.py: RLlib PPO (new API stack), one module for every agent, two iterations."""
+    ray = pytest.importorskip("ray")
+    pytest.importorskip("ray.rllib")
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("rllib_ppo", Path(__file__).parents[1] / "examples" / "rllib_ppo.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    ray.init(num_cpus=2, include_dashboard=False)
+    try:
+        algo = mod.build_config({"max_steps": 20}, train_batch_size=200, minibatch_size=100, epochs=1,
+                                num_env_runners=0).build_algo()
+        r1 = algo.train()
+        r2 = algo.train()
+        assert r2["num_env_steps_sampled_lifetime"] > r1["num_env_steps_sampled_lifetime"] >= 200
+        assert set(algo.config.policies) == {"shared"}  # one module for every agent
+        assert algo.get_module("shared") is not None
+        ret = r2["env_runners"]["episode_return_mean"]
+        assert np.isfinite(ret)
+        algo.stop()
+    finally:
+        ray.shutdown()

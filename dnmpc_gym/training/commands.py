@@ -87,7 +87,11 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--max-minutes", type=float, default=None,
                    help="wall-time budget (BC included); stop early and save when used up")
-    t.add_argument("--out", default="runs/ppo_paper")
+    t.add_argument("--out", default=None, help="output directory (default runs/ppo_paper, or "
+                   "runs/PRESET_seedS with --preset)")
+    t.add_argument("--preset", default=None, choices=["paper", "random", "random-filter"],
+                   help="a training recipe (dnmpc_gym.training.presets); --seed, --out, --timesteps, "
+                        "--max-minutes, --n-envs (if not 4) and --no-progress still apply")
     t.add_argument("--resume", action="store_true",
                    help="continue OUT from its last checkpoint with its saved config (--timesteps may raise the total)")
     t.set_defaults(func=_train)
@@ -139,6 +143,19 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
 def _train(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.train import TrainConfig, load_config, train
 
+    if args.preset is not None and not args.resume:
+        from dnmpc_gym.training.presets import prepare_demos, preset_config
+
+        cfg = TrainConfig(**preset_config(
+            args.preset, seed=args.seed, out=args.out, timesteps=args.timesteps, max_minutes=args.max_minutes,
+            n_envs=args.n_envs if args.n_envs != 4 else None, progress_bar=not args.no_progress))
+        prepare_demos(cfg)
+        record = train(cfg)
+        seg = record["segments"][-1]
+        print(f"saved {Path(cfg.out) / 'model.zip'} (preset {args.preset}): {record['num_timesteps']} timesteps "
+              f"in {record['wall_time_s']:.0f} s of training; {record['final_stats']}")
+        return 0
+    args.out = args.out or "runs/ppo_paper"
     if args.resume:
         saved = load_config(args.out)["config"]
         if args.timesteps is not None:

@@ -101,13 +101,14 @@ def _make_env(scenario: str, filtered: bool, env_kwargs: dict[str, Any], random_
     return env
 
 
-def run_episode(env: Any, policy: Any, seed: int, keep_trajectory: bool = False) -> dict[str, Any]:
+def run_episode(env: Any, policy: Any, seed: int, keep_trajectory: bool = False,
+                options: dict[str, Any] | None = None) -> dict[str, Any]:
     """One episode ``env.reset(seed=seed)`` of ``policy`` (:func:`~dnmpc_gym.rollout.rollout`); its metrics.
 
     See the module docstring for the metrics; ``mpc_cost`` is the sum of the
     env's ``infos[agent]["mpc_cost"]``.
     """
-    ep = rollout(env, policy, seed=seed)
+    ep = rollout(env, policy, seed=seed, options=options)
     filtered = ep.interventions is not None
     out: dict[str, Any] = {
         "seed": seed,

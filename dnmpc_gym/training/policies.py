@@ -89,10 +89,11 @@ class SB3Policy(PolicyBase):
             self.vecnorm.training = False
         self.action_limit = self.config.get("action_limit")
         self.deterministic = deterministic
+        self.padding = _padding(record.get("obs_padding"))
 
     @classmethod
     def from_model(cls, model: Any, vecnorm: Any = None, action_limit: float | None = 4.0,
-                   deterministic: bool = True) -> SB3Policy:
+                   deterministic: bool = True, padding: Any = None) -> SB3Policy:
         """A policy from an SB3 model in memory (acting in ``[-1, 1]^m``) and its ``VecNormalize``, if any.
 
         ``action_limit`` is the cap used in training (env units), as in
@@ -100,6 +101,7 @@ class SB3Policy(PolicyBase):
         """
         self = cls.__new__(cls)
         self.model, self.vecnorm, self.action_limit, self.deterministic = model, vecnorm, action_limit, deterministic
+        self.padding = padding
         self.algo = type(model).__name__.lower()
         self.config = {"algo": self.algo, "action_limit": action_limit, "normalize": vecnorm is not None}
         self.name = f"{self.algo}:memory"
@@ -107,12 +109,22 @@ class SB3Policy(PolicyBase):
 
     def __call__(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
         agents = [a for a in env.unwrapped.possible_agents if a in observations and a in env.agents]
+        if self.padding is not None:  # a run trained on several team shapes and/or with the time feature
+            observations = self.padding.pad_dict({a: observations[a] for a in agents}, env)
         obs = np.stack([observations[a] for a in agents]).astype(np.float32)
         if self.vecnorm is not None:
             obs = self.vecnorm.normalize_obs(obs)
         act, _ = self.model.predict(obs, deterministic=self.deterministic)
         act = np.clip(act, -1.0, 1.0)
         return {a: act[k].astype(float) * action_box(env, a, self.action_limit) for k, a in enumerate(agents)}
+
+
+def _padding(spec: dict[str, Any] | None) -> Any:
+    if not spec:
+        return None
+    from dnmpc_gym.training.mixed_shapes import ObservationPadding
+
+    return ObservationPadding(**spec)
 
 
 def make_policy(spec: str, action_limit: float | None = 4.0, dnmpc_config: dict[str, Any] | None = None) -> Policy:

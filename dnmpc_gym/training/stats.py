@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from scipy import stats as sps
 
-__all__ = ["wilson_interval", "bootstrap_mean", "rate_summary", "mean_summary", "CONFIDENCE"]
+__all__ = ["wilson_interval", "bootstrap_mean", "rate_summary", "mean_summary", "across_seeds", "CONFIDENCE"]
 
 CONFIDENCE = 0.95
 
@@ -84,3 +84,47 @@ def mean_summary(values: Any, confidence: float = CONFIDENCE, seed: int = 0) -> 
     x = np.asarray(values, dtype=float).ravel()
     m, lo, hi = bootstrap_mean(x, confidence, seed=seed)
     return {"value": m, "low": lo, "high": hi, "n": int(np.isfinite(x).sum())}
+
+
+def across_seeds(per_seed: Any, confidence: float = CONFIDENCE, n_resamples: int = 2000, seed: int = 0,
+                 statistic: str = "mean") -> dict[str, Any]:
+    """Across-seed estimate with a stratified (two-level) bootstrap interval: seeds are the unit of evidence.
+
+    ``per_seed`` is one sequence of per-episode values per training seed
+    (NaN entries dropped). The point estimate is the ``statistic`` of the
+    per-seed means (``"mean"``, or ``"iqm"``: the interquartile mean of
+    rliable, Agarwal et al. 2021). Each bootstrap resample draws the seeds
+    with replacement and, within every drawn seed, its episodes with
+    replacement (stratified by seed), so the interval covers both the
+    seed-to-seed spread and the episode noise. Deterministic under ``seed``.
+
+    Returns ``{"value", "low", "high", "n_seeds", "n_episodes", "per_seed"}``.
+    """
+    groups = [np.asarray(g, dtype=float).ravel() for g in per_seed]
+    groups = [g[np.isfinite(g)] for g in groups]
+    groups = [g for g in groups if len(g)]
+    if statistic not in ("mean", "iqm"):
+        raise ValueError(f"statistic must be 'mean' or 'iqm', got {statistic!r}")
+    if not groups:
+        return {"value": math.nan, "low": math.nan, "high": math.nan, "n_seeds": 0, "n_episodes": 0,
+                "per_seed": []}
+
+    def stat(means: np.ndarray) -> float:
+        if statistic == "mean" or len(means) < 4:
+            return float(np.mean(means))
+        q = np.sort(means)
+        k = len(q) // 4
+        return float(np.mean(q[k : len(q) - k]))
+
+    means = np.array([g.mean() for g in groups])
+    value = stat(means)
+    S = len(groups)
+    rng = np.random.default_rng(seed)
+    boots = np.empty(n_resamples)
+    for r in range(n_resamples):
+        pick = rng.integers(0, S, S)
+        boots[r] = stat(np.array([groups[s][rng.integers(0, len(groups[s]), len(groups[s]))].mean() for s in pick]))
+    alpha = (1.0 - confidence) / 2
+    lo, hi = np.quantile(boots, [alpha, 1 - alpha])
+    return {"value": value, "low": float(lo), "high": float(hi), "n_seeds": S,
+            "n_episodes": int(sum(len(g) for g in groups)), "per_seed": means.tolist()}

@@ -134,6 +134,15 @@ class TrainConfig:
         torch_threads: ``torch.set_num_threads`` (1 on a shared machine).
         max_minutes: wall-time budget for the whole run segment (BC included);
             training stops early and saves when it is used up.
+        shapes: ``[[N, L], ...]``: train on random teams of these shapes at once
+            (one sub-VecEnv per shape, observations padded to the largest;
+            :mod:`dnmpc_gym.training.mixed_shapes`); ``None``: the one scenario.
+        time_feature: append ``[t / T, sin 2t, cos 2t]`` to the observations.
+        filter_forecast: with ``safety_filter``, the filter forecasts the policy
+            being trained (:mod:`dnmpc_gym.training.filter_hook`).
+        preset: the name of the recipe this config came from
+            (:mod:`dnmpc_gym.training.presets`), for the record.
+        demos: for a preset with BC: how to record the demos if the file is missing.
     """
 
     algo: str = "ppo"
@@ -159,6 +168,11 @@ class TrainConfig:
     progress_bar: bool = True
     torch_threads: int = 1
     max_minutes: float | None = None
+    shapes: list[list[int]] | None = None
+    time_feature: bool = False
+    filter_forecast: bool = False
+    preset: str | None = None
+    demos: dict[str, Any] | None = None
 
     def __post_init__(self) -> None:
         if self.algo not in DEFAULT_HYPERPARAMS:
@@ -264,7 +278,11 @@ def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
     from dnmpc_gym.training.vec_env import MultiAgentVecEnv
 
     use_engine = config.engine if config.engine is not None else not config.safety_filter
-    if use_engine:
+    if config.shapes or config.time_feature:
+        from dnmpc_gym.training.presets import make_mixed_vec_env
+
+        venv = make_mixed_vec_env(config.to_dict())
+    elif use_engine:
         if config.safety_filter:
             raise ValueError("engine=True cannot run the safety filter (it runs per copy); use engine=False")
         venv = make_engine_vec_env(config.to_dict())
@@ -363,6 +381,9 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     record: dict[str, Any] = {"config": config.to_dict(), "hyperparams": config.resolved_hyperparams(),
                               "versions": _versions(), "command": sys.argv, "n_agents": n_agents,
                               "num_envs": venv.num_envs, "segments": []}
+    padding = getattr(getattr(monitor, "venv", None), "padding", None)
+    if padding is not None:
+        record["obs_padding"] = padding.to_dict()
     prev = out / "config.json"
     if resume and prev.exists():
         old = json.loads(prev.read_text())
@@ -416,6 +437,10 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
                            save_vecnormalize=config.normalize),
         InfoStatsCallback(n_agents, csv_path=out / "episodes.csv"),
     ])
+    if config.safety_filter and config.filter_forecast:
+        from dnmpc_gym.training.filter_hook import ForecastHook
+
+        callbacks.callbacks.append(ForecastHook(config.action_limit, padding))
     stopper = None
     if config.max_minutes is not None:
         stopper = StopOnWallTime(60.0 * float(config.max_minutes), start=run_start)

@@ -50,6 +50,7 @@ from typing import Any
 import numpy as np
 from pettingzoo.utils import BaseParallelWrapper
 
+from dnmpc_gym.controllers.policy_forecast import PolicyForecast
 from dnmpc_gym.controllers.safety_filter import SafetyFilter, SafetyFilterConfig
 
 __all__ = ["SafetyFilterWrapper"]
@@ -69,6 +70,14 @@ class SafetyFilterWrapper(BaseParallelWrapper):
         config: a :class:`~dnmpc_gym.controllers.safety_filter.SafetyFilterConfig`.
         timing_in_infos: include ``solve_ms``/``filter_ms`` in
             ``infos[agent]["safety_filter"]`` (makes infos non-deterministic).
+        policy: the observation-based policy whose actions are filtered (an SB3
+            model, a callable ``fn(observations)``, a
+            :class:`~dnmpc_gym.policies.Policy`, or a
+            :class:`~dnmpc_gym.controllers.policy_forecast.PolicyForecast`): at
+            every step its own plan over the horizon is predicted on the nominal
+            model and handed to the filter as ``proposed_plans`` (unless a plan was
+            set), so an admissible policy passes through unchanged. ``None``: the
+            filter assumes the proposer stops after the first input.
         **overrides: its fields, e.g. ``tightening="lipschitz:L=1"``,
             ``solver="sqp"``, ``intervention_tol=1e-4``.
 
@@ -77,7 +86,8 @@ class SafetyFilterWrapper(BaseParallelWrapper):
     """
 
     def __init__(
-        self, env: Any, config: SafetyFilterConfig | None = None, timing_in_infos: bool = False, **overrides: Any
+        self, env: Any, config: SafetyFilterConfig | None = None, timing_in_infos: bool = False,
+        policy: Any = None, **overrides: Any
     ) -> None:
         super().__init__(env)
         self.timing_in_infos = bool(timing_in_infos)
@@ -89,6 +99,18 @@ class SafetyFilterWrapper(BaseParallelWrapper):
         self._config = config
         self._overrides = dict(overrides)
         self.filter = self._build()
+        self.forecast: PolicyForecast | None = None
+        if policy is not None:
+            self.set_policy(policy)
+
+    def set_policy(self, policy: Any, vecnorm: Any = None) -> None:
+        """Forecast ``policy``'s plans from now on (``None``: no forecast; see the ``policy`` argument)."""
+        if policy is None or isinstance(policy, PolicyForecast):
+            self.forecast = policy
+        elif self.forecast is None:
+            self.forecast = PolicyForecast(policy, vecnorm=vecnorm)
+        else:
+            self.forecast.set_policy(policy, vecnorm=vecnorm)
 
     # -- the filter ------------------------------------------------------------
     def _build(self) -> SafetyFilter:
@@ -124,6 +146,8 @@ class SafetyFilterWrapper(BaseParallelWrapper):
             raise ValueError(f"actions given for agents that are not alive: {extra}; alive: {base.agents}")
         state = base.state()
         plans, self.proposed_plans = self.proposed_plans, None
+        if plans is None and self.forecast is not None and set(actions) == set(base.possible_agents):
+            plans = self.forecast.plans(self.env, state, base.t, actions, self.filter.K)
         applied = self.filter.filter(state, base.t, actions, plans=plans)
         if getattr(base, "render_mode", None) is not None:
             self._set_overlays(base, state)

@@ -1,0 +1,181 @@
+"""Training recipes by name: ``python -m dnmpc_gym.cli train --preset paper|random|random-filter``.
+
+Each preset is a set of :class:`~dnmpc_gym.training.train.TrainConfig`
+fields (explicit command-line options still override them) and a wall-time
+budget of 10 minutes of training per seed on one core (``torch_threads=1``,
+``max_minutes=10``, BC included):
+
+``paper``
+    The paper scenario; the disturbance is drawn per episode from the paper's
+    sinusoid and the uniform ball (``"mix:paper,ball"``: the RESULTS.md recipe
+    trained under one model and failed under the other); behaviour cloning
+    from 60 DNMPC episodes under the same mixture with DART noise (recorded
+    on the fly into ``<out>/demos.npz`` if missing), critic warm-up, then PPO on
+    the batched engine (:class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv`);
+    no time feature (the demos record the env's own observations).
+``random``
+    Fresh random scenarios every episode, N = 3..6 agents and L = 1..4
+    obstacles: one engine VecEnv per team shape (N, L), observations padded to
+    N = 6, L = 4 (:mod:`dnmpc_gym.training.mixed_shapes`); disturbance per
+    episode from ``"mix:paper,ball"`` (plus the worst-case models where the
+    engine binds geometry-dependent models per copy: ``WORST_CASE_MIX``);
+    PPO from scratch (BC needs padded demos: not done), time feature on.
+``random-filter``
+    As ``random`` with the safety filter in the loop (per-copy stack, one copy
+    per team shape), the policy hook on (the filter forecasts the policy being
+    trained, :class:`~dnmpc_gym.controllers.policy_forecast.PolicyForecast`) and
+    a correction penalty of 0.5 per unit of ``||u_applied - u_proposed|| / u~``.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import numpy as np
+
+from dnmpc_gym import scenarios
+
+__all__ = ["PRESETS", "PRESET_BUDGET_MINUTES", "SHAPES", "preset_config", "prepare_demos", "random_team",
+           "WORST_CASE_MIX", "TRAIN_MIX", "make_mixed_vec_env"]
+
+#: the wall-time budget of every preset (minutes of training per seed, BC included).
+PRESET_BUDGET_MINUTES = 10.0
+#: team shapes (N, L) of the random presets.
+SHAPES: list[tuple[int, int]] = list(itertools.product(range(3, 7), range(1, 5)))
+#: the training disturbance mixture of every preset.
+TRAIN_MIX = "mix:paper,ball"
+#: the mixture with the worst-case models, for envs that bind geometry-dependent models per copy.
+WORST_CASE_MIX = "mix:paper,ball,worst_case,adversarial:toward_obstacles,adversarial:away_from_neighbours"
+
+_COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes": PRESET_BUDGET_MINUTES,
+                           "torch_threads": 1, "time_feature": True}
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {
+        **_COMMON, "scenario": "paper", "n_envs": 4, "env_kwargs": {"disturbance": TRAIN_MIX},
+        "time_feature": False,  # the BC demos carry the env's observations
+        "init": "bc:{out}/demos.npz", "bc_kwargs": {"epochs": 50, "log_std": -2.5},
+        "demos": {"episodes": 60, "action_noise": 0.1, "only_success": True, "seed": 0,
+                  "env_kwargs": {"disturbance": TRAIN_MIX}},
+    },
+    "random": {
+        **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
+        "env_kwargs": {"disturbance": TRAIN_MIX},
+    },
+    "random-filter": {
+        **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
+        "env_kwargs": {"disturbance": TRAIN_MIX}, "safety_filter": True, "filter_forecast": True,
+        "reward_kwargs": {"correction_penalty": 0.5}, "engine": False, "subprocess": False,
+    },
+}
+
+
+def preset_config(name: str, **overrides: Any) -> dict[str, Any]:
+    """The :class:`TrainConfig` keyword arguments of preset ``name`` with ``overrides`` (``out`` filled in).
+
+    ``None`` overrides are ignored; ``init="none"`` turns behaviour cloning off.
+    """
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; presets: {sorted(PRESETS)}")
+    cfg = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PRESETS[name].items()}
+    cfg.update({k: v for k, v in overrides.items() if v is not None})
+    if cfg.get("init") == "none":  # an explicit "no behaviour cloning"
+        cfg["init"] = None
+        cfg.pop("demos", None)
+    cfg.setdefault("out", f"runs/{name}_seed{cfg.get('seed', 0)}")
+    if isinstance(cfg.get("init"), str):
+        cfg["init"] = cfg["init"].format(out=cfg["out"])
+    cfg["preset"] = name
+    return cfg
+
+
+def prepare_demos(config: Any) -> dict[str, Any] | None:
+    """Record the preset's DNMPC demonstrations into the ``bc:`` path of ``config.init`` if it is missing.
+
+    Returns the demos' metadata (``None`` if there is no BC or the file exists: an existing file is
+    used as it is, never overwritten).
+    """
+    from pathlib import Path
+
+    init = getattr(config, "init", None)
+    spec = getattr(config, "demos", None)
+    if not init or not spec or Path(init[3:]).exists():
+        return None
+    from dnmpc_gym.training.bc import record_demos
+
+    Path(init[3:]).parent.mkdir(parents=True, exist_ok=True)
+    return record_demos(init[3:], scenario=config.scenario, action_limit=config.action_limit, **spec)
+
+
+def random_team(seed: int, n_agents: tuple[int, int] = (3, 6), n_obstacles: tuple[int, int] = (1, 4),
+                **kwargs: Any) -> Any:
+    """A random scenario whose N and L are drawn from ``seed`` too (uniform on the inclusive ranges).
+
+    The held-out scenarios of the random presets: ``random_team(seed)`` for
+    evaluation seeds disjoint from training's (training draws its scenario
+    seeds from the copies' generators).
+    """
+    rng = np.random.default_rng([int(seed), 7919])
+    N = int(rng.integers(n_agents[0], n_agents[1] + 1))
+    L = int(rng.integers(n_obstacles[0], n_obstacles[1] + 1))
+    return scenarios.random(N, L, seed=int(seed), **kwargs)
+
+
+def _time_of_engine(venv: Any):
+    eng = venv.venv.engine
+    N = venv.n_agents
+    return lambda: np.repeat(eng.t, N)
+
+
+def _time_of_copies(venv: Any):
+    N = venv.n_agents
+    return lambda: np.repeat(np.asarray([r.env.unwrapped.t for r in venv._runners], float), N)
+
+
+def make_mixed_vec_env(cfg: dict[str, Any], training: bool = True) -> Any:
+    """The random presets' VecEnv: one sub-VecEnv per team shape, observations padded (see the module docstring)."""
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.envs.wrappers.shaped_reward import RewardConfig
+    from dnmpc_gym.training.engine_vec_env import EngineVecEnv
+    from dnmpc_gym.training.mixed_shapes import MixedShapeVecEnv, ObservationPadding
+    from dnmpc_gym.training.train import _EnvFactory, make_engine_vec_env
+    from dnmpc_gym.training.vec_env import MultiAgentVecEnv
+
+    env_kwargs = dict(cfg.get("env_kwargs") or {})
+    random_kwargs = {k: v for k, v in dict(cfg.get("random_kwargs") or {}).items()
+                     if k not in ("n_agents", "n_obstacles")}
+    filtered = bool(cfg.get("safety_filter"))
+    venvs, times, shapes = [], [], []
+    if not cfg.get("shapes"):  # one scenario (the time feature alone)
+        template = scenarios.make_scenario(cfg["scenario"]) if cfg["scenario"] != "random" else \
+            scenarios.random(seed=0, **dict(cfg.get("random_kwargs") or {}))
+        shapes = [(template.n_agents, len(template.obstacles))]
+        if filtered:
+            v = MultiAgentVecEnv([_EnvFactory(cfg) for _ in range(int(cfg["n_envs"]))], subprocess=False)
+            times.append(_time_of_copies(v))
+        else:
+            v = make_engine_vec_env(cfg, training=training)
+            times.append(_time_of_engine(v))
+        venvs.append(v)
+    else:
+        shapes = [tuple(s) for s in cfg["shapes"]]
+        template = scenarios.random(shapes[0][0], shapes[0][1], seed=0, **random_kwargs)
+        for N, L in shapes:
+            rk = {**random_kwargs, "n_agents": N, "n_obstacles": L}
+            if filtered:
+                sub = {**cfg, "scenario": "random", "random_kwargs": rk}
+                v = MultiAgentVecEnv([_EnvFactory(sub) for _ in range(int(cfg["n_envs"]))], subprocess=False)
+                times.append(_time_of_copies(v))
+            else:
+                vec = navigation_v0.vector_env(num_envs=int(cfg["n_envs"]), scenario="random", random_kwargs=rk,
+                                               **env_kwargs)
+                reward = (RewardConfig(kind=cfg.get("reward", "shaped"), **dict(cfg.get("reward_kwargs") or {}))
+                          if training else None)
+                v = EngineVecEnv(vec, action_limit=cfg.get("action_limit"), reward=reward)
+                times.append(_time_of_engine(v))
+            venvs.append(v)
+    n_max = max(s[0] for s in shapes)
+    l_max = max(s[1] for s in shapes)
+    padding = ObservationPadding.for_scenario(template, n_max, l_max, bool(cfg.get("time_feature")))
+    return MixedShapeVecEnv(venvs, shapes, padding, times, duration=float(template.duration))

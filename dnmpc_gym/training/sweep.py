@@ -1,0 +1,279 @@
+"""Seed sweeps: train every (preset, seed), evaluate it on held-out episodes, aggregate across seeds; on Ray.
+
+Usage::
+
+    python -m dnmpc_gym.training.sweep --presets paper,random,random-filter --seeds 0-4 \\
+        --episodes 100 --root runs/sweep --results results/rl/seeds            # Ray, both local cores
+    python -m dnmpc_gym.training.sweep ... --address ray://head:10001         # the same on a cluster
+    python -m dnmpc_gym.training.sweep ... --backend sequential               # no Ray
+
+One run = one task (:func:`run_one`): train the preset with that seed into
+``ROOT/PRESET/seedS`` (one core, ``torch.set_num_threads(1)``), then evaluate
+the final model on ``episodes`` held-out episodes (reset seeds ``eval_seed +
+i``; for the random presets also a held-out team
+:func:`~dnmpc_gym.training.presets.random_team` of that seed, N = 3..6,
+L = 1..4) under each evaluation disturbance, unfiltered (``ppo``) and behind
+the safety filter given the policy (``ppo+filter``: ``SafetyFilterWrapper(env,
+policy=...)``), and write ``ROOT/PRESET/seedS/sweep_result.json``.
+
+**Resumable, never silent.** A run whose ``sweep_result.json`` exists with
+the same spec is skipped (its result is read back); one whose result exists
+with a *different* spec raises ``FileExistsError`` naming both (delete it or
+choose another ``--root``); a trained model with a finished ``config.json`` of
+the same training config is evaluated without retraining.
+
+**Same results on Ray and sequentially.** A run depends only on its spec: the
+seeds fix torch, numpy, the env copies and the evaluation episodes, and each
+task runs in its own process with one thread. A *timestep* budget
+(``--timesteps``) therefore gives identical models and results whichever
+backend or machine runs it (tested); a *wall-time* budget (``--max-minutes``,
+the presets' default of 10 minutes) stops training at a machine-dependent
+timestep, so such runs are comparable, not bit-identical.
+
+Aggregation (:func:`aggregate`): per (preset, setting, evaluation disturbance),
+the across-seed mean of the per-seed means with a 95 % stratified bootstrap
+interval (:func:`~dnmpc_gym.training.stats.across_seeds`) for success,
+violations, interventions, MPC cost and compute per step; ``summary.md`` and
+``summary.json`` in ``--results``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+__all__ = ["run_spec", "run_one", "run_sweep", "aggregate", "main", "EVAL_SEED", "METRICS"]
+
+#: held-out evaluation seeds start here (training copies reset with seed + c, c < n_envs; demos use 0..59).
+EVAL_SEED = 555_000
+#: metrics aggregated across seeds (per-episode values from dnmpc_gym.training.evaluate.run_episode).
+METRICS = ("success", "violated", "interventions", "mpc_cost", "compute_ms", "final_position_error")
+#: evaluation disturbances per preset (the worst-case models are added where the env binds them).
+EVAL_DISTURBANCES = {"paper": ["paper", "ball"], "random": ["ball", "paper"], "random-filter": ["ball", "paper"]}
+
+
+def run_spec(preset: str, seed: int, root: str | Path, episodes: int = 100, eval_seed: int = EVAL_SEED,
+             disturbances: list[str] | None = None, settings: tuple[str, ...] = ("ppo", "ppo+filter"),
+             **train_overrides: Any) -> dict[str, Any]:
+    """The JSON spec of one run (what :func:`run_one` takes; its result is keyed by it)."""
+    return {"preset": preset, "seed": int(seed), "out": str(Path(root) / preset / f"seed{int(seed)}"),
+            "train": {k: v for k, v in train_overrides.items() if v is not None},
+            "eval": {"episodes": int(episodes), "eval_seed": int(eval_seed),
+                     "disturbances": list(disturbances or EVAL_DISTURBANCES.get(preset, ["ball"])),
+                     "settings": list(settings)}}
+
+
+def _write_json(path: Path, data: Any) -> None:
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(json.dumps(data, indent=1, default=float))
+    tmp.replace(path)
+
+
+def _train_config(spec: dict[str, Any]) -> Any:
+    from dnmpc_gym.training.presets import preset_config
+    from dnmpc_gym.training.train import TrainConfig
+
+    return TrainConfig(**preset_config(spec["preset"], seed=spec["seed"], out=spec["out"],
+                                       progress_bar=False, **spec["train"]))
+
+
+def _trained(cfg: Any) -> bool:
+    path = Path(cfg.out) / "config.json"
+    if not (Path(cfg.out) / "model.zip").exists() or not path.exists():
+        return False
+    rec = json.loads(path.read_text())
+    return rec.get("status") in ("done", "stopped at max_minutes") and rec.get("config") == json.loads(
+        json.dumps(cfg.to_dict()))
+
+
+def evaluate_run(spec: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
+    """Per-episode metrics of the run's model, ``{"SETTING|DISTURBANCE": [episode, ...]}``."""
+    from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
+    from dnmpc_gym.training.evaluate import run_episode
+    from dnmpc_gym.training.policies import SB3Policy
+    from dnmpc_gym.training.presets import random_team
+
+    ev = spec["eval"]
+    random_teams = spec["preset"] != "paper"
+    out: dict[str, list[dict[str, Any]]] = {}
+    policy = SB3Policy(spec["out"])
+    for dist in ev["disturbances"]:
+        for setting in ev["settings"]:
+            scen = "paper" if not random_teams else random_team(ev["eval_seed"])
+            env = navigation_v0.parallel_env(scenario=scen, disturbance=dist)
+            if setting == "ppo+filter":
+                env = SafetyFilterWrapper(env, policy=policy)
+            elif setting != "ppo":
+                raise ValueError(f"unknown evaluation setting {setting!r}; use 'ppo' or 'ppo+filter'")
+            eps = []
+            for i in range(ev["episodes"]):
+                s = ev["eval_seed"] + i
+                opts = {"scenario": random_team(s)} if random_teams else None
+                ep = run_episode(env, policy, s, options=opts)
+                ep["n_agents"] = env.unwrapped.scenario.n_agents
+                eps.append(ep)
+            env.close()
+            out[f"{setting}|{dist}"] = eps
+    return out
+
+
+def run_one(spec: dict[str, Any]) -> dict[str, Any]:
+    """Train (unless finished) and evaluate (unless finished) one run; returns its result (see module docstring)."""
+    import torch
+
+    torch.set_num_threads(1)
+    out = Path(spec["out"])
+    result_path = out / "sweep_result.json"
+    if result_path.exists():
+        old = json.loads(result_path.read_text())
+        if old.get("spec") != spec:
+            raise FileExistsError(
+                f"{result_path} holds a finished result for a different spec ({old.get('spec')}), not {spec}: "
+                "delete it or choose another --root; it is not overwritten")
+        return {**old, "skipped": True}
+    cfg = _train_config(spec)
+    t0 = time.time()
+    trained_now = False
+    if not _trained(cfg):
+        from dnmpc_gym.training.presets import prepare_demos
+        from dnmpc_gym.training.train import train
+
+        prepare_demos(cfg)
+        train(cfg)
+        trained_now = True
+    train_s = time.time() - t0
+    record = json.loads((out / "config.json").read_text())
+    t1 = time.time()
+    episodes = evaluate_run(spec)
+    result = {"spec": spec, "num_timesteps": record.get("num_timesteps"),
+              "train_wall_time_s": record.get("wall_time_s"), "trained_now": trained_now,
+              "train_task_s": train_s, "eval_s": time.time() - t1, "episodes": episodes,
+              "pid": os.getpid()}
+    _write_json(result_path, result)
+    return result
+
+
+def run_sweep(specs: list[dict[str, Any]], backend: str = "ray", address: str | None = None,
+              num_cpus: int | None = 2) -> list[dict[str, Any]]:
+    """Run every spec (one task each) sequentially or as Ray tasks; results in the order of ``specs``.
+
+    ``backend="ray"``: ``ray.init(address=address)`` for a running cluster,
+    else a local one with ``num_cpus`` (2: both cores of the reference machine);
+    each task asks for one CPU. Workers import this checkout (its parent
+    directory goes on their ``PYTHONPATH``); on a cluster, install the package
+    on every node (see README).
+    """
+    if backend == "sequential":
+        return [run_one(s) for s in specs]
+    if backend != "ray":
+        raise ValueError(f"backend must be 'ray' or 'sequential', got {backend!r}")
+    import ray
+
+    root = str(Path(__file__).resolve().parents[2])
+    env = {"env_vars": {"PYTHONPATH": os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+                        "OMP_NUM_THREADS": "1"}}
+    started = False
+    if not ray.is_initialized():
+        if address:
+            ray.init(address=address, runtime_env=env)
+        else:
+            ray.init(num_cpus=num_cpus, include_dashboard=False, runtime_env=env, log_to_driver=False)
+        started = True
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(run_one)
+        return ray.get([task.remote(s) for s in specs])
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def aggregate(results: list[dict[str, Any]], out: str | Path | None = None) -> dict[str, Any]:
+    """Across-seed summaries per (preset, setting|disturbance, metric); writes summary.json/.md to ``out``."""
+    from dnmpc_gym.training.stats import across_seeds
+
+    table: dict[str, dict[str, Any]] = {}
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        for key, eps in r["episodes"].items():
+            groups.setdefault((r["spec"]["preset"], key), []).append({"seed": r["spec"]["seed"], "episodes": eps,
+                                                                      "timesteps": r.get("num_timesteps"),
+                                                                      "train_s": r.get("train_wall_time_s")})
+    for (preset, key), runs in sorted(groups.items()):
+        row: dict[str, Any] = {"seeds": [g["seed"] for g in runs], "timesteps": [g["timesteps"] for g in runs],
+                               "train_wall_time_s": [g["train_s"] for g in runs]}
+        for m in METRICS:
+            row[m] = across_seeds([[e.get(m, float("nan")) for e in g["episodes"]] for g in runs])
+        table[f"{preset}|{key}"] = row
+    if out is not None:
+        out = Path(out)
+        out.mkdir(parents=True, exist_ok=True)
+        _write_json(out / "summary.json", table)
+        lines = ["| preset | setting | eval disturbance | seeds x episodes | success | violations | "
+                 "interventions | MPC cost | compute (ms/step) |", "|" + "---|" * 9]
+
+        def f(s: dict[str, Any], pct: bool = False) -> str:
+            if s["n_seeds"] == 0 or s["value"] != s["value"]:
+                return "–"
+            k = 100.0 if pct else 1.0
+            fmt = "{:.0f}" if pct else "{:.3g}"
+            return f"{fmt.format(k * s['value'])} [{fmt.format(k * s['low'])}, {fmt.format(k * s['high'])}]" + (
+                " %" if pct else "")
+
+        for name, row in table.items():
+            preset, setting, dist = name.split("|")
+            s = row["success"]
+            lines.append(f"| {preset} | {setting} | {dist} | {s['n_seeds']} x {s['n_episodes'] // max(s['n_seeds'], 1)} "
+                         f"| {f(s, True)} | {f(row['violated'], True)} | {f(row['interventions'], True)} "
+                         f"| {f(row['mpc_cost'])} | {f(row['compute_ms'])} |")
+        lines.append("")
+        lines.append("Across-seed mean of per-seed means, 95 % stratified bootstrap interval (seeds, then "
+                     "episodes within seeds; dnmpc_gym.training.stats.across_seeds).")
+        (out / "summary.md").write_text("\n".join(lines) + "\n")
+    return table
+
+
+def _seeds(text: str) -> list[int]:
+    out: list[int] = []
+    for part in text.split(","):
+        a, sep, b = part.partition("-")
+        out.extend(range(int(a), int(b) + 1) if sep else [int(a)])
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--presets", default="paper,random,random-filter")
+    p.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
+    p.add_argument("--episodes", type=int, default=100, help="held-out evaluation episodes per seed")
+    p.add_argument("--eval-seed", type=int, default=EVAL_SEED)
+    p.add_argument("--root", default="runs/sweep")
+    p.add_argument("--results", default="results/rl/seeds")
+    p.add_argument("--backend", choices=["ray", "sequential"], default="ray")
+    p.add_argument("--address", default=None, help="a running Ray cluster (default: a local one)")
+    p.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray cluster")
+    p.add_argument("--timesteps", type=int, default=None, help="timestep budget (bit-identical across backends)")
+    p.add_argument("--max-minutes", type=float, default=None, help="wall-time budget (default: the presets' 10)")
+    p.add_argument("--dry-run", action="store_true")
+    args = p.parse_args(argv)
+    specs = [run_spec(pr, s, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
+                      timesteps=args.timesteps, max_minutes=args.max_minutes)
+             for pr in args.presets.split(",") for s in _seeds(args.seeds)]
+    for s in specs:
+        print(json.dumps(s))
+    if args.dry_run:
+        return 0
+    t0 = time.time()
+    results = run_sweep(specs, backend=args.backend, address=args.address, num_cpus=args.num_cpus)
+    aggregate(results, args.results)
+    print(Path(args.results, "summary.md").read_text())
+    print(f"{len(specs)} runs ({sum(bool(r.get('skipped')) for r in results)} skipped) in {time.time() - t0:.0f} s")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

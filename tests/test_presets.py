@@ -1,0 +1,121 @@
+"""Training presets: per-episode disturbance mixtures, padded observations, mixed team shapes."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dnmpc_gym import scenarios
+from dnmpc_gym.disturbances import EpisodeMixture, PaperSinusoid, UniformBall, make_disturbance
+from dnmpc_gym.envs import navigation_v0
+from dnmpc_gym.envs.observations import ObservationLayout
+from dnmpc_gym.training.mixed_shapes import ObservationPadding
+from dnmpc_gym.training.presets import PRESETS, SHAPES, preset_config, random_team
+
+
+def test_mixture_draws_one_model_per_episode_from_the_copys_stream():
+    mix = make_disturbance("mix:paper,ball")
+    assert isinstance(mix, EpisodeMixture) and not mix.state_dependent
+    w = np.full(3, 0.1)
+    x = np.zeros((3, 3))
+    picks = []
+    for seed in range(40):
+        rng = np.random.default_rng(seed)
+        d0 = mix.sample_period(rng, np.array([0.0, 0.01]), x, w)
+        comp = mix.current(rng)
+        picks.append(type(comp))
+        later = mix.sample_period(rng, np.array([0.5, 0.51]), x, w)
+        assert mix.current(rng) is comp  # the same model all episode
+        if isinstance(comp, PaperSinusoid):
+            np.testing.assert_allclose(later[:, 0, 0], 0.1 * np.sin(2 * np.array([0.5, 0.51])))
+            np.testing.assert_allclose(d0[0], 0.0)
+        else:
+            assert np.all(np.linalg.norm(later, axis=2) <= 0.1 + 1e-12)
+    assert {PaperSinusoid, UniformBall} == set(picks)
+    # the tightening bound is the largest of the components' (the sinusoid's sqrt(3) w~)
+    assert mix.norm_bound(0.1, 3) == pytest.approx(0.1 * np.sqrt(3))
+    with pytest.raises(ValueError, match="weights"):
+        EpisodeMixture(["paper", "ball"], weights=[1.0, -1.0])
+    with pytest.raises(ValueError, match="unknown disturbance"):
+        make_disturbance("mix:paper,typo")
+
+
+def test_mixture_env_is_reproducible_under_a_seed():
+    def run(seed):
+        env = navigation_v0.parallel_env(scenario="paper", disturbance="mix:paper,ball")
+        out = []
+        for ep in range(3):
+            env.reset(seed=seed + ep)
+            for _ in range(3):
+                env.step({a: np.array([1.0, 0.2]) for a in env.agents})
+            out.append(env.state().copy())
+        return np.array(out)
+
+    np.testing.assert_array_equal(run(5), run(5))
+
+
+def test_padding_keeps_every_part_and_fills_the_rest_as_the_env_would():
+    sc = scenarios.random(3, 2, seed=4)
+    env = navigation_v0.parallel_env(scenario=sc)
+    obs, _ = env.reset(seed=0)
+    lay = ObservationLayout(sc)
+    own = int(lay.widths[0] - lay.common_width)
+    pad = ObservationPadding.for_scenario(sc, 6, 4, time_feature=True)
+    o = np.stack([obs[a] for a in env.possible_agents])
+    p = pad.pad(o, 3, 2, t=0.5, duration=sc.duration)
+    n = 2
+    assert p.shape == (3, own + 5 * 4 + 5 + 4 * 3 + 1 + 3)
+    np.testing.assert_array_equal(p[:, :own], o[:, :own])
+    np.testing.assert_array_equal(p[:, own : own + 2 * (n + 2)], o[:, own : own + 2 * (n + 2)])
+    assert np.all(p[:, own + 2 * (n + 2) : own + 5 * (n + 2)] == 0)  # absent agents: present flag 0
+    ob0 = own + 5 * (n + 2) + 5
+    src = own + 2 * (n + 2) + 2
+    np.testing.assert_array_equal(p[:, ob0 : ob0 + 2 * (n + 1)], o[:, src : src + 2 * (n + 1)])
+    np.testing.assert_array_equal(p[:, ob0 + 2 * (n + 1) : ob0 + 3 * (n + 1)], o[:, src : src + n + 1])  # obstacle 0 again
+    assert p[0, -4] == o[0, -1]  # boundary clearance
+    np.testing.assert_allclose(p[0, -3:], [0.5 / sc.duration, np.sin(1.0), np.cos(1.0)], rtol=1e-6)
+    with pytest.raises(ValueError, match="N = 7"):
+        pad.pad(np.zeros((7, 10)), 7, 2)
+    with pytest.raises(ValueError, match="do not match"):
+        pad.pad(o[:, :-1], 3, 2)
+
+
+def test_presets_and_held_out_teams():
+    assert set(PRESETS) == {"paper", "random", "random-filter"}
+    cfg = preset_config("paper", seed=3)
+    assert cfg["out"] == "runs/paper_seed3" and cfg["init"] == "bc:runs/paper_seed3/demos.npz"
+    assert cfg["max_minutes"] == 10.0 and cfg["torch_threads"] == 1
+    assert preset_config("random-filter")["filter_forecast"] and preset_config("random")["shapes"]
+    with pytest.raises(ValueError, match="unknown preset"):
+        preset_config("papr")
+    seen = {(sc.n_agents, len(sc.obstacles)) for sc in (random_team(s) for s in range(60))}
+    assert seen <= set(SHAPES) and len(seen) >= 10
+    assert random_team(11).to_dict() == random_team(11).to_dict()
+
+
+def test_training_with_the_filter_in_the_loop_forecasts_the_policy_being_trained(tmp_path, monkeypatch):
+    pytest.importorskip("stable_baselines3")
+    from dnmpc_gym.controllers.policy_forecast import PolicyForecast
+    from dnmpc_gym.training.filter_hook import TrainingForecast
+    from dnmpc_gym.training.train import TrainConfig, train
+
+    calls = []
+    real = PolicyForecast.plans
+
+    def counting(self, env, state, t, proposed, K):
+        plans = real(self, env, state, t, proposed, K)
+        assert isinstance(self.policy, TrainingForecast)
+        calls.append({a: p.copy() for a, p in plans.items()})
+        return plans
+
+    monkeypatch.setattr(PolicyForecast, "plans", counting)
+    cfg = TrainConfig(scenario="paper", safety_filter=True, filter_forecast=True, subprocess=False, n_envs=1,
+                      timesteps=96, out=str(tmp_path / "run"), progress_bar=False, checkpoint_freq=10_000,
+                      reward_kwargs={"correction_penalty": 0.5}, env_kwargs={"max_steps": 20},
+                      hyperparams={"n_steps": 32, "batch_size": 32, "n_epochs": 1})
+    record = train(cfg)
+    assert record["num_timesteps"] >= 96
+    steps = record["num_timesteps"] // 3  # env steps: one forecast per filtered step
+    assert len(calls) == steps
+    K = next(iter(calls[0].values())).shape[0]
+    assert K == 6 and all(p.shape == (K, 2) and np.all(np.isfinite(p)) for c in calls for p in c.values())

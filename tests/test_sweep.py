@@ -1,0 +1,66 @@
+"""Seed sweeps: resumable, never overwriting, and the same results on Ray as one after the other."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from dnmpc_gym.training.stats import across_seeds
+from dnmpc_gym.training.sweep import aggregate, run_one, run_spec, run_sweep
+
+TINY = {"init": "none", "timesteps": 256, "n_envs": 1, "max_minutes": None,
+        "hyperparams": {"n_steps": 64, "batch_size": 64, "n_epochs": 1}}
+
+
+def tiny_specs(root, seeds=(0, 1)):
+    return [run_spec("paper", s, root, episodes=2, eval_seed=900, disturbances=["ball"],
+                     settings=("ppo", "ppo+filter"), **TINY) for s in seeds]
+
+
+def strip(result):
+    keep = {k: v for k, v in result.items() if k in ("spec", "num_timesteps")}
+    keep["episodes"] = {k: [{m: e[m] for m in ("success", "violated", "mpc_cost", "return", "length",
+                                                "interventions", "min_clearance")} for e in eps]
+                        for k, eps in result["episodes"].items()}
+    return json.loads(json.dumps(keep).replace("NaN", '"nan"'))  # NaN == NaN for the comparison
+
+
+def test_across_seeds_interval_covers_seed_spread_and_is_deterministic():
+    per_seed = [[1, 1, 1, 1], [0, 0, 0, 0], [1, 1, 0, 1]]
+    a = across_seeds(per_seed)
+    assert a["value"] == pytest.approx((1 + 0 + 0.75) / 3)
+    assert a["low"] < a["value"] < a["high"] and a["n_seeds"] == 3 and a["n_episodes"] == 12
+    assert across_seeds(per_seed) == a
+    same = across_seeds([[1, 1], [1, 1]])
+    assert same["low"] == same["high"] == 1.0
+    iqm = across_seeds([[0.0], [1.0], [1.0], [1.0], [10.0]], statistic="iqm")
+    assert iqm["value"] == pytest.approx(1.0)  # the outer seeds are trimmed
+
+
+def test_sequential_run_is_resumable_and_never_overwrites(tmp_path):
+    spec = tiny_specs(tmp_path, seeds=(3,))[0]
+    first = run_one(spec)
+    assert not first.get("skipped") and first["num_timesteps"] >= 256
+    again = run_one(spec)
+    assert again["skipped"] and strip(again) == strip(first)
+    other = json.loads(json.dumps(spec))
+    other["eval"]["episodes"] = 3
+    with pytest.raises(FileExistsError, match="different spec"):
+        run_one(other)
+    table = aggregate([first], tmp_path / "res")
+    assert (tmp_path / "res" / "summary.md").exists()
+    assert table["paper|ppo+filter|ball"]["violated"]["value"] == 0.0
+    assert np.isfinite(table["paper|ppo|ball"]["mpc_cost"]["value"])
+
+
+@pytest.mark.slow
+def test_ray_sweep_gives_the_sequential_results(tmp_path):
+    seq = run_sweep(tiny_specs(tmp_path / "seq"), backend="sequential")
+    par = run_sweep(tiny_specs(tmp_path / "ray"), backend="ray", num_cpus=2)
+    for a, b in zip(seq, par, strict=True):
+        sa, sb = strip(a), strip(b)
+        sa["spec"].pop("out"), sb["spec"].pop("out")
+        assert sa == sb
+    assert len({r["pid"] for r in par}) >= 1
