@@ -19,6 +19,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from dnmpc_gym.training.sweep import add_arguments as sweep_arguments
+
 __all__ = ["add_subcommands"]
 
 
@@ -91,7 +93,7 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
                    "runs/PRESET_seedS with --preset)")
     t.add_argument("--preset", default=None, choices=["paper", "random", "random-filter"],
                    help="a training recipe (dnmpc_gym.training.presets); --seed, --out, --timesteps, "
-                        "--max-minutes, --n-envs (if not 4) and --no-progress still apply")
+                        "--max-minutes, --n-envs (if not 4), --hp and --no-progress still apply")
     t.add_argument("--resume", action="store_true",
                    help="continue OUT from its last checkpoint with its saved config (--timesteps may raise the total)")
     t.set_defaults(func=_train)
@@ -139,6 +141,10 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--window", type=int, default=200, help="rolling window in episodes")
     c.set_defaults(func=_curves)
 
+    w = sub.add_parser("sweep", help="seed sweep of the presets on Ray (dnmpc_gym.training.sweep)")
+    sweep_arguments(w)
+    w.set_defaults(func=_sweep)
+
 
 def _train(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.train import TrainConfig, load_config, train
@@ -148,7 +154,8 @@ def _train(args: argparse.Namespace) -> int:
 
         cfg = TrainConfig(**preset_config(
             args.preset, seed=args.seed, out=args.out, timesteps=args.timesteps, max_minutes=args.max_minutes,
-            n_envs=args.n_envs if args.n_envs != 4 else None, progress_bar=not args.no_progress))
+            n_envs=args.n_envs if args.n_envs != 4 else None, progress_bar=not args.no_progress,
+            hyperparams=_hp(args.hp) or None))
         prepare_demos(cfg)
         record = train(cfg)
         seg = record["segments"][-1]
@@ -230,6 +237,12 @@ def _evaluate(args: argparse.Namespace) -> int:
              dnmpc_config=args.dnmpc_config, action_limit=args.action_limit, plots=not args.no_plots)
     print(Path(args.out, "summary.md").read_text())
     return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from dnmpc_gym.training.sweep import run_from_args
+
+    return run_from_args(args)
 
 
 def _curves(args: argparse.Namespace) -> int:

@@ -67,6 +67,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
         "env_kwargs": {"disturbance": TRAIN_MIX}, "safety_filter": True, "filter_forecast": True,
         "reward_kwargs": {"correction_penalty": 0.5}, "engine": False, "subprocess": False,
+        # 72 slots x 64 steps = 4608 samples per update: the filter costs ~10 ms per agent-step
+        "hyperparams": {"n_steps": 64},
     },
 }
 
@@ -133,13 +135,16 @@ def _time_of_copies(venv: Any):
     return lambda: np.repeat(np.asarray([r.env.unwrapped.t for r in venv._runners], float), N)
 
 
-def make_mixed_vec_env(cfg: dict[str, Any], training: bool = True) -> Any:
-    """The random presets' VecEnv: one sub-VecEnv per team shape, observations padded (see the module docstring)."""
+def make_mixed_vec_env(cfg: dict[str, Any], env_factory: Any, engine_vec_env: Any, training: bool = True) -> Any:
+    """The random presets' VecEnv: one sub-VecEnv per team shape, observations padded (see the module docstring).
+
+    ``env_factory(cfg)`` (a picklable per-copy env maker) and ``engine_vec_env(cfg, training=...)`` are
+    :mod:`dnmpc_gym.training.train`'s (passed in: no import back into ``train``).
+    """
     from dnmpc_gym.envs import navigation_v0
     from dnmpc_gym.envs.wrappers.shaped_reward import RewardConfig
     from dnmpc_gym.training.engine_vec_env import EngineVecEnv
     from dnmpc_gym.training.mixed_shapes import MixedShapeVecEnv, ObservationPadding
-    from dnmpc_gym.training.train import _EnvFactory, make_engine_vec_env
     from dnmpc_gym.training.vec_env import MultiAgentVecEnv
 
     env_kwargs = dict(cfg.get("env_kwargs") or {})
@@ -152,10 +157,10 @@ def make_mixed_vec_env(cfg: dict[str, Any], training: bool = True) -> Any:
             scenarios.random(seed=0, **dict(cfg.get("random_kwargs") or {}))
         shapes = [(template.n_agents, len(template.obstacles))]
         if filtered:
-            v = MultiAgentVecEnv([_EnvFactory(cfg) for _ in range(int(cfg["n_envs"]))], subprocess=False)
+            v = MultiAgentVecEnv([env_factory(cfg) for _ in range(int(cfg["n_envs"]))], subprocess=False)
             times.append(_time_of_copies(v))
         else:
-            v = make_engine_vec_env(cfg, training=training)
+            v = engine_vec_env(cfg, training=training)
             times.append(_time_of_engine(v))
         venvs.append(v)
     else:
@@ -165,7 +170,7 @@ def make_mixed_vec_env(cfg: dict[str, Any], training: bool = True) -> Any:
             rk = {**random_kwargs, "n_agents": N, "n_obstacles": L}
             if filtered:
                 sub = {**cfg, "scenario": "random", "random_kwargs": rk}
-                v = MultiAgentVecEnv([_EnvFactory(sub) for _ in range(int(cfg["n_envs"]))], subprocess=False)
+                v = MultiAgentVecEnv([env_factory(sub) for _ in range(int(cfg["n_envs"]))], subprocess=False)
                 times.append(_time_of_copies(v))
             else:
                 vec = navigation_v0.vector_env(num_envs=int(cfg["n_envs"]), scenario="random", random_kwargs=rk,

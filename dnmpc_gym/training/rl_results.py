@@ -10,6 +10,23 @@ evaluations the rest.
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
 the commands only. Every step is an ordinary CLI call, so any of them can be
 rerun by hand.
+
+**Seed sweep** (step ``seed_sweep``, :mod:`dnmpc_gym.training.sweep`): the
+three presets (``paper``, ``random``, ``random-filter``) x 5 training seeds,
+10 minutes of training each, 100 held-out episodes per seed and setting
+(PPO, PPO behind the filter given the policy) under each evaluation
+disturbance, as Ray tasks on both local cores (``--address`` for a cluster,
+``--backend sequential`` without Ray); across-seed means with 95 % stratified
+bootstrap intervals in ``results/rl/seeds/summary.md``. Estimated on the
+2-core reference machine, not yet measured end to end: 15 runs x 10 min on 2
+cores = 75 min of training plus the filtered evaluations (the bulk of the
+rest).
+
+**Resumable step by step.** A finished step leaves
+``results/rl/steps/NAME.json`` (its command, exit code and wall time); a
+rerun skips it, and refuses (naming the step) to run a finished step whose
+command has changed unless ``--force NAME`` is given. Inside ``seed_sweep``
+finished runs are skipped too (``runs/sweep/PRESET/seedS/sweep_result.json``).
 """
 
 from __future__ import annotations
@@ -18,6 +35,7 @@ import argparse
 import json
 import shlex
 import time
+from pathlib import Path
 
 __all__ = ["STEPS", "main"]
 
@@ -83,7 +101,13 @@ STEPS: list[tuple[str, list[str]]] = [
                        "--out", "results/rl/random_c"]),
     ("merge_random", ["evaluate", "--merge", "results/rl/random_a,results/rl/random_b,results/rl/random_c",
                       "--out", "results/rl/random"]),
+    # -- seeds as the unit of evidence: 3 presets x 5 seeds, Ray tasks (see the module docstring) ---------
+    ("seed_sweep", ["sweep", "--presets", "paper,random,random-filter", "--seeds", "0-4", "--episodes", "100",
+                    "--root", "runs/sweep", "--results", "results/rl/seeds"]),
 ]
+
+#: where finished steps are recorded.
+STEP_DIR = "results/rl/steps"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,22 +116,40 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--only", default=None, help="comma list of step names")
     p.add_argument("--dry-run", action="store_true")
+    p.add_argument("--address", default=None, help="Ray cluster for the seed sweep (default: local, 2 CPUs)")
+    p.add_argument("--backend", choices=["ray", "sequential"], default="ray", help="seed sweep backend")
+    p.add_argument("--force", default="", help="comma list of finished steps to run again")
     args = p.parse_args(argv)
+    force = {n for n in args.force.split(",") if n}
     names = set(args.only.split(",")) if args.only else None
     unknown = (names or set()) - {n for n, _ in STEPS}
     if unknown:
         raise SystemExit(f"unknown steps {sorted(unknown)}; steps: {[n for n, _ in STEPS]}")
+    done_dir = Path(STEP_DIR)
     for name, step in STEPS:
         if names is not None and name not in names:
+            continue
+        step = list(step)
+        if step[0] == "sweep":
+            step += ["--backend", args.backend] + (["--address", args.address] if args.address else [])
+        marker = done_dir / f"{name}.json"
+        if marker.exists() and name not in force:
+            old = json.loads(marker.read_text())
+            if old.get("command") != step:
+                raise SystemExit(f"step {name} finished with another command ({shlex.join(old.get('command', []))}); "
+                                 f"its results are not overwritten: rerun with --force {name}")
+            print(f"# {name}: finished before ({marker}), skipped", flush=True)
             continue
         print(f"# {name}\ndnmpc-gym {shlex.join(step)}", flush=True)
         if args.dry_run:
             continue
         t0 = time.time()
-        rc = cli(list(step))
+        rc = cli(step)
         print(f"# {name}: exit {rc}, {time.time() - t0:.0f} s", flush=True)
         if rc:
             return rc
+        done_dir.mkdir(parents=True, exist_ok=True)
+        marker.write_text(json.dumps({"command": step, "exit": rc, "wall_time_s": time.time() - t0}, indent=1))
     return 0
 
 

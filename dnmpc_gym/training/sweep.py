@@ -245,8 +245,8 @@ def _seeds(text: str) -> list[int]:
     return out
 
 
-def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    """The sweep's options (``python -m dnmpc_gym.training.sweep`` and ``dnmpc-gym sweep``)."""
     p.add_argument("--presets", default="paper,random,random-filter")
     p.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
     p.add_argument("--episodes", type=int, default=100, help="held-out evaluation episodes per seed")
@@ -259,7 +259,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--timesteps", type=int, default=None, help="timestep budget (bit-identical across backends)")
     p.add_argument("--max-minutes", type=float, default=None, help="wall-time budget (default: the presets' 10)")
     p.add_argument("--dry-run", action="store_true")
-    args = p.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    add_arguments(p)
+    return run_from_args(p.parse_args(argv))
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the sweep the parsed options describe."""
     specs = [run_spec(pr, s, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
                       timesteps=args.timesteps, max_minutes=args.max_minutes)
              for pr in args.presets.split(",") for s in _seeds(args.seeds)]

@@ -281,7 +281,7 @@ def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
     if config.shapes or config.time_feature:
         from dnmpc_gym.training.presets import make_mixed_vec_env
 
-        venv = make_mixed_vec_env(config.to_dict())
+        venv = make_mixed_vec_env(config.to_dict(), _EnvFactory, make_engine_vec_env)
     elif use_engine:
         if config.safety_filter:
             raise ValueError("engine=True cannot run the safety filter (it runs per copy); use engine=False")
