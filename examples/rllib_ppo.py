@@ -11,9 +11,10 @@ RLlib's new API stack (Ray 2.x): the PettingZoo parallel env is wrapped in
 maps to the one module ``"shared"`` (``multi_agent(policies={"shared"},
 policy_mapping_fn=lambda agent_id, episode, **kw: "shared")``): parameter
 sharing, as the SB3 trainer of ``dnmpc_gym.training`` does with one slot per
-agent. Actions are the env's normalised ``[-1, 1]^m`` (``normalize_actions=True``,
-scaled by ``u~`` in the env); the reward is the env's own ``-F_i h`` minus the
-violation penalty. Prints the mean episode return per iteration.
+agent. ``ScaleActions`` gives RLlib the unit action box its default Gaussian
+expects (actions capped at 4 m/s and 4 rad/s, as in ``dnmpc-gym train``) and
+``TrainingReward`` the dense shaped reward. Prints the mean episode return per
+iteration.
 """
 
 from __future__ import annotations
@@ -23,12 +24,14 @@ from typing import Any
 
 
 def env_creator(config: dict[str, Any]) -> Any:
+    """``navigation_v0.parallel_env(**config)`` (paper scenario by default) as RLlib's MultiAgentEnv."""
     from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
 
     from dnmpc_gym.envs import navigation_v0
+    from dnmpc_gym.envs.wrappers import ScaleActions, TrainingReward
 
-    kwargs = {"scenario": "paper", "normalize_actions": True, **dict(config or {})}
-    return ParallelPettingZooEnv(navigation_v0.parallel_env(**kwargs))
+    kwargs = {"scenario": "paper", **dict(config or {})}
+    return ParallelPettingZooEnv(ScaleActions(TrainingReward(navigation_v0.parallel_env(**kwargs)), limit=4.0))
 
 
 def build_config(env_config: dict[str, Any] | None = None, train_batch_size: int = 4000,

@@ -21,7 +21,7 @@ import os
 import numba
 import numpy as np
 
-__all__ = ["HAVE_NUMBA", "resolve_accelerator", "period_check", "post_kernel"]
+__all__ = ["HAVE_NUMBA", "resolve_accelerator", "period_check", "post_kernel", "finish_kernel", "sinusoid_kernel"]
 
 HAVE_NUMBA = True
 
@@ -63,6 +63,21 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
     and whether every state of the period is finite.
     """
     S = traj.shape[0] - 1
+    N = cidx.shape[1]
+    T = N + targets.shape[0]
+    clear = np.empty((4, N))
+    s_first = np.empty((4, N), dtype=np.int64)
+    who = np.empty((4, N), dtype=np.int64)
+    finite = period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, party, D_last, P,
+                               np.empty((S, N, T)), clear, s_first, who)
+    return clear, s_first, who, finite
+
+
+@_jit
+def period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, party, D_last, P, D2,
+                      clear, s_first, who):  # pragma: no cover
+    """:func:`period_check` writing into preallocated outputs (``D2`` ``(S, N, T)`` scratch); returns ``finite``."""
+    S = traj.shape[0] - 1
     n = cidx.shape[0]
     N = cidx.shape[1]
     T = N + targets.shape[0]
@@ -72,7 +87,6 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
         for c in range(traj.shape[1]):
             if not np.isfinite(traj[s, c]):
                 finite = False
-    D2 = np.empty((S, N, T))
     for s in range(S):
         for k in range(n):
             for i in range(N):
@@ -90,7 +104,7 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
                     else:
                         acc = acc + d * d
                 D2[s, i, t] = acc
-    clear = np.full((4, N), np.inf)
+    clear[...] = np.inf
     for i in range(N):
         for c in range(M):
             src = source[c]
@@ -111,8 +125,8 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
     for i in range(N):
         for t in range(T):
             D_last[i, t] = np.sqrt(D2[S - 1, i, t])
-    s_first = np.full((4, N), -1, dtype=np.int64)
-    who = np.full((4, N), -1, dtype=np.int64)
+    s_first[...] = -1
+    who[...] = -1
     for b in range(4):
         for i in range(N):
             if not clear[b, i] <= 0.0:
@@ -129,7 +143,7 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
                     s_first[b, i] = s + 1
                     who[b, i] = party[arg]
                     break
-    return clear, s_first, who, finite
+    return finite
 
 
 @_jit
@@ -163,6 +177,7 @@ def post_kernel(
     L = targets.shape[1] - 1
     D_last = np.empty((N, T))
     P = np.empty((n, N))
+    D2 = np.empty((S, N, T))
     order = np.empty(N, dtype=np.int64)
     key = np.empty(N)
     z = np.empty(Wc.shape[2])
@@ -191,12 +206,8 @@ def post_kernel(
                 else:
                     F = F + z[k] * acc
             F_o[b, i] = F
-        clear, s_first, who, finite = period_check(
-            traj[j], cidx, targets[b], offset[b], sign, source, starts, ends, party, D_last, P
-        )
-        clear_o[b] = clear
-        sfirst_o[b] = s_first
-        who_o[b] = who
+        finite = period_check_into(traj[j], cidx, targets[b], offset[b], sign, source, starts, ends, party,
+                                   D_last, P, D2, clear_o[b], sfirst_o[b], who_o[b])
         finite_o[b] = finite
         for c in range(traj.shape[2]):
             X[b, c] = traj[j, S, c]
@@ -277,3 +288,67 @@ def post_kernel(
             col += 1
             for c in range(col, obs_o.shape[2]):
                 obs_o[b, i, c] = 0.0
+
+
+@_jit
+def finish_kernel(
+    t0, h, dt, penalty, terminating, goal_tol, max_steps, F, clear, sfirst, finite, perr, obs,
+    steps, t, ep_viol, vt, mpc, rewards, violated, arrived, success, numerr, terminated, truncated,
+):  # pragma: no cover
+    """Times, violation times, rewards, terminations of every copy after :func:`post_kernel`.
+
+    See :meth:`dnmpc_gym.envs.engine.Engine.step`; numpy twin
+    :func:`dnmpc_gym.envs._reference.finish_numpy`.
+    """
+    B = F.shape[0]
+    N = F.shape[1]
+    for b in range(B):
+        steps[b] += 1
+        t[b] = steps[b] * h
+        stop = False
+        for k in range(4):
+            for i in range(N):
+                s = sfirst[b, k, i]
+                vt[b, k, i] = t0[b] + s * dt if s > 0 else np.inf
+                if clear[b, k, i] <= 0.0:
+                    ep_viol[b, k] += 1
+                    if terminating[k]:
+                        stop = True
+        ok = True
+        for i in range(N):
+            bad = False
+            for k in range(4):
+                if clear[b, k, i] <= 0.0:
+                    bad = True
+            violated[b, i] = bad
+            mpc[b, i] = F[b, i] * h
+            r = F[b, i] * -h
+            if bad:
+                r = r - penalty
+            rewards[b, i] = r
+            arrived[b, i] = perr[b, i] <= goal_tol[b]
+            if not arrived[b, i]:
+                ok = False
+        success[b] = ok
+        numerr[b] = not finite[b]
+        if not finite[b]:
+            for i in range(N):
+                rewards[b, i] = -penalty
+                mpc[b, i] = np.nan
+                for c in range(obs.shape[2]):
+                    if np.isnan(obs[b, i, c]):
+                        obs[b, i, c] = 0.0
+        terminated[b] = stop or ok or not finite[b]
+        truncated[b] = (not terminated[b]) and steps[b] >= max_steps[b]
+
+
+@_jit
+def sinusoid_kernel(t0, offsets_t, frequency, w_tilde, d, out):  # pragma: no cover
+    """The paper's ``w~_i sin(omega t) [1, ..., 1]`` for every copy, sub-step and agent (``d`` = n_x)."""
+    for b in range(out.shape[0]):
+        for s in range(out.shape[1]):
+            v = np.sin(frequency * (t0[b] + offsets_t[s]))
+            for i in range(w_tilde.shape[1]):
+                a = v * w_tilde[b, i]
+                for k in range(d):
+                    out[b, s, i * d + k] = a

@@ -129,11 +129,11 @@ class NavigationVectorEnv:
         done = res["reset"]
         if done.size:
             fin = res["final"]
-            final_obs = np.zeros_like(eng.geo.observations)
+            final_obs = np.zeros(eng.geo.observations.shape, np.float32)
             final_obs[done] = fin["observations"]
             mask = np.zeros(B, bool)
             mask[done] = True
-            final_info = {k: np.zeros_like(v) for k, v in infos.items()}
+            final_info = {k: np.zeros(v.shape, v.dtype) for k, v in infos.items()}
             for k, v in self._infos_from(fin, done, projected[done], U.reshape(B, N, -1)[done],
                                          res["numerical_error"][done], res["success"][done]).items():
                 final_info[k][done] = v
@@ -146,7 +146,7 @@ class NavigationVectorEnv:
                                      np.zeros((done.size, N, self._m)), np.zeros(done.size, bool))
             for k, v in start.items():
                 infos[k][done] = v
-        return eng.geo.observations.copy(), res["rewards"], term, trunc, infos
+        return eng.geo.observations.copy(), res["rewards"].copy(), term, trunc, infos
 
     def _infos(self, projected: np.ndarray, applied: np.ndarray, numerical: np.ndarray) -> dict[str, Any]:
         eng = self.engine
