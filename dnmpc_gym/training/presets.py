@@ -17,8 +17,8 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     Fresh random scenarios every episode, N = 3..6 agents and L = 1..4
     obstacles: one engine VecEnv per team shape (N, L), observations padded to
     N = 6, L = 4 (:mod:`dnmpc_gym.training.mixed_shapes`); disturbance per
-    episode from ``"mix:paper,ball"`` (plus the worst-case models where the
-    engine binds geometry-dependent models per copy: ``WORST_CASE_MIX``);
+    episode from :data:`WORST_CASE_MIX` (sinusoid, ball, and the worst-case
+    models at the bound, bound to each copy's scenario by the engine);
     PPO from scratch (BC needs padded demos: not done), time feature on.
 ``random-filter``
     As ``random`` with the safety filter in the loop (per-copy stack, one copy
@@ -43,9 +43,9 @@ __all__ = ["PRESETS", "PRESET_BUDGET_MINUTES", "SHAPES", "preset_config", "prepa
 PRESET_BUDGET_MINUTES = 10.0
 #: team shapes (N, L) of the random presets.
 SHAPES: list[tuple[int, int]] = list(itertools.product(range(3, 7), range(1, 5)))
-#: the training disturbance mixture of every preset.
+#: the training disturbance mixture of the paper preset (and its DNMPC demos).
 TRAIN_MIX = "mix:paper,ball"
-#: the mixture with the worst-case models, for envs that bind geometry-dependent models per copy.
+#: the training mixture of the random presets: the paper preset's plus the worst-case models.
 WORST_CASE_MIX = "mix:paper,ball,worst_case,adversarial:toward_obstacles,adversarial:away_from_neighbours"
 
 _COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes": PRESET_BUDGET_MINUTES,
@@ -61,11 +61,11 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "random": {
         **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
-        "env_kwargs": {"disturbance": TRAIN_MIX},
+        "env_kwargs": {"disturbance": WORST_CASE_MIX},
     },
     "random-filter": {
         **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
-        "env_kwargs": {"disturbance": TRAIN_MIX}, "safety_filter": True, "filter_forecast": True,
+        "env_kwargs": {"disturbance": WORST_CASE_MIX}, "safety_filter": True, "filter_forecast": True,
         "reward_kwargs": {"correction_penalty": 0.5}, "engine": False, "subprocess": False,
         # 72 slots x 64 steps = 4608 samples per update: the filter costs ~10 ms per agent-step
         "hyperparams": {"n_steps": 64},

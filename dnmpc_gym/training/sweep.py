@@ -52,8 +52,8 @@ __all__ = ["run_spec", "run_one", "run_sweep", "aggregate", "main", "EVAL_SEED",
 EVAL_SEED = 555_000
 #: metrics aggregated across seeds (per-episode values from dnmpc_gym.training.evaluate.run_episode).
 METRICS = ("success", "violated", "interventions", "mpc_cost", "compute_ms", "final_position_error")
-#: evaluation disturbances per preset (the worst-case models are added where the env binds them).
-EVAL_DISTURBANCES = {"paper": ["paper", "ball"], "random": ["ball", "paper"], "random-filter": ["ball", "paper"]}
+#: evaluation disturbances per preset (the issue's rows: sinusoid, ball, the worst case at the bound).
+EVAL_DISTURBANCES = {p: ["paper", "ball", "worst_case"] for p in ("paper", "random", "random-filter")}
 
 
 def run_spec(preset: str, seed: int, root: str | Path, episodes: int = 100, eval_seed: int = EVAL_SEED,
