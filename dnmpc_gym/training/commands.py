@@ -19,6 +19,7 @@ import json
 from pathlib import Path
 from typing import Any
 
+from dnmpc_gym.outputs import positive_int, refuse_existing
 from dnmpc_gym.training.sweep import add_arguments as sweep_arguments
 
 __all__ = ["add_subcommands"]
@@ -96,11 +97,14 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
                         "--max-minutes, --n-envs (if not 4), --hp and --no-progress still apply")
     t.add_argument("--resume", action="store_true",
                    help="continue OUT from its last checkpoint with its saved config (--timesteps may raise the total)")
+    t.add_argument("--overwrite", action="store_true",
+                   help="without --resume: replace an earlier run in OUT (refused otherwise)")
     t.set_defaults(func=_train)
 
     d = sub.add_parser("demos", help="record DNMPC demonstrations for behaviour cloning")
-    d.add_argument("--episodes", type=int, default=10)
+    d.add_argument("--episodes", type=positive_int, default=10)
     d.add_argument("--out", required=True, help="output .npz")
+    d.add_argument("--overwrite", action="store_true", help="replace an existing OUT")
     d.add_argument("--scenario", default="paper")
     d.add_argument("--seed", type=int, default=0)
     d.add_argument("--policy", default="dnmpc", help="dnmpc (default) or greedy")
@@ -117,15 +121,24 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     d.add_argument("--merge", default=None, help="comma list of demo files to merge with the new one into --out")
     d.set_defaults(func=_demos)
 
-    e = sub.add_parser("evaluate", help="compare policies on the same seeded episodes")
+    e = sub.add_parser(
+        "evaluate", help="compare policies on the same seeded episodes",
+        description="Compare policies on the same seeded episodes. Trusted files: ppo:PATH / sac:PATH load "
+                    "PATH/model.zip with SB3, whose weights are read with torch.load(weights_only=True) but whose "
+                    "'data' entry holds cloudpickled Python objects (spaces, schedules, the policy class) that SB3 "
+                    "unpickles: a model.zip can run code, so evaluate only run directories you trust. The "
+                    "observation statistics are read from PATH/vecnormalize.npz (plain arrays, no pickle); "
+                    "vecnormalize.pkl is never loaded.")
     e.add_argument("--policies", default=None,
-                   help="comma list: dnmpc, random, greedy, ppo:PATH, sac:PATH, each optionally filter:...")
+                   help="comma list: dnmpc, random, greedy, ppo:PATH, sac:PATH, each optionally filter:... "
+                        "(PATH/model.zip must be trusted: see above)")
     e.add_argument("--merge", default=None, metavar="DIRS",
                    help="instead of running: re-tabulate these comma-separated evaluate outputs into --out")
     e.add_argument("--scenarios", default="paper", help="comma list: paper, random, X.json")
-    e.add_argument("--episodes", type=int, default=100)
+    e.add_argument("--episodes", type=positive_int, default=100)
     e.add_argument("--seed", type=int, default=0)
     e.add_argument("--out", default="results/eval")
+    e.add_argument("--overwrite", action="store_true", help="replace the results of an earlier evaluation in OUT")
     e.add_argument("--disturbance", default=None, help="override the scenario's disturbance (paper, ball, zero)")
     e.add_argument("--env-config", type=_json, default={})
     e.add_argument("--random-config", type=_json, default=None)
@@ -156,6 +169,8 @@ def _train(args: argparse.Namespace) -> int:
             args.preset, seed=args.seed, out=args.out, timesteps=args.timesteps, max_minutes=args.max_minutes,
             n_envs=args.n_envs if args.n_envs != 4 else None, progress_bar=not args.no_progress,
             hyperparams=_hp(args.hp) or None))
+        out = Path(cfg.out)
+        refuse_existing([out / "model.zip", out / "config.json", out / "checkpoints"], args.overwrite, "train")
         prepare_demos(cfg)
         record = train(cfg)
         seg = record["segments"][-1]
@@ -163,6 +178,9 @@ def _train(args: argparse.Namespace) -> int:
               f"in {record['wall_time_s']:.0f} s of training; {record['final_stats']}")
         return 0
     args.out = args.out or "runs/ppo_paper"
+    if not args.resume:
+        out = Path(args.out)
+        refuse_existing([out / "model.zip", out / "config.json", out / "checkpoints"], args.overwrite, "train")
     if args.resume:
         saved = load_config(args.out)["config"]
         if args.timesteps is not None:
@@ -201,6 +219,7 @@ def _demos(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.bc import record_demos
     from dnmpc_gym.training.policies import make_policy
 
+    refuse_existing([args.out], args.overwrite, "demos")
     policy = make_policy(args.policy, action_limit=args.action_limit, dnmpc_config=args.dnmpc_config)
     student = make_policy(f"sb3:{args.dagger}") if args.dagger else None
     new_path = args.out if not args.merge else str(Path(args.out).with_suffix("")) + ".new.npz"
@@ -222,6 +241,7 @@ def _demos(args: argparse.Namespace) -> int:
 def _evaluate(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.evaluate import evaluate, merge_results, parse_policies
 
+    refuse_existing([Path(args.out) / "summary.md", Path(args.out) / "results.json"], args.overwrite, "evaluate")
     if args.merge:
         merge_results([d for d in args.merge.split(",") if d], args.out, plots=not args.no_plots)
         print(Path(args.out, "summary.md").read_text())
