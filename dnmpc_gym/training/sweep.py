@@ -46,7 +46,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["run_spec", "run_one", "run_sweep", "aggregate", "main", "EVAL_SEED", "METRICS"]
+__all__ = ["run_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
 
 #: held-out evaluation seeds start here (training copies reset with seed + c, c < n_envs; demos use 0..59).
 EVAL_SEED = 555_000
@@ -237,6 +237,50 @@ def aggregate(results: list[dict[str, Any]], out: str | Path | None = None) -> d
     return table
 
 
+def plot_seed_curves(runs: dict[str, list[str | Path]], path: str | Path, window: int = 200,
+                     grid: int = 100) -> Path | None:
+    """Learning curves across seeds: per label, the mean over seeds of each run's rolling mean (window in
+    episodes of ``episodes.csv``) on a common timestep grid, with the band from the lowest to the highest
+    seed; panels success, violations, filter interventions, MPC cost. ``None`` if no run has episodes."""
+    import numpy as np
+
+    from dnmpc_gym.training.plots import plt, read_episodes, rolling
+
+    panels = [("success", "success rate"), ("violated", "violation rate"),
+              ("interventions", "filter intervention rate"), ("mpc_cost", "MPC cost (team sum F h)")]
+    fig, axes = plt.subplots(1, len(panels), figsize=(3.6 * len(panels), 3.2))
+    drawn = False
+    for label, dirs in runs.items():
+        datas = [d for d in (read_episodes(r) for r in dirs if (Path(r) / "episodes.csv").exists()) if d]
+        if not datas:
+            continue
+        top = min(float(d["timesteps"][-1]) for d in datas)
+        xs = np.linspace(0.0, top, grid)
+        for ax, (key, _) in zip(axes, panels, strict=True):
+            curves = np.array([np.interp(xs, d["timesteps"], rolling(d.get(key, np.zeros(len(d["timesteps"]))),
+                                                                     window)) for d in datas])
+            line, = ax.plot(xs, curves.mean(axis=0), lw=1.2, label=f"{label} ({len(datas)} seeds)")
+            ax.fill_between(xs, curves.min(axis=0), curves.max(axis=0), color=line.get_color(), alpha=0.2)
+        drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    for ax, (key, name) in zip(axes, panels, strict=True):
+        if key != "mpc_cost":
+            ax.set_ylim(-0.03, 1.03)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("SB3 timesteps (agent-steps)")
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(f"training curves across seeds (rolling mean over {window} episodes; band: min-max over seeds)",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return Path(path)
+
+
 def _seeds(text: str) -> list[int]:
     out: list[int] = []
     for part in text.split(","):
@@ -279,6 +323,10 @@ def run_from_args(args: argparse.Namespace) -> int:
     t0 = time.time()
     results = run_sweep(specs, backend=args.backend, address=args.address, num_cpus=args.num_cpus)
     aggregate(results, args.results)
+    by_preset: dict[str, list[str]] = {}
+    for r in results:
+        by_preset.setdefault(r["spec"]["preset"], []).append(r["spec"]["out"])
+    plot_seed_curves(by_preset, Path(args.results) / "learning_curves.png")
     print(Path(args.results, "summary.md").read_text())
     print(f"{len(specs)} runs ({sum(bool(r.get('skipped')) for r in results)} skipped) in {time.time() - t0:.0f} s")
     return 0
