@@ -20,6 +20,9 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     episode from :data:`WORST_CASE_MIX` (sinusoid, ball, and the worst-case
     models at the bound, bound to each copy's scenario by the engine);
     PPO from scratch (BC needs padded demos: not done), time feature on.
+    Progress in the shaped reward is Euclidean, not geodesic: a fresh scenario
+    per episode would build a new geodesic field at every reset (0.11 s each;
+    measured: 0.62 s per step of the 72 slots with it, 0.029 s without).
 ``random-filter``
     As ``random`` with the safety filter in the loop (per-copy stack, one copy
     per team shape), the policy hook on (the filter forecasts the policy being
@@ -61,12 +64,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     },
     "random": {
         **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
-        "env_kwargs": {"disturbance": WORST_CASE_MIX},
+        "env_kwargs": {"disturbance": WORST_CASE_MIX}, "reward_kwargs": {"progress_metric": "euclidean"},
     },
     "random-filter": {
         **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
         "env_kwargs": {"disturbance": WORST_CASE_MIX}, "safety_filter": True, "filter_forecast": True,
-        "reward_kwargs": {"correction_penalty": 0.5}, "engine": False, "subprocess": False,
+        "reward_kwargs": {"correction_penalty": 0.5, "progress_metric": "euclidean"}, "engine": False,
+        "subprocess": False,
         # 72 slots x 64 steps = 4608 samples per update: the filter costs ~10 ms per agent-step
         "hyperparams": {"n_steps": 64},
     },
