@@ -197,7 +197,10 @@ def _pushed_episode(sc, make_policy, w: float, steps: int | None = None):
         env.step(actions)
     worst, x_end = _dense_clearances(sc, x0, np.array(inputs), w)
     # the independent integration follows the env (so it checks the env's trajectory, densely)
-    np.testing.assert_allclose(x_end, env.state()[:-1].reshape(sc.n_agents, -1), atol=1e-6)
+    # (headings compared modulo 2 pi: the env wraps them to [-pi, pi), the integration does not)
+    gap = x_end - env.state()[:-1].reshape(sc.n_agents, -1)
+    gap[:, 2] = (gap[:, 2] + np.pi) % (2 * np.pi) - np.pi
+    np.testing.assert_allclose(gap, 0.0, atol=1e-6)
     return worst
 
 
