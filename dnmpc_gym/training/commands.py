@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from dnmpc_gym.outputs import positive_int, refuse_existing
+from dnmpc_gym.training.sweep import add_arguments as sweep_arguments
 
 __all__ = ["add_subcommands"]
 
@@ -89,7 +90,11 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--no-progress", action="store_true", help="no progress bar")
     t.add_argument("--max-minutes", type=float, default=None,
                    help="wall-time budget (BC included); stop early and save when used up")
-    t.add_argument("--out", default="runs/ppo_paper")
+    t.add_argument("--out", default=None, help="output directory (default runs/ppo_paper, or "
+                   "runs/PRESET_seedS with --preset)")
+    t.add_argument("--preset", default=None, choices=["paper", "random", "random-filter"],
+                   help="a training recipe (dnmpc_gym.training.presets); --seed, --out, --timesteps, "
+                        "--max-minutes, --n-envs (if not 4), --hp and --no-progress still apply")
     t.add_argument("--resume", action="store_true",
                    help="continue OUT from its last checkpoint with its saved config (--timesteps may raise the total)")
     t.add_argument("--overwrite", action="store_true",
@@ -149,10 +154,30 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     c.add_argument("--window", type=int, default=200, help="rolling window in episodes")
     c.set_defaults(func=_curves)
 
+    w = sub.add_parser("sweep", help="seed sweep of the presets on Ray (dnmpc_gym.training.sweep)")
+    sweep_arguments(w)
+    w.set_defaults(func=_sweep)
+
 
 def _train(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.train import TrainConfig, load_config, train
 
+    if args.preset is not None and not args.resume:
+        from dnmpc_gym.training.presets import prepare_demos, preset_config
+
+        cfg = TrainConfig(**preset_config(
+            args.preset, seed=args.seed, out=args.out, timesteps=args.timesteps, max_minutes=args.max_minutes,
+            n_envs=args.n_envs if args.n_envs != 4 else None, progress_bar=not args.no_progress,
+            hyperparams=_hp(args.hp) or None))
+        out = Path(cfg.out)
+        refuse_existing([out / "model.zip", out / "config.json", out / "checkpoints"], args.overwrite, "train")
+        prepare_demos(cfg)
+        record = train(cfg)
+        seg = record["segments"][-1]
+        print(f"saved {Path(cfg.out) / 'model.zip'} (preset {args.preset}): {record['num_timesteps']} timesteps "
+              f"in {record['wall_time_s']:.0f} s of training; {record['final_stats']}")
+        return 0
+    args.out = args.out or "runs/ppo_paper"
     if not args.resume:
         out = Path(args.out)
         refuse_existing([out / "model.zip", out / "config.json", out / "checkpoints"], args.overwrite, "train")
@@ -232,6 +257,12 @@ def _evaluate(args: argparse.Namespace) -> int:
              dnmpc_config=args.dnmpc_config, action_limit=args.action_limit, plots=not args.no_plots)
     print(Path(args.out, "summary.md").read_text())
     return 0
+
+
+def _sweep(args: argparse.Namespace) -> int:
+    from dnmpc_gym.training.sweep import run_from_args
+
+    return run_from_args(args)
 
 
 def _curves(args: argparse.Namespace) -> int:
