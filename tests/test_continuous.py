@@ -252,7 +252,10 @@ def test_first_violation_screen_changes_nothing(case):
     lay = ColumnLayout.from_constraints(cs)
     model = model_codes([dyn] * N)
     got = period_clearances(X, u, W, dt, model, lay, backend="numpy")
-    with mock.patch.object(continuous, "_SCREEN_MARGIN", math.inf):
+    from dnmpc_gym.envs import _ct_loops, _ct_scalar
+
+    with mock.patch.object(_ct_scalar, "_SCREEN_MARGIN", math.inf), mock.patch.object(_ct_loops, "_SCREEN_MARGIN",
+                                                                                       math.inf):
         plain = period_clearances(X, u, W, dt, model, lay, backend="numpy")
     for f in ("clearance", "first_violation_time", "first_violation_party", "minimum_party"):
         assert np.array_equal(getattr(got, f), getattr(plain, f)), f
