@@ -320,8 +320,9 @@ class _Coordinator:
             _log.warning("%s: the unseen-agent displacement bound (d_min - (r_i + r_j + eps)) / 2 - c_i(h) = "
                          "%.4f m is not positive; using 1e-3 m", sc.agent_names[i], delta[i])
         self.delta = np.maximum(delta, 1e-3)
-        #: per agent, the recovery problem, built at its first use.
-        self._recovery: dict[int, RecoveryOCP] = {}
+        #: per FHOCP (agent and slot class: the rows differ between classes), the recovery
+        #: problem, built at its first use.
+        self._recovery: dict[tuple[int, int], RecoveryOCP] = {}
         self.offsets = np.concatenate([[0], np.cumsum([a.dynamics.state_dim for a in sc.agents])])
         self.reset()
 
@@ -439,7 +440,8 @@ class _Coordinator:
             self._other_tube[key] = tube
         return tube
 
-    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True):
+    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True,
+                   tube_until: float | None = None):
         """Slot positions ``(S, P, n)``, their keep-out and keep-in bounds ``(S, P)``, whether the
         unseen-agent guard applies, and the chosen agents.
 
@@ -459,7 +461,9 @@ class _Coordinator:
         long as j applies that plan (it does when it falls back to it, and an agent
         earlier in the round has applied it). So the true distance is at least the
         nominal one less ``c_i(s) + c_j(a_j + s)``, and a row that holds keeps the true
-        pair ``eps`` clear; the keep-in row likewise. Without ``tube``, the rows keep eps.
+        pair ``eps`` clear; the keep-in row likewise. Without ``tube``, the rows keep eps;
+        with ``tube_until`` (s), the tube applies at the constraint points up to that time only
+        (the applied interval: the true specs over the next period), the later rows keep eps.
         The bounds come from :meth:`~dnmpc_gym.constraints.ConstraintSet.pair_bounds`. O(slots) given
         the round's :class:`~dnmpc_gym.controllers.neighbourhood.Neighbourhood` (a k-d tree).
         """
@@ -467,12 +471,15 @@ class _Coordinator:
         S, P, n = ocp.slots, ocp.n_points, self.n
         nb = self._neighbourhood(positions)
         cand, _, neigh = nb.seen(i)  # neighbours first, then nearest
-        if len(cand) > S and tube:  # counted once per solve (the tube-free call is a fallback check)
+        if len(cand) > S and tube and tube_until is None:  # counted once per solve (not for fallback checks)
             self.slot_overflows += 1
         chosen = cand[:S]
         # the agents that do not see i (their problems do not hold i): the pair needs the guard too
         unseen = nb.n_unseen(i) > 0 or nb.n_unseen_by(i) > 0 or len(cand) > S
-        c = self.c[i] if tube else np.zeros(P)
+        on = np.ones(P, dtype=bool) if tube_until is None else ocp.point_times <= tube_until + 1e-9
+        if not tube:
+            on[:] = False
+        c = np.where(on, self.c[i], 0.0)
         q = np.zeros((S, P, n))
         q[:] = positions[i] + FAR  # parked far away: inactive
         b_out = np.tile(tighten(Spec.AGENTS, 0.0, c), (S, 1))
@@ -488,7 +495,7 @@ class _Coordinator:
                 pred = plan.positions_at(times)
                 q[s] = pred[1:] + (positions[j] - pred[0])  # shifted by the measured offset
                 age = t - float(plan.times[0])
-            margin = eps + c + self.other_tube(j, age) if tube else np.full(P, eps)
+            margin = eps + c + np.where(on, self.other_tube(j, age), 0.0)
             out, keep_in = self.cs.pair_bounds(i, j, margin)
             b_out[s] = out
             if neigh[s]:
@@ -669,8 +676,12 @@ class _Coordinator:
                 elif reseeded is not None:
                     inputs, level, source = reseeded, 1, "resolve_from_backup"  # a verified FHOCP solution
                 else:
-                    q0, bo0, bi0 = self._slot_data(i, positions, t, published, tube=False)[:3]
-                    p_eps = ocp.params(x, ref, q0, bo0, bi0, np.zeros_like(self.c[i]), delta, u_prop)
+                    # the first tier of the recovery: the rows of the applied interval with the tube
+                    # (the true specs until the next sampling time), the later rows at eps
+                    h = self.scenario.sampling_time
+                    q0, bo0, bi0 = self._slot_data(i, positions, t, published, tube_until=h)[:3]
+                    c0 = np.where(ocp.point_times <= h + 1e-9, self.c[i], 0.0)
+                    p_eps = ocp.params(x, ref, q0, bo0, bi0, c0, delta, u_prop)
                     inputs, violation, source = self._recover(i, p, p_eps, prev, res, backups)
                     level = 3
         recovering = level == 3
@@ -738,9 +749,11 @@ class _Coordinator:
         plan and the failed iterate, the plan with the least violation of the rows at margin eps
         (``p_eps``: the true specs' side), then of the tube-tightened rows (``p``).
         Returns ``(inputs, tube violation in m^2, source)``."""
-        rec = self._recovery.get(i)
-        if rec is None:
-            rec = self._recovery[i] = RecoveryOCP(self.ocps[i])
+        ocp = self.ocps[i]
+        key = (i, ocp.slots)  # the FHOCP of this agent and slot class (see _ocp_for)
+        rec = self._recovery.get(key)
+        if rec is None or rec.ocp is not ocp:
+            rec = self._recovery[key] = RecoveryOCP(ocp)
         cands: list[tuple[str, np.ndarray]] = [(bk.name, bk.inputs) for bk in backups]
         if prev is not None:
             cands.append(("previous_plan", prev))
