@@ -9,6 +9,8 @@ trajectory with the geometry written out by hand from the scenario's fields.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -220,6 +222,19 @@ def test_dnmpc_keeps_every_spec_under_the_push_toward_the_nearest_agent(paper, m
     monkeypatch.setattr(DNMPC, "other_tube", lambda self, j, age: np.zeros(self.ocps[j].n_points))
     one_sided = _pushed_episode(paper, _dnmpc(0.173), 0.173)
     assert one_sided["agents"] < 0, one_sided
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("size", "seed"), [(1e-9, 0), (1e-9, 2), (1e-6, 0), (1e-6, 1)])
+def test_dnmpc_push_result_holds_for_perturbed_starts(paper, size, seed):
+    """The closed loop is chaotic under the push: starts moved by 1e-9 m changed the outcome from
+    +17 mm to a 208 mm deep collision before the recovery's first tier held the applied interval's
+    rows with the tube. Every perturbation must keep every spec (this is what catches luck)."""
+    rng = np.random.default_rng(seed)
+    sc = paper.replace(agents=[dataclasses.replace(a, start=a.start + np.r_[rng.uniform(-size, size, 2), 0.0])
+                               for a in paper.agents], neighbours=paper.neighbours)
+    worst = _pushed_episode(sc, lambda: DNMPC(sc, disturbance=TowardNearest(0.173)).act, 0.173)
+    assert min(worst.values()) > 0, worst
 
 
 @pytest.mark.slow

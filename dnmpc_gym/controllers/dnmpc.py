@@ -768,6 +768,12 @@ class _Coordinator:
         if np.all(np.isfinite(sol.inputs)) and rec.hard_ok(sol.inputs, p):
             v = rec.violations(sol.inputs, p, p_eps)
             if v <= best[0]:
+                if v[1] <= 0.0:  # the optimum meets every tightened row: polish its cost with the FHOCP
+                    res2 = ocp.solve(p, sol.inputs)
+                    self.solve_ms.append(res2.solve_ms)
+                    self.status_counts[res2.status] = self.status_counts.get(res2.status, 0) + 1
+                    if res2.success:
+                        return res2.inputs, 0.0, "resolve_from_recovery"
                 return sol.inputs, v[1], "recovery"
         return best[2], best[0][1], f"recovery:{best[1]}"
 
