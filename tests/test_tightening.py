@@ -238,17 +238,17 @@ def test_dnmpc_push_result_holds_for_perturbed_starts(paper, size, seed):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("w", [0.1, 0.12, 0.14, 0.15, 0.16, 0.172, 0.1731])
+@pytest.mark.parametrize("w", [0.1, 0.12, 0.14, 0.15, 0.16, 0.172, 0.1731, float(np.sqrt(3) * 0.1)])
 def test_dnmpc_keeps_every_spec_under_the_push_at_other_bounds(paper, w):
     worst = _pushed_episode(paper, _dnmpc(w), w)
     assert min(worst.values()) > 0, worst
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue 9 item 3: here the solves fail once a pair has come down to eps (the "
-                          "fallback keeps eps without the tube), and the unchecked stop lets the push through",
+@pytest.mark.xfail(reason="issue 9 item 3: the pushed loop is chaotic; at w = 0.17 a recovery plan "
+                          "presses an agent 4 mm into an obstacle (measured), see the recovery module",
                    strict=False)
-@pytest.mark.parametrize("w", [0.17, float(np.sqrt(3) * 0.1)])
+@pytest.mark.parametrize("w", [0.17])
 def test_dnmpc_under_the_push_where_its_solves_fail(paper, w):
     worst = _pushed_episode(paper, _dnmpc(w), w)
     assert min(worst.values()) > 0, worst

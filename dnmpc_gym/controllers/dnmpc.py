@@ -58,8 +58,12 @@ solved in parallel threads; the same guarantee, see
    (the true state has left the tightened set, or is about to): the
    *recovery problem* (:mod:`~dnmpc_gym.controllers.recovery`, soft rows with
    an exact L1 penalty) drives the clearance back up; the applied plan is the
-   one with the least violation among its optimum, the backups and the
-   previous plan. No applied input is unchecked. ``last_info[agent]`` says
+   one with the least violation (first of the applied interval's rows with the
+   tube and the later rows at eps, then of all rows with the tube) among its
+   optimum, the backups and the previous plan; an optimum that meets every row
+   is polished by an FHOCP solve from it. An agent at level 2 or 3 whose plan
+   others planned against makes the round start again with its plan
+   published (``repass_on_stop``). No applied input is unchecked. ``last_info[agent]`` says
    which plan was applied (``applied_plan``), whether it met every tightened
    row (``checked``) and ``recovering``; every failure, level and source is
    counted in :meth:`stats`, and the applied plan is published.
@@ -145,6 +149,13 @@ class DNMPCConfig:
         unseen_guard: bound the displacement when some agent is out of range.
         allow_empty_tightened_set: run even if the certificate finds an
             empty tightened set (every solve will then fail and fall back).
+        repass_on_stop: when an agent falls back to a backup or recovery plan
+            (level 2 or 3) after agents earlier in the round planned against
+            its previous plan, solve the round again with that plan published
+            (see ``_Coordinator._round``). Default on: without it, under the
+            push toward the nearest agent at w = 0.17 an earlier agent kept a
+            plan made against a neighbour that then followed a recovery plan,
+            and the pair collided 67 mm deep.
     """
 
     horizon: float = 0.6
@@ -167,6 +178,7 @@ class DNMPCConfig:
     solver_options: dict[str, Any] = field(default_factory=dict)
     workers: int | None = None
     share_solvers: bool = True
+    repass_on_stop: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
@@ -557,8 +569,8 @@ class _Coordinator:
         """One sampling time: every agent in the scenario order solves its FHOCP and
         publishes its plan; ``proposed`` gives the filter cost's ``u_prop`` per agent.
 
-        With ``repass_on_stop`` (the safety filter's default; off for the
-        DNMPC), an agent that falls back to the stop (level 2) after another
+        With ``repass_on_stop`` (the default of both configs), an agent that falls
+        back to the stop, another backup or a recovery plan (level 2 or 3) after another
         agent planned against its *previous* plan (one earlier in the round,
         or any with the concurrent scheme) makes the round start again: the
         stopped agents keep the stop, which is now published, and every other
@@ -746,8 +758,10 @@ class _Coordinator:
     def _recover(self, i: int, p: np.ndarray, p_eps: np.ndarray, prev: np.ndarray | None, res: SolveResult,
                  backups: list[Backup]) -> tuple[np.ndarray, float, str]:
         """The recovery problem (level 3): among the recovery optimum, the backups, the previous
-        plan and the failed iterate, the plan with the least violation of the rows at margin eps
-        (``p_eps``: the true specs' side), then of the tube-tightened rows (``p``).
+        plan and the failed iterate, the plan with the least violation of ``p_eps`` (the applied
+        interval's rows with the tube, the later rows at margin eps: the true specs' side), then
+        of all the tube-tightened rows (``p``); an optimum that meets every row is polished by
+        one FHOCP solve from it (the recovery weighs the cost only as a tie-breaker).
         Returns ``(inputs, tube violation in m^2, source)``."""
         ocp = self.ocps[i]
         key = (i, ocp.slots)  # the FHOCP of this agent and slot class (see _ocp_for)
@@ -824,6 +838,7 @@ class DNMPC(_Coordinator):
     def __init__(self, scenario: Scenario | str, config: DNMPCConfig | None = None, **overrides: Any) -> None:
         super().__init__(scenario, config, **overrides)
         cfg = self.config
+        self.repass_on_stop = bool(cfg.repass_on_stop)
         if cfg.deadlock_window is not None and not (np.isfinite(cfg.deadlock_window) and cfg.deadlock_window > 0):
             raise ValueError(f"deadlock_window must be a positive number of seconds or None, got {cfg.deadlock_window!r}")
         if not (np.isfinite(cfg.deadlock_progress) and cfg.deadlock_progress > 0):

@@ -9,15 +9,22 @@ unseen-agent guard and tightened rows, but makes every state row soft::
 
     min  rho * sum_r (s_r + W s0_r) + mu * J(u)
     s.t. g_r(u) + s_r >= 0,  s_r >= 0      (state rows with the tube: obstacles, boundary, agents, neighbours)
-         g0_r(u) + s0_r >= 0, s0_r >= 0    (the same rows at margin eps only, W = EPS_WEIGHT = 100)
+         g0_r(u) + s0_r >= 0, s0_r >= 0    (the same rows with the tube in the applied interval and
+                                            at margin eps only after it, W = EPS_WEIGHT = 100)
          hard rows (input ball, unseen-agent displacement)
 
 ``g_r`` are the FHOCP's squared-distance rows (m^2) at every constraint point
 of the horizon, so the optimum drives the clearance back up as fast as the
 model allows. A plain sum would trade a deep violation of one row for
 relief of others (measured: an agent pressed into an obstacle to keep its
-neighbours' tube rows); the eps tier makes the problem give up tube before
-it gives up the margin that keeps the true specs. With ``rho`` above the largest
+neighbours' tube rows); the first tier makes the problem give up tube before
+it gives up the rows that keep the true specs until the next sampling time
+(the applied interval's rows with the tube, which covers the push over it)
+and the margin eps later. Measured under the push toward the nearest agent
+(paper scenario, w = 0.173): with every first-tier row at eps without the
+tube (a push of w h per agent and period, 34.6 mm for a pair, beats
+eps = 10 mm) the agents collided 167 mm deep; variants with the applied
+interval alone, or with a third tier for it, did worse over 20 pushed runs. With ``rho`` above the largest
 multiplier of the hard problem the L1 penalty is exact: whenever some plan
 satisfies every row, the recovery optimum does, so the problem never refuses
 an escape that the tightened problem would accept. ``J`` is the FHOCP's own
@@ -41,8 +48,8 @@ from dnmpc_gym.controllers.ocp import AgentOCP, SolveResult
 
 __all__ = ["RecoveryOCP", "SOFT_KINDS", "EPS_WEIGHT"]
 
-#: weight of a violation of the rows at margin eps relative to the tube-tightened rows: the
-#: recovery gives up tube before it gives up the margin that keeps the true specs.
+#: weight of a violation of the first tier's rows (the applied interval with the tube, eps after it)
+#: relative to the tube-tightened rows: the recovery gives up tube before the true specs' side.
 EPS_WEIGHT = 100.0
 
 #: the row kinds made soft in the recovery problem (the state constraints).
@@ -64,7 +71,7 @@ class RecoveryOCP:
         K, nu = ocp.K, ocp.nu
         U = ca.SX.sym("u", nu * K)
         p = ca.SX.sym("p", ocp.n_p)
-        p0 = ca.SX.sym("p0", ocp.n_p)  # the same problem with the rows at margin eps only (no tube)
+        p0 = ca.SX.sym("p0", ocp.n_p)  # the same rows with the tube in the applied interval, at eps after it
         w_full = ca.vertcat(U, ca.DM.ones(ocp.n_slack) * 1e9) if ocp.n_slack else U
         g = ocp.g_fun(w_full, p)
         g0 = ocp.g_fun(w_full, p0)
@@ -101,7 +108,7 @@ class RecoveryOCP:
         return float(np.sum(np.maximum(-g[self.soft_rows], 0.0)))
 
     def violations(self, inputs: np.ndarray, p: np.ndarray, p_eps: np.ndarray) -> tuple[float, float]:
-        """``(violation at margin eps, violation with the tube)``, m^2: the order plans are ranked in."""
+        """``(violation of the rows of p_eps, violation with the tube)``, m^2: the order plans are ranked in."""
         return self.violation(inputs, p_eps), self.violation(inputs, p)
 
     def hard_ok(self, inputs: np.ndarray, p: np.ndarray, tol: float = 1e-6) -> bool:
@@ -113,7 +120,7 @@ class RecoveryOCP:
 
     def solve(self, p: np.ndarray, p_eps: np.ndarray, warm: np.ndarray) -> SolveResult:
         """Solve from the warm start ``warm`` ``(K, m)``; ``p`` the FHOCP's parameters, ``p_eps``
-        the same with the rows at margin eps only. ``success`` when the solver converged and the
+        the same with the tube in the applied interval and at eps after it. ``success`` when the solver converged and the
         hard rows hold (the soft ones may not)."""
         K, nu = self.ocp.K, self.ocp.nu
         warm = np.asarray(warm, dtype=float).copy()
