@@ -9,6 +9,8 @@ trajectory with the geometry written out by hand from the scenario's fields.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -223,17 +225,30 @@ def test_dnmpc_keeps_every_spec_under_the_push_toward_the_nearest_agent(paper, m
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("w", [0.1, 0.12, 0.14, 0.15, 0.16, 0.172, 0.1731])
+@pytest.mark.parametrize(("size", "seed"), [(1e-9, 0), (1e-9, 2), (1e-6, 0), (1e-6, 1)])
+def test_dnmpc_push_result_holds_for_perturbed_starts(paper, size, seed):
+    """The closed loop is chaotic under the push: starts moved by 1e-9 m changed the outcome from
+    +17 mm to a 208 mm deep collision before the recovery's first tier held the applied interval's
+    rows with the tube. Every perturbation must keep every spec (this is what catches luck)."""
+    rng = np.random.default_rng(seed)
+    sc = paper.replace(agents=[dataclasses.replace(a, start=a.start + np.r_[rng.uniform(-size, size, 2), 0.0])
+                               for a in paper.agents], neighbours=paper.neighbours)
+    worst = _pushed_episode(sc, lambda: DNMPC(sc, disturbance=TowardNearest(0.173)).act, 0.173)
+    assert min(worst.values()) > 0, worst
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("w", [0.1, 0.12, 0.14, 0.15, 0.16, 0.172, 0.1731, float(np.sqrt(3) * 0.1)])
 def test_dnmpc_keeps_every_spec_under_the_push_at_other_bounds(paper, w):
     worst = _pushed_episode(paper, _dnmpc(w), w)
     assert min(worst.values()) > 0, worst
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue 9 item 3: here the solves fail once a pair has come down to eps (the "
-                          "fallback keeps eps without the tube), and the unchecked stop lets the push through",
+@pytest.mark.xfail(reason="issue 9 item 3: the pushed loop is chaotic; at w = 0.17 a recovery plan "
+                          "presses an agent 4 mm into an obstacle (measured), see the recovery module",
                    strict=False)
-@pytest.mark.parametrize("w", [0.17, float(np.sqrt(3) * 0.1)])
+@pytest.mark.parametrize("w", [0.17])
 def test_dnmpc_under_the_push_where_its_solves_fail(paper, w):
     worst = _pushed_episode(paper, _dnmpc(w), w)
     assert min(worst.values()) > 0, worst

@@ -58,8 +58,12 @@ solved in parallel threads; the same guarantee, see
    (the true state has left the tightened set, or is about to): the
    *recovery problem* (:mod:`~dnmpc_gym.controllers.recovery`, soft rows with
    an exact L1 penalty) drives the clearance back up; the applied plan is the
-   one with the least violation among its optimum, the backups and the
-   previous plan. No applied input is unchecked. ``last_info[agent]`` says
+   one with the least violation (first of the applied interval's rows with the
+   tube and the later rows at eps, then of all rows with the tube) among its
+   optimum, the backups and the previous plan; an optimum that meets every row
+   is polished by an FHOCP solve from it. An agent at level 2 or 3 whose plan
+   others planned against makes the round start again with its plan
+   published (``repass_on_stop``). No applied input is unchecked. ``last_info[agent]`` says
    which plan was applied (``applied_plan``), whether it met every tightened
    row (``checked``) and ``recovering``; every failure, level and source is
    counted in :meth:`stats`, and the applied plan is published.
@@ -145,6 +149,13 @@ class DNMPCConfig:
         unseen_guard: bound the displacement when some agent is out of range.
         allow_empty_tightened_set: run even if the certificate finds an
             empty tightened set (every solve will then fail and fall back).
+        repass_on_stop: when an agent falls back to a backup or recovery plan
+            (level 2 or 3) after agents earlier in the round planned against
+            its previous plan, solve the round again with that plan published
+            (see ``_Coordinator._round``). Default on: without it, under the
+            push toward the nearest agent at w = 0.17 an earlier agent kept a
+            plan made against a neighbour that then followed a recovery plan,
+            and the pair collided 67 mm deep.
     """
 
     horizon: float = 0.6
@@ -167,6 +178,7 @@ class DNMPCConfig:
     solver_options: dict[str, Any] = field(default_factory=dict)
     workers: int | None = None
     share_solvers: bool = True
+    repass_on_stop: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
@@ -320,8 +332,9 @@ class _Coordinator:
             _log.warning("%s: the unseen-agent displacement bound (d_min - (r_i + r_j + eps)) / 2 - c_i(h) = "
                          "%.4f m is not positive; using 1e-3 m", sc.agent_names[i], delta[i])
         self.delta = np.maximum(delta, 1e-3)
-        #: per agent, the recovery problem, built at its first use.
-        self._recovery: dict[int, RecoveryOCP] = {}
+        #: per FHOCP (agent and slot class: the rows differ between classes), the recovery
+        #: problem, built at its first use.
+        self._recovery: dict[tuple[int, int], RecoveryOCP] = {}
         self.offsets = np.concatenate([[0], np.cumsum([a.dynamics.state_dim for a in sc.agents])])
         self.reset()
 
@@ -439,7 +452,8 @@ class _Coordinator:
             self._other_tube[key] = tube
         return tube
 
-    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True):
+    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True,
+                   tube_until: float | None = None):
         """Slot positions ``(S, P, n)``, their keep-out and keep-in bounds ``(S, P)``, whether the
         unseen-agent guard applies, and the chosen agents.
 
@@ -459,7 +473,9 @@ class _Coordinator:
         long as j applies that plan (it does when it falls back to it, and an agent
         earlier in the round has applied it). So the true distance is at least the
         nominal one less ``c_i(s) + c_j(a_j + s)``, and a row that holds keeps the true
-        pair ``eps`` clear; the keep-in row likewise. Without ``tube``, the rows keep eps.
+        pair ``eps`` clear; the keep-in row likewise. Without ``tube``, the rows keep eps;
+        with ``tube_until`` (s), the tube applies at the constraint points up to that time only
+        (the applied interval: the true specs over the next period), the later rows keep eps.
         The bounds come from :meth:`~dnmpc_gym.constraints.ConstraintSet.pair_bounds`. O(slots) given
         the round's :class:`~dnmpc_gym.controllers.neighbourhood.Neighbourhood` (a k-d tree).
         """
@@ -467,12 +483,15 @@ class _Coordinator:
         S, P, n = ocp.slots, ocp.n_points, self.n
         nb = self._neighbourhood(positions)
         cand, _, neigh = nb.seen(i)  # neighbours first, then nearest
-        if len(cand) > S and tube:  # counted once per solve (the tube-free call is a fallback check)
+        if len(cand) > S and tube and tube_until is None:  # counted once per solve (not for fallback checks)
             self.slot_overflows += 1
         chosen = cand[:S]
         # the agents that do not see i (their problems do not hold i): the pair needs the guard too
         unseen = nb.n_unseen(i) > 0 or nb.n_unseen_by(i) > 0 or len(cand) > S
-        c = self.c[i] if tube else np.zeros(P)
+        on = np.ones(P, dtype=bool) if tube_until is None else ocp.point_times <= tube_until + 1e-9
+        if not tube:
+            on[:] = False
+        c = np.where(on, self.c[i], 0.0)
         q = np.zeros((S, P, n))
         q[:] = positions[i] + FAR  # parked far away: inactive
         b_out = np.tile(tighten(Spec.AGENTS, 0.0, c), (S, 1))
@@ -488,7 +507,7 @@ class _Coordinator:
                 pred = plan.positions_at(times)
                 q[s] = pred[1:] + (positions[j] - pred[0])  # shifted by the measured offset
                 age = t - float(plan.times[0])
-            margin = eps + c + self.other_tube(j, age) if tube else np.full(P, eps)
+            margin = eps + c + np.where(on, self.other_tube(j, age), 0.0)
             out, keep_in = self.cs.pair_bounds(i, j, margin)
             b_out[s] = out
             if neigh[s]:
@@ -550,8 +569,8 @@ class _Coordinator:
         """One sampling time: every agent in the scenario order solves its FHOCP and
         publishes its plan; ``proposed`` gives the filter cost's ``u_prop`` per agent.
 
-        With ``repass_on_stop`` (the safety filter's default; off for the
-        DNMPC), an agent that falls back to the stop (level 2) after another
+        With ``repass_on_stop`` (the default of both configs), an agent that falls
+        back to the stop, another backup or a recovery plan (level 2 or 3) after another
         agent planned against its *previous* plan (one earlier in the round,
         or any with the concurrent scheme) makes the round start again: the
         stopped agents keep the stop, which is now published, and every other
@@ -669,8 +688,12 @@ class _Coordinator:
                 elif reseeded is not None:
                     inputs, level, source = reseeded, 1, "resolve_from_backup"  # a verified FHOCP solution
                 else:
-                    q0, bo0, bi0 = self._slot_data(i, positions, t, published, tube=False)[:3]
-                    p_eps = ocp.params(x, ref, q0, bo0, bi0, np.zeros_like(self.c[i]), delta, u_prop)
+                    # the first tier of the recovery: the rows of the applied interval with the tube
+                    # (the true specs until the next sampling time), the later rows at eps
+                    h = self.scenario.sampling_time
+                    q0, bo0, bi0 = self._slot_data(i, positions, t, published, tube_until=h)[:3]
+                    c0 = np.where(ocp.point_times <= h + 1e-9, self.c[i], 0.0)
+                    p_eps = ocp.params(x, ref, q0, bo0, bi0, c0, delta, u_prop)
                     inputs, violation, source = self._recover(i, p, p_eps, prev, res, backups)
                     level = 3
         recovering = level == 3
@@ -735,12 +758,16 @@ class _Coordinator:
     def _recover(self, i: int, p: np.ndarray, p_eps: np.ndarray, prev: np.ndarray | None, res: SolveResult,
                  backups: list[Backup]) -> tuple[np.ndarray, float, str]:
         """The recovery problem (level 3): among the recovery optimum, the backups, the previous
-        plan and the failed iterate, the plan with the least violation of the rows at margin eps
-        (``p_eps``: the true specs' side), then of the tube-tightened rows (``p``).
+        plan and the failed iterate, the plan with the least violation of ``p_eps`` (the applied
+        interval's rows with the tube, the later rows at margin eps: the true specs' side), then
+        of all the tube-tightened rows (``p``); an optimum that meets every row is polished by
+        one FHOCP solve from it (the recovery weighs the cost only as a tie-breaker).
         Returns ``(inputs, tube violation in m^2, source)``."""
-        rec = self._recovery.get(i)
-        if rec is None:
-            rec = self._recovery[i] = RecoveryOCP(self.ocps[i])
+        ocp = self.ocps[i]
+        key = (i, ocp.slots)  # the FHOCP of this agent and slot class (see _ocp_for)
+        rec = self._recovery.get(key)
+        if rec is None or rec.ocp is not ocp:
+            rec = self._recovery[key] = RecoveryOCP(ocp)
         cands: list[tuple[str, np.ndarray]] = [(bk.name, bk.inputs) for bk in backups]
         if prev is not None:
             cands.append(("previous_plan", prev))
@@ -755,6 +782,12 @@ class _Coordinator:
         if np.all(np.isfinite(sol.inputs)) and rec.hard_ok(sol.inputs, p):
             v = rec.violations(sol.inputs, p, p_eps)
             if v <= best[0]:
+                if v[1] <= 0.0:  # the optimum meets every tightened row: polish its cost with the FHOCP
+                    res2 = ocp.solve(p, sol.inputs)
+                    self.solve_ms.append(res2.solve_ms)
+                    self.status_counts[res2.status] = self.status_counts.get(res2.status, 0) + 1
+                    if res2.success:
+                        return res2.inputs, 0.0, "resolve_from_recovery"
                 return sol.inputs, v[1], "recovery"
         return best[2], best[0][1], f"recovery:{best[1]}"
 
@@ -805,6 +838,7 @@ class DNMPC(_Coordinator):
     def __init__(self, scenario: Scenario | str, config: DNMPCConfig | None = None, **overrides: Any) -> None:
         super().__init__(scenario, config, **overrides)
         cfg = self.config
+        self.repass_on_stop = bool(cfg.repass_on_stop)
         if cfg.deadlock_window is not None and not (np.isfinite(cfg.deadlock_window) and cfg.deadlock_window > 0):
             raise ValueError(f"deadlock_window must be a positive number of seconds or None, got {cfg.deadlock_window!r}")
         if not (np.isfinite(cfg.deadlock_progress) and cfg.deadlock_progress > 0):
