@@ -51,6 +51,7 @@ from typing import Any, Protocol, runtime_checkable
 import numpy as np
 
 from dnmpc_gym.controllers import DNMPC
+from dnmpc_gym.envs.actions import action_box
 
 __all__ = [
     "Policy",
@@ -93,12 +94,6 @@ class PolicyBase:
 
     def stats(self) -> dict[str, Any]:
         return {}
-
-
-def action_box(env: Any, agent: str, limit: float | None) -> np.ndarray:
-    """Upper corner of the action box of ``agent``, ``min(high, limit)`` per component (env units)."""
-    high = np.asarray(env.action_space(agent).high, dtype=float)
-    return high if limit is None else np.minimum(high, float(limit))
 
 
 def _hand_plans_to_filter(env: Any, controller: Any) -> None:

@@ -52,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.envs.actions import ActionChecker
+from dnmpc_gym.envs.actions import ActionChecker, predict_in_box
 from dnmpc_gym.envs.engine import Engine
 from dnmpc_gym.scenario import Scenario
 
@@ -149,18 +149,7 @@ class _SB3Forecast:
 
     def __call__(self, observations: dict[str, np.ndarray], env: Any) -> Actions:
         agents = [a for a in env.possible_agents if a in observations]
-        obs = np.stack([observations[a] for a in agents]).astype(np.float32)
-        if self.vecnorm is not None:
-            obs = self.vecnorm.normalize_obs(obs)
-        act, _ = self.model.predict(obs, deterministic=True)
-        act = np.clip(np.asarray(act, dtype=float), -1.0, 1.0)
-        out = {}
-        for k, a in enumerate(agents):
-            high = np.asarray(env.action_space(a).high, dtype=float)
-            if self.action_limit is not None:
-                high = np.minimum(high, float(self.action_limit))
-            out[a] = act[k] * high
-        return out
+        return predict_in_box(self.model, observations, agents, env, self.action_limit, self.vecnorm)
 
 
 class PolicyForecast:

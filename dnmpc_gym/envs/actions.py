@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["project_to_ball", "ActionChecker"]
+__all__ = ["project_to_ball", "ActionChecker", "action_box", "predict_in_box"]
 
 _TOL = 1e-9
 
@@ -144,3 +144,26 @@ class ActionChecker:
         bound = np.broadcast_to(self.bounds, U.shape[:2])
         self._last_proj = project_to_ball(U, bound)
         return U
+
+
+def action_box(env: Any, agent: str, limit: float | None) -> np.ndarray:
+    """Upper corner of the action box of ``agent``, ``min(high, limit)`` per component (env units)."""
+    high = np.asarray(env.action_space(agent).high, dtype=float)
+    return high if limit is None else np.minimum(high, float(limit))
+
+
+def predict_in_box(model: Any, observations: dict[str, np.ndarray], agents: list[str], env: Any,
+                   action_limit: float | None, normalize: Any = None,
+                   deterministic: bool = True) -> dict[str, np.ndarray]:
+    """One batched ``model.predict`` for ``agents`` (parameter sharing), mapped to env units.
+
+    The observations are stacked as float32, normalised by ``normalize.normalize_obs``
+    if given, the model's actions in ``[-1, 1]`` are clipped and scaled by
+    :func:`action_box` (what :class:`~dnmpc_gym.envs.wrappers.ScaleActions` does in training).
+    """
+    obs = np.stack([observations[a] for a in agents]).astype(np.float32)
+    if normalize is not None:
+        obs = normalize.normalize_obs(obs)
+    act, _ = model.predict(obs, deterministic=deterministic)
+    act = np.clip(np.asarray(act, dtype=float), -1.0, 1.0)
+    return {a: act[k] * action_box(env, a, action_limit) for k, a in enumerate(agents)}

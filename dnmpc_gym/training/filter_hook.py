@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
+from dnmpc_gym.envs.actions import predict_in_box
+
 __all__ = ["TrainingForecast", "ForecastHook"]
 
 
@@ -56,18 +58,7 @@ class TrainingForecast:
         if self.padding is not None:
             observations = self.padding.pad_dict(observations, env)
         agents = [a for a in env.unwrapped.possible_agents if a in observations]
-        obs = np.stack([observations[a] for a in agents]).astype(np.float32)
-        if self.norm is not None:
-            obs = self.norm.normalize_obs(obs)
-        act, _ = self.policy.predict(obs, deterministic=True)
-        act = np.clip(np.asarray(act, dtype=float), -1.0, 1.0)
-        out = {}
-        for k, a in enumerate(agents):
-            high = np.asarray(env.action_space(a).high, dtype=float)
-            if self.action_limit is not None:
-                high = np.minimum(high, float(self.action_limit))
-            out[a] = act[k] * high
-        return out
+        return predict_in_box(self.policy, observations, agents, env, self.action_limit, self.norm)
 
 
 class ForecastHook(BaseCallback):

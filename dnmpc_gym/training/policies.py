@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.envs.actions import predict_in_box
 from dnmpc_gym.policies import (
     DNMPCPolicy,
     GreedyPolicy,
@@ -31,7 +32,6 @@ from dnmpc_gym.policies import (
     PolicyBase,
     RandomPolicy,
     Timed,
-    action_box,
 )
 from dnmpc_gym.training.normalization import load_normalization
 from dnmpc_gym.training.run_files import load_config, vecnormalize_path
@@ -119,12 +119,8 @@ class SB3Policy(PolicyBase):
         agents = [a for a in env.unwrapped.possible_agents if a in observations and a in env.agents]
         if self.padding is not None:  # a run trained on several team shapes and/or with the time feature
             observations = self.padding.pad_dict({a: observations[a] for a in agents}, env)
-        obs = np.stack([observations[a] for a in agents]).astype(np.float32)
-        if self.vecnorm is not None:
-            obs = self.vecnorm.normalize_obs(obs)
-        act, _ = self.model.predict(obs, deterministic=self.deterministic)
-        act = np.clip(act, -1.0, 1.0)
-        return {a: act[k].astype(float) * action_box(env, a, self.action_limit) for k, a in enumerate(agents)}
+        return predict_in_box(self.model, observations, agents, env, self.action_limit, self.vecnorm,
+                              self.deterministic)
 
 
 def _padding(spec: dict[str, Any] | None) -> Any:
