@@ -17,11 +17,12 @@ on disk where a cache can be written.
 from __future__ import annotations
 
 import os
+from typing import Any
 
 import numba
 import numpy as np
 
-__all__ = ["HAVE_NUMBA", "resolve_accelerator", "period_check", "post_kernel", "finish_kernel", "sinusoid_kernel"]
+__all__ = ["HAVE_NUMBA", "resolve_accelerator", "entry", "period_check", "post_kernel", "finish_kernel", "sinusoid_kernel"]
 
 HAVE_NUMBA = True
 
@@ -34,6 +35,18 @@ def resolve_accelerator(choice: str | None) -> str:
     if choice not in ("auto", "numba", "numpy"):
         raise ValueError(f"accelerator must be 'auto', 'numba' or 'numpy', got {choice!r}")
     return "numba" if choice == "auto" else choice
+
+
+def entry(dispatcher: Any, *args: Any) -> Any:
+    """The compiled entry point of ``dispatcher`` for the types of ``args`` (compiled if needed): a callable
+    without numba's type dispatch (about 0.2 us less per array argument). Only for arguments of exactly
+    these types; falls back to the dispatcher itself."""
+    sig = tuple(numba.typeof(a) for a in args)
+    dispatcher.compile(sig)
+    try:
+        return dispatcher.overloads[sig].entry_point
+    except (KeyError, AttributeError):  # pragma: no cover - another numba version's layout
+        return dispatcher
 
 
 def _jit(fn):  # pragma: no cover - depends on the environment

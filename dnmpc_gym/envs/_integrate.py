@@ -33,7 +33,7 @@ import numpy as np
 
 from dnmpc_gym.dynamics import Dynamics
 
-__all__ = ["TeamLayout", "rk4_numpy", "rk4_numba"]
+__all__ = ["TeamLayout", "rk4_numpy", "rk4_numba", "rk4_state_kernel", "groups"]
 
 _KERNELS: dict[tuple, Callable] = {}
 
@@ -99,10 +99,24 @@ def rk4_numpy(layout: TeamLayout, traj: np.ndarray, U: np.ndarray, W: np.ndarray
             traj[:, s + 1, xi] = x + h6 * (((k1 + 2.0 * k2) + 2.0 * k3) + k4)
 
 
-def _source(layout: TeamLayout) -> str:
-    lines = [
-        "def kernel(traj, U, W, dt, s_from, s_to, " + ", ".join(f"gx{g}, gu{g}" for g in range(len(layout.models)))
-        + "):",
+def _source(layout: TeamLayout, state: bool = False) -> str:
+    """The kernel's source: arrays in (``kernel(traj, U, W, dt, s_from, s_to, gx0, gu0, ...)``) or, with
+    ``state``, one :class:`~dnmpc_gym.envs._fused.EngineState` (``kernel(st, s_from, s_to)``)."""
+    if state:
+        lines = [
+            "def kernel(st, s_from, s_to):",
+            "    traj = st.dyn[0]",
+            "    U = st.dyn[1]",
+            "    W = st.dyn[2]",
+            "    dt = st.sc[1]",
+            "    gx = st.grp[0]",
+            "    gu = st.grp[1]",
+            "    gn = st.grp[2]",
+        ]
+    else:
+        lines = ["def kernel(traj, U, W, dt, s_from, s_to, "
+                 + ", ".join(f"gx{g}, gu{g}" for g in range(len(layout.models))) + "):"]
+    lines += [
         "    h2 = dt / 2",
         "    h6 = dt / 6",
         "    for b in range(traj.shape[0]):",
@@ -114,8 +128,12 @@ def _source(layout: TeamLayout) -> str:
         us = [f"u{c}" for c in range(m)]
         f = d.rhs_source(zs, us)
         ind = " " * 16
-        lines.append(f"            for j in range(gx{g}.shape[0]):")
-        lines += [f"{ind}o = gx{g}[j]", f"{ind}p = gu{g}[j]"]
+        if state:
+            lines.append(f"            for j in range(gn[{g}]):")
+            lines += [f"{ind}o = gx[{g}, j]", f"{ind}p = gu[{g}, j]"]
+        else:
+            lines.append(f"            for j in range(gx{g}.shape[0]):")
+            lines += [f"{ind}o = gx{g}[j]", f"{ind}p = gu{g}[j]"]
         lines += [f"{ind}u{c} = U[b, p + {c}]" for c in range(m)]
         lines += [f"{ind}x{c} = traj[b, s, o + {c}]" for c in range(nx)]
         lines += [f"{ind}w{c} = W[b, s, o + {c}]" for c in range(nx)]
@@ -133,19 +151,44 @@ def _source(layout: TeamLayout) -> str:
     return "\n".join(lines) + "\n"
 
 
-def rk4_numba(layout: TeamLayout) -> Callable[[np.ndarray, np.ndarray, np.ndarray, float, int, int], None]:
-    """The compiled RK4 for this team's models: ``f(traj, U, W, dt, s_from, s_to)``, in place."""
-    kern = _KERNELS.get(layout.key)
+def _compiled(layout: TeamLayout, state: bool) -> Callable:
+    key = (layout.key, state)
+    kern = _KERNELS.get(key)
     if kern is None:
-        src = _source(layout)
+        src = _source(layout, state)
         scope: dict = {"math": math}
         exec(compile(src, f"<rk4 kernel {len(_KERNELS)}>", "exec"), scope)  # noqa: S102 - generated above
         kern = numba.njit(nogil=True)(scope["kernel"])
-        _KERNELS[layout.key] = kern
-    groups = []
+        _KERNELS[key] = kern
+    return kern
+
+
+def groups(layout: TeamLayout) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(gx, gu, gn)``: per model, its members' state and input offsets (``(G, max members)``, padded) and
+    their count, as the state kernel reads them."""
+    G = len(layout.models)
+    width = max(len(m) for m in layout.members)
+    gx = np.zeros((G, width), np.int64)
+    gu = np.zeros((G, width), np.int64)
+    for g, (xo, uo) in enumerate(zip(layout.group_xo, layout.group_uo, strict=True)):
+        gx[g, : xo.size] = xo
+        gu[g, : uo.size] = uo
+    return gx, gu, np.array([len(m) for m in layout.members], np.int64)
+
+
+def rk4_state_kernel(layout: TeamLayout) -> Callable:
+    """The compiled RK4 of this team's models on an engine state: ``kernel(st, s_from, s_to)``, in place
+    (the state's ``grp`` field from :func:`groups`)."""
+    return _compiled(layout, True)
+
+
+def rk4_numba(layout: TeamLayout) -> Callable[[np.ndarray, np.ndarray, np.ndarray, float, int, int], None]:
+    """The compiled RK4 for this team's models: ``f(traj, U, W, dt, s_from, s_to)``, in place."""
+    kern = _compiled(layout, False)
+    groups_t = []
     for gx, gu in zip(layout.group_xo, layout.group_uo, strict=True):
-        groups += [gx, gu]
-    groups_t = tuple(groups)
+        groups_t += [gx, gu]
+    groups_t = tuple(groups_t)
 
     def run(traj, U, W, dt, s_from, s_to):
         kern(traj, U, W, float(dt), int(s_from), int(s_to), *groups_t)

@@ -3,13 +3,31 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import Spec
+from dnmpc_gym.constraints import SAFETY_SPECS, Spec
 from dnmpc_gym.scenario import Scenario
 
-__all__ = ["CopyParams", "StepGeometry", "scenario_params", "shape_key"]
+__all__ = ["CopyParams", "StepGeometry", "scenario_params", "shape_key", "terminate_set"]
+
+
+def terminate_set(terminate_on: Any) -> frozenset[Spec]:
+    """The specs whose violation ends an episode (``"any"``, ``"none"``/``None`` or spec names)."""
+    if terminate_on is None or terminate_on == "none":
+        return frozenset()
+    if terminate_on == "any":
+        return frozenset(SAFETY_SPECS)
+    if isinstance(terminate_on, (str, Spec)):
+        terminate_on = [terminate_on]
+    try:
+        return frozenset(Spec(s) for s in terminate_on)
+    except ValueError as exc:
+        raise ValueError(
+            f"terminate_on must be 'any', 'none', None or a subset of {[s.value for s in SAFETY_SPECS]}, "
+            f"got {terminate_on!r}"
+        ) from exc
 
 
 def shape_key(sc: Scenario) -> tuple:
@@ -110,10 +128,15 @@ class StepGeometry:
         errors: ``(B, N, max n_x)`` goal errors at the end state (angles wrapped).
         position_error, heading_error: ``(B, N)`` metres / radians.
         mpc_cost: ``(B, N)`` ``F_i h`` at the period's start with the applied input.
+        cost: ``(B, N)`` 1.0 where a spec was violated during the step (at a reset: at the start).
         finite: ``(B,)`` every state of the period finite.
         trajectory: ``(B, S + 1, sum n_x)`` the states at the sub-step boundaries
             (row 0 the period's start); disturbances ``(B, S, sum n_x)``;
             inputs ``(B, sum m)`` (held); dt the sub-step (s).
+        per_agent: ``(4, B, N)`` the rows ``position_error, heading_error, cost, mpc_cost`` (the
+            same arrays) in one block, for the infos.
+        spec_rows: ``(B, 2, N, 4)`` the clearances and violation times per agent (transposed
+            copies), and ``spec_violated`` ``(B, N, 4)`` where the clearance is ``<= 0``: for the infos.
     """
 
     clearance: np.ndarray
@@ -130,3 +153,7 @@ class StepGeometry:
     disturbances: np.ndarray
     inputs: np.ndarray
     dt: float
+    cost: np.ndarray
+    per_agent: np.ndarray
+    spec_rows: np.ndarray
+    spec_violated: np.ndarray

@@ -16,9 +16,13 @@ projected to norm ``u~`` and flagged.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
+import numba
 import numpy as np
+
+from dnmpc_gym.envs._accel import entry
 
 __all__ = ["project_to_ball", "ActionChecker", "action_box", "predict_in_box"]
 
@@ -46,6 +50,65 @@ def project_to_ball(U: np.ndarray, bound: np.ndarray) -> np.ndarray:
     return proj
 
 
+def _jit(fn):  # pragma: no cover - depends on the environment
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError:  # no cache locator (read-only install)
+        return numba.njit(cache=False, nogil=True)(fn)
+
+
+@_jit
+def _project_rows(V, bounds, tol_sq, normalize, proj):  # pragma: no cover - jitted
+    """The common case of :class:`ActionChecker` compiled: rows ``V`` ``(R, m)`` (agent ``r % N``) scaled by
+    ``bounds`` if ``normalize``, projected onto their balls in place, ``proj`` ``(R,)`` set.
+
+    Returns -1 when done; the first row with a non-finite entry (``V`` unchanged); or -2 (``V``
+    unchanged) when numpy's own arithmetic is needed: ``m >= 8`` (numpy then sums the squares
+    pairwise) or a square overflows. The same operations as numpy's in the same order (a sum of
+    fewer than 8 squares is sequential there), so the results are equal bit for bit.
+    """
+    R, m = V.shape
+    N = bounds.shape[0]
+    for r in range(R):
+        for k in range(m):
+            if not math.isfinite(V[r, k]):
+                return r
+    if m >= 8:
+        return -2
+    for r in range(R):
+        b = bounds[r % N] if normalize else 1.0
+        sq = 0.0
+        for k in range(m):
+            v = V[r, k] * b if normalize else V[r, k]
+            sq = v * v if k == 0 else sq + v * v
+        if not math.isfinite(sq):
+            return -2
+    for r in range(R):
+        i = r % N
+        sq = 0.0
+        for k in range(m):
+            if normalize:
+                V[r, k] = V[r, k] * bounds[i]
+            v = V[r, k]
+            sq = v * v if k == 0 else sq + v * v
+        proj[r] = not sq <= tol_sq[i]
+        if proj[r]:
+            f = bounds[i] / math.sqrt(sq)
+            for k in range(m):
+                V[r, k] = V[r, k] * f
+    return -1
+
+
+_PROJECT: list = []
+
+
+def _project(V: np.ndarray, bounds: np.ndarray, tol_sq: np.ndarray, normalize: bool, proj: np.ndarray) -> int:
+    """:func:`_project_rows` through its compiled entry point (float64 C arrays, a bool flags array)."""
+    if not _PROJECT:
+        _PROJECT.append(entry(_project_rows, V, bounds, tol_sq, normalize, proj))
+    return _PROJECT[0](V, bounds, tol_sq, normalize, proj)
+
+
 class ActionChecker:
     """Validates and projects the actions of one team (see the module docstring).
 
@@ -57,7 +120,7 @@ class ActionChecker:
     def __init__(self, names: tuple[str, ...], input_dims: list[int], bounds: np.ndarray, normalize: bool) -> None:
         self.names = tuple(names)
         self.shapes = [(int(m),) for m in input_dims]
-        self.bounds = np.asarray(bounds, dtype=float)
+        self.bounds = np.ascontiguousarray(bounds, dtype=float)
         self.normalize = bool(normalize)
         self.homogeneous = len(set(self.shapes)) == 1
         self.uo = np.concatenate([[0], np.cumsum(input_dims)]).astype(int)
@@ -65,6 +128,8 @@ class ActionChecker:
         self._tol_sq = (self.bounds * (1 + _TOL)) ** 2
         self._no_proj = np.zeros(len(self.names), dtype=bool)
         self._m = self.shapes[0] if self.homogeneous else None
+        self._shape2 = (len(self.names), *self._m) if self.homogeneous else None
+        self._fast = _project
 
     # -- parallel API: a dict of actions ----------------------------------
     def from_dict(self, actions: dict[str, Any], alive: list[str]) -> tuple[np.ndarray, np.ndarray]:
@@ -82,17 +147,12 @@ class ActionChecker:
                 U = np.array([actions[a] for a in self.names], dtype=float)
             except (TypeError, ValueError):
                 U = None
-            if U is not None and U.shape == (len(self.names), *self._m):
-                V = U * self.bounds[:, None] if self.normalize else U
-                sq = np.add.reduce(V * V, axis=1)
-                inside = sq <= self._tol_sq
-                if inside.all():  # the common case: finite, in the ball
-                    return V.reshape(-1), self._no_proj
-                if np.isfinite(sq).all():  # finite, some outside: project them
-                    proj = ~inside
-                    V[proj] *= (self.bounds[proj] / np.sqrt(sq[proj]))[:, None]
-                    return V.reshape(-1), proj
-                if np.isfinite(U).all():
+            if U is not None and U.shape == self._shape2:
+                proj = np.empty(len(self.names), dtype=bool)
+                code = self._fast(U, self.bounds, self._tol_sq, self.normalize, proj)
+                if code == -1:  # finite: scaled and projected in place
+                    return U.reshape(-1), proj
+                if code == -2 and np.isfinite(U).all():
                     parts = None
         if parts is not None:
             for a, shape in zip(self.names, self.shapes, strict=True):
@@ -131,12 +191,16 @@ class ActionChecker:
             raise ValueError(f"actions are not a numeric array of shape ({num_envs}, {N}, {m})") from exc
         if U.shape != (num_envs, N, m):
             raise ValueError(f"actions have shape {U.shape}, expected ({num_envs}, {N}, {m}) (copies, agents, inputs)")
-        fin = np.isfinite(U).all(axis=2)
-        if not fin.all():
-            b, i = (int(v) for v in np.argwhere(~fin)[0])
+        proj = np.empty((num_envs, N), dtype=bool)
+        flat = U.reshape(num_envs * N, m)
+        code = self._fast(flat, self.bounds, self._tol_sq, self.normalize, proj.reshape(-1)) if U.size else -1
+        if code >= 0:
+            b, i = divmod(code, N)
             raise ValueError(f"action for copy {b}, {self.names[i]} is not finite: {U[b, i].tolist()}")
-        U = self._apply(U)
-        return U.reshape(num_envs, N * m), self._last_proj
+        if code == -2:
+            U = self._apply(U)
+            proj = self._last_proj
+        return U.reshape(num_envs, N * m), proj
 
     def _apply(self, U: np.ndarray) -> np.ndarray:
         if self.normalize:

@@ -44,35 +44,25 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import SAFETY_SPECS, Spec
+from dnmpc_gym.constraints import SAFETY_SPECS
 from dnmpc_gym.disturbances import PaperSinusoid, UniformBall, ZeroDisturbance, make_disturbance
-from dnmpc_gym.envs import _accel, _pcg
+from dnmpc_gym.envs import _accel, _fused, _pcg
 from dnmpc_gym.envs._draws import draw_period, draw_substep
-from dnmpc_gym.envs._integrate import TeamLayout, rk4_numba, rk4_numpy
-from dnmpc_gym.envs._params import CopyParams, StepGeometry, scenario_params, shape_key
+from dnmpc_gym.envs._integrate import TeamLayout, rk4_numpy, rk4_state_kernel
+from dnmpc_gym.envs._params import (
+    CopyParams,
+    StepGeometry,
+    scenario_params,
+    shape_key,
+    terminate_set,
+)
 from dnmpc_gym.envs._reference import finish_numpy, post_numpy
+from dnmpc_gym.envs._streams import CopyStreams
 from dnmpc_gym.envs.continuous import BatchChecker, ContinuousTimeUnavailable
 from dnmpc_gym.envs.observations import ObservationLayout
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["Engine", "StepGeometry", "terminate_set"]
-
-
-def terminate_set(terminate_on: Any) -> frozenset[Spec]:
-    """The specs whose violation ends an episode (``"any"``, ``"none"``/``None`` or spec names)."""
-    if terminate_on is None or terminate_on == "none":
-        return frozenset()
-    if terminate_on == "any":
-        return frozenset(SAFETY_SPECS)
-    if isinstance(terminate_on, (str, Spec)):
-        terminate_on = [terminate_on]
-    try:
-        return frozenset(Spec(s) for s in terminate_on)
-    except ValueError as exc:
-        raise ValueError(
-            f"terminate_on must be 'any', 'none', None or a subset of {[s.value for s in SAFETY_SPECS]}, "
-            f"got {terminate_on!r}"
-        ) from exc
 
 
 class Engine:
@@ -144,10 +134,7 @@ class Engine:
         self.t = np.zeros(B)
         self.steps = np.zeros(B, dtype=np.int64)
         self.episode_violations = np.zeros((B, 4), dtype=np.int64)
-        self._rngs = [np.random.default_rng(s) for s in np.random.SeedSequence().spawn(B)]
-        #: compiled "ball" draws: the copies' PCG64 states (authoritative where ``_hot``)
-        self._st = np.zeros((B, 4), np.uint64)
-        self._hot = np.zeros(B, bool)
+        self.streams = CopyStreams(B)
         self._ball_bufs: tuple[np.ndarray, np.ndarray] | None = None
         # preallocated outputs
         self.traj = np.zeros((B, S + 1, nxt))
@@ -155,35 +142,50 @@ class Engine:
         self.U = np.zeros((B, self.nut))
         W_obs = self.obs_layout.width
         nxmax = self.obs_layout.xidx.shape[1]
+        per_agent = np.zeros((4, B, N))  # position_error, heading_error, cost, mpc_cost: rows C-contiguous
         self.geo = StepGeometry(
             clearance=np.full((B, 4, N), np.inf), first_substep=np.full((B, 4, N), -1, np.int64),
             other=np.full((B, 4, N), -1, np.int64), violation_time=np.full((B, 4, N), np.inf),
             observations=np.zeros((B, N, W_obs), np.float32), errors=np.zeros((B, N, nxmax)),
-            position_error=np.zeros((B, N)), heading_error=np.zeros((B, N)), mpc_cost=np.zeros((B, N)),
+            position_error=per_agent[0], heading_error=per_agent[1], mpc_cost=per_agent[3],
             finite=np.ones(B, bool), trajectory=self.traj, disturbances=self.W, inputs=self.U, dt=self.dt,
+            cost=per_agent[2], per_agent=per_agent, spec_rows=np.zeros((B, 2, N, 4)),
+            spec_violated=np.zeros((B, N, 4), bool),
         )
         self._F = np.zeros((B, N))
         self._t0 = np.zeros(B)
         #: the finish kernel's sub-step violation times when the continuous check decides them
         self._vt_sub = np.full((B, 4, N), np.inf)
-        self._U0 = np.zeros((B, self.nut))
-        self._start_cache: np.ndarray | None = None
-        self._out = {"rewards": np.zeros((B, N)), "violated": np.zeros((B, N), bool),
-                     "arrived": np.zeros((B, N), bool), "success": np.zeros(B, bool),
-                     "numerical_error": np.zeros(B, bool), "terminated": np.zeros(B, bool),
-                     "truncated": np.zeros(B, bool)}
+        flags = np.zeros((3, B), bool)  # numerical_error, terminated, truncated: one array, rows C-contiguous
+        agent_flags = np.zeros((2, B, N), bool)  # violated, arrived
+        self._out = {"rewards": np.zeros((B, N)), "violated": agent_flags[0], "arrived": agent_flags[1],
+                     "success": np.zeros(B, bool), "numerical_error": flags[0], "terminated": flags[1],
+                     "truncated": flags[2], "flags": flags, "agent_flags": agent_flags}
         self.disturbance.bind(scenario)
         self._bind()
 
     # -- back-end ------------------------------------------------------------
     def _bind(self) -> None:
+        """The back-end's step functions: ``_advance`` (inputs, draws, RK4), ``_geometry`` (checks,
+        observations, finish) and ``_reset_rows``; :meth:`step` calls them without a branch."""
         numba = self.accelerator == "numba"
         self._post = _accel.post_kernel if numba else post_numpy
         self._finish = _accel.finish_kernel if numba else finish_numpy
         self._sinusoid = _accel.sinusoid_kernel if numba else None
         self._args()
+        self._geometry, self._reset_rows = self._geometry_calls, self._reset_calls
         if numba:
-            self._rk4 = rk4_numba(self.team)
+            self._state = _fused.state_for(self)
+            st = self._state
+            self._k_adv = _fused.entry(_fused.advance_kernel, st, self.U, 0)
+            self._k_rk4 = _fused.entry(rk4_state_kernel(self.team), st, 0, 0)
+            self._k_geo = _fused.entry(_fused.geometry_kernel, st, True)
+            self._k_reset = _fused.entry(_fused.reset_kernel, st, self._all)
+            k_rk4 = self._k_rk4
+            self._rk4 = lambda traj, U, W, dt, s_from, s_to: k_rk4(st, s_from, s_to)  # sub-step by sub-step
+            self._advance, self._reset_rows = self._advance_fused, self._reset_fused
+            if self._continuous is None or not self._continuous.padded:
+                self._geometry = self._geometry_fused
         else:
             team = self.team
 
@@ -191,43 +193,36 @@ class Engine:
                 rk4_numpy(team, traj, U, W, dt, s_from, s_to)
 
             self._rk4 = rk4
+            self._advance = self._advance_calls
 
     @property
     def rngs(self) -> list[np.random.Generator]:
         """The copies' generators (brought up to date with the compiled draws)."""
-        self._cool(np.flatnonzero(self._hot))
-        return self._rngs
+        return self.streams.generators()
 
     @rngs.setter
     def rngs(self, value: list[np.random.Generator]) -> None:
-        self._rngs = list(value)
-        self._hot[...] = False
-
-    def _cool(self, idx: np.ndarray) -> None:
-        if idx.size:
-            _pcg.store_states(self._rngs, idx, self._st)
-            self._hot[idx] = False
+        self.streams.replace(value)
 
     def _ball_draw(self) -> bool:
         """The "ball" draws of every copy in one compiled loop (numba back-end); False if not applicable."""
         if self.accelerator != "numba" or type(self.disturbance) is not UniformBall or not self.homogeneous:
             return False
-        cold = np.flatnonzero(~self._hot)
-        if cold.size:
-            if not all(_pcg.usable(self._rngs[b]) for b in cold.tolist()):
-                return False
-            _pcg.load_states(self._rngs, cold, self._st)
-            self._hot[cold] = True
+        if not self.streams.heat():
+            return False
+        _pcg.ball_period(self.streams.st, self.params.w_tilde, *self._ball_buffers(), self.W)
+        return True
+
+    def _ball_buffers(self) -> tuple[np.ndarray, np.ndarray]:
         if self._ball_bufs is None:
             d = self.nxt // self.N
             self._ball_bufs = (np.empty((self.B, self.S, self.N, d)), np.empty((self.B, self.S, self.N)))
-        _pcg.ball_period(self._st, self.params.w_tilde, *self._ball_bufs, self.W)
-        return True
+        return self._ball_bufs
 
     def __getstate__(self) -> dict:
-        self._cool(np.flatnonzero(self._hot))
         state = self.__dict__.copy()
-        for k in ("_post", "_rk4", "_finish", "_sinusoid", "_post_args", "_finish_args", "_finish_args_cont"):
+        for k in ("_post", "_rk4", "_finish", "_sinusoid", "_post_args", "_finish_args", "_finish_args_cont",
+                  "_state", "_k_adv", "_k_rk4", "_k_geo", "_k_reset", "_advance", "_geometry", "_reset_rows"):
             state.pop(k, None)
         return state
 
@@ -237,8 +232,7 @@ class Engine:
 
     def fresh_streams(self) -> None:
         """Independent generators for every copy (a copied engine calls this: copies must not share draws)."""
-        self.rngs = [np.random.default_rng(s) for s in np.random.SeedSequence().spawn(self.B)]
-        self._hot[...] = False
+        self.streams.fresh()
 
     # -- the geometry kernel -----------------------------------------------------
     def _args(self) -> None:
@@ -259,9 +253,17 @@ class Engine:
         d = self.disturbance
         #: draws that use no RNG, evaluated for all copies at once (no generator bookkeeping)
         self._rng_free = type(d) is ZeroDisturbance or (type(d) is PaperSinusoid and self.homogeneous)
-
-    def _run_post(self, idx: np.ndarray, traj: np.ndarray, U: np.ndarray) -> None:
-        self._post(idx, traj, U, *self._post_args)
+        #: what the compiled advance kernel draws itself (the rest is drawn here before it)
+        if self.state_dependent:
+            self._draw_kind = _fused.DRAW_GIVEN
+        elif type(d) is ZeroDisturbance:
+            self._draw_kind = _fused.DRAW_ZERO
+        elif type(d) is PaperSinusoid and self.homogeneous:
+            self._draw_kind = _fused.DRAW_SINUSOID
+        elif type(d) is UniformBall and self.homogeneous and self.nxt // self.N <= 2:
+            self._draw_kind = _fused.DRAW_BALL
+        else:
+            self._draw_kind = _fused.DRAW_GIVEN
 
     # -- reset -----------------------------------------------------------------
     def set_scenario(self, b: int, scenario: Scenario) -> None:
@@ -274,68 +276,62 @@ class Engine:
             )
         self.params.set(b, scenario_params(scenario, self._max_steps_arg))
         self.scenarios[b] = scenario
-        self._start_cache = None
 
     def reset(self, idx: np.ndarray | None = None, seeds: list[int] | None = None) -> None:
         """Reset the copies ``idx`` (default all), reseeding copy ``idx[j]`` with ``seeds[j]`` if given."""
-        idx = self._all if idx is None else np.asarray(idx, dtype=np.int64)
-        for j, b in enumerate(idx.tolist() if seeds is not None or self.factory is not None else ()):
-            if seeds is not None:
-                self._rngs[b] = np.random.default_rng(seeds[j])
-                self._hot[b] = False
-            if self.factory is not None:
-                if self._hot[b]:
-                    self._cool(np.array([b]))
-                self.set_scenario(b, self.factory(seed=int(self._rngs[b].integers(2**31 - 1))))
-        g = self.geo
-        if idx.size == self.B:
-            traj = self._start_traj()
-            self.t[...] = 0.0
-            self.steps[...] = 0
-            self.episode_violations[...] = 0
-            self._post(idx, traj, self._U0, *self._post_args)  # S = 1: the check of the start state alone
-            g.violation_time[...] = np.inf
-            g.mpc_cost[...] = 0.0
-            if (g.first_substep > 0).any():  # a start that violates a spec (validation forbids it)
-                g.violation_time[...] = np.where(g.first_substep > 0, 0.0, np.inf)
-            return
-        else:
-            traj = self._start_traj()[idx]
-            self.t[idx] = 0.0
-            self.steps[idx] = 0
-            self.episode_violations[idx] = 0
-            U0 = self._U0[: idx.size]
-        self._post(idx, traj, U0, *self._post_args)  # S = 1: the check of the start state alone
-        g = self.geo
-        g.violation_time[idx] = np.inf
-        if (g.first_substep[idx] > 0).any():  # a start that violates a spec (validation forbids it)
-            g.violation_time[idx] = np.where(g.first_substep[idx] > 0, 0.0, np.inf)
-        g.mpc_cost[idx] = 0.0
+        idx = self._all if idx is None else np.ascontiguousarray(idx, dtype=np.int64)
+        if seeds is not None or self.factory is not None:
+            for j, b in enumerate(idx.tolist()):
+                if seeds is not None:
+                    self.streams.seed(b, seeds[j])
+                if self.factory is not None:
+                    self.set_scenario(b, self.factory(seed=int(self.streams.generator(b).integers(2**31 - 1))))
+        self._reset_rows(idx)
 
-    def _start_traj(self) -> np.ndarray:
-        """``(B, 2, sum n_x)``: every copy's start state twice (a period of one sub-step that stays put)."""
-        if self._start_cache is None:
-            start = self.params.start
-            self._start_cache = np.stack([start, start], axis=1)
-        return self._start_cache
+    def _reset_fused(self, idx: np.ndarray) -> None:
+        self._k_reset(self._state, idx)
+
+    def _reset_calls(self, idx: np.ndarray) -> None:
+        start = self.params.start[idx]
+        self.t[idx] = 0.0
+        self.steps[idx] = 0
+        self.episode_violations[idx] = 0
+        # S = 1: the check of the start state alone
+        self._post(idx, np.stack([start, start], axis=1), np.zeros((idx.size, self.nut)), *self._post_args)
+        g = self.geo
+        # a start that violates a spec (validation forbids it) does so at time 0
+        g.violation_time[idx] = np.where(g.first_substep[idx] > 0, 0.0, np.inf)
+        g.mpc_cost[idx] = 0.0
+        self._info_rows(idx)
+        o = self._out
+        o["violated"][idx] = g.spec_violated[idx].any(axis=2)
+        g.cost[idx] = o["violated"][idx]
+        o["arrived"][idx] = g.position_error[idx] <= self.params.goal_tolerance[idx, None]
+
+    def _info_rows(self, idx: np.ndarray) -> None:
+        """The infos' blocks of the copies ``idx`` (clearances and times per agent; see StepGeometry)."""
+        g = self.geo
+        g.spec_rows[idx, 0] = np.swapaxes(g.clearance[idx], 1, 2)
+        g.spec_rows[idx, 1] = np.swapaxes(g.violation_time[idx], 1, 2)
+        g.spec_violated[idx] = g.spec_rows[idx, 0] <= 0.0
 
     # -- step ------------------------------------------------------------------
-    def integrate(self, U: np.ndarray) -> None:
-        """Draw the disturbances and integrate every copy over one period from ``self.X`` with inputs ``U``."""
-        self.U[...] = U
-        traj = self.traj
-        traj[:, 0] = self.X
+    def _draw(self) -> None:
+        """Draw the disturbances of the period into ``W`` here (what the compiled kernel does not draw)."""
         pt = self.params
         xo = self.team.xo
-        if not self.state_dependent:
-            if self._rng_free:
-                draw_period(self.disturbance, self._rngs, self.t, self._offsets_t, self.X, pt.w_tilde, xo, self.names,
-                            self.homogeneous, self.W, self._sinusoid)
-            elif not self._ball_draw():
-                draw_period(self.disturbance, self.rngs, self.t, self._offsets_t, self.X, pt.w_tilde, xo, self.names,
-                            self.homogeneous, self.W, self._sinusoid)
-            self._rk4(traj, self.U, self.W, self.dt, 0, self.S)
-            return
+        if self._rng_free:
+            draw_period(self.disturbance, self.streams.raw, self.t, self._offsets_t, self.X, pt.w_tilde, xo, self.names,
+                        self.homogeneous, self.W, self._sinusoid)
+        elif not self._ball_draw():
+            draw_period(self.disturbance, self.rngs, self.t, self._offsets_t, self.X, pt.w_tilde, xo, self.names,
+                        self.homogeneous, self.W, self._sinusoid)
+
+    def _substeps(self) -> None:
+        """A state-dependent disturbance: drawn at every sub-step's start state, between the RK4 sub-steps."""
+        pt = self.params
+        xo = self.team.xo
+        traj = self.traj
         per_copy = getattr(self.disturbance, "needs_scenario", False) and self.factory is not None
         for s in range(self.S):
             if per_copy:  # a geometry-dependent model, copies with their own scenarios
@@ -349,36 +345,72 @@ class Engine:
                              self.names, self.homogeneous, self.W[:, s])
             self._rk4(traj, self.U, self.W, self.dt, s, s + 1)
 
+    def _advance_calls(self, U: np.ndarray) -> None:
+        self._t0[...] = self.t
+        self.U[...] = U
+        self.traj[:, 0] = self.X
+        if self.state_dependent:
+            self._substeps()
+            return
+        self._draw()
+        self._rk4(self.traj, self.U, self.W, self.dt, 0, self.S)
+
+    def _advance_fused(self, U: np.ndarray) -> None:
+        if type(U) is not np.ndarray or U.dtype != np.float64 or not U.flags.c_contiguous or U.ndim != 2:
+            U = np.ascontiguousarray(U, dtype=np.float64)
+        if U.shape != self.U.shape:
+            raise ValueError(f"inputs have shape {U.shape}, expected {self.U.shape} (copies, sum of input sizes)")
+        kind = self._draw_kind
+        if kind == _fused.DRAW_BALL and not (self.streams.all_hot or self.streams.heat()):
+            kind = _fused.DRAW_GIVEN
+        if kind == _fused.DRAW_GIVEN and not self.state_dependent:
+            self._draw()
+        st = self._state
+        self._k_adv(st, U, kind)
+        if self.state_dependent:
+            self._substeps()
+        else:
+            self._k_rk4(st, 0, self.S)
+
+    def _geometry_fused(self) -> None:
+        self._k_geo(self._state, self._continuous is not None)
+
+    def _geometry_calls(self) -> None:
+        self._post(self._all, self.traj, self.U, *self._post_args)
+        cont = self._continuous
+        if cont is not None:  # the continuous period replaces the sub-step check's answers
+            g, pt = self.geo, self.params
+            vt = g.violation_time
+            vt.fill(np.nan)  # rows the check leaves (copies with a non-finite entry) stay nan
+            cont.check(self._all, self.traj, self.U, self.W, self.dt, self._t0, pt.offset, pt.targets, g.clearance,
+                       g.other, vt, g.first_substep)
+            # the finish kernel writes sub-step end times into a scratch array; the skipped copies take them
+            self._finish(self._t0, self.h, self.dt, self.violation_penalty, self._terminating,
+                         *self._finish_args_cont)
+            if not g.finite.all():  # (a finite period has finite states, inputs and disturbances: all checked)
+                np.copyto(vt, self._vt_sub, where=np.isnan(vt))
+        else:
+            self._finish(self._t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args)
+        self._info_rows(self._all)
+        self.geo.cost[...] = self._out["violated"]
+
     def step(self, U: np.ndarray) -> dict[str, np.ndarray]:
         """Advance every copy one period with the flat inputs ``U`` ``(B, sum m)`` (validated, projected).
 
         Returns ``{"rewards" (B, N), "terminated" (B,), "truncated" (B,),
-        "success" (B,), "numerical_error" (B,), "violated" (B, N), "arrived" (B, N)}`` (the
+        "success" (B,), "numerical_error" (B,), "violated" (B, N), "arrived" (B, N), "flags" (3, B)}``
+        (``flags``: the numerical error, terminated and truncated rows in one array; the
         engine's output buffers: overwritten by the next step, copy to keep); the
         geometry is in :attr:`geo` (a :class:`StepGeometry`). With
         ``autoreset``, ``"final"`` holds a copy of the geometry of the copies
         that ended and ``"reset"`` their indices (their rows of :attr:`geo`
         then describe the new episode's start).
         """
-        t0 = self._t0
-        t0[...] = self.t
-        self.integrate(U)
-        self._post(self._all, self.traj, self.U, *self._post_args)
-        cont = self._continuous
-        out = dict(self._out)
-        if cont is not None:  # the continuous period replaces the sub-step check's answers
-            g, pt = self.geo, self.params
-            vt = g.violation_time
-            vt.fill(np.nan)  # rows the check leaves (copies with a non-finite entry) stay nan
-            cont.check(self._all, self.traj, self.U, self.W, self.dt, t0, pt.offset, pt.targets, g.clearance,
-                       g.other, vt, g.first_substep)
-            # the finish kernel writes sub-step end times into a scratch array; the skipped copies take them
-            self._finish(t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args_cont)
-            if not g.finite.all():  # (a finite period has finite states, inputs and disturbances: all checked)
-                np.copyto(vt, self._vt_sub, where=np.isnan(vt))
-        else:
-            self._finish(t0, self.h, self.dt, self.violation_penalty, self._terminating, *self._finish_args)
+        self._advance(U)
+        self._geometry()
+        out = self._out
         if self.autoreset:
+            out = dict(out)
             done = np.flatnonzero(out["terminated"] | out["truncated"])
             out["reset"] = done
             if done.size:
@@ -400,6 +432,8 @@ class Engine:
         seen: set[int] = set()
         total = 0
         for a in arrays:
+            while a.base is not None:  # a row of a block: count the block once
+                a = a.base
             if id(a) not in seen:
                 seen.add(id(a))
                 total += a.nbytes

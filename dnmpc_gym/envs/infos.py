@@ -56,37 +56,24 @@ _SPEC_VALUES = tuple(s.value for s in SAFETY_SPECS)
 
 
 def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, arrived: list[bool],
-                projected: Any, applied: list[np.ndarray], numerical_error: bool,
-                violated: list[bool] | None = None) -> tuple[dict, bool]:
-    """The infos of copy ``b`` per agent (``arrived``: per agent), and whether every agent arrived."""
-    pe = geo.position_error[b]
-    success = all(arrived)
-    clear = geo.clearance[b].T.copy()  # (N, 4): one fresh array, rows handed out as views
-    bad = clear <= 0.0
-    vt = geo.violation_time[b].T.copy()
-    pel = pe.tolist()
-    he = geo.heading_error[b].tolist()
-    mc = geo.mpc_cost[b].tolist()
-    cost = violated if violated is not None else [True in row for row in bad.tolist()]
-    proj = projected.tolist() if isinstance(projected, np.ndarray) else list(projected)
-    infos = {}
-    for i, a in enumerate(names):
-        infos[a] = {
-            "time": t,
-            "position_error": pel[i],
-            "heading_error": he[i],
-            "arrived": arrived[i],
-            "success": success,
-            "clearance": clear[i],
-            "violated": bad[i],
-            "violation_time": vt[i],
-            "cost": 1.0 if cost[i] else 0.0,
-            "mpc_cost": mc[i],
-            "action_projected": proj[i],
-            "applied_action": applied[i],
-            "numerical_error": numerical_error,
-        }
-    return infos, success
+                projected: list[bool], applied: list[np.ndarray], numerical_error: bool) -> dict[str, dict[str, Any]]:
+    """The infos of copy ``b`` per agent (``arrived``, ``projected``, ``applied``: per agent), from the
+    geometry's info blocks (:class:`~dnmpc_gym.envs._params.StepGeometry`).
+
+    Every array handed out is a row of an array made for this call, so a stored info
+    never changes later."""
+    success = False not in arrived
+    pe, he, cost, mc = geo.per_agent[:, b].tolist()
+    spec = geo.spec_rows[b].copy()
+    clear, vt = spec[0], spec[1]
+    bad = geo.spec_violated[b].copy()
+    return {
+        a: {"time": t, "position_error": pe[i], "heading_error": he[i], "arrived": arrived[i], "success": success,
+            "clearance": clear[i], "violated": bad[i], "violation_time": vt[i], "cost": cost[i],
+            "mpc_cost": mc[i], "action_projected": projected[i], "applied_action": applied[i],
+            "numerical_error": numerical_error}
+        for i, a in enumerate(names)
+    }
 
 
 def violation_list(names: tuple[str, ...], clearance: np.ndarray, other: np.ndarray, time: np.ndarray,

@@ -112,10 +112,9 @@ class NavigationEnv(ParallelEnv):
         self.violation_penalty = self.engine.violation_penalty
         self.accelerator = self.engine.accelerator
         self.agents: list[str] = []
-        self.trails: list[np.ndarray] = [self.positions().copy()]
+        self._trail: list[np.ndarray] = [self.x.copy()]  # the flat state at every sample of the episode
         self.last_actions: dict[str, np.ndarray] = {}
-        self._pending: tuple | None = None
-        self.episode_violations: dict[str, int] = dict.fromkeys(_SPEC_NAMES, 0)
+        self._pending: bool | dict = False
 
     # -- scenario-dependent set-up ---------------------------------------------
     def _new_engine(self, scenario: Scenario, use_factory: bool = True) -> None:
@@ -148,19 +147,35 @@ class NavigationEnv(ParallelEnv):
         self._same_width = len(set(self._widths)) == 1
         self._u_split = self.engine.team.uo[1:-1]
         self._m_list = [d.input_dim for d in scenario.dynamics]
+        self._homogeneous = self._actions.homogeneous
+        self._shape_u = (len(self._names), -1)
+        self._pidx = self.engine._team_args[0].T
+        self._rows = range(len(self._names))
         self._sim = None
 
     @property
     def last_violations(self) -> dict[str, list[dict[str, Any]]]:
         """The violations of the last step: ``{agent: [{"spec", "other", "clearance", "time"}, ...]}``
-        (SAFETY_SPECS order; the other party at the first violating sub-step, the smallest clearance
-        over the period in metres, the end time of the first violating sub-step in seconds); only
+        (SAFETY_SPECS order; the other party at the first violation, the smallest clearance
+        over the period in metres, the time of the first violation in seconds); only
         agents with a violation appear. Built on first access."""
-        if self._pending is None:
+        if self._pending is False:
             return {}
-        if not isinstance(self._pending, dict):
-            self._pending = violation_list(self._names, *self._pending, self._others)
+        if self._pending is True:
+            g = self.engine.geo
+            self._pending = violation_list(self._names, g.clearance[0], g.other[0], g.violation_time[0],
+                                           self._others)
         return self._pending
+
+    @property
+    def episode_violations(self) -> dict[str, int]:
+        """Violating agent-steps per spec over the current episode (``SAFETY_SPECS`` names)."""
+        return dict(zip(_SPEC_NAMES, self.engine.episode_violations[0].tolist(), strict=True))
+
+    @property
+    def trails(self) -> list[np.ndarray]:
+        """Positions ``(N, n)`` at every control sample of the episode (metres; fresh arrays)."""
+        return [x[self._pidx] for x in self._trail]
 
     @property
     def sim(self):
@@ -204,8 +219,7 @@ class NavigationEnv(ParallelEnv):
 
     def positions(self) -> np.ndarray:
         """Current positions ``(N, n)``, metres."""
-        e = self.engine
-        return self.x[e._team_args[0].T].copy()
+        return self.x[self._pidx]
 
     def agent_states(self) -> list[np.ndarray]:
         """Current state of every agent (copies), in ``possible_agents`` order."""
@@ -218,9 +232,8 @@ class NavigationEnv(ParallelEnv):
     # -- gym API -----------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         seed = check_seed(seed)
-        new = make_scenario(options["scenario"]) if options and "scenario" in options else None
-        if new is not None:
-            self._new_engine(new, use_factory=False)  # this episode uses the given scenario
+        if options and "scenario" in options:
+            self._new_engine(make_scenario(options["scenario"]), use_factory=False)  # this episode's scenario
         elif self._random and self.engine.factory is None:
             self._new_engine(self._template)
         eng = self.engine
@@ -232,13 +245,17 @@ class NavigationEnv(ParallelEnv):
                 self._act_spaces[a].seed(seed + 1 + k)
                 self._obs_spaces[a].seed(seed + 1001 + k)
         self.agents = list(self.possible_agents)
-        self.trails = [self.positions()]
+        self._trail = [eng.X[0].copy()]
         self.last_actions = {}
-        self._pending = None
-        self.episode_violations = dict.fromkeys(_SPEC_NAMES, 0)
-        zeros = [np.zeros(m) for m in self._m_list]
-        arrived = (eng.geo.position_error[0] <= eng.params.goal_tolerance[0]).tolist()
-        infos, _ = agent_infos(self._names, eng.geo, 0, 0.0, arrived, [False] * len(self._names), zeros, False)
+        self._pending = False
+        N = len(self._names)
+        if self._homogeneous:
+            z = np.zeros((N, self._m_list[0]))
+            zeros = [z[i] for i in range(N)]
+        else:
+            zeros = [np.zeros(m) for m in self._m_list]
+        infos = agent_infos(self._names, eng.geo, 0, 0.0, eng._out["arrived"][0].tolist(), [False] * N, zeros,
+                            False)
         obs = self._obs()
         if self.render_mode == "human":
             self.render()
@@ -247,7 +264,7 @@ class NavigationEnv(ParallelEnv):
     def _obs(self) -> dict[str, np.ndarray]:
         o = self.engine.geo.observations[0].copy()
         if self._same_width:
-            return dict(zip(self._names, o, strict=True))
+            return {a: o[i] for i, a in enumerate(self._names)}
         return {a: o[i, :w] for i, (a, w) in enumerate(zip(self._names, self._widths, strict=True))}
 
     def step(self, actions: dict[str, Any]):
@@ -255,27 +272,23 @@ class NavigationEnv(ParallelEnv):
             raise RuntimeError("step() called on a finished episode; call reset() first")
         u, projected = self._actions.from_dict(actions, self.agents)
         eng = self.engine
-        res = eng.step(u[None])
+        res = eng.step(u.reshape(1, -1))
         names = self._names
-        geo = eng.geo
-        us = list(u.reshape(len(names), -1)) if self._actions.homogeneous else np.split(u, self._u_split)
-        numerical = bool(res["numerical_error"][0])
-        viol = res["violated"][0].tolist()
-        infos, _ = agent_infos(names, geo, 0, float(eng.t[0]), res["arrived"][0].tolist(), projected, us,
-                               numerical, viol)
-        rewards = dict(zip(names, res["rewards"][0].tolist(), strict=True))
-        if True in viol:
-            self._pending = (geo.clearance[0].copy(), geo.other[0].copy(), geo.violation_time[0].copy())
-            self.episode_violations = dict(zip(_SPEC_NAMES, eng.episode_violations[0].tolist(), strict=True))
+        if self._homogeneous:
+            ur = u.reshape(self._shape_u)
+            us = [ur[i] for i in self._rows]
         else:
-            self._pending = None
-        self.trails.append(self.positions())
+            us = np.split(u, self._u_split)
+        flags = res["flags"][:, 0].tolist()  # numerical error, terminated, truncated
+        viol, arrived = res["agent_flags"][:, 0].tolist()
+        infos = agent_infos(names, eng.geo, 0, float(eng.t[0]), arrived, projected.tolist(), us, flags[0])
+        rewards = dict(zip(names, res["rewards"][0].tolist(), strict=True))
+        self._pending = True in viol
+        self._trail.append(eng.X[0].copy())
         self.last_actions = dict(zip(names, us, strict=True))
-        terminated = bool(res["terminated"][0])
-        truncated = bool(res["truncated"][0])
-        terminations = dict.fromkeys(names, terminated)
-        truncations = dict.fromkeys(names, truncated)
-        if terminated or truncated:
+        terminations = dict.fromkeys(names, flags[1])
+        truncations = dict.fromkeys(names, flags[2])
+        if flags[1] or flags[2]:
             self.agents = []
         obs = self._obs()
         if self.render_mode == "human":
