@@ -28,7 +28,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["Dynamics", "Unicycle", "SingleIntegrator", "make_dynamics", "DYNAMICS_REGISTRY"]
+__all__ = ["Dynamics", "Unicycle", "SingleIntegrator", "make_dynamics", "DYNAMICS_REGISTRY", "SmoothCasadiOps", "SMOOTH"]
 
 
 class _Sym:
@@ -88,11 +88,28 @@ class _SourceOps:
 class _NumpyOps:
     cos = staticmethod(np.cos)
     sin = staticmethod(np.sin)
+    abs = staticmethod(np.abs)
 
 
 class _CasadiOps:
     cos = staticmethod(ca.cos)
     sin = staticmethod(ca.sin)
+    abs = staticmethod(ca.fabs)
+
+
+#: the scale (m/s, rad/s) of :class:`SmoothCasadiOps`' ``|a| <= sqrt(a^2 + SMOOTH^2)``; 0.01 made
+#: sqpmethod's QPs fail from rest on the paper scenario (curvature 1 / SMOOTH at a = 0), 0.1 adds
+#: at most ``w * 0.1 * T_p^2 / 2`` = 3 mm to the paper's tube.
+SMOOTH = 0.1
+
+
+class SmoothCasadiOps(_CasadiOps):
+    """CasADi ops with ``abs(a) = sqrt(a^2 + SMOOTH^2) >= |a|``: a smooth upper bound for the
+    tube and inter-sample terms of the FHOCP (the SQP needs second derivatives at ``a = 0``)."""
+
+    @staticmethod
+    def abs(a: Any) -> Any:  # noqa: A003 - the ops interface
+        return ca.sqrt(a * a + SMOOTH * SMOOTH)
 
 
 class Dynamics(ABC):
@@ -177,6 +194,26 @@ class Dynamics(ABC):
         """The copy of ``goal`` (angles shifted by multiples of 2 pi) nearest to ``x``."""
         return np.asarray(x, dtype=float) - self.state_error(x, goal)
 
+    # -- what the tube needs (see dnmpc_gym.controllers.tightening.DynamicsTube) --------
+    def tube_gain(self, u: list[Any], ops: Any = _NumpyOps) -> Any | None:
+        """Lipschitz constant (1/s) of the position rate in the *non-position* state
+        components for input ``u``, or ``None`` if the model does not provide one.
+
+        The model's tube (:class:`~dnmpc_gym.controllers.tightening.DynamicsTube`) needs
+        three facts, which a model declares by returning a value here: the right-hand side
+        does not depend on the position; the non-position components' rates do not depend
+        on the state (so a disturbance of norm ``w`` moves them at most ``w t`` from the
+        nominal in time ``t``); and ``|f_p(x, u) - f_p(x', u)| <= tube_gain(u) |x - x'|``
+        for states with the same position. Then the true position under ``||w|| <= w`` is
+        within ``w s + w int_0^s tube_gain(u(tau)) tau dtau`` of the nominal one after ``s``
+        seconds of the same input."""
+        return None
+
+    def path_acceleration(self, u: list[Any], ops: Any = _NumpyOps) -> Any | None:
+        """Bound on ``|p''|`` (m/s^2) of the *nominal* motion under the constant input ``u``
+        (the arc's deviation from its chord between constraint points), or ``None``."""
+        return None
+
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name}
 
@@ -206,6 +243,15 @@ class Unicycle(Dynamics):
 
     def rhs(self, x: list[Any], u: list[Any], ops: Any) -> list[Any]:
         return [u[0] * ops.cos(x[2]), u[0] * ops.sin(x[2]), u[1]]
+
+    def tube_gain(self, u: list[Any], ops: Any = _NumpyOps) -> Any:
+        """``|v|``: ``|v (cos a, sin a) - v (cos b, sin b)| <= |v| |a - b|`` (the heading's rate
+        ``omega`` does not depend on the state)."""
+        return ops.abs(u[0])
+
+    def path_acceleration(self, u: list[Any], ops: Any = _NumpyOps) -> Any:
+        """``|v| |omega|``: the nominal position turns on a circle at speed ``|v|`` and rate ``omega``."""
+        return ops.abs(u[0]) * ops.abs(u[1])
 
     # -- exact motion within one sub-step (continuous-time checks) --------
     def substep_position(self, x0: np.ndarray, u: np.ndarray, w: np.ndarray, tau: Any) -> np.ndarray:
@@ -249,6 +295,14 @@ class SingleIntegrator(Dynamics):
 
     def rhs(self, x: list[Any], u: list[Any], ops: Any) -> list[Any]:
         return list(u)
+
+    def tube_gain(self, u: list[Any], ops: Any = _NumpyOps) -> Any:
+        """0: the state is the position, so the true position is within ``w s`` of the nominal."""
+        return 0.0 * u[0]
+
+    def path_acceleration(self, u: list[Any], ops: Any = _NumpyOps) -> Any:
+        """0: the nominal motion under a constant input is a segment."""
+        return 0.0 * u[0]
 
     def to_dict(self) -> dict[str, Any]:
         return {"name": self.name, "dim": self.dim}

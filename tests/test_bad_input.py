@@ -57,9 +57,9 @@ def test_dnmpc_refuses_impossible_problem_sizes(paper, field, value):
 def test_ipopt_honours_max_iter(paper):
     ocp = AgentOCP(paper, 0, 6, solver="ipopt", max_iter=2, slots=2)
     x0 = paper.agents[0].start
-    q = np.full((2, ocp.n_points, 2), 1e3)
-    p = ocp.params(x0, np.tile(paper.agents[0].goal, (7, 1)), q, np.ones((2, ocp.n_points)),
-                   np.full((2, ocp.n_points), 1e4), np.zeros(ocp.n_points), 1e3)
+    q = np.full((2, ocp.n_points + 1, 2), 1e3)  # parked slots, now and at every constraint point
+    p = ocp.params(x0, np.tile(paper.agents[0].goal, (7, 1)), q, np.ones((2, ocp.n_points + 1)),
+                   np.full((2, ocp.n_points + 1), 1e4), np.zeros(ocp.n_points), 1e3)
     res = ocp.solve(p, np.tile([1.0, 0.0], (6, 1)))
     assert res.iterations <= 2 and not res.success and "Maximum_Iterations" in res.status
 

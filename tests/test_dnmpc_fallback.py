@@ -126,10 +126,11 @@ def test_drift_toward_an_obstacle_is_stopped_by_the_filter_and_the_escape_is_not
 
 @pytest.mark.parametrize("heading", [0.0, np.pi / 2])
 def test_a_start_at_the_edge_of_the_tightened_set_recovers(heading):
-    """Clearance 5 mm < eps = 10 mm at t = 0: outside the tightened set, every FHOCP infeasible.
-    The filter recovers (drives the clearance up) instead of standing still while pushed in.
+    """Clearance 5 mm < eps = 10 mm at t = 0: outside the tightened set.
+    The filter drives the clearance up instead of standing still while pushed in.
 
-    Facing the obstacle (heading 0) it can back away at once: no violation. Facing sideways
+    Facing the obstacle (heading 0) it can back away at once: no violation, and the FHOCP is
+    feasible (eps is regained by the first constraint point). Facing sideways
     (pi/2) no input avoids touching: the push gains 0.5 t while turning-and-driving gains at most
     about v omega t^2 / 2 with v = omega = 5 / sqrt(2), so the clearance first drops by about
     1 cm whatever is applied; it must then come back up.
@@ -140,7 +141,13 @@ def test_a_start_at_the_edge_of_the_tightened_set_recovers(heading):
     sf = SafetyFilter(sc, disturbance=push_toward_obstacle)
     stand = _stand_then_reverse(10**6)
     least, ends, reports = _closed_loop(sc, sf, stand, 6)
-    assert reports[0]["recovering"] and reports[0]["fallback_level"] == 3
+    if heading == 0.0:
+        # facing the obstacle, reversing at once keeps the true spec over the first interval (the
+        # FHOCP's rows from "now" are the untightened spec) and regains eps + tube by its first point:
+        # a plan meets every row, no recovery needed
+        assert reports[0]["checked"] and not reports[0]["recovering"]
+    else:
+        assert reports[0]["recovering"] and reports[0]["fallback_level"] == 3
     assert reports[0]["checked"] == (reports[0]["row_violation"] == 0)
     if heading == 0.0:
         assert least.min() > 0
@@ -149,7 +156,8 @@ def test_a_start_at_the_edge_of_the_tightened_set_recovers(heading):
         assert least.min() > -0.011  # the physical limit, see above
     # back inside the margin within two periods, and kept there while the policy keeps proposing to stand
     assert ends[2:].min() >= sc.margin, ends
-    assert sf.stats()["recoveries"] >= 1 and sf.stats()["fallbacks"]["level_3"] >= 1
+    if heading != 0.0:
+        assert sf.stats()["recoveries"] >= 1 and sf.stats()["fallbacks"]["level_3"] >= 1
 
 
 def test_the_dnmpc_recovers_from_the_edge_too():

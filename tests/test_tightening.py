@@ -18,7 +18,6 @@ from dnmpc_gym import scenarios
 from dnmpc_gym.controllers import DNMPC, SafetyFilter
 from dnmpc_gym.controllers.tightening import (
     InvalidTighteningError,
-    LipschitzTube,
     Tightening,
     certificate,
     make_tightening,
@@ -96,25 +95,83 @@ def test_certificate_refuses_a_tube_subclass_that_returns_nan(paper):
 # -- the FHOCP's pair rows, by hand ------------------------------------------------------------------
 
 
+def _plan_points(K: int = 6) -> np.ndarray:
+    """A plan's point times after its start: 10 in the first period, 2 in each later one."""
+    return np.concatenate([H / 10 * np.arange(0, 11)] + [k * H + H / 2 * np.arange(1, 3) for k in range(1, K)])
+
+
 def test_slot_bounds_add_the_other_agents_tube_for_the_age_of_its_plan(paper):
+    """The dynamics tube of the other agent's plan by hand (a dense quadrature of
+    w s' + w int_a^(a+s') |v(sigma)| sigma dsigma, s' = min(s, h)), plus its arc's deviation from the
+    plan's chords (dt^2 / 8 |v omega| of the segment holding each interval), and column 0 (now):
+    the untightened spec plus the first interval's deviation."""
     ctrl = DNMPC(paper)
     env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
     env.reset(seed=0)
     ctrl.act(env.state(), env.t)  # every agent publishes a plan at t = 0
     positions = np.array([a.start[:2] for a in paper.agents])
-    tube = LipschitzTube(L=1.0)
     w = np.sqrt(3) * 0.1  # the paper sinusoid's norm bound
     s = ctrl.ocps[0].point_times
+    grid = _plan_points()
     for t, age in ((0.0, 0.0), (H, H)):  # plans of this period, or of the one before
         q, b_out, b_in, _, chosen = ctrl._slot_data(0, positions, t, ctrl.plans)
-        m = 0.01 + tube(s, w=w) + tube(age + np.minimum(s, H), w=w)
         assert [paper.agent_names[j] for j in chosen] == ["agent_1", "agent_2"]
-        np.testing.assert_allclose(b_out, np.tile(1.0 + m, (2, 1)), atol=1e-12)
-        np.testing.assert_allclose(b_in, np.tile(2.0 - m, (2, 1)), atol=1e-12)
-    # the tube-free variant (a fallback check) keeps eps only
-    _, b_out, b_in, _, _ = ctrl._slot_data(0, positions, H, ctrl.plans, tube=False)
-    np.testing.assert_allclose(b_out, 1.01, atol=1e-12)
-    np.testing.assert_allclose(b_in, 1.99, atol=1e-12)
+        assert b_out.shape == (2, len(s) + 1) and q.shape == (2, len(s) + 1, 2)
+        for k, j in enumerate(chosen):
+            u = ctrl.plans[j].inputs
+            speed = lambda sig, u=u: abs(u[min(int(sig // H), 5), 0])  # noqa: E731
+            other = []
+            for sk in np.minimum(s, H):
+                sig = age + (np.arange(2000) + 0.5) / 2000 * sk
+                other.append(w * sk + w * float(np.sum([speed(x) * x for x in sig])) * sk / 2000)
+            ends = np.concatenate([[0.0], s]) + age  # i's intervals, in the plan's own time
+            arc = []
+            for a, b in zip(ends[:-1], ends[1:], strict=True):
+                mid = 0.5 * (a + b)
+                if mid > grid[-1]:  # after the plan's end: the stop
+                    arc.append(0.0)
+                    continue
+                seg = int(np.searchsorted(grid, mid) - 1)
+                dt = grid[seg + 1] - grid[seg]
+                v, om = u[min(int(mid // H), 5)]
+                arc.append(dt**2 / 8 * abs(v) * abs(om))
+            arc = np.array(arc)
+            at = arc + np.concatenate([arc[1:], [0.0]])
+            np.testing.assert_allclose(b_out[k, 0], 1.0 + arc[0], atol=1e-12)
+            np.testing.assert_allclose(b_out[k, 1:], 1.0 + 0.01 + np.array(other) + at, atol=1e-6)
+            np.testing.assert_allclose(b_in[k, 1:], 2.0 - 0.01 - np.array(other) - at, atol=1e-6)
+            np.testing.assert_allclose(q[k, 0], positions[j], atol=1e-12)  # column 0: the measured position
+    # the tube-free variant (a fallback check) keeps eps (and the arcs) only
+    _, b_free, _, _, _ = ctrl._slot_data(0, positions, H, ctrl.plans, tube=False)
+    _, b_tube, _, _, _ = ctrl._slot_data(0, positions, H, ctrl.plans)
+    for k, j in enumerate(chosen):
+        np.testing.assert_allclose(b_tube[k, 1:] - b_free[k, 1:], ctrl.other_tube(j, H, ctrl.plans[j]), atol=1e-12)
+    assert np.all(b_free[:, 1:] >= 1.01) and np.all(b_free[:, 0] >= 1.0)
+
+
+def test_the_model_tube_by_hand_and_fixed_tubes_that_do_not_cover_the_unicycle(paper):
+    """Unicycle at constant speed v: the heading is off by at most w t, so the position by
+    w s + w v s^2 / 2. lipschitz:L=1 covers that only for v <= 2 (e^s - 1 - s) / s^2 ~ 1.00 m/s
+    (at s = 0.01 s), against u~ = 15: the DNMPC warns with the numbers."""
+    from dnmpc_gym.controllers.tightening import DynamicsTube, TubeValidityWarning, tube_validity
+
+    w, v = 0.2, 3.0
+    s = np.array([0.05, 0.1, 0.35, 0.6])
+    np.testing.assert_allclose(DynamicsTube().own(s, np.full(6, v), H, w=w), w * s + w * v * s**2 / 2, atol=1e-12)
+    # plan made 0.1 s ago: heading off by w * 0.1 now, so w s' + w v ((0.1 + s')^2 - 0.1^2) / 2, held after h
+    s1 = np.minimum(s, H)
+    np.testing.assert_allclose(DynamicsTube().other(s, np.full(6, v), H, H, w=w),
+                               w * s1 + w * v * ((H + s1) ** 2 - H**2) / 2, atol=1e-12)
+    val = tube_validity(paper, "lipschitz:L=1", 0.6)
+    assert not val[0]["valid"] and val[0]["gain_at_input_bound"] == 15.0
+    assert val[0]["largest_valid_gain"] == pytest.approx(2 * (np.expm1(0.01) - 0.01) / 0.01**2, rel=1e-9)
+    assert all(v["valid"] for v in tube_validity(paper, "dynamics", 0.6))
+    with pytest.warns(TubeValidityWarning, match=r"agent_0's unicycle .* holds only for a tube gain up to 1"):
+        DNMPC(paper, tightening="lipschitz:L=1")
+    # the single integrator's model tube is w s: lipschitz:L=1 covers it, a constant tube does not
+    sc = scenarios.random(3, n_obstacles=1, seed=1, dynamics="single_integrator")
+    assert all(v["valid"] for v in tube_validity(sc, "lipschitz:L=1", 0.6))
+    assert not any(v["valid"] for v in tube_validity(sc, "constant:c=0.001", 0.6))
 
 
 # -- the worst case: a push toward the nearest agent -------------------------------------------------
@@ -219,7 +276,7 @@ def test_dnmpc_keeps_every_spec_under_the_push_toward_the_nearest_agent(paper, m
     assert min(worst.values()) > 0, worst
     assert worst["agents"] > 0.01  # at least eps: measured +22 mm
     # the same loop with the other agent's tube left out collides: the check can fail
-    monkeypatch.setattr(DNMPC, "other_tube", lambda self, j, age: np.zeros(self.ocps[j].n_points))
+    monkeypatch.setattr(DNMPC, "other_tube", lambda self, j, age, plan=None: np.zeros(self.ocps[j].n_points))
     one_sided = _pushed_episode(paper, _dnmpc(0.173), 0.173)
     assert one_sided["agents"] < 0, one_sided
 
@@ -301,5 +358,5 @@ def test_unseen_guard_also_when_another_agent_does_not_see_this_one():
     assert ctrl._slot_data(2, positions, 0.0, ctrl.plans)[3]
     # the bound: (d_min - (r_i + r_j + eps)) / 2 - max(c_i(h), w h), by hand
     w, eps = 0.05, sc.margin
-    c_h = w * np.expm1(0.1)  # lipschitz:L=1 at h = 0.1 s
-    assert ctrl.delta[0] == pytest.approx((1.5 - (1.0 + eps)) / 2 - max(c_h, w * 0.1), abs=1e-12)
+    # the single integrator's own tube over a period is w h (the position is the whole state)
+    assert ctrl.delta[0] == pytest.approx((1.5 - (1.0 + eps)) / 2 - w * 0.1, abs=1e-12)

@@ -8,7 +8,7 @@ Usage::
 
     sc = scenarios.paper()
     env = navigation_v0.parallel_env(scenario=sc)
-    ctrl = DNMPC(sc)                      # tightening="lipschitz:L=1" by default
+    ctrl = DNMPC(sc)                      # tightening="dynamics" (the model's tube) by default
     env.reset(seed=0); ctrl.reset()
     while env.agents:
         actions = ctrl.act(env.state(), env.t)
@@ -82,7 +82,7 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.constraints import Spec, tighten
+from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers.backup import (
     Backup,
     away_directions,
@@ -95,10 +95,13 @@ from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, 
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult, quiet_stdout
 from dnmpc_gym.controllers.recovery import RecoveryOCP
 from dnmpc_gym.controllers.tightening import (
+    DynamicsTube,
     EmptyTightenedSetError,
     certificate,
     describe_empty,
     make_tightening,
+    max_tube_gain,
+    warn_invalid_tube,
 )
 from dnmpc_gym.disturbances import make_disturbance
 from dnmpc_gym.scenario import Scenario, ScenarioError
@@ -114,8 +117,11 @@ class DNMPCConfig:
 
     Args:
         horizon: prediction horizon T_p, seconds (paper 0.6).
-        tightening: ``"lipschitz:L=1"`` (default), ``"lipschitz:L=10.7354"``
-            (the paper's, refused: empty set), ``"constant:c=0.02"``, ``"none"``.
+        tightening: ``"dynamics"`` (default: the tube of each agent's model, see
+            :class:`~dnmpc_gym.controllers.tightening.DynamicsTube`), ``"lipschitz:L=1"``,
+            ``"lipschitz:L=10.7354"`` (the paper's, refused: empty set), ``"constant:c=0.02"``,
+            ``"none"``; a fixed tube smaller than the model's warns
+            (:class:`~dnmpc_gym.controllers.tightening.TubeValidityWarning`).
         disturbance: model whose norm bound the tightening uses (default the
             scenario's; the paper's sinusoid has ``||w|| = sqrt(3) w~``).
         scheme: ``"round_robin"`` (paper: agents in the scenario's order, each
@@ -159,7 +165,7 @@ class DNMPCConfig:
     """
 
     horizon: float = 0.6
-    tightening: Any = "lipschitz:L=1"
+    tightening: Any = "dynamics"
     disturbance: Any = None
     scheme: str = "round_robin"
     solver: str = "sqp"
@@ -240,6 +246,26 @@ class Plan:
         return self.positions[k] * (1.0 - w) + self.positions[k + 1] * w
 
 
+def _max_path_acceleration(dynamics: Any, input_bound: float, samples: int = 64) -> float:
+    """The largest :meth:`~dnmpc_gym.dynamics.Dynamics.path_acceleration` over the input sphere
+    of radius ``u~`` (m/s^2), from the axes, the diagonals and ``samples`` directions per pair
+    of inputs (exact for the unicycle's ``|v| |omega|``: ``u~^2 / 2`` on a diagonal); 0 if none."""
+    m = dynamics.input_dim
+    dirs = [np.eye(m)[k] for k in range(m)]
+    for a in range(m):
+        for b in range(a + 1, m):
+            for phi in np.linspace(0.0, 2 * np.pi, samples, endpoint=False):
+                d = np.zeros(m)
+                d[a], d[b] = np.cos(phi), np.sin(phi)
+                dirs.append(d)
+            for sa, sb in ((1, 1), (1, -1)):
+                d = np.zeros(m)
+                d[a], d[b] = sa / np.sqrt(2), sb / np.sqrt(2)
+                dirs.append(d)
+    vals = [dynamics.path_acceleration(list(input_bound * d)) for d in dirs]
+    return float(max(float(v) for v in vals)) if all(v is not None for v in vals) else 0.0
+
+
 class _Coordinator:
     """The per-agent loop shared by :class:`DNMPC` and the safety filter
     (:class:`~dnmpc_gym.controllers.safety_filter.SafetyFilter`).
@@ -312,9 +338,13 @@ class _Coordinator:
         self.w_norm = np.array(
             [self.disturbance.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in sc.agents]
         )
-        #: the agent's own tube c_i(s) at its constraint points, metres
-        self.c = [np.asarray(self.tightening(o.point_times, w=self.w_norm[i]), float) for i, o in enumerate(self.ocps)]
+        #: the agent's own tube at its constraint points as the FHOCP's ``c`` ``(2, P)``: a fixed tube
+        #: ``c_i(s)`` in row 0; the dynamics tube ``w s`` in row 0 and ``w`` in row 1 (times the plan's
+        #: speed integral, see :class:`~dnmpc_gym.controllers.tightening.DynamicsTube`)
+        self.c = [self._own_tube_param(i, o.point_times) for i, o in enumerate(self.ocps)]
         self._other_tube: dict[tuple[int, float], np.ndarray] = {}
+        self.tube_validity = self.certificate["tube_validity"]
+        warn_invalid_tube(self.tube_validity, self.tightening)
         b = self.cs.bounds(sc.margin)
         self.b_agents = b[Spec.AGENTS]
         self.b_neigh = b[Spec.NEIGHBOURS]
@@ -324,9 +354,7 @@ class _Coordinator:
         worst_pair = np.array([self.b_agents[i, others[i]].max() for i in range(N)])
         d_min = float(self.cs.bounds(0.0)[Spec.NEIGHBOURS].min())
         #: deviation of each agent from its plan over one period: its tube c_i(h), at least w_i h
-        self.period_deviation = np.maximum(
-            [float(self.tightening(np.array(h), w=self.w_norm[i])) for i in range(N)], self.w_norm * h
-        )
+        self.period_deviation = np.array([self._period_deviation(i) for i in range(N)])
         delta = (d_min - worst_pair) / 2 - self.period_deviation
         for i in np.flatnonzero(delta < 1e-3):
             _log.warning("%s: the unseen-agent displacement bound (d_min - (r_i + r_j + eps)) / 2 - c_i(h) = "
@@ -341,6 +369,31 @@ class _Coordinator:
     def _ocp_options(self) -> dict[str, Any]:
         """Cost-specific keyword arguments of :class:`AgentOCP`."""
         return {}
+
+    def _own_tube_param(self, i: int, times: np.ndarray) -> np.ndarray:
+        """The FHOCP's ``c`` ``(2, P)`` of agent i at its constraint ``times`` (s)."""
+        w = float(self.w_norm[i])
+        if isinstance(self.tightening, DynamicsTube):
+            w = self.tightening._w(w)
+            return np.vstack([w * times, np.full(len(times), w)])
+        return np.vstack([np.asarray(self.tightening(times, w=w), float), np.zeros(len(times))])
+
+    def _period_deviation(self, i: int) -> float:
+        """How far agent i's true position can get from its nominal one over one period, whatever
+        its plan (the tube at the input bound's gain, at least ``w h``), plus its nominal arc's
+        deviation from the chords between the guard's points (``(h / points_first)^2 / 8`` times
+        the largest path acceleration over the input ball)."""
+        a = self.scenario.agents[i]
+        h = self.scenario.sampling_time
+        w = float(self.w_norm[i])
+        g = max_tube_gain(a.dynamics, a.input_bound)
+        if isinstance(self.tightening, DynamicsTube):
+            dev = float(self.tightening.own(np.array(h), np.array([g if np.isfinite(g) else 0.0]), h, w=w))
+        else:
+            dev = float(self.tightening(np.array(h), w=w))
+        dev = max(dev, w * h)
+        acc = _max_path_acceleration(a.dynamics, a.input_bound)
+        return dev + (h / self.config.points_first) ** 2 / 8.0 * acc
 
     def _ocp_for(self, i: int, n_seen: int) -> AgentOCP:
         """Agent i's FHOCP of the smallest slot class holding ``n_seen`` agents (made on first use)."""
@@ -439,41 +492,68 @@ class _Coordinator:
             nb = self._nb = Neighbourhood(positions, self.cs.sensing_ranges, self._neighbour_lists)
         return nb
 
-    def other_tube(self, j: int, age: float) -> np.ndarray:
-        """Agent j's tube ``c_j(age + s)`` at the constraint points ``s`` (metres): how far j's true
-        position can be from a plan j published ``age`` seconds ago (corrected by the measured offset)."""
+    def other_tube(self, j: int, age: float, plan: Plan | None = None) -> np.ndarray:
+        """Agent j's tube at the constraint points ``s`` (metres, held after the applied interval):
+        how far j's true position can be from a plan j published ``age`` seconds ago (corrected by
+        the measured offset). A fixed tube: ``c_j(age + min(s, h))``; the dynamics tube: from the
+        plan's own inputs (:meth:`~dnmpc_gym.controllers.tightening.DynamicsTube.other`)."""
+        if age < 0:
+            raise ValueError(f"the plan of {self.scenario.agent_names[j]} is from the future (age {age} s)")
+        h = self.scenario.sampling_time
+        if isinstance(self.tightening, DynamicsTube):
+            dyn = self.scenario.agents[j].dynamics
+            gains = np.zeros(self.K) if plan is None else np.array(
+                [float(dyn.tube_gain(list(u))) for u in plan.inputs])
+            return self.tightening.other(self.ocps[j].point_times, gains, h, float(age), w=float(self.w_norm[j]))
         key = (j, round(float(age), 9))
         tube = self._other_tube.get(key)
         if tube is None:
-            if age < 0:
-                raise ValueError(f"the plan of {self.scenario.agent_names[j]} is from the future (age {age} s)")
-            s = np.minimum(self.ocps[j].point_times, self.scenario.sampling_time)  # held after the applied interval
+            s = np.minimum(self.ocps[j].point_times, h)  # held after the applied interval
             tube = np.asarray(self.tightening(age + s, w=self.w_norm[j]), float)
             self._other_tube[key] = tube
         return tube
 
+    def _arc_deviation(self, j: int, plan: Plan | None, times: np.ndarray) -> np.ndarray:
+        """How far j's nominal motion can leave the linear interpolation of its published plan on
+        each interval ``[times[m], times[m+1]]`` (m): ``dt^2 / 8`` times the path acceleration of
+        the plan's input on the segment of the plan holding it (0 after the plan's end: the stop)."""
+        if plan is None:
+            return np.zeros(len(times) - 1)
+        dyn = self.scenario.agents[j].dynamics
+        acc = np.array([float(dyn.path_acceleration(list(u)) or 0.0) for u in plan.inputs])
+        mid = 0.5 * (times[1:] + times[:-1])
+        seg = np.searchsorted(plan.times, mid, side="right") - 1
+        inside = (seg >= 0) & (seg < len(plan.times) - 1)
+        seg = np.clip(seg, 0, len(plan.times) - 2)
+        dt = plan.times[seg + 1] - plan.times[seg]
+        k = np.clip(((mid - plan.times[0]) // self.scenario.sampling_time).astype(int), 0, len(acc) - 1)
+        return np.where(inside, dt * dt / 8.0 * acc[k], 0.0)
+
     def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True,
                    tube_until: float | None = None):
-        """Slot positions ``(S, P, n)``, their keep-out and keep-in bounds ``(S, P)``, whether the
-        unseen-agent guard applies, and the chosen agents.
+        """Slot positions ``(S, P+1, n)`` (now, then the constraint points), their keep-out and
+        keep-in bounds ``(S, P+1)``, whether the unseen-agent guard applies, and the chosen agents.
 
         **The tube of a pair covers both agents.** Agent i's row against agent j at
-        prediction time s (after t_k) is tightened by ``eps + c_i(s) + c_j(a_j + s)``:
+        prediction time s (after t_k) is tightened by ``eps + c_i(s) + c_j(a_j, s)``:
         c_i(s) bounds i's true position from its own nominal prediction (made at t_k
-        from its measured state); j's published plan was made ``a_j`` seconds ago
+        from its measured state; the FHOCP adds it, as a term of its inputs for the dynamics
+        tube); j's published plan was made ``a_j`` seconds ago
         (``a_j = 0`` for agents earlier in the round robin or after a repass, ``a_j = h``
         for later ones and in the concurrent scheme; in the colouring scheme 0 for
         earlier colours, h for later ones) and is shifted here by j's measured
         offset. For dynamics whose right-hand side does not depend on the position (both
         shipped models) the shifted plan is the nominal solution from j's true position
         with the plan's other state components (e.g. heading), which are off by at most
-        ``c_j(a_j)``; Grönwall's inequality with the disturbance then bounds the distance
-        of j's true position from it by ``c_j(a_j) exp(L s) + c_j(s) = c_j(a_j + s)`` for
-        the Lipschitz tube (``(w/L)(exp(L a) - 1) exp(L s) + (w/L)(exp(L s) - 1)``), as
-        long as j applies that plan (it does when it falls back to it, and an agent
-        earlier in the round has applied it). So the true distance is at least the
-        nominal one less ``c_i(s) + c_j(a_j + s)``, and a row that holds keeps the true
-        pair ``eps`` clear; the keep-in row likewise. Without ``tube``, the rows keep eps;
+        ``w_j a_j``; so j's true position is within ``c_j(a_j, s)`` of it
+        (:meth:`other_tube`: for the dynamics tube ``w s + w int_a^{a+s} g(u_j) tau dtau``;
+        a fixed tube ``c_j(a_j + s)``), as long as j applies that plan (it does when it falls back
+        to it, and an agent earlier in the round has applied it). The bounds also hold j's
+        arc's deviation from the plan's linear interpolation (:meth:`_arc_deviation`), and
+        column 0 (now) is the untightened spec: the FHOCP's inter-sample rows keep the true
+        pair apart over the first interval from there. So a row that holds keeps the true
+        pair ``eps`` clear at the points and clear in between; the keep-in row likewise.
+        Without ``tube``, the rows keep eps (the caller passes no own tube either);
         with ``tube_until`` (s), the tube applies at the constraint points up to that time only
         (the applied interval: the true specs over the next period), the later rows keep eps.
         The bounds come from :meth:`~dnmpc_gym.constraints.ConstraintSet.pair_bounds`. O(slots) given
@@ -491,11 +571,10 @@ class _Coordinator:
         on = np.ones(P, dtype=bool) if tube_until is None else ocp.point_times <= tube_until + 1e-9
         if not tube:
             on[:] = False
-        c = np.where(on, self.c[i], 0.0)
-        q = np.zeros((S, P, n))
+        q = np.zeros((S, P + 1, n))
         q[:] = positions[i] + FAR  # parked far away: inactive
-        b_out = np.tile(tighten(Spec.AGENTS, 0.0, c), (S, 1))
-        b_in = np.tile(tighten(Spec.NEIGHBOURS, 10 * FAR, c), (S, 1))
+        b_out = np.zeros((S, P + 1))
+        b_in = np.full((S, P + 1), 10 * FAR)
         times = np.concatenate([[t], t + ocp.point_times])  # now, then the constraint points
         eps = self.scenario.margin
         for s, j in enumerate(chosen):
@@ -505,9 +584,11 @@ class _Coordinator:
                 age = 0.0
             else:
                 pred = plan.positions_at(times)
-                q[s] = pred[1:] + (positions[j] - pred[0])  # shifted by the measured offset
+                q[s] = pred + (positions[j] - pred[0])  # shifted by the measured offset
                 age = t - float(plan.times[0])
-            margin = eps + c + np.where(on, self.other_tube(j, age), 0.0)
+            arc = self._arc_deviation(j, plan, times)  # (P,): interval m ends at point m + 1
+            arc_at = arc + np.concatenate([arc[1:], [0.0]])  # both intervals at each point
+            margin = np.concatenate([[arc[0]], eps + arc_at + np.where(on, self.other_tube(j, age, plan), 0.0)])
             out, keep_in = self.cs.pair_bounds(i, j, margin)
             b_out[s] = out
             if neigh[s]:
@@ -782,14 +863,14 @@ class _Coordinator:
         if np.all(np.isfinite(sol.inputs)) and rec.hard_ok(sol.inputs, p):
             v = rec.violations(sol.inputs, p, p_eps)
             if v <= best[0]:
-                if v[1] <= 0.0:  # the optimum meets every tightened row: polish its cost with the FHOCP
+                if v[2] + v[3] <= 0.0:  # the optimum meets every tightened row: polish its cost with the FHOCP
                     res2 = ocp.solve(p, sol.inputs)
                     self.solve_ms.append(res2.solve_ms)
                     self.status_counts[res2.status] = self.status_counts.get(res2.status, 0) + 1
                     if res2.success:
                         return res2.inputs, 0.0, "resolve_from_recovery"
-                return sol.inputs, v[1], "recovery"
-        return best[2], best[0][1], f"recovery:{best[1]}"
+                return sol.inputs, v[2] + v[3], "recovery"
+        return best[2], best[0][2] + best[0][3], f"recovery:{best[1]}"
 
     # -- reporting -----------------------------------------------------------
     def predicted_positions(self) -> dict[str, np.ndarray]:

@@ -47,7 +47,8 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-from dnmpc_gym.constraints import Spec, row, tighten
+from dnmpc_gym.constraints import Spec, tighten
+from dnmpc_gym.dynamics import SmoothCasadiOps
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["AgentOCP", "FHOCPStructure", "SolveResult", "FAR", "quiet_stdout", "structure_key"]
@@ -117,6 +118,8 @@ class FHOCPStructure:
     n_p: int
     n_slack: int
     build_s: float
+    #: the own tube at the constraint points, ``tube_fun(vec(U), vec(c)) -> (P,)`` metres
+    tube_fun: Any = None
     #: retired memories of the current solver, over all agents sharing it (see AgentOCP.reset_memory)
     n_retired: int = 0
 
@@ -129,6 +132,7 @@ def structure_key(scenario: Scenario, index: int, **options: Any) -> tuple:
     return (
         repr(sorted(dyn.to_dict().items())),
         scenario.sampling_time,
+        scenario.margin,
         cs.obstacle_centres.tobytes(),
         cs.workspace_centre.tobytes(),
         repr(sorted((k, repr(v)) for k, v in options.items())),
@@ -244,16 +248,18 @@ class AgentOCP:
         U = ca.SX.sym("u", nu, K)
         x0 = ca.SX.sym("x0", nx)
         ref = ca.SX.sym("ref", nx, K + 1)
-        q = ca.SX.sym("q", n, S * P)  # slot s, point p at column s * P + p
-        b_out = ca.SX.sym("b_out", S, P)  # slot s's tightened keep-out bound at point p, metres
-        b_in = ca.SX.sym("b_in", S, P)  # and its keep-in bound (parked slots: far, inactive)
-        c = ca.SX.sym("c", P)
+        Pq = P + 1  # "now" (column 0) and the constraint points
+        q = ca.SX.sym("q", n, S * Pq)  # slot s, point p (0 = now) at column s * (P + 1) + p
+        b_out = ca.SX.sym("b_out", S, Pq)  # slot s's keep-out bound at point p (0: now, untightened), metres
+        b_in = ca.SX.sym("b_in", S, Pq)  # and its keep-in bound (parked slots: far, inactive)
+        c = ca.SX.sym("c", 2, P)  # own tube at point p: c[0, p] + c[1, p] * (speed integral of the plan)
         delta = ca.SX.sym("delta")
         obst_b = ca.SX.sym("b_obstacles", L)
         bnd_b = ca.SX.sym("b_boundary")
         ub = ca.SX.sym("u_bound")
         Q, R, Pm = ca.SX.sym("Q", nx, nx), ca.SX.sym("R", nu, nu), ca.SX.sym("P", nx, nx)
         u_prop = ca.SX.sym("u_prop", nu)
+        eps = self.scenario.margin
 
         x = x0
         J = 0
@@ -275,19 +281,65 @@ class AgentOCP:
         else:
             J = ca.sumsqr(U[:, 0] - u_prop) + filter_regularisation * ca.sumsqr(U[:, 1:])
 
+        # The own tube (DynamicsTube: c = w s + w int g(u) tau dtau, the plan's gains as CasADi terms;
+        # a fixed tube has c[1] = 0) and the inter-sample terms of each interval between points:
+        # the nominal arc is within dt^2 / 8 max|p''| of its chord, and a chord of length l between two
+        # points of squared distance >= rho^2 + l^2 / 4 from a centre stays rho away from it.
+        times = self.point_times
+        k_of = np.minimum((times - 1e-12) // h, K - 1).astype(int)  # control interval of each point
+        lo = np.arange(K) * h
+        hi = np.minimum(times[:, None], (np.arange(K) + 1) * h)
+        Jt = np.where(hi > lo, 0.5 * (hi * hi - lo * lo), 0.0)  # (P, K): int over interval k up to t_p of tau
+        smooth = SmoothCasadiOps
+        gain = [dyn.tube_gain([U[j, k] for j in range(nu)], smooth) for k in range(K)]
+        acc = [dyn.path_acceleration([U[j, k] for j in range(nu)], smooth) for k in range(K)]
+        gain = [0 if g_ is None else g_ for g_ in gain]
+        acc = [0 if a_ is None else a_ for a_ in acc]
+        c_own = []
+        for p_i in range(P):
+            integral = sum(float(Jt[p_i, k]) * gain[k] for k in range(K) if Jt[p_i, k] > 0)
+            c_own.append(c[0, p_i] + c[1, p_i] * integral)
+        prev_t = np.concatenate([[0.0], times[:-1]])
+        dts = times - prev_t
+        dev = [float(dts[p_i]) ** 2 / 8.0 * acc[int(k_of[p_i])] for p_i in range(P)]  # interval ending at p
+        chain = [x0[:n], *pts]
+        step = [chain[p_i + 1] - chain[p_i] for p_i in range(P)]  # own chord of the interval ending at p
+
+        def keep_in(rho, d):
+            return rho * ca.fabs(rho) - ca.sumsqr(d)  # rho |rho| >= |d|^2: also refuses rho < 0
+
         g = []
         kinds = []
-        for p_i, pt in enumerate(pts):
+        for p_i in range(-1, P):  # -1: now (the first interval's left end, untightened: the true specs)
+            if p_i < 0:
+                pt, dv, ln, c_p = x0[:n], dev[0], [step[0]], 0
+            else:
+                pt = pts[p_i]
+                right = p_i + 1 < P
+                dv = dev[p_i] + (dev[p_i + 1] if right else 0)
+                ln = [step[p_i], step[p_i + 1]] if right else [step[p_i]]
+                c_p = c_own[p_i]
+            l2 = sum(ca.sumsqr(v) for v in ln) / 4.0
             for l_i in range(L):
-                g.append(row(Spec.OBSTACLES, pt - cs.obstacle_centres[l_i], tighten(Spec.OBSTACLES, obst_b[l_i], c[p_i])))
+                b = tighten(Spec.OBSTACLES, obst_b[l_i], -eps if p_i < 0 else c_p)
+                g.append(ca.sumsqr(pt - cs.obstacle_centres[l_i]) - l2 - (b + dv) ** 2)
                 kinds.append((Spec.OBSTACLES, p_i, l_i))
-            g.append(row(Spec.BOUNDARY, pt - cs.workspace_centre, tighten(Spec.BOUNDARY, bnd_b, c[p_i])))
+            b = tighten(Spec.BOUNDARY, bnd_b, -eps if p_i < 0 else c_p)
+            g.append(keep_in(b - dv, pt - cs.workspace_centre))
             kinds.append((Spec.BOUNDARY, p_i, -1))
             for s in range(S):
-                qq = q[:, s * P + p_i]
-                g.append(row(Spec.AGENTS, pt - qq, b_out[s, p_i]))
+                col = s * Pq + p_i + 1
+                rel = pt - q[:, col]
+                if p_i < 0:
+                    lr = [step[0] - (q[:, col + 1] - q[:, col])]
+                else:
+                    lr = [step[p_i] - (q[:, col] - q[:, col - 1])]
+                    if p_i + 1 < P:
+                        lr.append(step[p_i + 1] - (q[:, col + 1] - q[:, col]))
+                l2r = sum(ca.sumsqr(v) for v in lr) / 4.0
+                g.append(ca.sumsqr(rel) - l2r - (tighten(Spec.AGENTS, b_out[s, p_i + 1], c_p) + dv) ** 2)
                 kinds.append((Spec.AGENTS, p_i, s))
-                g.append(row(Spec.NEIGHBOURS, pt - qq, b_in[s, p_i]))
+                g.append(keep_in(tighten(Spec.NEIGHBOURS, b_in[s, p_i + 1], c_p) - dv, rel))
                 kinds.append((Spec.NEIGHBOURS, p_i, s))
         # Unseen agents (Assumption 2 gives no information about them): bound the
         # displacement over the applied interval, see DNMPC docs.
@@ -314,7 +366,7 @@ class AgentOCP:
         keep = np.array([k[0] not in ("terminal", "slack") for k in kinds])
         gv = ca.vertcat(*g)
         wv = ca.vertcat(*w)
-        pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), ca.vec(b_out), ca.vec(b_in), c, delta,
+        pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), ca.vec(b_out), ca.vec(b_in), ca.vec(c), delta,
                         obst_b, bnd_b, ub, ca.vec(Q), ca.vec(R), ca.vec(Pm), u_prop)
         nlp = {"x": wv, "p": pv, "f": J, "g": gv}
         name = f"fhocp_{self.agent.name}"
@@ -344,8 +396,10 @@ class AgentOCP:
             raise ValueError(f"solver must be 'sqp' or 'ipopt', got {solver!r}")
         g_fun = ca.Function("g", [wv, pv], [gv])
         traj_fun = ca.Function("traj", [x0, ca.vec(U)], [ca.horzcat(*pts), ca.horzcat(*nodes)])
+        #: the agent's own tube at the constraint points (P,) for inputs and the c parameter
+        self_tube = ca.Function("own_tube", [ca.vec(U), ca.vec(c)], [ca.vertcat(*c_own)])
         return FHOCPStructure(nlp_solver, plugin, opts, g_fun, traj_fun, kinds, keep, self.point_times,
-                              int(gv.numel()), int(pv.numel()), n_slack, time.perf_counter() - t0)
+                              int(gv.numel()), int(pv.numel()), n_slack, time.perf_counter() - t0, tube_fun=self_tube)
 
     # -- parameters ------------------------------------------------------
     def params(
@@ -359,22 +413,42 @@ class AgentOCP:
         delta: float,
         u_prop: np.ndarray | None = None,
     ) -> np.ndarray:
-        """Pack the parameter vector. ``ref`` ``(K+1, n_x)``, ``slot_positions``
-        ``(S, P, n)``; ``b_out``/``b_in`` ``(S, P)``: each slot's keep-out and keep-in
-        bounds at each constraint point, already tightened for the pair (see
-        ``_Coordinator._slot_data``); ``c`` ``(P,)``: the agent's own tube for the
-        obstacle and boundary rows; ``delta``: the unseen-agent displacement bound."""
-        shape = (self.slots, self.n_points)
+        """Pack the parameter vector. ``ref`` ``(K+1, n_x)``; ``slot_positions`` ``(S, P+1, n)``:
+        each slot's position now (column 0, measured) and at the constraint points;
+        ``b_out``/``b_in`` ``(S, P+1)``: its keep-out and keep-in bounds, column 0 untightened
+        (the true spec over the first interval), the others tightened for the pair except for
+        the agent's own tube (see ``_Coordinator._slot_data``); ``c`` ``(2, P)``: the agent's own
+        tube, ``c[0] + c[1] * int_0^s g(u) tau dtau`` at each point (a ``(P,)`` fixed tube is
+        ``c[1] = 0``), also for the obstacle and boundary rows; ``delta``: the unseen-agent
+        displacement bound."""
+        shape = (self.slots, self.n_points + 1)
         for what, arr in (("b_out", b_out), ("b_in", b_in)):
             if np.shape(arr) != shape:
                 raise ValueError(f"{self.agent.name}'s FHOCP: {what} must have shape {shape} "
-                                 f"(slots x constraint points), got {np.shape(arr)}")
-        q = np.transpose(slot_positions, (2, 0, 1)).reshape(self.n, -1)  # (n, S*P)
+                                 f"(slots x (now and the constraint points)), got {np.shape(arr)}")
+        if np.shape(slot_positions) != (*shape, self.n):
+            raise ValueError(f"{self.agent.name}'s FHOCP: slot_positions must have shape {(*shape, self.n)}, "
+                             f"got {np.shape(slot_positions)}")
+        c = np.asarray(c, dtype=float)
+        if c.shape == (self.n_points,):
+            c = np.vstack([c, np.zeros(self.n_points)])
+        if c.shape != (2, self.n_points):
+            raise ValueError(f"{self.agent.name}'s FHOCP: c must have shape (2, {self.n_points}) or "
+                             f"({self.n_points},), got {c.shape}")
+        q = np.transpose(slot_positions, (2, 0, 1)).reshape(self.n, -1)  # (n, S*(P+1))
         return np.concatenate(
             [x0, ref.reshape(-1), q.reshape(-1, order="F"), np.ravel(b_out, order="F"), np.ravel(b_in, order="F"),
-             c, [delta], self.constants,
+             np.ravel(c, order="F"), [delta], self.constants,
              np.zeros(self.nu) if u_prop is None else u_prop]
         )
+
+    def own_tube(self, inputs: np.ndarray, c: np.ndarray) -> np.ndarray:
+        """The agent's own tube (m) at the constraint points for ``inputs`` ``(K, m)`` and ``c`` ``(2, P)``."""
+        c = np.asarray(c, dtype=float)
+        if c.shape == (self.n_points,):
+            return c.copy()
+        return np.asarray(self.structure.tube_fun(np.asarray(inputs, float).reshape(-1), c.reshape(-1, order="F"))
+                          ).reshape(-1)
 
     def constraint_values(self, inputs: np.ndarray, p: np.ndarray) -> np.ndarray:
         w = np.concatenate([inputs.reshape(-1), np.full(self.n_slack, 1e9)])

@@ -17,7 +17,11 @@ unseen-agent guard and tightened rows, but makes every state row soft::
 of the horizon, so the optimum drives the clearance back up as fast as the
 model allows. A plain sum would trade a deep violation of one row for
 relief of others (measured: an agent pressed into an obstacle to keep its
-neighbours' tube rows); the first tier makes the problem give up tube before
+neighbours' tube rows; random seed 20050, -4.7 mm into an obstacle to keep
+connectivity): collision rows (obstacles, boundary, agents) weigh
+``COLLISION_WEIGHT`` times a connectivity row of the same tier, and candidate
+plans are ranked lexicographically, collision first (:meth:`RecoveryOCP.violations`);
+the first tier makes the problem give up tube before
 it gives up the rows that keep the true specs until the next sampling time
 (the applied interval's rows with the tube, which covers the push over it)
 and the margin eps later. Measured under the push toward the nearest agent
@@ -46,7 +50,7 @@ import numpy as np
 from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers.ocp import AgentOCP, SolveResult
 
-__all__ = ["RecoveryOCP", "SOFT_KINDS", "EPS_WEIGHT"]
+__all__ = ["RecoveryOCP", "SOFT_KINDS", "COLLISION_KINDS", "EPS_WEIGHT", "COLLISION_WEIGHT"]
 
 #: weight of a violation of the first tier's rows (the applied interval with the tube, eps after it)
 #: relative to the tube-tightened rows: the recovery gives up tube before the true specs' side.
@@ -54,6 +58,12 @@ EPS_WEIGHT = 100.0
 
 #: the row kinds made soft in the recovery problem (the state constraints).
 SOFT_KINDS = (Spec.OBSTACLES, Spec.BOUNDARY, Spec.AGENTS, Spec.NEIGHBOURS)
+
+#: the collision rows: never traded for connectivity (weighted COLLISION_WEIGHT times more, and ranked first).
+COLLISION_KINDS = (Spec.OBSTACLES, Spec.BOUNDARY, Spec.AGENTS)
+
+#: weight of a collision row's violation relative to a connectivity row's in the same tier.
+COLLISION_WEIGHT = 100.0
 
 
 class RecoveryOCP:
@@ -79,6 +89,8 @@ class RecoveryOCP:
         soft = np.array([i for i in keep if ocp.kinds[i][0] in SOFT_KINDS])
         hard = np.array([i for i in keep if ocp.kinds[i][0] not in SOFT_KINDS])
         self.soft_rows, self.hard_rows = soft, hard
+        #: which soft rows are collision rows (obstacles, boundary, agents); the others keep connectivity
+        self.collision = np.array([ocp.kinds[i][0] in COLLISION_KINDS for i in soft], dtype=bool)
         ns = len(soft)
         s = ca.SX.sym("s", ns)  # violation of the tube-tightened rows
         s0 = ca.SX.sym("s0", ns)  # violation of the rows at margin eps: the true specs' side, weighted far more
@@ -86,7 +98,9 @@ class RecoveryOCP:
             J = ocp.solver.oracle()(U, p)[0]  # the FHOCP's own cost
         else:
             J = ca.sumsqr(U)
-        f = (rho * (ca.sum1(s) + EPS_WEIGHT * ca.sum1(s0)) + 1e-3 * rho * (ca.sumsqr(s) + ca.sumsqr(s0))
+        kind_w = np.where(self.collision, COLLISION_WEIGHT, 1.0)  # collision rows before connectivity
+        f = (rho * (ca.dot(kind_w, s) + EPS_WEIGHT * ca.dot(kind_w, s0))
+             + 1e-3 * rho * (ca.sumsqr(s) + ca.sumsqr(s0))
              + mu * J)  # the small quadratic keeps the problem strictly convex in the slacks
         parts = [g[soft.tolist()] + s, g0[soft.tolist()] + s0]
         if len(hard):
@@ -107,9 +121,17 @@ class RecoveryOCP:
         g = self.ocp.constraint_values(inputs, p)
         return float(np.sum(np.maximum(-g[self.soft_rows], 0.0)))
 
-    def violations(self, inputs: np.ndarray, p: np.ndarray, p_eps: np.ndarray) -> tuple[float, float]:
-        """``(violation of the rows of p_eps, violation with the tube)``, m^2: the order plans are ranked in."""
-        return self.violation(inputs, p_eps), self.violation(inputs, p)
+    def violations(self, inputs: np.ndarray, p: np.ndarray, p_eps: np.ndarray) -> tuple[float, float, float, float]:
+        """The order plans are ranked in (m^2, lexicographic): the collision rows of ``p_eps`` (the
+        applied interval with the tube, eps after it), its connectivity rows, then the collision
+        rows and the connectivity rows with the tube everywhere (``p``). A collision row is never
+        traded for connectivity."""
+        out = []
+        for params in (p_eps, p):
+            g = self.ocp.constraint_values(inputs, params)[self.soft_rows]
+            v = np.maximum(-g, 0.0)
+            out += [float(np.sum(v[self.collision])), float(np.sum(v[~self.collision]))]
+        return tuple(out)
 
     def hard_ok(self, inputs: np.ndarray, p: np.ndarray, tol: float = 1e-6) -> bool:
         """Whether the hard rows (input ball, unseen-agent guard) hold."""

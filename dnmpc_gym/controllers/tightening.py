@@ -14,6 +14,15 @@ value is negative or not finite (``"constant:c=-0.6"``, ``"constant:c=nan"``).
 
 Models:
 
+* :class:`DynamicsTube` (the default, ``"dynamics"``) - derived from the agent's model
+  (:meth:`~dnmpc_gym.dynamics.Dynamics.tube_gain`): the true position under
+  ``||w|| <= w`` stays within ``c(s) = w s + w int_0^s g(u(tau)) tau dtau`` of the
+  nominal, ``g`` the Lipschitz constant of the position rate in the other state
+  components (the unicycle: ``|v|``, since its heading error grows at most as ``w t``;
+  the single integrator: 0). The tube depends on the plan's own speed: the FHOCP adds it
+  to every row as a CasADi term of its inputs, so a plan that drives fast near a
+  constraint pays with a wider tube, and the certificate reports the bands at rest (the
+  smallest tube) and at the input bound.
 * :class:`LipschitzTube` - the paper's ``c(s) = (w / L)(exp(L s) - 1)``.
   With the paper's ``L = L_f = 10.7354`` and ``w = 0.1`` the neighbour band is
   empty from step 4 on (SPEC 4.2): :func:`certificate` detects it and
@@ -23,10 +32,17 @@ Models:
 
 ``make_tightening("lipschitz:L=1")``-style strings are accepted so the choice
 is one token in configs and results.
+
+A fixed tube (Lipschitz, constant, none) is checked against the model's
+(:func:`tube_validity`): where it is smaller than the model's tube at the input
+bound the DNMPC warns (:class:`TubeValidityWarning`) with the numbers and the
+largest speed gain for which it would hold (``lipschitz:L=1`` holds for a
+unicycle only up to ``|v| = 1`` m/s, against ``u~ = 15``).
 """
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from typing import Any
 
@@ -38,6 +54,7 @@ from dnmpc_gym.scenario import Scenario
 
 __all__ = [
     "Tightening",
+    "DynamicsTube",
     "LipschitzTube",
     "ConstantTube",
     "NoTightening",
@@ -45,6 +62,10 @@ __all__ = [
     "certificate",
     "EmptyTightenedSetError",
     "InvalidTighteningError",
+    "TubeValidityWarning",
+    "tube_validity",
+    "speed_integral",
+    "max_tube_gain",
 ]
 
 
@@ -54,6 +75,11 @@ class EmptyTightenedSetError(ValueError):
 
 class InvalidTighteningError(ValueError):
     """A tightening with a negative, non-finite or malformed parameter or value."""
+
+
+class TubeValidityWarning(UserWarning):
+    """A fixed tube smaller than the agent model's tube somewhere in the horizon: the
+    robustness argument does not hold for plans faster than the speed the message names."""
 
 
 def _check_param(model: str, field: str, value: Any, positive: bool = False) -> None:
@@ -72,6 +98,80 @@ class Tightening:
 
     def to_dict(self) -> dict[str, Any]:  # pragma: no cover - abstract
         raise NotImplementedError
+
+
+def speed_integral(t: np.ndarray, gains: np.ndarray, h: float) -> np.ndarray:
+    """``G(t) = int_0^t g(tau) tau dtau`` (s^2 times the gain) for the piecewise-constant
+    gain ``g = gains[k]`` on ``[k h, (k+1) h)`` and 0 after the last interval (the stop)."""
+    t = np.asarray(t, dtype=float)
+    gains = np.asarray(gains, dtype=float).reshape(-1)
+    k = np.arange(len(gains))
+    lo = k * h
+    hi = np.minimum(t[..., None], (k + 1) * h)
+    part = np.where(hi > lo, 0.5 * (hi * hi - lo * lo), 0.0)
+    return part @ gains
+
+
+def max_tube_gain(dynamics: Any, input_bound: float) -> float:
+    """The largest :meth:`~dnmpc_gym.dynamics.Dynamics.tube_gain` over the input ball
+    (checked at ``+-u~`` along each input axis and at 0; the shipped gains are norms of
+    input components, largest on an axis). ``nan`` if the model provides no gain."""
+    m = dynamics.input_dim
+    pts = [np.zeros(m)] + [s * input_bound * np.eye(m)[k] for k in range(m) for s in (1.0, -1.0)]
+    vals = [dynamics.tube_gain(list(u)) for u in pts]
+    if any(v is None for v in vals):
+        return float("nan")
+    return float(max(float(v) for v in vals))
+
+
+@dataclass(frozen=True)
+class DynamicsTube(Tightening):
+    """The tube of the agent's own model: ``c(s) = w s + w int_0^s g(u(tau)) tau dtau`` (m),
+    ``g`` the model's :meth:`~dnmpc_gym.dynamics.Dynamics.tube_gain` of the plan's input
+    (``|v|`` for the unicycle, 0 for the single integrator).
+
+    Why: with the same input, the non-position components (the heading) drift from the
+    nominal by at most ``w t`` (their rates do not depend on the state), the position rate
+    then differs by at most ``g(u) w t`` plus the disturbance's own ``w``; integrating gives
+    ``c``. ``c`` is 0 at ``s = 0`` and convex on every control interval (``c' = w + w g s``
+    grows while ``u`` is held), which the FHOCP's inter-sample rows use.
+
+    Called as a function of ``s`` alone, it is the tube at rest (``g = 0``), the smallest
+    one: what the certificate's bands use. :meth:`own` and :meth:`other` give it for a plan.
+    ``w=None`` takes each agent's bound.
+    """
+
+    w: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.w is not None:
+            _check_param("dynamics", "w (m/s)", self.w)
+
+    def _w(self, w: float | None) -> float:
+        w_ = self.w if self.w is not None else w
+        if w_ is None:
+            raise ValueError("DynamicsTube needs a disturbance bound w")
+        return float(w_)
+
+    def __call__(self, s, w: float | None = None):
+        return self._w(w) * np.asarray(s, dtype=float)
+
+    def own(self, s: np.ndarray, gains: np.ndarray, h: float, w: float | None = None) -> np.ndarray:
+        """The tube of a plan with per-interval gains ``gains`` (K,) made now, at times ``s`` (s)."""
+        w_ = self._w(w)
+        s = np.asarray(s, dtype=float)
+        return w_ * s + w_ * speed_integral(s, gains, h)
+
+    def other(self, s: np.ndarray, gains: np.ndarray, h: float, age: float, w: float | None = None) -> np.ndarray:
+        """How far another agent's true position can be, ``s`` seconds after now (held after
+        ``h``), from its plan made ``age`` seconds ago and shifted by its measured offset: the
+        heading is off by up to ``w age`` now, so ``w s' + w (G(age + s') - G(age))``, ``s' = min(s, h)``."""
+        w_ = self._w(w)
+        s1 = np.minimum(np.asarray(s, dtype=float), h)
+        return w_ * s1 + w_ * (speed_integral(age + s1, gains, h) - speed_integral(np.asarray(age), gains, h))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"model": "dynamics", "w": self.w}
 
 
 @dataclass(frozen=True)
@@ -126,7 +226,7 @@ class NoTightening(Tightening):
 
 
 def make_tightening(spec: Tightening | str | dict | None) -> Tightening:
-    """From an instance, ``"none"``, ``"constant:c=0.02"``, ``"lipschitz:L=1"``
+    """From an instance, ``"dynamics"``, ``"none"``, ``"constant:c=0.02"``, ``"lipschitz:L=1"``
     (``,w=...`` optional) or a ``to_dict()`` mapping."""
     if spec is None:
         return NoTightening()
@@ -146,7 +246,7 @@ def make_tightening(spec: Tightening | str | dict | None) -> Tightening:
         spec = {"model": name.strip(), **kw}
     spec = dict(spec)
     model = spec.pop("model", None)
-    table = {"lipschitz": LipschitzTube, "constant": ConstantTube, "none": NoTightening}
+    table = {"dynamics": DynamicsTube, "lipschitz": LipschitzTube, "constant": ConstantTube, "none": NoTightening}
     if model not in table:
         raise ValueError(f"unknown tightening {model!r}; choose one of {sorted(table)}")
     fields = set(table[model].__dataclass_fields__)
@@ -200,10 +300,13 @@ def certificate(
     index = {name: k for k, name in enumerate(names)}
     steps_s = h * np.arange(1, K + 1)
     w_norm = [dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in scenario.agents]
-    own, other = [], []  # c_i(kh); c_j(a + min(kh, h)) for a = 0 and a = h
+    own, other = [], []  # c_i(kh); c_j(a + min(kh, h)) for a = 0 and a = h (the dynamics tube: at rest)
     for a, w in zip(scenario.agents, w_norm, strict=True):
         c = np.asarray(tight(steps_s, w=w), dtype=float)
-        c_other = {age: np.asarray(tight(age + np.minimum(steps_s, h), w=w), dtype=float) for age in (0.0, h)}
+        if isinstance(tight, DynamicsTube):
+            c_other = {age: tight.other(steps_s, np.zeros(K), h, age, w=w) for age in (0.0, h)}
+        else:
+            c_other = {age: np.asarray(tight(age + np.minimum(steps_s, h), w=w), dtype=float) for age in (0.0, h)}
         for what, values in (("c", c), ("c_other", np.concatenate(list(c_other.values())))):
             bad = ~np.isfinite(values) | (values < 0)
             if bad.any():
@@ -213,6 +316,11 @@ def certificate(
                 )
         own.append(c)
         other.append(c_other)
+    # the dynamics tube of a plan at the input bound's gain over the whole horizon (reported only)
+    fast = None
+    if isinstance(tight, DynamicsTube):
+        fast = [tight.own(steps_s, np.full(K, max_tube_gain(a.dynamics, a.input_bound)), h, w=w)
+                for a, w in zip(scenario.agents, w_norm, strict=True)]
     goals = cs.distances(scenario.goal_positions())["pairs"]
     agents_out = []
     empty = []
@@ -235,6 +343,8 @@ def certificate(
                 empty.append({"agent": a.name, "step": k + 1, "c": c})
             steps.append({"step": k + 1, "time": (k + 1) * h, "c": c, "neighbour_band": band,
                           "boundary_bound": boundary, "empty": is_empty})
+            if fast is not None:
+                steps[-1]["c_at_input_bound"] = float(fast[i][k])
         # largest combined tube c_i + c_j keeping every neighbour band non-empty: lo + m < hi - m
         widths = [cs.band_width(i, j) - 2 * eps for j in neighbours]
         goal_rows = []
@@ -255,6 +365,7 @@ def certificate(
         "empty_steps": empty,
         "feasible": not empty,
         "goal_outside_tightened_set": goal_outside,
+        "tube_validity": tube_validity(scenario, tight, horizon, h, dist),
     }
     if isinstance(tight, LipschitzTube) and None not in (L_V, eps_Psi, eps_Omega):
         L = tight.L
@@ -275,6 +386,91 @@ def certificate(
         a2.append({"agent": a.name, "d": d, "required_more_than": need, "holds": bool(d > need)})
     out["assumption2"] = a2
     return out
+
+
+def _check_times(horizon: float, h: float, points_first: int = 10, points_later: int = 2) -> np.ndarray:
+    K = int(round(horizon / h))
+    return np.concatenate([h / points_first * np.arange(1, points_first + 1)]
+                          + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)])
+
+
+def tube_validity(
+    scenario: Scenario,
+    tightening: Tightening | str | None,
+    horizon: float,
+    sampling_time: float | None = None,
+    disturbance: Any = None,
+    point_times: np.ndarray | None = None,
+) -> list[dict[str, Any]]:
+    """Whether a tube covers every disturbance in the ball for each agent's model.
+
+    Per agent: the model's largest tube gain ``g_max`` over the input ball
+    (:func:`max_tube_gain`, the unicycle's ``u~``) and, for a fixed tube, the largest gain
+    ``g`` for which it is at least the model's tube at every constraint point (own:
+    ``c(s) >= w s + w g s^2 / 2``; the other agent's plan of age a = 0 or h: ``c(a + s') >=
+    w s' + w g ((a + s')^2 - a^2) / 2``, ``s' = min(s, h)``), the first point where it falls
+    short at ``g_max`` and ``valid = g >= g_max``. :class:`DynamicsTube` is valid by
+    construction (``InvalidTighteningError`` if the model provides no ``tube_gain``). A
+    model without a gain and a fixed tube: ``valid`` is ``None`` (not derived).
+    """
+    tight = make_tightening(tightening)
+    h = float(sampling_time or scenario.sampling_time)
+    dist = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
+    s = _check_times(horizon, h) if point_times is None else np.asarray(point_times, dtype=float)
+    out = []
+    for a in scenario.agents:
+        w = float(dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim))
+        g_max = max_tube_gain(a.dynamics, a.input_bound)
+        row: dict[str, Any] = {"agent": a.name, "model": a.dynamics.name, "w": w, "gain_at_input_bound": g_max}
+        if isinstance(tight, DynamicsTube):
+            if not np.isfinite(g_max):
+                raise InvalidTighteningError(
+                    f"tightening 'dynamics' needs the model's tube gain, but {a.name}'s {a.dynamics!r} provides "
+                    f"none (Dynamics.tube_gain); derive a tube for it and pass it as tightening=..."
+                )
+            out.append({**row, "valid": True, "largest_valid_gain": float("inf"), "shortfall": None})
+            continue
+        if w == 0.0:
+            out.append({**row, "valid": True, "largest_valid_gain": float("inf"), "shortfall": None})
+            continue
+        s1 = np.minimum(s, h)
+        cases = [("own", s, np.asarray(tight(s, w=w), float), w * s, 0.5 * w * s * s)]
+        for age in (0.0, h):
+            cases.append((f"other, plan age {age:g} s", s1, np.asarray(tight(age + s1, w=w), float), w * s1,
+                          0.5 * w * ((age + s1) ** 2 - age**2)))
+        g_ok = float("inf")
+        short = None
+        for what, times, c, base, per_gain in cases:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                g = np.where(per_gain > 0, (c - base) / per_gain, np.where(c >= base, np.inf, -np.inf))
+            g_ok = min(g_ok, float(np.min(g)))
+            need = base + (g_max if np.isfinite(g_max) else 0.0) * per_gain
+            bad = np.flatnonzero(c < need - 1e-12)
+            if bad.size and short is None:
+                k = int(bad[0])
+                short = {"case": what, "s": float(times[k]), "c": float(c[k]), "required": float(need[k])}
+        valid = None if not np.isfinite(g_max) else bool(g_ok >= g_max)
+        out.append({**row, "valid": valid, "largest_valid_gain": g_ok, "shortfall": short})
+    return out
+
+
+def warn_invalid_tube(validity: list[dict[str, Any]], tightening: Tightening) -> None:
+    """A :class:`TubeValidityWarning` naming the agents, the numbers and the largest valid speed gain."""
+    bad = [v for v in validity if v["valid"] is False]
+    if not bad:
+        return
+    v = bad[0]
+    sh = v["shortfall"]
+    speed = ("at no speed (it is smaller than w s even at rest)" if v["largest_valid_gain"] < 0
+             else f"only for a tube gain up to {v['largest_valid_gain']:.3g} (the {v['model']}'s |v| in m/s)")
+    warnings.warn(
+        f"tightening {tightening.to_dict()} does not cover the disturbance ||w|| <= {v['w']:.4g} for "
+        f"{v['agent']}'s {v['model']} ({len(bad)} agent(s) in all): at s = {sh['s']:.3f} s ({sh['case']}) it "
+        f"gives c = {sh['c']:.4f} m, less than the model's {sh['required']:.4f} m at the input bound (gain "
+        f"{v['gain_at_input_bound']:.3g}); it holds {speed}. The robustness argument does not hold; "
+        f"tightening='dynamics' (the default) is the model's own tube.",
+        TubeValidityWarning, stacklevel=3,
+    )
 
 
 def describe_empty(cert: dict[str, Any]) -> str:
