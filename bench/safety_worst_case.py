@@ -4,7 +4,17 @@ Usage::
 
     python bench/safety_worst_case.py --quick                  # paper + 2 random scenarios, 40 steps
     python bench/safety_worst_case.py                          # paper + 50 random scenarios, full episodes
-    python bench/safety_worst_case.py --out results/safety_worst_case.json --overwrite
+    python bench/safety_worst_case.py --no-paper --start 0 --scenarios 25 --workers 2   # a split
+    python bench/safety_worst_case.py --summary-only           # the table of what the episodes file holds
+
+Episodes run in a process pool (``--workers``, default 2) and every finished
+episode is appended to ``--episodes-file`` (JSON lines, default ``--out`` with
+``.episodes.jsonl``): a run that stops is resumed by the same command (the
+episodes already there are skipped), and splits (``--start``/``--scenarios``,
+``--no-paper``, ``--no-drift``) with the same settings add to the same file.
+The file's first line holds the settings that change results (``--points``,
+``--max-steps``, ``--proposer-steps``); a run with other settings is refused.
+The table and ``--out`` summarise every episode in the file.
 
 For every scenario, every policy and every worst-case disturbance model
 (``dnmpc_gym.disturbances.ADVERSARIAL_MODES``: ``worst_case``,
@@ -51,7 +61,9 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import subprocess
 import time
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
@@ -168,16 +180,14 @@ def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int
                 recovering += int(bool(sf.get("recovering", info.get("recovering", False))))
         success = all(infos[a]["success"] for a in infos) if infos else success
     wall = time.perf_counter() - t0
-    if policy.endswith("+filter"):
-        st = env.episode_stats()
-        fallbacks = [st["fallbacks"]["level_1"], st["fallbacks"]["level_2"]]
-    else:
-        fallbacks = [ctrl.fallbacks.get(1, 0), ctrl.fallbacks.get(2, 0)]
+    st = env.episode_stats() if policy.endswith("+filter") else ctrl.stats()
+    fallbacks = [st["fallbacks"]["level_1"], st["fallbacks"]["level_2"]]
     return {
         "scenario": sc.name, "n_agents": sc.n_agents, "dynamics": sc.agents[0].dynamics.name, "policy": policy,
         "disturbance": model, "seed": seed, "steps": steps, "success": bool(success),
         "dense_violations": dense_viol, "env_violations": env_viol, "min_clearance": min_clear,
-        "fallbacks": fallbacks, "recovering": recovering if recovering_reported else None, "wall_s": wall,
+        "fallbacks": fallbacks, "recovering": recovering if recovering_reported else int(st["recoveries"]),
+        "wall_s": wall,
     }
 
 
@@ -201,7 +211,8 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                r["policy"], r["disturbance"])
         groups.setdefault(key, []).append(r)
     out = []
-    for (sset, pol, model), rs in groups.items():
+    order = {"paper": 0, "random": 1, "drift": 2}
+    for (sset, pol, model), rs in sorted(groups.items(), key=lambda kv: (order[kv[0][0]], kv[0][1], kv[0][2])):
         rec = [r["recovering"] for r in rs if r["recovering"] is not None]
         out.append({
             "set": sset, "policy": pol, "disturbance": model, "episodes": len(rs),
@@ -230,60 +241,156 @@ def print_table(summary: list[dict[str, Any]]) -> None:
               f"{s['min_clearance_m']:>11.4f} {s['fallback_level_1']:>4} {s['fallback_level_2']:>4} {rec:>5}")
 
 
+def random_case(seed: int) -> Scenario:
+    """Random scenario ``seed`` of the benchmark: N = 3 + seed % 6, L = 1 + seed % 4, the unicycle for even
+    seeds and the 2-D single integrator for odd ones."""
+    dyn = "unicycle" if seed % 2 == 0 else "single_integrator"
+    return scenarios.random(3 + seed % 6, 1 + seed % 4, seed, dynamics=dyn)
+
+
+def make_case(kind: str, seed: int) -> Scenario:
+    """``("paper", 0)``, ``("random", seed)`` or ``("drift", 0)``."""
+    return {"paper": lambda: scenarios.paper(), "drift": drift_scenario}.get(kind, lambda: random_case(seed))()
+
+
+def episode_key(kind: str, seed: int, policy: str, model: str) -> str:
+    return f"{kind}|{seed}|{policy}|{model}"
+
+
+def code_version() -> str:
+    """The git commit of the code under test (``"unknown"`` outside a checkout), with ``+dirty`` for local edits."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, capture_output=True, text=True,
+                              check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
+
+
+def run_task(task: tuple) -> dict[str, Any]:
+    """One episode in a worker process: ``(kind, seed, policy, model, max_steps, points, code)``."""
+    kind, seed, policy, model, max_steps, points, code = task
+    r = run_episode(make_case(kind, seed), policy, model, seed, max_steps, points)
+    r["key"] = episode_key(kind, seed, policy, model)
+    r["code"] = code
+    return r
+
+
+def tasks_for(args: argparse.Namespace, n_random: int, max_steps: int | None) -> list[tuple]:
+    """Every episode of the run, scenario by scenario (a partial run covers whole scenarios)."""
+    code = code_version()
+    cases: list[tuple[str, int]] = [] if args.no_paper else [("paper", 0)]
+    cases += [("random", seed) for seed in range(args.start, args.start + n_random)]
+    out = []
+    for kind, seed in cases:
+        sc = make_case(kind, seed)
+        for model in args.models:
+            try:
+                Adversarial(model.split(":")[-1]).bind(sc)
+            except ValueError:  # the heading modes on the single integrator
+                continue
+            for pol in args.policies:
+                steps = max_steps
+                if pol in ("random+filter", "adversarial+filter") and args.proposer_steps is not None:
+                    steps = args.proposer_steps if steps is None else min(steps, args.proposer_steps)
+                out.append((kind, seed, pol, model, steps, args.points, code))
+    if not args.no_drift:
+        for pol in ("standing+filter", "random+filter", "adversarial+filter"):
+            out.append(("drift", 0, pol, "adversarial:toward_obstacles", 100, args.points, code))  # the issue's 100 steps
+    return out
+
+
+def read_episodes(path: Path, settings: dict[str, Any]) -> dict[str, dict[str, Any]]:
+    """The episodes already in ``path`` (JSON lines after a settings line); refuses other settings."""
+    if not path.exists():
+        return {}
+    lines = path.read_text().splitlines()
+    head = json.loads(lines[0]) if lines else {}
+    if head.get("settings") != settings:
+        raise SystemExit(f"{path} holds episodes run with {head.get('settings')}, not {settings}: "
+                         "choose another --episodes-file (nothing was changed)")
+    rows = {}
+    for line in lines[1:]:
+        if line.strip():
+            try:
+                r = json.loads(line)
+            except json.JSONDecodeError:  # a line cut by a stopped run
+                continue
+            rows[r["key"]] = r
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="paper + 2 random scenarios, 40 steps per episode")
-    ap.add_argument("--random", type=int, default=None, help="number of random scenarios (default 50; quick 2)")
+    ap.add_argument("--scenarios", "--random", dest="random", type=int, default=None,
+                    help="number of random scenarios (default 50; quick 2)")
+    ap.add_argument("--start", type=int, default=0, help="first random scenario seed (default 0)")
+    ap.add_argument("--no-paper", action="store_true", help="skip the paper scenario")
     ap.add_argument("--max-steps", type=int, default=None, help="steps per episode (default: the scenario's)")
+    ap.add_argument("--proposer-steps", type=int, default=None,
+                    help="steps of the random+filter and adversarial+filter episodes (default: the scenario's)")
     ap.add_argument("--points", type=int, default=100, help="dense samples per sub-step (default 100)")
     ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
     ap.add_argument("--models", nargs="*", default=list(MODELS), choices=list(MODELS))
     ap.add_argument("--no-drift", action="store_true", help="skip the drift case")
+    ap.add_argument("--workers", type=int, default=2, help="worker processes (default 2; 1 runs in this process)")
     ap.add_argument("--out", default="results/safety_worst_case.json")
-    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out file")
+    ap.add_argument("--episodes-file", default=None, help="JSON lines of finished episodes (default: --out's "
+                    "name with .episodes.jsonl); resumed and added to, never overwritten")
+    ap.add_argument("--summary-only", action="store_true", help="only summarise the episodes file")
+    ap.add_argument("--overwrite", action="store_true", help="replace an existing --out summary")
     args = ap.parse_args()
     n_random = args.random if args.random is not None else (2 if args.quick else 50)
     max_steps = args.max_steps if args.max_steps is not None else (40 if args.quick else None)
-    if n_random < 0 or (max_steps is not None and max_steps < 1) or args.points < 1:
-        ap.error(f"--random must be >= 0, --max-steps >= 1 and --points >= 1 (got {n_random}, {max_steps}, "
-                 f"{args.points})")
+    if (n_random < 0 or args.start < 0 or (max_steps is not None and max_steps < 1) or args.points < 1
+            or args.workers < 1 or (args.proposer_steps is not None and args.proposer_steps < 1)):
+        ap.error(f"--scenarios and --start must be >= 0, --max-steps, --proposer-steps, --points and --workers "
+                 f">= 1 (got {n_random}, {args.start}, {max_steps}, {args.proposer_steps}, {args.points}, "
+                 f"{args.workers})")
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         ap.error(f"{out} exists; pass --overwrite to replace it or choose another --out")
-
-    cases: list[tuple[Scenario, int]] = [(scenarios.paper(), 0)]
-    for seed in range(n_random):
-        n, L = 3 + seed % 6, 1 + seed % 4
-        dyn = "unicycle" if seed % 2 == 0 else "single_integrator"
-        cases.append((scenarios.random(n, L, seed, dynamics=dyn), seed))
-    rows = []
+    ep_path = Path(args.episodes_file) if args.episodes_file else out.with_suffix(".episodes.jsonl")
+    settings = {"points": args.points, "max_steps": max_steps, "proposer_steps": args.proposer_steps}
+    done = read_episodes(ep_path, settings)
     t0 = time.perf_counter()
-    for sc, seed in cases:
-        for model in args.models:
-            try:
-                Adversarial(model.split(":")[-1]).bind(sc)
-            except ValueError as exc:  # heading modes on the single integrator
-                print(f"skip {sc.name} {model}: {exc}")
-                continue
-            for pol in args.policies:
-                r = run_episode(sc, pol, model, seed, max_steps, args.points)
-                rows.append(r)
-                print(f"{sc.name:24} {pol:19} {model:34} steps {r['steps']:3d} success {r['success']!s:5} "
-                      f"dense violations {sum(r['dense_violations'].values()):3d} (env {sum(r['env_violations'].values())})"
-                      f" min clearance {min(r['min_clearance'].values()):+.4f} m fallbacks {r['fallbacks']}"
-                      f" {r['wall_s']:.1f} s", flush=True)
-    if not args.no_drift:
-        sc = drift_scenario()
-        for pol in ("standing+filter", "random+filter", "adversarial+filter"):
-            r = run_episode(sc, pol, "adversarial:toward_obstacles", 0, 100, args.points)  # the issue's 100 steps
-            rows.append(r)
-            print(f"drift {pol:19} dense violations {sum(r['dense_violations'].values())} "
-                  f"min clearance {min(r['min_clearance'].values()):+.4f} m fallbacks {r['fallbacks']}", flush=True)
+    if not args.summary_only:
+        tasks = [tk for tk in tasks_for(args, n_random, max_steps) if episode_key(*tk[:4]) not in done]
+        print(f"{len(tasks)} episodes to run ({len(done)} already in {ep_path}), {args.workers} workers", flush=True)
+        ep_path.parent.mkdir(parents=True, exist_ok=True)
+        if not ep_path.exists():
+            ep_path.write_text(json.dumps({"settings": settings}) + "\n")
+        with ep_path.open("a") as fh:
+            def record(r: dict[str, Any]) -> None:
+                done[r["key"]] = r
+                fh.write(json.dumps(jsonable(r)) + "\n")
+                fh.flush()
+                print(f"{r['scenario']:24} {r['policy']:19} {r['disturbance']:34} steps {r['steps']:3d} success "
+                      f"{r['success']!s:5} dense violations {sum(r['dense_violations'].values()):3d} (env "
+                      f"{sum(r['env_violations'].values())}) min clearance {min(r['min_clearance'].values()):+.4f} m"
+                      f" fallbacks {r['fallbacks']} recovering {r['recovering']} {r['wall_s']:.1f} s", flush=True)
+
+            if args.workers == 1:
+                for tk in tasks:
+                    record(run_task(tk))
+            else:
+                with ProcessPoolExecutor(max_workers=args.workers) as pool:
+                    futures = [pool.submit(run_task, tk) for tk in tasks]
+                    for fut in as_completed(futures):
+                        record(fut.result())
+    rows = list(done.values())
     summary = summarise(rows)
     print()
     print_table(summary)
     total = sum(s["dense_violations"] for s in summary)
-    print(f"\n{len(rows)} episodes, {total} dense violations in total, {time.perf_counter() - t0:.0f} s")
+    n_sc = len({(r["scenario"]) for r in rows if r["scenario"] not in ("paper", "drift")})
+    codes = sorted({r.get("code", "unknown") for r in rows})
+    print(f"\n{len(rows)} episodes ({n_sc} random scenarios), {total} dense violations in total, "
+          f"{time.perf_counter() - t0:.0f} s; code {', '.join(codes)}")
     out.parent.mkdir(parents=True, exist_ok=True)
     if out.exists() and not args.overwrite:  # appeared while running
         raise SystemExit(f"{out} appeared while running; not overwritten (pass --overwrite)")
