@@ -322,3 +322,60 @@ def test_wrapper_passes_a_planning_policy_through_with_its_plans():
             rep = infos[a]["safety_filter"]
             assert not rep["intervened"], (a, rep)
             np.testing.assert_allclose(rep["applied"], actions[a], atol=1e-6)
+
+
+def _plan_of(sf, i, x, t, inputs):
+    """agent i's plan for ``inputs`` from state ``x`` at time ``t`` (as the coordinator publishes it)."""
+    from dnmpc_gym.controllers.dnmpc import Plan
+
+    ocp = sf.ocps[i]
+    pts, nodes = ocp.trajectory(x, inputs)
+    return Plan(np.concatenate([[t], t + ocp.point_times]), np.vstack([x[:2], pts]), inputs, nodes)
+
+
+@pytest.mark.parametrize("verify", [True, False])
+def test_applied_intervals_are_checked_against_the_final_plans(monkeypatch, verify):
+    """A round that ends with agent_0 on a plan made against agent_1's *old* plan (what a repass leaves
+    when agent_1 is frozen on a recovery plan after agent_0 solved): the verification solves agent_0
+    again against agent_1's final plan. Checked independently: the exact motions of the applied inputs
+    over the period (single integrators, no disturbance) keep the pair r_0 + r_1 apart only with it."""
+    from dnmpc_gym.controllers.dnmpc import _Coordinator
+
+    sc = tiny_scenario([(0.0, 0.0), (1.5, 0.0)], [(0.0, 0.0), (1.5, 0.0)], radius=0.5, sensing_range=3.0,
+                       input_bound=5.0, workspace=((0.0, 0.0), 20.0))
+    sf = SafetyFilter(sc, disturbance="zero", verify_round=verify)
+    state = np.array([0.0, 0.0, 1.5, 0.0, 0.0])
+    sf.filter(state, 0.0, {"agent_0": np.zeros(2), "agent_1": np.zeros(2)})  # both stand: plans published
+    original = _Coordinator._round
+    toward = np.zeros((sf.K, 2))
+
+    def stale_round(self, state, t, proposed=None):
+        actions = original(self, state, t, proposed)
+        xs = self.split_state(state)
+        for i, u0 in ((0, 4.0), (1, -4.0)):  # agent_0's plan was fine against agent_1 standing still
+            u = toward.copy()
+            u[0] = (u0, 0.0)
+            self.plans[i] = _plan_of(self, i, xs[i], t, u)
+            actions[sc.agent_names[i]] = u[0].copy()
+        info = self.last_info["agent_1"]
+        info.update(fallback_level=3, recovering=True, applied_plan="recovery")
+        self.fallbacks[3] += 1
+        self.recoveries += 1
+        self.sources["recovery"] = self.sources.get("recovery", 0) + 1
+        return actions
+
+    monkeypatch.setattr(_Coordinator, "_round", stale_round)
+    prop = {"agent_0": np.array([4.0, 0.0]), "agent_1": np.array([-4.0, 0.0])}
+    applied = sf.filter(state, 0.1, prop)
+    tau = np.linspace(0.0, sc.sampling_time, 1001)[:, None]
+    p0 = np.array([0.0, 0.0]) + applied["agent_0"] * tau
+    p1 = np.array([1.5, 0.0]) + applied["agent_1"] * tau
+    gap = np.linalg.norm(p1 - p0, axis=1).min() - 1.0  # r_0 + r_1
+    if verify:
+        assert gap >= sc.margin - 1e-6
+        np.testing.assert_allclose(applied["agent_1"], [-4.0, 0.0])  # agent_1's recovery plan is kept
+        assert sf.last_info["agent_0"]["passes"] >= 2 and sf.stats()["verify_resolves"] >= 1
+        assert all(sf.last_info[a]["applied_violation"] == 0.0 for a in sc.agent_names)
+    else:
+        assert gap < -0.2  # 0.4 m + 0.4 m toward each other from 0.5 m of room: 0.3 m into each other
+        assert sf.last_info["agent_0"]["applied_violation"] > 0.0

@@ -117,7 +117,8 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym.controllers.dnmpc import DNMPCConfig, _Coordinator, config_dict
-from dnmpc_gym.controllers.ocp import SolveResult
+from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
+from dnmpc_gym.controllers.recovery import SOFT_KINDS
 
 __all__ = ["SafetyFilter", "SafetyFilterConfig"]
 
@@ -142,6 +143,9 @@ class SafetyFilterConfig:
         repass_on_stop: when an agent falls back to the stop after agents
             earlier in the round planned against its previous plan, solve the
             round again with the stop published (see ``_Coordinator._round``).
+        verify_round: after the round, check every agent's applied interval against
+            the plans the others finally published (this period's, age 0) and solve
+            again, against those, the agents whose rows fail (see :meth:`SafetyFilter._verify`).
     """
 
     horizon: float = DNMPCConfig.horizon
@@ -163,6 +167,7 @@ class SafetyFilterConfig:
     pass_through: bool = True
     warm_start: str = "previous_then_proposal"
     repass_on_stop: bool = True
+    verify_round: bool = True
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
@@ -224,6 +229,9 @@ class SafetyFilter(_Coordinator):
         self.input_projections = 0
         self.pass_throughs = 0
         self.repasses = 0
+        #: agent-solves of the verification pass (see :meth:`_verify`) and rounds left unverified
+        self.verify_resolves = 0
+        self.unverified_rounds = 0
         self._round_ms = {}
 
     # -- the filter ----------------------------------------------------------
@@ -292,6 +300,94 @@ class SafetyFilter(_Coordinator):
             del info["_beyond_ball"]
         return actions
 
+    def _round(self, state: np.ndarray, t: float | None, proposed: dict[str, np.ndarray] | None = None):
+        saved = ([w.copy() for w in self.warm], dict(self._prev_inputs))
+        actions = super()._round(state, t, proposed)
+        self._verify(state, t, proposed, actions, saved)
+        return actions
+
+    def applied_rows(self, ocp: AgentOCP) -> np.ndarray:
+        """Indices of ``ocp``'s rows that decide the true specs until the next sampling time: the
+        state rows (obstacles, boundary, agents, neighbours) and the unseen-agent rows at the
+        constraint points of the applied interval."""
+        key = id(ocp.structure)
+        cache = self.__dict__.setdefault("_applied_rows", {})
+        rows = cache.get(key)
+        if rows is None:
+            rows = np.array([r for r, (kind, pt, _) in enumerate(ocp.kinds)
+                             if pt < ocp.n_first and (kind in SOFT_KINDS or kind == "unseen")], dtype=int)
+            cache[key] = rows
+        return rows
+
+    def applied_violation(self, i: int, x: np.ndarray, positions: np.ndarray, t: float) -> float:
+        """How far (m^2, summed) agent i's published plan misses the rows of its applied interval,
+        tightened by its own tube and the tubes of the plans the others published (as they are now)."""
+        ocp = self.ocps[i]
+        h = self.scenario.sampling_time
+        q, bo, bi, _, _ = self._slot_data(i, positions, t, self.plans, tube_until=h)
+        c0 = np.where(ocp.point_times <= h + 1e-9, self.c[i], 0.0)
+        delta = float(self.delta[i]) if self.last_info[self._names[i]]["unseen_guard"] else FAR
+        p = ocp.params(x, self.reference(i, x, t), q, bo, bi, c0, delta, None)
+        g = ocp.constraint_values(self.plans[i].inputs, p)[self.applied_rows(ocp)]
+        return float(np.sum(np.maximum(-g - PASS_THROUGH_TOL, 0.0)))
+
+    def _verify(self, state, t, proposed, actions, saved) -> None:
+        """Every applied interval checked against the plans the others finally published.
+
+        Within a round an agent plans against the plans published before it: the previous
+        period's for agents later in the round, and, after a repass (see
+        ``_Coordinator._round``), agents frozen on a backup or recovery plan keep a plan made
+        against another agent's plan of an earlier pass. If that other agent then changes its
+        plan (measured: two agents in recovery, each against the other's stale plan, collided
+        14 mm deep), the pair is not checked against what both will do. Here each agent's
+        applied interval is checked against this period's plans of all others (age 0: the
+        pair tube ``c_i(s) + c_j(s)``); the agents whose rows fail are solved again, in the
+        round's order, from the period's warm start against those plans (the whole fallback
+        chain), until every agent passes or has been solved against the plans as they are
+        (at most 2N solves). ``applied_violation`` (m^2) in each agent's report is what is
+        left; ``unverified_rounds`` counts the rounds where some agent still misses a row (an
+        agent squeezed into recovery: its plan is still the recovery plan of the chain).
+        """
+        states = self.split_state(state)
+        if t is None:
+            t = float(np.asarray(state)[-1])
+        positions = np.array([x[: self.n] for x in states])
+        agents = self.scenario.agents
+        N = len(agents)
+        solved_against: dict[int, list[int]] = {}  # the plans (ids) an agent's re-solve saw
+        for _ in range(2 * N if self.config.verify_round else 0):
+            current = [id(pl) for pl in self.plans]
+            stale = [i for i in range(N) if solved_against.get(i) != current
+                     and self.applied_violation(i, states[i], positions, t) > 0.0]
+            if not stale:
+                break
+            i = stale[0]
+            name = agents[i].name
+            old = self.last_info[name]
+            self.warm[i] = saved[0][i].copy()
+            self._prev_inputs.pop(i, None)
+            if i in saved[1]:
+                self._prev_inputs[i] = saved[1][i]
+            u_prop = None if proposed is None else proposed[name]
+            u, plan, info = self.solve_agent(i, states[i], positions, t, self.plans, u_prop)
+            self.verify_resolves += 1
+            if old["fallback_level"]:
+                self.fallbacks[old["fallback_level"]] -= 1
+            if old["recovering"]:
+                self.recoveries -= 1
+            self.sources[old["applied_plan"]] -= 1
+            if info["fallback_level"]:
+                self.fallbacks[info["fallback_level"]] += 1
+            info["passes"] = old["passes"] + 1
+            self.plans[i] = plan
+            solved_against[i] = [id(pl) for pl in self.plans]
+            actions[name] = u
+            self.last_info[name] = info
+        for i in range(N):
+            self.last_info[agents[i].name]["applied_violation"] = self.applied_violation(i, states[i], positions, t)
+        if any(self.last_info[a.name]["applied_violation"] > 0.0 for a in agents):
+            self.unverified_rounds += 1
+
     def _solve(self, i: int, p: np.ndarray, u_prop: np.ndarray | None) -> SolveResult:
         ocp = self.ocps[i]
         assert u_prop is not None
@@ -359,7 +455,7 @@ class SafetyFilter(_Coordinator):
         return {
             "solver_status": "reset", "success": True, "fallback_level": 0, "solve_ms": 0.0, "iterations": 0,
             "in_problem": [], "unseen_guard": False, "applied_plan": "none", "checked": True,
-            "recovering": False, "row_violation": 0.0, "passes": 0, "proposed": zero.copy(),
+            "recovering": False, "row_violation": 0.0, "applied_violation": 0.0, "passes": 0, "proposed": zero.copy(),
             "applied": zero.copy(), "intervened": False, "correction": 0.0, "input_projected": False,
             "pass_through": False, "filter_ms": 0.0,
         }
@@ -392,6 +488,8 @@ class SafetyFilter(_Coordinator):
             input_projections=self.input_projections,
             pass_throughs=self.pass_throughs,
             repasses=self.repasses,
+            verify_resolves=self.verify_resolves,
+            unverified_rounds=self.unverified_rounds,
             mean_correction=float(corr.mean()),
             mean_correction_intervened=float(corr[hit].mean()) if hit.any() else 0.0,
             filter_median_ms=float(np.median(ms)),
