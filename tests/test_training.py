@@ -31,6 +31,11 @@ def test_train_saves_a_model_that_evaluate_loads_and_scores(tmp_path) -> None:
     for name in ("model.zip", "vecnormalize.pkl", "config.json", "episodes.csv"):
         assert (run / name).exists(), name
     assert rec["num_timesteps"] >= 3072 and rec["status"] == "done"
+    import csv
+
+    with open(run / "episodes.csv") as f:  # the engine path (the default): MPC cost from the engine's infos
+        rows = list(csv.DictReader(f))
+    assert rows and all(float(r["mpc_cost"]) > 0 for r in rows)
     saved = json.loads((run / "config.json").read_text())
     assert saved["config"]["algo"] == "ppo" and saved["hyperparams"]["n_steps"] == 256
     assert saved["num_envs"] == 2 * 3 and saved["n_agents"] == 3

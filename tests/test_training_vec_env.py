@@ -246,10 +246,12 @@ def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str) -
     np.testing.assert_array_equal(new.reset(), old.reset())
     rng = np.random.default_rng(0)
     ends = 0
+    team_cost = np.zeros(3)  # the per-copy stack's sum of infos[slot]["mpc_cost"] per copy
     for _ in range(40):
         acts = rng.uniform(-1.2, 1.2, size=(9, 2)).astype(np.float32)  # some outside [-1, 1]: clipped
         o1, r1, d1, i1 = new.step(acts)
         o2, r2, d2, i2 = old.step(acts)
+        team_cost += np.array([i2[i]["mpc_cost"] for i in range(9)]).reshape(3, 3).sum(axis=1)
         assert (o1.dtype, r1.dtype, d1.dtype) == (np.float32, np.float32, np.bool_) and len(i1) == 9
         assert o1.shape == (9, *new.observation_space.shape) and r1.shape == d1.shape == (9,)
         np.testing.assert_array_equal(o1, o2)
@@ -259,7 +261,12 @@ def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str) -
             ends += 1
             np.testing.assert_array_equal(i1[i]["terminal_observation"], i2[i]["terminal_observation"])
             assert i1[i]["TimeLimit.truncated"] == i2[i]["TimeLimit.truncated"]
-            assert i1[i]["episode_summary"] == i2[i]["episode_summary"]
+            summary = dict(i1[i]["episode_summary"])
+            # the engine's summary also carries the team's episode MPC cost (its step infos are empty)
+            assert summary.pop("mpc_cost") == pytest.approx(team_cost[i // 3], rel=1e-12) and team_cost[i // 3] > 0
+            assert summary == i2[i]["episode_summary"]
+        for b in np.flatnonzero(d2[::3]):
+            team_cost[b] = 0.0
     assert ends >= 9  # every copy ended at least once (violations or the 15-step limit)
     new.close()
     old.close()

@@ -24,8 +24,10 @@ class InfoStatsCallback(BaseCallback):
     """Logs success / violation / intervention rates of finished training episodes.
 
     Reads ``infos[slot]["episode_summary"]`` written by
-    :class:`dnmpc_gym.envs.wrappers.EpisodeSummary` on the last step of an
-    episode. Every agent slot of an env copy carries the same summary, so only
+    :class:`dnmpc_gym.envs.wrappers.EpisodeSummary` (or
+    :class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv`) on the last step of an
+    episode; the episode's MPC cost is the summary's ``mpc_cost`` if it has one
+    (the engine's VecEnv), else the sum of the slots' per-step ``infos[slot]["mpc_cost"]``. Every agent slot of an env copy carries the same summary, so only
     the first slot of each copy counts. Appends one row per episode to
     ``csv_path`` (kept across ``--resume``; ``timesteps`` is SB3's
     ``num_timesteps``, i.e. agent-steps) and records rolling means over the
@@ -81,11 +83,13 @@ class InfoStatsCallback(BaseCallback):
             if summary is None:
                 continue
             copy_slots = slice(base, base + self.n_agents)
+            # the engine's VecEnv sums the team's cost itself (its per-step slot infos are empty)
+            cost = summary.get("mpc_cost")
             row = {
                 "timesteps": int(self.num_timesteps),
                 "copy": base // self.n_agents,
                 "return": float(self._returns[copy_slots].mean()),
-                "mpc_cost": float(self._costs[copy_slots].sum()),
+                "mpc_cost": float(self._costs[copy_slots].sum()) if cost is None else float(cost),
                 **{k: summary.get(k, 0.0) for k in EPISODE_COLUMNS[4:]},
             }
             self._returns[copy_slots] = 0.0

@@ -21,7 +21,8 @@ What each slot sees, matching the per-copy training stack
   then carry ``infos[i]["terminal_observation"]`` (the engine's final
   observation), ``infos[i]["TimeLimit.truncated"] = truncated and not
   terminated`` and ``infos[i]["episode_summary"]`` (success, violated,
-  violated_<spec>, interventions (0 here: no filter), length), and the returned
+  violated_<spec>, interventions (0 here: no filter), length, mpc_cost: the
+  team's ``sum F h`` over the episode from the engine's ``infos["mpc_cost"]``), and the returned
   observation is the first of the copy's next episode (the engine resets it in
   the same step). Other slots' infos are empty dicts (cheap at B * N = 10^4).
 
@@ -101,6 +102,7 @@ class EngineVecEnv(VecEnv):
         self._d_prev = np.zeros((B, N))
         self._length = np.zeros(B, dtype=np.int64)
         self._violated = np.zeros((B, len(SPECS)), dtype=bool)
+        self._mpc_cost = np.zeros(B)  # team sum F h of each copy's running episode
         self._n = int(vector_env.scenario.position_dim)
         self._max_steps = self._copy_max_steps()
 
@@ -159,6 +161,7 @@ class EngineVecEnv(VecEnv):
         self._reset_options()
         self._length[:] = 0
         self._violated[:] = False
+        self._mpc_cost[:] = 0.0
         self._episode_scenarios = [self._scenario_of(b) for b in range(self.n_copies)]
         if self.reward_config is not None and self.reward_config.kind == "shaped":
             self._d_prev = self._distances(obs, infos)
@@ -195,6 +198,7 @@ class EngineVecEnv(VecEnv):
             step_obs[ended] = final_obs[ended]
         self._length += 1
         self._violated |= np.asarray(step_info["violated"], dtype=bool).any(axis=1)
+        self._mpc_cost += np.asarray(step_info["mpc_cost"], dtype=float).sum(axis=1)
         rew = np.asarray(rewards, dtype=np.float64)
         cfg = self.reward_config
         if cfg is not None:
@@ -216,7 +220,8 @@ class EngineVecEnv(VecEnv):
             success = np.asarray(step_info["success"], dtype=bool).reshape(B, -1).any(axis=1)
             for b in ended.tolist():
                 summary = {"success": float(success[b]), "violated": float(self._violated[b].any()),
-                           "interventions": 0.0, "length": int(self._length[b])}
+                           "interventions": 0.0, "length": int(self._length[b]),
+                           "mpc_cost": float(self._mpc_cost[b])}
                 for k, s in enumerate(SPECS):
                     summary[f"violated_{s}"] = float(self._violated[b, k])
                 for k in range(N):
@@ -228,6 +233,7 @@ class EngineVecEnv(VecEnv):
                     self.reset_infos[b * N + k] = {}
             self._length[ended] = 0
             self._violated[ended] = False
+            self._mpc_cost[ended] = 0.0
         dones = np.repeat(done_copy, N)
         return obs.reshape(self.num_envs, -1), rew.reshape(-1).astype(np.float32), dones, out_infos
 
