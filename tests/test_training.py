@@ -129,6 +129,11 @@ def test_demos_and_behaviour_cloning(tmp_path) -> None:
     saved = json.loads((out / "config.json").read_text())
     assert saved["bc"]["samples"] == meta["samples"]
     assert saved["bc"]["critic_warmup"] == 30_000  # default, capped by the 1536 timesteps here
+    # the observation statistics stay those of the demos (frozen after BC), not those of PPO's rollouts
+    assert saved["bc"]["freeze_normalization"] is True
+    with np.load(out / "vecnormalize.npz") as stats:
+        np.testing.assert_allclose(stats["obs_mean"], d["obs"].astype(np.float64).mean(axis=0), atol=1e-6)
+        np.testing.assert_allclose(stats["obs_var"], d["obs"].astype(np.float64).var(axis=0), rtol=1e-4, atol=1e-6)
 
     # --timesteps 0 saves the behaviour-cloned policy as it is, loadable by evaluate
     out0 = tmp_path / "bc_only"

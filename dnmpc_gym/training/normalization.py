@@ -15,7 +15,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ObservationNormalizer", "save_normalization", "load_normalization", "convert_pickle", "npz_path"]
+__all__ = ["ObservationNormalizer", "save_normalization", "load_normalization", "convert_pickle", "npz_path",
+           "freeze_observation_statistics"]
 
 
 def npz_path(pkl_path: str | Path) -> Path:
@@ -67,6 +68,47 @@ def convert_pickle(pkl_path: str | Path) -> Path:
     with open(pkl_path, "rb") as f:
         vecnorm = pickle.load(f)  # noqa: S301 - explicit, documented trust decision of the caller
     return save_normalization(vecnorm, npz_path(pkl_path))
+
+
+def freeze_observation_statistics(vecnorm: Any) -> None:
+    """Stop ``vecnorm`` (a ``VecNormalize``) from updating its observation statistics; rewards still are.
+
+    Behaviour cloning fits the actor on observations normalised with the
+    demonstrations' statistics. If PPO's rollouts keep updating them, the
+    actor's inputs drift under it: on the paper scenario some components have
+    a tiny spread in the demos (``cos`` of the heading: std 0.01), so a few
+    thousand exploratory steps move their normalised values by several units.
+    Measured (frozen clone, action std ``exp(-2.5)``, 32 copies, the ``paper``
+    preset's mixture): 93 % team success and 0 % violations with the statistics
+    frozen, 19 % success and 61 % violations with them updating, before any
+    gradient step. The frozen statistics are saved and reloaded as usual.
+    """
+    rms = vecnorm.obs_rms
+    frozen = __getattr__("FrozenRunningMeanStd")(shape=rms.mean.shape)
+    frozen.mean, frozen.var, frozen.count = rms.mean.copy(), rms.var.copy(), rms.count
+    vecnorm.obs_rms = frozen
+
+
+def _frozen_class():
+    from stable_baselines3.common.running_mean_std import RunningMeanStd
+
+    class FrozenRunningMeanStd(RunningMeanStd):
+        """A ``RunningMeanStd`` whose ``update`` does nothing (see :func:`freeze_observation_statistics`)."""
+
+        def update(self, arr: np.ndarray) -> None:
+            return None
+
+    FrozenRunningMeanStd.__module__ = __name__
+    FrozenRunningMeanStd.__qualname__ = "FrozenRunningMeanStd"
+    return FrozenRunningMeanStd
+
+
+def __getattr__(name: str) -> Any:  # SB3 is imported lazily; the class is built on first use (and by unpickling)
+    if name == "FrozenRunningMeanStd":
+        if name not in globals():
+            globals()[name] = _frozen_class()
+        return globals()[name]
+    raise AttributeError(name)
 
 
 def checkpoint_callback(**kwargs: Any) -> Any:

@@ -43,7 +43,11 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.training.normalization import checkpoint_callback, save_normalization
+from dnmpc_gym.training.normalization import (
+    checkpoint_callback,
+    freeze_observation_statistics,
+    save_normalization,
+)
 from dnmpc_gym.training.run_files import latest_checkpoint, load_config
 
 __all__ = [
@@ -122,8 +126,11 @@ class TrainConfig:
         init: ``None`` or ``"bc:PATH"`` (behaviour cloning from demos first).
         bc_kwargs: options for :func:`dnmpc_gym.training.bc.pretrain`, plus
             ``critic_warmup`` (timesteps of RL with the actor frozen after BC,
-            default :data:`DEFAULT_CRITIC_WARMUP`) and ``log_std`` (reset the
-            PPO action log-std after BC; default: keep the initial value).
+            default :data:`DEFAULT_CRITIC_WARMUP`), ``log_std`` (reset the
+            PPO action log-std after BC; default: keep the initial value) and
+            ``freeze_normalization`` (default on: keep the observation
+            statistics of the demos for the whole run, see
+            :func:`~dnmpc_gym.training.normalization.freeze_observation_statistics`).
         hyperparams: overrides of :data:`DEFAULT_HYPERPARAMS`.
         action_limit: cap (env units) on the policy's action box, see
             :class:`~dnmpc_gym.envs.wrappers.ScaleActions`; ``None`` for
@@ -421,11 +428,15 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
             bc_kwargs = dict(config.bc_kwargs)
             warmup = int(bc_kwargs.pop("critic_warmup", DEFAULT_CRITIC_WARMUP))
             log_std = bc_kwargs.pop("log_std", None)
+            freeze = bool(bc_kwargs.pop("freeze_normalization", True))
             record["bc"] = pretrain(model, config.init[3:], venv=venv if config.normalize else None, **bc_kwargs)
+            if freeze and config.normalize:  # the clone's inputs must not drift under PPO (see the function)
+                freeze_observation_statistics(venv)
             if log_std is not None and hasattr(model.policy, "log_std"):
                 with torch.no_grad():
                     model.policy.log_std.fill_(float(log_std))
-            record["bc"].update(wall_time_s=time.time() - t0, critic_warmup=warmup, log_std=log_std)
+            record["bc"].update(wall_time_s=time.time() - t0, critic_warmup=warmup, log_std=log_std,
+                                freeze_normalization=freeze and config.normalize)
             print(f"behaviour cloning: {_brief(record['bc'])}")
 
     segment = len(record["segments"])
