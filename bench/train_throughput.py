@@ -10,8 +10,9 @@ Prints, for the paper scenario (3 agents), in one run:
 * ``PPO``: ``model.learn`` wall time, rollouts *and* updates, with the default
   hyperparameters of :mod:`dnmpc_gym.training.train` for both stacks, then the
   engine with more copies and a larger minibatch (``--batched-*``), and the same
-  with 3 epochs instead of 10: the update cost per sample (10 epochs of two
-  2 x 128 MLPs) bounds PPO, not the env;
+  with 3 epochs instead of 10 (with 64 copies x 64 steps and minibatches of 4096 the
+  configuration of the ``paper`` preset, :data:`dnmpc_gym.training.presets.BATCHED`):
+  the update cost per sample (10 epochs of two 2 x 128 MLPs) bounds PPO, not the env;
 * the per-copy stack with ``SafetyFilterWrapper`` in the loop (the engine has no filter).
 
 One *env step* advances every agent of one env copy by ``h``; SB3 counts one
@@ -131,8 +132,11 @@ def main() -> None:
         f"{args.batched_n_epochs} ep", rates, old_ppo)
     few = {**batched, "n_epochs": 3}
     rates = ppo(max(args.timesteps, 2 * B * N * args.batched_n_steps), B, engine=True, hyperparams=few)
-    row(f"PPO learn, engine, n_envs={B}, n_steps={args.batched_n_steps}, batch {args.batched_batch_size}, 3 ep",
-        rates, old_ppo)
+    preset = " (paper preset)" if (B, args.batched_n_steps, args.batched_batch_size) == (64, 64, 4096) else ""
+    row(f"PPO learn, engine, n_envs={B}, n_steps={args.batched_n_steps}, batch {args.batched_batch_size}, 3 ep"
+        f"{preset}", rates, old_ppo)
+    print(f"(the 1,479 env steps/s of the issue: the per-copy stack at the defaults on a quiet machine; "
+          f"'3 ep' = {rates[1] / 1479:.1f}x that per CPU second)")
     if not args.no_filter:  # worker processes: wall time only
         r, _ = vec_env(max(args.filter_timesteps // N, 60), args.n_envs, engine=False, safety_filter=True)
         print(f"{'vec env, per-copy stack + safety filter':<58} {r:>12.1f}")

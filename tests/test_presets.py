@@ -84,7 +84,14 @@ def test_presets_and_held_out_teams():
     assert set(PRESETS) == {"paper", "random", "random-filter"}
     cfg = preset_config("paper", seed=3)
     assert cfg["out"] == "runs/paper_seed3" and cfg["init"] == "bc:runs/paper_seed3/demos.npz"
-    assert cfg["max_minutes"] == 10.0 and cfg["torch_threads"] == 1
+    # 8.5 min of BC + PPO: with the demos' recording inside the 10-minute budget
+    assert cfg["max_minutes"] == 8.5 and cfg["torch_threads"] == 1
+    assert preset_config("random")["max_minutes"] == 10.0
+    # each training seed records its own demos; --hp keys merge into the preset's batched configuration
+    assert cfg["demos"]["seed"] == 3000 and preset_config("paper", seed=0)["demos"]["seed"] == 0
+    merged = preset_config("paper", hyperparams={"n_epochs": 5})
+    assert merged["n_envs"] == 64 and merged["hyperparams"] == {"n_steps": 64, "batch_size": 4096, "n_epochs": 5}
+    assert PRESETS["paper"]["hyperparams"]["n_epochs"] == 3  # the preset itself is not modified
     assert preset_config("random-filter")["filter_forecast"] and preset_config("random")["shapes"]
     with pytest.raises(ValueError, match="unknown preset"):
         preset_config("papr")

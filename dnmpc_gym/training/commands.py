@@ -61,7 +61,8 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--timesteps", type=int, default=None,
                    help="total SB3 timesteps = agent-steps (default 300000)")
     t.add_argument("--seed", type=int, default=0)
-    t.add_argument("--n-envs", type=int, default=4, help="env copies (slots = copies x agents)")
+    t.add_argument("--n-envs", type=int, default=None,
+                   help="env copies (slots = copies x agents; default 4, or the preset's)")
     t.add_argument("--engine", action=argparse.BooleanOptionalAction, default=None,
                    help="step the copies in one batched engine call (default: yes, unless --safety-filter)")
     t.add_argument("--subprocess", action=argparse.BooleanOptionalAction, default=None,
@@ -94,7 +95,7 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
                    "runs/PRESET_seedS with --preset)")
     t.add_argument("--preset", default=None, choices=["paper", "random", "random-filter"],
                    help="a training recipe (dnmpc_gym.training.presets); --seed, --out, --timesteps, "
-                        "--max-minutes, --n-envs (if not 4), --hp and --no-progress still apply")
+                        "--max-minutes, --n-envs, --hp (merged into the preset's) and --no-progress still apply")
     t.add_argument("--resume", action="store_true",
                    help="continue OUT from its last checkpoint with its saved config (--timesteps may raise the total)")
     t.add_argument("--overwrite", action="store_true",
@@ -167,7 +168,7 @@ def _train(args: argparse.Namespace) -> int:
 
         cfg = TrainConfig(**preset_config(
             args.preset, seed=args.seed, out=args.out, timesteps=args.timesteps, max_minutes=args.max_minutes,
-            n_envs=args.n_envs if args.n_envs != 4 else None, progress_bar=not args.no_progress,
+            n_envs=args.n_envs, progress_bar=not args.no_progress,
             hyperparams=_hp(args.hp) or None))
         out = Path(cfg.out)
         refuse_existing([out / "model.zip", out / "config.json", out / "checkpoints"], args.overwrite, "train")
@@ -199,7 +200,7 @@ def _train(args: argparse.Namespace) -> int:
         cfg = TrainConfig(
             algo=args.algo, scenario=args.scenario,
             timesteps=args.timesteps if args.timesteps is not None else 300_000,
-            seed=args.seed, n_envs=args.n_envs, subprocess=args.subprocess, engine=args.engine, out=args.out,
+            seed=args.seed, n_envs=args.n_envs if args.n_envs is not None else 4, subprocess=args.subprocess, engine=args.engine, out=args.out,
             safety_filter=args.safety_filter, filter_config=args.filter_config, reward=args.reward,
             reward_kwargs=reward_kwargs, env_kwargs=args.env_config, init=args.init,
             bc_kwargs={"epochs": args.bc_epochs,

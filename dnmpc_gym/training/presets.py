@@ -10,8 +10,14 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     sinusoid and the uniform ball (``"mix:paper,ball"``: the RESULTS.md recipe
     trained under one model and failed under the other); behaviour cloning
     from 60 DNMPC episodes under the same mixture with DART noise (recorded
-    on the fly into ``<out>/demos.npz`` if missing), critic warm-up, then PPO on
-    the batched engine (:class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv`);
+    on the fly into ``<out>/demos.npz`` if missing; training seed ``s`` records
+    its own, from reset seed ``1000 s``), the observation statistics frozen at
+    the demos' (:func:`~dnmpc_gym.training.normalization.freeze_observation_statistics`:
+    with running statistics PPO first destroyed the clone), critic warm-up, then
+    PPO on the batched engine
+    (:class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv`) in the batched
+    configuration :data:`BATCHED` (64 copies, 64 steps, minibatch 4096, 3 epochs);
+    8.5 minutes of BC + PPO, so that the demos' recording fits in the 10 minutes;
     no time feature (the demos record the env's own observations).
 ``random``
     Fresh random scenarios every episode, N = 3..6 agents and L = 1..4
@@ -33,6 +39,7 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
 from __future__ import annotations
 
 import itertools
+import json
 from typing import Any
 
 import numpy as np
@@ -42,6 +49,8 @@ from dnmpc_gym import scenarios
 __all__ = ["PRESETS", "PRESET_BUDGET_MINUTES", "SHAPES", "preset_config", "prepare_demos", "random_team",
            "WORST_CASE_MIX", "TRAIN_MIX", "make_mixed_vec_env"]
 
+#: training seed s records its demos with reset seeds ``demos["seed"] + DEMO_SEED_STRIDE * s + e``.
+DEMO_SEED_STRIDE = 1000
 #: the wall-time budget of every preset (minutes of training per seed, BC included).
 PRESET_BUDGET_MINUTES = 10.0
 #: team shapes (N, L) of the random presets.
@@ -51,16 +60,26 @@ TRAIN_MIX = "mix:paper,ball"
 #: the training mixture of the random presets: the paper preset's plus the worst-case models.
 WORST_CASE_MIX = "mix:paper,ball,worst_case,adversarial:toward_obstacles,adversarial:away_from_neighbours"
 
+#: minutes of BC + PPO of the paper preset: with the demos' recording within PRESET_BUDGET_MINUTES.
+PAPER_TRAIN_MINUTES = 8.5
+#: the batched PPO configuration of the engine presets: 64 copies x 3 agents x 64 steps = 12,288 samples
+#: per update, minibatches of 4096, 3 epochs (bench/train_throughput.py: ~9x the per-copy stack's env
+#: steps per CPU second at the default 4 copies x 256 steps, batch 512, 10 epochs, which is update-bound).
+BATCHED: dict[str, Any] = {"n_envs": 64, "hyperparams": {"n_steps": 64, "batch_size": 4096, "n_epochs": 3}}
+
 _COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes": PRESET_BUDGET_MINUTES,
                            "torch_threads": 1, "time_feature": True}
 
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
-        **_COMMON, "scenario": "paper", "n_envs": 4, "env_kwargs": {"disturbance": TRAIN_MIX},
+        **_COMMON, "scenario": "paper", "env_kwargs": {"disturbance": TRAIN_MIX},
+        # BC + PPO within the 10 minutes, the demos' recording (60-90 s) included
+        "max_minutes": PAPER_TRAIN_MINUTES,
         "time_feature": False,  # the BC demos carry the env's observations
         "init": "bc:{out}/demos.npz", "bc_kwargs": {"epochs": 50, "log_std": -2.5},
         "demos": {"episodes": 60, "action_noise": 0.1, "only_success": True, "seed": 0,
                   "env_kwargs": {"disturbance": TRAIN_MIX}},
+        **BATCHED,
     },
     "random": {
         **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
@@ -80,12 +99,19 @@ PRESETS: dict[str, dict[str, Any]] = {
 def preset_config(name: str, **overrides: Any) -> dict[str, Any]:
     """The :class:`TrainConfig` keyword arguments of preset ``name`` with ``overrides`` (``out`` filled in).
 
-    ``None`` overrides are ignored; ``init="none"`` turns behaviour cloning off.
+    ``None`` overrides are ignored; ``hyperparams`` are merged into the preset's; ``init="none"`` turns
+    behaviour cloning off. The demos of training seed ``s`` use reset seeds from
+    ``demos["seed"] + DEMO_SEED_STRIDE * s`` (independent demonstrations per seed).
     """
     if name not in PRESETS:
         raise ValueError(f"unknown preset {name!r}; presets: {sorted(PRESETS)}")
-    cfg = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PRESETS[name].items()}
+    cfg = json.loads(json.dumps(PRESETS[name]))  # a deep copy
+    hp = overrides.pop("hyperparams", None)
     cfg.update({k: v for k, v in overrides.items() if v is not None})
+    if hp:  # merged into the preset's, key by key
+        cfg["hyperparams"] = {**dict(cfg.get("hyperparams") or {}), **dict(hp)}
+    if isinstance(cfg.get("demos"), dict):  # each training seed its own demonstrations (seed 0: episodes 0..)
+        cfg["demos"]["seed"] = int(cfg["demos"].get("seed", 0)) + DEMO_SEED_STRIDE * int(cfg.get("seed", 0))
     if cfg.get("init") == "none":  # an explicit "no behaviour cloning"
         cfg["init"] = None
         cfg.pop("demos", None)

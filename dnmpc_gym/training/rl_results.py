@@ -11,10 +11,11 @@ evaluations the rest.
 the commands only. Every step is an ordinary CLI call, so any of them can be
 rerun by hand.
 
-**Seed sweep** (step ``seed_sweep``, :mod:`dnmpc_gym.training.sweep`): the
+**Seed sweep** (steps ``seed_sweep_paper``, the paper preset alone, then
+``seed_sweep``, which skips the finished paper runs; :mod:`dnmpc_gym.training.sweep`): the
 three presets (``paper``, ``random``, ``random-filter``) x 5 training seeds,
-10 minutes of training each, 100 held-out episodes per seed and setting
-(PPO, PPO behind the filter given the policy) under each evaluation
+10 minutes of training each, 100 held-out episodes per seed for PPO and the
+first 20 of them for PPO behind the filter given the policy, under each evaluation
 disturbance, as Ray tasks on both local cores (``--address`` for a cluster,
 ``--backend sequential`` without Ray); across-seed means with 95 % stratified
 bootstrap intervals in ``results/rl/seeds/summary.md``. Estimated on the
@@ -102,8 +103,10 @@ STEPS: list[tuple[str, list[str]]] = [
     ("merge_random", ["evaluate", "--merge", "results/rl/random_a,results/rl/random_b,results/rl/random_c",
                       "--out", "results/rl/random"]),
     # -- seeds as the unit of evidence: 3 presets x 5 seeds, Ray tasks (see the module docstring) ---------
+    ("seed_sweep_paper", ["sweep", "--presets", "paper", "--seeds", "0-4", "--episodes", "100",
+                          "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/seeds_paper"]),
     ("seed_sweep", ["sweep", "--presets", "paper,random,random-filter", "--seeds", "0-4", "--episodes", "100",
-                    "--root", "runs/sweep", "--results", "results/rl/seeds"]),
+                    "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/seeds"]),
 ]
 
 #: where finished steps are recorded.

@@ -58,13 +58,18 @@ EVAL_DISTURBANCES = {p: ["paper", "ball", "worst_case"] for p in ("paper", "rand
 
 def run_spec(preset: str, seed: int, root: str | Path, episodes: int = 100, eval_seed: int = EVAL_SEED,
              disturbances: list[str] | None = None, settings: tuple[str, ...] = ("ppo", "ppo+filter"),
-             **train_overrides: Any) -> dict[str, Any]:
-    """The JSON spec of one run (what :func:`run_one` takes; its result is keyed by it)."""
+             filter_episodes: int | None = None, **train_overrides: Any) -> dict[str, Any]:
+    """The JSON spec of one run (what :func:`run_one` takes; its result is keyed by it).
+
+    ``filter_episodes``: held-out episodes of the ``ppo+filter`` setting (the first ones of the
+    ``episodes``; default all of them): the filter costs 2-5 s per episode on the paper scenario.
+    """
+    ev = {"episodes": int(episodes), "eval_seed": int(eval_seed),
+          "disturbances": list(disturbances or EVAL_DISTURBANCES.get(preset, ["ball"])), "settings": list(settings)}
+    if filter_episodes is not None and int(filter_episodes) != int(episodes):
+        ev["filter_episodes"] = int(filter_episodes)
     return {"preset": preset, "seed": int(seed), "out": str(Path(root) / preset / f"seed{int(seed)}"),
-            "train": {k: v for k, v in train_overrides.items() if v is not None},
-            "eval": {"episodes": int(episodes), "eval_seed": int(eval_seed),
-                     "disturbances": list(disturbances or EVAL_DISTURBANCES.get(preset, ["ball"])),
-                     "settings": list(settings)}}
+            "train": {k: v for k, v in train_overrides.items() if v is not None}, "eval": ev}
 
 
 def _write_json(path: Path, data: Any) -> None:
@@ -111,7 +116,8 @@ def evaluate_run(spec: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
             elif setting != "ppo":
                 raise ValueError(f"unknown evaluation setting {setting!r}; use 'ppo' or 'ppo+filter'")
             eps = []
-            for i in range(ev["episodes"]):
+            n_episodes = ev.get("filter_episodes", ev["episodes"]) if setting == "ppo+filter" else ev["episodes"]
+            for i in range(int(n_episodes)):
                 s = ev["eval_seed"] + i
                 opts = {"scenario": random_team(s)} if random_teams else None
                 ep = run_episode(env, policy, s, options=opts)
@@ -294,6 +300,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--presets", default="paper,random,random-filter")
     p.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
     p.add_argument("--episodes", type=int, default=100, help="held-out evaluation episodes per seed")
+    p.add_argument("--filter-episodes", type=int, default=None,
+                   help="held-out episodes of the filtered setting per seed (default: --episodes)")
     p.add_argument("--eval-seed", type=int, default=EVAL_SEED)
     p.add_argument("--root", default="runs/sweep")
     p.add_argument("--results", default="results/rl/seeds")
@@ -314,7 +322,7 @@ def main(argv: list[str] | None = None) -> int:
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the sweep the parsed options describe."""
     specs = [run_spec(pr, s, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
-                      timesteps=args.timesteps, max_minutes=args.max_minutes)
+                      filter_episodes=args.filter_episodes, timesteps=args.timesteps, max_minutes=args.max_minutes)
              for pr in args.presets.split(",") for s in _seeds(args.seeds)]
     for s in specs:
         print(json.dumps(s))
