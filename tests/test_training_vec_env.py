@@ -232,12 +232,15 @@ def _stacks(n_envs: int, **cfg_kw):
     return make_engine_vec_env(cfg), old
 
 
-@pytest.mark.parametrize("scenario,reward", [("paper", "shaped"), ("random", "shaped"), ("paper", "mpc")])
-def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str) -> None:
+@pytest.mark.parametrize("scenario,reward,margin", [("paper", "shaped", 0.0), ("random", "shaped", 0.0),
+                                                    ("paper", "mpc", 0.0), ("paper", "shaped", 0.4)])
+def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str, margin: float) -> None:
     """Same slots, observations, training rewards, dones, terminal observations and episode
-    summaries as MultiAgentVecEnv over make_env copies, through episode ends and auto-resets."""
+    summaries as MultiAgentVecEnv over make_env copies, through episode ends and auto-resets
+    (with the margin term: the paper's agents start 0.2 m apart, inside a 0.4 m margin)."""
     kw = dict(scenario=scenario, reward=reward, env_kwargs={"max_steps": 15, "disturbance": "ball"},
-              random_kwargs={"n_agents": 3, "n_obstacles": 2})
+              random_kwargs={"n_agents": 3, "n_obstacles": 2},
+              reward_kwargs={"margin": margin, "margin_penalty": 2.0} if margin else {})
     new, old = _stacks(3, **kw)
     assert new.num_envs == old.num_envs == 9 and new.n_agents == old.n_agents == 3
     assert new.observation_space == old.observation_space and new.action_space == old.action_space

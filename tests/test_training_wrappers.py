@@ -143,3 +143,17 @@ def test_success_pays_the_arrival_bonus_it_forgoes() -> None:
     # step 3 of 10: both arrived (0.5 each) + success 10 + 0.5 x 7 steps left
     assert r3["a"] == pytest.approx(0.5 + 10.0 + 0.5 * 7)
     assert r3["b"] == pytest.approx(r3["a"])
+
+
+def test_margin_penalty_from_the_hand_computed_start_clearance() -> None:
+    """The paper's agents start 1.2 m apart with radii 0.5 m: 0.2 m of clearance, half of a 0.4 m margin;
+    connectivity (2.0 m range) and the obstacles keep more than 0.4 m, so each agent pays 2.0 x 0.5."""
+    env = TrainingReward(navigation_v0.parallel_env(scenario="paper", disturbance="zero"), progress=0.0,
+                         mpc_coef=0.0, arrival_bonus=0.0, margin=0.4, margin_penalty=2.0)
+    env.reset(seed=0)
+    _, rew, _, _, infos = env.step({a: np.zeros(2) for a in env.agents})
+    for a in env.possible_agents:
+        assert infos[a]["clearance"][0] == pytest.approx(0.2, abs=1e-9)
+        assert rew[a] == pytest.approx(-1.0, abs=1e-9)
+    with pytest.raises(ValueError, match="needs margin > 0"):
+        TrainingReward(navigation_v0.parallel_env(scenario="paper"), margin_penalty=1.0)

@@ -63,7 +63,7 @@ from dnmpc_gym.geodesic import GeodesicField
 __all__ = ["EngineVecEnv"]
 
 #: the engine's info keys the reward and the episode summaries read
-_STEP_KEYS = ("violated", "success", "mpc_cost", "arrived", "position_error")
+_STEP_KEYS = ("violated", "success", "mpc_cost", "arrived", "position_error", "clearance")
 
 
 class EngineVecEnv(VecEnv):
@@ -207,7 +207,7 @@ class EngineVecEnv(VecEnv):
             violated = np.asarray(step_info["violated"], dtype=bool).any(axis=2)
             success = np.asarray(step_info["success"], dtype=bool).reshape(B, -1).any(axis=1)
             rew = cfg(self._d_prev, d, np.asarray(step_info["mpc_cost"], float), step_info["arrived"], success,
-                      violated, np.zeros((B, N)), self._max_steps - self._length)
+                      violated, np.zeros((B, N)), self._max_steps - self._length, step_info["clearance"])
             if shaped:
                 self._d_prev = d
                 if ended.size:  # the next episode's distances start the next progress term

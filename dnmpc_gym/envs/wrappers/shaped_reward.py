@@ -80,21 +80,36 @@ class RewardConfig:
     correction_penalty: float = 0.0
     progress_metric: str = "geodesic"
     arrival_bonus: float = 0.2
+    margin: float = 0.0
+    margin_penalty: float = 0.0
 
     def __post_init__(self) -> None:
         if self.kind not in REWARD_KINDS:
             raise ValueError(f"reward kind must be one of {REWARD_KINDS}, got {self.kind!r}")
         if self.progress_metric not in ("geodesic", "euclidean"):
             raise ValueError(f"progress_metric must be 'geodesic' or 'euclidean', got {self.progress_metric!r}")
+        if self.margin_penalty < 0 or (self.margin_penalty > 0 and not self.margin > 0):
+            raise ValueError(f"margin_penalty must be >= 0 and needs margin > 0 (m), got margin_penalty="
+                             f"{self.margin_penalty}, margin={self.margin}")
+
+    def margin_shortfall(self, clearance: np.ndarray) -> np.ndarray:
+        """``sum_specs clip((margin - clearance) / margin, 0, 1)`` per agent, from clearances ``(..., 4)`` (m).
+
+        0 while every spec keeps ``margin`` metres of clearance, up to 1 per spec at
+        clearance 0 (a violation is the ``violation_penalty``'s); ``inf`` (nothing to check) counts 0.
+        """
+        c = np.asarray(clearance, dtype=float)
+        return np.clip((self.margin - c) / self.margin, 0.0, 1.0).sum(axis=-1)
 
     def __call__(self, d_prev: np.ndarray, d: np.ndarray, mpc_cost: np.ndarray, arrived: np.ndarray,
                  success: np.ndarray, violated: np.ndarray, correction: np.ndarray,
-                 steps_left: np.ndarray) -> np.ndarray:
+                 steps_left: np.ndarray, clearance: np.ndarray | None = None) -> np.ndarray:
         """Rewards ``(B, N)`` from per-agent arrays ``(B, N)`` and per-copy ``success``, ``steps_left`` ``(B,)``.
 
         ``d_prev``, ``d``: distance to the goal before / after the step (m);
         ``mpc_cost``: ``F h``; ``arrived``, ``violated``: 0/1; ``correction``:
-        the filter's ``||u_applied - u_proposed|| / u~``.
+        the filter's ``||u_applied - u_proposed|| / u~``; ``clearance`` ``(B, N, 4)``:
+        the step's smallest clearance per spec (m; needed with ``margin_penalty``).
         """
         if self.kind == "mpc":
             rew = -np.asarray(mpc_cost, float)
@@ -103,7 +118,12 @@ class RewardConfig:
             rew = rew + self.arrival_bonus * np.asarray(arrived, float)
             bonus = np.where(success, self.success_bonus + self.arrival_bonus * np.maximum(steps_left, 0), 0.0)
             rew = rew + bonus[:, None]
-        return rew - self.violation_penalty * np.asarray(violated, float) - self.correction_penalty * correction
+        rew = rew - self.violation_penalty * np.asarray(violated, float) - self.correction_penalty * correction
+        if self.margin_penalty > 0:
+            if clearance is None:
+                raise ValueError("margin_penalty > 0 needs the step's clearances (infos['clearance'])")
+            rew = rew - self.margin_penalty * self.margin_shortfall(clearance)
+        return rew
 
 
 class TrainingReward(BaseParallelWrapper):
@@ -121,7 +141,11 @@ class TrainingReward(BaseParallelWrapper):
       minutes; the small MPC term keeps the DNMPC's preference for low effort
       and small heading error; ``arrived`` (1 while the agent is within the
       goal tolerance) pulls every agent the last few centimetres, which the
-      team success needs. Success ends the episode, so it pays
+      team success needs. With ``margin_penalty > 0``, each agent also pays
+      ``margin_penalty x sum_specs clip((margin - clearance) / margin, 0, 1)``
+      (``infos[agent]["clearance"]``, per spec): a policy that keeps ``margin``
+      metres from every constraint is one whose forecast the safety filter's
+      tightened rows can accept. Success ends the episode, so it pays
       ``success_bonus' = success_bonus + arrival_bonus x (steps left)``: an
       agent never gains by postponing the team's success to collect arrival
       bonuses.
@@ -181,7 +205,9 @@ class TrainingReward(BaseParallelWrapper):
         left = np.array([int(getattr(base, "max_steps", 0)) - int(getattr(base, "steps", 0))])
         d = np.array([[dist[a] for a in agents]])
         d_prev = np.array([[self._prev_error.get(a, dist[a]) for a in agents]])
-        rew = self.config(d_prev, d, mpc_cost, arrived, success, violated, corr, left)[0]
+        clear = (np.array([[np.asarray(infos[a]["clearance"], float) for a in agents]])
+                 if self.config.margin_penalty > 0 else None)
+        rew = self.config(d_prev, d, mpc_cost, arrived, success, violated, corr, left, clear)[0]
         if self.kind == "shaped":
             self._prev_error.update(dist)
         out = {}
