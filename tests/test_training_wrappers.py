@@ -14,6 +14,7 @@ from dnmpc_gym.envs.wrappers import (  # noqa: E402
     TrainingReward,
     correction_norm,
 )
+from dnmpc_gym.envs.wrappers.shaped_reward import RewardConfig  # noqa: E402
 from dnmpc_gym.geodesic import GeodesicField  # noqa: E402
 from dnmpc_gym.scenarios import paper  # noqa: E402
 
@@ -157,3 +158,9 @@ def test_margin_penalty_from_the_hand_computed_start_clearance() -> None:
         assert rew[a] == pytest.approx(-1.0, abs=1e-9)
     with pytest.raises(ValueError, match="needs margin > 0"):
         TrainingReward(navigation_v0.parallel_env(scenario="paper"), margin_penalty=1.0)
+    # one margin per spec: 0.1 m short of 0.3 between agents, 0.05 of 0.1 at the boundary
+    per_spec = RewardConfig(margin=[0.3, 0.1, 0.1, 0.1], margin_penalty=1.0)
+    assert per_spec.margin == (0.3, 0.1, 0.1, 0.1)
+    np.testing.assert_allclose(per_spec.margin_shortfall(np.array([[0.2, 0.8, np.inf, 0.05]])), [1 / 3 + 0.5])
+    with pytest.raises(ValueError, match="one per spec"):
+        RewardConfig(margin=[0.3, 0.1])

@@ -80,7 +80,7 @@ class RewardConfig:
     correction_penalty: float = 0.0
     progress_metric: str = "geodesic"
     arrival_bonus: float = 0.2
-    margin: float = 0.0
+    margin: float | tuple[float, ...] = 0.0
     margin_penalty: float = 0.0
 
     def __post_init__(self) -> None:
@@ -88,18 +88,25 @@ class RewardConfig:
             raise ValueError(f"reward kind must be one of {REWARD_KINDS}, got {self.kind!r}")
         if self.progress_metric not in ("geodesic", "euclidean"):
             raise ValueError(f"progress_metric must be 'geodesic' or 'euclidean', got {self.progress_metric!r}")
-        if self.margin_penalty < 0 or (self.margin_penalty > 0 and not self.margin > 0):
-            raise ValueError(f"margin_penalty must be >= 0 and needs margin > 0 (m), got margin_penalty="
-                             f"{self.margin_penalty}, margin={self.margin}")
+        margin = np.asarray(self.margin, dtype=float)
+        if margin.ndim > 1 or (margin.ndim == 1 and margin.shape != (len(SPECS),)):
+            raise ValueError(f"margin must be one number or one per spec {SPECS} (m), got {self.margin!r}")
+        if not isinstance(self.margin, (int, float)):
+            object.__setattr__(self, "margin", tuple(float(v) for v in margin))  # hashable, JSON-able
+        if self.margin_penalty < 0 or (self.margin_penalty > 0 and not np.all(margin > 0)):
+            raise ValueError(f"margin_penalty must be >= 0 and needs margin > 0 (m) for every spec, got "
+                             f"margin_penalty={self.margin_penalty}, margin={self.margin}")
 
     def margin_shortfall(self, clearance: np.ndarray) -> np.ndarray:
         """``sum_specs clip((margin - clearance) / margin, 0, 1)`` per agent, from clearances ``(..., 4)`` (m).
 
-        0 while every spec keeps ``margin`` metres of clearance, up to 1 per spec at
+        ``margin``: one number or one per spec (agents, neighbours, obstacles,
+        boundary). 0 while every spec keeps its margin, up to 1 per spec at
         clearance 0 (a violation is the ``violation_penalty``'s); ``inf`` (nothing to check) counts 0.
         """
         c = np.asarray(clearance, dtype=float)
-        return np.clip((self.margin - c) / self.margin, 0.0, 1.0).sum(axis=-1)
+        m = np.asarray(self.margin, dtype=float)
+        return np.clip((m - c) / m, 0.0, 1.0).sum(axis=-1)
 
     def __call__(self, d_prev: np.ndarray, d: np.ndarray, mpc_cost: np.ndarray, arrived: np.ndarray,
                  success: np.ndarray, violated: np.ndarray, correction: np.ndarray,
