@@ -31,6 +31,11 @@ def test_train_saves_a_model_that_evaluate_loads_and_scores(tmp_path) -> None:
     for name in ("model.zip", "vecnormalize.pkl", "config.json", "episodes.csv"):
         assert (run / name).exists(), name
     assert rec["num_timesteps"] >= 3072 and rec["status"] == "done"
+    import csv
+
+    with open(run / "episodes.csv") as f:  # the engine path (the default): MPC cost from the engine's infos
+        rows = list(csv.DictReader(f))
+    assert rows and all(float(r["mpc_cost"]) > 0 for r in rows)
     saved = json.loads((run / "config.json").read_text())
     assert saved["config"]["algo"] == "ppo" and saved["hyperparams"]["n_steps"] == 256
     assert saved["num_envs"] == 2 * 3 and saved["n_agents"] == 3
@@ -124,6 +129,11 @@ def test_demos_and_behaviour_cloning(tmp_path) -> None:
     saved = json.loads((out / "config.json").read_text())
     assert saved["bc"]["samples"] == meta["samples"]
     assert saved["bc"]["critic_warmup"] == 30_000  # default, capped by the 1536 timesteps here
+    # the observation statistics stay those of the demos (frozen after BC), not those of PPO's rollouts
+    assert saved["bc"]["freeze_normalization"] is True
+    with np.load(out / "vecnormalize.npz") as stats:
+        np.testing.assert_allclose(stats["obs_mean"], d["obs"].astype(np.float64).mean(axis=0), atol=1e-6)
+        np.testing.assert_allclose(stats["obs_var"], d["obs"].astype(np.float64).var(axis=0), rtol=1e-4, atol=1e-6)
 
     # --timesteps 0 saves the behaviour-cloned policy as it is, loadable by evaluate
     out0 = tmp_path / "bc_only"
