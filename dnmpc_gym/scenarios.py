@@ -18,7 +18,7 @@ import numpy as np
 
 from dnmpc_gym.scenario import AgentSpec, Obstacle, Scenario, ScenarioError, Workspace
 
-__all__ = ["paper", "random", "PAPER_CONSTANTS", "make_scenario"]
+__all__ = ["paper", "random", "PAPER_CONSTANTS", "make_scenario", "workspace_radius"]
 
 #: The paper's constants (Sec. V) that are not part of the scenario itself.
 PAPER_CONSTANTS = {
@@ -133,7 +133,7 @@ def random(
         raise ScenarioError(f"the unicycle moves in 2-D, got dim={dim}")
     dyn_spec: str | dict = dynamics if dynamics == "unicycle" else {"name": dynamics, "dim": dim}
     rng = np.random.default_rng(seed)
-    r_ws = 6.0 + 1.2 * n_agents + 0.8 * n_obstacles
+    r_ws = workspace_radius(n_agents, n_obstacles)
     centre = np.zeros(dim)
     min_gap = radius * 2 + 0.3
     for _ in range(max_tries):
@@ -198,6 +198,16 @@ def random(
     )
 
 
+def workspace_radius(n_agents: int, n_obstacles: int) -> float:
+    """The random scenarios' workspace radius, metres: ``6 + 1.2 N + 0.8 L`` up to N = 10, then
+    growing with ``sqrt(N)`` as the formation does (its extent is about ``1.9 sqrt(N)`` m):
+    ``18 + 5 (sqrt(N) - sqrt(10)) + 0.8 L`` (continuous at N = 10; 54.6 m at N = 100 where the
+    linear rule gave 128.4 m and paths, episodes and the guidance grew with N)."""
+    if n_agents <= 10:
+        return 6.0 + 1.2 * n_agents + 0.8 * n_obstacles
+    return 18.0 + 5.0 * (np.sqrt(n_agents) - np.sqrt(10.0)) + 0.8 * n_obstacles
+
+
 def fitting_duration(starts: np.ndarray, goals: np.ndarray, input_bound: float, n_agents: int) -> float:
     """Episode length (s, rounded up to whole seconds) that fits a formation task: 1.5 times the
     centres' distance at 0.175 u~ (the guidance's formation speed, 0.7 x 0.25 u~), plus 2 s per
@@ -212,31 +222,60 @@ def _formation(rng, n, dim, radius, sensing, min_gap):
     pts = np.zeros((n, dim))
     cell = sensing + 0.3
     grid: dict[tuple[int, ...], list[int]] = {}
-    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim)
+    offsets = [tuple(o) for o in np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim).tolist()]
 
     def key(x):
-        return tuple(int(v) for v in np.floor(x / cell))
+        return tuple(int(v) for v in np.floor(x / cell).tolist())
+
+    def near_of(x):
+        k = key(x)
+        return [j for off in offsets for j in grid.get(tuple(a + b for a, b in zip(k, off, strict=True)), ())]
+
+    def fits(cand):
+        dists = np.sqrt(np.sum((pts[near_of(cand)] - cand) ** 2, axis=1))
+        # every pair is a clear neighbour (<= 0.75 d) or clearly out of range (>= d + 0.3):
+        # N_i = R_i(0) then has room for the margin and the tightening
+        return bool(np.all((dists >= min_gap) & ((dists <= 0.75 * sensing) | (dists >= sensing + 0.3))))
+
+    def draw(anchor):
+        d = rng.standard_normal(dim)
+        d /= np.linalg.norm(d)
+        return anchor + d * rng.uniform(min_gap, 0.75 * sensing)
+
+    def rim_of(count):
+        # the placed points with the fewest others in the neighbouring grid cells
+        crowd = np.array([len(near_of(pts[j])) for j in range(count)])
+        return np.flatnonzero(crowd <= np.quantile(crowd, 0.25))
 
     grid[key(pts[0])] = [0]
     count = 1
+    rim = None
     for _ in range(n - 1):
-        for _ in range(200):
-            anchor = pts[rng.integers(count)]
-            d = rng.standard_normal(dim)
-            d /= np.linalg.norm(d)
-            cand = anchor + d * rng.uniform(min_gap, 0.75 * sensing)
-            k = np.array(key(cand))
-            near = [j for off in offsets for j in grid.get(tuple(k + off), ())]
-            dists = np.sqrt(np.sum((pts[near] - cand) ** 2, axis=1))
-            # every pair is a clear neighbour (<= 0.75 d) or clearly out of range (>= d + 0.3):
-            # N_i = R_i(0) then has room for the margin and the tightening
-            if np.all((dists >= min_gap) & ((dists <= 0.75 * sensing) | (dists >= sensing + 0.3))):
-                pts[count] = cand
-                grid.setdefault(key(cand), []).append(count)
-                count += 1
-                break
-        else:
-            return None
+        cand = None
+        if rim is None:
+            for _ in range(200):
+                c = draw(pts[rng.integers(count)])
+                if fits(c):
+                    cand = c
+                    break
+        if cand is None:
+            # A large cluster: random anchors are mostly inside it, where nothing fits. From
+            # now on grow it from its rim (refreshed every 16 points and after a miss).
+            for attempt in range(2):
+                if rim is None or attempt or count % 16 == 0:
+                    rim = rim_of(count)
+                for _ in range(200):
+                    c = draw(pts[rim[rng.integers(len(rim))]])
+                    if fits(c):
+                        cand = c
+                        break
+                if cand is not None:
+                    break
+            else:
+                return None
+        pts[count] = cand
+        grid.setdefault(key(cand), []).append(count)
+        count += 1
     return pts - pts.mean(axis=0)
 
 

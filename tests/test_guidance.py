@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dnmpc_gym import scenarios
-from dnmpc_gym.controllers.guidance import Guidance, _segment_clear, shortest_path
+from dnmpc_gym.controllers import guidance as guidance_module
+from dnmpc_gym.controllers.guidance import Guidance, _close_pairs, _segment_clear, shortest_path
 
 
 def test_segment_clear_hand_cases():
@@ -130,3 +133,41 @@ def test_roadmap_memory_stays_small_with_many_obstacles():
         tracemalloc.stop()
     assert peak < 16 * 2**20, f"peak {peak / 2**20:.1f} MiB"
     assert _segment_clear(path[:-1], path[1:], centres, radii).all()
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(2, 12), st.integers(5, 40), st.sampled_from([2, 3]), st.sampled_from([None, 1, 4, 9]),
+       st.integers(0, 10_000))
+def test_close_pairs_never_misses_a_close_pair(n, T, dim, lag, seed):
+    """The hash grid's pair lists hold every pair that some two samples (at most ``lag`` samples
+    apart in time) bring within ``reach``, by brute force over all sample pairs."""
+    rng = np.random.default_rng(seed)
+    paths = [rng.uniform(-5, 5, dim) + np.cumsum(rng.normal(scale=0.5, size=(T, dim)), axis=0) for _ in range(n)]
+    got = _close_pairs(paths, 1.0, lag)
+    apart = np.abs(np.arange(T)[:, None] - np.arange(T)[None])
+    for i in range(n):
+        assert got[i] == sorted(got[i]) and i not in got[i]
+        for j in range(n):
+            d = np.linalg.norm(paths[i][:, None] - paths[j][None], axis=-1)
+            if lag is not None:
+                d = np.where(apart <= lag, d, np.inf)
+            if i != j and d.min() < 1.0:
+                assert j in got[i], (i, j)
+
+
+@pytest.mark.parametrize("make", [lambda: scenarios.random(14, 3, seed=0), lambda: scenarios.random(6, 3, seed=4),
+                                  scenarios.paper])
+def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):
+    """The schedule checks only pairs whose paths can meet (hash grids in space and time); with
+    every pair checked the order, delays and paths are the same to the last bit."""
+    sc = make()
+    fast = Guidance(sc)
+    monkeypatch.setattr(guidance_module, "_close_pairs",
+                        lambda paths, reach, lag=None: [[j for j in range(len(paths)) if j != i] for i in range(len(paths))])
+    full = Guidance(sc)
+    assert max(fast.schedule_report["delays_s"]) > 0  # some agent waits: the pruned check decided it
+    assert fast.schedule_report == full.schedule_report and fast.order == full.order and fast.mode == full.mode
+    np.testing.assert_array_equal(fast.delays, full.delays)
+    for a, b in zip(fast.paths, full.paths, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.times, b.times)

@@ -211,12 +211,22 @@ def test_swarm_errors_name_the_rule():
         swarms.crossing_flows(20, spacing=1.2)
 
 
-def test_random_scenarios_keep_their_formation_rule_at_200():
-    sc = scenarios.random(200, 3, seed=5)
+@pytest.mark.parametrize("n", [200, 500])
+def test_random_scenarios_keep_their_formation_rule_at_scale(n):
+    """At 500 agents the cluster grows from its rim (random anchors inside it found no room)."""
+    sc = scenarios.random(n, 3, seed=5)
     s = sc.start_positions()
-    dist = np.linalg.norm(s[:, None] - s[None], axis=-1)[np.triu_indices(200, 1)]
+    dist = np.linalg.norm(s[:, None] - s[None], axis=-1)[np.triu_indices(n, 1)]
     assert dist.min() >= 2 * 0.4 + 0.3
     assert not np.any((dist > 0.75 * 2.5) & (dist < 2.5 + 0.3))
+    assert sc.workspace.radius == pytest.approx(18 + 5 * (np.sqrt(n) - np.sqrt(10)) + 0.8 * 3)
+
+
+def test_random_workspace_grows_linearly_to_ten_agents_then_with_the_root():
+    assert scenarios.random(10, 2, seed=1).workspace.radius == pytest.approx(6 + 12 + 1.6)
+    assert scenarios.random(4, 0, seed=1).workspace.radius == pytest.approx(6 + 4.8)
+    assert scenarios.workspace_radius(11, 0) > scenarios.workspace_radius(10, 0)
+    assert scenarios.workspace_radius(100, 3) == pytest.approx(18 + 5 * (10 - np.sqrt(10)) + 2.4)  # 54.6 m
 
 
 def test_safety_filter_colouring_parallel_equals_sequential_without_violations():

@@ -219,17 +219,30 @@ def shortest_path(
     return pts[path[::-1]]
 
 
-def _norm(diff: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(diff, axis=-1)`` for a short last axis, the same floating-point
-    operations (squares summed in order, then the root) without a reduction over it."""
+def _sq_norm(diff: np.ndarray) -> np.ndarray:
+    """The squares of ``diff``'s last axis summed in order (the sum inside ``np.linalg.norm``)."""
     sq = diff[..., 0] * diff[..., 0]
     for k in range(1, diff.shape[-1]):
         sq += diff[..., k] * diff[..., k]
-    return np.sqrt(sq)
+    return sq
+
+
+def _norm(diff: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(diff, axis=-1)`` for a short last axis, the same floating-point
+    operations (squares summed in order, then the root) without a reduction over it."""
+    return np.sqrt(_sq_norm(diff))
+
+
+def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
+    """``_norm(diff).min(axis)`` with one root per result: the correctly rounded root is
+    monotone, so the root of the least square is the least root (the same numbers)."""
+    return np.sqrt(_sq_norm(diff).min(axis=axis))
 
 
 #: every how many samples the schedule's coarse gap check looks first
 _STRIDE = 10
+#: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
+_NEAR_LAG = 20
 
 
 def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need: np.ndarray,
@@ -243,42 +256,62 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
     sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
     coarse gap that large passes). Only the rest is checked sample by sample.
     """
-    gap = _norm(cand[:, None, ::_STRIDE] - coarse[None]).min(axis=2)  # (D, J)
+    gap = _min_norm(cand[:, None, ::_STRIDE] - coarse[None], axis=2)  # (D, J)
     ok = gap >= need[None]
     rows = ok.all(axis=1)
     unsure = ok & (gap - (_STRIDE - 1) * step[None] < need[None]) & rows[:, None]
     for j in np.flatnonzero(unsure.any(axis=0)):
         d = np.flatnonzero(unsure[:, j] & rows)
         if len(d):
-            rows[d] &= _norm(cand[d] - others[j][None]).min(axis=1) >= need[j]
+            rows[d] &= _min_norm(cand[d] - others[j][None], axis=1) >= need[j]
     return rows
 
 
-def _close_pairs(paths: list[np.ndarray], reach: float) -> list[list[int]]:
+def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) -> list[list[int]]:
     """Per agent i, the agents j (increasing) some point of whose sampled path ``(T, n)`` is
-    within ``reach`` metres of some point of i's (a superset: points of cells that are not
-    adjacent in a grid of cell size ``reach`` are farther apart). O(N T) with a hash grid."""
+    within ``reach`` metres of some point of i's, and with ``lag`` only of points at most
+    ``lag`` samples apart in time. A superset: points in cells that are not adjacent in a grid
+    of cell size ``reach`` (and ``lag`` samples in time) are farther apart. O(N T log) with a
+    sorted hash grid, no Python loop over cells.
+
+    With ``lag`` the largest start delay in samples, the pairs left out cannot come within
+    ``reach`` of each other at one time for any delays: agents that follow each other along
+    one lane, far apart in time, are not paired."""
     if not paths:
         return []
-    dim = paths[0].shape[1]
+    N = len(paths)
     cells = [np.floor(p / reach).astype(np.int64) for p in paths]
+    if lag is not None:
+        tc = (np.arange(len(paths[0])) // max(int(lag), 1)).astype(np.int64)[:, None]
+        cells = [np.hstack([c, tc]) for c in cells]  # time as one more (integer) coordinate
+    dim = cells[0].shape[1]
     lo = np.min([c.min(axis=0) for c in cells], axis=0) - 1
     extent = np.max([c.max(axis=0) for c in cells], axis=0) - lo + 2
     strides = np.cumprod(np.concatenate([[1], extent[:-1]]))  # a cell's integer key: sum (c - lo) * stride
     offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim) @ strides
-    keys = [np.unique((c - lo) @ strides) for c in cells]
-    owner: dict[int, list[int]] = {}
-    for i, k in enumerate(keys):
-        for key in k.tolist():
-            owner.setdefault(key, []).append(i)
-    out = []
-    for i, k in enumerate(keys):
-        near: set[int] = set()
-        for key in np.unique((k[:, None] + offsets[None]).ravel()).tolist():
-            near.update(owner.get(key, ()))
-        near.discard(i)
-        out.append(sorted(near))
-    return out
+    # every (cell, agent) once, sorted by cell
+    key = np.concatenate([(c - lo) @ strides for c in cells])
+    agent = np.repeat(np.arange(N), [len(c) for c in cells])
+    both = np.unique(key * N + agent)
+    key, agent = both // N, both % N
+    pairs = []
+    for off in offsets[offsets >= 0].tolist():  # half the offsets: the other half mirrors them
+        q = key + off
+        left, right = np.searchsorted(key, q, "left"), np.searchsorted(key, q, "right")
+        count = right - left
+        has = count > 0
+        if not has.any():
+            continue
+        src = np.repeat(agent[has], count[has])
+        start = np.repeat(left[has] - np.concatenate([[0], np.cumsum(count[has])[:-1]]), count[has])
+        dst = agent[start + np.arange(len(src))]
+        pairs += [src * N + dst, dst * N + src]
+    flat = np.unique(np.concatenate(pairs)) if pairs else np.zeros(0, np.int64)
+    src, dst = flat // N, flat % N
+    keep = src != dst
+    src, dst = src[keep], dst[keep]
+    bounds = np.searchsorted(src, np.arange(N + 1))
+    return [dst[bounds[i] : bounds[i + 1]].tolist() for i in range(N)]
 
 
 class _TimedPath:
@@ -381,8 +414,15 @@ class Guidance:
         # leaving side by side may close in briefly; the FHOCP holds the real limit).
         floor = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
         need = np.maximum(np.minimum(need, np.minimum(start_d, goal_d) - 0.1), floor)
-        close = _close_pairs(base, float(need.max()))  # agents whose paths come within need at all
+        # agents whose paths come within need of each other for some delays (at most the
+        # largest), and for delays that differ by at most _NEAR_LAG samples (the check without
+        # a delay against agents that start within that lag)
+        close = _close_pairs(base, float(need.max()), lag=int(shifts[-1]))
+        close_now = [set(c) for c in _close_pairs(base, float(need.max()), lag=_NEAR_LAG)]
         ii, jj = np.nonzero(cs.neighbour_mask)
+        # the neighbour pairs' distances without delays: the same in every order for the
+        # pairs whose agents both start at once (recomputed below only for the others)
+        dist0 = _norm(np.stack(base, axis=1)[:, ii] - np.stack(base, axis=1)[:, jj]) if len(ii) else np.zeros((len(times), 0))
         if N <= 4:
             orders = list(itertools.permutations(range(N)))
         else:
@@ -392,25 +432,35 @@ class Guidance:
             delays = np.zeros(N)
             traj: dict[int, np.ndarray] = {}
             coarse_traj: dict[int, np.ndarray] = {}
+            shift_of: dict[int, int] = {}
             for i in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
                 placed = [j for j in close[i] if j in traj]
-                if placed:
-                    others = [traj[j] for j in placed]
-                    coarse = np.stack([coarse_traj[j] for j in placed])  # (J, T / stride, n)
-                    step = (self.speeds[i] + self.speeds[placed]) * dt
-                    # the shortest clear delay: no delay alone first, then chunks of 16
-                    for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
-                        cand = base[i][None] if lo == 0 else base[i][idx[lo:hi]]  # idx[0] is 0..T-1
-                        ok = _clear(cand, others, coarse, need[i, placed], step)
-                        if ok.any():
-                            k = lo + int(np.argmax(ok))
-                            break
+                # without a delay, i meets j's samples at most j's delay apart in time
+                now = [j for j in placed if j in close_now[i] or shift_of[j] > _NEAR_LAG]
+                # the shortest clear delay: no delay alone first (against ``now``: the others
+                # stay farther than need), then chunks of 16
+                for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
+                    js = now if lo == 0 else placed
+                    if not js:
+                        break  # nobody to meet: this chunk's first delay is clear
+                    others = [traj[j] for j in js]
+                    coarse = np.stack([coarse_traj[j] for j in js])  # (J, T / stride, n)
+                    step = (self.speeds[i] + self.speeds[js]) * dt
+                    cand = base[i][None] if lo == 0 else base[i][idx[lo:hi]]  # idx[0] is 0..T-1
+                    ok = _clear(cand, others, coarse, need[i, js], step)
+                    if ok.any():
+                        k = lo + int(np.argmax(ok))
+                        break
+                shift_of[i] = int(shifts[k])
                 delays[i] = k * cfg.delay_step
                 traj[i] = base[i][idx[k]]
                 coarse_traj[i] = traj[i][::_STRIDE]
-            P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
-            dist = _norm(P[:, ii] - P[:, jj])  # (T, E): the neighbour pairs only
+            moved = (delays[ii] != 0) | (delays[jj] != 0)
+            dist = dist0.copy()  # (T, E): the neighbour pairs only
+            if moved.any():
+                P = np.stack([traj[i] for i in range(N)], axis=1)  # (T, N, n)
+                dist[:, moved] = _norm(P[:, ii[moved]] - P[:, jj[moved]])
             slack = clearance_from_distance(
                 Spec.NEIGHBOURS, dist, cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][ii]
             )
@@ -437,7 +487,7 @@ class Guidance:
         o0, o1 = S - c0, G - c1
         lam = np.linspace(0.0, 1.0, 41)
         offs = (1 - lam)[:, None, None] * o0[None] + lam[:, None, None] * o1[None]  # (41, N, n)
-        d = np.linalg.norm(offs[:, :, None] - offs[:, None, :], axis=-1)
+        d = _norm(offs[:, :, None] - offs[:, None, :])
         need = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
         np.fill_diagonal(need, 0.0)
         if np.any(d < need[None]):
