@@ -1,6 +1,6 @@
-"""The continuous-time check's period loops (:mod:`dnmpc_gym.envs.continuous`): the
-per-copy loop (reference and numba), the numpy screening of the reference path, the
-batch loop of the fast path, and their compilation."""
+"""The continuous-time check's period loops (:mod:`dnmpc_gym.envs.continuous`): one copy's branch and
+bound (:func:`_period_core`, plain loops: run as Python on the reference path and numba-compiled on the fast
+path), the scratch it works in, the batch loop of the fast path, and their compilation."""
 
 from __future__ import annotations
 
@@ -13,17 +13,18 @@ from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace n
     _MAX_DEPTH,
     _SCREEN_MARGIN,
     MODEL_UNICYCLE,
-    _accel_bound,
     _chord_lower,
     _first_time,
-    _norm,
+    _jump,
+    _norm3,
     _pair_accel,
-    _position,
-    _push,
+    _pos,
     _refine,
-    _relative,
+    _rel,
     _sinc,
     _speed_bounds,
+    _start,
+    _turn,
 )
 
 try:  # pragma: no cover - exercised when numba is installed
@@ -34,16 +35,222 @@ except ImportError:  # pragma: no cover
     numba = None
     HAVE_NUMBA = False
 
+#: the branch and bound's pruning (False only in the tests, which compare against the unpruned search)
+_PRUNE = True
+#: violation times to ``tol / vp`` seconds (the time over which the clearance moves by at most ``tol``)
+#: instead of :data:`~dnmpc_gym.envs._ct_scalar.TIME_TOLERANCE` when that is longer
+_TTOL_FROM_TOL = False
 
-def _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source, offset, starts, ends, party, clear,
-                     tmin, ttol, t_first, who_first, stk_t, stk_r, wk, V0, vmax):
-    """Fills ``t_first`` / ``who_first`` ``(4, N)`` for every violated (spec, agent) (``clear <= 0``).
 
-    ``V0`` ``(N, M)`` start clearances and ``vmax`` ``(N,)`` speed bounds skip
-    the columns that cannot reach 0 within the period.
+def _value(n, N, states, fixed, s, i, src, sg, off):
+    """The column's clearance at the sub-step state ``s`` (m)."""
+    acc = 0.0
+    for k in range(n):
+        qk = states[s, src, k] if src < N else fixed[k, src - N]
+        d = states[s, i, k] - qk
+        if k == 0:
+            acc = d * d
+        else:
+            acc = acc + d * d
+    return sg * math.sqrt(acc) + off
+
+
+def _fill_numpy(n, N, states, fixed, offset, sign, source, V):
+    """``V`` (``(S + 1, N, M)``) for every sub-step state and column, vectorised with the loops' arithmetic
+    (the reference path's :func:`_value`)."""
+    P = states[:, :, :n]  # (S + 1, N, n)
+    agent_cols = source < N
+    Q = np.empty((P.shape[0], source.shape[0], n))
+    Q[:, agent_cols] = P[:, source[agent_cols]]
+    Q[:, ~agent_cols] = fixed.T[source[~agent_cols] - N][None]
+    R = P[:, :, None, :] - Q[:, None, :, :]  # (S + 1, N, M, n)
+    acc = R[..., 0] * R[..., 0]
+    for k in range(1, n):
+        acc = acc + R[..., k] * R[..., k]
+    V[...] = sign * np.sqrt(acc) + offset
+
+
+def _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol,
+                 prefilled, V, lbs, state, vmax, jb, jmp, acb, mot, P1, P1done, stk_t, stk_r, clear, tmin, who,
+                 t_first, who_first):
+    """One copy's period (see :func:`period_clearances`), in the scratch arrays given (no allocation).
+
+    Scratch: ``V`` ``(S + 1, N, M)`` sub-step values (filled here unless ``prefilled``), ``lbs``
+    ``(S, N, M)`` certified lower bounds per sub-step, ``state`` ``(N, M)`` int64 (0 inactive, 1
+    decided per sub-step, 2 decided for the whole period, its bound in ``lbs[0]``), ``vmax``, ``jb``
+    ``(N,)``, ``jmp``, ``acb`` ``(S, N)``, ``mot`` ``(S, N, 7)`` motion records, ``P1`` ``(S, N, 3)``
+    the exact sub-step end positions (``P1done``), the stack. Outputs ``(4, N)``: ``clear``, ``tmin``
+    (time of the minimum), ``who`` (its party), ``t_first``, ``who_first``.
+
+    The order is branch and bound per (agent, spec): the running minimum ``U`` starts from the
+    columns' values at the period's ends; a column whose whole-period bound ``(V_0 + V_S - vp h -
+    jumps) / 2`` is ``>= U - tol`` is decided at once; the others get their sub-step values (``U``
+    drops to the sampled minimum), then each sub-step is decided by the cheapest certified bound that
+    suffices (the speed bound from its start and from both ends, the chord bound with ``A_i + A_j``,
+    with the tighter curvature) and only the rest is refined (:func:`_refine`). Every skipped region
+    has a lower bound ``>= U - tol`` for the ``U`` of that moment, so for the final (smaller) one too.
     """
     S = dists.shape[0]
+    N = states.shape[1]
+    n = fixed.shape[0]
+    M = offset.shape[1]
     h = S * dt
+    _speed_bounds(model, n, inputs, dists, vmax)
+    for i in range(N):  # motion records, jumps between the arcs (RK4 state vs exact flow end), max |p''|
+        uni = model[i] == 1
+        acc = 0.0
+        for s in range(S):
+            if uni:
+                v = inputs[i, 0]
+                om = inputs[i, 1] + dists[s, i, 2]
+                mot[s, i, 0] = states[s, i, 0]
+                mot[s, i, 1] = states[s, i, 1]
+                mot[s, i, 2] = states[s, i, 2]
+                mot[s, i, 3] = v
+                mot[s, i, 4] = om
+                mot[s, i, 5] = dists[s, i, 0]
+                mot[s, i, 6] = dists[s, i, 1]
+                acb[s, i] = abs(v) * abs(om)
+            else:
+                v = 0.0
+                om = 0.0
+                for k in range(3):
+                    if k < n:
+                        mot[s, i, k] = states[s, i, k]
+                        mot[s, i, 3 + k] = inputs[i, k] + dists[s, i, k]
+                    else:
+                        mot[s, i, k] = 0.0
+                        mot[s, i, 3 + k] = 0.0
+                mot[s, i, 6] = 0.0
+                acb[s, i] = 0.0
+            pabs = 0.0
+            for k in range(n):
+                pabs = pabs + abs(states[s + 1, i, k])
+            e = _jump(model[i], v, om, pabs, dt)
+            jmp[s, i] = e
+            acc = acc + e
+            P1done[s, i] = False
+        jb[i] = acc  # summed over the period
+    for b in range(4):
+        for i in range(N):
+            clear[b, i] = math.inf
+            tmin[b, i] = -1.0
+            who[b, i] = -1
+            t_first[b, i] = -1.0
+            who_first[b, i] = -1
+    # values at the period's ends
+    for i in range(N):
+        for c in range(M):
+            off = offset[i, c]
+            if off == math.inf:
+                state[i, c] = 0
+                continue
+            state[i, c] = 1
+            if not prefilled:
+                V[0, i, c] = _value(n, N, states, fixed, 0, i, source[c], sign[c], off)
+                V[S, i, c] = _value(n, N, states, fixed, S, i, source[c], sign[c], off)
+    for s in (0, S):
+        for i in range(N):
+            for c in range(M):
+                if state[i, c] == 0:
+                    continue
+                b = block[c]
+                if V[s, i, c] < clear[b, i]:
+                    clear[b, i] = V[s, i, c]
+                    tmin[b, i] = s * dt
+                    who[b, i] = party[c]
+    # whole-period bounds; sub-step values of the columns they do not decide
+    for i in range(N):
+        for c in range(M):
+            if state[i, c] == 0:
+                continue
+            src = source[c]
+            b = block[c]
+            vp = vmax[i] + vmax[src] if src < N else vmax[i]
+            jp = jb[i] + jb[src] if src < N else jb[i]
+            lo = 0.5 * (V[0, i, c] + V[S, i, c] - vp * h - jp)
+            if _PRUNE and lo >= clear[b, i] - tol:
+                state[i, c] = 2
+                lbs[0, i, c] = lo
+                continue
+            for s in range(1, S):
+                if not prefilled:
+                    V[s, i, c] = _value(n, N, states, fixed, s, i, src, sign[c], offset[i, c])
+                if V[s, i, c] < clear[b, i]:
+                    clear[b, i] = V[s, i, c]
+                    tmin[b, i] = s * dt
+                    who[b, i] = party[c]
+    # sub-steps
+    for i in range(N):
+        ki = model[i]
+        for c in range(M):
+            if state[i, c] != 1:
+                continue
+            src = source[c]
+            fx = 0.0
+            fy = 0.0
+            fz = 0.0
+            if src >= N:
+                fx = fixed[0, src - N]
+                if n > 1:
+                    fy = fixed[1, src - N]
+                if n > 2:
+                    fz = fixed[2, src - N]
+            b = block[c]
+            sg = sign[c]
+            off = offset[i, c]
+            vp = vmax[i] + vmax[src] if src < N else vmax[i]
+            for s in range(S):
+                U = clear[b, i]
+                lb = V[s, i, c] - vp * dt  # the arc starts at the RK4 state
+                e = jmp[s, i] + jmp[s, src] if src < N else jmp[s, i]
+                lb2 = 0.5 * (V[s, i, c] + V[s + 1, i, c] - vp * dt - e)  # and ends within e of x_{s+1}
+                if lb2 > lb:
+                    lb = lb2
+                if _PRUNE and lb >= U - tol:
+                    lbs[s, i, c] = lb
+                    continue
+                for q in range(2):
+                    j = i if q == 0 else src
+                    if j < N and not P1done[s, j]:
+                        x, y, z = _pos(model[j], mot[s, j, 0], mot[s, j, 1], mot[s, j, 2], mot[s, j, 3], mot[s, j, 4],
+                                       mot[s, j, 5], mot[s, j, 6], dt)
+                        P1[s, j, 0] = x
+                        P1[s, j, 1] = y
+                        P1[s, j, 2] = z
+                        P1done[s, j] = True
+                p0, p1, p2 = _start(ki, mot[s, i, 0], mot[s, i, 1], mot[s, i, 2])
+                if src < N:
+                    q0, q1, q2 = _start(model[src], mot[s, src, 0], mot[s, src, 1], mot[s, src, 2])
+                    ra0, ra1, ra2 = p0 - q0, p1 - q1, p2 - q2
+                    rb0, rb1, rb2 = (P1[s, i, 0] - P1[s, src, 0], P1[s, i, 1] - P1[s, src, 1],
+                                     P1[s, i, 2] - P1[s, src, 2])
+                else:
+                    ra0, ra1, ra2 = p0 - fx, p1 - fy, p2 - fz
+                    rb0, rb1, rb2 = P1[s, i, 0] - fx, P1[s, i, 1] - fy, P1[s, i, 2] - fz
+                # the cheap curvature bound A_i + A_j first; the tighter one (trigonometry) only if needed
+                A = acb[s, i] + acb[s, src] if src < N else acb[s, i]
+                cl, lam = _chord_lower(ra0, ra1, ra2, rb0, rb1, rb2, sg, off, dt * dt * 0.5 * A)
+                if cl > lb:
+                    lb = cl
+                if (not _PRUNE or lb < U - tol) and src < N and A > 0.0:
+                    axi, ayi, dri = _turn(ki, mot[s, i, 2], mot[s, i, 3], mot[s, i, 4])
+                    axj, ayj, drj = _turn(model[src], mot[s, src, 2], mot[s, src, 3], mot[s, src, 4])
+                    A = _pair_accel(acb[s, i], acb[s, src], axi, ayi, axj, ayj, dri, drj, dt)
+                    cl, lam = _chord_lower(ra0, ra1, ra2, rb0, rb1, rb2, sg, off, dt * dt * 0.5 * A)
+                    if cl > lb:
+                        lb = cl
+                if not _PRUNE or lb < U - tol:
+                    U2, tU, imp = _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sg, off, tol, U, tmin[b, i], A,
+                                          ra0, ra1, ra2, rb0, rb1, rb2, stk_t, stk_r)
+                    if imp:
+                        clear[b, i] = U2
+                        tmin[b, i] = tU
+                        who[b, i] = party[c]
+                    if U2 - tol > lb:  # the sub-step's minimum is now known to be >= U2 - tol
+                        lb = U2 - tol
+                lbs[s, i, c] = lb
+    # first violations
     for b in range(4):
         for i in range(N):
             if not clear[b, i] <= 0.0:
@@ -53,28 +260,43 @@ def _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source
                 best_t = -1.0
                 best_c = -1
                 for c in range(starts[b], ends[b]):
-                    off = offset[i, c]
-                    if off == math.inf:
+                    st = state[i, c]
+                    if st == 0:
                         continue
+                    if st == 2:
+                        if lbs[0, i, c] > _SCREEN_MARGIN:  # the whole period clear
+                            continue
+                    elif lbs[s, i, c] > _SCREEN_MARGIN:  # this sub-step clear
+                        continue
+                    off = offset[i, c]
                     src = source[c]
                     vp = vmax[i] + vmax[src] if src < N else vmax[i]
-                    if V0[i, c] - vp * h > 0.0:
+                    # the sub-step's start value minus the speed bound over dt (once a column of the spec is
+                    # violated at best_t, only an earlier crossing matters): clear of 0 by more than rounding,
+                    # _first_time would find nothing
+                    if (_value(n, N, states, fixed, s, i, src, sign[c], off)
+                            - vp * (best_t if best_c >= 0 else dt) > _SCREEN_MARGIN):
                         continue
-                    # The sub-step's start value (the exact motion's value at tau = 0) minus the speed
-                    # bound over dt: clear of 0 by more than rounding, _first_time would find nothing.
-                    acc = 0.0
-                    for k in range(n):
-                        qk = states[s, src, k] if src < N else fixed[k, src - N]
-                        d = states[s, i, k] - qk
-                        if k == 0:
-                            acc = d * d
-                        else:
-                            acc = acc + d * d
-                    # (once a column of the spec is violated at best_t, only an earlier crossing matters)
-                    if sign[c] * math.sqrt(acc) + off - vp * (best_t if best_c >= 0 else dt) > _SCREEN_MARGIN:
-                        continue
-                    tf = _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, source[c], sign[c], off,
-                                     ttol, stk_t, stk_r, wk, vp)
+                    fx = 0.0
+                    fy = 0.0
+                    fz = 0.0
+                    A = acb[s, i]
+                    if src >= N:
+                        fx = fixed[0, src - N]
+                        if n > 1:
+                            fy = fixed[1, src - N]
+                        if n > 2:
+                            fz = fixed[2, src - N]
+                    elif acb[s, i] + acb[s, src] > 0.0:
+                        axi, ayi, dri = _turn(model[i], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4])
+                        axj, ayj, drj = _turn(model[src], mot[s, src, 2], mot[s, src, 3], mot[s, src, 4])
+                        A = _pair_accel(acb[s, i], acb[s, src], axi, ayi, axj, ayj, dri, drj, dt)
+                    else:
+                        A = 0.0
+                    tt = ttol
+                    if _TTOL_FROM_TOL and vp > 0.0 and tol / vp > tt:
+                        tt = tol / vp
+                    tf = _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sign[c], off, tt, A, vp, stk_t, stk_r)
                     if tf >= 0.0 and (best_c < 0 or tf < best_t):
                         best_t = tf
                         best_c = c
@@ -84,204 +306,51 @@ def _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source
                     found = True
                     break
             if not found:
-                # Only at the final RK4 state, or a dip within the tolerance: the minimum's own time.
+                # only at the final RK4 state, or a dip within the tolerance: the minimum's own time
                 t_first[b, i] = tmin[b, i]
                 who_first[b, i] = -1
 
 
-def _column(model, n, N, states, inputs, dists, fixed, dt, i, src, sg, off, tol, U, tU, vpair, P1, P1done, vals,
-            stk_t, stk_r, wk):
-    """One (agent, column) over the period, merged into the running minimum ``U`` of its (agent, spec).
-
-    ``vals[0]`` holds the column's clearance at the period's start. Adds the
-    RK4 states ``x_1 .. x_S``, then screens every sub-step: skipped if its
-    start value minus ``vpair * dt`` (the speed bound) or the chord bound
-    cannot go below ``U - tol``, refined otherwise. ``P1`` ``(S, N, n)`` holds
-    the closed-form sub-step end positions, computed on demand (``P1done``).
-    Returns ``(U, tU, improved)``.
-    """
-    S = dists.shape[0]
-    improved = False
-    for s in range(1, S + 1):
-        acc = 0.0
-        for k in range(n):
-            qk = states[s, src, k] if src < N else fixed[k, src - N]
-            d = states[s, i, k] - qk
-            if k == 0:
-                acc = d * d
-            else:
-                acc = acc + d * d
-        v = sg * math.sqrt(acc) + off
-        vals[s] = v
-        if v < U:
-            U = v
-            tU = s * dt
-            improved = True
-    for s in range(S):
-        if vals[s] - vpair * dt >= U - tol:
-            continue
-        if not P1done[s, i]:
-            _position(model, n, states, inputs, dists, s, i, dt, P1[s], i)
-            P1done[s, i] = True
-        if src < N and not P1done[s, src]:
-            _position(model, n, states, inputs, dists, s, src, dt, P1[s], src)
-            P1done[s, src] = True
-        for k in range(n):
-            if src < N:
-                wk[3, k] = states[s, i, k] - states[s, src, k]
-                wk[4, k] = P1[s, i, k] - P1[s, src, k]
-            else:
-                wk[3, k] = states[s, i, k] - fixed[k, src - N]
-                wk[4, k] = P1[s, i, k] - fixed[k, src - N]
-        # The cheap curvature bound A_i + A_j first; the tighter one (trigonometry) only if it is needed.
-        A = _accel_bound(model, inputs, dists, s, i)
-        if src < N:
-            A = A + _accel_bound(model, inputs, dists, s, src)
-        lb, lam = _chord_lower(wk, 3, 4, n, sg, off, dt * dt * 0.5 * A)
-        if lb < U - tol and src < N and A > 0.0:
-            A = _pair_accel(model, states, inputs, dists, s, i, src, N, dt)
-            lb, lam = _chord_lower(wk, 3, 4, n, sg, off, dt * dt * 0.5 * A)
-        if lb < U - tol:
-            U, tU, imp = _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sg, off, tol, U, tU,
-                                 stk_t, stk_r, wk)
-            if imp:
-                improved = True
-    return U, tU, improved
+def _scratch(S, N, M, n, L1):
+    """The scratch arrays of :func:`_period_core` for ``S`` sub-steps, ``N`` agents, ``M`` columns, ``n``
+    position dimensions (allocated once per batch, reused for every copy), and ``fixed`` ``(n, L1)``."""
+    cap = 2 * _MAX_DEPTH + 4
+    return (np.empty((S + 1, N, M)), np.empty((S, N, M)), np.empty((N, M), dtype=np.int64), np.empty(N),
+            np.empty(N), np.empty((S, N)), np.empty((S, N)), np.empty((S, N, 7)), np.empty((S, N, 3)),
+            np.zeros((S, N), dtype=np.bool_), np.empty((cap, 2)), np.empty((cap, 6)), np.empty((n, L1)))
 
 
-def _start_values(n, N, states, fixed, offset, sign, source, V0):
-    """``V0[i, c]``: every column's clearance at the period's start (``+inf`` where inactive)."""
-    for i in range(N):
-        for c in range(offset.shape[1]):
-            off = offset[i, c]
-            if off == math.inf:
-                V0[i, c] = math.inf
-                continue
-            src = source[c]
-            acc = 0.0
-            for k in range(n):
-                qk = states[0, src, k] if src < N else fixed[k, src - N]
-                d = states[0, i, k] - qk
-                if k == 0:
-                    acc = d * d
-                else:
-                    acc = acc + d * d
-            V0[i, c] = sign[c] * math.sqrt(acc) + off
+def _outputs(N):
+    return (np.empty((4, N)), np.empty((4, N)), np.empty((4, N), dtype=np.int64), np.empty((4, N)),
+            np.empty((4, N), dtype=np.int64))
 
 
 def _period_loop(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol):
-    """The fast path (numba): screening and refinement in loops. See :func:`period_clearances`."""
+    """The fast path for one copy (numba). See :func:`period_clearances`."""
     S = dists.shape[0]
     N = states.shape[1]
-    n = fixed.shape[0]
-    M = offset.shape[1]
-    clear = np.full((4, N), np.inf)
-    tmin = np.full((4, N), -1.0)
-    who = np.full((4, N), -1, dtype=np.int64)
-    V0 = np.empty((N, M))
-    _start_values(n, N, states, fixed, offset, sign, source, V0)
-    for i in range(N):
-        for c in range(M):
-            b = block[c]
-            if V0[i, c] < clear[b, i]:
-                clear[b, i] = V0[i, c]
-                tmin[b, i] = 0.0
-                who[b, i] = party[c]
-    vmax = np.empty(N)
-    _speed_bounds(model, n, inputs, dists, vmax)
-    h = S * dt
-    P1 = np.empty((S, N, n))
-    P1done = np.zeros((S, N), dtype=np.bool_)
-    vals = np.empty(S + 1)
-    cap = 2 * _MAX_DEPTH + 4
-    stk_t = np.empty((cap, 2))
-    stk_r = np.empty((cap, 2, n))
-    wk = np.empty((5, n))
-    for i in range(N):
-        for c in range(M):
-            off = offset[i, c]
-            if off == math.inf:
-                continue
-            src = source[c]
-            b = block[c]
-            vpair = vmax[i] + vmax[src] if src < N else vmax[i]
-            if V0[i, c] - vpair * h >= clear[b, i] - tol:  # the whole period cannot lower the minimum
-                continue
-            vals[0] = V0[i, c]
-            u_new, t_new, improved = _column(model, n, N, states, inputs, dists, fixed, dt, i, src, sign[c], off, tol,
-                                             clear[b, i], tmin[b, i], vpair, P1, P1done, vals, stk_t, stk_r, wk)
-            if improved:
-                clear[b, i] = u_new
-                tmin[b, i] = t_new
-                who[b, i] = party[c]
-    t_first = np.full((4, N), -1.0)
-    who_first = np.full((4, N), -1, dtype=np.int64)
-    _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source, offset, starts, ends, party, clear,
-                     tmin, ttol, t_first, who_first, stk_t, stk_r, wk, V0, vmax)
+    V, lbs, state, vmax, jb, jmp, acb, mot, P1, P1done, stk_t, stk_r, _ = _scratch(S, N, offset.shape[1],
+                                                                                  fixed.shape[0], fixed.shape[1])
+    clear, tmin, who, t_first, who_first = _outputs(N)
+    _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol,
+                 False, V, lbs, state, vmax, jb, jmp, acb, mot, P1, P1done, stk_t, stk_r, clear, tmin, who, t_first,
+                 who_first)
     return clear, t_first, who_first, who
 
 
 def _period_numpy(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol):
-    """The reference path: the start values and the period bound vectorised, the rest as plain Python
-    (the same scalar functions as the fast path, so the results are bit-identical)."""
+    """The reference path: the sub-step values vectorised, the branch and bound as plain Python (the same
+    functions as the fast path, so the results are bit-identical)."""
     S = dists.shape[0]
     N = states.shape[1]
     n = fixed.shape[0]
-    M = offset.shape[1]
-    agent_cols = source < N
-    P0 = states[0, :, :n]  # (N, n)
-    Q = np.empty((M, n))
-    Q[agent_cols] = P0[source[agent_cols]]
-    Q[~agent_cols] = fixed.T[source[~agent_cols] - N]
-    R = P0[:, None, :] - Q[None, :, :]  # (N, M, n)
-    acc = R[..., 0] * R[..., 0]
-    for k in range(1, n):
-        acc = acc + R[..., k] * R[..., k]
-    V0 = sign * np.sqrt(acc) + offset  # (N, M), +inf where inactive
-    clear = np.full((4, N), np.inf)
-    tmin = np.full((4, N), -1.0)
-    who = np.full((4, N), -1, dtype=np.int64)
-    rows = np.arange(N)
-    for b in range(4):
-        lo, hi = int(starts[b]), int(ends[b])
-        if hi > lo:
-            arg = V0[:, lo:hi].argmin(axis=1)
-            val = V0[rows, lo + arg]
-            ok = val < np.inf
-            clear[b] = val
-            tmin[b] = np.where(ok, 0.0, -1.0)
-            who[b] = np.where(ok, party[lo + arg], -1)
-    vmax = np.empty(N)
-    _speed_bounds(model, n, inputs, dists, vmax)
-    vcol = np.broadcast_to(vmax[:, None], (N, M)).copy()
-    vcol[:, agent_cols] = vmax[:, None] + vmax[source[agent_cols]][None, :]
-    h = S * dt
-    coarse = V0 - vcol * h
-    cand = np.isfinite(offset) & (coarse < clear[block].T - tol)  # with the initial minimum: a superset
-    P1 = np.empty((S, N, n))
-    P1done = np.zeros((S, N), dtype=bool)
-    vals = np.empty(S + 1)
-    cap = 2 * _MAX_DEPTH + 4
-    stk_t = np.empty((cap, 2))
-    stk_r = np.empty((cap, 2, n))
-    wk = np.empty((5, n))
-    for i, c in zip(*(a.tolist() for a in np.nonzero(cand)), strict=True):  # order: agent, column
-        b = int(block[c])
-        if not coarse[i, c] < clear[b, i] - tol:  # the fast path's test with the running minimum
-            continue
-        vals[0] = V0[i, c]
-        u_new, t_new, improved = _column(model, n, N, states, inputs, dists, fixed, dt, i, int(source[c]),
-                                         float(sign[c]), float(offset[i, c]), tol, float(clear[b, i]),
-                                         float(tmin[b, i]), float(vcol[i, c]), P1, P1done, vals, stk_t, stk_r, wk)
-        if improved:
-            clear[b, i] = u_new
-            tmin[b, i] = t_new
-            who[b, i] = party[c]
-    t_first = np.full((4, N), -1.0)
-    who_first = np.full((4, N), -1, dtype=np.int64)
-    if (clear <= 0.0).any():
-        _violation_times(model, n, N, states, inputs, dists, fixed, dt, sign, source, offset, starts, ends, party,
-                         clear, tmin, ttol, t_first, who_first, stk_t, stk_r, wk, V0, vmax)
+    V, lbs, state, vmax, jb, jmp, acb, mot, P1, P1done, stk_t, stk_r, _ = _scratch(S, N, offset.shape[1], n,
+                                                                                  fixed.shape[1])
+    _fill_numpy(n, N, states, fixed, offset, sign, source, V)
+    clear, tmin, who, t_first, who_first = _outputs(N)
+    _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol,
+                 True, V, lbs, state, vmax, jb, jmp, acb, mot, P1, P1done, stk_t, stk_r, clear, tmin, who, t_first,
+                 who_first)
     return clear, t_first, who_first, who
 
 
@@ -303,10 +372,15 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     ``(B, 4, N)`` outputs, with ``vtime_o`` the absolute time of the first
     violation (``t0[b]`` + the time in the period, ``inf`` where none) and
     ``fsub_o`` its sub-step (1..S, -1 where none). Copies with a non-finite
-    entry are skipped (their rows keep what the caller put there).
+    entry are skipped (their rows keep what the caller put there). The
+    scratch is allocated once for the batch.
     """
     N = offset.shape[1]
     S = W.shape[1]
+    n = targets.shape[2]
+    L1 = targets.shape[1]
+    V, lbs, state, vmax, jb, jmp, acb, mot, P1, P1done, stk_t, stk_r, fixed = _scratch(S, N, offset.shape[2], n, L1)
+    clear, tmin, who, t_first, who_first = _outputs(N)
     for j in range(idx.shape[0]):
         b = idx[j]
         ok = True
@@ -323,18 +397,18 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                     ok = False
         if not ok:
             continue
-        states = traj[j].reshape((S + 1, N, nx))
-        inputs = U[j].reshape((N, nu))
-        dists = W[j].reshape((S, N, nx))
-        fixed = np.ascontiguousarray(targets[b].T)
-        clear, t_first, who_first, who = _period_loop(model, states, inputs, dists, dt, fixed, offset[b], sign,
-                                                      source, block, starts, ends, party, tol, ttol)
-        clear_o[b] = clear
-        tfirst_o[b] = t_first
-        whofirst_o[b] = who_first
-        whomin_o[b] = who
+        for k in range(n):
+            for q in range(L1):
+                fixed[k, q] = targets[b, q, k]
+        _period_core(model, traj[j].reshape((S + 1, N, nx)), U[j].reshape((N, nu)), W[j].reshape((S, N, nx)), dt,
+                     fixed, offset[b], sign, source, block, starts, ends, party, tol, ttol, False, V, lbs, state, vmax,
+                     jb, jmp, acb, mot, P1, P1done, stk_t, stk_r, clear, tmin, who, t_first, who_first)
         for q in range(4):
             for i in range(N):
+                clear_o[b, q, i] = clear[q, i]
+                tfirst_o[b, q, i] = t_first[q, i]
+                whofirst_o[b, q, i] = who_first[q, i]
+                whomin_o[b, q, i] = who[q, i]
                 tf = t_first[q, i]
                 if tf >= 0.0:
                     vtime_o[b, q, i] = t0[b] + tf
@@ -345,11 +419,11 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                     fsub_o[b, q, i] = -1
 
 
-_SCALARS = ("_sinc", "_position", "_accel_bound", "_speed_bounds", "_relative", "_norm", "_chord_lower", "_pair_accel",
-            "_push", "_refine", "_first_time", "_violation_times", "_column", "_start_values")
-#: small helpers inlined into their callers on the fast path (a call with array arguments costs more than they do)
-_INLINE = frozenset(("_sinc", "_position", "_accel_bound", "_relative", "_norm", "_chord_lower", "_pair_accel",
-                     "_push", "_column", "_start_values", "_speed_bounds"))
+_SCALARS = ("_sinc", "_pos", "_start", "_norm3", "_chord_lower", "_pair_accel", "_jump", "_rel", "_turn",
+            "_speed_bounds", "_refine", "_first_time", "_value", "_period_core", "_scratch", "_outputs")
+#: small helpers inlined into their callers on the fast path
+_INLINE = frozenset(("_sinc", "_pos", "_start", "_norm3", "_chord_lower", "_pair_accel", "_jump", "_rel", "_turn",
+                     "_speed_bounds", "_value"))
 _FAST = None
 
 

@@ -2,7 +2,10 @@
 
 Plain Python with the ``math`` module and loops: the reference path calls them as
 they are, the fast path compiles the same code objects with numba
-(:func:`dnmpc_gym.envs._ct_loops._fast`).
+(:func:`dnmpc_gym.envs._ct_loops._fast`). The helpers take numbers, not arrays
+(an array argument costs two atomic reference-count updates per call in the
+compiled loops): positions are 3-vectors (``z = 0`` in 2-D) and each agent's
+motion over a sub-step is a record of 7 numbers (:func:`_pos`).
 """
 
 from __future__ import annotations
@@ -34,53 +37,35 @@ def _sinc(a):
     return math.sin(a) / a
 
 
-def _position(model, n, states, inputs, dists, s, i, tau, out, o):
-    """Writes the exact position of agent ``i`` at ``tau`` seconds into sub-step ``s`` into ``out[o, :n]``."""
-    if model[i] == 1:  # unicycle: arc plus drift
-        rate = inputs[i, 1] + dists[s, i, 2]
-        half = 0.5 * rate * tau
-        c = inputs[i, 0] * tau * _sinc(half)
-        ang = states[s, i, 2] + half
-        out[o, 0] = states[s, i, 0] + dists[s, i, 0] * tau + c * math.cos(ang)
-        out[o, 1] = states[s, i, 1] + dists[s, i, 1] * tau + c * math.sin(ang)
-    else:  # single integrator: segment
-        for k in range(n):
-            out[o, k] = states[s, i, k] + (inputs[i, k] + dists[s, i, k]) * tau
+def _pos(kind, c0, c1, c2, c3, c4, c5, c6, tau):
+    """Exact position ``(x, y, z)`` at ``tau`` seconds into a sub-step from the agent's motion record.
 
-
-def _accel_bound(model, inputs, dists, s, i):
-    """``max |p''|`` of agent ``i`` over sub-step ``s`` (m/s^2)."""
-    if model[i] == 1:
-        return abs(inputs[i, 0]) * abs(inputs[i, 1] + dists[s, i, 2])
-    return 0.0
-
-
-def _relative(model, n, N, states, inputs, dists, fixed, s, i, src, tau, wk, row):
-    """``wk[row] = p_i(tau) - q(tau)``: ``q`` is agent ``src`` (``src < N``) or the fixed target ``src - N``.
-
-    ``wk`` is an ``(R, n)`` work array whose rows 0 and 1 are scratch.
+    Unicycle (``kind == 1``): the record is ``(x, y, theta, v, Omega, w1, w2)`` with ``Omega = omega +
+    w3``: an arc plus the drift. Single integrator: ``(x, y, z, vx, vy, vz, 0)`` with ``v = u + w``
+    (zeros beyond the dimension): a segment.
     """
-    _position(model, n, states, inputs, dists, s, i, tau, wk, 0)
-    if src < N:
-        _position(model, n, states, inputs, dists, s, src, tau, wk, 1)
-        for k in range(n):
-            wk[row, k] = wk[0, k] - wk[1, k]
-    else:
-        for k in range(n):
-            wk[row, k] = wk[0, k] - fixed[k, src - N]
+    if kind == 1:
+        half = 0.5 * c4 * tau
+        c = c3 * tau * _sinc(half)
+        ang = c2 + half
+        return c0 + c5 * tau + c * math.cos(ang), c1 + c6 * tau + c * math.sin(ang), 0.0
+    return c0 + c3 * tau, c1 + c4 * tau, c2 + c5 * tau
 
 
-def _norm(r, o, n):
-    """Euclidean norm of row ``o`` of ``r`` (first ``n`` entries)."""
-    acc = r[o, 0] * r[o, 0]
-    for k in range(1, n):
-        acc = acc + r[o, k] * r[o, k]
-    return math.sqrt(acc)
+def _start(kind, c0, c1, c2):
+    """The position at the sub-step's start from the motion record."""
+    if kind == 1:
+        return c0, c1, 0.0
+    return c0, c1, c2
 
 
-def _chord_lower(wk, ia, ib, n, sgn, off, K):
-    """Certified lower bound on a column's clearance over an interval (rows ``ia``, ``ib`` of ``wk``:
-    the relative positions at its ends).
+def _norm3(x, y, z):
+    return math.sqrt(x * x + y * y + z * z)
+
+
+def _chord_lower(ax, ay, az, bx, by, bz, sgn, off, K):
+    """Certified lower bound on a column's clearance over an interval whose ends have the relative
+    positions ``a`` and ``b`` (m).
 
     ``K = w^2 A / 2`` for an interval of ``w`` seconds and ``A`` the bound on
     the relative position's second derivative: at the fraction ``lam`` of the
@@ -98,17 +83,15 @@ def _chord_lower(wk, ia, ib, n, sgn, off, K):
     Returns ``(lb, lam)``: the clearance bound (m) and, keep-out, the chord's
     closest-point parameter in [0, 1] (0.5 keep-in).
     """
-    da = _norm(wk, ia, n)
-    db = _norm(wk, ib, n)
+    da = _norm3(ax, ay, az)
+    db = _norm3(bx, by, bz)
     if sgn > 0:
-        dd = 0.0
-        rd = 0.0
-        sd = 0.0
-        for k in range(n):
-            d = wk[ib, k] - wk[ia, k]
-            dd = dd + d * d
-            rd = rd + wk[ia, k] * d
-            sd = sd + wk[ib, k] * d
+        dx = bx - ax
+        dy = by - ay
+        dz = bz - az
+        dd = dx * dx + dy * dy + dz * dz
+        rd = ax * dx + ay * dy + az * dz
+        sd = bx * dx + by * dy + bz * dz
         lam = 0.0
         if dd > 0.0:
             lam = -rd / dd
@@ -116,11 +99,7 @@ def _chord_lower(wk, ia, ib, n, sgn, off, K):
                 lam = 0.0
             elif lam > 1.0:
                 lam = 1.0
-        acc = 0.0
-        for k in range(n):
-            c = wk[ia, k] + lam * (wk[ib, k] - wk[ia, k])
-            acc = acc + c * c
-        best = math.sqrt(acc) - 0.25 * K
+        best = _norm3(ax + lam * dx, ay + lam * dy, az + lam * dz) - 0.25 * K
         # Tangent at the start: |l(lam)| >= d_a + lam sa, sa = (ra . D) / d_a; minus lam (1 - lam) K.
         if da > 0.0:
             sa = rd / da
@@ -146,6 +125,49 @@ def _chord_lower(wk, ia, ib, n, sgn, off, K):
     return -big + off, 0.5
 
 
+def _pair_accel(Ai, Aj, axi, ayi, axj, ayj, di, dj, dt):
+    """Bound on the second derivative of the relative position ``p_i - p_j`` over a sub-step (m/s^2).
+
+    The smaller of ``A_i + A_j`` and ``|a_i(0) - a_j(0)| + dt (|v_i| Omega_i^2 + |v_j| Omega_j^2)``:
+    the unicycle's ``p'' = v Omega (-sin, cos)(theta)`` turns at ``Omega``, so it moves by at most
+    ``|v| Omega^2 t`` (two agents turning alike have almost no relative curvature). ``a`` is ``p''``
+    at the sub-step's start, ``d`` the drift ``|v| Omega^2`` (zeros for the single integrator).
+    """
+    tri = Ai + Aj
+    ex = axi - axj
+    ey = ayi - ayj
+    rot = math.sqrt(ex * ex + ey * ey) + dt * (di + dj)
+    return rot if rot < tri else tri
+
+
+def _jump(kind, v, om, pabs, dt):
+    """Bound (m) on ``|x_{s+1} - phi(dt)|``: an agent's RK4 end state of a sub-step against the exact
+    flow's end point (the next arc starts at the RK4 state, so the checked motion jumps by this much).
+
+    With the input and the disturbance held, the unicycle's heading is linear in time and its position
+    derivative ``v (cos, sin)(theta(t)) + (w1, w2)`` does not depend on the position, so RK4's stages
+    ``k2 = k3`` make its step Simpson's rule on that derivative: the error is at most
+    ``dt^5 / 2880 max |d^4 p / dt^4| = dt^5 / 2880 |v| Omega^4`` (Simpson's Peano kernel has one sign,
+    so the bound holds for the vector). The single integrator's RK4 is exact. Plus ``1e-14 (1 + |p|_1)``
+    (``pabs = |p|_1`` of the end state) for the rounding of both (a few dozen ulps of the coordinates).
+    """
+    e = 1e-14 * (1.0 + pabs)
+    if kind == 1:
+        om2 = om * om
+        e = e + dt * dt * dt * dt * dt / 2880.0 * abs(v) * om2 * om2
+    return e
+
+
+def _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz, tau):
+    """Relative position ``p_i(tau) - q(tau)``: ``q`` the agent with record ``b`` or, if ``fixed``, the
+    point ``(fx, fy, fz)``."""
+    px, py, pz = _pos(ki, a0, a1, a2, a3, a4, a5, a6, tau)
+    if fixed:
+        return px - fx, py - fy, pz - fz
+    qx, qy, qz = _pos(kj, b0, b1, b2, b3, b4, b5, b6, tau)
+    return px - qx, py - qy, pz - qz
+
+
 def _speed_bounds(model, n, inputs, dists, vmax):
     """``vmax[i]``: bound on agent ``i``'s speed |p'| over the period (m/s): ``|u + w|`` for the single
     integrator, ``|v| + |(w1, w2)|`` for the unicycle, the largest over the sub-steps."""
@@ -165,68 +187,43 @@ def _speed_bounds(model, n, inputs, dists, vmax):
         vmax[i] = best
 
 
-def _pair_accel(model, states, inputs, dists, s, i, src, N, dt):
-    """Bound on the second derivative of the relative position ``p_i - q`` over sub-step ``s`` (m/s^2).
-
-    ``A_i`` against a fixed target. Against agent ``j`` the smaller of
-    ``A_i + A_j`` and ``|a_i(0) - a_j(0)| + dt (|v_i| Omega_i^2 + |v_j| Omega_j^2)``:
-    the unicycle's ``p'' = v Omega (-sin, cos)(theta)`` turns at ``Omega``, so it
-    moves by at most ``|v| Omega^2 t`` (two agents turning alike have almost no
-    relative curvature).
-    """
-    Ai = _accel_bound(model, inputs, dists, s, i)
-    if src >= N:
-        return Ai
-    Aj = _accel_bound(model, inputs, dists, s, src)
-    tri = Ai + Aj
-    ax = 0.0
-    ay = 0.0
-    drift = 0.0
-    if model[i] == 1:
-        om = inputs[i, 1] + dists[s, i, 2]
-        c = inputs[i, 0] * om
-        ax = -c * math.sin(states[s, i, 2])
-        ay = c * math.cos(states[s, i, 2])
-        drift = abs(inputs[i, 0]) * om * om
-    if model[src] == 1:
-        om = inputs[src, 1] + dists[s, src, 2]
-        c = inputs[src, 0] * om
-        ax = ax + c * math.sin(states[s, src, 2])
-        ay = ay - c * math.cos(states[s, src, 2])
-        drift = drift + abs(inputs[src, 0]) * om * om
-    rot = math.sqrt(ax * ax + ay * ay) + dt * drift
-    return rot if rot < tri else tri
+def _turn(kind, th, v, om):
+    """``(p''_x, p''_y, |v| Omega^2)`` of an agent at a sub-step's start (zeros for the single integrator)."""
+    if kind == 1:
+        c = v * om
+        return -c * math.sin(th), c * math.cos(th), abs(v) * om * om
+    return 0.0, 0.0, 0.0
 
 
-def _push(stk_t, stk_r, top, a, b, wk, row_a, row_b, n):
-    stk_t[top, 0] = a
-    stk_t[top, 1] = b
-    for k in range(n):
-        stk_r[top, 0, k] = wk[row_a, k]
-        stk_r[top, 1, k] = wk[row_b, k]
-    return top + 1
-
-
-def _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, off, tol, U, tU, stk_t, stk_r, wk):
+def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, ra0, ra1, ra2, rb0, rb1, rb2,
+            stk_t, stk_r):
     """Smallest clearance of one (agent, column) over sub-step ``s``, merged into the running minimum.
 
-    ``U`` (m) is the current minimum of the (agent, spec), ``tU`` its time in
-    the period (s). Returns ``(U, tU, improved)``: the new minimum, its time
-    and whether this column lowered it. On return the column's true minimum
-    over the sub-step is ``>= U - tol``.
+    ``mot`` ``(S, N, 7)`` holds the motion records (:func:`_pos`); the column's other party is agent
+    ``src`` or (``src >= N``) the fixed point ``(fx, fy, fz)``; ``ra``, ``rb`` are the relative
+    positions at the sub-step's ends (the exact motion's), ``A`` the bound on the relative position's
+    second derivative. ``U`` (m) is the current minimum of the (agent, spec), ``tU`` its time in
+    the period (s). Returns ``(U, tU, improved)``: the new minimum, its time and whether this column
+    lowered it. On return the column's true minimum over the sub-step is ``>= U - tol``.
 
-    ``stk_t`` ``(cap, 2)`` and ``stk_r`` ``(cap, 2, n)`` are the bisection
-    stack (interval ends and relative positions there), ``wk`` ``(5, n)``
-    scratch.
+    ``stk_t`` ``(cap, 2)`` and ``stk_r`` ``(cap, 6)`` are the bisection stack (interval ends and
+    relative positions there).
     """
-    A = _pair_accel(model, states, inputs, dists, s, i, src, N, dt)
+    ki = model[i]
+    a0, a1, a2, a3, a4, a5, a6 = mot[s, i, 0], mot[s, i, 1], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4], mot[s, i, 5], \
+        mot[s, i, 6]
+    fixed = src >= N
+    kj = ki
+    b0, b1, b2, b3, b4, b5, b6 = a0, a1, a2, a3, a4, a5, a6
+    if not fixed:
+        kj = model[src]
+        b0, b1, b2, b3 = mot[s, src, 0], mot[s, src, 1], mot[s, src, 2], mot[s, src, 3]
+        b4, b5, b6 = mot[s, src, 4], mot[s, src, 5], mot[s, src, 6]
     t0 = s * dt
     improved = False
-    _relative(model, n, N, states, inputs, dists, fixed, s, i, src, 0.0, wk, 3)
-    _relative(model, n, N, states, inputs, dists, fixed, s, i, src, dt, wk, 4)
     # End-point values are exact values of the motion.
-    va = sgn * _norm(wk, 3, n) + off
-    vb = sgn * _norm(wk, 4, n) + off
+    va = sgn * _norm3(ra0, ra1, ra2) + off
+    vb = sgn * _norm3(rb0, rb1, rb2) + off
     if va < U:
         U = va
         tU = t0
@@ -235,18 +232,20 @@ def _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, off, 
         U = vb
         tU = t0 + dt
         improved = True
-    top = _push(stk_t, stk_r, 0, 0.0, dt, wk, 3, 4, n)
+    stk_t[0, 0] = 0.0
+    stk_t[0, 1] = dt
+    stk_r[0, 0], stk_r[0, 1], stk_r[0, 2], stk_r[0, 3], stk_r[0, 4], stk_r[0, 5] = ra0, ra1, ra2, rb0, rb1, rb2
+    top = 1
     cap = stk_t.shape[0]
     while top > 0:
         top -= 1
         a = stk_t[top, 0]
         b = stk_t[top, 1]
-        for k in range(n):
-            wk[3, k] = stk_r[top, 0, k]
-            wk[4, k] = stk_r[top, 1, k]
+        x0, x1, x2, y0, y1, y2 = stk_r[top, 0], stk_r[top, 1], stk_r[top, 2], stk_r[top, 3], stk_r[top, 4], \
+            stk_r[top, 5]
         w = b - a
         K = w * w * 0.5 * A
-        lb, lam = _chord_lower(wk, 3, 4, n, sgn, off, K)
+        lb, lam = _chord_lower(x0, x1, x2, y0, y1, y2, sgn, off, K)
         if lb >= U - tol:
             continue
         if K == 0.0:
@@ -257,8 +256,8 @@ def _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, off, 
             continue
         if sgn > 0 and 0.0 < lam < 1.0:  # exact value at the chord's closest point
             tc = a + lam * w
-            _relative(model, n, N, states, inputs, dists, fixed, s, i, src, tc, wk, 2)
-            vc = _norm(wk, 2, n) + off
+            c0, c1, c2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz, tc)
+            vc = _norm3(c0, c1, c2) + off
             if vc < U:
                 U = vc
                 tU = t0 + tc
@@ -273,54 +272,125 @@ def _refine(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, off, 
                 improved = True
             continue
         m = a + 0.5 * w
-        _relative(model, n, N, states, inputs, dists, fixed, s, i, src, m, wk, 2)
-        vm = sgn * _norm(wk, 2, n) + off
+        m0, m1, m2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz, m)
+        vm = sgn * _norm3(m0, m1, m2) + off
         if vm < U:
             U = vm
             tU = t0 + m
             improved = True
-        top = _push(stk_t, stk_r, top, m, b, wk, 2, 4, n)  # right half below: the left is refined first
-        top = _push(stk_t, stk_r, top, a, m, wk, 3, 2, n)
+        # right half below: the left is refined first
+        stk_t[top, 0] = m
+        stk_t[top, 1] = b
+        stk_r[top, 0], stk_r[top, 1], stk_r[top, 2], stk_r[top, 3], stk_r[top, 4], stk_r[top, 5] = m0, m1, m2, y0, \
+            y1, y2
+        top += 1
+        stk_t[top, 0] = a
+        stk_t[top, 1] = m
+        stk_r[top, 0], stk_r[top, 1], stk_r[top, 2], stk_r[top, 3], stk_r[top, 4], stk_r[top, 5] = x0, x1, x2, m0, \
+            m1, m2
+        top += 1
     return U, tU, improved
 
 
-def _first_time(model, n, N, states, inputs, dists, fixed, dt, s, i, src, sgn, off, ttol, stk_t, stk_r, wk, vp):
+def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp, stk_t, stk_r):
     """Earliest time (s, from the start of sub-step ``s``) at which the column's clearance is ``<= 0``.
 
-    Left-first bisection with the chord bound, to ``ttol`` seconds (the right
-    end of the first interval shorter than ``ttol`` whose end is violated, so
-    at most ``ttol`` late). ``-1.0`` if there is none in the sub-step.
+    Left-first search with certified advances, to ``ttol`` seconds. On an interval ``[a, b]`` whose
+    start is clear (``f(a) > 0``) the clearance cannot reach 0 before ``a + x (b - a)``, ``x`` the
+    larger of the speed bound's ``f(a) / (vp (b - a))`` and the first possible zero of the chord
+    bound's tangent at ``a`` minus the curvature term ``lam K``; so ``a`` moves there (and is returned
+    if the clearance is ``<= 0`` there: no earlier point can be). When that moves ``a`` by less than
+    half the interval, the interval is also halved (the right half waits on the stack), so the
+    intervals shrink at least as fast as by bisection. An interval whose chord bound stays above 0
+    holds no violation; one not longer than ``ttol`` returns its end if that is violated (at most
+    ``ttol`` late) and is dropped otherwise (a dip smaller than the motion over ``ttol``). ``-1.0``
+    if there is none in the sub-step.
 
-    ``vp`` bounds the speed of the relative position (m/s): an interval whose end values
-    ``v_a``, ``v_b`` give ``(v_a + v_b - vp w) / 2 > _SCREEN_MARGIN`` (the lowest the clearance
-    can reach between them) holds no violation and is not bisected (the same result).
+    Arguments as :func:`_refine`'s; ``A`` the curvature bound, ``vp`` bounds the speed of the relative
+    position (m/s): an interval whose end values ``v_a``, ``v_b`` give ``(v_a + v_b - vp w) / 2 >
+    _SCREEN_MARGIN`` (the lowest the clearance can reach between them) holds no violation and is
+    dropped at once (the same result).
     """
-    A = _pair_accel(model, states, inputs, dists, s, i, src, N, dt)
-    _relative(model, n, N, states, inputs, dists, fixed, s, i, src, 0.0, wk, 3)
-    if sgn * _norm(wk, 3, n) + off <= 0.0:
+    ki = model[i]
+    a0, a1, a2, a3, a4, a5, a6 = mot[s, i, 0], mot[s, i, 1], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4], mot[s, i, 5], \
+        mot[s, i, 6]
+    fixed = src >= N
+    kj = ki
+    b0, b1, b2, b3, b4, b5, b6 = a0, a1, a2, a3, a4, a5, a6
+    if not fixed:
+        kj = model[src]
+        b0, b1, b2, b3 = mot[s, src, 0], mot[s, src, 1], mot[s, src, 2], mot[s, src, 3]
+        b4, b5, b6 = mot[s, src, 4], mot[s, src, 5], mot[s, src, 6]
+    p0, p1, p2 = _start(ki, a0, a1, a2)
+    if fixed:
+        x0, x1, x2 = p0 - fx, p1 - fy, p2 - fz
+    else:
+        q0, q1, q2 = _start(kj, b0, b1, b2)
+        x0, x1, x2 = p0 - q0, p1 - q1, p2 - q2
+    if sgn * _norm3(x0, x1, x2) + off <= 0.0:
         return 0.0
-    _relative(model, n, N, states, inputs, dists, fixed, s, i, src, dt, wk, 4)
-    top = _push(stk_t, stk_r, 0, 0.0, dt, wk, 3, 4, n)
+    y0, y1, y2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz, dt)
+    stk_t[0, 0] = 0.0
+    stk_t[0, 1] = dt
+    stk_r[0, 0], stk_r[0, 1], stk_r[0, 2], stk_r[0, 3], stk_r[0, 4], stk_r[0, 5] = x0, x1, x2, y0, y1, y2
+    top = 1
     cap = stk_t.shape[0]
     while top > 0:
         top -= 1
         a = stk_t[top, 0]
         b = stk_t[top, 1]
-        for k in range(n):
-            wk[3, k] = stk_r[top, 0, k]
-            wk[4, k] = stk_r[top, 1, k]
-        w = b - a
-        if (sgn * _norm(wk, 3, n) + off) + (sgn * _norm(wk, 4, n) + off) - vp * w > 2.0 * _SCREEN_MARGIN:
-            continue
-        lb, lam = _chord_lower(wk, 3, 4, n, sgn, off, w * w * 0.5 * A)
-        if lb > 0.0:
-            continue
-        if w <= ttol or top + 2 > cap:
-            if sgn * _norm(wk, 4, n) + off <= 0.0:
-                return b
-            continue  # a dip smaller than the motion over ttol: within the tolerance
-        m = a + 0.5 * w
-        _relative(model, n, N, states, inputs, dists, fixed, s, i, src, m, wk, 2)
-        top = _push(stk_t, stk_r, top, m, b, wk, 2, 4, n)
-        top = _push(stk_t, stk_r, top, a, m, wk, 3, 2, n)
+        x0, x1, x2, y0, y1, y2 = stk_r[top, 0], stk_r[top, 1], stk_r[top, 2], stk_r[top, 3], stk_r[top, 4], \
+            stk_r[top, 5]
+        while True:  # [a, b] with f(a) > 0, x and y the relative positions at its ends
+            w = b - a
+            da = _norm3(x0, x1, x2)
+            db = _norm3(y0, y1, y2)
+            fa = sgn * da + off
+            fb = sgn * db + off
+            if fa + fb - vp * w > 2.0 * _SCREEN_MARGIN:
+                break
+            K = w * w * 0.5 * A
+            lb, lam = _chord_lower(x0, x1, x2, y0, y1, y2, sgn, off, K)
+            if lb > 0.0:
+                break
+            if w <= ttol or top + 2 > cap:
+                if fb <= 0.0:
+                    return b
+                break  # a dip smaller than the motion over ttol: within the tolerance
+            # certified advance: f > 0 on [a, a + x w)
+            x = fa / (vp * w) if vp > 0.0 else 0.0
+            if sgn > 0:  # keep-out: f >= f(a) + lam (s_a - K), s_a = r_a . (r_b - r_a) / d_a
+                sa = 0.0
+                if da > 0.0:
+                    sa = (x0 * (y0 - x0) + x1 * (y1 - x1) + x2 * (y2 - x2)) / da
+                den = K - sa
+            else:  # keep-in: f >= f(a) - lam (d_b - d_a + K)
+                den = db - da + K
+            if den > 0.0:
+                x2_ = fa / den
+                if x2_ > x:
+                    x = x2_
+            if x >= 1.0:
+                if fb <= 0.0:
+                    return b
+                break
+            c = a + x * w
+            if c > a:
+                c0, c1, c2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz,
+                                  c)
+                if sgn * _norm3(c0, c1, c2) + off <= 0.0:
+                    return c
+                a = c
+                x0, x1, x2 = c0, c1, c2
+            if x < 0.5:  # little progress: halve, the left half first
+                m = a + 0.5 * (b - a)
+                m0, m1, m2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz,
+                                  m)
+                stk_t[top, 0] = m
+                stk_t[top, 1] = b
+                stk_r[top, 0], stk_r[top, 1], stk_r[top, 2], stk_r[top, 3], stk_r[top, 4], stk_r[top, 5] = m0, m1, \
+                    m2, y0, y1, y2
+                top += 1
+                b = m
+                y0, y1, y2 = m0, m1, m2
     return -1.0
