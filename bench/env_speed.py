@@ -6,6 +6,7 @@ Usage::
     python bench/env_speed.py --accelerator numpy   # the pure numpy/CasADi path
     python bench/env_speed.py --render           # also ms per rgb_array frame
     python bench/env_speed.py --continuous-share # also the default env without the continuous-time check
+    python bench/env_speed.py --n 3 --breakdown  # where the default step's time goes (microseconds per step)
 
 What is measured: ``env.step(actions)`` of the parallel API with random
 actions (a bank of 256 joint actions sampled beforehand from each env's
@@ -96,6 +97,64 @@ def _render_ms(scenario: Any, frames: int = 100) -> tuple[float, tuple[int, int]
     return 1e3 * total / frames, shape
 
 
+def _engine_rate(env: Any, inputs: list[np.ndarray], steps: int, seed: int) -> tuple[float, int]:
+    """Steps per second of the env's engine alone (the same validated inputs, resets included) and resets."""
+    eng = env.engine
+    eng.reset(seeds=[seed])
+    nb = len(inputs)
+    resets = 0
+    t0 = clock()
+    for k in range(steps):
+        out = eng.step(inputs[k % nb])
+        if out["flags"][1, 0] or out["flags"][2, 0]:
+            eng.reset()
+            resets += 1
+    return steps / (clock() - t0), resets
+
+
+def _breakdown(sc: Any, path: str, steps: int, repeats: int) -> None:
+    """Microseconds per default step (resets included), split by layer, best of ``repeats`` alternating runs."""
+    env = _ours(sc, path)
+    bank = _action_bank(env, 256, 0)
+    nocont = _ours(sc, path)
+    nocont.engine._continuous = None
+    inputs = [env._actions.from_dict(a, env.possible_agents)[0].reshape(1, -1) for a in bank]
+    for e in (env, nocont):
+        _rate(e, bank, 200, 0)
+        _engine_rate(e, inputs, 200, 0)
+    best = dict.fromkeys(("env", "env_nocont", "eng", "eng_nocont", "act"), 0.0)
+    resets = 0
+    for r in range(repeats):
+        best["env"] = max(best["env"], _rate(env, bank, steps, r))
+        best["env_nocont"] = max(best["env_nocont"], _rate(nocont, bank, steps, r))
+        rate, resets = _engine_rate(env, inputs, steps, r)
+        best["eng"] = max(best["eng"], rate)
+        best["eng_nocont"] = max(best["eng_nocont"], _engine_rate(nocont, inputs, steps, r)[0])
+        t0 = clock()
+        for k in range(steps):
+            env._actions.from_dict(bank[k % 256], env.possible_agents)
+        best["act"] = max(best["act"], steps / (clock() - t0))
+    us = {k: 1e6 / v for k, v in best.items()}
+    print(f"\nwhere a default step goes ({resets / steps:.2f} resets per step, microseconds per step):")
+    print(f"  whole step (env.step, resets included)        {us['env']:7.1f}")
+    print(f"  continuous-time check                          {us['env'] - us['env_nocont']:7.1f}")
+    print(f"  engine without it (draws, RK4, sub-step check, observations, finish; engine resets) "
+          f"{us['eng_nocont']:7.1f}")
+    print(f"  action validation and projection               {us['act']:7.1f}")
+    print(f"  the PettingZoo view (infos, observations, dicts; env reset glue) "
+          f"{us['env_nocont'] - us['eng_nocont'] - us['act']:7.1f}")
+    if path == "numba":
+        eng = env.engine
+        st, U = eng._state, inputs[0]
+        for label, fn in (("advance + RK4 kernels", lambda: (eng._k_adv(st, U, eng._draw_kind), eng._k_rk4(st, 0, eng.S))),
+                          ("geometry kernel without the check", lambda: eng._k_geo(st, False))):
+            fn()
+            t0 = clock()
+            for _ in range(steps):
+                fn()
+            print(f"    of which {label} (one call, a fixed state) {1e6 * (clock() - t0) / steps:7.2f}")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--n", type=int, nargs="+", default=[3, 10], help="team sizes (default 3 10)")
@@ -107,6 +166,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--render", action="store_true", help="also time rgb_array frames")
     parser.add_argument("--continuous-share", action="store_true",
                         help="also time the default env without the continuous-time check (sub-step check only)")
+    parser.add_argument("--breakdown", action="store_true",
+                        help="also split the default step's time by layer (the first scenario of each N)")
     parser.add_argument("--stat", default="best", choices=["best", "median"], help="statistic over the repeats")
     parser.add_argument("--clock", default="cpu", choices=["cpu", "wall"],
                         help="cpu: this process's CPU time (steadier on a shared machine; default); wall")
@@ -167,6 +228,11 @@ def main(argv: list[str] | None = None) -> int:
         for n, label, med in rows:
             print(f"{n:>3}  {label:<26} with {med['default']:>9,.0f}/s, without {med['no-cont']:>9,.0f}/s: "
                   f"{1 - med['default'] / med['no-cont']:.0%}")
+    if args.breakdown:
+        for n in args.n:
+            sc = scenarios.paper() if n == 3 else scenarios.random(n, 2, seed=0)
+            print(f"\nN = {n}, {'paper' if n == 3 else f'random(N={n}, L=2, seed=0)'}:", end="")
+            _breakdown(sc, path, args.steps, args.repeats)
     if args.render:
         print()
         for label, sc in [("paper", scenarios.paper()), ("random(N=10, L=2, seed=0)", scenarios.random(10, 2, seed=0))]:

@@ -22,7 +22,8 @@ from typing import Any
 import numba
 import numpy as np
 
-__all__ = ["HAVE_NUMBA", "resolve_accelerator", "entry", "period_check", "post_kernel", "finish_kernel", "sinusoid_kernel"]
+__all__ = ["HAVE_NUMBA", "resolve_accelerator", "entry", "period_check", "post_kernel", "post_rows", "post_scratch",
+           "finish_kernel", "sinusoid_kernel"]
 
 HAVE_NUMBA = True
 
@@ -181,19 +182,37 @@ def post_kernel(
     end state into ``X[b]``; the goal errors, position/heading errors and
     the float32 observations (clipped to ``[lo, hi]``) at the end state.
     """
+    post_rows(idx, traj, U, cidx, sign, source, starts, ends, party,
+              xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
+              offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
+              X, clear_o, sfirst_o, who_o, obs_o, err_o, perr_o, herr_o, F_o, finite_o,
+              *post_scratch(traj.shape[1] - 1, cidx.shape[0], cidx.shape[1], targets.shape[1], Wc.shape[2]))
+
+
+@_jit
+def post_scratch(S, n, N, L1, nz):  # pragma: no cover
+    """The scratch arrays of :func:`post_rows` for ``S`` sub-steps (any fewer also fit)."""
+    T = N + L1
+    return (np.empty((N, T)), np.empty((n, N)), np.empty((S, N, T)), np.empty(N, dtype=np.int64), np.empty(N),
+            np.empty(nz))
+
+
+@_jit
+def post_rows(
+    idx, traj, U,
+    cidx, sign, source, starts, ends, party,
+    xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
+    offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
+    X, clear_o, sfirst_o, who_o, obs_o, err_o, perr_o, herr_o, F_o, finite_o,
+    D_last, P, D2, order, key, z,
+):  # pragma: no cover
+    """:func:`post_kernel` with its scratch arrays given (:func:`post_scratch`)."""
     two_pi = 2 * np.pi
     N = cidx.shape[1]
     n = cidx.shape[0]
     K = N - 1
     S = traj.shape[1] - 1
-    T = N + targets.shape[1]
     L = targets.shape[1] - 1
-    D_last = np.empty((N, T))
-    P = np.empty((n, N))
-    D2 = np.empty((S, N, T))
-    order = np.empty(N, dtype=np.int64)
-    key = np.empty(N)
-    z = np.empty(Wc.shape[2])
     for j in range(idx.shape[0]):
         b = idx[j]
         # running cost at the start of the period

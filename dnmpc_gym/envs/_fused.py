@@ -70,11 +70,12 @@ class EngineState(structref.StructRefProxy):
     * ``dyn``: ``traj, U, W, t0, offsets_t, all`` (``all``: the copy indices); ``grp``: ``gx, gu, gn`` (RK4 groups);
     * ``sc``: ``h, dt, penalty, terminating, frequency``;
     * ``ct``: the continuous check's arguments and scratch; ``rng``: PCG64 states and buffers;
-    * ``info``: ``cost, spec_rows, spec_violated`` (see :class:`~dnmpc_gym.envs._params.StepGeometry`).
+    * ``info``: ``cost, spec_rows, spec_violated`` (see :class:`~dnmpc_gym.envs._params.StepGeometry`);
+    * ``scr``: the scratch arrays of :func:`~dnmpc_gym.envs._accel.post_rows`.
     """
 
 
-_FIELDS = ["team", "obsl", "par", "geo", "fin", "dyn", "grp", "sc", "ct", "rng", "info"]
+_FIELDS = ["team", "obsl", "par", "geo", "fin", "dyn", "grp", "sc", "ct", "rng", "info", "scr"]
 structref.define_constructor(EngineState, EngineStateType, _FIELDS)
 structref.define_boxing(EngineStateType, EngineState)
 
@@ -103,8 +104,8 @@ def _digest() -> str:
     return h.hexdigest()[:12]
 
 
-def _new_state(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info):  # pragma: no cover - jitted
-    return EngineState(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info)
+def _new_state(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr):  # pragma: no cover - jitted
+    return EngineState(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr)
 
 
 def _info_rows(b, clear, vt, spec_rows, spec_violated):  # pragma: no cover - jitted
@@ -148,10 +149,11 @@ def _geometry(st, use_ct):  # pragma: no cover - jitted
     steps, t, ep_viol, vt, mpc, rewards, violated, arrived, success, numerr, terminated, truncated, vt_sub = st.fin
     traj, U, W, t0, _off, idx = st.dyn
     h, dt, penalty, terminating, _freq = st.sc
-    _accel.post_kernel(idx, traj, U, cidx, sign, source, starts, ends, party,
-                       xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
-                       offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
-                       X, clear, sfirst, who, obs, err, perr, herr, F, finite)
+    D_last, P, D2, order, key, z = st.scr
+    _accel.post_rows(idx, traj, U, cidx, sign, source, starts, ends, party,
+                     xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
+                     offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
+                     X, clear, sfirst, who, obs, err, perr, herr, F, finite, D_last, P, D2, order, key, z)
     if use_ct:
         model, nx, nu, csign, csource, cblock, cstarts, cends, cparty, tol, ttol, tfirst, whomin = st.ct
         vt[...] = np.nan  # rows the check leaves (copies with a non-finite entry) stay nan
@@ -199,10 +201,11 @@ def _reset(st, idx):  # pragma: no cover - jitted
             tr[j, 0, c] = start[b, c]
             tr[j, 1, c] = start[b, c]
     U0 = np.zeros((J, U.shape[1]))
-    _accel.post_kernel(idx, tr, U0, cidx, sign, source, starts, ends, party,
-                       xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
-                       offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
-                       X, clear, sfirst, who, obs, err, perr, herr, F, finite)
+    D_last, P, D2, order, key, z = st.scr
+    _accel.post_rows(idx, tr, U0, cidx, sign, source, starts, ends, party,
+                     xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
+                     offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
+                     X, clear, sfirst, who, obs, err, perr, herr, F, finite, D_last, P, D2, order, key, z)
     for j in range(J):
         b = idx[j]
         for k in range(4):
@@ -267,6 +270,7 @@ def state_for(engine: Any) -> EngineState:
         _ct_fields(e._continuous, e.B, e.N),
         pcg,
         (g.cost, g.spec_rows, g.spec_violated),
+        _accel.post_scratch(e.S, e.obs_layout.position_dim, e.N, pt.targets.shape[1], pt.Wc.shape[2]),
     )
     for part in fields:
         for a in part:

@@ -64,6 +64,8 @@ from dnmpc_gym.scenario import Scenario
 
 __all__ = ["Engine", "StepGeometry", "terminate_set"]
 
+_F8 = np.dtype(np.float64)
+
 
 class Engine:
     """B copies of one team (see the module docstring).
@@ -140,6 +142,7 @@ class Engine:
         self.traj = np.zeros((B, S + 1, nxt))
         self.W = np.zeros((B, S, nxt))
         self.U = np.zeros((B, self.nut))
+        self._ushape = self.U.shape
         W_obs = self.obs_layout.width
         nxmax = self.obs_layout.xidx.shape[1]
         per_agent = np.zeros((4, B, N))  # position_error, heading_error, cost, mpc_cost: rows C-contiguous
@@ -356,10 +359,10 @@ class Engine:
         self._rk4(self.traj, self.U, self.W, self.dt, 0, self.S)
 
     def _advance_fused(self, U: np.ndarray) -> None:
-        if type(U) is not np.ndarray or U.dtype != np.float64 or not U.flags.c_contiguous or U.ndim != 2:
+        if type(U) is not np.ndarray or U.dtype is not _F8 or not U.flags.c_contiguous:  # the kernel's exact type
             U = np.ascontiguousarray(U, dtype=np.float64)
-        if U.shape != self.U.shape:
-            raise ValueError(f"inputs have shape {U.shape}, expected {self.U.shape} (copies, sum of input sizes)")
+        if U.shape != self._ushape:
+            raise ValueError(f"inputs have shape {U.shape}, expected {self._ushape} (copies, sum of input sizes)")
         kind = self._draw_kind
         if kind == _fused.DRAW_BALL and not (self.streams.all_hot or self.streams.heat()):
             kind = _fused.DRAW_GIVEN
@@ -419,11 +422,14 @@ class Engine:
         return out
 
     def snapshot(self, idx: np.ndarray) -> dict[str, np.ndarray]:
-        """Copies of the geometry rows ``idx`` (for final observations and infos)."""
+        """Copies of the geometry rows ``idx`` (for final observations and infos), with the info blocks
+        (``per_agent`` ``(4, J, N)``, ``spec_rows``, ``spec_violated``) and the step's ``arrived``, ``success``."""
         g = self.geo
         return {k: getattr(g, k)[idx].copy() for k in (
             "clearance", "first_substep", "other", "violation_time", "observations", "position_error",
-            "heading_error", "mpc_cost", "errors")} | {"time": self.t[idx].copy(), "state": self.X[idx].copy()}
+            "heading_error", "mpc_cost", "errors", "spec_rows", "spec_violated")} | {
+            "time": self.t[idx].copy(), "state": self.X[idx].copy(), "per_agent": g.per_agent[:, idx].copy(),
+            "arrived": self._out["arrived"][idx].copy(), "success": self._out["success"][idx].copy()}
 
     def memory_bytes(self) -> int:
         """Bytes held in the engine's arrays (state, parameters, buffers, outputs)."""

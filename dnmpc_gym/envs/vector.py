@@ -96,7 +96,6 @@ class NavigationVectorEnv:
         self._actions = ActionChecker(eng.names, [d.input_dim for d in sc.dynamics],
                                       np.array([a.input_bound for a in sc.agents]), normalize_actions)
         self._m = sc.dynamics[0].input_dim
-        self._zero_proj = np.zeros((eng.B, N), dtype=bool)
 
     def __getstate__(self) -> dict:
         return self.__dict__.copy()
@@ -116,69 +115,76 @@ class NavigationVectorEnv:
             self.action_space.seed(seed)
             self.observation_space.seed(seed + 1000)
         U = np.zeros((eng.B, eng.N, self._m))
-        return eng.geo.observations.copy(), self._infos(self._zero_proj, U, np.zeros(eng.B, bool))
+        return eng.geo.observations.copy(), self._infos(np.zeros((eng.B, eng.N), bool), U, np.zeros(eng.B, bool))
 
     def step(self, actions: Any):
         eng = self.engine
         U, projected = self._actions.from_array(actions, eng.B)
         res = eng.step(U)
         B, N = eng.B, eng.N
-        infos = self._infos(projected, U.reshape(B, N, -1), res["numerical_error"])
+        applied = U.reshape(B, N, -1)
+        numerical = res["numerical_error"]
         term = np.repeat(res["terminated"][:, None], N, axis=1)
         trunc = np.repeat(res["truncated"][:, None], N, axis=1)
         done = res["reset"]
+        final = None
         if done.size:
             fin = res["final"]
-            final_obs = np.zeros(eng.geo.observations.shape, np.float32)
-            final_obs[done] = fin["observations"]
+            final_obs = fin["observations"] if done.size == B else np.zeros(eng.geo.observations.shape, np.float32)
+            if done.size < B:
+                final_obs[done] = fin["observations"]
             mask = np.zeros(B, bool)
             mask[done] = True
-            final_info = {k: np.zeros(v.shape, v.dtype) for k, v in infos.items()}
-            for k, v in self._infos_from(fin, done, projected[done], U.reshape(B, N, -1)[done],
-                                         res["numerical_error"][done], res["success"][done]).items():
-                final_info[k][done] = v
-            infos["final_obs"] = final_obs
-            infos["_final_obs"] = mask
-            infos["final_info"] = final_info
-            infos["_final_info"] = mask.copy()
-            # the reset copies' infos describe the new episode's start
-            start = self._infos_from(eng.snapshot(done), done, np.zeros((done.size, N), bool),
-                                     np.zeros((done.size, N, self._m)), np.zeros(done.size, bool))
-            for k, v in start.items():
-                infos[k][done] = v
+            rows = self._infos_from(fin, projected[done], applied[done], numerical[done], fin["success"])
+            if done.size == B:
+                final_info = rows
+            else:
+                final_info = {k: np.zeros((B, *v.shape[1:]), v.dtype) for k, v in rows.items()}
+                for k, v in rows.items():
+                    final_info[k][done] = v
+            final = {"final_obs": final_obs, "_final_obs": mask, "final_info": final_info,
+                     "_final_info": mask.copy()}
+            # the reset copies' infos describe the new episode's start (the engine's rows do already)
+            projected[done] = False  # (fresh arrays: the final rows above are copies)
+            applied[done] = 0.0
+            numerical = numerical.copy()
+            numerical[done] = False
+        infos = self._infos(projected, applied, numerical)
+        if final is not None:
+            infos.update(final)
         return eng.geo.observations.copy(), res["rewards"].copy(), term, trunc, infos
 
     def _infos(self, projected: np.ndarray, applied: np.ndarray, numerical: np.ndarray) -> dict[str, Any]:
+        """Infos ``(B, N, ...)`` of every copy from the engine's rows (``projected`` is handed out as is)."""
         eng = self.engine
-        snap = {k: getattr(eng.geo, k) for k in ("clearance", "violation_time", "position_error",
-                                                  "heading_error", "mpc_cost")}
-        snap["time"] = eng.t
-        return self._infos_from(snap, np.arange(eng.B), projected, applied, numerical)
+        g = eng.geo
+        snap = {"time": eng.t, "per_agent": g.per_agent, "spec_rows": g.spec_rows, "spec_violated": g.spec_violated,
+                "arrived": eng._out["arrived"]}
+        return self._infos_from(snap, projected, applied, numerical)
 
-    def _infos_from(self, g: dict[str, np.ndarray], idx: np.ndarray, projected, applied, numerical,
-                    success: np.ndarray | None = None) -> dict[str, Any]:
-        """Infos ``(J, N, ...)`` of the copies ``idx`` from geometry rows ``g`` (all per agent)."""
+    def _infos_from(self, g: dict[str, np.ndarray], projected: np.ndarray, applied: np.ndarray,
+                    numerical: np.ndarray, success: np.ndarray | None = None) -> dict[str, Any]:
+        """Infos ``(J, N, ...)`` from engine rows ``g`` (``Engine.snapshot`` keys); ``projected`` and
+        ``applied`` are handed out as they are (fresh arrays)."""
         N = self.engine.N
-        clear = np.swapaxes(g["clearance"], 1, 2).copy()  # (J, N, 4)
-        pe = g["position_error"].copy()
-        arrived = pe <= self.engine.params.goal_tolerance[idx][:, None]
-        violated = clear <= 0.0
+        pe, he, cost, mpc = g["per_agent"]
+        arrived = g["arrived"].copy()
         if success is None:
             success = arrived.all(axis=1)
         return {
-            "time": np.repeat(np.asarray(g["time"], float)[:, None], N, axis=1),
-            "position_error": pe,
-            "heading_error": g["heading_error"].copy(),
+            "time": np.repeat(g["time"][:, None], N, axis=1),
+            "position_error": pe.copy(),
+            "heading_error": he.copy(),
             "arrived": arrived,
-            "success": np.repeat(np.asarray(success, bool)[:, None], N, axis=1),
-            "clearance": clear,
-            "violated": violated,
-            "violation_time": np.swapaxes(g["violation_time"], 1, 2).copy(),
-            "cost": violated.any(axis=2).astype(float),
-            "mpc_cost": g["mpc_cost"].copy(),
-            "action_projected": np.asarray(projected, bool).copy(),
-            "applied_action": np.asarray(applied, float).copy(),
-            "numerical_error": np.repeat(np.asarray(numerical, bool)[:, None], N, axis=1),
+            "success": np.repeat(success[:, None], N, axis=1),
+            "clearance": g["spec_rows"][:, 0].copy(),
+            "violated": g["spec_violated"].copy(),
+            "violation_time": g["spec_rows"][:, 1].copy(),
+            "cost": cost.copy(),
+            "mpc_cost": mpc.copy(),
+            "action_projected": projected,
+            "applied_action": applied,
+            "numerical_error": np.repeat(numerical[:, None], N, axis=1),
         }
 
     def state(self) -> np.ndarray:
