@@ -28,7 +28,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
-__all__ = ["Dynamics", "Unicycle", "SingleIntegrator", "make_dynamics", "DYNAMICS_REGISTRY", "SmoothCasadiOps", "SMOOTH"]
+__all__ = ["Dynamics", "Unicycle", "SingleIntegrator", "make_dynamics", "DYNAMICS_REGISTRY", "SmoothCasadiOps", "SmoothNumpyOps", "SMOOTH"]
 
 
 class _Sym:
@@ -101,6 +101,15 @@ class _CasadiOps:
 #: sqpmethod's QPs fail from rest on the paper scenario (curvature 1 / SMOOTH at a = 0), 0.1 adds
 #: at most ``w * 0.1 * T_p^2 / 2`` = 3 mm to the paper's tube.
 SMOOTH = 0.1
+
+
+class SmoothNumpyOps(_NumpyOps):
+    """numpy ops with the same smooth ``abs`` as :class:`SmoothCasadiOps`: the coordinator bounds
+    another agent's tube with it, so that bound covers the tube that agent's FHOCP used."""
+
+    @staticmethod
+    def abs(a: Any) -> Any:  # noqa: A003 - the ops interface
+        return np.sqrt(np.asarray(a, dtype=float) ** 2 + SMOOTH * SMOOTH)
 
 
 class SmoothCasadiOps(_CasadiOps):

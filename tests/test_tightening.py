@@ -103,7 +103,9 @@ def _plan_points(K: int = 6) -> np.ndarray:
 def test_slot_bounds_add_the_other_agents_tube_for_the_age_of_its_plan(paper):
     """The dynamics tube of the other agent's plan by hand (a dense quadrature of
     w s' + w int_a^(a+s') |v(sigma)| sigma dsigma, s' = min(s, h)), plus its arc's deviation from the
-    plan's chords (dt^2 / 8 |v omega| of the segment holding each interval), and column 0 (now):
+    plan's chords (dt^2 / 8 |v omega| of the segment holding each interval), with the FHOCPs'
+    smooth |a| = sqrt(a^2 + 0.1^2) (so the bound covers the tube the other agent's own problem
+    used), and column 0 (now):
     the untightened spec plus the first interval's deviation."""
     ctrl = DNMPC(paper)
     env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
@@ -113,13 +115,14 @@ def test_slot_bounds_add_the_other_agents_tube_for_the_age_of_its_plan(paper):
     w = np.sqrt(3) * 0.1  # the paper sinusoid's norm bound
     s = ctrl.ocps[0].point_times
     grid = _plan_points()
+    sm = lambda a: np.hypot(a, 0.1)  # noqa: E731 - the FHOCPs' smooth |a| (dynamics.SMOOTH = 0.1)
     for t, age in ((0.0, 0.0), (H, H)):  # plans of this period, or of the one before
         q, b_out, b_in, _, chosen = ctrl._slot_data(0, positions, t, ctrl.plans)
         assert [paper.agent_names[j] for j in chosen] == ["agent_1", "agent_2"]
         assert b_out.shape == (2, len(s) + 1) and q.shape == (2, len(s) + 1, 2)
         for k, j in enumerate(chosen):
             u = ctrl.plans[j].inputs
-            speed = lambda sig, u=u: abs(u[min(int(sig // H), 5), 0])  # noqa: E731
+            speed = lambda sig, u=u: sm(u[min(int(sig // H), 5), 0])  # noqa: E731
             other = []
             for sk in np.minimum(s, H):
                 sig = age + (np.arange(2000) + 0.5) / 2000 * sk
@@ -134,7 +137,7 @@ def test_slot_bounds_add_the_other_agents_tube_for_the_age_of_its_plan(paper):
                 seg = int(np.searchsorted(grid, mid) - 1)
                 dt = grid[seg + 1] - grid[seg]
                 v, om = u[min(int(mid // H), 5)]
-                arc.append(dt**2 / 8 * abs(v) * abs(om))
+                arc.append(dt**2 / 8 * sm(v) * sm(om))
             arc = np.array(arc)
             at = arc + np.concatenate([arc[1:], [0.0]])
             np.testing.assert_allclose(b_out[k, 0], 1.0 + arc[0], atol=1e-12)
@@ -190,26 +193,47 @@ def _toward_nearest(x: np.ndarray, w: float) -> np.ndarray:
     return out
 
 
+def _turn_toward_nearest(x: np.ndarray, w: float, split: float = 1.0) -> np.ndarray:
+    """A push this package does not ship: ``split`` of the norm on the heading rate, turning each
+    agent toward its nearest other agent, the rest sideways toward it (perpendicular to the heading)."""
+    p = x[:, :2]
+    d = p[None, :, :] - p[:, None, :]
+    n = np.linalg.norm(d, axis=-1)
+    np.fill_diagonal(n, np.inf)
+    j = np.argmin(n, axis=1)
+    idx = np.arange(len(x))
+    to = d[idx, j]
+    head = np.stack([np.cos(x[:, 2]), np.sin(x[:, 2])], axis=1)
+    side = np.where(head[:, 0] * to[:, 1] - head[:, 1] * to[:, 0] >= 0, 1.0, -1.0)
+    out = np.zeros_like(x)
+    out[:, 2] = side * w * np.sin(split * np.pi / 2)
+    lat = w * np.cos(split * np.pi / 2)
+    out[:, 0] = -head[:, 1] * side * lat
+    out[:, 1] = head[:, 0] * side * lat
+    return out
+
+
 class TowardNearest(Disturbance):
     """The push as a disturbance model for the env (and the controllers' tube: norm bound ``w``)."""
 
     state_dependent = True
 
-    def __init__(self, w: float) -> None:
+    def __init__(self, w: float, push=_toward_nearest) -> None:
         self.w = float(w)
+        self.push = push
 
     def norm_bound(self, w_tilde: float, state_dim: int) -> float:
         return self.w
 
     def sample(self, rng, t, x, w_tilde, agent_names=()):
-        return _toward_nearest(np.asarray(x, float), self.w)
+        return self.push(np.asarray(x, float), self.w)
 
 
 def _unicycle(x: np.ndarray, u: np.ndarray, w: np.ndarray) -> np.ndarray:
     return np.stack([u[:, 0] * np.cos(x[:, 2]), u[:, 0] * np.sin(x[:, 2]), u[:, 1]], axis=1) + w
 
 
-def _dense_clearances(sc, x0: np.ndarray, inputs: np.ndarray, w: float, per_substep: int = 20):
+def _dense_clearances(sc, x0: np.ndarray, inputs: np.ndarray, w: float, per_substep: int = 20, push=_toward_nearest):
     """Smallest clearance of each spec (m) along an RK4 re-integration with 10 x ``per_substep``
     points per period, and the final state. Geometry by hand from the scenario's fields."""
     r = np.array([a.radius for a in sc.agents])
@@ -225,12 +249,12 @@ def _dense_clearances(sc, x0: np.ndarray, inputs: np.ndarray, w: float, per_subs
     x = x0.copy()
     for u in inputs:
         for _ in range(10):
-            push = _toward_nearest(x, w)
+            wk = push(x, w)
             for _ in range(per_substep):
-                k1 = _unicycle(x, u, push)
-                k2 = _unicycle(x + dt / 2 * k1, u, push)
-                k3 = _unicycle(x + dt / 2 * k2, u, push)
-                k4 = _unicycle(x + dt * k3, u, push)
+                k1 = _unicycle(x, u, wk)
+                k2 = _unicycle(x + dt / 2 * k1, u, wk)
+                k3 = _unicycle(x + dt / 2 * k2, u, wk)
+                k4 = _unicycle(x + dt * k3, u, wk)
                 x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
                 p = x[:, :2]
                 dist = np.linalg.norm(p[:, None] - p[None], axis=-1)
@@ -242,9 +266,9 @@ def _dense_clearances(sc, x0: np.ndarray, inputs: np.ndarray, w: float, per_subs
     return worst, x
 
 
-def _pushed_episode(sc, make_policy, w: float, steps: int | None = None):
+def _pushed_episode(sc, make_policy, w: float, steps: int | None = None, push=_toward_nearest):
     """Run ``policy(state, t) -> actions`` against the push; return the dense clearances."""
-    env = navigation_v0.parallel_env(scenario=sc, disturbance=TowardNearest(w), terminate_on=None)
+    env = navigation_v0.parallel_env(scenario=sc, disturbance=TowardNearest(w, push), terminate_on=None)
     env.reset(seed=0)
     assert env.sim.homogeneous  # the push sees every agent's state at once
     x0 = env.state()[:-1].reshape(sc.n_agents, -1).copy()
@@ -254,7 +278,7 @@ def _pushed_episode(sc, make_policy, w: float, steps: int | None = None):
         actions = policy(env.state(), env.t)
         inputs.append(np.array([actions[a] for a in sc.agent_names]))
         env.step(actions)
-    worst, x_end = _dense_clearances(sc, x0, np.array(inputs), w)
+    worst, x_end = _dense_clearances(sc, x0, np.array(inputs), w, push=push)
     # the independent integration follows the env (so it checks the env's trajectory, densely)
     # (headings compared modulo 2 pi: the env wraps them to [-pi, pi), the integration does not)
     gap = x_end - env.state()[:-1].reshape(sc.n_agents, -1)
@@ -279,6 +303,19 @@ def test_dnmpc_keeps_every_spec_under_the_push_toward_the_nearest_agent(paper, m
     monkeypatch.setattr(DNMPC, "other_tube", lambda self, j, age, plan=None: np.zeros(self.ocps[j].n_points))
     one_sided = _pushed_episode(paper, _dnmpc(0.173), 0.173)
     assert one_sided["agents"] < 0, one_sided
+
+
+@pytest.mark.parametrize("split", [1.0, pytest.param(0.6, marks=pytest.mark.slow)])
+def test_dnmpc_keeps_every_spec_when_the_push_turns_the_heading(paper, split):
+    """Issue 9: all of w~ = 0.173 on the heading rate (the shipped ``adversarial:rotation``, here
+    written again and turning toward the nearest agent) made the DNMPC with ``lipschitz:L=1``
+    violate by 382 mm: a heading error w t moves a unicycle at |v| by |v| w t^2 / 2. The model's
+    tube covers it, checked on an independent dense integration; ``split`` 0.6 puts part of the
+    norm sideways."""
+    push = lambda x, w: _turn_toward_nearest(x, w, split)  # noqa: E731
+    make = lambda: DNMPC(scenarios.paper(), disturbance=TowardNearest(0.173, push)).act  # noqa: E731
+    worst = _pushed_episode(paper, make, 0.173, push=push)
+    assert min(worst.values()) > 0, worst
 
 
 @pytest.mark.slow

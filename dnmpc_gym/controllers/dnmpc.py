@@ -104,6 +104,7 @@ from dnmpc_gym.controllers.tightening import (
     warn_invalid_tube,
 )
 from dnmpc_gym.disturbances import make_disturbance
+from dnmpc_gym.dynamics import SmoothNumpyOps
 from dnmpc_gym.scenario import Scenario, ScenarioError
 
 _log = logging.getLogger(__name__)
@@ -502,8 +503,9 @@ class _Coordinator:
         h = self.scenario.sampling_time
         if isinstance(self.tightening, DynamicsTube):
             dyn = self.scenario.agents[j].dynamics
+            # the smooth |v| of the FHOCPs, so this covers the tube j's own problem used
             gains = np.zeros(self.K) if plan is None else np.array(
-                [float(dyn.tube_gain(list(u))) for u in plan.inputs])
+                [float(dyn.tube_gain(list(u), SmoothNumpyOps)) for u in plan.inputs])
             return self.tightening.other(self.ocps[j].point_times, gains, h, float(age), w=float(self.w_norm[j]))
         key = (j, round(float(age), 9))
         tube = self._other_tube.get(key)
@@ -520,7 +522,7 @@ class _Coordinator:
         if plan is None:
             return np.zeros(len(times) - 1)
         dyn = self.scenario.agents[j].dynamics
-        acc = np.array([float(dyn.path_acceleration(list(u)) or 0.0) for u in plan.inputs])
+        acc = np.array([float(dyn.path_acceleration(list(u), SmoothNumpyOps) or 0.0) for u in plan.inputs])
         mid = 0.5 * (times[1:] + times[:-1])
         seg = np.searchsorted(plan.times, mid, side="right") - 1
         inside = (seg >= 0) & (seg < len(plan.times) - 1)
@@ -863,14 +865,14 @@ class _Coordinator:
         if np.all(np.isfinite(sol.inputs)) and rec.hard_ok(sol.inputs, p):
             v = rec.violations(sol.inputs, p, p_eps)
             if v <= best[0]:
-                if v[2] + v[3] <= 0.0:  # the optimum meets every tightened row: polish its cost with the FHOCP
+                if v[3] + v[4] <= 0.0:  # the optimum meets every tightened row: polish its cost with the FHOCP
                     res2 = ocp.solve(p, sol.inputs)
                     self.solve_ms.append(res2.solve_ms)
                     self.status_counts[res2.status] = self.status_counts.get(res2.status, 0) + 1
                     if res2.success:
                         return res2.inputs, 0.0, "resolve_from_recovery"
-                return sol.inputs, v[2] + v[3], "recovery"
-        return best[2], best[0][2] + best[0][3], f"recovery:{best[1]}"
+                return sol.inputs, v[3] + v[4], "recovery"
+        return best[2], best[0][3] + best[0][4], f"recovery:{best[1]}"
 
     # -- reporting -----------------------------------------------------------
     def predicted_positions(self) -> dict[str, np.ndarray]:

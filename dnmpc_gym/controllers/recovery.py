@@ -20,8 +20,9 @@ relief of others (measured: an agent pressed into an obstacle to keep its
 neighbours' tube rows; random seed 20050, -4.7 mm into an obstacle to keep
 connectivity): collision rows (obstacles, boundary, agents) weigh
 ``COLLISION_WEIGHT`` times a connectivity row of the same tier, and candidate
-plans are ranked lexicographically, collision first (:meth:`RecoveryOCP.violations`);
-the first tier makes the problem give up tube before
+plans are ranked by the same weighted sum (:meth:`RecoveryOCP.violations`; a
+lexicographic order, collision first, let a 0.07 mm collision row gain break
+connectivity by 0.65 m under the push toward the nearest agent); the first tier makes the problem give up tube before
 it gives up the rows that keep the true specs until the next sampling time
 (the applied interval's rows with the tube, which covers the push over it)
 and the margin eps later. Measured under the push toward the nearest agent
@@ -121,17 +122,19 @@ class RecoveryOCP:
         g = self.ocp.constraint_values(inputs, p)
         return float(np.sum(np.maximum(-g[self.soft_rows], 0.0)))
 
-    def violations(self, inputs: np.ndarray, p: np.ndarray, p_eps: np.ndarray) -> tuple[float, float, float, float]:
-        """The order plans are ranked in (m^2, lexicographic): the collision rows of ``p_eps`` (the
-        applied interval with the tube, eps after it), its connectivity rows, then the collision
-        rows and the connectivity rows with the tube everywhere (``p``). A collision row is never
-        traded for connectivity."""
+    def violations(self, inputs: np.ndarray, p: np.ndarray, p_eps: np.ndarray) -> tuple[float, float, float, float, float]:
+        """``(score, first-tier collision, first-tier connectivity, tube collision, tube connectivity)``
+        (m^2): the violations of the collision and connectivity rows of ``p_eps`` (the applied
+        interval with the tube, eps after it) and of ``p`` (the tube everywhere), and the score
+        plans are ranked by, the recovery problem's own L1 penalty (``EPS_WEIGHT`` on the first
+        tier, ``COLLISION_WEIGHT`` on collision rows), so its optimum is the best plan."""
         out = []
         for params in (p_eps, p):
             g = self.ocp.constraint_values(inputs, params)[self.soft_rows]
             v = np.maximum(-g, 0.0)
             out += [float(np.sum(v[self.collision])), float(np.sum(v[~self.collision]))]
-        return tuple(out)
+        score = EPS_WEIGHT * (COLLISION_WEIGHT * out[0] + out[1]) + COLLISION_WEIGHT * out[2] + out[3]
+        return (score, *out)
 
     def hard_ok(self, inputs: np.ndarray, p: np.ndarray, tol: float = 1e-6) -> bool:
         """Whether the hard rows (input ball, unseen-agent guard) hold."""
