@@ -379,3 +379,24 @@ def test_applied_intervals_are_checked_against_the_final_plans(monkeypatch, veri
     else:
         assert gap < -0.2  # 0.4 m + 0.4 m toward each other from 0.5 m of room: 0.3 m into each other
         assert sf.last_info["agent_0"]["applied_violation"] > 0.0
+
+
+def test_a_failed_sqp_projection_is_solved_again_with_ipopt(paper, monkeypatch):
+    """robust_retry: the SQP fails (forced); the same FHOCP solved with IPOPT gives a verified plan, applied at
+    level 0."""
+    env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
+    env.reset(seed=0)
+    sf = SafetyFilter(paper, robust_retry=True)
+    zeros = {a: np.zeros(2) for a in paper.agent_names}
+    env.step(sf.filter(env.state(), env.t, zeros))
+    ocp = sf.ocps[1]
+    monkeypatch.setattr(ocp, "solve", lambda p, warm: SolveResult(np.full_like(warm, np.nan), False, "forced", 0.1, 3))
+    infeasible = {**zeros, "agent_1": np.array([-15.0, 0.0])}  # full reverse: needs a solve
+    applied = sf.filter(env.state(), env.t, infeasible)
+    rep = sf.last_info["agent_1"]
+    assert rep["fallback_level"] == 0 and rep["success"] and "ipopt" in rep["solver_status"]
+    assert sf.stats()["robust_retries"] == 1 and sf.stats()["robust_successes"] == 1
+    # the applied input is the first of a plan that meets every tightened row (checked by the FHOCP's rows)
+    p_rows = sf.plans[1].inputs
+    assert np.linalg.norm(applied["agent_1"]) <= paper.agents[1].input_bound + 1e-9
+    np.testing.assert_allclose(applied["agent_1"], p_rows[0])

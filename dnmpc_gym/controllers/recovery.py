@@ -50,11 +50,15 @@ import numpy as np
 from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers.ocp import AgentOCP, SolveResult
 
-__all__ = ["RecoveryOCP", "SOFT_KINDS", "COLLISION_KINDS", "EPS_WEIGHT", "COLLISION_WEIGHT"]
+__all__ = ["RecoveryOCP", "SOFT_KINDS", "COLLISION_KINDS", "EPS_WEIGHT", "COLLISION_WEIGHT", "APPLIED_WEIGHT"]
 
 #: weight of a violation of the first tier's rows (the applied interval with the tube, eps after it)
 #: relative to the tube-tightened rows: the recovery gives up tube before the true specs' side.
 EPS_WEIGHT = 100.0
+
+#: the safety filter's ``applied_weight``: the first tier's rows of the applied interval (the true specs
+#: until the next sampling time) outweigh its later rows at eps (feasibility later) by this factor.
+APPLIED_WEIGHT = 100.0
 
 #: the row kinds made soft in the recovery problem (the state constraints).
 SOFT_KINDS = (Spec.OBSTACLES, Spec.BOUNDARY, Spec.AGENTS, Spec.NEIGHBOURS)
@@ -74,9 +78,15 @@ class RecoveryOCP:
         rho: weight of the L1 violation (per m^2 of squared-distance row).
         mu: weight of the FHOCP's cost (a tie-breaker).
         max_iter: IPOPT iterations.
+        applied_weight: extra weight of the first tier's rows of the applied interval (now and
+            its constraint points: what decides the true specs until the next sampling time)
+            over the first tier's later rows at eps, in the objective and in the ranking of
+            :meth:`violations`; 1 (the default) weighs the first tier alike. The safety filter
+            uses ``APPLIED_WEIGHT``.
     """
 
-    def __init__(self, ocp: AgentOCP, rho: float = 100.0, mu: float = 1e-4, max_iter: int = 100) -> None:
+    def __init__(self, ocp: AgentOCP, rho: float = 100.0, mu: float = 1e-4, max_iter: int = 100,
+                 applied_weight: float = 1.0) -> None:
         self.ocp = ocp
         K, nu = ocp.K, ocp.nu
         U = ca.SX.sym("u", nu * K)
@@ -91,6 +101,8 @@ class RecoveryOCP:
         self.soft_rows, self.hard_rows = soft, hard
         #: which soft rows are collision rows (obstacles, boundary, agents); the others keep connectivity
         self.collision = np.array([ocp.kinds[i][0] in COLLISION_KINDS for i in soft], dtype=bool)
+        #: per soft row, the weight of its first-tier violation (``applied_weight`` in the applied interval)
+        self.tier0_weights = np.array([applied_weight if ocp.kinds[i][1] < ocp.n_first else 1.0 for i in soft])
         ns = len(soft)
         s = ca.SX.sym("s", ns)  # violation of the tube-tightened rows
         s0 = ca.SX.sym("s0", ns)  # violation of the rows at margin eps: the true specs' side, weighted far more
@@ -99,7 +111,7 @@ class RecoveryOCP:
         else:
             J = ca.sumsqr(U)
         kind_w = np.where(self.collision, COLLISION_WEIGHT, 1.0)  # collision rows before connectivity
-        f = (rho * (ca.dot(kind_w, s) + EPS_WEIGHT * ca.dot(kind_w, s0))
+        f = (rho * (ca.dot(kind_w, s) + EPS_WEIGHT * ca.dot(kind_w * self.tier0_weights, s0))
              + 1e-3 * rho * (ca.sumsqr(s) + ca.sumsqr(s0))
              + mu * J)  # the small quadratic keeps the problem strictly convex in the slacks
         parts = [g[soft.tolist()] + s, g0[soft.tolist()] + s0]
@@ -127,9 +139,9 @@ class RecoveryOCP:
         rows and the connectivity rows with the tube everywhere (``p``). A collision row is never
         traded for connectivity."""
         out = []
-        for params in (p_eps, p):
+        for params, weights in ((p_eps, self.tier0_weights), (p, np.ones(len(self.soft_rows)))):
             g = self.ocp.constraint_values(inputs, params)[self.soft_rows]
-            v = np.maximum(-g, 0.0)
+            v = weights * np.maximum(-g, 0.0)
             out += [float(np.sum(v[self.collision])), float(np.sum(v[~self.collision]))]
         return tuple(out)
 

@@ -9,7 +9,7 @@ Usage (a policy wrapper, outside any env; the env wrapper is
 
     sc = scenarios.paper()
     env = navigation_v0.parallel_env(scenario=sc)
-    sf = SafetyFilter(sc)                 # same defaults as DNMPC: tightening="lipschitz:L=1"
+    sf = SafetyFilter(sc)                 # same defaults as DNMPC: tightening="dynamics" (the model's tube)
     env.reset(seed=0); sf.reset()
     while env.agents:
         proposed = {a: env.action_space(a).sample() for a in env.agents}
@@ -61,7 +61,9 @@ QP then often fails. Measured with the real filter on the paper scenario, 8
 episodes of uniformly random actions (before the solver-memory fix of
 :meth:`AgentOCP.reset_memory`): proposal-first 491 failed solves, 6 stops and
 a violating episode; previous-first 176 and 8; previous then proposal 51 and
-1, no violation. The solution is applied only if the solver reports success
+1, no violation. With ``robust_retry`` (off by default), if both SQP solves fail
+the same FHOCP (same rows and parameters) is solved once more with IPOPT from
+the shifted plan. The solution is applied only if the solver reports success
 *and* the iterate satisfies every row (checked in :meth:`AgentOCP.solve`).
 Else the DNMPC's chain (see :class:`~dnmpc_gym.controllers.DNMPC`): level 1,
 the previous plan shifted and completed with a stop, if it satisfies the
@@ -69,27 +71,43 @@ current rows; level 2, the first checked backup of
 :mod:`~dnmpc_gym.controllers.backup` (the stop, then turn-and-move-away plans)
 whose rows all hold with the tube; level 3, the recovery problem of
 :mod:`~dnmpc_gym.controllers.recovery` (soft rows, exact L1 penalty) when no
-plan meets the tightened rows. Unlike the DNMPC, a failed solve's iterate is
+plan meets the tightened rows; the filter's recovery weighs the rows of the
+applied interval (the true specs until the next sampling time)
+``APPLIED_WEIGHT`` times the first tier's later rows. Unlike the DNMPC, a failed solve's iterate is
 never applied, even if it happens to be feasible. If an agent ends on a
 backup or recovery plan after agents earlier in the round planned against its
 previous plan, the round is solved again with that plan published
 (``repass_on_stop``, see ``_Coordinator._round``): otherwise an earlier agent
 would follow a plan made for a neighbour that no longer follows it (measured:
 3 of 100 random-action episodes on the paper scenario collided or broke
-connectivity that way). No unchecked
+connectivity that way).
+
+**The round checked as a whole** (``verify_round``). A repass leaves the
+agents frozen on a backup or recovery plan with plans made against the others'
+plans of an earlier pass; when one of those then changes (measured: two
+agents in recovery, each against the other's stale plan, drove 14 mm into
+each other on a random team with constant proposals), the pair was never
+checked against what both do. After the round every agent's applied
+interval is checked against the plans all others finally published (age 0,
+the pair tube of both); an agent whose rows fail is solved again against them
+(:meth:`SafetyFilter._verify`). No unchecked
 action is passed through (safe-control-gym's MPSC does pass the RL action
 when its solve fails; this filter does not).
 
 **What is and is not guaranteed.** Every applied input of levels 0 to 2
-satisfies the tightened rows of the nominal model at the constraint points of
-the whole horizon (10 points of the applied interval, ``points_later`` of each
-later one): the true system stays safe as far as the tube covers the
-disturbance. The default ``lipschitz:L=1`` is not a certified Lipschitz
-constant of the unicycle (see ``dnmpc_gym.reproduce.PAPER_DEVIATIONS``), so
-safety is measured in ``bench/safety_filter.py``, not proven. A level-3
-(recovery) input is checked too, but it does not meet every tightened row by
-definition: it is the plan with the least violation found, reported with
-``recovering=True`` and its ``row_violation``.
+satisfies the tightened rows of the nominal model over the whole horizon
+(with the inter-sample terms of the FHOCP between its constraint points) and,
+after the round's check, the rows of its applied interval against the final
+plans of all others: the true system keeps every spec until the next
+sampling time as far as the tube covers the disturbance (the default
+``"dynamics"`` tube is derived from the model, see
+:class:`~dnmpc_gym.controllers.tightening.DynamicsTube`). That a solve, a
+backup or the recovery exists at the next sampling time (recursive
+feasibility) is not proven: it is measured (``bench/safety_worst_case.py``).
+A level-3 (recovery) input is checked too, but it does not meet every
+tightened row by definition: it is the plan with the least violation found,
+reported with ``recovering=True``, its ``row_violation`` and its
+``applied_violation`` (m^2, 0 when the applied interval's rows hold).
 
 **Reporting.** ``last_info[agent]``: ``proposed`` and ``applied`` actions,
 ``intervened`` (``||applied - proposed|| > intervention_tol * u~``, default
@@ -118,7 +136,7 @@ import numpy as np
 
 from dnmpc_gym.controllers.dnmpc import DNMPCConfig, _Coordinator, config_dict
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
-from dnmpc_gym.controllers.recovery import SOFT_KINDS
+from dnmpc_gym.controllers.recovery import APPLIED_WEIGHT, SOFT_KINDS, RecoveryOCP
 
 __all__ = ["SafetyFilter", "SafetyFilterConfig"]
 
@@ -146,6 +164,11 @@ class SafetyFilterConfig:
         verify_round: after the round, check every agent's applied interval against
             the plans the others finally published (this period's, age 0) and solve
             again, against those, the agents whose rows fail (see :meth:`SafetyFilter._verify`).
+        robust_retry: when the SQP solves fail, solve the same FHOCP once more with IPOPT
+            (``robust_max_iter`` iterations; built at its first use) before the fallback
+            chain. Off by default: measured on the drift test (pushed sideways toward an
+            obstacle, then reversing) IPOPT's optima kept the agent 0.19 m clear where the
+            fallback chain let it escape to 1.01 m.
     """
 
     horizon: float = DNMPCConfig.horizon
@@ -168,6 +191,8 @@ class SafetyFilterConfig:
     warm_start: str = "previous_then_proposal"
     repass_on_stop: bool = True
     verify_round: bool = True
+    robust_retry: bool = False
+    robust_max_iter: int = 100
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
@@ -220,6 +245,8 @@ class SafetyFilter(_Coordinator):
     def reset(self) -> None:
         """Forget plans, warm starts and statistics (call with ``env.reset``)."""
         super().reset()
+        for o in self.__dict__.get("_robust", {}).values():
+            o.reset_memory()
         self.filter_ms: list[float] = []
         self.corrections: list[float] = []
         self._intervened: list[bool] = []
@@ -232,6 +259,9 @@ class SafetyFilter(_Coordinator):
         #: agent-solves of the verification pass (see :meth:`_verify`) and rounds left unverified
         self.verify_resolves = 0
         self.unverified_rounds = 0
+        #: IPOPT retries after failed SQP solves (see ``robust_retry``) and how many succeeded
+        self.robust_retries = 0
+        self.robust_successes = 0
         self._round_ms = {}
 
     # -- the filter ----------------------------------------------------------
@@ -417,8 +447,42 @@ class SafetyFilter(_Coordinator):
             res.iterations += max(first.iterations, 0)
             if not res.success:
                 res.status = f"{first.status}; retry: {res.status}"
+        if not res.success and self.config.robust_retry and self.config.solver == "sqp":
+            first = res
+            res = self._robust_ocp(i).solve(p, self.warm[i])
+            res.solve_ms += first.solve_ms
+            res.iterations += max(first.iterations, 0)
+            self.robust_retries += 1
+            self.robust_successes += res.success
+            res.status = f"{first.status}; ipopt: {res.status}"
         res.solve_ms += check_ms
         return res
+
+    def _recover(self, i, p, p_eps, prev, res, backups):
+        """The coordinator's recovery (level 3) with the applied interval's rows first: the filter's
+        recovery problem weighs a violation of the true specs until the next sampling time
+        ``APPLIED_WEIGHT`` times a violation of the later rows at eps (the DNMPC's weighs them alike)."""
+        ocp = self.ocps[i]
+        key = (i, ocp.slots)
+        rec = self._recovery.get(key)
+        if rec is None or rec.ocp is not ocp:
+            self._recovery[key] = RecoveryOCP(ocp, applied_weight=APPLIED_WEIGHT)
+        return super()._recover(i, p, p_eps, prev, res, backups)
+
+    def _robust_ocp(self, i: int) -> AgentOCP:
+        """Agent i's FHOCP of its current slot class with IPOPT (same rows and parameters), made
+        at its first use and shared by the agents of one structure."""
+        ocp = self.ocps[i]
+        table = self.__dict__.setdefault("_robust", {})
+        rob = table.get((i, ocp.slots))
+        if rob is None:
+            cfg = self.config
+            shared = self.__dict__.setdefault("_robust_shared", {})
+            rob = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
+                           solver="ipopt", max_iter=int(cfg.robust_max_iter), shared=shared,
+                           **self._ocp_options())
+            table[(i, ocp.slots)] = rob
+        return rob
 
     def solve_agent(self, i, x, positions, t, published, u_prop=None):
         """One agent's projection with fallbacks: ``(applied u_0, published plan, info)``."""
@@ -470,7 +534,10 @@ class SafetyFilter(_Coordinator):
         agent-step); ``interventions_beyond_input_ball`` (those not explained
         by the radial projection onto the input ball alone); ``input_projections``;
         ``pass_throughs``; ``repasses`` (agent-steps whose round was solved
-        again after a stop); ``mean_correction`` (over all agent-steps) and
+        again after a stop); ``verify_resolves`` (agent-solves of the round's check) and
+        ``unverified_rounds`` (rounds where an agent still misses a row of its applied interval:
+        a squeezed recovery); ``robust_retries`` / ``robust_successes`` (IPOPT after failed SQP
+        solves); ``mean_correction`` (over all agent-steps) and
         ``mean_correction_intervened``; ``fallbacks`` (levels 1 and 2);
         ``filter_median_ms``, ``filter_p99_ms``, ``filter_max_ms`` (the whole
         per-agent filter time).
@@ -490,6 +557,8 @@ class SafetyFilter(_Coordinator):
             repasses=self.repasses,
             verify_resolves=self.verify_resolves,
             unverified_rounds=self.unverified_rounds,
+            robust_retries=self.robust_retries,
+            robust_successes=self.robust_successes,
             mean_correction=float(corr.mean()),
             mean_correction_intervened=float(corr[hit].mean()) if hit.any() else 0.0,
             filter_median_ms=float(np.median(ms)),

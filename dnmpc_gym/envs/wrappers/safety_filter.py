@@ -85,7 +85,7 @@ class SafetyFilterWrapper(BaseParallelWrapper):
             model and handed to the filter as ``proposed_plans`` (unless a plan was
             set), so an admissible policy passes through unchanged. ``None``: the
             filter assumes the proposer stops after the first input.
-        **overrides: its fields, e.g. ``tightening="lipschitz:L=1"``,
+        **overrides: its fields, e.g. ``tightening="dynamics"``,
             ``solver="sqp"``, ``intervention_tol=1e-4``.
 
     Attributes:
