@@ -297,9 +297,10 @@ def tasks_for(args: argparse.Namespace, n_random: int, max_steps: int | None) ->
                 if pol in ("random+filter", "adversarial+filter") and args.proposer_steps is not None:
                     steps = args.proposer_steps if steps is None else min(steps, args.proposer_steps)
                 out.append((kind, seed, pol, model, steps, args.points, code))
-    if not args.no_drift:
-        for pol in ("standing+filter", "random+filter", "adversarial+filter"):
-            out.append(("drift", 0, pol, "adversarial:toward_obstacles", 100, args.points, code))  # the 100 steps
+    if not args.no_drift:  # first: three short episodes
+        drift = [("drift", 0, pol, "adversarial:toward_obstacles", 100, args.points, code)  # the 100 steps
+                 for pol in ("standing+filter", "random+filter", "adversarial+filter")]
+        out = drift + out
     return out
 
 
