@@ -1,20 +1,25 @@
 """Swarm scale: the DNMPC, the safety filter and the env at N = 10 to 500 (prints figures, never asserts).
 
-    python bench/swarm.py            # N = 10, 50, 100, 200; 60 periods per episode
-    python bench/swarm.py --quick    # N = 10, 50, 100; 15 periods
-    python bench/swarm.py --periods 0   # whole episodes (long: random(N) runs 20 + 2 N seconds)
+    python bench/swarm.py                      # N = 10, 50, 100, 200; 60 periods per DNMPC episode
+    python bench/swarm.py --quick              # N = 10, 50, 100; 15 periods
+    python bench/swarm.py --periods 0 --sizes 10 50 100 --only dnmpc   # whole DNMPC episodes
+    python bench/swarm.py --scenario crossing_flows --periods 0 --sizes 50 --only dnmpc
 
-DNMPC on ``scenarios.random(N, 3, seed=5353)`` (the issue's case): build time
-(the constructor: certificate, guidance, the FHOCPs needed at t = 0; slot classes
-first needed later are timed separately as ``lazy``), mean solver ms per agent
-per period, mean wall ms of ``act()`` per agent per period (solver plus the
-coordinator's Python), violations counted by the env at every sub-step, the
-final position errors and whether every agent arrived. The colouring scheme is
-timed next to the round robin at N = 100. The safety filter runs on random
-actions at N = 100. The env step (``parallel_env``, random actions) is timed
-at N = 100 and 500 on ``swarms.formation_swap`` next to mpe2's
-``simple_spread_v4`` at N = 100 in the same run. Ratios against a peer in the
-same run are the figures to compare across machines.
+DNMPC on ``scenarios.random(N, 3, seed=5353)`` (the issue's case) or a swarm
+generator (seed 0): build time (the constructor: certificate, guidance, the
+FHOCPs needed at t = 0; slot classes first needed later are timed separately as
+``lazy``), solver ms per agent per period (every solve of the period summed:
+the FHOCP, re-solves and the recovery problem, over N agents; its recovery
+share is timed by wrapping ``RecoveryOCP.solve``), the mean wall ms of
+``act()`` per agent per period (solver plus the coordinator's Python),
+violations counted by the env in continuous time, the final position errors
+and how many agents arrived. A whole episode ends when every agent has
+arrived (the env's success) or at the scenario's duration. The colouring
+scheme is timed next to the round robin at N = 100. The safety filter runs on
+random actions at N = 100. The env step (``parallel_env``, random actions) is
+timed at N = 100 and 500 on ``swarms.formation_swap`` next to mpe2's
+``simple_spread_v4`` at N = 100 in the same run; the generators at N = 500.
+Ratios against a peer in the same run are the figures to compare across machines.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import numpy as np
 
 from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.controllers import DNMPC, SafetyFilter
+from dnmpc_gym.controllers.recovery import RecoveryOCP
 from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.pair_check import all_pairs_agent_clearances, swept_agent_clearances
 
@@ -33,6 +39,31 @@ from dnmpc_gym.envs.pair_check import all_pairs_agent_clearances, swept_agent_cl
 def _final_errors(sc, ctrl, state) -> np.ndarray:
     xs = ctrl.split_state(state)
     return np.array([np.linalg.norm(x[: sc.position_dim] - a.goal_position) for x, a in zip(xs, sc.agents, strict=True)])
+
+
+class _RecoveryTimer:
+    """Sums the recovery problem's solve time (wraps ``RecoveryOCP.solve`` while in use)."""
+
+    def __enter__(self):
+        self.ms = 0.0
+        self._orig = RecoveryOCP.solve
+
+        def timed(rec, *args, **kwargs):
+            res = self._orig(rec, *args, **kwargs)
+            self.ms += res.solve_ms
+            return res
+
+        RecoveryOCP.solve = timed
+        return self
+
+    def __exit__(self, *exc):
+        RecoveryOCP.solve = self._orig
+
+
+def make(name: str, N: int):
+    if name == "random":
+        return scenarios.random(N, 3, seed=5353)
+    return swarms.SWARMS[name](N, seed=0)
 
 
 def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0) -> dict:
@@ -43,21 +74,27 @@ def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0) -> d
     env.reset(seed=seed)
     ctrl.reset()
     steps, act_s = 0, 0.0
-    while env.agents and (periods <= 0 or steps < periods):
-        t0 = time.perf_counter()
-        actions = ctrl.act(env.state(), env.t)
-        act_s += time.perf_counter() - t0
-        env.step(actions)
-        steps += 1
+    with _RecoveryTimer() as rec:
+        while env.agents and (periods <= 0 or steps < periods):
+            t0 = time.perf_counter()
+            actions = ctrl.act(env.state(), env.t)
+            act_s += time.perf_counter() - t0
+            env.step(actions)
+            steps += 1
     err = _final_errors(sc, ctrl, env.state())
     st = ctrl.stats()
     N = sc.n_agents
+    agent_periods = max(steps * N, 1)
     return {
         "N": N, "scheme": scheme, "build_s": build, "ocp_build_s": ctrl.build_s, "guidance_s": ctrl.guidance_s,
         "lazy_build_s": ctrl.lazy_build_s, "structures": ctrl.n_structures, "slots": ctrl.slots,
-        "periods": steps, "solve_ms_per_agent": float(np.mean(ctrl.solve_ms)),
-        "act_ms_per_agent": act_s * 1e3 / max(steps * N, 1), "violations": sum(env.episode_violations.values()),
-        "failures": st["failures"], "fallbacks": st["fallbacks"], "slot_overflows": st["slot_overflows"],
+        "periods": steps, "t_end": float(env.t), "duration": sc.duration,
+        "solve_ms_per_agent": float(np.sum(ctrl.solve_ms)) / agent_periods,
+        "recovery_ms_per_agent": rec.ms / agent_periods,
+        "median_solve_ms": st["median_ms"], "solves": st["solves"],
+        "act_ms_per_agent": act_s * 1e3 / agent_periods, "violations": sum(env.episode_violations.values()),
+        "failures": st["failures"], "fallbacks": st["fallbacks"], "recoveries": st["recoveries"],
+        "deadlocks": st["deadlocks"], "slot_overflows": st["slot_overflows"], "mode": ctrl.guidance.mode if ctrl.guidance else "-",
         "arrived": int(np.sum(err <= sc.goal_tolerance)), "mean_final_error_m": float(err.mean()),
         "max_final_error_m": float(err.max()),
     }
@@ -95,50 +132,72 @@ def time_env(env, steps: int, seed: int = 0) -> float:
     return (time.perf_counter() - t0) * 1e3 / steps
 
 
+def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool) -> None:
+    print(f"DNMPC on {'scenarios.random(N, 3, seed=5353)' if name == 'random' else f'swarms.{name}(N, seed=0)'}, "
+          f"round robin, {periods or 'whole episodes'}{' periods' if periods else ''}")
+    rows = []
+    for N in sizes:
+        t0 = time.perf_counter()
+        sc = make(name, N)
+        gen = time.perf_counter() - t0
+        r = run_dnmpc(sc, periods)
+        rows.append(r)
+        print(f"  N={N:4d} generate {gen:.2f} s, build {r['build_s']:.2f} s (FHOCPs {r['ocp_build_s']:.2f}, guidance "
+              f"{r['guidance_s']:.2f} [{r['mode']}], lazy {r['lazy_build_s']:.2f}; {r['structures']} structures, slots "
+              f"{r['slots']}) | {r['periods']} periods to t = {r['t_end']:.1f} of {r['duration']:.0f} s: solve "
+              f"{r['solve_ms_per_agent']:.3f} ms/agent/period (recovery {r['recovery_ms_per_agent']:.3f}; median solve "
+              f"{r['median_solve_ms']:.3f} ms), act {r['act_ms_per_agent']:.3f} ms/agent | violations {r['violations']} "
+              f"failures {r['failures']} fallbacks {r['fallbacks']} deadlocks {r['deadlocks']} | arrived "
+              f"{r['arrived']}/{N}, final error mean {r['mean_final_error_m']:.2f} m, max {r['max_final_error_m']:.2f} m",
+              flush=True)
+    base = rows[0]
+    print(f"\n  per-agent cost against N (ratios to N = {base['N']} in this run)")
+    print(f"  | N | build s | / N={base['N']} | solve ms/agent/period | / N={base['N']} | of which recovery | "
+          f"act ms/agent | / N={base['N']} | violations | arrived |")
+    print("  |---|---|---|---|---|---|---|---|---|---|")
+    for r in rows:
+        print(f"  | {r['N']} | {r['build_s']:.2f} | {r['build_s'] / base['build_s']:.2f} | "
+              f"{r['solve_ms_per_agent']:.3f} | {r['solve_ms_per_agent'] / base['solve_ms_per_agent']:.2f} | "
+              f"{r['recovery_ms_per_agent']:.3f} | {r['act_ms_per_agent']:.3f} | "
+              f"{r['act_ms_per_agent'] / base['act_ms_per_agent']:.2f} | {r['violations']} | {r['arrived']}/{r['N']} |")
+    if colouring and any(r["N"] == 100 for r in rows):
+        col = run_dnmpc(make(name, 100), periods, scheme="colouring")
+        rr = next(r for r in rows if r["N"] == 100)
+        print(f"\n  N=100 colouring scheme: act {col['act_ms_per_agent']:.3f} ms/agent "
+              f"({col['act_ms_per_agent'] / rr['act_ms_per_agent']:.2f} x round robin), violations {col['violations']}, "
+              f"arrived {col['arrived']}/100", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N = 10, 50, 100 and 15 periods")
     parser.add_argument("--periods", type=int, default=None, help="periods per DNMPC episode (0: whole episodes)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=None, help="agent counts of the DNMPC runs")
+    parser.add_argument("--scenario", default="random", choices=["random", *sorted(swarms.SWARMS)])
+    parser.add_argument("--only", choices=["dnmpc", "filter", "env", "generators"], default=None)
     args = parser.parse_args()
-    sizes = [10, 50, 100] if args.quick else [10, 50, 100, 200]
+    sizes = args.sizes or ([10, 50, 100] if args.quick else [10, 50, 100, 200])
     periods = args.periods if args.periods is not None else (15 if args.quick else 60)
+    if args.only in (None, "dnmpc"):
+        dnmpc_section(args.scenario, sizes, periods, colouring=args.only is None)
+    if args.only in (None, "filter"):
+        f = run_filter(make(args.scenario, 100), 15 if args.quick else 40)
+        print(f"\nSafety filter, random actions, N=100, {f['periods']} steps: violations {f['violations']}, "
+              f"median {f['filter_median_ms']:.3f} ms/agent/step (p99 {f['filter_p99_ms']:.2f}), build "
+              f"{f['build_s']:.2f} s, interventions {f['intervention_rate']:.2f}, fallbacks {f['fallbacks']}", flush=True)
+    if args.only in (None, "env"):
+        env_section(20 if args.quick else 50)
+    if args.only in (None, "generators"):
+        print("\nGenerators at N = 500 (validation included):")
+        for name, fn in [*sorted(swarms.SWARMS.items()), ("scenarios.random", lambda n, seed: scenarios.random(n, 3, seed=seed))]:
+            t0 = time.perf_counter()
+            fn(500, seed=1)
+            print(f"  {name}: {time.perf_counter() - t0:.2f} s", flush=True)
 
-    print(f"DNMPC on scenarios.random(N, 3, seed=5353), round robin, {periods or 'all'} periods")
-    rows = []
-    for N in sizes:
-        sc = scenarios.random(N, 3, seed=5353)
-        r = run_dnmpc(sc, periods)
-        rows.append(r)
-        print(f"  N={N:4d} build {r['build_s']:.2f} s (FHOCPs {r['ocp_build_s']:.2f}, guidance {r['guidance_s']:.2f}, "
-              f"lazy {r['lazy_build_s']:.2f}; {r['structures']} structures, slots {r['slots']}) | "
-              f"{r['periods']} periods: solve {r['solve_ms_per_agent']:.3f} ms/agent, act {r['act_ms_per_agent']:.3f} "
-              f"ms/agent | violations {r['violations']} failures {r['failures']} fallbacks {r['fallbacks']} | "
-              f"arrived {r['arrived']}/{N}, final error mean {r['mean_final_error_m']:.2f} m, "
-              f"max {r['max_final_error_m']:.2f} m", flush=True)
-    base = rows[0]
-    print("\n  per-agent cost against N (ratios to N = 10 in this run)")
-    print("  | N | build s | build / N=10 | solve ms/agent | / N=10 | act ms/agent | / N=10 |")
-    print("  |---|---|---|---|---|---|---|")
-    for r in rows:
-        print(f"  | {r['N']} | {r['build_s']:.2f} | {r['build_s'] / base['build_s']:.2f} | "
-              f"{r['solve_ms_per_agent']:.3f} | {r['solve_ms_per_agent'] / base['solve_ms_per_agent']:.2f} | "
-              f"{r['act_ms_per_agent']:.3f} | {r['act_ms_per_agent'] / base['act_ms_per_agent']:.2f} |")
 
-    sc = scenarios.random(100, 3, seed=5353)
-    col = run_dnmpc(sc, periods, scheme="colouring")
-    rr = next(r for r in rows if r["N"] == 100)
-    print(f"\n  N=100 colouring scheme: act {col['act_ms_per_agent']:.3f} ms/agent "
-          f"({col['act_ms_per_agent'] / rr['act_ms_per_agent']:.2f} x round robin), violations {col['violations']}, "
-          f"arrived {col['arrived']}/100", flush=True)
-
-    f = run_filter(sc, 15 if args.quick else 40)
-    print(f"\nSafety filter, random actions, N=100, {f['periods']} steps: violations {f['violations']}, "
-          f"median {f['filter_median_ms']:.3f} ms/agent/step (p99 {f['filter_p99_ms']:.2f}), build {f['build_s']:.2f} s, "
-          f"interventions {f['intervention_rate']:.2f}, fallbacks {f['fallbacks']}", flush=True)
-
+def env_section(steps: int) -> None:
     from mpe2 import simple_spread_v4
 
-    steps = 20 if args.quick else 50
     mpe = time_env(simple_spread_v4.parallel_env(N=100, max_cycles=10_000), steps)
     print(f"\nEnv step, random actions ({steps} steps):")
     print(f"  mpe2 simple_spread_v4 N=100: {mpe:.2f} ms/step")

@@ -9,7 +9,9 @@ by at most ``jitter`` metres per coordinate:
   motion is rigid, so every neighbour pair (lattice-adjacent agents) is as far
   apart at the goals as at the starts.
 * :func:`crossing_flows` - ``n_flows`` blocks cross the workspace centre on
-  lines ``180 / n_flows`` degrees apart (two flows: at right angles).
+  lines ``180 / n_flows`` degrees apart (two flows: at right angles), starting
+  (and ending) out of each other's way: a block at its start or goal keeps 2 r +
+  0.3 m from every other flow's corridor, so flows can take turns.
 * :func:`obstacle_field` - a block crosses a crowded field of ball obstacles;
   neighbours are pairs of adjacent agents (a matching of the lattice), so the
   block may split round the obstacles, each pair keeping together.
@@ -172,8 +174,12 @@ def crossing_flows(
     theta0 = rng.uniform(0.0, np.pi)
     angles = theta0 + np.pi * np.arange(n_flows) / n_flows
     # start centres at distance D on directions pi / n_flows apart, and their mirrors (the goals)
-    # are at least 2 D sin(pi / (2 n_flows)) apart from each other
+    # are at least 2 D sin(pi / (2 n_flows)) apart from each other; a block waiting at its start
+    # (or standing at its goal) is D sin(pi / n_flows) from another flow's line, which must clear
+    # both half-widths and 2 r + 0.3: one flow can pass while another waits
     D = gap / (2 * np.sin(np.pi / (2 * n_flows))) if n_flows > 1 else extent + 2.0
+    if n_flows > 1:
+        D = max(D, (2 * extent + 2 * radius + 0.3) / np.sin(np.pi / n_flows))
     D = max(D, extent + 2.0)
     starts, goals, head, pairs, offset = [], [], [], [], 0
     for (block, bp), ang in zip(blocks, angles, strict=True):

@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from dnmpc_gym import scenarios
+from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.controllers import guidance as guidance_module
 from dnmpc_gym.controllers.guidance import Guidance, _close_pairs, _segment_clear, shortest_path
 
@@ -171,3 +171,43 @@ def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):
     for a, b in zip(fast.paths, full.paths, strict=True):
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.times, b.times)
+
+
+def test_crossing_flows_take_turns_in_the_group_schedule():
+    """Two flows cross at right angles: each flow starts with one delay (no link stretched), and
+    the timed references keep every pair of agents r_i + r_j + eps + 0.05 apart, checked on a
+    dense time grid independently of the schedule's own sampling."""
+    sc = swarms.crossing_flows(30, seed=2)
+    g = Guidance(sc)
+    flow = np.repeat([0, 1], [15, 15])
+    assert g.schedule_report["groups"] == 2 and g.schedule_report["connectivity_shortfall_m_s"] == 0
+    for f in (0, 1):
+        assert np.unique(g.delays[flow == f]).size == 1  # a flow starts as one
+    assert g.delays.max() > 0  # one flow waits for the other
+    t = np.arange(0.0, max(p.arrival for p in g.paths) + 1.0, 0.01)
+    P = np.stack([p.position(t) for p in g.paths], axis=1)
+    d = np.linalg.norm(P[:, :, None] - P[:, None], axis=-1)
+    d[:, np.arange(30), np.arange(30)] = np.inf
+    assert d.min() >= 2 * 0.4 + sc.margin + 0.05
+
+
+def test_group_schedule_needs_two_groups():
+    assert Guidance(scenarios.paper())._group_schedule() is None
+
+
+def test_a_formation_that_swaps_sides_turns_on_the_way():
+    """formation_swap ends turned half a turn: the straight blend would bring every agent to the
+    centre, so the formation turns instead; the references reach the goals and keep every pair
+    r_i + r_j + eps + 0.05 apart on a dense time grid."""
+    sc = swarms.formation_swap(30, seed=3)
+    g = Guidance(sc)
+    assert g.mode == "formation"
+    t = np.arange(0.0, max(p.arrival for p in g.paths) + 0.5, 0.01)
+    P = np.stack([p.position(t) for p in g.paths], axis=1)
+    np.testing.assert_allclose(P[0], sc.start_positions(), atol=1e-9)
+    np.testing.assert_allclose(P[-1], sc.goal_positions(), atol=1e-9)
+    d = np.linalg.norm(P[:, :, None] - P[:, None], axis=-1)
+    d[:, np.arange(30), np.arange(30)] = np.inf
+    assert d.min() >= 2 * 0.4 + sc.margin + 0.05
+    speed = np.linalg.norm(np.diff(P, axis=0), axis=-1) / 0.01
+    assert speed.max() <= g.speeds.min() + 1e-6  # the rim is no faster than the formation speed bound

@@ -188,9 +188,19 @@ def test_swarm_scenarios_are_feasible_by_construction(name, n):
     assert all(len(v) >= 1 for v in sc.neighbour_sets.values())
     if name == "crossing_flows":  # flows are out of each other's sensing range at the start
         flow = np.repeat([0, 1], [n - n // 2, n // 2])
-        s = sc.start_positions()
+        s, g = sc.start_positions(), sc.goal_positions()
         cross = np.linalg.norm(s[flow == 0][:, None] - s[flow == 1][None], axis=-1)
         assert cross.min() >= d[0] + 0.3
+        # a flow waiting at its start or standing at its goal is out of the other's corridor
+        for f in (0, 1):
+            u = (g[flow == f] - s[flow == f]).mean(axis=0)
+            u /= np.linalg.norm(u)
+            def lateral(p, u=u):  # distance to the line through the centre along u
+                return np.abs(p[:, 0] * u[1] - p[:, 1] * u[0])
+
+            half_width = lateral(s[flow == f]).max()
+            for other in (s[flow != f], g[flow != f]):
+                assert lateral(other).min() - half_width >= 2 * 0.4 + 0.3 - 1e-9
     if name == "obstacle_field":
         c = np.array([o.centre for o in sc.obstacles])
         r = np.array([o.radius for o in sc.obstacles])

@@ -889,6 +889,16 @@ class DNMPC(_Coordinator):
         better = dist < self._best - cfg.deadlock_progress
         self._best = np.where(better, dist, self._best)
         self._last_progress = np.where(better, t, self._last_progress)
+        g = self.guidance
+        if g is not None:  # waiting for its scheduled start (e.g. for another flow to pass) is no stall
+            gt = t - self.guidance_t0
+            waiting = np.array([gt < p.delay for p in g.paths])
+            if g.turn != 0.0:  # a turning formation's rim first moves away from its goals: following is progress
+                pos = np.array([x[: self.n] for x in states])
+                ref = np.array([p.position(np.array(gt)) for p in g.paths])
+                moving = np.array([gt < p.arrival for p in g.paths])
+                waiting |= moving & (np.linalg.norm(pos - ref, axis=1) <= 5 * cfg.deadlock_progress)
+            self._last_progress = np.where(waiting, t, self._last_progress)
         arrived = dist <= sc.goal_tolerance
         stalled = ~arrived & (t - self._last_progress >= cfg.deadlock_window)
         if not stalled.any():

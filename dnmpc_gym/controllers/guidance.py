@@ -17,14 +17,20 @@ FHOCP's, liveness is the guidance's.
   tried (all permutations for N <= 4, else the given order and a few seeded random ones) and the one
   whose timed paths keep the most neighbours connected, then the shortest
   makespan, wins.
+* **Group schedule.** With several groups in the neighbour graph (flows,
+  pairs), each group may instead start with one delay (a flow waits for
+  another to pass); taken when it stretches no neighbour link.
 * **Formation mode.** If those timed paths would still break a neighbour link
-  (two neighbours passing an obstacle on different sides), the agents move as
+  (two neighbours passing an obstacle on different sides), or no delay clears
+  the paths of over three quarters of the agents, the agents move as
   one formation instead: the centroid follows a path that clears the obstacles
   by the formation's radius (or by part of it, if the whole does not fit), the
   offsets blend from the start formation to the goal formation and are
   compressed (as tight as the agents' radii allow, plus 0.1 m) between the
   first and last 20 % of the way; every agent's reference that would still
-  cross an obstacle takes the shortest way round it, in the same time.
+  cross an obstacle takes the shortest way round it, in the same time. If the
+  straight blend brings two agents together (a formation that ends turned half
+  a turn), the formation turns on the way instead (in the plane).
 
 Everything is computed once, from the scenario that every agent
 knows (starts, goals, obstacles): it is a shared plan, like a traffic rule,
@@ -37,6 +43,7 @@ import itertools
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.sparse.csgraph import connected_components
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
 from dnmpc_gym.scenario import Scenario
@@ -241,6 +248,8 @@ def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
 
 #: every how many samples the schedule's coarse gap check looks first
 _STRIDE = 10
+#: start-delay granularity of the group schedule, seconds
+_GROUP_DELAY_STEP = 0.5
 #: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
 _NEAR_LAG = 20
 
@@ -314,6 +323,21 @@ def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) 
     return [dst[bounds[i] : bounds[i + 1]].tolist() for i in range(N)]
 
 
+def _blend(o0: np.ndarray, o1: np.ndarray, lam: np.ndarray, turn: float) -> np.ndarray:
+    """Formation offsets ``(len(lam), N, n)`` from ``o0`` (lam = 0) to ``o1`` (lam = 1): the
+    straight blend ``(1 - lam) o0 + lam o1`` for ``turn = 0``, else (in the plane) ``o0``
+    turned by ``lam turn`` radians plus ``lam`` times what that turn leaves of ``o1``."""
+    lam = np.asarray(lam, float)
+    if turn == 0.0:
+        return (1 - lam)[:, None, None] * o0[None] + lam[:, None, None] * o1[None]
+    c, s = np.cos(turn), np.sin(turn)
+    rest = o1 - o0 @ np.array([[c, s], [-s, c]])  # o1 less o0 turned by `turn`
+    a = lam * turn
+    ca, sa = np.cos(a)[:, None], np.sin(a)[:, None]
+    turned = np.stack([ca * o0[None, :, 0] - sa * o0[None, :, 1], sa * o0[None, :, 0] + ca * o0[None, :, 1]], axis=-1)
+    return turned + lam[:, None, None] * rest[None]
+
+
 class _TimedPath:
     """A polyline with a time at every vertex (seconds); held at its ends."""
 
@@ -376,10 +400,23 @@ class Guidance:
                     cfg.samples_per_obstacle, rng,
                 )
             )
-        self.order, delays, self.schedule_report = self._schedule(rng)
+        # several groups (flows, pairs): a group schedule that stretches no link is taken as it is
+        grouped = self._group_schedule()
+        if grouped is not None and grouped[2]["connectivity_shortfall_m_s"] == 0 and grouped[2]["unresolved"] == 0:
+            self.order, delays, self.schedule_report = grouped
+        else:
+            self.order, delays, self.schedule_report = self._schedule(rng)
+            if grouped is not None and (round(grouped[2]["connectivity_shortfall_m_s"], 3), grouped[2]["makespan_s"]) < (
+                    round(self.schedule_report["connectivity_shortfall_m_s"], 3), self.schedule_report["makespan_s"]):
+                self.order, delays, self.schedule_report = grouped
         self.mode = "individual"
+        #: radians the formation turns on the way (formation mode with a turn, else 0)
+        self.turn = 0.0
         self.paths = [_TimedPath.at_speed(w, s, d) for w, s, d in zip(self.waypoints, self.speeds, delays, strict=True)]
-        if self.schedule_report["connectivity_shortfall_m_s"] > 0:
+        # formation mode when the timed paths break a neighbour link, or when no delay clears
+        # the paths of most agents (over three quarters: e.g. a formation that swaps sides)
+        hopeless = self.schedule_report.get("unresolved", 0) > 0.75 * scenario.n_agents
+        if self.schedule_report["connectivity_shortfall_m_s"] > 0 or hopeless:
             formation = self._formation_paths(rng)
             if formation is not None:
                 self.mode = "formation"
@@ -433,6 +470,7 @@ class Guidance:
             traj: dict[int, np.ndarray] = {}
             coarse_traj: dict[int, np.ndarray] = {}
             shift_of: dict[int, int] = {}
+            stuck: set[int] = set()  # agents no delay keeps clear of the ones placed before
             for i in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
                 placed = [j for j in close[i] if j in traj]
@@ -444,6 +482,8 @@ class Guidance:
                     js = now if lo == 0 else placed
                     if not js:
                         break  # nobody to meet: this chunk's first delay is clear
+                    if lo > 0 and lo + 16 >= len(shifts):
+                        stuck.add(i)  # the last chunk: if it is not clear either, i starts at once
                     others = [traj[j] for j in js]
                     coarse = np.stack([coarse_traj[j] for j in js])  # (J, T / stride, n)
                     step = (self.speeds[i] + self.speeds[js]) * dt
@@ -451,6 +491,7 @@ class Guidance:
                     ok = _clear(cand, others, coarse, need[i, js], step)
                     if ok.any():
                         k = lo + int(np.argmax(ok))
+                        stuck.discard(i)
                         break
                 shift_of[i] = int(shifts[k])
                 delays[i] = k * cfg.delay_step
@@ -468,11 +509,94 @@ class Guidance:
             makespan = max(delays[i] + untimed[i].arrival for i in range(N))
             key = (round(broken, 3), makespan)
             if best is None or key < best[0]:
-                best = (key, order, delays.copy())
-        (broken, makespan), order, delays = best
+                best = (key, order, delays.copy(), len(stuck))
+        (broken, makespan), order, delays, n_stuck = best
         report = {"order": [sc.agent_names[i] for i in order], "delays_s": [float(d) for d in delays],
-                  "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken}
+                  "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": n_stuck}
         return list(order), delays, report
+
+    def _group_schedule(self):
+        """The schedule by groups: each connected group of the neighbour graph (a flow, a pair)
+        starts with one delay, so no neighbour link is stretched by the schedule; groups are
+        placed greedily in a priority order, each with the shortest delay (multiples of
+        ``_GROUP_DELAY_STEP`` s, up to the longer of ``max_delay`` and the longest path's travel
+        time: a flow may wait for a whole other flow to pass) that keeps its timed paths
+        ``need`` clear of the groups placed before. ``None`` with fewer than two groups.
+        Draws from its own generator (the scenario's other guidance draws stay the same)."""
+        sc = self.scenario
+        cs = sc.constraint_set()
+        cfg = self.config
+        mask = cs.neighbour_mask | cs.neighbour_mask.T
+        n_groups, label = connected_components(mask, directed=False)
+        if n_groups < 2:
+            return None
+        rng = np.random.default_rng([cfg.seed, 7919])
+        untimed = [_TimedPath.at_speed(w, s, 0.0) for w, s in zip(self.waypoints, self.speeds, strict=True)]
+        dt = cfg.delay_step / 2
+        longest = max(p.arrival for p in untimed)
+        max_delay = max(cfg.max_delay, longest)
+        times = np.arange(0.0, longest + max_delay + 1.0, dt)
+        base = [p.position(times) for p in untimed]
+        step_samples = int(round(_GROUP_DELAY_STEP / dt))
+        shifts = np.arange(0, int(max_delay / _GROUP_DELAY_STEP) + 1) * step_samples
+        idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
+        need = self._need()
+        close = _close_pairs(base, float(need.max()), lag=int(shifts[-1]))
+        members = [np.flatnonzero(label == g) for g in range(n_groups)]
+        orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
+        ii, jj = np.nonzero(cs.neighbour_mask)
+        best = None
+        for order in orders:
+            delays = np.zeros(sc.n_agents)
+            traj: dict[int, np.ndarray] = {}
+            stuck = 0
+            for g in order:
+                k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
+                for lo in range(0, len(shifts), 16):
+                    ok = np.ones(len(shifts[lo : lo + 16]), dtype=bool)
+                    for i in members[g].tolist():
+                        js = [j for j in close[i] if j in traj]
+                        if not js:
+                            continue
+                        others = [traj[j] for j in js]
+                        coarse = np.stack([o[::_STRIDE] for o in others])
+                        step = (self.speeds[i] + self.speeds[js]) * dt
+                        ok &= _clear(base[i][idx[lo : lo + 16]], others, coarse, need[i, js], step)
+                        if not ok.any():
+                            break
+                    if ok.any():
+                        k = lo + int(np.argmax(ok))
+                        break
+                else:
+                    stuck += 1
+                for i in members[g].tolist():
+                    delays[i] = shifts[k] * dt
+                    traj[i] = base[i][idx[k]]
+            P = np.stack([traj[i] for i in range(sc.n_agents)], axis=1)
+            slack = clearance_from_distance(Spec.NEIGHBOURS, _norm(P[:, ii] - P[:, jj]),
+                                            cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][ii])
+            broken = float(np.sum(np.maximum(-slack, 0.0)) * dt)
+            makespan = max(delays[i] + untimed[i].arrival for i in range(sc.n_agents))
+            key = (stuck, round(broken, 3), makespan)
+            if best is None or key < best[0]:
+                best = (key, order, delays.copy())
+        (stuck, broken, makespan), order, delays = best
+        agent_order = [int(i) for g in order for i in members[g]]
+        report = {"order": [sc.agent_names[i] for i in agent_order], "delays_s": [float(d) for d in delays],
+                  "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": stuck,
+                  "groups": int(n_groups)}
+        return agent_order, delays, report
+
+    def _need(self) -> np.ndarray:
+        """The pair distances (m) the schedule keeps: ``r_i + r_j + eps + separation``, at most
+        what the starts and goals have (less 0.1 m), at least ``r_i + r_j + eps + 0.05``."""
+        sc = self.scenario
+        cs = sc.constraint_set()
+        start_d = np.linalg.norm(sc.start_positions()[:, None] - sc.start_positions()[None], axis=-1)
+        goal_d = np.linalg.norm(sc.goal_positions()[:, None] - sc.goal_positions()[None], axis=-1)
+        need = cs.bounds(sc.margin + self.config.separation)[Spec.AGENTS]
+        floor = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
+        return np.maximum(np.minimum(need, np.minimum(start_d, goal_d) - 0.1), floor)
 
     def _formation_paths(self, rng: np.random.Generator) -> list[_TimedPath] | None:
         """Move as one (morphing) formation: the centroid follows a path that clears the
@@ -486,12 +610,22 @@ class Guidance:
         c0, c1 = S.mean(axis=0), G.mean(axis=0)
         o0, o1 = S - c0, G - c1
         lam = np.linspace(0.0, 1.0, 41)
-        offs = (1 - lam)[:, None, None] * o0[None] + lam[:, None, None] * o1[None]  # (41, N, n)
-        d = _norm(offs[:, :, None] - offs[:, None, :])
         need = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
         np.fill_diagonal(need, 0.0)
+        turn = 0.0  # the blend: offsets (1 - lam) o0 + lam o1, or turning with the formation
+        offs = _blend(o0, o1, lam, turn)  # (41, N, n)
+        d = _norm(offs[:, :, None] - offs[:, None, :])
         if np.any(d < need[None]):
-            return None
+            # The straight blend brings agents together (e.g. a formation that ends turned half
+            # a turn): in the plane, turn the formation by the angle that best maps o0 onto o1
+            # (least squares) and blend only what the turn leaves.
+            if self.scenario.position_dim != 2:
+                return None
+            turn = float(np.arctan2(np.sum(o0[:, 0] * o1[:, 1] - o0[:, 1] * o1[:, 0]), np.sum(o0 * o1)))
+            offs = _blend(o0, o1, lam, turn)
+            d = _norm(offs[:, :, None] - offs[:, None, :])
+            if np.any(d < need[None]):
+                return None
         # Travel compressed: scale the offsets by sigma (as tight as the agents' sizes allow,
         # plus 0.1 m) between the first and last 20 % of the way, so the formation fits
         # between obstacles instead of straddling them.
@@ -517,11 +651,18 @@ class Guidance:
         speed = 0.7 * float(self.speeds.min())
         times = s_k / speed
         scale = 1.0 - (1.0 - sigma) * np.minimum(1.0, np.minimum(lam_k, 1.0 - lam_k) / 0.2)
-        paths = []
-        for i in range(sc.n_agents):
-            pts = centre + scale[:, None] * ((1 - lam_k)[:, None] * o0[i] + lam_k[:, None] * o1[i])
-            paths.append(self._detour(i, times, pts, rng))
-        return paths
+        if turn == 0.0:
+            pts_all = [centre + scale[:, None] * ((1 - lam_k)[:, None] * o0[i] + lam_k[:, None] * o1[i])
+                       for i in range(sc.n_agents)]
+        else:
+            self.turn = turn
+            offs_k = _blend(o0, o1, lam_k, turn)  # (K, N, n)
+            pts_all = [centre + scale[:, None] * offs_k[:, i] for i in range(sc.n_agents)]
+            # a turning formation's rim moves faster than its centre: no agent's reference
+            # faster than the formation speed
+            step = np.max([np.linalg.norm(np.diff(q, axis=0), axis=1) for q in pts_all], axis=0)
+            times = np.concatenate([[0.0], np.cumsum(np.maximum(step, np.diff(s_k)) / speed)])
+        return [self._detour(i, times, pts_all[i], rng) for i in range(sc.n_agents)]
 
     def _detour(self, i: int, times: np.ndarray, pts: np.ndarray, rng: np.random.Generator) -> _TimedPath:
         """Replace every run of reference points inside an (inflated) obstacle by the shortest
