@@ -255,24 +255,27 @@ _NEAR_LAG = 20
 
 
 def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need: np.ndarray,
-           step: np.ndarray) -> np.ndarray:
+           step: np.ndarray, rows_of=None) -> np.ndarray:
     """Whether ``min_t ||cand[d, t] - others[j][t]|| >= need[j]`` for every j, per row d of
     ``cand`` ``(D, T, n)``; ``others[j]`` ``(T, n)``, ``coarse`` their samples
-    ``0, _STRIDE, 2 _STRIDE, ...`` stacked ``(J, T', n)``.
+    ``0, _STRIDE, 2 _STRIDE, ...`` stacked ``(J, T', n)``. With ``rows_of`` (a function of
+    row indices returning those rows of the full candidates), ``cand`` holds only the coarse
+    samples ``(D, T', n)`` and full rows are made for the fine check alone.
 
     Coarse first: those samples are a subset (a gap below ``need`` there fails), and the
     distance to j moves at most ``step[j]`` metres per sample (the two speeds times the
     sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
     coarse gap that large passes). Only the rest is checked sample by sample.
     """
-    gap = _min_norm(cand[:, None, ::_STRIDE] - coarse[None], axis=2)  # (D, J)
+    gap = _min_norm((cand[:, None, ::_STRIDE] if rows_of is None else cand[:, None]) - coarse[None], axis=2)  # (D, J)
     ok = gap >= need[None]
     rows = ok.all(axis=1)
     unsure = ok & (gap - (_STRIDE - 1) * step[None] < need[None]) & rows[:, None]
     for j in np.flatnonzero(unsure.any(axis=0)):
         d = np.flatnonzero(unsure[:, j] & rows)
         if len(d):
-            rows[d] &= _min_norm(cand[d] - others[j][None], axis=1) >= need[j]
+            full = cand[d] if rows_of is None else rows_of(d)
+            rows[d] &= _min_norm(full - others[j][None], axis=1) >= need[j]
     return rows
 
 
@@ -459,7 +462,9 @@ class Guidance:
         ii, jj = np.nonzero(cs.neighbour_mask)
         # the neighbour pairs' distances without delays: the same in every order for the
         # pairs whose agents both start at once (recomputed below only for the others)
-        dist0 = _norm(np.stack(base, axis=1)[:, ii] - np.stack(base, axis=1)[:, jj]) if len(ii) else np.zeros((len(times), 0))
+        stacked = np.stack(base, axis=1)  # (T, N, n)
+        dist0 = _norm(stacked[:, ii] - stacked[:, jj])  # (T, E)
+        del stacked
         if N <= 4:
             orders = list(itertools.permutations(range(N)))
         else:
@@ -468,7 +473,7 @@ class Guidance:
         for order in orders:
             delays = np.zeros(N)
             traj: dict[int, np.ndarray] = {}
-            coarse_traj: dict[int, np.ndarray] = {}
+            coarse_all = np.zeros((N, len(base[0][::_STRIDE]), base[0].shape[1]))  # rows of placed agents
             shift_of: dict[int, int] = {}
             stuck: set[int] = set()  # agents no delay keeps clear of the ones placed before
             for i in order:
@@ -485,10 +490,13 @@ class Guidance:
                     if lo > 0 and lo + 16 >= len(shifts):
                         stuck.add(i)  # the last chunk: if it is not clear either, i starts at once
                     others = [traj[j] for j in js]
-                    coarse = np.stack([coarse_traj[j] for j in js])  # (J, T / stride, n)
+                    coarse = coarse_all[js]  # (J, T / stride, n)
                     step = (self.speeds[i] + self.speeds[js]) * dt
-                    cand = base[i][None] if lo == 0 else base[i][idx[lo:hi]]  # idx[0] is 0..T-1
-                    ok = _clear(cand, others, coarse, need[i, js], step)
+                    if lo == 0:
+                        ok = _clear(base[i][None], others, coarse, need[i, js], step)
+                    else:  # only the coarse samples of the 16 delayed copies, full rows when needed
+                        ok = _clear(base[i][idx[lo:hi, ::_STRIDE]], others, coarse, need[i, js], step,
+                                    rows_of=lambda d, i=i, lo=lo: base[i][idx[lo + d]])
                     if ok.any():
                         k = lo + int(np.argmax(ok))
                         stuck.discard(i)
@@ -496,7 +504,7 @@ class Guidance:
                 shift_of[i] = int(shifts[k])
                 delays[i] = k * cfg.delay_step
                 traj[i] = base[i][idx[k]]
-                coarse_traj[i] = traj[i][::_STRIDE]
+                coarse_all[i] = traj[i][::_STRIDE]
             moved = (delays[ii] != 0) | (delays[jj] != 0)
             dist = dist0.copy()  # (T, E): the neighbour pairs only
             if moved.any():
