@@ -232,12 +232,15 @@ def _stacks(n_envs: int, **cfg_kw):
     return make_engine_vec_env(cfg), old
 
 
-@pytest.mark.parametrize("scenario,reward", [("paper", "shaped"), ("random", "shaped"), ("paper", "mpc")])
-def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str) -> None:
+@pytest.mark.parametrize("scenario,reward,margin", [("paper", "shaped", 0.0), ("random", "shaped", 0.0),
+                                                    ("paper", "mpc", 0.0), ("paper", "shaped", 0.4)])
+def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str, margin: float) -> None:
     """Same slots, observations, training rewards, dones, terminal observations and episode
-    summaries as MultiAgentVecEnv over make_env copies, through episode ends and auto-resets."""
+    summaries as MultiAgentVecEnv over make_env copies, through episode ends and auto-resets
+    (with the margin term: the paper's agents start 0.2 m apart, inside a 0.4 m margin)."""
     kw = dict(scenario=scenario, reward=reward, env_kwargs={"max_steps": 15, "disturbance": "ball"},
-              random_kwargs={"n_agents": 3, "n_obstacles": 2})
+              random_kwargs={"n_agents": 3, "n_obstacles": 2},
+              reward_kwargs={"margin": margin, "margin_penalty": 2.0} if margin else {})
     new, old = _stacks(3, **kw)
     assert new.num_envs == old.num_envs == 9 and new.n_agents == old.n_agents == 3
     assert new.observation_space == old.observation_space and new.action_space == old.action_space
@@ -246,10 +249,12 @@ def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str) -
     np.testing.assert_array_equal(new.reset(), old.reset())
     rng = np.random.default_rng(0)
     ends = 0
+    team_cost = np.zeros(3)  # the per-copy stack's sum of infos[slot]["mpc_cost"] per copy
     for _ in range(40):
         acts = rng.uniform(-1.2, 1.2, size=(9, 2)).astype(np.float32)  # some outside [-1, 1]: clipped
         o1, r1, d1, i1 = new.step(acts)
         o2, r2, d2, i2 = old.step(acts)
+        team_cost += np.array([i2[i]["mpc_cost"] for i in range(9)]).reshape(3, 3).sum(axis=1)
         assert (o1.dtype, r1.dtype, d1.dtype) == (np.float32, np.float32, np.bool_) and len(i1) == 9
         assert o1.shape == (9, *new.observation_space.shape) and r1.shape == d1.shape == (9,)
         np.testing.assert_array_equal(o1, o2)
@@ -259,7 +264,12 @@ def test_engine_vec_env_matches_the_per_copy_stack(scenario: str, reward: str) -
             ends += 1
             np.testing.assert_array_equal(i1[i]["terminal_observation"], i2[i]["terminal_observation"])
             assert i1[i]["TimeLimit.truncated"] == i2[i]["TimeLimit.truncated"]
-            assert i1[i]["episode_summary"] == i2[i]["episode_summary"]
+            summary = dict(i1[i]["episode_summary"])
+            # the engine's summary also carries the team's episode MPC cost (its step infos are empty)
+            assert summary.pop("mpc_cost") == pytest.approx(team_cost[i // 3], rel=1e-12) and team_cost[i // 3] > 0
+            assert summary == i2[i]["episode_summary"]
+        for b in np.flatnonzero(d2[::3]):
+            team_cost[b] = 0.0
     assert ends >= 9  # every copy ended at least once (violations or the 15-step limit)
     new.close()
     old.close()
