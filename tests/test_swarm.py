@@ -276,3 +276,22 @@ def test_retired_memories_of_a_shared_solver_are_bounded(monkeypatch):
     alive = sum(r[2] is st.solver for o in ctrl._ocp_table.values() for r in o._retired)
     assert alive <= 5 and st.n_retired <= 5
     np.testing.assert_array_equal(_closed_loop_actions(sc, ctrl, 3), first)  # fresh memories, same episode
+
+
+def test_a_flow_waiting_for_its_turn_is_not_a_deadlock():
+    """In crossing_flows one flow waits (its scheduled delay) while the other passes; the
+    deadlock detection (no progress for 3 s) must not replan it, and nothing is violated."""
+    sc = swarms.crossing_flows(12, seed=0)
+    ctrl = DNMPC(sc)
+    assert ctrl.guidance.delays.max() >= 4.0  # longer than the deadlock window
+    env = navigation_v0.parallel_env(scenario=sc, terminate_on=None)
+    env.reset(seed=0)
+    ctrl.reset()
+    for _ in range(42):
+        env.step(ctrl.act(env.state(), env.t))
+    assert ctrl.deadlocks == 0 and ctrl.replans == []
+    assert sum(env.episode_violations.values()) == 0
+    waiting = ctrl.guidance.delays > 4.0
+    pos = np.array([x[:2] for x in ctrl.split_state(env.state())])
+    assert np.linalg.norm(pos[waiting] - sc.start_positions()[waiting], axis=1).max() < 0.5  # held at the start
+    assert np.linalg.norm(pos[~waiting] - sc.start_positions()[~waiting], axis=1).min() > 2.0  # the other flow went
