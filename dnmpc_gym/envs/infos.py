@@ -63,17 +63,20 @@ def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, arr
     Every array handed out is a row of an array made for this call, so a stored info
     never changes later."""
     success = False not in arrived
-    pe, he, cost, mc = geo.per_agent[:, b].tolist()
+    if geo.per_agent.shape[1] == 1:  # one copy: no row views to make
+        (pe,), (he,), (cost,), (mc,) = geo.per_agent.tolist()
+    else:
+        pe, he, cost, mc = geo.per_agent[:, b].tolist()
     spec = geo.spec_rows[b].copy()
     clear, vt = spec[0], spec[1]
     bad = geo.spec_violated[b].copy()
-    return {
-        a: {"time": t, "position_error": pe[i], "heading_error": he[i], "arrived": arrived[i], "success": success,
-            "clearance": clear[i], "violated": bad[i], "violation_time": vt[i], "cost": cost[i],
-            "mpc_cost": mc[i], "action_projected": projected[i], "applied_action": applied[i],
-            "numerical_error": numerical_error}
-        for i, a in enumerate(names)
-    }
+    out = {}
+    for i, a in enumerate(names):
+        out[a] = {"time": t, "position_error": pe[i], "heading_error": he[i], "arrived": arrived[i],
+                  "success": success, "clearance": clear[i], "violated": bad[i], "violation_time": vt[i],
+                  "cost": cost[i], "mpc_cost": mc[i], "action_projected": projected[i], "applied_action": applied[i],
+                  "numerical_error": numerical_error}
+    return out
 
 
 def violation_list(names: tuple[str, ...], clearance: np.ndarray, other: np.ndarray, time: np.ndarray,

@@ -279,16 +279,17 @@ class NavigationEnv(ParallelEnv):
             us = [ur[i] for i in self._rows]
         else:
             us = np.split(u, self._u_split)
-        flags = res["flags"][:, 0].tolist()  # numerical error, terminated, truncated
-        viol, arrived = res["agent_flags"][:, 0].tolist()
-        infos = agent_infos(names, eng.geo, 0, float(eng.t[0]), arrived, projected.tolist(), us, flags[0])
-        rewards = dict(zip(names, res["rewards"][0].tolist(), strict=True))
+        (numerical,), (terminated,), (truncated,) = res["flags"].tolist()  # B = 1
+        (viol,), (arrived,) = res["agent_flags"].tolist()
+        infos = agent_infos(names, eng.geo, 0, eng.t.item(), arrived, projected.tolist(), us, numerical)
+        (rw,) = res["rewards"].tolist()
+        rewards = dict(zip(names, rw, strict=False))  # (equal lengths by construction; strict costs 1 us)
         self._pending = True in viol
         self._trail.append(eng.X[0].copy())
-        self.last_actions = dict(zip(names, us, strict=True))
-        terminations = dict.fromkeys(names, flags[1])
-        truncations = dict.fromkeys(names, flags[2])
-        if flags[1] or flags[2]:
+        self.last_actions = dict(zip(names, us, strict=False))
+        terminations = dict.fromkeys(names, terminated)
+        truncations = dict.fromkeys(names, truncated)
+        if terminated or truncated:
             self.agents = []
         obs = self._obs()
         if self.render_mode == "human":
