@@ -21,7 +21,6 @@ from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace n
     _pos,
     _refine,
     _rel,
-    _sinc,
     _speed_bounds,
     _start,
     _turn,
@@ -37,9 +36,6 @@ except ImportError:  # pragma: no cover
 
 #: the branch and bound's pruning (False only in the tests, which compare against the unpruned search)
 _PRUNE = True
-#: violation times to ``tol / vp`` seconds (the time over which the clearance moves by at most ``tol``)
-#: instead of :data:`~dnmpc_gym.envs._ct_scalar.TIME_TOLERANCE` when that is longer
-_TTOL_FROM_TOL = False
 
 
 def _value(n, N, states, fixed, s, i, src, sg, off):
@@ -78,7 +74,7 @@ def _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, 
     Scratch: ``V`` ``(S + 1, N, M)`` sub-step values (filled here unless ``prefilled``), ``lbs``
     ``(S, N, M)`` certified lower bounds per sub-step, ``state`` ``(N, M)`` int64 (0 inactive, 1
     decided per sub-step, 2 decided for the whole period, its bound in ``lbs[0]``), ``vmax``, ``jb``
-    ``(N,)``, ``jmp``, ``acb`` ``(S, N)``, ``mot`` ``(S, N, 7)`` motion records, ``P1`` ``(S, N, 3)``
+    ``(N,)``, ``jmp``, ``acb`` ``(S, N)``, ``mot`` ``(S, N, 9)`` motion records, ``P1`` ``(S, N, 3)``
     the exact sub-step end positions (``P1done``), the stack. Outputs ``(4, N)``: ``clear``, ``tmin``
     (time of the minimum), ``who`` (its party), ``t_first``, ``who_first``.
 
@@ -212,9 +208,11 @@ def _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, 
                     continue
                 for q in range(2):
                     j = i if q == 0 else src
-                    if j < N and not P1done[s, j]:
+                    if j < N and not P1done[s, j]:  # the heading's cosine and sine, the exact end position
+                        mot[s, j, 7] = math.cos(mot[s, j, 2]) if model[j] == 1 else 0.0
+                        mot[s, j, 8] = math.sin(mot[s, j, 2]) if model[j] == 1 else 0.0
                         x, y, z = _pos(model[j], mot[s, j, 0], mot[s, j, 1], mot[s, j, 2], mot[s, j, 3], mot[s, j, 4],
-                                       mot[s, j, 5], mot[s, j, 6], dt)
+                                       mot[s, j, 5], mot[s, j, 6], mot[s, j, 7], mot[s, j, 8], dt)
                         P1[s, j, 0] = x
                         P1[s, j, 1] = y
                         P1[s, j, 2] = z
@@ -234,8 +232,8 @@ def _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, 
                 if cl > lb:
                     lb = cl
                 if (not _PRUNE or lb < U - tol) and src < N and A > 0.0:
-                    axi, ayi, dri = _turn(ki, mot[s, i, 2], mot[s, i, 3], mot[s, i, 4])
-                    axj, ayj, drj = _turn(model[src], mot[s, src, 2], mot[s, src, 3], mot[s, src, 4])
+                    axi, ayi, dri = _turn(ki, mot[s, i, 7], mot[s, i, 8], mot[s, i, 3], mot[s, i, 4])
+                    axj, ayj, drj = _turn(model[src], mot[s, src, 7], mot[s, src, 8], mot[s, src, 3], mot[s, src, 4])
                     A = _pair_accel(acb[s, i], acb[s, src], axi, ayi, axj, ayj, dri, drj, dt)
                     cl, lam = _chord_lower(ra0, ra1, ra2, rb0, rb1, rb2, sg, off, dt * dt * 0.5 * A)
                     if cl > lb:
@@ -277,6 +275,17 @@ def _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, 
                     if (_value(n, N, states, fixed, s, i, src, sign[c], off)
                             - vp * (best_t if best_c >= 0 else dt) > _SCREEN_MARGIN):
                         continue
+                    for q in range(2):
+                        j = i if q == 0 else src
+                        if j < N and not P1done[s, j]:
+                            mot[s, j, 7] = math.cos(mot[s, j, 2]) if model[j] == 1 else 0.0
+                            mot[s, j, 8] = math.sin(mot[s, j, 2]) if model[j] == 1 else 0.0
+                            x, y, z = _pos(model[j], mot[s, j, 0], mot[s, j, 1], mot[s, j, 2], mot[s, j, 3],
+                                           mot[s, j, 4], mot[s, j, 5], mot[s, j, 6], mot[s, j, 7], mot[s, j, 8], dt)
+                            P1[s, j, 0] = x
+                            P1[s, j, 1] = y
+                            P1[s, j, 2] = z
+                            P1done[s, j] = True
                     fx = 0.0
                     fy = 0.0
                     fz = 0.0
@@ -288,15 +297,13 @@ def _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, 
                         if n > 2:
                             fz = fixed[2, src - N]
                     elif acb[s, i] + acb[s, src] > 0.0:
-                        axi, ayi, dri = _turn(model[i], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4])
-                        axj, ayj, drj = _turn(model[src], mot[s, src, 2], mot[s, src, 3], mot[s, src, 4])
+                        axi, ayi, dri = _turn(model[i], mot[s, i, 7], mot[s, i, 8], mot[s, i, 3], mot[s, i, 4])
+                        axj, ayj, drj = _turn(model[src], mot[s, src, 7], mot[s, src, 8], mot[s, src, 3], mot[s, src, 4])
                         A = _pair_accel(acb[s, i], acb[s, src], axi, ayi, axj, ayj, dri, drj, dt)
                     else:
                         A = 0.0
-                    tt = ttol
-                    if _TTOL_FROM_TOL and vp > 0.0 and tol / vp > tt:
-                        tt = tol / vp
-                    tf = _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sign[c], off, tt, A, vp, stk_t, stk_r)
+                    tf = _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sign[c], off, ttol, A, vp, stk_t,
+                                     stk_r)
                     if tf >= 0.0 and (best_c < 0 or tf < best_t):
                         best_t = tf
                         best_c = c
@@ -316,7 +323,7 @@ def _scratch(S, N, M, n, L1):
     position dimensions (allocated once per batch, reused for every copy), and ``fixed`` ``(n, L1)``."""
     cap = 2 * _MAX_DEPTH + 4
     return (np.empty((S + 1, N, M)), np.empty((S, N, M)), np.empty((N, M), dtype=np.int64), np.empty(N),
-            np.empty(N), np.empty((S, N)), np.empty((S, N)), np.empty((S, N, 7)), np.empty((S, N, 3)),
+            np.empty(N), np.empty((S, N)), np.empty((S, N)), np.empty((S, N, 9)), np.empty((S, N, 3)),
             np.zeros((S, N), dtype=np.bool_), np.empty((cap, 2)), np.empty((cap, 6)), np.empty((n, L1)))
 
 
@@ -383,19 +390,16 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     clear, tmin, who, t_first, who_first = _outputs(N)
     for j in range(idx.shape[0]):
         b = idx[j]
-        ok = True
+        z = 0.0  # stays 0 unless an entry is inf or nan (x * 0 is nan then)
         for s in range(S + 1):
             for q in range(traj.shape[2]):
-                if not math.isfinite(traj[j, s, q]):
-                    ok = False
+                z = z + traj[j, s, q] * 0.0
         for q in range(U.shape[1]):
-            if not math.isfinite(U[j, q]):
-                ok = False
+            z = z + U[j, q] * 0.0
         for s in range(S):
             for q in range(W.shape[2]):
-                if not math.isfinite(W[j, s, q]):
-                    ok = False
-        if not ok:
+                z = z + W[j, s, q] * 0.0
+        if z != 0.0:
             continue
         for k in range(n):
             for q in range(L1):
@@ -419,10 +423,10 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                     fsub_o[b, q, i] = -1
 
 
-_SCALARS = ("_sinc", "_pos", "_start", "_norm3", "_chord_lower", "_pair_accel", "_jump", "_rel", "_turn",
+_SCALARS = ("_pos", "_start", "_norm3", "_chord_lower", "_pair_accel", "_jump", "_rel", "_turn",
             "_speed_bounds", "_refine", "_first_time", "_value", "_period_core", "_scratch", "_outputs")
 #: small helpers inlined into their callers on the fast path
-_INLINE = frozenset(("_sinc", "_pos", "_start", "_norm3", "_chord_lower", "_pair_accel", "_jump", "_rel", "_turn",
+_INLINE = frozenset(("_pos", "_start", "_norm3", "_chord_lower", "_pair_accel", "_jump", "_rel", "_turn",
                      "_speed_bounds", "_value"))
 _FAST = None
 

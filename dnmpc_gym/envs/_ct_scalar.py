@@ -5,7 +5,7 @@ they are, the fast path compiles the same code objects with numba
 (:func:`dnmpc_gym.envs._ct_loops._fast`). The helpers take numbers, not arrays
 (an array argument costs two atomic reference-count updates per call in the
 compiled loops): positions are 3-vectors (``z = 0`` in 2-D) and each agent's
-motion over a sub-step is a record of 7 numbers (:func:`_pos`).
+motion over a sub-step is a record of 9 numbers (:func:`_pos`).
 """
 
 from __future__ import annotations
@@ -29,26 +29,25 @@ _MAX_DEPTH = 60  # bisection depth guard (never reached with finite data: e shri
 # ---------------------------------------------------------------------------
 # Scalar functions (plain Python on the reference path, numba-compiled on the fast path)
 # ---------------------------------------------------------------------------
-def _sinc(a):
-    """``sin(a) / a`` (1 at 0), accurate to rounding for every ``a``."""
-    if abs(a) < 1e-3:
-        a2 = a * a
-        return 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0)
-    return math.sin(a) / a
-
-
-def _pos(kind, c0, c1, c2, c3, c4, c5, c6, tau):
+def _pos(kind, c0, c1, c2, c3, c4, c5, c6, ct, st, tau):
     """Exact position ``(x, y, z)`` at ``tau`` seconds into a sub-step from the agent's motion record.
 
     Unicycle (``kind == 1``): the record is ``(x, y, theta, v, Omega, w1, w2)`` with ``Omega = omega +
-    w3``: an arc plus the drift. Single integrator: ``(x, y, z, vx, vy, vz, 0)`` with ``v = u + w``
-    (zeros beyond the dimension): a segment.
+    w3`` and ``(ct, st) = (cos, sin)(theta)``: an arc plus the drift (the turned half-angle's sine and
+    cosine give both the chord length and its direction). Single integrator: ``(x, y, z, vx, vy, vz,
+    0)`` with ``v = u + w`` (zeros beyond the dimension): a segment.
     """
     if kind == 1:
         half = 0.5 * c4 * tau
-        c = c3 * tau * _sinc(half)
-        ang = c2 + half
-        return c0 + c5 * tau + c * math.cos(ang), c1 + c6 * tau + c * math.sin(ang), 0.0
+        sh = math.sin(half)
+        ch = math.cos(half)
+        if abs(half) < 1e-3:
+            a2 = half * half
+            sinc = 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0)
+        else:
+            sinc = sh / half
+        c = c3 * tau * sinc
+        return c0 + c5 * tau + c * (ct * ch - st * sh), c1 + c6 * tau + c * (st * ch + ct * sh), 0.0
     return c0 + c3 * tau, c1 + c4 * tau, c2 + c5 * tau
 
 
@@ -158,13 +157,13 @@ def _jump(kind, v, om, pabs, dt):
     return e
 
 
-def _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz, tau):
+def _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz, tau):
     """Relative position ``p_i(tau) - q(tau)``: ``q`` the agent with record ``b`` or, if ``fixed``, the
     point ``(fx, fy, fz)``."""
-    px, py, pz = _pos(ki, a0, a1, a2, a3, a4, a5, a6, tau)
+    px, py, pz = _pos(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, tau)
     if fixed:
         return px - fx, py - fy, pz - fz
-    qx, qy, qz = _pos(kj, b0, b1, b2, b3, b4, b5, b6, tau)
+    qx, qy, qz = _pos(kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, tau)
     return px - qx, py - qy, pz - qz
 
 
@@ -187,11 +186,12 @@ def _speed_bounds(model, n, inputs, dists, vmax):
         vmax[i] = best
 
 
-def _turn(kind, th, v, om):
-    """``(p''_x, p''_y, |v| Omega^2)`` of an agent at a sub-step's start (zeros for the single integrator)."""
+def _turn(kind, ct, st, v, om):
+    """``(p''_x, p''_y, |v| Omega^2)`` of an agent at a sub-step's start (zeros for the single integrator);
+    ``(ct, st)`` the cosine and sine of its heading."""
     if kind == 1:
         c = v * om
-        return -c * math.sin(th), c * math.cos(th), abs(v) * om * om
+        return -c * st, c * ct, abs(v) * om * om
     return 0.0, 0.0, 0.0
 
 
@@ -199,7 +199,7 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
             stk_t, stk_r):
     """Smallest clearance of one (agent, column) over sub-step ``s``, merged into the running minimum.
 
-    ``mot`` ``(S, N, 7)`` holds the motion records (:func:`_pos`); the column's other party is agent
+    ``mot`` ``(S, N, 9)`` holds the motion records (:func:`_pos`, then the heading's cosine and sine); the column's other party is agent
     ``src`` or (``src >= N``) the fixed point ``(fx, fy, fz)``; ``ra``, ``rb`` are the relative
     positions at the sub-step's ends (the exact motion's), ``A`` the bound on the relative position's
     second derivative. ``U`` (m) is the current minimum of the (agent, spec), ``tU`` its time in
@@ -210,15 +210,15 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
     relative positions there).
     """
     ki = model[i]
-    a0, a1, a2, a3, a4, a5, a6 = mot[s, i, 0], mot[s, i, 1], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4], mot[s, i, 5], \
-        mot[s, i, 6]
+    a0, a1, a2, a3, a4 = mot[s, i, 0], mot[s, i, 1], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4]
+    a5, a6, a7, a8 = mot[s, i, 5], mot[s, i, 6], mot[s, i, 7], mot[s, i, 8]
     fixed = src >= N
     kj = ki
-    b0, b1, b2, b3, b4, b5, b6 = a0, a1, a2, a3, a4, a5, a6
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = a0, a1, a2, a3, a4, a5, a6, a7, a8
     if not fixed:
         kj = model[src]
-        b0, b1, b2, b3 = mot[s, src, 0], mot[s, src, 1], mot[s, src, 2], mot[s, src, 3]
-        b4, b5, b6 = mot[s, src, 4], mot[s, src, 5], mot[s, src, 6]
+        b0, b1, b2, b3, b4 = mot[s, src, 0], mot[s, src, 1], mot[s, src, 2], mot[s, src, 3], mot[s, src, 4]
+        b5, b6, b7, b8 = mot[s, src, 5], mot[s, src, 6], mot[s, src, 7], mot[s, src, 8]
     t0 = s * dt
     improved = False
     # End-point values are exact values of the motion.
@@ -256,7 +256,7 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
             continue
         if sgn > 0 and 0.0 < lam < 1.0:  # exact value at the chord's closest point
             tc = a + lam * w
-            c0, c1, c2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz, tc)
+            c0, c1, c2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz, tc)
             vc = _norm3(c0, c1, c2) + off
             if vc < U:
                 U = vc
@@ -272,7 +272,7 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
                 improved = True
             continue
         m = a + 0.5 * w
-        m0, m1, m2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz, m)
+        m0, m1, m2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz, m)
         vm = sgn * _norm3(m0, m1, m2) + off
         if vm < U:
             U = vm
@@ -312,15 +312,15 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
     dropped at once (the same result).
     """
     ki = model[i]
-    a0, a1, a2, a3, a4, a5, a6 = mot[s, i, 0], mot[s, i, 1], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4], mot[s, i, 5], \
-        mot[s, i, 6]
+    a0, a1, a2, a3, a4 = mot[s, i, 0], mot[s, i, 1], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4]
+    a5, a6, a7, a8 = mot[s, i, 5], mot[s, i, 6], mot[s, i, 7], mot[s, i, 8]
     fixed = src >= N
     kj = ki
-    b0, b1, b2, b3, b4, b5, b6 = a0, a1, a2, a3, a4, a5, a6
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = a0, a1, a2, a3, a4, a5, a6, a7, a8
     if not fixed:
         kj = model[src]
-        b0, b1, b2, b3 = mot[s, src, 0], mot[s, src, 1], mot[s, src, 2], mot[s, src, 3]
-        b4, b5, b6 = mot[s, src, 4], mot[s, src, 5], mot[s, src, 6]
+        b0, b1, b2, b3, b4 = mot[s, src, 0], mot[s, src, 1], mot[s, src, 2], mot[s, src, 3], mot[s, src, 4]
+        b5, b6, b7, b8 = mot[s, src, 5], mot[s, src, 6], mot[s, src, 7], mot[s, src, 8]
     p0, p1, p2 = _start(ki, a0, a1, a2)
     if fixed:
         x0, x1, x2 = p0 - fx, p1 - fy, p2 - fz
@@ -329,7 +329,7 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
         x0, x1, x2 = p0 - q0, p1 - q1, p2 - q2
     if sgn * _norm3(x0, x1, x2) + off <= 0.0:
         return 0.0
-    y0, y1, y2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz, dt)
+    y0, y1, y2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz, dt)
     stk_t[0, 0] = 0.0
     stk_t[0, 1] = dt
     stk_r[0, 0], stk_r[0, 1], stk_r[0, 2], stk_r[0, 3], stk_r[0, 4], stk_r[0, 5] = x0, x1, x2, y0, y1, y2
@@ -376,7 +376,7 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
                 break
             c = a + x * w
             if c > a:
-                c0, c1, c2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz,
+                c0, c1, c2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz,
                                   c)
                 if sgn * _norm3(c0, c1, c2) + off <= 0.0:
                     return c
@@ -384,7 +384,7 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
                 x0, x1, x2 = c0, c1, c2
             if x < 0.5:  # little progress: halve, the left half first
                 m = a + 0.5 * (b - a)
-                m0, m1, m2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, kj, b0, b1, b2, b3, b4, b5, b6, fixed, fx, fy, fz,
+                m0, m1, m2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz,
                                   m)
                 stk_t[top, 0] = m
                 stk_t[top, 1] = b

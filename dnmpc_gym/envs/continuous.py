@@ -33,30 +33,44 @@ the chord); both are sharpened with the deviation profile ``lam (1 - lam) K``
 its ends, so a sub-step over which the clearance moves monotonically is
 decided by its end points. For two unicycles the relative curvature bound is
 the smaller of ``A_i + A_j`` and ``|a_i(0) - a_j(0)| + dt (|v_i| Omega_i^2 +
-|v_j| Omega_j^2)`` (agents turning alike curve alike). Before any chord, a
-column is skipped when its start value minus the period's speed bound
-(``|v| + |(w1, w2)|``, ``|u + w|``) times ``h`` cannot reach the current
-minimum of the (agent, spec) minus the tolerance, and a sub-step when its
-start value minus the speed bound times ``dt`` cannot. The rest are bisected
-(the exact closed-form positions are evaluated at the split times and at the
-chord's closest point) until the minimum is known to ``tol`` (1e-6 m). When
-both parties move on segments (``e = 0``) the chord *is* the motion and its
-closest point is exact.
+|v_j| Omega_j^2)`` (agents turning alike curve alike).
+
+The search is a branch and bound per (agent, spec): only the minimum over
+the spec's columns is reported, so a region whose certified lower bound is
+``>= U - tol`` (``U`` the running minimum, an exact value of the motion) needs
+no refinement. ``U`` starts at the columns' values at the period's ends; a
+column is decided for the whole period when ``(V_0 + V_S - vp h - J) / 2 >=
+U - tol`` (``vp`` the pair's speed bound ``|v| + |(w1, w2)|`` or ``|u + w|``,
+``J`` the summed jumps below); the others get their sub-step values (``U``
+drops to the sampled minimum); then a sub-step is decided by the cheapest
+bound that suffices: the speed bound from its start ``V_s - vp dt`` or from
+both ends ``(V_s + V_{s+1} - vp dt - e_s) / 2``, the chord bound with ``A_i +
+A_j``, with the tighter curvature. The rest are bisected (the exact
+closed-form positions are evaluated at the split times and at the chord's
+closest point) until the minimum is known to ``tol`` (1e-6 m). When both
+parties move on segments (``e = 0``) the chord *is* the motion and its closest
+point is exact. ``e_s`` bounds the jump between the exact arc's end and the
+next RK4 state: RK4 on the unicycle's held-input motion is Simpson's rule on
+its velocity, so the jump is at most ``dt^5 / 2880 |v| Omega^4`` plus rounding
+(0 plus rounding for the single integrator). The violation flags and times
+are then searched only where a sub-step's bound does not already clear 0.
 
 Result per (spec, agent): ``clearance`` with ``true_min <= clearance <=
 true_min + tol`` (metres), the time of the first violation (the earliest
 time in the period at which the spec's clearance is ``<= 0``, found by a
-left-first bisection to :data:`TIME_TOLERANCE` seconds), the other party of
+left-first search to :data:`TIME_TOLERANCE` seconds, which moves past the
+stretches a bound proves clear and halves the rest), the other party of
 that first violation, and the other party of the minimum.
 
-**Back-ends.** The refinement is one set of scalar functions (``math``
-module, plain loops) that run as plain Python on the numpy reference path
-and numba-compiled on the fast path; the screening of all sub-steps and
-columns is vectorised numpy on the reference path and a loop on the fast
-path, with the same arithmetic, so both paths return bit-identical numbers.
+**Back-ends.** The branch and bound is one set of plain functions (``math``
+module, loops, numbers for the helpers' arguments) that run as plain Python
+on the numpy reference path and numba-compiled on the fast path (scratch
+allocated once per batch); the sub-step values are vectorised numpy on the
+reference path, with the same arithmetic, so both paths return bit-identical
+numbers.
 
 **Models.** The closed form exists for :class:`~dnmpc_gym.dynamics.SingleIntegrator`
-(any dimension) and :class:`~dnmpc_gym.dynamics.Unicycle`. A
+(positions of 1 to 3 dimensions) and :class:`~dnmpc_gym.dynamics.Unicycle`. A
 :class:`~dnmpc_gym.dynamics.Dynamics` subclass without one is refused by
 :func:`model_codes` with a :class:`ContinuousTimeUnavailable` error that names
 the agent and the model; callers (the environment) then fall back to the
@@ -106,16 +120,22 @@ def model_codes(dynamics: Sequence[Dynamics], agent_names: Sequence[str] | None 
     """``(N,)`` int64 model code per agent for :func:`period_clearances`.
 
     Raises :class:`ContinuousTimeUnavailable` naming the agent and the model
-    when a model has no closed form (only the single integrator and the
-    unicycle have one).
+    when a model has no closed form (only the single integrator, in 1 to 3
+    dimensions, and the unicycle have one).
     """
     names = list(agent_names) if agent_names is not None else [f"agent_{i}" for i in range(len(dynamics))]
     out = np.empty(len(dynamics), dtype=np.int64)
     for i, d in enumerate(dynamics):
         if isinstance(d, Unicycle):
             out[i] = MODEL_UNICYCLE
-        elif isinstance(d, SingleIntegrator):
+        elif isinstance(d, SingleIntegrator) and d.position_dim <= 3:
             out[i] = MODEL_SINGLE_INTEGRATOR
+        elif isinstance(d, SingleIntegrator):
+            raise ContinuousTimeUnavailable(
+                f"{names[i]} is a single integrator in {d.position_dim} dimensions; continuous-time checks "
+                "support positions of 1 to 3 dimensions (the environment falls back to checking the sub-step "
+                "states)"
+            )
         else:
             raise ContinuousTimeUnavailable(
                 f"{names[i]} has dynamics {d!r}, which has no closed-form motion within a sub-step; "
