@@ -375,14 +375,15 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
                     return b
                 break
             c = a + x * w
-            if c > a:
+            moved = c > a
+            if moved:
                 c0, c1, c2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz,
                                   c)
                 if sgn * _norm3(c0, c1, c2) + off <= 0.0:
                     return c
                 a = c
                 x0, x1, x2 = c0, c1, c2
-            if x < 0.5:  # little progress: halve, the left half first
+            if x < 0.5 or not moved:  # little progress (or none, in rounding): halve, the left half first
                 m = a + 0.5 * (b - a)
                 m0, m1, m2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz,
                                   m)
