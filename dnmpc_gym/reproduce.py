@@ -39,10 +39,10 @@ __all__ = ["run_closed_loop", "reproduce_paper", "add_subcommands", "PAPER_DEVIA
 #: Where our reproduction differs from the paper, and why (also in REPRODUCTION.md).
 PAPER_DEVIATIONS = {
     "workspace": "not given by the paper; B((0, 3.5), 10 m), never active (SPEC 4.1)",
-    "tightening": "Lipschitz tube with L = 1 1/s instead of L_f = 10.7354: the paper's value empties "
-    "the neighbour band from horizon step 4 on, so every FHOCP is infeasible (SPEC 4.2; see "
-    "certificate_paper_exact). L = 1 is not a certified Lipschitz constant of the unicycle; safety "
-    "is measured on the true system at every sub-step instead",
+    "tightening": "the unicycle's own tube c(s) = w s + w int_0^s |v| tau dtau (the heading error grows as "
+    "w t; the plan's speed is a term of every row) instead of the Lipschitz tube with L_f = 10.7354: the "
+    "paper's value empties the neighbour band from horizon step 4 on, so every FHOCP is infeasible "
+    "(SPEC 4.2; see certificate_paper_exact)",
     "disturbance_bound": "tightening uses ||w|| <= sqrt(3) * 0.1 = 0.173, the real bound of the "
     "paper's w = 0.1 sin(2t) [1,1,1] (the paper assumes ||w|| <= 0.1)",
     "terminal_set": "off: the unicycle has no linear terminal feedback (Brockett) and "
@@ -364,7 +364,7 @@ def add_subcommands(sub: Any) -> None:
     p.add_argument("--out", default="results/paper", help="output directory")
     p.add_argument("--seed", type=int, default=0, help="seed of the weights D_3 and of the env")
     p.add_argument("--solver", choices=["sqp", "ipopt"], default="sqp")
-    p.add_argument("--tightening", default=None, help="e.g. lipschitz:L=1 (default), constant:c=0.02, none")
+    p.add_argument("--tightening", default=None, help="e.g. dynamics (default), lipschitz:L=1, constant:c=0.02, none")
     p.add_argument("--no-video", action="store_true", help="skip the animation")
     p.add_argument("--overwrite", action="store_true", help="replace the results of an earlier run in --out")
     p.set_defaults(func=_cmd_reproduce)

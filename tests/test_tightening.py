@@ -339,13 +339,12 @@ def test_dnmpc_keeps_every_spec_under_the_push_at_other_bounds(paper, w):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue 9 item 3: the pushed loop is chaotic; at w = 0.17 a recovery plan "
-                          "presses an agent 4 mm into an obstacle (measured), see the recovery module",
-                   strict=False)
 @pytest.mark.parametrize("w", [0.17])
 def test_dnmpc_under_the_push_where_its_solves_fail(paper, w):
+    """Was an xfail (4.1 mm into an obstacle under a recovery plan): the model's tube, the
+    inter-sample rows and the consistent smooth |v| of both agents' tubes keep it clear."""
     worst = _pushed_episode(paper, _dnmpc(w), w)
-    assert min(worst.values()) > 0, worst
+    assert min(worst.values()) > 0.005, worst
 
 
 @pytest.mark.slow

@@ -33,14 +33,17 @@ solved in parallel threads; the same guarantee, see
    itself once the reference has arrived, or always with ``guidance=False``),
    the tightened constraint set at 10 points of the applied interval and 2 of
    each later one, the input ball, optional terminal set.
-   Every agent-agent row (collision and connectivity) is tightened by the
-   tubes of *both* agents, ``eps + c_i(s) + c_j(a_j + s)``, with ``a_j`` the
-   age of j's plan (see :meth:`_Coordinator._slot_data` for the derivation).
+   Every row holds the agent's own tube ``c_i(s)`` (by default the model's,
+   a term of the plan's inputs: :class:`~dnmpc_gym.controllers.tightening.DynamicsTube`),
+   and every agent-agent row (collision and connectivity) also the other's,
+   ``eps + c_i(s) + c_j(a_j, s)``, with ``a_j`` the age of j's plan (see
+   :meth:`_Coordinator._slot_data` for the derivation); inter-sample terms keep the
+   rows valid between the constraint points (:mod:`~dnmpc_gym.controllers.ocp`).
 3. **Unseen agents.** An agent out of range at t_k is farther than d_i, and
    nothing is known of its plan. If some agent is unseen (or does not see
    agent i), the nominal displacement over the applied interval is bounded by
-   ``delta_i = (d_min - max_j (r_i + r_j + eps)) / 2 - dev_i`` with ``dev_i =
-   max(c_i(h), w_i h)`` the agent's own deviation over one period, so the pair
+   ``delta_i = (d_min - max_j (r_i + r_j + eps)) / 2 - dev_i`` with ``dev_i``
+   the agent's own deviation over one period whatever its plan (:meth:`_period_deviation`), so the pair
    closes in by at most ``delta_i + dev_i + delta_j + dev_j <= d_min - (r_i +
    r_j + eps)`` in one period even if both move: two unseen agents cannot meet
    (a gap in the paper's scheme at u~ = 15, where one period moves 1.5 m).
@@ -57,9 +60,10 @@ solved in parallel threads; the same guarantee, see
    the tube over the whole horizon. Level 3: no plan meets the tightened rows
    (the true state has left the tightened set, or is about to): the
    *recovery problem* (:mod:`~dnmpc_gym.controllers.recovery`, soft rows with
-   an exact L1 penalty) drives the clearance back up; the applied plan is the
-   one with the least violation (first of the applied interval's rows with the
-   tube and the later rows at eps, then of all rows with the tube) among its
+   an exact L1 penalty, collision rows weighted above connectivity) drives the
+   clearance back up; the applied plan is the one with the least weighted violation
+   (the applied interval's rows with the tube and the later rows at eps weighted
+   most, then all rows with the tube) among its
    optimum, the backups and the previous plan; an optimum that meets every row
    is polished by an FHOCP solve from it. An agent at level 2 or 3 whose plan
    others planned against makes the round start again with its plan

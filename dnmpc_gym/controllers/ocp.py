@@ -14,12 +14,21 @@ of :mod:`dnmpc_gym.constraints` hold: obstacles and boundary (constants of the
 scenario) and, per slot, the other agent's keep-out row and, for neighbours,
 the keep-in row, against that agent's published prediction at the same time.
 
+Between the points. A row that holds at two neighbouring points holds in
+between too: the nominal arc stays within ``dt^2 / 8 max|p''|`` of its chord
+(:meth:`~dnmpc_gym.dynamics.Dynamics.path_acceleration`), a keep-out row
+subtracts ``l^2 / 4`` (``l`` the chord of the relative position) of both its
+intervals from the squared distance, which keeps the whole chord outside
+(``|(1-a)A + aB|^2 = (1-a)|A|^2 + a|B|^2 - a(1-a)|A - B|^2``), and the tube is
+convex on each control interval. The first interval starts at "now" with a row
+at the untightened spec, so the true clearance stays positive over it.
+
 Parameters (``p``): current state, reference states at the K + 1 interval
-nodes, the slots' predicted positions and their keep-out / keep-in bounds at
-each point (already tightened for the pair by the coordinator, from
-:meth:`~dnmpc_gym.constraints.ConstraintSet.pair_bounds`), the agent's own
-tube ``c`` at each point (for the obstacle and boundary rows, applied with
-:func:`~dnmpc_gym.constraints.tighten`), the unseen-agent displacement bound,
+nodes, the slots' positions now and predicted at each point and their keep-out
+/ keep-in bounds (tightened for the pair by the coordinator except for the
+agent's own tube, from :meth:`~dnmpc_gym.constraints.ConstraintSet.pair_bounds`),
+the agent's own tube ``c`` at each point (``c[0] + c[1] * int g(u) tau dtau``,
+applied to every row with :func:`~dnmpc_gym.constraints.tighten`), the unseen-agent displacement bound,
 the agent's own constants (its obstacle and boundary bounds, input bound u~
 and the weights Q, R, P), and (for the safety filter) the proposed first input.
 
