@@ -92,6 +92,10 @@ def test_presets_and_held_out_teams():
     merged = preset_config("paper", hyperparams={"n_epochs": 5})
     assert merged["n_envs"] == 64 and merged["hyperparams"] == {"n_steps": 64, "batch_size": 4096, "n_epochs": 5}
     assert PRESETS["paper"]["hyperparams"]["n_epochs"] == 3  # the preset itself is not modified
+    from dnmpc_gym.envs.wrappers.shaped_reward import RewardConfig
+
+    reward = RewardConfig(**cfg["reward_kwargs"])  # the margin term is on, one margin per spec
+    assert reward.margin_penalty > 0 and len(reward.margin) == 4
     assert preset_config("random-filter")["filter_forecast"] and preset_config("random")["shapes"]
     with pytest.raises(ValueError, match="unknown preset"):
         preset_config("papr")

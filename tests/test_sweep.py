@@ -49,6 +49,10 @@ def test_sequential_run_is_resumable_and_never_overwrites(tmp_path):
     other["eval"]["episodes"] = 3
     with pytest.raises(FileExistsError, match="different spec"):
         run_one(other)
+    changed = json.loads(json.dumps(spec))  # an edited preset: its old result is not reused
+    changed["recipe"]["reward_kwargs"] = {}
+    with pytest.raises(FileExistsError, match="different spec"):
+        run_one(changed)
     table = aggregate([first], tmp_path / "res")
     assert (tmp_path / "res" / "summary.md").exists()
     assert table["paper|ppo+filter|ball"]["violated"]["value"] == 0.0

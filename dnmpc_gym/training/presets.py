@@ -16,7 +16,10 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     with running statistics PPO first destroyed the clone), critic warm-up, then
     PPO on the batched engine
     (:class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv`) in the batched
-    configuration :data:`BATCHED` (64 copies, 64 steps, minibatch 4096, 3 epochs);
+    configuration :data:`BATCHED` (64 copies, 64 steps, minibatch 4096, 3 epochs),
+    the shaped reward with a clearance margin term (:data:`PAPER_MARGIN`: without it
+    3 of 4 seeds violated in every episode under the worst-case disturbance, and
+    the filter corrected most of their steps);
     8.5 minutes of BC + PPO, so that the demos' recording fits in the 10 minutes;
     no time feature (the demos record the env's own observations).
 ``random``
@@ -67,6 +70,11 @@ PAPER_TRAIN_MINUTES = 8.5
 #: steps per CPU second at the default 4 copies x 256 steps, batch 512, 10 epochs, which is update-bound).
 BATCHED: dict[str, Any] = {"n_envs": 64, "hyperparams": {"n_steps": 64, "batch_size": 4096, "n_epochs": 3}}
 
+#: the paper preset's clearance margins (m) per spec (agents, neighbours, obstacles, boundary) in the reward
+#: (``RewardConfig.margin``, penalty 0.5 per spec at zero clearance): about the filter's tube at the end of
+#: its 0.6 s horizon under the ball (``0.1 (e^0.6 - 1) = 0.08`` m per agent, twice between two agents).
+PAPER_MARGIN = (0.3, 0.3, 0.15, 0.15)
+
 _COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes": PRESET_BUDGET_MINUTES,
                            "torch_threads": 1, "time_feature": True}
 
@@ -79,6 +87,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "init": "bc:{out}/demos.npz", "bc_kwargs": {"epochs": 50, "log_std": -2.5},
         "demos": {"episodes": 60, "action_noise": 0.1, "only_success": True, "seed": 0,
                   "env_kwargs": {"disturbance": TRAIN_MIX}},
+        "reward_kwargs": {"margin": list(PAPER_MARGIN), "margin_penalty": 0.5},
         **BATCHED,
     },
     "random": {

@@ -68,7 +68,13 @@ def run_spec(preset: str, seed: int, root: str | Path, episodes: int = 100, eval
           "disturbances": list(disturbances or EVAL_DISTURBANCES.get(preset, ["ball"])), "settings": list(settings)}
     if filter_episodes is not None and int(filter_episodes) != int(episodes):
         ev["filter_episodes"] = int(filter_episodes)
+    from dnmpc_gym.training.presets import PRESETS
+
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; presets: {sorted(PRESETS)}")
+    # the recipe itself is part of the spec: a result of an earlier version of the preset is never reused
     return {"preset": preset, "seed": int(seed), "out": str(Path(root) / preset / f"seed{int(seed)}"),
+            "recipe": json.loads(json.dumps(PRESETS[preset])),
             "train": {k: v for k, v in train_overrides.items() if v is not None}, "eval": ev}
 
 
