@@ -248,6 +248,8 @@ def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
 
 #: every how many samples the schedule's coarse gap check looks first
 _STRIDE = 10
+#: others per block of the schedule's coarse check (rows that fail a block skip the rest)
+_BLOCK = 4
 #: start-delay granularity of the group schedule, seconds
 _GROUP_DELAY_STEP = 0.5
 #: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
@@ -267,9 +269,19 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
     sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
     coarse gap that large passes). Only the rest is checked sample by sample.
     """
-    gap = _min_norm((cand[:, None, ::_STRIDE] if rows_of is None else cand[:, None]) - coarse[None], axis=2)  # (D, J)
+    cc = cand[:, ::_STRIDE] if rows_of is None else cand  # (D, T', n)
+    # coarse gaps ``(D, J)`` in blocks of the others, rows that already failed skipped (their
+    # gaps stay inf: unused, the row is false)
+    gap = np.full((len(cc), len(coarse)), np.inf)
+    rows = np.ones(len(cc), dtype=bool)
+    for b0 in range(0, len(coarse), _BLOCK):
+        alive = np.flatnonzero(rows)
+        if not len(alive):
+            break
+        g = _min_norm(cc[alive][:, None] - coarse[None, b0 : b0 + _BLOCK], axis=2)
+        gap[alive, b0 : b0 + _BLOCK] = g
+        rows[alive] &= (g >= need[None, b0 : b0 + _BLOCK]).all(axis=1)
     ok = gap >= need[None]
-    rows = ok.all(axis=1)
     unsure = ok & (gap - (_STRIDE - 1) * step[None] < need[None]) & rows[:, None]
     for j in np.flatnonzero(unsure.any(axis=0)):
         d = np.flatnonzero(unsure[:, j] & rows)
