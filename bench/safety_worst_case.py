@@ -324,6 +324,18 @@ def read_episodes(path: Path, settings: dict[str, Any]) -> dict[str, dict[str, A
     return rows
 
 
+def print_markdown(summary: list[dict[str, Any]]) -> None:
+    """The table as Markdown (for BENCHMARKS.md)."""
+    print("| set | policy | disturbance | episodes | successes | dense violations (episodes) | env violations "
+          "| min clearance (m) | fallbacks level 1 / 2 | recovering steps |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+    for s in summary:
+        rec = "n/a" if s["recovering_steps"] is None else str(s["recovering_steps"])
+        print(f"| {s['set']} | {s['policy']} | {s['disturbance']} | {s['episodes']} | {s['successes']} | "
+              f"**{s['dense_violations']}** ({s['episodes_with_violation']}) | {s['env_violations']} | "
+              f"{s['min_clearance_m']:+.4f} | {s['fallback_level_1']} / {s['fallback_level_2']} | {rec} |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="paper + 2 random scenarios, 40 steps per episode")
@@ -343,6 +355,7 @@ def main() -> None:
     ap.add_argument("--episodes-file", default=None, help="JSON lines of finished episodes (default: --out's "
                     "name with .episodes.jsonl); resumed and added to, never overwritten")
     ap.add_argument("--summary-only", action="store_true", help="only summarise the episodes file")
+    ap.add_argument("--markdown", action="store_true", help="print the table as Markdown too")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing --out summary")
     args = ap.parse_args()
     n_random = args.random if args.random is not None else (2 if args.quick else 50)
@@ -387,6 +400,9 @@ def main() -> None:
     summary = summarise(rows)
     print()
     print_table(summary)
+    if args.markdown:
+        print()
+        print_markdown(summary)
     total = sum(s["dense_violations"] for s in summary)
     n_sc = len({(r["scenario"]) for r in rows if r["scenario"] not in ("paper", "drift")})
     codes = sorted({r.get("code", "unknown") for r in rows})

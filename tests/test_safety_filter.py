@@ -400,3 +400,37 @@ def test_a_failed_sqp_projection_is_solved_again_with_ipopt(paper, monkeypatch):
     p_rows = sf.plans[1].inputs
     assert np.linalg.norm(applied["agent_1"]) <= paper.agents[1].input_bound + 1e-9
     np.testing.assert_allclose(applied["agent_1"], p_rows[0])
+
+
+def test_the_filters_recovery_ranks_the_applied_interval_first():
+    """Two plans out of the tightened set (single integrators, no disturbance; agent_1 stands 1.9 m away,
+    keep-in 2.0 - eps; an obstacle 50 mm above agent_0's edge). Creeping up at 0.1 m/s misses the
+    obstacle's eps rows only later in the horizon (by hand: 40 mm clear at the period's end, -10 mm at
+    0.6 s); running away along x at 2 m/s breaks connectivity within the period (2.1 m > 1.99 m at 0.1 s).
+    The DNMPC's ranking (collision rows first, whatever the size) prefers the run; the filter's
+    (the applied interval first) prefers the creep, which keeps every spec until the next sampling time."""
+    from dnmpc_gym.controllers.recovery import APPLIED_WEIGHT, RecoveryOCP
+
+    ro = 0.3
+    sc = tiny_scenario([(0.0, 0.0), (-1.9, 0.0)], radius=0.5, sensing_range=2.0, input_bound=5.0,
+                       obstacles=[((0.0, 0.5 + ro + 0.05), ro)], neighbours={"agent_0": ["agent_1"],
+                                                                            "agent_1": ["agent_0"]})
+    sf = SafetyFilter(sc, disturbance="zero", allow_empty_tightened_set=True)
+    ocp = sf.ocps[0]
+    h = sc.sampling_time
+    x = np.array([0.0, 0.0])
+    positions = np.array([[0.0, 0.0], [-1.9, 0.0]])
+    ref = sf.reference(0, x, 0.0)
+    q, bo, bi = sf._slot_data(0, positions, 0.0, [None, None])[:3]
+    q0, bo0, bi0 = sf._slot_data(0, positions, 0.0, [None, None], tube_until=h)[:3]
+    c0 = np.where(ocp.point_times <= h + 1e-9, sf.c[0], 0.0)
+    p = ocp.params(x, ref, q, bo, bi, sf.c[0], 1e3, np.zeros(2))
+    p_eps = ocp.params(x, ref, q0, bo0, bi0, c0, 1e3, np.zeros(2))
+    creep = np.tile([0.0, 0.1], (sf.K, 1))
+    run = np.tile([2.0, 0.0], (sf.K, 1))
+    dnmpc_rank = RecoveryOCP(ocp)
+    filter_rank = RecoveryOCP(ocp, applied_weight=APPLIED_WEIGHT)
+    assert dnmpc_rank.violations(run, p, p_eps) < dnmpc_rank.violations(creep, p, p_eps)
+    assert filter_rank.violations(creep, p, p_eps) < filter_rank.violations(run, p, p_eps)
+    assert filter_rank.violations(creep, p, p_eps)[0] == 0.0  # nothing missed within the period
+    assert filter_rank.violations(run, p, p_eps)[0] > 0.0

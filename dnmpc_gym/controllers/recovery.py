@@ -78,15 +78,18 @@ class RecoveryOCP:
         rho: weight of the L1 violation (per m^2 of squared-distance row).
         mu: weight of the FHOCP's cost (a tie-breaker).
         max_iter: IPOPT iterations.
-        applied_weight: extra weight of the first tier's rows of the applied interval (now and
-            its constraint points: what decides the true specs until the next sampling time)
-            over the first tier's later rows at eps, in the objective and in the ranking of
-            :meth:`violations`; 1 (the default) weighs the first tier alike. The safety filter
-            uses ``APPLIED_WEIGHT``.
+        applied_weight: ``None`` (the default, the DNMPC's): the first tier weighed alike and
+            plans ranked collision first. A number (the safety filter: ``APPLIED_WEIGHT``): the
+            first tier's rows of the applied interval (now and its constraint points: what
+            decides the true specs until the next sampling time) weigh that much more than its
+            later rows at eps, and plans are ranked by the applied interval's violation first
+            (collision rows weighted ``COLLISION_WEIGHT``, so magnitudes count: a plan that
+            keeps collision rows by breaking connectivity 0.1 m deep within the period does not
+            beat one that misses a collision row by micrometres only later), then the later rows.
     """
 
     def __init__(self, ocp: AgentOCP, rho: float = 100.0, mu: float = 1e-4, max_iter: int = 100,
-                 applied_weight: float = 1.0) -> None:
+                 applied_weight: float | None = None) -> None:
         self.ocp = ocp
         K, nu = ocp.K, ocp.nu
         U = ca.SX.sym("u", nu * K)
@@ -102,7 +105,9 @@ class RecoveryOCP:
         #: which soft rows are collision rows (obstacles, boundary, agents); the others keep connectivity
         self.collision = np.array([ocp.kinds[i][0] in COLLISION_KINDS for i in soft], dtype=bool)
         #: per soft row, the weight of its first-tier violation (``applied_weight`` in the applied interval)
-        self.tier0_weights = np.array([applied_weight if ocp.kinds[i][1] < ocp.n_first else 1.0 for i in soft])
+        self.applied_first = applied_weight is not None
+        self.applied = np.array([ocp.kinds[i][1] < ocp.n_first for i in soft], dtype=bool)
+        self.tier0_weights = np.where(self.applied, 1.0 if applied_weight is None else applied_weight, 1.0)
         ns = len(soft)
         s = ca.SX.sym("s", ns)  # violation of the tube-tightened rows
         s0 = ca.SX.sym("s0", ns)  # violation of the rows at margin eps: the true specs' side, weighted far more
@@ -137,12 +142,17 @@ class RecoveryOCP:
         """The order plans are ranked in (m^2, lexicographic): the collision rows of ``p_eps`` (the
         applied interval with the tube, eps after it), its connectivity rows, then the collision
         rows and the connectivity rows with the tube everywhere (``p``). A collision row is never
-        traded for connectivity."""
+        traded for connectivity. With ``applied_weight`` (the filter) the first two are instead the
+        weighted violations of ``p_eps``'s applied-interval rows and of its later rows."""
         out = []
-        for params, weights in ((p_eps, self.tier0_weights), (p, np.ones(len(self.soft_rows)))):
+        for params in (p_eps, p):
             g = self.ocp.constraint_values(inputs, params)[self.soft_rows]
-            v = weights * np.maximum(-g, 0.0)
-            out += [float(np.sum(v[self.collision])), float(np.sum(v[~self.collision]))]
+            v = np.maximum(-g, 0.0)
+            if self.applied_first and params is p_eps:  # the filter: the applied interval first, magnitudes count
+                kw = np.where(self.collision, COLLISION_WEIGHT, 1.0) * v
+                out += [float(np.sum(kw[self.applied])), float(np.sum(kw[~self.applied]))]
+            else:
+                out += [float(np.sum(v[self.collision])), float(np.sum(v[~self.collision]))]
         return tuple(out)
 
     def hard_ok(self, inputs: np.ndarray, p: np.ndarray, tol: float = 1e-6) -> bool:
