@@ -73,7 +73,12 @@ whose rows all hold with the tube; level 3, the recovery problem of
 :mod:`~dnmpc_gym.controllers.recovery` (soft rows, exact L1 penalty) when no
 plan meets the tightened rows; the filter's recovery weighs the rows of the
 applied interval (the true specs until the next sampling time)
-``APPLIED_WEIGHT`` times the first tier's later rows. Unlike the DNMPC, a failed solve's iterate is
+``APPLIED_WEIGHT`` times the first tier's later rows and ranks candidate plans
+by them first, magnitudes counted (collision rows ``COLLISION_WEIGHT`` times
+connectivity rows), where the DNMPC's ranks every collision row before any
+connectivity row (measured on a random team with constant proposals: an agent
+squeezed between a neighbour driving away and an agent driving in then broke
+connectivity 139 mm deep within the period to keep rows it missed only later). Unlike the DNMPC, a failed solve's iterate is
 never applied, even if it happens to be feasible. If an agent ends on a
 backup or recovery plan after agents earlier in the round planned against its
 previous plan, the round is solved again with that plan published
