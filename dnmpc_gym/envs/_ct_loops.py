@@ -71,21 +71,20 @@ def _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, 
                  t_first, who_first):
     """One copy's period (see :func:`period_clearances`), in the scratch arrays given (no allocation).
 
-    Scratch: ``V`` ``(S + 1, N, M)`` sub-step values (filled here unless ``prefilled``), ``lbs``
-    ``(S, N, M)`` certified lower bounds per sub-step, ``state`` ``(N, M)`` int64 (0 inactive, 1
-    decided per sub-step, 2 decided for the whole period, its bound in ``lbs[0]``), ``vmax``, ``jb``
-    ``(N,)``, ``jmp``, ``acb`` ``(S, N)``, ``mot`` ``(S, N, 9)`` motion records, ``P1`` ``(S, N, 3)``
-    the exact sub-step end positions (``P1done``), the stack. Outputs ``(4, N)``: ``clear``, ``tmin``
-    (time of the minimum), ``who`` (its party), ``t_first``, ``who_first``.
+    Scratch: ``V`` ``(S + 1, N, M)`` sub-step values (filled here unless ``prefilled``), ``lbs`` ``(S, N, M)``
+    certified lower bounds per sub-step, ``state`` ``(N, M)`` int64 (0 inactive, 1 decided per sub-step, 2
+    decided for the whole period, its bound in ``lbs[0]``), ``vmax``, ``jb`` ``(N,)``, ``jmp``, ``acb``
+    ``(S, N)``, ``mot`` ``(S, N, 9)`` motion records, ``P1`` ``(S, N, 3)`` the exact sub-step end positions
+    (``P1done``), the stack. Outputs ``(4, N)``: ``clear``, ``tmin`` (time of the minimum), ``who`` (its
+    party), ``t_first``, ``who_first``.
 
-    The order is branch and bound per (agent, spec): the running minimum ``U`` starts from the
-    columns' values at the period's ends; a column whose whole-period bound ``(V_0 + V_S - vp h -
-    jumps) / 2`` is ``>= U - tol`` is decided at once; the others get their sub-step values (``U``
-    drops to the sampled minimum), then each sub-step is decided by the cheapest certified bound that
-    suffices (the speed bound from its start and from both ends, the chord bound with ``A_i + A_j``,
-    with the tighter curvature) and only the rest is refined (:func:`_refine`). Every skipped region
-    has a lower bound ``>= U - tol`` for the ``U`` of that moment, so for the final (smaller) one too.
-    """
+    The order is branch and bound per (agent, spec): the running minimum ``U`` starts from the columns' values
+    at the period's ends; a column whose whole-period bound ``(V_0 + V_S - vp h - jumps) / 2`` is ``>= U -
+    tol`` is decided at once; the others get their sub-step values (``U`` drops to the sampled minimum), then
+    each sub-step is decided by the cheapest certified bound that suffices (the speed bound from its start and
+    from both ends, the chord bound with ``A_i + A_j``, with the tighter curvature) and only the rest is
+    refined (:func:`_refine`). Every skipped region has a lower bound ``>= U - tol`` for the ``U`` of that
+    moment, so for the final (smaller) one too."""
     S = dists.shape[0]
     N = states.shape[1]
     n = fixed.shape[0]
@@ -319,8 +318,8 @@ def _period_core(model, states, inputs, dists, dt, fixed, offset, sign, source, 
 
 
 def _scratch(S, N, M, n, L1):
-    """The scratch arrays of :func:`_period_core` for ``S`` sub-steps, ``N`` agents, ``M`` columns, ``n``
-    position dimensions (allocated once per batch, reused for every copy), and ``fixed`` ``(n, L1)``."""
+    """The scratch of :func:`_period_core` (``S`` sub-steps, ``N`` agents, ``M`` columns, ``n`` dimensions), ``fixed``
+    ``(n, L1)``."""
     cap = 2 * _MAX_DEPTH + 4
     return (np.empty((S + 1, N, M)), np.empty((S, N, M)), np.empty((N, M), dtype=np.int64), np.empty(N),
             np.empty(N), np.empty((S, N)), np.empty((S, N)), np.empty((S, N, 9)), np.empty((S, N, 3)),
@@ -328,8 +327,7 @@ def _scratch(S, N, M, n, L1):
 
 
 def _outputs(N):
-    return (np.empty((4, N)), np.empty((4, N)), np.empty((4, N), dtype=np.int64), np.empty((4, N)),
-            np.empty((4, N), dtype=np.int64))
+    return (np.empty((4, N)), np.empty((4, N)), np.empty((4, N), np.int64), np.empty((4, N)), np.empty((4, N), np.int64))
 
 
 def _period_loop(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol):
@@ -370,24 +368,24 @@ def _jit(fn, inline: bool = False):  # pragma: no cover - depends on the environ
 
 
 def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
-                ttol, t0, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o):
+                ttol, t0, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o, scratch, outputs):
     """The fast path for a batch of copies of a homogeneous team (numba).
 
-    ``traj`` ``(J, S + 1, N nx)``, ``U`` ``(J, N nu)``, ``W`` ``(J, S, N nx)``
-    for the copies ``idx`` ``(J,)``; ``targets`` ``(B, L + 1, n)`` and
-    ``offset`` ``(B, N, M)`` per copy; results into rows ``idx`` of the
-    ``(B, 4, N)`` outputs, with ``vtime_o`` the absolute time of the first
-    violation (``t0[b]`` + the time in the period, ``inf`` where none) and
-    ``fsub_o`` its sub-step (1..S, -1 where none). Copies with a non-finite
-    entry are skipped (their rows keep what the caller put there). The
-    scratch is allocated once for the batch.
+    ``traj`` ``(J, S + 1, N nx)``, ``U`` ``(J, N nu)``, ``W`` ``(J, S, N nx)`` for the copies ``idx`` ``(J,)``;
+    ``targets`` ``(B, L + 1, n)`` and ``offset`` ``(B, N, M)`` per copy; results into rows ``idx`` of the
+    ``(B, 4, N)`` outputs, with ``vtime_o`` the absolute time of the first violation (``t0[b]`` + the time in the
+    period, ``inf`` where none) and ``fsub_o`` its sub-step (1..S, -1 where none). Copies with a non-finite entry
+    are skipped (their rows keep what the caller put there). ``scratch``, ``outputs``: the caller's
+    :func:`_scratch` and :func:`_outputs`, kept between calls (new ones are made if their shapes do not fit).
     """
     N = offset.shape[1]
     S = W.shape[1]
     n = targets.shape[2]
     L1 = targets.shape[1]
-    V, lbs, state, vmax, jb, jmp, acb, mot, P1, P1done, stk_t, stk_r, fixed = _scratch(S, N, offset.shape[2], n, L1)
-    clear, tmin, who, t_first, who_first = _outputs(N)
+    if scratch[0].shape != (S + 1, N, offset.shape[2]) or scratch[12].shape != (n, L1):
+        scratch = _scratch(S, N, offset.shape[2], n, L1)
+    V, lbs, state, vmax, jb, jmp, acb, mot, P1, P1done, stk_t, stk_r, fixed = scratch
+    clear, tmin, who, t_first, who_first = outputs if outputs[0].shape[1] == N else _outputs(N)
     for j in range(idx.shape[0]):
         b = idx[j]
         z = 0.0  # stays 0 unless an entry is inf or nan (x * 0 is nan then)
@@ -432,12 +430,8 @@ _FAST = None
 
 
 def _fast():
-    """The numba-compiled fast path (compiled on first use, cached on disk).
-
-    The scalar functions are compiled from the same code objects as the
-    reference path's, in a namespace where they call each other's compiled
-    versions.
-    """
+    """The numba-compiled fast path (compiled on first use, cached on disk): the scalar functions compiled from
+    the same code objects as the reference path's, in a namespace where they call each other's compiled versions."""
     global _FAST
     if _FAST is None:
         if not HAVE_NUMBA:  # pragma: no cover

@@ -155,10 +155,10 @@ def _geometry(st, use_ct):  # pragma: no cover - jitted
                      offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
                      X, clear, sfirst, who, obs, err, perr, herr, F, finite, D_last, P, D2, order, key, z)
     if use_ct:
-        model, nx, nu, csign, csource, cblock, cstarts, cends, cparty, tol, ttol, tfirst, whomin = st.ct
+        model, nx, nu, csign, csource, cblock, cstarts, cends, cparty, tol, ttol, tfirst, whomin, cscr, cout = st.ct
         vt[...] = np.nan  # rows the check leaves (copies with a non-finite entry) stay nan
         _CT_BATCH(idx, traj, U, W, dt, model, nx, nu, targets, offset, csign, csource, cblock, cstarts, cends,
-                  cparty, tol, ttol, t0, clear, tfirst, who, whomin, vt, sfirst)
+                  cparty, tol, ttol, t0, clear, tfirst, who, whomin, vt, sfirst, cscr, cout)
         _accel.finish_kernel(t0, h, dt, penalty, terminating, goal_tol, max_steps, F, clear, sfirst, finite, perr,
                              obs, steps, t, ep_viol, vt_sub, mpc, rewards, violated, arrived, success, numerr,
                              terminated, truncated)
@@ -234,15 +234,17 @@ geometry_kernel = _jit(_geometry, f"geometry_kernel_{_D}")
 reset_kernel = _jit(_reset, f"reset_kernel_{_D}")
 
 
-def _ct_fields(checker: Any, B: int, N: int) -> tuple:
-    """The continuous check's batch-loop arguments (its checker's own, in its order) and scratch outputs."""
+def _ct_fields(checker: Any, B: int, N: int, S: int, M: int, n: int, L1: int) -> tuple:
+    """The continuous check's batch-loop arguments (its checker's own, in its order), scratch outputs and
+    scratch (``S`` sub-steps, ``M`` columns, ``n`` position dimensions, ``L1`` targets)."""
+    scratch = (_ct_loops._scratch(S, N, M, n, L1), _ct_loops._outputs(N))  # the batch loop's, kept between steps
     if checker is None or checker.padded:
         i1 = np.zeros(1, np.int64)
         return (i1, 0, 0, np.zeros(1), i1, i1, i1, i1, i1, 0.0, 0.0, np.zeros((1, 1, 1)),
-                np.zeros((1, 1, 1), np.int64))
+                np.zeros((1, 1, 1), np.int64), *scratch)
     a = checker._args  # (model, nx, nu, -, -, sign, source, block, starts, ends, party, tol, ttol)
     return (a[0], int(a[1]), int(a[2]), *a[5:11], float(a[11]), float(a[12]), np.empty((B, 4, N)),
-            np.empty((B, 4, N), np.int64))
+            np.empty((B, 4, N), np.int64), *scratch)
 
 
 def state_for(engine: Any) -> EngineState:
@@ -267,7 +269,7 @@ def state_for(engine: Any) -> EngineState:
         (e.traj, e.U, e.W, e._t0, e._offsets_t, e._all),
         groups(e.team),
         (e.h, e.dt, e.violation_penalty, e._terminating, float(getattr(dist, "frequency", 0.0))),
-        _ct_fields(e._continuous, e.B, e.N),
+        _ct_fields(e._continuous, e.B, e.N, e.S, pt.offset.shape[2], pt.targets.shape[2], pt.targets.shape[1]),
         pcg,
         (g.cost, g.spec_rows, g.spec_violated),
         _accel.post_scratch(e.S, e.obs_layout.position_dim, e.N, pt.targets.shape[1], pt.Wc.shape[2]),
