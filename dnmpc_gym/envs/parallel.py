@@ -151,6 +151,8 @@ class NavigationEnv(ParallelEnv):
         self._shape_u = (len(self._names), -1)
         self._pidx = self.engine._team_args[0].T
         self._rows = range(len(self._names))
+        self._not_projected = [False] * len(self._names)  # the reset infos' flags (read only)
+        self._zero_shape = (len(self._names), self._m_list[0])
         self._sim = None
 
     @property
@@ -248,14 +250,13 @@ class NavigationEnv(ParallelEnv):
         self._trail = [eng.X[0].copy()]
         self.last_actions = {}
         self._pending = False
-        N = len(self._names)
         if self._homogeneous:
-            z = np.zeros((N, self._m_list[0]))
-            zeros = [z[i] for i in range(N)]
+            z = np.zeros(self._zero_shape)
+            zeros = [z[i] for i in self._rows]
         else:
             zeros = [np.zeros(m) for m in self._m_list]
-        infos = agent_infos(self._names, eng.geo, 0, 0.0, eng._out["arrived"][0].tolist(), [False] * N, zeros,
-                            False)
+        infos = agent_infos(self._names, eng.geo, 0, 0.0, eng._out["arrived"][0].tolist(), self._not_projected,
+                            zeros, False)
         obs = self._obs()
         if self.render_mode == "human":
             self.render()
@@ -264,7 +265,7 @@ class NavigationEnv(ParallelEnv):
     def _obs(self) -> dict[str, np.ndarray]:
         o = self.engine.geo.observations[0].copy()
         if self._same_width:
-            return {a: o[i] for i, a in enumerate(self._names)}
+            return dict(zip(self._names, o, strict=False))  # rows of the copy (equal lengths by construction)
         return {a: o[i, :w] for i, (a, w) in enumerate(zip(self._names, self._widths, strict=True))}
 
     def step(self, actions: dict[str, Any]):
