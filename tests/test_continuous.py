@@ -478,3 +478,31 @@ def test_mixed_team_unicycle_and_integrator_is_checked_in_continuous_time(accele
     assert infos["agent_0"]["clearance"][0] == pytest.approx(b - 1, abs=TOLERANCE)
     assert infos["agent_1"]["clearance"][0] == pytest.approx(b - 1, abs=TOLERANCE)
     assert infos["agent_1"]["violated"][0]
+
+
+def test_batch_loop_scratch_of_the_wrong_shape_is_replaced_not_overrun():
+    """The batch loop's kept scratch: a caller's scratch that does not fit (another team size) gives the same
+    answers as a fitting one, and reusing a dirty scratch changes nothing."""
+    from dnmpc_gym.envs import _ct_loops
+    from dnmpc_gym.envs import navigation_v0 as nav
+
+    env = nav.parallel_env(accelerator="numba", terminate_on=None)
+    env.reset(seed=3)
+    eng = env.engine
+    chk = eng._continuous
+    for _ in range(3):
+        env.step({a: env.action_space(a).sample() for a in env.agents})
+    chk.__dict__.pop("_scratch", None)
+    answers = []
+    for call in range(4):  # fresh; kept (dirty); a scratch for one agent and one column; kept again
+        if call == 2:
+            a, b, _, _ = chk._scratch
+            chk._scratch = (a, b, _ct_loops._scratch(1, 1, 1, 1, 1), _ct_loops._outputs(1))
+        shape = eng.geo.clearance.shape
+        out = (np.empty(shape), np.empty(shape, np.int64), np.empty(shape), np.empty(shape, np.int64))
+        pt = eng.params
+        chk.check(eng._all, eng.traj, eng.U, eng.W, eng.dt, eng._t0, pt.offset, pt.targets, *out)
+        answers.append(out)
+    for other in answers[1:]:
+        for x, y in zip(answers[0], other, strict=True):
+            np.testing.assert_array_equal(x, y)
