@@ -19,10 +19,9 @@ from __future__ import annotations
 import math
 from typing import Any
 
-import numba
 import numpy as np
 
-from dnmpc_gym.envs._accel import entry
+from dnmpc_gym.envs._accel import _jit, entry
 
 __all__ = ["project_to_ball", "ActionChecker", "action_box", "predict_in_box"]
 
@@ -48,13 +47,6 @@ def project_to_ball(U: np.ndarray, bound: np.ndarray) -> np.ndarray:
     if proj.any():
         U[proj] *= (bound[proj] / np.sqrt(sq[proj]))[..., None]
     return proj
-
-
-def _jit(fn):  # pragma: no cover - depends on the environment
-    try:
-        return numba.njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # no cache locator (read-only install)
-        return numba.njit(cache=False, nogil=True)(fn)
 
 
 @_jit
