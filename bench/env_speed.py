@@ -118,7 +118,7 @@ def _breakdown(sc: Any, path: str, steps: int, repeats: int) -> None:
     bank = _action_bank(env, 256, 0)
     nocont = _ours(sc, path)
     nocont.engine._continuous = None
-    inputs = [env._actions.from_dict(a, env.possible_agents)[0].reshape(1, -1) for a in bank]
+    inputs = [env._actions.rows_from_dict(a, env.possible_agents)[0].reshape(1, -1) for a in bank]
     for e in (env, nocont):
         _rate(e, bank, 200, 0)
         _engine_rate(e, inputs, 200, 0)
@@ -132,7 +132,7 @@ def _breakdown(sc: Any, path: str, steps: int, repeats: int) -> None:
         best["eng_nocont"] = max(best["eng_nocont"], _engine_rate(nocont, inputs, steps, r)[0])
         t0 = clock()
         for k in range(steps):
-            env._actions.from_dict(bank[k % 256], env.possible_agents)
+            env._actions.rows_from_dict(bank[k % 256], env.possible_agents)
         best["act"] = max(best["act"], steps / (clock() - t0))
     us = {k: 1e6 / v for k, v in best.items()}
     print(f"\nwhere a default step goes ({resets / steps:.2f} resets per step, microseconds per step):")

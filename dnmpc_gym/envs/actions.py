@@ -17,6 +17,7 @@ projected to norm ``u~`` and flagged.
 from __future__ import annotations
 
 import math
+import operator
 from typing import Any
 
 import numpy as np
@@ -122,6 +123,25 @@ class ActionChecker:
         self._m = self.shapes[0] if self.homogeneous else None
         self._shape2 = (len(self.names), *self._m) if self.homogeneous else None
         self._fast = _project
+        #: ``actions -> (actions[name_0], ..., actions[name_N-1])`` in one C call (a tuple for N = 1 too)
+        self._take = (operator.itemgetter(*self.names) if len(self.names) > 1
+                      else (lambda d, a=self.names[0]: (d[a],)))
+        self._proj = np.empty(len(self.names), dtype=bool)  # the flags of :meth:`rows_from_dict` (read as a list)
+
+    def rows_from_dict(self, actions: dict[str, Any], alive: list[str]) -> tuple[np.ndarray, list[bool]]:
+        """``(U, projected)`` for a dict of actions, as :meth:`from_dict` (the same numbers, the same
+        errors), with ``U`` the applied inputs ``(N, m)`` of a team with one input size (else flat,
+        ``(sum m,)``) and ``projected`` a list. The path of the parallel env's ``step``."""
+        if self.homogeneous and actions.keys() == self.alive:
+            try:
+                U = np.array(self._take(actions), dtype=float)
+            except (TypeError, ValueError):
+                U = None
+            if U is not None and U.shape == self._shape2:
+                if self._fast(U, self.bounds, self._tol_sq, self.normalize, self._proj) == -1:
+                    return U, self._proj.tolist()  # finite: scaled and projected in place
+        u, proj = self.from_dict(actions, alive)  # the general path (and its errors); U untouched so far
+        return (u.reshape(self._shape2) if self.homogeneous else u), proj.tolist()
 
     # -- parallel API: a dict of actions ----------------------------------
     def from_dict(self, actions: dict[str, Any], alive: list[str]) -> tuple[np.ndarray, np.ndarray]:

@@ -40,6 +40,8 @@ agent-steps per spec over the episode.
 
 from __future__ import annotations
 
+import operator
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -47,12 +49,19 @@ import numpy as np
 from dnmpc_gym.constraints import SAFETY_SPECS
 from dnmpc_gym.envs._params import StepGeometry
 
-__all__ = ["INFO_KEYS", "agent_infos", "violation_list", "violated_specs"]
+__all__ = ["INFO_KEYS", "agent_infos", "row_getter", "violation_list", "violated_specs"]
 
 INFO_KEYS = ("time", "position_error", "heading_error", "arrived", "success", "clearance", "violated",
              "violation_time", "cost", "mpc_cost", "action_projected", "applied_action", "numerical_error")
 
 _SPEC_VALUES = tuple(s.value for s in SAFETY_SPECS)
+
+
+def row_getter(n: int) -> Callable[[Any], tuple]:
+    """``rows(a) -> (a[0], ..., a[n - 1])`` in one C call (:func:`operator.itemgetter`; a tuple for ``n = 1`` too)."""
+    if n == 1:
+        return lambda a: (a[0],)
+    return operator.itemgetter(*range(n))
 
 
 def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, arrived: list[bool],

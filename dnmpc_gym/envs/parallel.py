@@ -17,7 +17,7 @@ from pettingzoo import ParallelEnv
 from dnmpc_gym.constraints import SAFETY_SPECS, Spec
 from dnmpc_gym.envs.actions import ActionChecker
 from dnmpc_gym.envs.engine import Engine
-from dnmpc_gym.envs.infos import agent_infos, violation_list
+from dnmpc_gym.envs.infos import agent_infos, row_getter, violation_list
 from dnmpc_gym.scenario import Scenario
 from dnmpc_gym.scenarios import make_scenario
 
@@ -112,8 +112,9 @@ class NavigationEnv(ParallelEnv):
         self.violation_penalty = self.engine.violation_penalty
         self.accelerator = self.engine.accelerator
         self.agents: list[str] = []
-        self._trail: list[np.ndarray] = [self.x.copy()]  # the flat state at every sample of the episode
-        self.last_actions: dict[str, np.ndarray] = {}
+        self._new_trail()
+        self._last_actions: dict[str, np.ndarray] | None = {}
+        self._last_us: tuple[np.ndarray, ...] = ()
         self._pending: bool | dict = False
 
     # -- scenario-dependent set-up ---------------------------------------------
@@ -148,11 +149,11 @@ class NavigationEnv(ParallelEnv):
         self._u_split = self.engine.team.uo[1:-1]
         self._m_list = [d.input_dim for d in scenario.dynamics]
         self._homogeneous = self._actions.homogeneous
-        self._shape_u = (len(self._names), -1)
         self._pidx = self.engine._team_args[0].T
-        self._rows = range(len(self._names))
+        self._rows = row_getter(len(self._names))  # a: (a[0], ..., a[N - 1]), the rows of a fresh array
         self._not_projected = [False] * len(self._names)  # the reset infos' flags (read only)
         self._zero_shape = (len(self._names), self._m_list[0])
+        self._flat_u = (1, self.engine.nut)
         self._sim = None
 
     @property
@@ -177,7 +178,27 @@ class NavigationEnv(ParallelEnv):
     @property
     def trails(self) -> list[np.ndarray]:
         """Positions ``(N, n)`` at every control sample of the episode (metres; fresh arrays)."""
-        return [x[self._pidx] for x in self._trail]
+        return [x[self._pidx] for x in self._trail[: self._trail_len]]
+
+    def _new_trail(self) -> None:
+        """The trail of a new episode: its start state in row 0 of the buffer (kept between episodes,
+        rows ``0 .. _trail_len - 1`` are the episode's; doubled when full)."""
+        nx = self.engine.nxt
+        if getattr(self, "_trail", None) is None or self._trail.shape[1] != nx:
+            self._trail = np.empty((min(self.max_steps + 1, 256), nx))
+        self._trail[0] = self.engine.X
+        self._trail_len = 1
+
+    @property
+    def last_actions(self) -> dict[str, np.ndarray]:
+        """The inputs applied at the last step per agent (after scaling and projection; ``{}`` after a reset)."""
+        if self._last_actions is None:
+            self._last_actions = dict(zip(self._names, self._last_us, strict=True))
+        return self._last_actions
+
+    @last_actions.setter
+    def last_actions(self, value: dict[str, np.ndarray]) -> None:
+        self._last_actions = value
 
     @property
     def sim(self):
@@ -247,12 +268,11 @@ class NavigationEnv(ParallelEnv):
                 self._act_spaces[a].seed(seed + 1 + k)
                 self._obs_spaces[a].seed(seed + 1001 + k)
         self.agents = list(self.possible_agents)
-        self._trail = [eng.X[0].copy()]
-        self.last_actions = {}
+        self._new_trail()
+        self._last_actions = {}
         self._pending = False
         if self._homogeneous:
-            z = np.zeros(self._zero_shape)
-            zeros = [z[i] for i in self._rows]
+            zeros = self._rows(np.zeros(self._zero_shape))
         else:
             zeros = [np.zeros(m) for m in self._m_list]
         infos = agent_infos(self._names, eng.geo, 0, 0.0, eng._out["arrived"][0].tolist(), self._not_projected,
@@ -265,29 +285,30 @@ class NavigationEnv(ParallelEnv):
     def _obs(self) -> dict[str, np.ndarray]:
         o = self.engine.geo.observations[0].copy()
         if self._same_width:
-            return dict(zip(self._names, o, strict=False))  # rows of the copy (equal lengths by construction)
+            return dict(zip(self._names, self._rows(o), strict=False))  # rows of the copy (equal lengths)
         return {a: o[i, :w] for i, (a, w) in enumerate(zip(self._names, self._widths, strict=True))}
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        u, projected = self._actions.from_dict(actions, self.agents)
+        u, projected = self._actions.rows_from_dict(actions, self.agents)  # (N, m), or flat if m differs
         eng = self.engine
-        res = eng.step(u.reshape(1, -1))
+        res = eng.step(u.reshape(self._flat_u))
         names = self._names
-        if self._homogeneous:
-            ur = u.reshape(self._shape_u)
-            us = [ur[i] for i in self._rows]
-        else:
-            us = np.split(u, self._u_split)
+        us = self._rows(u) if self._homogeneous else np.split(u, self._u_split)
         (numerical,), (terminated,), (truncated,) = res["flags"].tolist()  # B = 1
         (viol,), (arrived,) = res["agent_flags"].tolist()
-        infos = agent_infos(names, eng.geo, 0, eng.t.item(), arrived, projected.tolist(), us, numerical)
+        infos = agent_infos(names, eng.geo, 0, eng.t.item(), arrived, projected, us, numerical)
         (rw,) = res["rewards"].tolist()
         rewards = dict(zip(names, rw, strict=False))  # (equal lengths by construction; strict costs 1 us)
         self._pending = True in viol
-        self._trail.append(eng.X[0].copy())
-        self.last_actions = dict(zip(names, us, strict=False))
+        n = self._trail_len
+        if n == len(self._trail):
+            self._trail = np.concatenate([self._trail, np.empty_like(self._trail)])
+        self._trail[n] = eng.X
+        self._trail_len = n + 1
+        self._last_us = us
+        self._last_actions = None  # built on first access
         terminations = dict.fromkeys(names, terminated)
         truncations = dict.fromkeys(names, truncated)
         if terminated or truncated:
