@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import copy
+import pickle
+
 import numpy as np
 import pytest
 
@@ -77,3 +80,26 @@ def test_last_actions_are_the_applied_actions_of_the_last_step():
     np.testing.assert_array_equal(la["agent_0"], [15.0, 0.0])
     env.reset()
     assert env.last_actions == {}
+
+
+@pytest.mark.parametrize("copier", [copy.deepcopy, lambda e: pickle.loads(pickle.dumps(e))])
+def test_a_copied_env_reads_its_own_engine(copier):
+    """The step reads the engine through views of its arrays: a copy must read its own engine's arrays."""
+    env = navigation_v0.parallel_env(scenario=scenarios.paper(), terminate_on=None)
+    env.reset(seed=5)
+    env.step({a: np.ones(2) for a in env.agents})
+    twin = copier(env)
+    ref = copier(env)
+    acts = {"agent_0": np.array([3.0, -1.0]), "agent_1": np.array([-2.0, 0.5]), "agent_2": np.array([0.0, 4.0])}
+    for _ in range(5):
+        out = twin.step(acts)
+    assert len(twin.trails) == 7 and len(env.trails) == 2  # the original is untouched
+    assert not np.array_equal(twin.positions(), env.positions())
+    for _ in range(5):
+        expect = ref.step(acts)
+    assert np.array_equal(twin.state(), ref.state())
+    for a in env.possible_agents:
+        assert np.array_equal(out[0][a], expect[0][a]) and out[1][a] == expect[1][a]
+        assert np.array_equal(out[0][a], twin.engine.geo.observations[0, env.possible_agents.index(a)])
+        for k in ("clearance", "violation_time", "applied_action"):
+            assert np.array_equal(out[4][a][k], expect[4][a][k])

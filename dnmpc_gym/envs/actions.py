@@ -138,7 +138,8 @@ class ActionChecker:
             except (TypeError, ValueError):
                 U = None
             if U is not None and U.shape == self._shape2:
-                if self._fast(U, self.bounds, self._tol_sq, self.normalize, self._proj) == -1:
+                fast = _PROJECT[0] if _PROJECT else self._fast  # (the compiled entry point once built)
+                if fast(U, self.bounds, self._tol_sq, self.normalize, self._proj) == -1:
                     return U, self._proj.tolist()  # finite: scaled and projected in place
         u, proj = self.from_dict(actions, alive)  # the general path (and its errors); U untouched so far
         return (u.reshape(self._shape2) if self.homogeneous else u), proj.tolist()

@@ -41,7 +41,7 @@ agent-steps per spec over the episode.
 from __future__ import annotations
 
 import operator
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -49,7 +49,7 @@ import numpy as np
 from dnmpc_gym.constraints import SAFETY_SPECS
 from dnmpc_gym.envs._params import StepGeometry
 
-__all__ = ["INFO_KEYS", "agent_infos", "row_getter", "violation_list", "violated_specs"]
+__all__ = ["INFO_KEYS", "CopyView", "agent_infos", "row_getter", "violation_list", "violated_specs"]
 
 INFO_KEYS = ("time", "position_error", "heading_error", "arrived", "success", "clearance", "violated",
              "violation_time", "cost", "mpc_cost", "action_projected", "applied_action", "numerical_error")
@@ -65,27 +65,49 @@ def row_getter(n: int) -> Callable[[Any], tuple]:
 
 
 def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, arrived: list[bool],
-                projected: list[bool], applied: list[np.ndarray], numerical_error: bool) -> dict[str, dict[str, Any]]:
+                projected: list[bool], applied: Sequence[np.ndarray], numerical_error: bool) -> dict[str, dict[str, Any]]:
     """The infos of copy ``b`` per agent (``arrived``, ``projected``, ``applied``: per agent), from the
-    geometry's info blocks (:class:`~dnmpc_gym.envs._params.StepGeometry`).
+    geometry's info blocks (:class:`~dnmpc_gym.envs._params.StepGeometry`); see :class:`CopyView`.
 
     Every array handed out is a row of an array made for this call, so a stored info
     never changes later."""
-    success = False not in arrived
-    if geo.per_agent.shape[1] == 1:  # one copy: no row views to make
-        (pe,), (he,), (cost,), (mc,) = geo.per_agent.tolist()
-    else:
-        pe, he, cost, mc = geo.per_agent[:, b].tolist()
-    spec = geo.spec_rows[b].copy()
-    clear, vt = spec[0], spec[1]
-    bad = geo.spec_violated[b].copy()
-    out = {}
-    for i, a in enumerate(names):
-        out[a] = {"time": t, "position_error": pe[i], "heading_error": he[i], "arrived": arrived[i],
-                  "success": success, "clearance": clear[i], "violated": bad[i], "violation_time": vt[i],
-                  "cost": cost[i], "mpc_cost": mc[i], "action_projected": projected[i], "applied_action": applied[i],
-                  "numerical_error": numerical_error}
-    return out
+    return CopyView(names, geo, b).infos(t, arrived, projected, applied, numerical_error)
+
+
+class CopyView:
+    """Views of copy ``b`` of an engine's step geometry (the same memory, no copies), and the infos built
+    from them. Made once per engine (the parallel env's view); rebuild it for a new or unpickled engine.
+    """
+
+    __slots__ = ("names", "rows", "_N", "_rows2", "per_agent", "spec", "violated")
+
+    def __init__(self, names: tuple[str, ...], geo: StepGeometry, b: int = 0) -> None:
+        N = len(names)
+        self.names, self._N = tuple(names), N
+        #: ``rows(a) -> (a[0], ..., a[N - 1])``
+        self.rows = row_getter(N)
+        self._rows2 = row_getter(2 * N)
+        self.per_agent = geo.per_agent[:, b]  # (4, N): position_error, heading_error, cost, mpc_cost
+        self.spec = geo.spec_rows[b].reshape(2 * N, 4)  # clearances (rows 0..N-1), violation times (N..2N-1)
+        self.violated = geo.spec_violated[b]
+
+    def infos(self, t: float, arrived: list[bool], projected: list[bool], applied: Sequence[np.ndarray],
+              numerical_error: bool) -> dict[str, dict[str, Any]]:
+        """The infos per agent (the keys of :data:`INFO_KEYS`; arrays: rows of arrays made for this call)."""
+        success = False not in arrived
+        pe, he, cost, mc = self.per_agent.tolist()
+        spec = self._rows2(self.spec.copy())
+        bad = self.rows(self.violated.copy())
+        N = self._N
+        out = {}
+        i = 0
+        for a in self.names:
+            out[a] = {"time": t, "position_error": pe[i], "heading_error": he[i], "arrived": arrived[i],
+                      "success": success, "clearance": spec[i], "violated": bad[i], "violation_time": spec[N + i],
+                      "cost": cost[i], "mpc_cost": mc[i], "action_projected": projected[i],
+                      "applied_action": applied[i], "numerical_error": numerical_error}
+            i += 1
+        return out
 
 
 def violation_list(names: tuple[str, ...], clearance: np.ndarray, other: np.ndarray, time: np.ndarray,

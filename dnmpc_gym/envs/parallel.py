@@ -17,7 +17,7 @@ from pettingzoo import ParallelEnv
 from dnmpc_gym.constraints import SAFETY_SPECS, Spec
 from dnmpc_gym.envs.actions import ActionChecker
 from dnmpc_gym.envs.engine import Engine
-from dnmpc_gym.envs.infos import agent_infos, row_getter, violation_list
+from dnmpc_gym.envs.infos import CopyView, violation_list
 from dnmpc_gym.scenario import Scenario
 from dnmpc_gym.scenarios import make_scenario
 
@@ -150,11 +150,28 @@ class NavigationEnv(ParallelEnv):
         self._m_list = [d.input_dim for d in scenario.dynamics]
         self._homogeneous = self._actions.homogeneous
         self._pidx = self.engine._team_args[0].T
-        self._rows = row_getter(len(self._names))  # a: (a[0], ..., a[N - 1]), the rows of a fresh array
         self._not_projected = [False] * len(self._names)  # the reset infos' flags (read only)
         self._zero_shape = (len(self._names), self._m_list[0])
         self._flat_u = (1, self.engine.nut)
         self._sim = None
+        self._bind_views()
+
+    _VIEWS = ("_view", "_rows", "_x0", "_obs0", "_flags0", "_agent_flags0", "_rewards0")
+
+    def _bind_views(self) -> None:
+        """Views of the engine's copy 0 (the same memory; rebuilt for a new or unpickled engine)."""
+        eng = self.engine
+        o = eng._out
+        self._view = CopyView(self._names, eng.geo, 0)
+        self._rows = self._view.rows  # a: (a[0], ..., a[N - 1]), the rows of a fresh array
+        self._x0 = eng.X[0]
+        self._obs0 = eng.geo.observations[0]
+        self._flags0 = o["flags"][:, 0]  # numerical_error, terminated, truncated
+        self._agent_flags0 = o["agent_flags"][:, 0]  # violated, arrived (2, N)
+        self._rewards0 = o["rewards"][0]
+        if getattr(self, "_trail", None) is None or self._trail.shape[1] != eng.nxt:
+            self._trail = np.empty((min(self.max_steps + 1, 256), eng.nxt))
+            self._trail_len = 0
 
     @property
     def last_violations(self) -> dict[str, list[dict[str, Any]]]:
@@ -181,12 +198,9 @@ class NavigationEnv(ParallelEnv):
         return [x[self._pidx] for x in self._trail[: self._trail_len]]
 
     def _new_trail(self) -> None:
-        """The trail of a new episode: its start state in row 0 of the buffer (kept between episodes,
-        rows ``0 .. _trail_len - 1`` are the episode's; doubled when full)."""
-        nx = self.engine.nxt
-        if getattr(self, "_trail", None) is None or self._trail.shape[1] != nx:
-            self._trail = np.empty((min(self.max_steps + 1, 256), nx))
-        self._trail[0] = self.engine.X
+        """The trail of a new episode: its start state in row 0 of the buffer (the ``(samples, n_x)``
+        buffer is kept between episodes, rows ``0 .. _trail_len - 1`` are the episode's; doubled when full)."""
+        self._trail[0] = self._x0
         self._trail_len = 1
 
     @property
@@ -213,10 +227,13 @@ class NavigationEnv(ParallelEnv):
         state = self.__dict__.copy()
         state["_renderer"] = None  # a matplotlib figure: rebuilt on demand
         state["_sim"] = None
+        for k in self._VIEWS:  # views of the engine's arrays: a copy would hold copies of them
+            state.pop(k, None)
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self._bind_views()
         self.engine.fresh_streams()  # a copy draws its own disturbances and scenarios unless seeded
 
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -268,22 +285,22 @@ class NavigationEnv(ParallelEnv):
                 self._act_spaces[a].seed(seed + 1 + k)
                 self._obs_spaces[a].seed(seed + 1001 + k)
         self.agents = list(self.possible_agents)
-        self._new_trail()
+        self._trail[0] = self._x0  # (the trail of a new episode, as _new_trail)
+        self._trail_len = 1
         self._last_actions = {}
         self._pending = False
         if self._homogeneous:
             zeros = self._rows(np.zeros(self._zero_shape))
         else:
             zeros = [np.zeros(m) for m in self._m_list]
-        infos = agent_infos(self._names, eng.geo, 0, 0.0, eng._out["arrived"][0].tolist(), self._not_projected,
-                            zeros, False)
+        infos = self._view.infos(0.0, self._agent_flags0[1].tolist(), self._not_projected, zeros, False)
         obs = self._obs()
         if self.render_mode == "human":
             self.render()
         return obs, infos
 
     def _obs(self) -> dict[str, np.ndarray]:
-        o = self.engine.geo.observations[0].copy()
+        o = self._obs0.copy()
         if self._same_width:
             return dict(zip(self._names, self._rows(o), strict=False))  # rows of the copy (equal lengths)
         return {a: o[i, :w] for i, (a, w) in enumerate(zip(self._names, self._widths, strict=True))}
@@ -293,19 +310,18 @@ class NavigationEnv(ParallelEnv):
             raise RuntimeError("step() called on a finished episode; call reset() first")
         u, projected = self._actions.rows_from_dict(actions, self.agents)  # (N, m), or flat if m differs
         eng = self.engine
-        res = eng.step(u.reshape(self._flat_u))
+        eng.step(u.reshape(self._flat_u))  # its outputs: the engine's arrays, read through the views of copy 0
         names = self._names
         us = self._rows(u) if self._homogeneous else np.split(u, self._u_split)
-        (numerical,), (terminated,), (truncated,) = res["flags"].tolist()  # B = 1
-        (viol,), (arrived,) = res["agent_flags"].tolist()
-        infos = agent_infos(names, eng.geo, 0, eng.t.item(), arrived, projected, us, numerical)
-        (rw,) = res["rewards"].tolist()
-        rewards = dict(zip(names, rw, strict=False))  # (equal lengths by construction; strict costs 1 us)
+        numerical, terminated, truncated = self._flags0.tolist()
+        viol, arrived = self._agent_flags0.tolist()
+        infos = self._view.infos(eng.t.item(), arrived, projected, us, numerical)
+        rewards = dict(zip(names, self._rewards0.tolist(), strict=False))  # (equal lengths by construction)
         self._pending = True in viol
         n = self._trail_len
         if n == len(self._trail):
             self._trail = np.concatenate([self._trail, np.empty_like(self._trail)])
-        self._trail[n] = eng.X
+        self._trail[n] = self._x0
         self._trail_len = n + 1
         self._last_us = us
         self._last_actions = None  # built on first access
