@@ -126,16 +126,17 @@ class ActionChecker:
         #: ``actions -> (actions[name_0], ..., actions[name_N-1])`` in one C call (a tuple for N = 1 too)
         self._take = (operator.itemgetter(*self.names) if len(self.names) > 1
                       else (lambda d, a=self.names[0]: (d[a],)))
+        self._n = len(self.names)
         self._proj = np.empty(len(self.names), dtype=bool)  # the flags of :meth:`rows_from_dict` (read as a list)
 
     def rows_from_dict(self, actions: dict[str, Any], alive: list[str]) -> tuple[np.ndarray, list[bool]]:
         """``(U, projected)`` for a dict of actions, as :meth:`from_dict` (the same numbers, the same
         errors), with ``U`` the applied inputs ``(N, m)`` of a team with one input size (else flat,
         ``(sum m,)``) and ``projected`` a list. The path of the parallel env's ``step``."""
-        if self.homogeneous and actions.keys() == self.alive:
+        if self.homogeneous and len(actions) == self._n:  # with every name present: exactly the team's names
             try:
                 U = np.array(self._take(actions), dtype=float)
-            except (TypeError, ValueError):
+            except (KeyError, TypeError, ValueError):
                 U = None
             if U is not None and U.shape == self._shape2:
                 fast = _PROJECT[0] if _PROJECT else self._fast  # (the compiled entry point once built)

@@ -55,6 +55,7 @@ INFO_KEYS = ("time", "position_error", "heading_error", "arrived", "success", "c
              "violation_time", "cost", "mpc_cost", "action_projected", "applied_action", "numerical_error")
 
 _SPEC_VALUES = tuple(s.value for s in SAFETY_SPECS)
+_TEMPLATE: dict[str, Any] = dict.fromkeys(INFO_KEYS)  # the keys in their order; every value set per agent
 
 
 def row_getter(n: int) -> Callable[[Any], tuple]:
@@ -94,18 +95,28 @@ class CopyView:
     def infos(self, t: float, arrived: list[bool], projected: list[bool], applied: Sequence[np.ndarray],
               numerical_error: bool) -> dict[str, dict[str, Any]]:
         """The infos per agent (the keys of :data:`INFO_KEYS`; arrays: rows of arrays made for this call)."""
-        success = False not in arrived
         pe, he, cost, mc = self.per_agent.tolist()
         spec = self._rows2(self.spec.copy())
         bad = self.rows(self.violated.copy())
         N = self._N
+        base = _TEMPLATE.copy()  # (a copy of a dict with its keys in place: cheaper than a dict display)
+        base["time"] = t
+        base["success"] = False not in arrived
+        base["numerical_error"] = numerical_error
         out = {}
         i = 0
         for a in self.names:
-            out[a] = {"time": t, "position_error": pe[i], "heading_error": he[i], "arrived": arrived[i],
-                      "success": success, "clearance": spec[i], "violated": bad[i], "violation_time": spec[N + i],
-                      "cost": cost[i], "mpc_cost": mc[i], "action_projected": projected[i],
-                      "applied_action": applied[i], "numerical_error": numerical_error}
+            d = out[a] = base.copy()
+            d["position_error"] = pe[i]
+            d["heading_error"] = he[i]
+            d["arrived"] = arrived[i]
+            d["clearance"] = spec[i]
+            d["violated"] = bad[i]
+            d["violation_time"] = spec[N + i]
+            d["cost"] = cost[i]
+            d["mpc_cost"] = mc[i]
+            d["action_projected"] = projected[i]
+            d["applied_action"] = applied[i]
             i += 1
         return out
 

@@ -271,7 +271,8 @@ class NavigationEnv(ParallelEnv):
 
     # -- gym API -----------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
-        seed = check_seed(seed)
+        if seed is not None:
+            seed = check_seed(seed)
         if options and "scenario" in options:
             self._new_engine(make_scenario(options["scenario"]), use_factory=False)  # this episode's scenario
         elif self._random and self.engine.factory is None:
