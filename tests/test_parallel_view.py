@@ -11,6 +11,7 @@ import pytest
 from dnmpc_gym import scenarios
 from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.actions import ActionChecker
+from dnmpc_gym.envs.infos import keyed_dicts
 
 
 def _checker(N: int, m: int, normalize: bool) -> ActionChecker:
@@ -103,3 +104,15 @@ def test_a_copied_env_reads_its_own_engine(copier):
         assert np.array_equal(out[0][a], twin.engine.geo.observations[0, env.possible_agents.index(a)])
         for k in ("clearance", "violation_time", "applied_action"):
             assert np.array_equal(out[4][a][k], expect[4][a][k])
+
+
+@pytest.mark.parametrize("names", [("a",), ("agent_0", "agent_1", "agent_2"),
+                                   ("x'}; import os #", 'q"uote', "{brace}", "ünï"), tuple(f"r{i}" for i in range(40))])
+def test_keyed_dicts_equal_dict_zip_for_any_names(names):
+    """The compiled dict builders hold the names as values, never as source: any string works."""
+    by_agent, same = keyed_dicts(names)
+    values = [object() for _ in names]
+    d = by_agent(values)
+    assert d == dict(zip(names, values, strict=True)) and list(d) == list(names)
+    assert all(d[a] is v for a, v in zip(names, values, strict=True))
+    assert same(7) == dict.fromkeys(names, 7) and by_agent(values) is not d

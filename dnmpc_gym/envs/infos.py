@@ -49,7 +49,7 @@ import numpy as np
 from dnmpc_gym.constraints import SAFETY_SPECS
 from dnmpc_gym.envs._params import StepGeometry
 
-__all__ = ["INFO_KEYS", "CopyView", "agent_infos", "row_getter", "violation_list", "violated_specs"]
+__all__ = ["INFO_KEYS", "CopyView", "agent_infos", "keyed_dicts", "row_getter", "violation_list", "violated_specs"]
 
 INFO_KEYS = ("time", "position_error", "heading_error", "arrived", "success", "clearance", "violated",
              "violation_time", "cost", "mpc_cost", "action_projected", "applied_action", "numerical_error")
@@ -63,6 +63,22 @@ def row_getter(n: int) -> Callable[[Any], tuple]:
     if n == 1:
         return lambda a: (a[0],)
     return operator.itemgetter(*range(n))
+
+
+def keyed_dicts(names: tuple[str, ...]) -> tuple[Callable[[Sequence], dict], Callable[[Any], dict]]:
+    """``(by_agent, same)``: ``by_agent(v) -> {names[0]: v[0], ...}`` and ``same(x) -> {names[0]: x, ...}``.
+
+    Compiled from a dict display, as :func:`collections.namedtuple` compiles its class: about
+    three times faster than ``dict(zip(names, v))`` for a few agents (the parallel env builds
+    several such dicts per step). The source holds only placeholders ``_k0, _k1, ...``; the
+    names themselves are bound in the function's namespace, never written into the source.
+    """
+    keys = {f"_k{i}": a for i, a in enumerate(names)}
+    by_agent = ", ".join(f"_k{i}: v[{i}]" for i in range(len(names)))
+    same = ", ".join(f"_k{i}: x" for i in range(len(names)))
+    source = f"def by_agent(v):\n    return {{{by_agent}}}\ndef same(x):\n    return {{{same}}}\n"
+    exec(compile(source, "<keyed_dicts>", "exec"), keys)  # placeholders only (see above)
+    return keys["by_agent"], keys["same"]
 
 
 def agent_infos(names: tuple[str, ...], geo: StepGeometry, b: int, t: float, arrived: list[bool],
@@ -80,13 +96,15 @@ class CopyView:
     from them. Made once per engine (the parallel env's view); rebuild it for a new or unpickled engine.
     """
 
-    __slots__ = ("names", "rows", "_N", "_rows2", "per_agent", "spec", "violated")
+    __slots__ = ("names", "rows", "by_agent", "same", "_N", "_rows2", "per_agent", "spec", "violated")
 
     def __init__(self, names: tuple[str, ...], geo: StepGeometry, b: int = 0) -> None:
         N = len(names)
         self.names, self._N = tuple(names), N
         #: ``rows(a) -> (a[0], ..., a[N - 1])``
         self.rows = row_getter(N)
+        #: ``by_agent(v) -> {names[i]: v[i]}``, ``same(x) -> {names[i]: x}`` (:func:`keyed_dicts`)
+        self.by_agent, self.same = keyed_dicts(self.names)
         self._rows2 = row_getter(2 * N)
         self.per_agent = geo.per_agent[:, b]  # (4, N): position_error, heading_error, cost, mpc_cost
         self.spec = geo.spec_rows[b].reshape(2 * N, 4)  # clearances (rows 0..N-1), violation times (N..2N-1)

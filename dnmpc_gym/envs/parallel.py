@@ -156,7 +156,7 @@ class NavigationEnv(ParallelEnv):
         self._sim = None
         self._bind_views()
 
-    _VIEWS = ("_view", "_rows", "_x0", "_obs0", "_flags0", "_agent_flags0", "_rewards0")
+    _VIEWS = ("_view", "_rows", "_by_agent", "_same", "_x0", "_obs0", "_flags0", "_agent_flags0", "_arrived0", "_rewards0")
 
     def _bind_views(self) -> None:
         """Views of the engine's copy 0 (the same memory; rebuilt for a new or unpickled engine)."""
@@ -164,10 +164,12 @@ class NavigationEnv(ParallelEnv):
         o = eng._out
         self._view = CopyView(self._names, eng.geo, 0)
         self._rows = self._view.rows  # a: (a[0], ..., a[N - 1]), the rows of a fresh array
+        self._by_agent, self._same = self._view.by_agent, self._view.same  # {name_i: v[i]}, {name_i: x}
         self._x0 = eng.X[0]
         self._obs0 = eng.geo.observations[0]
         self._flags0 = o["flags"][:, 0]  # numerical_error, terminated, truncated
         self._agent_flags0 = o["agent_flags"][:, 0]  # violated, arrived (2, N)
+        self._arrived0 = o["arrived"][0]
         self._rewards0 = o["rewards"][0]
         if getattr(self, "_trail", None) is None or self._trail.shape[1] != eng.nxt:
             self._trail = np.empty((min(self.max_steps + 1, 256), eng.nxt))
@@ -207,7 +209,7 @@ class NavigationEnv(ParallelEnv):
     def last_actions(self) -> dict[str, np.ndarray]:
         """The inputs applied at the last step per agent (after scaling and projection; ``{}`` after a reset)."""
         if self._last_actions is None:
-            self._last_actions = dict(zip(self._names, self._last_us, strict=True))
+            self._last_actions = self._by_agent(self._last_us)
         return self._last_actions
 
     @last_actions.setter
@@ -294,16 +296,17 @@ class NavigationEnv(ParallelEnv):
             zeros = self._rows(np.zeros(self._zero_shape))
         else:
             zeros = [np.zeros(m) for m in self._m_list]
-        infos = self._view.infos(0.0, self._agent_flags0[1].tolist(), self._not_projected, zeros, False)
-        obs = self._obs()
+        infos = self._view.infos(0.0, self._arrived0.tolist(), self._not_projected, zeros, False)
+        obs = self._by_agent(self._rows(self._obs0.copy())) if self._same_width else self._obs()
         if self.render_mode == "human":
             self.render()
         return obs, infos
 
     def _obs(self) -> dict[str, np.ndarray]:
+        """The observations per agent: rows of a copy (``step`` and ``reset`` inline the equal-width case)."""
         o = self._obs0.copy()
         if self._same_width:
-            return dict(zip(self._names, self._rows(o), strict=False))  # rows of the copy (equal lengths)
+            return self._by_agent(self._rows(o))  # rows of the copy (equal lengths)
         return {a: o[i, :w] for i, (a, w) in enumerate(zip(self._names, self._widths, strict=True))}
 
     def step(self, actions: dict[str, Any]):
@@ -312,12 +315,12 @@ class NavigationEnv(ParallelEnv):
         u, projected = self._actions.rows_from_dict(actions, self.agents)  # (N, m), or flat if m differs
         eng = self.engine
         eng.step(u.reshape(self._flat_u))  # its outputs: the engine's arrays, read through the views of copy 0
-        names = self._names
         us = self._rows(u) if self._homogeneous else np.split(u, self._u_split)
         numerical, terminated, truncated = self._flags0.tolist()
         viol, arrived = self._agent_flags0.tolist()
         infos = self._view.infos(eng.t.item(), arrived, projected, us, numerical)
-        rewards = dict(zip(names, self._rewards0.tolist(), strict=False))  # (equal lengths by construction)
+        by_agent = self._by_agent
+        rewards = by_agent(self._rewards0.tolist())
         self._pending = True in viol
         n = self._trail_len
         if n == len(self._trail):
@@ -326,11 +329,11 @@ class NavigationEnv(ParallelEnv):
         self._trail_len = n + 1
         self._last_us = us
         self._last_actions = None  # built on first access
-        terminations = dict.fromkeys(names, terminated)
-        truncations = dict.fromkeys(names, truncated)
+        terminations = self._same(terminated)
+        truncations = terminations.copy() if truncated is terminated else self._same(truncated)
         if terminated or truncated:
             self.agents = []
-        obs = self._obs()
+        obs = by_agent(self._rows(self._obs0.copy())) if self._same_width else self._obs()
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terminations, truncations, infos
