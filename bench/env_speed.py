@@ -38,10 +38,16 @@ from __future__ import annotations
 import argparse
 import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+# the package of this checkout: ``python bench/env_speed.py`` puts bench/ first on sys.path, so an
+# installed copy of dnmpc_gym elsewhere (another checkout) would be measured instead
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _action_bank(env: Any, size: int, seed: int) -> list[dict[str, np.ndarray]]:
@@ -175,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     global clock
     clock = _CLOCK[args.clock]
 
+    import dnmpc_gym
     from dnmpc_gym import scenarios
     from dnmpc_gym.envs import _accel
 
@@ -185,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         f"python {platform.python_version()}, numpy {np.__version__}, casadi {casadi.__version__}, "
-        f"pettingzoo {pettingzoo.__version__}; navigation_v0 geometry path: {path}"
+        f"pettingzoo {pettingzoo.__version__}; navigation_v0 geometry path: {path}\n"
+        f"dnmpc_gym measured: {Path(dnmpc_gym.__file__).parent}"
     )
     print(f"{args.repeats} alternating timings of {args.steps} steps each, {args.stat} steps/s, "
           f"{args.clock} clock\n")
