@@ -97,7 +97,7 @@ from dnmpc_gym.controllers.colouring import colour_classes, constraint_edges, gr
 from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig, _TimedPath, shortest_path
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult, quiet_stdout
-from dnmpc_gym.controllers.recovery import RecoveryOCP
+from dnmpc_gym.controllers.recovery import RecoveryOCP, applied_violation, verify_round
 from dnmpc_gym.controllers.tightening import (
     DynamicsTube,
     EmptyTightenedSetError,
@@ -157,6 +157,20 @@ class DNMPCConfig:
             detection off.
         deadlock_progress: metres the distance to the goal must shrink by
             within the window to count as progress.
+        verify_round: after the round (round robin and colouring), check the applied
+            interval of every agent that planned against a plan its owner then replaced
+            (and whose pair the other agent's checked solve does not cover) against the
+            plans finally published, and solve again the agents whose rows fail
+            (:func:`~dnmpc_gym.controllers.recovery.verify_round`; the safety filter's
+            check, here only where a plan went stale). Counted in :meth:`DNMPC.stats`
+            (``verify_resolves``, ``unverified_rounds``).
+        parking_radius: metres; a stalled agent with a heading (the unicycle) this
+            close to its goal is *parked*: its reference heading points at the goal
+            position until it is within ``0.3`` goal tolerances (then the goal's heading
+            again). Without it a unicycle held a lateral offset of 0.10-0.12 m (the
+            goal tolerance is 0.1 m) for 25 s, facing the goal's heading: the short
+            horizon's quadratic cost does not pay for the turn-drive-turn manoeuvre
+            that removes a small lateral offset (random seeds 20050, 20078).
         unseen_guard: bound the displacement when some agent is out of range.
         allow_empty_tightened_set: run even if the certificate finds an
             empty tightened set (every solve will then fail and fall back).
@@ -183,6 +197,8 @@ class DNMPCConfig:
     guidance_config: GuidanceConfig = field(default_factory=GuidanceConfig)
     deadlock_window: float | None = 3.0
     deadlock_progress: float = 0.1
+    parking_radius: float = 0.5
+    verify_round: bool = True
     unseen_guard: bool = True
     allow_empty_tightened_set: bool = False
     max_iter: int = 30
@@ -676,6 +692,9 @@ class _Coordinator:
         names = self.scenario.agent_names
         published = list(self.plans)
         saved = ([w.copy() for w in self.warm], dict(self._prev_inputs)) if self.repass_on_stop else None
+        #: per agent of this round, the plans it planned against ({j: plan}) and whether its rows hold
+        self._seen: dict[int, dict[int, Plan | None]] = {}
+        self._checked: dict[int, bool] = {}
         frozen: set[int] = set()
         results: dict[int, tuple[np.ndarray, dict[str, Any]]] = {}
         nb = self._neighbourhood(positions)
@@ -786,6 +805,8 @@ class _Coordinator:
         recovering = level == 3
         if recovering:
             self.recoveries += 1
+        self.__dict__.setdefault("_seen", {})[i] = {int(j): published[j] for j in chosen}
+        self.__dict__.setdefault("_checked", {})[i] = level <= 2
         self.sources[source] = self.sources.get(source, 0) + 1
         pts, nodes = ocp.trajectory(x, inputs)
         plan = Plan(
@@ -811,6 +832,12 @@ class _Coordinator:
             "row_violation": violation,
         }
         return inputs[0].copy(), plan, info
+
+    def applied_violation_of(self, i: int, states: list[np.ndarray], positions: np.ndarray, t: float) -> float:
+        """How far (m^2) agent i's published plan misses the rows of its applied interval against the
+        plans the others published as they are now (:func:`~dnmpc_gym.controllers.recovery.applied_violation`)."""
+        guard = bool(self.last_info[self._names[i]]["unseen_guard"])
+        return applied_violation(self, i, states[i], positions, t, guard)
 
     def _backups(self, i: int, x: np.ndarray, q: np.ndarray, b_out: np.ndarray, b_in: np.ndarray) -> list[Backup]:
         """Agent i's candidate backup plans (:mod:`~dnmpc_gym.controllers.backup`), in the order tried."""
@@ -930,6 +957,8 @@ class DNMPC(_Coordinator):
             raise ValueError(f"deadlock_window must be a positive number of seconds or None, got {cfg.deadlock_window!r}")
         if not (np.isfinite(cfg.deadlock_progress) and cfg.deadlock_progress > 0):
             raise ValueError(f"deadlock_progress must be a positive distance in metres, got {cfg.deadlock_progress!r}")
+        if not (np.isfinite(cfg.parking_radius) and cfg.parking_radius >= 0):
+            raise ValueError(f"parking_radius must be a non-negative distance in metres, got {cfg.parking_radius!r}")
         t0 = time.perf_counter()
         self._initial_guidance = Guidance(self.scenario, cfg.guidance_config) if cfg.guidance else None
         self.guidance = self._initial_guidance
@@ -951,6 +980,13 @@ class DNMPC(_Coordinator):
         self._last_progress = np.zeros(N)
         self.deadlocks = 0
         self.replans: list[dict[str, Any]] = []
+        #: agent-solves of the round's check, and rounds where some applied interval still misses a row
+        self.verify_resolves = 0
+        self.unverified_rounds = 0
+        #: per agent, whether it is parked (see ``parking_radius``)
+        self.parking = np.zeros(N, dtype=bool)
+        #: agent-periods spent parked since reset
+        self.parked_steps = 0
 
     # -- deadlocks ------------------------------------------------------------
     def _check_progress(self, states: list[np.ndarray], t: float) -> None:
@@ -963,7 +999,10 @@ class DNMPC(_Coordinator):
         roadmap and priority orders at each replan, and its schedule starts
         now: the myopic FHOCP gets reference paths round the obstacle that
         holds it (or the formation that holds it) instead of the goal behind
-        it. Safety is untouched (the guidance never enters the constraints).
+        it, and round the agents that stand in its way
+        (:meth:`_detour_standing`). A stalled agent with a heading within
+        ``parking_radius`` of its goal is parked (:meth:`reference`). Safety is
+        untouched (the guidance never enters the constraints).
         """
         cfg = self.config
         if cfg.deadlock_window is None:
@@ -973,6 +1012,8 @@ class DNMPC(_Coordinator):
             float(np.linalg.norm(a.dynamics.state_error(x, a.goal)[: a.dynamics.position_dim]))
             for a, x in zip(sc.agents, states, strict=True)
         ])
+        self.parking &= dist > 0.3 * sc.goal_tolerance  # parked until well inside the tolerance
+        self.parked_steps += int(self.parking.sum())
         better = dist < self._best - cfg.deadlock_progress
         self._best = np.where(better, dist, self._best)
         self._last_progress = np.where(better, t, self._last_progress)
@@ -992,9 +1033,13 @@ class DNMPC(_Coordinator):
             return
         self.deadlocks += 1
         stalled_names = [sc.agent_names[i] for i in np.flatnonzero(stalled)]
+        headed = np.array([bool(a.dynamics.angle_indices) and a.dynamics.position_dim == 2 for a in sc.agents])
+        park = stalled & headed & (dist <= cfg.parking_radius)
+        self.parking |= park
         _log.debug("t=%.2f s: deadlock, %s made no progress for %.1f s; replanning the guidance",
                    t, stalled_names, cfg.deadlock_window)
-        replan = {"time_s": t, "stalled": stalled_names, "distances_m": dist[stalled].round(3).tolist()}
+        replan = {"time_s": t, "stalled": stalled_names, "distances_m": dist[stalled].round(3).tolist(),
+                  "parked": [sc.agent_names[i] for i in np.flatnonzero(park)]}
         if cfg.guidance:
             try:
                 with warnings.catch_warnings():
@@ -1006,6 +1051,7 @@ class DNMPC(_Coordinator):
                     gcfg = dc_replace(cfg.guidance_config, seed=cfg.guidance_config.seed + len(self.replans) + 1)
                     self.guidance = Guidance(now, gcfg)
                     replan["followers"] = self._follow_leaders(stalled, dist, states)
+                    replan["detours"] = self._detour_standing(stalled, dist, states, replan["followers"])
                 self.guidance_t0 = t
                 replan["mode"] = self.guidance.mode
             except ScenarioError as exc:  # the measured states do not make a valid task: keep the old guidance
@@ -1056,6 +1102,64 @@ class DNMPC(_Coordinator):
                 out[a.name] = sc.agent_names[leader]
         return out
 
+    def _standing_discs(self, k: int, x_k: np.ndarray, goal_k: np.ndarray, standing: np.ndarray,
+                        states: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """The discs (centres ``(J, n)``, radii ``(J,)``, already inflated by agent k's radius and
+        eps) of the standing agents that k's replanned path goes round: their keep-out
+        ``r_k + r_j + eps``, shrunk to leave k's own position ``clearance`` outside (an agent
+        pressed against another starts outside the disc it goes round). Left out: k itself, a
+        disc holding k's goal (that agent must make way: the schedule, not the path, decides),
+        and one shrunk below half its keep-out."""
+        gc = self.config.guidance_config
+        b = self.b_agents[k]  # r_k + r_j + eps
+        centres, radii = [], []
+        for j in np.flatnonzero(standing):
+            if j == k:
+                continue
+            c = states[j][: self.n]
+            keep = float(b[j])
+            r = min(keep, float(np.linalg.norm(x_k - c)) - gc.clearance)
+            if r < 0.5 * keep or float(np.linalg.norm(goal_k - c)) <= keep + gc.clearance:
+                continue
+            centres.append(c)
+            radii.append(r)
+        return np.array(centres, float).reshape(-1, self.n), np.array(radii, float)
+
+    def _detour_standing(self, stalled: np.ndarray, dist: np.ndarray, states: list[np.ndarray],
+                         followers: dict[str, str]) -> list[str]:
+        """Stalled agents whose way to the goal is barred by agents that stand (arrived, or stalled
+        too): the replanned guidance avoids obstacles only, so its path (and the myopic FHOCP)
+        pushes straight into an agent parked at its own goal (measured: random seeds 20050 and
+        20078, an agent held 2.4-2.5 m short for 30 s). Each such agent's path is planned again
+        round the standing agents' discs (:meth:`_standing_discs`) as well as the obstacles, and
+        starts now. Returns the agents whose path changed. Safety is untouched: the guidance is
+        a reference only."""
+        sc = self.scenario
+        cs = self.cs
+        g = self.guidance
+        gc = self.config.guidance_config
+        standing = stalled | (dist <= sc.goal_tolerance)
+        rng = np.random.default_rng([gc.seed, len(self.replans), 104729])
+        out = []
+        b = cs.bounds(sc.margin)
+        for k in np.flatnonzero(stalled).tolist():
+            a = sc.agents[k]
+            if a.name in followers:
+                continue
+            x_k = states[k][: self.n]
+            centres, radii = self._standing_discs(k, x_k, a.goal_position, standing, states)
+            if not len(radii):
+                continue
+            obst_c = np.vstack([cs.obstacle_centres.reshape(-1, self.n), centres])
+            obst_r = np.concatenate([b[Spec.OBSTACLES][k], radii])
+            path = shortest_path(x_k, a.goal_position, obst_c, obst_r, cs.workspace_centre,
+                                 float(b[Spec.BOUNDARY][k]), gc.clearance, gc.samples_per_obstacle, rng)
+            if len(path) <= 2:  # the straight way is clear (or no way round exists): keep the guidance's
+                continue
+            g.paths[k] = _TimedPath.at_speed(path, float(g.speeds[k]), 0.0)
+            out.append(a.name)
+        return out
+
     def _ocp_options(self) -> dict[str, Any]:
         return {"terminal_set": self.config.terminal_set, "eps_omega": self.config.eps_omega}
 
@@ -1080,7 +1184,33 @@ class DNMPC(_Coordinator):
                     # nearest copy of the path heading to the current heading
                     heading = x[k] + (heading - x[k] + np.pi) % (2 * np.pi) - np.pi
                     ref[moving, k] = heading[moving]
+        if self.parking[i]:
+            # parked: face the goal position (or away from it, whichever turns less: the unicycle
+            # drives both ways), so the lateral offset becomes one to drive off
+            k = dyn.angle_indices[0]
+            d = ref[:, : dyn.position_dim] - x[: dyn.position_dim]
+            heading = np.arctan2(d[:, 1], d[:, 0])
+            ref[:, k] = x[k] + (heading - x[k] + np.pi / 2) % np.pi - np.pi / 2
         return ref
+
+    def _round(self, state: np.ndarray, t: float | None, proposed: dict[str, np.ndarray] | None = None
+               ) -> dict[str, np.ndarray]:
+        """The coordinator's round, then (``verify_round``, sequential schemes) the round's check
+        (:func:`~dnmpc_gym.controllers.recovery.verify_round`): every agent whose applied interval
+        is not known to hold against the plans the others finally published is checked against them,
+        and solved again if a row fails."""
+        if t is None:
+            t = float(np.asarray(state)[-1])
+        check = self.config.verify_round and self.config.scheme != "concurrent"
+        saved = ([w.copy() for w in self.warm], dict(self._prev_inputs)) if check else None
+        actions = super()._round(state, t, proposed)
+        if check:
+            resolves, failing = verify_round(self, state, t, proposed, actions, saved)
+            self.verify_resolves += resolves
+            self.unverified_rounds += bool(failing)
+            for i in failing:
+                self.last_info[self._names[i]]["checked"] = False
+        return actions
 
     # -- the policy ----------------------------------------------------------
     def act(self, state: np.ndarray, t: float | None = None) -> dict[str, np.ndarray]:
@@ -1095,5 +1225,8 @@ class DNMPC(_Coordinator):
         out = super().stats()
         out["guidance_s"] = self.guidance_s
         out["deadlocks"] = self.deadlocks
+        out["verify_resolves"] = self.verify_resolves
+        out["unverified_rounds"] = self.unverified_rounds
+        out["parked_steps"] = self.parked_steps
         out["replans"] = list(self.replans)
         return out

@@ -49,9 +49,12 @@ import casadi as ca
 import numpy as np
 
 from dnmpc_gym.constraints import Spec
-from dnmpc_gym.controllers.ocp import AgentOCP, SolveResult
+from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
 
-__all__ = ["RecoveryOCP", "SOFT_KINDS", "COLLISION_KINDS", "EPS_WEIGHT", "COLLISION_WEIGHT", "APPLIED_WEIGHT"]
+__all__ = [
+    "RecoveryOCP", "SOFT_KINDS", "COLLISION_KINDS", "EPS_WEIGHT", "COLLISION_WEIGHT", "APPLIED_WEIGHT",
+    "APPLIED_TOL", "applied_rows", "applied_violation", "same_plan", "unverified_agents", "verify_round",
+]
 
 #: weight of a violation of the first tier's rows (the applied interval with the tube, eps after it)
 #: relative to the tube-tightened rows: the recovery gives up tube before the true specs' side.
@@ -182,3 +185,134 @@ class RecoveryOCP:
         if ok and not self.hard_ok(inputs, p):
             ok, status = False, f"hard rows violated ({status})"
         return SolveResult(inputs, ok, f"recovery: {status}", ms, int(st.get("iter_count", -1)))
+
+
+#: row tolerance (m^2, on the squared-distance rows) of the round's check: the tolerance of the check of
+#: a solver's iterate in :meth:`AgentOCP.solve`, so a plan the solver returned passes.
+APPLIED_TOL = 1e-6
+
+
+# -- the round checked as a whole ----------------------------------------------------------------
+#
+# Within a round an agent plans against the plans published before it. A repass (``repass_on_stop``)
+# leaves the agents frozen on a backup or recovery plan with plans made against the others' plans of
+# an earlier pass; if one of those then changes, or an agent later in the round follows a recovery plan
+# that breaks the pair's rows, the pair was never checked against what both do. The functions below
+# take the coordinator (``dnmpc_gym.controllers.dnmpc._Coordinator``, duck-typed: this module is
+# imported by it) and check each agent's applied interval against the plans all others finally
+# published.
+
+
+def applied_rows(ocp: AgentOCP) -> np.ndarray:
+    """Indices of ``ocp``'s rows that decide the true specs until the next sampling time: the state
+    rows (obstacles, boundary, agents, neighbours) and the unseen-agent rows at the constraint points
+    of the applied interval."""
+    return np.array([r for r, (kind, pt, _) in enumerate(ocp.kinds)
+                     if pt < ocp.n_first and (kind in SOFT_KINDS or kind == "unseen")], dtype=int)
+
+
+def applied_violation(coord: Any, i: int, x: np.ndarray, positions: np.ndarray, t: float,
+                      unseen_guard: bool) -> float:
+    """How far (m^2, summed over rows, less ``APPLIED_TOL`` each) agent i's published plan
+    ``coord.plans[i]`` misses the rows of its applied interval, tightened by its own tube and the
+    tubes of the plans the others published (as they are now, ``coord.plans``); ``x`` is its
+    measured state, ``positions`` ``(N, n)`` everyone's, ``t`` the time (s), ``unseen_guard``
+    whether its solve held the unseen-agent displacement bound."""
+    ocp = coord.ocps[i]
+    h = coord.scenario.sampling_time
+    q, bo, bi, _, _ = coord._slot_data(i, positions, t, coord.plans, tube_until=h)
+    c0 = np.where(ocp.point_times <= h + 1e-9, coord.c[i], 0.0)
+    delta = float(coord.delta[i]) if unseen_guard else FAR
+    p = ocp.params(x, coord.reference(i, x, t), q, bo, bi, c0, delta, None)
+    cache = coord.__dict__.setdefault("_applied_rows", {})
+    rows = cache.get(id(ocp))
+    if rows is None:
+        rows = cache[id(ocp)] = (ocp, applied_rows(ocp))
+    g = ocp.constraint_values(coord.plans[i].inputs, p)[rows[1]]
+    return float(np.sum(np.maximum(-g - APPLIED_TOL, 0.0)))
+
+
+def same_plan(seen: Any, final: Any) -> bool:
+    """Whether a plan an agent planned against (``seen``: a published plan or ``None``) is
+    ``final``, the plan its owner finally published: the same object, or the plan of the period
+    before, of which ``final`` is the shift completed with a stop (what the round's tube for a
+    plan of age h assumed)."""
+    if seen is final:
+        return True
+    if seen is None or final is None or not float(seen.times[0]) < float(final.times[0]):
+        return False
+    shifted = np.vstack([seen.inputs[1:], np.zeros_like(seen.inputs[:1])])
+    return bool(np.allclose(final.inputs, shifted))
+
+
+def unverified_agents(plans: list[Any], seen: dict[int, dict[int, Any]], checked: dict[int, bool]) -> list[int]:
+    """The agents whose applied interval is not known to hold against the final ``plans``.
+
+    ``seen[i]`` maps each agent j in i's problem to the plan of j that i planned against,
+    ``checked[i]`` whether i's applied plan meets all its tightened rows (fallback levels 0 to 2).
+    The pair (i, j) is covered when i planned against j's final plan (a re-solve would do the
+    same), or j planned against i's final plan and j's rows hold: the pair's rows are the same from
+    both sides (the tube of both agents, ``eps + c_i(s) + c_j(s)`` at age 0). Agent i is listed
+    when some pair of it is not covered; only those need the (costlier) numeric check."""
+    out = []
+    for i, saw in seen.items():
+        for j, pl in saw.items():
+            if same_plan(pl, plans[j]):
+                continue
+            if checked.get(j, False) and j in seen and i in seen[j] and same_plan(seen[j][i], plans[i]):
+                continue
+            out.append(i)
+            break
+    return sorted(out)
+
+
+def verify_round(coord: Any, state: np.ndarray, t: float, proposed: dict[str, np.ndarray] | None,
+                 actions: dict[str, np.ndarray], saved: tuple[list[np.ndarray], dict[int, np.ndarray]],
+                 max_solves: int | None = None) -> tuple[int, list[int]]:
+    """Check every uncovered agent's applied interval against the plans the others finally
+    published, and solve again (the whole fallback chain, from the period's warm start ``saved``,
+    against those plans) the agents whose rows fail, in the round's order, until every agent
+    passes or has been solved against the plans as they are (at most ``max_solves``, default 2N).
+
+    ``coord`` is the coordinator after its round (``plans``, ``last_info``, ``_seen`` and
+    ``_checked`` of this round), ``actions`` its result (updated in place). The fallback counts,
+    recoveries and applied-plan sources of a replaced result are taken back. Returns
+    ``(re-solves, agents whose applied interval still misses a row)``."""
+    states = coord.split_state(state)
+    positions = np.array([x[: coord.n] for x in states])
+    agents = coord.scenario.agents
+    N = len(agents)
+    limit = 2 * N if max_solves is None else int(max_solves)
+    solved_against: dict[int, list[int]] = {}  # the plans (ids) an agent's re-solve saw
+    resolves = 0
+    failing: list[int] = []
+    while True:
+        cand = unverified_agents(coord.plans, coord._seen, coord._checked)
+        current = [id(pl) for pl in coord.plans]
+        failing = [i for i in cand if coord.plans[i] is not None and coord.applied_violation_of(i, states, positions, t) > 0.0]
+        todo = [i for i in failing if solved_against.get(i) != current]
+        if not todo or resolves >= limit:
+            break
+        i = todo[0]
+        name = agents[i].name
+        old = coord.last_info[name]
+        coord.warm[i] = saved[0][i].copy()
+        coord._prev_inputs.pop(i, None)
+        if i in saved[1]:
+            coord._prev_inputs[i] = saved[1][i]
+        u_prop = None if proposed is None else proposed[name]
+        u, plan, info = coord.solve_agent(i, states[i], positions, t, coord.plans, u_prop)
+        resolves += 1
+        if old["fallback_level"]:
+            coord.fallbacks[old["fallback_level"]] -= 1
+        if old["recovering"]:
+            coord.recoveries -= 1
+        coord.sources[old["applied_plan"]] -= 1
+        if info["fallback_level"]:
+            coord.fallbacks[info["fallback_level"]] += 1
+        info["passes"] = old["passes"] + 1
+        coord.plans[i] = plan
+        solved_against[i] = [id(pl) for pl in coord.plans]
+        actions[name] = u
+        coord.last_info[name] = info
+    return resolves, failing
