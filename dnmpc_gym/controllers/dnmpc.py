@@ -113,6 +113,9 @@ from dnmpc_gym.scenario import Scenario, ScenarioError
 
 _log = logging.getLogger(__name__)
 
+#: seconds over which a follower's offset from its leader is drawn in (see ``DNMPC._follow_leaders``)
+FOLLOW_BLEND_S = 2.0
+
 __all__ = ["DNMPC", "DNMPCConfig", "Plan"]
 
 
@@ -1036,10 +1039,16 @@ class DNMPC(_Coordinator):
         headed = np.array([bool(a.dynamics.angle_indices) and a.dynamics.position_dim == 2 for a in sc.agents])
         park = stalled & headed & (dist <= cfg.parking_radius)
         self.parking |= park
+        blocked = stalled & ~park  # the agents that need another way (the parked ones have theirs)
         _log.debug("t=%.2f s: deadlock, %s made no progress for %.1f s; replanning the guidance",
                    t, stalled_names, cfg.deadlock_window)
         replan = {"time_s": t, "stalled": stalled_names, "distances_m": dist[stalled].round(3).tolist(),
                   "parked": [sc.agent_names[i] for i in np.flatnonzero(park)]}
+        if not blocked.any():  # only parking: the others keep their guidance and its clock
+            self.replans.append(replan)
+            self._last_progress[park] = t
+            self._best[park] = dist[park]
+            return
         if cfg.guidance:
             try:
                 with warnings.catch_warnings():
@@ -1050,8 +1059,11 @@ class DNMPC(_Coordinator):
                     )
                     gcfg = dc_replace(cfg.guidance_config, seed=cfg.guidance_config.seed + len(self.replans) + 1)
                     self.guidance = Guidance(now, gcfg)
-                    replan["followers"] = self._follow_leaders(stalled, dist, states)
-                    replan["detours"] = self._detour_standing(stalled, dist, states, replan["followers"])
+                    leaders = self._leaders(blocked, dist)
+                    followers = {sc.agent_names[k]: sc.agent_names[lead] for k, lead in leaders.items()}
+                    standing = stalled | (dist <= sc.goal_tolerance)  # held, parked or arrived
+                    replan["detours"] = self._detour_standing(blocked, standing, states, followers)
+                    replan["followers"] = self._follow_leaders(leaders, states)
                 self.guidance_t0 = t
                 replan["mode"] = self.guidance.mode
             except ScenarioError as exc:  # the measured states do not make a valid task: keep the old guidance
@@ -1060,20 +1072,15 @@ class DNMPC(_Coordinator):
         self._last_progress[:] = t  # a fresh window for everyone
         self._best = dist.copy()
 
-    def _follow_leaders(self, stalled: np.ndarray, dist: np.ndarray, states: list[np.ndarray]) -> dict[str, str]:
-        """Stalled neighbours that hold each other (typically on two sides of an obstacle, too far
-        apart to pass it on both sides and stay connected): in each connected group of stalled
-        agents one leads (in turn, nearest to its goal first) and every other one's path goes
-        through the leader's position first, so the group passes on one side. Returns
-        ``{follower: leader}``."""
-        sc = self.scenario
-        cs = self.cs
-        g = self.guidance
-        mask = cs.neighbour_mask | cs.neighbour_mask.T
+    def _leaders(self, stalled: np.ndarray, dist: np.ndarray) -> dict[int, int]:
+        """Stalled neighbours hold each other (on two sides of an obstacle, too far apart to pass it
+        on both sides and stay connected; or one ahead, held back by the link to one that is
+        blocked): in each connected group of stalled agents (neighbour links) one leads, in turn
+        over the replans, farthest from its goal first (the one held back by the others' world,
+        not by a link). Returns ``{follower: leader}``."""
+        mask = self.cs.neighbour_mask | self.cs.neighbour_mask.T
         todo = set(np.flatnonzero(stalled).tolist())
-        out: dict[str, str] = {}
-        rng = np.random.default_rng(self.config.guidance_config.seed + len(self.replans))
-        gc = self.config.guidance_config
+        out: dict[int, int] = {}
         while todo:
             group, stack = [], [todo.pop()]
             while stack:
@@ -1085,21 +1092,48 @@ class DNMPC(_Coordinator):
                         stack.append(j)
             if len(group) < 2:
                 continue
-            group.sort(key=lambda k: dist[k])
+            group.sort(key=lambda k: (-dist[k], k))
             leader = group[len(self.replans) % len(group)]
-            p_lead = states[leader][: self.n]
-            for k in group:
-                if k == leader:
-                    continue
-                a = sc.agents[k]
-                radii = cs.obstacle_radii + a.radius + sc.margin
-                ws_r = cs.workspace_radius - a.radius - sc.margin
-                to_leader = shortest_path(states[k][: self.n], p_lead, cs.obstacle_centres, radii,
-                                          cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
-                to_goal = shortest_path(p_lead, a.goal_position, cs.obstacle_centres, radii,
-                                        cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
-                g.paths[k] = _TimedPath.at_speed(np.vstack([to_leader, to_goal[1:]]), float(g.speeds[k]), 0.0)
-                out[a.name] = sc.agent_names[leader]
+            out.update({k: leader for k in group if k != leader})
+        return out
+
+    def _follow_leaders(self, leaders: dict[int, int], states: list[np.ndarray]) -> dict[str, str]:
+        """Each follower's reference moves with its leader's (after :meth:`_detour_standing`): the
+        leader's reference plus the follower's offset from it, drawn in over ``FOLLOW_BLEND_S``
+        seconds to half their smaller sensing range (not nearer than their keep-out plus 0.3 m),
+        so the link keeps slack while the leader finds its way; once the leader's reference has
+        arrived the follower's goes on to its own goal (the shortest way round the obstacles);
+        reference points inside an obstacle take the shortest way round it
+        (:meth:`Guidance._detour`). Returns ``{follower: leader}``."""
+        sc = self.scenario
+        cs = self.cs
+        g = self.guidance
+        gc = self.config.guidance_config
+        rng = np.random.default_rng(gc.seed + len(self.replans))
+        b = cs.bounds(sc.margin)
+        out: dict[str, str] = {}
+        for k, leader in leaders.items():
+            a = sc.agents[k]
+            lead = g.paths[leader]
+            x_k, x_l = states[k][: self.n], states[leader][: self.n]
+            off = x_k - x_l
+            norm = max(float(np.linalg.norm(off)), 1e-9)
+            near = float(self.b_agents[k, leader]) + 0.3
+            far = 0.5 * float(min(cs.sensing_ranges[k], cs.sensing_ranges[leader]))
+            off_end = off * min(1.0, max(far, near) / norm)
+            end = max(lead.arrival, FOLLOW_BLEND_S)
+            times = np.linspace(0.0, end, max(2, int(np.ceil(end / 0.1)) + 1))
+            lam = np.minimum(1.0, times / FOLLOW_BLEND_S)[:, None]
+            pts = lead.position(times) + (1.0 - lam) * off + lam * off_end
+            pts[0] = x_k
+            tail = shortest_path(pts[-1], a.goal_position, cs.obstacle_centres, b[Spec.OBSTACLES][k],
+                                 cs.workspace_centre, float(b[Spec.BOUNDARY][k]), gc.clearance,
+                                 gc.samples_per_obstacle, rng)
+            seg = np.linalg.norm(np.diff(tail, axis=0), axis=1)
+            t_tail = end + np.cumsum(seg) / float(g.speeds[k])
+            path = g._detour(k, np.concatenate([times, t_tail]), np.vstack([pts, tail[1:]]), rng)
+            g.paths[k] = path
+            out[a.name] = sc.agent_names[leader]
         return out
 
     def _standing_discs(self, k: int, x_k: np.ndarray, goal_k: np.ndarray, standing: np.ndarray,
@@ -1125,20 +1159,20 @@ class DNMPC(_Coordinator):
             radii.append(r)
         return np.array(centres, float).reshape(-1, self.n), np.array(radii, float)
 
-    def _detour_standing(self, stalled: np.ndarray, dist: np.ndarray, states: list[np.ndarray],
+    def _detour_standing(self, stalled: np.ndarray, standing: np.ndarray, states: list[np.ndarray],
                          followers: dict[str, str]) -> list[str]:
         """Stalled agents whose way to the goal is barred by agents that stand (arrived, or stalled
         too): the replanned guidance avoids obstacles only, so its path (and the myopic FHOCP)
         pushes straight into an agent parked at its own goal (measured: random seeds 20050 and
-        20078, an agent held 2.4-2.5 m short for 30 s). Each such agent's path is planned again
-        round the standing agents' discs (:meth:`_standing_discs`) as well as the obstacles, and
-        starts now. Returns the agents whose path changed. Safety is untouched: the guidance is
-        a reference only."""
+        20078, an agent held 2.4-2.5 m short for 30 s). Each stalled agent's path is planned
+        again round the standing agents' discs (:meth:`_standing_discs`) as well as the
+        obstacles (each disc shrunk to leave the agent's position outside the roadmap's
+        clearance), and starts now; kept where it is not the straight line. Returns the agents
+        whose path changed. Safety is untouched: the guidance is a reference only."""
         sc = self.scenario
         cs = self.cs
         g = self.guidance
         gc = self.config.guidance_config
-        standing = stalled | (dist <= sc.goal_tolerance)
         rng = np.random.default_rng([gc.seed, len(self.replans), 104729])
         out = []
         b = cs.bounds(sc.margin)
@@ -1148,10 +1182,12 @@ class DNMPC(_Coordinator):
                 continue
             x_k = states[k][: self.n]
             centres, radii = self._standing_discs(k, x_k, a.goal_position, standing, states)
-            if not len(radii):
-                continue
             obst_c = np.vstack([cs.obstacle_centres.reshape(-1, self.n), centres])
-            obst_r = np.concatenate([b[Spec.OBSTACLES][k], radii])
+            # an agent held against an obstacle starts inside the roadmap's clearance band round
+            # it, where every segment from the start is blocked (the search then gives the
+            # straight line): the obstacle discs, too, leave the start ``clearance`` outside
+            gap = np.linalg.norm(cs.obstacle_centres.reshape(-1, self.n) - x_k, axis=1) - gc.clearance
+            obst_r = np.concatenate([np.minimum(b[Spec.OBSTACLES][k], gap), radii])
             path = shortest_path(x_k, a.goal_position, obst_c, obst_r, cs.workspace_centre,
                                  float(b[Spec.BOUNDARY][k]), gc.clearance, gc.samples_per_obstacle, rng)
             if len(path) <= 2:  # the straight way is clear (or no way round exists): keep the guidance's
