@@ -25,6 +25,7 @@ Ratios against a peer in the same run are the figures to compare across machines
 from __future__ import annotations
 
 import argparse
+import os
 import time
 
 import numpy as np
@@ -66,10 +67,13 @@ def make(name: str, N: int):
     return swarms.SWARMS[name](N, seed=0)
 
 
-def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0) -> dict:
+def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0, progress: int = 0) -> dict:
     t0 = time.perf_counter()
     ctrl = DNMPC(sc, scheme=scheme)
     build = time.perf_counter() - t0
+    # the compile time of the structures built by the constructor (the rest is per agent)
+    compile_s = sum({id(o.structure): o.structure.build_s for o in ctrl._ocp_table.values()}.values())
+    structures0 = ctrl.n_structures
     env = navigation_v0.parallel_env(scenario=sc, terminate_on=None)
     env.reset(seed=seed)
     ctrl.reset()
@@ -81,12 +85,20 @@ def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0) -> d
             act_s += time.perf_counter() - t0
             env.step(actions)
             steps += 1
+            if progress and steps % progress == 0:
+                err = _final_errors(sc, ctrl, env.state())
+                print(f"    [N={sc.n_agents} period {steps}, t = {env.t:.1f} s: solve "
+                      f"{float(np.sum(ctrl.solve_ms)) / (steps * sc.n_agents):.3f} ms/agent/period, act "
+                      f"{act_s * 1e3 / (steps * sc.n_agents):.3f}, violations {sum(env.episode_violations.values())}, "
+                      f"arrived {int(np.sum(err <= sc.goal_tolerance))}, deadlocks {ctrl.deadlocks}, "
+                      f"structures {ctrl.n_structures}, lazy {ctrl.lazy_build_s:.2f} s]", flush=True)
     err = _final_errors(sc, ctrl, env.state())
     st = ctrl.stats()
     N = sc.n_agents
     agent_periods = max(steps * N, 1)
     return {
         "N": N, "scheme": scheme, "build_s": build, "ocp_build_s": ctrl.build_s, "guidance_s": ctrl.guidance_s,
+        "compile_s": compile_s, "structures0": structures0, "per_agent_build_ms": (build - compile_s) * 1e3 / N,
         "lazy_build_s": ctrl.lazy_build_s, "structures": ctrl.n_structures, "slots": ctrl.slots,
         "periods": steps, "t_end": float(env.t), "duration": sc.duration,
         "solve_ms_per_agent": float(np.sum(ctrl.solve_ms)) / agent_periods,
@@ -132,19 +144,21 @@ def time_env(env, steps: int, seed: int = 0) -> float:
     return (time.perf_counter() - t0) * 1e3 / steps
 
 
-def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool) -> None:
+def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, progress: int = 0) -> None:
     print(f"DNMPC on {'scenarios.random(N, 3, seed=5353)' if name == 'random' else f'swarms.{name}(N, seed=0)'}, "
-          f"round robin, {periods or 'whole episodes'}{' periods' if periods else ''}")
+          f"round robin, {periods or 'whole episodes'}{' periods' if periods else ''}; load average "
+          f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}")
     rows = []
     for N in sizes:
         t0 = time.perf_counter()
         sc = make(name, N)
         gen = time.perf_counter() - t0
-        r = run_dnmpc(sc, periods)
+        r = run_dnmpc(sc, periods, progress=progress)
         rows.append(r)
-        print(f"  N={N:4d} generate {gen:.2f} s, build {r['build_s']:.2f} s (FHOCPs {r['ocp_build_s']:.2f}, guidance "
-              f"{r['guidance_s']:.2f} [{r['mode']}], lazy {r['lazy_build_s']:.2f}; {r['structures']} structures, slots "
-              f"{r['slots']}) | {r['periods']} periods to t = {r['t_end']:.1f} of {r['duration']:.0f} s: solve "
+        print(f"  N={N:4d} generate {gen:.2f} s, build {r['build_s']:.2f} s (compiling {r['structures0']} FHOCP "
+              f"structure(s) {r['compile_s']:.2f}, the rest {r['per_agent_build_ms']:.2f} ms per agent; guidance "
+              f"{r['guidance_s']:.2f} [{r['mode']}]), lazy {r['lazy_build_s']:.2f} s ({r['structures']} structures "
+              f"in all, slots {r['slots']}) | {r['periods']} periods to t = {r['t_end']:.1f} of {r['duration']:.0f} s: solve "
               f"{r['solve_ms_per_agent']:.3f} ms/agent/period (recovery {r['recovery_ms_per_agent']:.3f}; median solve "
               f"{r['median_solve_ms']:.3f} ms), act {r['act_ms_per_agent']:.3f} ms/agent | violations {r['violations']} "
               f"failures {r['failures']} fallbacks {r['fallbacks']} deadlocks {r['deadlocks']} | arrived "
@@ -152,11 +166,13 @@ def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool) ->
               flush=True)
     base = rows[0]
     print(f"\n  per-agent cost against N (ratios to N = {base['N']} in this run)")
-    print(f"  | N | build s | / N={base['N']} | solve ms/agent/period | / N={base['N']} | of which recovery | "
+    print(f"  | N | build s | / N={base['N']} | structures at t=0 | compile s | rest ms/agent | lazy s | "
+          f"solve ms/agent/period | / N={base['N']} | of which recovery | "
           f"act ms/agent | / N={base['N']} | violations | arrived |")
-    print("  |---|---|---|---|---|---|---|---|---|---|")
+    print("  |---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
-        print(f"  | {r['N']} | {r['build_s']:.2f} | {r['build_s'] / base['build_s']:.2f} | "
+        print(f"  | {r['N']} | {r['build_s']:.2f} | {r['build_s'] / base['build_s']:.2f} | {r['structures0']} | "
+              f"{r['compile_s']:.2f} | {r['per_agent_build_ms']:.2f} | {r['lazy_build_s']:.2f} | "
               f"{r['solve_ms_per_agent']:.3f} | {r['solve_ms_per_agent'] / base['solve_ms_per_agent']:.2f} | "
               f"{r['recovery_ms_per_agent']:.3f} | {r['act_ms_per_agent']:.3f} | "
               f"{r['act_ms_per_agent'] / base['act_ms_per_agent']:.2f} | {r['violations']} | {r['arrived']}/{r['N']} |")
@@ -175,16 +191,23 @@ def main() -> None:
     parser.add_argument("--sizes", type=int, nargs="+", default=None, help="agent counts of the DNMPC runs")
     parser.add_argument("--scenario", default="random", choices=["random", *sorted(swarms.SWARMS)])
     parser.add_argument("--only", choices=["dnmpc", "filter", "env", "generators"], default=None)
+    parser.add_argument("--progress", type=int, default=0, help="print a DNMPC progress line every so many periods")
     args = parser.parse_args()
     sizes = args.sizes or ([10, 50, 100] if args.quick else [10, 50, 100, 200])
     periods = args.periods if args.periods is not None else (15 if args.quick else 60)
     if args.only in (None, "dnmpc"):
-        dnmpc_section(args.scenario, sizes, periods, colouring=args.only is None)
+        dnmpc_section(args.scenario, sizes, periods, colouring=args.only is None, progress=args.progress)
     if args.only in (None, "filter"):
-        f = run_filter(make(args.scenario, 100), 15 if args.quick else 40)
-        print(f"\nSafety filter, random actions, N=100, {f['periods']} steps: violations {f['violations']}, "
-              f"median {f['filter_median_ms']:.3f} ms/agent/step (p99 {f['filter_p99_ms']:.2f}), build "
-              f"{f['build_s']:.2f} s, interventions {f['intervention_rate']:.2f}, fallbacks {f['fallbacks']}", flush=True)
+        print(f"\nSafety filter, random actions (N = 10 as the peer in this run); load average "
+              f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}")
+        peer = None
+        for N in (10, 100):
+            f = run_filter(make(args.scenario, N), 15 if args.quick else 40)
+            peer = peer or f
+            print(f"  N={N}, {f['periods']} steps: violations {f['violations']}, median {f['filter_median_ms']:.3f} "
+                  f"ms/agent/step ({f['filter_median_ms'] / peer['filter_median_ms']:.2f} x N=10; p99 "
+                  f"{f['filter_p99_ms']:.2f}), build {f['build_s']:.2f} s, interventions {f['intervention_rate']:.2f}, "
+                  f"fallbacks {f['fallbacks']}", flush=True)
     if args.only in (None, "env"):
         env_section(20 if args.quick else 50)
     if args.only in (None, "generators"):

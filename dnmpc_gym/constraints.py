@@ -199,6 +199,13 @@ class ConstraintSet:
             Spec.BOUNDARY: tighten(Spec.BOUNDARY, self.workspace_radius - r, m[..., None]),
         }
 
+    def agent_bounds(self, i: int, margin: float = 0.0) -> tuple[np.ndarray, float]:
+        """Agent i's rows of :meth:`bounds` for the static specs: obstacles ``(L,)`` and the
+        boundary (metres), with ``margin`` added on the safe side; the same numbers in O(L)."""
+        r = self.radii[i]
+        return (tighten(Spec.OBSTACLES, r + self.obstacle_radii, margin),
+                float(tighten(Spec.BOUNDARY, self.workspace_radius - r, margin)))
+
     def pair_bounds(self, i: int, j: int, margin: Any = 0.0) -> tuple[Any, Any]:
         """Agent i's keep-out and keep-in bounds against agent j (metres), tightened by ``margin``.
 

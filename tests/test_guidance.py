@@ -161,6 +161,8 @@ def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):
     """The schedule checks only pairs whose paths can meet (hash grids in space and time); with
     every pair checked the order, delays and paths are the same to the last bit."""
     sc = make()
+    # the schedule itself (not its shortcut to the formation mode, tested below)
+    monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: 0.0)
     fast = Guidance(sc)
     monkeypatch.setattr(guidance_module, "_close_pairs",
                         lambda paths, reach, lag=None: [[j for j in range(len(paths)) if j != i] for i in range(len(paths))])
@@ -171,6 +173,50 @@ def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):
     for a, b in zip(fast.paths, full.paths, strict=True):
         np.testing.assert_array_equal(a.points, b.points)
         np.testing.assert_array_equal(a.times, b.times)
+
+
+@pytest.mark.parametrize("make", [lambda: scenarios.random(30, 3, seed=0), lambda: scenarios.random(10, 1, seed=2),
+                                  lambda: scenarios.random(5, 3, seed=2),
+                                  lambda: swarms.obstacle_field(10, seed=1)])
+def test_formation_shortcut_is_what_the_schedule_would_choose(make, monkeypatch):
+    """When some neighbour pair breaks its link for every delay difference, no schedule keeps
+    every link, and the guidance takes the formation mode without running the schedule: the
+    same mode, paths and times to the last bit as running it (shortcut switched off)."""
+    sc = make()
+    fast = Guidance(sc)
+    assert fast.schedule_report.get("schedule") == "skipped" and fast.schedule_report["connectivity_shortfall_m_s"] > 0
+    monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: 0.0)
+    full = Guidance(sc)
+    assert "schedule" not in full.schedule_report
+    assert full.mode == fast.mode == "formation"
+    # the bound is a lower bound of what the schedule found
+    assert full.schedule_report["connectivity_shortfall_m_s"] >= fast.schedule_report["connectivity_shortfall_m_s"]
+    assert fast.turn == full.turn
+    for a, b in zip(fast.paths, full.paths, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.times, b.times)
+
+
+def test_a_pair_that_parts_round_an_obstacle_breaks_for_every_delay():
+    """Hand case: two neighbours 2 m apart (d = 2.5 m, kept to d - eps - separation / 2 = 2.315 m
+    by the schedule); a disc of radius 0.6 m centred 0.2 m above the lower one's line blocks it
+    (inflated 0.6 + 0.4 + 0.01 + 0.125 = 1.135 m) but not the upper one's (1.8 m away); the lower
+    one goes round below, past y = -0.8 - 1.26 m, over 3 m from the upper one's line y = 1: the
+    link breaks whatever the delays."""
+    from dnmpc_gym.scenario import AgentSpec, Obstacle, Scenario, Workspace
+
+    agents = [AgentSpec(name=f"agent_{k}", start=[-8.0, y], goal=[8.0, y], radius=0.4, sensing_range=2.5,
+                        input_bound=5.0, disturbance_bound=0.05, dynamics={"name": "single_integrator", "dim": 2},
+                        Q=np.eye(2), R=0.05, P=2 * np.eye(2)) for k, y in enumerate([1.0, -1.0])]
+    sc = Scenario(agents=agents, obstacles=[Obstacle([0.0, -0.8], 0.6)], workspace=Workspace([0.0, 0.0], 20.0),
+                  margin=0.01, sampling_time=0.1, duration=40.0, goal_tolerance=0.1)
+    g = Guidance(sc)
+    assert g._blocked.tolist() == [False, True]
+    lower = g.waypoints[1]
+    assert lower[:, 1].min() < -0.8 - 0.6 - 0.4  # round the far (lower) side
+    assert g._unavoidable_shortfall() > 0
+    # a lower bound: 0 where a schedule keeps every link (the paper's gap)
+    assert Guidance(scenarios.paper())._unavoidable_shortfall() == 0.0
 
 
 def test_crossing_flows_take_turns_in_the_group_schedule():

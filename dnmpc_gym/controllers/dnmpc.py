@@ -355,11 +355,18 @@ class _Coordinator:
         self.b_neigh = b[Spec.NEIGHBOURS]
         # Unseen agents: the pair's keep-out bound with eps, worst over the others, against the
         # smallest sensing range; each agent keeps half the room less its own deviation in a period.
-        others = ~np.eye(N, dtype=bool)
-        worst_pair = np.array([self.b_agents[i, others[i]].max() for i in range(N)])
+        worst_pair = np.where(np.eye(N, dtype=bool), -np.inf, self.b_agents).max(axis=1)
         d_min = float(self.cs.bounds(0.0)[Spec.NEIGHBOURS].min())
         #: deviation of each agent from its plan over one period: its tube c_i(h), at least w_i h
-        self.period_deviation = np.array([self._period_deviation(i) for i in range(N)])
+        #: (computed once per model, input bound and w: agents that share them share it)
+        deviation_of: dict[tuple, float] = {}
+        for i, a in enumerate(sc.agents):
+            key = (repr(sorted(a.dynamics.to_dict().items())), float(a.input_bound), float(self.w_norm[i]))
+            if key not in deviation_of:
+                deviation_of[key] = self._period_deviation(i)
+        self.period_deviation = np.array([
+            deviation_of[(repr(sorted(a.dynamics.to_dict().items())), float(a.input_bound), float(self.w_norm[i]))]
+            for i, a in enumerate(sc.agents)])
         delta = (d_min - worst_pair) / 2 - self.period_deviation
         for i in np.flatnonzero(delta < 1e-3):
             _log.warning("%s: the unseen-agent displacement bound (d_min - (r_i + r_j + eps)) / 2 - c_i(h) = "

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
 from dnmpc_gym.scenario import Scenario
@@ -338,6 +339,38 @@ def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) 
     return [dst[bounds[i] : bounds[i + 1]].tolist() for i in range(N)]
 
 
+def _offset_pairs(offs: np.ndarray, need: np.ndarray, reach: float, test) -> bool:
+    """Whether ``test(dist, need)`` holds for the pairs ``i < j`` of some row of ``offs``
+    ``(M, N, n)`` closer than ``reach`` metres (found with a k-d tree per row; ``dist`` computed
+    as :func:`_norm` of the difference, ``need`` the pairs' entries of the ``(N, N)`` array)."""
+    for row in offs:
+        ij = cKDTree(row).query_pairs(reach * (1 + 1e-9) + 1e-12, output_type="ndarray")
+        if len(ij) and test(_norm(row[ij[:, 0]] - row[ij[:, 1]]), need[ij[:, 0], ij[:, 1]]):
+            return True
+    return False
+
+
+def _largest_need_ratio(offs: np.ndarray, need: np.ndarray) -> float:
+    """``max (need[i, j] / ||offs[m, i] - offs[m, j]||)`` over rows m and pairs ``i != j``, the
+    distances computed as :func:`_norm` does: first from each row's nearest pairs (a k-d tree),
+    which bounds the distance of every pair that can do better, then exactly over the pairs within it."""
+    if offs.shape[1] < 2:
+        return 0.0
+    best = 0.0
+    for row in offs:
+        _, nn = cKDTree(row).query(row, k=2)
+        i, j = np.arange(len(row)), nn[:, 1]
+        best = max(best, float(np.max(need[i, j] / _norm(row[i] - row[j]))))
+    if best <= 0.0:
+        return best
+    reach = float(need.max()) / best  # a pair farther apart has a smaller ratio than best
+    for row in offs:
+        ij = cKDTree(row).query_pairs(reach * (1 + 1e-9) + 1e-12, output_type="ndarray")
+        if len(ij):
+            best = max(best, float(np.max(need[ij[:, 0], ij[:, 1]] / _norm(row[ij[:, 0]] - row[ij[:, 1]]))))
+    return best
+
+
 def _blend(o0: np.ndarray, o1: np.ndarray, lam: np.ndarray, turn: float) -> np.ndarray:
     """Formation offsets ``(len(lam), N, n)`` from ``o0`` (lam = 0) to ``o1`` (lam = 1): the
     straight blend ``(1 - lam) o0 + lam o1`` for ``turn = 0``, else (in the plane) ``o0``
@@ -405,28 +438,27 @@ class Guidance:
         self.speeds = np.array(
             [cfg.speed if cfg.speed is not None else 0.25 * a.input_bound for a in scenario.agents]
         )
-        b = cs.bounds(scenario.margin)
-        self.waypoints = []
-        for i, a in enumerate(scenario.agents):
-            self.waypoints.append(
-                shortest_path(
-                    a.position, a.goal_position, cs.obstacle_centres, b[Spec.OBSTACLES][i],
-                    cs.workspace_centre, float(b[Spec.BOUNDARY][i]), cfg.clearance,
-                    cfg.samples_per_obstacle, rng,
-                )
-            )
+        self._bounds = cs.bounds(scenario.margin)
+        self._waypoints: dict[int, np.ndarray] = {}
+        if scenario.position_dim > 3:  # the roadmap draws from rng: every path now, in order
+            #: agents whose straight segment is blocked (their paths go round an obstacle)
+            self._blocked = np.array([len(self._waypoints_of(i, rng)) > 2 for i in range(scenario.n_agents)])
+        else:  # a pure function of the agent: made when needed (the straight ones at once)
+            self._blocked = self._straight_waypoints()
         # several groups (flows, pairs): a group schedule that stretches no link is taken as it is
         grouped = self._group_schedule()
+        self.mode = "individual"
+        #: radians the formation turns on the way (formation mode with a turn, else 0)
+        self.turn = 0.0
         if grouped is not None and grouped[2]["connectivity_shortfall_m_s"] == 0 and grouped[2]["unresolved"] == 0:
             self.order, delays, self.schedule_report = grouped
+        elif (grouped is None or grouped[2]["connectivity_shortfall_m_s"] > 0) and self._formation_without_schedule(rng):
+            return
         else:
             self.order, delays, self.schedule_report = self._schedule(rng)
             if grouped is not None and (round(grouped[2]["connectivity_shortfall_m_s"], 3), grouped[2]["makespan_s"]) < (
                     round(self.schedule_report["connectivity_shortfall_m_s"], 3), self.schedule_report["makespan_s"]):
                 self.order, delays, self.schedule_report = grouped
-        self.mode = "individual"
-        #: radians the formation turns on the way (formation mode with a turn, else 0)
-        self.turn = 0.0
         self.paths = [_TimedPath.at_speed(w, s, d) for w, s, d in zip(self.waypoints, self.speeds, delays, strict=True)]
         # formation mode when the timed paths break a neighbour link, or when no delay clears
         # the paths of most agents (over three quarters: e.g. a formation that swaps sides)
@@ -439,6 +471,37 @@ class Guidance:
         self.schedule_report["mode"] = self.mode
 
     @property
+    def waypoints(self) -> list[np.ndarray]:
+        """Every agent's shortest path ``(K, n)`` (:func:`shortest_path`), made on first use."""
+        return [self._waypoints_of(i) for i in range(self.scenario.n_agents)]
+
+    def _waypoints_of(self, i: int, rng: np.random.Generator | None = None) -> np.ndarray:
+        w = self._waypoints.get(i)
+        if w is None:
+            sc, cs, cfg, b = self.scenario, self.scenario.constraint_set(), self.config, self._bounds
+            a = sc.agents[i]
+            w = self._waypoints[i] = shortest_path(
+                a.position, a.goal_position, cs.obstacle_centres, b[Spec.OBSTACLES][i], cs.workspace_centre,
+                float(b[Spec.BOUNDARY][i]), cfg.clearance, cfg.samples_per_obstacle, rng)
+        return w
+
+    def _straight_waypoints(self) -> np.ndarray:
+        """Fill in the paths of the agents whose straight segment keeps clear (what
+        :func:`shortest_path` returns for them, checked for all at once); returns which are blocked."""
+        sc, cs = self.scenario, self.scenario.constraint_set()
+        S, G = sc.start_positions(), sc.goal_positions()
+        inflated = self._bounds[Spec.OBSTACLES] + self.config.clearance / 2  # (N, L)
+        clear = np.ones(sc.n_agents, dtype=bool)
+        todo = np.ones(sc.n_agents, dtype=bool)
+        while todo.any():  # agents of one size at once
+            k = np.flatnonzero(todo & np.all(inflated == inflated[np.argmax(todo)], axis=1))
+            clear[k] = _segment_clear(S[k], G[k], cs.obstacle_centres, inflated[k[0]])
+            todo[k] = False
+        for i in np.flatnonzero(clear).tolist():
+            self._waypoints.setdefault(i, np.stack([S[i], G[i]]))
+        return ~clear
+
+    @property
     def delays(self) -> np.ndarray:
         return np.array([p.delay for p in self.paths])
 
@@ -446,10 +509,10 @@ class Guidance:
         p = self.paths[i]
         return p.position(times), p.tangent(times)
 
-    def _schedule(self, rng: np.random.Generator):
-        sc = self.scenario
-        cs = sc.constraint_set()
-        N = sc.n_agents
+    def _schedule_samples(self):
+        """The schedule's sampling: the untimed paths, the sample time ``dt`` (s), the sampled
+        paths without delay ``(T, n)`` each, the delays in samples ``(D,)`` and the sample
+        indices of each delayed copy ``(D, T)``."""
         cfg = self.config
         untimed = [_TimedPath.at_speed(w, s, 0.0) for w, s in zip(self.waypoints, self.speeds, strict=True)]
         dt = cfg.delay_step / 2
@@ -459,6 +522,118 @@ class Guidance:
         base = [p.position(times) for p in untimed]  # (T, n) each, no delay
         shifts = np.arange(0, int(max_delay / cfg.delay_step) + 1) * 2  # delay k*delay_step = 2k samples
         idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
+        return untimed, dt, base, shifts, idx
+
+    def _unavoidable_shortfall(self, tries: int = 8) -> float:
+        """A lower bound (m s) on the connectivity shortfall of every schedule :meth:`_schedule`
+        can return, whatever the order and the delays; 0 if none was found.
+
+        A neighbour pair's shortfall under delays ``s_i, s_j`` (samples) sums the same
+        non-negative terms as the one with both delays less ``min(s_i, s_j)``, plus terms of its
+        own: so over the first ``T - max delay`` samples the shortfall at the delay difference
+        alone is a lower bound. A pair whose shortfall is positive for every delay difference
+        (paths that part round an obstacle, say) breaks a link in every schedule. Sampled as the
+        schedule samples (the same floating-point operations, on fewer samples: the horizon
+        from the straight lines, which paths never beat, and every delay up to ``max_delay``),
+        so a positive bound means the schedule's shortfall is positive too. Tried on up to
+        ``tries`` neighbour pairs of which one agent's straight segment is blocked and the
+        other's is not (their paths differ), then on those with the largest shortfall without
+        delays; the first pair that breaks for every delay difference gives the bound."""
+        sc = self.scenario
+        cs = sc.constraint_set()
+        cfg = self.config
+        ii, jj = np.nonzero(cs.neighbour_mask)
+        if not len(ii):
+            return 0.0
+        blocked = self._blocked
+        straight = np.linalg.norm(sc.goal_positions() - sc.start_positions(), axis=1) / self.speeds  # s, at most
+        dt = cfg.delay_step / 2
+        max_delay = min(float(straight.sum()) + 2.0, cfg.max_delay)
+        times = np.arange(0.0, float(straight.max()) + max_delay + 1.0, dt)  # a prefix of the schedule's
+        shifts = np.arange(0, int(cfg.max_delay / cfg.delay_step) + 1) * 2  # every delay it may try
+        tt = np.arange(max(len(times) - 1 - int(shifts[-1]), 0))  # one sample spare for rounding
+        if not len(tt):
+            return 0.0
+        lagged = np.clip(tt[None, :] - shifts[:, None], 0, None)  # (D, T'): the delayed one's samples
+        bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
+        base: dict[int, np.ndarray] = {}
+
+        def sampled(k: int) -> np.ndarray:
+            if k not in base:
+                base[k] = _TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
+            return base[k]
+
+        def pair_bound(i: int, j: int) -> float:
+            worst = np.inf
+            for late in (i, j):  # the late one waits Delta >= 0 samples, the other starts at once
+                if late == i:
+                    diff = sampled(i)[lagged] - sampled(j)[tt][None]
+                else:
+                    diff = sampled(i)[tt][None] - sampled(j)[lagged]
+                sf = np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _norm(diff), bound[i]), 0.0)
+                worst = min(worst, float(sf.sum(axis=1).min()) * dt)
+                if worst <= 0:
+                    break
+            return worst
+
+        def undelayed(e: np.ndarray) -> np.ndarray:  # the pairs' shortfall without delays (E',)
+            diff = np.stack([sampled(int(ii[k]))[tt] - sampled(int(jj[k]))[tt] for k in e.tolist()], axis=1)
+            return np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _norm(diff), bound[ii[e]]), 0.0).sum(axis=0)
+
+        # the pairs one of whose straight segments is blocked, if they break without delays
+        first = np.flatnonzero(blocked[ii] != blocked[jj])[: 2 * tries]
+        for e in first.tolist():
+            if undelayed(np.array([e]))[0] > 0:
+                lb = pair_bound(int(ii[e]), int(jj[e]))
+                if lb > 0:
+                    return lb
+        # then the pairs that break most without delays (every path needed)
+        short0 = undelayed(np.arange(len(ii)))
+        tried = set(first.tolist())
+        for e in [e for e in np.argsort(-short0, kind="stable").tolist() if e not in tried][:tries]:
+            if short0[e] <= 0:
+                break
+            lb = pair_bound(int(ii[e]), int(jj[e]))
+            if lb > 0:
+                return lb
+        return 0.0
+
+    def _formation_without_schedule(self, rng: np.random.Generator) -> bool:
+        """Take the formation mode at once when no schedule can keep every neighbour link
+        (:meth:`_unavoidable_shortfall`), as :meth:`_schedule` followed by the formation test
+        would (the same draws of ``rng``); ``False`` (and ``rng`` as it was) when that is not
+        certain or no formation fits."""
+        bound = self._unavoidable_shortfall()
+        if bound <= 0:
+            return False
+        sc = self.scenario
+        N = sc.n_agents
+        state = rng.bit_generator.state
+        if N > 4:  # the schedule's priority orders
+            for _ in range(self.config.max_orders - 1):
+                rng.permutation(N)
+        formation = self._formation_paths(rng)
+        if formation is None:
+            rng.bit_generator.state = state
+            self.turn = 0.0
+            return False
+        self.mode = "formation"
+        self.paths = formation
+        self.order = list(range(N))
+        self.schedule_report = {
+            "order": list(sc.agent_names), "delays_s": [float(p.delay) for p in formation],
+            "makespan_s": float(max(p.arrival for p in formation)),
+            "connectivity_shortfall_m_s": bound, "unresolved": 0, "schedule": "skipped",
+            "mode": "formation",
+        }
+        return True
+
+    def _schedule(self, rng: np.random.Generator):
+        sc = self.scenario
+        cs = sc.constraint_set()
+        N = sc.n_agents
+        cfg = self.config
+        untimed, dt, base, shifts, idx = self._schedule_samples()
         start_d = np.linalg.norm(sc.start_positions()[:, None] - sc.start_positions()[None], axis=-1)
         goal_d = np.linalg.norm(sc.goal_positions()[:, None] - sc.goal_positions()[None], axis=-1)
         need = cs.bounds(sc.margin + cfg.separation)[Spec.AGENTS]
@@ -631,11 +806,11 @@ class Guidance:
         o0, o1 = S - c0, G - c1
         lam = np.linspace(0.0, 1.0, 41)
         need = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
-        np.fill_diagonal(need, 0.0)
+        need_max = float(need.max())
         turn = 0.0  # the blend: offsets (1 - lam) o0 + lam o1, or turning with the formation
         offs = _blend(o0, o1, lam, turn)  # (41, N, n)
-        d = _norm(offs[:, :, None] - offs[:, None, :])
-        if np.any(d < need[None]):
+        # pairs closer than need (only pairs within need_max of each other can be: k-d trees)
+        if _offset_pairs(offs, need, need_max, lambda dist, nd: bool(np.any(dist < nd))):
             # The straight blend brings agents together (e.g. a formation that ends turned half
             # a turn): in the plane, turn the formation by the angle that best maps o0 onto o1
             # (least squares) and blend only what the turn leaves.
@@ -643,14 +818,12 @@ class Guidance:
                 return None
             turn = float(np.arctan2(np.sum(o0[:, 0] * o1[:, 1] - o0[:, 1] * o1[:, 0]), np.sum(o0 * o1)))
             offs = _blend(o0, o1, lam, turn)
-            d = _norm(offs[:, :, None] - offs[:, None, :])
-            if np.any(d < need[None]):
+            if _offset_pairs(offs, need, need_max, lambda dist, nd: bool(np.any(dist < nd))):
                 return None
         # Travel compressed: scale the offsets by sigma (as tight as the agents' sizes allow,
         # plus 0.1 m) between the first and last 20 % of the way, so the formation fits
         # between obstacles instead of straddling them.
-        off = ~np.eye(sc.n_agents, dtype=bool)
-        sigma = float(min(1.0, np.max((need[None] + 0.1)[:, off] / d[:, off])))
+        sigma = min(1.0, _largest_need_ratio(offs, need + 0.1))
         full = sigma * float(np.max(np.linalg.norm(offs, axis=-1))) + float(cs.radii.max()) + sc.margin
         # Clear the obstacles by the whole formation if possible, else by part of it (the
         # FHOCP's constraints then bend the formation round the obstacle, on one side).
@@ -672,29 +845,36 @@ class Guidance:
         times = s_k / speed
         scale = 1.0 - (1.0 - sigma) * np.minimum(1.0, np.minimum(lam_k, 1.0 - lam_k) / 0.2)
         if turn == 0.0:
-            pts_all = [centre + scale[:, None] * ((1 - lam_k)[:, None] * o0[i] + lam_k[:, None] * o1[i])
-                       for i in range(sc.n_agents)]
+            pts_all = centre[None] + scale[None, :, None] * (
+                (1 - lam_k)[None, :, None] * o0[:, None] + lam_k[None, :, None] * o1[:, None])  # (N, K, n)
         else:
             self.turn = turn
             offs_k = _blend(o0, o1, lam_k, turn)  # (K, N, n)
-            pts_all = [centre + scale[:, None] * offs_k[:, i] for i in range(sc.n_agents)]
+            pts_all = centre[None] + scale[None, :, None] * offs_k.transpose(1, 0, 2)  # (N, K, n)
             # a turning formation's rim moves faster than its centre: no agent's reference
             # faster than the formation speed
-            step = np.max([np.linalg.norm(np.diff(q, axis=0), axis=1) for q in pts_all], axis=0)
+            step = np.max(np.linalg.norm(np.diff(pts_all, axis=1), axis=2), axis=0)
             times = np.concatenate([[0.0], np.cumsum(np.maximum(step, np.diff(s_k)) / speed)])
-        return [self._detour(i, times, pts_all[i], rng) for i in range(sc.n_agents)]
+        inside = np.zeros((sc.n_agents, len(times)), dtype=bool)  # reference points inside an obstacle
+        L = len(cs.obstacle_radii)
+        if L:
+            radii = self._bounds[Spec.OBSTACLES] + cfg.clearance / 2  # (N, L)
+            step = max(1, _CHUNK // (len(times) * L))
+            for a in range(0, sc.n_agents, step):  # agents in chunks: memory O(_CHUNK)
+                P = pts_all[a : a + step]  # (A, K, n)
+                dist = np.linalg.norm(P[:, :, None] - cs.obstacle_centres[None, None], axis=-1)  # (A, K, L)
+                inside[a : a + step] = (dist < radii[a : a + step, None]).any(axis=2)
+        return [self._detour(i, times, pts_all[i], inside[i], rng) for i in range(sc.n_agents)]
 
-    def _detour(self, i: int, times: np.ndarray, pts: np.ndarray, rng: np.random.Generator) -> _TimedPath:
-        """Replace every run of reference points inside an (inflated) obstacle by the shortest
-        way round it between the points just before and after, in the same time."""
+    def _detour(self, i: int, times: np.ndarray, pts: np.ndarray, inside: np.ndarray,
+                rng: np.random.Generator) -> _TimedPath:
+        """Replace every run of reference points inside an (inflated) obstacle (``inside``) by the
+        shortest way round it between the points just before and after, in the same time."""
         sc = self.scenario
         cs = sc.constraint_set()
         cfg = self.config
-        b = cs.bounds(sc.margin)
+        b = self._bounds
         radii = b[Spec.OBSTACLES][i]
-        if len(radii) == 0:
-            return _TimedPath(times, pts)
-        inside = (np.linalg.norm(pts[:, None] - cs.obstacle_centres[None], axis=-1) < radii + cfg.clearance / 2).any(1)
         if not inside.any():
             return _TimedPath(times, pts)
         out_t, out_p = [], []

@@ -208,11 +208,11 @@ class AgentOCP:
 
         self.nu, self.nx, self.n = nu, nx, n
         self.solver_name = solver
-        b = cs.bounds(eps)
+        b_obstacles, b_boundary = cs.agent_bounds(index, eps)  # O(L): no (N, N) array per agent
         L = len(cs.obstacle_radii)
         #: this agent's constants in ``p``: obstacle bounds (L,), boundary bound, u~, vec Q, R, P
         self.constants = np.concatenate([
-            np.asarray(b[Spec.OBSTACLES][index], float).reshape(L), [float(b[Spec.BOUNDARY][index])],
+            np.asarray(b_obstacles, float).reshape(L), [b_boundary],
             [agent.input_bound], np.asarray(agent.Q, float).reshape(-1, order="F"),
             np.asarray(agent.R, float).reshape(-1, order="F"), np.asarray(agent.P, float).reshape(-1, order="F"),
         ])

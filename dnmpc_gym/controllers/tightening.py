@@ -301,7 +301,13 @@ def certificate(
     steps_s = h * np.arange(1, K + 1)
     w_norm = [dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in scenario.agents]
     own, other = [], []  # c_i(kh); c_j(a + min(kh, h)) for a = 0 and a = h (the dynamics tube: at rest)
+    tubes: dict[tuple, tuple[np.ndarray, dict[float, np.ndarray]]] = {}  # agents of one model and bound share them
     for a, w in zip(scenario.agents, w_norm, strict=True):
+        key = (_model_key(a.dynamics), float(w))
+        if key in tubes:
+            own.append(tubes[key][0])
+            other.append(tubes[key][1])
+            continue
         c = np.asarray(tight(steps_s, w=w), dtype=float)
         if isinstance(tight, DynamicsTube):
             c_other = {age: tight.other(steps_s, np.zeros(K), h, age, w=w) for age in (0.0, h)}
@@ -316,10 +322,16 @@ def certificate(
                 )
         own.append(c)
         other.append(c_other)
+        tubes[key] = (c, c_other)
     # the dynamics tube of a plan at the input bound's gain over the whole horizon (reported only)
     fast = None
     if isinstance(tight, DynamicsTube):
-        fast = [tight.own(steps_s, np.full(K, max_tube_gain(a.dynamics, a.input_bound)), h, w=w)
+        fast_of: dict[tuple, np.ndarray] = {}
+        for a, w in zip(scenario.agents, w_norm, strict=True):
+            key = (_model_key(a.dynamics), float(a.input_bound), float(w))
+            if key not in fast_of:
+                fast_of[key] = tight.own(steps_s, np.full(K, max_tube_gain(a.dynamics, a.input_bound)), h, w=w)
+        fast = [fast_of[(_model_key(a.dynamics), float(a.input_bound), float(w))]
                 for a, w in zip(scenario.agents, w_norm, strict=True)]
     goals = cs.distances(scenario.goal_positions())["pairs"]
     agents_out = []
@@ -337,7 +349,7 @@ def certificate(
                 lo, hi = (float(v) for v in cs.pair_bounds(i, j, eps + c + c_j))
                 band.append({"neighbour": names[j], "c_other": c_j, "lower": lo, "upper": hi,
                              "empty": bool(lo >= hi)})
-            boundary = float(cs.bounds(eps + c)[Spec.BOUNDARY][i])
+            boundary = cs.agent_bounds(i, eps + c)[1]
             is_empty = any(b["empty"] for b in band) or boundary <= 0
             if is_empty:
                 empty.append({"agent": a.name, "step": k + 1, "c": c})
@@ -379,9 +391,10 @@ def certificate(
         }
     a2 = []
     b = cs.bounds(0.0)
-    others = ~np.eye(scenario.n_agents, dtype=bool)
+    pair = np.where(np.eye(scenario.n_agents, dtype=bool), -np.inf, b[Spec.AGENTS])
+    need_of = np.maximum(pair.max(axis=1), b[Spec.OBSTACLES].max(axis=1, initial=-np.inf))
     for i, a in enumerate(scenario.agents):
-        need = float(np.max(np.concatenate([b[Spec.AGENTS][i, others[i]], b[Spec.OBSTACLES][i]])))
+        need = float(need_of[i])
         d = float(b[Spec.NEIGHBOURS][i])
         a2.append({"agent": a.name, "d": d, "required_more_than": need, "holds": bool(d > need)})
     out["assumption2"] = a2
@@ -418,8 +431,13 @@ def tube_validity(
     dist = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
     s = _check_times(horizon, h) if point_times is None else np.asarray(point_times, dtype=float)
     out = []
+    rows: dict[tuple, dict[str, Any]] = {}  # agents of one model, input bound and w share the numbers
     for a in scenario.agents:
         w = float(dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim))
+        key = (_model_key(a.dynamics), float(a.input_bound), w)
+        if key in rows:
+            out.append({**rows[key], "agent": a.name})
+            continue
         g_max = max_tube_gain(a.dynamics, a.input_bound)
         row: dict[str, Any] = {"agent": a.name, "model": a.dynamics.name, "w": w, "gain_at_input_bound": g_max}
         if isinstance(tight, DynamicsTube):
@@ -429,9 +447,11 @@ def tube_validity(
                     f"none (Dynamics.tube_gain); derive a tube for it and pass it as tightening=..."
                 )
             out.append({**row, "valid": True, "largest_valid_gain": float("inf"), "shortfall": None})
+            rows[key] = out[-1]
             continue
         if w == 0.0:
             out.append({**row, "valid": True, "largest_valid_gain": float("inf"), "shortfall": None})
+            rows[key] = out[-1]
             continue
         s1 = np.minimum(s, h)
         cases = [("own", s, np.asarray(tight(s, w=w), float), w * s, 0.5 * w * s * s)]
@@ -451,7 +471,13 @@ def tube_validity(
                 short = {"case": what, "s": float(times[k]), "c": float(c[k]), "required": float(need[k])}
         valid = None if not np.isfinite(g_max) else bool(g_ok >= g_max)
         out.append({**row, "valid": valid, "largest_valid_gain": g_ok, "shortfall": short})
+        rows[key] = out[-1]
     return out
+
+
+def _model_key(dynamics: Any) -> str:
+    """A key equal for equal dynamics models (their parameters)."""
+    return repr(sorted(dynamics.to_dict().items()))
 
 
 def warn_invalid_tube(validity: list[dict[str, Any]], tightening: Tightening) -> None:
