@@ -32,6 +32,7 @@ import numpy as np
 
 from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.controllers import DNMPC, SafetyFilter
+from dnmpc_gym.controllers.ocp import AgentOCP
 from dnmpc_gym.controllers.recovery import RecoveryOCP
 from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.pair_check import all_pairs_agent_clearances, swept_agent_clearances
@@ -61,6 +62,33 @@ class _RecoveryTimer:
         RecoveryOCP.solve = self._orig
 
 
+class _SolveCpuTimer:
+    """Sums the CPU seconds (``time.process_time``: robust to a loaded machine, unlike the solvers'
+    wall-clock ``solve_ms``) of every FHOCP and recovery solve while in use (round robin: one
+    solve at a time, so the process's CPU time is the solve's)."""
+
+    def __enter__(self):
+        self.s = 0.0
+        self._orig = {cls: cls.solve for cls in (AgentOCP, RecoveryOCP)}
+
+        def wrap(orig):
+            def timed(obj, *args, **kwargs):
+                t0 = time.process_time()
+                try:
+                    return orig(obj, *args, **kwargs)
+                finally:
+                    self.s += time.process_time() - t0
+            return timed
+
+        for cls, orig in self._orig.items():
+            cls.solve = wrap(orig)
+        return self
+
+    def __exit__(self, *exc):
+        for cls, orig in self._orig.items():
+            cls.solve = orig
+
+
 def make(name: str, N: int):
     if name == "random":
         return scenarios.random(N, 3, seed=5353)
@@ -68,28 +96,30 @@ def make(name: str, N: int):
 
 
 def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0, progress: int = 0) -> dict:
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ctrl = DNMPC(sc, scheme=scheme)
-    build = time.perf_counter() - t0
+    build, build_cpu = time.perf_counter() - t0, time.process_time() - c0
     # the compile time of the structures built by the constructor (the rest is per agent)
     compile_s = sum({id(o.structure): o.structure.build_s for o in ctrl._ocp_table.values()}.values())
     structures0 = ctrl.n_structures
     env = navigation_v0.parallel_env(scenario=sc, terminate_on=None)
     env.reset(seed=seed)
     ctrl.reset()
-    steps, act_s = 0, 0.0
-    with _RecoveryTimer() as rec:
+    steps, act_s, act_cpu = 0, 0.0, 0.0
+    with _RecoveryTimer() as rec, _SolveCpuTimer() as cpu:
         while env.agents and (periods <= 0 or steps < periods):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             actions = ctrl.act(env.state(), env.t)
             act_s += time.perf_counter() - t0
+            act_cpu += time.process_time() - c0
             env.step(actions)
             steps += 1
             if progress and steps % progress == 0:
                 err = _final_errors(sc, ctrl, env.state())
                 print(f"    [N={sc.n_agents} period {steps}, t = {env.t:.1f} s: solve "
-                      f"{float(np.sum(ctrl.solve_ms)) / (steps * sc.n_agents):.3f} ms/agent/period, act "
-                      f"{act_s * 1e3 / (steps * sc.n_agents):.3f}, violations {sum(env.episode_violations.values())}, "
+                      f"{float(np.sum(ctrl.solve_ms)) / (steps * sc.n_agents):.3f} ms/agent/period (CPU "
+                      f"{cpu.s * 1e3 / (steps * sc.n_agents):.3f}), act {act_s * 1e3 / (steps * sc.n_agents):.3f} (CPU "
+                      f"{act_cpu * 1e3 / (steps * sc.n_agents):.3f}), violations {sum(env.episode_violations.values())}, "
                       f"arrived {int(np.sum(err <= sc.goal_tolerance))}, deadlocks {ctrl.deadlocks}, "
                       f"structures {ctrl.n_structures}, lazy {ctrl.lazy_build_s:.2f} s]", flush=True)
     err = _final_errors(sc, ctrl, env.state())
@@ -98,7 +128,8 @@ def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0, prog
     agent_periods = max(steps * N, 1)
     return {
         "N": N, "scheme": scheme, "build_s": build, "ocp_build_s": ctrl.build_s, "guidance_s": ctrl.guidance_s,
-        "compile_s": compile_s, "structures0": structures0, "per_agent_build_ms": (build - compile_s) * 1e3 / N,
+        "compile_s": compile_s, "build_cpu_s": build_cpu, "solve_cpu_ms_per_agent": cpu.s * 1e3 / max(steps * N, 1),
+        "act_cpu_ms_per_agent": act_cpu * 1e3 / max(steps * N, 1), "structures0": structures0, "per_agent_build_ms": (build - compile_s) * 1e3 / N,
         "lazy_build_s": ctrl.lazy_build_s, "structures": ctrl.n_structures, "slots": ctrl.slots,
         "periods": steps, "t_end": float(env.t), "duration": sc.duration,
         "solve_ms_per_agent": float(np.sum(ctrl.solve_ms)) / agent_periods,
@@ -120,13 +151,17 @@ def run_filter(sc, periods: int, seed: int = 0) -> dict:
     env.reset(seed=seed)
     sf.reset()
     rng = np.random.default_rng(seed)
-    steps = 0
+    steps, cpu = 0, 0.0
     while env.agents and steps < periods:
         proposed = {a: rng.uniform(-1, 1, 2) * sc.agent(a).input_bound for a in env.agents}
-        env.step(sf.filter(env.state(), env.t, proposed))
+        c0 = time.process_time()
+        filtered = sf.filter(env.state(), env.t, proposed)
+        cpu += time.process_time() - c0
+        env.step(filtered)
         steps += 1
     st = sf.stats()
     return {"N": sc.n_agents, "build_s": build, "periods": steps, "violations": sum(env.episode_violations.values()),
+            "cpu_ms_per_agent": cpu * 1e3 / max(steps * sc.n_agents, 1),
             "filter_median_ms": st["filter_median_ms"], "filter_p99_ms": st["filter_p99_ms"],
             "intervention_rate": st["intervention_rate"], "fallbacks": st["fallbacks"]}
 
@@ -136,12 +171,12 @@ def time_env(env, steps: int, seed: int = 0) -> float:
     for a in env.agents:
         env.action_space(a).seed(seed)
     acts = [{a: env.action_space(a).sample() for a in env.agents} for _ in range(steps)]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(steps):
         if not env.agents:
             env.reset(seed=seed + k)
         env.step({a: acts[k][a] for a in env.agents})
-    return (time.perf_counter() - t0) * 1e3 / steps
+    return (time.perf_counter() - t0) * 1e3 / steps, (time.process_time() - c0) * 1e3 / steps
 
 
 def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, progress: int = 0) -> None:
@@ -155,27 +190,31 @@ def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, pr
         gen = time.perf_counter() - t0
         r = run_dnmpc(sc, periods, progress=progress)
         rows.append(r)
-        print(f"  N={N:4d} generate {gen:.2f} s, build {r['build_s']:.2f} s (compiling {r['structures0']} FHOCP "
+        print(f"  N={N:4d} generate {gen:.2f} s, build {r['build_s']:.2f} s (CPU {r['build_cpu_s']:.2f}; compiling {r['structures0']} FHOCP "
               f"structure(s) {r['compile_s']:.2f}, the rest {r['per_agent_build_ms']:.2f} ms per agent; guidance "
               f"{r['guidance_s']:.2f} [{r['mode']}]), lazy {r['lazy_build_s']:.2f} s ({r['structures']} structures "
               f"in all, slots {r['slots']}) | {r['periods']} periods to t = {r['t_end']:.1f} of {r['duration']:.0f} s: solve "
               f"{r['solve_ms_per_agent']:.3f} ms/agent/period (recovery {r['recovery_ms_per_agent']:.3f}; median solve "
-              f"{r['median_solve_ms']:.3f} ms), act {r['act_ms_per_agent']:.3f} ms/agent | violations {r['violations']} "
+              f"{r['median_solve_ms']:.3f} ms; CPU {r['solve_cpu_ms_per_agent']:.3f}), act {r['act_ms_per_agent']:.3f} "
+              f"ms/agent (CPU {r['act_cpu_ms_per_agent']:.3f}) | violations {r['violations']} "
               f"failures {r['failures']} fallbacks {r['fallbacks']} deadlocks {r['deadlocks']} | arrived "
               f"{r['arrived']}/{N}, final error mean {r['mean_final_error_m']:.2f} m, max {r['max_final_error_m']:.2f} m",
               flush=True)
     base = rows[0]
-    print(f"\n  per-agent cost against N (ratios to N = {base['N']} in this run)")
-    print(f"  | N | build s | / N={base['N']} | structures at t=0 | compile s | rest ms/agent | lazy s | "
-          f"solve ms/agent/period | / N={base['N']} | of which recovery | "
-          f"act ms/agent | / N={base['N']} | violations | arrived |")
-    print("  |---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
+    print(f"\n  per-agent cost against N (ratios to N = {base['N']} in this run; CPU: process time, robust to load)")
+    print(f"  | N | build s | / N={base['N']} | build CPU s | / N={base['N']} | structures at t=0 | compile s | "
+          f"rest ms/agent | lazy s | solve ms/agent/period | solve CPU | / N={base['N']} | of which recovery | "
+          f"act ms/agent | act CPU | / N={base['N']} | violations | arrived | final error mean / max m |")
+    print("  |" + "---|" * 19)
     for r in rows:
-        print(f"  | {r['N']} | {r['build_s']:.2f} | {r['build_s'] / base['build_s']:.2f} | {r['structures0']} | "
+        print(f"  | {r['N']} | {r['build_s']:.2f} | {r['build_s'] / base['build_s']:.2f} | {r['build_cpu_s']:.2f} | "
+              f"{r['build_cpu_s'] / base['build_cpu_s']:.2f} | {r['structures0']} | "
               f"{r['compile_s']:.2f} | {r['per_agent_build_ms']:.2f} | {r['lazy_build_s']:.2f} | "
-              f"{r['solve_ms_per_agent']:.3f} | {r['solve_ms_per_agent'] / base['solve_ms_per_agent']:.2f} | "
-              f"{r['recovery_ms_per_agent']:.3f} | {r['act_ms_per_agent']:.3f} | "
-              f"{r['act_ms_per_agent'] / base['act_ms_per_agent']:.2f} | {r['violations']} | {r['arrived']}/{r['N']} |")
+              f"{r['solve_ms_per_agent']:.3f} | {r['solve_cpu_ms_per_agent']:.3f} | "
+              f"{r['solve_cpu_ms_per_agent'] / base['solve_cpu_ms_per_agent']:.2f} | "
+              f"{r['recovery_ms_per_agent']:.3f} | {r['act_ms_per_agent']:.3f} | {r['act_cpu_ms_per_agent']:.3f} | "
+              f"{r['act_cpu_ms_per_agent'] / base['act_cpu_ms_per_agent']:.2f} | {r['violations']} | "
+              f"{r['arrived']}/{r['N']} | {r['mean_final_error_m']:.2f} / {r['max_final_error_m']:.2f} |")
     if colouring and any(r["N"] == 100 for r in rows):
         col = run_dnmpc(make(name, 100), periods, scheme="colouring")
         rr = next(r for r in rows if r["N"] == 100)
@@ -206,7 +245,9 @@ def main() -> None:
             peer = peer or f
             print(f"  N={N}, {f['periods']} steps: violations {f['violations']}, median {f['filter_median_ms']:.3f} "
                   f"ms/agent/step ({f['filter_median_ms'] / peer['filter_median_ms']:.2f} x N=10; p99 "
-                  f"{f['filter_p99_ms']:.2f}), build {f['build_s']:.2f} s, interventions {f['intervention_rate']:.2f}, "
+                  f"{f['filter_p99_ms']:.2f}); filter() CPU {f['cpu_ms_per_agent']:.3f} ms/agent/step (mean, "
+                  f"{f['cpu_ms_per_agent'] / peer['cpu_ms_per_agent']:.2f} x N=10), build {f['build_s']:.2f} s, "
+                  f"interventions {f['intervention_rate']:.2f}, "
                   f"fallbacks {f['fallbacks']}", flush=True)
     if args.only in (None, "env"):
         env_section(20 if args.quick else 50)
@@ -221,12 +262,14 @@ def main() -> None:
 def env_section(steps: int) -> None:
     from mpe2 import simple_spread_v4
 
-    mpe = time_env(simple_spread_v4.parallel_env(N=100, max_cycles=10_000), steps)
-    print(f"\nEnv step, random actions ({steps} steps):")
-    print(f"  mpe2 simple_spread_v4 N=100: {mpe:.2f} ms/step")
+    mpe, mpe_cpu = time_env(simple_spread_v4.parallel_env(N=100, max_cycles=10_000), steps)
+    print(f"\nEnv step, random actions ({steps} steps; load average {' '.join(f'{v:.1f}' for v in os.getloadavg())}):")
+    print(f"  mpe2 simple_spread_v4 N=100: {mpe:.2f} ms/step (CPU {mpe_cpu:.2f})")
     for N in (100, 500):
-        ms = time_env(navigation_v0.parallel_env(scenario=swarms.formation_swap(N, seed=0), terminate_on=None), steps)
-        print(f"  navigation_v0 formation_swap N={N}: {ms:.2f} ms/step ({ms / mpe:.2f} x mpe2 at N=100)")
+        ms, cpu = time_env(navigation_v0.parallel_env(scenario=swarms.formation_swap(N, seed=0), terminate_on=None),
+                           steps)
+        print(f"  navigation_v0 formation_swap N={N}: {ms:.2f} ms/step (CPU {cpu:.2f}; {ms / mpe:.2f} x mpe2 at N=100, "
+              f"CPU {cpu / mpe_cpu:.2f} x)")
 
     print("\nAgent-pair check of one period (10 sub-steps), k-d tree vs all pairs (same result):")
     rng = np.random.default_rng(0)
