@@ -864,17 +864,23 @@ class Guidance:
                 P = pts_all[a : a + step]  # (A, K, n)
                 dist = np.linalg.norm(P[:, :, None] - cs.obstacle_centres[None, None], axis=-1)  # (A, K, L)
                 inside[a : a + step] = (dist < radii[a : a + step, None]).any(axis=2)
-        return [self._detour(i, times, pts_all[i], inside[i], rng) for i in range(sc.n_agents)]
+        return [self._detour(i, times, pts_all[i], rng, inside[i]) for i in range(sc.n_agents)]
 
-    def _detour(self, i: int, times: np.ndarray, pts: np.ndarray, inside: np.ndarray,
-                rng: np.random.Generator) -> _TimedPath:
-        """Replace every run of reference points inside an (inflated) obstacle (``inside``) by the
-        shortest way round it between the points just before and after, in the same time."""
+    def _detour(self, i: int, times: np.ndarray, pts: np.ndarray, rng: np.random.Generator,
+                inside: np.ndarray | None = None) -> _TimedPath:
+        """Replace every run of reference points inside an (inflated) obstacle by the shortest way
+        round it between the points just before and after, in the same time. ``inside`` flags the
+        points inside an obstacle when the caller has computed them (computed here otherwise)."""
         sc = self.scenario
         cs = sc.constraint_set()
         cfg = self.config
         b = self._bounds
         radii = b[Spec.OBSTACLES][i]
+        if inside is None:
+            if len(radii) == 0:
+                return _TimedPath(times, pts)
+            dist = np.linalg.norm(pts[:, None] - cs.obstacle_centres[None], axis=-1)
+            inside = (dist < radii + cfg.clearance / 2).any(axis=1)
         if not inside.any():
             return _TimedPath(times, pts)
         out_t, out_p = [], []
