@@ -97,7 +97,7 @@ from dnmpc_gym.controllers.colouring import colour_classes, constraint_edges, gr
 from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig, _TimedPath, shortest_path
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult, quiet_stdout
-from dnmpc_gym.controllers.recovery import RecoveryOCP
+from dnmpc_gym.controllers.recovery import RecoveryOCP, applied_violation, verify_round
 from dnmpc_gym.controllers.tightening import (
     DynamicsTube,
     EmptyTightenedSetError,
@@ -112,6 +112,9 @@ from dnmpc_gym.dynamics import SmoothNumpyOps
 from dnmpc_gym.scenario import Scenario, ScenarioError
 
 _log = logging.getLogger(__name__)
+
+#: seconds over which a follower's offset from its leader is drawn in (see ``DNMPC._follow_leaders``)
+FOLLOW_BLEND_S = 2.0
 
 __all__ = ["DNMPC", "DNMPCConfig", "Plan"]
 
@@ -157,6 +160,20 @@ class DNMPCConfig:
             detection off.
         deadlock_progress: metres the distance to the goal must shrink by
             within the window to count as progress.
+        verify_round: after the round (round robin and colouring), check the applied
+            interval of every agent that planned against a plan its owner then replaced
+            (and whose pair the other agent's checked solve does not cover) against the
+            plans finally published, and solve again the agents whose rows fail
+            (:func:`~dnmpc_gym.controllers.recovery.verify_round`; the safety filter's
+            check, here only where a plan went stale). Counted in :meth:`DNMPC.stats`
+            (``verify_resolves``, ``unverified_rounds``).
+        parking_radius: metres; a stalled agent with a heading (the unicycle) this
+            close to its goal is *parked*: its reference heading points at the goal
+            position until it is within ``0.3`` goal tolerances (then the goal's heading
+            again). Without it a unicycle held a lateral offset of 0.10-0.12 m (the
+            goal tolerance is 0.1 m) for 25 s, facing the goal's heading: the short
+            horizon's quadratic cost does not pay for the turn-drive-turn manoeuvre
+            that removes a small lateral offset (random seeds 20050, 20078).
         unseen_guard: bound the displacement when some agent is out of range.
         allow_empty_tightened_set: run even if the certificate finds an
             empty tightened set (every solve will then fail and fall back).
@@ -183,6 +200,8 @@ class DNMPCConfig:
     guidance_config: GuidanceConfig = field(default_factory=GuidanceConfig)
     deadlock_window: float | None = 3.0
     deadlock_progress: float = 0.1
+    parking_radius: float = 0.5
+    verify_round: bool = True
     unseen_guard: bool = True
     allow_empty_tightened_set: bool = False
     max_iter: int = 30
@@ -355,11 +374,18 @@ class _Coordinator:
         self.b_neigh = b[Spec.NEIGHBOURS]
         # Unseen agents: the pair's keep-out bound with eps, worst over the others, against the
         # smallest sensing range; each agent keeps half the room less its own deviation in a period.
-        others = ~np.eye(N, dtype=bool)
-        worst_pair = np.array([self.b_agents[i, others[i]].max() for i in range(N)])
+        worst_pair = np.where(np.eye(N, dtype=bool), -np.inf, self.b_agents).max(axis=1)
         d_min = float(self.cs.bounds(0.0)[Spec.NEIGHBOURS].min())
         #: deviation of each agent from its plan over one period: its tube c_i(h), at least w_i h
-        self.period_deviation = np.array([self._period_deviation(i) for i in range(N)])
+        #: (computed once per model, input bound and w: agents that share them share it)
+        deviation_of: dict[tuple, float] = {}
+        for i, a in enumerate(sc.agents):
+            key = (repr(sorted(a.dynamics.to_dict().items())), float(a.input_bound), float(self.w_norm[i]))
+            if key not in deviation_of:
+                deviation_of[key] = self._period_deviation(i)
+        self.period_deviation = np.array([
+            deviation_of[(repr(sorted(a.dynamics.to_dict().items())), float(a.input_bound), float(self.w_norm[i]))]
+            for i, a in enumerate(sc.agents)])
         delta = (d_min - worst_pair) / 2 - self.period_deviation
         for i in np.flatnonzero(delta < 1e-3):
             _log.warning("%s: the unseen-agent displacement bound (d_min - (r_i + r_j + eps)) / 2 - c_i(h) = "
@@ -676,6 +702,9 @@ class _Coordinator:
         names = self.scenario.agent_names
         published = list(self.plans)
         saved = ([w.copy() for w in self.warm], dict(self._prev_inputs)) if self.repass_on_stop else None
+        #: per agent of this round, the plans it planned against ({j: plan}) and whether its rows hold
+        self._seen: dict[int, dict[int, Plan | None]] = {}
+        self._checked: dict[int, bool] = {}
         frozen: set[int] = set()
         results: dict[int, tuple[np.ndarray, dict[str, Any]]] = {}
         nb = self._neighbourhood(positions)
@@ -786,6 +815,8 @@ class _Coordinator:
         recovering = level == 3
         if recovering:
             self.recoveries += 1
+        self.__dict__.setdefault("_seen", {})[i] = {int(j): published[j] for j in chosen}
+        self.__dict__.setdefault("_checked", {})[i] = level <= 2
         self.sources[source] = self.sources.get(source, 0) + 1
         pts, nodes = ocp.trajectory(x, inputs)
         plan = Plan(
@@ -811,6 +842,12 @@ class _Coordinator:
             "row_violation": violation,
         }
         return inputs[0].copy(), plan, info
+
+    def applied_violation_of(self, i: int, states: list[np.ndarray], positions: np.ndarray, t: float) -> float:
+        """How far (m^2) agent i's published plan misses the rows of its applied interval against the
+        plans the others published as they are now (:func:`~dnmpc_gym.controllers.recovery.applied_violation`)."""
+        guard = bool(self.last_info[self._names[i]]["unseen_guard"])
+        return applied_violation(self, i, states[i], positions, t, guard)
 
     def _backups(self, i: int, x: np.ndarray, q: np.ndarray, b_out: np.ndarray, b_in: np.ndarray) -> list[Backup]:
         """Agent i's candidate backup plans (:mod:`~dnmpc_gym.controllers.backup`), in the order tried."""
@@ -930,6 +967,8 @@ class DNMPC(_Coordinator):
             raise ValueError(f"deadlock_window must be a positive number of seconds or None, got {cfg.deadlock_window!r}")
         if not (np.isfinite(cfg.deadlock_progress) and cfg.deadlock_progress > 0):
             raise ValueError(f"deadlock_progress must be a positive distance in metres, got {cfg.deadlock_progress!r}")
+        if not (np.isfinite(cfg.parking_radius) and cfg.parking_radius >= 0):
+            raise ValueError(f"parking_radius must be a non-negative distance in metres, got {cfg.parking_radius!r}")
         t0 = time.perf_counter()
         self._initial_guidance = Guidance(self.scenario, cfg.guidance_config) if cfg.guidance else None
         self.guidance = self._initial_guidance
@@ -951,6 +990,13 @@ class DNMPC(_Coordinator):
         self._last_progress = np.zeros(N)
         self.deadlocks = 0
         self.replans: list[dict[str, Any]] = []
+        #: agent-solves of the round's check, and rounds where some applied interval still misses a row
+        self.verify_resolves = 0
+        self.unverified_rounds = 0
+        #: per agent, whether it is parked (see ``parking_radius``)
+        self.parking = np.zeros(N, dtype=bool)
+        #: agent-periods spent parked since reset
+        self.parked_steps = 0
 
     # -- deadlocks ------------------------------------------------------------
     def _check_progress(self, states: list[np.ndarray], t: float) -> None:
@@ -963,7 +1009,10 @@ class DNMPC(_Coordinator):
         roadmap and priority orders at each replan, and its schedule starts
         now: the myopic FHOCP gets reference paths round the obstacle that
         holds it (or the formation that holds it) instead of the goal behind
-        it. Safety is untouched (the guidance never enters the constraints).
+        it, and round the agents that stand in its way
+        (:meth:`_detour_standing`). A stalled agent with a heading within
+        ``parking_radius`` of its goal is parked (:meth:`reference`). Safety is
+        untouched (the guidance never enters the constraints).
         """
         cfg = self.config
         if cfg.deadlock_window is None:
@@ -973,6 +1022,8 @@ class DNMPC(_Coordinator):
             float(np.linalg.norm(a.dynamics.state_error(x, a.goal)[: a.dynamics.position_dim]))
             for a, x in zip(sc.agents, states, strict=True)
         ])
+        self.parking &= dist > 0.3 * sc.goal_tolerance  # parked until well inside the tolerance
+        self.parked_steps += int(self.parking.sum())
         better = dist < self._best - cfg.deadlock_progress
         self._best = np.where(better, dist, self._best)
         self._last_progress = np.where(better, t, self._last_progress)
@@ -992,9 +1043,19 @@ class DNMPC(_Coordinator):
             return
         self.deadlocks += 1
         stalled_names = [sc.agent_names[i] for i in np.flatnonzero(stalled)]
+        headed = np.array([bool(a.dynamics.angle_indices) and a.dynamics.position_dim == 2 for a in sc.agents])
+        park = stalled & headed & (dist <= cfg.parking_radius)
+        self.parking |= park
+        blocked = stalled & ~park  # the agents that need another way (the parked ones have theirs)
         _log.debug("t=%.2f s: deadlock, %s made no progress for %.1f s; replanning the guidance",
                    t, stalled_names, cfg.deadlock_window)
-        replan = {"time_s": t, "stalled": stalled_names, "distances_m": dist[stalled].round(3).tolist()}
+        replan = {"time_s": t, "stalled": stalled_names, "distances_m": dist[stalled].round(3).tolist(),
+                  "parked": [sc.agent_names[i] for i in np.flatnonzero(park)]}
+        if not blocked.any():  # only parking: the others keep their guidance and its clock
+            self.replans.append(replan)
+            self._last_progress[park] = t
+            self._best[park] = dist[park]
+            return
         if cfg.guidance:
             try:
                 with warnings.catch_warnings():
@@ -1005,7 +1066,11 @@ class DNMPC(_Coordinator):
                     )
                     gcfg = dc_replace(cfg.guidance_config, seed=cfg.guidance_config.seed + len(self.replans) + 1)
                     self.guidance = Guidance(now, gcfg)
-                    replan["followers"] = self._follow_leaders(stalled, dist, states)
+                    leaders = self._leaders(blocked, dist)
+                    followers = {sc.agent_names[k]: sc.agent_names[lead] for k, lead in leaders.items()}
+                    standing = stalled | (dist <= sc.goal_tolerance)  # held, parked or arrived
+                    replan["detours"] = self._detour_standing(blocked, standing, states, followers)
+                    replan["followers"] = self._follow_leaders(leaders, states)
                 self.guidance_t0 = t
                 replan["mode"] = self.guidance.mode
             except ScenarioError as exc:  # the measured states do not make a valid task: keep the old guidance
@@ -1014,20 +1079,15 @@ class DNMPC(_Coordinator):
         self._last_progress[:] = t  # a fresh window for everyone
         self._best = dist.copy()
 
-    def _follow_leaders(self, stalled: np.ndarray, dist: np.ndarray, states: list[np.ndarray]) -> dict[str, str]:
-        """Stalled neighbours that hold each other (typically on two sides of an obstacle, too far
-        apart to pass it on both sides and stay connected): in each connected group of stalled
-        agents one leads (in turn, nearest to its goal first) and every other one's path goes
-        through the leader's position first, so the group passes on one side. Returns
-        ``{follower: leader}``."""
-        sc = self.scenario
-        cs = self.cs
-        g = self.guidance
-        mask = cs.neighbour_mask | cs.neighbour_mask.T
+    def _leaders(self, stalled: np.ndarray, dist: np.ndarray) -> dict[int, int]:
+        """Stalled neighbours hold each other (on two sides of an obstacle, too far apart to pass it
+        on both sides and stay connected; or one ahead, held back by the link to one that is
+        blocked): in each connected group of stalled agents (neighbour links) one leads, in turn
+        over the replans, farthest from its goal first (the one held back by the others' world,
+        not by a link). Returns ``{follower: leader}``."""
+        mask = self.cs.neighbour_mask | self.cs.neighbour_mask.T
         todo = set(np.flatnonzero(stalled).tolist())
-        out: dict[str, str] = {}
-        rng = np.random.default_rng(self.config.guidance_config.seed + len(self.replans))
-        gc = self.config.guidance_config
+        out: dict[int, int] = {}
         while todo:
             group, stack = [], [todo.pop()]
             while stack:
@@ -1039,21 +1099,108 @@ class DNMPC(_Coordinator):
                         stack.append(j)
             if len(group) < 2:
                 continue
-            group.sort(key=lambda k: dist[k])
+            group.sort(key=lambda k: (-dist[k], k))
             leader = group[len(self.replans) % len(group)]
-            p_lead = states[leader][: self.n]
-            for k in group:
-                if k == leader:
-                    continue
-                a = sc.agents[k]
-                radii = cs.obstacle_radii + a.radius + sc.margin
-                ws_r = cs.workspace_radius - a.radius - sc.margin
-                to_leader = shortest_path(states[k][: self.n], p_lead, cs.obstacle_centres, radii,
-                                          cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
-                to_goal = shortest_path(p_lead, a.goal_position, cs.obstacle_centres, radii,
-                                        cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
-                g.paths[k] = _TimedPath.at_speed(np.vstack([to_leader, to_goal[1:]]), float(g.speeds[k]), 0.0)
-                out[a.name] = sc.agent_names[leader]
+            out.update({k: leader for k in group if k != leader})
+        return out
+
+    def _follow_leaders(self, leaders: dict[int, int], states: list[np.ndarray]) -> dict[str, str]:
+        """Each follower's reference moves with its leader's (after :meth:`_detour_standing`): the
+        leader's reference plus the follower's offset from it, drawn in over ``FOLLOW_BLEND_S``
+        seconds to half their smaller sensing range (not nearer than their keep-out plus 0.3 m),
+        so the link keeps slack while the leader finds its way; once the leader's reference has
+        arrived the follower's goes on to its own goal (the shortest way round the obstacles);
+        reference points inside an obstacle take the shortest way round it
+        (:meth:`Guidance._detour`). Returns ``{follower: leader}``."""
+        sc = self.scenario
+        cs = self.cs
+        g = self.guidance
+        gc = self.config.guidance_config
+        rng = np.random.default_rng(gc.seed + len(self.replans))
+        b = cs.bounds(sc.margin)
+        out: dict[str, str] = {}
+        for k, leader in leaders.items():
+            a = sc.agents[k]
+            lead = g.paths[leader]
+            x_k, x_l = states[k][: self.n], states[leader][: self.n]
+            off = x_k - x_l
+            norm = max(float(np.linalg.norm(off)), 1e-9)
+            near = float(self.b_agents[k, leader]) + 0.3
+            far = 0.5 * float(min(cs.sensing_ranges[k], cs.sensing_ranges[leader]))
+            off_end = off * min(1.0, max(far, near) / norm)
+            end = max(lead.arrival, FOLLOW_BLEND_S)
+            times = np.linspace(0.0, end, max(2, int(np.ceil(end / 0.1)) + 1))
+            lam = np.minimum(1.0, times / FOLLOW_BLEND_S)[:, None]
+            pts = lead.position(times) + (1.0 - lam) * off + lam * off_end
+            pts[0] = x_k
+            tail = shortest_path(pts[-1], a.goal_position, cs.obstacle_centres, b[Spec.OBSTACLES][k],
+                                 cs.workspace_centre, float(b[Spec.BOUNDARY][k]), gc.clearance,
+                                 gc.samples_per_obstacle, rng)
+            seg = np.linalg.norm(np.diff(tail, axis=0), axis=1)
+            t_tail = end + np.cumsum(seg) / float(g.speeds[k])
+            path = g._detour(k, np.concatenate([times, t_tail]), np.vstack([pts, tail[1:]]), rng)
+            g.paths[k] = path
+            out[a.name] = sc.agent_names[leader]
+        return out
+
+    def _standing_discs(self, k: int, x_k: np.ndarray, goal_k: np.ndarray, standing: np.ndarray,
+                        states: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """The discs (centres ``(J, n)``, radii ``(J,)``, already inflated by agent k's radius and
+        eps) of the standing agents that k's replanned path goes round: their keep-out
+        ``r_k + r_j + eps``, shrunk to leave k's own position ``clearance`` outside (an agent
+        pressed against another starts outside the disc it goes round). Left out: k itself, a
+        disc holding k's goal (that agent must make way: the schedule, not the path, decides),
+        and one shrunk below half its keep-out."""
+        gc = self.config.guidance_config
+        b = self.b_agents[k]  # r_k + r_j + eps
+        centres, radii = [], []
+        for j in np.flatnonzero(standing):
+            if j == k:
+                continue
+            c = states[j][: self.n]
+            keep = float(b[j])
+            r = min(keep, float(np.linalg.norm(x_k - c)) - gc.clearance)
+            if r < 0.5 * keep or float(np.linalg.norm(goal_k - c)) <= keep + gc.clearance:
+                continue
+            centres.append(c)
+            radii.append(r)
+        return np.array(centres, float).reshape(-1, self.n), np.array(radii, float)
+
+    def _detour_standing(self, stalled: np.ndarray, standing: np.ndarray, states: list[np.ndarray],
+                         followers: dict[str, str]) -> list[str]:
+        """Stalled agents whose way to the goal is barred by agents that stand (arrived, or stalled
+        too): the replanned guidance avoids obstacles only, so its path (and the myopic FHOCP)
+        pushes straight into an agent parked at its own goal (measured: random seeds 20050 and
+        20078, an agent held 2.4-2.5 m short for 30 s). Each stalled agent's path is planned
+        again round the standing agents' discs (:meth:`_standing_discs`) as well as the
+        obstacles (each disc shrunk to leave the agent's position outside the roadmap's
+        clearance), and starts now; kept where it is not the straight line. Returns the agents
+        whose path changed. Safety is untouched: the guidance is a reference only."""
+        sc = self.scenario
+        cs = self.cs
+        g = self.guidance
+        gc = self.config.guidance_config
+        rng = np.random.default_rng([gc.seed, len(self.replans), 104729])
+        out = []
+        b = cs.bounds(sc.margin)
+        for k in np.flatnonzero(stalled).tolist():
+            a = sc.agents[k]
+            if a.name in followers:
+                continue
+            x_k = states[k][: self.n]
+            centres, radii = self._standing_discs(k, x_k, a.goal_position, standing, states)
+            obst_c = np.vstack([cs.obstacle_centres.reshape(-1, self.n), centres])
+            # an agent held against an obstacle starts inside the roadmap's clearance band round
+            # it, where every segment from the start is blocked (the search then gives the
+            # straight line): the obstacle discs, too, leave the start ``clearance`` outside
+            gap = np.linalg.norm(cs.obstacle_centres.reshape(-1, self.n) - x_k, axis=1) - gc.clearance
+            obst_r = np.concatenate([np.minimum(b[Spec.OBSTACLES][k], gap), radii])
+            path = shortest_path(x_k, a.goal_position, obst_c, obst_r, cs.workspace_centre,
+                                 float(b[Spec.BOUNDARY][k]), gc.clearance, gc.samples_per_obstacle, rng)
+            if len(path) <= 2:  # the straight way is clear (or no way round exists): keep the guidance's
+                continue
+            g.paths[k] = _TimedPath.at_speed(path, float(g.speeds[k]), 0.0)
+            out.append(a.name)
         return out
 
     def _ocp_options(self) -> dict[str, Any]:
@@ -1080,7 +1227,33 @@ class DNMPC(_Coordinator):
                     # nearest copy of the path heading to the current heading
                     heading = x[k] + (heading - x[k] + np.pi) % (2 * np.pi) - np.pi
                     ref[moving, k] = heading[moving]
+        if self.parking[i]:
+            # parked: face the goal position (or away from it, whichever turns less: the unicycle
+            # drives both ways), so the lateral offset becomes one to drive off
+            k = dyn.angle_indices[0]
+            d = ref[:, : dyn.position_dim] - x[: dyn.position_dim]
+            heading = np.arctan2(d[:, 1], d[:, 0])
+            ref[:, k] = x[k] + (heading - x[k] + np.pi / 2) % np.pi - np.pi / 2
         return ref
+
+    def _round(self, state: np.ndarray, t: float | None, proposed: dict[str, np.ndarray] | None = None
+               ) -> dict[str, np.ndarray]:
+        """The coordinator's round, then (``verify_round``, sequential schemes) the round's check
+        (:func:`~dnmpc_gym.controllers.recovery.verify_round`): every agent whose applied interval
+        is not known to hold against the plans the others finally published is checked against them,
+        and solved again if a row fails."""
+        if t is None:
+            t = float(np.asarray(state)[-1])
+        check = self.config.verify_round and self.config.scheme != "concurrent"
+        saved = ([w.copy() for w in self.warm], dict(self._prev_inputs)) if check else None
+        actions = super()._round(state, t, proposed)
+        if check:
+            resolves, failing = verify_round(self, state, t, proposed, actions, saved)
+            self.verify_resolves += resolves
+            self.unverified_rounds += bool(failing)
+            for i in failing:
+                self.last_info[self._names[i]]["checked"] = False
+        return actions
 
     # -- the policy ----------------------------------------------------------
     def act(self, state: np.ndarray, t: float | None = None) -> dict[str, np.ndarray]:
@@ -1095,5 +1268,8 @@ class DNMPC(_Coordinator):
         out = super().stats()
         out["guidance_s"] = self.guidance_s
         out["deadlocks"] = self.deadlocks
+        out["verify_resolves"] = self.verify_resolves
+        out["unverified_rounds"] = self.unverified_rounds
+        out["parked_steps"] = self.parked_steps
         out["replans"] = list(self.replans)
         return out
