@@ -156,7 +156,9 @@ class NavigationEnv(ParallelEnv):
         self._sim = None
         self._bind_views()
 
-    _VIEWS = ("_view", "_rows", "_by_agent", "_same", "_x0", "_obs0", "_flags0", "_agent_flags0", "_arrived0", "_rewards0")
+    #: attributes that are views of the engine's arrays (left out of pickles, rebuilt by _bind_views)
+    _VIEWS = ("_view", "_rows", "_by_agent", "_same", "_x0", "_obs0", "_flags0", "_agent_flags0", "_arrived0",
+              "_rewards0")
 
     def _bind_views(self) -> None:
         """Views of the engine's copy 0 (the same memory; rebuilt for a new or unpickled engine)."""
