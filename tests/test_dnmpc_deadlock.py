@@ -59,16 +59,34 @@ def test_an_agent_held_by_a_standing_agent_goes_round_it():
     assert np.abs(path[:, 1]).max() > sc.agents[0].radius
 
 
-def test_the_detour_goes_round_the_standing_disc_from_inside_the_clearance_band():
-    """The discs of the detour leave the stalled agent's own position outside the roadmap's
-    clearance (an agent pressed against another starts closer than r_i + r_j + eps + clearance)."""
+def test_the_way_out_leaves_the_clearance_band_of_the_discs_that_hold_an_agent():
+    """An agent pressed against a disc (or squeezed between two) starts inside the roadmap's
+    clearance band, where every segment from it is blocked: the detour starts from the nearest
+    point outside the bands, along the outward normal (or, between two, along the perpendicular
+    toward the goal)."""
     sc = _head_on(15.0)
     ctrl = DNMPC(sc)
-    x1 = np.array([0.0 + 0.85, 0.0])  # 0.85 m from agent_0's centre: inside 0.81 + 0.25
-    centres, radii = ctrl._standing_discs(1, x1, sc.agents[1].goal_position, np.array([True, True]),
-                                          [np.array([0.0, 0.0, 0.0]), np.r_[x1, 0.0]])
-    assert centres.shape == (1, 2) and np.allclose(centres[0], [0.0, 0.0])
-    assert radii[0] == pytest.approx(0.85 - ctrl.config.guidance_config.clearance)
+    clear = ctrl.config.guidance_config.clearance
+    ws = 9.0
+    centres, radii = np.array([[0.0, 0.0]]), np.array([0.81])
+    # pressed against one disc from the east: straight out east, just past the band
+    p = ctrl._way_out(np.array([0.82, 0.0]), np.array([-2.0, 0.0]), centres, radii, ws)
+    assert p[1] == pytest.approx(0.0) and 0.81 + clear <= p[0] <= 0.81 + clear + 0.06
+    # squeezed between two discs 1.64 m apart, the goal to the north-west: out to the north
+    two = np.array([[-0.82, 0.0], [0.82, 0.0]])
+    p = ctrl._way_out(np.array([0.0, 0.0]), np.array([-2.0, 3.0]), two, np.array([0.81, 0.81]), ws)
+    assert p[0] == pytest.approx(0.0, abs=1e-12) and p[1] > 0
+    assert np.all(np.linalg.norm(p - two, axis=1) >= 0.81 + clear)
+    # already outside every band: the start itself
+    x = np.array([3.0, 0.0])
+    assert ctrl._way_out(x, np.array([-2.0, 0.0]), centres, radii, ws) is x
+    # the standing agent at the goal of the stalled one is left out of its discs
+    c, r = ctrl._standing_discs(1, np.array([0.1, 0.0]), np.array([True, True]),
+                                [np.zeros(3), np.array([1.5, 0.0, np.pi])])
+    assert len(r) == 0
+    c, r = ctrl._standing_discs(1, sc.agents[1].goal_position, np.array([True, True]),
+                                [np.zeros(3), np.array([1.5, 0.0, np.pi])])
+    assert np.allclose(c, [[0.0, 0.0]]) and r[0] == pytest.approx(0.81)
 
 
 @pytest.mark.slow

@@ -37,7 +37,7 @@ solved in parallel threads; the same guarantee, see
    a term of the plan's inputs: :class:`~dnmpc_gym.controllers.tightening.DynamicsTube`),
    and every agent-agent row (collision and connectivity) also the other's,
    ``eps + c_i(s) + c_j(a_j, s)``, with ``a_j`` the age of j's plan (see
-   :meth:`_Coordinator._slot_data` for the derivation); inter-sample terms keep the
+   :meth:`~dnmpc_gym.controllers.exchange.PlanExchange._slot_data` for the derivation); inter-sample terms keep the
    rows valid between the constraint points (:mod:`~dnmpc_gym.controllers.ocp`).
 3. **Unseen agents.** An agent out of range at t_k is farther than d_i, and
    nothing is known of its plan. If some agent is unseen (or does not see
@@ -71,6 +71,18 @@ solved in parallel threads; the same guarantee, see
    which plan was applied (``applied_plan``), whether it met every tightened
    row (``checked``) and ``recovering``; every failure, level and source is
    counted in :meth:`stats`, and the applied plan is published.
+5. **The round checked as a whole** (``verify_round``, round robin and
+   colouring): an agent that planned against a plan its owner then replaced
+   (a repass's frozen agents; an agent that saw a neighbour with no plan yet,
+   or one that then followed a recovery plan), and whose pair no checked solve
+   of the other agent covers, has its applied interval checked against the
+   plans finally published, and is solved again if a row fails
+   (:func:`~dnmpc_gym.controllers.recovery.verify_round`).
+6. **Deadlocks** (:mod:`~dnmpc_gym.controllers.deadlock`): an agent without
+   progress for ``deadlock_window`` seconds is stalled; near its goal a
+   unicycle is parked, else the guidance is planned again, round the agents
+   standing in the way, a stalled group following one leader. The reference
+   changes, never the constraints.
 """
 
 from __future__ import annotations
@@ -78,26 +90,21 @@ from __future__ import annotations
 import logging
 import os
 import time
-import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
-from dataclasses import replace as dc_replace
 from typing import Any
 
 import numpy as np
 
 from dnmpc_gym.constraints import Spec
-from dnmpc_gym.controllers.backup import (
-    Backup,
-    away_directions,
-    backup_candidates,
-    constraint_normals,
-)
-from dnmpc_gym.controllers.colouring import colour_classes, constraint_edges, greedy_colouring
-from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig, _TimedPath, shortest_path
+from dnmpc_gym.controllers.deadlock import DeadlockHandling
+from dnmpc_gym.controllers.exchange import Plan, PlanExchange
+from dnmpc_gym.controllers.fallback import FallbackChain
+from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
-from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult, quiet_stdout
-from dnmpc_gym.controllers.recovery import RecoveryOCP, applied_violation, verify_round
+from dnmpc_gym.controllers.ocp import AgentOCP
+from dnmpc_gym.controllers.recovery import RecoveryOCP, verify_round
+from dnmpc_gym.controllers.schedule import RoundSchedule
 from dnmpc_gym.controllers.tightening import (
     DynamicsTube,
     EmptyTightenedSetError,
@@ -108,13 +115,9 @@ from dnmpc_gym.controllers.tightening import (
     warn_invalid_tube,
 )
 from dnmpc_gym.disturbances import make_disturbance
-from dnmpc_gym.dynamics import SmoothNumpyOps
-from dnmpc_gym.scenario import Scenario, ScenarioError
+from dnmpc_gym.scenario import Scenario
 
 _log = logging.getLogger(__name__)
-
-#: seconds over which a follower's offset from its leader is drawn in (see ``DNMPC._follow_leaders``)
-FOLLOW_BLEND_S = 2.0
 
 __all__ = ["DNMPC", "DNMPCConfig", "Plan"]
 
@@ -180,7 +183,7 @@ class DNMPCConfig:
         repass_on_stop: when an agent falls back to a backup or recovery plan
             (level 2 or 3) after agents earlier in the round planned against
             its previous plan, solve the round again with that plan published
-            (see ``_Coordinator._round``). Default on: without it, under the
+            (see ``RoundSchedule._round`` in :mod:`~dnmpc_gym.controllers.schedule`). Default on: without it, under the
             push toward the nearest agent at w = 0.17 an earlier agent kept a
             plan made against a neighbour that then followed a recovery plan,
             and the pair collided 67 mm deep.
@@ -251,23 +254,6 @@ def config_dict(cfg: Any) -> dict[str, Any]:
     return d
 
 
-@dataclass
-class Plan:
-    """A published plan: absolute times ``(P+1,)`` from the solve time, positions ``(P+1, n)``,
-    the inputs ``(K, m)`` and the states at the nodes ``(K+1, n_x)``."""
-
-    times: np.ndarray
-    positions: np.ndarray
-    inputs: np.ndarray
-    nodes: np.ndarray
-
-    def positions_at(self, t: np.ndarray) -> np.ndarray:
-        """Linear interpolation; held constant after the end (the stop)."""
-        t = np.asarray(t, dtype=float)
-        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
-        t0, t1 = self.times[k], self.times[k + 1]
-        w = np.clip((t - t0) / (t1 - t0), 0.0, 1.0)[..., None]
-        return self.positions[k] * (1.0 - w) + self.positions[k + 1] * w
 
 
 def _max_path_acceleration(dynamics: Any, input_bound: float, samples: int = 64) -> float:
@@ -290,14 +276,17 @@ def _max_path_acceleration(dynamics: Any, input_bound: float, samples: int = 64)
     return float(max(float(v) for v in vals)) if all(v is not None for v in vals) else 0.0
 
 
-class _Coordinator:
+class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
     """The per-agent loop shared by :class:`DNMPC` and the safety filter
     (:class:`~dnmpc_gym.controllers.safety_filter.SafetyFilter`).
 
     Everything except the cost lives here, written once: the certificate
     check, the per-agent :class:`AgentOCP` built with ``cost=self.cost``, the
-    tightening, the round-robin (or concurrent) exchange of published plans,
-    the slots, the unseen-agent guard, the fallback chain and the statistics.
+    tightening, the unseen-agent guard and the statistics; and, each in its
+    own module, the round schedule (:class:`~dnmpc_gym.controllers.schedule.RoundSchedule`:
+    round robin, colouring or concurrent, the repass), the exchange of published
+    plans and the slots (:class:`~dnmpc_gym.controllers.exchange.PlanExchange`) and
+    the fallback chain (:class:`~dnmpc_gym.controllers.fallback.FallbackChain`).
     Subclasses choose the cost and override the hooks :meth:`reference` (the
     tracking reference, unused by the filter cost), :meth:`_solve` (how the
     FHOCP is solved, e.g. the filter's pass-through check) and
@@ -509,405 +498,6 @@ class _Coordinator:
         (costs without a reference ignore it)."""
         return np.tile(np.asarray(x, dtype=float), (self.K + 1, 1))
 
-    def _neighbourhood(self, positions: np.ndarray) -> Neighbourhood:
-        """Who sees whom at ``positions`` (one k-d tree per configuration, reused within a round)."""
-        nb = self.__dict__.get("_nb")
-        if nb is None or not (nb.positions is positions or np.array_equal(nb.positions, positions)):
-            nb = self._nb = Neighbourhood(positions, self.cs.sensing_ranges, self._neighbour_lists)
-        return nb
-
-    def other_tube(self, j: int, age: float, plan: Plan | None = None) -> np.ndarray:
-        """Agent j's tube at the constraint points ``s`` (metres, held after the applied interval):
-        how far j's true position can be from a plan j published ``age`` seconds ago (corrected by
-        the measured offset). A fixed tube: ``c_j(age + min(s, h))``; the dynamics tube: from the
-        plan's own inputs (:meth:`~dnmpc_gym.controllers.tightening.DynamicsTube.other`)."""
-        if age < 0:
-            raise ValueError(f"the plan of {self.scenario.agent_names[j]} is from the future (age {age} s)")
-        h = self.scenario.sampling_time
-        if isinstance(self.tightening, DynamicsTube):
-            dyn = self.scenario.agents[j].dynamics
-            # the smooth |v| of the FHOCPs, so this covers the tube j's own problem used
-            gains = np.zeros(self.K) if plan is None else np.array(
-                [float(dyn.tube_gain(list(u), SmoothNumpyOps)) for u in plan.inputs])
-            return self.tightening.other(self.ocps[j].point_times, gains, h, float(age), w=float(self.w_norm[j]))
-        key = (j, round(float(age), 9))
-        tube = self._other_tube.get(key)
-        if tube is None:
-            s = np.minimum(self.ocps[j].point_times, h)  # held after the applied interval
-            tube = np.asarray(self.tightening(age + s, w=self.w_norm[j]), float)
-            self._other_tube[key] = tube
-        return tube
-
-    def _arc_deviation(self, j: int, plan: Plan | None, times: np.ndarray) -> np.ndarray:
-        """How far j's nominal motion can leave the linear interpolation of its published plan on
-        each interval ``[times[m], times[m+1]]`` (m): ``dt^2 / 8`` times the path acceleration of
-        the plan's input on the segment of the plan holding it (0 after the plan's end: the stop)."""
-        if plan is None:
-            return np.zeros(len(times) - 1)
-        dyn = self.scenario.agents[j].dynamics
-        acc = np.array([float(dyn.path_acceleration(list(u), SmoothNumpyOps) or 0.0) for u in plan.inputs])
-        mid = 0.5 * (times[1:] + times[:-1])
-        seg = np.searchsorted(plan.times, mid, side="right") - 1
-        inside = (seg >= 0) & (seg < len(plan.times) - 1)
-        seg = np.clip(seg, 0, len(plan.times) - 2)
-        dt = plan.times[seg + 1] - plan.times[seg]
-        k = np.clip(((mid - plan.times[0]) // self.scenario.sampling_time).astype(int), 0, len(acc) - 1)
-        return np.where(inside, dt * dt / 8.0 * acc[k], 0.0)
-
-    def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True,
-                   tube_until: float | None = None):
-        """Slot positions ``(S, P+1, n)`` (now, then the constraint points), their keep-out and
-        keep-in bounds ``(S, P+1)``, whether the unseen-agent guard applies, and the chosen agents.
-
-        **The tube of a pair covers both agents.** Agent i's row against agent j at
-        prediction time s (after t_k) is tightened by ``eps + c_i(s) + c_j(a_j, s)``:
-        c_i(s) bounds i's true position from its own nominal prediction (made at t_k
-        from its measured state; the FHOCP adds it, as a term of its inputs for the dynamics
-        tube); j's published plan was made ``a_j`` seconds ago
-        (``a_j = 0`` for agents earlier in the round robin or after a repass, ``a_j = h``
-        for later ones and in the concurrent scheme; in the colouring scheme 0 for
-        earlier colours, h for later ones) and is shifted here by j's measured
-        offset. For dynamics whose right-hand side does not depend on the position (both
-        shipped models) the shifted plan is the nominal solution from j's true position
-        with the plan's other state components (e.g. heading), which are off by at most
-        ``w_j a_j``; so j's true position is within ``c_j(a_j, s)`` of it
-        (:meth:`other_tube`: for the dynamics tube ``w s + w int_a^{a+s} g(u_j) tau dtau``;
-        a fixed tube ``c_j(a_j + s)``), as long as j applies that plan (it does when it falls back
-        to it, and an agent earlier in the round has applied it). The bounds also hold j's
-        arc's deviation from the plan's linear interpolation (:meth:`_arc_deviation`), and
-        column 0 (now) is the untightened spec: the FHOCP's inter-sample rows keep the true
-        pair apart over the first interval from there. So a row that holds keeps the true
-        pair ``eps`` clear at the points and clear in between; the keep-in row likewise.
-        Without ``tube``, the rows keep eps (the caller passes no own tube either);
-        with ``tube_until`` (s), the tube applies at the constraint points up to that time only
-        (the applied interval: the true specs over the next period), the later rows keep eps.
-        The bounds come from :meth:`~dnmpc_gym.constraints.ConstraintSet.pair_bounds`. O(slots) given
-        the round's :class:`~dnmpc_gym.controllers.neighbourhood.Neighbourhood` (a k-d tree).
-        """
-        ocp = self.ocps[i]
-        S, P, n = ocp.slots, ocp.n_points, self.n
-        nb = self._neighbourhood(positions)
-        cand, _, neigh = nb.seen(i)  # neighbours first, then nearest
-        if len(cand) > S and tube and tube_until is None:  # counted once per solve (not for fallback checks)
-            self.slot_overflows += 1
-        chosen = cand[:S]
-        # the agents that do not see i (their problems do not hold i): the pair needs the guard too
-        unseen = nb.n_unseen(i) > 0 or nb.n_unseen_by(i) > 0 or len(cand) > S
-        on = np.ones(P, dtype=bool) if tube_until is None else ocp.point_times <= tube_until + 1e-9
-        if not tube:
-            on[:] = False
-        q = np.zeros((S, P + 1, n))
-        q[:] = positions[i] + FAR  # parked far away: inactive
-        b_out = np.zeros((S, P + 1))
-        b_in = np.full((S, P + 1), 10 * FAR)
-        times = np.concatenate([[t], t + ocp.point_times])  # now, then the constraint points
-        eps = self.scenario.margin
-        for s, j in enumerate(chosen):
-            plan = published[j]
-            if plan is None:
-                q[s] = positions[j]  # no plan yet: standing where it is measured
-                age = 0.0
-            else:
-                pred = plan.positions_at(times)
-                q[s] = pred + (positions[j] - pred[0])  # shifted by the measured offset
-                age = t - float(plan.times[0])
-            arc = self._arc_deviation(j, plan, times)  # (P,): interval m ends at point m + 1
-            arc_at = arc + np.concatenate([arc[1:], [0.0]])  # both intervals at each point
-            margin = np.concatenate([[arc[0]], eps + arc_at + np.where(on, self.other_tube(j, age, plan), 0.0)])
-            out, keep_in = self.cs.pair_bounds(i, j, margin)
-            b_out[s] = out
-            if neigh[s]:
-                b_in[s] = keep_in
-        return q, b_out, b_in, unseen, chosen
-
-    def _groups(self, nb: Neighbourhood) -> list[np.ndarray]:
-        """The round's solve order as groups solved together: one agent each (round robin),
-        the colour classes (colouring), or everyone (concurrent)."""
-        N = self.scenario.n_agents
-        scheme = self.config.scheme
-        if scheme == "round_robin":
-            return [np.array([i]) for i in range(N)]
-        if scheme == "concurrent":
-            return [np.arange(N)]
-        edges = constraint_edges([nb.seen(i)[0] for i in range(N)])
-        self.last_colouring = greedy_colouring(N, edges)
-        return colour_classes(self.last_colouring)
-
-    def _presolve(self, group: np.ndarray, states, positions, t, source, proposed) -> None:
-        """Solve the FHOCPs of one group in parallel threads (CasADi releases the GIL in a
-        solve; each agent has its own solver memory). :meth:`solve_agent` then picks the
-        result up if its parameters are the same (they are: the group's agents see none of
-        each other's new plans)."""
-        jobs = []
-        overflows = self.slot_overflows  # counted when solve_agent builds the same slots
-        for i in group.tolist():
-            x = states[i]
-            u_prop = None if proposed is None else proposed[self.scenario.agents[i].name]
-            q, b_out, b_in, unseen, _ = self._slot_data(i, positions, t, source)
-            delta = float(self.delta[i]) if (unseen and self.config.unseen_guard) else FAR
-            p = self.ocps[i].params(x, self.reference(i, x, t), q, b_out, b_in, self.c[i], delta, u_prop)
-            jobs.append((i, p, u_prop))
-        self.slot_overflows = overflows
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=self._workers or os.cpu_count() or 1)
-        quiet = [self.ocps[i].quiet for i, _, _ in jobs]
-        with quiet_stdout():  # once for the batch: redirecting fd 1 is not thread-safe
-            for i, _, _ in jobs:
-                self.ocps[i].quiet = False
-            try:
-                results = list(self._pool.map(lambda job: self._solve(*job), jobs))
-            finally:
-                for (i, _, _), qt in zip(jobs, quiet, strict=True):
-                    self.ocps[i].quiet = qt
-        self._presolved = {i: (p, res) for (i, p, _), res in zip(jobs, results, strict=True)}
-
-    def _solve_presolved(self, i: int, p: np.ndarray, u_prop: np.ndarray | None) -> SolveResult:
-        """The parallel pass's result for agent i if it solved these parameters, else a solve."""
-        hit = self.__dict__.get("_presolved", {}).pop(i, None)
-        if hit is not None and np.array_equal(hit[0], p, equal_nan=True):
-            return hit[1]
-        return self._solve(i, p, u_prop)
-
-    # -- the per-agent loop --------------------------------------------------
-    def _round(
-        self, state: np.ndarray, t: float | None, proposed: dict[str, np.ndarray] | None = None
-    ) -> dict[str, np.ndarray]:
-        """One sampling time: every agent in the scenario order solves its FHOCP and
-        publishes its plan; ``proposed`` gives the filter cost's ``u_prop`` per agent.
-
-        With ``repass_on_stop`` (the default of both configs), an agent that falls
-        back to the stop, another backup or a recovery plan (level 2 or 3) after another
-        agent planned against its *previous* plan (one earlier in the round,
-        or any with the concurrent scheme) makes the round start again: the
-        stopped agents keep the stop, which is now published, and every other
-        agent solves again from the same warm start against the plans
-        published so far. Without it, the earlier agent would execute a plan
-        made for a neighbour that is no longer following its plan (the
-        collisions seen with random actions under the filter). At most N
-        passes: each one adds a stopped agent. Fallbacks are counted for the
-        applied results; solves, failures and solver statuses for every solve.
-        """
-        states = self.split_state(state)
-        if t is None:
-            t = float(np.asarray(state)[-1])
-        positions = np.array([x[: self.n] for x in states])
-        agents = self.scenario.agents
-        names = self.scenario.agent_names
-        published = list(self.plans)
-        saved = ([w.copy() for w in self.warm], dict(self._prev_inputs)) if self.repass_on_stop else None
-        #: per agent of this round, the plans it planned against ({j: plan}) and whether its rows hold
-        self._seen: dict[int, dict[int, Plan | None]] = {}
-        self._checked: dict[int, bool] = {}
-        frozen: set[int] = set()
-        results: dict[int, tuple[np.ndarray, dict[str, Any]]] = {}
-        nb = self._neighbourhood(positions)
-        for i in range(len(agents)):
-            self._select_ocp(i, len(nb.seen(i)[0]))
-        groups = self._groups(nb)
-        rank = np.empty(len(agents), dtype=int)
-        for g, group in enumerate(groups):
-            rank[group] = g
-        for n_pass in range(1, len(agents) + 1):
-            stops = []
-            for group in groups:
-                todo = [i for i in group.tolist() if i not in frozen]
-                if n_pass > 1 and saved is not None:  # the same starting point as the first pass
-                    for i in todo:
-                        self.warm[i] = saved[0][i].copy()
-                        self._prev_inputs.pop(i, None)
-                        if i in saved[1]:
-                            self._prev_inputs[i] = saved[1][i]
-                # a group's agents plan against the plans published before the group
-                source = published if len(todo) == 1 else list(published)
-                if len(todo) > 1 and self._workers > 1:
-                    self._presolve(np.array(todo), states, positions, t, source, proposed)
-                for i in todo:
-                    u_prop = None if proposed is None else proposed[agents[i].name]
-                    u, plan, info = self.solve_agent(i, states[i], positions, t, source, u_prop)
-                    published[i] = plan
-                    results[i] = (u, info)
-                    if info["fallback_level"] >= 2:
-                        stops.append(i)
-                self._presolved = {}
-            # agents that planned against the previous plan of an agent that now follows a backup
-            # or recovery plan (a missing plan, or one that predicted this plan already, changes nothing),
-            # before it in the round, or in its group (concurrent: everyone)
-            changed = [j for j in stops if self.plans[j] is not None and not np.allclose(
-                published[j].inputs, np.vstack([self.plans[j].inputs[1:], np.zeros_like(self.plans[j].inputs[:1])]))]
-            affected = [
-                i for i in results if i not in frozen and i not in stops
-                and any(names[j] in results[i][1]["in_problem"] and rank[i] <= rank[j] for j in changed)
-            ]
-            if not (self.repass_on_stop and affected):
-                break
-            frozen.update(stops)
-        actions: dict[str, np.ndarray] = {}
-        for i, a in enumerate(agents):
-            u, info = results[i]
-            info["passes"] = n_pass
-            if info["fallback_level"]:
-                self.fallbacks[info["fallback_level"]] += 1
-            actions[a.name] = u
-            self.last_info[a.name] = info
-        self.plans = published
-        return actions
-
-    def _solve(self, i: int, p: np.ndarray, u_prop: np.ndarray | None) -> SolveResult:
-        """Solve agent i's FHOCP for the parameters ``p`` (warm start: the shifted plan)."""
-        return self.ocps[i].solve(p, self.warm[i])
-
-    def solve_agent(
-        self,
-        i: int,
-        x: np.ndarray,
-        positions: np.ndarray,
-        t: float,
-        published: list[Plan | None],
-        u_prop: np.ndarray | None = None,
-    ):
-        """One agent's FHOCP with fallbacks: ``(u_0, published plan, info)``."""
-        ocp = self.ocps[i]
-        a = self.scenario.agents[i]
-        q, b_out, b_in, unseen, chosen = self._slot_data(i, positions, t, published)
-        delta = float(self.delta[i]) if (unseen and self.config.unseen_guard) else FAR
-        ref = self.reference(i, x, t)
-        p = ocp.params(x, ref, q, b_out, b_in, self.c[i], delta, u_prop)
-        res = self._solve_presolved(i, p, u_prop)
-        self.solve_ms.append(res.solve_ms)
-        self.iterations.append(res.iterations)
-        self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
-        level = 0
-        inputs = res.inputs
-        source = "solve" if res.status != "pass_through" else "pass_through"
-        violation = 0.0
-        if not res.success:
-            self.failures += 1
-            _log.debug("t=%.2f s %s: solve failed (%s, %d iterations)", t, a.name, res.status, res.iterations)
-            prev = self._prev_inputs.get(i)
-            if prev is not None and ocp.is_feasible(prev, p):
-                inputs, level, source = prev, 1, "previous_plan"
-            elif self.accept_failed_iterate and ocp.is_feasible(res.inputs, p):
-                inputs, level, source = res.inputs, 1, "failed_iterate"
-            else:
-                backups = self._backups(i, x, q, b_out, b_in)
-                passed = next((b for b in backups if ocp.is_feasible(b.inputs, p)), None)
-                reseeded = None if passed is not None else self._reseed(i, p, backups)
-                if passed is not None:
-                    inputs, level, source = passed.inputs, 2, passed.name
-                elif reseeded is not None:
-                    inputs, level, source = reseeded, 1, "resolve_from_backup"  # a verified FHOCP solution
-                else:
-                    # the first tier of the recovery: the rows of the applied interval with the tube
-                    # (the true specs until the next sampling time), the later rows at eps
-                    h = self.scenario.sampling_time
-                    q0, bo0, bi0 = self._slot_data(i, positions, t, published, tube_until=h)[:3]
-                    c0 = np.where(ocp.point_times <= h + 1e-9, self.c[i], 0.0)
-                    p_eps = ocp.params(x, ref, q0, bo0, bi0, c0, delta, u_prop)
-                    inputs, violation, source = self._recover(i, p, p_eps, prev, res, backups)
-                    level = 3
-        recovering = level == 3
-        if recovering:
-            self.recoveries += 1
-        self.__dict__.setdefault("_seen", {})[i] = {int(j): published[j] for j in chosen}
-        self.__dict__.setdefault("_checked", {})[i] = level <= 2
-        self.sources[source] = self.sources.get(source, 0) + 1
-        pts, nodes = ocp.trajectory(x, inputs)
-        plan = Plan(
-            times=np.concatenate([[t], t + ocp.point_times]),
-            positions=np.vstack([x[: self.n], pts]),
-            inputs=inputs,
-            nodes=nodes,
-        )
-        # warm start for the next period: shift by one interval, repeat the last input
-        self.warm[i] = np.vstack([inputs[1:], inputs[-1:]])
-        self._prev_inputs[i] = np.vstack([inputs[1:], np.zeros((1, ocp.nu))])
-        info = {
-            "solver_status": res.status,
-            "success": res.success,
-            "fallback_level": level,
-            "solve_ms": res.solve_ms,
-            "iterations": res.iterations,
-            "in_problem": [self._names[j] for j in chosen],
-            "unseen_guard": delta < FAR,
-            "applied_plan": source,
-            "checked": violation <= 0.0,
-            "recovering": recovering,
-            "row_violation": violation,
-        }
-        return inputs[0].copy(), plan, info
-
-    def applied_violation_of(self, i: int, states: list[np.ndarray], positions: np.ndarray, t: float) -> float:
-        """How far (m^2) agent i's published plan misses the rows of its applied interval against the
-        plans the others published as they are now (:func:`~dnmpc_gym.controllers.recovery.applied_violation`)."""
-        guard = bool(self.last_info[self._names[i]]["unseen_guard"])
-        return applied_violation(self, i, states[i], positions, t, guard)
-
-    def _backups(self, i: int, x: np.ndarray, q: np.ndarray, b_out: np.ndarray, b_in: np.ndarray) -> list[Backup]:
-        """Agent i's candidate backup plans (:mod:`~dnmpc_gym.controllers.backup`), in the order tried."""
-        a = self.scenario.agents[i]
-        n = self.n
-        b = self.cs.bounds(self.scenario.margin)
-        normals, clear = constraint_normals(
-            x[:n], self.cs.obstacle_centres, b[Spec.OBSTACLES][i], self.cs.workspace_centre,
-            float(b[Spec.BOUNDARY][i]), q[:, 0, :], np.asarray(b_out).reshape(len(q), -1)[:, 0],
-            np.asarray(b_in).reshape(len(q), -1)[:, 0],
-        )
-        dirs = away_directions(x[:n], normals, clear)
-        return backup_candidates(a.dynamics, x, a.input_bound, self.K, self.scenario.sampling_time, dirs)
-
-    def _reseed(self, i: int, p: np.ndarray, backups: list[Backup]) -> np.ndarray | None:
-        """No backup passes as it is: solve the FHOCP once more from the move-away backup that
-        violates the rows least (a start on the right side of the constraint often converges
-        where the shifted plan did not). The result is applied only if the solve succeeds and
-        its rows are verified (:meth:`AgentOCP.solve`)."""
-        ocp = self.ocps[i]
-        moving = [b for b in backups if b.name != "stop"]
-        if not moving:
-            return None
-        g = [ocp.constraint_values(b.inputs, p)[ocp._keep] for b in moving]
-        best = moving[int(np.argmin([float(np.sum(np.maximum(-v, 0.0))) for v in g]))]
-        res = ocp.solve(p, best.inputs)
-        self.solve_ms.append(res.solve_ms)
-        self.iterations.append(res.iterations)
-        self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
-        return res.inputs if res.success else None
-
-    def _recover(self, i: int, p: np.ndarray, p_eps: np.ndarray, prev: np.ndarray | None, res: SolveResult,
-                 backups: list[Backup]) -> tuple[np.ndarray, float, str]:
-        """The recovery problem (level 3): among the recovery optimum, the backups, the previous
-        plan and the failed iterate, the plan with the least violation of ``p_eps`` (the applied
-        interval's rows with the tube, the later rows at margin eps: the true specs' side), then
-        of all the tube-tightened rows (``p``); an optimum that meets every row is polished by
-        one FHOCP solve from it (the recovery weighs the cost only as a tie-breaker).
-        Returns ``(inputs, tube violation in m^2, source)``."""
-        ocp = self.ocps[i]
-        key = (i, ocp.slots)  # the FHOCP of this agent and slot class (see _ocp_for)
-        rec = self._recovery.get(key)
-        if rec is None or rec.ocp is not ocp:
-            rec = self._recovery[key] = RecoveryOCP(ocp)
-        cands: list[tuple[str, np.ndarray]] = [(bk.name, bk.inputs) for bk in backups]
-        if prev is not None:
-            cands.append(("previous_plan", prev))
-        if self.accept_failed_iterate and np.all(np.isfinite(res.inputs)):
-            cands.append(("failed_iterate", res.inputs))
-        scored = [(rec.violations(u, p, p_eps), name, u) for name, u in cands if rec.hard_ok(u, p)]
-        scored.sort(key=lambda c: c[0])
-        best = scored[0]  # the stop always meets the hard rows (input ball, displacement bound)
-        sol = rec.solve(p, p_eps, best[2])
-        self.solve_ms.append(sol.solve_ms)
-        self.status_counts[sol.status] = self.status_counts.get(sol.status, 0) + 1
-        if np.all(np.isfinite(sol.inputs)) and rec.hard_ok(sol.inputs, p):
-            v = rec.violations(sol.inputs, p, p_eps)
-            if v <= best[0]:
-                if v[3] + v[4] <= 0.0:  # the optimum meets every tightened row: polish its cost with the FHOCP
-                    res2 = ocp.solve(p, sol.inputs)
-                    self.solve_ms.append(res2.solve_ms)
-                    self.status_counts[res2.status] = self.status_counts.get(res2.status, 0) + 1
-                    if res2.success:
-                        return res2.inputs, 0.0, "resolve_from_recovery"
-                return sol.inputs, v[3] + v[4], "recovery"
-        return best[2], best[0][3] + best[0][4], f"recovery:{best[1]}"
-
     # -- reporting -----------------------------------------------------------
     def predicted_positions(self) -> dict[str, np.ndarray]:
         """The latest published plans, ``{agent: (P+1, n)}``, for rendering."""
@@ -936,7 +526,7 @@ class _Coordinator:
         }
 
 
-class DNMPC(_Coordinator):
+class DNMPC(DeadlockHandling, _Coordinator):
     """The decentralized NMPC policy: ``act(state, t) -> {agent: input}``.
 
     Args:
@@ -990,211 +580,6 @@ class DNMPC(_Coordinator):
         self.parking = np.zeros(N, dtype=bool)
         #: agent-periods spent parked since reset
         self.parked_steps = 0
-
-    # -- deadlocks ------------------------------------------------------------
-    def _check_progress(self, states: list[np.ndarray], t: float) -> None:
-        """Deadlock detection and the way out.
-
-        An agent that is not at its goal and whose distance to the goal has
-        not shrunk by ``deadlock_progress`` within ``deadlock_window`` seconds
-        is stalled. Then the guidance is planned again (:class:`Guidance`)
-        from the measured states of all agents, with another seed for its
-        roadmap and priority orders at each replan, and its schedule starts
-        now: the myopic FHOCP gets reference paths round the obstacle that
-        holds it (or the formation that holds it) instead of the goal behind
-        it, and round the agents that stand in its way
-        (:meth:`_detour_standing`). A stalled agent with a heading within
-        ``parking_radius`` of its goal is parked (:meth:`reference`). Safety is
-        untouched (the guidance never enters the constraints).
-        """
-        cfg = self.config
-        if cfg.deadlock_window is None:
-            return
-        sc = self.scenario
-        dist = np.array([
-            float(np.linalg.norm(a.dynamics.state_error(x, a.goal)[: a.dynamics.position_dim]))
-            for a, x in zip(sc.agents, states, strict=True)
-        ])
-        self.parking &= dist > 0.3 * sc.goal_tolerance  # parked until well inside the tolerance
-        self.parked_steps += int(self.parking.sum())
-        better = dist < self._best - cfg.deadlock_progress
-        self._best = np.where(better, dist, self._best)
-        self._last_progress = np.where(better, t, self._last_progress)
-        g = self.guidance
-        if g is not None:  # waiting for its scheduled start (e.g. for another flow to pass) is no stall
-            gt = t - self.guidance_t0
-            waiting = np.array([gt < p.delay for p in g.paths])
-            if g.turn != 0.0:  # a turning formation's rim first moves away from its goals: following is progress
-                pos = np.array([x[: self.n] for x in states])
-                ref = np.array([p.position(np.array(gt)) for p in g.paths])
-                moving = np.array([gt < p.arrival for p in g.paths])
-                waiting |= moving & (np.linalg.norm(pos - ref, axis=1) <= 5 * cfg.deadlock_progress)
-            self._last_progress = np.where(waiting, t, self._last_progress)
-        arrived = dist <= sc.goal_tolerance
-        stalled = ~arrived & (t - self._last_progress >= cfg.deadlock_window)
-        if not stalled.any():
-            return
-        self.deadlocks += 1
-        stalled_names = [sc.agent_names[i] for i in np.flatnonzero(stalled)]
-        headed = np.array([bool(a.dynamics.angle_indices) and a.dynamics.position_dim == 2 for a in sc.agents])
-        park = stalled & headed & (dist <= cfg.parking_radius)
-        self.parking |= park
-        blocked = stalled & ~park  # the agents that need another way (the parked ones have theirs)
-        _log.debug("t=%.2f s: deadlock, %s made no progress for %.1f s; replanning the guidance",
-                   t, stalled_names, cfg.deadlock_window)
-        replan = {"time_s": t, "stalled": stalled_names, "distances_m": dist[stalled].round(3).tolist(),
-                  "parked": [sc.agent_names[i] for i in np.flatnonzero(park)]}
-        if not blocked.any():  # only parking: the others keep their guidance and its clock
-            self.replans.append(replan)
-            self._last_progress[park] = t
-            self._best[park] = dist[park]
-            return
-        if cfg.guidance:
-            try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    now = sc.replace(
-                        agents=[dc_replace(a, start=x) for a, x in zip(sc.agents, states, strict=True)],
-                        neighbours=sc.neighbours,
-                    )
-                    gcfg = dc_replace(cfg.guidance_config, seed=cfg.guidance_config.seed + len(self.replans) + 1)
-                    self.guidance = Guidance(now, gcfg)
-                    leaders = self._leaders(blocked, dist)
-                    followers = {sc.agent_names[k]: sc.agent_names[lead] for k, lead in leaders.items()}
-                    standing = stalled | (dist <= sc.goal_tolerance)  # held, parked or arrived
-                    replan["detours"] = self._detour_standing(blocked, standing, states, followers)
-                    replan["followers"] = self._follow_leaders(leaders, states)
-                self.guidance_t0 = t
-                replan["mode"] = self.guidance.mode
-            except ScenarioError as exc:  # the measured states do not make a valid task: keep the old guidance
-                replan["error"] = str(exc)
-        self.replans.append(replan)
-        self._last_progress[:] = t  # a fresh window for everyone
-        self._best = dist.copy()
-
-    def _leaders(self, stalled: np.ndarray, dist: np.ndarray) -> dict[int, int]:
-        """Stalled neighbours hold each other (on two sides of an obstacle, too far apart to pass it
-        on both sides and stay connected; or one ahead, held back by the link to one that is
-        blocked): in each connected group of stalled agents (neighbour links) one leads, in turn
-        over the replans, farthest from its goal first (the one held back by the others' world,
-        not by a link). Returns ``{follower: leader}``."""
-        mask = self.cs.neighbour_mask | self.cs.neighbour_mask.T
-        todo = set(np.flatnonzero(stalled).tolist())
-        out: dict[int, int] = {}
-        while todo:
-            group, stack = [], [todo.pop()]
-            while stack:
-                k = stack.pop()
-                group.append(k)
-                for j in np.flatnonzero(mask[k]):
-                    if j in todo:
-                        todo.discard(j)
-                        stack.append(j)
-            if len(group) < 2:
-                continue
-            group.sort(key=lambda k: (-dist[k], k))
-            leader = group[len(self.replans) % len(group)]
-            out.update({k: leader for k in group if k != leader})
-        return out
-
-    def _follow_leaders(self, leaders: dict[int, int], states: list[np.ndarray]) -> dict[str, str]:
-        """Each follower's reference moves with its leader's (after :meth:`_detour_standing`): the
-        leader's reference plus the follower's offset from it, drawn in over ``FOLLOW_BLEND_S``
-        seconds to half their smaller sensing range (not nearer than their keep-out plus 0.3 m),
-        so the link keeps slack while the leader finds its way; once the leader's reference has
-        arrived the follower's goes on to its own goal (the shortest way round the obstacles);
-        reference points inside an obstacle take the shortest way round it
-        (:meth:`Guidance._detour`). Returns ``{follower: leader}``."""
-        sc = self.scenario
-        cs = self.cs
-        g = self.guidance
-        gc = self.config.guidance_config
-        rng = np.random.default_rng(gc.seed + len(self.replans))
-        b = cs.bounds(sc.margin)
-        out: dict[str, str] = {}
-        for k, leader in leaders.items():
-            a = sc.agents[k]
-            lead = g.paths[leader]
-            x_k, x_l = states[k][: self.n], states[leader][: self.n]
-            off = x_k - x_l
-            norm = max(float(np.linalg.norm(off)), 1e-9)
-            near = float(self.b_agents[k, leader]) + 0.3
-            far = 0.5 * float(min(cs.sensing_ranges[k], cs.sensing_ranges[leader]))
-            off_end = off * min(1.0, max(far, near) / norm)
-            end = max(lead.arrival, FOLLOW_BLEND_S)
-            times = np.linspace(0.0, end, max(2, int(np.ceil(end / 0.1)) + 1))
-            lam = np.minimum(1.0, times / FOLLOW_BLEND_S)[:, None]
-            pts = lead.position(times) + (1.0 - lam) * off + lam * off_end
-            pts[0] = x_k
-            tail = shortest_path(pts[-1], a.goal_position, cs.obstacle_centres, b[Spec.OBSTACLES][k],
-                                 cs.workspace_centre, float(b[Spec.BOUNDARY][k]), gc.clearance,
-                                 gc.samples_per_obstacle, rng)
-            seg = np.linalg.norm(np.diff(tail, axis=0), axis=1)
-            t_tail = end + np.cumsum(seg) / float(g.speeds[k])
-            path = g._detour(k, np.concatenate([times, t_tail]), np.vstack([pts, tail[1:]]), rng)
-            g.paths[k] = path
-            out[a.name] = sc.agent_names[leader]
-        return out
-
-    def _standing_discs(self, k: int, x_k: np.ndarray, goal_k: np.ndarray, standing: np.ndarray,
-                        states: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
-        """The discs (centres ``(J, n)``, radii ``(J,)``, already inflated by agent k's radius and
-        eps) of the standing agents that k's replanned path goes round: their keep-out
-        ``r_k + r_j + eps``, shrunk to leave k's own position ``clearance`` outside (an agent
-        pressed against another starts outside the disc it goes round). Left out: k itself, a
-        disc holding k's goal (that agent must make way: the schedule, not the path, decides),
-        and one shrunk below half its keep-out."""
-        gc = self.config.guidance_config
-        b = self.b_agents[k]  # r_k + r_j + eps
-        centres, radii = [], []
-        for j in np.flatnonzero(standing):
-            if j == k:
-                continue
-            c = states[j][: self.n]
-            keep = float(b[j])
-            r = min(keep, float(np.linalg.norm(x_k - c)) - gc.clearance)
-            if r < 0.5 * keep or float(np.linalg.norm(goal_k - c)) <= keep + gc.clearance:
-                continue
-            centres.append(c)
-            radii.append(r)
-        return np.array(centres, float).reshape(-1, self.n), np.array(radii, float)
-
-    def _detour_standing(self, stalled: np.ndarray, standing: np.ndarray, states: list[np.ndarray],
-                         followers: dict[str, str]) -> list[str]:
-        """Stalled agents whose way to the goal is barred by agents that stand (arrived, or stalled
-        too): the replanned guidance avoids obstacles only, so its path (and the myopic FHOCP)
-        pushes straight into an agent parked at its own goal (measured: random seeds 20050 and
-        20078, an agent held 2.4-2.5 m short for 30 s). Each stalled agent's path is planned
-        again round the standing agents' discs (:meth:`_standing_discs`) as well as the
-        obstacles (each disc shrunk to leave the agent's position outside the roadmap's
-        clearance), and starts now; kept where it is not the straight line. Returns the agents
-        whose path changed. Safety is untouched: the guidance is a reference only."""
-        sc = self.scenario
-        cs = self.cs
-        g = self.guidance
-        gc = self.config.guidance_config
-        rng = np.random.default_rng([gc.seed, len(self.replans), 104729])
-        out = []
-        b = cs.bounds(sc.margin)
-        for k in np.flatnonzero(stalled).tolist():
-            a = sc.agents[k]
-            if a.name in followers:
-                continue
-            x_k = states[k][: self.n]
-            centres, radii = self._standing_discs(k, x_k, a.goal_position, standing, states)
-            obst_c = np.vstack([cs.obstacle_centres.reshape(-1, self.n), centres])
-            # an agent held against an obstacle starts inside the roadmap's clearance band round
-            # it, where every segment from the start is blocked (the search then gives the
-            # straight line): the obstacle discs, too, leave the start ``clearance`` outside
-            gap = np.linalg.norm(cs.obstacle_centres.reshape(-1, self.n) - x_k, axis=1) - gc.clearance
-            obst_r = np.concatenate([np.minimum(b[Spec.OBSTACLES][k], gap), radii])
-            path = shortest_path(x_k, a.goal_position, obst_c, obst_r, cs.workspace_centre,
-                                 float(b[Spec.BOUNDARY][k]), gc.clearance, gc.samples_per_obstacle, rng)
-            if len(path) <= 2:  # the straight way is clear (or no way round exists): keep the guidance's
-                continue
-            g.paths[k] = _TimedPath.at_speed(path, float(g.speeds[k]), 0.0)
-            out.append(a.name)
-        return out
 
     def _ocp_options(self) -> dict[str, Any]:
         return {"terminal_set": self.config.terminal_set, "eps_omega": self.config.eps_omega}
