@@ -7,8 +7,8 @@ constraints, so safety is the FHOCP's as ever):
 * a stalled unicycle near its goal is parked (its reference heading along the line to the goal);
 * otherwise the guidance is planned again from the measured states; agents at their goals keep
   them; a stalled agent's path goes round the agents standing in its way
-  (:meth:`DeadlockHandling._detour_standing`); a stalled connected group moves with a leader
-  (:meth:`DeadlockHandling._follow_leaders`).
+  (:meth:`DeadlockHandling._detour_standing`); in a stalled connected group the followers
+  meet their leader first, the leader waiting (:meth:`DeadlockHandling._follow_leaders`).
 """
 
 from __future__ import annotations
@@ -23,12 +23,13 @@ from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers.guidance import Guidance, _TimedPath, shortest_path
 from dnmpc_gym.scenario import ScenarioError
 
-__all__ = ["DeadlockHandling", "FOLLOW_BLEND_S"]
+__all__ = ["DeadlockHandling", "TIGHT_LINK"]
 
 _log = logging.getLogger("dnmpc_gym.controllers.dnmpc")
 
-#: seconds over which a follower's offset from its leader is drawn in (see ``DeadlockHandling._follow_leaders``)
-FOLLOW_BLEND_S = 2.0
+#: a neighbour link stretched to this fraction of its bound d holds an agent back (see ``DeadlockHandling._leaders``)
+TIGHT_LINK = 0.85
+
 
 
 class DeadlockHandling:
@@ -105,11 +106,11 @@ class DeadlockHandling:
                     )
                     gcfg = dc_replace(cfg.guidance_config, seed=cfg.guidance_config.seed + len(self.replans) + 1)
                     self.guidance = Guidance(now, gcfg)
-                    leaders = self._leaders(blocked, dist)
-                    followers = {sc.agent_names[k]: sc.agent_names[lead] for k, lead in leaders.items()}
                     # agents at (or parked near) their goals keep them: a replanned formation would
                     # draw them in toward its centroid (measured: arrived agents pulled 0.15 m off)
                     settled = ~blocked & (dist <= max(cfg.parking_radius, sc.goal_tolerance))
+                    leaders = self._leaders(blocked, dist, self._tight_links(states) & ~settled[None, :])
+                    followers = {sc.agent_names[k]: sc.agent_names[lead] for k, lead in leaders.items()}
                     for k in np.flatnonzero(settled):
                         self.guidance.paths[k] = _TimedPath(np.zeros(1), sc.agents[k].goal_position[None])
                     standing = stalled | (dist <= sc.goal_tolerance)  # held, parked or arrived
@@ -123,23 +124,40 @@ class DeadlockHandling:
         self._last_progress[:] = t  # a fresh window for everyone
         self._best = dist.copy()
 
-    def _leaders(self, stalled: np.ndarray, dist: np.ndarray) -> dict[int, int]:
+    def _tight_links(self, states: list[np.ndarray]) -> np.ndarray:
+        """``(N, N)`` bool: neighbour links (either way) stretched to ``TIGHT_LINK`` of their
+        bound ``d``, the ones that hold an agent back."""
+        cs = self.cs
+        pos = np.array([x[: self.n] for x in states])
+        gap = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        d = np.minimum(cs.sensing_ranges[:, None], cs.sensing_ranges[None, :])
+        return (cs.neighbour_mask | cs.neighbour_mask.T) & (gap >= TIGHT_LINK * d)
+
+    def _leaders(self, stalled: np.ndarray, dist: np.ndarray, tight: np.ndarray | None = None) -> dict[int, int]:
         """Stalled neighbours hold each other (on two sides of an obstacle, too far apart to pass it
         on both sides and stay connected; or one ahead, held back by the link to one that is
-        blocked): in each connected group of stalled agents (neighbour links) one leads, in turn
-        over the replans, farthest from its goal first (the one held back by the others' world,
-        not by a link). Returns ``{follower: leader}``."""
+        blocked): in each connected group of stalled agents (neighbour links), with the agents
+        whose link to one of them is stretched (``tight[k, j]``: j holds k back though j itself
+        still moves; measured on random seed 20050: two neighbours on two sides of an obstacle,
+        stalled in turn, never together), one leads, in turn over the replans, farthest from
+        its goal first (the one held back by the others' world, not by a link). Returns
+        ``{follower: leader}``."""
         mask = self.cs.neighbour_mask | self.cs.neighbour_mask.T
+        tight = np.zeros_like(mask) if tight is None else tight
         todo = set(np.flatnonzero(stalled).tolist())
+        joined = set(todo)
         out: dict[int, int] = {}
         while todo:
             group, stack = [], [todo.pop()]
             while stack:
                 k = stack.pop()
                 group.append(k)
-                for j in np.flatnonzero(mask[k]):
+                for j in np.flatnonzero(mask[k]).tolist():
                     if j in todo:
                         todo.discard(j)
+                        stack.append(j)
+                    elif j not in joined and stalled[k] and tight[k, j]:
+                        joined.add(j)
                         stack.append(j)
             if len(group) < 2:
                 continue
@@ -149,13 +167,13 @@ class DeadlockHandling:
         return out
 
     def _follow_leaders(self, leaders: dict[int, int], states: list[np.ndarray]) -> dict[str, str]:
-        """Each follower's reference moves with its leader's (after :meth:`_detour_standing`): the
-        leader's reference plus the follower's offset from it, drawn in over ``FOLLOW_BLEND_S``
-        seconds to half their smaller sensing range (not nearer than their keep-out plus 0.3 m),
-        so the link keeps slack while the leader finds its way; once the leader's reference has
-        arrived the follower's goes on to its own goal (the shortest way round the obstacles);
-        reference points inside an obstacle take the shortest way round it
-        (:meth:`Guidance._detour`). Returns ``{follower: leader}``."""
+        """Meet first, then go: each follower's path goes to its leader's position first (the
+        shortest way round the obstacles), then on to its own goal; the leader waits where it
+        is until its last follower can have arrived (path length over the guidance speed), then
+        follows its own path (after :meth:`_detour_standing`). A leader that went on at once
+        dragged the link along and the follower never caught up (measured on random seed 20050:
+        two neighbours on two sides of an obstacle, 2.45 m apart for 30 s). Returns
+        ``{follower: leader}``."""
         sc = self.scenario
         cs = self.cs
         g = self.guidance
@@ -163,28 +181,22 @@ class DeadlockHandling:
         rng = np.random.default_rng(gc.seed + len(self.replans))
         b = cs.bounds(sc.margin)
         out: dict[str, str] = {}
+        wait: dict[int, float] = {}
         for k, leader in leaders.items():
             a = sc.agents[k]
-            lead = g.paths[leader]
-            x_k, x_l = states[k][: self.n], states[leader][: self.n]
-            off = x_k - x_l
-            norm = max(float(np.linalg.norm(off)), 1e-9)
-            near = float(self.b_agents[k, leader]) + 0.3
-            far = 0.5 * float(min(cs.sensing_ranges[k], cs.sensing_ranges[leader]))
-            off_end = off * min(1.0, max(far, near) / norm)
-            end = max(lead.arrival, FOLLOW_BLEND_S)
-            times = np.linspace(0.0, end, max(2, int(np.ceil(end / 0.1)) + 1))
-            lam = np.minimum(1.0, times / FOLLOW_BLEND_S)[:, None]
-            pts = lead.position(times) + (1.0 - lam) * off + lam * off_end
-            pts[0] = x_k
-            tail = shortest_path(pts[-1], a.goal_position, cs.obstacle_centres, b[Spec.OBSTACLES][k],
-                                 cs.workspace_centre, float(b[Spec.BOUNDARY][k]), gc.clearance,
-                                 gc.samples_per_obstacle, rng)
-            seg = np.linalg.norm(np.diff(tail, axis=0), axis=1)
-            t_tail = end + np.cumsum(seg) / float(g.speeds[k])
-            path = g._detour(k, np.concatenate([times, t_tail]), np.vstack([pts, tail[1:]]), rng)
-            g.paths[k] = path
+            p_lead = states[leader][: self.n]
+            radii, ws_r = b[Spec.OBSTACLES][k], float(b[Spec.BOUNDARY][k])
+            to_leader = shortest_path(states[k][: self.n], p_lead, cs.obstacle_centres, radii,
+                                      cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
+            to_goal = shortest_path(p_lead, a.goal_position, cs.obstacle_centres, radii,
+                                    cs.workspace_centre, ws_r, gc.clearance, gc.samples_per_obstacle, rng)
+            g.paths[k] = _TimedPath.at_speed(np.vstack([to_leader, to_goal[1:]]), float(g.speeds[k]), 0.0)
+            length = float(np.sum(np.linalg.norm(np.diff(to_leader, axis=0), axis=1)))
+            wait[leader] = max(wait.get(leader, 0.0), length / float(g.speeds[k]))
             out[a.name] = sc.agent_names[leader]
+        for leader, w in wait.items():
+            lead = g.paths[leader]
+            g.paths[leader] = _TimedPath(lead.times + w, lead.points)  # a start delay: waiting is no stall
         return out
 
     def _standing_discs(self, k: int, goal_k: np.ndarray, standing: np.ndarray,
