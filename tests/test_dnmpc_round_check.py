@@ -16,6 +16,7 @@ import pytest
 
 from dnmpc_gym import AgentSpec, Obstacle, Scenario, Workspace
 from dnmpc_gym.controllers import DNMPC
+from dnmpc_gym.controllers.exchange import Plan
 from dnmpc_gym.controllers.recovery import same_plan, unverified_agents
 from dnmpc_gym.envs import navigation_v0
 
@@ -103,3 +104,31 @@ def test_the_check_leaves_a_plain_round_robin_alone():
             assert unverified_agents(ctrl.plans, ctrl._seen, ctrl._checked) == []
         env.step(actions)
     assert ctrl.stats()["verify_resolves"] == 0 and ctrl.stats()["unverified_rounds"] == 0
+
+
+def _plan(t0: float, inputs: np.ndarray) -> Plan:
+    times = t0 + np.array([0.0, 0.1])
+    return Plan(times=times, positions=np.zeros((2, 2)), inputs=inputs, nodes=np.zeros((len(inputs) + 1, 3)))
+
+
+def test_which_pairs_the_check_takes_up():
+    """The repass's frozen case, by provenance: agent_0 planned against agent_1's plan of the
+    period before (``old``); agent_1 then followed a recovery plan (``new``, not the shift of
+    ``old``). The pair is covered only by a checked solve that saw the other's final plan."""
+    u = np.arange(6.0).reshape(3, 2)
+    old = _plan(0.0, u)
+    shifted = _plan(0.1, np.vstack([u[1:], np.zeros((1, 2))]))  # what the age-h tube assumed
+    new = _plan(0.1, u + 1.0)  # a different plan: the recovery's
+    f0 = _plan(0.1, u)
+    assert same_plan(old, shifted) and not same_plan(old, new) and not same_plan(None, new)
+    assert not same_plan(shifted, old)  # a plan is never the shift of a later one
+    seen = {0: {1: old}, 1: {0: f0}}
+    # agent_1 in recovery (unchecked): agent_0's interval is not known to hold against `new`
+    assert unverified_agents([f0, new], seen, {0: True, 1: False}) == [0]
+    # agent_1's solve checked against agent_0's final plan covers the pair from both sides
+    assert unverified_agents([f0, new], seen, {0: True, 1: True}) == []
+    # agent_1 kept the shift of its old plan: what agent_0 planned against
+    assert unverified_agents([f0, shifted], seen, {0: True, 1: False}) == []
+    # agent_1 planned against a plan of agent_0 that agent_0 then replaced: both listed
+    seen = {0: {1: old}, 1: {0: _plan(0.1, u * 0)}}
+    assert unverified_agents([f0, new], seen, {0: False, 1: True}) == [0, 1]
