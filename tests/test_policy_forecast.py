@@ -6,9 +6,11 @@ import dataclasses
 
 import numpy as np
 import pytest
+from conftest import tiny_scenario
 
 from dnmpc_gym import scenarios
 from dnmpc_gym.controllers.policy_forecast import PolicyForecast, as_forecast_policy
+from dnmpc_gym.controllers.safety_filter import SafetyFilter
 from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
 from dnmpc_gym.policies import DNMPCPolicy, GreedyPolicy
@@ -83,28 +85,121 @@ def test_forecast_observations_are_the_envs_own():
         np.testing.assert_array_equal(seen[0][a], obs2[a])
 
 
-def test_admissible_policy_passes_through_when_the_filter_is_given_it():
-    # gap 0.2 m: the straight path is admissible; a filter that assumes the
-    # policy stops after each input corrects it near the obstacle (the stop there
-    # is inadmissible once the tube has grown), the filter given the policy does not.
+def test_admissible_policy_is_applied_exactly_when_the_filter_is_given_it():
+    # gap 0.2 m: the straight path is admissible. Given the policy, the filter applies every proposal
+    # bit for bit (applied == proposed, intervened False): its own plan passes as it is, or, where the
+    # plan misses a tightened row late in the horizon (the pair tube grows with speed), the proposal
+    # is held as u_0 and a checked continuation solved for (held_first_input).
     sc = gap_scenario(0.2)
-    blind = run(SafetyFilterWrapper(navigation_v0.parallel_env(scenario=sc)), go_to_goal)
     told = run(SafetyFilterWrapper(navigation_v0.parallel_env(scenario=sc), policy=go_to_goal), go_to_goal)
-    hits_blind = sum(i["safety_filter"]["intervened"] for s in blind for i in s.values())
-    hits_told = sum(i["safety_filter"]["intervened"] for s in told for i in s.values())
-    assert hits_blind >= 5
-    assert hits_told <= 1 and hits_told < hits_blind
     assert told[-1]["agent_0"]["success"]
-    passed = 0
+    statuses = []
     for s in told:
         for info in s.values():
             sf = info["safety_filter"]
             assert not np.any(info["violated"])
-            if sf["solver_status"] == "pass_through":
-                passed += 1
-                assert not sf["intervened"]
+            assert not sf["intervened"] and sf["checked"] and sf["fallback_level"] == 0
+            np.testing.assert_array_equal(sf["applied"], sf["proposed"])
+            statuses.append(sf["solver_status"])
+    assert set(statuses) <= {"pass_through", "held_first_input"}
+    assert statuses.count("pass_through") >= 0.5 * len(statuses)
+
+
+def test_proposal_with_a_continuation_is_held_even_when_its_plan_is_not_admissible():
+    # The filter is told a wrong plan (the policy turning hard left: into the obstacle above agent_2,
+    # and away from the formation); the proposals themselves go straight and admit a continuation, so
+    # they are still applied exactly, each as the first input of a solved plan that meets every row.
+    def veer(obs):
+        return {a: np.array([v[0], 3.0]) for a, v in go_to_goal(obs).items()}
+
+    env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario=gap_scenario(0.2)), policy=veer)
+    steps = run(env, go_to_goal)
+    held = 0
+    for s in steps:
+        for info in s.values():
+            sf = info["safety_filter"]
+            assert not np.any(info["violated"])
+            if sf["solver_status"] == "held_first_input":
+                held += 1
+                assert not sf["intervened"] and sf["checked"] and sf["applied_plan"] == "held_first_input"
                 np.testing.assert_array_equal(sf["applied"], sf["proposed"])
-    assert passed >= 0.95 * sum(len(s) for s in told)
+    assert held >= 20
+    assert env.filter.stats()["held_first_inputs"] == held
+
+
+def _leader_follower(input_bound: float = 15.0):
+    """Single integrators, agent_0 1.5 m ahead of agent_1 on the x axis; agent_1 must stay within
+    d = 2 m of agent_0 (agent_0's own keep-in is 10 m: never binding). No disturbance: no tube."""
+    sc = tiny_scenario([(1.5, 0.0), (0.0, 0.0)], goals=[(9.0, 0.0), (7.5, 0.0)], input_bound=input_bound)
+    sc = dataclasses.replace(sc, agents=[dataclasses.replace(sc.agents[0], sensing_range=10.0), sc.agents[1]])
+    state = np.concatenate([np.concatenate([a.start for a in sc.agents]), [0.0]])
+    return sc, state
+
+
+def test_forecast_tail_reference_lets_through_what_the_stop_reference_corrects():
+    """The projection ``min ||u_0 - u_prop||^2 + reg sum_k ||u_k - u_k^ref||^2`` without the held stage.
+
+    Both drive +x at 3 m/s; agent_0's plan keeps going (it passes through as it is). agent_1's plan
+    speeds up to 4.7 m/s for its last 3 periods: 0.51 m closer, 0.99 m from agent_0 at 0.6 s, inside
+    r_0 + r_1 + eps = 1.01 m, so it needs a solve. With a stop as the reference the tail is pulled down
+    to the slowest continuation that keeps agent_1 within d - eps = 1.99 m of agent_0, by hand
+    (1.5 + 0.6 * 3 - 0.1 * 3 - 1.99) / 0.5 = 2.02 m/s, and u_0 is pushed up to shorten it: the cost
+    ``(u - 3)^2 + reg 5 ((3.31 - 0.1 u) / 0.5)^2`` is least at u = 3 + 2.02 reg (a correction of
+    2.02 reg m/s, 4.0e-3 at reg = 2e-3: beyond intervention_tol * u~ = 1.5e-3). With agent_1's own
+    plan as the reference the tail stays near it and u_0 moves by less than the tolerance.
+    """
+    sc, state = _leader_follower()
+    prop = {a: np.array([3.0, 0.0]) for a in sc.agent_names}
+    reg = 2e-3
+    out = {}
+    for ref in ("proposal", "stop"):
+        sf = SafetyFilter(sc, disturbance="zero", hold_first_input=False, tail_reference=ref,
+                          filter_regularisation=reg)
+        sf.reset()
+        follower = np.tile([3.0, 0.0], (sf.K, 1))
+        follower[-3:] = [4.7, 0.0]
+        plans = {"agent_0": np.tile([3.0, 0.0], (sf.K, 1)), "agent_1": follower}
+        applied = sf.filter(state, 0.0, prop, plans=plans)
+        assert sf.last_info["agent_0"]["pass_through"]
+        rep = sf.last_info["agent_1"]
+        assert rep["solver_status"] != "pass_through" and rep["checked"] and rep["fallback_level"] == 0
+        out[ref] = (applied["agent_1"], rep, sf.plans[1].inputs.copy())
+    u_stop, rep_stop, plan_stop = out["stop"]
+    u_fc, rep_fc, plan_fc = out["proposal"]
+    assert rep_stop["intervened"] and not rep_fc["intervened"]
+    assert u_stop[0] == pytest.approx(3.0 + 2.02 * reg, rel=0.05)
+    np.testing.assert_allclose(plan_stop[1:, 0], 2.02, atol=0.02)  # the slowest connected tail
+    assert rep_fc["correction"] < 0.25 * rep_stop["correction"]
+    assert plan_fc[1:, 0].mean() > 3.0  # the published tail follows the plan, not a stop
+    # the default (held first input): both references apply the proposal exactly
+    for ref in ("proposal", "stop"):
+        sf = SafetyFilter(sc, disturbance="zero", tail_reference=ref, filter_regularisation=reg)
+        sf.reset()
+        applied = sf.filter(state, 0.0, prop, plans=plans)
+        np.testing.assert_array_equal(applied["agent_1"], prop["agent_1"])
+        assert sf.last_info["agent_1"]["solver_status"] == "held_first_input"
+
+
+def test_held_solve_holds_the_first_input_and_restores_its_bounds():
+    sc, state = _leader_follower()
+    sf = SafetyFilter(sc, disturbance="zero")
+    sf.reset()
+    ocp = sf.ocps[1]
+    x = state[2:4]
+    q, b_out, b_in, _, _ = sf._slot_data(1, np.array([state[:2], x]), 0.0, sf.plans)
+    p = ocp.params(x, sf.reference(1, x, 0.0), q, b_out, b_in, sf.c[1], 1e3, np.array([3.0, 0.0]))
+    p = ocp.with_tail_reference(p, np.tile([0.0, 0.5], (sf.K - 1, 1)))
+    held = ocp.solve(p, np.zeros((sf.K, 2)), first_input=np.array([-2.0, 1.0]))
+    assert held.success
+    np.testing.assert_allclose(held.inputs[0], [-2.0, 1.0], atol=1e-12)
+    np.testing.assert_allclose(held.inputs[1:], np.tile([0.0, 0.5], (sf.K - 1, 1)), atol=1e-6)  # the reference
+    free = ocp.solve(p, np.zeros((sf.K, 2)))
+    assert free.success
+    np.testing.assert_allclose(free.inputs[0], [3.0, 0.0], atol=1e-6)  # the bounds are the input ball again
+    with pytest.raises(ValueError, match=r"agent_1's FHOCP: the tail reference must be a finite \(5, 2\)"):
+        ocp.with_tail_reference(p, np.zeros((sf.K, 2)))
+    with pytest.raises(ValueError, match="tail_reference must be one of"):
+        SafetyFilter(sc, disturbance="zero", tail_reference="zero")
 
 
 def test_policy_driving_into_an_obstacle_is_still_corrected():

@@ -176,7 +176,7 @@ def test_random_actions_unfiltered_violate(paper):
 def test_failed_projection_falls_back_to_previous_plan_then_checked_stop(paper, monkeypatch):
     env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
     env.reset(seed=0)
-    sf = SafetyFilter(paper)
+    sf = SafetyFilter(paper, second_convexification=None)  # forced failures: no second solver
     zeros = {a: np.zeros(2) for a in paper.agent_names}
     forward = {**zeros, "agent_1": np.array([3.0, 0.0])}
     env.step(sf.filter(env.state(), env.t, forward))  # a first plan for everyone
@@ -186,7 +186,7 @@ def test_failed_projection_falls_back_to_previous_plan_then_checked_stop(paper, 
 
     ocp = sf.ocps[1]
 
-    def failing(p, warm):
+    def failing(p, warm, first_input=None):
         return SolveResult(np.full_like(warm, np.nan), False, "forced failure", 0.1, 3)
 
     monkeypatch.setattr(ocp, "solve", failing)
@@ -215,11 +215,11 @@ def test_failed_iterate_is_never_applied(paper, monkeypatch):
     """A solve that fails is not used even when its iterate happens to be feasible (the DNMPC would use it)."""
     env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
     env.reset(seed=0)
-    sf = SafetyFilter(paper)
+    sf = SafetyFilter(paper, second_convexification=None)  # forced failures: no second solver
     zeros = {a: np.zeros(2) for a in paper.agent_names}
     ocp = sf.ocps[1]
     feasible_but_failed = SolveResult(np.zeros((sf.K, 2)), False, "forced failure", 0.1, 3)
-    monkeypatch.setattr(ocp, "solve", lambda p, warm: feasible_but_failed)
+    monkeypatch.setattr(ocp, "solve", lambda p, warm, first_input=None: feasible_but_failed)
     # first period: no previous plan, so the chain goes straight to the checked backups
     sf.filter(env.state(), env.t, {**zeros, "agent_1": np.array([-15.0, 0.0])})
     assert sf.last_info["agent_1"]["fallback_level"] == 2
@@ -253,7 +253,7 @@ def test_failed_solve_gets_a_fresh_solver_memory(paper, monkeypatch):
     q, b_out, b_in, _, _ = sf._slot_data(0, np.array([a.start[:2] for a in paper.agents]), 0.0, sf.plans)
     good = ocp.params(x0, sf.reference(0, x0, 0.0), q, b_out, b_in, sf.c[0], 1e3, np.array([2.0, 0.0]))
     bad = good.copy()
-    bad[-2:] = np.nan  # a NaN proposal: the solve fails
+    bad[-2 * sf.K:-2 * (sf.K - 1)] = np.nan  # a NaN proposal (u_prop, before the tail reference): the solve fails
     assert ocp.solve(good, sf.warm[0]).success
     solver, buf = ocp.solver, ocp._buf
     assert not ocp.solve(bad, sf.warm[0]).success
@@ -272,7 +272,7 @@ def test_stop_of_a_later_agent_makes_the_round_start_again(paper, monkeypatch):
     agent_0 solves again, against the stop."""
     env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
     env.reset(seed=0)
-    sf = SafetyFilter(paper)
+    sf = SafetyFilter(paper, second_convexification=None)  # forced failures: no second solver
     forward = {"agent_0": np.zeros(2), "agent_1": np.zeros(2), "agent_2": np.array([1.0, 0.0])}
     moving = {"agent_2": np.tile([1.0, 0.0], (sf.K, 1))}  # agent_2 publishes a plan that keeps moving
     env.step(sf.filter(env.state(), env.t, forward, plans=moving))
@@ -287,7 +287,7 @@ def test_stop_of_a_later_agent_makes_the_round_start_again(paper, monkeypatch):
 
     monkeypatch.setattr(sf, "_slot_data", spy)
     ocp = sf.ocps[2]
-    monkeypatch.setattr(ocp, "solve", lambda p, warm: SolveResult(warm.copy(), False, "forced failure", 0.1, 1))
+    monkeypatch.setattr(ocp, "solve", lambda p, warm, first_input=None: SolveResult(warm.copy(), False, "forced failure", 0.1, 1))
     monkeypatch.setattr(ocp, "is_feasible", lambda inputs, p, tol=1e-7: not np.any(inputs))  # only the stop
     old_plan_2 = sf.plans[2]
     sf.filter(env.state(), env.t, forward)
@@ -386,11 +386,11 @@ def test_a_failed_sqp_projection_is_solved_again_with_ipopt(paper, monkeypatch):
     level 0."""
     env = navigation_v0.parallel_env(scenario=paper, disturbance="zero")
     env.reset(seed=0)
-    sf = SafetyFilter(paper, robust_retry=True)
+    sf = SafetyFilter(paper, robust_retry=True, second_convexification=None)
     zeros = {a: np.zeros(2) for a in paper.agent_names}
     env.step(sf.filter(env.state(), env.t, zeros))
     ocp = sf.ocps[1]
-    monkeypatch.setattr(ocp, "solve", lambda p, warm: SolveResult(np.full_like(warm, np.nan), False, "forced", 0.1, 3))
+    monkeypatch.setattr(ocp, "solve", lambda p, warm, first_input=None: SolveResult(np.full_like(warm, np.nan), False, "forced", 0.1, 3))
     infeasible = {**zeros, "agent_1": np.array([-15.0, 0.0])}  # full reverse: needs a solve
     applied = sf.filter(env.state(), env.t, infeasible)
     rep = sf.last_info["agent_1"]

@@ -30,7 +30,8 @@ agent's own tube, from :meth:`~dnmpc_gym.constraints.ConstraintSet.pair_bounds`)
 the agent's own tube ``c`` at each point (``c[0] + c[1] * int g(u) tau dtau``,
 applied to every row with :func:`~dnmpc_gym.constraints.tighten`), the unseen-agent displacement bound,
 the agent's own constants (its obstacle and boundary bounds, input bound u~
-and the weights Q, R, P), and (for the safety filter) the proposed first input.
+and the weights Q, R, P), and (for the safety filter) the proposed first input
+and the reference of the later inputs (the proposer's own tail; zero: a stop).
 
 Build once, solve many: everything agent-specific is a parameter, so agents
 with the same dynamics, horizon, constraint points, slot count and options
@@ -42,8 +43,9 @@ multipliers and bounds, so a shared solver gives bit-for-bit the plans of
 per-agent solvers (same expression graph, same options, separate memories).
 
 Costs: ``"track"`` is the paper's ``sum F(e_k, u_k) h + V(e_K)``;
-``"filter"`` is ``||u_0 - u_RL||^2 + reg * sum_k ||u_k||^2`` (the safety
-filter of :mod:`dnmpc_gym.controllers.safety_filter`).
+``"filter"`` is ``||u_0 - u_RL||^2 + reg * sum_{k>=1} ||u_k - u_k^ref||^2`` (the
+safety filter of :mod:`dnmpc_gym.controllers.safety_filter`; ``u^ref`` is the
+``u_tail`` parameter, zero unless set with :meth:`AgentOCP.with_tail_reference`).
 """
 
 from __future__ import annotations
@@ -268,6 +270,7 @@ class AgentOCP:
         ub = ca.SX.sym("u_bound")
         Q, R, Pm = ca.SX.sym("Q", nx, nx), ca.SX.sym("R", nu, nu), ca.SX.sym("P", nx, nx)
         u_prop = ca.SX.sym("u_prop", nu)
+        u_tail = ca.SX.sym("u_tail", nu, K - 1)  # the filter's reference of u_1 .. u_{K-1}
         eps = self.scenario.margin
 
         x = x0
@@ -288,7 +291,7 @@ class AgentOCP:
         if cost == "track":
             J += V
         else:
-            J = ca.sumsqr(U[:, 0] - u_prop) + filter_regularisation * ca.sumsqr(U[:, 1:])
+            J = ca.sumsqr(U[:, 0] - u_prop) + filter_regularisation * ca.sumsqr(U[:, 1:] - u_tail)
 
         # The own tube (DynamicsTube: c = w s + w int g(u) tau dtau, the plan's gains as CasADi terms;
         # a fixed tube has c[1] = 0) and the inter-sample terms of each interval between points:
@@ -376,7 +379,7 @@ class AgentOCP:
         gv = ca.vertcat(*g)
         wv = ca.vertcat(*w)
         pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), ca.vec(b_out), ca.vec(b_in), ca.vec(c), delta,
-                        obst_b, bnd_b, ub, ca.vec(Q), ca.vec(R), ca.vec(Pm), u_prop)
+                        obst_b, bnd_b, ub, ca.vec(Q), ca.vec(R), ca.vec(Pm), u_prop, ca.vec(u_tail))
         nlp = {"x": wv, "p": pv, "f": J, "g": gv}
         name = f"fhocp_{self.agent.name}"
         if solver == "ipopt":
@@ -393,7 +396,11 @@ class AgentOCP:
                 "print_time": 0,
                 "print_status": False,
                 "error_on_fail": False,
-                "convexify_strategy": "eigen-reflect",
+                # the filter's cost has a tiny Hessian on u_1.. (reg I): reflected eigenvalues of
+                # the Lagrangian's curvature made qpOASES fail on most of its QPs (measured on
+                # the paper scenario behind a PPO policy: 165 of 300 agent-steps fell back to
+                # the previous plan and the team stalled); "regularize" solved them
+                "convexify_strategy": "regularize" if cost == "filter" else "eigen-reflect",
                 "tol_du": 1e-3,
                 "tol_pr": 1e-6,
                 "max_iter": max_iter,
@@ -448,8 +455,24 @@ class AgentOCP:
         return np.concatenate(
             [x0, ref.reshape(-1), q.reshape(-1, order="F"), np.ravel(b_out, order="F"), np.ravel(b_in, order="F"),
              np.ravel(c, order="F"), [delta], self.constants,
-             np.zeros(self.nu) if u_prop is None else u_prop]
+             np.zeros(self.nu) if u_prop is None else u_prop, np.zeros(self.nu * (self.K - 1))]
         )
+
+    def with_tail_reference(self, p: np.ndarray, tail: np.ndarray | None) -> np.ndarray:
+        """``p`` with the filter cost's reference of the later inputs ``u_1 .. u_{K-1}`` set to
+        ``tail`` ``(K-1, m)`` (``None``: zero, a stop). Only the ``"filter"`` cost reads it; no row
+        depends on it."""
+        k = self.nu * (self.K - 1)
+        out = np.array(p, dtype=float)
+        if tail is None:
+            out[out.size - k:] = 0.0
+            return out
+        tail = np.asarray(tail, dtype=float)
+        if tail.shape != (self.K - 1, self.nu) or not np.all(np.isfinite(tail)):
+            raise ValueError(f"{self.agent.name}'s FHOCP: the tail reference must be a finite "
+                             f"({self.K - 1}, {self.nu}) array, got shape {tail.shape}")
+        out[out.size - k:] = tail.reshape(-1)  # row k-1 is u_k; the parameter is (m, K-1) column-major
+        return out
 
     def own_tube(self, inputs: np.ndarray, c: np.ndarray) -> np.ndarray:
         """The agent's own tube (m) at the constraint points for ``inputs`` ``(K, m)`` and ``c`` ``(2, P)``."""
@@ -556,8 +579,11 @@ class AgentOCP:
         # a buffer keeps its solver alive; only memories of the current solver must stay checked out
         retired[:] = [r for r in retired if r[2] is st.solver]
 
-    def solve(self, p: np.ndarray, warm: np.ndarray) -> SolveResult:
-        """Solve for parameters ``p`` from the warm start ``warm`` ``(K, m)``."""
+    def solve(self, p: np.ndarray, warm: np.ndarray, first_input: np.ndarray | None = None) -> SolveResult:
+        """Solve for parameters ``p`` from the warm start ``warm`` ``(K, m)``.
+
+        ``first_input`` ``(m,)``: solve over the later inputs only, ``u_0`` held at it (its
+        bounds set to it for this solve; the input-ball row still checks it)."""
         if "_ev" not in self.__dict__:
             self._bind()
         args, out = self._in, self._out
@@ -565,12 +591,21 @@ class AgentOCP:
         args["x0"][self.nu * self.K :] = 0.0
         args["p"][:] = p
         args["lam_g0"][:] = 0.0 if self._lam is None else self._lam
+        if first_input is not None:
+            args["x0"][: self.nu] = first_input
+            args["lbx"][: self.nu] = first_input
+            args["ubx"][: self.nu] = first_input
         t0 = time.perf_counter()
-        if self.quiet:
-            with quiet_stdout():
+        try:
+            if self.quiet:
+                with quiet_stdout():
+                    self._ev()
+            else:
                 self._ev()
-        else:
-            self._ev()
+        finally:
+            if first_input is not None:
+                args["lbx"][: self.nu] = self.lbx[: self.nu]
+                args["ubx"][: self.nu] = self.ubx[: self.nu]
         ms = (time.perf_counter() - t0) * 1e3
         try:
             stats = self._buf.stats()  # the buffer evaluates in its own memory: its stats, not solver.stats()

@@ -22,34 +22,70 @@ the plans of the earlier ones for this period), the filter solves the DNMPC's
 FHOCP with the cost replaced (:class:`~dnmpc_gym.controllers.ocp.AgentOCP`,
 ``cost="filter"``)::
 
-    min  ||u_0 - u_prop||^2 + filter_regularisation * sum_{k>=1} ||u_k||^2
+    min  ||u_0 - u_prop||^2 + filter_regularisation * sum_{k>=1} ||u_k - u_k^ref||^2
 
 subject to the nominal dynamics, the input ball ``||u_k|| <= u~``, and the
 tightened constraint set of the DNMPC (same tightening, slots, published
 plans, unseen-agent guard; :class:`~dnmpc_gym.controllers.dnmpc._Coordinator`
-holds that machinery once for both). The small regularisation of the later
-inputs (default ``1e-3``) makes the optimum unique and prefers slow, easily
-continued plans; it never competes with the first term in practice.
+holds that machinery once for both). The tail reference ``u^ref``
+(``tail_reference="proposal"``, the default) is the proposer's own plan when it
+gives one (``filter(..., plans=...)``: the DNMPC's plans, or the forecast of an
+observation-based policy, :class:`~dnmpc_gym.controllers.policy_forecast.PolicyForecast`
+through ``SafetyFilterWrapper(env, policy=...)``), else zero (a stop);
+``tail_reference="stop"`` always regularises toward the stop. The small weight
+(default ``1e-3``) makes the optimum unique.
+
+Why the reference matters: with the stop as reference the tail is pulled to
+the slowest continuation the rows allow, and ``u_0`` is pushed off the proposal
+to shorten it wherever a stop is not admissible (e.g. a follower whose leader
+drives away: ``test_forecast_tail_reference_lets_through_what_the_stop_reference_corrects``
+computes the correction by hand, ``2.02 reg`` m/s there), and the published tail
+says "I stop" to the agents that plan against it, which then find their own
+plans blocked: measured with a PPO policy on the paper scenario under the
+sinusoid, the stop reference corrected 6 % of agent-steps, the policy's forecast
+as reference 0 % (with the held first input below; see the ``hold_first_input``
+measurements in :class:`SafetyFilterConfig`).
 
 **Pass-through** (``pass_through=True``, the default). Before solving, the
 proposal (projected radially onto the input ball, as the env would) is tried
-as the first input of up to three candidate plans, in this order: (c) followed
-by the proposer's own later inputs, if it gave a plan (``filter(...,
-plans=...)``, e.g. the DNMPC's); (a) followed by a stop (``u = 0``, both
-kinematic models stand still); (b) followed by the rest of the filter's
-previous plan, shifted. The first candidate whose rows all hold (to
-``PASS_THROUGH_TOL``, the tolerance the solver's iterates are checked with) is
-applied and published, without a solve. If (a) holds it is the exact optimum
-(cost ``||proj(u_prop) - u_prop||^2``, the least any admissible ``u_0`` can
-have, and zero regularisation). If only (b) or (c) does, ``u_0 =
-proj(u_prop)`` is the first input the problem tends to as
-``filter_regularisation -> 0`` (the solver would trade a tiny change of
-``u_0`` for smaller later inputs). The candidates differ only in the tail that
-is published: (c) first, so a proposer's plan is published as the proposer's
-other agents assumed it. So ``applied == proposed`` exactly for any
-admissible proposal, the DNMPC's own first input passes (with its plan), and
-the filter costs one or two constraint evaluations when far from every
-constraint. ``solver_status`` is then ``"pass_through"``.
+as the first input of checked plans, in this order: (c) followed by the
+proposer's own later inputs, if it gave a plan; (h) if it gave one and
+``hold_first_input`` is on: the FHOCP solved over ``u_1 .. u_{K-1}`` alone with
+``u_0`` held at the proposal (its bounds set to it), toward the proposer's
+plan, from that plan (a checked continuation nearest to the plan); (a)
+followed by a stop (``u = 0``, both kinematic models stand still); (b) followed
+by the rest of the filter's previous plan, shifted; and, without a plan of the
+proposer, (h) after (a) and (b), toward the stop, from the shifted previous
+plan. The first candidate whose rows all hold (to ``PASS_THROUGH_TOL``, the
+tolerance the solver's iterates are checked with) is applied and published.
+Each is a plan whose first input is ``proj(u_prop)``, the least any admissible
+``u_0`` can cost (``||proj(u_prop) - u_prop||^2``), so the proposal is corrected
+only when *no* checked plan starts with it (or the solver found none: the
+held solve is an SQP from a start that misses some rows). The candidates differ
+in the tail that is published: the proposer's plan first, so a proposer's plan
+is published as the proposer's other agents assumed it, and the held tail
+before the stop, so that a policy's published intent is not "stop" (the
+cascade above). So ``applied == proposed`` exactly (bit for bit, ``u_0`` is
+written back after the held solve) for any admissible proposal, the DNMPC's
+own first input passes (with its plan), and the filter costs one or two
+constraint evaluations when far from every constraint. ``solver_status`` is
+then ``"pass_through"``, or ``"held_first_input"`` (``applied_plan`` too) after
+the held solve.
+
+**What "corrected" means.** ``intervened`` is ``||applied - proposed|| >
+intervention_tol * u~`` (default ``1e-4 u~``, 1.5 mm/s for the paper's ``u~ =
+15``): a pass-through or held first input is never intervened (exactly equal,
+unless the proposal lies outside the input ball), a solve is intervened when
+its ``u_0`` moved by more than the tolerance, a fallback (levels 1 to 3) when
+its first input differs by more than that.
+
+**Convexification.** The filter's FHOCPs use sqpmethod's
+``convexify_strategy="regularize"`` (the DNMPC's keep ``"eigen-reflect"``):
+measured on the paper scenario behind a PPO policy under the sinusoid, with
+``"eigen-reflect"`` qpOASES failed on most of the filter's QPs (165 of 300
+agent-steps fell back to the previous plan, a stop, and the team stalled: 0 %
+success); with ``"regularize"`` the same episode passed (see
+:mod:`dnmpc_gym.controllers.ocp`).
 
 **Solve and fallbacks.** Otherwise the FHOCP is solved (sqpmethod + qpOASES
 by default), warm started from the previous plan shifted by one period; if
@@ -118,8 +154,8 @@ reported with ``recovering=True``, its ``row_violation`` and its
 ``intervened`` (``||applied - proposed|| > intervention_tol * u~``, default
 ``1e-4 u~``, 1.5e-3 for the paper's ``u~ = 15``), ``correction`` (that norm),
 ``input_projected`` (the proposal was outside the input ball),
-``pass_through``, ``solver_status``, ``fallback_level`` (0 to 3),
-``applied_plan`` (``"pass_through"``, ``"solve"``, ``"previous_plan"``,
+``pass_through``, ``held_first_input``, ``solver_status``, ``fallback_level`` (0 to 3),
+``applied_plan`` (``"pass_through"``, ``"held_first_input"``, ``"solve"``, ``"previous_plan"``,
 ``"stop"``, ``"move_away"``, ``"recovery"``...), ``checked`` (the applied plan
 meets every tightened row), ``recovering`` (level 3) and ``row_violation``
 (m^2, the recovery plan's summed row violation), ``solve_ms`` (the
@@ -169,6 +205,23 @@ class SafetyFilterConfig:
         verify_round: after the round, check every agent's applied interval against
             the plans the others finally published (this period's, age 0) and solve
             again, against those, the agents whose rows fail (see :meth:`SafetyFilter._verify`).
+        tail_reference: ``"proposal"`` (the default): regularise ``u_1 .. u_{K-1}`` toward the
+            proposer's own plan when it gives one (a stop otherwise); ``"stop"``: always toward
+            zero (the filter before the policy hook). See the module docstring.
+        hold_first_input: before projecting, solve for a checked continuation of the proposal
+            itself (``u_0`` held, the later inputs toward the tail reference; see the module
+            docstring). Measured on the paper scenario, PPO (training seed 3) behind the filter
+            given the policy, under the sinusoid (one deterministic episode, 114 agent-steps):
+            held + proposal reference 0 % of agent-steps corrected; held + stop reference 6.1 %;
+            no held stage + proposal reference 12.3 %; neither 6.1 %; under the ball
+            (30 episodes) held + proposal reference 0.0 %.
+        second_convexification: when both SQP starts fail (and when the re-solve from a
+            backup fails), solve the same FHOCP once more with sqpmethod's
+            ``convexify_strategy`` set to this (built at its first use; ``None``: no second
+            try). The filter's own is ``"regularize"`` (see the module docstring), which solves
+            most QPs of a policy's proposals but needed more than ``max_iter`` iterations from a
+            start outside the tightened set where ``"eigen-reflect"`` found a checked plan
+            (``tests/test_dnmpc_fallback.py``, the edge start facing the obstacle).
         robust_retry: when the SQP solves fail, solve the same FHOCP once more with IPOPT
             (``robust_max_iter`` iterations; built at its first use) before the fallback
             chain. Off by default: measured on the drift test (pushed sideways toward an
@@ -198,6 +251,9 @@ class SafetyFilterConfig:
     verify_round: bool = True
     robust_retry: bool = False
     robust_max_iter: int = 100
+    tail_reference: str = "proposal"
+    hold_first_input: bool = True
+    second_convexification: str | None = "eigen-reflect"
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
@@ -208,6 +264,7 @@ class SafetyFilterConfig:
 PASS_THROUGH_TOL = 1e-6
 
 _WARM_STARTS = ("previous_then_proposal", "previous", "proposal")
+_TAIL_REFERENCES = ("proposal", "stop")
 
 
 def _ball(u: np.ndarray, bound: float) -> np.ndarray:
@@ -242,6 +299,8 @@ class SafetyFilter(_Coordinator):
         super().__init__(scenario, config, **overrides)
         if self.config.warm_start not in _WARM_STARTS:
             raise ValueError(f"warm_start must be one of {_WARM_STARTS}, got {self.config.warm_start!r}")
+        if self.config.tail_reference not in _TAIL_REFERENCES:
+            raise ValueError(f"tail_reference must be one of {_TAIL_REFERENCES}, got {self.config.tail_reference!r}")
         self.repass_on_stop = bool(self.config.repass_on_stop)
 
     def _ocp_options(self) -> dict[str, Any]:
@@ -250,7 +309,7 @@ class SafetyFilter(_Coordinator):
     def reset(self) -> None:
         """Forget plans, warm starts and statistics (call with ``env.reset``)."""
         super().reset()
-        for o in self.__dict__.get("_robust", {}).values():
+        for o in [*self.__dict__.get("_robust", {}).values(), *self.__dict__.get("_second", {}).values()]:
             o.reset_memory()
         self.filter_ms: list[float] = []
         self.corrections: list[float] = []
@@ -260,6 +319,7 @@ class SafetyFilter(_Coordinator):
         self.interventions_beyond_input_ball = 0
         self.input_projections = 0
         self.pass_throughs = 0
+        self.held_first_inputs = 0
         self.repasses = 0
         #: agent-solves of the verification pass (see :meth:`_verify`) and rounds left unverified
         self.verify_resolves = 0
@@ -331,6 +391,7 @@ class SafetyFilter(_Coordinator):
             self.interventions_beyond_input_ball += info["_beyond_ball"]
             self.input_projections += info["input_projected"]
             self.pass_throughs += info["pass_through"]
+            self.held_first_inputs += info["held_first_input"]
             self.repasses += info["passes"] > 1
             del info["_beyond_ball"]
         return actions
@@ -428,18 +489,51 @@ class SafetyFilter(_Coordinator):
         assert u_prop is not None
         u0 = _ball(u_prop, self.scenario.agents[i].input_bound)
         t0 = time.perf_counter()
-        if self.config.pass_through:
-            tails = [np.zeros((self.K - 1, ocp.nu))]
-            own = getattr(self, "_proposed_tails", {}).get(i)
-            if own is not None:
-                tails.insert(0, own)
+        own = getattr(self, "_proposed_tails", {}).get(i)
+        if own is not None and self.config.tail_reference == "proposal":
+            p = ocp.with_tail_reference(p, own)  # the cost only: every row is the same
+        cfg = self.config
+        held_tried = False
+
+        def passes(tail: np.ndarray) -> SolveResult | None:
+            cand = np.vstack([u0[None], tail])
+            if ocp.is_feasible(cand, p, tol=PASS_THROUGH_TOL):
+                return SolveResult(cand, True, "pass_through", (time.perf_counter() - t0) * 1e3, 0)
+            return None
+
+        def held() -> SolveResult | None:
+            # the proposal held as u_0, the later inputs solved for (toward the tail reference):
+            # if a checked continuation exists, the proposal is applied exactly
+            nonlocal held_tried
+            held_tried = True
+            start = self.warm[i].copy() if own is None else np.vstack([u0[None], own])
+            start[0] = u0
+            res = ocp.solve(p, start, first_input=u0)
+            if not res.success:
+                return None
+            cand = res.inputs.copy()
+            cand[0] = u0  # held by its bounds; written back so that applied == proposed bit for bit
+            if not ocp.is_feasible(cand, p, tol=PASS_THROUGH_TOL):
+                return None
+            return SolveResult(cand, True, "held_first_input", (time.perf_counter() - t0) * 1e3,
+                               max(res.iterations, 0), res.lam_g)
+
+        if cfg.pass_through:
+            candidates: list[Any] = []
+            if own is not None:  # the proposer's own plan, else the continuation nearest to it
+                candidates += [own] + ([held] if cfg.hold_first_input else [])
+            candidates.append(np.zeros((self.K - 1, ocp.nu)))
             prev = self._prev_inputs.get(i)
             if prev is not None and np.any(prev[1:]):
-                tails.append(prev[1:])
-            for tail in tails:
-                cand = np.vstack([u0[None], tail])
-                if ocp.is_feasible(cand, p, tol=PASS_THROUGH_TOL):
-                    return SolveResult(cand, True, "pass_through", (time.perf_counter() - t0) * 1e3, 0)
+                candidates.append(prev[1:])
+            for cand in candidates:
+                out = cand() if callable(cand) else passes(cand)
+                if out is not None:
+                    return out
+        if cfg.hold_first_input and not held_tried:
+            out = held()
+            if out is not None:
+                return out
         check_ms = (time.perf_counter() - t0) * 1e3
         mode = self.config.warm_start
         with_prop = self.warm[i].copy()
@@ -452,6 +546,12 @@ class SafetyFilter(_Coordinator):
             res.iterations += max(first.iterations, 0)
             if not res.success:
                 res.status = f"{first.status}; retry: {res.status}"
+        if not res.success and self.config.second_convexification and self.config.solver == "sqp":
+            first = res
+            res = self._second_ocp(i).solve(p, self.warm[i])
+            res.solve_ms += first.solve_ms
+            res.iterations += max(first.iterations, 0)
+            res.status = f"{first.status}; {self.config.second_convexification}: {res.status}"
         if not res.success and self.config.robust_retry and self.config.solver == "sqp":
             first = res
             res = self._robust_ocp(i).solve(p, self.warm[i])
@@ -473,6 +573,40 @@ class SafetyFilter(_Coordinator):
         if rec is None or rec.ocp is not ocp:
             self._recovery[key] = RecoveryOCP(ocp, applied_weight=APPLIED_WEIGHT)
         return super()._recover(i, p, p_eps, prev, res, backups)
+
+    def _reseed(self, i: int, p: np.ndarray, backups: list[Any]) -> np.ndarray | None:
+        """The coordinator's re-solve from the least-violating move-away backup, then (if it fails)
+        the same with the second convexification (``second_convexification``)."""
+        out = super()._reseed(i, p, backups)
+        if out is not None or not self.config.second_convexification or self.config.solver != "sqp":
+            return out
+        ocp = self.ocps[i]
+        moving = [b for b in backups if b.name != "stop"]
+        if not moving:
+            return None
+        g = [ocp.constraint_values(b.inputs, p)[ocp._keep] for b in moving]
+        best = moving[int(np.argmin([float(np.sum(np.maximum(-v, 0.0))) for v in g]))]
+        res = self._second_ocp(i).solve(p, best.inputs)
+        self.solve_ms.append(res.solve_ms)
+        self.iterations.append(res.iterations)
+        self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
+        return res.inputs if res.success else None
+
+    def _second_ocp(self, i: int) -> AgentOCP:
+        """Agent i's FHOCP of its current slot class with sqpmethod's ``second_convexification``
+        (same rows, parameters and cost), made at its first use and shared per structure."""
+        ocp = self.ocps[i]
+        table = self.__dict__.setdefault("_second", {})
+        alt = table.get((i, ocp.slots))
+        if alt is None:
+            cfg = self.config
+            shared = self.__dict__.setdefault("_second_shared", {})
+            opts = {**cfg.solver_options, "convexify_strategy": cfg.second_convexification}
+            alt = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
+                           solver="sqp", solver_options=opts, max_iter=cfg.max_iter, shared=shared,
+                           **self._ocp_options())
+            table[(i, ocp.slots)] = alt
+        return alt
 
     def _robust_ocp(self, i: int) -> AgentOCP:
         """Agent i's FHOCP of its current slot class with IPOPT (same rows and parameters), made
@@ -503,6 +637,13 @@ class SafetyFilter(_Coordinator):
         intervened = correction > tol
         beyond_ball = float(np.linalg.norm(u - _ball(u_prop, a.input_bound))) > tol
         passed = info["solver_status"] == "pass_through"
+        held = info["solver_status"] == "held_first_input"
+        if held:  # the coordinator counts every solved plan as "solve"
+            self.sources["solve"] -= 1
+            if not self.sources["solve"]:
+                del self.sources["solve"]
+            self.sources["held_first_input"] = self.sources.get("held_first_input", 0) + 1
+            info["applied_plan"] = "held_first_input"
         info.update(
             proposed=u_prop.copy(),
             applied=u.copy(),
@@ -510,6 +651,7 @@ class SafetyFilter(_Coordinator):
             correction=correction,
             input_projected=projected,
             pass_through=passed,
+            held_first_input=held,
             filter_ms=ms,
             _beyond_ball=beyond_ball,
         )
@@ -526,7 +668,7 @@ class SafetyFilter(_Coordinator):
             "in_problem": [], "unseen_guard": False, "applied_plan": "none", "checked": True,
             "recovering": False, "row_violation": 0.0, "applied_violation": 0.0, "passes": 0, "proposed": zero.copy(),
             "applied": zero.copy(), "intervened": False, "correction": 0.0, "input_projected": False,
-            "pass_through": False, "filter_ms": 0.0,
+            "pass_through": False, "held_first_input": False, "filter_ms": 0.0,
         }
 
     # -- reporting -----------------------------------------------------------
@@ -538,7 +680,8 @@ class SafetyFilter(_Coordinator):
         ``agent_steps``; ``interventions`` and ``intervention_rate`` (per
         agent-step); ``interventions_beyond_input_ball`` (those not explained
         by the radial projection onto the input ball alone); ``input_projections``;
-        ``pass_throughs``; ``repasses`` (agent-steps whose round was solved
+        ``pass_throughs``; ``held_first_inputs`` (proposals applied as the first input of a
+        solved continuation); ``repasses`` (agent-steps whose round was solved
         again after a stop); ``verify_resolves`` (agent-solves of the round's check) and
         ``unverified_rounds`` (rounds where an agent still misses a row of its applied interval:
         a squeezed recovery); ``robust_retries`` / ``robust_successes`` (IPOPT after failed SQP
@@ -559,6 +702,7 @@ class SafetyFilter(_Coordinator):
             interventions_beyond_input_ball=self.interventions_beyond_input_ball,
             input_projections=self.input_projections,
             pass_throughs=self.pass_throughs,
+            held_first_inputs=self.held_first_inputs,
             repasses=self.repasses,
             verify_resolves=self.verify_resolves,
             unverified_rounds=self.unverified_rounds,

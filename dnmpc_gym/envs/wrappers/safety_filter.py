@@ -83,8 +83,9 @@ class SafetyFilterWrapper(BaseParallelWrapper):
             :class:`~dnmpc_gym.controllers.policy_forecast.PolicyForecast`): at
             every step its own plan over the horizon is predicted on the nominal
             model and handed to the filter as ``proposed_plans`` (unless a plan was
-            set), so an admissible policy passes through unchanged. ``None``: the
-            filter assumes the proposer stops after the first input.
+            set), so an admissible policy passes through unchanged and the filter's
+            tail reference is the policy's plan. ``None``: no plan; the filter
+            still looks for a checked continuation of each proposal (toward a stop).
         **overrides: its fields, e.g. ``tightening="dynamics"``,
             ``solver="sqp"``, ``intervention_tol=1e-4``.
 
