@@ -249,3 +249,26 @@ def test_forecast_names_the_agent_and_step_of_a_bad_action():
 
     with pytest.raises(ValueError, match=r"horizon step 1.*agent_2"):
         PolicyForecast(bad).plans(env, env.state(), env.t, {a: np.zeros(2) for a in env.agents}, 3)
+
+
+def test_evaluate_gives_the_filter_the_policies_it_can_forecast(tmp_path, monkeypatch):
+    import dnmpc_gym.envs.wrappers as wrappers
+    from dnmpc_gym.training.evaluate import evaluate
+
+    given = []
+
+    class Recording(SafetyFilterWrapper):
+        def __init__(self, env, policy=None, **kw):
+            given.append(policy)
+            super().__init__(env, policy=policy, **kw)
+
+    monkeypatch.setattr(wrappers, "SafetyFilterWrapper", Recording)
+    res = evaluate(["filter:greedy", "filter:random"], ["paper"], episodes=1, out=tmp_path / "a",
+                   env_kwargs={"max_steps": 3}, plots=False, verbose=False)
+    assert type(given[0]).__name__ == "GreedyPolicy" and given[1] is None  # a random draw is not forecast
+    assert res["config"]["filter_forecast"] is True
+    assert all(e["interventions"] == e["interventions"] for e in res["episodes"])  # filtered: a number
+    given.clear()
+    evaluate(["filter:greedy"], ["paper"], episodes=1, out=tmp_path / "b", env_kwargs={"max_steps": 3},
+             plots=False, verbose=False, filter_forecast=False)
+    assert given == [None]

@@ -5,7 +5,13 @@
 policy on episodes ``env.reset(seed=seed + i)``, ``i < episodes``, of every
 scenario (for the random scenario the seed also draws the scenario, so every
 policy meets the same tasks), with the env's own reward (never the training
-shaping). ``filter:NAME`` runs ``NAME`` inside ``SafetyFilterWrapper``.
+shaping). ``filter:NAME`` runs ``NAME`` inside ``SafetyFilterWrapper``; an SB3 policy
+(``ppo:``/``sac:``/``sb3:``, deterministic) or ``greedy`` is given to the filter
+(``SafetyFilterWrapper(env, policy=...)``: the filter forecasts its plan over the
+horizon, :mod:`dnmpc_gym.controllers.policy_forecast`), as the seed sweep does;
+``filter_forecast=False`` evaluates the filter without it (the tail reference is then
+a stop). ``random`` is not forecast (its forecast would be a draw of its own), the
+DNMPC hands over its own plans.
 
 Per-episode metrics (``episodes`` in ``results.json``):
 
@@ -83,8 +89,16 @@ def parse_policies(text: str) -> list[str]:
     return out
 
 
+def forecastable(policy: Any) -> bool:
+    """Whether the filter is given ``policy`` to forecast: a deterministic SB3 policy or the greedy one."""
+    from dnmpc_gym.policies import GreedyPolicy
+    from dnmpc_gym.training.policies import SB3Policy
+
+    return isinstance(policy, GreedyPolicy) or (isinstance(policy, SB3Policy) and bool(policy.deterministic))
+
+
 def _make_env(scenario: str, filtered: bool, env_kwargs: dict[str, Any], random_kwargs: dict[str, Any],
-              filter_config: dict[str, Any]) -> Any:
+              filter_config: dict[str, Any], forecast: Any = None) -> Any:
     from dnmpc_gym.envs import navigation_v0
 
     kw = dict(env_kwargs)
@@ -97,7 +111,7 @@ def _make_env(scenario: str, filtered: bool, env_kwargs: dict[str, Any], random_
         except ImportError as exc:
             raise RuntimeError("filter:* policies need dnmpc_gym.envs.wrappers.SafetyFilterWrapper, "
                                "which is not available in this checkout") from exc
-        env = SafetyFilterWrapper(env, **filter_config)
+        env = SafetyFilterWrapper(env, policy=forecast, **filter_config)
     return env
 
 
@@ -199,10 +213,12 @@ def evaluate(
     action_limit: float | None = 4.0,
     plots: bool = True,
     verbose: bool = True,
+    filter_forecast: bool = True,
 ) -> dict[str, Any]:
     """Run every policy on every scenario; write tables, ``results.json`` and plots to ``out``.
 
-    Returns the content of ``results.json``.
+    ``filter_forecast``: give ``filter:`` runs of forecastable policies (:func:`forecastable`) to
+    the filter (see the module docstring). Returns the content of ``results.json``.
     """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -218,7 +234,8 @@ def evaluate(
             filtered = spec.startswith("filter:")
             inner = spec[len("filter:"):] if filtered else spec
             policy = make_policy(inner, action_limit=action_limit, dnmpc_config=dnmpc_config)
-            env = _make_env(scenario, filtered, env_kwargs, random_kwargs, filter_config)
+            forecast = policy if filtered and filter_forecast and forecastable(policy) else None
+            env = _make_env(scenario, filtered, env_kwargs, random_kwargs, filter_config, forecast)
             t0 = time.time()
             eps = []
             for i in range(episodes):
@@ -242,7 +259,8 @@ def evaluate(
     result = {
         "config": {"policies": policies, "scenarios": scenarios, "episodes": episodes, "seed": seed,
                    "env_kwargs": env_kwargs, "random_kwargs": random_kwargs, "filter_config": filter_config,
-                   "dnmpc_config": dnmpc_config or {}, "action_limit": action_limit},
+                   "dnmpc_config": dnmpc_config or {}, "action_limit": action_limit,
+                   "filter_forecast": filter_forecast},
         "ci_method": {"rates": "Wilson score interval, 95 %",
                       "means": "BCa bootstrap (scipy.stats.bootstrap, 9999 resamples, seeded), 95 %"},
         "summary": rows,
