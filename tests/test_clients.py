@@ -112,15 +112,22 @@ def test_supersuit_seeded_copies_are_reproducible() -> None:
     assert not np.allclose(runs[0][0][:N], runs[0][0][N:])  # seeds 11 and 12: different scenarios
 
 
-def test_supersuit_stack_trains_with_sb3_ppo() -> None:
+def test_supersuit_stack_trains_with_sb3_ppo(tmp_path, monkeypatch) -> None:
+    import tempfile
+
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
     from stable_baselines3.common.vec_env import VecMonitor
 
     pytest.importorskip("torch").set_num_threads(1)
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))  # where SB3's default logger would make SB3-<date>
     venv = VecMonitor(_supersuit_venv(2, scenario="paper", max_steps=20, disturbance="ball"))
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, device="cpu", verbose=0)
+    # without a logger of its own, learn() creates an empty tempdir/SB3-<date> directory on every call
+    model.set_logger(Logger(folder=None, output_formats=[]))
     model.learn(total_timesteps=2 * 3 * 32 * 2)
     assert model.num_timesteps >= 2 * 3 * 32 * 2
+    assert not list(tmp_path.glob("SB3-*"))
     venv.close()
 
 

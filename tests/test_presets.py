@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gymnasium
 import numpy as np
 import pytest
 
@@ -130,3 +131,82 @@ def test_training_with_the_filter_in_the_loop_forecasts_the_policy_being_trained
     assert len(calls) == steps
     K = next(iter(calls[0].values())).shape[0]
     assert K == 6 and all(p.shape == (K, 2) and np.all(np.isfinite(p)) for c in calls for p in c.values())
+
+
+def _world_obs(theta, goal_err, others, obstacles, own_pos):
+    """A hand-built padded-width-free observation of a unicycle team N = 3, L = 2 (see observations.py)."""
+    row = [*own_pos, np.cos(theta), np.sin(theta), *goal_err]
+    for rel, in_n in others:
+        row += [*rel, in_n, 1.0]
+    row += [0.7, 0.2]  # neighbour distances
+    for rel, clear in obstacles:
+        row += [*rel, clear]
+    row += [1.5]  # boundary clearance
+    return np.asarray([row], np.float32)
+
+
+def _rot(v, phi):
+    c, s = np.cos(phi), np.sin(phi)
+    return [c * v[0] - s * v[1], s * v[0] + c * v[1]]
+
+
+def test_ego_frame_rotates_planar_vectors_and_lists_obstacles_nearest_first():
+    pad = ObservationPadding(3, 2, 7, 2, ego_frame=True)
+    # heading pi/2 (facing +y): a goal error (1, 0) in the world is (0, -1) in the body frame
+    # (x_i - x_des points to the agent's right: the goal lies on its left)
+    o = _world_obs(np.pi / 2, [1.0, 0.0, 0.3], [([0.0, 2.0], 1.0), ([-1.0, 0.0], 0.0)],
+                   [([3.0, 0.0], 2.0), ([0.0, -1.0], 0.5)], [0.5, 0.0])
+    p = pad.pad(o, 3, 2)[0]
+    np.testing.assert_allclose(p[4:7], [0.0, -1.0, 0.3], atol=1e-6)  # the heading error is not rotated
+    np.testing.assert_allclose(p[0:2], [0.0, -0.5], atol=1e-6)
+    np.testing.assert_allclose(p[7:11], [2.0, 0.0, 1.0, 1.0], atol=1e-6)  # the agent ahead: +x in the body frame
+    np.testing.assert_allclose(p[11:15], [0.0, 1.0, 0.0, 1.0], atol=1e-6)  # the one on its left (-x world)
+    ob = 7 + 2 * 4 + 2
+    # the obstacle 0.5 m clear comes first: (0, -1) world is behind the agent: (-1, 0) in the body frame
+    np.testing.assert_allclose(p[ob : ob + 6], [-1.0, 0.0, 0.5, 0.0, -3.0, 2.0], atol=1e-6)
+    # the same team rotated by any angle gives the same observation but for the world cos/sin of the heading
+    for phi in (0.3, -2.0, 3.0):
+        r = _world_obs(np.pi / 2 + phi, [*_rot([1.0, 0.0], phi), 0.3],
+                       [(_rot([0.0, 2.0], phi), 1.0), (_rot([-1.0, 0.0], phi), 0.0)],
+                       [(_rot([3.0, 0.0], phi), 2.0), (_rot([0.0, -1.0], phi), 0.5)], _rot([0.5, 0.0], phi))
+        q = pad.pad(r, 3, 2)[0]
+        keep = np.r_[0:2, 4 : len(q)]
+        np.testing.assert_allclose(q[keep], p[keep], atol=1e-5)
+    plain = ObservationPadding(3, 2, 7, 2).pad(o, 3, 2)[0]
+    np.testing.assert_array_equal(plain[4:6], o[0, 4:6])  # off by default: the world frame, unchanged
+    assert "ego_frame" not in ObservationPadding(3, 2, 7, 2).to_dict()
+    assert ObservationPadding(**pad.to_dict()).ego_frame
+    with pytest.raises(ValueError, match="one heading angle"):
+        ObservationPadding(3, 2, 6, 3, ego_frame=True)
+
+
+def test_demos_on_random_teams_record_padded_observations_per_team(tmp_path):
+    from dnmpc_gym.training.bc import load_demos, record_demos
+    from dnmpc_gym.training.policies import GreedyPolicy
+
+    pad = ObservationPadding(4, 2, 7, 2, time_feature=True, ego_frame=True)
+    teams = {"n_agents": [3, 4], "n_obstacles": [1, 2]}
+    meta = record_demos(tmp_path / "d.npz", episodes=4, scenario="random", seed=20, policy=GreedyPolicy(),
+                        env_kwargs={"max_steps": 6}, padding=pad.to_dict(), teams=teams, verbose=False)
+    d = load_demos(tmp_path / "d.npz")
+    assert d["obs"].shape[1] == pad.width == meta["obs_dim"]
+    for e in range(4):
+        sc = random_team(20 + e, n_agents=(3, 4), n_obstacles=(1, 2))
+        rows = d["episode"] == e
+        assert d["agent"][rows].max() + 1 == sc.n_agents  # episode e ran on team random_team(20 + e)
+        env = navigation_v0.parallel_env(scenario=sc, max_steps=6)
+        obs, _ = env.reset(seed=20 + e, options={"scenario": sc})
+        first = pad.pad(np.stack([obs[a] for a in env.possible_agents]), sc.n_agents, len(sc.obstacles),
+                        0.0, sc.duration)
+        np.testing.assert_allclose(d["obs"][rows][: sc.n_agents], first, rtol=1e-6, atol=1e-6)
+    with pytest.raises(ValueError, match="scenario='random'"):
+        record_demos(tmp_path / "x.npz", episodes=1, scenario="paper", teams=teams, verbose=False)
+    from dnmpc_gym.training.bc import pretrain
+
+    class Model:  # only the spaces are read before the padding check
+        observation_space = gymnasium.spaces.Box(-1, 1, (pad.width,))
+        action_space = gymnasium.spaces.Box(-1, 1, (2,))
+
+    world = {k: v for k, v in pad.to_dict().items() if k != "ego_frame"}
+    with pytest.raises(ValueError, match="observation padding"):  # same width, another frame: refused
+        pretrain(Model(), tmp_path / "d.npz", padding=world)

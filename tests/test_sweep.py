@@ -68,3 +68,33 @@ def test_ray_sweep_gives_the_sequential_results(tmp_path):
         sa["spec"].pop("out"), sb["spec"].pop("out")
         assert sa == sb
     assert len({r["pid"] for r in par}) >= 1
+
+
+def test_reference_spec_is_one_per_preset_and_not_trained(tmp_path):
+    from dnmpc_gym.training.sweep import reference_spec
+
+    ref = reference_spec("random", tmp_path, episodes=3, eval_seed=555000, disturbances=["ball"], filter_episodes=1)
+    assert ref["reference"] and ref["seed"] == -1 and "recipe" not in ref and "train" not in ref
+    assert ref["out"] == str(tmp_path / "random" / "reference")
+    assert ref["eval"] == {"episodes": 3, "eval_seed": 555000, "disturbances": ["ball"],
+                           "settings": ["dnmpc", "dnmpc+filter"], "filter_episodes": 1}
+    bad = json.loads(json.dumps(ref))
+    bad["eval"]["settings"] = ["ppo"]  # a reference spec has no trained model
+    with pytest.raises(ValueError, match="unknown evaluation setting 'ppo'"):
+        run_one(bad)
+
+
+@pytest.mark.slow
+def test_reference_rows_run_the_dnmpc_on_the_held_out_teams(tmp_path):
+    from dnmpc_gym.training.presets import random_team
+    from dnmpc_gym.training.sweep import reference_spec
+
+    ref = reference_spec("random", tmp_path, episodes=1, eval_seed=555000, disturbances=["ball"],
+                         settings=("dnmpc",))
+    res = run_one(ref)
+    (ep,) = res["episodes"]["dnmpc|ball"]
+    assert ep["seed"] == 555000 and ep["n_agents"] == random_team(555000).n_agents
+    assert ep["violated"] == 0.0
+    assert run_one(ref)["skipped"]
+    table = aggregate([res])
+    assert table["random|dnmpc|ball"]["success"]["n_seeds"] == 1

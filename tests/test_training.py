@@ -25,8 +25,14 @@ def _cfg(tmp_path, **kw) -> TrainConfig:
     return TrainConfig(**base)
 
 
-def test_train_saves_a_model_that_evaluate_loads_and_scores(tmp_path) -> None:
+def test_train_saves_a_model_that_evaluate_loads_and_scores(tmp_path, monkeypatch) -> None:
+    import tempfile
+
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))  # where SB3's default logger would make SB3-<date>
     rec = train(_cfg(tmp_path))
+    assert not list(tmp.glob("SB3-*"))  # train() logs to its run directory only
     run = tmp_path / "run"
     for name in ("model.zip", "vecnormalize.pkl", "config.json", "episodes.csv"):
         assert (run / name).exists(), name

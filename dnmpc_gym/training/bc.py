@@ -53,6 +53,7 @@ from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.jsonutil import jsonable as _jsonable
 from dnmpc_gym.policies import DNMPCPolicy, PolicyBase, action_box, as_policy
 from dnmpc_gym.rollout import rollout
+from dnmpc_gym.training.teams import random_team
 
 __all__ = ["record_demos", "load_demos", "merge_demos", "pretrain", "DemoRecorder", "actor_parameters"]
 
@@ -66,12 +67,16 @@ class DemoRecorder(PolicyBase):
     Gaussian noise of std ``action_noise`` (scaled units, DART), or the
     ``student``'s action with probability ``student_prob`` (DAgger). ``rows``
     holds the current episode's ``obs``, ``actions`` (labels), ``raw_actions``
-    (the reference's, env units), ``agent`` and ``step``.
+    (the reference's, env units), ``agent`` and ``step``. With ``padding``
+    (an :class:`~dnmpc_gym.training.mixed_shapes.ObservationPadding`) the
+    recorded observations are the padded ones a mixed-shape run sees.
     """
 
     def __init__(self, reference: Any, action_limit: float | None = 4.0, action_noise: float = 0.0,
-                 student: Any = None, student_prob: float = 0.5, rng: np.random.Generator | None = None) -> None:
+                 student: Any = None, student_prob: float = 0.5, rng: np.random.Generator | None = None,
+                 padding: Any = None) -> None:
         self.reference = as_policy(reference)
+        self.padding = padding
         self.student = as_policy(student) if student is not None else None
         self.name = getattr(self.reference, "name", type(self.reference).__name__)
         self.action_limit, self.action_noise, self.student_prob = action_limit, float(action_noise), student_prob
@@ -92,6 +97,7 @@ class DemoRecorder(PolicyBase):
         use_student = self.student is not None and self.rng.uniform() < self.student_prob
         student_act = self.student(observations, env) if use_student else {}
         act = {}
+        seen = self.padding.pad_dict(observations, env) if self.padding is not None else observations
         for k, a in enumerate(env.possible_agents):
             high = action_box(env, a, self.action_limit)
             u = np.asarray(raw[a], dtype=float)
@@ -105,7 +111,7 @@ class DemoRecorder(PolicyBase):
             act[a] = executed * high
             if use_student:
                 act[a] = np.clip(np.asarray(student_act[a], dtype=float), -high, high)
-            self.rows["obs"].append(observations[a])
+            self.rows["obs"].append(seen[a])
             self.rows["actions"].append(scaled.astype(np.float32))
             self.rows["raw_actions"].append(u)
             self.rows["agent"].append(k)
@@ -132,6 +138,8 @@ def record_demos(
     student: Any = None,
     student_prob: float = 0.5,
     verbose: bool = True,
+    padding: dict[str, Any] | None = None,
+    teams: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Record ``episodes`` episodes of ``policy`` (default the DNMPC) to ``out`` (.npz).
 
@@ -142,23 +150,49 @@ def record_demos(
     the student's action with probability ``student_prob`` (the reference's
     otherwise) while always recording the reference's label, so the demos
     cover the states the student visits.
+
+    Random teams (the random presets): with ``scenario="random"`` and ``teams``
+    (keyword arguments of :func:`~dnmpc_gym.training.presets.random_team`,
+    e.g. ``{"n_agents": [3, 6], "n_obstacles": [1, 4]}``) episode ``e`` runs
+    on the team ``random_team(seed + e, **teams)``, a new N, L and scenario per
+    episode; ``padding`` (:meth:`ObservationPadding.to_dict
+    <dnmpc_gym.training.mixed_shapes.ObservationPadding.to_dict>`) records the
+    padded observations the mixed-shape run's policy sees.
     Returns the metadata (also stored in the file).
     """
     env_kwargs = dict(env_kwargs or {})
-    if scenario == "random":
-        env_kwargs.setdefault("random_kwargs", dict(random_kwargs or {"n_agents": 3, "n_obstacles": 2}))
-    env = navigation_v0.parallel_env(scenario=scenario, **env_kwargs)
+    team_of = None
+    if teams is not None:
+        if scenario != "random":
+            raise ValueError(f"teams={teams} draws random teams: it needs scenario='random', got {scenario!r}")
+        team_kw = {k: tuple(v) if isinstance(v, list) else v for k, v in teams.items()}
+
+        def team_of(s: int) -> Any:
+            return random_team(s, **team_kw)
+
+        env_kwargs.pop("random_kwargs", None)
+        env = navigation_v0.parallel_env(scenario=team_of(seed), **env_kwargs)
+    else:
+        if scenario == "random":
+            env_kwargs.setdefault("random_kwargs", dict(random_kwargs or {"n_agents": 3, "n_obstacles": 2}))
+        env = navigation_v0.parallel_env(scenario=scenario, **env_kwargs)
+    pad = None
+    if padding is not None:
+        from dnmpc_gym.training.mixed_shapes import ObservationPadding  # noqa: PLC0415 - SB3 import
+
+        pad = ObservationPadding(**padding)
     if policy is None:
         policy = DNMPCPolicy(**(dnmpc_config or {}))
     recorder = DemoRecorder(policy, action_limit=action_limit, action_noise=action_noise, student=student,
-                            student_prob=student_prob, rng=np.random.default_rng(seed + 10_000))
+                            student_prob=student_prob, rng=np.random.default_rng(seed + 10_000), padding=pad)
     cols: dict[str, list] = {k: [] for k in ("obs", "actions", "raw_actions", "episode", "agent", "step", "rewards")}
     successes = []
     t0 = time.time()
     kept = 0
     for e in range(episodes):
         recorder.rows = {k: [] for k in ("obs", "actions", "raw_actions", "agent", "step")}
-        ep = rollout(env, recorder, seed=seed + e)
+        opts = {"scenario": team_of(seed + e)} if team_of is not None else None
+        ep = rollout(env, recorder, seed=seed + e, options=opts)
         successes.append(ep.success)
         if verbose:
             print(f"demo episode {e}: {ep.length} steps, success={ep.success}, {time.time() - t0:.1f} s")
@@ -178,7 +212,9 @@ def record_demos(
         "seed": seed,
         "action_limit": action_limit,
         "agents": list(env.possible_agents),
-        "obs_dim": int(env.observation_space(env.possible_agents[0]).shape[0]),
+        "obs_dim": int(pad.width) if pad is not None else int(env.observation_space(env.possible_agents[0]).shape[0]),
+        "padding": padding,
+        "teams": teams,
         "clip_fraction": clipped / max(total, 1),
         "action_noise": action_noise,
         "student": getattr(student, "name", None) if student is not None else None,
@@ -263,6 +299,7 @@ def pretrain(
     learning_rate: float = 1e-3,
     val_fraction: float = 0.1,
     seed: int = 0,
+    padding: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Fit ``model``'s actor to the demos in ``path`` (MSE on the mean action).
 
@@ -275,6 +312,8 @@ def pretrain(
         epochs, batch_size, learning_rate: Adam on the actor's parameters only.
         val_fraction: fraction of episodes (at least one if there are two or
             more) held out to report a validation MSE.
+        padding: the run's observation padding (``ObservationPadding.to_dict()``), if any: demos
+            recorded with another padding (or none) are refused, even when the widths agree.
 
     Returns:
         ``{"samples", "epochs", "train_mse", "val_mse", "val_mse_before", "demo_meta"}``.
@@ -286,6 +325,10 @@ def pretrain(
     if obs.shape[0] == 0:
         raise ValueError(f"{path} holds no demonstrations")
     obs_dim = model.observation_space.shape[0]
+    demo_padding = demos["meta"].get("padding")
+    if padding is not None and demo_padding is not None and dict(demo_padding) != dict(padding):
+        raise ValueError(f"demos in {path} were recorded with the observation padding {demo_padding}, the run "
+                         f"pads with {padding}: record them again for this run")
     if obs.shape[1] != obs_dim or act.shape[1] != model.action_space.shape[0]:
         raise ValueError(f"demos in {path} have obs/action dims {obs.shape[1]}/{act.shape[1]}, the model "
                          f"{obs_dim}/{model.action_space.shape[0]}")

@@ -12,7 +12,15 @@ observation to the width of ``(N_max, L_max)``:
 * missing obstacles repeat the agent's first obstacle (the same obstacle seen
   twice: no new information, nothing invented);
 * optionally a time/phase feature ``[t / T, sin(2 t), cos(2 t)]`` (``T`` the
-  scenario's duration, 2 rad/s the paper sinusoid's frequency) is appended.
+  scenario's duration, 2 rad/s the paper sinusoid's frequency) is appended;
+* optionally (``ego_frame``, 2-D agents with one heading angle, e.g. the
+  unicycle) every planar vector (own position, goal position error, other
+  agents' and obstacles' relative positions) is rotated into the agent's body
+  frame, ``R(-theta) v``, and the obstacles are listed nearest first (by
+  clearance): the same task in another direction of the workspace then gives
+  the same observation, which a shared policy trained on random scenarios
+  (random directions) needs to generalise; the world-frame ``cos``/``sin``
+  of the heading are kept (the disturbance is world-fixed).
 
 :class:`MixedShapeVecEnv` concatenates one SB3 VecEnv per team shape
 (:class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv`, or the per-copy
@@ -49,25 +57,41 @@ class ObservationPadding:
             same for every team of one dynamics model.
         position_dim: n.
         time_feature: append ``[t / T, sin(2 t), cos(2 t)]``.
+        ego_frame: planar vectors in the agent's body frame, obstacles nearest first (see the module
+            docstring); needs ``position_dim == 2`` and one heading angle.
     """
 
     def __init__(self, n_max: int, l_max: int, own_width: int, position_dim: int = 2,
-                 time_feature: bool = False) -> None:
+                 time_feature: bool = False, ego_frame: bool = False) -> None:
         self.n_max, self.l_max = int(n_max), int(l_max)
         self.own, self.n = int(own_width), int(position_dim)
         self.time_feature = bool(time_feature)
+        self.ego_frame = bool(ego_frame)
+        if self.ego_frame and (self.n != 2 or self.own < 7 or (self.own - 7) % 2):
+            raise ValueError(f"ego_frame needs planar agents with one heading angle (position_dim 2, own part "
+                             f"2 n + 3 + 2 r wide), got position_dim = {self.n}, own width = {self.own}")
         K = self.n_max - 1
         self.width = self.own + K * (self.n + 2) + K + self.l_max * (self.n + 1) + 1 + (
             TIME_FEATURES if self.time_feature else 0)
 
     @classmethod
-    def for_scenario(cls, scenario: Any, n_max: int, l_max: int, time_feature: bool = False) -> ObservationPadding:
+    def for_scenario(cls, scenario: Any, n_max: int, l_max: int, time_feature: bool = False,
+                     ego_frame: bool = False) -> ObservationPadding:
         lay = ObservationLayout(scenario)
-        return cls(n_max, l_max, int(lay.widths[0] - lay.common_width), scenario.position_dim, time_feature)
+        if ego_frame:
+            for a in scenario.agents:
+                if len(a.dynamics.angle_indices) != 1 or scenario.position_dim != 2:
+                    raise ValueError(f"ego_frame needs planar agents with one heading angle; {a.name} has "
+                                     f"{len(a.dynamics.angle_indices)} angles in {scenario.position_dim}-D")
+        return cls(n_max, l_max, int(lay.widths[0] - lay.common_width), scenario.position_dim, time_feature,
+                   ego_frame)
 
     def to_dict(self) -> dict[str, Any]:
-        return {"n_max": self.n_max, "l_max": self.l_max, "own_width": self.own, "position_dim": self.n,
-                "time_feature": self.time_feature}
+        d = {"n_max": self.n_max, "l_max": self.l_max, "own_width": self.own, "position_dim": self.n,
+             "time_feature": self.time_feature}
+        if self.ego_frame:  # only when on: records of runs without it stay as they were
+            d["ego_frame"] = True
+        return d
 
     def space(self, low: np.ndarray, high: np.ndarray) -> gymnasium.spaces.Box:
         """The padded observation space (bounds padded like the observations; time bounds [-1, 1] / [0, 1])."""
@@ -107,7 +131,30 @@ class ObservationPadding:
             out[:, d + 1] = tt / float(duration)
             out[:, d + 2] = np.sin(2.0 * tt)
             out[:, d + 3] = np.cos(2.0 * tt)
+        if self.ego_frame:
+            self._to_ego(out)
         return out
+
+    def _to_ego(self, out: np.ndarray) -> None:
+        """Rotate the planar vectors of padded observations ``out`` into the body frame; obstacles nearest first."""
+        c, s = out[:, 2].astype(np.float64), out[:, 3].astype(np.float64)  # cos, sin of the heading
+
+        def rot(col: int) -> None:
+            x, y = out[:, col].astype(np.float64), out[:, col + 1].astype(np.float64)
+            out[:, col], out[:, col + 1] = c * x + s * y, -s * x + c * y
+
+        rest = (self.own - 7) // 2
+        rot(0)  # own position relative to the workspace centre
+        rot(4 + rest)  # goal position error
+        Km, n = self.n_max - 1, self.n
+        for k in range(Km):
+            rot(self.own + k * (n + 2))
+        d = self.own + Km * (n + 2) + Km
+        for k in range(self.l_max):
+            rot(d + k * (n + 1))
+        ob = out[:, d : d + self.l_max * (n + 1)].reshape(len(out), self.l_max, n + 1)
+        order = np.argsort(ob[:, :, n], axis=1, kind="stable")
+        out[:, d : d + self.l_max * (n + 1)] = np.take_along_axis(ob, order[:, :, None], axis=1).reshape(len(out), -1)
 
     def pad_dict(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
         """The observations of one env (``env.unwrapped.scenario``, ``.t``), padded, per agent."""

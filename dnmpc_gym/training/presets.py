@@ -24,19 +24,32 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     no time feature (the demos record the env's own observations).
 ``random``
     Fresh random scenarios every episode, N = 3..6 agents and L = 1..4
-    obstacles: one engine VecEnv per team shape (N, L), observations padded to
-    N = 6, L = 4 (:mod:`dnmpc_gym.training.mixed_shapes`); disturbance per
-    episode from :data:`WORST_CASE_MIX` (sinusoid, ball, and the worst-case
-    models at the bound, bound to each copy's scenario by the engine);
-    PPO from scratch (BC needs padded demos: not done), time feature on.
-    Progress in the shaped reward is Euclidean, not geodesic: a fresh scenario
-    per episode would build a new geodesic field at every reset (0.11 s each;
-    measured: 0.62 s per step of the 72 slots with it, 0.029 s without).
+    obstacles: one engine VecEnv per team shape (N, L), 4 copies each
+    (:data:`RANDOM_BATCHED`), observations padded to N = 6, L = 4
+    (:mod:`dnmpc_gym.training.mixed_shapes`) **in the agent's body frame with
+    the obstacles nearest first** (``ego_frame``: random scenarios point in
+    random directions), time feature on; disturbance per episode from
+    :data:`WORST_CASE_MIX` (sinusoid, ball, and the worst-case models at the
+    bound, bound to each copy's scenario by the engine). Behaviour cloning from
+    300 episodes of the go-to-goal ``greedy`` controller on random teams
+    (``demos["teams"]``, DART noise 0.1; 15 s to record) rather than from the
+    DNMPC: 46 DNMPC episodes (3 minutes of the budget) gave a clone whose
+    held-out validation error was no better than predicting the mean action
+    (RESULTS.md). Then critic warm-up and PPO with the observation statistics
+    frozen, the action cap :data:`RANDOM_ACTION_LIMIT` and the clearance
+    margins :data:`RANDOM_MARGIN`. Progress in the shaped reward is Euclidean,
+    not geodesic: a fresh scenario per episode would build a new geodesic
+    field at every reset (0.11 s each; measured: 0.62 s per step of the 72
+    slots with it, 0.029 s without). **This recipe does not yet succeed on
+    held-out teams** (RESULTS.md, section 0.6).
 ``random-filter``
-    As ``random`` with the safety filter in the loop (per-copy stack, one copy
-    per team shape), the policy hook on (the filter forecasts the policy being
-    trained, :class:`~dnmpc_gym.controllers.policy_forecast.PolicyForecast`) and
-    a correction penalty of 0.5 per unit of ``||u_applied - u_proposed|| / u~``.
+    The earlier random recipe (world-frame padded observations, PPO from
+    scratch, action cap 4) with the safety filter in the loop (per-copy stack,
+    one copy per team shape), the policy hook on (the filter forecasts the
+    policy being trained,
+    :class:`~dnmpc_gym.controllers.policy_forecast.PolicyForecast`) and a
+    correction penalty of 0.5 per unit of ``||u_applied - u_proposed|| / u~``.
+    Not re-run in the round that changed ``random`` (RESULTS.md, section 0.6).
 """
 
 from __future__ import annotations
@@ -48,6 +61,7 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym import scenarios
+from dnmpc_gym.training.teams import random_team
 
 __all__ = ["PRESETS", "PRESET_BUDGET_MINUTES", "SHAPES", "preset_config", "prepare_demos", "random_team",
            "WORST_CASE_MIX", "TRAIN_MIX", "make_mixed_vec_env"]
@@ -75,6 +89,17 @@ BATCHED: dict[str, Any] = {"n_envs": 64, "hyperparams": {"n_steps": 64, "batch_s
 #: its 0.6 s horizon under the ball (``0.1 (e^0.6 - 1) = 0.08`` m per agent, twice between two agents).
 PAPER_MARGIN = (0.3, 0.3, 0.15, 0.15)
 
+#: minutes of BC + PPO of the random presets: the DNMPC demos on 60 random teams take 2-3.5 minutes.
+RANDOM_TRAIN_MINUTES = 7.0
+#: the batched configuration over the 16 team shapes: 4 copies per shape (64 copies, 288 agent slots)
+#: x 64 steps = 18,432 samples per update, minibatches of 4096, 3 epochs.
+RANDOM_BATCHED: dict[str, Any] = {"n_envs": 4, "hyperparams": {"n_steps": 64, "batch_size": 4096, "n_epochs": 3}}
+
+#: the random preset's action cap (m/s, rad/s): 0.2 m per step, so that a clearance margin is seen in time.
+RANDOM_ACTION_LIMIT = 2.0
+#: the random preset's clearance margins (m) per spec (agents, neighbours, obstacles, boundary).
+RANDOM_MARGIN = (0.5, 0.3, 0.5, 0.3)
+
 _COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes": PRESET_BUDGET_MINUTES,
                            "torch_threads": 1, "time_feature": True}
 
@@ -91,8 +116,14 @@ PRESETS: dict[str, dict[str, Any]] = {
         **BATCHED,
     },
     "random": {
-        **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
-        "env_kwargs": {"disturbance": WORST_CASE_MIX}, "reward_kwargs": {"progress_metric": "euclidean"},
+        **_COMMON, "scenario": "random", "shapes": [list(s) for s in SHAPES], "ego_frame": True,
+        "env_kwargs": {"disturbance": WORST_CASE_MIX},
+        "init": "bc:{out}/demos.npz", "bc_kwargs": {"epochs": 30, "log_std": -2.0},
+        "demos": {"policy": "greedy", "episodes": 300, "action_noise": 0.1, "seed": 0,
+                  "env_kwargs": {"disturbance": TRAIN_MIX}, "teams": {"n_agents": [3, 6], "n_obstacles": [1, 4]}},
+        "action_limit": RANDOM_ACTION_LIMIT,
+        "reward_kwargs": {"progress_metric": "euclidean", "margin": list(RANDOM_MARGIN), "margin_penalty": 1.0},
+        **RANDOM_BATCHED,
     },
     "random-filter": {
         **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
@@ -145,22 +176,27 @@ def prepare_demos(config: Any) -> dict[str, Any] | None:
         return None
     from dnmpc_gym.training.bc import record_demos
 
+    spec = dict(spec)
+    if isinstance(spec.get("policy"), str):  # a policy by name (dnmpc_gym.training.policies.make_policy)
+        from dnmpc_gym.training.policies import make_policy
+
+        spec["policy"] = make_policy(spec["policy"], action_limit=config.action_limit)
+    if getattr(config, "shapes", None):  # random teams: the padded observations the run's policy sees
+        spec.setdefault("padding", observation_padding(config.to_dict()).to_dict())
     Path(init[3:]).parent.mkdir(parents=True, exist_ok=True)
     return record_demos(init[3:], scenario=config.scenario, action_limit=config.action_limit, **spec)
 
 
-def random_team(seed: int, n_agents: tuple[int, int] = (3, 6), n_obstacles: tuple[int, int] = (1, 4),
-                **kwargs: Any) -> Any:
-    """A random scenario whose N and L are drawn from ``seed`` too (uniform on the inclusive ranges).
+def observation_padding(cfg: dict[str, Any]) -> Any:
+    """The :class:`~dnmpc_gym.training.mixed_shapes.ObservationPadding` of a run over team ``shapes``."""
+    from dnmpc_gym.training.mixed_shapes import ObservationPadding
 
-    The held-out scenarios of the random presets: ``random_team(seed)`` for
-    evaluation seeds disjoint from training's (training draws its scenario
-    seeds from the copies' generators).
-    """
-    rng = np.random.default_rng([int(seed), 7919])
-    N = int(rng.integers(n_agents[0], n_agents[1] + 1))
-    L = int(rng.integers(n_obstacles[0], n_obstacles[1] + 1))
-    return scenarios.random(N, L, seed=int(seed), **kwargs)
+    shapes = [tuple(s) for s in cfg["shapes"]]
+    random_kwargs = {k: v for k, v in dict(cfg.get("random_kwargs") or {}).items()
+                     if k not in ("n_agents", "n_obstacles")}
+    template = scenarios.random(shapes[0][0], shapes[0][1], seed=0, **random_kwargs)
+    return ObservationPadding.for_scenario(template, max(s[0] for s in shapes), max(s[1] for s in shapes),
+                                           bool(cfg.get("time_feature")), bool(cfg.get("ego_frame")))
 
 
 def _time_of_engine(venv: Any):
@@ -221,5 +257,6 @@ def make_mixed_vec_env(cfg: dict[str, Any], env_factory: Any, engine_vec_env: An
             venvs.append(v)
     n_max = max(s[0] for s in shapes)
     l_max = max(s[1] for s in shapes)
-    padding = ObservationPadding.for_scenario(template, n_max, l_max, bool(cfg.get("time_feature")))
+    padding = ObservationPadding.for_scenario(template, n_max, l_max, bool(cfg.get("time_feature")),
+                                              bool(cfg.get("ego_frame")))
     return MixedShapeVecEnv(venvs, shapes, padding, times, duration=float(template.duration))

@@ -46,7 +46,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["run_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
+__all__ = ["run_spec", "reference_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
 
 #: held-out evaluation seeds start here (training copies reset with seed + c, c < n_envs; demos use 0..59).
 EVAL_SEED = 555_000
@@ -78,6 +78,27 @@ def run_spec(preset: str, seed: int, root: str | Path, episodes: int = 100, eval
             "train": {k: v for k, v in train_overrides.items() if v is not None}, "eval": ev}
 
 
+#: the reference rows (the DNMPC, unfiltered and behind the filter with its plans) of a random preset.
+REFERENCE_SETTINGS = ("dnmpc", "dnmpc+filter")
+
+
+def reference_spec(preset: str, root: str | Path, episodes: int = 100, eval_seed: int = EVAL_SEED,
+                   disturbances: list[str] | None = None, filter_episodes: int | None = None,
+                   settings: tuple[str, ...] = REFERENCE_SETTINGS) -> dict[str, Any]:
+    """The spec of the DNMPC rows on the held-out episodes of ``preset``'s runs (no training; ``seed`` -1).
+
+    The held-out episodes (reset seeds ``eval_seed + i``, teams ``random_team(eval_seed + i)``) are the
+    same for every training seed, so the reference is evaluated once per preset, not once per seed.
+    """
+    spec = run_spec(preset, -1, root, episodes=episodes, eval_seed=eval_seed, disturbances=disturbances,
+                    settings=settings, filter_episodes=filter_episodes)
+    spec.pop("recipe")
+    spec.pop("train")
+    spec["out"] = str(Path(root) / preset / "reference")
+    spec["reference"] = True
+    return spec
+
+
 def _write_json(path: Path, data: Any) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=1, default=float))
@@ -105,6 +126,7 @@ def evaluate_run(spec: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
     """Per-episode metrics of the run's model, ``{"SETTING|DISTURBANCE": [episode, ...]}``."""
     from dnmpc_gym.envs import navigation_v0
     from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
+    from dnmpc_gym.policies import DNMPCPolicy
     from dnmpc_gym.training.evaluate import run_episode
     from dnmpc_gym.training.policies import SB3Policy
     from dnmpc_gym.training.presets import random_team
@@ -112,17 +134,24 @@ def evaluate_run(spec: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
     ev = spec["eval"]
     random_teams = spec["preset"] != "paper"
     out: dict[str, list[dict[str, Any]]] = {}
-    policy = SB3Policy(spec["out"])
+    learned = None if spec.get("reference") else SB3Policy(spec["out"])
     for dist in ev["disturbances"]:
         for setting in ev["settings"]:
             scen = "paper" if not random_teams else random_team(ev["eval_seed"])
             env = navigation_v0.parallel_env(scenario=scen, disturbance=dist)
+            if setting in ("dnmpc", "dnmpc+filter"):
+                policy = DNMPCPolicy()
+            elif setting in ("ppo", "ppo+filter") and learned is not None:
+                policy = learned
+            else:
+                raise ValueError(f"unknown evaluation setting {setting!r} for {spec['out']}; use 'ppo' or "
+                                 "'ppo+filter' (a trained run), 'dnmpc' or 'dnmpc+filter' (a reference spec)")
             if setting == "ppo+filter":
                 env = SafetyFilterWrapper(env, policy=policy)
-            elif setting != "ppo":
-                raise ValueError(f"unknown evaluation setting {setting!r}; use 'ppo' or 'ppo+filter'")
+            elif setting == "dnmpc+filter":  # the DNMPC hands the filter its plans (proposed_plans)
+                env = SafetyFilterWrapper(env)
             eps = []
-            n_episodes = ev.get("filter_episodes", ev["episodes"]) if setting == "ppo+filter" else ev["episodes"]
+            n_episodes = ev.get("filter_episodes", ev["episodes"]) if setting.endswith("+filter") else ev["episodes"]
             for i in range(int(n_episodes)):
                 s = ev["eval_seed"] + i
                 opts = {"scenario": random_team(s)} if random_teams else None
@@ -148,6 +177,14 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
                 f"{result_path} holds a finished result for a different spec ({old.get('spec')}), not {spec}: "
                 "delete it or choose another --root; it is not overwritten")
         return {**old, "skipped": True}
+    if spec.get("reference"):
+        out.mkdir(parents=True, exist_ok=True)
+        t1 = time.time()
+        result = {"spec": spec, "num_timesteps": None, "train_wall_time_s": None, "trained_now": False,
+                  "eval_s": None, "episodes": evaluate_run(spec), "pid": os.getpid()}
+        result["eval_s"] = time.time() - t1
+        _write_json(result_path, result)
+        return result
     cfg = _train_config(spec)
     t0 = time.time()
     trained_now = False
@@ -294,6 +331,8 @@ def plot_seed_curves(runs: dict[str, list[str | Path]], path: str | Path, window
 
 
 def _seeds(text: str) -> list[int]:
+    if text.strip().lower() in ("", "none"):  # e.g. only the --reference rows
+        return []
     out: list[int] = []
     for part in text.split(","):
         a, sep, b = part.partition("-")
@@ -304,7 +343,7 @@ def _seeds(text: str) -> list[int]:
 def add_arguments(p: argparse.ArgumentParser) -> None:
     """The sweep's options (``python -m dnmpc_gym.training.sweep`` and ``dnmpc-gym sweep``)."""
     p.add_argument("--presets", default="paper,random,random-filter")
-    p.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7")
+    p.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7 ('none': only the --reference rows)")
     p.add_argument("--episodes", type=int, default=100, help="held-out evaluation episodes per seed")
     p.add_argument("--filter-episodes", type=int, default=None,
                    help="held-out episodes of the filtered setting per seed (default: --episodes)")
@@ -316,6 +355,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray cluster")
     p.add_argument("--timesteps", type=int, default=None, help="timestep budget (bit-identical across backends)")
     p.add_argument("--max-minutes", type=float, default=None, help="wall-time budget (default: the presets' 10)")
+    p.add_argument("--disturbances", default=None,
+                   help="comma list of evaluation disturbances (default: the preset's, sinusoid, ball, worst case)")
+    p.add_argument("--reference", action="store_true",
+                   help="also evaluate the DNMPC and the DNMPC behind the filter on the random presets' held-out "
+                        "episodes (once per preset: the episodes do not depend on the training seed)")
     p.add_argument("--dry-run", action="store_true")
 
 
@@ -327,9 +371,14 @@ def main(argv: list[str] | None = None) -> int:
 
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the sweep the parsed options describe."""
-    specs = [run_spec(pr, s, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
+    dists = args.disturbances.split(",") if getattr(args, "disturbances", None) else None
+    specs = [run_spec(pr, s, args.root, episodes=args.episodes, eval_seed=args.eval_seed, disturbances=dists,
                       filter_episodes=args.filter_episodes, timesteps=args.timesteps, max_minutes=args.max_minutes)
              for pr in args.presets.split(",") for s in _seeds(args.seeds)]
+    if getattr(args, "reference", False):
+        specs += [reference_spec(pr, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
+                                 disturbances=dists, filter_episodes=args.filter_episodes)
+                  for pr in [p for p in args.presets.split(",") if p != "paper"][:1]]  # the random presets share them
     for s in specs:
         print(json.dumps(s))
     if args.dry_run:
@@ -339,6 +388,8 @@ def run_from_args(args: argparse.Namespace) -> int:
     aggregate(results, args.results)
     by_preset: dict[str, list[str]] = {}
     for r in results:
+        if r["spec"].get("reference"):
+            continue
         by_preset.setdefault(r["spec"]["preset"], []).append(r["spec"]["out"])
     plot_seed_curves(by_preset, Path(args.results) / "learning_curves.png")
     print(Path(args.results, "summary.md").read_text())

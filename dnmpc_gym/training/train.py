@@ -146,6 +146,8 @@ class TrainConfig:
             (one sub-VecEnv per shape, observations padded to the largest;
             :mod:`dnmpc_gym.training.mixed_shapes`); ``None``: the one scenario.
         time_feature: append ``[t / T, sin 2t, cos 2t]`` to the observations.
+        ego_frame: with ``shapes``: planar vectors of the observations in the agent's body frame,
+            obstacles nearest first (:class:`~dnmpc_gym.training.mixed_shapes.ObservationPadding`).
         filter_forecast: with ``safety_filter``, the filter forecasts the policy
             being trained (:mod:`dnmpc_gym.training.filter_hook`).
         preset: the name of the recipe this config came from
@@ -178,6 +180,7 @@ class TrainConfig:
     max_minutes: float | None = None
     shapes: list[list[int]] | None = None
     time_feature: bool = False
+    ego_frame: bool = False
     filter_forecast: bool = False
     preset: str | None = None
     demos: dict[str, Any] | None = None
@@ -429,7 +432,8 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
             warmup = int(bc_kwargs.pop("critic_warmup", DEFAULT_CRITIC_WARMUP))
             log_std = bc_kwargs.pop("log_std", None)
             freeze = bool(bc_kwargs.pop("freeze_normalization", True))
-            record["bc"] = pretrain(model, config.init[3:], venv=venv if config.normalize else None, **bc_kwargs)
+            record["bc"] = pretrain(model, config.init[3:], venv=venv if config.normalize else None,
+                                    padding=record.get("obs_padding"), **bc_kwargs)
             if freeze and config.normalize:  # the clone's inputs must not drift under PPO (see the function)
                 freeze_observation_statistics(venv)
             if log_std is not None and hasattr(model.policy, "log_std"):
