@@ -105,6 +105,9 @@ STEPS: list[tuple[str, list[str]]] = [
     # -- seeds as the unit of evidence: 3 presets x 5 seeds, Ray tasks (see the module docstring) ---------
     ("seed_sweep_paper", ["sweep", "--presets", "paper", "--seeds", "0-4", "--episodes", "100",
                           "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/seeds_paper"]),
+    # the DNMPC and DNMPC + filter rows on the random presets' held-out episodes (once: the same for every seed)
+    ("random_reference", ["sweep", "--presets", "random", "--seeds", "none", "--reference", "--episodes", "100",
+                          "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/random_reference"]),
     ("seed_sweep", ["sweep", "--presets", "paper,random,random-filter", "--seeds", "0-4", "--episodes", "100",
                     "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/seeds"]),
 ]
