@@ -162,7 +162,7 @@ def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):
     every pair checked the order, delays and paths are the same to the last bit."""
     sc = make()
     # the schedule itself (not its shortcut to the formation mode, tested below)
-    monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: 0.0)
+    monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: (0.0, False))
     fast = Guidance(sc)
     monkeypatch.setattr(guidance_module, "_close_pairs",
                         lambda paths, reach, lag=None: [[j for j in range(len(paths)) if j != i] for i in range(len(paths))])
@@ -185,7 +185,7 @@ def test_formation_shortcut_is_what_the_schedule_would_choose(make, monkeypatch)
     sc = make()
     fast = Guidance(sc)
     assert fast.schedule_report.get("schedule") == "skipped" and fast.schedule_report["connectivity_shortfall_m_s"] > 0
-    monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: 0.0)
+    monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: (0.0, False))
     full = Guidance(sc)
     assert "schedule" not in full.schedule_report
     assert full.mode == fast.mode == "formation"
@@ -214,9 +214,9 @@ def test_a_pair_that_parts_round_an_obstacle_breaks_for_every_delay():
     assert g._blocked.tolist() == [False, True]
     lower = g.waypoints[1]
     assert lower[:, 1].min() < -0.8 - 0.6 - 0.4  # round the far (lower) side
-    assert g._unavoidable_shortfall() > 0
+    assert g._unavoidable_shortfall()[0] > 0
     # a lower bound: 0 where a schedule keeps every link (the paper's gap)
-    assert Guidance(scenarios.paper())._unavoidable_shortfall() == 0.0
+    assert Guidance(scenarios.paper())._unavoidable_shortfall() == (0.0, False)
 
 
 def test_crossing_flows_take_turns_in_the_group_schedule():

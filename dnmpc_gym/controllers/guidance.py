@@ -446,13 +446,22 @@ class Guidance:
         else:  # a pure function of the agent: made when needed (the straight ones at once)
             self._blocked = self._straight_waypoints()
         # several groups (flows, pairs): a group schedule that stretches no link is taken as it is
-        grouped = self._group_schedule()
         self.mode = "individual"
         #: radians the formation turns on the way (formation mode with a turn, else 0)
         self.turn = 0.0
+        # No schedule keeps every link (a pair breaks for every delay difference, and for the
+        # group schedule's shared delays too): the formation mode, without running the schedules.
+        bound, groups_break = self._unavoidable_shortfall()
+        tried = False
+        if bound > 0 and (groups_break or self._n_groups() < 2):
+            if self._formation_without_schedule(rng, bound):
+                return
+            tried = True
+        grouped = self._group_schedule()
         if grouped is not None and grouped[2]["connectivity_shortfall_m_s"] == 0 and grouped[2]["unresolved"] == 0:
             self.order, delays, self.schedule_report = grouped
-        elif (grouped is None or grouped[2]["connectivity_shortfall_m_s"] > 0) and self._formation_without_schedule(rng):
+        elif (bound > 0 and not tried and grouped is not None and grouped[2]["connectivity_shortfall_m_s"] > 0
+              and self._formation_without_schedule(rng, bound)):
             return
         else:
             self.order, delays, self.schedule_report = self._schedule(rng)
@@ -524,9 +533,14 @@ class Guidance:
         idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
         return untimed, dt, base, shifts, idx
 
-    def _unavoidable_shortfall(self, tries: int = 8) -> float:
+    def _n_groups(self) -> int:
+        cs = self.scenario.constraint_set()
+        return int(connected_components(cs.neighbour_mask | cs.neighbour_mask.T, directed=False)[0])
+
+    def _unavoidable_shortfall(self, tries: int = 8) -> tuple[float, bool]:
         """A lower bound (m s) on the connectivity shortfall of every schedule :meth:`_schedule`
-        can return, whatever the order and the delays; 0 if none was found.
+        can return, whatever the order and the delays (0 if none was found), and whether the
+        group schedule (:meth:`_group_schedule`) breaks a link in every order too.
 
         A neighbour pair's shortfall under delays ``s_i, s_j`` (samples) sums the same
         non-negative terms as the one with both delays less ``min(s_i, s_j)``, plus terms of its
@@ -536,15 +550,21 @@ class Guidance:
         schedule samples (the same floating-point operations, on fewer samples: the horizon
         from the straight lines, which paths never beat, and every delay up to ``max_delay``),
         so a positive bound means the schedule's shortfall is positive too. Tried on up to
-        ``tries`` neighbour pairs of which one agent's straight segment is blocked and the
-        other's is not (their paths differ), then on those with the largest shortfall without
-        delays; the first pair that breaks for every delay difference gives the bound."""
+        ``2 tries`` neighbour pairs of which one agent's straight segment is blocked and the
+        other's is not (their paths differ) or both are, then on those with the largest shortfall without
+        delays; the first pair that breaks for every delay difference gives the bound.
+
+        Neighbours are in one group, so the group schedule delays both alike: their shortfall
+        there holds the undelayed terms on the samples that no delay pushes past its horizon
+        (at least those before ``(longest path's time + 1) / dt`` less one group delay step,
+        the straight lines bounding the longest path's time from below); a positive undelayed
+        term of the pair there breaks the group schedule as well."""
         sc = self.scenario
         cs = sc.constraint_set()
         cfg = self.config
         ii, jj = np.nonzero(cs.neighbour_mask)
         if not len(ii):
-            return 0.0
+            return 0.0, False
         blocked = self._blocked
         straight = np.linalg.norm(sc.goal_positions() - sc.start_positions(), axis=1) / self.speeds  # s, at most
         dt = cfg.delay_step / 2
@@ -553,7 +573,13 @@ class Guidance:
         shifts = np.arange(0, int(cfg.max_delay / cfg.delay_step) + 1) * 2  # every delay it may try
         tt = np.arange(max(len(times) - 1 - int(shifts[-1]), 0))  # one sample spare for rounding
         if not len(tt):
-            return 0.0
+            return 0.0, False
+        # the group schedule's samples that stay inside its horizon under every delay (see above)
+        longest = float(straight.max())
+        group_max = max(cfg.max_delay, longest)
+        group_step = int(round(_GROUP_DELAY_STEP / dt))
+        group_t = (len(np.arange(0.0, longest + group_max + 1.0, dt))
+                   - int(group_max / _GROUP_DELAY_STEP) * group_step - group_step - 2)
         lagged = np.clip(tt[None, :] - shifts[:, None], 0, None)  # (D, T'): the delayed one's samples
         bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
         base: dict[int, np.ndarray] = {}
@@ -563,8 +589,8 @@ class Guidance:
                 base[k] = _TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
             return base[k]
 
-        def pair_bound(i: int, j: int) -> float:
-            worst = np.inf
+        def pair_bound(i: int, j: int) -> tuple[float, bool]:
+            worst, group = np.inf, False
             for late in (i, j):  # the late one waits Delta >= 0 samples, the other starts at once
                 if late == i:
                     diff = sampled(i)[lagged] - sampled(j)[tt][None]
@@ -572,40 +598,40 @@ class Guidance:
                     diff = sampled(i)[tt][None] - sampled(j)[lagged]
                 sf = np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _norm(diff), bound[i]), 0.0)
                 worst = min(worst, float(sf.sum(axis=1).min()) * dt)
+                group = bool(np.any(sf[0, : max(group_t, 0)] > 0))  # row 0: no delay difference
                 if worst <= 0:
                     break
-            return worst
+            return worst, group
 
         def undelayed(e: np.ndarray) -> np.ndarray:  # the pairs' shortfall without delays (E',)
             diff = np.stack([sampled(int(ii[k]))[tt] - sampled(int(jj[k]))[tt] for k in e.tolist()], axis=1)
             return np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _norm(diff), bound[ii[e]]), 0.0).sum(axis=0)
 
-        # the pairs one of whose straight segments is blocked, if they break without delays
-        first = np.flatnonzero(blocked[ii] != blocked[jj])[: 2 * tries]
+        # the pairs one of whose straight segments is blocked, then those with both blocked (round
+        # different obstacles or sides), if they break without delays
+        first = np.concatenate([np.flatnonzero(blocked[ii] != blocked[jj]),
+                                np.flatnonzero(blocked[ii] & blocked[jj])])[: 2 * tries]
         for e in first.tolist():
             if undelayed(np.array([e]))[0] > 0:
-                lb = pair_bound(int(ii[e]), int(jj[e]))
+                lb, group = pair_bound(int(ii[e]), int(jj[e]))
                 if lb > 0:
-                    return lb
+                    return lb, group
         # then the pairs that break most without delays (every path needed)
         short0 = undelayed(np.arange(len(ii)))
         tried = set(first.tolist())
         for e in [e for e in np.argsort(-short0, kind="stable").tolist() if e not in tried][:tries]:
             if short0[e] <= 0:
                 break
-            lb = pair_bound(int(ii[e]), int(jj[e]))
+            lb, group = pair_bound(int(ii[e]), int(jj[e]))
             if lb > 0:
-                return lb
-        return 0.0
+                return lb, group
+        return 0.0, False
 
-    def _formation_without_schedule(self, rng: np.random.Generator) -> bool:
+    def _formation_without_schedule(self, rng: np.random.Generator, bound: float) -> bool:
         """Take the formation mode at once when no schedule can keep every neighbour link
         (:meth:`_unavoidable_shortfall`), as :meth:`_schedule` followed by the formation test
         would (the same draws of ``rng``); ``False`` (and ``rng`` as it was) when that is not
-        certain or no formation fits."""
-        bound = self._unavoidable_shortfall()
-        if bound <= 0:
-            return False
+        certain or no formation fits. ``bound``: :meth:`_unavoidable_shortfall`, positive."""
         sc = self.scenario
         N = sc.n_agents
         state = rng.bit_generator.state
@@ -656,6 +682,7 @@ class Guidance:
             orders = list(itertools.permutations(range(N)))
         else:
             orders = [tuple(range(N))] + [tuple(rng.permutation(N)) for _ in range(cfg.max_orders - 1)]
+            orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
         best = None
         for order in orders:
             delays = np.zeros(N)
@@ -739,11 +766,13 @@ class Guidance:
         close = _close_pairs(base, float(need.max()), lag=int(shifts[-1]))
         members = [np.flatnonzero(label == g) for g in range(n_groups)]
         orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
+        orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
         ii, jj = np.nonzero(cs.neighbour_mask)
         best = None
         for order in orders:
             delays = np.zeros(sc.n_agents)
             traj: dict[int, np.ndarray] = {}
+            coarse_of: dict[int, np.ndarray] = {}  # every _STRIDE-th sample of the placed paths
             stuck = 0
             for g in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
@@ -754,7 +783,7 @@ class Guidance:
                         if not js:
                             continue
                         others = [traj[j] for j in js]
-                        coarse = np.stack([o[::_STRIDE] for o in others])
+                        coarse = np.stack([coarse_of[j] for j in js])
                         step = (self.speeds[i] + self.speeds[js]) * dt
                         ok &= _clear(base[i][idx[lo : lo + 16]], others, coarse, need[i, js], step)
                         if not ok.any():
@@ -767,6 +796,7 @@ class Guidance:
                 for i in members[g].tolist():
                     delays[i] = shifts[k] * dt
                     traj[i] = base[i][idx[k]]
+                    coarse_of[i] = traj[i][::_STRIDE]
             P = np.stack([traj[i] for i in range(sc.n_agents)], axis=1)
             slack = clearance_from_distance(Spec.NEIGHBOURS, _norm(P[:, ii] - P[:, jj]),
                                             cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][ii])
