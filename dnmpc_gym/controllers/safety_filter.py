@@ -72,6 +72,17 @@ constraint evaluations when far from every constraint. ``solver_status`` is
 then ``"pass_through"``, or ``"held_first_input"`` (``applied_plan`` too) after
 the held solve.
 
+Measured on the paper preset's five training seeds (0-4, 8.5 min each at load 13-22; held-out
+reset seeds 555000 + i), PPO behind ``SafetyFilterWrapper(env, policy=...)``: under the ball
+(100 episodes per seed) and the sinusoid (deterministic: one distinct episode per seed) 100 %
+success, no violation and no agent-step corrected; the filtered ball episodes have the same MPC
+cost as the unfiltered ones to the last bit. The filter before these changes (stop reference, no
+held stage, ``"eigen-reflect"``) on the same models under the sinusoid: seeds 2 and 4 stalled
+(0 % success, 90 % and 82 % of agent-steps corrected), seeds 0, 1, 3 passed with 18 %, 6 % and
+32 % corrected. Under the worst-case models at the bound (all seven, one episode per seed and
+model, ``terminate_on=None``) no dense violation (an independent check at 1,000 points per
+period), least clearance 0.0100 m (the margin eps).
+
 **What "corrected" means.** ``intervened`` is ``||applied - proposed|| >
 intervention_tol * u~`` (default ``1e-4 u~``, 1.5 mm/s for the paper's ``u~ =
 15``): a pass-through or held first input is never intervened (exactly equal,
