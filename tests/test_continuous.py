@@ -252,10 +252,10 @@ def test_first_violation_screen_changes_nothing(case):
     lay = ColumnLayout.from_constraints(cs)
     model = model_codes([dyn] * N)
     got = period_clearances(X, u, W, dt, model, lay, backend="numpy")
-    from dnmpc_gym.envs import _ct_loops, _ct_scalar
+    from dnmpc_gym.envs import _ct_core, _ct_scalar
 
-    with mock.patch.object(_ct_scalar, "_SCREEN_MARGIN", math.inf), mock.patch.object(_ct_loops, "_SCREEN_MARGIN",
-                                                                                       math.inf):
+    with mock.patch.object(_ct_scalar, "_SCREEN_MARGIN", math.inf), mock.patch.object(_ct_core, "_SCREEN_MARGIN",
+                                                                                      math.inf):
         plain = period_clearances(X, u, W, dt, model, lay, backend="numpy")
     for f in ("clearance", "first_violation_time", "first_violation_party", "minimum_party"):
         assert np.array_equal(getattr(got, f), getattr(plain, f)), f
@@ -496,8 +496,8 @@ def test_batch_loop_scratch_of_the_wrong_shape_is_replaced_not_overrun():
     answers = []
     for call in range(4):  # fresh; kept (dirty); a scratch for one agent and one column; kept again
         if call == 2:
-            a, b, _, _ = chk._scratch
-            chk._scratch = (a, b, _ct_loops._scratch(1, 1, 1, 1, 1), _ct_loops._outputs(1))
+            a, b, _ = chk._scratch
+            chk._scratch = (a, b, _ct_loops._scratch(1, 1, 1, 1, 1))
         shape = eng.geo.clearance.shape
         out = (np.empty(shape), np.empty(shape, np.int64), np.empty(shape), np.empty(shape, np.int64))
         pt = eng.params

@@ -1,6 +1,6 @@
 """The continuous check's pruning changes no reported value: the branch and bound against the unpruned search.
 
-The unpruned search (``_ct_loops._PRUNE = False``) bounds and refines every sub-step of every active
+The unpruned search (``_ct_core._PRUNE = False``) bounds and refines every sub-step of every active
 column; the shipped one skips the columns and sub-steps whose certified bound cannot go below the
 running minimum minus the tolerance (the whole-period bound, the speed bounds from a sub-step's start
 and from both ends, the chord bounds). Both are within ``[true, true + tol]``, so they differ by at
@@ -20,7 +20,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from dnmpc_gym.dynamics import Unicycle
-from dnmpc_gym.envs import _ct_loops, _ct_scalar
+from dnmpc_gym.envs import _ct_core, _ct_scalar
 from dnmpc_gym.envs.continuous import TOLERANCE, ColumnLayout, model_codes, period_clearances
 from tests.test_continuous import BACKENDS, _dense_reference, rk4_period, trajectories
 
@@ -28,7 +28,7 @@ from tests.test_continuous import BACKENDS, _dense_reference, rk4_period, trajec
 def _run(X, u, W, dt, model, lay, prune: bool, backend: str = "numpy"):
     if prune:
         return period_clearances(X, u, W, dt, model, lay, backend=backend)
-    with mock.patch.object(_ct_loops, "_PRUNE", False):
+    with mock.patch.object(_ct_core, "_PRUNE", False):
         return period_clearances(X, u, W, dt, model, lay, backend="numpy")
 
 

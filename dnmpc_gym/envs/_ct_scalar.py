@@ -124,18 +124,22 @@ def _chord_lower(ax, ay, az, bx, by, bz, sgn, off, K):
     return -big + off, 0.5
 
 
-def _pair_accel(Ai, Aj, axi, ayi, axj, ayj, di, dj, dt):
-    """Bound on the second derivative of the relative position ``p_i - p_j`` over a sub-step (m/s^2).
+def _pair_accel_free(ci, cj, dth, di, dj, dt):
+    """Bound on the second derivative of the relative position of two unicycles over a sub-step (m/s^2).
 
-    The smaller of ``A_i + A_j`` and ``|a_i(0) - a_j(0)| + dt (|v_i| Omega_i^2 + |v_j| Omega_j^2)``:
-    the unicycle's ``p'' = v Omega (-sin, cos)(theta)`` turns at ``Omega``, so it moves by at most
-    ``|v| Omega^2 t`` (two agents turning alike have almost no relative curvature). ``a`` is ``p''``
-    at the sub-step's start, ``d`` the drift ``|v| Omega^2`` (zeros for the single integrator).
+    ``p'' = c (-sin, cos)(theta)`` with ``c = v Omega``, so at the sub-step's start ``|a_i - a_j|^2 = c_i^2 +
+    c_j^2 - 2 c_i c_j cos(dth)``, at most ``(c_i - c_j)^2 + c_i c_j dth^2`` when ``c_i c_j > 0`` (``cos x >=
+    1 - x^2 / 2``; ``dth`` the heading difference reduced to about [-pi, pi]); each ``p''`` turns at
+    ``Omega``, so it moves by at most ``|v| Omega^2 t`` (``di``, ``dj``). The smaller of that plus ``dt (d_i +
+    d_j)`` and ``|c_i| + |c_j|`` (two agents turning alike have almost no relative curvature).
     """
-    tri = Ai + Aj
-    ex = axi - axj
-    ey = ayi - ayj
-    rot = math.sqrt(ex * ex + ey * ey) + dt * (di + dj)
+    tri = abs(ci) + abs(cj)
+    if not (ci * cj > 0.0 and abs(dth) < 100.0):  # (a huge difference would lose digits in the reduction)
+        return tri
+    if dth > math.pi or dth < -math.pi:
+        dth = dth - 2.0 * math.pi * math.floor(dth / (2.0 * math.pi) + 0.5)
+    dc = ci - cj
+    rot = math.sqrt(dc * dc + ci * cj * dth * dth) + dt * (di + dj)
     return rot if rot < tri else tri
 
 
@@ -165,34 +169,6 @@ def _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6,
         return px - fx, py - fy, pz - fz
     qx, qy, qz = _pos(kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, tau)
     return px - qx, py - qy, pz - qz
-
-
-def _speed_bounds(model, n, inputs, dists, vmax):
-    """``vmax[i]``: bound on agent ``i``'s speed |p'| over the period (m/s): ``|u + w|`` for the single
-    integrator, ``|v| + |(w1, w2)|`` for the unicycle, the largest over the sub-steps."""
-    for i in range(vmax.shape[0]):
-        best = 0.0
-        for s in range(dists.shape[0]):
-            if model[i] == 1:
-                v = abs(inputs[i, 0]) + math.sqrt(dists[s, i, 0] * dists[s, i, 0] + dists[s, i, 1] * dists[s, i, 1])
-            else:
-                acc = 0.0
-                for k in range(n):
-                    q = inputs[i, k] + dists[s, i, k]
-                    acc = acc + q * q
-                v = math.sqrt(acc)
-            if v > best:
-                best = v
-        vmax[i] = best
-
-
-def _turn(kind, ct, st, v, om):
-    """``(p''_x, p''_y, |v| Omega^2)`` of an agent at a sub-step's start (zeros for the single integrator);
-    ``(ct, st)`` the cosine and sine of its heading."""
-    if kind == 1:
-        c = v * om
-        return -c * st, c * ct, abs(v) * om * om
-    return 0.0, 0.0, 0.0
 
 
 def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, ra0, ra1, ra2, rb0, rb1, rb2,
@@ -301,7 +277,9 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
     bound's tangent at ``a`` minus the curvature term ``lam K``; so ``a`` moves there (and is returned
     if the clearance is ``<= 0`` there: no earlier point can be). When that moves ``a`` by less than
     half the interval, the interval is also halved (the right half waits on the stack), so the
-    intervals shrink at least as fast as by bisection. An interval whose chord bound stays above 0
+    intervals shrink at least as fast as by bisection; when the end ``b`` is violated the split is at a
+    probe just past the secant's zero instead, and a violated probe becomes the new end (the first zero is
+    before it), so a transversal crossing is bracketed to ``ttol`` in a few steps. An interval whose chord bound stays above 0
     holds no violation; one not longer than ``ttol`` returns its end if that is violated (at most
     ``ttol`` late) and is dropped otherwise (a dip smaller than the motion over ``ttol``). ``-1.0``
     if there is none in the sub-step.
@@ -383,10 +361,23 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
                     return c
                 a = c
                 x0, x1, x2 = c0, c1, c2
-            if x < 0.5 or not moved:  # little progress (or none, in rounding): halve, the left half first
-                m = a + 0.5 * (b - a)
+            m = a + 0.5 * (b - a)
+            probe = False
+            if fb <= 0.0:  # a bracket: probe just past the secant's zero, to pull b in (a zero there is the first)
+                fa = sgn * _norm3(x0, x1, x2) + off
+                if fa > fb:
+                    p = a + (b - a) * (fa / (fa - fb))
+                    p = p + 0.5 * ttol + 1e-3 * (p - a)
+                    if a < p < b:
+                        m = p
+                        probe = True
+            if probe or x < 0.5 or not moved:  # little progress (or none, in rounding): split, the left first
                 m0, m1, m2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz,
                                   m)
+                if probe and sgn * _norm3(m0, m1, m2) + off <= 0.0:  # the first zero is in [a, m]
+                    b = m
+                    y0, y1, y2 = m0, m1, m2
+                    continue
                 stk_t[top, 0] = m
                 stk_t[top, 1] = b
                 stk_r[top, 0], stk_r[top, 1], stk_r[top, 2], stk_r[top, 3], stk_r[top, 4], stk_r[top, 5] = m0, m1, \

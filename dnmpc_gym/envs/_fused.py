@@ -92,13 +92,10 @@ def _jit(fn, name: str | None = None):  # pragma: no cover - depends on the envi
 
 def _digest() -> str:
     """A digest of the sources the kernels link (their cache entry changes with any of them)."""
-    h = hashlib.sha1()
-    for mod in (_accel, _ct_loops, _pcg):
+    h = hashlib.sha1(_ct_loops._digest().encode())
+    for mod in (_accel, _pcg):
         try:
             h.update(Path(mod.__file__).read_bytes())
-            scalar = Path(mod.__file__).with_name("_ct_scalar.py")
-            if mod is _ct_loops and scalar.exists():
-                h.update(scalar.read_bytes())
         except OSError:  # pragma: no cover - sources not on disk
             h.update(mod.__name__.encode())
     return h.hexdigest()[:12]
@@ -155,10 +152,10 @@ def _geometry(st, use_ct):  # pragma: no cover - jitted
                      offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
                      X, clear, sfirst, who, obs, err, perr, herr, F, finite, D_last, P, D2, order, key, z)
     if use_ct:
-        model, nx, nu, csign, csource, cblock, cstarts, cends, cparty, tol, ttol, tfirst, whomin, cscr, cout = st.ct
+        model, nx, nu, csign, csource, cblock, cstarts, cends, cparty, tol, ttol, tfirst, whomin, cscr = st.ct
         vt[...] = np.nan  # rows the check leaves (copies with a non-finite entry) stay nan
         _CT_BATCH(idx, traj, U, W, dt, model, nx, nu, targets, offset, csign, csource, cblock, cstarts, cends,
-                  cparty, tol, ttol, t0, clear, tfirst, who, whomin, vt, sfirst, cscr, cout)
+                  cparty, tol, ttol, t0, clear, tfirst, who, whomin, vt, sfirst, cscr)
         _accel.finish_kernel(t0, h, dt, penalty, terminating, goal_tol, max_steps, F, clear, sfirst, finite, perr,
                              obs, steps, t, ep_viol, vt_sub, mpc, rewards, violated, arrived, success, numerr,
                              terminated, truncated)
@@ -237,7 +234,7 @@ reset_kernel = _jit(_reset, f"reset_kernel_{_D}")
 def _ct_fields(checker: Any, B: int, N: int, S: int, M: int, n: int, L1: int) -> tuple:
     """The continuous check's batch-loop arguments (its checker's own, in its order), scratch outputs and
     scratch (``S`` sub-steps, ``M`` columns, ``n`` position dimensions, ``L1`` targets)."""
-    scratch = (_ct_loops._scratch(S, N, M, n, L1), _ct_loops._outputs(N))  # the batch loop's, kept between steps
+    scratch = (_ct_loops._scratch(S, N, M, n, L1),)  # the batch loop's, kept between steps
     if checker is None or checker.padded:
         i1 = np.zeros(1, np.int64)
         return (i1, 0, 0, np.zeros(1), i1, i1, i1, i1, i1, 0.0, 0.0, np.zeros((1, 1, 1)),

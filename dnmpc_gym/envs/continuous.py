@@ -91,7 +91,6 @@ from dnmpc_gym.envs._ct_loops import (
     _FAST_BATCH,
     HAVE_NUMBA,
     _fast,
-    _outputs,
     _period_numpy,
     _scratch,
 )
@@ -233,8 +232,7 @@ class BatchChecker:
             if scratch is None or scratch[0].shape[0] != B:  # the kernel's unused outputs and scratch, kept
                 S = W.shape[1]
                 scratch = self._scratch = (np.empty((B, 4, N)), np.empty((B, 4, N), dtype=np.int64),
-                                           _scratch(S, N, offset.shape[2], targets.shape[2], targets.shape[1]),
-                                           _outputs(N))
+                                           _scratch(S, N, offset.shape[2], targets.shape[2], targets.shape[1]))
             if not (type(idx) is np.ndarray and type(t0) is np.ndarray and idx.dtype == np.int64
                     and idx.flags.c_contiguous and traj.flags.c_contiguous
                     and U.flags.c_contiguous and W.flags.c_contiguous and t0.dtype == np.float64
@@ -243,7 +241,7 @@ class BatchChecker:
                                    np.ascontiguousarray(U), np.ascontiguousarray(W))
                 t0 = np.ascontiguousarray(t0, dtype=float)
             _FAST_BATCH[0](idx, traj, U, W, float(dt), a[0], a[1], a[2], targets, offset, *a[5:], t0, clearance,
-                           scratch[0], other, scratch[1], violation_time, first_substep, scratch[2], scratch[3])
+                           scratch[0], other, scratch[1], violation_time, first_substep, scratch[2])
             return
         S = W.shape[1]
         for j, b in enumerate(np.asarray(idx).tolist()):

@@ -1,0 +1,448 @@
+"""One copy's continuous-time check (:mod:`dnmpc_gym.envs.continuous`): the branch and bound of
+:func:`_batch_core` (copy after copy) and the first-violation search of :func:`_first_violations`.
+
+Plain loops over numbers (the helpers of :mod:`dnmpc_gym.envs._ct_scalar`): they run as Python on the
+reference path and numba-compiled on the fast path (:func:`dnmpc_gym.envs._ct_loops._fast` compiles these
+code objects in a namespace where they call each other's compiled versions), so both paths return the same
+numbers bit for bit.
+
+The work is ordered so that the common case costs comparisons, not square roots or trigonometry:
+
+1. per agent and sub-step: the speed bound ``|u + w|`` (``|v| + |(w1, w2)|``), the curvature bound ``|v|
+   |omega + w3|`` and the jump bound (:func:`~dnmpc_gym.envs._ct_scalar._jump`);
+2. the squared distances of every agent to every target at every sub-step state (``D2``; agent pairs once);
+3. per column its sampled extreme (one square root), so the running minimum ``U`` of each (agent, spec) is
+   the sampled minimum before any bound is tried;
+4. a column whose sampled minimum minus half the pair's motion over a sub-step (``(vp dt + e) / 2``) is
+   ``>= U - tol`` is decided for the whole period; in the others each sub-step is decided by the first
+   bound that suffices: the same test on its two end states (squared distances against a squared
+   threshold), the two-end speed bound ``(V_s + V_{s+1} - vp dt - e) / 2``, the chord between the two RK4
+   states minus the jump (curvature ``A_i + A_j``, then the pair's tighter curvature from the heading
+   difference, no trigonometry), and only then the exact closed-form motion is evaluated and bisected
+   (:func:`~dnmpc_gym.envs._ct_scalar._refine`).
+
+A sub-step's motion is the exact arc from the RK4 state ``x_s``; its end is within the jump ``e`` of
+``x_{s+1}``, so at the fraction ``lam`` of the sub-step the relative position is within ``lam (1 - lam) K +
+lam e`` of the chord between the RK4 states (``K = dt^2 A / 2``): the chord bound minus ``e`` holds.
+"""
+
+from __future__ import annotations
+
+import math
+
+from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace needs every scalar function
+    _SCREEN_MARGIN,
+    _chord_lower,
+    _first_time,
+    _jump,
+    _pair_accel_free,
+    _pos,
+    _refine,
+)
+
+#: the branch and bound's pruning (False only in the tests, which compare against the unpruned search)
+_PRUNE = True
+
+
+def _motion(model, traj, U, W, j, nx, nu, n, s, a, dt, mot, P1, P1done):
+    """Fill agent ``a``'s motion record of sub-step ``s`` of copy row ``j`` (:func:`~dnmpc_gym.envs._ct_scalar._pos`,
+    then the heading's cosine and sine) and the exact end position ``P1[s, a]``, once."""
+    if P1done[s, a]:
+        return
+    x0 = a * nx
+    u0 = a * nu
+    if model[a] == 1:
+        mot[s, a, 0] = traj[j, s, x0]
+        mot[s, a, 1] = traj[j, s, x0 + 1]
+        mot[s, a, 2] = traj[j, s, x0 + 2]
+        mot[s, a, 3] = U[j, u0]
+        mot[s, a, 4] = U[j, u0 + 1] + W[j, s, x0 + 2]
+        mot[s, a, 5] = W[j, s, x0]
+        mot[s, a, 6] = W[j, s, x0 + 1]
+        mot[s, a, 7] = math.cos(traj[j, s, x0 + 2])
+        mot[s, a, 8] = math.sin(traj[j, s, x0 + 2])
+    else:
+        for k in range(3):
+            if k < n:
+                mot[s, a, k] = traj[j, s, x0 + k]
+                mot[s, a, 3 + k] = U[j, u0 + k] + W[j, s, x0 + k]
+            else:
+                mot[s, a, k] = 0.0
+                mot[s, a, 3 + k] = 0.0
+        mot[s, a, 6] = 0.0
+        mot[s, a, 7] = 0.0
+        mot[s, a, 8] = 0.0
+    x, y, z = _pos(model[a], mot[s, a, 0], mot[s, a, 1], mot[s, a, 2], mot[s, a, 3], mot[s, a, 4], mot[s, a, 5],
+                   mot[s, a, 6], mot[s, a, 7], mot[s, a, 8], dt)
+    P1[s, a, 0] = x
+    P1[s, a, 1] = y
+    P1[s, a, 2] = z
+    P1done[s, a] = True
+
+
+def _pair_curvature(model, traj, U, W, j, nx, nu, acb, cva, s, a, c, dt):
+    """Bound on ``|p_a'' - p_c''|`` over sub-step ``s`` (m/s^2): for two unicycles from their heading
+    difference (:func:`~dnmpc_gym.envs._ct_scalar._pair_accel_free`, no trigonometry), else ``A_a + A_c``."""
+    if model[a] != 1 or model[c] != 1:
+        return acb[s, a] + acb[s, c]
+    da = acb[s, a] * abs(U[j, a * nu + 1] + W[j, s, a * nx + 2])
+    dc = acb[s, c] * abs(U[j, c * nu + 1] + W[j, s, c * nx + 2])
+    return _pair_accel_free(cva[s, a], cva[s, c], traj[j, s, a * nx + 2] - traj[j, s, c * nx + 2], da, dc, dt)
+
+
+def _finite(traj, U, W, j):
+    """Whether every state, input and disturbance of copy row ``j`` is finite (``x - x`` is NaN otherwise;
+    independent comparisons, no chain of additions)."""
+    ok = True
+    for s in range(traj.shape[1]):
+        for q in range(traj.shape[2]):
+            v = traj[j, s, q]
+            if not v - v == 0.0:
+                ok = False
+    for q in range(U.shape[1]):
+        v = U[j, q]
+        if not v - v == 0.0:
+            ok = False
+    for s in range(W.shape[1]):
+        for q in range(W.shape[2]):
+            v = W[j, s, q]
+            if not v - v == 0.0:
+                ok = False
+    return ok
+
+
+def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
+                ttol, t0, prefilled, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o):
+    """The continuous period of the copies ``idx`` (see :func:`~dnmpc_gym.envs.continuous.period_clearances`),
+    in the scratch given, one copy after the other.
+
+    Copy ``b = idx[j]``: ``traj[j]`` ``(S + 1, N nx)`` sub-step states, ``U[j]`` ``(N nu)`` inputs, ``W[j]``
+    ``(S, N nx)`` disturbances (agent ``i``'s entries from ``i nx``, ``i nu``), ``targets[b]`` ``(L1, n)``,
+    ``offset[b]`` ``(N, M)``. Results into rows ``b`` of the ``(B, 4, N)`` outputs: the minimum clearance,
+    the time of the first violation in the period (-1 where none), its party, the party of the minimum, the
+    absolute time ``t0[b] + ...`` (``inf`` where none) and the sub-step (1..S, -1). Copies with a non-finite
+    entry are skipped (their rows keep what the caller put there).
+
+    ``scratch`` (:func:`~dnmpc_gym.envs._ct_loops._scratch`): ``D2`` ``(N, N + L1, S + 1)`` squared
+    distances of agent ``i`` to target ``t`` (agent pairs in the row of the smaller index) and ``pmin``,
+    ``pmax`` ``(N, N + L1)`` their extremes over the period (filled here unless ``prefilled``, which holds for
+    one copy only), ``lbs`` ``(S, N, M)`` sub-step lower bounds (NaN where a comparison decided the sub-step),
+    ``lbc``, ``colx`` ``(N, M)`` whole-column bound and sampled extreme, ``state`` ``(N, M)`` int64 (0
+    inactive, 1 decided per sub-step, 2 for the whole period), ``vs``, ``jmp``, ``acb``, ``cva`` ``(S, N)``
+    speed, jump, curvature bounds and ``v Omega``, ``vmax``, ``emax`` ``(N,)``, ``mot``, ``P1``, ``P1done``
+    (:func:`_motion`), the bisection stack, ``tmin`` ``(4, N)`` the minimum's time and ``argc`` ``(4, N)``
+    int64 its column."""
+    S = W.shape[1]
+    N = offset.shape[1]
+    M = offset.shape[2]
+    n = targets.shape[2]
+    T = N + targets.shape[1]
+    (D2, pmin, pmax, lbs, lbc, colx, state, vs, jmp, acb, cva, vmax, emax, mot, P1, P1done, stk_t, stk_r, tmin,
+     argc) = scratch
+    for j in range(idx.shape[0]):
+        b = idx[j]
+        if not _finite(traj, U, W, j):
+            continue
+        clear = clear_o[b]
+        who = whomin_o[b]
+        t_first = tfirst_o[b]
+        who_first = whofirst_o[b]
+        # 1. per agent and sub-step: speed, curvature and jump bounds
+        for i in range(N):
+            uni = model[i] == 1
+            x0 = i * nx
+            vm = 0.0
+            em = 0.0
+            for s in range(S):
+                if uni:
+                    v = U[j, i * nu]
+                    om = U[j, i * nu + 1] + W[j, s, x0 + 2]
+                    w1 = W[j, s, x0]
+                    w2 = W[j, s, x0 + 1]
+                    sp = abs(v) + math.sqrt(w1 * w1 + w2 * w2)
+                    acb[s, i] = abs(v) * abs(om)
+                    cva[s, i] = v * om
+                else:
+                    v = 0.0
+                    om = 0.0
+                    acc = 0.0
+                    for k in range(n):
+                        q = U[j, i * nu + k] + W[j, s, x0 + k]
+                        acc = acc + q * q
+                    sp = math.sqrt(acc)
+                    acb[s, i] = 0.0
+                    cva[s, i] = 0.0
+                vs[s, i] = sp
+                if sp > vm:
+                    vm = sp
+                pabs = 0.0
+                for k in range(n):
+                    pabs = pabs + abs(traj[j, s + 1, x0 + k])
+                e = _jump(model[i], v, om, pabs, dt)
+                jmp[s, i] = e
+                if e > em:
+                    em = e
+                P1done[s, i] = False
+            vmax[i] = vm
+            emax[i] = em
+        # 2. squared distances at every sub-step state, agent pairs once (row the smaller index), and their
+        # extremes over the period
+        if not prefilled:
+            for i in range(N):
+                for t in range(i + 1, T):
+                    mn = math.inf
+                    mx = -math.inf
+                    for s in range(S + 1):
+                        acc = 0.0
+                        if t < N:
+                            for k in range(n):
+                                d = traj[j, s, i * nx + k] - traj[j, s, t * nx + k]
+                                acc = acc + d * d
+                        else:
+                            for k in range(n):
+                                d = traj[j, s, i * nx + k] - targets[b, t - N, k]
+                                acc = acc + d * d
+                        D2[i, t, s] = acc
+                        mn = acc if acc < mn else mn
+                        mx = acc if acc > mx else mx
+                    pmin[i, t] = mn
+                    pmax[i, t] = mx
+        for q in range(4):
+            for i in range(N):
+                clear[q, i] = math.inf
+                tmin[q, i] = -1.0
+                who[q, i] = -1
+                t_first[q, i] = -1.0
+                who_first[q, i] = -1
+                argc[q, i] = -1
+        # 3. sampled extremes: the running minimum starts at the sampled minimum
+        for i in range(N):
+            for c in range(M):
+                off = offset[b, i, c]
+                if off == math.inf:
+                    state[i, c] = 0
+                    continue
+                state[i, c] = 1
+                t = source[c]
+                r = i if i < t else t
+                u = t if i < t else i
+                ve = sign[c] * math.sqrt(pmin[r, u] if sign[c] > 0 else pmax[r, u]) + off
+                colx[i, c] = ve
+                q = block[c]
+                if ve < clear[q, i]:
+                    clear[q, i] = ve
+                    who[q, i] = party[c]
+                    argc[q, i] = c
+        for q in range(4):  # the time of each sampled minimum: its column's first extreme sub-step state
+            for i in range(N):
+                c = argc[q, i]
+                if c < 0:
+                    continue
+                t = source[c]
+                r = i if i < t else t
+                u = t if i < t else i
+                x = pmin[r, u] if sign[c] > 0 else pmax[r, u]
+                for s in range(S + 1):
+                    if D2[r, u, s] == x:
+                        tmin[q, i] = s * dt
+                        break
+        # 4. whole columns, then sub-steps, by the cheapest bound that suffices
+        for i in range(N):
+            for c in range(M):
+                if state[i, c] == 0:
+                    continue
+                t = source[c]
+                ag = t < N
+                q = block[c]
+                sg = sign[c]
+                off = offset[b, i, c]
+                vp = vmax[i] + vmax[t] if ag else vmax[i]
+                ep = emax[i] + emax[t] if ag else emax[i]
+                lo = colx[i, c] - 0.5 * (vp * dt + ep)
+                if _PRUNE and lo >= clear[q, i] - tol:
+                    state[i, c] = 2
+                    lbc[i, c] = lo
+                    continue
+                for s in range(S):
+                    lim = clear[q, i] - tol
+                    vps = vs[s, i] + vs[s, t] if ag else vs[s, i]
+                    e = jmp[s, i] + jmp[s, t] if ag else jmp[s, i]
+                    half = 0.5 * (vps * dt + e)
+                    r = i if i < t else t
+                    u = t if i < t else i
+                    da2 = D2[r, u, s]
+                    db2 = D2[r, u, s + 1]
+                    if _PRUNE:  # min (keep-out) / max (keep-in) of the two end distances against a threshold
+                        if sg > 0:
+                            th = lim - off + half
+                            m2 = da2 if da2 < db2 else db2
+                            if th <= 0.0 or m2 >= th * th:
+                                lbs[s, i, c] = math.nan
+                                continue
+                        else:
+                            th = off - lim - half
+                            m2 = da2 if da2 > db2 else db2
+                            if th >= 0.0 and m2 <= th * th:
+                                lbs[s, i, c] = math.nan
+                                continue
+                    lb = 0.5 * (sg * math.sqrt(da2) + off + sg * math.sqrt(db2) + off - vps * dt - e)
+                    if _PRUNE and lb >= lim:
+                        lbs[s, i, c] = lb
+                        continue
+                    # the chord between the RK4 states, minus the jump
+                    a0 = 0.0
+                    a1 = 0.0
+                    a2 = 0.0
+                    b0 = 0.0
+                    b1 = 0.0
+                    b2 = 0.0
+                    for k in range(n):
+                        qa = traj[j, s, t * nx + k] if ag else targets[b, t - N, k]
+                        qb = traj[j, s + 1, t * nx + k] if ag else targets[b, t - N, k]
+                        ra = traj[j, s, i * nx + k] - qa
+                        rb = traj[j, s + 1, i * nx + k] - qb
+                        if k == 0:
+                            a0 = ra
+                            b0 = rb
+                        elif k == 1:
+                            a1 = ra
+                            b1 = rb
+                        else:
+                            a2 = ra
+                            b2 = rb
+                    A = acb[s, i] + acb[s, t] if ag else acb[s, i]
+                    cl, lam = _chord_lower(a0, a1, a2, b0, b1, b2, sg, off, dt * dt * 0.5 * A)
+                    if cl - e > lb:
+                        lb = cl - e
+                    if (not _PRUNE or lb < lim) and ag and A > 0.0:
+                        A2 = _pair_curvature(model, traj, U, W, j, nx, nu, acb, cva, s, i, t, dt)
+                        if A2 < A:
+                            A = A2
+                            cl, lam = _chord_lower(a0, a1, a2, b0, b1, b2, sg, off, dt * dt * 0.5 * A)
+                            if cl - e > lb:
+                                lb = cl - e
+                    if not _PRUNE or lb < lim:  # the exact motion
+                        _motion(model, traj, U, W, j, nx, nu, n, s, i, dt, mot, P1, P1done)
+                        fx = 0.0
+                        fy = 0.0
+                        fz = 0.0
+                        if ag:
+                            _motion(model, traj, U, W, j, nx, nu, n, s, t, dt, mot, P1, P1done)
+                            rb0 = P1[s, i, 0] - P1[s, t, 0]
+                            rb1 = P1[s, i, 1] - P1[s, t, 1]
+                            rb2 = P1[s, i, 2] - P1[s, t, 2]
+                        else:
+                            fx = targets[b, t - N, 0]
+                            if n > 1:
+                                fy = targets[b, t - N, 1]
+                            if n > 2:
+                                fz = targets[b, t - N, 2]
+                            rb0 = P1[s, i, 0] - fx
+                            rb1 = P1[s, i, 1] - fy
+                            rb2 = P1[s, i, 2] - fz
+                        U2, tU, imp = _refine(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, tol, clear[q, i],
+                                              tmin[q, i], A, a0, a1, a2, rb0, rb1, rb2, stk_t, stk_r)
+                        if imp:
+                            clear[q, i] = U2
+                            tmin[q, i] = tU
+                            who[q, i] = party[c]
+                        if U2 - tol > lb:  # the sub-step's minimum is now known to be >= U2 - tol
+                            lb = U2 - tol
+                    lbs[s, i, c] = lb
+        _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign, source, starts, ends, party,
+                          ttol, scratch, clear, t_first, who_first)
+        for q in range(4):
+            for i in range(N):
+                tf = t_first[q, i]
+                if tf >= 0.0:
+                    vtime_o[b, q, i] = t0[b] + tf
+                    k = int(math.floor(tf / dt)) + 1
+                    fsub_o[b, q, i] = k if k < S else S
+                else:
+                    vtime_o[b, q, i] = math.inf
+                    fsub_o[b, q, i] = -1
+
+
+def _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign, source, starts, ends, party, ttol,
+                      scratch, clear, t_first, who_first):
+    """The first violation of every violated (spec, agent) of copy ``b`` (row ``j``): its sub-steps in order,
+    in each the columns a bound does not clear of 0 searched left first
+    (:func:`~dnmpc_gym.envs._ct_scalar._first_time`)."""
+    S = W.shape[1]
+    N = offset.shape[1]
+    n = targets.shape[2]
+    (D2, _pmin, _pmax, lbs, lbc, _colx, state, vs, jmp, acb, cva, _vmax, _emax, mot, P1, P1done, stk_t, stk_r,
+     tmin, _argc) = scratch
+    for q in range(4):
+        for i in range(N):
+            if not clear[q, i] <= 0.0:
+                continue
+            found = False
+            for s in range(S):
+                best_t = -1.0
+                best_c = -1
+                for c in range(starts[q], ends[q]):
+                    st = state[i, c]
+                    if st == 0:
+                        continue
+                    if st == 2 and lbc[i, c] > _SCREEN_MARGIN:  # the whole period clear
+                        continue
+                    if st == 1 and lbs[s, i, c] > _SCREEN_MARGIN:  # this sub-step clear
+                        continue
+                    t = source[c]
+                    ag = t < N
+                    sg = sign[c]
+                    off = offset[b, i, c]
+                    vps = vs[s, i] + vs[s, t] if ag else vs[s, i]
+                    e = jmp[s, i] + jmp[s, t] if ag else jmp[s, i]
+                    r = i if i < t else t
+                    u = t if i < t else i
+                    da2 = D2[r, u, s]
+                    db2 = D2[r, u, s + 1]
+                    # both end states clear of 0 by more than half the motion over the sub-step
+                    half = 0.5 * (vps * dt + e)
+                    if sg > 0:
+                        th = _SCREEN_MARGIN - off + half
+                        m2 = da2 if da2 < db2 else db2
+                        if th <= 0.0 or m2 >= th * th:
+                            continue
+                    else:
+                        th = off - _SCREEN_MARGIN - half
+                        m2 = da2 if da2 > db2 else db2
+                        if th >= 0.0 and m2 <= th * th:
+                            continue
+                    # the sub-step's start value minus the speed bound over dt (once a column of the spec is
+                    # violated at best_t, only an earlier crossing matters)
+                    if sg * math.sqrt(da2) + off - vps * (best_t if best_c >= 0 else dt) > _SCREEN_MARGIN:
+                        continue
+                    _motion(model, traj, U, W, j, nx, nu, n, s, i, dt, mot, P1, P1done)
+                    fx = 0.0
+                    fy = 0.0
+                    fz = 0.0
+                    if ag:
+                        _motion(model, traj, U, W, j, nx, nu, n, s, t, dt, mot, P1, P1done)
+                        A = acb[s, i] + acb[s, t]
+                        if A > 0.0:
+                            A2 = _pair_curvature(model, traj, U, W, j, nx, nu, acb, cva, s, i, t, dt)
+                            if A2 < A:
+                                A = A2
+                    else:
+                        A = acb[s, i]
+                        fx = targets[b, t - N, 0]
+                        if n > 1:
+                            fy = targets[b, t - N, 1]
+                        if n > 2:
+                            fz = targets[b, t - N, 2]
+                    tf = _first_time(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, ttol, A, vps, stk_t, stk_r)
+                    if tf >= 0.0 and (best_c < 0 or tf < best_t):
+                        best_t = tf
+                        best_c = c
+                if best_c >= 0:
+                    t_first[q, i] = s * dt + best_t
+                    who_first[q, i] = party[best_c]
+                    found = True
+                    break
+            if not found:
+                # only at the final RK4 state, or a dip within the tolerance: the minimum's own time
+                t_first[q, i] = tmin[q, i]
+                who_first[q, i] = -1
