@@ -9,7 +9,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dnmpc_gym import scenarios, swarms
-from dnmpc_gym.constraints import SAFETY_SPECS, ConstraintSet
+from dnmpc_gym.constraints import SAFETY_SPECS, ConstraintSet, Spec
 from dnmpc_gym.controllers import DNMPC, SafetyFilter
 from dnmpc_gym.controllers.colouring import constraint_edges, greedy_colouring, is_proper
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
@@ -295,3 +295,23 @@ def test_a_flow_waiting_for_its_turn_is_not_a_deadlock():
     pos = np.array([x[:2] for x in ctrl.split_state(env.state())])
     assert np.linalg.norm(pos[waiting] - sc.start_positions()[waiting], axis=1).max() < 0.5  # held at the start
     assert np.linalg.norm(pos[~waiting] - sc.start_positions()[~waiting], axis=1).min() > 2.0  # the other flow went
+
+
+def test_agent_bounds_are_the_rows_of_bounds():
+    """The O(L) per-agent static bounds the FHOCP and the certificate use are the rows of the
+    (N, N) ``bounds`` to the bit; by hand: r_i = 0.4, r_O = 0.5, margin 0.01 -> 0.91 m, and
+    the boundary r_D - r_i - margin."""
+    cs = ConstraintSet(radii=[0.4, 0.3], sensing_ranges=[2.0, 2.0], neighbour_mask=[[False, True], [True, False]],
+                       obstacle_centres=[[0.0, 0.0], [3.0, 0.0]], obstacle_radii=[0.5, 1.0],
+                       workspace_centre=[0.0, 0.0], workspace_radius=10.0)
+    obstacles, boundary = cs.agent_bounds(0, 0.01)
+    np.testing.assert_allclose(obstacles, [0.91, 1.41])
+    assert boundary == pytest.approx(9.59)
+    sc = scenarios.random(12, 3, seed=7)
+    cs = sc.constraint_set()
+    for margin in (0.0, 0.01, 0.0137):
+        b = cs.bounds(margin)
+        for i in range(sc.n_agents):
+            obstacles, boundary = cs.agent_bounds(i, margin)
+            np.testing.assert_array_equal(obstacles, b[Spec.OBSTACLES][i])
+            assert boundary == float(b[Spec.BOUNDARY][i])
