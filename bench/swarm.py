@@ -20,6 +20,10 @@ random actions at N = 100. The env step (``parallel_env``, random actions) is
 timed at N = 100 and 500 on ``swarms.formation_swap`` next to mpe2's
 ``simple_spread_v4`` at N = 100 in the same run; the generators at N = 500.
 Ratios against a peer in the same run are the figures to compare across machines.
+Next to every wall time the process CPU time (``time.process_time``) is printed: on a
+loaded machine the wall times are several times the CPU times and the CPU figures are
+the ones to compare (``--progress K`` prints running figures every K periods, for
+whole episodes that may not finish).
 """
 
 from __future__ import annotations
