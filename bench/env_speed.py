@@ -38,10 +38,16 @@ from __future__ import annotations
 import argparse
 import platform
 import statistics
+import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+# the package of this checkout: ``python bench/env_speed.py`` puts bench/ first on sys.path, so an
+# installed copy of dnmpc_gym elsewhere (another checkout) would be measured instead
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 
 def _action_bank(env: Any, size: int, seed: int) -> list[dict[str, np.ndarray]]:
@@ -118,7 +124,7 @@ def _breakdown(sc: Any, path: str, steps: int, repeats: int) -> None:
     bank = _action_bank(env, 256, 0)
     nocont = _ours(sc, path)
     nocont.engine._continuous = None
-    inputs = [env._actions.from_dict(a, env.possible_agents)[0].reshape(1, -1) for a in bank]
+    inputs = [env._actions.rows_from_dict(a, env.possible_agents)[0].reshape(1, -1) for a in bank]
     for e in (env, nocont):
         _rate(e, bank, 200, 0)
         _engine_rate(e, inputs, 200, 0)
@@ -132,7 +138,7 @@ def _breakdown(sc: Any, path: str, steps: int, repeats: int) -> None:
         best["eng_nocont"] = max(best["eng_nocont"], _engine_rate(nocont, inputs, steps, r)[0])
         t0 = clock()
         for k in range(steps):
-            env._actions.from_dict(bank[k % 256], env.possible_agents)
+            env._actions.rows_from_dict(bank[k % 256], env.possible_agents)
         best["act"] = max(best["act"], steps / (clock() - t0))
     us = {k: 1e6 / v for k, v in best.items()}
     print(f"\nwhere a default step goes ({resets / steps:.2f} resets per step, microseconds per step):")
@@ -175,6 +181,7 @@ def main(argv: list[str] | None = None) -> int:
     global clock
     clock = _CLOCK[args.clock]
 
+    import dnmpc_gym
     from dnmpc_gym import scenarios
     from dnmpc_gym.envs import _accel
 
@@ -185,7 +192,8 @@ def main(argv: list[str] | None = None) -> int:
 
     print(
         f"python {platform.python_version()}, numpy {np.__version__}, casadi {casadi.__version__}, "
-        f"pettingzoo {pettingzoo.__version__}; navigation_v0 geometry path: {path}"
+        f"pettingzoo {pettingzoo.__version__}; navigation_v0 geometry path: {path}\n"
+        f"dnmpc_gym measured: {Path(dnmpc_gym.__file__).parent}"
     )
     print(f"{args.repeats} alternating timings of {args.steps} steps each, {args.stat} steps/s, "
           f"{args.clock} clock\n")

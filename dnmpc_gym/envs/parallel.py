@@ -17,7 +17,7 @@ from pettingzoo import ParallelEnv
 from dnmpc_gym.constraints import SAFETY_SPECS, Spec
 from dnmpc_gym.envs.actions import ActionChecker
 from dnmpc_gym.envs.engine import Engine
-from dnmpc_gym.envs.infos import agent_infos, violation_list
+from dnmpc_gym.envs.infos import CopyView, violation_list
 from dnmpc_gym.scenario import Scenario
 from dnmpc_gym.scenarios import make_scenario
 
@@ -112,8 +112,9 @@ class NavigationEnv(ParallelEnv):
         self.violation_penalty = self.engine.violation_penalty
         self.accelerator = self.engine.accelerator
         self.agents: list[str] = []
-        self._trail: list[np.ndarray] = [self.x.copy()]  # the flat state at every sample of the episode
-        self.last_actions: dict[str, np.ndarray] = {}
+        self._new_trail()
+        self._last_actions: dict[str, np.ndarray] | None = {}
+        self._last_us: tuple[np.ndarray, ...] = ()
         self._pending: bool | dict = False
 
     # -- scenario-dependent set-up ---------------------------------------------
@@ -148,12 +149,33 @@ class NavigationEnv(ParallelEnv):
         self._u_split = self.engine.team.uo[1:-1]
         self._m_list = [d.input_dim for d in scenario.dynamics]
         self._homogeneous = self._actions.homogeneous
-        self._shape_u = (len(self._names), -1)
         self._pidx = self.engine._team_args[0].T
-        self._rows = range(len(self._names))
         self._not_projected = [False] * len(self._names)  # the reset infos' flags (read only)
         self._zero_shape = (len(self._names), self._m_list[0])
+        self._flat_u = (1, self.engine.nut)
         self._sim = None
+        self._bind_views()
+
+    #: attributes that are views of the engine's arrays (left out of pickles, rebuilt by _bind_views)
+    _VIEWS = ("_view", "_rows", "_by_agent", "_same", "_x0", "_obs0", "_flags0", "_agent_flags0", "_arrived0",
+              "_rewards0")
+
+    def _bind_views(self) -> None:
+        """Views of the engine's copy 0 (the same memory; rebuilt for a new or unpickled engine)."""
+        eng = self.engine
+        o = eng._out
+        self._view = CopyView(self._names, eng.geo, 0)
+        self._rows = self._view.rows  # a: (a[0], ..., a[N - 1]), the rows of a fresh array
+        self._by_agent, self._same = self._view.by_agent, self._view.same  # {name_i: v[i]}, {name_i: x}
+        self._x0 = eng.X[0]
+        self._obs0 = eng.geo.observations[0]
+        self._flags0 = o["flags"][:, 0]  # numerical_error, terminated, truncated
+        self._agent_flags0 = o["agent_flags"][:, 0]  # violated, arrived (2, N)
+        self._arrived0 = o["arrived"][0]
+        self._rewards0 = o["rewards"][0]
+        if getattr(self, "_trail", None) is None or self._trail.shape[1] != eng.nxt:
+            self._trail = np.empty((min(self.max_steps + 1, 256), eng.nxt))
+            self._trail_len = 0
 
     @property
     def last_violations(self) -> dict[str, list[dict[str, Any]]]:
@@ -177,7 +199,24 @@ class NavigationEnv(ParallelEnv):
     @property
     def trails(self) -> list[np.ndarray]:
         """Positions ``(N, n)`` at every control sample of the episode (metres; fresh arrays)."""
-        return [x[self._pidx] for x in self._trail]
+        return [x[self._pidx] for x in self._trail[: self._trail_len]]
+
+    def _new_trail(self) -> None:
+        """The trail of a new episode: its start state in row 0 of the buffer (the ``(samples, n_x)``
+        buffer is kept between episodes, rows ``0 .. _trail_len - 1`` are the episode's; doubled when full)."""
+        self._trail[0] = self._x0
+        self._trail_len = 1
+
+    @property
+    def last_actions(self) -> dict[str, np.ndarray]:
+        """The inputs applied at the last step per agent (after scaling and projection; ``{}`` after a reset)."""
+        if self._last_actions is None:
+            self._last_actions = self._by_agent(self._last_us)
+        return self._last_actions
+
+    @last_actions.setter
+    def last_actions(self, value: dict[str, np.ndarray]) -> None:
+        self._last_actions = value
 
     @property
     def sim(self):
@@ -192,10 +231,13 @@ class NavigationEnv(ParallelEnv):
         state = self.__dict__.copy()
         state["_renderer"] = None  # a matplotlib figure: rebuilt on demand
         state["_sim"] = None
+        for k in self._VIEWS:  # views of the engine's arrays: a copy would hold copies of them
+            state.pop(k, None)
         return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self._bind_views()
         self.engine.fresh_streams()  # a copy draws its own disturbances and scenarios unless seeded
 
     def observation_space(self, agent: str) -> gymnasium.spaces.Box:
@@ -233,7 +275,8 @@ class NavigationEnv(ParallelEnv):
 
     # -- gym API -----------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
-        seed = check_seed(seed)
+        if seed is not None:
+            seed = check_seed(seed)
         if options and "scenario" in options:
             self._new_engine(make_scenario(options["scenario"]), use_factory=False)  # this episode's scenario
         elif self._random and self.engine.factory is None:
@@ -247,52 +290,52 @@ class NavigationEnv(ParallelEnv):
                 self._act_spaces[a].seed(seed + 1 + k)
                 self._obs_spaces[a].seed(seed + 1001 + k)
         self.agents = list(self.possible_agents)
-        self._trail = [eng.X[0].copy()]
-        self.last_actions = {}
+        self._trail[0] = self._x0  # (the trail of a new episode, as _new_trail)
+        self._trail_len = 1
+        self._last_actions = {}
         self._pending = False
         if self._homogeneous:
-            z = np.zeros(self._zero_shape)
-            zeros = [z[i] for i in self._rows]
+            zeros = self._rows(np.zeros(self._zero_shape))
         else:
             zeros = [np.zeros(m) for m in self._m_list]
-        infos = agent_infos(self._names, eng.geo, 0, 0.0, eng._out["arrived"][0].tolist(), self._not_projected,
-                            zeros, False)
-        obs = self._obs()
+        infos = self._view.infos(0.0, self._arrived0.tolist(), self._not_projected, zeros, False)
+        obs = self._by_agent(self._rows(self._obs0.copy())) if self._same_width else self._obs()
         if self.render_mode == "human":
             self.render()
         return obs, infos
 
     def _obs(self) -> dict[str, np.ndarray]:
-        o = self.engine.geo.observations[0].copy()
+        """The observations per agent: rows of a copy (``step`` and ``reset`` inline the equal-width case)."""
+        o = self._obs0.copy()
         if self._same_width:
-            return dict(zip(self._names, o, strict=False))  # rows of the copy (equal lengths by construction)
+            return self._by_agent(self._rows(o))  # rows of the copy (equal lengths)
         return {a: o[i, :w] for i, (a, w) in enumerate(zip(self._names, self._widths, strict=True))}
 
     def step(self, actions: dict[str, Any]):
         if not self.agents:
             raise RuntimeError("step() called on a finished episode; call reset() first")
-        u, projected = self._actions.from_dict(actions, self.agents)
+        u, projected = self._actions.rows_from_dict(actions, self.agents)  # (N, m), or flat if m differs
         eng = self.engine
-        res = eng.step(u.reshape(1, -1))
-        names = self._names
-        if self._homogeneous:
-            ur = u.reshape(self._shape_u)
-            us = [ur[i] for i in self._rows]
-        else:
-            us = np.split(u, self._u_split)
-        (numerical,), (terminated,), (truncated,) = res["flags"].tolist()  # B = 1
-        (viol,), (arrived,) = res["agent_flags"].tolist()
-        infos = agent_infos(names, eng.geo, 0, eng.t.item(), arrived, projected.tolist(), us, numerical)
-        (rw,) = res["rewards"].tolist()
-        rewards = dict(zip(names, rw, strict=False))  # (equal lengths by construction; strict costs 1 us)
+        eng.step(u.reshape(self._flat_u))  # its outputs: the engine's arrays, read through the views of copy 0
+        us = self._rows(u) if self._homogeneous else np.split(u, self._u_split)
+        numerical, terminated, truncated = self._flags0.tolist()
+        viol, arrived = self._agent_flags0.tolist()
+        infos = self._view.infos(eng.t.item(), arrived, projected, us, numerical)
+        by_agent = self._by_agent
+        rewards = by_agent(self._rewards0.tolist())
         self._pending = True in viol
-        self._trail.append(eng.X[0].copy())
-        self.last_actions = dict(zip(names, us, strict=False))
-        terminations = dict.fromkeys(names, terminated)
-        truncations = dict.fromkeys(names, truncated)
+        n = self._trail_len
+        if n == len(self._trail):
+            self._trail = np.concatenate([self._trail, np.empty_like(self._trail)])
+        self._trail[n] = self._x0
+        self._trail_len = n + 1
+        self._last_us = us
+        self._last_actions = None  # built on first access
+        terminations = self._same(terminated)
+        truncations = terminations.copy() if truncated is terminated else self._same(truncated)
         if terminated or truncated:
             self.agents = []
-        obs = self._obs()
+        obs = by_agent(self._rows(self._obs0.copy())) if self._same_width else self._obs()
         if self.render_mode == "human":
             self.render()
         return obs, rewards, terminations, truncations, infos
