@@ -294,25 +294,36 @@ def verify_round(coord: Any, state: np.ndarray, t: float, proposed: dict[str, np
         if not todo or resolves >= limit:
             break
         i = todo[0]
-        name = agents[i].name
-        old = coord.last_info[name]
-        coord.warm[i] = saved[0][i].copy()
-        coord._prev_inputs.pop(i, None)
-        if i in saved[1]:
-            coord._prev_inputs[i] = saved[1][i]
-        u_prop = None if proposed is None else proposed[name]
-        u, plan, info = coord.solve_agent(i, states[i], positions, t, coord.plans, u_prop)
+        resolve_agent(coord, i, states, positions, t, proposed, actions, saved)
         resolves += 1
-        if old["fallback_level"]:
-            coord.fallbacks[old["fallback_level"]] -= 1
-        if old["recovering"]:
-            coord.recoveries -= 1
-        coord.sources[old["applied_plan"]] -= 1
-        if info["fallback_level"]:
-            coord.fallbacks[info["fallback_level"]] += 1
-        info["passes"] = old["passes"] + 1
-        coord.plans[i] = plan
         solved_against[i] = [id(pl) for pl in coord.plans]
-        actions[name] = u
-        coord.last_info[name] = info
     return resolves, failing
+
+
+def resolve_agent(coord: Any, i: int, states: list[np.ndarray], positions: np.ndarray, t: float,
+                  proposed: dict[str, np.ndarray] | None, actions: dict[str, np.ndarray],
+                  saved: tuple[list[np.ndarray], dict[int, np.ndarray]]) -> None:
+    """Solve agent i again (the whole fallback chain) from the period's warm start ``saved``
+    against the plans as they are now, replacing its result of the round: ``actions``,
+    ``coord.plans`` and ``coord.last_info`` are updated in place, and the fallback counts,
+    recoveries and applied-plan source of the replaced result are taken back. Shared by the
+    DNMPC's :func:`verify_round` and the safety filter's round check."""
+    name = coord.scenario.agents[i].name
+    old = coord.last_info[name]
+    coord.warm[i] = saved[0][i].copy()
+    coord._prev_inputs.pop(i, None)
+    if i in saved[1]:
+        coord._prev_inputs[i] = saved[1][i]
+    u_prop = None if proposed is None else proposed[name]
+    u, plan, info = coord.solve_agent(i, states[i], positions, t, coord.plans, u_prop)
+    if old["fallback_level"]:
+        coord.fallbacks[old["fallback_level"]] -= 1
+    if old["recovering"]:
+        coord.recoveries -= 1
+    coord.sources[old["applied_plan"]] -= 1
+    if info["fallback_level"]:
+        coord.fallbacks[info["fallback_level"]] += 1
+    info["passes"] = old["passes"] + 1
+    coord.plans[i] = plan
+    actions[name] = u
+    coord.last_info[name] = info

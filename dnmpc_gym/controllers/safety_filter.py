@@ -188,7 +188,7 @@ import numpy as np
 
 from dnmpc_gym.controllers.dnmpc import DNMPCConfig, _Coordinator, config_dict
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
-from dnmpc_gym.controllers.recovery import APPLIED_WEIGHT, SOFT_KINDS, RecoveryOCP
+from dnmpc_gym.controllers.recovery import APPLIED_WEIGHT, SOFT_KINDS, RecoveryOCP, resolve_agent
 
 __all__ = ["SafetyFilter", "SafetyFilterConfig"]
 
@@ -469,27 +469,9 @@ class SafetyFilter(_Coordinator):
             if not stale:
                 break
             i = stale[0]
-            name = agents[i].name
-            old = self.last_info[name]
-            self.warm[i] = saved[0][i].copy()
-            self._prev_inputs.pop(i, None)
-            if i in saved[1]:
-                self._prev_inputs[i] = saved[1][i]
-            u_prop = None if proposed is None else proposed[name]
-            u, plan, info = self.solve_agent(i, states[i], positions, t, self.plans, u_prop)
+            resolve_agent(self, i, states, positions, t, proposed, actions, saved)
             self.verify_resolves += 1
-            if old["fallback_level"]:
-                self.fallbacks[old["fallback_level"]] -= 1
-            if old["recovering"]:
-                self.recoveries -= 1
-            self.sources[old["applied_plan"]] -= 1
-            if info["fallback_level"]:
-                self.fallbacks[info["fallback_level"]] += 1
-            info["passes"] = old["passes"] + 1
-            self.plans[i] = plan
             solved_against[i] = [id(pl) for pl in self.plans]
-            actions[name] = u
-            self.last_info[name] = info
         for i in range(N):
             self.last_info[agents[i].name]["applied_violation"] = self.applied_violation(i, states[i], positions, t)
         if any(self.last_info[a.name]["applied_violation"] > 0.0 for a in agents):
