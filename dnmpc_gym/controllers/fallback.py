@@ -21,7 +21,7 @@ from dnmpc_gym.controllers.backup import (
     constraint_normals,
 )
 from dnmpc_gym.controllers.exchange import Plan
-from dnmpc_gym.controllers.ocp import FAR, SolveResult
+from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
 from dnmpc_gym.controllers.recovery import RecoveryOCP, applied_violation
 
 __all__ = ["FallbackChain"]
@@ -132,18 +132,20 @@ class FallbackChain:
         dirs = away_directions(x[:n], normals, clear)
         return backup_candidates(a.dynamics, x, a.input_bound, self.K, self.scenario.sampling_time, dirs)
 
-    def _reseed(self, i: int, p: np.ndarray, backups: list[Backup]) -> np.ndarray | None:
+    def _reseed(self, i: int, p: np.ndarray, backups: list[Backup],
+                solve_with: AgentOCP | None = None) -> np.ndarray | None:
         """No backup passes as it is: solve the FHOCP once more from the move-away backup that
         violates the rows least (a start on the right side of the constraint often converges
         where the shifted plan did not). The result is applied only if the solve succeeds and
-        its rows are verified (:meth:`AgentOCP.solve`)."""
+        its rows are verified (:meth:`AgentOCP.solve`). ``solve_with`` is another build of the
+        same problem (same rows and parameters) to solve with, agent i's FHOCP by default."""
         ocp = self.ocps[i]
         moving = [b for b in backups if b.name != "stop"]
         if not moving:
             return None
         g = [ocp.constraint_values(b.inputs, p)[ocp._keep] for b in moving]
         best = moving[int(np.argmin([float(np.sum(np.maximum(-v, 0.0))) for v in g]))]
-        res = ocp.solve(p, best.inputs)
+        res = (ocp if solve_with is None else solve_with).solve(p, best.inputs)
         self.solve_ms.append(res.solve_ms)
         self.iterations.append(res.iterations)
         self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1

@@ -573,17 +573,9 @@ class SafetyFilter(_Coordinator):
         out = super()._reseed(i, p, backups)
         if out is not None or not self.config.second_convexification or self.config.solver != "sqp":
             return out
-        ocp = self.ocps[i]
-        moving = [b for b in backups if b.name != "stop"]
-        if not moving:
+        if not any(b.name != "stop" for b in backups):
             return None
-        g = [ocp.constraint_values(b.inputs, p)[ocp._keep] for b in moving]
-        best = moving[int(np.argmin([float(np.sum(np.maximum(-v, 0.0))) for v in g]))]
-        res = self._second_ocp(i).solve(p, best.inputs)
-        self.solve_ms.append(res.solve_ms)
-        self.iterations.append(res.iterations)
-        self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
-        return res.inputs if res.success else None
+        return super()._reseed(i, p, backups, solve_with=self._second_ocp(i))
 
     def _second_ocp(self, i: int) -> AgentOCP:
         """Agent i's FHOCP of its current slot class with sqpmethod's ``second_convexification``
