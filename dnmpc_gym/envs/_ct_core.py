@@ -42,6 +42,8 @@ from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace n
 
 #: the branch and bound's pruning (False only in the tests, which compare against the unpruned search)
 _PRUNE = True
+#: entries of the per-copy pair caches (refined sub-steps and first crossings of agent pairs)
+_PAIR_CACHE = 64
 
 
 def _motion(model, traj, U, W, j, nx, nu, n, s, a, dt, mot, P1, P1done):
@@ -82,12 +84,38 @@ def _motion(model, traj, U, W, j, nx, nu, n, s, a, dt, mot, P1, P1done):
 
 def _pair_curvature(model, traj, U, W, j, nx, nu, acb, cva, s, a, c, dt):
     """Bound on ``|p_a'' - p_c''|`` over sub-step ``s`` (m/s^2): for two unicycles from their heading
-    difference (:func:`~dnmpc_gym.envs._ct_scalar._pair_accel_free`, no trigonometry), else ``A_a + A_c``."""
+    difference (:func:`~dnmpc_gym.envs._ct_scalar._pair_accel_free`, no trigonometry), else ``A_a + A_c``.
+    Symmetric bit for bit (computed in index order), so both columns of a pair see the same bound."""
+    if a > c:
+        a, c = c, a
     if model[a] != 1 or model[c] != 1:
         return acb[s, a] + acb[s, c]
     da = acb[s, a] * abs(U[j, a * nu + 1] + W[j, s, a * nx + 2])
     dc = acb[s, c] * abs(U[j, c * nu + 1] + W[j, s, c * nx + 2])
     return _pair_accel_free(cva[s, a], cva[s, c], traj[j, s, a * nx + 2] - traj[j, s, c * nx + 2], da, dc, dt)
+
+
+def _pair_lookup(keys, vals, count, s, r, u, sg, off):
+    """Index of the cache entry of the agent pair ``r < u`` in sub-step ``s`` with the column's sign and offset
+    (the same clearance function, bit for bit: the relative position only changes sign), -1 if none (``keys``
+    ``(cap, 4)`` int64 ``[s, r, u, sign > 0]``, ``vals[:, 0]`` the offset, ``count`` entries)."""
+    sp = 1 if sg > 0 else 0
+    for k in range(count):
+        if keys[k, 0] == s and keys[k, 1] == r and keys[k, 2] == u and keys[k, 3] == sp and vals[k, 0] == off:
+            return k
+    return -1
+
+
+def _pair_store(keys, vals, count, s, r, u, sg, off):
+    """A new cache entry's index (its key and offset written), -1 if the cache is full."""
+    if count >= keys.shape[0]:
+        return -1
+    keys[count, 0] = s
+    keys[count, 1] = r
+    keys[count, 2] = u
+    keys[count, 3] = 1 if sg > 0 else 0
+    vals[count, 0] = off
+    return count
 
 
 def _finite(traj, U, W, j):
@@ -138,11 +166,13 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     n = targets.shape[2]
     T = N + targets.shape[1]
     (D2, pmin, pmax, lbs, lbc, colx, state, vs, jmp, acb, cva, vmax, emax, mot, P1, P1done, stk_t, stk_r, tmin,
-     argc) = scratch
+     argc, ncache, rkeys, rvals, _fkeys, _fvals) = scratch
     for j in range(idx.shape[0]):
         b = idx[j]
         if not _finite(traj, U, W, j):
             continue
+        ncache[0] = 0  # the pair caches hold this copy's entries only
+        ncache[1] = 0
         clear = clear_o[b]
         who = whomin_o[b]
         t_first = tfirst_o[b]
@@ -322,27 +352,53 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                             if cl - e > lb:
                                 lb = cl - e
                     if not _PRUNE or lb < lim:  # the exact motion
-                        _motion(model, traj, U, W, j, nx, nu, n, s, i, dt, mot, P1, P1done)
-                        fx = 0.0
-                        fy = 0.0
-                        fz = 0.0
+                        # an agent pair's two columns (i, t) and (t, i) with the same offset are one function:
+                        # refined once, against the larger of the two running minima (valid for both)
+                        hit = -1
                         if ag:
-                            _motion(model, traj, U, W, j, nx, nu, n, s, t, dt, mot, P1, P1done)
-                            rb0 = P1[s, i, 0] - P1[s, t, 0]
-                            rb1 = P1[s, i, 1] - P1[s, t, 1]
-                            rb2 = P1[s, i, 2] - P1[s, t, 2]
+                            r = i if i < t else t
+                            u = t if i < t else i
+                            hit = _pair_lookup(rkeys, rvals, ncache[0], s, r, u, sg, off)
+                            if hit >= 0 and not (rvals[hit, 4] > 0.0 or clear[q, i] <= rvals[hit, 1]):
+                                hit = -1  # refined against a lower minimum than this one: not certified here
+                        if hit >= 0:
+                            U2 = rvals[hit, 2]
+                            tU = rvals[hit, 3]
+                            imp = rvals[hit, 4] > 0.0
                         else:
-                            fx = targets[b, t - N, 0]
-                            if n > 1:
-                                fy = targets[b, t - N, 1]
-                            if n > 2:
-                                fz = targets[b, t - N, 2]
-                            rb0 = P1[s, i, 0] - fx
-                            rb1 = P1[s, i, 1] - fy
-                            rb2 = P1[s, i, 2] - fz
-                        U2, tU, imp = _refine(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, tol, clear[q, i],
-                                              tmin[q, i], A, a0, a1, a2, rb0, rb1, rb2, stk_t, stk_r)
-                        if imp:
+                            _motion(model, traj, U, W, j, nx, nu, n, s, i, dt, mot, P1, P1done)
+                            fx = 0.0
+                            fy = 0.0
+                            fz = 0.0
+                            Uref = clear[q, i]
+                            if ag:
+                                _motion(model, traj, U, W, j, nx, nu, n, s, t, dt, mot, P1, P1done)
+                                rb0 = P1[s, i, 0] - P1[s, t, 0]
+                                rb1 = P1[s, i, 1] - P1[s, t, 1]
+                                rb2 = P1[s, i, 2] - P1[s, t, 2]
+                                for c2 in range(starts[q], ends[q]):  # the twin column, if it is the same function
+                                    if source[c2] == i and offset[b, t, c2] == off and clear[q, t] > Uref:
+                                        Uref = clear[q, t]
+                            else:
+                                fx = targets[b, t - N, 0]
+                                if n > 1:
+                                    fy = targets[b, t - N, 1]
+                                if n > 2:
+                                    fz = targets[b, t - N, 2]
+                                rb0 = P1[s, i, 0] - fx
+                                rb1 = P1[s, i, 1] - fy
+                                rb2 = P1[s, i, 2] - fz
+                            U2, tU, imp = _refine(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, tol, Uref,
+                                                  tmin[q, i], A, a0, a1, a2, rb0, rb1, rb2, stk_t, stk_r)
+                            if ag:
+                                k = _pair_store(rkeys, rvals, ncache[0], s, r, u, sg, off)
+                                if k >= 0:
+                                    ncache[0] = k + 1
+                                    rvals[k, 1] = Uref
+                                    rvals[k, 2] = U2
+                                    rvals[k, 3] = tU
+                                    rvals[k, 4] = 1.0 if imp else 0.0
+                        if imp and U2 < clear[q, i]:
                             clear[q, i] = U2
                             tmin[q, i] = tU
                             who[q, i] = party[c]
@@ -372,7 +428,7 @@ def _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign
     N = offset.shape[1]
     n = targets.shape[2]
     (D2, _pmin, _pmax, lbs, lbc, _colx, state, vs, jmp, acb, cva, _vmax, _emax, mot, P1, P1done, stk_t, stk_r,
-     tmin, _argc) = scratch
+     tmin, _argc, ncache, _rkeys, _rvals, fkeys, fvals) = scratch
     for q in range(4):
         for i in range(N):
             if not clear[q, i] <= 0.0:
@@ -415,25 +471,38 @@ def _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign
                     # violated at best_t, only an earlier crossing matters)
                     if sg * math.sqrt(da2) + off - vps * (best_t if best_c >= 0 else dt) > _SCREEN_MARGIN:
                         continue
-                    _motion(model, traj, U, W, j, nx, nu, n, s, i, dt, mot, P1, P1done)
-                    fx = 0.0
-                    fy = 0.0
-                    fz = 0.0
-                    if ag:
-                        _motion(model, traj, U, W, j, nx, nu, n, s, t, dt, mot, P1, P1done)
-                        A = acb[s, i] + acb[s, t]
-                        if A > 0.0:
-                            A2 = _pair_curvature(model, traj, U, W, j, nx, nu, acb, cva, s, i, t, dt)
-                            if A2 < A:
-                                A = A2
+                    hit = -1
+                    if ag:  # the twin column (t, i) with the same offset crosses at the same time, bit for bit
+                        r = i if i < t else t
+                        u = t if i < t else i
+                        hit = _pair_lookup(fkeys, fvals, ncache[1], s, r, u, sg, off)
+                    if hit >= 0:
+                        tf = fvals[hit, 1]
                     else:
-                        A = acb[s, i]
-                        fx = targets[b, t - N, 0]
-                        if n > 1:
-                            fy = targets[b, t - N, 1]
-                        if n > 2:
-                            fz = targets[b, t - N, 2]
-                    tf = _first_time(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, ttol, A, vps, stk_t, stk_r)
+                        _motion(model, traj, U, W, j, nx, nu, n, s, i, dt, mot, P1, P1done)
+                        fx = 0.0
+                        fy = 0.0
+                        fz = 0.0
+                        if ag:
+                            _motion(model, traj, U, W, j, nx, nu, n, s, t, dt, mot, P1, P1done)
+                            A = acb[s, i] + acb[s, t]
+                            if A > 0.0:
+                                A2 = _pair_curvature(model, traj, U, W, j, nx, nu, acb, cva, s, i, t, dt)
+                                if A2 < A:
+                                    A = A2
+                        else:
+                            A = acb[s, i]
+                            fx = targets[b, t - N, 0]
+                            if n > 1:
+                                fy = targets[b, t - N, 1]
+                            if n > 2:
+                                fz = targets[b, t - N, 2]
+                        tf = _first_time(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, ttol, A, vps, stk_t, stk_r)
+                        if ag:
+                            k = _pair_store(fkeys, fvals, ncache[1], s, r, u, sg, off)
+                            if k >= 0:
+                                ncache[1] = k + 1
+                                fvals[k, 1] = tf
                     if tf >= 0.0 and (best_c < 0 or tf < best_t):
                         best_t = tf
                         best_c = c

@@ -12,12 +12,15 @@ from pathlib import Path
 import numpy as np
 
 from dnmpc_gym.envs._ct_core import (  # noqa: F401 - the compiled namespace needs every function
+    _PAIR_CACHE,
     _PRUNE,
     _batch_core,
     _finite,
     _first_violations,
     _motion,
     _pair_curvature,
+    _pair_lookup,
+    _pair_store,
 )
 from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace needs every scalar function
     _MAX_DEPTH,
@@ -67,7 +70,8 @@ def _scratch(S, N, M, n, L1):
             np.empty((N, M)), np.empty((N, M), dtype=np.int64), np.empty((S, N)), np.empty((S, N)),
             np.empty((S, N)), np.empty((S, N)), np.empty(N), np.empty(N), np.empty((S, N, 9)), np.empty((S, N, 3)),
             np.zeros((S, N), dtype=np.bool_), np.empty((cap, 2)), np.empty((cap, 6)), np.empty((4, N)),
-            np.empty((4, N), dtype=np.int64))
+            np.empty((4, N), dtype=np.int64), np.zeros(2, dtype=np.int64), np.empty((_PAIR_CACHE, 4), dtype=np.int64),
+            np.empty((_PAIR_CACHE, 5)), np.empty((_PAIR_CACHE, 4), dtype=np.int64), np.empty((_PAIR_CACHE, 2)))
 
 
 def _one(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol,
@@ -137,11 +141,11 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
 
 
 _SCALARS = ("_pos", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
-            "_first_time", "_motion", "_pair_curvature", "_finite", "_first_violations", "_batch_core", "_scratch",
+            "_first_time", "_motion", "_pair_curvature", "_pair_lookup", "_pair_store", "_finite", "_first_violations", "_batch_core", "_scratch",
             "_one")
 #: small helpers inlined into their callers on the fast path
 _INLINE = frozenset(("_pos", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
-                     "_pair_curvature", "_motion", "_finite", "_first_violations"))
+                     "_pair_curvature", "_pair_lookup", "_pair_store", "_motion", "_finite", "_first_violations"))
 _FAST = None
 
 
