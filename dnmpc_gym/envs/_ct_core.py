@@ -118,6 +118,23 @@ def _pair_store(keys, vals, count, s, r, u, sg, off):
     return count
 
 
+def _chord_clear(a0, a1, a2, b0, b1, b2, th):
+    """Whether every point of the segment from ``a`` to ``b`` is at least ``th > 0`` from the origin, in
+    squares (no root, no division): the closest point is an end unless the origin projects inside, where
+    the squared distance is ``(|a|^2 |d|^2 - (a . d)^2) / |d|^2`` (``d = b - a``)."""
+    d0 = b0 - a0
+    d1 = b1 - a1
+    d2 = b2 - a2
+    ad = a0 * d0 + a1 * d1 + a2 * d2
+    t2 = th * th
+    if ad >= 0.0:
+        return a0 * a0 + a1 * a1 + a2 * a2 >= t2
+    if b0 * d0 + b1 * d1 + b2 * d2 <= 0.0:
+        return b0 * b0 + b1 * b1 + b2 * b2 >= t2
+    dd = d0 * d0 + d1 * d1 + d2 * d2
+    return (a0 * a0 + a1 * a1 + a2 * a2) * dd - ad * ad >= t2 * dd
+
+
 def _finite(traj, U, W, j):
     """Whether every state, input and disturbance of copy row ``j`` is finite (``x - x`` is NaN otherwise;
     independent comparisons, no chain of additions)."""
@@ -166,7 +183,7 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     n = targets.shape[2]
     T = N + targets.shape[1]
     (D2, pmin, pmax, lbs, lbc, colx, state, vs, jmp, acb, cva, vmax, emax, mot, P1, P1done, stk_t, stk_r, tmin,
-     argc, ncache, rkeys, rvals, _fkeys, _fvals) = scratch
+     argc, ncache, rkeys, rvals, _fkeys, _fvals, amax) = scratch
     for j in range(idx.shape[0]):
         b = idx[j]
         if not _finite(traj, U, W, j):
@@ -183,6 +200,7 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
             x0 = i * nx
             vm = 0.0
             em = 0.0
+            am = 0.0
             for s in range(S):
                 if uni:
                     v = U[j, i * nu]
@@ -205,6 +223,8 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                 vs[s, i] = sp
                 if sp > vm:
                     vm = sp
+                if acb[s, i] > am:
+                    am = acb[s, i]
                 pabs = 0.0
                 for k in range(n):
                     pabs = pabs + abs(traj[j, s + 1, x0 + k])
@@ -215,6 +235,7 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                 P1done[s, i] = False
             vmax[i] = vm
             emax[i] = em
+            amax[i] = am
         # 2. squared distances at every sub-step state, agent pairs once (row the smaller index), and their
         # extremes over the period
         if not prefilled:
@@ -288,7 +309,12 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                 off = offset[b, i, c]
                 vp = vmax[i] + vmax[t] if ag else vmax[i]
                 ep = emax[i] + emax[t] if ag else emax[i]
-                lo = colx[i, c] - 0.5 * (vp * dt + ep)
+                half = 0.5 * (vp * dt + ep)
+                if sg < 0:  # keep-in: |r| <= the larger end distance + K / 4 + e over every sub-step
+                    cv = 0.125 * dt * dt * (amax[i] + amax[t] if ag else amax[i]) + ep
+                    if cv < half:
+                        half = cv
+                lo = colx[i, c] - half
                 if _PRUNE and lo >= clear[q, i] - tol:
                     state[i, c] = 2
                     lbc[i, c] = lo
@@ -302,6 +328,8 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                     u = t if i < t else i
                     da2 = D2[r, u, s]
                     db2 = D2[r, u, s + 1]
+                    A = acb[s, i] + acb[s, t] if ag else acb[s, i]
+                    cv = 0.125 * dt * dt * A + e  # the arc's largest deviation from the chord, plus the jump
                     if _PRUNE:  # min (keep-out) / max (keep-in) of the two end distances against a threshold
                         if sg > 0:
                             th = lim - off + half
@@ -310,15 +338,11 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                                 lbs[s, i, c] = math.nan
                                 continue
                         else:
-                            th = off - lim - half
+                            th = off - lim - (cv if cv < half else half)
                             m2 = da2 if da2 > db2 else db2
                             if th >= 0.0 and m2 <= th * th:
                                 lbs[s, i, c] = math.nan
                                 continue
-                    lb = 0.5 * (sg * math.sqrt(da2) + off + sg * math.sqrt(db2) + off - vps * dt - e)
-                    if _PRUNE and lb >= lim:
-                        lbs[s, i, c] = lb
-                        continue
                     # the chord between the RK4 states, minus the jump
                     a0 = 0.0
                     a1 = 0.0
@@ -340,7 +364,15 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                         else:
                             a2 = ra
                             b2 = rb
-                    A = acb[s, i] + acb[s, t] if ag else acb[s, i]
+                    if _PRUNE and sg > 0:  # the chord, in squares, against the threshold plus the deviation
+                        th = lim - off + cv
+                        if th <= 0.0 or _chord_clear(a0, a1, a2, b0, b1, b2, th):
+                            lbs[s, i, c] = math.nan
+                            continue
+                    lb = 0.5 * (sg * math.sqrt(da2) + off + sg * math.sqrt(db2) + off - vps * dt - e)
+                    if _PRUNE and lb >= lim:
+                        lbs[s, i, c] = lb
+                        continue
                     cl, lam = _chord_lower(a0, a1, a2, b0, b1, b2, sg, off, dt * dt * 0.5 * A)
                     if cl - e > lb:
                         lb = cl - e
@@ -389,7 +421,7 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                                 rb1 = P1[s, i, 1] - fy
                                 rb2 = P1[s, i, 2] - fz
                             U2, tU, imp = _refine(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, tol, Uref,
-                                                  tmin[q, i], A, a0, a1, a2, rb0, rb1, rb2, stk_t, stk_r)
+                                                  tmin[q, i], A, a0, a1, a2, rb0, rb1, rb2, stk_t, stk_r, vps)
                             if ag:
                                 k = _pair_store(rkeys, rvals, ncache[0], s, r, u, sg, off)
                                 if k >= 0:
@@ -428,7 +460,7 @@ def _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign
     N = offset.shape[1]
     n = targets.shape[2]
     (D2, _pmin, _pmax, lbs, lbc, _colx, state, vs, jmp, acb, cva, _vmax, _emax, mot, P1, P1done, stk_t, stk_r,
-     tmin, _argc, ncache, _rkeys, _rvals, fkeys, fvals) = scratch
+     tmin, _argc, ncache, _rkeys, _rvals, fkeys, fvals, _amax) = scratch
     for q in range(4):
         for i in range(N):
             if not clear[q, i] <= 0.0:
@@ -455,15 +487,40 @@ def _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign
                     u = t if i < t else i
                     da2 = D2[r, u, s]
                     db2 = D2[r, u, s + 1]
-                    # both end states clear of 0 by more than half the motion over the sub-step
+                    # both end states clear of 0 by more than half the motion over the sub-step (keep-in: or the
+                    # chord's deviation), then (keep-out) the chord between them by more than its deviation
                     half = 0.5 * (vps * dt + e)
+                    cv = 0.125 * dt * dt * (acb[s, i] + acb[s, t] if ag else acb[s, i]) + e
                     if sg > 0:
                         th = _SCREEN_MARGIN - off + half
                         m2 = da2 if da2 < db2 else db2
                         if th <= 0.0 or m2 >= th * th:
                             continue
+                        th = _SCREEN_MARGIN - off + cv
+                        a0 = 0.0
+                        a1 = 0.0
+                        a2 = 0.0
+                        b0 = 0.0
+                        b1 = 0.0
+                        b2 = 0.0
+                        for k in range(n):
+                            qa = traj[j, s, t * nx + k] if ag else targets[b, t - N, k]
+                            qb = traj[j, s + 1, t * nx + k] if ag else targets[b, t - N, k]
+                            ra = traj[j, s, i * nx + k] - qa
+                            rb = traj[j, s + 1, i * nx + k] - qb
+                            if k == 0:
+                                a0 = ra
+                                b0 = rb
+                            elif k == 1:
+                                a1 = ra
+                                b1 = rb
+                            else:
+                                a2 = ra
+                                b2 = rb
+                        if th <= 0.0 or _chord_clear(a0, a1, a2, b0, b1, b2, th):
+                            continue
                     else:
-                        th = off - _SCREEN_MARGIN - half
+                        th = off - _SCREEN_MARGIN - (cv if cv < half else half)
                         m2 = da2 if da2 > db2 else db2
                         if th >= 0.0 and m2 <= th * th:
                             continue

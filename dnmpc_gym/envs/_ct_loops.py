@@ -15,6 +15,7 @@ from dnmpc_gym.envs._ct_core import (  # noqa: F401 - the compiled namespace nee
     _PAIR_CACHE,
     _PRUNE,
     _batch_core,
+    _chord_clear,
     _finite,
     _first_violations,
     _motion,
@@ -28,13 +29,18 @@ from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace n
     MODEL_UNICYCLE,
     _chord_lower,
     _first_time,
+    _jerk,
     _jump,
     _norm3,
     _pair_accel_free,
     _pos,
+    _pos3,
     _refine,
     _rel,
+    _rel3,
     _start,
+    _taylor,
+    _taylor_lower,
 )
 
 try:  # pragma: no cover - exercised when numba is installed
@@ -71,7 +77,8 @@ def _scratch(S, N, M, n, L1):
             np.empty((S, N)), np.empty((S, N)), np.empty(N), np.empty(N), np.empty((S, N, 9)), np.empty((S, N, 3)),
             np.zeros((S, N), dtype=np.bool_), np.empty((cap, 2)), np.empty((cap, 6)), np.empty((4, N)),
             np.empty((4, N), dtype=np.int64), np.zeros(2, dtype=np.int64), np.empty((_PAIR_CACHE, 4), dtype=np.int64),
-            np.empty((_PAIR_CACHE, 5)), np.empty((_PAIR_CACHE, 4), dtype=np.int64), np.empty((_PAIR_CACHE, 2)))
+            np.empty((_PAIR_CACHE, 5)), np.empty((_PAIR_CACHE, 4), dtype=np.int64), np.empty((_PAIR_CACHE, 2)),
+            np.empty(N))
 
 
 def _one(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol,
@@ -140,12 +147,12 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                 ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o)
 
 
-_SCALARS = ("_pos", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
-            "_first_time", "_motion", "_pair_curvature", "_pair_lookup", "_pair_store", "_finite", "_first_violations", "_batch_core", "_scratch",
+_SCALARS = ("_pos", "_pos3", "_jerk", "_rel3", "_taylor", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
+            "_first_time", "_motion", "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_finite", "_first_violations", "_batch_core", "_scratch",
             "_one")
 #: small helpers inlined into their callers on the fast path
-_INLINE = frozenset(("_pos", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
-                     "_pair_curvature", "_pair_lookup", "_pair_store", "_motion", "_finite", "_first_violations"))
+_INLINE = frozenset(("_pos", "_pos3", "_jerk", "_rel3", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
+                     "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_motion", "_finite", "_first_violations"))
 _FAST = None
 
 

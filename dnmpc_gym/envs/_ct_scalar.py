@@ -51,6 +51,37 @@ def _pos(kind, c0, c1, c2, c3, c4, c5, c6, ct, st, tau):
     return c0 + c3 * tau, c1 + c4 * tau, c2 + c5 * tau
 
 
+def _pos3(kind, c0, c1, c2, c3, c4, c5, c6, ct, st, tau):
+    """Position, velocity and acceleration (9 numbers) at ``tau`` seconds into a sub-step (:func:`_pos`'s
+    record). Unicycle: the heading ``theta + Omega tau`` from the half-angle's sine and cosine, velocity ``v
+    (cos, sin) + (w1, w2)``, acceleration ``v Omega (-sin, cos)``; single integrator: constant velocity."""
+    if kind == 1:
+        half = 0.5 * c4 * tau
+        sh = math.sin(half)
+        ch = math.cos(half)
+        if abs(half) < 1e-3:
+            a2 = half * half
+            sinc = 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0)
+        else:
+            sinc = sh / half
+        c = c3 * tau * sinc
+        e0 = ct * ch - st * sh  # (cos, sin)(theta + half)
+        e1 = st * ch + ct * sh
+        cth = e0 * ch - e1 * sh  # (cos, sin)(theta + 2 half)
+        sth = e1 * ch + e0 * sh
+        k = c3 * c4
+        return (c0 + c5 * tau + c * e0, c1 + c6 * tau + c * e1, 0.0, c3 * cth + c5, c3 * sth + c6, 0.0,
+                -k * sth, k * cth, 0.0)
+    return c0 + c3 * tau, c1 + c4 * tau, c2 + c5 * tau, c3, c4, c5, 0.0, 0.0, 0.0
+
+
+def _jerk(kind, c3, c4):
+    """Bound on the third derivative of ``p`` over a sub-step (m/s^3): ``|v| Omega^2`` for the unicycle, 0 for the integrator."""
+    if kind == 1:
+        return abs(c3) * c4 * c4
+    return 0.0
+
+
 def _start(kind, c0, c1, c2):
     """The position at the sub-step's start from the motion record."""
     if kind == 1:
@@ -171,8 +202,72 @@ def _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6,
     return px - qx, py - qy, pz - qz
 
 
+def _taylor(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz,
+            tau, w, sgn, tol):
+    """Newton's method on ``h' = 2 r . r'`` (``h = |r|^2``, ``r`` the relative position) from ``tau`` in
+    ``[0, w]``, for the stationary point of the clearance (a minimum of ``|r|`` keep-out, a maximum keep-in).
+
+    Stops when ``|h'| w <= tol |r| / 2`` (then the certificate gives away at most ``tol / 4``) or after 6
+    steps. Returns ``(ok, tau,
+    h, h1, h2)`` at the last point (``h1 = h'``, ``h2 = h''``); ``ok`` False where ``sgn h'' <= 0`` (not
+    the extremum sought) or ``r = 0``."""
+    for _ in range(6):
+        x0, x1, x2, v0, v1, v2, c0, c1, c2 = _rel3(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3,
+                                                    b4, b5, b6, b7, b8, fixed, fx, fy, fz, tau)
+        h = x0 * x0 + x1 * x1 + x2 * x2
+        h1 = 2.0 * (x0 * v0 + x1 * v1 + x2 * v2)
+        h2 = 2.0 * (v0 * v0 + v1 * v1 + v2 * v2 + x0 * c0 + x1 * c1 + x2 * c2)
+        if not (sgn * h2 > 0.0 and h > 0.0):
+            return False, tau, h, h1, h2
+        if h1 * h1 * w * w <= 0.25 * tol * tol * h:  # |h'| w <= tol |r| / 2: the certificate loses <= tol / 4
+            return True, tau, h, h1, h2
+        nt = tau - h1 / h2
+        if nt < 0.0:
+            nt = 0.0
+        elif nt > w:
+            nt = w
+        if nt == tau:
+            return True, tau, h, h1, h2
+        tau = nt
+    return True, tau, h, h1, h2
+
+
+def _taylor_lower(sgn, off, ts, h, h1, h2, H3, a, b):
+    """Certified lower bound on the clearance over ``[a, b]`` from the second-order Taylor expansion of
+    ``h = |r|^2`` at ``ts`` (``h1``, ``h2`` its first two derivatives there, ``H3`` a bound on the third derivative
+    over the sub-step): ``sgn h(ts + d) >= sgn h - |h1| |d| + d^2 (sgn h2 / 2 - H3 |d| / 6)``, so when the
+    bracket is ``>= 0`` up to the farthest ``|d|`` the smallest ``sgn h`` on the interval is at least
+    ``sgn h - |h1| dmax`` (plus the bracket times the nearest ``d^2``). ``-inf`` where the bracket is
+    negative (the model does not decide the interval)."""
+    da = a - ts
+    db = b - ts
+    dmax = abs(da) if abs(da) > abs(db) else abs(db)
+    c2 = 0.5 * sgn * h2 - H3 * dmax / 6.0
+    if not c2 >= 0.0:
+        return -math.inf
+    dmin = 0.0
+    if da > 0.0:
+        dmin = da
+    elif db < 0.0:
+        dmin = -db
+    g = sgn * h - abs(h1) * dmax + c2 * dmin * dmin
+    if sgn > 0:
+        return math.sqrt(g if g > 0.0 else 0.0) + off
+    return off - math.sqrt(-g if g < 0.0 else 0.0)
+
+
+def _rel3(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz, tau):
+    """Relative position, velocity and acceleration (9 numbers) of agent ``a`` against agent ``b`` or, if
+    ``fixed``, the point ``(fx, fy, fz)``."""
+    p0, p1, p2, v0, v1, v2, c0, c1, c2 = _pos3(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, tau)
+    if fixed:
+        return p0 - fx, p1 - fy, p2 - fz, v0, v1, v2, c0, c1, c2
+    q0, q1, q2, u0, u1, u2, d0, d1, d2 = _pos3(kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, tau)
+    return p0 - q0, p1 - q1, p2 - q2, v0 - u0, v1 - u1, v2 - u2, c0 - d0, c1 - d1, c2 - d2
+
+
 def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, ra0, ra1, ra2, rb0, rb1, rb2,
-            stk_t, stk_r):
+            stk_t, stk_r, vp):
     """Smallest clearance of one (agent, column) over sub-step ``s``, merged into the running minimum.
 
     ``mot`` ``(S, N, 9)`` holds the motion records (:func:`_pos`, then the heading's cosine and sine); the column's other party is agent
@@ -197,6 +292,15 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
         b5, b6, b7, b8 = mot[s, src, 5], mot[s, src, 6], mot[s, src, 7], mot[s, src, 8]
     t0 = s * dt
     improved = False
+    # the second-order model of |r|^2 about its stationary point (tried once, where the chord cannot decide)
+    tried = False
+    have = False
+    ts = 0.0
+    th = 0.0
+    th1 = 0.0
+    th2 = 0.0
+    H3 = 0.0
+    J = _jerk(ki, a3, a4) + (0.0 if fixed else _jerk(kj, b3, b4))
     # End-point values are exact values of the motion.
     va = sgn * _norm3(ra0, ra1, ra2) + off
     vb = sgn * _norm3(rb0, rb1, rb2) + off
@@ -240,6 +344,25 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
                 improved = True
             if lb >= U - tol:
                 continue
+        if have:
+            if _taylor_lower(sgn, off, ts, th, th1, th2, H3, a, b) >= U - tol:
+                continue
+        elif not tried:
+            tried = True
+            tau0 = a + lam * w if sgn > 0 and 0.0 < lam < 1.0 else a + 0.5 * w
+            have, ts, th, th1, th2 = _taylor(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6,
+                                             b7, b8, fixed, fx, fy, fz, tau0, dt, sgn, tol)
+            if have:
+                dm = math.sqrt(th)
+                vt = sgn * dm + off  # an exact value of the motion
+                if vt < U:
+                    U = vt
+                    tU = t0 + ts
+                    improved = True
+                # bound on the third derivative of h: 2 (3 |r'| |r''| + |r| J), |r| <= |r(ts)| + vp |tau - ts|
+                H3 = 2.0 * (3.0 * vp * A + (dm + vp * (ts if ts > dt - ts else dt - ts)) * J)
+                if _taylor_lower(sgn, off, ts, th, th1, th2, H3, a, b) >= U - tol:
+                    continue
         if not w > dt * 1e-15 or top + 2 > cap:
             # Cannot split further (only with non-finite or absurd data): keep the certified bound.
             if lb < U:
