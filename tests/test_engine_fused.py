@@ -173,3 +173,20 @@ def test_the_parallel_api_holds_on_the_compiled_path():
     parallel_api_test(navigation_v0.parallel_env(scenario=scenarios.random(4, 2, seed=3,
                                                                           dynamics="single_integrator")),
                       num_cycles=40)
+
+
+def test_compiled_angle_wrap_equals_python_modulo_bit_for_bit():
+    """The kernels' wrap skips ``fmod`` where its result is exact; it must equal ``(x + pi) % 2 pi - pi``."""
+    from dnmpc_gym.envs._accel import _wrap
+
+    two_pi = 2 * np.pi
+    edge = [0.0, -0.0, np.pi, -np.pi, two_pi, -two_pi, np.nextafter(np.pi, 0), np.nextafter(-np.pi, 0),
+            np.nextafter(np.pi, 4), np.nextafter(-np.pi, -4), 3 * np.pi, -3 * np.pi, 1e-300, -1e-300, 1e-17,
+            -1e-17, np.pi - 1e-16, -np.pi - 1e-16, 1e300, -1e300, np.inf, -np.inf, np.nan]
+    rng = np.random.default_rng(0)
+    xs = np.concatenate([edge, rng.uniform(-10, 10, 2000), rng.normal(0, 1e3, 200),
+                         np.pi + rng.normal(0, 1e-15, 200), -np.pi + rng.normal(0, 1e-15, 200)])
+    for x in xs.tolist():
+        ref = (x + np.pi) % two_pi - np.pi
+        got = _wrap(x)
+        assert (got == ref and np.signbit(got) == np.signbit(ref)) or (got != got and ref != ref), x

@@ -83,59 +83,79 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
     s_first = np.empty((4, N), dtype=np.int64)
     who = np.empty((4, N), dtype=np.int64)
     finite = period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, party, D_last, P,
-                               np.empty((S, N, T)), clear, s_first, who)
+                               np.empty((S + 2, N, T)), clear, s_first, who)
     return clear, s_first, who, finite
 
 
 @_jit
 def period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, party, D_last, P, D2,
                       clear, s_first, who):  # pragma: no cover
-    """:func:`period_check` writing into preallocated outputs (``D2`` ``(S, N, T)`` scratch); returns ``finite``."""
+    """:func:`period_check` writing into preallocated outputs; returns ``finite``.
+
+    ``D2`` ``(S + 2, N, T)`` scratch: rows ``0 .. S - 1`` the squared distances at the sub-steps, rows ``S``
+    and ``S + 1`` their minimum and maximum over the sub-steps (a later sub-step replaces the running
+    value only when strictly smaller / larger). Each clearance column then reads the extremum of its
+    source (the minimum for ``sign > 0``, the maximum otherwise): per column the same value as a scan
+    over the sub-steps, with one scan per source instead of one per column (the squared distances
+    are summed over the coordinates in order, ``((d_0^2 + d_1^2) + d_2^2) ...``, as before).
+    """
     S = traj.shape[0] - 1
     n = cidx.shape[0]
     N = cidx.shape[1]
     T = N + targets.shape[0]
-    M = offset.shape[1]
     finite = True
     for s in range(1, S + 1):
         for c in range(traj.shape[1]):
             if not np.isfinite(traj[s, c]):
                 finite = False
+    L1 = T - N
+    mn = D2[S]
+    mx = D2[S + 1]
     for s in range(S):
         for k in range(n):
             for i in range(N):
                 P[k, i] = traj[s + 1, cidx[k, i]]
         for i in range(N):
-            for t in range(T):
-                acc = 0.0
-                for k in range(n):
-                    if t < N:
-                        d = P[k, i] - P[k, t]
-                    else:
-                        d = P[k, i] - targets[t - N, k]
-                    if k == 0:
-                        acc = d * d
-                    else:
-                        acc = acc + d * d
-                D2[s, i, t] = acc
-    clear[...] = np.inf
-    for i in range(N):
-        for c in range(M):
-            src = source[c]
-            v = D2[0, i, src]
-            if sign[c] > 0:
-                for s in range(1, S):
-                    if D2[s, i, src] < v:
-                        v = D2[s, i, src]
+            row = D2[s, i]
+            x0 = P[0, i]
+            for t in range(N):
+                d = x0 - P[0, t]
+                row[t] = d * d
+            for k in range(1, n):
+                xk = P[k, i]
+                for t in range(N):
+                    d = xk - P[k, t]
+                    row[t] = row[t] + d * d
+            for o in range(L1):
+                d = x0 - targets[o, 0]
+                acc = d * d
+                for k in range(1, n):
+                    d = P[k, i] - targets[o, k]
+                    acc = acc + d * d
+                row[N + o] = acc
+            mi = mn[i]
+            ma = mx[i]
+            if s == 0:
+                for t in range(T):
+                    mi[t] = row[t]
+                    ma[t] = row[t]
             else:
-                for s in range(1, S):
-                    if D2[s, i, src] > v:
-                        v = D2[s, i, src]
-            cval = np.sqrt(v) * sign[c] + offset[i, c]
-            for b in range(4):
-                if starts[b] <= c < ends[b]:
-                    if cval < clear[b, i]:
-                        clear[b, i] = cval
+                for t in range(T):
+                    v = row[t]
+                    m1 = mi[t]
+                    mi[t] = v if v < m1 else m1
+                    m2 = ma[t]
+                    ma[t] = v if v > m2 else m2
+    clear[...] = np.inf
+    for b in range(4):
+        for c in range(starts[b], ends[b]):
+            src = source[c]
+            sg = sign[c]
+            ext = mn if sg > 0 else mx
+            for i in range(N):
+                cval = np.sqrt(ext[i, src]) * sg + offset[i, c]
+                if cval < clear[b, i]:
+                    clear[b, i] = cval
     for i in range(N):
         for t in range(T):
             D_last[i, t] = np.sqrt(D2[S - 1, i, t])
@@ -158,6 +178,22 @@ def period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, p
                     who[b, i] = party[arg]
                     break
     return finite
+
+
+@_jit
+def _wrap(x):  # pragma: no cover
+    """``(x + pi) % (2 pi) - pi`` (Python's float ``%``: ``fmod``, then ``+ 2 pi`` for a negative
+    remainder, ``+0.0`` for a zero one) without the ``fmod`` call where its result is known exactly:
+    ``fmod(y, 2 pi) = y`` for ``|y| < 2 pi`` (``y + 0.0`` turns ``-0.0`` into ``+0.0``)."""
+    two_pi = 2 * np.pi
+    y = x + np.pi
+    if 0.0 <= y < two_pi:
+        r = y + 0.0
+    elif -two_pi < y < 0.0:
+        r = y + two_pi
+    else:
+        r = y % two_pi
+    return r - np.pi
 
 
 @_jit
@@ -193,7 +229,7 @@ def post_kernel(
 def post_scratch(S, n, N, L1, nz):  # pragma: no cover
     """The scratch arrays of :func:`post_rows` for ``S`` sub-steps (any fewer also fit)."""
     T = N + L1
-    return (np.empty((N, T)), np.empty((n, N)), np.empty((S, N, T)), np.empty(N, dtype=np.int64), np.empty(N),
+    return (np.empty((N, T)), np.empty((n, N)), np.empty((S + 2, N, T)), np.empty(N, dtype=np.int64), np.empty(N),
             np.empty(nz))
 
 
@@ -207,7 +243,6 @@ def post_rows(
     D_last, P, D2, order, key, z,
 ):  # pragma: no cover
     """:func:`post_kernel` with its scratch arrays given (:func:`post_scratch`)."""
-    two_pi = 2 * np.pi
     N = cidx.shape[1]
     n = cidx.shape[0]
     K = N - 1
@@ -223,7 +258,7 @@ def post_rows(
                 z[k] = e
             for q in range(nas[i]):
                 k = angl[i, q]
-                z[k] = (z[k] + np.pi) % two_pi - np.pi
+                z[k] = _wrap(z[k])
             nz = nxs[i]
             for k in range(ms[i]):
                 z[nz + k] = U[j, uidx[i, k]]
@@ -246,13 +281,13 @@ def post_rows(
         for i in range(N):
             for q in range(nas[i]):
                 k = angf[i, q]
-                X[b, k] = (X[b, k] + np.pi) % two_pi - np.pi
+                X[b, k] = _wrap(X[b, k])
         for i in range(N):
             for k in range(nxs[i]):
                 err_o[b, i, k] = X[b, xidx[i, k]] - goals[b, i, k]
             for q in range(nas[i]):
                 k = angl[i, q]
-                err_o[b, i, k] = (err_o[b, i, k] + np.pi) % two_pi - np.pi
+                err_o[b, i, k] = _wrap(err_o[b, i, k])
             acc = 0.0
             for k in range(npos):
                 acc += err_o[b, i, k] * err_o[b, i, k]
