@@ -297,7 +297,7 @@ def test_memory_of_a_large_engine_is_counted():
     assert nbytes / 64 < 200e6 / 4096  # per copy: under the 200 MB budget for 4096 copies
 
 
-@pytest.mark.parametrize("d", [1, 2, 3, 4])
+@pytest.mark.parametrize("d", [1, 2, 3, 4, 5, 9])
 def test_compiled_ball_draws_equal_numpy_generators(d):
     from dnmpc_gym.disturbances import UniformBall
     from dnmpc_gym.envs import _pcg

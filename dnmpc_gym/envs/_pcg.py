@@ -162,16 +162,76 @@ def _ball_low_dim(st, w_tilde, g, u, out):  # pragma: no cover - jitted
                     out[b, s, i * d + k] = (g[b, s, i, k] / nrm) * radius
 
 
-def ball_period(st: np.ndarray, w_tilde: np.ndarray, g: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
-    """``UniformBall.sample_period`` for every copy into ``out`` ``(B, S, N d)``: the draws compiled;
-    for d > 2 the arithmetic is numpy's own (its ``einsum`` and ``power`` round differently from a
-    scalar loop), vectorised over the copies, element by element the same operations."""
+@numba.njit(cache=True, nogil=True)
+def _ball_finish(g, p, w_tilde, out):  # pragma: no cover - jitted
+    """d >= 3: ``out = (g / max(||g||, 1e-300)) * (w~ p)`` with ``p = u ** (1 / d)`` computed by numpy, and
+    ``||g||^2`` summed as numpy's ``einsum`` sums ``d`` squares here: two accumulators, the even and the
+    odd components in order, then their sum (checked against ``einsum`` by :func:`_two_lane_einsum`)."""
+    B, S, N, d = g.shape
+    for b in range(B):
+        for s in range(S):
+            for i in range(N):
+                ev = g[b, s, i, 0] * g[b, s, i, 0]
+                for k in range(2, d, 2):
+                    ev = ev + g[b, s, i, k] * g[b, s, i, k]
+                od = g[b, s, i, 1] * g[b, s, i, 1]
+                for k in range(3, d, 2):
+                    od = od + g[b, s, i, k] * g[b, s, i, k]
+                nrm = max(np.sqrt(ev + od), 1e-300)
+                radius = w_tilde[b, i] * p[b, s, i]
+                for k in range(d):
+                    out[b, s, i * d + k] = (g[b, s, i, k] / nrm) * radius
+
+
+_FINISH_OK: dict[tuple[int, int, int], bool] = {}
+
+
+def _numpy_finish(g: np.ndarray, u: np.ndarray, w_tilde: np.ndarray, out: np.ndarray) -> None:
+    """The arithmetic of ``UniformBall.sample_period`` on a batch, numpy's own operations."""
     d = g.shape[3]
-    if d <= 2:
-        _ball_low_dim(st, w_tilde, g, u, out)
-        return
-    ball_draw_kernel(st, g, u)
     ss = np.einsum("bsnd,bsnd->bsn", g, g)
     g /= np.maximum(np.sqrt(ss)[..., None], 1e-300)
     radius = w_tilde[:, None, :] * u ** (1.0 / d)
     np.multiply(g, radius[..., None], out=out.reshape(g.shape))
+
+
+def _two_lane_einsum(S: int, N: int, d: int) -> bool:
+    """Whether :func:`_ball_finish` (after ``numpy.power``) gives exactly what ``UniformBall.sample_period``
+    computes with this numpy build on this machine, copy by copy (``einsum``'s order of summation is
+    numpy's implementation detail): checked once per shape on 64 random copies, else numpy's arithmetic."""
+    key = (S, N, d)
+    ok = _FINISH_OK.get(key)
+    if ok is None:
+        rng = np.random.default_rng(20261215)
+        C = 64
+        g = rng.standard_normal((C, S, N, d))
+        u = rng.random((C, S, N))
+        wt = rng.uniform(0.01, 1.0, (C, N))
+        expect = np.empty((C, S, N, d))
+        for c in range(C):  # as sample_period, one fresh array per copy
+            gc = g[c].copy()
+            gc /= np.maximum(np.sqrt(np.einsum("snd,snd->sn", gc, gc))[..., None], 1e-300)
+            expect[c] = gc * (np.asarray(wt[c]) * u[c].copy() ** (1.0 / d))[..., None]
+        got = np.empty((C, S, N * d))
+        p = u.copy()
+        np.power(p, 1.0 / d, out=p)
+        _ball_finish(g, p, wt, got)
+        ok = _FINISH_OK[key] = bool(np.array_equal(got.reshape(expect.shape), expect))
+    return ok
+
+
+def ball_period(st: np.ndarray, w_tilde: np.ndarray, g: np.ndarray, u: np.ndarray, out: np.ndarray) -> None:
+    """``UniformBall.sample_period`` for every copy into ``out`` ``(B, S, N d)``: the draws compiled; for
+    d > 2 the power ``u ** (1 / d)`` is numpy's own (its SIMD ``power`` may round differently from the
+    C library's), in place on ``u``, and the rest compiled where :func:`_two_lane_einsum` confirms it
+    equals numpy's arithmetic (else numpy's operations, vectorised over the copies)."""
+    B, S, N, d = g.shape
+    if d <= 2:
+        _ball_low_dim(st, w_tilde, g, u, out)
+        return
+    ball_draw_kernel(st, g, u)
+    if _two_lane_einsum(S, N, d):
+        np.power(u, 1.0 / d, out=u)
+        _ball_finish(g, u, w_tilde, out)
+    else:  # pragma: no cover - another numpy's einsum
+        _numpy_finish(g, u, w_tilde, out)

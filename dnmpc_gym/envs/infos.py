@@ -49,13 +49,12 @@ import numpy as np
 from dnmpc_gym.constraints import SAFETY_SPECS
 from dnmpc_gym.envs._params import StepGeometry
 
-__all__ = ["INFO_KEYS", "CopyView", "agent_infos", "keyed_dicts", "row_getter", "violation_list", "violated_specs"]
+__all__ = ["INFO_KEYS", "CopyView", "agent_infos", "infos_builder", "keyed_dicts", "row_getter", "violation_list", "violated_specs"]
 
 INFO_KEYS = ("time", "position_error", "heading_error", "arrived", "success", "clearance", "violated",
              "violation_time", "cost", "mpc_cost", "action_projected", "applied_action", "numerical_error")
 
 _SPEC_VALUES = tuple(s.value for s in SAFETY_SPECS)
-_TEMPLATE: dict[str, Any] = dict.fromkeys(INFO_KEYS)  # the keys in their order; every value set per agent
 
 
 def row_getter(n: int) -> Callable[[Any], tuple]:
@@ -96,7 +95,7 @@ class CopyView:
     from them. Made once per engine (the parallel env's view); rebuild it for a new or unpickled engine.
     """
 
-    __slots__ = ("names", "rows", "by_agent", "same", "_N", "_rows2", "per_agent", "spec", "violated")
+    __slots__ = ("names", "rows", "by_agent", "same", "_N", "_rows2", "per_agent", "spec", "violated", "build")
 
     def __init__(self, names: tuple[str, ...], geo: StepGeometry, b: int = 0) -> None:
         N = len(names)
@@ -109,34 +108,42 @@ class CopyView:
         self.per_agent = geo.per_agent[:, b]  # (4, N): position_error, heading_error, cost, mpc_cost
         self.spec = geo.spec_rows[b].reshape(2 * N, 4)  # clearances (rows 0..N-1), violation times (N..2N-1)
         self.violated = geo.spec_violated[b]
+        #: :func:`infos_builder` of the names
+        self.build = infos_builder(self.names)
 
     def infos(self, t: float, arrived: list[bool], projected: list[bool], applied: Sequence[np.ndarray],
               numerical_error: bool) -> dict[str, dict[str, Any]]:
         """The infos per agent (the keys of :data:`INFO_KEYS`; arrays: rows of arrays made for this call)."""
-        pe, he, cost, mc = self.per_agent.tolist()
-        spec = self._rows2(self.spec.copy())
-        bad = self.rows(self.violated.copy())
-        N = self._N
-        base = _TEMPLATE.copy()  # (a copy of a dict with its keys in place: cheaper than a dict display)
-        base["time"] = t
-        base["success"] = False not in arrived
-        base["numerical_error"] = numerical_error
-        out = {}
-        i = 0
-        for a in self.names:
-            d = out[a] = base.copy()
-            d["position_error"] = pe[i]
-            d["heading_error"] = he[i]
-            d["arrived"] = arrived[i]
-            d["clearance"] = spec[i]
-            d["violated"] = bad[i]
-            d["violation_time"] = spec[N + i]
-            d["cost"] = cost[i]
-            d["mpc_cost"] = mc[i]
-            d["action_projected"] = projected[i]
-            d["applied_action"] = applied[i]
-            i += 1
-        return out
+        return self.build(t, False not in arrived, numerical_error, self.per_agent.tolist(), arrived,
+                          self.spec.copy(), self.violated.copy(), projected, applied)
+
+
+def infos_builder(names: tuple[str, ...]) -> Callable[..., dict[str, dict[str, Any]]]:
+    """``build(t, success, numerical_error, per_agent, arrived, spec, violated, projected, applied)``: the
+    infos per agent in one dict display per agent (keys in :data:`INFO_KEYS` order).
+
+    ``per_agent``: the rows ``position_error, heading_error, cost, mpc_cost`` (lists of N); ``spec``:
+    ``(2 N, 4)`` clearances (rows ``0 .. N - 1``) and violation times (rows ``N .. 2 N - 1``);
+    ``violated`` ``(N, 4)``; ``arrived``, ``projected``, ``applied``: per agent. The arrays handed out are
+    rows of ``spec`` and ``violated`` (give fresh arrays). Compiled from a display as
+    :func:`keyed_dicts`: the source holds only placeholders for the agents' names.
+    """
+    N = len(names)
+    keys = {f"_k{i}": a for i, a in enumerate(names)}
+    per = []
+    for i in range(N):
+        vals = {"time": "t", "position_error": f"pe[{i}]", "heading_error": f"he[{i}]", "arrived": f"arrived[{i}]",
+                "success": "success", "clearance": f"spec[{i}]", "violated": f"bad[{i}]",
+                "violation_time": f"spec[{N + i}]", "cost": f"cost[{i}]", "mpc_cost": f"mc[{i}]",
+                "action_projected": f"projected[{i}]", "applied_action": f"applied[{i}]",
+                "numerical_error": "numerical_error"}
+        assert tuple(vals) == INFO_KEYS
+        per.append(f"_k{i}: {{" + ", ".join(f"{k!r}: {v}" for k, v in vals.items()) + "}")
+    source = ("def build(t, success, numerical_error, per_agent, arrived, spec, bad, projected, applied):\n"
+              "    pe, he, cost, mc = per_agent\n"
+              f"    return {{{', '.join(per)}}}\n")
+    exec(compile(source, "<infos_builder>", "exec"), keys)  # placeholders only (see above)
+    return keys["build"]
 
 
 def violation_list(names: tuple[str, ...], clearance: np.ndarray, other: np.ndarray, time: np.ndarray,
