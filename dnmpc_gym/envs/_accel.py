@@ -109,51 +109,48 @@ def period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, p
             if not np.isfinite(traj[s, c]):
                 finite = False
     L1 = T - N
-    mn = D2[S]
-    mx = D2[S + 1]
+    lo_ = S  # D2[S]: the running minimum, D2[S + 1]: the maximum (indexed, not views: a view costs refcounts)
+    hi_ = S + 1
     for s in range(S):
         for k in range(n):
             for i in range(N):
                 P[k, i] = traj[s + 1, cidx[k, i]]
         for i in range(N):
-            row = D2[s, i]
             x0 = P[0, i]
             for t in range(N):
                 d = x0 - P[0, t]
-                row[t] = d * d
+                D2[s, i, t] = d * d
             for k in range(1, n):
                 xk = P[k, i]
                 for t in range(N):
                     d = xk - P[k, t]
-                    row[t] = row[t] + d * d
+                    D2[s, i, t] = D2[s, i, t] + d * d
             for o in range(L1):
                 d = x0 - targets[o, 0]
                 acc = d * d
                 for k in range(1, n):
                     d = P[k, i] - targets[o, k]
                     acc = acc + d * d
-                row[N + o] = acc
-            mi = mn[i]
-            ma = mx[i]
+                D2[s, i, N + o] = acc
             if s == 0:
                 for t in range(T):
-                    mi[t] = row[t]
-                    ma[t] = row[t]
+                    D2[lo_, i, t] = D2[0, i, t]
+                    D2[hi_, i, t] = D2[0, i, t]
             else:
                 for t in range(T):
-                    v = row[t]
-                    m1 = mi[t]
-                    mi[t] = v if v < m1 else m1
-                    m2 = ma[t]
-                    ma[t] = v if v > m2 else m2
+                    v = D2[s, i, t]
+                    m1 = D2[lo_, i, t]
+                    D2[lo_, i, t] = v if v < m1 else m1
+                    m2 = D2[hi_, i, t]
+                    D2[hi_, i, t] = v if v > m2 else m2
     clear[...] = np.inf
     for b in range(4):
         for c in range(starts[b], ends[b]):
             src = source[c]
             sg = sign[c]
-            ext = mn if sg > 0 else mx
+            r = lo_ if sg > 0 else hi_
             for i in range(N):
-                cval = np.sqrt(ext[i, src]) * sg + offset[i, c]
+                cval = np.sqrt(D2[r, i, src]) * sg + offset[i, c]
                 if cval < clear[b, i]:
                     clear[b, i] = cval
     for i in range(N):

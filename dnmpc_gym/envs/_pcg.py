@@ -17,8 +17,13 @@ bit (``tests/test_vector_env.py`` compares them with numpy's own draws).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numba
 import numpy as np
+from llvmlite import ir
+from numba import types
+from numba.extending import intrinsic
 from numba.np.random._constants import (
     fi_double,
     ki_double,
@@ -27,7 +32,7 @@ from numba.np.random._constants import (
     ziggurat_nor_r,
 )
 
-__all__ = ["load_states", "store_states", "ball_draw_kernel", "ball_period", "usable"]
+__all__ = ["load_states", "store_states", "ball_draw_kernel", "ball_period", "ball_period_fn", "usable"]
 
 _M64 = (1 << 64) - 1
 _MULT = 0x2360ED051FC65DA44385DF649FCCF645
@@ -63,50 +68,45 @@ def store_states(rngs: list[np.random.Generator], idx: np.ndarray, st: np.ndarra
         bg.state = full
 
 
+@intrinsic
+def _mul64(typingctx, a, b):  # pragma: no cover - compiled
+    """Full 64 x 64 -> 128 bit product ``(hi, lo)`` of two ``uint64`` (one LLVM ``i128`` multiply)."""
+    sig = types.UniTuple(types.uint64, 2)(types.uint64, types.uint64)
+
+    def codegen(context, builder, signature, args):
+        i128 = ir.IntType(128)
+        p = builder.mul(builder.zext(args[0], i128), builder.zext(args[1], i128))
+        hi = builder.trunc(builder.lshr(p, ir.Constant(i128, 64)), ir.IntType(64))
+        lo = builder.trunc(p, ir.IntType(64))
+        return context.make_tuple(builder, signature.return_type, (hi, lo))
+
+    return sig, codegen
+
+
 @numba.njit(cache=True, inline="always")
-def _mul64(a, b):  # pragma: no cover - jitted
-    """Full 64 x 64 -> 128 bit product ``(hi, lo)``."""
-    m32 = np.uint64(0xFFFFFFFF)
-    s32 = np.uint64(32)
-    a_lo = a & m32
-    a_hi = a >> s32
-    b_lo = b & m32
-    b_hi = b >> s32
-    p0 = a_lo * b_lo
-    p1 = a_lo * b_hi
-    p2 = a_hi * b_lo
-    p3 = a_hi * b_hi
-    mid = (p0 >> s32) + (p1 & m32) + (p2 & m32)
-    lo = (p0 & m32) | ((mid & m32) << s32)
-    hi = p3 + (p1 >> s32) + (p2 >> s32) + (mid >> s32)
-    return hi, lo
-
-
-@numba.njit(cache=True)
-def _next_uint64(st, b):  # pragma: no cover - jitted
-    s_hi = st[b, 0]
-    s_lo = st[b, 1]
+def _advance(s_hi, s_lo, i_hi, i_lo):  # pragma: no cover - jitted
+    """One PCG64 step from the state ``(s_hi, s_lo)`` with increment ``(i_hi, i_lo)``:
+    ``(s_hi, s_lo, output)`` (the state is held in locals by the callers, not re-read from memory)."""
     hi, lo = _mul64(s_lo, _MULT_LO)
     hi = hi + s_lo * _MULT_HI + s_hi * _MULT_LO
-    lo2 = lo + st[b, 3]
+    lo2 = lo + i_lo
     carry = np.uint64(1) if lo2 < lo else np.uint64(0)
-    hi = hi + st[b, 2] + carry
-    st[b, 0] = hi
-    st[b, 1] = lo2
+    hi = hi + i_hi + carry
     x = hi ^ lo2
     rot = hi >> np.uint64(58)
-    return (x >> rot) | (x << ((np.uint64(64) - rot) & np.uint64(63)))
+    return hi, lo2, (x >> rot) | (x << ((np.uint64(64) - rot) & np.uint64(63)))
 
 
-@numba.njit(cache=True)
-def _next_double(st, b):  # pragma: no cover - jitted
-    return np.float64(_next_uint64(st, b) >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+@numba.njit(cache=True, inline="always")
+def _to_double(r):  # pragma: no cover - jitted
+    return np.float64(r >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@numba.njit(cache=True)
-def _standard_normal(st, b):  # pragma: no cover - jitted
+@numba.njit(cache=True, inline="always")
+def _standard_normal(s_hi, s_lo, i_hi, i_lo):  # pragma: no cover - jitted
+    """numpy's ziggurat standard normal: ``(x, s_hi, s_lo)``."""
     while True:
-        r = _next_uint64(st, b)
+        s_hi, s_lo, r = _advance(s_hi, s_lo, i_hi, i_lo)
         idx = np.int64(r & np.uint64(0xFF))
         r = r >> np.uint64(8)
         sign = r & np.uint64(1)
@@ -115,18 +115,21 @@ def _standard_normal(st, b):  # pragma: no cover - jitted
         if sign & np.uint64(1):
             x = -x
         if rabs < _KI[idx]:
-            return x
+            return x, s_hi, s_lo
         if idx == 0:
             while True:
-                xx = -ziggurat_nor_inv_r * np.log1p(-_next_double(st, b))
-                yy = -np.log1p(-_next_double(st, b))
+                s_hi, s_lo, r1 = _advance(s_hi, s_lo, i_hi, i_lo)
+                xx = -ziggurat_nor_inv_r * np.log1p(-_to_double(r1))
+                s_hi, s_lo, r2 = _advance(s_hi, s_lo, i_hi, i_lo)
+                yy = -np.log1p(-_to_double(r2))
                 if yy + yy > xx * xx:
                     if (rabs >> np.uint64(8)) & np.uint64(1):
-                        return -(ziggurat_nor_r + xx)
-                    return ziggurat_nor_r + xx
+                        return -(ziggurat_nor_r + xx), s_hi, s_lo
+                    return ziggurat_nor_r + xx, s_hi, s_lo
         else:
-            if (_FI[idx - 1] - _FI[idx]) * _next_double(st, b) + _FI[idx] < np.exp(-0.5 * x * x):
-                return x
+            s_hi, s_lo, r1 = _advance(s_hi, s_lo, i_hi, i_lo)
+            if (_FI[idx - 1] - _FI[idx]) * _to_double(r1) + _FI[idx] < np.exp(-0.5 * x * x):
+                return x, s_hi, s_lo
 
 
 @numba.njit(cache=True, nogil=True)
@@ -135,13 +138,21 @@ def ball_draw_kernel(st, g, u):  # pragma: no cover - jitted
     ``g`` ``(B, S, N, d)`` then uniforms ``u`` ``(B, S, N)``, in numpy's order; ``st`` advanced."""
     B, S, N, d = g.shape
     for b in range(B):
+        s_hi = st[b, 0]
+        s_lo = st[b, 1]
+        i_hi = st[b, 2]
+        i_lo = st[b, 3]
         for s in range(S):
             for i in range(N):
                 for k in range(d):
-                    g[b, s, i, k] = _standard_normal(st, b)
+                    x, s_hi, s_lo = _standard_normal(s_hi, s_lo, i_hi, i_lo)
+                    g[b, s, i, k] = x
         for s in range(S):
             for i in range(N):
-                u[b, s, i] = _next_double(st, b)
+                s_hi, s_lo, r = _advance(s_hi, s_lo, i_hi, i_lo)
+                u[b, s, i] = _to_double(r)
+        st[b, 0] = s_hi
+        st[b, 1] = s_lo
 
 
 @numba.njit(cache=True, nogil=True)
@@ -235,3 +246,28 @@ def ball_period(st: np.ndarray, w_tilde: np.ndarray, g: np.ndarray, u: np.ndarra
         _ball_finish(g, u, w_tilde, out)
     else:  # pragma: no cover - another numpy's einsum
         _numpy_finish(g, u, w_tilde, out)
+
+
+def ball_period_fn(st: np.ndarray, w_tilde: np.ndarray, g: np.ndarray, u: np.ndarray,
+                   out: np.ndarray) -> Callable[[], None]:
+    """:func:`ball_period` on these arrays (updated in place between calls) as a callable without
+    arguments, through the kernels' compiled entry points (no type dispatch: a step of one copy)."""
+    from dnmpc_gym.envs._accel import entry
+
+    d = g.shape[3]
+    if d <= 2:
+        low = entry(_ball_low_dim, st, w_tilde, g, u, out)
+        return lambda: low(st, w_tilde, g, u, out)
+    if not _two_lane_einsum(g.shape[1], g.shape[2], d):  # pragma: no cover - another numpy's einsum
+        return lambda: ball_period(st, w_tilde, g, u, out)
+    draw = entry(ball_draw_kernel, st, g, u)
+    finish = entry(_ball_finish, g, u, w_tilde, out)
+    power = np.power
+    e = 1.0 / d
+
+    def run() -> None:
+        draw(st, g, u)
+        power(u, e, out=u)
+        finish(g, u, w_tilde, out)
+
+    return run

@@ -172,6 +172,7 @@ class Engine:
         """The back-end's step functions: ``_advance`` (inputs, draws, RK4), ``_geometry`` (checks,
         observations, finish) and ``_reset_rows``; :meth:`step` calls them without a branch."""
         numba = self.accelerator == "numba"
+        self._ball_fn = None  # (built on first use: _ball_draw)
         self._post = _accel.post_kernel if numba else post_numpy
         self._finish = _accel.finish_kernel if numba else finish_numpy
         self._sinusoid = _accel.sinusoid_kernel if numba else None
@@ -211,9 +212,11 @@ class Engine:
         """The "ball" draws of every copy in one compiled loop (numba back-end); False if not applicable."""
         if self.accelerator != "numba" or type(self.disturbance) is not UniformBall or not self.homogeneous:
             return False
-        if not self.streams.heat():
+        if not (self.streams.all_hot or self.streams.heat()):
             return False
-        _pcg.ball_period(self.streams.st, self.params.w_tilde, *self._ball_buffers(), self.W)
+        if self._ball_fn is None:
+            self._ball_fn = _pcg.ball_period_fn(self.streams.st, self.params.w_tilde, *self._ball_buffers(), self.W)
+        self._ball_fn()
         return True
 
     def _ball_buffers(self) -> tuple[np.ndarray, np.ndarray]:
@@ -225,7 +228,7 @@ class Engine:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         for k in ("_post", "_rk4", "_finish", "_sinusoid", "_post_args", "_finish_args", "_finish_args_cont",
-                  "_state", "_k_adv", "_k_rk4", "_k_geo", "_k_reset", "_advance", "_geometry", "_reset_rows"):
+                  "_state", "_k_adv", "_k_rk4", "_k_geo", "_k_reset", "_advance", "_geometry", "_reset_rows", "_ball_fn"):
             state.pop(k, None)
         return state
 
