@@ -16,7 +16,8 @@ violations counted by the env in continuous time, the final position errors
 and how many agents arrived. A whole episode ends when every agent has
 arrived (the env's success) or at the scenario's duration. The colouring
 scheme is timed next to the round robin at N = 100. The safety filter runs on
-random actions at N = 100. The env step (``parallel_env``, random actions) is
+random actions at N = 100 (N = 10 the peer): the median per agent and step of the
+filter's own wall timer (``filter_ms``) and of the CPU time of the same calls. The env step (``parallel_env``, random actions) is
 timed at N = 100 and 500 on ``swarms.formation_swap`` next to mpe2's
 ``simple_spread_v4`` at N = 100 in the same run; the generators at N = 500.
 Ratios against a peer in the same run are the figures to compare across machines.
@@ -147,6 +148,34 @@ def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0, prog
     }
 
 
+class _AgentCpuTimer:
+    """Per agent and step, the CPU seconds of ``SafetyFilter.solve_agent`` (summed over the round's passes
+    and the round check's re-solves, the scope of the filter's own ``filter_ms``; wraps it while in use)."""
+
+    def __enter__(self):
+        self.step: dict[int, float] = {}
+        self.all: list[float] = []
+        self._orig = SafetyFilter.solve_agent
+        timer = self
+
+        def timed(sf, i, *args, **kwargs):
+            c0 = time.process_time()
+            try:
+                return timer._orig(sf, i, *args, **kwargs)
+            finally:
+                timer.step[i] = timer.step.get(i, 0.0) + time.process_time() - c0
+
+        SafetyFilter.solve_agent = timed
+        return self
+
+    def end_step(self, n_agents: int) -> None:
+        self.all += [self.step.get(i, 0.0) for i in range(n_agents)]
+        self.step = {}
+
+    def __exit__(self, *exc):
+        SafetyFilter.solve_agent = self._orig
+
+
 def run_filter(sc, periods: int, seed: int = 0) -> dict:
     t0 = time.perf_counter()
     sf = SafetyFilter(sc)
@@ -156,16 +185,19 @@ def run_filter(sc, periods: int, seed: int = 0) -> dict:
     sf.reset()
     rng = np.random.default_rng(seed)
     steps, cpu = 0, 0.0
-    while env.agents and steps < periods:
-        proposed = {a: rng.uniform(-1, 1, 2) * sc.agent(a).input_bound for a in env.agents}
-        c0 = time.process_time()
-        filtered = sf.filter(env.state(), env.t, proposed)
-        cpu += time.process_time() - c0
-        env.step(filtered)
-        steps += 1
+    with _AgentCpuTimer() as agent_cpu:
+        while env.agents and steps < periods:
+            proposed = {a: rng.uniform(-1, 1, 2) * sc.agent(a).input_bound for a in env.agents}
+            c0 = time.process_time()
+            filtered = sf.filter(env.state(), env.t, proposed)
+            cpu += time.process_time() - c0
+            agent_cpu.end_step(sc.n_agents)
+            env.step(filtered)
+            steps += 1
     st = sf.stats()
     return {"N": sc.n_agents, "build_s": build, "periods": steps, "violations": sum(env.episode_violations.values()),
             "cpu_ms_per_agent": cpu * 1e3 / max(steps * sc.n_agents, 1),
+            "agent_cpu_median_ms": float(np.median(agent_cpu.all)) * 1e3 if agent_cpu.all else 0.0,
             "filter_median_ms": st["filter_median_ms"], "filter_p99_ms": st["filter_p99_ms"],
             "intervention_rate": st["intervention_rate"], "fallbacks": st["fallbacks"]}
 
@@ -249,7 +281,8 @@ def main() -> None:
             peer = peer or f
             print(f"  N={N}, {f['periods']} steps: violations {f['violations']}, median {f['filter_median_ms']:.3f} "
                   f"ms/agent/step ({f['filter_median_ms'] / peer['filter_median_ms']:.2f} x N=10; p99 "
-                  f"{f['filter_p99_ms']:.2f}); filter() CPU {f['cpu_ms_per_agent']:.3f} ms/agent/step (mean, "
+                  f"{f['filter_p99_ms']:.2f}; CPU median {f['agent_cpu_median_ms']:.3f}, "
+                  f"{f['agent_cpu_median_ms'] / peer['agent_cpu_median_ms']:.2f} x N=10); filter() CPU {f['cpu_ms_per_agent']:.3f} ms/agent/step (mean, "
                   f"{f['cpu_ms_per_agent'] / peer['cpu_ms_per_agent']:.2f} x N=10), build {f['build_s']:.2f} s, "
                   f"interventions {f['intervention_rate']:.2f}, "
                   f"fallbacks {f['fallbacks']}", flush=True)

@@ -315,3 +315,38 @@ def test_agent_bounds_are_the_rows_of_bounds():
             obstacles, boundary = cs.agent_bounds(i, margin)
             np.testing.assert_array_equal(obstacles, b[Spec.OBSTACLES][i])
             assert boundary == float(b[Spec.BOUNDARY][i])
+
+
+def test_slot_data_cached_on_the_published_plans_equals_a_fresh_computation():
+    """The per-plan terms (tube gains, path accelerations, the tube at an age, the prediction at a
+    round's times) are kept on the Plan; asked again, at another time, or by another agent,
+    the slot data equal those of fresh copies of the plans (empty caches) bit for bit, and the
+    all-inputs-at-once rates equal the per-input loop of the model."""
+    from dnmpc_gym.controllers.exchange import Plan
+    from dnmpc_gym.dynamics import SmoothNumpyOps
+
+    sc = scenarios.random(8, 3, seed=5353)
+    sf = SafetyFilter(sc)
+    env = navigation_v0.parallel_env(scenario=sc, terminate_on=None)
+    env.reset(seed=0)
+    sf.reset()
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        env.step(sf.filter(env.state(), env.t, {a: rng.uniform(-1, 1, 2) * sc.agent(a).input_bound
+                                                for a in env.agents}))
+    positions = np.array([x[:2] for x in sf.split_state(env.state())])
+    h = sc.sampling_time
+    for t in (env.t, env.t + 0.5 * h, env.t):  # a second time, then the first again (cache hits)
+        for i in range(sc.n_agents):
+            for kw in ({}, {"tube_until": h}, {"tube": False}):
+                got = sf._slot_data(i, positions, t, sf.plans, **kw)
+                fresh = [Plan(p.times, p.positions, p.inputs, p.nodes) for p in sf.plans]
+                want = sf._slot_data(i, positions, t, fresh, **kw)
+                for a, b in zip(got[:3], want[:3], strict=True):
+                    np.testing.assert_array_equal(a, b)
+    assert any(len(p.derived) for p in sf.plans)
+    for j, plan in enumerate(sf.plans):
+        dyn = sc.agents[j].dynamics
+        gain, acc = sf._plan_rates(dyn, plan)
+        np.testing.assert_array_equal(gain, [float(dyn.tube_gain(list(u), SmoothNumpyOps)) for u in plan.inputs])
+        np.testing.assert_array_equal(acc, [float(dyn.path_acceleration(list(u), SmoothNumpyOps)) for u in plan.inputs])

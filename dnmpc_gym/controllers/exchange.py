@@ -9,7 +9,8 @@ keep-in bounds tightened by the tube of both agents (see :meth:`PlanExchange._sl
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -30,13 +31,18 @@ class Plan:
     positions: np.ndarray
     inputs: np.ndarray
     nodes: np.ndarray
+    #: what the agents that see the plan derive from it (per-input gains, the tube at an age, the
+    #: prediction at a round's times), computed once per plan (:class:`PlanExchange`); a plan is
+    #: not changed after it is published
+    derived: dict[Any, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
     def positions_at(self, t: np.ndarray) -> np.ndarray:
         """Linear interpolation; held constant after the end (the stop)."""
         t = np.asarray(t, dtype=float)
-        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
+        # np.minimum(np.maximum(.)): np.clip's numbers without its Python overhead
+        k = np.minimum(np.maximum(np.searchsorted(self.times, t, side="right") - 1, 0), len(self.times) - 2)
         t0, t1 = self.times[k], self.times[k + 1]
-        w = np.clip((t - t0) / (t1 - t0), 0.0, 1.0)[..., None]
+        w = np.minimum(np.maximum((t - t0) / (t1 - t0), 0.0), 1.0)[..., None]
         return self.positions[k] * (1.0 - w) + self.positions[k + 1] * w
 
 
@@ -62,10 +68,16 @@ class PlanExchange:
         h = self.scenario.sampling_time
         if isinstance(self.tightening, DynamicsTube):
             dyn = self.scenario.agents[j].dynamics
-            # the smooth |v| of the FHOCPs, so this covers the tube j's own problem used
-            gains = np.zeros(self.K) if plan is None else np.array(
-                [float(dyn.tube_gain(list(u), SmoothNumpyOps)) for u in plan.inputs])
-            return self.tightening.other(self.ocps[j].point_times, gains, h, float(age), w=float(self.w_norm[j]))
+            s = self.ocps[j].point_times
+            key = ("tube", id(dyn), self.tightening, float(age), h, float(self.w_norm[j]), s.tobytes())
+            tube = None if plan is None else plan.derived.get(key)
+            if tube is None:
+                # the smooth |v| of the FHOCPs, so this covers the tube j's own problem used
+                gains = np.zeros(self.K) if plan is None else self._plan_rates(dyn, plan)[0]
+                tube = self.tightening.other(s, gains, h, float(age), w=float(self.w_norm[j]))
+                if plan is not None:
+                    plan.derived[key] = tube
+            return tube
         key = (j, round(float(age), 9))
         tube = self._other_tube.get(key)
         if tube is None:
@@ -74,20 +86,49 @@ class PlanExchange:
             self._other_tube[key] = tube
         return tube
 
+    @staticmethod
+    def _plan_rates(dyn: Any, plan: Plan) -> tuple[np.ndarray, np.ndarray]:
+        """The plan's per-input tube gains (1/s, the FHOCPs' smooth ``|v|``) and path accelerations
+        (m/s^2) under the model ``dyn``, ``(K,)`` each: computed when first asked, kept on the plan."""
+        key = ("rates", id(dyn))
+        rates = plan.derived.get(key)
+        if rates is None:
+            u = plan.inputs
+            K = len(u)
+            try:  # all inputs at once (the shipped models' ops are elementwise: the same numbers)
+                cols = [u[:, k] for k in range(u.shape[1])]
+                gain, acc = dyn.tube_gain(cols, SmoothNumpyOps), dyn.path_acceleration(cols, SmoothNumpyOps)
+                gain = np.broadcast_to(np.asarray(gain, dtype=float), (K,)).copy()
+                acc = np.zeros(K) if acc is None else np.broadcast_to(np.asarray(acc, dtype=float), (K,)).copy()
+            except (TypeError, ValueError):  # a model written for one input at a time
+                gain = np.array([float(dyn.tube_gain(list(v), SmoothNumpyOps)) for v in u])
+                acc = np.array([float(dyn.path_acceleration(list(v), SmoothNumpyOps) or 0.0) for v in u])
+            rates = plan.derived[key] = (gain, acc)
+        return rates
+
+    def _plan_at(self, j: int, plan: Plan, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """j's plan at a round's ``times`` (now, then an agent's constraint points): the
+        interpolated positions ``(P+1, n)`` and the arc deviation per interval ``(P,)``
+        (:meth:`_arc_deviation`), kept on the plan for the other agents with the same times."""
+        key = ("at", j, times.tobytes())
+        hit = plan.derived.get(key)
+        if hit is None:
+            hit = plan.derived[key] = (plan.positions_at(times), self._arc_deviation(j, plan, times))
+        return hit
+
     def _arc_deviation(self, j: int, plan: Plan | None, times: np.ndarray) -> np.ndarray:
         """How far j's nominal motion can leave the linear interpolation of its published plan on
         each interval ``[times[m], times[m+1]]`` (m): ``dt^2 / 8`` times the path acceleration of
         the plan's input on the segment of the plan holding it (0 after the plan's end: the stop)."""
         if plan is None:
             return np.zeros(len(times) - 1)
-        dyn = self.scenario.agents[j].dynamics
-        acc = np.array([float(dyn.path_acceleration(list(u), SmoothNumpyOps) or 0.0) for u in plan.inputs])
+        acc = self._plan_rates(self.scenario.agents[j].dynamics, plan)[1]
         mid = 0.5 * (times[1:] + times[:-1])
         seg = np.searchsorted(plan.times, mid, side="right") - 1
         inside = (seg >= 0) & (seg < len(plan.times) - 1)
-        seg = np.clip(seg, 0, len(plan.times) - 2)
+        seg = np.minimum(np.maximum(seg, 0), len(plan.times) - 2)
         dt = plan.times[seg + 1] - plan.times[seg]
-        k = np.clip(((mid - plan.times[0]) // self.scenario.sampling_time).astype(int), 0, len(acc) - 1)
+        k = np.minimum(np.maximum(((mid - plan.times[0]) // self.scenario.sampling_time).astype(int), 0), len(acc) - 1)
         return np.where(inside, dt * dt / 8.0 * acc[k], 0.0)
 
     def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True,
@@ -143,11 +184,11 @@ class PlanExchange:
             if plan is None:
                 q[s] = positions[j]  # no plan yet: standing where it is measured
                 age = 0.0
+                arc = self._arc_deviation(j, plan, times)
             else:
-                pred = plan.positions_at(times)
+                pred, arc = self._plan_at(j, plan, times)  # arc (P,): interval m ends at point m + 1
                 q[s] = pred + (positions[j] - pred[0])  # shifted by the measured offset
                 age = t - float(plan.times[0])
-            arc = self._arc_deviation(j, plan, times)  # (P,): interval m ends at point m + 1
             arc_at = arc + np.concatenate([arc[1:], [0.0]])  # both intervals at each point
             margin = np.concatenate([[arc[0]], eps + arc_at + np.where(on, self.other_tube(j, age, plan), 0.0)])
             out, keep_in = self.cs.pair_bounds(i, j, margin)

@@ -72,6 +72,9 @@ class Neighbourhood:
 
     def seen_by(self, i: int) -> np.ndarray:
         """The agents that see agent i (i in their range, or i one of their neighbours), increasing."""
+        hit = self.__dict__.setdefault("_seen_by", {}).get(i)
+        if hit is not None:
+            return hit
         if "_reverse" not in self.__dict__:
             rev: list[list[int]] = [[] for _ in range(self.n_agents)]
             for j, nbrs in enumerate(self.neighbours):
@@ -83,7 +86,8 @@ class Neighbourhood:
         ball = np.asarray(self._tree.query_ball_point(p[i], r=self._d_max), dtype=np.intp)
         dist = np.sqrt(np.sum((p[ball] - p[i]) ** 2, axis=1))
         see = ball[(dist < self.sensing_ranges[ball]) & (ball != i)]
-        return np.union1d(see, self._reverse[i])
+        out = self._seen_by[i] = np.union1d(see, self._reverse[i])
+        return out
 
     def n_unseen_by(self, i: int) -> int:
         """How many other agents do not see agent i."""
