@@ -72,9 +72,25 @@ def test_packing_bound_by_hand():
 def test_default_slots_hold_every_agent_in_range():
     sc = scenarios.random(30, 2, seed=7)
     ctrl = DNMPC(sc)
-    assert ctrl.slots == 29 and ctrl.slot_classes == [4, 8, 16, 29]
+    cs = sc.constraint_set()
+    start = Neighbourhood(sc.start_positions(), cs.sensing_ranges, neighbour_lists(cs.neighbour_mask))
+    assert max(len(start.seen(i)[0]) for i in range(30)) == 5  # one agent sees 5 others at the start
+    # the smallest class holds every start neighbourhood: one compiled structure at construction
+    assert ctrl.slots == 29 and ctrl.slot_classes == [5, 8, 16, 29]
+    assert ctrl.n_structures == 1 and {o.slots for o in ctrl.ocps} == {5}
     _closed_loop_actions(sc, ctrl, 3)
     assert ctrl.stats()["slot_overflows"] == 0
+
+
+def test_slot_classes_by_hand():
+    from dnmpc_gym.controllers.dnmpc import slot_classes
+
+    assert slot_classes(51) == [4, 8, 16, 32, 51]
+    assert slot_classes(51, 5) == [5, 8, 16, 32, 51]
+    assert slot_classes(51, 2) == [4, 8, 16, 32, 51]  # never below 4
+    assert slot_classes(51, 8) == [8, 16, 32, 51]
+    assert slot_classes(51, 60) == [51]  # capped at slots
+    assert slot_classes(9) == [4, 8, 9] and slot_classes(3) == [3] and slot_classes(16, 16) == [16]
 
 
 # -- the neighbourhood -----------------------------------------------------------------------

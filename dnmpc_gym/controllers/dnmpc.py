@@ -151,7 +151,9 @@ class DNMPCConfig:
             be in an agent's sensing range at once given the radii
             (:func:`~dnmpc_gym.controllers.neighbourhood.packing_bound`), so no
             agent in range is ever left out. FHOCPs are built for slot classes
-            4, 8, 16, ... up to it, shared by all agents of a structure, and each
+            4, 8, 16, ... up to it (the smallest class holds every agent's start
+            neighbourhood: one class at the start, e.g. 5, 8, 16, ... when some
+            agent sees 5 others), shared by all agents of a structure, and each
             agent solves, every period, the smallest class that holds the agents
             it sees (classes are built when first needed).
         workers: threads for the parallel schemes (default: the CPU count).
@@ -221,14 +223,22 @@ class DNMPCConfig:
 SCHEMES = ("round_robin", "colouring", "concurrent")
 
 
-def slot_classes(slots: int) -> list[int]:
-    """The slot counts FHOCPs are built for: 4, 8, 16, ... below ``slots``, then ``slots``."""
-    out = []
+def slot_classes(slots: int, smallest: int = 4) -> list[int]:
+    """The slot counts FHOCPs are built for: 4, 8, 16, ... below ``slots``, then ``slots``.
+
+    ``smallest`` (at least 4): the smallest class; the coordinator passes the most agents any
+    agent sees at the start, so that every agent starts in one class (one compiled structure
+    at construction, not one per class of the start neighbourhoods): classes below it are dropped
+    (``slot_classes(51, 5)`` is ``[5, 8, 16, 32, 51]``)."""
+    slots = int(slots)
+    first = min(max(int(smallest), 4), slots)
+    out = [first]
     c = 4
     while c < slots:
-        out.append(c)
+        if c > first:
+            out.append(c)
         c *= 2
-    return [*out, int(slots)]
+    return out if out[-1] == slots else [*out, slots]
 
 
 def _check_config(cfg: Any, scenario: Scenario) -> None:
@@ -335,14 +345,18 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
             self.slots = int(cfg.slots)
         else:
             self.slots = int(packing_bound(self.cs.radii, self.cs.sensing_ranges, self.n).max())
-        self.slot_classes = slot_classes(self.slots)
         # Build once, solve many: one compiled FHOCP per structure (dynamics, slot class, options),
-        # shared by every agent; per agent only a solver memory, bounds and warm starts.
+        # shared by every agent; per agent only a solver memory, bounds and warm starts. The
+        # smallest class holds every start neighbourhood, so all agents start in one class: at
+        # N = 200 on random(N, 3) a few agents see 5 others at the start, and a second class (8
+        # slots) compiled at construction cost more than the rest of the build (see BENCHMARKS.md).
         self._shared: dict = {}
         self._ocp_table: dict[tuple[int, int], AgentOCP] = {}
         t0 = time.perf_counter()
         start = Neighbourhood(sc.start_positions(), self.cs.sensing_ranges, self._neighbour_lists)
-        self.ocps = [self._ocp_for(i, len(start.seen(i)[0])) for i in range(N)]
+        n_start = [len(start.seen(i)[0]) for i in range(N)]
+        self.slot_classes = slot_classes(self.slots, max(n_start, default=0))
+        self.ocps = [self._ocp_for(i, n_start[i]) for i in range(N)]
         self.build_s = time.perf_counter() - t0
         #: seconds spent building slot classes first needed after construction (see stats())
         self.lazy_build_s = 0.0
