@@ -72,9 +72,25 @@ def test_packing_bound_by_hand():
 def test_default_slots_hold_every_agent_in_range():
     sc = scenarios.random(30, 2, seed=7)
     ctrl = DNMPC(sc)
-    assert ctrl.slots == 29 and ctrl.slot_classes == [4, 8, 16, 29]
+    cs = sc.constraint_set()
+    start = Neighbourhood(sc.start_positions(), cs.sensing_ranges, neighbour_lists(cs.neighbour_mask))
+    assert max(len(start.seen(i)[0]) for i in range(30)) == 5  # one agent sees 5 others at the start
+    # the smallest class holds every start neighbourhood: one compiled structure at construction
+    assert ctrl.slots == 29 and ctrl.slot_classes == [5, 8, 16, 29]
+    assert ctrl.n_structures == 1 and {o.slots for o in ctrl.ocps} == {5}
     _closed_loop_actions(sc, ctrl, 3)
     assert ctrl.stats()["slot_overflows"] == 0
+
+
+def test_slot_classes_by_hand():
+    from dnmpc_gym.controllers.dnmpc import slot_classes
+
+    assert slot_classes(51) == [4, 8, 16, 32, 51]
+    assert slot_classes(51, 5) == [5, 8, 16, 32, 51]
+    assert slot_classes(51, 2) == [4, 8, 16, 32, 51]  # never below 4
+    assert slot_classes(51, 8) == [8, 16, 32, 51]
+    assert slot_classes(51, 60) == [51]  # capped at slots
+    assert slot_classes(9) == [4, 8, 9] and slot_classes(3) == [3] and slot_classes(16, 16) == [16]
 
 
 # -- the neighbourhood -----------------------------------------------------------------------
@@ -315,3 +331,38 @@ def test_agent_bounds_are_the_rows_of_bounds():
             obstacles, boundary = cs.agent_bounds(i, margin)
             np.testing.assert_array_equal(obstacles, b[Spec.OBSTACLES][i])
             assert boundary == float(b[Spec.BOUNDARY][i])
+
+
+def test_slot_data_cached_on_the_published_plans_equals_a_fresh_computation():
+    """The per-plan terms (tube gains, path accelerations, the tube at an age, the prediction at a
+    round's times) are kept on the Plan; asked again, at another time, or by another agent,
+    the slot data equal those of fresh copies of the plans (empty caches) bit for bit, and the
+    all-inputs-at-once rates equal the per-input loop of the model."""
+    from dnmpc_gym.controllers.exchange import Plan
+    from dnmpc_gym.dynamics import SmoothNumpyOps
+
+    sc = scenarios.random(8, 3, seed=5353)
+    sf = SafetyFilter(sc)
+    env = navigation_v0.parallel_env(scenario=sc, terminate_on=None)
+    env.reset(seed=0)
+    sf.reset()
+    rng = np.random.default_rng(1)
+    for _ in range(3):
+        env.step(sf.filter(env.state(), env.t, {a: rng.uniform(-1, 1, 2) * sc.agent(a).input_bound
+                                                for a in env.agents}))
+    positions = np.array([x[:2] for x in sf.split_state(env.state())])
+    h = sc.sampling_time
+    for t in (env.t, env.t + 0.5 * h, env.t):  # a second time, then the first again (cache hits)
+        for i in range(sc.n_agents):
+            for kw in ({}, {"tube_until": h}, {"tube": False}):
+                got = sf._slot_data(i, positions, t, sf.plans, **kw)
+                fresh = [Plan(p.times, p.positions, p.inputs, p.nodes) for p in sf.plans]
+                want = sf._slot_data(i, positions, t, fresh, **kw)
+                for a, b in zip(got[:3], want[:3], strict=True):
+                    np.testing.assert_array_equal(a, b)
+    assert any(len(p.derived) for p in sf.plans)
+    for j, plan in enumerate(sf.plans):
+        dyn = sc.agents[j].dynamics
+        gain, acc = sf._plan_rates(dyn, plan)
+        np.testing.assert_array_equal(gain, [float(dyn.tube_gain(list(u), SmoothNumpyOps)) for u in plan.inputs])
+        np.testing.assert_array_equal(acc, [float(dyn.path_acceleration(list(u), SmoothNumpyOps)) for u in plan.inputs])
