@@ -24,7 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from dnmpc_gym.envs.actions import predict_in_box
+from dnmpc_gym.envs.actions import action_box, predict_in_box
 from dnmpc_gym.policies import (
     DNMPCPolicy,
     GreedyPolicy,
@@ -98,18 +98,23 @@ class SB3Policy(PolicyBase):
         self.action_limit = self.config.get("action_limit")
         self.deterministic = deterministic
         self.padding = _padding(record.get("obs_padding"))
+        self.prior = _prior(self.padding, record.get("prior"))
 
     @classmethod
     def from_model(cls, model: Any, vecnorm: Any = None, action_limit: float | None = 4.0,
-                   deterministic: bool = True, padding: Any = None) -> SB3Policy:
+                   deterministic: bool = True, padding: Any = None, prior: Any = None) -> SB3Policy:
         """A policy from an SB3 model in memory (acting in ``[-1, 1]^m``) and its ``VecNormalize``, if any.
 
         ``action_limit`` is the cap used in training (env units), as in
-        :class:`~dnmpc_gym.envs.wrappers.ScaleActions`.
+        :class:`~dnmpc_gym.envs.wrappers.ScaleActions`; ``prior`` a
+        :class:`~dnmpc_gym.training.residual.PotentialFieldPrior` for a residual model (needs ``padding``).
         """
         self = cls.__new__(cls)
         self.model, self.vecnorm, self.action_limit, self.deterministic = model, vecnorm, action_limit, deterministic
         self.padding = padding
+        if prior is not None and padding is None:
+            raise ValueError("a residual SB3Policy (prior given) needs the observation padding the prior reads")
+        self.prior = prior
         self.algo = type(model).__name__.lower()
         self.config = {"algo": self.algo, "action_limit": action_limit, "normalize": vecnorm is not None}
         self.name = f"{self.algo}:memory"
@@ -119,8 +124,33 @@ class SB3Policy(PolicyBase):
         agents = [a for a in env.unwrapped.possible_agents if a in observations and a in env.agents]
         if self.padding is not None:  # a run trained on several team shapes and/or with the time feature
             observations = self.padding.pad_dict({a: observations[a] for a in agents}, env)
+        if self.prior is not None:  # a residual policy: the prior's action plus the network's
+            return self._residual(observations, agents, env)
         return predict_in_box(self.model, observations, agents, env, self.action_limit, self.vecnorm,
                               self.deterministic)
+
+
+    def _residual(self, observations: dict[str, np.ndarray], agents: list[str], env: Any) -> dict[str, np.ndarray]:
+        from dnmpc_gym.training.residual import residual_action
+
+        if not agents:
+            return {}
+        obs = np.stack([observations[a] for a in agents]).astype(np.float32)
+        net_in = self.vecnorm.normalize_obs(obs) if self.vecnorm is not None else obs
+        res, _ = self.model.predict(net_in, deterministic=self.deterministic)
+        high = np.stack([action_box(env, a, self.action_limit) for a in agents])
+        act = residual_action(self.prior, obs, np.clip(np.asarray(res, float), -1.0, 1.0), high)
+        return {a: act[k] for k, a in enumerate(agents)}
+
+
+def _prior(padding: Any, spec: dict[str, Any] | None) -> Any:
+    if not spec:
+        return None
+    if padding is None:
+        raise ValueError(f"a run with prior {spec!r} must record its observation padding (obs_padding)")
+    from dnmpc_gym.training.residual import make_prior
+
+    return make_prior(padding, spec)
 
 
 def _padding(spec: dict[str, Any] | None) -> Any:

@@ -99,6 +99,10 @@ RANDOM_BATCHED: dict[str, Any] = {"n_envs": 4, "hyperparams": {"n_steps": 64, "b
 RANDOM_ACTION_LIMIT = 2.0
 #: the random preset's clearance margins (m) per spec (agents, neighbours, obstacles, boundary).
 RANDOM_MARGIN = (0.5, 0.3, 0.5, 0.3)
+#: the random preset's scripted prior (:class:`~dnmpc_gym.training.residual.PriorConfig` fields).
+RANDOM_PRIOR: dict[str, Any] = {"name": "potential_field", "v_max": 1.5}
+#: the random preset's time-out cost (training reward units, per agent): waiting out the clock is not free.
+RANDOM_TIMEOUT_PENALTY = 10.0
 
 _COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes": PRESET_BUDGET_MINUTES,
                            "torch_threads": 1, "time_feature": True}
@@ -118,12 +122,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     "random": {
         **_COMMON, "scenario": "random", "shapes": [list(s) for s in SHAPES], "ego_frame": True,
         "env_kwargs": {"disturbance": WORST_CASE_MIX},
-        "init": "bc:{out}/demos.npz", "bc_kwargs": {"epochs": 30, "log_std": -2.0},
-        "demos": {"policy": "greedy", "episodes": 300, "action_noise": 0.1, "seed": 0,
-                  "env_kwargs": {"disturbance": TRAIN_MIX}, "teams": {"n_agents": [3, 6], "n_obstacles": [1, 4]}},
+        "prior": dict(RANDOM_PRIOR), "timeout_penalty": RANDOM_TIMEOUT_PENALTY,
         "action_limit": RANDOM_ACTION_LIMIT,
-        "reward_kwargs": {"progress_metric": "euclidean", "margin": list(RANDOM_MARGIN), "margin_penalty": 1.0},
+        "reward_kwargs": {"progress_metric": "euclidean", "success_bonus": 20.0, "violation_penalty": 20.0,
+                          "margin": list(RANDOM_MARGIN), "margin_penalty": 0.05},
         **RANDOM_BATCHED,
+        "hyperparams": {**RANDOM_BATCHED["hyperparams"], "learning_rate": 1e-4,
+                        "policy_kwargs": {"log_std_init": -2.0}},
     },
     "random-filter": {
         **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],

@@ -41,11 +41,12 @@ import dataclasses
 from typing import Any
 
 import numpy as np
+from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from dnmpc_gym.policies import PolicyBase
 from dnmpc_gym.training.mixed_shapes import ObservationPadding
 
-__all__ = ["PotentialFieldPrior", "PriorConfig", "PriorPolicy", "ResidualVecEnv", "make_prior"]
+__all__ = ["PotentialFieldPrior", "PriorConfig", "PriorPolicy", "ResidualVecEnv", "make_prior", "residual_action"]
 
 
 @dataclasses.dataclass
@@ -73,6 +74,7 @@ class PriorConfig:
     action_limit: float = 2.0
     gamma: float = 2.0
     clearance_floor: float = 0.05
+    reverse: bool = False
 
 
 class PotentialFieldPrior:
@@ -196,6 +198,9 @@ class PotentialFieldPrior:
             hi = np.where(ux > 1e-6, np.minimum(hi, bound), hi)
             lo = np.where(ux < -1e-6, np.maximum(lo, bound), lo)
         lin = np.where(lo <= hi, np.clip(lin, lo, hi), 0.0)
+        if cfg.reverse:  # a desired direction behind the agent: back up, turning the rear toward it
+            behind = np.abs(alpha) > np.pi / 2
+            alpha = np.where(behind, (alpha + np.pi) % (2 * np.pi) - np.pi, alpha)
         ang = cfg.k_heading * alpha
         act = np.stack([lin, ang], axis=1)
         act = np.where((sp < 1e-6)[:, None], 0.0, act)
@@ -229,5 +234,65 @@ class PriorPolicy(PolicyBase):
         return {a: act[k] for k, a in enumerate(agents)}
 
 
-class ResidualVecEnv:
-    """Placeholder (defined below the prior once the training side lands)."""
+class ResidualVecEnv(VecEnvWrapper):
+    """An SB3 VecEnv whose actions are residuals: the env receives ``clip(prior(obs) / high + a, -1, 1)``.
+
+    Wraps a VecEnv of padded observations (:class:`~dnmpc_gym.training.mixed_shapes.MixedShapeVecEnv`)
+    that acts in ``[-1, 1]^2`` scaled by ``high`` (env units per component). The observations passed on
+    are unchanged (the policy sees what the prior sees). Optionally a time-out costs
+    ``timeout_penalty`` (training reward units) on the last step of an episode that ends without
+    success and without a violation: without it, waiting out the clock is free, and PPO learns to
+    be timid rather than to pass (RESULTS.md).
+
+    Args:
+        venv: the VecEnv (raw, unnormalised observations).
+        prior: the :class:`PotentialFieldPrior` (env units).
+        high: the action scale (env units per component), ``min(u~, action_limit)``.
+        timeout_penalty: subtracted from each agent's reward on a time-out (>= 0).
+    """
+
+    def __init__(self, venv: Any, prior: PotentialFieldPrior, high: Any, timeout_penalty: float = 0.0) -> None:
+        super().__init__(venv)
+        self.prior = prior
+        self.high = np.broadcast_to(np.asarray(high, dtype=np.float64), venv.action_space.shape).copy()
+        if np.any(self.high <= 0):
+            raise ValueError(f"the action scale high must be positive per component, got {self.high}")
+        if timeout_penalty < 0:
+            raise ValueError(f"timeout_penalty must be >= 0, got {timeout_penalty}")
+        self.timeout_penalty = float(timeout_penalty)
+        self.n_agents = getattr(venv, "n_agents", 1)
+        self._obs: np.ndarray | None = None
+
+    def prior_action(self, obs: np.ndarray) -> np.ndarray:
+        """The prior's action in the policy's ``[-1, 1]`` units for observations ``(M, width)``."""
+        return np.clip(self.prior(obs) / self.high, -1.0, 1.0)
+
+    def reset(self) -> np.ndarray:
+        self._obs = self.venv.reset()
+        return self._obs
+
+    def step_async(self, actions: np.ndarray) -> None:
+        if self._obs is None:
+            raise RuntimeError("ResidualVecEnv.step_async before reset")
+        composed = np.clip(self.prior_action(self._obs) + np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+        self.venv.step_async(composed.astype(np.float32))
+
+    def step_wait(self):
+        obs, rew, done, infos = self.venv.step_wait()
+        self._obs = obs
+        if self.timeout_penalty > 0 and np.any(done):
+            rew = np.array(rew, dtype=np.float32)
+            for k in np.flatnonzero(done):
+                summary = infos[k].get("episode_summary") or {}
+                if summary and not summary.get("success") and not summary.get("violated"):
+                    rew[k] -= self.timeout_penalty
+        return obs, rew, done, infos
+
+
+def residual_action(prior: PotentialFieldPrior, padded_obs: np.ndarray, residual: np.ndarray,
+                    high: Any) -> np.ndarray:
+    """``clip(prior(obs) / high + residual, -1, 1) * high``: the residual policy's action in env units."""
+    high = np.asarray(high, dtype=np.float64)
+    scaled = np.clip(np.clip(prior(padded_obs) / high, -1.0, 1.0) + np.asarray(residual, dtype=np.float64),
+                     -1.0, 1.0)
+    return scaled * high

@@ -46,7 +46,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["run_spec", "reference_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
+__all__ = ["run_spec", "reference_spec", "prior_rows_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
 
 #: held-out evaluation seeds start here (training copies reset with seed + c, c < n_envs; demos use 0..59).
 EVAL_SEED = 555_000
@@ -99,6 +99,37 @@ def reference_spec(preset: str, root: str | Path, episodes: int = 100, eval_seed
     return spec
 
 
+#: the rows of a preset's scripted prior alone (residual presets): unfiltered and behind the filter given it.
+PRIOR_SETTINGS = ("prior", "prior+filter")
+
+
+def prior_rows_spec(preset: str, root: str | Path, episodes: int = 100, eval_seed: int = EVAL_SEED,
+                    disturbances: list[str] | None = None, filter_episodes: int | None = None) -> dict[str, Any]:
+    """The spec of the rows of ``preset``'s scripted prior alone (no learning) on its held-out episodes."""
+    from dnmpc_gym.training.presets import PRESETS
+
+    if not PRESETS.get(preset, {}).get("prior"):
+        raise ValueError(f"preset {preset!r} has no scripted prior (presets with one: "
+                         f"{sorted(k for k, v in PRESETS.items() if v.get('prior'))})")
+    spec = reference_spec(preset, root, episodes=episodes, eval_seed=eval_seed, disturbances=disturbances,
+                          filter_episodes=filter_episodes, settings=PRIOR_SETTINGS)
+    spec["out"] = str(Path(root) / preset / "prior")
+    spec["prior"] = json.loads(json.dumps(PRESETS[preset]["prior"]))
+    return spec
+
+
+def _prior_policy(spec: dict[str, Any]) -> Any:
+    """The scripted prior of a preset as a policy (the padding and action cap of the preset's runs)."""
+    from dnmpc_gym.training.presets import observation_padding, preset_config
+    from dnmpc_gym.training.residual import PriorPolicy, make_prior
+    from dnmpc_gym.training.train import prior_spec
+
+    cfg = preset_config(spec["preset"])
+    if spec.get("prior") is not None:
+        cfg["prior"] = spec["prior"]
+    return PriorPolicy(make_prior(observation_padding(cfg), prior_spec(cfg)))
+
+
 def _write_json(path: Path, data: Any) -> None:
     tmp = path.with_suffix(path.suffix + ".tmp")
     tmp.write_text(json.dumps(data, indent=1, default=float))
@@ -141,12 +172,15 @@ def evaluate_run(spec: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
             env = navigation_v0.parallel_env(scenario=scen, disturbance=dist)
             if setting in ("dnmpc", "dnmpc+filter"):
                 policy = DNMPCPolicy()
+            elif setting in PRIOR_SETTINGS:
+                policy = _prior_policy(spec)
             elif setting in ("ppo", "ppo+filter") and learned is not None:
                 policy = learned
             else:
                 raise ValueError(f"unknown evaluation setting {setting!r} for {spec['out']}; use 'ppo' or "
-                                 "'ppo+filter' (a trained run), 'dnmpc' or 'dnmpc+filter' (a reference spec)")
-            if setting == "ppo+filter":
+                                 "'ppo+filter' (a trained run), 'dnmpc' or 'dnmpc+filter' (a reference spec), "
+                                 "'prior' or 'prior+filter' (a preset's scripted prior)")
+            if setting in ("ppo+filter", "prior+filter"):
                 env = SafetyFilterWrapper(env, policy=policy)
             elif setting == "dnmpc+filter":  # the DNMPC hands the filter its plans (proposed_plans)
                 env = SafetyFilterWrapper(env)
@@ -360,6 +394,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", action="store_true",
                    help="also evaluate the DNMPC and the DNMPC behind the filter on the random presets' held-out "
                         "episodes (once per preset: the episodes do not depend on the training seed)")
+    p.add_argument("--prior", action="store_true",
+                   help="also evaluate the scripted prior of the residual presets alone (unfiltered and behind the "
+                        "filter given it) on their held-out episodes (once per preset)")
     p.add_argument("--dry-run", action="store_true")
 
 
@@ -379,6 +416,12 @@ def run_from_args(args: argparse.Namespace) -> int:
         specs += [reference_spec(pr, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
                                  disturbances=dists, filter_episodes=args.filter_episodes)
                   for pr in [p for p in args.presets.split(",") if p != "paper"][:1]]  # the random presets share them
+    if getattr(args, "prior", False):
+        from dnmpc_gym.training.presets import PRESETS
+
+        specs += [prior_rows_spec(pr, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
+                                  disturbances=dists, filter_episodes=args.filter_episodes)
+                  for pr in args.presets.split(",") if PRESETS.get(pr, {}).get("prior")]
     for s in specs:
         print(json.dumps(s))
     if args.dry_run:

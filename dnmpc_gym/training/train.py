@@ -60,6 +60,8 @@ __all__ = [
     "train",
     "load_config",
     "latest_checkpoint",
+    "prior_spec",
+    "zero_residual",
 ]
 
 #: Default algorithm hyperparameters (SB3 keyword arguments); ``--hp`` overrides keys.
@@ -153,6 +155,13 @@ class TrainConfig:
         preset: the name of the recipe this config came from
             (:mod:`dnmpc_gym.training.presets`), for the record.
         demos: for a preset with BC: how to record the demos if the file is missing.
+        prior: residual policy learning (needs ``shapes`` and ``ego_frame``): the
+            :class:`~dnmpc_gym.training.residual.PotentialFieldPrior` configuration
+            (``{"name": "potential_field", **PriorConfig fields}``); the policy's action is
+            the prior's plus the network's (:class:`~dnmpc_gym.training.residual.ResidualVecEnv`),
+            whose action layer starts at zero, so the untrained policy is the prior.
+        timeout_penalty: with ``prior``, subtracted from each agent's training reward when an
+            episode ends without success and without a violation.
     """
 
     algo: str = "ppo"
@@ -184,8 +193,16 @@ class TrainConfig:
     filter_forecast: bool = False
     preset: str | None = None
     demos: dict[str, Any] | None = None
+    prior: dict[str, Any] | None = None
+    timeout_penalty: float = 0.0
 
     def __post_init__(self) -> None:
+        if self.prior is not None and not (self.shapes and self.ego_frame):
+            raise ValueError(f"prior {self.prior!r} needs padded body-frame observations: set shapes and "
+                             f"ego_frame (got shapes={self.shapes}, ego_frame={self.ego_frame})")
+        if self.prior is not None and self.safety_filter:
+            raise ValueError("prior with the safety filter in the loop is not supported (the residual "
+                             "wrapper runs on the engine VecEnv)")
         if self.algo not in DEFAULT_HYPERPARAMS:
             raise ValueError(f"algo must be one of {sorted(DEFAULT_HYPERPARAMS)}, got {self.algo!r}")
         if self.scenario not in ("paper", "random") and not str(self.scenario).endswith(".json"):
@@ -293,6 +310,12 @@ def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
         from dnmpc_gym.training.presets import make_mixed_vec_env
 
         venv = make_mixed_vec_env(config.to_dict(), _EnvFactory, make_engine_vec_env)
+        if config.prior is not None:
+            from dnmpc_gym.training.residual import ResidualVecEnv, make_prior
+
+            high = np.asarray(venv.venvs[0].high, dtype=float)
+            prior = make_prior(venv.padding, prior_spec(config.to_dict()))
+            venv = ResidualVecEnv(venv, prior, high, timeout_penalty=config.timeout_penalty)
     elif use_engine:
         if config.safety_filter:
             raise ValueError("engine=True cannot run the safety filter (it runs per copy); use engine=False")
@@ -307,6 +330,14 @@ def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
     if config.normalize:
         return VecNormalize(monitor, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=gamma), monitor, n_agents
     return monitor, monitor, n_agents
+
+
+def prior_spec(cfg: dict[str, Any]) -> dict[str, Any]:
+    """A run's ``prior`` with its ``action_limit`` (the prior saturates where the policy's box does)."""
+    spec = dict(cfg.get("prior") or {})
+    if cfg.get("action_limit") is not None:
+        spec.setdefault("action_limit", float(cfg["action_limit"]))
+    return spec
 
 
 def _policy_kwargs(hp: dict[str, Any]) -> dict[str, Any]:
@@ -335,6 +366,18 @@ def build_model(config: TrainConfig, venv: Any, tensorboard_log: str | None = No
 
 #: timesteps of critic-only learning after behaviour cloning (``bc_kwargs["critic_warmup"]``).
 DEFAULT_CRITIC_WARMUP = 30_000
+
+
+def zero_residual(model: Any) -> None:
+    """Set the policy's action layer (weights and bias) to zero: the mean action is 0 for every observation."""
+    import torch
+
+    net = getattr(model.policy, "action_net", None)
+    if net is None:
+        raise ValueError(f"{type(model).__name__}'s policy has no action_net to start the residual at zero")
+    with torch.no_grad():
+        for p in net.parameters():
+            p.zero_()
 
 
 def _actor_parameters(model: Any) -> list:
@@ -424,6 +467,9 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
         print(f"resuming from {model_path} at {start_steps} timesteps")
     else:
         model = build_model(config, venv, tensorboard_log=str(out / "tb"))
+        if config.prior is not None:  # the residual starts at exactly zero: the untrained policy is the prior
+            zero_residual(model)
+            record["prior"] = prior_spec(config.to_dict())
         if config.init:
             from dnmpc_gym.training.bc import pretrain
 
@@ -463,6 +509,8 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
         callbacks.callbacks.append(stopper)
     t0 = time.time()
     warmup = min(int(record.get("bc", {}).get("critic_warmup", 0)), remaining) if config.init and not resume else 0
+    if config.prior is not None and not config.init and not resume:  # fit the critic to the prior first
+        warmup = min(int(config.bc_kwargs.get("critic_warmup", DEFAULT_CRITIC_WARMUP)), remaining)
     if warmup > 0:
         # Critic warm-up after BC: learn with the actor frozen, so PPO's first
         # updates use a fitted value function instead of undoing the clone.

@@ -1,0 +1,208 @@
+"""Residual policy learning: the scripted prior's geometry, the zero-residual start, the time-out cost."""
+
+from __future__ import annotations
+
+import json
+
+import gymnasium
+import numpy as np
+import pytest
+
+pytest.importorskip("stable_baselines3")
+pytest.importorskip("torch")
+
+from stable_baselines3.common.vec_env import VecEnv  # noqa: E402
+
+from dnmpc_gym import scenarios  # noqa: E402
+from dnmpc_gym.envs import navigation_v0  # noqa: E402
+from dnmpc_gym.policies import GreedyPolicy  # noqa: E402
+from dnmpc_gym.rollout import rollout  # noqa: E402
+from dnmpc_gym.training.mixed_shapes import ObservationPadding  # noqa: E402
+from dnmpc_gym.training.policies import SB3Policy  # noqa: E402
+from dnmpc_gym.training.presets import random_team  # noqa: E402
+from dnmpc_gym.training.residual import (  # noqa: E402
+    PotentialFieldPrior,
+    PriorConfig,
+    PriorPolicy,
+    ResidualVecEnv,
+    make_prior,
+)
+from dnmpc_gym.training.train import TrainConfig, build_model, make_vec_env, train, zero_residual  # noqa: E402
+
+#: a padding for N <= 3, L = 1, body frame, no time feature: own 7 | 2 slots x 4 | 2 distances | 1 x 3 | 1
+PAD = ObservationPadding(n_max=3, l_max=1, own_width=7, position_dim=2, time_feature=False, ego_frame=True)
+CFG = PriorConfig(v_max=1.2, action_limit=2.0)
+
+
+def _obs(obstacle: tuple[float, float], clearance: float, goal_ahead: float = 5.0) -> np.ndarray:
+    """Agent heading +x at (-2, 0) from the centre, goal ``goal_ahead`` m straight ahead, no other agent in range."""
+    o = np.zeros(PAD.width)
+    o[0:2] = (-2.0, 0.0)
+    o[2:4] = (1.0, 0.0)  # cos, sin of the heading
+    o[4:7] = (-goal_ahead, 0.0, 0.0)  # x - x_des: the goal is ahead
+    o[7 + 8 + 2 : 7 + 8 + 2 + 3] = (*obstacle, clearance)
+    o[-1] = 8.0  # boundary clearance
+    return o[None]
+
+
+def test_prior_drives_straight_at_the_goal_in_free_space() -> None:
+    u = PotentialFieldPrior(PAD, CFG)(_obs((20.0, 5.0), 19.7))[0]
+    np.testing.assert_allclose(u, [1.2, 0.0], atol=1e-12)
+    near = PotentialFieldPrior(PAD, CFG)(_obs((20.0, 5.0), 19.7, goal_ahead=0.3))[0]
+    np.testing.assert_allclose(near, [0.3, 0.0], atol=1e-12)  # k_goal = 1: slows down near the goal
+
+
+def test_prior_turns_away_from_an_obstacle_it_is_heading_into() -> None:
+    """Obstacle 1.30 m ahead, 0.1 m left of the goal line, clearance 1.3038 - 0.4 - 0.5 = 0.404 m."""
+    prior = PotentialFieldPrior(PAD, CFG)
+    p = (1.3, 0.1)
+    c = float(np.hypot(*p)) - 0.9
+    left = prior(_obs(p, c))[0]
+    right = prior(_obs((1.3, -0.1), c))[0]
+    # passes on the goal's side: the obstacle is left of the goal line, so it turns right (omega < 0)
+    assert left[1] < -0.5 and right[1] > 0.5
+    np.testing.assert_allclose(left, right * [1.0, -1.0], atol=1e-12)  # mirror image
+    # forward speed capped so that the clearance closes no faster than gamma (c - floor):
+    # v e_x . p_hat <= 2 (0.404 - 0.05) -> v <= 0.7099 m/s (free space: 1.2)
+    bound = CFG.gamma * (c - CFG.clearance_floor) / (p[0] / np.hypot(*p))
+    assert 0.0 <= left[0] <= bound + 1e-12 and bound < 0.72
+    # at the clearance floor it does not move forward into the obstacle at all
+    stuck = prior(_obs((0.96, 0.0), 0.06))[0]
+    assert stuck[0] <= CFG.gamma * 0.01 + 1e-12
+
+
+def test_prior_holds_back_for_a_neighbour_about_to_leave_range() -> None:
+    prior = PotentialFieldPrior(PAD, CFG)
+    o = _obs((20.0, 5.0), 19.7)
+    free = prior(o)[0]
+    o[0, 7:11] = (-2.3, 0.0, 1.0, 1.0)  # a neighbour 2.3 m behind (range 2.5 m): the agent must not run away
+    held = prior(o)[0]
+    # the distance may grow at most gamma (2.5 - 0.05 - 0.05 - 2.3) = 0.2 m/s
+    assert held[0] <= 0.2 + 1e-12 < free[0]
+    o[0, 9] = 0.0  # the same agent but not a neighbour: no holding back
+    np.testing.assert_allclose(prior(o)[0], free, atol=1e-12)
+
+
+def test_prior_refuses_world_frame_observations() -> None:
+    with pytest.raises(ValueError, match="ego_frame"):
+        PotentialFieldPrior(ObservationPadding(3, 1, 7, 2, False, False))
+
+
+def _first_obstacle_hit(policy, seeds) -> dict[int, bool]:
+    out = {}
+    for s in seeds:
+        sc = random_team(s)
+        env = navigation_v0.parallel_env(scenario=sc, disturbance="ball")
+        ep = rollout(env, policy, seed=s)
+        out[s] = bool(ep.violated["obstacles"])
+    return out
+
+
+def test_prior_avoids_the_obstacles_the_greedy_controller_hits() -> None:
+    """Closed loop on random teams (not the held-out ones): greedy (straight at the goal) hits obstacles."""
+    pad = ObservationPadding.for_scenario(scenarios.random(3, 1, seed=0), 6, 4, True, True)
+    seeds = range(900000, 900012)
+    greedy = _first_obstacle_hit(GreedyPolicy(k_v=1.0, action_limit=2.0), seeds)
+    prior = _first_obstacle_hit(PriorPolicy(PotentialFieldPrior(pad, {"v_max": 1.5})), seeds)
+    assert sum(greedy.values()) >= 4
+    assert not any(prior[s] for s in seeds if greedy[s])
+
+
+def _cfg(tmp_path, **kw) -> TrainConfig:
+    base = dict(algo="ppo", scenario="random", shapes=[[3, 1], [4, 2]], ego_frame=True, time_feature=True,
+                n_envs=1, timesteps=1024, out=str(tmp_path / "run"), progress_bar=False, action_limit=2.0,
+                prior={"name": "potential_field", "v_max": 1.5}, timeout_penalty=5.0,
+                hyperparams={"n_steps": 64, "batch_size": 256, "n_epochs": 1},
+                bc_kwargs={"critic_warmup": 512}, checkpoint_freq=10_000)
+    base.update(kw)
+    return TrainConfig(**base)
+
+
+def test_zero_residual_start_is_the_prior(tmp_path) -> None:
+    cfg = _cfg(tmp_path)
+    venv, _, _ = make_vec_env(cfg)
+    model = build_model(cfg, venv)
+    zero_residual(model)
+    padding = venv.venv.venv.padding  # VecNormalize -> VecMonitor -> ResidualVecEnv -> MixedShapeVecEnv
+    prior = make_prior(padding, {"v_max": 1.5, "action_limit": 2.0})
+    learned = SB3Policy.from_model(model, vecnorm=venv, action_limit=2.0, padding=padding, prior=prior)
+    alone = PriorPolicy(prior)
+    sc = scenarios.random(4, 2, seed=900001)  # a team the run's padding fits (N <= 4, L <= 2)
+    env = navigation_v0.parallel_env(scenario=sc, disturbance="ball")
+    obs, _ = env.reset(seed=1)
+    for _ in range(30):
+        a, b = learned(obs, env), alone(obs, env)
+        assert set(a) == set(b)
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-6)
+        obs, *_ = env.step(a)
+    # a non-zero residual moves the action
+    import torch
+
+    with torch.no_grad():
+        model.policy.action_net.bias.fill_(0.25)
+    obs, _ = env.reset(seed=1)
+    a, b = learned(obs, env), alone(obs, env)
+    assert any(not np.allclose(a[k], b[k]) for k in a)
+    venv.close()
+
+
+def test_short_residual_training_run_reloads_with_its_prior(tmp_path) -> None:
+    rec = train(_cfg(tmp_path))
+    assert rec["prior"] == {"name": "potential_field", "v_max": 1.5, "action_limit": 2.0}
+    saved = json.loads((tmp_path / "run" / "config.json").read_text())
+    assert saved["config"]["timeout_penalty"] == 5.0 and saved["prior"]["v_max"] == 1.5
+    pol = SB3Policy(tmp_path / "run")
+    assert pol.prior is not None and pol.prior.config.v_max == 1.5
+    env = navigation_v0.parallel_env(scenario=scenarios.random(3, 1, seed=900002), disturbance="ball")
+    ep = rollout(env, pol, seed=2)
+    assert ep.length > 0
+
+
+def test_prior_needs_padded_body_frame_observations(tmp_path) -> None:
+    with pytest.raises(ValueError, match="ego_frame"):
+        _cfg(tmp_path, ego_frame=False)
+
+
+class _Scripted(VecEnv):
+    """Two slots; step k ends slot 0 with the k-th summary."""
+
+    def __init__(self, summaries) -> None:
+        super().__init__(2, gymnasium.spaces.Box(-np.inf, np.inf, (PAD.width,), np.float32),
+                         gymnasium.spaces.Box(-1, 1, (2,), np.float32))
+        self.summaries = list(summaries)
+        self.sent: list[np.ndarray] = []
+
+    def reset(self):
+        return np.repeat(_obs((20.0, 5.0), 19.7), 2, axis=0).astype(np.float32)
+
+    def step_async(self, actions):
+        self.sent.append(np.asarray(actions))
+
+    def step_wait(self):
+        summary = self.summaries.pop(0)
+        infos = [{"episode_summary": summary} if summary else {}, {}]
+        return self.reset(), np.ones(2, np.float32), np.array([bool(summary), False]), infos
+
+    def close(self): ...
+    def get_attr(self, *a, **k): return [None, None]
+    def set_attr(self, *a, **k): ...
+    def env_method(self, *a, **k): return [None, None]
+    def env_is_wrapped(self, *a, **k): return [False, False]
+    def seed(self, seed=None): return [None, None]
+
+
+def test_residual_vec_env_adds_the_prior_and_charges_time_outs_only() -> None:
+    inner = _Scripted([{"success": 0.0, "violated": 0.0}, {"success": 1.0, "violated": 0.0},
+                       {"success": 0.0, "violated": 1.0}, None])
+    venv = ResidualVecEnv(inner, PotentialFieldPrior(PAD, CFG), high=2.0, timeout_penalty=3.0)
+    venv.reset()
+    rewards = []
+    for _ in range(4):
+        _, r, _, _ = venv.step(np.array([[0.1, -0.2], [0.0, 0.0]], np.float32))
+        rewards.append(r.tolist())
+    # prior (1.2, 0) m/s / 2 = (0.6, 0) in policy units, plus the residual
+    np.testing.assert_allclose(inner.sent[0], [[0.7, -0.2], [0.6, 0.0]], atol=1e-6)
+    assert rewards == [[-2.0, 1.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]  # only the time-out pays
+    with pytest.raises(ValueError, match="timeout_penalty"):
+        ResidualVecEnv(inner, PotentialFieldPrior(PAD, CFG), high=2.0, timeout_penalty=-1.0)
