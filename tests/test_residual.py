@@ -206,3 +206,16 @@ def test_residual_vec_env_adds_the_prior_and_charges_time_outs_only() -> None:
     assert rewards == [[-2.0, 1.0], [1.0, 1.0], [1.0, 1.0], [1.0, 1.0]]  # only the time-out pays
     with pytest.raises(ValueError, match="timeout_penalty"):
         ResidualVecEnv(inner, PotentialFieldPrior(PAD, CFG), high=2.0, timeout_penalty=-1.0)
+
+
+def test_sweep_evaluates_the_prior_alone_on_the_held_out_episodes(tmp_path) -> None:
+    from dnmpc_gym.training.sweep import evaluate_run, prior_rows_spec
+
+    with pytest.raises(ValueError, match="no scripted prior"):
+        prior_rows_spec("paper", tmp_path)
+    spec = prior_rows_spec("random", tmp_path, episodes=2, disturbances=["ball"])
+    spec["eval"]["settings"] = ["prior"]
+    eps = evaluate_run(spec)["prior|ball"]
+    assert [e["seed"] for e in eps] == [555000, 555001]
+    assert [e["n_agents"] for e in eps] == [random_team(s).n_agents for s in (555000, 555001)]
+    assert all(np.isnan(e["interventions"]) for e in eps)  # unfiltered

@@ -30,18 +30,21 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     the obstacles nearest first** (``ego_frame``: random scenarios point in
     random directions), time feature on; disturbance per episode from
     :data:`WORST_CASE_MIX` (sinusoid, ball, and the worst-case models at the
-    bound, bound to each copy's scenario by the engine). Behaviour cloning from
-    300 episodes of the go-to-goal ``greedy`` controller on random teams
-    (``demos["teams"]``, DART noise 0.1; 15 s to record) rather than from the
-    DNMPC: 46 DNMPC episodes (3 minutes of the budget) gave a clone whose
-    held-out validation error was no better than predicting the mean action
-    (RESULTS.md). Then critic warm-up and PPO with the observation statistics
-    frozen, the action cap :data:`RANDOM_ACTION_LIMIT` and the clearance
-    margins :data:`RANDOM_MARGIN`. Progress in the shaped reward is Euclidean,
-    not geodesic: a fresh scenario per episode would build a new geodesic
-    field at every reset (0.11 s each; measured: 0.62 s per step of the 72
-    slots with it, 0.029 s without). **This recipe does not yet succeed on
-    held-out teams** (RESULTS.md, section 0.6).
+    bound, bound to each copy's scenario by the engine). **Residual policy
+    learning** (:mod:`dnmpc_gym.training.residual`): the action is the
+    observation-only potential-field prior's (:data:`RANDOM_PRIOR`) plus the
+    PPO network's, whose action layer starts at zero (the untrained policy *is*
+    the prior), with a critic warm-up on the prior, a small initial action
+    std (``log_std_init = -2``), learning rate 1e-4, success bonus and
+    violation penalty 20, a time-out cost :data:`RANDOM_TIMEOUT_PENALTY` (a
+    time-out is not free: without it PPO became timid), the action cap
+    :data:`RANDOM_ACTION_LIMIT` and a small clearance-margin term
+    (:data:`RANDOM_MARGIN`, penalty 0.05). No behaviour cloning: 10 minutes of
+    PPO. Progress in the shaped reward is Euclidean, not geodesic: a fresh
+    scenario per episode would build a new geodesic field at every reset
+    (0.11 s each; measured: 0.62 s per step of the 72 slots with it, 0.029 s
+    without). Results: RESULTS.md, section 0.6 (the prior alone is its own
+    row: most of the success is the prior's).
 ``random-filter``
     The earlier random recipe (world-frame padded observations, PPO from
     scratch, action cap 4) with the safety filter in the loop (per-copy stack,

@@ -394,6 +394,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", action="store_true",
                    help="also evaluate the DNMPC and the DNMPC behind the filter on the random presets' held-out "
                         "episodes (once per preset: the episodes do not depend on the training seed)")
+    p.add_argument("--settings", default="ppo,ppo+filter",
+                   help="evaluation settings of the trained runs (comma list of ppo, ppo+filter)")
     p.add_argument("--prior", action="store_true",
                    help="also evaluate the scripted prior of the residual presets alone (unfiltered and behind the "
                         "filter given it) on their held-out episodes (once per preset)")
@@ -409,8 +411,13 @@ def main(argv: list[str] | None = None) -> int:
 def run_from_args(args: argparse.Namespace) -> int:
     """Run the sweep the parsed options describe."""
     dists = args.disturbances.split(",") if getattr(args, "disturbances", None) else None
+    settings = tuple(x for x in str(getattr(args, "settings", "ppo,ppo+filter")).split(",") if x)
+    bad = sorted(set(settings) - {"ppo", "ppo+filter"})
+    if bad:
+        raise ValueError(f"--settings {bad} are not settings of a trained run; use ppo and/or ppo+filter")
     specs = [run_spec(pr, s, args.root, episodes=args.episodes, eval_seed=args.eval_seed, disturbances=dists,
-                      filter_episodes=args.filter_episodes, timesteps=args.timesteps, max_minutes=args.max_minutes)
+                      settings=settings, filter_episodes=args.filter_episodes, timesteps=args.timesteps,
+                      max_minutes=args.max_minutes)
              for pr in args.presets.split(",") for s in _seeds(args.seeds)]
     if getattr(args, "reference", False):
         specs += [reference_spec(pr, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
