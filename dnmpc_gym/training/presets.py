@@ -30,18 +30,21 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     the obstacles nearest first** (``ego_frame``: random scenarios point in
     random directions), time feature on; disturbance per episode from
     :data:`WORST_CASE_MIX` (sinusoid, ball, and the worst-case models at the
-    bound, bound to each copy's scenario by the engine). Behaviour cloning from
-    300 episodes of the go-to-goal ``greedy`` controller on random teams
-    (``demos["teams"]``, DART noise 0.1; 15 s to record) rather than from the
-    DNMPC: 46 DNMPC episodes (3 minutes of the budget) gave a clone whose
-    held-out validation error was no better than predicting the mean action
-    (RESULTS.md). Then critic warm-up and PPO with the observation statistics
-    frozen, the action cap :data:`RANDOM_ACTION_LIMIT` and the clearance
-    margins :data:`RANDOM_MARGIN`. Progress in the shaped reward is Euclidean,
-    not geodesic: a fresh scenario per episode would build a new geodesic
-    field at every reset (0.11 s each; measured: 0.62 s per step of the 72
-    slots with it, 0.029 s without). **This recipe does not yet succeed on
-    held-out teams** (RESULTS.md, section 0.6).
+    bound, bound to each copy's scenario by the engine). **Residual policy
+    learning** (:mod:`dnmpc_gym.training.residual`): the action is the
+    observation-only potential-field prior's (:data:`RANDOM_PRIOR`) plus the
+    PPO network's, whose action layer starts at zero (the untrained policy *is*
+    the prior), with a critic warm-up on the prior, a small initial action
+    std (``log_std_init = -2``), learning rate 1e-4, success bonus and
+    violation penalty 20, a time-out cost :data:`RANDOM_TIMEOUT_PENALTY` (a
+    time-out is not free: without it PPO became timid), the action cap
+    :data:`RANDOM_ACTION_LIMIT` and a small clearance-margin term
+    (:data:`RANDOM_MARGIN`, penalty 0.05). No behaviour cloning: 10 minutes of
+    PPO. Progress in the shaped reward is Euclidean, not geodesic: a fresh
+    scenario per episode would build a new geodesic field at every reset
+    (0.11 s each; measured: 0.62 s per step of the 72 slots with it, 0.029 s
+    without). Results: RESULTS.md, section 0.6 (the prior alone is its own
+    row: most of the success is the prior's).
 ``random-filter``
     The earlier random recipe (world-frame padded observations, PPO from
     scratch, action cap 4) with the safety filter in the loop (per-copy stack,
@@ -99,6 +102,10 @@ RANDOM_BATCHED: dict[str, Any] = {"n_envs": 4, "hyperparams": {"n_steps": 64, "b
 RANDOM_ACTION_LIMIT = 2.0
 #: the random preset's clearance margins (m) per spec (agents, neighbours, obstacles, boundary).
 RANDOM_MARGIN = (0.5, 0.3, 0.5, 0.3)
+#: the random preset's scripted prior (:class:`~dnmpc_gym.training.residual.PriorConfig` fields).
+RANDOM_PRIOR: dict[str, Any] = {"name": "potential_field", "v_max": 1.5}
+#: the random preset's time-out cost (training reward units, per agent): waiting out the clock is not free.
+RANDOM_TIMEOUT_PENALTY = 10.0
 
 _COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes": PRESET_BUDGET_MINUTES,
                            "torch_threads": 1, "time_feature": True}
@@ -118,12 +125,13 @@ PRESETS: dict[str, dict[str, Any]] = {
     "random": {
         **_COMMON, "scenario": "random", "shapes": [list(s) for s in SHAPES], "ego_frame": True,
         "env_kwargs": {"disturbance": WORST_CASE_MIX},
-        "init": "bc:{out}/demos.npz", "bc_kwargs": {"epochs": 30, "log_std": -2.0},
-        "demos": {"policy": "greedy", "episodes": 300, "action_noise": 0.1, "seed": 0,
-                  "env_kwargs": {"disturbance": TRAIN_MIX}, "teams": {"n_agents": [3, 6], "n_obstacles": [1, 4]}},
+        "prior": dict(RANDOM_PRIOR), "timeout_penalty": RANDOM_TIMEOUT_PENALTY,
         "action_limit": RANDOM_ACTION_LIMIT,
-        "reward_kwargs": {"progress_metric": "euclidean", "margin": list(RANDOM_MARGIN), "margin_penalty": 1.0},
+        "reward_kwargs": {"progress_metric": "euclidean", "success_bonus": 20.0, "violation_penalty": 20.0,
+                          "margin": list(RANDOM_MARGIN), "margin_penalty": 0.05},
         **RANDOM_BATCHED,
+        "hyperparams": {**RANDOM_BATCHED["hyperparams"], "learning_rate": 1e-4,
+                        "policy_kwargs": {"log_std_init": -2.0}},
     },
     "random-filter": {
         **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
