@@ -28,6 +28,7 @@ from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace n
     _SCREEN_MARGIN,
     MODEL_UNICYCLE,
     _chord_lower,
+    _first_newton,
     _first_time,
     _jerk,
     _jump,
@@ -147,7 +148,7 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                 ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o)
 
 
-_SCALARS = ("_pos", "_pos3", "_jerk", "_rel3", "_taylor", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
+_SCALARS = ("_first_newton", "_pos", "_pos3", "_jerk", "_rel3", "_taylor", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
             "_first_time", "_motion", "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_finite", "_first_violations", "_batch_core", "_scratch",
             "_one")
 #: small helpers inlined into their callers on the fast path

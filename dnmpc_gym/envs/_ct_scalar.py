@@ -391,6 +391,66 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
     return U, tU, improved
 
 
+def _first_newton(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy,
+                  fz, dt, sgn, off, ttol, A, vp, x0, x1, x2, y0, y1, y2):
+    """The first crossing of a sub-step whose start is clear and whose end is violated, by Newton's method
+    with a certificate; ``-1.0`` where the certificate does not hold (the caller then searches).
+
+    With ``phi = sgn (|r|^2 - off^2)`` (``<= 0`` exactly where the clearance is, for ``sgn off < 0``), Newton
+    from the secant's zero (bracketed, bisecting where a step leaves the bracket) converges to a crossing
+    ``tau``; once its step is below ``ttol / 4``, the time ``tv = tau + step + ttol / 2`` is returned if the
+    second-order Taylor model at ``tau`` with the remainder ``H3 |d|^3 / 6`` (``H3`` bounding the third
+    derivative of ``|r|^2``, :func:`_refine`) proves ``phi(tv) < 0`` and ``phi > 0`` on ``[0, tv - ttol]``
+    (there ``phi(tau - x) >= phi - phi' x + phi'' x^2 / 2 - H3 x^3 / 6``, increasing while convex as
+    ``phi' < 0``, then concave: positive at both ends means positive between). So ``tv`` is at most
+    ``ttol`` after the first zero and not before it."""
+    o2 = off * off
+    p0 = sgn * (x0 * x0 + x1 * x1 + x2 * x2 - o2)
+    p1 = sgn * (y0 * y0 + y1 * y1 + y2 * y2 - o2)
+    if not (p0 > 0.0 and p1 <= 0.0):
+        return -1.0
+    J = _jerk(ki, a3, a4) + (0.0 if fixed else _jerk(kj, b3, b4))
+    lo = 0.0
+    hi = dt
+    tau = dt * (p0 / (p0 - p1))
+    for _ in range(10):
+        r0, r1, r2, v0, v1, v2, c0, c1, c2 = _rel3(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4,
+                                                    b5, b6, b7, b8, fixed, fx, fy, fz, tau)
+        h = r0 * r0 + r1 * r1 + r2 * r2
+        phi = sgn * (h - o2)
+        d1 = 2.0 * sgn * (r0 * v0 + r1 * v1 + r2 * v2)
+        if phi > 0.0:
+            lo = tau
+        else:
+            hi = tau
+        if not d1 < 0.0:
+            tau = 0.5 * (lo + hi)
+            continue
+        step = -phi / d1
+        if abs(step) <= 0.25 * ttol:
+            d2 = 2.0 * sgn * (v0 * v0 + v1 * v1 + v2 * v2 + r0 * c0 + r1 * c1 + r2 * c2)
+            dv = step + 0.5 * ttol
+            tv = tau + dv
+            if not tv <= dt:
+                return -1.0
+            H3 = 2.0 * (3.0 * vp * A + (math.sqrt(h) + vp * tv) * J)
+            up = phi + d1 * dv + 0.5 * d2 * dv * dv + H3 * dv * dv * dv / 6.0
+            if not up < 0.0:
+                return -1.0
+            xa = ttol - dv
+            if tau > xa:
+                ga = phi - d1 * xa + 0.5 * d2 * xa * xa - H3 * xa * xa * xa / 6.0
+                gb = phi - d1 * tau + 0.5 * d2 * tau * tau - H3 * tau * tau * tau / 6.0
+                if not (ga > 0.0 and gb > 0.0):
+                    return -1.0
+            return tv
+        nt = tau + step
+        if not (lo < nt < hi):
+            nt = 0.5 * (lo + hi)
+        tau = nt
+    return -1.0
+
+
 def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp, stk_t, stk_r):
     """Earliest time (s, from the start of sub-step ``s``) at which the column's clearance is ``<= 0``.
 
@@ -431,6 +491,11 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
     if sgn * _norm3(x0, x1, x2) + off <= 0.0:
         return 0.0
     y0, y1, y2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz, dt)
+    if sgn * off < 0.0 and sgn * _norm3(y0, y1, y2) + off <= 0.0:  # a crossing: Newton's method, certified
+        tv = _first_newton(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx,
+                           fy, fz, dt, sgn, off, ttol, A, vp, x0, x1, x2, y0, y1, y2)
+        if tv >= 0.0:
+            return tv
     stk_t[0, 0] = 0.0
     stk_t[0, 1] = dt
     stk_r[0, 0], stk_r[0, 1], stk_r[0, 2], stk_r[0, 3], stk_r[0, 4], stk_r[0, 5] = x0, x1, x2, y0, y1, y2
