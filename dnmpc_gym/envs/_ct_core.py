@@ -18,8 +18,12 @@ The work is ordered so that the common case costs comparisons, not square roots 
    bound that suffices: the same test on its two end states (squared distances against a squared
    threshold), the two-end speed bound ``(V_s + V_{s+1} - vp dt - e) / 2``, the chord between the two RK4
    states minus the jump (curvature ``A_i + A_j``, then the pair's tighter curvature from the heading
-   difference, no trigonometry), and only then the exact closed-form motion is evaluated and bisected
-   (:func:`~dnmpc_gym.envs._ct_scalar._refine`).
+   difference, no trigonometry), and only then the exact closed-form motion is refined
+   (:func:`~dnmpc_gym.envs._ct_scalar._refine`: Newton's method and a certified second-order model,
+   bisection where the model does not decide). Keep-in sub-steps also use the chord's deviation ``K / 4
+   + e`` on the larger end distance, keep-out ones the chord in squares (no root) before any root.
+5. an agent pair's two columns with the same offset (one function of time, bit for bit) share one
+   refinement (against the larger running minimum) and one first-crossing search (small per-copy caches).
 
 A sub-step's motion is the exact arc from the RK4 state ``x_s``; its end is within the jump ``e`` of
 ``x_{s+1}``, so at the fraction ``lam`` of the sub-step the relative position is within ``lam (1 - lam) K +

@@ -278,7 +278,13 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
     lowered it. On return the column's true minimum over the sub-step is ``>= U - tol``.
 
     ``stk_t`` ``(cap, 2)`` and ``stk_r`` ``(cap, 6)`` are the bisection stack (interval ends and
-    relative positions there).
+    relative positions there); ``vp`` (m/s) bounds the relative speed over the sub-step.
+
+    The first interval the chord bound cannot decide gets the second-order model: :func:`_taylor` finds
+    the stationary point of ``|r|^2`` (its value lowers ``U``), :func:`_taylor_lower` bounds the clearance
+    on any interval from the model (the third derivative of ``|r|^2`` is at most ``2 (3 vp A + D J)``,
+    ``D`` bounding ``|r|`` and ``J`` the jerk, :func:`_jerk`); intervals the model decides are dropped,
+    the others bisected as before.
     """
     ki = model[i]
     a0, a1, a2, a3, a4 = mot[s, i, 0], mot[s, i, 1], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4]

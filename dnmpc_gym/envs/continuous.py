@@ -44,22 +44,40 @@ U - tol`` (``vp`` the pair's speed bound ``|v| + |(w1, w2)|`` or ``|u + w|``,
 ``J`` the summed jumps below); the others get their sub-step values (``U``
 drops to the sampled minimum); then a sub-step is decided by the cheapest
 bound that suffices: the speed bound from its start ``V_s - vp dt`` or from
-both ends ``(V_s + V_{s+1} - vp dt - e_s) / 2``, the chord bound with ``A_i +
-A_j``, with the tighter curvature. The rest are bisected (the exact
-closed-form positions are evaluated at the split times and at the chord's
-closest point) until the minimum is known to ``tol`` (1e-6 m). When both
-parties move on segments (``e = 0``) the chord *is* the motion and its closest
-point is exact. ``e_s`` bounds the jump between the exact arc's end and the
-next RK4 state: RK4 on the unicycle's held-input motion is Simpson's rule on
-its velocity, so the jump is at most ``dt^5 / 2880 |v| Omega^4`` plus rounding
-(0 plus rounding for the single integrator). The violation flags and times
-are then searched only where a sub-step's bound does not already clear 0.
+both ends ``(V_s + V_{s+1} - vp dt - e_s) / 2`` (keep-in: or the larger end
+distance plus the chord's deviation ``K / 4 + e_s``), the chord in squares
+(keep-out: the segment's distance from the origin against the threshold plus
+``K / 4 + e_s``, no root), the chord bound with ``A_i + A_j``, with the
+tighter curvature. The rest are refined: Newton's method on ``h' = 2 r . r'``
+(``h = |r|^2``, exact closed-form ``r``, ``r'``, ``r''``) finds the sub-step's
+stationary point ``t*``, and the second-order Taylor model of ``h`` at ``t*``
+with the remainder ``H3 |d|^3 / 6`` (``H3 = 2 (3 vp A + D J)`` bounds the third
+derivative of ``h`` over the sub-step from the speed bound ``vp``, the
+curvature bound ``A``, ``D >= |r|`` and the jerk bound ``J = sum |v|
+Omega^2``) certifies the extremum in one step where ``sgn h''(t*) / 2 >= H3
+|d| / 6`` over the interval; only where it does not are the intervals
+bisected (the exact positions evaluated at the split times and at the chord's
+closest point, the model tried again on each piece) until the minimum is
+known to ``tol`` (1e-6 m). When both parties move on segments (``e = 0``) the
+chord *is* the motion and its closest point is exact. An agent pair's two
+columns ``(i, j)`` and ``(j, i)`` with the same offset are one function:
+refined once, against the larger of the two running minima (valid for both),
+and searched once for their first crossing. ``e_s`` bounds the jump between
+the exact arc's end and the next RK4 state: RK4 on the unicycle's held-input
+motion is Simpson's rule on its velocity, so the jump is at most ``dt^5 /
+2880 |v| Omega^4`` plus rounding (0 plus rounding for the single integrator).
+The violation flags and times are then searched only where a sub-step's bound
+does not already clear 0.
 
 Result per (spec, agent): ``clearance`` with ``true_min <= clearance <=
 true_min + tol`` (metres), the time of the first violation (the earliest
-time in the period at which the spec's clearance is ``<= 0``, found by a
-left-first search to :data:`TIME_TOLERANCE` seconds, which moves past the
-stretches a bound proves clear and halves the rest), the other party of
+time in the period at which the spec's clearance is ``<= 0``, to
+:data:`TIME_TOLERANCE` seconds: in a sub-step whose end is violated by
+bracketed Newton's method on ``sgn (|r|^2 - off^2)`` from the secant's zero,
+certified by the same Taylor model (violated at the time returned, clear up
+to the tolerance before it), otherwise, or where that certificate fails, by a
+left-first search that moves past the stretches a bound proves clear and
+halves the rest), the other party of
 that first violation, and the other party of the minimum.
 
 **Back-ends.** The branch and bound is one set of plain functions (``math``
