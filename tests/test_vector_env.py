@@ -348,3 +348,33 @@ def test_state_dependent_callable_disturbance_batched():
         acts = _actions(rng, venv, 0.5)
         calm.step({a: acts[1, i] for i, a in enumerate(calm.possible_agents)})
     assert not np.allclose(calm.state(), env.state())
+
+
+def test_reset_template_equals_computed_reset_and_follows_a_changed_scenario():
+    """Resets copy the first reset's rows while every copy has the same scenario; after ``set_scenario``
+    they are computed again: every row equal to the numpy engine's, which computes each reset."""
+    from dnmpc_gym.envs.engine import Engine
+
+    sc, other = scenarios.random(4, 2, seed=11), scenarios.random(4, 2, seed=12)
+    engines = [Engine(sc, 3, accelerator=acc) for acc in ("numba", "numpy")]
+    for eng in engines:
+        eng.reset(seeds=[5, 6, 7])
+    rng = np.random.default_rng(0)
+    for step in range(40):
+        if step == 20:
+            assert engines[0]._reset_template[0].tolist() == [True, True]  # the template was in use
+            for eng in engines:
+                eng.set_scenario(1, other)
+        U = rng.uniform(-1.0, 1.0, (3, engines[0].nut))
+        outs = [eng.step(U) for eng in engines]
+        done = np.flatnonzero(outs[0]["terminated"] | outs[0]["truncated"])
+        idx = done if done.size else np.array([step % 3])
+        for eng in engines:
+            eng.reset(idx)
+        a, b = engines
+        for name in ("clearance", "first_substep", "other", "violation_time", "observations", "errors",
+                     "position_error", "heading_error", "spec_rows", "spec_violated", "cost", "mpc_cost"):
+            assert np.array_equal(getattr(a.geo, name), getattr(b.geo, name)), (step, name)
+        assert np.array_equal(a.X, b.X) and np.array_equal(a.t, b.t) and np.array_equal(a.steps, b.steps)
+        assert np.array_equal(a._out["arrived"], b._out["arrived"])
+    assert engines[0]._reset_template[0].tolist() == [False, False]  # per-copy scenarios: computed resets

@@ -71,11 +71,12 @@ class EngineState(structref.StructRefProxy):
     * ``sc``: ``h, dt, penalty, terminating, frequency``;
     * ``ct``: the continuous check's arguments and scratch; ``rng``: PCG64 states and buffers;
     * ``info``: ``cost, spec_rows, spec_violated`` (see :class:`~dnmpc_gym.envs._params.StepGeometry`);
-    * ``scr``: the scratch arrays of :func:`~dnmpc_gym.envs._accel.post_rows`.
+    * ``scr``: the scratch arrays of :func:`~dnmpc_gym.envs._accel.post_rows`;
+    * ``tpl``: ``flags`` (valid, allowed) and one copy's rows right after a reset (:func:`reset_kernel`).
     """
 
 
-_FIELDS = ["team", "obsl", "par", "geo", "fin", "dyn", "grp", "sc", "ct", "rng", "info", "scr"]
+_FIELDS = ["team", "obsl", "par", "geo", "fin", "dyn", "grp", "sc", "ct", "rng", "info", "scr", "tpl"]
 structref.define_constructor(EngineState, EngineStateType, _FIELDS)
 structref.define_boxing(EngineStateType, EngineState)
 
@@ -101,8 +102,8 @@ def _digest() -> str:
     return h.hexdigest()[:12]
 
 
-def _new_state(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr):  # pragma: no cover - jitted
-    return EngineState(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr)
+def _new_state(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr, tpl):  # pragma: no cover - jitted
+    return EngineState(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr, tpl)
 
 
 def _info_rows(b, clear, vt, spec_rows, spec_violated):  # pragma: no cover - jitted
@@ -176,8 +177,77 @@ def _geometry(st, use_ct):  # pragma: no cover - jitted
             cost[b, i] = 1.0 if violated[b, i] else 0.0
 
 
+def _tpl_copy(st, b, store):  # pragma: no cover - jitted
+    """Copy the rows a reset writes from copy ``b`` into the template (``store``) or back into copy ``b``."""
+    X, clear, sfirst, who, obs, err, perr, herr, F, finite = st.geo
+    vt, mpc = st.fin[3], st.fin[4]
+    violated, arrived = st.fin[6], st.fin[7]
+    cost, spec_rows, spec_violated = st.info
+    (_flags, tX, tclear, tsfirst, twho, tobs, terr, tperr, therr, tF, tfinite, tvt, tmpc, tviolated, tarrived,
+     tcost, tspec_rows, tspec_violated) = st.tpl
+    if store:
+        tX[:] = X[b]
+        tclear[...] = clear[b]
+        tsfirst[...] = sfirst[b]
+        twho[...] = who[b]
+        tobs[...] = obs[b]
+        terr[...] = err[b]
+        tperr[:] = perr[b]
+        therr[:] = herr[b]
+        tF[:] = F[b]
+        tfinite[0] = finite[b]
+        tvt[...] = vt[b]
+        tmpc[:] = mpc[b]
+        tviolated[:] = violated[b]
+        tarrived[:] = arrived[b]
+        tcost[:] = cost[b]
+        tspec_rows[...] = spec_rows[b]
+        tspec_violated[...] = spec_violated[b]
+    else:
+        X[b] = tX
+        clear[b] = tclear
+        sfirst[b] = tsfirst
+        who[b] = twho
+        obs[b] = tobs
+        err[b] = terr
+        perr[b] = tperr
+        herr[b] = therr
+        F[b] = tF
+        finite[b] = tfinite[0]
+        vt[b] = tvt
+        mpc[b] = tmpc
+        violated[b] = tviolated
+        arrived[b] = tarrived
+        cost[b] = tcost
+        spec_rows[b] = tspec_rows
+        spec_violated[b] = tspec_violated
+
+
 def _reset(st, idx):  # pragma: no cover - jitted
-    """Reset the copies ``idx``: time and counters zero, the check and observations of the start state."""
+    """Reset the copies ``idx``: time and counters zero, the check and observations of the start state.
+
+    The result depends only on the copy's parameters: while every copy has the same (``tpl`` flags
+    ``allowed``: no per-copy scenarios), the first reset computes it and keeps it as the template
+    (flag ``valid``), later resets copy it (the same numbers, without the check and observations)."""
+    flags = st.tpl[0]
+    if flags[0] and flags[1]:
+        steps, t, ep_viol = st.fin[0], st.fin[1], st.fin[2]
+        for j in range(idx.shape[0]):
+            b = idx[j]
+            t[b] = 0.0
+            steps[b] = 0
+            for k in range(ep_viol.shape[1]):
+                ep_viol[b, k] = 0
+            _tpl_copy(st, b, False)
+        return
+    _reset_compute(st, idx)
+    if flags[1] and idx.shape[0] > 0:
+        _tpl_copy(st, idx[0], True)
+        flags[0] = True
+
+
+def _reset_compute(st, idx):  # pragma: no cover - jitted
+    """:func:`_reset` computed: the spec check and the observations of every start state ``idx``."""
     cidx, sign, source, starts, ends, party = st.team
     xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi = st.obsl
     offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc, start, _w, _gt, _ms = st.par
@@ -225,6 +295,8 @@ _ct_loops._fast()
 _CT_BATCH = _ct_loops._FAST_BATCH[0]
 _D = _digest()
 _info_rows = _jit(_info_rows)
+_tpl_copy = _jit(_tpl_copy)
+_reset_compute = _jit(_reset_compute)
 new_state = _jit(_new_state)
 advance_kernel = _jit(_advance, f"advance_kernel_{_D}")
 geometry_kernel = _jit(_geometry, f"geometry_kernel_{_D}")
@@ -270,6 +342,7 @@ def state_for(engine: Any) -> EngineState:
         pcg,
         (g.cost, g.spec_rows, g.spec_violated),
         _accel.post_scratch(e.S, e.obs_layout.position_dim, e.N, pt.targets.shape[1], pt.Wc.shape[2]),
+        e._reset_template,
     )
     for part in fields:
         for a in part:

@@ -164,6 +164,13 @@ class Engine:
         self._out = {"rewards": np.zeros((B, N)), "violated": agent_flags[0], "arrived": agent_flags[1],
                      "success": np.zeros(B, bool), "numerical_error": flags[0], "terminated": flags[1],
                      "truncated": flags[2], "flags": flags, "agent_flags": agent_flags}
+        # one copy's rows after a reset, reused while every copy has the same parameters (see _fused._reset)
+        flags = np.array([False, scenario_factory is None])  # valid, allowed
+        g0 = self.geo
+        self._reset_template = (flags, *(np.zeros_like(a[0]) for a in (
+            self.X, g0.clearance, g0.first_substep, g0.other, g0.observations, g0.errors, g0.position_error,
+            g0.heading_error, self._F, g0.finite[:, None], g0.violation_time, g0.mpc_cost, self._out["violated"],
+            self._out["arrived"], g0.cost, g0.spec_rows, g0.spec_violated)))
         self.disturbance.bind(scenario)
         self._bind()
 
@@ -282,6 +289,7 @@ class Engine:
             )
         self.params.set(b, scenario_params(scenario, self._max_steps_arg))
         self.scenarios[b] = scenario
+        self._reset_template[0][:] = False  # the copies' parameters may differ from now on
 
     def reset(self, idx: np.ndarray | None = None, seeds: list[int] | None = None) -> None:
         """Reset the copies ``idx`` (default all), reseeding copy ``idx[j]`` with ``seeds[j]`` if given."""
