@@ -41,7 +41,7 @@ from numba.experimental import structref
 from dnmpc_gym.envs import _accel, _ct_loops, _pcg
 from dnmpc_gym.envs._accel import entry
 
-__all__ = ["EngineState", "new_state", "entry", "advance_kernel", "geometry_kernel", "reset_kernel",
+__all__ = ["EngineState", "new_state", "entry", "advance_kernel", "geometry_kernel", "reset_kernel", "reset_template",
            "DRAW_ZERO", "DRAW_SINUSOID", "DRAW_BALL", "DRAW_GIVEN"]
 
 #: what :func:`advance_kernel` does with the disturbances
@@ -314,6 +314,17 @@ def _ct_fields(checker: Any, B: int, N: int, S: int, M: int, n: int, L1: int) ->
     a = checker._args  # (model, nx, nu, -, -, sign, source, block, starts, ends, party, tol, ttol)
     return (a[0], int(a[1]), int(a[2]), *a[5:11], float(a[11]), float(a[12]), np.empty((B, 4, N)),
             np.empty((B, 4, N), np.int64), *scratch)
+
+
+def reset_template(engine: Any, allowed: bool) -> tuple[np.ndarray, ...]:
+    """The ``tpl`` field of an engine: flags ``[valid, allowed]`` and one zero row of every array a reset
+    writes, in :func:`_tpl_copy`'s order."""
+    e, g = engine, engine.geo
+    flags = np.array([False, bool(allowed)])
+    return (flags, *(np.zeros_like(a[0]) for a in (
+        e.X, g.clearance, g.first_substep, g.other, g.observations, g.errors, g.position_error, g.heading_error,
+        e._F, g.finite[:, None], g.violation_time, g.mpc_cost, e._out["violated"], e._out["arrived"], g.cost,
+        g.spec_rows, g.spec_violated)))
 
 
 def state_for(engine: Any) -> EngineState:

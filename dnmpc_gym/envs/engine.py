@@ -164,13 +164,7 @@ class Engine:
         self._out = {"rewards": np.zeros((B, N)), "violated": agent_flags[0], "arrived": agent_flags[1],
                      "success": np.zeros(B, bool), "numerical_error": flags[0], "terminated": flags[1],
                      "truncated": flags[2], "flags": flags, "agent_flags": agent_flags}
-        # one copy's rows after a reset, reused while every copy has the same parameters (see _fused._reset)
-        flags = np.array([False, scenario_factory is None])  # valid, allowed
-        g0 = self.geo
-        self._reset_template = (flags, *(np.zeros_like(a[0]) for a in (
-            self.X, g0.clearance, g0.first_substep, g0.other, g0.observations, g0.errors, g0.position_error,
-            g0.heading_error, self._F, g0.finite[:, None], g0.violation_time, g0.mpc_cost, self._out["violated"],
-            self._out["arrived"], g0.cost, g0.spec_rows, g0.spec_violated)))
+        self._reset_template = _fused.reset_template(self, scenario_factory is None)  # see _fused._reset
         self.disturbance.bind(scenario)
         self._bind()
 
@@ -217,9 +211,8 @@ class Engine:
 
     def _ball_draw(self) -> bool:
         """The "ball" draws of every copy in one compiled loop (numba back-end); False if not applicable."""
-        if self.accelerator != "numba" or type(self.disturbance) is not UniformBall or not self.homogeneous:
-            return False
-        if not (self.streams.all_hot or self.streams.heat()):
+        if (self.accelerator != "numba" or type(self.disturbance) is not UniformBall or not self.homogeneous
+                or not (self.streams.all_hot or self.streams.heat())):
             return False
         if self._ball_fn is None:
             self._ball_fn = _pcg.ball_period_fn(self.streams.st, self.params.w_tilde, *self._ball_buffers(), self.W)
