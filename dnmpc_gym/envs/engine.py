@@ -404,13 +404,11 @@ class Engine:
     def step(self, U: np.ndarray) -> dict[str, np.ndarray]:
         """Advance every copy one period with the flat inputs ``U`` ``(B, sum m)`` (validated, projected).
 
-        Returns ``{"rewards" (B, N), "terminated" (B,), "truncated" (B,),
-        "success" (B,), "numerical_error" (B,), "violated" (B, N), "arrived" (B, N), "flags" (3, B)}``
-        (``flags``: the numerical error, terminated and truncated rows in one array; the
-        engine's output buffers: overwritten by the next step, copy to keep); the
-        geometry is in :attr:`geo` (a :class:`StepGeometry`). With
-        ``autoreset``, ``"final"`` holds a copy of the geometry of the copies
-        that ended and ``"reset"`` their indices (their rows of :attr:`geo`
+        Returns ``{"rewards" (B, N), "terminated" (B,), "truncated" (B,), "success" (B,), "numerical_error"
+        (B,), "violated" (B, N), "arrived" (B, N), "flags" (3, B)}`` (``flags``: the numerical error, terminated
+        and truncated rows in one array; the engine's output buffers: overwritten by the next step, copy to
+        keep); the geometry is in :attr:`geo` (a :class:`StepGeometry`). With ``autoreset``, ``"final"`` holds
+        :meth:`snapshot` of the copies that ended and ``"reset"`` their indices (their rows of :attr:`geo`
         then describe the new episode's start).
         """
         self._advance(U)
@@ -425,15 +423,17 @@ class Engine:
                 self.reset(done)
         return out
 
-    def snapshot(self, idx: np.ndarray) -> dict[str, np.ndarray]:
-        """Copies of the geometry rows ``idx`` (for final observations and infos), with the info blocks
-        (``per_agent`` ``(4, J, N)``, ``spec_rows``, ``spec_violated``) and the step's ``arrived``, ``success``."""
-        g = self.geo
-        return {k: getattr(g, k)[idx].copy() for k in (
-            "clearance", "first_substep", "other", "violation_time", "observations", "position_error",
-            "heading_error", "mpc_cost", "errors", "spec_rows", "spec_violated")} | {
-            "time": self.t[idx].copy(), "state": self.X[idx].copy(), "per_agent": g.per_agent[:, idx].copy(),
-            "arrived": self._out["arrived"][idx].copy(), "success": self._out["success"][idx].copy()}
+    final_keys = ("clearance", "first_substep", "other", "violation_time", "observations", "position_error",
+                  "heading_error", "mpc_cost", "errors", "spec_rows", "spec_violated")  # kept by autoreset
+
+    def snapshot(self, idx: np.ndarray, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Copies of the geometry rows ``idx`` (``keys``, default :attr:`final_keys`: what :meth:`step` keeps of the
+        copies that ended; a view may need fewer), ``per_agent`` ``(4, J, N)``, ``time``, ``state``, ``arrived``,
+        ``success``."""
+        g, idx = self.geo, np.asarray(idx, dtype=np.int64)  # (integer indexing copies)
+        return {k: getattr(g, k)[idx] for k in (self.final_keys if keys is None else keys)} | {
+            "time": self.t[idx], "state": self.X[idx], "per_agent": g.per_agent[:, idx],
+            "arrived": self._out["arrived"][idx], "success": self._out["success"][idx]}
 
     def memory_bytes(self) -> int:
         """Bytes held in the engine's arrays (state, parameters, buffers, outputs)."""

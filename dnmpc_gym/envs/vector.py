@@ -77,6 +77,7 @@ class NavigationVectorEnv:
                              violation_penalty=violation_penalty, max_steps=steps_arg, accelerator=accelerator,
                              scenario_factory=factory, autoreset=True)
         eng = self.engine
+        eng.final_keys = ("observations", "spec_rows", "spec_violated")  # what the final infos read
         self.num_envs = eng.B
         self.num_agents = eng.N
         self.possible_agents = list(eng.names)
