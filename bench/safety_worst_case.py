@@ -134,9 +134,19 @@ def adversarial_actions(env: Any, pusher: Adversarial) -> dict[str, np.ndarray]:
     return {k: v for k, v in out.items() if k in env.agents}
 
 
-def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int | None, points: int) -> dict[str, Any]:
+def filter_overrides(convexify: str | None) -> dict[str, Any]:
+    """The filter's options for ``--filter-convexify``: ``None`` the defaults; a strategy (e.g.
+    ``"eigen-reflect"``, the filter's before the ``"regularize"`` change) for every filter FHOCP, without
+    the second convexification."""
+    if convexify is None:
+        return {}
+    return {"solver_options": {"convexify_strategy": convexify}, "second_convexification": None}
+
+
+def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int | None, points: int,
+                filter_convexify: str | None = None) -> dict[str, Any]:
     base = navigation_v0.parallel_env(scenario=sc, disturbance=model, terminate_on=None, max_steps=max_steps)
-    env = SafetyFilterWrapper(base) if policy.endswith("+filter") else base
+    env = SafetyFilterWrapper(base, **filter_overrides(filter_convexify)) if policy.endswith("+filter") else base
     env.reset(seed=seed)
     ctrl = DNMPC(sc, disturbance=model) if policy.startswith("dnmpc") else None
     pusher = Adversarial("worst_case")
@@ -147,6 +157,7 @@ def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int
     min_clear = dict.fromkeys(SPECS, math.inf)
     recovering = 0
     recovering_reported = False
+    uncertified = 0  # agent-steps whose applied input passed no check against the round's final plans
     steps = 0
     success = False
     cs = base.constraints
@@ -175,6 +186,7 @@ def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int
             for k, s in enumerate(SPECS):
                 env_viol[s] += int(bool(info["violated"][k])) if "violated" in info else 0
             sf = info.get("safety_filter", {})
+            uncertified += int(bool(sf.get("no_certified_input", False)))
             if "recovering" in sf or "recovering" in info:
                 recovering_reported = True
                 recovering += int(bool(sf.get("recovering", info.get("recovering", False))))
@@ -182,12 +194,14 @@ def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int
     wall = time.perf_counter() - t0
     st = env.episode_stats() if policy.endswith("+filter") else ctrl.stats()
     fallbacks = [st["fallbacks"]["level_1"], st["fallbacks"]["level_2"]]
+    if ctrl is not None and policy == "dnmpc":
+        uncertified = int(st.get("uncertified_inputs", 0))
     return {
         "scenario": sc.name, "n_agents": sc.n_agents, "dynamics": sc.agents[0].dynamics.name, "policy": policy,
         "disturbance": model, "seed": seed, "steps": steps, "success": bool(success),
         "dense_violations": dense_viol, "env_violations": env_viol, "min_clearance": min_clear,
         "fallbacks": fallbacks, "recovering": recovering if recovering_reported else int(st["recoveries"]),
-        "wall_s": wall,
+        "no_certified_input": uncertified, "wall_s": wall,
     }
 
 
@@ -225,20 +239,22 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "fallback_level_1": sum(r["fallbacks"][0] for r in rs),
             "fallback_level_2": sum(r["fallbacks"][1] for r in rs),
             "recovering_steps": sum(rec) if rec else None,
+            "no_certified_input": sum(int(r.get("no_certified_input", 0)) for r in rs),
         })
     return out
 
 
 def print_table(summary: list[dict[str, Any]]) -> None:
     hdr = (f"{'set':7} {'policy':19} {'disturbance':34} {'ep':>3} {'succ':>4} {'viol':>5} {'ep_v':>4} "
-           f"{'env_v':>5} {'min clear m':>11} {'fb1':>4} {'fb2':>4} {'recov':>5}")
+           f"{'env_v':>5} {'min clear m':>11} {'fb1':>4} {'fb2':>4} {'recov':>5} {'uncert':>6}")
     print(hdr)
     print("-" * len(hdr))
     for s in summary:
         rec = "n/a" if s["recovering_steps"] is None else str(s["recovering_steps"])
         print(f"{s['set']:7} {s['policy']:19} {s['disturbance']:34} {s['episodes']:>3} {s['successes']:>4} "
               f"{s['dense_violations']:>5} {s['episodes_with_violation']:>4} {s['env_violations']:>5} "
-              f"{s['min_clearance_m']:>11.4f} {s['fallback_level_1']:>4} {s['fallback_level_2']:>4} {rec:>5}")
+              f"{s['min_clearance_m']:>11.4f} {s['fallback_level_1']:>4} {s['fallback_level_2']:>4} {rec:>5} "
+              f"{s['no_certified_input']:>6}")
 
 
 def random_case(seed: int) -> Scenario:
@@ -271,9 +287,9 @@ def code_version() -> str:
 
 
 def run_task(task: tuple) -> dict[str, Any]:
-    """One episode in a worker process: ``(kind, seed, policy, model, max_steps, points, code)``."""
-    kind, seed, policy, model, max_steps, points, code = task
-    r = run_episode(make_case(kind, seed), policy, model, seed, max_steps, points)
+    """One episode in a worker process: ``(kind, seed, policy, model, max_steps, points, code, convexify)``."""
+    kind, seed, policy, model, max_steps, points, code, convexify = task
+    r = run_episode(make_case(kind, seed), policy, model, seed, max_steps, points, convexify)
     r["key"] = episode_key(kind, seed, policy, model)
     r["code"] = code
     return r
@@ -296,9 +312,10 @@ def tasks_for(args: argparse.Namespace, n_random: int, max_steps: int | None) ->
                 steps = max_steps
                 if pol in ("random+filter", "adversarial+filter") and args.proposer_steps is not None:
                     steps = args.proposer_steps if steps is None else min(steps, args.proposer_steps)
-                out.append((kind, seed, pol, model, steps, args.points, code))
+                out.append((kind, seed, pol, model, steps, args.points, code, args.filter_convexify))
     if not args.no_drift:  # first: three short episodes
-        drift = [("drift", 0, pol, "adversarial:toward_obstacles", 100, args.points, code)  # the issue's 100 steps
+        drift = [("drift", 0, pol, "adversarial:toward_obstacles", 100, args.points, code,  # the issue's 100 steps
+                  args.filter_convexify)
                  for pol in ("standing+filter", "random+filter", "adversarial+filter")]
         out = drift + out
     return out
@@ -327,13 +344,14 @@ def read_episodes(path: Path, settings: dict[str, Any]) -> dict[str, dict[str, A
 def print_markdown(summary: list[dict[str, Any]]) -> None:
     """The table as Markdown (for BENCHMARKS.md)."""
     print("| set | policy | disturbance | episodes | successes | dense violations (episodes) | env violations "
-          "| min clearance (m) | fallbacks level 1 / 2 | recovering steps |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|")
+          "| min clearance (m) | fallbacks level 1 / 2 | recovering steps | no certified input |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
     for s in summary:
         rec = "n/a" if s["recovering_steps"] is None else str(s["recovering_steps"])
         print(f"| {s['set']} | {s['policy']} | {s['disturbance']} | {s['episodes']} | {s['successes']} | "
               f"**{s['dense_violations']}** ({s['episodes_with_violation']}) | {s['env_violations']} | "
-              f"{s['min_clearance_m']:+.4f} | {s['fallback_level_1']} / {s['fallback_level_2']} | {rec} |")
+              f"{s['min_clearance_m']:+.4f} | {s['fallback_level_1']} / {s['fallback_level_2']} | {rec} | "
+              f"{s['no_certified_input']} |")
 
 
 def main() -> None:
@@ -350,6 +368,9 @@ def main() -> None:
     ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
     ap.add_argument("--models", nargs="*", default=list(MODELS), choices=list(MODELS))
     ap.add_argument("--no-drift", action="store_true", help="skip the drift case")
+    ap.add_argument("--filter-convexify", default=None, help="sqpmethod's convexify_strategy for every filter "
+                    "FHOCP, without the second convexification (e.g. eigen-reflect, the filter's before "
+                    "'regularize'); default: the filter's own")
     ap.add_argument("--workers", type=int, default=2, help="worker processes (default 2; 1 runs in this process)")
     ap.add_argument("--out", default="results/safety_worst_case.json")
     ap.add_argument("--episodes-file", default=None, help="JSON lines of finished episodes (default: --out's "
@@ -370,6 +391,8 @@ def main() -> None:
         ap.error(f"{out} exists; pass --overwrite to replace it or choose another --out")
     ep_path = Path(args.episodes_file) if args.episodes_file else out.with_suffix(".episodes.jsonl")
     settings = {"points": args.points, "max_steps": max_steps, "proposer_steps": args.proposer_steps}
+    if args.filter_convexify is not None:  # only then: the episodes files of the default settings stay valid
+        settings["filter_convexify"] = args.filter_convexify
     done = read_episodes(ep_path, settings)
     t0 = time.perf_counter()
     if not args.summary_only:
@@ -386,7 +409,8 @@ def main() -> None:
                 print(f"{r['scenario']:24} {r['policy']:19} {r['disturbance']:34} steps {r['steps']:3d} success "
                       f"{r['success']!s:5} dense violations {sum(r['dense_violations'].values()):3d} (env "
                       f"{sum(r['env_violations'].values())}) min clearance {min(r['min_clearance'].values()):+.4f} m"
-                      f" fallbacks {r['fallbacks']} recovering {r['recovering']} {r['wall_s']:.1f} s", flush=True)
+                      f" fallbacks {r['fallbacks']} recovering {r['recovering']} no certified input "
+                      f"{r.get('no_certified_input', 0)} {r['wall_s']:.1f} s", flush=True)
 
             if args.workers == 1:
                 for tk in tasks:

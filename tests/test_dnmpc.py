@@ -149,9 +149,10 @@ def test_round_robin_uses_fresh_plans_of_earlier_agents(paper):
     seen = {}
     original = ctrl._slot_data
 
-    def spy(i, positions, t, published):
-        seen[i] = published[0]
-        return original(i, positions, t, published)
+    def spy(i, positions, t, published, **kw):
+        if not kw:  # the solve's slots (not the round's check against the final plans)
+            seen[i] = published[0]
+        return original(i, positions, t, published, **kw)
 
     ctrl._slot_data = spy
     ctrl.act(state, 0.1)

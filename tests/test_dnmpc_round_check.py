@@ -71,7 +71,7 @@ def test_a_stale_plan_is_caught_and_solved_again(verify):
     state = np.concatenate([a.start for a in sc.agents] + [[0.0]])
     u = ctrl.act(state, 0.0)
     i0, i1 = ctrl.last_info["agent_0"], ctrl.last_info["agent_1"]
-    assert i1["recovering"] and not i1["checked"]  # agent_1 is squeezed: recovery
+    assert i1["recovering"]  # agent_1 is squeezed: recovery
     assert i0["fallback_level"] == 0  # agent_0's own problem was feasible
     states = ctrl.split_state(state)
     positions = np.array([x[:2] for x in states])
@@ -79,16 +79,24 @@ def test_a_stale_plan_is_caught_and_solved_again(verify):
     if not verify:
         # the stale case: agent_0 planned against agent_1 standing, agent_1 then moved toward it
         assert ctrl._seen[0][1] is None and not same_plan(None, ctrl.plans[1])
-        assert unverified_agents(ctrl.plans, ctrl._seen, ctrl._checked) == [0]
-        assert ctrl.applied_violation_of(0, states, positions, 0.0) > 1e-3
-        assert gap < sc.margin  # the pair's margin eps is lost by the true motion
         assert i0["passes"] == 1
+        # without the round's re-solve the stale plan (measured: the pair's margin eps lost) is caught by
+        # the round's certificate: agent_0's plan is replaced by a checked candidate (a move away), and
+        # agent_1, given that room, by a checked one too
+        assert i0["applied_plan"].startswith("certify:") and i0["certified"]
+        assert ctrl.applied_violation_of(0, states, positions, 0.0) == 0.0
+        assert ctrl.stats()["uncertified_inputs"] == 0 and i1["certified"]
+        assert gap >= sc.margin - 1e-6
     else:
         assert ctrl.stats()["verify_resolves"] == 1 and i0["passes"] == 2 and i0["checked"]
         assert ctrl.applied_violation_of(0, states, positions, 0.0) == 0.0
         assert same_plan(ctrl._seen[0][1], ctrl.plans[1])
         assert gap >= sc.margin - 1e-6  # re-solved against agent_1's recovery plan: eps kept
         assert ctrl.stats()["unverified_rounds"] == 0
+        # agent_1 starts 5 mm from the obstacle, inside eps, with agent_0 2 cm behind it on its re-solved
+        # plan: no candidate meets its applied interval's obstacle rows, and the report says so
+        assert i1["no_certified_input"] and not i1["certified"] and i1["applied_violation"] > 0.0
+        assert ctrl.stats()["uncertified_inputs"] == 1
 
 
 def test_the_check_leaves_a_plain_round_robin_alone():

@@ -377,8 +377,14 @@ def test_applied_intervals_are_checked_against_the_final_plans(monkeypatch, veri
         assert sf.last_info["agent_0"]["passes"] >= 2 and sf.stats()["verify_resolves"] >= 1
         assert all(sf.last_info[a]["applied_violation"] == 0.0 for a in sc.agent_names)
     else:
-        assert gap < -0.2  # 0.4 m + 0.4 m toward each other from 0.5 m of room: 0.3 m into each other
-        assert sf.last_info["agent_0"]["applied_violation"] > 0.0
+        # without the round's re-solve, 0.4 m + 0.4 m toward each other from 0.5 m of room would put the pair
+        # 0.3 m into each other; the round's certificate still replaces the failing input by a checked candidate
+        assert gap >= sc.margin - 1e-6
+        assert sf.stats()["certify_replacements"] >= 1 and sf.stats()["uncertified_inputs"] == 0
+        assert all(sf.last_info[a]["certified"] and sf.last_info[a]["applied_violation"] == 0.0
+                   for a in sc.agent_names)
+        # the recovering agent (the chain's leftover) is taken up first: agent_1's plan is replaced
+        assert sf.last_info["agent_1"]["applied_plan"].startswith("certify:")
 
 
 def test_a_failed_sqp_projection_is_solved_again_with_ipopt(paper, monkeypatch):

@@ -67,7 +67,7 @@ solved in parallel threads; the same guarantee, see
    optimum, the backups and the previous plan; an optimum that meets every row
    is polished by an FHOCP solve from it. An agent at level 2 or 3 whose plan
    others planned against makes the round start again with its plan
-   published (``repass_on_stop``). No applied input is unchecked. ``last_info[agent]`` says
+   published (``repass_on_stop``). ``last_info[agent]`` says
    which plan was applied (``applied_plan``), whether it met every tightened
    row (``checked``) and ``recovering``; every failure, level and source is
    counted in :meth:`stats`, and the applied plan is published.
@@ -78,7 +78,15 @@ solved in parallel threads; the same guarantee, see
    of the other agent covers, has its applied interval checked against the
    plans finally published, and is solved again if a row fails
    (:func:`~dnmpc_gym.controllers.recovery.verify_round`).
-6. **Deadlocks** (:mod:`~dnmpc_gym.controllers.deadlock`): an agent without
+6. **The round's certificate** (:mod:`~dnmpc_gym.controllers.certify`): an agent whose
+   applied interval the round did not check (a recovery plan; an interval that still fails
+   after the re-solves; every agent in the concurrent scheme) is checked against the final
+   plans, and if it fails, the first input applied is the candidate nearest the chain's that
+   passes (the last certified plan shifted, the stop, the failed solvers' iterates, the
+   maximal-escape backups), else the one with the best worst-case margin, reported as
+   ``no_certified_input`` (``stats()["uncertified_inputs"]``). No input is applied that no
+   check passed without saying so.
+7. **Deadlocks** (:mod:`~dnmpc_gym.controllers.deadlock`): an agent without
    progress for ``deadlock_window`` seconds is stalled; near its goal a
    unicycle is parked, else the guidance is planned again, round the agents
    standing in the way, a stalled group following one leader. The reference
@@ -97,6 +105,7 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym.constraints import Spec
+from dnmpc_gym.controllers.certify import certify_round
 from dnmpc_gym.controllers.deadlock import DeadlockHandling
 from dnmpc_gym.controllers.exchange import Plan, PlanExchange
 from dnmpc_gym.controllers.fallback import FallbackChain
@@ -472,6 +481,14 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
         self.sources: dict[str, int] = {}
         self.status_counts: dict[str, int] = {}
         self.slot_overflows = 0
+        #: the round's certificate (:mod:`~dnmpc_gym.controllers.certify`): agent-steps applied with no
+        #: input that passed the round's check (reported, never silent), plans replaced by a certified
+        #: candidate, and candidate checks made
+        self.uncertified_inputs = 0
+        self.certify_replacements = 0
+        self.certify_checks = 0
+        self._certified_plans: dict[int, tuple[float, np.ndarray]] = {}
+        self._round_iterates: dict[int, list] = {}
         self.last_info: dict[str, dict[str, Any]] = {}
         for o in self._ocp_table.values():
             o.reset_memory()  # fresh solver state: an episode does not depend on the ones before it
@@ -526,6 +543,9 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
             "applied_plans": dict(self.sources),
             "status_counts": dict(self.status_counts),
             "slot_overflows": self.slot_overflows,
+            "uncertified_inputs": self.uncertified_inputs,
+            "certify_replacements": self.certify_replacements,
+            "certify_checks": self.certify_checks,
             "build_s": self.build_s,
             "lazy_build_s": self.lazy_build_s,
             "structures": self.n_structures,
@@ -630,14 +650,23 @@ class DNMPC(DeadlockHandling, _Coordinator):
         if t is None:
             t = float(np.asarray(state)[-1])
         check = self.config.verify_round and self.config.scheme != "concurrent"
-        saved = ([w.copy() for w in self.warm], dict(self._prev_inputs)) if check else None
+        saved = ([w.copy() for w in self.warm], dict(self._prev_inputs))
         actions = super()._round(state, t, proposed)
+        failing: list[int] = []
         if check:
             resolves, failing = verify_round(self, state, t, proposed, actions, saved)
             self.verify_resolves += resolves
             self.unverified_rounds += bool(failing)
             for i in failing:
                 self.last_info[self._names[i]]["checked"] = False
+        # the round's certificate: the agents whose applied interval the round did not check (a
+        # recovery plan, an interval that still fails; every agent without the round's check)
+        N = self.scenario.n_agents
+        if check:
+            todo = sorted(set(failing) | {i for i in range(N) if not self._checked.get(i, False)})
+        else:
+            todo = list(range(N))
+        certify_round(self, state, t, proposed, actions, saved, todo)
         return actions
 
     # -- the policy ----------------------------------------------------------

@@ -20,6 +20,7 @@ from dnmpc_gym.controllers.backup import (
     backup_candidates,
     constraint_normals,
 )
+from dnmpc_gym.controllers.certify import note_iterate
 from dnmpc_gym.controllers.exchange import Plan
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
 from dnmpc_gym.controllers.recovery import RecoveryOCP, applied_violation
@@ -59,6 +60,7 @@ class FallbackChain:
         violation = 0.0
         if not res.success:
             self.failures += 1
+            note_iterate(self, i, "failed_iterate", res.inputs)
             _log.debug("t=%.2f s %s: solve failed (%s, %d iterations)", t, a.name, res.status, res.iterations)
             prev = self._prev_inputs.get(i)
             if prev is not None and ocp.is_feasible(prev, p):
@@ -149,6 +151,8 @@ class FallbackChain:
         self.solve_ms.append(res.solve_ms)
         self.iterations.append(res.iterations)
         self.status_counts[res.status] = self.status_counts.get(res.status, 0) + 1
+        if not res.success:
+            note_iterate(self, i, "reseed_iterate", res.inputs)
         return res.inputs if res.success else None
 
     def _recover(self, i: int, p: np.ndarray, p_eps: np.ndarray, prev: np.ndarray | None, res: SolveResult,
@@ -175,6 +179,7 @@ class FallbackChain:
         sol = rec.solve(p, p_eps, best[2])
         self.solve_ms.append(sol.solve_ms)
         self.status_counts[sol.status] = self.status_counts.get(sol.status, 0) + 1
+        note_iterate(self, i, "recovery_iterate", sol.inputs)  # checked by the round's certificate, success or not
         if np.all(np.isfinite(sol.inputs)) and rec.hard_ok(sol.inputs, p):
             v = rec.violations(sol.inputs, p, p_eps)
             if v <= best[0]:

@@ -142,9 +142,19 @@ each other on a random team with constant proposals), the pair was never
 checked against what both do. After the round every agent's applied
 interval is checked against the plans all others finally published (age 0,
 the pair tube of both); an agent whose rows fail is solved again against them
-(:meth:`SafetyFilter._verify`). No unchecked
-action is passed through (safe-control-gym's MPSC does pass the RL action
-when its solve fails; this filter does not).
+(:meth:`SafetyFilter._verify`).
+
+**The round's certificate** (:mod:`~dnmpc_gym.controllers.certify`). An agent
+whose applied interval still misses a row after that (its chain ended in the
+recovery problem, or every solve failed) is given, among cheap candidates (the
+last certified plan shifted, the previous plan, the stop, the proposal followed
+by the proposer's plan, a stop or the previous tail, the FHOCP's and the
+recovery's last iterates even if their solver reported a failure, the
+maximal-escape backups), the one nearest the proposal that passes the same
+check; if none passes, the one with the best worst-case margin, reported as
+``no_certified_input=True`` and counted (``stats()["uncertified_inputs"]``). No
+unchecked action is passed through silently (safe-control-gym's MPSC does pass
+the RL action when its solve fails; this filter does not).
 
 **What is and is not guaranteed.** Every applied input of levels 0 to 2
 satisfies the tightened rows of the nominal model over the whole horizon
@@ -159,7 +169,11 @@ feasibility) is not proven: it is measured (``bench/safety_worst_case.py``).
 A level-3 (recovery) input is checked too, but it does not meet every
 tightened row by definition: it is the plan with the least violation found,
 reported with ``recovering=True``, its ``row_violation`` and its
-``applied_violation`` (m^2, 0 when the applied interval's rows hold).
+``applied_violation`` (m^2, 0 when the applied interval's rows hold). Every
+applied input either passed the round's check of its applied interval against
+the final plans (``certified=True``) or is reported with
+``no_certified_input=True`` (no candidate passed: the true state is outside
+what the tube can bring back within one period).
 
 **Reporting.** ``last_info[agent]``: ``proposed`` and ``applied`` actions,
 ``intervened`` (``||applied - proposed|| > intervention_tol * u~``, default
@@ -167,8 +181,9 @@ reported with ``recovering=True``, its ``row_violation`` and its
 ``input_projected`` (the proposal was outside the input ball),
 ``pass_through``, ``held_first_input``, ``solver_status``, ``fallback_level`` (0 to 3),
 ``applied_plan`` (``"pass_through"``, ``"held_first_input"``, ``"solve"``, ``"previous_plan"``,
-``"stop"``, ``"move_away"``, ``"recovery"``...), ``checked`` (the applied plan
-meets every tightened row), ``recovering`` (level 3) and ``row_violation``
+``"stop"``, ``"move_away"``, ``"recovery"``, ``"certify:<candidate>"``...), ``checked`` (the applied plan
+meets every tightened row), ``certified`` / ``no_certified_input`` (the applied interval passed
+the round's check against the final plans / no candidate did), ``recovering`` (level 3) and ``row_violation``
 (m^2, the recovery plan's summed row violation), ``solve_ms`` (the
 projection: pass-through checks plus the solve) and ``filter_ms`` (everything
 for this agent in this round, summed over its passes: slots, projection,
@@ -186,6 +201,7 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.controllers.certify import certify_round
 from dnmpc_gym.controllers.dnmpc import DNMPCConfig, _Coordinator, config_dict
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
 from dnmpc_gym.controllers.recovery import APPLIED_WEIGHT, SOFT_KINDS, RecoveryOCP, resolve_agent
@@ -411,6 +427,10 @@ class SafetyFilter(_Coordinator):
         saved = ([w.copy() for w in self.warm], dict(self._prev_inputs))
         actions = super()._round(state, t, proposed)
         self._verify(state, t, proposed, actions, saved)
+        # the round's certificate (:mod:`~dnmpc_gym.controllers.certify`): an agent whose applied
+        # interval still misses a row gets the nearest checked candidate, or is reported
+        todo = [i for i, a in enumerate(self.scenario.agent_names) if self.last_info[a]["applied_violation"] > 0.0]
+        certify_round(self, state, t, proposed, actions, saved, todo)
         return actions
 
     def applied_rows(self, ocp: AgentOCP) -> np.ndarray:
@@ -651,7 +671,8 @@ class SafetyFilter(_Coordinator):
         return {
             "solver_status": "reset", "success": True, "fallback_level": 0, "solve_ms": 0.0, "iterations": 0,
             "in_problem": [], "unseen_guard": False, "applied_plan": "none", "checked": True,
-            "recovering": False, "row_violation": 0.0, "applied_violation": 0.0, "passes": 0, "proposed": zero.copy(),
+            "recovering": False, "row_violation": 0.0, "applied_violation": 0.0, "certified": True,
+            "no_certified_input": False, "passes": 0, "proposed": zero.copy(),
             "applied": zero.copy(), "intervened": False, "correction": 0.0, "input_projected": False,
             "pass_through": False, "held_first_input": False, "filter_ms": 0.0,
         }
