@@ -190,3 +190,25 @@ def test_ranking_when_nothing_passes_puts_collision_rows_first():
     assert rank_key(conn) > rank_key(coll)
     assert rank_key(conn_less) > rank_key(conn)
     assert max([coll, conn, conn_less], key=rank_key) is conn_less
+
+
+def test_a_second_qp_solver_takes_over_when_qpoases_fails(monkeypatch):
+    """``second_qpsol``: every qpOASES solve of agent_1's FHOCP forced to fail (both starts and the second
+    convexification); the same FHOCP solved by sqpmethod with DAQP gives a plan whose status says so, applied
+    at level 0 after its rows were verified (and the round's certificate passes it)."""
+    sc = scenarios.paper()
+    env = navigation_v0.parallel_env(scenario=sc, disturbance="zero")
+    env.reset(seed=0)
+    sf = SafetyFilter(sc, second_qpsol="daqp")
+    zeros = {a: np.zeros(2) for a in sc.agent_names}
+    env.step(sf.filter(env.state(), env.t, zeros))
+    forced = SolveResult(np.zeros((sf.K, 2)), False, "QP_failed_no_status", 0.1, -1)
+    monkeypatch.setattr(sf.ocps[1], "solve", lambda p, warm, first_input=None: forced)
+    monkeypatch.setattr(sf._second_ocp(1), "solve", lambda p, warm, first_input=None: forced)
+    infeasible = {**zeros, "agent_1": np.array([-15.0, 0.0])}  # full reverse: needs a solve
+    applied = sf.filter(env.state(), env.t, infeasible)
+    rep = sf.last_info["agent_1"]
+    assert rep["fallback_level"] == 0 and rep["success"] and rep["solver_status"].endswith("daqp: Solve_Succeeded")
+    assert rep["certified"] and np.linalg.norm(applied["agent_1"]) <= sc.agents[1].input_bound * (1 + 1e-9)
+    with pytest.raises(ValueError, match="second_qpsol"):
+        SafetyFilter(sc, second_qpsol="no_such_qp")

@@ -199,6 +199,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
 from dnmpc_gym.controllers.certify import certify_round
@@ -249,6 +250,15 @@ class SafetyFilterConfig:
             most QPs of a policy's proposals but needed more than ``max_iter`` iterations from a
             start outside the tightened set where ``"eigen-reflect"`` found a checked plan
             (``tests/test_dnmpc_fallback.py``, the edge start facing the obstacle).
+        second_qpsol: when the SQP solves (both starts and the second convexification) fail, solve
+            the same FHOCP once more with sqpmethod using this QP solver of CasADi's (e.g. ``"daqp"``,
+            ``"highs"``, ``"osqp"``; built at its first use, its status and rows checked as every
+            solve's). Off by default: on 63 FHOCPs of the filter whose qpOASES solve failed
+            (``QP_failed_no_status``, random scenario 46 of ``bench/safety_worst_case.py`` under
+            ``"eigen-reflect"``), DAQP with ``"regularize"`` solved the same 42 as qpOASES with
+            ``"regularize"`` (3x faster), HiGHS 38, DAQP with ``"eigen-reflect"`` none: the
+            failures are the convexification's and the NLP's, not qpOASES'; none of the 21 left was
+            solved by another QP solver.
         robust_retry: when the SQP solves fail, solve the same FHOCP once more with IPOPT
             (``robust_max_iter`` iterations; built at its first use) before the fallback
             chain. Off by default: measured on the drift test (pushed sideways toward an
@@ -281,6 +291,7 @@ class SafetyFilterConfig:
     tail_reference: str = "proposal"
     hold_first_input: bool = True
     second_convexification: str | None = "eigen-reflect"
+    second_qpsol: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
@@ -329,6 +340,10 @@ class SafetyFilter(_Coordinator):
         if self.config.tail_reference not in _TAIL_REFERENCES:
             raise ValueError(f"tail_reference must be one of {_TAIL_REFERENCES}, got {self.config.tail_reference!r}")
         self.repass_on_stop = bool(self.config.repass_on_stop)
+        qp = self.config.second_qpsol
+        if qp is not None and (not isinstance(qp, str) or not ca.has_conic(qp)):
+            raise ValueError(f"second_qpsol must be the name of a QP solver CasADi has (e.g. 'daqp', 'highs', "
+                             f"'osqp') or None, got {qp!r}")
 
     def _ocp_options(self) -> dict[str, Any]:
         return {"filter_regularisation": float(self.config.filter_regularisation)}
@@ -336,7 +351,8 @@ class SafetyFilter(_Coordinator):
     def reset(self) -> None:
         """Forget plans, warm starts and statistics (call with ``env.reset``)."""
         super().reset()
-        for o in [*self.__dict__.get("_robust", {}).values(), *self.__dict__.get("_second", {}).values()]:
+        for o in [*self.__dict__.get("_robust", {}).values(), *self.__dict__.get("_second", {}).values(),
+                  *self.__dict__.get("_qpsol", {}).values()]:
             o.reset_memory()
         self.filter_ms: list[float] = []
         self.corrections: list[float] = []
@@ -565,6 +581,12 @@ class SafetyFilter(_Coordinator):
             res.solve_ms += first.solve_ms
             res.iterations += max(first.iterations, 0)
             res.status = f"{first.status}; {self.config.second_convexification}: {res.status}"
+        if not res.success and self.config.second_qpsol and self.config.solver == "sqp":
+            first = res
+            res = self._qpsol_ocp(i).solve(p, self.warm[i])
+            res.solve_ms += first.solve_ms
+            res.iterations += max(first.iterations, 0)
+            res.status = f"{first.status}; {self.config.second_qpsol}: {res.status}"
         if not res.success and self.config.robust_retry and self.config.solver == "sqp":
             first = res
             res = self._robust_ocp(i).solve(p, self.warm[i])
@@ -607,6 +629,22 @@ class SafetyFilter(_Coordinator):
             cfg = self.config
             shared = self.__dict__.setdefault("_second_shared", {})
             opts = {**cfg.solver_options, "convexify_strategy": cfg.second_convexification}
+            alt = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
+                           solver="sqp", solver_options=opts, max_iter=cfg.max_iter, shared=shared,
+                           **self._ocp_options())
+            table[(i, ocp.slots)] = alt
+        return alt
+
+    def _qpsol_ocp(self, i: int) -> AgentOCP:
+        """Agent i's FHOCP of its current slot class solved by sqpmethod with the QP solver
+        ``second_qpsol`` (same rows, parameters and cost), made at its first use and shared per structure."""
+        ocp = self.ocps[i]
+        table = self.__dict__.setdefault("_qpsol", {})
+        alt = table.get((i, ocp.slots))
+        if alt is None:
+            cfg = self.config
+            shared = self.__dict__.setdefault("_qpsol_shared", {})
+            opts = {**cfg.solver_options, "qpsol": cfg.second_qpsol, "qpsol_options": {"error_on_fail": False}}
             alt = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
                            solver="sqp", solver_options=opts, max_iter=cfg.max_iter, shared=shared,
                            **self._ocp_options())
