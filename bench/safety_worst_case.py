@@ -201,7 +201,8 @@ def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int
         "disturbance": model, "seed": seed, "steps": steps, "success": bool(success),
         "dense_violations": dense_viol, "env_violations": env_viol, "min_clearance": min_clear,
         "fallbacks": fallbacks, "recovering": recovering if recovering_reported else int(st["recoveries"]),
-        "no_certified_input": uncertified, "wall_s": wall,
+        "no_certified_input": uncertified, "certify_replacements": int(st.get("certify_replacements", 0)),
+        "wall_s": wall,
     }
 
 
@@ -240,6 +241,7 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "fallback_level_2": sum(r["fallbacks"][1] for r in rs),
             "recovering_steps": sum(rec) if rec else None,
             "no_certified_input": sum(int(r.get("no_certified_input", 0)) for r in rs),
+            "certify_replacements": sum(int(r.get("certify_replacements", 0)) for r in rs),
         })
     return out
 
@@ -410,7 +412,8 @@ def main() -> None:
                       f"{r['success']!s:5} dense violations {sum(r['dense_violations'].values()):3d} (env "
                       f"{sum(r['env_violations'].values())}) min clearance {min(r['min_clearance'].values()):+.4f} m"
                       f" fallbacks {r['fallbacks']} recovering {r['recovering']} no certified input "
-                      f"{r.get('no_certified_input', 0)} {r['wall_s']:.1f} s", flush=True)
+                      f"{r.get('no_certified_input', 0)} certified replacements {r.get('certify_replacements', 0)} "
+                      f"{r['wall_s']:.1f} s", flush=True)
 
             if args.workers == 1:
                 for tk in tasks:
