@@ -3,6 +3,8 @@ the sub-quadratic pair check and the swarm scenario generators."""
 
 from __future__ import annotations
 
+import pickle
+
 import numpy as np
 import pytest
 from hypothesis import given, settings
@@ -12,7 +14,10 @@ from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.constraints import SAFETY_SPECS, ConstraintSet, Spec
 from dnmpc_gym.controllers import DNMPC, SafetyFilter
 from dnmpc_gym.controllers.colouring import constraint_edges, greedy_colouring, is_proper
+from dnmpc_gym.controllers.dnmpc import slot_classes
+from dnmpc_gym.controllers.exchange import Plan
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
+from dnmpc_gym.dynamics import SmoothNumpyOps
 from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.pair_check import all_pairs_agent_clearances, swept_agent_clearances
 from dnmpc_gym.reproduce import run_closed_loop, summarise
@@ -83,8 +88,6 @@ def test_default_slots_hold_every_agent_in_range():
 
 
 def test_slot_classes_by_hand():
-    from dnmpc_gym.controllers.dnmpc import slot_classes
-
     assert slot_classes(51) == [4, 8, 16, 32, 51]
     assert slot_classes(51, 5) == [5, 8, 16, 32, 51]
     assert slot_classes(51, 2) == [4, 8, 16, 32, 51]  # never below 4
@@ -338,9 +341,6 @@ def test_slot_data_cached_on_the_published_plans_equals_a_fresh_computation():
     round's times) are kept on the Plan; asked again, at another time, or by another agent,
     the slot data equal those of fresh copies of the plans (empty caches) bit for bit, and the
     all-inputs-at-once rates equal the per-input loop of the model."""
-    from dnmpc_gym.controllers.exchange import Plan
-    from dnmpc_gym.dynamics import SmoothNumpyOps
-
     sc = scenarios.random(8, 3, seed=5353)
     sf = SafetyFilter(sc)
     env = navigation_v0.parallel_env(scenario=sc, terminate_on=None)
@@ -361,6 +361,9 @@ def test_slot_data_cached_on_the_published_plans_equals_a_fresh_computation():
                 for a, b in zip(got[:3], want[:3], strict=True):
                     np.testing.assert_array_equal(a, b)
     assert any(len(p.derived) for p in sf.plans)
+    # the cache is keyed by object ids of this process: a pickled plan starts without it
+    again = pickle.loads(pickle.dumps(sf.plans[0]))
+    assert again.derived == {} and np.array_equal(again.inputs, sf.plans[0].inputs)
     for j, plan in enumerate(sf.plans):
         dyn = sc.agents[j].dynamics
         gain, acc = sf._plan_rates(dyn, plan)

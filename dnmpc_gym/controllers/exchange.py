@@ -36,6 +36,11 @@ class Plan:
     #: not changed after it is published
     derived: dict[Any, Any] = field(default_factory=dict, init=False, repr=False, compare=False)
 
+    def __getstate__(self) -> dict:  # the derived terms are keyed by object ids of this process
+        state = self.__dict__.copy()
+        state["derived"] = {}
+        return state
+
     def positions_at(self, t: np.ndarray) -> np.ndarray:
         """Linear interpolation; held constant after the end (the stop)."""
         t = np.asarray(t, dtype=float)
