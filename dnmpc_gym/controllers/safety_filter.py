@@ -142,9 +142,19 @@ each other on a random team with constant proposals), the pair was never
 checked against what both do. After the round every agent's applied
 interval is checked against the plans all others finally published (age 0,
 the pair tube of both); an agent whose rows fail is solved again against them
-(:meth:`SafetyFilter._verify`). No unchecked
-action is passed through (safe-control-gym's MPSC does pass the RL action
-when its solve fails; this filter does not).
+(:meth:`SafetyFilter._verify`).
+
+**The round's certificate** (:mod:`~dnmpc_gym.controllers.certify`). An agent
+whose applied interval still misses a row after that (its chain ended in the
+recovery problem, or every solve failed) is given, among cheap candidates (the
+last certified plan shifted, the previous plan, the stop, the proposal followed
+by the proposer's plan, a stop or the previous tail, the FHOCP's and the
+recovery's last iterates even if their solver reported a failure, the
+maximal-escape backups), the one nearest the proposal that passes the same
+check; if none passes, the one with the best worst-case margin, reported as
+``no_certified_input=True`` and counted (``stats()["uncertified_inputs"]``). No
+unchecked action is passed through silently (safe-control-gym's MPSC does pass
+the RL action when its solve fails; this filter does not).
 
 **What is and is not guaranteed.** Every applied input of levels 0 to 2
 satisfies the tightened rows of the nominal model over the whole horizon
@@ -159,7 +169,11 @@ feasibility) is not proven: it is measured (``bench/safety_worst_case.py``).
 A level-3 (recovery) input is checked too, but it does not meet every
 tightened row by definition: it is the plan with the least violation found,
 reported with ``recovering=True``, its ``row_violation`` and its
-``applied_violation`` (m^2, 0 when the applied interval's rows hold).
+``applied_violation`` (m^2, 0 when the applied interval's rows hold). Every
+applied input either passed the round's check of its applied interval against
+the final plans (``certified=True``) or is reported with
+``no_certified_input=True`` (no candidate passed: the true state is outside
+what the tube can bring back within one period).
 
 **Reporting.** ``last_info[agent]``: ``proposed`` and ``applied`` actions,
 ``intervened`` (``||applied - proposed|| > intervention_tol * u~``, default
@@ -167,8 +181,9 @@ reported with ``recovering=True``, its ``row_violation`` and its
 ``input_projected`` (the proposal was outside the input ball),
 ``pass_through``, ``held_first_input``, ``solver_status``, ``fallback_level`` (0 to 3),
 ``applied_plan`` (``"pass_through"``, ``"held_first_input"``, ``"solve"``, ``"previous_plan"``,
-``"stop"``, ``"move_away"``, ``"recovery"``...), ``checked`` (the applied plan
-meets every tightened row), ``recovering`` (level 3) and ``row_violation``
+``"stop"``, ``"move_away"``, ``"recovery"``, ``"certify:<candidate>"``...), ``checked`` (the applied plan
+meets every tightened row), ``certified`` / ``no_certified_input`` (the applied interval passed
+the round's check against the final plans / no candidate did), ``recovering`` (level 3) and ``row_violation``
 (m^2, the recovery plan's summed row violation), ``solve_ms`` (the
 projection: pass-through checks plus the solve) and ``filter_ms`` (everything
 for this agent in this round, summed over its passes: slots, projection,
@@ -184,8 +199,10 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
+import casadi as ca
 import numpy as np
 
+from dnmpc_gym.controllers.certify import certify_round
 from dnmpc_gym.controllers.dnmpc import DNMPCConfig, _Coordinator, config_dict
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP, SolveResult
 from dnmpc_gym.controllers.recovery import APPLIED_WEIGHT, SOFT_KINDS, RecoveryOCP, resolve_agent
@@ -233,6 +250,15 @@ class SafetyFilterConfig:
             most QPs of a policy's proposals but needed more than ``max_iter`` iterations from a
             start outside the tightened set where ``"eigen-reflect"`` found a checked plan
             (``tests/test_dnmpc_fallback.py``, the edge start facing the obstacle).
+        second_qpsol: when the SQP solves (both starts and the second convexification) fail, solve
+            the same FHOCP once more with sqpmethod using this QP solver of CasADi's (e.g. ``"daqp"``,
+            ``"highs"``, ``"osqp"``; built at its first use, its status and rows checked as every
+            solve's). Off by default: on 63 FHOCPs of the filter whose qpOASES solve failed
+            (``QP_failed_no_status``, random scenario 46 of ``bench/safety_worst_case.py`` under
+            ``"eigen-reflect"``), DAQP with ``"regularize"`` solved the same 42 as qpOASES with
+            ``"regularize"`` (3x faster), HiGHS 38, DAQP with ``"eigen-reflect"`` none: the
+            failures are the convexification's and the NLP's, not qpOASES'; none of the 21 left was
+            solved by another QP solver.
         robust_retry: when the SQP solves fail, solve the same FHOCP once more with IPOPT
             (``robust_max_iter`` iterations; built at its first use) before the fallback
             chain. Off by default: measured on the drift test (pushed sideways toward an
@@ -265,6 +291,7 @@ class SafetyFilterConfig:
     tail_reference: str = "proposal"
     hold_first_input: bool = True
     second_convexification: str | None = "eigen-reflect"
+    second_qpsol: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return config_dict(self)
@@ -313,6 +340,10 @@ class SafetyFilter(_Coordinator):
         if self.config.tail_reference not in _TAIL_REFERENCES:
             raise ValueError(f"tail_reference must be one of {_TAIL_REFERENCES}, got {self.config.tail_reference!r}")
         self.repass_on_stop = bool(self.config.repass_on_stop)
+        qp = self.config.second_qpsol
+        if qp is not None and (not isinstance(qp, str) or not ca.has_conic(qp)):
+            raise ValueError(f"second_qpsol must be the name of a QP solver CasADi has (e.g. 'daqp', 'highs', "
+                             f"'osqp') or None, got {qp!r}")
 
     def _ocp_options(self) -> dict[str, Any]:
         return {"filter_regularisation": float(self.config.filter_regularisation)}
@@ -320,7 +351,8 @@ class SafetyFilter(_Coordinator):
     def reset(self) -> None:
         """Forget plans, warm starts and statistics (call with ``env.reset``)."""
         super().reset()
-        for o in [*self.__dict__.get("_robust", {}).values(), *self.__dict__.get("_second", {}).values()]:
+        for o in [*self.__dict__.get("_robust", {}).values(), *self.__dict__.get("_second", {}).values(),
+                  *self.__dict__.get("_qpsol", {}).values()]:
             o.reset_memory()
         self.filter_ms: list[float] = []
         self.corrections: list[float] = []
@@ -411,6 +443,10 @@ class SafetyFilter(_Coordinator):
         saved = ([w.copy() for w in self.warm], dict(self._prev_inputs))
         actions = super()._round(state, t, proposed)
         self._verify(state, t, proposed, actions, saved)
+        # the round's certificate (:mod:`~dnmpc_gym.controllers.certify`): an agent whose applied
+        # interval still misses a row gets the nearest checked candidate, or is reported
+        todo = [i for i, a in enumerate(self.scenario.agent_names) if self.last_info[a]["applied_violation"] > 0.0]
+        certify_round(self, state, t, proposed, actions, saved, todo)
         return actions
 
     def applied_rows(self, ocp: AgentOCP) -> np.ndarray:
@@ -545,6 +581,12 @@ class SafetyFilter(_Coordinator):
             res.solve_ms += first.solve_ms
             res.iterations += max(first.iterations, 0)
             res.status = f"{first.status}; {self.config.second_convexification}: {res.status}"
+        if not res.success and self.config.second_qpsol and self.config.solver == "sqp":
+            first = res
+            res = self._qpsol_ocp(i).solve(p, self.warm[i])
+            res.solve_ms += first.solve_ms
+            res.iterations += max(first.iterations, 0)
+            res.status = f"{first.status}; {self.config.second_qpsol}: {res.status}"
         if not res.success and self.config.robust_retry and self.config.solver == "sqp":
             first = res
             res = self._robust_ocp(i).solve(p, self.warm[i])
@@ -587,6 +629,22 @@ class SafetyFilter(_Coordinator):
             cfg = self.config
             shared = self.__dict__.setdefault("_second_shared", {})
             opts = {**cfg.solver_options, "convexify_strategy": cfg.second_convexification}
+            alt = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
+                           solver="sqp", solver_options=opts, max_iter=cfg.max_iter, shared=shared,
+                           **self._ocp_options())
+            table[(i, ocp.slots)] = alt
+        return alt
+
+    def _qpsol_ocp(self, i: int) -> AgentOCP:
+        """Agent i's FHOCP of its current slot class solved by sqpmethod with the QP solver
+        ``second_qpsol`` (same rows, parameters and cost), made at its first use and shared per structure."""
+        ocp = self.ocps[i]
+        table = self.__dict__.setdefault("_qpsol", {})
+        alt = table.get((i, ocp.slots))
+        if alt is None:
+            cfg = self.config
+            shared = self.__dict__.setdefault("_qpsol_shared", {})
+            opts = {**cfg.solver_options, "qpsol": cfg.second_qpsol, "qpsol_options": {"error_on_fail": False}}
             alt = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
                            solver="sqp", solver_options=opts, max_iter=cfg.max_iter, shared=shared,
                            **self._ocp_options())
@@ -651,7 +709,8 @@ class SafetyFilter(_Coordinator):
         return {
             "solver_status": "reset", "success": True, "fallback_level": 0, "solve_ms": 0.0, "iterations": 0,
             "in_problem": [], "unseen_guard": False, "applied_plan": "none", "checked": True,
-            "recovering": False, "row_violation": 0.0, "applied_violation": 0.0, "passes": 0, "proposed": zero.copy(),
+            "recovering": False, "row_violation": 0.0, "applied_violation": 0.0, "certified": True,
+            "no_certified_input": False, "passes": 0, "proposed": zero.copy(),
             "applied": zero.copy(), "intervened": False, "correction": 0.0, "input_projected": False,
             "pass_through": False, "held_first_input": False, "filter_ms": 0.0,
         }

@@ -51,6 +51,37 @@ def _pos(kind, c0, c1, c2, c3, c4, c5, c6, ct, st, tau):
     return c0 + c3 * tau, c1 + c4 * tau, c2 + c5 * tau
 
 
+def _pos3(kind, c0, c1, c2, c3, c4, c5, c6, ct, st, tau):
+    """Position, velocity and acceleration (9 numbers) at ``tau`` seconds into a sub-step (:func:`_pos`'s
+    record). Unicycle: the heading ``theta + Omega tau`` from the half-angle's sine and cosine, velocity ``v
+    (cos, sin) + (w1, w2)``, acceleration ``v Omega (-sin, cos)``; single integrator: constant velocity."""
+    if kind == 1:
+        half = 0.5 * c4 * tau
+        sh = math.sin(half)
+        ch = math.cos(half)
+        if abs(half) < 1e-3:
+            a2 = half * half
+            sinc = 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0)
+        else:
+            sinc = sh / half
+        c = c3 * tau * sinc
+        e0 = ct * ch - st * sh  # (cos, sin)(theta + half)
+        e1 = st * ch + ct * sh
+        cth = e0 * ch - e1 * sh  # (cos, sin)(theta + 2 half)
+        sth = e1 * ch + e0 * sh
+        k = c3 * c4
+        return (c0 + c5 * tau + c * e0, c1 + c6 * tau + c * e1, 0.0, c3 * cth + c5, c3 * sth + c6, 0.0,
+                -k * sth, k * cth, 0.0)
+    return c0 + c3 * tau, c1 + c4 * tau, c2 + c5 * tau, c3, c4, c5, 0.0, 0.0, 0.0
+
+
+def _jerk(kind, c3, c4):
+    """Bound on the third derivative of ``p`` over a sub-step (m/s^3): ``|v| Omega^2`` for the unicycle, 0 for the integrator."""
+    if kind == 1:
+        return abs(c3) * c4 * c4
+    return 0.0
+
+
 def _start(kind, c0, c1, c2):
     """The position at the sub-step's start from the motion record."""
     if kind == 1:
@@ -171,8 +202,72 @@ def _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6,
     return px - qx, py - qy, pz - qz
 
 
+def _taylor(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz,
+            tau, w, sgn, tol):
+    """Newton's method on ``h' = 2 r . r'`` (``h = |r|^2``, ``r`` the relative position) from ``tau`` in
+    ``[0, w]``, for the stationary point of the clearance (a minimum of ``|r|`` keep-out, a maximum keep-in).
+
+    Stops when ``|h'| w <= tol |r| / 2`` (then the certificate gives away at most ``tol / 4``) or after 6
+    steps. Returns ``(ok, tau,
+    h, h1, h2)`` at the last point (``h1 = h'``, ``h2 = h''``); ``ok`` False where ``sgn h'' <= 0`` (not
+    the extremum sought) or ``r = 0``."""
+    for _ in range(6):
+        x0, x1, x2, v0, v1, v2, c0, c1, c2 = _rel3(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3,
+                                                    b4, b5, b6, b7, b8, fixed, fx, fy, fz, tau)
+        h = x0 * x0 + x1 * x1 + x2 * x2
+        h1 = 2.0 * (x0 * v0 + x1 * v1 + x2 * v2)
+        h2 = 2.0 * (v0 * v0 + v1 * v1 + v2 * v2 + x0 * c0 + x1 * c1 + x2 * c2)
+        if not (sgn * h2 > 0.0 and h > 0.0):
+            return False, tau, h, h1, h2
+        if h1 * h1 * w * w <= 0.25 * tol * tol * h:  # |h'| w <= tol |r| / 2: the certificate loses <= tol / 4
+            return True, tau, h, h1, h2
+        nt = tau - h1 / h2
+        if nt < 0.0:
+            nt = 0.0
+        elif nt > w:
+            nt = w
+        if nt == tau:
+            return True, tau, h, h1, h2
+        tau = nt
+    return True, tau, h, h1, h2
+
+
+def _taylor_lower(sgn, off, ts, h, h1, h2, H3, a, b):
+    """Certified lower bound on the clearance over ``[a, b]`` from the second-order Taylor expansion of
+    ``h = |r|^2`` at ``ts`` (``h1``, ``h2`` its first two derivatives there, ``H3`` a bound on the third derivative
+    over the sub-step): ``sgn h(ts + d) >= sgn h - |h1| |d| + d^2 (sgn h2 / 2 - H3 |d| / 6)``, so when the
+    bracket is ``>= 0`` up to the farthest ``|d|`` the smallest ``sgn h`` on the interval is at least
+    ``sgn h - |h1| dmax`` (plus the bracket times the nearest ``d^2``). ``-inf`` where the bracket is
+    negative (the model does not decide the interval)."""
+    da = a - ts
+    db = b - ts
+    dmax = abs(da) if abs(da) > abs(db) else abs(db)
+    c2 = 0.5 * sgn * h2 - H3 * dmax / 6.0
+    if not c2 >= 0.0:
+        return -math.inf
+    dmin = 0.0
+    if da > 0.0:
+        dmin = da
+    elif db < 0.0:
+        dmin = -db
+    g = sgn * h - abs(h1) * dmax + c2 * dmin * dmin
+    if sgn > 0:
+        return math.sqrt(g if g > 0.0 else 0.0) + off
+    return off - math.sqrt(-g if g < 0.0 else 0.0)
+
+
+def _rel3(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz, tau):
+    """Relative position, velocity and acceleration (9 numbers) of agent ``a`` against agent ``b`` or, if
+    ``fixed``, the point ``(fx, fy, fz)``."""
+    p0, p1, p2, v0, v1, v2, c0, c1, c2 = _pos3(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, tau)
+    if fixed:
+        return p0 - fx, p1 - fy, p2 - fz, v0, v1, v2, c0, c1, c2
+    q0, q1, q2, u0, u1, u2, d0, d1, d2 = _pos3(kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, tau)
+    return p0 - q0, p1 - q1, p2 - q2, v0 - u0, v1 - u1, v2 - u2, c0 - d0, c1 - d1, c2 - d2
+
+
 def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, ra0, ra1, ra2, rb0, rb1, rb2,
-            stk_t, stk_r):
+            stk_t, stk_r, vp):
     """Smallest clearance of one (agent, column) over sub-step ``s``, merged into the running minimum.
 
     ``mot`` ``(S, N, 9)`` holds the motion records (:func:`_pos`, then the heading's cosine and sine); the column's other party is agent
@@ -183,7 +278,13 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
     lowered it. On return the column's true minimum over the sub-step is ``>= U - tol``.
 
     ``stk_t`` ``(cap, 2)`` and ``stk_r`` ``(cap, 6)`` are the bisection stack (interval ends and
-    relative positions there).
+    relative positions there); ``vp`` (m/s) bounds the relative speed over the sub-step.
+
+    The first interval the chord bound cannot decide gets the second-order model: :func:`_taylor` finds
+    the stationary point of ``|r|^2`` (its value lowers ``U``), :func:`_taylor_lower` bounds the clearance
+    on any interval from the model (the third derivative of ``|r|^2`` is at most ``2 (3 vp A + D J)``,
+    ``D`` bounding ``|r|`` and ``J`` the jerk, :func:`_jerk`); intervals the model decides are dropped,
+    the others bisected as before.
     """
     ki = model[i]
     a0, a1, a2, a3, a4 = mot[s, i, 0], mot[s, i, 1], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4]
@@ -197,6 +298,15 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
         b5, b6, b7, b8 = mot[s, src, 5], mot[s, src, 6], mot[s, src, 7], mot[s, src, 8]
     t0 = s * dt
     improved = False
+    # the second-order model of |r|^2 about its stationary point (tried once, where the chord cannot decide)
+    tried = False
+    have = False
+    ts = 0.0
+    th = 0.0
+    th1 = 0.0
+    th2 = 0.0
+    H3 = 0.0
+    J = _jerk(ki, a3, a4) + (0.0 if fixed else _jerk(kj, b3, b4))
     # End-point values are exact values of the motion.
     va = sgn * _norm3(ra0, ra1, ra2) + off
     vb = sgn * _norm3(rb0, rb1, rb2) + off
@@ -240,6 +350,25 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
                 improved = True
             if lb >= U - tol:
                 continue
+        if have:
+            if _taylor_lower(sgn, off, ts, th, th1, th2, H3, a, b) >= U - tol:
+                continue
+        elif not tried:
+            tried = True
+            tau0 = a + lam * w if sgn > 0 and 0.0 < lam < 1.0 else a + 0.5 * w
+            have, ts, th, th1, th2 = _taylor(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6,
+                                             b7, b8, fixed, fx, fy, fz, tau0, dt, sgn, tol)
+            if have:
+                dm = math.sqrt(th)
+                vt = sgn * dm + off  # an exact value of the motion
+                if vt < U:
+                    U = vt
+                    tU = t0 + ts
+                    improved = True
+                # bound on the third derivative of h: 2 (3 |r'| |r''| + |r| J), |r| <= |r(ts)| + vp |tau - ts|
+                H3 = 2.0 * (3.0 * vp * A + (dm + vp * (ts if ts > dt - ts else dt - ts)) * J)
+                if _taylor_lower(sgn, off, ts, th, th1, th2, H3, a, b) >= U - tol:
+                    continue
         if not w > dt * 1e-15 or top + 2 > cap:
             # Cannot split further (only with non-finite or absurd data): keep the certified bound.
             if lb < U:
@@ -266,6 +395,66 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
             m1, m2
         top += 1
     return U, tU, improved
+
+
+def _first_newton(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy,
+                  fz, dt, sgn, off, ttol, A, vp, x0, x1, x2, y0, y1, y2):
+    """The first crossing of a sub-step whose start is clear and whose end is violated, by Newton's method
+    with a certificate; ``-1.0`` where the certificate does not hold (the caller then searches).
+
+    With ``phi = sgn (|r|^2 - off^2)`` (``<= 0`` exactly where the clearance is, for ``sgn off < 0``), Newton
+    from the secant's zero (bracketed, bisecting where a step leaves the bracket) converges to a crossing
+    ``tau``; once its step is below ``ttol / 4``, the time ``tv = tau + step + ttol / 2`` is returned if the
+    second-order Taylor model at ``tau`` with the remainder ``H3 |d|^3 / 6`` (``H3`` bounding the third
+    derivative of ``|r|^2``, :func:`_refine`) proves ``phi(tv) < 0`` and ``phi > 0`` on ``[0, tv - ttol]``
+    (there ``phi(tau - x) >= phi - phi' x + phi'' x^2 / 2 - H3 x^3 / 6``, increasing while convex as
+    ``phi' < 0``, then concave: positive at both ends means positive between). So ``tv`` is at most
+    ``ttol`` after the first zero and not before it."""
+    o2 = off * off
+    p0 = sgn * (x0 * x0 + x1 * x1 + x2 * x2 - o2)
+    p1 = sgn * (y0 * y0 + y1 * y1 + y2 * y2 - o2)
+    if not (p0 > 0.0 and p1 <= 0.0):
+        return -1.0
+    J = _jerk(ki, a3, a4) + (0.0 if fixed else _jerk(kj, b3, b4))
+    lo = 0.0
+    hi = dt
+    tau = dt * (p0 / (p0 - p1))
+    for _ in range(10):
+        r0, r1, r2, v0, v1, v2, c0, c1, c2 = _rel3(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4,
+                                                    b5, b6, b7, b8, fixed, fx, fy, fz, tau)
+        h = r0 * r0 + r1 * r1 + r2 * r2
+        phi = sgn * (h - o2)
+        d1 = 2.0 * sgn * (r0 * v0 + r1 * v1 + r2 * v2)
+        if phi > 0.0:
+            lo = tau
+        else:
+            hi = tau
+        if not d1 < 0.0:
+            tau = 0.5 * (lo + hi)
+            continue
+        step = -phi / d1
+        if abs(step) <= 0.25 * ttol:
+            d2 = 2.0 * sgn * (v0 * v0 + v1 * v1 + v2 * v2 + r0 * c0 + r1 * c1 + r2 * c2)
+            dv = step + 0.5 * ttol
+            tv = tau + dv
+            if not tv <= dt:
+                return -1.0
+            H3 = 2.0 * (3.0 * vp * A + (math.sqrt(h) + vp * tv) * J)
+            up = phi + d1 * dv + 0.5 * d2 * dv * dv + H3 * dv * dv * dv / 6.0
+            if not up < 0.0:
+                return -1.0
+            xa = ttol - dv
+            if tau > xa:
+                ga = phi - d1 * xa + 0.5 * d2 * xa * xa - H3 * xa * xa * xa / 6.0
+                gb = phi - d1 * tau + 0.5 * d2 * tau * tau - H3 * tau * tau * tau / 6.0
+                if not (ga > 0.0 and gb > 0.0):
+                    return -1.0
+            return tv
+        nt = tau + step
+        if not (lo < nt < hi):
+            nt = 0.5 * (lo + hi)
+        tau = nt
+    return -1.0
 
 
 def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp, stk_t, stk_r):
@@ -308,6 +497,11 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
     if sgn * _norm3(x0, x1, x2) + off <= 0.0:
         return 0.0
     y0, y1, y2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz, dt)
+    if sgn * off < 0.0 and sgn * _norm3(y0, y1, y2) + off <= 0.0:  # a crossing: Newton's method, certified
+        tv = _first_newton(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx,
+                           fy, fz, dt, sgn, off, ttol, A, vp, x0, x1, x2, y0, y1, y2)
+        if tv >= 0.0:
+            return tv
     stk_t[0, 0] = 0.0
     stk_t[0, 1] = dt
     stk_r[0, 0], stk_r[0, 1], stk_r[0, 2], stk_r[0, 3], stk_r[0, 4], stk_r[0, 5] = x0, x1, x2, y0, y1, y2

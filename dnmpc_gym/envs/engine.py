@@ -164,6 +164,7 @@ class Engine:
         self._out = {"rewards": np.zeros((B, N)), "violated": agent_flags[0], "arrived": agent_flags[1],
                      "success": np.zeros(B, bool), "numerical_error": flags[0], "terminated": flags[1],
                      "truncated": flags[2], "flags": flags, "agent_flags": agent_flags}
+        self._reset_template = _fused.reset_template(self, scenario_factory is None)  # see _fused._reset
         self.disturbance.bind(scenario)
         self._bind()
 
@@ -172,6 +173,7 @@ class Engine:
         """The back-end's step functions: ``_advance`` (inputs, draws, RK4), ``_geometry`` (checks,
         observations, finish) and ``_reset_rows``; :meth:`step` calls them without a branch."""
         numba = self.accelerator == "numba"
+        self._ball_fn = None  # (built on first use: _ball_draw)
         self._post = _accel.post_kernel if numba else post_numpy
         self._finish = _accel.finish_kernel if numba else finish_numpy
         self._sinusoid = _accel.sinusoid_kernel if numba else None
@@ -209,11 +211,12 @@ class Engine:
 
     def _ball_draw(self) -> bool:
         """The "ball" draws of every copy in one compiled loop (numba back-end); False if not applicable."""
-        if self.accelerator != "numba" or type(self.disturbance) is not UniformBall or not self.homogeneous:
+        if (self.accelerator != "numba" or type(self.disturbance) is not UniformBall or not self.homogeneous
+                or not (self.streams.all_hot or self.streams.heat())):
             return False
-        if not self.streams.heat():
-            return False
-        _pcg.ball_period(self.streams.st, self.params.w_tilde, *self._ball_buffers(), self.W)
+        if self._ball_fn is None:
+            self._ball_fn = _pcg.ball_period_fn(self.streams.st, self.params.w_tilde, *self._ball_buffers(), self.W)
+        self._ball_fn()
         return True
 
     def _ball_buffers(self) -> tuple[np.ndarray, np.ndarray]:
@@ -225,7 +228,7 @@ class Engine:
     def __getstate__(self) -> dict:
         state = self.__dict__.copy()
         for k in ("_post", "_rk4", "_finish", "_sinusoid", "_post_args", "_finish_args", "_finish_args_cont",
-                  "_state", "_k_adv", "_k_rk4", "_k_geo", "_k_reset", "_advance", "_geometry", "_reset_rows"):
+                  "_state", "_k_adv", "_k_rk4", "_k_geo", "_k_reset", "_advance", "_geometry", "_reset_rows", "_ball_fn"):
             state.pop(k, None)
         return state
 
@@ -279,6 +282,7 @@ class Engine:
             )
         self.params.set(b, scenario_params(scenario, self._max_steps_arg))
         self.scenarios[b] = scenario
+        self._reset_template[0][:] = False  # the copies' parameters may differ from now on
 
     def reset(self, idx: np.ndarray | None = None, seeds: list[int] | None = None) -> None:
         """Reset the copies ``idx`` (default all), reseeding copy ``idx[j]`` with ``seeds[j]`` if given."""
@@ -400,13 +404,11 @@ class Engine:
     def step(self, U: np.ndarray) -> dict[str, np.ndarray]:
         """Advance every copy one period with the flat inputs ``U`` ``(B, sum m)`` (validated, projected).
 
-        Returns ``{"rewards" (B, N), "terminated" (B,), "truncated" (B,),
-        "success" (B,), "numerical_error" (B,), "violated" (B, N), "arrived" (B, N), "flags" (3, B)}``
-        (``flags``: the numerical error, terminated and truncated rows in one array; the
-        engine's output buffers: overwritten by the next step, copy to keep); the
-        geometry is in :attr:`geo` (a :class:`StepGeometry`). With
-        ``autoreset``, ``"final"`` holds a copy of the geometry of the copies
-        that ended and ``"reset"`` their indices (their rows of :attr:`geo`
+        Returns ``{"rewards" (B, N), "terminated" (B,), "truncated" (B,), "success" (B,), "numerical_error"
+        (B,), "violated" (B, N), "arrived" (B, N), "flags" (3, B)}`` (``flags``: the numerical error, terminated
+        and truncated rows in one array; the engine's output buffers: overwritten by the next step, copy to
+        keep); the geometry is in :attr:`geo` (a :class:`StepGeometry`). With ``autoreset``, ``"final"`` holds
+        :meth:`snapshot` of the copies that ended and ``"reset"`` their indices (their rows of :attr:`geo`
         then describe the new episode's start).
         """
         self._advance(U)
@@ -421,15 +423,17 @@ class Engine:
                 self.reset(done)
         return out
 
-    def snapshot(self, idx: np.ndarray) -> dict[str, np.ndarray]:
-        """Copies of the geometry rows ``idx`` (for final observations and infos), with the info blocks
-        (``per_agent`` ``(4, J, N)``, ``spec_rows``, ``spec_violated``) and the step's ``arrived``, ``success``."""
-        g = self.geo
-        return {k: getattr(g, k)[idx].copy() for k in (
-            "clearance", "first_substep", "other", "violation_time", "observations", "position_error",
-            "heading_error", "mpc_cost", "errors", "spec_rows", "spec_violated")} | {
-            "time": self.t[idx].copy(), "state": self.X[idx].copy(), "per_agent": g.per_agent[:, idx].copy(),
-            "arrived": self._out["arrived"][idx].copy(), "success": self._out["success"][idx].copy()}
+    final_keys = ("clearance", "first_substep", "other", "violation_time", "observations", "position_error",
+                  "heading_error", "mpc_cost", "errors", "spec_rows", "spec_violated")  # kept by autoreset
+
+    def snapshot(self, idx: np.ndarray, keys: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+        """Copies of the geometry rows ``idx`` (``keys``, default :attr:`final_keys`: what :meth:`step` keeps of the
+        copies that ended; a view may need fewer), ``per_agent`` ``(4, J, N)``, ``time``, ``state``, ``arrived``,
+        ``success``."""
+        g, idx = self.geo, np.asarray(idx, dtype=np.int64)  # (integer indexing copies)
+        return {k: getattr(g, k)[idx] for k in (self.final_keys if keys is None else keys)} | {
+            "time": self.t[idx], "state": self.X[idx], "per_agent": g.per_agent[:, idx],
+            "arrived": self._out["arrived"][idx], "success": self._out["success"][idx]}
 
     def memory_bytes(self) -> int:
         """Bytes held in the engine's arrays (state, parameters, buffers, outputs)."""
