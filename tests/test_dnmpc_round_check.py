@@ -88,15 +88,15 @@ def test_a_stale_plan_is_caught_and_solved_again(verify):
         assert ctrl.stats()["uncertified_inputs"] == 0 and i1["certified"]
         assert gap >= sc.margin - 1e-6
     else:
-        assert ctrl.stats()["verify_resolves"] == 1 and i0["passes"] == 2 and i0["checked"]
+        assert ctrl.stats()["verify_resolves"] == 1 and i0["passes"] == 2
         assert ctrl.applied_violation_of(0, states, positions, 0.0) == 0.0
-        assert same_plan(ctrl._seen[0][1], ctrl.plans[1])
-        assert gap >= sc.margin - 1e-6  # re-solved against agent_1's recovery plan: eps kept
         assert ctrl.stats()["unverified_rounds"] == 0
-        # agent_1 starts 5 mm from the obstacle, inside eps, with agent_0 2 cm behind it on its re-solved
-        # plan: no candidate meets its applied interval's obstacle rows, and the report says so
-        assert i1["no_certified_input"] and not i1["certified"] and i1["applied_violation"] > 0.0
-        assert ctrl.stats()["uncertified_inputs"] == 1
+        # agent_0, re-solved against agent_1's recovery plan, kept eps; but agent_1 (5 mm from the obstacle,
+        # inside eps, agent_0 2 cm behind it) had no input meeting its applied interval's obstacle rows: the
+        # round's certificate lets agent_0 take a checked move-away so that agent_1 can back off on one
+        assert i0["applied_plan"] == "certify:move_away" and i1["applied_plan"].startswith("certify:")
+        assert i0["certified"] and i1["certified"] and ctrl.stats()["uncertified_inputs"] == 0
+        assert gap >= sc.margin - 1e-6
 
 
 def test_the_check_leaves_a_plain_round_robin_alone():

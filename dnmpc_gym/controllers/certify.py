@@ -27,7 +27,11 @@ both agents), plus the input ball. The candidates:
 
 Among the candidates that pass, the one whose first input is nearest the intended one (the
 proposal for the filter, the chain's first input for the DNMPC) is applied and published.
-If none passes, the candidate with the best worst-case margin under the check is applied
+If none passes, the agents in its problem whose inputs are certified may yield: the first cheap
+escape of one of them (``YIELD_CANDIDATES``) that passes its own check and gives this agent a
+passing candidate is applied for both (measured in ``tests/test_dnmpc_round_check.py``: an agent
+5 mm from an obstacle with a neighbour 2 cm behind it backs off once the neighbour moves away).
+If none does, the candidate with the best worst-case margin under the check is applied
 (the largest smallest row value, m^2 of the squared-distance rows, collision rows first
 while any is violated) and the agent's report says so: ``certified=False`` and
 ``no_certified_input=True``, counted in ``stats()["uncertified_inputs"]``. Never silently.
@@ -170,14 +174,57 @@ def candidates(coord: Any, i: int, x: np.ndarray, t: float, slots: tuple, propos
     return out
 
 
-def _publish(coord: Any, i: int, x: np.ndarray, t: float, inputs: np.ndarray) -> Plan:
-    """Agent i's plan for ``inputs`` from its state ``x`` at ``t`` (and its warm starts, as the chain's)."""
+def _plan_of(coord: Any, i: int, x: np.ndarray, t: float, inputs: np.ndarray) -> Plan:
+    """Agent i's plan for ``inputs`` from its state ``x`` at ``t`` (no side effects)."""
     ocp = coord.ocps[i]
     pts, nodes = ocp.trajectory(x, inputs)
-    coord.warm[i] = np.vstack([inputs[1:], inputs[-1:]])
-    coord._prev_inputs[i] = np.vstack([inputs[1:], np.zeros((1, ocp.nu))])
     return Plan(times=np.concatenate([[t], t + ocp.point_times]), positions=np.vstack([x[: coord.n], pts]),
                 inputs=np.array(inputs, dtype=float), nodes=nodes)
+
+
+def _replace(coord: Any, i: int, x: np.ndarray, t: float, chosen: Candidate, actions: dict[str, np.ndarray]) -> None:
+    """Publish ``chosen`` as agent i's plan and applied input (warm starts, report and counts as the chain's)."""
+    names = coord._names
+    ocp = coord.ocps[i]
+    inputs = chosen.inputs
+    coord.plans[i] = _plan_of(coord, i, x, t, inputs)
+    coord.warm[i] = np.vstack([inputs[1:], inputs[-1:]])
+    coord._prev_inputs[i] = np.vstack([inputs[1:], np.zeros((1, ocp.nu))])
+    actions[names[i]] = inputs[0].copy()
+    info = coord.last_info[names[i]]
+    old = info["applied_plan"]
+    coord.sources[old] = coord.sources.get(old, 0) - 1
+    if not coord.sources[old]:
+        del coord.sources[old]
+    new = f"certify:{chosen.name}"
+    coord.sources[new] = coord.sources.get(new, 0) + 1
+    info["applied_plan"] = new
+    info["checked"] = False  # a replacement is checked over the applied interval, not over the horizon
+    if "applied" in info:  # the safety filter's report
+        u = inputs[0]
+        prop = np.asarray(info["proposed"], dtype=float)
+        bound = coord.scenario.agents[i].input_bound
+        tol = coord.config.intervention_tol * bound
+        nrm = float(np.linalg.norm(prop))
+        ball = prop * (bound / nrm) if nrm > bound * (1 + 1e-9) else prop
+        info["applied"] = u.copy()
+        info["correction"] = float(np.linalg.norm(u - prop))
+        info["intervened"] = info["correction"] > tol
+        info["_beyond_ball"] = float(np.linalg.norm(u - ball)) > tol
+        info["pass_through"] = info["held_first_input"] = False
+    coord.certify_replacements += 1
+
+
+def _nearest(coord: Any, i: int, passing: list[Candidate], proposed: dict[str, np.ndarray] | None) -> Candidate:
+    """The passing candidate whose first input is nearest the intended one (the proposal, else the chain's)."""
+    name = coord._names[i]
+    intent = (np.asarray(proposed[name], dtype=float) if proposed is not None and name in proposed
+              else coord.plans[i].inputs[0])
+    return min(passing, key=lambda c: float(np.linalg.norm(c.inputs[0] - intent)))
+
+
+#: cheap escapes a certified neighbour may take so that a blocked agent finds a certified input
+YIELD_CANDIDATES = ("stop", "move_away", "previous_plan", "certified_tail")
 
 
 def certify_round(coord: Any, state: np.ndarray, t: float | None, proposed: dict[str, np.ndarray] | None,
@@ -191,6 +238,7 @@ def certify_round(coord: Any, state: np.ndarray, t: float | None, proposed: dict
     states = coord.split_state(state)
     positions = np.array([x[: coord.n] for x in states])
     names = coord._names
+    index = {a: k for k, a in enumerate(names)}
     N = len(names)
     # everyone starts certified by the round; the ones in todo are decided below
     result: dict[int, Candidate | None] = dict.fromkeys(range(N))
@@ -199,67 +247,67 @@ def certify_round(coord: Any, state: np.ndarray, t: float | None, proposed: dict
     queue = sorted(dict.fromkeys(int(i) for i in todo),
                    key=lambda i: (-int(coord.last_info[names[i]].get("fallback_level", 0)), i))
     replacements = 0
-    done_checks = 0
+    checks = [0]
+
+    def scored(i: int, labels: tuple[str, ...] | None = None) -> list[Candidate]:
+        p, slots = round_params(coord, i, states[i], positions, t)
+        out = [evaluate(coord.ocps[i], label, u, p) for label, u in candidates(coord, i, states[i], t, slots,
+                                                                                 proposed, saved)
+               if labels is None or label in labels]
+        checks[0] += len(out)
+        return out
+
+    def requeue(i: int) -> None:
+        for j in range(N):
+            if j != i and j not in queue and names[i] in coord.last_info[names[j]].get("in_problem", ()):
+                queue.append(j)
+
     while queue:
         i = queue.pop(0)
         if coord.plans[i] is None:
             continue
-        x = states[i]
         ocp = coord.ocps[i]
-        p, slots = round_params(coord, i, x, positions, t)
+        p, _ = round_params(coord, i, states[i], positions, t)
         cur = evaluate(ocp, "applied", coord.plans[i].inputs, p)
-        done_checks += 1
+        checks[0] += 1
         if cur.passes or replacements >= 2 * N:
             result[i] = cur
             continue
-        best: Candidate | None = None
-        passing: list[Candidate] = []
-        for label, u in candidates(coord, i, x, t, slots, proposed, saved)[1:]:
-            c = evaluate(ocp, label, u, p)
-            done_checks += 1
-            if c.passes:
-                passing.append(c)
-            elif best is None or rank_key(c) > rank_key(best):
-                best = c
+        cands = scored(i)[1:]
+        passing = [c for c in cands if c.passes]
+        if not passing:
+            # blocked: a neighbour whose input is certified may take a cheap escape that passes its own
+            # check, if that gives this agent a certified input (both are then checked again)
+            for j in [index[a] for a in coord.last_info[names[i]].get("in_problem", ()) if a in index]:
+                if coord.plans[j] is None or (result[j] is not None and not result[j].passes):
+                    continue
+                old_plan = coord.plans[j]
+                for cj in [c for c in scored(j, YIELD_CANDIDATES) if c.passes][:6]:
+                    coord.plans[j] = _plan_of(coord, j, states[j], t, cj.inputs)
+                    ok = [c for c in scored(i) if c.passes]
+                    coord.plans[j] = old_plan
+                    if ok:
+                        _replace(coord, j, states[j], t, cj, actions)
+                        replacements += 1
+                        result[j] = cj
+                        requeue(j)
+                        passing = ok
+                        break
+                if passing:
+                    break
         if passing:
-            intent = (np.asarray(proposed[names[i]], dtype=float) if proposed is not None and names[i] in proposed
-                      else coord.plans[i].inputs[0])
-            chosen = min(passing, key=lambda c: float(np.linalg.norm(c.inputs[0] - intent)))
+            chosen = _nearest(coord, i, passing, proposed)
         else:
+            best = max(cands, key=rank_key, default=None)
             chosen = cur if best is None or rank_key(cur) >= rank_key(best) else best
         result[i] = chosen
-        if chosen is cur:
+        if chosen.name == "applied":
             continue
         # publish the replacement; the agents that planned against i's plan are checked again
         replacements += 1
-        coord.plans[i] = _publish(coord, i, x, t, chosen.inputs)
-        actions[names[i]] = chosen.inputs[0].copy()
-        info = coord.last_info[names[i]]
-        old = info["applied_plan"]
-        coord.sources[old] = coord.sources.get(old, 0) - 1
-        if not coord.sources[old]:
-            del coord.sources[old]
-        new = f"certify:{chosen.name}"
-        coord.sources[new] = coord.sources.get(new, 0) + 1
-        info["applied_plan"] = new
-        info["checked"] = False  # a replacement is checked over the applied interval, not over the horizon
-        if "applied" in info:  # the safety filter's report
-            u = chosen.inputs[0]
-            prop = np.asarray(info["proposed"], dtype=float)
-            bound = coord.scenario.agents[i].input_bound
-            tol = coord.config.intervention_tol * bound
-            nrm = float(np.linalg.norm(prop))
-            ball = prop * (bound / nrm) if nrm > bound * (1 + 1e-9) else prop
-            info["applied"] = u.copy()
-            info["correction"] = float(np.linalg.norm(u - prop))
-            info["intervened"] = info["correction"] > tol
-            info["_beyond_ball"] = float(np.linalg.norm(u - ball)) > tol
-            info["pass_through"] = info["held_first_input"] = False
-        coord.certify_replacements += 1
-        for j in range(N):
-            if j != i and j not in queue and names[i] in coord.last_info[names[j]].get("in_problem", ()):
-                queue.append(j)
-    coord.certify_checks += done_checks
+        _replace(coord, i, states[i], t, chosen, actions)
+        requeue(i)
+    coord.certify_checks += checks[0]
     certified_plans = coord.__dict__.setdefault("_certified_plans", {})
     for i in range(N):
         info = coord.last_info[names[i]]
