@@ -252,9 +252,9 @@ def test_first_violation_screen_changes_nothing(case):
     lay = ColumnLayout.from_constraints(cs)
     model = model_codes([dyn] * N)
     got = period_clearances(X, u, W, dt, model, lay, backend="numpy")
-    from dnmpc_gym.envs import _ct_core, _ct_scalar
+    from dnmpc_gym.envs import _ct_scalar, _ct_search
 
-    with mock.patch.object(_ct_scalar, "_SCREEN_MARGIN", math.inf), mock.patch.object(_ct_core, "_SCREEN_MARGIN",
+    with mock.patch.object(_ct_scalar, "_SCREEN_MARGIN", math.inf), mock.patch.object(_ct_search, "_SCREEN_MARGIN",
                                                                                       math.inf):
         plain = period_clearances(X, u, W, dt, model, lay, backend="numpy")
     for f in ("clearance", "first_violation_time", "first_violation_party", "minimum_party"):

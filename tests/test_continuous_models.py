@@ -1,11 +1,12 @@
 """The continuous check's second-order models against the searches they shortcut and against geometry.
 
 The refinement certifies a sub-step's extremum with a Taylor model of ``|r|^2`` about the stationary point
-Newton's method finds (``_ct_scalar._taylor`` / ``_taylor_lower``), bisecting only where the model does not
-decide; the first-violation search finds a crossing by certified Newton's method (``_first_newton``) before
-its left-first search. With either model switched off the reference path must report the same minima to the
-tolerance and the same first-violation times to the time tolerance, and both must match hand-computed
-geometry (a grazing fly-by, a contact just after and just before a sub-step boundary).
+Newton's method finds (``_ct_taylor._taylor`` / ``_taylor_lower``, called from ``_ct_scalar._refine``),
+bisecting only where the model does not decide; the first-violation search finds a crossing by certified
+Newton's method (``_first_newton``) before its left-first search (both patched where ``_ct_scalar`` calls
+them). With either model switched off the reference path must report the same minima to the tolerance and
+the same first-violation times to the time tolerance, and both must match hand-computed geometry (a grazing
+fly-by, a contact just after and just before a sub-step boundary).
 """
 
 from __future__ import annotations

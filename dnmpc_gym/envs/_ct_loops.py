@@ -11,35 +11,34 @@ from pathlib import Path
 
 import numpy as np
 
-from dnmpc_gym.envs._ct_core import (  # noqa: F401 - the compiled namespace needs every function
-    _PAIR_CACHE,
-    _PRUNE,
-    _batch_core,
+from dnmpc_gym.envs._ct_core import _PAIR_CACHE, _PRUNE, _batch_core, _finite  # noqa: F401 - compiled namespace
+from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace needs every scalar function
+    _MAX_DEPTH,
+    _SCREEN_MARGIN,
+    MODEL_UNICYCLE,
+    _chord_lower,
+    _first_time,
+    _jump,
+    _norm3,
+    _pair_accel_free,
+    _pos,
+    _refine,
+    _rel,
+    _start,
+)
+from dnmpc_gym.envs._ct_search import (  # noqa: F401 - the compiled namespace needs every function
     _chord_clear,
-    _finite,
     _first_violations,
     _motion,
     _pair_curvature,
     _pair_lookup,
     _pair_store,
 )
-from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace needs every scalar function
-    _MAX_DEPTH,
-    _SCREEN_MARGIN,
-    MODEL_UNICYCLE,
-    _chord_lower,
+from dnmpc_gym.envs._ct_taylor import (  # noqa: F401 - the compiled namespace needs every function
     _first_newton,
-    _first_time,
     _jerk,
-    _jump,
-    _norm3,
-    _pair_accel_free,
-    _pos,
     _pos3,
-    _refine,
-    _rel,
     _rel3,
-    _start,
     _taylor,
     _taylor_lower,
 )
@@ -161,7 +160,7 @@ def _digest() -> str:
     """A digest of the sources the compiled functions come from: their names carry it, so a change to any
     of them compiles anew (numba's disk cache checks only the file of the function it caches)."""
     h = hashlib.sha1()
-    for name in ("_ct_loops.py", "_ct_core.py", "_ct_scalar.py"):
+    for name in ("_ct_loops.py", "_ct_core.py", "_ct_scalar.py", "_ct_search.py", "_ct_taylor.py"):
         try:
             h.update(Path(__file__).with_name(name).read_bytes())
         except OSError:  # pragma: no cover - sources not on disk
