@@ -108,6 +108,10 @@ STEPS: list[tuple[str, list[str]]] = [
     # the DNMPC and DNMPC + filter rows on the random presets' held-out episodes (once: the same for every seed)
     ("random_reference", ["sweep", "--presets", "random", "--seeds", "none", "--reference", "--episodes", "100",
                           "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/random_reference"]),
+    # the random preset (residual PPO over the potential-field prior), 5 seeds, and its prior alone (RESULTS 0.6.0)
+    ("seed_sweep_random", ["sweep", "--presets", "random", "--seeds", "0-4", "--episodes", "100",
+                           "--filter-episodes", "20", "--disturbances", "ball", "--prior", "--root", "runs/sweep",
+                           "--results", "results/rl/seeds_random"]),
     ("seed_sweep", ["sweep", "--presets", "paper,random,random-filter", "--seeds", "0-4", "--episodes", "100",
                     "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/seeds"]),
 ]
