@@ -37,6 +37,7 @@ import math
 from dnmpc_gym.envs._ct_scalar import _chord_lower, _jump, _refine
 from dnmpc_gym.envs._ct_search import (
     _chord_clear,
+    _chord_ends,
     _first_violations,
     _motion,
     _pair_curvature,
@@ -259,26 +260,7 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                                 lbs[s, i, c] = math.nan
                                 continue
                     # the chord between the RK4 states, minus the jump
-                    a0 = 0.0
-                    a1 = 0.0
-                    a2 = 0.0
-                    b0 = 0.0
-                    b1 = 0.0
-                    b2 = 0.0
-                    for k in range(n):
-                        qa = traj[j, s, t * nx + k] if ag else targets[b, t - N, k]
-                        qb = traj[j, s + 1, t * nx + k] if ag else targets[b, t - N, k]
-                        ra = traj[j, s, i * nx + k] - qa
-                        rb = traj[j, s + 1, i * nx + k] - qb
-                        if k == 0:
-                            a0 = ra
-                            b0 = rb
-                        elif k == 1:
-                            a1 = ra
-                            b1 = rb
-                        else:
-                            a2 = ra
-                            b2 = rb
+                    a0, a1, a2, b0, b1, b2 = _chord_ends(traj, targets, j, b, s, i, t, nx, n, N, ag)
                     if _PRUNE and sg > 0:  # the chord, in squares, against the threshold plus the deviation
                         th = lim - off + cv
                         if th <= 0.0 or _chord_clear(a0, a1, a2, b0, b1, b2, th):

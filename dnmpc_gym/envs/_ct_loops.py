@@ -28,6 +28,7 @@ from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace n
 )
 from dnmpc_gym.envs._ct_search import (  # noqa: F401 - the compiled namespace needs every function
     _chord_clear,
+    _chord_ends,
     _first_violations,
     _motion,
     _pair_curvature,
@@ -36,6 +37,7 @@ from dnmpc_gym.envs._ct_search import (  # noqa: F401 - the compiled namespace n
 )
 from dnmpc_gym.envs._ct_taylor import (  # noqa: F401 - the compiled namespace needs every function
     _first_newton,
+    _half_arc,
     _jerk,
     _pos3,
     _rel3,
@@ -147,12 +149,12 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                 ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o)
 
 
-_SCALARS = ("_first_newton", "_pos", "_pos3", "_jerk", "_rel3", "_taylor", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
-            "_first_time", "_motion", "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_finite", "_first_violations", "_batch_core", "_scratch",
+_SCALARS = ("_first_newton", "_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
+            "_first_time", "_motion", "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_finite", "_first_violations", "_batch_core", "_scratch",
             "_one")
 #: small helpers inlined into their callers on the fast path
-_INLINE = frozenset(("_pos", "_pos3", "_jerk", "_rel3", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
-                     "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_motion", "_finite", "_first_violations"))
+_INLINE = frozenset(("_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
+                     "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_motion", "_finite", "_first_violations"))
 _FAST = None
 
 

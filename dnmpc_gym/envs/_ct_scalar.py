@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from dnmpc_gym.envs._ct_taylor import _first_newton, _jerk, _taylor, _taylor_lower
+from dnmpc_gym.envs._ct_taylor import _first_newton, _half_arc, _jerk, _taylor, _taylor_lower
 
 #: Clearance tolerance (m): the reported minimum is within this of the true one (never above it by more).
 TOLERANCE = 1e-6
@@ -40,15 +40,7 @@ def _pos(kind, c0, c1, c2, c3, c4, c5, c6, ct, st, tau):
     0)`` with ``v = u + w`` (zeros beyond the dimension): a segment.
     """
     if kind == 1:
-        half = 0.5 * c4 * tau
-        sh = math.sin(half)
-        ch = math.cos(half)
-        if abs(half) < 1e-3:
-            a2 = half * half
-            sinc = 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0)
-        else:
-            sinc = sh / half
-        c = c3 * tau * sinc
+        c, sh, ch = _half_arc(c3, c4, tau)
         return c0 + c5 * tau + c * (ct * ch - st * sh), c1 + c6 * tau + c * (st * ch + ct * sh), 0.0
     return c0 + c3 * tau, c1 + c4 * tau, c2 + c5 * tau
 

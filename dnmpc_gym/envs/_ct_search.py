@@ -86,6 +86,33 @@ def _pair_store(keys, vals, count, s, r, u, sg, off):
     return count
 
 
+def _chord_ends(traj, targets, j, b, s, i, t, nx, n, N, ag):
+    """The ends ``a``, ``b`` (zeros beyond ``n``) of the chord of agent ``i``'s offset from its target ``t``
+    (agent ``t`` if ``ag``, else fixed target ``t - N`` of copy ``b``) over sub-step ``s`` of row ``j``:
+    the relative positions at the sub-step's two RK4 states."""
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    b0 = 0.0
+    b1 = 0.0
+    b2 = 0.0
+    for k in range(n):
+        qa = traj[j, s, t * nx + k] if ag else targets[b, t - N, k]
+        qb = traj[j, s + 1, t * nx + k] if ag else targets[b, t - N, k]
+        ra = traj[j, s, i * nx + k] - qa
+        rb = traj[j, s + 1, i * nx + k] - qb
+        if k == 0:
+            a0 = ra
+            b0 = rb
+        elif k == 1:
+            a1 = ra
+            b1 = rb
+        else:
+            a2 = ra
+            b2 = rb
+    return a0, a1, a2, b0, b1, b2
+
+
 def _chord_clear(a0, a1, a2, b0, b1, b2, th):
     """Whether every point of the segment from ``a`` to ``b`` is at least ``th > 0`` from the origin, in
     squares (no root, no division): the closest point is an end unless the origin projects inside, where
@@ -149,26 +176,7 @@ def _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign
                         if th <= 0.0 or m2 >= th * th:
                             continue
                         th = _SCREEN_MARGIN - off + cv
-                        a0 = 0.0
-                        a1 = 0.0
-                        a2 = 0.0
-                        b0 = 0.0
-                        b1 = 0.0
-                        b2 = 0.0
-                        for k in range(n):
-                            qa = traj[j, s, t * nx + k] if ag else targets[b, t - N, k]
-                            qb = traj[j, s + 1, t * nx + k] if ag else targets[b, t - N, k]
-                            ra = traj[j, s, i * nx + k] - qa
-                            rb = traj[j, s + 1, i * nx + k] - qb
-                            if k == 0:
-                                a0 = ra
-                                b0 = rb
-                            elif k == 1:
-                                a1 = ra
-                                b1 = rb
-                            else:
-                                a2 = ra
-                                b2 = rb
+                        a0, a1, a2, b0, b1, b2 = _chord_ends(traj, targets, j, b, s, i, t, nx, n, N, ag)
                         if th <= 0.0 or _chord_clear(a0, a1, a2, b0, b1, b2, th):
                             continue
                     else:

@@ -12,20 +12,27 @@ from __future__ import annotations
 import math
 
 
+def _half_arc(v, omega, tau):
+    """A unicycle arc of speed ``v`` and turn rate ``omega`` over ``tau`` seconds: its chord length
+    ``v tau sinc(omega tau / 2)`` (a series below a half-angle of 1e-3) and the half-angle's sine and cosine,
+    which turn the heading onto the chord's direction."""
+    half = 0.5 * omega * tau
+    sh = math.sin(half)
+    ch = math.cos(half)
+    if abs(half) < 1e-3:
+        a2 = half * half
+        sinc = 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0)
+    else:
+        sinc = sh / half
+    return v * tau * sinc, sh, ch
+
+
 def _pos3(kind, c0, c1, c2, c3, c4, c5, c6, ct, st, tau):
     """Position, velocity and acceleration (9 numbers) at ``tau`` seconds into a sub-step (:func:`_pos`'s
     record). Unicycle: the heading ``theta + Omega tau`` from the half-angle's sine and cosine, velocity ``v
     (cos, sin) + (w1, w2)``, acceleration ``v Omega (-sin, cos)``; single integrator: constant velocity."""
     if kind == 1:
-        half = 0.5 * c4 * tau
-        sh = math.sin(half)
-        ch = math.cos(half)
-        if abs(half) < 1e-3:
-            a2 = half * half
-            sinc = 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0)
-        else:
-            sinc = sh / half
-        c = c3 * tau * sinc
+        c, sh, ch = _half_arc(c3, c4, tau)
         e0 = ct * ch - st * sh  # (cos, sin)(theta + half)
         e1 = st * ch + ct * sh
         cth = e0 * ch - e1 * sh  # (cos, sin)(theta + 2 half)
