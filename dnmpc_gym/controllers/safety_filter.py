@@ -575,26 +575,21 @@ class SafetyFilter(_Coordinator):
             res.iterations += max(first.iterations, 0)
             if not res.success:
                 res.status = f"{first.status}; retry: {res.status}"
-        if not res.success and self.config.second_convexification and self.config.solver == "sqp":
+        cfg = self.config
+        retries = ((cfg.second_convexification, self._second_ocp, cfg.second_convexification, False),
+                   (cfg.second_qpsol, self._qpsol_ocp, cfg.second_qpsol, False),
+                   (cfg.robust_retry, self._robust_ocp, "ipopt", True))
+        for enabled, ocp_of, label, robust in retries:  # the sqp's retries in order, each after a failure
+            if res.success or not enabled or cfg.solver != "sqp":
+                continue
             first = res
-            res = self._second_ocp(i).solve(p, self.warm[i])
+            res = ocp_of(i).solve(p, self.warm[i])
             res.solve_ms += first.solve_ms
             res.iterations += max(first.iterations, 0)
-            res.status = f"{first.status}; {self.config.second_convexification}: {res.status}"
-        if not res.success and self.config.second_qpsol and self.config.solver == "sqp":
-            first = res
-            res = self._qpsol_ocp(i).solve(p, self.warm[i])
-            res.solve_ms += first.solve_ms
-            res.iterations += max(first.iterations, 0)
-            res.status = f"{first.status}; {self.config.second_qpsol}: {res.status}"
-        if not res.success and self.config.robust_retry and self.config.solver == "sqp":
-            first = res
-            res = self._robust_ocp(i).solve(p, self.warm[i])
-            res.solve_ms += first.solve_ms
-            res.iterations += max(first.iterations, 0)
-            self.robust_retries += 1
-            self.robust_successes += res.success
-            res.status = f"{first.status}; ipopt: {res.status}"
+            res.status = f"{first.status}; {label}: {res.status}"
+            if robust:
+                self.robust_retries += 1
+                self.robust_successes += res.success
         res.solve_ms += check_ms
         return res
 
