@@ -212,3 +212,63 @@ def test_a_second_qp_solver_takes_over_when_qpoases_fails(monkeypatch):
     assert rep["certified"] and np.linalg.norm(applied["agent_1"]) <= sc.agents[1].input_bound * (1 + 1e-9)
     with pytest.raises(ValueError, match="second_qpsol"):
         SafetyFilter(sc, second_qpsol="no_such_qp")
+
+
+def _star() -> Scenario:
+    """agent_0 with four neighbours (agent_1 .. agent_4) 90 degrees apart, each with a neighbour of its own
+    further out on the same ray (agent_5 .. agent_8), every pair exactly at the connectivity bound less
+    eps (2.49 m of d = 2.5 m). Pushed apart at w~ = 0.05 m/s each, every pair must close in at 2 w~
+    against its pair tube: no input of agent_0 alone does it (its normals span the plane), nor of an inner
+    agent (it sits between agent_0 and its outer neighbour), nor with one neighbour's cheap escape."""
+    R, eps = 2.5, 0.01
+    rays = np.radians([0.0, 90.0, 180.0, 270.0])
+    pts = ([[0.0, 0.0]] + [[(R - eps) * np.cos(a), (R - eps) * np.sin(a)] for a in rays]
+           + [[2 * (R - eps) * np.cos(a), 2 * (R - eps) * np.sin(a)] for a in rays])
+    agents = [AgentSpec(f"agent_{k}", p, [p[0], p[1] + 5.0], radius=0.4, sensing_range=R, input_bound=5.0,
+                        disturbance_bound=0.05, dynamics="single_integrator") for k, p in enumerate(pts)]
+    neighbours = {"agent_0": ["agent_1", "agent_2", "agent_3", "agent_4"]}
+    for k in range(1, 5):
+        neighbours[f"agent_{k}"] = ["agent_0", f"agent_{k + 4}"]
+        neighbours[f"agent_{k + 4}"] = [f"agent_{k}"]
+    return Scenario(agents=agents, obstacles=[], workspace=Workspace([0.0, 0.0], 12.0), margin=eps,
+                    disturbance="adversarial:away_from_neighbours", neighbours=neighbours)
+
+
+def test_a_stretched_star_is_certified_by_the_joint_escape():
+    """Every agent of the star standing (published stops): no candidate of agent_0's own passes the round's
+    check; the joint escape of all nine finds first inputs with which every one passes it, and those keep
+    every pair within the connectivity bound less eps and eps clear of collision over the whole period
+    for *any* disturbance of norm <= w~ (checked here by hand, not with the controller's rows: the
+    pair's distance moves by at most 2 w~ s from the nominal segments p + u s)."""
+    from dnmpc_gym.controllers import certify
+
+    sc = _star()
+    env = navigation_v0.parallel_env(scenario=sc)
+    env.reset(seed=0)
+    sf = SafetyFilter(sc)
+    state, t = env.state(), env.t
+    sf.filter(state, t, {a: np.zeros(2) for a in sc.agent_names})  # the reports: who is in whose problem
+    xs = sf.split_state(state)
+    pos = np.array([x[:2] for x in xs])
+    N = sc.n_agents
+    for k in range(N):
+        sf.plans[k] = certify._plan_of(sf, k, xs[k], t, np.zeros((sf.K, 2)))
+    sf._certified_plans, sf._round_iterates = {}, {}
+    p, slots = certify.round_params(sf, 0, xs[0], pos, t)
+    own = [certify.evaluate(sf.ocps[0], name, u, p) for name, u in certify.candidates(sf, 0, xs[0], t, slots, None, None)]
+    assert own and not any(c.passes for c in own)
+    joint = certify.joint_escape(sf, list(range(N)), set(range(N)), xs, pos, t)
+    assert joint is not None
+    u = np.array([joint[k].inputs[0] for k in range(N)])
+    for k in range(N):
+        sf.plans[k] = certify._plan_of(sf, k, xs[k], t, joint[k].inputs)
+    for k in range(N):
+        p, _ = certify.round_params(sf, k, xs[k], pos, t)
+        assert certify.evaluate(sf.ocps[k], "joint", joint[k].inputs, p).passes
+    assert np.all(np.linalg.norm(u, axis=1) <= 5.0 * (1 + 1e-9))
+    s = np.linspace(0.0, sc.sampling_time, 1001)[:, None]
+    w, R, eps, r = 0.05, 2.5, 0.01, 0.4
+    for i, j in [(0, 1), (0, 2), (0, 3), (0, 4), (1, 5), (2, 6), (3, 7), (4, 8)]:
+        d = np.linalg.norm(pos[i] - pos[j] + (u[i] - u[j]) * s, axis=1)
+        assert np.all(d + 2 * w * s[:, 0] <= R - eps + 1e-9)  # connectivity, the push apart included
+        assert np.all(d - 2 * w * s[:, 0] >= 2 * r + eps - 1e-9)  # collision, the push together included

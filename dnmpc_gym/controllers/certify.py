@@ -31,7 +31,15 @@ If none passes, the agents in its problem whose inputs are certified may yield: 
 escape of one of them (``YIELD_CANDIDATES``) that passes its own check and gives this agent a
 passing candidate is applied for both (measured in ``tests/test_dnmpc_round_check.py``: an agent
 5 mm from an obstacle with a neighbour 2 cm behind it backs off once the neighbour moves away).
-If none does, the candidate with the best worst-case margin under the check is applied
+If none does, the **joint escape** (:func:`joint_escape`): the first inputs of this agent and the
+agents in its problem (then also the agents in theirs) are found together, by a sequential linear
+programme on the exact rows of every member's check, so that every member passes it; needed where
+an agent is stretched between neighbours that are themselves stretched (measured: random scenario 5
+of ``bench/safety_worst_case.py``, eight single integrators under ``adversarial:away_from_neighbours``,
+agent_1 between agent_2 at its connectivity bound and agent_4, itself between agent_1 and agent_6 /
+agent_7 at theirs: 4 agent-steps without a certified input before, none with it; and
+``tests/test_certify.py``, a stretched star of nine). If that fails too,
+the candidate with the best worst-case margin under the check is applied
 (the largest smallest row value, m^2 of the squared-distance rows, collision rows first
 while any is violated) and the agent's report says so: ``certified=False`` and
 ``no_certified_input=True``, counted in ``stats()["uncertified_inputs"]``. Never silently.
@@ -51,12 +59,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+from scipy.optimize import linprog
 
 from dnmpc_gym.controllers.exchange import Plan
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP
 from dnmpc_gym.controllers.recovery import APPLIED_TOL, COLLISION_KINDS, SOFT_KINDS
 
-__all__ = ["Candidate", "check_rows", "certify_round", "note_iterate", "round_params", "rank_key"]
+__all__ = ["Candidate", "check_rows", "certify_round", "joint_escape", "note_iterate", "round_params", "rank_key"]
 
 
 @dataclass
@@ -223,6 +232,161 @@ def _nearest(coord: Any, i: int, passing: list[Candidate], proposed: dict[str, n
     return min(passing, key=lambda c: float(np.linalg.norm(c.inputs[0] - intent)))
 
 
+#: iterations of the joint escape's sequential linear programme (each: a linearisation of every member's
+#: rows, one LP, the exact check of every member)
+JOINT_ITERATIONS = 8
+
+#: the joint escape's row target (m^2): each linearised row is asked to hold by this much, so that the exact
+#: rows hold despite their curvature between linearisations
+JOINT_TARGET = 1e-5
+
+
+def _set_first_inputs(coord: Any, members: list[int], base: dict[int, np.ndarray], U: np.ndarray,
+                      states: list[np.ndarray], t: float) -> None:
+    """Publish, for every member k, ``base[k]`` with its first input replaced by ``U[k]``."""
+    for r, k in enumerate(members):
+        inputs = base[k].copy()
+        inputs[0] = U[r]
+        coord.plans[k] = _plan_of(coord, k, states[k], t, inputs)
+
+
+def _member_rows(coord: Any, members: list[int], base: dict[int, np.ndarray], U: np.ndarray,
+                 states: list[np.ndarray], positions: np.ndarray, t: float) -> list[np.ndarray]:
+    """Every member's rows of the round's check (applied interval, then input ball) with the members'
+    first inputs ``U`` published (``coord.plans`` is left with them)."""
+    _set_first_inputs(coord, members, base, U, states, t)
+    out = []
+    for k in members:
+        ocp = coord.ocps[k]
+        applied, input_rows, _ = check_rows(ocp)
+        p, _ = round_params(coord, k, states[k], positions, t)
+        inputs = coord.plans[k].inputs
+        g = ocp.constraint_values(inputs, p)
+        out.append(np.concatenate([g[applied], g[input_rows]]))
+    return out
+
+
+def joint_escape(coord: Any, members: list[int], blocked: set[int], states: list[np.ndarray],
+                 positions: np.ndarray, t: float) -> dict[int, Candidate] | None:
+    """First inputs for ``members`` together (each followed by its own plan's tail, a stop for the
+    ``blocked`` ones) with which *every* member passes the round's check against the plans published
+    then, or ``None`` (the plans are left as they were).
+
+    The cheap candidates are one agent's: when an agent is stretched between neighbours (a chain at its
+    keep-in bounds, pushed apart by the disturbance at ``2 w~`` per pair against a pair tube that grows
+    as fast), no input of its own meets both rows, and a neighbour's own cheap escapes (stop, move away)
+    do not make the chain contract either. Here the members' first inputs are found at once: a
+    sequential linear programme on the exact rows of the check (each member's applied-interval rows
+    and input ball; the rows against the members' plans depend on their inputs too), each iteration a
+    finite-difference linearisation around the current inputs, an LP (HiGHS) that asks every row to hold
+    by ``JOINT_TARGET`` with elastic slacks (so it is always feasible and drives the summed violation
+    down) and a trust region, the least L1 change of the certified members' first inputs (10x the weight
+    of the blocked ones'), and then the exact check of every member. Accepted only if every member passes."""
+    saved = {k: coord.plans[k] for k in members}
+    base = {}
+    for k in members:
+        u = coord.plans[k].inputs.copy()
+        if k in blocked:
+            u[1:] = 0.0
+        base[k] = u
+    m = [coord.ocps[k].nu for k in members]
+    if len(set(m)) != 1:
+        return None
+    nu = m[0]
+    nv = len(members) * nu
+    U = np.array([coord.plans[k].inputs[0] for k in members], dtype=float)
+    ref = U.copy()
+    weights = np.repeat([1.0 if k in blocked else 10.0 for k in members], nu)
+    bound = np.array([coord.scenario.agents[k].input_bound for k in members])
+    radius = 0.25 * float(bound.max())
+    fd = 1e-6 * float(bound.max())
+    try:
+        for _ in range(JOINT_ITERATIONS):
+            g = np.concatenate(_member_rows(coord, members, base, U, states, positions, t))
+            if np.all(g >= -APPLIED_TOL):
+                return {k: Candidate("joint_escape", coord.plans[k].inputs.copy(), 0.0, 0.0, 0.0) for k in members}
+            J = np.empty((len(g), nv))
+            for c in range(nv):
+                Up = U.copy()
+                Up.reshape(-1)[c] += fd
+                J[:, c] = (np.concatenate(_member_rows(coord, members, base, Up, states, positions, t)) - g) / fd
+            # variables: d (nv, the change of U), a (nv, |U + d - ref|), s (rows, elastic slack)
+            nr = len(g)
+            cost = np.concatenate([np.zeros(nv), weights, np.full(nr, 1e4)])
+            # -J d - s <= g - target ; d - a <= ref - U ; -d - a <= U - ref
+            A1 = np.hstack([-J, np.zeros((nr, nv)), -np.eye(nr)])
+            b1 = g - JOINT_TARGET
+            eye = np.eye(nv)
+            A2 = np.hstack([eye, -eye, np.zeros((nv, nr))])
+            A3 = np.hstack([-eye, -eye, np.zeros((nv, nr))])
+            flat_ref, flat_u = ref.reshape(-1), U.reshape(-1)
+            res = linprog(cost, A_ub=np.vstack([A1, A2, A3]),
+                          b_ub=np.concatenate([b1, flat_ref - flat_u, flat_u - flat_ref]),
+                          bounds=[(-radius, radius)] * nv + [(0, None)] * (nv + nr), method="highs")
+            if res.status != 0 or res.x is None:
+                return None
+            step = res.x[:nv].reshape(U.shape)
+            U = U + step
+            # the input ball (a row of the check too): shrink radially what the linearisation overshot
+            nrm = np.linalg.norm(U, axis=1)
+            over = nrm > bound * (1 - 1e-9)
+            U[over] *= (bound[over] * (1 - 1e-9) / nrm[over])[:, None]
+            if float(np.abs(step).max()) < 1e-12:
+                return None
+        g = np.concatenate(_member_rows(coord, members, base, U, states, positions, t))
+        if np.all(g >= -APPLIED_TOL):
+            return {k: Candidate("joint_escape", coord.plans[k].inputs.copy(), 0.0, 0.0, 0.0) for k in members}
+        return None
+    finally:
+        for k in members:
+            coord.plans[k] = saved[k]
+
+
+def _joint(coord: Any, i: int, states: list[np.ndarray], positions: np.ndarray, t: float,
+           result: dict[int, Candidate | None], actions: dict[str, np.ndarray], requeue: Any) -> bool:
+    """Agent i is blocked (no candidate of its own passes, no neighbour's cheap escape helps): the joint
+    escape (:func:`joint_escape`) of i and the agents in its problem, then of those and the agents in
+    theirs. On success every changed member's plan is published (``certify:joint_escape``), every member
+    is checked again against the final plans (``result``) and the agents that planned against a changed
+    member are queued again."""
+    names = coord._names
+    index = {a: k for k, a in enumerate(names)}
+
+    def ring(group: list[int]) -> list[int]:
+        out = list(group)
+        for k in group:
+            for a in coord.last_info[names[k]].get("in_problem", ()):
+                j = index.get(a)
+                if j is not None and j not in out and coord.plans[j] is not None:
+                    out.append(j)
+        return out
+
+    one = ring([i])
+    tried: list[list[int]] = []
+    for members in (one, ring(one)):
+        if len(members) < 2 or members in tried:
+            continue
+        tried.append(members)
+        blocked = {i}
+        for k in members:
+            p, _ = round_params(coord, k, states[k], positions, t)
+            if not evaluate(coord.ocps[k], "applied", coord.plans[k].inputs, p).passes:
+                blocked.add(k)
+        joint = joint_escape(coord, members, blocked, states, positions, t)
+        if joint is None:
+            continue
+        changed = [k for k in members if not np.array_equal(joint[k].inputs, coord.plans[k].inputs)]
+        for k in changed:
+            _replace(coord, k, states[k], t, joint[k], actions)
+        for k in members:
+            p, _ = round_params(coord, k, states[k], positions, t)
+            result[k] = evaluate(coord.ocps[k], "joint_escape", coord.plans[k].inputs, p)
+        for k in changed:
+            requeue(k)
+        return True
+    return False
+
+
 #: cheap escapes a certified neighbour may take so that a blocked agent finds a certified input
 YIELD_CANDIDATES = ("stop", "move_away", "previous_plan", "certified_tail")
 
@@ -295,6 +459,9 @@ def certify_round(coord: Any, state: np.ndarray, t: float | None, proposed: dict
                         break
                 if passing:
                     break
+        if not passing and _joint(coord, i, states, positions, t, result, actions, requeue):
+            replacements += 1
+            continue
         if passing:
             chosen = _nearest(coord, i, passing, proposed)
         else:

@@ -151,7 +151,9 @@ last certified plan shifted, the previous plan, the stop, the proposal followed
 by the proposer's plan, a stop or the previous tail, the FHOCP's and the
 recovery's last iterates even if their solver reported a failure, the
 maximal-escape backups), the one nearest the proposal that passes the same
-check; if none passes, the one with the best worst-case margin, reported as
+check; if none passes, a neighbour's cheap escape, then the joint escape of the agent and the agents in
+its problem (their first inputs found together so that each passes); if none passes, the one with
+the best worst-case margin, reported as
 ``no_certified_input=True`` and counted (``stats()["uncertified_inputs"]``). No
 unchecked action is passed through silently (safe-control-gym's MPSC does pass
 the RL action when its solve fails; this filter does not).
