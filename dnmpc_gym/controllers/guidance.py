@@ -47,6 +47,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
+from dnmpc_gym.controllers.formation_shift import shift_round_obstacles
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["Guidance", "GuidanceConfig", "shortest_path"]
@@ -449,6 +450,8 @@ class Guidance:
         self.mode = "individual"
         #: radians the formation turns on the way (formation mode with a turn, else 0)
         self.turn = 0.0
+        #: whether the formation was moved sideways round an obstacle (:func:`~dnmpc_gym.controllers.formation_shift.shift_round_obstacles`)
+        self.shifted = False
         # No schedule keeps every link (a pair breaks for every delay difference, and for the
         # group schedule's shared delays too): the formation mode, without running the schedules.
         bound, groups_break = self._unavoidable_shortfall()
@@ -894,6 +897,14 @@ class Guidance:
                 P = pts_all[a : a + step]  # (A, K, n)
                 dist = np.linalg.norm(P[:, :, None] - cs.obstacle_centres[None, None], axis=-1)  # (A, K, L)
                 inside[a : a + step] = (dist < radii[a : a + step, None]).any(axis=2)
+        if inside.any():
+            # the whole formation moved sideways round the obstacle (every pair distance kept); each
+            # agent round it on its own way only where no shift clears it
+            shifted = shift_round_obstacles(times, pts_all, cs.obstacle_centres, radii, self._bounds[Spec.OBSTACLES],
+                                            speed)
+            if shifted is not None:
+                self.shifted = True
+                return [_TimedPath(shifted[0], shifted[1][i]) for i in range(sc.n_agents)]
         return [self._detour(i, times, pts_all[i], rng, inside[i]) for i in range(sc.n_agents)]
 
     def _detour(self, i: int, times: np.ndarray, pts: np.ndarray, rng: np.random.Generator,

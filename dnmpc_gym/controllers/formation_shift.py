@@ -1,0 +1,167 @@
+"""The formation's way round an obstacle: the whole formation moved sideways, not one agent at a time.
+
+The guidance's formation mode (:mod:`~dnmpc_gym.controllers.guidance`) moves every agent's
+reference with the formation's centroid. Where the centroid's path cannot clear an obstacle by
+the whole formation (an obstacle next to the goal formation, or in a notch of it), some agents'
+references cross the obstacle. Sending each of them round the obstacle on its own shortest way,
+in the same time, sends neighbours round two sides (their link breaks: 3.3 m against d = 2.5 m
+on random(10, 3, seed=5353)) and makes the ones on one side cross the others' references
+(0.05 m apart: the DNMPC then squeezes the agents against the obstacle and each other, and falls
+into the recovery problem and into deadlocks).
+
+:func:`shift_round_obstacles` instead translates the *whole formation* at each reference sample
+by the shortest vector that takes every agent's reference out of every obstacle's band (the
+vector nearest the previous sample's, so the formation does not jump from one side to the
+other), ramps the shift in and out over ``ramp`` samples, and slows the schedule where the
+shifted references would move faster than the formation speed. A translation keeps every
+pairwise distance of the formation, so the references keep the agents apart and their links
+within range exactly as the blended formation does.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["shift_round_obstacles"]
+
+
+def _directions(n: int, count: int) -> np.ndarray:
+    """``(count, n)`` unit vectors spread over the circle (n = 2) or the sphere (n = 3)."""
+    if n == 2:
+        ang = np.linspace(0.0, 2 * np.pi, count, endpoint=False)
+        return np.stack([np.cos(ang), np.sin(ang)], axis=1)
+    k = np.arange(count) + 0.5
+    phi = np.arccos(1 - 2 * k / count)
+    theta = np.pi * (1 + 5**0.5) * k
+    return np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], axis=1)
+
+
+def _inside(pts: np.ndarray, centres: np.ndarray, band: np.ndarray) -> np.ndarray:
+    """``pts`` ``(..., N, n)``: True where agent i's point is inside some obstacle's band ``band[i]`` ``(N, L)``."""
+    d = np.linalg.norm(pts[..., None, :] - centres, axis=-1)  # (..., N, L)
+    return (d < band).any(axis=-1)
+
+
+def shift_round_obstacles(
+    times: np.ndarray,
+    pts: np.ndarray,
+    centres: np.ndarray,
+    band: np.ndarray,
+    keep_out: np.ndarray,
+    speed: float,
+    step: float = 0.05,
+    max_shift: float | None = None,
+    ramp: int = 10,
+    directions: int = 48,
+    smooth: float = 3.0,
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """The formation's references translated round the obstacles.
+
+    Args:
+        times: ``(K,)`` reference times (s), increasing.
+        pts: ``(N, K, n)`` every agent's reference positions (m) at ``times``.
+        centres: ``(L, n)`` obstacle centres (m).
+        band: ``(N, L)`` the distance (m) agent i's reference keeps from obstacle l's centre.
+        keep_out: ``(N, L)`` the distance the shifted references must keep at the least (the
+            agents' obstacle bounds ``r_i + r_O + eps``: checked on every segment).
+        speed: the formation speed (m/s); the schedule is slowed where a shifted reference
+            would move faster.
+        step: resolution of the shift's length (m).
+        max_shift: the longest shift tried (m); default twice the largest band.
+        ramp: samples over which a shift is taken up before and let go after a run of samples
+            that need it.
+        directions: directions of shift tried.
+        smooth: weight of the change of the shift between samples against its length (the
+            shifts are chosen by dynamic programming over each run).
+
+    Returns:
+        ``(times, pts)`` of the shifted references (the first and last samples unshifted),
+        or ``None`` when some sample needs a shift longer than ``max_shift``, when the first or
+        last sample is inside a band (a start or goal formation next to an obstacle: the caller
+        keeps its own way round), or when a shifted segment comes within ``keep_out``.
+    """
+    times = np.asarray(times, float)
+    pts = np.asarray(pts, float)
+    N, K, n = pts.shape
+    if len(centres) == 0 or n not in (2, 3):
+        return times, pts
+    per_sample = pts.transpose(1, 0, 2)  # (K, N, n)
+    need = _inside(per_sample, centres, band).any(axis=1)  # (K,)
+    if not need.any():
+        return times, pts
+    if need[0] or need[-1]:
+        return None
+    dirs = _directions(n, directions)
+    longest = 2.0 * float(np.max(band)) if max_shift is None else float(max_shift)
+    mags = np.arange(step, longest + step, step)
+    cand = dirs[:, None, :] * mags[None, :, None]  # (D, M, n)
+    centroid = per_sample.mean(axis=1)  # (K, n)
+    # the samples whose shift is chosen: those that need one and ``ramp`` on either side (to take
+    # the shift up and let it go); the first and last samples stay where they are
+    grown = need.copy()
+    for j in range(1, ramp + 1):
+        grown[:-j] |= need[j:]
+        grown[j:] |= need[:-j]
+    grown[0] = grown[-1] = False
+    near_any = (np.linalg.norm(pts[:, :, None] - centres[None, None], axis=-1) < band[:, None] + longest).any(axis=(1, 2))
+    Pn_all, bn, kn = per_sample[:, near_any], band[near_any], keep_out[near_any]  # only these can meet one
+
+    def segments_clear(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``a`` ``(A, N', n)``, ``b`` ``(B, N', n)``: ``(A, B)`` whether every agent's segment from
+        a to b keeps its ``keep_out`` from every obstacle."""
+        d = b[None] - a[:, None]  # (A, B, N', n)
+        dd = np.maximum(np.einsum("abkd,abkd->abk", d, d), 1e-12)
+        rel = centres[None, None, None] - a[:, None, :, None]  # (A, 1, N', L, n)
+        tt = np.clip(np.einsum("abkld,abkd->abkl", np.broadcast_to(rel, (*d.shape[:3], *rel.shape[3:])), d)
+                     / dd[..., None], 0.0, 1.0)
+        closest = a[:, None, :, None] + tt[..., None] * d[:, :, :, None]
+        return (np.linalg.norm(closest - centres, axis=-1) >= kn).all(axis=(2, 3))
+
+    V = np.zeros((K, n))
+    k = 0
+    zero = np.zeros((1, n))
+    while k < K:  # each run of samples whose shift is chosen, from and back to no shift
+        if not grown[k]:
+            k += 1
+            continue
+        a = k
+        while grown[k]:
+            k += 1
+        options, back = [], []
+        prev_opt, prev_cost = zero, np.zeros(1)
+        for kk in range(a, k + 1):
+            P = Pn_all[kk]  # (N', n)
+            if kk == k:  # the sample after the run: no shift
+                opt = zero
+            else:
+                ok = ~_inside(P[None, None] + cand[:, :, None, :], centres, bn).any(axis=-1)  # (D, M)
+                # sideways or ahead, never back along the formation's way (a shift back that grows
+                # while the formation goes on holds it behind the obstacle, then jumps to one side)
+                travel = centroid[min(kk + 1, K - 1)] - centroid[max(kk - 1, 0)]
+                if np.linalg.norm(travel) > 1e-9:
+                    ok &= (dirs @ travel >= -1e-9)[:, None]
+                has = ok.any(axis=1)
+                opt = cand[np.flatnonzero(has), np.argmax(ok, axis=1)[has]]  # the shortest clear shift per direction
+                if not need[kk] and not _inside(P[None], centres, bn).any():
+                    opt = np.vstack([zero, opt])  # a sample of the ramp may stay where it is
+                if not len(opt):
+                    return None
+            jump = np.linalg.norm(opt[:, None] - prev_opt[None], axis=-1)  # (O, O_prev)
+            reach = segments_clear(P[None] - Pn_all[kk] + Pn_all[kk - 1] + prev_opt[:, None], P[None] + opt[:, None]).T
+            total = np.where(reach, prev_cost[None] + smooth * jump, np.inf)
+            back.append(np.argmin(total, axis=1))
+            prev_cost = np.linalg.norm(opt, axis=1) + total.min(axis=1)
+            prev_opt = opt
+            options.append(opt)
+        if not np.isfinite(prev_cost[0]):
+            return None
+        # the cheapest sequence of shifts (dynamic programming), from the unshifted sample after the run
+        j = 0
+        for kk in range(k, a - 1, -1):
+            V[kk] = options[kk - a][j]
+            j = int(back[kk - a][j])
+    shifted = pts + V[None]  # (N, K, n)
+    # no reference faster than the formation speed
+    moved = np.max(np.linalg.norm(np.diff(shifted, axis=1), axis=2), axis=0)  # (K-1,)
+    new_times = times[0] + np.concatenate([[0.0], np.cumsum(np.maximum(np.diff(times), moved / speed))])
+    return new_times, shifted
