@@ -22,6 +22,8 @@ from typing import Any
 import numba
 import numpy as np
 
+from dnmpc_gym.envs import _pairs
+
 __all__ = ["HAVE_NUMBA", "resolve_accelerator", "entry", "period_check", "post_kernel", "post_rows", "post_scratch",
            "finish_kernel", "sinusoid_kernel"]
 
@@ -219,7 +221,14 @@ def post_kernel(
               xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
               offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
               X, clear_o, sfirst_o, who_o, obs_o, err_o, perr_o, herr_o, F_o, finite_o,
-              *post_scratch(traj.shape[1] - 1, cidx.shape[0], cidx.shape[1], targets.shape[1], Wc.shape[2]))
+              *post_scratch(traj.shape[1] - 1, cidx.shape[0], cidx.shape[1], targets.shape[1], Wc.shape[2]),
+              traj[:, 1:], no_pairs(offset.shape[0], cidx.shape[1]))
+
+
+@_jit
+def no_pairs(B, N):  # pragma: no cover
+    """The ``pairs`` argument of :func:`post_rows` that keeps the all-pairs path."""
+    return (np.int64(2**62), False, np.zeros(N, np.int64), 0, 0, 0.0, np.full(B, np.inf), np.zeros((B, N)))
 
 
 @_jit
@@ -237,9 +246,17 @@ def post_rows(
     xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
     offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
     X, clear_o, sfirst_o, who_o, obs_o, err_o, perr_o, herr_o, F_o, finite_o,
-    D_last, P, D2, order, key, z,
+    D_last, P, D2, order, key, z, W, pairs,
 ):  # pragma: no cover
-    """:func:`post_kernel` with its scratch arrays given (:func:`post_scratch`)."""
+    """:func:`post_kernel` with its scratch arrays given (:func:`post_scratch`), over the candidate pairs of
+    :mod:`dnmpc_gym.envs._pairs` where they apply.
+
+    ``W`` ``(J, S, sum n_x)`` the disturbances, ``pairs`` the broad phase's arguments
+    (:func:`~dnmpc_gym.envs._pairs.period`). Returns ``(used, ptr, lst)`` of the last copy: whether it took
+    the candidates, and their lists."""
+    ptr = np.zeros(1, np.int64)
+    lst = ptr
+    used = False
     N = cidx.shape[1]
     n = cidx.shape[0]
     K = N - 1
@@ -270,9 +287,12 @@ def post_rows(
                 else:
                     F = F + z[k] * acc
             F_o[b, i] = F
-        finite = period_check_into(traj[j], cidx, targets[b], offset[b], sign, source, starts, ends, party,
-                                   D_last, P, D2, clear_o[b], sfirst_o[b], who_o[b])
-        finite_o[b] = finite
+        used = False
+        if N >= pairs[0]:
+            used, ptr, lst = _pairs.period(traj, U, W, j, b, cidx, targets, offset, sign, source, starts, ends, party,
+                                           nb_idx, nvalid, mask, pairs, D_last, P, clear_o, sfirst_o, who_o, key)
+        finite_o[b] = used or period_check_into(traj[j], cidx, targets[b], offset[b], sign, source, starts,
+                                                ends, party, D_last, P, D2, clear_o[b], sfirst_o[b], who_o[b])
         for c in range(traj.shape[2]):
             X[b, c] = traj[j, S, c]
         for i in range(N):
@@ -312,9 +332,12 @@ def post_rows(
             for k in range(nxs[i]):
                 obs_o[b, i, col] = _clip32(err_o[b, i, k], lo[i, col], hi[i, col])
                 col += 1
+            if used:  # others in range, nearest first, from the candidates
+                col = _pairs.others_obs(i, ptr, lst, D_last, P, sensing[b, i], mask[b, i], obs_o[b, i], lo[i], hi[i],
+                                        col, order, key)
             # others, nearest first (stable insertion sort: ties by index, as numpy's stable argsort)
             m = 0
-            for jj in range(N):
+            for jj in range(N if not used else 0):
                 if jj == i:
                     continue
                 dj = D_last[i, jj]
@@ -326,18 +349,21 @@ def post_rows(
                 key[pos] = dj
                 order[pos] = jj
                 m += 1
-            for q in range(K):
+            for q in range(K if not used else 0):
                 jj = order[q]
                 pres = 1.0 if key[q] < sensing[b, i] else 0.0
                 for k in range(n):
-                    obs_o[b, i, col] = _clip32((P[k, jj] - P[k, i]) * pres, lo[i, col], hi[i, col])
+                    obs_o[b, i, col] = _clip32((P[k, jj] - P[k, i]) * pres + 0.0, lo[i, col], hi[i, col])
                     col += 1
                 v = 1.0 if (mask[b, i, jj] and pres > 0.0) else 0.0
                 obs_o[b, i, col] = _clip32(v, lo[i, col], hi[i, col])
                 obs_o[b, i, col + 1] = _clip32(pres, lo[i, col + 1], hi[i, col + 1])
                 col += 2
-            for q in range(K):
-                v = (nb_off[b, i, q] - D_last[i, nb_idx[b, i, q]]) * nvalid[b, i, q]
+            for q in range(K):  # (zero padded: +0.0)
+                if used and nvalid[b, i, q] == 0.0:
+                    v = 0.0
+                else:
+                    v = (nb_off[b, i, q] - D_last[i, nb_idx[b, i, q]]) * nvalid[b, i, q] + 0.0
                 obs_o[b, i, col] = _clip32(v, lo[i, col], hi[i, col])
                 col += 1
             for o in range(L):
@@ -352,6 +378,7 @@ def post_rows(
             col += 1
             for c in range(col, obs_o.shape[2]):
                 obs_o[b, i, c] = 0.0
+    return used, ptr, lst
 
 
 @_jit

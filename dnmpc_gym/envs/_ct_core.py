@@ -72,8 +72,22 @@ def _finite(traj, U, W, j):
     return ok
 
 
+def _column(cand, cptr, clst, starts, i, kc):
+    """Agent ``i``'s ``kc``-th column: ``kc`` itself, or with the candidate pairs ``clst[cptr[i]:cptr[i + 1]]``
+    (:mod:`dnmpc_gym.envs._pairs`) its candidates' agent-agent columns, their connectivity columns, then the
+    obstacle and boundary columns (ascending)."""
+    if not cand:
+        return kc
+    deg = cptr[i + 1] - cptr[i]
+    if kc < deg:
+        return starts[0] + clst[cptr[i] + kc]
+    if kc < 2 * deg:
+        return starts[1] + clst[cptr[i] + kc - deg]
+    return starts[2] + kc - 2 * deg
+
+
 def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
-                ttol, t0, prefilled, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o):
+                ttol, t0, prefilled, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o, cptr, clst):
     """The continuous period of the copies ``idx`` (see :func:`~dnmpc_gym.envs.continuous.period_clearances`),
     in the scratch given, one copy after the other.
 
@@ -92,12 +106,17 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     inactive, 1 decided per sub-step, 2 for the whole period), ``vs``, ``jmp``, ``acb``, ``cva`` ``(S, N)``
     speed, jump, curvature bounds and ``v Omega``, ``vmax``, ``emax`` ``(N,)``, ``mot``, ``P1``, ``P1done``
     (:func:`_motion`), the bisection stack, ``tmin`` ``(4, N)`` the minimum's time and ``argc`` ``(4, N)``
-    int64 its column."""
+    int64 its column.
+
+    ``cptr``, ``clst``: one copy's candidate pairs (``cptr`` ``(N + 1,)``; any other length: all pairs). With
+    them only the candidates' agent columns are filled and searched: every other agent column would be
+    decided for the whole period by the first bound (the broad phase's test), so the results are the same."""
     S = W.shape[1]
     N = offset.shape[1]
     M = offset.shape[2]
     n = targets.shape[2]
     T = N + targets.shape[1]
+    cand = _PRUNE and cptr.shape[0] == N + 1
     (D2, pmin, pmax, lbs, lbc, colx, state, vs, jmp, acb, cva, vmax, emax, mot, P1, P1done, stk_t, stk_r, tmin,
      argc, ncache, rkeys, rvals, _fkeys, _fvals, amax) = scratch
     for j in range(idx.shape[0]):
@@ -156,7 +175,13 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
         # extremes over the period
         if not prefilled:
             for i in range(N):
-                for t in range(i + 1, T):
+                deg = cptr[i + 1] - cptr[i] if cand else 0
+                for kt in range(deg + T - N if cand else T - i - 1):
+                    t = i + 1 + kt
+                    if cand:  # the candidates, then the fixed targets
+                        t = clst[cptr[i] + kt] if kt < deg else N + kt - deg
+                        if t <= i:
+                            continue
                     mn = math.inf
                     mx = -math.inf
                     for s in range(S + 1):
@@ -184,7 +209,8 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                 argc[q, i] = -1
         # 3. sampled extremes: the running minimum starts at the sampled minimum
         for i in range(N):
-            for c in range(M):
+            for kc in range(2 * (cptr[i + 1] - cptr[i]) + M - starts[2] if cand else M):
+                c = _column(cand, cptr, clst, starts, i, kc)
                 off = offset[b, i, c]
                 if off == math.inf:
                     state[i, c] = 0
@@ -215,7 +241,8 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                         break
         # 4. whole columns, then sub-steps, by the cheapest bound that suffices
         for i in range(N):
-            for c in range(M):
+            for kc in range(2 * (cptr[i + 1] - cptr[i]) + M - starts[2] if cand else M):
+                c = _column(cand, cptr, clst, starts, i, kc)
                 if state[i, c] == 0:
                     continue
                 t = source[c]
@@ -334,6 +361,15 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                         if U2 - tol > lb:  # the sub-step's minimum is now known to be >= U2 - tol
                             lb = U2 - tol
                     lbs[s, i, c] = lb
+        for q in range(2 if cand else 0):  # a violated agent's other agent columns: inactive (all clear)
+            for i in range(N):
+                if clear[q, i] <= 0.0:
+                    e = cptr[i]
+                    for c in range(starts[q], ends[q]):
+                        if e < cptr[i + 1] and clst[e] == c - starts[q]:
+                            e += 1
+                        else:
+                            state[i, c] = 0
         _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign, source, starts, ends, party,
                           ttol, scratch, clear, t_first, who_first)
         for q in range(4):

@@ -11,7 +11,13 @@ from pathlib import Path
 
 import numpy as np
 
-from dnmpc_gym.envs._ct_core import _PAIR_CACHE, _PRUNE, _batch_core, _finite  # noqa: F401 - compiled namespace
+from dnmpc_gym.envs._ct_core import (  # noqa: F401 - compiled namespace
+    _PAIR_CACHE,
+    _PRUNE,
+    _batch_core,
+    _column,
+    _finite,
+)
 from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace needs every scalar function
     _MAX_DEPTH,
     _SCREEN_MARGIN,
@@ -99,7 +105,7 @@ def _one(model, states, inputs, dists, dt, fixed, offset, sign, source, block, s
                 dists.reshape((1, S1 - 1, N * nx)), dt, model, nx, nu, np.ascontiguousarray(fixed.T).reshape(
                     (1, fixed.shape[1], fixed.shape[0])), offset.reshape((1, N, offset.shape[1])), sign, source,
                 block, starts, ends, party, tol, ttol, np.zeros(1), prefilled, scratch, clear, t_first, who_first, who,
-                vtime, fsub)
+                vtime, fsub, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
     return clear[0], t_first[0], who_first[0], who[0]
 
 
@@ -146,15 +152,28 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     if scratch[0].shape != (N, N + L1, S + 1) or scratch[3].shape != (S, N, offset.shape[2]):
         scratch = _scratch(S, N, offset.shape[2], targets.shape[2], L1)
     _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
-                ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o)
+                ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o,
+                np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+
+
+def _pairs_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
+                ttol, t0, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o, scratch, cptr, clst):
+    """:func:`_batch_loop` for one copy with its candidate pairs ``cptr``, ``clst`` (:mod:`dnmpc_gym.envs._pairs`)."""
+    N = offset.shape[1]
+    S = W.shape[1]
+    L1 = targets.shape[1]
+    if scratch[0].shape != (N, N + L1, S + 1) or scratch[3].shape != (S, N, offset.shape[2]):
+        scratch = _scratch(S, N, offset.shape[2], targets.shape[2], L1)
+    _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
+                ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o, cptr, clst)
 
 
 _SCALARS = ("_first_newton", "_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
             "_first_time", "_motion", "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_finite", "_first_violations", "_batch_core", "_scratch",
-            "_one")
+            "_one", "_column")
 #: small helpers inlined into their callers on the fast path
 _INLINE = frozenset(("_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
-                     "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_motion", "_finite", "_first_violations"))
+                     "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_motion", "_finite", "_first_violations", "_column"))
 _FAST = None
 
 
@@ -179,13 +198,14 @@ def _fast():
             raise ImportError("backend='numba' needs numba: pip install numba (or use backend='numpy')")
         ns = dict(globals())
         tag = _digest()
-        for name in (*_SCALARS, "_period_loop", "_batch_loop"):
+        for name in (*_SCALARS, "_period_loop", "_batch_loop", "_pairs_loop"):
             fn = globals()[name]
             f = types.FunctionType(fn.__code__, ns, f"{name}_{tag}")
             f.__qualname__ = f"{name}_{tag}"
             ns[name] = _jit(f, inline=name in _INLINE)
         _FAST = ns["_period_loop"]
         _FAST_BATCH.append(ns["_batch_loop"])
+        _FAST_BATCH.append(ns["_pairs_loop"])
     return _FAST
 
 

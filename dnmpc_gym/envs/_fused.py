@@ -38,7 +38,7 @@ import numpy as np
 from numba import types
 from numba.experimental import structref
 
-from dnmpc_gym.envs import _accel, _ct_loops, _pcg
+from dnmpc_gym.envs import _accel, _ct_loops, _pairs, _pcg
 from dnmpc_gym.envs._accel import entry
 
 __all__ = ["EngineState", "new_state", "entry", "advance_kernel", "geometry_kernel", "reset_kernel", "reset_template",
@@ -72,11 +72,13 @@ class EngineState(structref.StructRefProxy):
     * ``ct``: the continuous check's arguments and scratch; ``rng``: PCG64 states and buffers;
     * ``info``: ``cost, spec_rows, spec_violated`` (see :class:`~dnmpc_gym.envs._params.StepGeometry`);
     * ``scr``: the scratch arrays of :func:`~dnmpc_gym.envs._accel.post_rows`;
-    * ``tpl``: ``flags`` (valid, allowed) and one copy's rows right after a reset (:func:`reset_kernel`).
+    * ``tpl``: ``flags`` (valid, allowed) and one copy's rows right after a reset (:func:`reset_kernel`);
+    * ``brd``: the broad phase (:mod:`dnmpc_gym.envs._pairs`): ``from_n`` ``(1,)`` (used for ``N >=
+      from_n[0]``), ``pair_reach`` ``(B,)`` (metres), ``agent_offset_min`` ``(B, N)``.
     """
 
 
-_FIELDS = ["team", "obsl", "par", "geo", "fin", "dyn", "grp", "sc", "ct", "rng", "info", "scr", "tpl"]
+_FIELDS = ["team", "obsl", "par", "geo", "fin", "dyn", "grp", "sc", "ct", "rng", "info", "scr", "tpl", "brd"]
 structref.define_constructor(EngineState, EngineStateType, _FIELDS)
 structref.define_boxing(EngineStateType, EngineState)
 
@@ -94,7 +96,7 @@ def _jit(fn, name: str | None = None):  # pragma: no cover - depends on the envi
 def _digest() -> str:
     """A digest of the sources the kernels link (their cache entry changes with any of them)."""
     h = hashlib.sha1(_ct_loops._digest().encode())
-    for mod in (_accel, _pcg):
+    for mod in (_accel, _pairs, _pcg):
         try:
             h.update(Path(mod.__file__).read_bytes())
         except OSError:  # pragma: no cover - sources not on disk
@@ -102,8 +104,8 @@ def _digest() -> str:
     return h.hexdigest()[:12]
 
 
-def _new_state(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr, tpl):  # pragma: no cover - jitted
-    return EngineState(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr, tpl)
+def _new_state(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr, tpl, brd):  # pragma: no cover - jitted
+    return EngineState(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr, tpl, brd)
 
 
 def _info_rows(b, clear, vt, spec_rows, spec_violated):  # pragma: no cover - jitted
@@ -148,15 +150,30 @@ def _geometry(st, use_ct):  # pragma: no cover - jitted
     traj, U, W, t0, _off, idx = st.dyn
     h, dt, penalty, terminating, _freq = st.sc
     D_last, P, D2, order, key, z = st.scr
-    _accel.post_rows(idx, traj, U, cidx, sign, source, starts, ends, party,
-                     xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
-                     offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
-                     X, clear, sfirst, who, obs, err, perr, herr, F, finite, D_last, P, D2, order, key, z)
+    model, nx, nu, csign, csource, cblock, cstarts, cends, cparty, tol, ttol, tfirst, whomin, cscr = st.ct
+    from_n, reach, omin = st.brd
+    pairs = (from_n[0], use_ct, model, nx, nu, dt, reach, omin)
+    if use_ct and cidx.shape[1] >= from_n[0]:  # copy after copy: the check takes the copy's candidates
+        for j in range(idx.shape[0]):
+            used, ptr, lst = _accel.post_rows(
+                idx[j:j + 1], traj[j:j + 1], U[j:j + 1], cidx, sign, source, starts, ends, party,
+                xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
+                offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
+                X, clear, sfirst, who, obs, err, perr, herr, F, finite, D_last, P, D2, order, key, z, W[j:j + 1], pairs)
+            vt[idx[j]] = np.nan  # rows the check leaves (copies with a non-finite entry) stay nan
+            _CT_PAIRS(idx[j:j + 1], traj[j:j + 1], U[j:j + 1], W[j:j + 1], dt, model, nx, nu, targets, offset, csign,
+                      csource, cblock, cstarts, cends, cparty, tol, ttol, t0, clear, tfirst, who, whomin, vt, sfirst,
+                      cscr, ptr if used else lst[:0], lst)
+    else:
+        _accel.post_rows(idx, traj, U, cidx, sign, source, starts, ends, party,
+                         xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
+                         offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
+                         X, clear, sfirst, who, obs, err, perr, herr, F, finite, D_last, P, D2, order, key, z, W, pairs)
     if use_ct:
-        model, nx, nu, csign, csource, cblock, cstarts, cends, cparty, tol, ttol, tfirst, whomin, cscr = st.ct
-        vt[...] = np.nan  # rows the check leaves (copies with a non-finite entry) stay nan
-        _CT_BATCH(idx, traj, U, W, dt, model, nx, nu, targets, offset, csign, csource, cblock, cstarts, cends,
-                  cparty, tol, ttol, t0, clear, tfirst, who, whomin, vt, sfirst, cscr)
+        if cidx.shape[1] < from_n[0]:
+            vt[...] = np.nan  # rows the check leaves (copies with a non-finite entry) stay nan
+            _CT_BATCH(idx, traj, U, W, dt, model, nx, nu, targets, offset, csign, csource, cblock, cstarts, cends,
+                      cparty, tol, ttol, t0, clear, tfirst, who, whomin, vt, sfirst, cscr)
         _accel.finish_kernel(t0, h, dt, penalty, terminating, goal_tol, max_steps, F, clear, sfirst, finite, perr,
                              obs, steps, t, ep_viol, vt_sub, mpc, rewards, violated, arrived, success, numerr,
                              terminated, truncated)
@@ -269,10 +286,12 @@ def _reset_compute(st, idx):  # pragma: no cover - jitted
             tr[j, 1, c] = start[b, c]
     U0 = np.zeros((J, U.shape[1]))
     D_last, P, D2, order, key, z = st.scr
+    from_n, reach, omin = st.brd
     _accel.post_rows(idx, tr, U0, cidx, sign, source, starts, ends, party,
                      xidx, nxs, angf, angl, nas, restf, nrs, npos, uidx, ms, lo, hi,
                      offset, targets, sensing, mask, nb_idx, nb_off, nvalid, goals, Wc,
-                     X, clear, sfirst, who, obs, err, perr, herr, F, finite, D_last, P, D2, order, key, z)
+                     X, clear, sfirst, who, obs, err, perr, herr, F, finite, D_last, P, D2, order, key, z,
+                     np.zeros((J, 1, tr.shape[2])), (from_n[0], False, st.ct[0], 0, 0, 0.0, reach, omin))
     for j in range(J):
         b = idx[j]
         for k in range(4):
@@ -293,6 +312,7 @@ def _reset_compute(st, idx):  # pragma: no cover - jitted
 
 _ct_loops._fast()
 _CT_BATCH = _ct_loops._FAST_BATCH[0]
+_CT_PAIRS = _ct_loops._FAST_BATCH[1]
 _D = _digest()
 _info_rows = _jit(_info_rows)
 _tpl_copy = _jit(_tpl_copy)
@@ -327,6 +347,18 @@ def reset_template(engine: Any, allowed: bool) -> tuple[np.ndarray, ...]:
         g.spec_rows, g.spec_violated)))
 
 
+def pair_fields(engine: Any) -> tuple:
+    """The ``brd`` field of an engine (:class:`EngineState`): its ``pair_control`` ``(1,)`` (made here if it has
+    none: :data:`~dnmpc_gym.envs._pairs.PAIRS_FROM_N`, or never where the layout is not the standard one), the
+    copies' ``pair_reach`` and ``agent_offset_min``."""
+    e, pt = engine, engine.params
+    ctl = getattr(e, "pair_control", None)
+    if ctl is None:
+        lay_ok = e.N > 1 and bool(np.array_equal(e._team_args[2][: 2 * e.N], np.tile(np.arange(e.N), 2)))
+        ctl = e.pair_control = np.array([_pairs.PAIRS_FROM_N if lay_ok else 2**62], dtype=np.int64)
+    return ctl, pt.pair_reach, pt.agent_offset_min
+
+
 def state_for(engine: Any) -> EngineState:
     """The :class:`EngineState` of an :class:`~dnmpc_gym.envs.engine.Engine` (its arrays, not copies)."""
     from dnmpc_gym.envs._integrate import groups
@@ -354,6 +386,7 @@ def state_for(engine: Any) -> EngineState:
         (g.cost, g.spec_rows, g.spec_violated),
         _accel.post_scratch(e.S, e.obs_layout.position_dim, e.N, pt.targets.shape[1], pt.Wc.shape[2]),
         e._reset_template,
+        pair_fields(e),
     )
     for part in fields:
         for a in part:

@@ -47,11 +47,15 @@ class CopyParams:
     ``mask (B, N, N)``, ``nb_idx``/``nb_off``/``nvalid (B, N, N - 1)``,
     ``goals (B, N, max n_x)``, ``Wc (B, N, z, z)`` (``blockdiag(Q_i, R_i)``),
     ``start (B, sum n_x)``, ``w_tilde (B, N)``, ``goal_tolerance (B,)``,
-    ``max_steps (B,)``.
+    ``max_steps (B,)``, and for the broad phase (:mod:`dnmpc_gym.envs._pairs`)
+    ``agent_offset_min (B, N)`` (``min_j`` of the agent-agent offsets
+    ``-(r_i + r_j + margin)``, metres) and ``pair_reach (B,)`` (1.25 times the
+    larger of the largest sensing range and the largest ``r_i + r_j +
+    margin``, metres).
     """
 
     FIELDS = ("offset", "targets", "sensing", "mask", "nb_idx", "nb_off", "nvalid", "goals", "Wc",
-              "start", "w_tilde", "goal_tolerance", "max_steps")
+              "start", "w_tilde", "goal_tolerance", "max_steps", "agent_offset_min", "pair_reach")
 
     def __init__(self, first: dict[str, np.ndarray], num_envs: int) -> None:
         for name in self.FIELDS:
@@ -84,6 +88,7 @@ def scenario_params(sc: Scenario, max_steps: int | None) -> dict[str, np.ndarray
         nidx[i, : len(neigh)] = neigh
         nvalid[i, : len(neigh)] = True
     rows = np.arange(N)[:, None]
+    omin = lay.offset[:, lay.block(Spec.AGENTS)].min(axis=1)  # +inf only for N = 1
     nb_start = lay.block(Spec.NEIGHBOURS).start
     nb_off = np.where(nvalid, lay.offset[rows, nb_start + nidx], 0.0)
     dyn = sc.dynamics
@@ -110,6 +115,8 @@ def scenario_params(sc: Scenario, max_steps: int | None) -> dict[str, np.ndarray
         "w_tilde": np.array([a.disturbance_bound for a in sc.agents], dtype=float),
         "goal_tolerance": np.float64(sc.goal_tolerance),
         "max_steps": np.int64(max_steps or round(sc.duration / sc.sampling_time)),
+        "agent_offset_min": omin,
+        "pair_reach": np.float64(1.25 * max(float(np.max(cs.sensing_ranges)), float(np.max(-omin)))),
     }
 
 

@@ -96,10 +96,10 @@ def post_numpy(
         dsel = np.take_along_axis(pair, order, axis=1)
         present = dsel < sensing[b][:, None]
         pres_f = present.astype(float)
-        rel = (P[:, order] - P[:, :, None]) * pres_f  # (n, N, K)
+        rel = (P[:, order] - P[:, :, None]) * pres_f + 0.0  # (n, N, K); out of range: +0.0
         nflag = (np.take_along_axis(mask[b], order, axis=1) & (pres_f > 0.0)).astype(float)
         slots = np.concatenate([rel.transpose(1, 2, 0), nflag[..., None], pres_f[..., None]], axis=2)
-        neigh = (nb_off[b] - np.take_along_axis(D_last, nb_idx[b], axis=1)) * nvalid[b]
+        neigh = (nb_off[b] - np.take_along_axis(D_last, nb_idx[b], axis=1)) * nvalid[b] + 0.0  # padding: +0.0
         obst = np.concatenate(
             [targets[b, None, :L, :] - P.T[:, None, :],
              (D_last[:, N : N + L] + offset[b][:, starts[2] : starts[2] + L])[..., None]],
