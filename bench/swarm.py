@@ -19,7 +19,9 @@ scheme is timed next to the round robin at N = 100. The safety filter runs on
 random actions at N = 100 (N = 10 the peer): the median per agent and step of the
 filter's own wall timer (``filter_ms``) and of the CPU time of the same calls. The env step (``parallel_env``, random actions) is
 timed at N = 100 and 500 on ``swarms.formation_swap`` next to mpe2's
-``simple_spread_v4`` at N = 100 in the same run; the generators at N = 500.
+``simple_spread_v4`` at N = 100 in the same run, with the engine's broad phase (the default from N = 40)
+and over all agent pairs (the same results); then the engine step alone by N, both ways (where the
+broad phase starts paying); the generators at N = 500.
 Ratios against a peer in the same run are the figures to compare across machines.
 Next to every wall time the process CPU time (``time.process_time``) is printed: on a
 loaded machine the wall times are several times the CPU times and the CPU figures are
@@ -296,6 +298,33 @@ def main() -> None:
             print(f"  {name}: {time.perf_counter() - t0:.2f} s", flush=True)
 
 
+def _engine_step_table(steps: int) -> None:
+    """The engine's step (no PettingZoo dicts) with the broad phase and over all pairs, by N (process time)."""
+    from dnmpc_gym.envs.engine import Engine
+
+    print("\n  engine step, formation_swap, random inputs in the bounds, CPU ms/step (minimum of 3 runs):")
+    print("  | N | broad phase | all pairs | all / broad |")
+    print("  |---|---|---|---|")
+    for N in (16, 32, 48, 64, 100, 200, 500):
+        sc = swarms.formation_swap(N, seed=0)
+        best = []
+        for ctl in (2, 2**62):
+            runs = []
+            for _ in range(3):
+                e = Engine(sc, terminate_on=None)
+                e.pair_control[0] = ctl
+                e.reset(seeds=[0])
+                rng = np.random.default_rng(0)
+                Us = [np.ascontiguousarray(rng.uniform(-1, 1, e.U.shape) * 5 / np.sqrt(2)) for _ in range(steps)]
+                e.step(Us[0])
+                c0 = time.process_time()
+                for U in Us:
+                    e.step(U)
+                runs.append((time.process_time() - c0) * 1e3 / steps)
+            best.append(min(runs))
+        print(f"  | {N} | {best[0]:.3f} | {best[1]:.3f} | {best[1] / best[0]:.2f} |", flush=True)
+
+
 def env_section(steps: int) -> None:
     from mpe2 import simple_spread_v4
 
@@ -303,10 +332,16 @@ def env_section(steps: int) -> None:
     print(f"\nEnv step, random actions ({steps} steps; load average {' '.join(f'{v:.1f}' for v in os.getloadavg())}):")
     print(f"  mpe2 simple_spread_v4 N=100: {mpe:.2f} ms/step (CPU {mpe_cpu:.2f})")
     for N in (100, 500):
-        ms, cpu = time_env(navigation_v0.parallel_env(scenario=swarms.formation_swap(N, seed=0), terminate_on=None),
-                           steps)
+        env = navigation_v0.parallel_env(scenario=swarms.formation_swap(N, seed=0), terminate_on=None)
+        ms, cpu = time_env(env, steps)
+        full = navigation_v0.parallel_env(scenario=swarms.formation_swap(N, seed=0), terminate_on=None)
+        full.reset(seed=0)
+        full.unwrapped.engine.pair_control[0] = 2**62  # the same step over all agent pairs (same results)
+        ms_all, cpu_all = time_env(full, steps)
         print(f"  navigation_v0 formation_swap N={N}: {ms:.2f} ms/step (CPU {cpu:.2f}; {ms / mpe:.2f} x mpe2 at N=100, "
-              f"CPU {cpu / mpe_cpu:.2f} x)")
+              f"CPU {cpu / mpe_cpu:.2f} x); over all agent pairs {ms_all:.2f} ms/step (CPU {cpu_all:.2f}; the broad "
+              f"phase {cpu_all / cpu:.2f} x faster in CPU)")
+    _engine_step_table(steps)
 
     print("\nAgent-pair check of one period (10 sub-steps), k-d tree vs all pairs (same result):")
     rng = np.random.default_rng(0)

@@ -359,11 +359,13 @@ def post_rows(
                 obs_o[b, i, col] = _clip32(v, lo[i, col], hi[i, col])
                 obs_o[b, i, col + 1] = _clip32(pres, lo[i, col + 1], hi[i, col + 1])
                 col += 2
-            for q in range(K):  # (zero padded: +0.0)
+            for q in range(K):  # (zero padded: +0.0; the candidates' D_last holds the valid prefix only)
                 if used and nvalid[b, i, q] == 0.0:
-                    v = 0.0
-                else:
-                    v = (nb_off[b, i, q] - D_last[i, nb_idx[b, i, q]]) * nvalid[b, i, q] + 0.0
+                    for c in range(col, col + K - q):  # (the bounds hold 0, observations.py)
+                        obs_o[b, i, c] = 0.0
+                    col += K - q
+                    break
+                v = (nb_off[b, i, q] - D_last[i, nb_idx[b, i, q]]) * nvalid[b, i, q] + 0.0
                 obs_o[b, i, col] = _clip32(v, lo[i, col], hi[i, col])
                 col += 1
             for o in range(L):

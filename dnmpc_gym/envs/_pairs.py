@@ -34,8 +34,8 @@ import numpy as np
 
 __all__ = ["PAIRS_FROM_N", "period", "finite_row", "candidates", "check_pairs", "others_obs"]
 
-#: the broad phase is used from this many agents on (below, all pairs are faster: see BENCHMARKS.md)
-PAIRS_FROM_N = 64
+#: the broad phase is used from this many agents on (below, all pairs are faster: measured crossover 32-48)
+PAIRS_FROM_N = 40
 
 
 def _jit(fn):  # pragma: no cover - depends on the environment
@@ -72,7 +72,8 @@ def candidates(traj, j, cidx, reach, extra, nb_idx, nvalid, mask):  # pragma: no
     """The candidate pairs of copy row ``j`` (module docstring) as sorted per-agent lists.
 
     ``extra`` ``(N,)``: what each ball radius adds to the sampled motion (``v_i dt``, or 0). ``nb_idx``,
-    ``nvalid`` ``(N, N - 1)`` and ``mask`` ``(N, N)``: the copy's connectivity. Returns ``(ptr, lst)``:
+    ``nvalid`` ``(N, N - 1)`` (the valid entries first, as :func:`~dnmpc_gym.envs._params.scenario_params`
+    writes them) and ``mask`` ``(N, N)``: the copy's connectivity. Returns ``(ptr, lst)``:
     agent ``i``'s candidates are ``lst[ptr[i]:ptr[i + 1]]``, ascending (symmetric: ``j`` is a candidate of
     ``i`` exactly when ``i`` is one of ``j``)."""
     S = traj.shape[1] - 1
@@ -148,9 +149,9 @@ def candidates(traj, j, cidx, reach, extra, nb_idx, nvalid, mask):  # pragma: no
                             cnt[i] += 1
                             lst[cnt[t]] = i
                             cnt[t] += 1
-            for q in range(nvalid.shape[1]):  # the connectivity pairs that are not near
+            for q in range(nvalid.shape[1]):  # the connectivity pairs that are not near (a valid prefix)
                 if nvalid[i, q] == 0.0:
-                    continue
+                    break
                 t = nb_idx[i, q]
                 if t == i or (t < i and mask[t, i]) or _near(traj, j, cidx, i, t, reach + rho[i] + rho[t] + pad):
                     continue
@@ -261,9 +262,12 @@ def check_pairs(traj, j, cidx, tg, off, sign, source, starts, ends, party, nb_id
         best = np.inf
         for e in range(ptr[i], ptr[i + 1]):
             t = lst[e]
+            m = np.inf
             for s in range(S):
-                cval = np.sqrt(_d2(traj, j, s + 1, cidx, i, t)) + off[i, t]
-                best = cval if cval < best else best
+                v = _d2(traj, j, s + 1, cidx, i, t)
+                m = v if v < m else m
+            cval = np.sqrt(m) + off[i, t]
+            best = cval if cval < best else best
         if not (lim >= 0.0 and best <= lim):
             full[i] = True
             nfull += 1

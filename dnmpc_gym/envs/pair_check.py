@@ -15,7 +15,9 @@ every sub-step, so it is neither agent i's smallest clearance nor a violation: t
 one (:func:`all_pairs_agent_clearances`, from
 :meth:`~dnmpc_gym.constraints.ConstraintSet.clearances`), ties included.
 
-Not wired into the env here (the env's engine owns its checks); standalone for it.
+A standalone function of positions (scipy's ``cKDTree``); the env's engine uses its own compiled broad
+phase over the whole continuous period (:mod:`dnmpc_gym.envs._pairs`: a uniform grid per period, whose
+candidate pairs its spec check, observations and continuous-time check iterate).
 """
 
 from __future__ import annotations
