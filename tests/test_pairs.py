@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import tiny_scenario
 
 from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.envs import _accel, _pairs
@@ -152,6 +153,10 @@ SWARM_CASES = {
     "formation_swap-200": lambda: swarms.formation_swap(200, seed=5),
     # single integrators spreading out: agents with no other within the reach (they take every agent)
     "integrators-random-64": lambda: scenarios.random(64, 3, seed=6, dynamics="single_integrator"),
+    "integrators-3d-random-60": lambda: scenarios.random(60, 4, seed=7, dim=3, dynamics="single_integrator"),
+    "integrators-1d-line-45": lambda: tiny_scenario([[1.5 * i] for i in range(45)],
+                                                    [[1.5 * i + 3.0] for i in range(45)], input_bound=8.0,
+                                                    workspace=([33.0], 60.0), disturbance="ball"),
 }
 
 
