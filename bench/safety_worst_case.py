@@ -52,7 +52,9 @@ Reported per (scenario set, policy, model): episodes, successes (all agents
 within the goal tolerance before the end), dense violations, env-reported
 violations (``infos[agent]["violated"]``, the env's own continuous-time check), the smallest dense clearance, fallbacks (level 1 / level 2 of the
 DNMPC or the filter) and recoveries (steps with ``recovering`` in the infos,
-where the filter reports it; ``null`` where it does not exist). Prints a table,
+where the filter reports it; ``null`` where it does not exist), agent-steps without a certified input
+(``no_certified_input``) and the round certificate's joint escapes (``certify:joint_escape`` plans:
+a blocked agent and the agents in its problem given first inputs together). Prints a table,
 saves JSON (an existing output is refused unless ``--overwrite``).
 """
 
@@ -202,6 +204,7 @@ def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int
         "dense_violations": dense_viol, "env_violations": env_viol, "min_clearance": min_clear,
         "fallbacks": fallbacks, "recovering": recovering if recovering_reported else int(st["recoveries"]),
         "no_certified_input": uncertified, "certify_replacements": int(st.get("certify_replacements", 0)),
+        "joint_escapes": int(st.get("applied_plans", {}).get("certify:joint_escape", 0)),
         "wall_s": wall,
     }
 
@@ -242,13 +245,14 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "recovering_steps": sum(rec) if rec else None,
             "no_certified_input": sum(int(r.get("no_certified_input", 0)) for r in rs),
             "certify_replacements": sum(int(r.get("certify_replacements", 0)) for r in rs),
+            "joint_escapes": sum(int(r.get("joint_escapes", 0)) for r in rs),
         })
     return out
 
 
 def print_table(summary: list[dict[str, Any]]) -> None:
     hdr = (f"{'set':7} {'policy':19} {'disturbance':34} {'ep':>3} {'succ':>4} {'viol':>5} {'ep_v':>4} "
-           f"{'env_v':>5} {'min clear m':>11} {'fb1':>4} {'fb2':>4} {'recov':>5} {'uncert':>6}")
+           f"{'env_v':>5} {'min clear m':>11} {'fb1':>4} {'fb2':>4} {'recov':>5} {'uncert':>6} {'joint':>5}")
     print(hdr)
     print("-" * len(hdr))
     for s in summary:
@@ -256,7 +260,7 @@ def print_table(summary: list[dict[str, Any]]) -> None:
         print(f"{s['set']:7} {s['policy']:19} {s['disturbance']:34} {s['episodes']:>3} {s['successes']:>4} "
               f"{s['dense_violations']:>5} {s['episodes_with_violation']:>4} {s['env_violations']:>5} "
               f"{s['min_clearance_m']:>11.4f} {s['fallback_level_1']:>4} {s['fallback_level_2']:>4} {rec:>5} "
-              f"{s['no_certified_input']:>6}")
+              f"{s['no_certified_input']:>6} {s['joint_escapes']:>5}")
 
 
 def random_case(seed: int) -> Scenario:
@@ -346,14 +350,14 @@ def read_episodes(path: Path, settings: dict[str, Any]) -> dict[str, dict[str, A
 def print_markdown(summary: list[dict[str, Any]]) -> None:
     """The table as Markdown (for BENCHMARKS.md)."""
     print("| set | policy | disturbance | episodes | successes | dense violations (episodes) | env violations "
-          "| min clearance (m) | fallbacks level 1 / 2 | recovering steps | no certified input |")
-    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| min clearance (m) | fallbacks level 1 / 2 | recovering steps | no certified input | joint escapes |")
+    print("|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for s in summary:
         rec = "n/a" if s["recovering_steps"] is None else str(s["recovering_steps"])
         print(f"| {s['set']} | {s['policy']} | {s['disturbance']} | {s['episodes']} | {s['successes']} | "
               f"**{s['dense_violations']}** ({s['episodes_with_violation']}) | {s['env_violations']} | "
               f"{s['min_clearance_m']:+.4f} | {s['fallback_level_1']} / {s['fallback_level_2']} | {rec} | "
-              f"{s['no_certified_input']} |")
+              f"{s['no_certified_input']} | {s['joint_escapes']} |")
 
 
 def main() -> None:
@@ -413,6 +417,7 @@ def main() -> None:
                       f"{sum(r['env_violations'].values())}) min clearance {min(r['min_clearance'].values()):+.4f} m"
                       f" fallbacks {r['fallbacks']} recovering {r['recovering']} no certified input "
                       f"{r.get('no_certified_input', 0)} certified replacements {r.get('certify_replacements', 0)} "
+                      f"joint escapes {r.get('joint_escapes', 0)} "
                       f"{r['wall_s']:.1f} s", flush=True)
 
             if args.workers == 1:

@@ -234,13 +234,17 @@ def _star() -> Scenario:
                     disturbance="adversarial:away_from_neighbours", neighbours=neighbours)
 
 
-def test_a_stretched_star_is_certified_by_the_joint_escape():
+@pytest.mark.parametrize("iterations", [8, 0])
+def test_a_stretched_star_is_certified_by_the_joint_escape(monkeypatch, iterations):
     """Every agent of the star standing (published stops): no candidate of agent_0's own passes the round's
     check; the joint escape of all nine finds first inputs with which every one passes it, and those keep
     every pair within the connectivity bound less eps and eps clear of collision over the whole period
     for *any* disturbance of norm <= w~ (checked here by hand, not with the controller's rows: the
-    pair's distance moves by at most 2 w~ s from the nominal segments p + u s)."""
+    pair's distance moves by at most 2 w~ s from the nominal segments p + u s). With no iteration of
+    the linear programme (``iterations=0``) the contraction toward the centroid does it by construction."""
     from dnmpc_gym.controllers import certify
+
+    monkeypatch.setattr(certify, "JOINT_ITERATIONS", iterations)
 
     sc = _star()
     env = navigation_v0.parallel_env(scenario=sc)

@@ -61,6 +61,7 @@ from typing import Any
 import numpy as np
 from scipy.optimize import linprog
 
+from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers.exchange import Plan
 from dnmpc_gym.controllers.ocp import FAR, AgentOCP
 from dnmpc_gym.controllers.recovery import APPLIED_TOL, COLLISION_KINDS, SOFT_KINDS
@@ -236,34 +237,23 @@ def _nearest(coord: Any, i: int, passing: list[Candidate], proposed: dict[str, n
 #: rows, one LP, the exact check of every member)
 JOINT_ITERATIONS = 8
 
+#: at most this many agents in one joint escape (the blocked agent, the agents in its problem, then theirs)
+JOINT_MEMBERS = 24
+
 #: the joint escape's row target (m^2): each linearised row is asked to hold by this much, so that the exact
 #: rows hold despite their curvature between linearisations
 JOINT_TARGET = 1e-5
 
 
-def _set_first_inputs(coord: Any, members: list[int], base: dict[int, np.ndarray], U: np.ndarray,
-                      states: list[np.ndarray], t: float) -> None:
-    """Publish, for every member k, ``base[k]`` with its first input replaced by ``U[k]``."""
-    for r, k in enumerate(members):
-        inputs = base[k].copy()
-        inputs[0] = U[r]
-        coord.plans[k] = _plan_of(coord, k, states[k], t, inputs)
-
-
-def _member_rows(coord: Any, members: list[int], base: dict[int, np.ndarray], U: np.ndarray,
-                 states: list[np.ndarray], positions: np.ndarray, t: float) -> list[np.ndarray]:
-    """Every member's rows of the round's check (applied interval, then input ball) with the members'
-    first inputs ``U`` published (``coord.plans`` is left with them)."""
-    _set_first_inputs(coord, members, base, U, states, t)
-    out = []
-    for k in members:
-        ocp = coord.ocps[k]
-        applied, input_rows, _ = check_rows(ocp)
-        p, _ = round_params(coord, k, states[k], positions, t)
-        inputs = coord.plans[k].inputs
-        g = ocp.constraint_values(inputs, p)
-        out.append(np.concatenate([g[applied], g[input_rows]]))
-    return out
+def _rows_of(coord: Any, k: int, inputs: np.ndarray, states: list[np.ndarray], positions: np.ndarray,
+             t: float) -> np.ndarray:
+    """Agent k's rows of the round's check (applied interval, then input ball) for ``inputs`` against the
+    plans published now."""
+    ocp = coord.ocps[k]
+    applied, input_rows, _ = check_rows(ocp)
+    p, _ = round_params(coord, k, states[k], positions, t)
+    g = ocp.constraint_values(inputs, p)
+    return np.concatenate([g[applied], g[input_rows]])
 
 
 def joint_escape(coord: Any, members: list[int], blocked: set[int], states: list[np.ndarray],
@@ -300,43 +290,107 @@ def joint_escape(coord: Any, members: list[int], blocked: set[int], states: list
     bound = np.array([coord.scenario.agents[k].input_bound for k in members])
     radius = 0.25 * float(bound.max())
     fd = 1e-6 * float(bound.max())
-    try:
-        for _ in range(JOINT_ITERATIONS):
-            g = np.concatenate(_member_rows(coord, members, base, U, states, positions, t))
+    names = coord._names
+    index = {a: k for k, a in enumerate(names)}
+    at = {k: r for r, k in enumerate(members)}
+    # whose rows a member's input moves: its own and those of the members that hold it in their problem
+    seen_by = {k: [k] for k in members}
+    for k in members:
+        for a in coord.last_info[names[k]].get("in_problem", ()):
+            j = index.get(a)
+            if j in at and j != k:
+                seen_by[j].append(k)
+
+    def publish(r: int, u: np.ndarray) -> np.ndarray:
+        k = members[r]
+        inputs = base[k].copy()
+        inputs[0] = u
+        coord.plans[k] = _plan_of(coord, k, states[k], t, inputs)
+        return inputs
+
+    def all_rows(U: np.ndarray) -> list[np.ndarray]:
+        inputs = [publish(r, U[r]) for r in range(len(members))]
+        return [_rows_of(coord, k, inputs[r], states, positions, t) for r, k in enumerate(members)]
+
+    def slp(U: np.ndarray) -> dict[int, Candidate] | None:
+        for _ in range(JOINT_ITERATIONS + 1):
+            rows = all_rows(U)
+            g = np.concatenate(rows)
             if np.all(g >= -APPLIED_TOL):
-                return {k: Candidate("joint_escape", coord.plans[k].inputs.copy(), 0.0, 0.0, 0.0) for k in members}
-            J = np.empty((len(g), nv))
-            for c in range(nv):
-                Up = U.copy()
-                Up.reshape(-1)[c] += fd
-                J[:, c] = (np.concatenate(_member_rows(coord, members, base, Up, states, positions, t)) - g) / fd
+                return passed(g)
+            if _ == JOINT_ITERATIONS:
+                return None
+            starts = np.concatenate([[0], np.cumsum([len(x) for x in rows])])
+            J = np.zeros((len(g), nv))
+            for r, k in enumerate(members):
+                for c in range(nu):
+                    u = U[r].copy()
+                    u[c] += fd
+                    publish(r, u)
+                    for k2 in seen_by[k]:
+                        r2 = at[k2]
+                        inputs = coord.plans[k2].inputs
+                        J[starts[r2]:starts[r2 + 1], r * nu + c] = (
+                            _rows_of(coord, k2, inputs, states, positions, t) - rows[r2]) / fd
+                publish(r, U[r])
             # variables: d (nv, the change of U), a (nv, |U + d - ref|), s (rows, elastic slack)
             nr = len(g)
             cost = np.concatenate([np.zeros(nv), weights, np.full(nr, 1e4)])
             # -J d - s <= g - target ; d - a <= ref - U ; -d - a <= U - ref
-            A1 = np.hstack([-J, np.zeros((nr, nv)), -np.eye(nr)])
-            b1 = g - JOINT_TARGET
             eye = np.eye(nv)
-            A2 = np.hstack([eye, -eye, np.zeros((nv, nr))])
-            A3 = np.hstack([-eye, -eye, np.zeros((nv, nr))])
+            A = np.vstack([np.hstack([-J, np.zeros((nr, nv)), -np.eye(nr)]),
+                           np.hstack([eye, -eye, np.zeros((nv, nr))]),
+                           np.hstack([-eye, -eye, np.zeros((nv, nr))])])
             flat_ref, flat_u = ref.reshape(-1), U.reshape(-1)
-            res = linprog(cost, A_ub=np.vstack([A1, A2, A3]),
-                          b_ub=np.concatenate([b1, flat_ref - flat_u, flat_u - flat_ref]),
+            res = linprog(cost, A_ub=A, b_ub=np.concatenate([g - JOINT_TARGET, flat_ref - flat_u, flat_u - flat_ref]),
                           bounds=[(-radius, radius)] * nv + [(0, None)] * (nv + nr), method="highs")
             if res.status != 0 or res.x is None:
                 return None
             step = res.x[:nv].reshape(U.shape)
+            if float(np.abs(step).max()) < 1e-12:
+                return None
             U = U + step
             # the input ball (a row of the check too): shrink radially what the linearisation overshot
             nrm = np.linalg.norm(U, axis=1)
             over = nrm > bound * (1 - 1e-9)
             U[over] *= (bound[over] * (1 - 1e-9) / nrm[over])[:, None]
-            if float(np.abs(step).max()) < 1e-12:
-                return None
-        g = np.concatenate(_member_rows(coord, members, base, U, states, positions, t))
-        if np.all(g >= -APPLIED_TOL):
-            return {k: Candidate("joint_escape", coord.plans[k].inputs.copy(), 0.0, 0.0, 0.0) for k in members}
         return None
+
+    def passed(g: np.ndarray) -> dict[int, Candidate]:
+        return {k: Candidate("joint_escape", coord.plans[k].inputs.copy(), 0.0, float(g.min()), 0.0) for k in members}
+
+    def contraction() -> np.ndarray | None:
+        # single integrators: every member toward the members' centroid at the rate lambda that closes every
+        # keep-in pair at its pair tube (lambda (R_ij - eps) s >= c_i(s) + c_j(s) over the applied interval)
+        for k in members:
+            dyn = coord.scenario.agents[k].dynamics
+            if dyn.angle_indices or not (dyn.input_dim == dyn.position_dim == dyn.state_dim):
+                return None
+        h = coord.scenario.sampling_time
+        rate = {}
+        for k in members:
+            ocp = coord.ocps[k]
+            nf = ocp.n_first
+            c0 = np.where(ocp.point_times <= h + 1e-9, coord.c[k], 0.0)
+            tube = ocp.own_tube(np.zeros((ocp.K, ocp.nu)), c0)[:nf]
+            rate[k] = float(np.max(tube / ocp.point_times[:nf]))
+        keep_in = coord.cs.bounds(coord.scenario.margin)[Spec.NEIGHBOURS]
+        mask = coord.cs.neighbour_mask
+        lam = max([(rate[k] + rate[j]) / keep_in[k] for k in members for j in members if mask[k, j]], default=0.0)
+        if lam <= 0.0:
+            return None
+        pos = np.array([positions[k] for k in members])
+        return -1.05 * lam * (pos - pos.mean(axis=0))
+
+    try:
+        out = slp(U)
+        if out is None:
+            Uc = contraction()
+            if Uc is not None and np.all(np.linalg.norm(Uc, axis=1) <= bound * (1 - 1e-9)):
+                g = np.concatenate(all_rows(Uc))
+                if np.all(g >= -APPLIED_TOL):
+                    out = passed(g)
+        return out
     finally:
         for k in members:
             coord.plans[k] = saved[k]
@@ -361,9 +415,9 @@ def _joint(coord: Any, i: int, states: list[np.ndarray], positions: np.ndarray, 
                     out.append(j)
         return out
 
-    one = ring([i])
+    one = ring([i])[:JOINT_MEMBERS]
     tried: list[list[int]] = []
-    for members in (one, ring(one)):
+    for members in (one, ring(one)[:JOINT_MEMBERS]):
         if len(members) < 2 or members in tried:
             continue
         tried.append(members)
