@@ -219,3 +219,58 @@ def test_sweep_evaluates_the_prior_alone_on_the_held_out_episodes(tmp_path) -> N
     assert [e["seed"] for e in eps] == [555000, 555001]
     assert [e["n_agents"] for e in eps] == [random_team(s).n_agents for s in (555000, 555001)]
     assert all(np.isnan(e["interventions"]) for e in eps)  # unfiltered
+    # resumable episode by episode: a longer evaluation runs only the new episode, the cut last line is rerun
+    import dnmpc_gym.training.evaluate as evaluate
+
+    cache = tmp_path / "random" / "prior" / "episodes" / "prior|ball.jsonl"
+    assert len(cache.read_text().splitlines()) == 3  # the key, then one line per episode
+    cache.write_text(cache.read_text()[:-20])  # an interrupted write of episode 555001
+    ran = []
+    real = evaluate.run_episode
+    evaluate.run_episode = lambda env, pol, s, options=None: ran.append(s) or real(env, pol, s, options=options)
+    try:
+        spec["eval"]["episodes"] = 3
+        longer = evaluate_run(spec)["prior|ball"]
+    finally:
+        evaluate.run_episode = real
+    assert ran == [555001, 555002] and [e["seed"] for e in longer] == [555000, 555001, 555002]
+    timing = ("wall_s", "compute_ms", "policy_ms", "filter_ms")
+    for a, b in zip(eps, longer[:2], strict=True):  # the same episodes (timing and NaN fields left out)
+        assert {k: v for k, v in a.items() if k not in timing and v == v} == \
+            {k: v for k, v in b.items() if k not in timing and v == v}
+    other = json.loads(json.dumps(spec))
+    other["prior"]["v_max"] = 1.0  # another prior: its episodes are not mixed with these
+    with pytest.raises(FileExistsError, match="another run or setting"):
+        evaluate_run(other)
+
+
+def _team_observations(seeds, steps: int = 40) -> np.ndarray:
+    """Padded body-frame observations of the prior's own closed loop on random teams (N = 3..6, L = 1..4)."""
+    pad = ObservationPadding(n_max=6, l_max=4, own_width=7, position_dim=2, time_feature=True, ego_frame=True)
+    policy = PriorPolicy(PotentialFieldPrior(pad, {"v_max": 1.5}))
+    rows = []
+    for s in seeds:
+        env = navigation_v0.parallel_env(scenario=random_team(s), disturbance="ball")
+        obs, _ = env.reset(seed=s)
+        for _ in range(steps):
+            if not env.agents:
+                break
+            padded = pad.pad_dict(obs, env)
+            rows += [padded[a] for a in env.agents]
+            obs, *_ = env.step(policy(obs, env))
+    return np.array(rows)
+
+
+def test_compiled_prior_equals_the_numpy_definition() -> None:
+    """The compiled prior (what runs everywhere) against its numpy definition on real and perturbed inputs."""
+    obs = _team_observations(range(900100, 900108))
+    rng = np.random.default_rng(0)
+    noisy = obs + rng.normal(0.0, 0.3, obs.shape) * (rng.random(obs.shape) < 0.3)  # stretched, crowded rows
+    for cfg in ({"v_max": 1.5}, {"v_max": 1.2, "reverse": True, "gamma": 3.0}):
+        prior = PotentialFieldPrior(ObservationPadding(6, 4, 7, 2, True, True), cfg)
+        for o in (obs, noisy, obs.astype(np.float32)):
+            fast, ref = prior(o), prior.reference(o)
+            assert fast.shape == ref.shape == (len(o), 2)
+            np.testing.assert_allclose(fast, ref, rtol=0.0, atol=1e-12)
+        assert np.abs(prior(obs)).max() > 0.5  # the comparison is not of zeros
+    assert len(obs) > 500

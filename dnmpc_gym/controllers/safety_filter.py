@@ -498,10 +498,20 @@ class SafetyFilter(_Coordinator):
         agents = self.scenario.agents
         N = len(agents)
         solved_against: dict[int, list[int]] = {}  # the plans (ids) an agent's re-solve saw
+        checked: dict[int, tuple[tuple[Any, ...], float]] = {}  # agent -> (the plans it was checked against, m^2)
+
+        def violation(i: int) -> float:  # applied_violation, once per agent and set of published plans
+            plans = tuple(self.plans)  # held, so that no id is reused while compared
+            hit = checked.get(i)
+            if hit is not None and all(a is b for a, b in zip(hit[0], plans, strict=True)):
+                return hit[1]
+            v = self.applied_violation(i, states[i], positions, t)
+            checked[i] = (plans, v)
+            return v
+
         for _ in range(2 * N if self.config.verify_round else 0):
             current = [id(pl) for pl in self.plans]
-            stale = [i for i in range(N) if solved_against.get(i) != current
-                     and self.applied_violation(i, states[i], positions, t) > 0.0]
+            stale = [i for i in range(N) if solved_against.get(i) != current and violation(i) > 0.0]
             if not stale:
                 break
             i = stale[0]
@@ -509,7 +519,7 @@ class SafetyFilter(_Coordinator):
             self.verify_resolves += 1
             solved_against[i] = [id(pl) for pl in self.plans]
         for i in range(N):
-            self.last_info[agents[i].name]["applied_violation"] = self.applied_violation(i, states[i], positions, t)
+            self.last_info[agents[i].name]["applied_violation"] = violation(i)
         if any(self.last_info[a.name]["applied_violation"] > 0.0 for a in agents):
             self.unverified_rounds += 1
 

@@ -21,6 +21,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
 from dnmpc_gym.envs.actions import predict_in_box
+from dnmpc_gym.training.fast_actor import FastActor
 
 __all__ = ["TrainingForecast", "ForecastHook"]
 
@@ -50,6 +51,7 @@ class TrainingForecast:
     def __init__(self, policy: Any, vecnorm: Any = None, action_limit: float | None = 4.0,
                  padding: Any = None) -> None:
         self.policy = policy
+        self.actor = FastActor(policy)
         self.norm = _FrozenObsNorm(vecnorm) if vecnorm is not None else None
         self.action_limit = action_limit
         self.padding = padding
@@ -58,7 +60,7 @@ class TrainingForecast:
         if self.padding is not None:
             observations = self.padding.pad_dict(observations, env)
         agents = [a for a in env.unwrapped.possible_agents if a in observations]
-        return predict_in_box(self.policy, observations, agents, env, self.action_limit, self.norm)
+        return predict_in_box(self.actor, observations, agents, env, self.action_limit, self.norm)
 
 
 class ForecastHook(BaseCallback):

@@ -33,6 +33,7 @@ from dnmpc_gym.policies import (
     RandomPolicy,
     Timed,
 )
+from dnmpc_gym.training.fast_actor import FastActor
 from dnmpc_gym.training.normalization import load_normalization
 from dnmpc_gym.training.run_files import load_config, vecnormalize_path
 
@@ -99,6 +100,7 @@ class SB3Policy(PolicyBase):
         self.deterministic = deterministic
         self.padding = _padding(record.get("obs_padding"))
         self.prior = _prior(self.padding, record.get("prior"))
+        self.actor = FastActor(self.model)
 
     @classmethod
     def from_model(cls, model: Any, vecnorm: Any = None, action_limit: float | None = 4.0,
@@ -115,6 +117,7 @@ class SB3Policy(PolicyBase):
         if prior is not None and padding is None:
             raise ValueError("a residual SB3Policy (prior given) needs the observation padding the prior reads")
         self.prior = prior
+        self.actor = FastActor(model)
         self.algo = type(model).__name__.lower()
         self.config = {"algo": self.algo, "action_limit": action_limit, "normalize": vecnorm is not None}
         self.name = f"{self.algo}:memory"
@@ -126,7 +129,7 @@ class SB3Policy(PolicyBase):
             observations = self.padding.pad_dict({a: observations[a] for a in agents}, env)
         if self.prior is not None:  # a residual policy: the prior's action plus the network's
             return self._residual(observations, agents, env)
-        return predict_in_box(self.model, observations, agents, env, self.action_limit, self.vecnorm,
+        return predict_in_box(self.actor, observations, agents, env, self.action_limit, self.vecnorm,
                               self.deterministic)
 
 
@@ -137,7 +140,7 @@ class SB3Policy(PolicyBase):
             return {}
         obs = np.stack([observations[a] for a in agents]).astype(np.float32)
         net_in = self.vecnorm.normalize_obs(obs) if self.vecnorm is not None else obs
-        res, _ = self.model.predict(net_in, deterministic=self.deterministic)
+        res, _ = self.actor.predict(net_in, deterministic=self.deterministic)
         high = np.stack([action_box(env, a, self.action_limit) for a in agents])
         act = residual_action(self.prior, obs, np.clip(np.asarray(res, float), -1.0, 1.0), high)
         return {a: act[k] for k, a in enumerate(agents)}

@@ -44,6 +44,7 @@ import numpy as np
 from stable_baselines3.common.vec_env import VecEnvWrapper
 
 from dnmpc_gym.policies import PolicyBase
+from dnmpc_gym.training._prior_kernel import PARAMS, prior_rows
 from dnmpc_gym.training.mixed_shapes import ObservationPadding
 
 __all__ = ["PotentialFieldPrior", "PriorConfig", "PriorPolicy", "ResidualVecEnv", "make_prior", "residual_action"]
@@ -98,11 +99,25 @@ class PotentialFieldPrior:
         self._boundary = self._obstacles + padding.l_max * 3
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
-        cfg = self.config
+        """The actions ``(M, 2)`` (env units) for padded observations ``(M, width)``: the compiled twin of
+        :meth:`reference` (:mod:`dnmpc_gym.training._prior_kernel`; equal to rounding, ~100x faster on a team)."""
+        o = self._check(obs)
+        out = np.empty((len(o), 2))
+        params = np.array([float(getattr(self.config, f)) for f in PARAMS])
+        return prior_rows(np.ascontiguousarray(o), params, self._agents, self._obstacles, self._boundary,
+                          self.padding.n_max, self.padding.l_max, bool(self.config.reverse), out)
+
+    def _check(self, obs: np.ndarray) -> np.ndarray:
         o = np.asarray(obs, dtype=np.float64)
         if o.ndim != 2 or o.shape[1] != self.padding.width:
             raise ValueError(f"the prior expects padded observations of shape (M, {self.padding.width}), "
                              f"got {o.shape}")
+        return o
+
+    def reference(self, obs: np.ndarray) -> np.ndarray:
+        """The prior in numpy (the definition; :meth:`__call__` is its compiled twin)."""
+        cfg = self.config
+        o = self._check(obs)
         M = len(o)
         eps = 1e-9
         g = -o[:, 4:6]  # goal minus own position (body frame)

@@ -30,6 +30,12 @@ backend or machine runs it (tested); a *wall-time* budget (``--max-minutes``,
 the presets' default of 10 minutes) stops training at a machine-dependent
 timestep, so such runs are comparable, not bit-identical.
 
+**Resumable episode by episode.** Every finished held-out episode is appended to
+``ROOT/PRESET/seedS/episodes/SETTING|DISTURBANCE.jsonl`` (:class:`EpisodeCache`, keyed by the
+recipe, the trained model's record and the evaluation seeds): an interrupted evaluation
+resumes at the next episode, and a spec with more episodes (or other settings) reuses the
+episodes already run; a file of another model or setting raises ``FileExistsError``.
+
 Aggregation (:func:`aggregate`): per (preset, setting, evaluation disturbance),
 the across-seed mean of the per-seed means with a 95 % stratified bootstrap
 interval (:func:`~dnmpc_gym.training.stats.across_seeds`) for success,
@@ -46,7 +52,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["run_spec", "reference_spec", "prior_rows_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
+__all__ = ["EpisodeCache", "run_spec", "reference_spec", "prior_rows_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
 
 #: held-out evaluation seeds start here (training copies reset with seed + c, c < n_envs; demos use 0..59).
 EVAL_SEED = 555_000
@@ -184,17 +190,79 @@ def evaluate_run(spec: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
                 env = SafetyFilterWrapper(env, policy=policy)
             elif setting == "dnmpc+filter":  # the DNMPC hands the filter its plans (proposed_plans)
                 env = SafetyFilterWrapper(env)
-            eps = []
             n_episodes = ev.get("filter_episodes", ev["episodes"]) if setting.endswith("+filter") else ev["episodes"]
+            cache = EpisodeCache(Path(spec["out"]) / "episodes" / f"{setting}|{dist}.jsonl",
+                                 _cache_key(spec, setting, dist))
+            eps = []
             for i in range(int(n_episodes)):
                 s = ev["eval_seed"] + i
-                opts = {"scenario": random_team(s)} if random_teams else None
-                ep = run_episode(env, policy, s, options=opts)
-                ep["n_agents"] = env.unwrapped.scenario.n_agents
+                ep = cache.get(s)
+                if ep is None:
+                    opts = {"scenario": random_team(s)} if random_teams else None
+                    t0 = time.time()
+                    ep = run_episode(env, policy, s, options=opts)
+                    ep["n_agents"] = env.unwrapped.scenario.n_agents
+                    ep["wall_s"] = time.time() - t0
+                    cache.put(ep)
                 eps.append(ep)
             env.close()
             out[f"{setting}|{dist}"] = eps
     return out
+
+
+def _cache_key(spec: dict[str, Any], setting: str, dist: str) -> dict[str, Any]:
+    """What one held-out episode of ``setting`` under ``dist`` depends on (besides its reset seed): the
+    preset's recipe, the trained model (its ``config.json`` record, which a retraining rewrites) or the
+    reference / prior spec, and the evaluation's reset-seed origin."""
+    key: dict[str, Any] = {"preset": spec["preset"], "setting": setting, "disturbance": dist,
+                           "eval_seed": spec["eval"]["eval_seed"], "recipe": spec.get("recipe"),
+                           "train": spec.get("train"), "prior": spec.get("prior"),
+                           "reference": bool(spec.get("reference"))}
+    record = Path(spec["out"]) / "config.json"
+    if not spec.get("reference") and record.exists():
+        rec = json.loads(record.read_text())
+        key["model"] = {k: rec.get(k) for k in ("config", "num_timesteps", "wall_time_s", "status")}
+    return json.loads(json.dumps(key, default=float))
+
+
+class EpisodeCache:
+    """Finished held-out episodes of one (run, setting, disturbance), one JSON line each, so that an
+    interrupted evaluation resumes at the next episode (and a longer one reuses the shorter's).
+
+    The first line is the key (:func:`_cache_key`); a file with another key raises ``FileExistsError``
+    naming both (it is never overwritten or mixed). Episodes are looked up by their reset seed.
+    """
+
+    def __init__(self, path: Path, key: dict[str, Any]) -> None:
+        self.path, self.key = Path(path), key
+        self.episodes: dict[int, dict[str, Any]] = {}
+        if self.path.exists():
+            text = self.path.read_text()
+            if text and not text.endswith("\n"):  # an interrupted write: the next episode starts a new line
+                with open(self.path, "a") as f:
+                    f.write("\n")
+            lines = [ln for ln in text.splitlines() if ln.strip()]
+            old = json.loads(lines[0]) if lines else None
+            if old != {"key": key}:
+                raise FileExistsError(f"{self.path} holds episodes of another run or setting ({old}), not of "
+                                      f"{key}: delete it or choose another --root; it is not overwritten")
+            for ln in lines[1:]:
+                try:
+                    ep = json.loads(ln)
+                except json.JSONDecodeError:  # a line cut by an interruption: that episode is run again
+                    continue
+                self.episodes[int(ep["seed"])] = ep
+        else:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.path.write_text(json.dumps({"key": key}) + "\n")
+
+    def get(self, seed: int) -> dict[str, Any] | None:
+        return self.episodes.get(int(seed))
+
+    def put(self, ep: dict[str, Any]) -> None:
+        self.episodes[int(ep["seed"])] = ep
+        with open(self.path, "a") as f:
+            f.write(json.dumps(ep, default=float) + "\n")
 
 
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
