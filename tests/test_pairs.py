@@ -225,3 +225,20 @@ def test_a_non_finite_copy_takes_all_pairs_and_is_reported():
 def test_small_teams_keep_the_all_pairs_path_by_default():
     assert Engine(swarms.formation_swap(10, seed=0)).pair_control[0] == _pairs.PAIRS_FROM_N
     assert 10 < _pairs.PAIRS_FROM_N <= 100
+
+
+def _flows(seed: int):
+    return swarms.crossing_flows(60, seed=seed)
+
+
+def test_the_broad_phase_equals_all_pairs_with_a_scenario_per_copy():
+    # each copy draws its own scenario at every reset: the reach and offsets are per copy
+    a, b = _engines(_flows(0), num_envs=3, scenario_factory=_flows, autoreset=True, max_steps=25, terminate_on=None)
+    a.reset(seeds=[1, 2, 3])
+    b.reset(seeds=[1, 2, 3])
+    assert not np.array_equal(a.params.start[0], a.params.start[1])
+    rng = np.random.default_rng(14)
+    for k in range(60):
+        U = np.ascontiguousarray(rng.uniform(-3.5, 3.5, a.U.shape))
+        oa, ob = a.step(U), b.step(U)
+        _assert_same(a, b, oa, ob, k)
