@@ -22,6 +22,7 @@ from hypothesis import strategies as st
 from dnmpc_gym.dynamics import Unicycle
 from dnmpc_gym.envs import _ct_core, _ct_scalar
 from dnmpc_gym.envs.continuous import TOLERANCE, ColumnLayout, model_codes, period_clearances
+from tests import test_continuous as _tc
 from tests.test_continuous import BACKENDS, _dense_reference, rk4_period, trajectories
 
 
@@ -117,3 +118,49 @@ def test_a_single_integrator_beyond_three_dimensions_is_refused_by_name():
     assert model_codes([SingleIntegrator(1), SingleIntegrator(3)]).tolist() == [0, 0]
     with pytest.raises(ContinuousTimeUnavailable, match=r"agent_1 is a single integrator in 4 dimensions"):
         model_codes([SingleIntegrator(2), SingleIntegrator(4)])
+
+
+@st.composite
+def _alike_starts(draw):
+    """Unicycles that start with (nearly) the same velocity, so the relative position starts (almost) at rest
+    or moving apart, and then turn at different rates: the sub-step's start is a candidate minimum that a
+    certificate from the start's derivatives may decide (or must not, where the turn brings them closer)."""
+    seed = draw(st.integers(0, 2**32 - 1))
+    rng = np.random.default_rng(seed)
+    N = int(rng.integers(2, 4))
+    S = int(rng.integers(1, 4))
+    dt = float(rng.choice([0.01, 0.02, 0.05]))
+    dyn = Unicycle()
+    P0 = rng.uniform(-1.0, 1.0, (N, 2))
+    theta = rng.uniform(-np.pi, np.pi) + rng.normal(0.0, 1e-3, N) * rng.integers(0, 2)
+    v = rng.uniform(0.5, 12.0) + rng.normal(0.0, 1e-3, N) * rng.integers(0, 2)
+    x0 = np.concatenate([P0, theta[:, None] * np.ones((N, 1))], axis=1)
+    u = np.stack([v * np.ones(N), rng.uniform(-30.0, 30.0, N)], axis=1)
+    W = np.zeros((S, N, 3))
+    if rng.random() < 0.5:  # a drift apart along the relative position in the first sub-step, or none
+        W[0, :, :2] = (P0 - P0.mean(axis=0)) * rng.uniform(0.0, 0.05)
+    X = rk4_period(dyn, x0, u, W, dt)
+    cs = _tc._layout(rng, N, int(rng.integers(0, 2)), 2, P0)
+    return dyn, X, u, W, dt, cs
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_alike_starts(), st.integers(0, 2**32 - 1))
+def test_starts_at_relative_rest_change_no_reported_value(case, seed):
+    """Agents that start with the same velocity and turn apart or together, every minimum moved to within a
+    few tolerances of 0: pruned (with the start certificate) and unpruned agree, and both match the dense
+    independent integration to 1e-6 m."""
+    dyn, X, u, W, dt, cs = case
+    N = X.shape[1]
+    model = model_codes([dyn] * N)
+    lay0 = ColumnLayout.from_constraints(cs)
+    clear0 = _run(X, u, W, dt, model, lay0, prune=False).clearance
+    deltas = np.random.default_rng(seed).choice([-3.0, -1.0, 0.0, 1.0, 3.0, 1e3], size=clear0.shape) * TOLERANCE
+    lay = _grazing(lay0, clear0, deltas)
+    ref = _run(X, u, W, dt, model, lay, prune=False)
+    for b in BACKENDS:
+        _assert_same_report(_run(X, u, W, dt, model, lay, prune=True, backend=b), ref)
+    dense, _ = _dense_reference(dyn, X, u, W, dt, lay)
+    finite = np.isfinite(dense)
+    got = _run(X, u, W, dt, model, lay, prune=True)
+    np.testing.assert_allclose(got.clearance[finite], dense[finite], atol=TOLERANCE + 1e-9, rtol=0)

@@ -34,7 +34,7 @@ from __future__ import annotations
 
 import math
 
-from dnmpc_gym.envs._ct_scalar import _chord_lower, _jump, _refine
+from dnmpc_gym.envs._ct_scalar import _chord_lower, _jump, _refine, _start_holds
 from dnmpc_gym.envs._ct_search import (
     _chord_clear,
     _chord_ends,
@@ -99,7 +99,7 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     n = targets.shape[2]
     T = N + targets.shape[1]
     (D2, pmin, pmax, lbs, lbc, colx, state, vs, jmp, acb, cva, vmax, emax, mot, P1, P1done, stk_t, stk_r, tmin,
-     argc, ncache, rkeys, rvals, _fkeys, _fvals, amax) = scratch
+     argc, ncache, rkeys, rvals, _fkeys, _fvals, amax, _thv) = scratch
     for j in range(idx.shape[0]):
         b = idx[j]
         if not _finite(traj, U, W, j):
@@ -156,22 +156,42 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
         # extremes over the period
         if not prefilled:
             for i in range(N):
+                xi = i * nx
                 for t in range(i + 1, T):
                     mn = math.inf
                     mx = -math.inf
-                    for s in range(S + 1):
-                        acc = 0.0
-                        if t < N:
-                            for k in range(n):
-                                d = traj[j, s, i * nx + k] - traj[j, s, t * nx + k]
-                                acc = acc + d * d
-                        else:
-                            for k in range(n):
-                                d = traj[j, s, i * nx + k] - targets[b, t - N, k]
-                                acc = acc + d * d
-                        D2[i, t, s] = acc
-                        mn = acc if acc < mn else mn
-                        mx = acc if acc > mx else mx
+                    if n == 2:  # the common case without the coordinate loop (the same sums: 0 + d0^2 = d0^2)
+                        ag = t < N
+                        xt = t * nx
+                        f0 = 0.0
+                        f1 = 0.0
+                        if not ag:
+                            f0 = targets[b, t - N, 0]
+                            f1 = targets[b, t - N, 1]
+                        for s in range(S + 1):
+                            if ag:
+                                f0 = traj[j, s, xt]
+                                f1 = traj[j, s, xt + 1]
+                            d0 = traj[j, s, xi] - f0
+                            d1 = traj[j, s, xi + 1] - f1
+                            acc = d0 * d0 + d1 * d1
+                            D2[i, t, s] = acc
+                            mn = acc if acc < mn else mn
+                            mx = acc if acc > mx else mx
+                    else:
+                        for s in range(S + 1):
+                            acc = 0.0
+                            if t < N:
+                                for k in range(n):
+                                    d = traj[j, s, xi + k] - traj[j, s, t * nx + k]
+                                    acc = acc + d * d
+                            else:
+                                for k in range(n):
+                                    d = traj[j, s, xi + k] - targets[b, t - N, k]
+                                    acc = acc + d * d
+                            D2[i, t, s] = acc
+                            mn = acc if acc < mn else mn
+                            mx = acc if acc > mx else mx
                     pmin[i, t] = mn
                     pmax[i, t] = mx
         for q in range(4):
@@ -235,13 +255,29 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                     state[i, c] = 2
                     lbc[i, c] = lo
                     continue
+                r = i if i < t else t
+                u = t if i < t else i
+                # the end-state test below with the period's bounds and the current running minimum (which
+                # only falls): a sub-step it decides, the sub-step's own test decides too, so it is skipped
+                # at the cost of two comparisons
+                if sg > 0:
+                    thc = clear[q, i] - tol - off + half
+                else:
+                    thc = off - (clear[q, i] - tol) - half
+                thc2 = thc * thc
                 for s in range(S):
+                    if _PRUNE:
+                        if sg > 0:
+                            if thc <= 0.0 or (D2[r, u, s] >= thc2 and D2[r, u, s + 1] >= thc2):
+                                lbs[s, i, c] = math.nan
+                                continue
+                        elif thc >= 0.0 and D2[r, u, s] <= thc2 and D2[r, u, s + 1] <= thc2:
+                            lbs[s, i, c] = math.nan
+                            continue
                     lim = clear[q, i] - tol
                     vps = vs[s, i] + vs[s, t] if ag else vs[s, i]
                     e = jmp[s, i] + jmp[s, t] if ag else jmp[s, i]
                     half = 0.5 * (vps * dt + e)
-                    r = i if i < t else t
-                    u = t if i < t else i
                     da2 = D2[r, u, s]
                     db2 = D2[r, u, s + 1]
                     A = acb[s, i] + acb[s, t] if ag else acb[s, i]
@@ -317,8 +353,16 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                                 rb0 = P1[s, i, 0] - fx
                                 rb1 = P1[s, i, 1] - fy
                                 rb2 = P1[s, i, 2] - fz
-                            U2, tU, imp = _refine(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, tol, Uref,
-                                                  tmin[q, i], A, a0, a1, a2, rb0, rb1, rb2, stk_t, stk_r, vps)
+                            # the start as the sub-step's minimum (both end values not below the running one)
+                            if (_PRUNE and sg * math.sqrt(a0 * a0 + a1 * a1 + a2 * a2) + off >= Uref
+                                    and sg * math.sqrt(rb0 * rb0 + rb1 * rb1 + rb2 * rb2) + off >= Uref
+                                    and _start_holds(model, mot, s, i, t, N, fx, fy, fz, dt, sg, A, vps)):
+                                U2 = Uref
+                                tU = tmin[q, i]
+                                imp = False
+                            else:
+                                U2, tU, imp = _refine(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, tol, Uref,
+                                                      tmin[q, i], A, a0, a1, a2, rb0, rb1, rb2, stk_t, stk_r, vps)
                             if ag:
                                 k = _pair_store(rkeys, rvals, ncache[0], s, r, u, sg, off)
                                 if k >= 0:

@@ -25,6 +25,7 @@ from dnmpc_gym.envs._ct_scalar import (  # noqa: F401 - the compiled namespace n
     _refine,
     _rel,
     _start,
+    _start_holds,
 )
 from dnmpc_gym.envs._ct_search import (  # noqa: F401 - the compiled namespace needs every function
     _chord_clear,
@@ -80,7 +81,7 @@ def _scratch(S, N, M, n, L1):
             np.zeros((S, N), dtype=np.bool_), np.empty((cap, 2)), np.empty((cap, 6)), np.empty((4, N)),
             np.empty((4, N), dtype=np.int64), np.zeros(2, dtype=np.int64), np.empty((_PAIR_CACHE, 4), dtype=np.int64),
             np.empty((_PAIR_CACHE, 5)), np.empty((_PAIR_CACHE, 4), dtype=np.int64), np.empty((_PAIR_CACHE, 2)),
-            np.empty(N))
+            np.empty(N), np.empty(M))
 
 
 def _one(model, states, inputs, dists, dt, fixed, offset, sign, source, block, starts, ends, party, tol, ttol,
@@ -149,11 +150,11 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                 ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o)
 
 
-_SCALARS = ("_first_newton", "_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
+_SCALARS = ("_first_newton", "_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor", "_taylor_lower", "_start", "_start_holds", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel", "_refine",
             "_first_time", "_motion", "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_finite", "_first_violations", "_batch_core", "_scratch",
             "_one")
 #: small helpers inlined into their callers on the fast path
-_INLINE = frozenset(("_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor_lower", "_start", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
+_INLINE = frozenset(("_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor_lower", "_start", "_start_holds", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
                      "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_motion", "_finite", "_first_violations"))
 _FAST = None
 

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 
-from dnmpc_gym.envs._ct_taylor import _first_newton, _half_arc, _jerk, _taylor, _taylor_lower
+from dnmpc_gym.envs._ct_taylor import _first_newton, _half_arc, _jerk, _rel3, _taylor, _taylor_lower
 
 #: Clearance tolerance (m): the reported minimum is within this of the true one (never above it by more).
 TOLERANCE = 1e-6
@@ -163,6 +163,34 @@ def _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6,
         return px - fx, py - fy, pz - fz
     qx, qy, qz = _pos(kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, tau)
     return px - qx, py - qy, pz - qz
+
+
+def _start_holds(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, A, vp):
+    """Whether the clearance of one (agent, column) never drops below its value at the start of sub-step ``s``
+    (arguments as :func:`_refine`'s): with ``h = |r|^2`` and its derivatives ``h1``, ``h2`` at the start,
+    ``sgn h(tau) >= sgn h + tau (sgn h1 + c tau)`` over ``[0, dt]`` with ``c = sgn h2 / 2 - H3 dt / 6`` (``H3``
+    the bound on the third derivative of ``h``, :func:`_refine`), so ``sgn h1 >= 0`` and ``sgn h1 + c dt >= 0``
+    prove it. (A sub-step that starts at rest, or moving away, whose minimum is its start: no refinement.)"""
+    ki = model[i]
+    a0, a1, a2, a3, a4 = mot[s, i, 0], mot[s, i, 1], mot[s, i, 2], mot[s, i, 3], mot[s, i, 4]
+    a5, a6, a7, a8 = mot[s, i, 5], mot[s, i, 6], mot[s, i, 7], mot[s, i, 8]
+    fixed = src >= N
+    kj = ki
+    b0, b1, b2, b3, b4, b5, b6, b7, b8 = a0, a1, a2, a3, a4, a5, a6, a7, a8
+    if not fixed:
+        kj = model[src]
+        b0, b1, b2, b3, b4 = mot[s, src, 0], mot[s, src, 1], mot[s, src, 2], mot[s, src, 3], mot[s, src, 4]
+        b5, b6, b7, b8 = mot[s, src, 5], mot[s, src, 6], mot[s, src, 7], mot[s, src, 8]
+    x0, x1, x2, v0, v1, v2, c0, c1, c2 = _rel3(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5,
+                                                b6, b7, b8, fixed, fx, fy, fz, 0.0)
+    h1 = sgn * 2.0 * (x0 * v0 + x1 * v1 + x2 * v2)
+    if not h1 >= 0.0:
+        return False
+    J = _jerk(ki, a3, a4) + (0.0 if fixed else _jerk(kj, b3, b4))
+    h = x0 * x0 + x1 * x1 + x2 * x2
+    H3 = 2.0 * (3.0 * vp * A + (math.sqrt(h) + vp * dt) * J)
+    cc = sgn * (v0 * v0 + v1 * v1 + v2 * v2 + x0 * c0 + x1 * c1 + x2 * c2) - H3 * dt / 6.0
+    return h1 + cc * dt >= 0.0
 
 
 def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, ra0, ra1, ra2, rb0, rb1, rb2,

@@ -138,12 +138,26 @@ def _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign
     S = W.shape[1]
     N = offset.shape[1]
     n = targets.shape[2]
-    (D2, _pmin, _pmax, lbs, lbc, _colx, state, vs, jmp, acb, cva, _vmax, _emax, mot, P1, P1done, stk_t, stk_r,
-     tmin, _argc, ncache, _rkeys, _rvals, fkeys, fvals, _amax) = scratch
+    (D2, _pmin, _pmax, lbs, lbc, _colx, state, vs, jmp, acb, cva, vmax, emax, mot, P1, P1done, stk_t, stk_r,
+     tmin, _argc, ncache, _rkeys, _rvals, fkeys, fvals, amax, thv) = scratch
     for q in range(4):
         for i in range(N):
             if not clear[q, i] <= 0.0:
                 continue
+            # each column's end-state threshold with the period's bounds: a sub-step whose two end states pass
+            # it passes the sub-step's own end-state test below (its bounds are smaller), so it is skipped
+            for c in range(starts[q], ends[q]):
+                if state[i, c] == 0:
+                    continue
+                t = source[c]
+                ag = t < N
+                half = 0.5 * ((vmax[i] + vmax[t] if ag else vmax[i]) * dt + (emax[i] + emax[t] if ag else emax[i]))
+                if sign[c] > 0:
+                    thv[c] = _SCREEN_MARGIN - offset[b, i, c] + half
+                else:
+                    cv = 0.125 * dt * dt * (amax[i] + amax[t] if ag else amax[i]) + (emax[i] + emax[t] if ag else
+                                                                                       emax[i])
+                    thv[c] = offset[b, i, c] - _SCREEN_MARGIN - (cv if cv < half else half)
             found = False
             for s in range(S):
                 best_t = -1.0
@@ -157,15 +171,21 @@ def _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign
                     if st == 1 and lbs[s, i, c] > _SCREEN_MARGIN:  # this sub-step clear
                         continue
                     t = source[c]
-                    ag = t < N
                     sg = sign[c]
-                    off = offset[b, i, c]
-                    vps = vs[s, i] + vs[s, t] if ag else vs[s, i]
-                    e = jmp[s, i] + jmp[s, t] if ag else jmp[s, i]
                     r = i if i < t else t
                     u = t if i < t else i
                     da2 = D2[r, u, s]
                     db2 = D2[r, u, s + 1]
+                    th = thv[c]
+                    if sg > 0:
+                        if th <= 0.0 or (da2 >= th * th and db2 >= th * th):
+                            continue
+                    elif th >= 0.0 and da2 <= th * th and db2 <= th * th:
+                        continue
+                    ag = t < N
+                    off = offset[b, i, c]
+                    vps = vs[s, i] + vs[s, t] if ag else vs[s, i]
+                    e = jmp[s, i] + jmp[s, t] if ag else jmp[s, i]
                     # both end states clear of 0 by more than half the motion over the sub-step (keep-in: or the
                     # chord's deviation), then (keep-out) the chord between them by more than its deviation
                     half = 0.5 * (vps * dt + e)
