@@ -21,7 +21,12 @@ The work is ordered so that the common case costs comparisons, not square roots 
    difference, no trigonometry), and only then the exact closed-form motion is refined
    (:func:`~dnmpc_gym.envs._ct_scalar._refine`: Newton's method and a certified second-order model,
    bisection where the model does not decide). Keep-in sub-steps also use the chord's deviation ``K / 4
-   + e`` on the larger end distance, keep-out ones the chord in squares (no root) before any root.
+   + e`` on the larger end distance, keep-out ones the chord in squares (no root) before any root. Before
+   a sub-step's own tests, the column's end-state test with the period's bounds (one squared threshold per
+   column, two comparisons per sub-step) skips the sub-steps it decides (the own test would decide them
+   too), and a sub-step whose start is its minimum (:func:`~dnmpc_gym.envs._ct_scalar._start_holds`: the
+   start at relative rest or moving apart, certified from ``|r|^2`` and its first two derivatives there
+   with the third-derivative bound) is decided without refining.
 5. an agent pair's two columns with the same offset (one function of time, bit for bit) share one
    refinement (against the larger running minimum) and one first-crossing search (small per-copy caches).
 

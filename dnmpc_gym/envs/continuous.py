@@ -48,7 +48,9 @@ both ends ``(V_s + V_{s+1} - vp dt - e_s) / 2`` (keep-in: or the larger end
 distance plus the chord's deviation ``K / 4 + e_s``), the chord in squares
 (keep-out: the segment's distance from the origin against the threshold plus
 ``K / 4 + e_s``, no root), the chord bound with ``A_i + A_j``, with the
-tighter curvature. The rest are refined: Newton's method on ``h' = 2 r . r'``
+tighter curvature (a column's sub-steps are first screened by its end-state test with the period's bounds,
+two comparisons each; a sub-step whose start is its minimum, certified by the second-order model at the
+start below, needs no refinement). The rest are refined: Newton's method on ``h' = 2 r . r'``
 (``h = |r|^2``, exact closed-form ``r``, ``r'``, ``r''``) finds the sub-step's
 stationary point ``t*``, and the second-order Taylor model of ``h`` at ``t*``
 with the remainder ``H3 |d|^3 / 6`` (``H3 = 2 (3 vp A + D J)`` bounds the third
