@@ -94,10 +94,12 @@ class _SolveCpuTimer:
             cls.solve = orig
 
 
-def make(name: str, N: int):
+def make(name: str, N: int, seed: int | None = None):
+    """The DNMPC's scenario: ``scenarios.random(N, 3, seed)`` (default seed 5353, the issue's) or a
+    swarm generator (default seed 0)."""
     if name == "random":
-        return scenarios.random(N, 3, seed=5353)
-    return swarms.SWARMS[name](N, seed=0)
+        return scenarios.random(N, 3, seed=5353 if seed is None else seed)
+    return swarms.SWARMS[name](N, seed=0 if seed is None else seed)
 
 
 def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0, progress: int = 0) -> dict:
@@ -215,14 +217,16 @@ def time_env(env, steps: int, seed: int = 0) -> float:
     return (time.perf_counter() - t0) * 1e3 / steps, (time.process_time() - c0) * 1e3 / steps
 
 
-def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, progress: int = 0) -> None:
-    print(f"DNMPC on {'scenarios.random(N, 3, seed=5353)' if name == 'random' else f'swarms.{name}(N, seed=0)'}, "
+def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, progress: int = 0,
+                  seed: int | None = None) -> None:
+    shown = (5353 if name == "random" else 0) if seed is None else seed
+    print(f"DNMPC on {f'scenarios.random(N, 3, seed={shown})' if name == 'random' else f'swarms.{name}(N, seed={shown})'}, "
           f"round robin, {periods or 'whole episodes'}{' periods' if periods else ''}; load average "
           f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}")
     rows = []
     for N in sizes:
         t0 = time.perf_counter()
-        sc = make(name, N)
+        sc = make(name, N, seed)
         gen = time.perf_counter() - t0
         r = run_dnmpc(sc, periods, progress=progress)
         rows.append(r)
@@ -233,7 +237,7 @@ def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, pr
               f"{r['solve_ms_per_agent']:.3f} ms/agent/period (recovery {r['recovery_ms_per_agent']:.3f}; median solve "
               f"{r['median_solve_ms']:.3f} ms; CPU {r['solve_cpu_ms_per_agent']:.3f}), act {r['act_ms_per_agent']:.3f} "
               f"ms/agent (CPU {r['act_cpu_ms_per_agent']:.3f}) | violations {r['violations']} "
-              f"failures {r['failures']} fallbacks {r['fallbacks']} deadlocks {r['deadlocks']} | arrived "
+              f"failures {r['failures']} fallbacks {r['fallbacks']} recoveries {r['recoveries']} deadlocks {r['deadlocks']} | arrived "
               f"{r['arrived']}/{N}, final error mean {r['mean_final_error_m']:.2f} m, max {r['max_final_error_m']:.2f} m",
               flush=True)
     base = rows[0]
@@ -252,7 +256,7 @@ def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, pr
               f"{r['act_cpu_ms_per_agent'] / base['act_cpu_ms_per_agent']:.2f} | {r['violations']} | "
               f"{r['arrived']}/{r['N']} | {r['mean_final_error_m']:.2f} / {r['max_final_error_m']:.2f} |")
     if colouring and any(r["N"] == 100 for r in rows):
-        col = run_dnmpc(make(name, 100), periods, scheme="colouring")
+        col = run_dnmpc(make(name, 100, seed), periods, scheme="colouring")
         rr = next(r for r in rows if r["N"] == 100)
         print(f"\n  N=100 colouring scheme: act {col['act_ms_per_agent']:.3f} ms/agent "
               f"({col['act_ms_per_agent'] / rr['act_ms_per_agent']:.2f} x round robin), violations {col['violations']}, "
@@ -267,11 +271,13 @@ def main() -> None:
     parser.add_argument("--scenario", default="random", choices=["random", *sorted(swarms.SWARMS)])
     parser.add_argument("--only", choices=["dnmpc", "filter", "env", "generators"], default=None)
     parser.add_argument("--progress", type=int, default=0, help="print a DNMPC progress line every so many periods")
+    parser.add_argument("--seed", type=int, default=None,
+                        help="the DNMPC scenario's seed (default 5353 for random, 0 for the swarm generators)")
     args = parser.parse_args()
     sizes = args.sizes or ([10, 50, 100] if args.quick else [10, 50, 100, 200])
     periods = args.periods if args.periods is not None else (15 if args.quick else 60)
     if args.only in (None, "dnmpc"):
-        dnmpc_section(args.scenario, sizes, periods, colouring=args.only is None, progress=args.progress)
+        dnmpc_section(args.scenario, sizes, periods, colouring=args.only is None, progress=args.progress, seed=args.seed)
     if args.only in (None, "filter"):
         print(f"\nSafety filter, random actions (N = 10 as the peer in this run); load average "
               f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}")

@@ -42,6 +42,32 @@ def _inside(pts: np.ndarray, centres: np.ndarray, band: np.ndarray) -> np.ndarra
     return (d < band).any(axis=-1)
 
 
+def _shortest_clear(P: np.ndarray, centres: np.ndarray, band: np.ndarray, dirs: np.ndarray,
+                    longest: float) -> np.ndarray:
+    """Per direction ``dirs[d]``, the shortest shift ``m >= 0`` (m, at most ``longest``, else inf)
+    that takes every point ``P`` ``(N, n)`` out of every band (``|P_i + m d - c_l| >= band[i, l]``).
+    A band holds the shifts in an open interval of m (the roots of a quadratic); the answer is 0
+    or the upper end of some interval, the least such that no interval holds it."""
+    rel = P[:, None, :] - centres[None]  # (N, L, n)
+    b = np.einsum("nld,kd->knl", rel, dirs)  # (D, N, L): d . (P - c)
+    c = np.einsum("nld,nld->nl", rel, rel) - band**2  # (N, L)
+    disc = b * b - c[None]
+    hit = disc > 0
+    root = np.sqrt(np.where(hit, disc, 0.0))
+    lo = np.where(hit, -b - root, np.inf).reshape(len(dirs), -1)  # (D, I): shifts inside for lo < m < hi
+    hi = np.where(hit, -b + root, -np.inf).reshape(len(dirs), -1)
+    cand = np.concatenate([np.zeros((len(dirs), 1)), np.maximum(hi, 0.0) + 1e-9], axis=1)  # (D, C)
+    out = np.full(len(dirs), np.inf)
+    for k in range(len(dirs)):
+        keep = hi[k] > 0  # intervals that reach the positive shifts
+        ck = np.unique(cand[k][np.concatenate([[True], keep])])
+        inside = ((lo[k][keep][None] < ck[:, None]) & (ck[:, None] < hi[k][keep][None])).any(axis=1)
+        free = ck[~inside]
+        if len(free) and free[0] <= longest:
+            out[k] = free[0]
+    return out
+
+
 def shift_round_obstacles(
     times: np.ndarray,
     pts: np.ndarray,
@@ -49,7 +75,6 @@ def shift_round_obstacles(
     band: np.ndarray,
     keep_out: np.ndarray,
     speed: float,
-    step: float = 0.05,
     max_shift: float | None = None,
     ramp: int = 10,
     directions: int = 48,
@@ -66,7 +91,6 @@ def shift_round_obstacles(
             agents' obstacle bounds ``r_i + r_O + eps``: checked on every segment).
         speed: the formation speed (m/s); the schedule is slowed where a shifted reference
             would move faster.
-        step: resolution of the shift's length (m).
         max_shift: the longest shift tried (m); default twice the largest band.
         ramp: samples over which a shift is taken up before and let go after a run of samples
             that need it.
@@ -93,8 +117,6 @@ def shift_round_obstacles(
         return None
     dirs = _directions(n, directions)
     longest = 2.0 * float(np.max(band)) if max_shift is None else float(max_shift)
-    mags = np.arange(step, longest + step, step)
-    cand = dirs[:, None, :] * mags[None, :, None]  # (D, M, n)
     centroid = per_sample.mean(axis=1)  # (K, n)
     # the samples whose shift is chosen: those that need one and ``ramp`` on either side (to take
     # the shift up and let it go); the first and last samples stay where they are
@@ -127,6 +149,16 @@ def shift_round_obstacles(
         a = k
         while grown[k]:
             k += 1
+        # per sample and direction the shortest clear shift, sideways or ahead, never back along the
+        # formation's way (a shift back that grows while the formation goes on holds it behind the
+        # obstacle, then jumps to one side)
+        mags = np.empty((k - a, len(dirs)))
+        for kk in range(a, k):
+            mags[kk - a] = _shortest_clear(Pn_all[kk], centres, bn, dirs, longest)
+            travel = centroid[min(kk + 1, K - 1)] - centroid[max(kk - 1, 0)]
+            if np.linalg.norm(travel) > 1e-9:
+                mags[kk - a, dirs @ travel < -1e-9] = np.inf
+        needed = np.flatnonzero(need[a:k])
         options, back = [], []
         prev_opt, prev_cost = zero, np.zeros(1)
         for kk in range(a, k + 1):
@@ -134,14 +166,13 @@ def shift_round_obstacles(
             if kk == k:  # the sample after the run: no shift
                 opt = zero
             else:
-                ok = ~_inside(P[None, None] + cand[:, :, None, :], centres, bn).any(axis=-1)  # (D, M)
-                # sideways or ahead, never back along the formation's way (a shift back that grows
-                # while the formation goes on holds it behind the obstacle, then jumps to one side)
-                travel = centroid[min(kk + 1, K - 1)] - centroid[max(kk - 1, 0)]
-                if np.linalg.norm(travel) > 1e-9:
-                    ok &= (dirs @ travel >= -1e-9)[:, None]
-                has = ok.any(axis=1)
-                opt = cand[np.flatnonzero(has), np.argmax(ok, axis=1)[has]]  # the shortest clear shift per direction
+                m = mags[kk - a].copy()
+                if not need[kk]:  # a sample of the ramp: toward the nearest sample's shift that needs one
+                    near = needed[int(np.argmin(np.abs(needed - (kk - a))))]
+                    w = max(0.0, 1.0 - abs(near - (kk - a)) / (ramp + 1))
+                    m = np.maximum(m, w * mags[near])
+                has = np.isfinite(m) & (m > 0)
+                opt = dirs[has] * m[has, None]
                 if not need[kk] and not _inside(P[None], centres, bn).any():
                     opt = np.vstack([zero, opt])  # a sample of the ramp may stay where it is
                 if not len(opt):
