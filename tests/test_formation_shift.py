@@ -74,3 +74,23 @@ def test_formation_references_keep_every_pair_apart_and_every_link(seed):
     gap = np.linalg.norm(P[:, :, None] - cs.obstacle_centres[None, None], axis=-1)
     assert np.all(gap >= b[Spec.OBSTACLES][None])  # r_i + r_O + eps
     np.testing.assert_allclose(P[-1], sc.goal_positions(), atol=1e-9)
+
+
+@pytest.mark.slow
+def test_the_dnmpc_brings_the_whole_team_of_seed_5353_home():
+    """The whole episode of random(10, 3, seed=5353), which fell into the recovery problem (296
+    agent-steps), 25 deadlocks and left 4 agents short before the formation was shifted."""
+    from dnmpc_gym.controllers import DNMPC
+    from dnmpc_gym.reproduce import run_closed_loop, summarise
+
+    sc = scenarios.random(10, 3, seed=5353)
+    ctrl = DNMPC(sc)
+    run = run_closed_loop(sc, ctrl, full_duration=False)
+    res = summarise(sc, run, ctrl)
+    st = ctrl.stats()
+    assert res["success"] and sum(res["violations"].values()) == 0
+    assert st["recoveries"] == 0 and st["deadlocks"] == 0 and st["uncertified_inputs"] == 0
+    P = np.asarray(run["positions"])  # (T+1, N, 2) at the sampling times
+    d = np.linalg.norm(P[:, :, None] - P[:, None], axis=-1)
+    iu = np.triu_indices(sc.n_agents, 1)
+    assert d[:, iu[0], iu[1]].min() > 0.8  # r_i + r_j
