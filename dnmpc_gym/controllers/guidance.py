@@ -27,8 +27,11 @@ FHOCP's, liveness is the guidance's.
   by the formation's radius (or by part of it, if the whole does not fit), the
   offsets blend from the start formation to the goal formation and are
   compressed (as tight as the agents' radii allow, plus 0.1 m) between the
-  first and last 20 % of the way; every agent's reference that would still
-  cross an obstacle takes the shortest way round it, in the same time. If the
+  first and last 20 % of the way; where some agent's reference would still
+  cross an obstacle, the whole formation moves sideways round it (a translation
+  per reference sample, :mod:`~dnmpc_gym.controllers.formation_shift`: every
+  pair distance kept), and only where no shift clears it does each such
+  reference take the shortest way round on its own, in the same time. If the
   straight blend brings two agents together (a formation that ends turned half
   a turn), the formation turns on the way instead (in the plane).
 
