@@ -274,3 +274,39 @@ def test_compiled_prior_equals_the_numpy_definition() -> None:
             np.testing.assert_allclose(fast, ref, rtol=0.0, atol=1e-12)
         assert np.abs(prior(obs)).max() > 0.5  # the comparison is not of zeros
     assert len(obs) > 500
+
+
+@pytest.mark.slow
+def test_residual_training_with_the_filter_in_the_loop_forecasts_prior_plus_residual(tmp_path) -> None:
+    """The random-filter recipe in small: the residual behind the filter, the hook handing the filter the
+    policy being trained (prior + network), and the correction penalty in the reward."""
+    from dnmpc_gym.training.filter_hook import ForecastHook, TrainingForecast
+    from dnmpc_gym.training.presets import preset_config
+
+    base = preset_config("random-filter", seed=0)
+    assert base["safety_filter"] and base["filter_forecast"] and base["prior"] and not base["engine"]
+    assert base["reward_kwargs"]["correction_penalty"] > 0 and base["max_minutes"] <= 10
+    cfg = _cfg(tmp_path, shapes=[[3, 1]], safety_filter=True, filter_forecast=True, engine=False,
+               subprocess=False, timesteps=192, hyperparams={"n_steps": 32, "batch_size": 96, "n_epochs": 1},
+               bc_kwargs={"critic_warmup": 96}, reward_kwargs={"correction_penalty": 0.5})
+    pushed = []
+    real_push = ForecastHook._push
+    ForecastHook._push = lambda self: pushed.append(self.prior) or real_push(self)
+    try:
+        rec = train(cfg)
+    finally:
+        ForecastHook._push = real_push
+    assert rec["num_timesteps"] >= 192 and rec["prior"]["v_max"] == 1.5
+    assert len(pushed) >= 2 and all(p is not None for p in pushed)  # every rollout, with the prior
+    # the forecast of a residual model is what the deployed policy does (prior + network mean)
+    pol = SB3Policy(tmp_path / "run")
+    fc = TrainingForecast(pol.model.policy, None, 2.0, pol.padding, pol.prior)
+    fc.norm = pol.vecnorm  # the saved statistics (normalize_obs, not updated)
+    env = navigation_v0.parallel_env(scenario=scenarios.random(3, 1, seed=900003), disturbance="ball")
+    obs, _ = env.reset(seed=3)
+    a, b = fc(obs, env), pol(obs, env)
+    assert set(a) == set(b) == set(env.agents)
+    for k in a:
+        np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-6)
+    with pytest.raises(ValueError, match="padding"):
+        TrainingForecast(pol.model.policy, None, 2.0, None, pol.prior)

@@ -8,7 +8,9 @@ statistics and padded as in training, scaled to env units with the run's
 ``action_limit``. The filter then checks the policy's own plan over the horizon
 (:mod:`dnmpc_gym.controllers.policy_forecast`) instead of assuming it stops.
 The sampled (exploring) action is what is proposed and filtered; the forecast
-only supplies its tail. Copies must run in-process (``subprocess=False``), or
+only supplies its tail. For a residual policy (``prior``) the forecast is the prior's action
+plus the network's mean, composed as :class:`~dnmpc_gym.training.residual.ResidualVecEnv`
+composes them. Copies must run in-process (``subprocess=False``), or
 the actor is pickled to each worker at every rollout.
 """
 
@@ -20,8 +22,9 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback
 
-from dnmpc_gym.envs.actions import predict_in_box
+from dnmpc_gym.envs.actions import action_box, predict_in_box
 from dnmpc_gym.training.fast_actor import FastActor
+from dnmpc_gym.training.residual import residual_action
 
 __all__ = ["TrainingForecast", "ForecastHook"]
 
@@ -49,18 +52,28 @@ class TrainingForecast:
     """
 
     def __init__(self, policy: Any, vecnorm: Any = None, action_limit: float | None = 4.0,
-                 padding: Any = None) -> None:
+                 padding: Any = None, prior: Any = None) -> None:
+        if prior is not None and padding is None:
+            raise ValueError("a residual policy's forecast (prior given) needs the observation padding the prior reads")
         self.policy = policy
         self.actor = FastActor(policy)
         self.norm = _FrozenObsNorm(vecnorm) if vecnorm is not None else None
         self.action_limit = action_limit
         self.padding = padding
+        self.prior = prior
 
     def __call__(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
         if self.padding is not None:
             observations = self.padding.pad_dict(observations, env)
         agents = [a for a in env.unwrapped.possible_agents if a in observations]
-        return predict_in_box(self.actor, observations, agents, env, self.action_limit, self.norm)
+        if self.prior is None:
+            return predict_in_box(self.actor, observations, agents, env, self.action_limit, self.norm)
+        # residual: clip(prior(obs) / high + network(normalised obs), -1, 1) high, as ResidualVecEnv composes it
+        obs = np.stack([observations[a] for a in agents]).astype(np.float32)
+        res, _ = self.actor.predict(self.norm.normalize_obs(obs) if self.norm is not None else obs, True)
+        high = np.stack([action_box(env, a, self.action_limit) for a in agents])
+        act = residual_action(self.prior, obs, np.clip(np.asarray(res, float), -1.0, 1.0), high)
+        return {a: act[k] for k, a in enumerate(agents)}
 
 
 class ForecastHook(BaseCallback):
@@ -71,9 +84,10 @@ class ForecastHook(BaseCallback):
         padding: the run's observation padding, if any.
     """
 
-    def __init__(self, action_limit: float | None = 4.0, padding: Any = None, verbose: int = 0) -> None:
+    def __init__(self, action_limit: float | None = 4.0, padding: Any = None, verbose: int = 0,
+                 prior: Any = None) -> None:
         super().__init__(verbose)
-        self.action_limit, self.padding = action_limit, padding
+        self.action_limit, self.padding, self.prior = action_limit, padding, prior
         self.pushes = 0
 
     def _push(self) -> None:
@@ -84,7 +98,7 @@ class ForecastHook(BaseCallback):
         policy = self.model.policy
         in_process = not getattr(env.unwrapped if hasattr(env, "unwrapped") else env, "subprocess", False)
         fc = TrainingForecast(policy if in_process else copy.deepcopy(policy), vecnorm, self.action_limit,
-                              self.padding)
+                              self.padding, self.prior)
         env.env_method("set_policy", fc)
         self.pushes += 1
 

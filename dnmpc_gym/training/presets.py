@@ -46,13 +46,15 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     without). Results: RESULTS.md, section 0.6 (the prior alone is its own
     row: most of the success is the prior's).
 ``random-filter``
-    The earlier random recipe (world-frame padded observations, PPO from
-    scratch, action cap 4) with the safety filter in the loop (per-copy stack,
-    one copy per team shape), the policy hook on (the filter forecasts the
-    policy being trained,
-    :class:`~dnmpc_gym.controllers.policy_forecast.PolicyForecast`) and a
-    correction penalty of 0.5 per unit of ``||u_applied - u_proposed|| / u~``.
-    Not re-run in the round that changed ``random`` (RESULTS.md, section 0.6).
+    The ``random`` recipe (residual PPO over the same prior, the same observations, reward and
+    disturbance mixture) **with the safety filter in the training loop**: one per-copy env per
+    team shape (16 copies, 72 agent slots, in-process) behind ``SafetyFilterWrapper``, the policy
+    hook on (at every rollout the filter is handed the policy being trained, prior plus residual,
+    :class:`~dnmpc_gym.training.filter_hook.TrainingForecast`, so it forecasts the policy's own
+    tail) and a correction penalty :data:`RANDOM_FILTER_CORRECTION_PENALTY` per unit of
+    ``||u_applied - u_proposed|| / u~``. A timestep budget (:data:`RANDOM_FILTER_TIMESTEPS`,
+    critic warm-up :data:`RANDOM_FILTER_CRITIC_WARMUP`) so that the model does not depend on the
+    machine's load; the 10 minutes stay as a guard. Results: RESULTS.md, section 0.6.
 """
 
 from __future__ import annotations
@@ -107,6 +109,14 @@ RANDOM_PRIOR: dict[str, Any] = {"name": "potential_field", "v_max": 1.5}
 #: the random preset's time-out cost (training reward units, per agent): waiting out the clock is not free.
 RANDOM_TIMEOUT_PENALTY = 10.0
 
+#: the random-filter preset's correction penalty (training reward units per unit of ||u_applied - u_proposed|| / u~).
+RANDOM_FILTER_CORRECTION_PENALTY = 0.5
+#: the random-filter preset's timestep budget: six rollouts of one copy per team shape (72 agent slots x 64 steps)
+#: behind the filter (measured 35 timesteps per second at load average 11 on the 2-core machine: 13 min).
+RANDOM_FILTER_TIMESTEPS = 27_648
+#: its critic warm-up on the prior (timesteps): one rollout of 72 slots x 64 steps.
+RANDOM_FILTER_CRITIC_WARMUP = 4_608
+
 _COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes": PRESET_BUDGET_MINUTES,
                            "torch_threads": 1, "time_feature": True}
 
@@ -133,13 +143,21 @@ PRESETS: dict[str, dict[str, Any]] = {
         "hyperparams": {**RANDOM_BATCHED["hyperparams"], "learning_rate": 1e-4,
                         "policy_kwargs": {"log_std_init": -2.0}},
     },
+    # the residual recipe of "random" with the safety filter in the loop (see the module docstring)
     "random-filter": {
-        **_COMMON, "scenario": "random", "n_envs": 1, "shapes": [list(s) for s in SHAPES],
-        "env_kwargs": {"disturbance": WORST_CASE_MIX}, "safety_filter": True, "filter_forecast": True,
-        "reward_kwargs": {"correction_penalty": 0.5, "progress_metric": "euclidean"}, "engine": False,
-        "subprocess": False,
-        # 72 slots x 64 steps = 4608 samples per update: the filter costs ~10 ms per agent-step
-        "hyperparams": {"n_steps": 64},
+        **_COMMON, "scenario": "random", "shapes": [list(s) for s in SHAPES], "ego_frame": True,
+        "env_kwargs": {"disturbance": WORST_CASE_MIX},
+        "prior": dict(RANDOM_PRIOR), "timeout_penalty": RANDOM_TIMEOUT_PENALTY,
+        "action_limit": RANDOM_ACTION_LIMIT,
+        "reward_kwargs": {"progress_metric": "euclidean", "success_bonus": 20.0, "violation_penalty": 20.0,
+                          "margin": list(RANDOM_MARGIN), "margin_penalty": 0.05,
+                          "correction_penalty": RANDOM_FILTER_CORRECTION_PENALTY},
+        "safety_filter": True, "filter_forecast": True, "engine": False, "subprocess": False,
+        # a timestep budget (the same model on any machine), the 10 minutes only as a guard
+        "timesteps": RANDOM_FILTER_TIMESTEPS, "n_envs": 1,
+        "bc_kwargs": {"critic_warmup": RANDOM_FILTER_CRITIC_WARMUP},
+        "hyperparams": {"n_steps": 64, "batch_size": 1152, "n_epochs": 3, "learning_rate": 1e-4,
+                        "policy_kwargs": {"log_std_init": -2.0}},
     },
 }
 

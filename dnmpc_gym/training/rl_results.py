@@ -1,33 +1,36 @@
 """The RL results of RESULTS.md in one command: ``python -m dnmpc_gym.training.rl_results``.
 
 Runs, in order, the ``dnmpc-gym`` commands listed in :data:`STEPS` (printing
-each before it runs) and writes everything under ``runs/`` (models, demos;
-gitignored) and ``results/rl/`` (tables, JSON, figures). About 85 minutes on
-the 2-core reference machine: the paper PPO run has a 29-minute budget, a
-follow-up paper run and the two random-scenario runs 8 minutes each, the
-evaluations the rest.
+each before it runs) and writes everything under ``runs/`` (models;
+gitignored) and ``results/rl/`` (tables, JSON, learning curves). The steps are
+the current recipes of RESULTS.md section 0: the ``paper``, ``random`` and
+``random-filter`` presets x 5 training seeds (:mod:`dnmpc_gym.training.sweep`,
+Ray tasks on both local cores; ``--address`` for a cluster, ``--backend
+sequential`` without Ray), each evaluated on 100 held-out episodes per seed,
+unfiltered and behind the filter given the policy (the random presets under the
+ball, the worst case at the bound and the paper's sinusoid; the paper preset's
+filtered rows on the first 20), the random preset's prior alone, and the DNMPC
+rows on the same episodes; across-seed means with 95 % stratified bootstrap
+intervals in ``results/rl/seeds_*/summary.md``. ``--legacy`` adds the earlier
+single-seed steps of sections 1-3 (:data:`LEGACY_STEPS`, ~85 min).
+
+Cost on the 2-core machine, not measured end to end: 15 trainings of at most 10
+minutes (75 min on 2 cores) plus about 1,500 filtered random-team episodes at
+3-15 s each on the loaded machine (RESULTS.md 0.6.2), so **more than the 2 hours
+the issue asks for** unless the machine is quiet; every step resumes where it
+stopped (finished runs and finished episodes are kept), so it can be run in pieces.
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
 the commands only. Every step is an ordinary CLI call, so any of them can be
-rerun by hand.
-
-**Seed sweep** (steps ``seed_sweep_paper``, the paper preset alone, then
-``seed_sweep``, which skips the finished paper runs; :mod:`dnmpc_gym.training.sweep`): the
-three presets (``paper``, ``random``, ``random-filter``) x 5 training seeds,
-10 minutes of training each, 100 held-out episodes per seed for PPO and the
-first 20 of them for PPO behind the filter given the policy, under each evaluation
-disturbance, as Ray tasks on both local cores (``--address`` for a cluster,
-``--backend sequential`` without Ray); across-seed means with 95 % stratified
-bootstrap intervals in ``results/rl/seeds/summary.md``. Estimated on the
-2-core reference machine, not yet measured end to end: 15 runs x 10 min on 2
-cores = 75 min of training plus the filtered evaluations (the bulk of the
-rest).
+rerun by hand; ``dnmpc-gym sweep ... --collect`` writes a step's tables from the
+episodes finished so far without running anything.
 
 **Resumable step by step.** A finished step leaves
 ``results/rl/steps/NAME.json`` (its command, exit code and wall time); a
 rerun skips it, and refuses (naming the step) to run a finished step whose
-command has changed unless ``--force NAME`` is given. Inside ``seed_sweep``
-finished runs are skipped too (``runs/sweep/PRESET/seedS/sweep_result.json``).
+command has changed unless ``--force NAME`` is given. Inside a sweep step
+finished runs are skipped too (``runs/sweep/PRESET/seedS/sweep_result.json``), and
+finished held-out episodes (``runs/sweep/PRESET/seedS/episodes/*.jsonl``).
 """
 
 from __future__ import annotations
@@ -38,14 +41,36 @@ import shlex
 import time
 from pathlib import Path
 
-__all__ = ["STEPS", "main"]
+__all__ = ["STEPS", "LEGACY_STEPS", "main"]
 
 _BALL = json.dumps({"disturbance": "ball"})
 #: evaluation seeds start here: disjoint from the demo seeds (0-59, 1000-1059)
 #: and from the training copies' first resets (0 .. n_envs - 1).
 EVAL_SEED = "10000"
 
+#: the held-out evaluation of the random presets: 100 episodes per seed for every setting (the filtered ones
+#: included), under the ball, the worst case at the bound and the paper's sinusoid.
+RANDOM_EVAL = ["--episodes", "100", "--filter-episodes", "100", "--disturbances", "ball,worst_case,paper"]
+
+#: the current recipes (RESULTS.md, section 0): the three presets x 5 training seeds on Ray, their held-out
+#: evaluations, and the reference rows. Every sweep step is resumable run by run and episode by episode.
 STEPS: list[tuple[str, list[str]]] = [
+    # the paper preset (sections 0.1-0.4.1): 100 held-out episodes per seed, the first 20 behind the filter
+    ("seed_sweep_paper", ["sweep", "--presets", "paper", "--seeds", "0-4", "--episodes", "100",
+                          "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/seeds_paper"]),
+    # the random preset (residual PPO over the potential-field prior, section 0.6.0) and its prior alone
+    ("seed_sweep_random", ["sweep", "--presets", "random", "--seeds", "0-4", *RANDOM_EVAL, "--prior",
+                           "--root", "runs/sweep", "--results", "results/rl/seeds_random"]),
+    # the random-filter preset: the same residual recipe with the filter in the training loop
+    ("seed_sweep_random_filter", ["sweep", "--presets", "random-filter", "--seeds", "0-4", *RANDOM_EVAL,
+                                  "--root", "runs/sweep", "--results", "results/rl/seeds_random_filter"]),
+    # the DNMPC and DNMPC + filter rows on the random presets' held-out episodes (once: the same for every seed)
+    ("random_reference", ["sweep", "--presets", "random", "--seeds", "none", "--reference", *RANDOM_EVAL,
+                          "--root", "runs/sweep", "--results", "results/rl/random_reference"]),
+]
+
+#: the earlier single-seed record (RESULTS.md, sections 1-3; ``--legacy`` runs them, after the current steps).
+LEGACY_STEPS: list[tuple[str, list[str]]] = [
     # -- paper scenario: DNMPC demos -> BC -> PPO (the 30-minute run) -------------------------
     ("demos_paper", ["demos", "--scenario", "paper", "--episodes", "60", "--out", "runs/demos_paper.npz",
                      "--env-config", _BALL, "--action-noise", "0.1", "--only-success", "--seed", "0"]),
@@ -102,18 +127,6 @@ STEPS: list[tuple[str, list[str]]] = [
                        "--out", "results/rl/random_c"]),
     ("merge_random", ["evaluate", "--merge", "results/rl/random_a,results/rl/random_b,results/rl/random_c",
                       "--out", "results/rl/random"]),
-    # -- seeds as the unit of evidence: 3 presets x 5 seeds, Ray tasks (see the module docstring) ---------
-    ("seed_sweep_paper", ["sweep", "--presets", "paper", "--seeds", "0-4", "--episodes", "100",
-                          "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/seeds_paper"]),
-    # the DNMPC and DNMPC + filter rows on the random presets' held-out episodes (once: the same for every seed)
-    ("random_reference", ["sweep", "--presets", "random", "--seeds", "none", "--reference", "--episodes", "100",
-                          "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/random_reference"]),
-    # the random preset (residual PPO over the potential-field prior), 5 seeds, and its prior alone (RESULTS 0.6.0)
-    ("seed_sweep_random", ["sweep", "--presets", "random", "--seeds", "0-4", "--episodes", "100",
-                           "--filter-episodes", "20", "--disturbances", "ball", "--prior", "--root", "runs/sweep",
-                           "--results", "results/rl/seeds_random"]),
-    ("seed_sweep", ["sweep", "--presets", "paper,random,random-filter", "--seeds", "0-4", "--episodes", "100",
-                    "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/seeds"]),
 ]
 
 #: where finished steps are recorded.
@@ -129,14 +142,16 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--address", default=None, help="Ray cluster for the seed sweep (default: local, 2 CPUs)")
     p.add_argument("--backend", choices=["ray", "sequential"], default="ray", help="seed sweep backend")
     p.add_argument("--force", default="", help="comma list of finished steps to run again")
+    p.add_argument("--legacy", action="store_true", help="also the earlier single-seed steps (sections 1-3)")
     args = p.parse_args(argv)
+    steps = STEPS + (LEGACY_STEPS if args.legacy or args.only else [])
     force = {n for n in args.force.split(",") if n}
     names = set(args.only.split(",")) if args.only else None
-    unknown = (names or set()) - {n for n, _ in STEPS}
+    unknown = (names or set()) - {n for n, _ in steps}
     if unknown:
-        raise SystemExit(f"unknown steps {sorted(unknown)}; steps: {[n for n, _ in STEPS]}")
+        raise SystemExit(f"unknown steps {sorted(unknown)}; steps: {[n for n, _ in steps]}")
     done_dir = Path(STEP_DIR)
-    for name, step in STEPS:
+    for name, step in steps:
         if names is not None and name not in names:
             continue
         step = list(step)

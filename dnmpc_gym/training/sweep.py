@@ -52,7 +52,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["EpisodeCache", "run_spec", "reference_spec", "prior_rows_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
+__all__ = ["EpisodeCache", "collect", "run_spec", "reference_spec", "prior_rows_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
 
 #: held-out evaluation seeds start here (training copies reset with seed + c, c < n_envs; demos use 0..59).
 EVAL_SEED = 555_000
@@ -265,6 +265,38 @@ class EpisodeCache:
             f.write(json.dumps(ep, default=float) + "\n")
 
 
+def collect(spec: dict[str, Any]) -> dict[str, Any]:
+    """The result of ``spec`` from what is finished, running nothing: per (setting, disturbance) the cached
+    episodes (:class:`EpisodeCache`) from the first held-out seed up to the first missing one, so a table
+    can be written while (or after) an evaluation is cut short; ``"partial"`` lists the settings with fewer
+    episodes than the spec asks for."""
+    ev = spec["eval"]
+    episodes: dict[str, list[dict[str, Any]]] = {}
+    partial = []
+    for dist in ev["disturbances"]:
+        for setting in ev["settings"]:
+            path = Path(spec["out"]) / "episodes" / f"{setting}|{dist}.jsonl"
+            want = ev.get("filter_episodes", ev["episodes"]) if setting.endswith("+filter") else ev["episodes"]
+            if not path.exists():
+                partial.append(f"{setting}|{dist}: 0 of {want}")
+                continue
+            cache = EpisodeCache(path, _cache_key(spec, setting, dist))
+            eps = []
+            for i in range(int(want)):
+                ep = cache.get(ev["eval_seed"] + i)
+                if ep is None:
+                    break
+                eps.append(ep)
+            if len(eps) < int(want):
+                partial.append(f"{setting}|{dist}: {len(eps)} of {want}")
+            if eps:
+                episodes[f"{setting}|{dist}"] = eps
+    record = Path(spec["out"]) / "config.json"
+    rec = json.loads(record.read_text()) if record.exists() and not spec.get("reference") else {}
+    return {"spec": spec, "num_timesteps": rec.get("num_timesteps"), "train_wall_time_s": rec.get("wall_time_s"),
+            "episodes": episodes, "partial": partial}
+
+
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     """Train (unless finished) and evaluate (unless finished) one run; returns its result (see module docstring)."""
     import torch
@@ -467,6 +499,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prior", action="store_true",
                    help="also evaluate the scripted prior of the residual presets alone (unfiltered and behind the "
                         "filter given it) on their held-out episodes (once per preset)")
+    p.add_argument("--collect", action="store_true",
+                   help="write the tables from the finished episodes only (no training, no new episodes; "
+                        "settings with fewer episodes than asked are listed)")
     p.add_argument("--dry-run", action="store_true")
 
 
@@ -502,7 +537,13 @@ def run_from_args(args: argparse.Namespace) -> int:
     if args.dry_run:
         return 0
     t0 = time.time()
-    results = run_sweep(specs, backend=args.backend, address=args.address, num_cpus=args.num_cpus)
+    if getattr(args, "collect", False):
+        results = [collect(s) for s in specs]
+        for r in results:
+            for line in r["partial"]:
+                print(f"partial: {r['spec']['out']} {line}")
+    else:
+        results = run_sweep(specs, backend=args.backend, address=args.address, num_cpus=args.num_cpus)
     aggregate(results, args.results)
     by_preset: dict[str, list[str]] = {}
     for r in results:

@@ -200,9 +200,6 @@ class TrainConfig:
         if self.prior is not None and not (self.shapes and self.ego_frame):
             raise ValueError(f"prior {self.prior!r} needs padded body-frame observations: set shapes and "
                              f"ego_frame (got shapes={self.shapes}, ego_frame={self.ego_frame})")
-        if self.prior is not None and self.safety_filter:
-            raise ValueError("prior with the safety filter in the loop is not supported (the residual "
-                             "wrapper runs on the engine VecEnv)")
         if self.algo not in DEFAULT_HYPERPARAMS:
             raise ValueError(f"algo must be one of {sorted(DEFAULT_HYPERPARAMS)}, got {self.algo!r}")
         if self.scenario not in ("paper", "random") and not str(self.scenario).endswith(".json"):
@@ -313,7 +310,7 @@ def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
         if config.prior is not None:
             from dnmpc_gym.training.residual import ResidualVecEnv, make_prior
 
-            high = np.asarray(venv.venvs[0].high, dtype=float)
+            high = _action_high(venv.venvs[0], config.action_limit)
             prior = make_prior(venv.padding, prior_spec(config.to_dict()))
             venv = ResidualVecEnv(venv, prior, high, timeout_penalty=config.timeout_penalty)
     elif use_engine:
@@ -330,6 +327,17 @@ def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
     if config.normalize:
         return VecNormalize(monitor, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=gamma), monitor, n_agents
     return monitor, monitor, n_agents
+
+
+def _action_high(sub: Any, action_limit: float | None) -> np.ndarray:
+    """The env-unit scale of a sub-VecEnv's ``[-1, 1]`` actions: the engine's ``high``, or for the per-copy
+    stack (the filter in the loop) ``min(u~, action_limit)`` of its first copy (what ``ScaleActions`` applies)."""
+    if hasattr(sub, "high"):
+        return np.asarray(sub.high, dtype=float)
+    from dnmpc_gym.envs.actions import action_box
+
+    env = sub._runners[0].env
+    return action_box(env, env.unwrapped.possible_agents[0], action_limit)
 
 
 def prior_spec(cfg: dict[str, Any]) -> dict[str, Any]:
@@ -502,7 +510,9 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     if config.safety_filter and config.filter_forecast:
         from dnmpc_gym.training.filter_hook import ForecastHook
 
-        callbacks.callbacks.append(ForecastHook(config.action_limit, padding))
+        # a residual policy's forecast is the prior's action plus the network's (as the ResidualVecEnv composes)
+        callbacks.callbacks.append(ForecastHook(config.action_limit, padding,
+                                                prior=getattr(monitor.venv, "prior", None)))
     stopper = None
     if config.max_minutes is not None:
         stopper = StopOnWallTime(60.0 * float(config.max_minutes), start=run_start)
