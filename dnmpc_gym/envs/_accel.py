@@ -22,6 +22,7 @@ from typing import Any
 import numba
 import numpy as np
 
+from dnmpc_gym._jit import njit_cached
 from dnmpc_gym.envs import _pairs
 
 __all__ = ["HAVE_NUMBA", "resolve_accelerator", "entry", "period_check", "post_kernel", "post_rows", "post_scratch",
@@ -52,11 +53,7 @@ def entry(dispatcher: Any, *args: Any) -> Any:
         return dispatcher
 
 
-def _jit(fn):  # pragma: no cover - depends on the environment
-    try:
-        return numba.njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # no cache locator (read-only install)
-        return numba.njit(cache=False, nogil=True)(fn)
+_jit = njit_cached
 
 
 @_jit

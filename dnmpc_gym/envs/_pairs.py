@@ -29,8 +29,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
+
+from dnmpc_gym._jit import njit_cached
 
 __all__ = ["PAIRS_FROM_N", "period", "finite_row", "candidates", "check_pairs", "others_obs"]
 
@@ -38,11 +39,7 @@ __all__ = ["PAIRS_FROM_N", "period", "finite_row", "candidates", "check_pairs", 
 PAIRS_FROM_N = 40
 
 
-def _jit(fn):  # pragma: no cover - depends on the environment
-    try:
-        return numba.njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # no cache locator (read-only install)
-        return numba.njit(cache=False, nogil=True)(fn)
+_jit = njit_cached
 
 
 @_jit

@@ -11,8 +11,9 @@ from __future__ import annotations
 
 import math
 
-import numba
 import numpy as np
+
+from dnmpc_gym._jit import njit_cached
 
 __all__ = ["prior_rows", "PARAMS"]
 
@@ -23,11 +24,7 @@ PARAMS = ("v_max", "k_goal", "obstacle_influence", "obstacle_stop", "k_obstacle"
           "clearance_floor")
 
 
-def _jit(fn):  # pragma: no cover - depends on the environment
-    try:
-        return numba.njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # no cache locator (read-only install)
-        return numba.njit(cache=False, nogil=True)(fn)
+_jit = njit_cached
 
 
 @_jit
