@@ -3,11 +3,13 @@ frames with FreeType directly (:class:`FastText`)."""
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
 from typing import Any
 
 import matplotlib
 import numpy as np
+from matplotlib.colors import LinearSegmentedColormap
 
 __all__ = ["FastText", "agent_colours", "backend_is_interactive"]
 
@@ -28,9 +30,16 @@ def backend_is_interactive() -> bool:
 
 
 def agent_colours(n: int) -> np.ndarray:
-    """``(n, 4)`` RGBA colours, one per agent (tab10, repeating)."""
-    cmap = matplotlib.colormaps["tab10"]
-    return np.array([cmap(k % 10) for k in range(n)])
+    """``(n, 4)`` RGBA colours, one per agent: tab10 up to 10 agents, tab20 up to 20; beyond, the
+    perceptually ordered ``turbo`` map at golden-ratio steps (``k * 0.618... mod 1``), so that no two
+    agents share a colour and agents of nearby indices (often neighbours in a swarm) differ."""
+    if n <= 20:
+        cmap = matplotlib.colormaps["tab10" if n <= 10 else "tab20"]
+        return np.array([cmap(k) for k in range(n)])
+    # turbo's 256 entries interpolated, so that more than 256 agents still get distinct colours
+    cmap = LinearSegmentedColormap.from_list("turbo_fine", matplotlib.colormaps["turbo"].colors, N=4096)
+    golden = (math.sqrt(5.0) - 1.0) / 2.0
+    return np.array([cmap(0.05 + 0.9 * ((k * golden) % 1.0)) for k in range(n)])
 
 
 
