@@ -65,6 +65,17 @@ def _near(traj, j, cidx, i, t, lim):  # pragma: no cover
 
 
 @_jit
+def _add_pair(rep, cnt, lst, i, t):  # pragma: no cover
+    """The pair ``(i, t)`` into both agents' lists: counted on the first pass (``rep == 0``), stored at the
+    running ends ``cnt`` on the second."""
+    if rep != 0:
+        lst[cnt[i]] = t
+        lst[cnt[t]] = i
+    cnt[i] += 1
+    cnt[t] += 1
+
+
+@_jit
 def candidates(traj, j, cidx, reach, extra, nb_idx, nvalid, mask):  # pragma: no cover
     """The candidate pairs of copy row ``j`` (module docstring) as sorted per-agent lists.
 
@@ -138,28 +149,14 @@ def candidates(traj, j, cidx, reach, extra, nb_idx, nvalid, mask):  # pragma: no
                         t = members[q]
                         if t <= i or not _near(traj, j, cidx, i, t, reach + rho[i] + rho[t] + pad):
                             continue
-                        if rep == 0:
-                            cnt[i] += 1
-                            cnt[t] += 1
-                        else:
-                            lst[cnt[i]] = t
-                            cnt[i] += 1
-                            lst[cnt[t]] = i
-                            cnt[t] += 1
+                        _add_pair(rep, cnt, lst, i, t)
             for q in range(nvalid.shape[1]):  # the connectivity pairs that are not near (a valid prefix)
                 if nvalid[i, q] == 0.0:
                     break
                 t = nb_idx[i, q]
                 if t == i or (t < i and mask[t, i]) or _near(traj, j, cidx, i, t, reach + rho[i] + rho[t] + pad):
                     continue
-                if rep == 0:
-                    cnt[i] += 1
-                    cnt[t] += 1
-                else:
-                    lst[cnt[i]] = t
-                    cnt[i] += 1
-                    lst[cnt[t]] = i
-                    cnt[t] += 1
+                _add_pair(rep, cnt, lst, i, t)
         if rep == 0:
             for i in range(N):
                 ptr[i + 1] = ptr[i] + cnt[i]
