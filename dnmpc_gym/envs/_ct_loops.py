@@ -128,8 +128,10 @@ def _period_numpy(model, states, inputs, dists, dt, fixed, offset, sign, source,
                 True, scratch)
 
 
-def _jit(fn, inline: bool = False):  # pragma: no cover - depends on the environment
-    opts = {"inline": "always"} if inline else {}
+def _jit(fn, inline: bool = False, nrt: bool = True):  # pragma: no cover - depends on the environment
+    opts: dict = {"inline": "always"} if inline else {}
+    if not nrt:  # numba's flag for "no reference counting" (no array may be allocated then)
+        opts["_nrt"] = False
     try:
         return numba.njit(cache=True, nogil=True, **opts)(fn)
     except RuntimeError:  # no cache locator (read-only install): compile per process
@@ -175,6 +177,11 @@ _SCALARS = ("_first_newton", "_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_t
 #: small helpers inlined into their callers on the fast path
 _INLINE = frozenset(("_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor_lower", "_start", "_start_holds", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
                      "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_motion", "_finite", "_first_violations", "_column"))
+#: the functions that allocate (the entry points and the scratch): compiled with numba's reference counts;
+#: every other one allocates nothing and sees only arrays its caller owns for the whole call, so it is
+#: compiled without them (each array passed to an inlined helper, unpacked from the scratch or viewed
+#: otherwise costs two atomic updates: about a fifth of the check's time on the paper's periods)
+_ALLOCATING = frozenset(("_scratch", "_one", "_period_loop", "_batch_loop", "_pairs_loop"))
 _FAST = None
 
 
@@ -203,7 +210,7 @@ def _fast():
             fn = globals()[name]
             f = types.FunctionType(fn.__code__, ns, f"{name}_{tag}")
             f.__qualname__ = f"{name}_{tag}"
-            ns[name] = _jit(f, inline=name in _INLINE)
+            ns[name] = _jit(f, inline=name in _INLINE, nrt=name in _ALLOCATING)
         _FAST = ns["_period_loop"]
         _FAST_BATCH.append(ns["_batch_loop"])
         _FAST_BATCH.append(ns["_pairs_loop"])
