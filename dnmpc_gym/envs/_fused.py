@@ -69,7 +69,8 @@ class EngineState(structref.StructRefProxy):
       arrived, success, numerical_error, terminated, truncated, vt_sub``;
     * ``dyn``: ``traj, U, W, t0, offsets_t, all`` (``all``: the copy indices); ``grp``: ``gx, gu, gn`` (RK4 groups);
     * ``sc``: ``h, dt, penalty, terminating, frequency``;
-    * ``ct``: the continuous check's arguments and scratch; ``rng``: PCG64 states and buffers;
+    * ``ct``: the continuous check's arguments and scratch; ``rng``: PCG64 states and buffers, then the
+      sinusoid's values per period start (:func:`_sinusoid`);
     * ``info``: ``cost, spec_rows, spec_violated`` (see :class:`~dnmpc_gym.envs._params.StepGeometry`);
     * ``scr``: the scratch arrays of :func:`~dnmpc_gym.envs._accel.post_rows`;
     * ``tpl``: ``flags`` (valid, allowed) and one copy's rows right after a reset (:func:`reset_kernel`);
@@ -134,10 +135,31 @@ def _advance(st, U_in, kind):  # pragma: no cover - jitted
     if kind == 0:
         W[...] = 0.0
     elif kind == 1:
-        _accel.sinusoid_kernel(t0, offsets_t, st.sc[4], w_tilde, X.shape[1] // w_tilde.shape[1], W)
+        _sinusoid(t0, offsets_t, st.sc[4], w_tilde, X.shape[1] // w_tilde.shape[1], W, st.fin[0], st.rng[3],
+                  st.rng[4])
     elif kind == 2:
-        pcg, g, u = st.rng
+        pcg, g, u = st.rng[0], st.rng[1], st.rng[2]
         _pcg._ball_low_dim(pcg, w_tilde, g, u, W)
+
+
+def _sinusoid(t0, offsets_t, frequency, w_tilde, d, out, steps, sin_t, sin_v):  # pragma: no cover - jitted
+    """:func:`~dnmpc_gym.envs._accel.sinusoid_kernel` with its ``sin(omega (t0 + s dt))`` kept per period start:
+    slot ``steps % C`` of ``sin_t`` ``(C,)`` holds the start time its row of ``sin_v`` ``(C, S)`` was computed
+    for (the same expression of the same numbers: the same values; copies at the same step share them)."""
+    C = sin_t.shape[0]
+    for b in range(out.shape[0]):
+        tb = t0[b]
+        slot = steps[b] % C
+        if not sin_t[slot] == tb:  # (nan: never equal, computed)
+            for s in range(out.shape[1]):
+                sin_v[slot, s] = np.sin(frequency * (tb + offsets_t[s]))
+            sin_t[slot] = tb
+        for s in range(out.shape[1]):
+            v = sin_v[slot, s]
+            for i in range(w_tilde.shape[1]):
+                a = v * w_tilde[b, i]
+                for k in range(d):
+                    out[b, s, i * d + k] = a
 
 
 def _geometry(st, use_ct):  # pragma: no cover - jitted
@@ -194,50 +216,70 @@ def _geometry(st, use_ct):  # pragma: no cover - jitted
             cost[b, i] = 1.0 if violated[b, i] else 0.0
 
 
-def _tpl_copy(st, b, store):  # pragma: no cover - jitted
-    """Copy the rows a reset writes from copy ``b`` into the template (``store``) or back into copy ``b``."""
+def _row1(a, tpl, b, store):  # pragma: no cover - jitted
+    """Row ``b`` of a ``(B, n)`` array into ``tpl`` ``(n,)`` (``store``) or back (element loops: no views)."""
+    if store:
+        for c in range(tpl.shape[0]):
+            tpl[c] = a[b, c]
+    else:
+        for c in range(tpl.shape[0]):
+            a[b, c] = tpl[c]
+
+
+def _row2(a, tpl, b, store):  # pragma: no cover - jitted
+    """:func:`_row1` for ``(B, n, m)``."""
+    for r in range(tpl.shape[0]):
+        if store:
+            for c in range(tpl.shape[1]):
+                tpl[r, c] = a[b, r, c]
+        else:
+            for c in range(tpl.shape[1]):
+                a[b, r, c] = tpl[r, c]
+
+
+def _row3(a, tpl, b, store):  # pragma: no cover - jitted
+    """:func:`_row1` for ``(B, n, m, p)``."""
+    for r in range(tpl.shape[0]):
+        for q in range(tpl.shape[1]):
+            if store:
+                for c in range(tpl.shape[2]):
+                    tpl[r, q, c] = a[b, r, q, c]
+            else:
+                for c in range(tpl.shape[2]):
+                    a[b, r, q, c] = tpl[r, q, c]
+
+
+def _tpl_copy(st, idx, store):  # pragma: no cover - jitted
+    """Copy the rows a reset writes from copy ``idx[0]`` into the template (``store``) or back into every copy
+    of ``idx`` (the struct's fields unpacked once: each array taken out of it costs a reference count)."""
     X, clear, sfirst, who, obs, err, perr, herr, F, finite = st.geo
     vt, mpc = st.fin[3], st.fin[4]
     violated, arrived = st.fin[6], st.fin[7]
     cost, spec_rows, spec_violated = st.info
     (_flags, tX, tclear, tsfirst, twho, tobs, terr, tperr, therr, tF, tfinite, tvt, tmpc, tviolated, tarrived,
      tcost, tspec_rows, tspec_violated) = st.tpl
-    if store:
-        tX[:] = X[b]
-        tclear[...] = clear[b]
-        tsfirst[...] = sfirst[b]
-        twho[...] = who[b]
-        tobs[...] = obs[b]
-        terr[...] = err[b]
-        tperr[:] = perr[b]
-        therr[:] = herr[b]
-        tF[:] = F[b]
-        tfinite[0] = finite[b]
-        tvt[...] = vt[b]
-        tmpc[:] = mpc[b]
-        tviolated[:] = violated[b]
-        tarrived[:] = arrived[b]
-        tcost[:] = cost[b]
-        tspec_rows[...] = spec_rows[b]
-        tspec_violated[...] = spec_violated[b]
-    else:
-        X[b] = tX
-        clear[b] = tclear
-        sfirst[b] = tsfirst
-        who[b] = twho
-        obs[b] = tobs
-        err[b] = terr
-        perr[b] = tperr
-        herr[b] = therr
-        F[b] = tF
-        finite[b] = tfinite[0]
-        vt[b] = tvt
-        mpc[b] = tmpc
-        violated[b] = tviolated
-        arrived[b] = tarrived
-        cost[b] = tcost
-        spec_rows[b] = tspec_rows
-        spec_violated[b] = tspec_violated
+    for j in range(idx.shape[0] if not store else 1):
+        b = idx[j]
+        _row1(X, tX, b, store)
+        _row2(clear, tclear, b, store)
+        _row2(sfirst, tsfirst, b, store)
+        _row2(who, twho, b, store)
+        _row2(obs, tobs, b, store)
+        _row2(err, terr, b, store)
+        _row1(perr, tperr, b, store)
+        _row1(herr, therr, b, store)
+        _row1(F, tF, b, store)
+        if store:
+            tfinite[0] = finite[b]
+        else:
+            finite[b] = tfinite[0]
+        _row2(vt, tvt, b, store)
+        _row1(mpc, tmpc, b, store)
+        _row1(violated, tviolated, b, store)
+        _row1(arrived, tarrived, b, store)
+        _row1(cost, tcost, b, store)
+        _row3(spec_rows, tspec_rows, b, store)
+        _row2(spec_violated, tspec_violated, b, store)
 
 
 def _reset(st, idx):  # pragma: no cover - jitted
@@ -255,11 +297,11 @@ def _reset(st, idx):  # pragma: no cover - jitted
             steps[b] = 0
             for k in range(ep_viol.shape[1]):
                 ep_viol[b, k] = 0
-            _tpl_copy(st, b, False)
+        _tpl_copy(st, idx, False)
         return
     _reset_compute(st, idx)
     if flags[1] and idx.shape[0] > 0:
-        _tpl_copy(st, idx[0], True)
+        _tpl_copy(st, idx, True)
         flags[0] = True
 
 
@@ -315,6 +357,10 @@ _CT_BATCH = _ct_loops._FAST_BATCH[0]
 _CT_PAIRS = _ct_loops._FAST_BATCH[1]
 _D = _digest()
 _info_rows = _jit(_info_rows)
+_sinusoid = _jit(_sinusoid)
+_row1 = _jit(_row1)
+_row2 = _jit(_row2)
+_row3 = _jit(_row3)
 _tpl_copy = _jit(_tpl_copy)
 _reset_compute = _jit(_reset_compute)
 new_state = _jit(_new_state)
@@ -370,6 +416,8 @@ def state_for(engine: Any) -> EngineState:
         pcg = (e.streams.st, *e._ball_buffers())
     else:
         pcg = (e.streams.st, np.zeros((1, 1, 1, 1)), np.zeros((1, 1, 1)))
+    C = 256 if e._draw_kind == DRAW_SINUSOID else 1  # the sinusoid's values per period start (_sinusoid)
+    pcg = (*pcg, np.full(C, np.nan), np.zeros((C, e.S)))
     fields = (
         tuple(e._team_args),
         tuple(e.obs_layout.kernel_args),

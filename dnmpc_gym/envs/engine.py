@@ -200,14 +200,8 @@ class Engine:
             self._rk4 = rk4
             self._advance = self._advance_calls
 
-    @property
-    def rngs(self) -> list[np.random.Generator]:
-        """The copies' generators (brought up to date with the compiled draws)."""
-        return self.streams.generators()
-
-    @rngs.setter
-    def rngs(self, value: list[np.random.Generator]) -> None:
-        self.streams.replace(value)
+    #: the copies' generators (brought up to date with the compiled draws); assigning replaces them
+    rngs = property(lambda self: self.streams.generators(), lambda self, value: self.streams.replace(value))
 
     def _ball_draw(self) -> bool:
         """The "ball" draws of every copy in one compiled loop (numba back-end); False if not applicable."""
@@ -220,17 +214,15 @@ class Engine:
         return True
 
     def _ball_buffers(self) -> tuple[np.ndarray, np.ndarray]:
-        if self._ball_bufs is None:
-            d = self.nxt // self.N
-            self._ball_bufs = (np.empty((self.B, self.S, self.N, d)), np.empty((self.B, self.S, self.N)))
+        if self._ball_bufs is None:  # the normals (B, S, N, d) and uniforms (B, S, N)
+            self._ball_bufs = (np.empty((self.B, self.S, self.N, self.nxt // self.N)), np.empty((self.B, self.S, self.N)))
         return self._ball_bufs
 
+    _UNPICKLED = ("_post", "_rk4", "_finish", "_sinusoid", "_post_args", "_finish_args", "_finish_args_cont", "_state",
+                  "_k_adv", "_k_rk4", "_k_geo", "_k_reset", "_advance", "_geometry", "_reset_rows", "_ball_fn")
+
     def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        for k in ("_post", "_rk4", "_finish", "_sinusoid", "_post_args", "_finish_args", "_finish_args_cont",
-                  "_state", "_k_adv", "_k_rk4", "_k_geo", "_k_reset", "_advance", "_geometry", "_reset_rows", "_ball_fn"):
-            state.pop(k, None)
-        return state
+        return {k: v for k, v in self.__dict__.items() if k not in self._UNPICKLED}
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
@@ -411,8 +403,7 @@ class Engine:
         :meth:`snapshot` of the copies that ended and ``"reset"`` their indices (their rows of :attr:`geo`
         then describe the new episode's start).
         """
-        self._advance(U)
-        self._geometry()
+        self.period(U)
         out = self._out
         if self.autoreset:
             out = dict(out)
@@ -422,6 +413,16 @@ class Engine:
                 out["final"] = self.snapshot(done)
                 self.reset(done)
         return out
+
+    def period(self, U: np.ndarray) -> None:
+        """:meth:`step` without its auto-reset and return: the period's draws, RK4, checks and outputs."""
+        self._advance(U)
+        self._geometry()
+
+    @property
+    def compiled_step(self) -> bool:
+        """Whether :meth:`period` runs as compiled calls on one state (numba, no padded continuous check)."""
+        return self.accelerator == "numba" and self._geometry == self._geometry_fused
 
     final_keys = ("clearance", "first_substep", "other", "violation_time", "observations", "position_error",
                   "heading_error", "mpc_cost", "errors", "spec_rows", "spec_violated")  # kept by autoreset
@@ -438,13 +439,9 @@ class Engine:
     def memory_bytes(self) -> int:
         """Bytes held in the engine's arrays (state, parameters, buffers, outputs)."""
         arrays = [self.X, self.t, self.steps, self.episode_violations, self.traj, self.W, self.U, self._F]
-        arrays += [v for v in vars(self.geo).values() if isinstance(v, np.ndarray)]
-        seen: set[int] = set()
-        total = 0
-        for a in arrays:
+        blocks = {}
+        for a in arrays + [v for v in vars(self.geo).values() if isinstance(v, np.ndarray)]:
             while a.base is not None:  # a row of a block: count the block once
                 a = a.base
-            if id(a) not in seen:
-                seen.add(id(a))
-                total += a.nbytes
-        return total + self.params.nbytes()
+            blocks[id(a)] = a.nbytes
+        return sum(blocks.values()) + self.params.nbytes()

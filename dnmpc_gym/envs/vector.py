@@ -41,6 +41,7 @@ import gymnasium
 import numpy as np
 
 from dnmpc_gym.constraints import SAFETY_SPECS
+from dnmpc_gym.envs import _vecstep
 from dnmpc_gym.envs.actions import ActionChecker
 from dnmpc_gym.envs.engine import Engine
 from dnmpc_gym.envs.parallel import check_seed, make_spaces
@@ -97,13 +98,28 @@ class NavigationVectorEnv:
         self._actions = ActionChecker(eng.names, [d.input_dim for d in sc.dynamics],
                                       np.array([a.input_bound for a in sc.agents]), normalize_actions)
         self._m = sc.dynamics[0].input_dim
+        self._bind()
+
+    def _bind(self) -> None:
+        """The compiled outputs (:mod:`dnmpc_gym.envs._vecstep`) where the engine steps in compiled calls;
+        else (the numpy reference) :meth:`_step_reference`."""
+        eng = self.engine
+        self._fast = None
+        if eng.compiled_step:
+            self._layout = _vecstep.Layout(eng.B, eng.N, self._m, eng.obs_layout.width)
+            lay = self._layout
+            self._sizes = (lay.n64, lay.n64_all, lay.nb1, lay.nb1_all)
+            self._fast = _vecstep.bind(eng, lay)
 
     def __getstate__(self) -> dict:
-        return self.__dict__.copy()
+        state = self.__dict__.copy()
+        state.pop("_fast", None)
+        return state
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
         self.engine.fresh_streams()
+        self._bind()
 
     # -- API -------------------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict[str, Any]]:
@@ -121,6 +137,23 @@ class NavigationVectorEnv:
     def step(self, actions: Any):
         eng = self.engine
         U, projected = self._actions.from_array(actions, eng.B)
+        if self._fast is None:
+            return self._step_reference(U, projected)
+        eng.period(U)
+        outputs, main = self._fast
+        st = eng._state
+        if eng.factory is None:  # the kernel resets the copies that ended
+            count, done, f, q, o = outputs(st, projected, 2, *self._sizes)
+        else:  # each copy that ended draws its next scenario here, between the final rows and the step's
+            count, done, f, q, o = outputs(st, projected, 1, *self._sizes)
+            if count:
+                eng.reset(done)
+            main(st, projected, f, q, o, done)
+        return self._layout.views(f, q, o, count > 0)
+
+    def _step_reference(self, U: np.ndarray, projected: np.ndarray):
+        """:meth:`step` on the engine's own outputs in numpy (the reference the compiled outputs equal)."""
+        eng = self.engine
         res = eng.step(U)
         B, N = eng.B, eng.N
         applied = U.reshape(B, N, -1)
