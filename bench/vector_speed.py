@@ -25,6 +25,15 @@ continuous_actions=True, seed=0, n_agents=...)`` with its defaults otherwise
 within the run). Our engine is single-threaded (no ``prange``), so the
 comparison is one core against one core.
 
+VMAS's step cost grows with ``N (N - 1)``: with its default collisions every
+agent carries a 12-ray LIDAR cast against every other agent's sphere (``12 N
+(N - 1)`` ray-sphere casts per copy and step: 72 at N = 3, 144 at its default
+N = 4, 1,080 at N = 10) and its 2 physics sub-steps test ``N (N - 1) / 2``
+collision pairs. So VMAS at 3 agents steps about 1.7-1.8x faster than at its
+default 4 (measured here), and a ratio against VMAS at 3 agents is about half
+the ratio against its default: both columns are printed, at the same agent
+count as ours and at VMAS's default, with VMAS's own defaults otherwise.
+
 The envs are timed in alternation, ``--repeats`` times each, for about
 ``--seconds`` each, and the best rate is reported; by default on this
 process's CPU time (``--clock cpu``: both peers run single-threaded in this

@@ -210,8 +210,13 @@ def _geometry(st, use_ct):  # pragma: no cover - jitted
                              obs, steps, t, ep_viol, vt, mpc, rewards, violated, arrived, success, numerr,
                              terminated, truncated)
     cost, spec_rows, spec_violated = st.info
-    for b in range(finite.shape[0]):
-        _info_rows(b, clear, vt, spec_rows, spec_violated)
+    for b in range(finite.shape[0]):  # (_info_rows written out: a call per copy costs reference counts)
+        for k in range(4):
+            for i in range(clear.shape[2]):
+                c = clear[b, k, i]
+                spec_rows[b, 0, i, k] = c
+                spec_rows[b, 1, i, k] = vt[b, k, i]
+                spec_violated[b, i, k] = c <= 0.0
         for i in range(cost.shape[1]):
             cost[b, i] = 1.0 if violated[b, i] else 0.0
 

@@ -87,10 +87,10 @@ class Layout:
 
 
 def _rows(st, proj, f, q, o, done, final):  # pragma: no cover - jitted
-    """Write the rows of every copy into the blocks: with ``final``, the final sections (the copies ``done``:
-    their observations and infos; every other copy: zeros), else the step's sections (a copy of ``done``,
-    just reset: no projected or applied action, no numerical error). The state's fields are unpacked once
-    (each array taken out of it costs a reference count)."""
+    """Write rows into the blocks: with ``final``, the final sections (zeros, then the observations and infos
+    of the copies ``done``), else the step's sections of every copy (a copy of ``done``, just reset: no
+    projected or applied action, no numerical error). The state's fields are unpacked once (each array taken
+    out of it costs a reference count) and each section is one contiguous slice of its block."""
     obs, perr, herr = st.geo[4], st.geo[6], st.geo[7]
     t, mpc, rewards, arrived, success = st.fin[1], st.fin[4], st.fin[5], st.fin[7], st.fin[8]
     numerr, terminated, truncated = st.fin[9], st.fin[10], st.fin[11]
@@ -99,69 +99,69 @@ def _rows(st, proj, f, q, o, done, final):  # pragma: no cover - jitted
     B, N, W = obs.shape
     BN = B * N
     m = U.shape[1] // N
-    # section offsets (see Layout): the step's blocks start with the rewards and the termination flags
+    # the sections (see Layout): the step's blocks start with the rewards and the termination flags
     fs = (14 + m) * BN if final else BN
     qs = 10 * BN if final else 2 * BN
-    os_ = BN * W if final else 0
-    j = 0
-    for b in range(B):
-        is_done = j < done.shape[0] and done[j] == b
-        if is_done:
-            j += 1
-        if final and not is_done:  # zeros
-            for r in range(b * N, b * N + N):
-                for c in range(W):
-                    o[os_ + r * W + c] = 0.0
-                for k in range(3):
-                    f[fs + k * BN + r] = 0.0
-                for k in range(4):
-                    f[fs + 3 * BN + 4 * r + k] = 0.0
-                    f[fs + 7 * BN + 4 * r + k] = 0.0
-                    q[qs + 2 * BN + 4 * r + k] = False
-                f[fs + 11 * BN + r] = 0.0
-                f[fs + 12 * BN + r] = 0.0
-                for k in range(m):
-                    f[fs + 13 * BN + m * r + k] = 0.0
-                q[qs + r] = False
-                q[qs + BN + r] = False
-                q[qs + 6 * BN + r] = False
-                q[qs + 7 * BN + r] = False
-            q[qs + 8 * BN + b] = False  # _final_obs, _final_info
-            q[qs + 8 * BN + B + b] = False
-            continue
-        ok = True  # success: the finish kernel's for a final row, every agent arrived now for the step's
-        if final:
-            ok = success[b]
-            q[qs + 8 * BN + b] = True
-            q[qs + 8 * BN + B + b] = True
-        else:
+    ob = o[BN * W:] if final else o[:BN * W]
+    ft, fpe, fhe = f[fs:fs + BN], f[fs + BN:fs + 2 * BN], f[fs + 2 * BN:fs + 3 * BN]
+    fcl, fvt = f[fs + 3 * BN:fs + 7 * BN], f[fs + 7 * BN:fs + 11 * BN]
+    fcost, fmpc, fu = f[fs + 11 * BN:fs + 12 * BN], f[fs + 12 * BN:fs + 13 * BN], f[fs + 13 * BN:fs + (13 + m) * BN]
+    qarr, qsuc, qviol = q[qs:qs + BN], q[qs + BN:qs + 2 * BN], q[qs + 2 * BN:qs + 6 * BN]
+    qproj, qnum = q[qs + 6 * BN:qs + 7 * BN], q[qs + 7 * BN:qs + 8 * BN]
+    if final:
+        f[fs:] = 0.0
+        q[qs:] = False
+        ob[:] = 0.0
+        rows = done
+    else:
+        rows = np.arange(B)
+        for b in range(B):
             for i in range(N):
-                if not arrived[b, i]:
-                    ok = False
-        acted = final or not is_done
-        for i in range(N):
-            r = b * N + i
-            for c in range(W):
-                o[os_ + r * W + c] = obs[b, i, c]
-            if not final:
+                r = b * N + i
                 f[r] = rewards[b, i]
                 q[r] = terminated[b]
                 q[BN + r] = truncated[b]
-            f[fs + r] = t[b]
-            f[fs + BN + r] = perr[b, i]
-            f[fs + 2 * BN + r] = herr[b, i]
+    j = 0
+    for jj in range(rows.shape[0]):
+        b = rows[jj]
+        reset = False
+        if not final and j < done.shape[0] and done[j] == b:
+            reset = True
+            j += 1
+        if final:
+            ok = success[b]  # the finish kernel's; the step's: every agent arrived now (after a reset)
+            q[qs + 8 * BN + b] = True  # _final_obs, _final_info
+            q[qs + 8 * BN + B + b] = True
+        else:
+            ok = True
+            for i in range(N):
+                if not arrived[b, i]:
+                    ok = False
+        for i in range(N):
+            r = b * N + i
+            for c in range(W):
+                ob[r * W + c] = obs[b, i, c]
+            ft[r] = t[b]
+            fpe[r] = perr[b, i]
+            fhe[r] = herr[b, i]
             for k in range(4):
-                f[fs + 3 * BN + 4 * r + k] = spec_rows[b, 0, i, k]
-                f[fs + 7 * BN + 4 * r + k] = spec_rows[b, 1, i, k]
-                q[qs + 2 * BN + 4 * r + k] = spec_violated[b, i, k]
-            f[fs + 11 * BN + r] = cost[b, i]
-            f[fs + 12 * BN + r] = mpc[b, i]
-            q[qs + r] = arrived[b, i]
-            q[qs + BN + r] = ok
-            for k in range(m):
-                f[fs + 13 * BN + m * r + k] = U[b, i * m + k] if acted else 0.0
-            q[qs + 6 * BN + r] = proj[b, i] if acted else False
-            q[qs + 7 * BN + r] = numerr[b] if acted else False
+                fcl[4 * r + k] = spec_rows[b, 0, i, k]
+                fvt[4 * r + k] = spec_rows[b, 1, i, k]
+                qviol[4 * r + k] = spec_violated[b, i, k]
+            fcost[r] = cost[b, i]
+            fmpc[r] = mpc[b, i]
+            qarr[r] = arrived[b, i]
+            qsuc[r] = ok
+            if reset:
+                for k in range(m):
+                    fu[m * r + k] = 0.0
+                qproj[r] = False
+                qnum[r] = False
+            else:
+                for k in range(m):
+                    fu[m * r + k] = U[b, i * m + k]
+                qproj[r] = proj[b, i]
+                qnum[r] = numerr[b]
 
 
 def _outputs(st, proj, phase, n64, n64_all, nb1, nb1_all):  # pragma: no cover - jitted
