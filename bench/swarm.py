@@ -4,6 +4,7 @@
     python bench/swarm.py --quick              # N = 10, 50, 100; 15 periods
     python bench/swarm.py --periods 0 --sizes 10 50 100 --only dnmpc   # whole DNMPC episodes
     python bench/swarm.py --scenario crossing_flows --periods 0 --sizes 50 --only dnmpc
+    python bench/swarm.py --scenario obstacle_field --periods 0 --sizes 50 100 200 --only dnmpc --peer-all-rows
 
 DNMPC on ``scenarios.random(N, 3, seed=5353)`` (the issue's case) or a swarm
 generator (seed 0): build time (the constructor: certificate, guidance, the
@@ -22,6 +23,9 @@ timed at N = 100 and 500 on ``swarms.formation_swap`` next to mpe2's
 ``simple_spread_v4`` at N = 100 in the same run, with the engine's broad phase (the default from N = 40)
 and over all agent pairs (the same results); then the engine step alone by N, both ways (where the
 broad phase starts paying); the generators at N = 500.
+``--peer-all-rows`` also runs every size with ``obstacle_rows="all", neighbour_rows="all"`` (every
+obstacle's rows and a keep-in row in every slot: the FHOCP before the row selection) and prints the
+ratio of the solve CPU time, row selection / all rows, in the same run.
 Ratios against a peer in the same run are the figures to compare across machines.
 Next to every wall time the process CPU time (``time.process_time``) is printed: on a
 loaded machine the wall times are several times the CPU times and the CPU figures are
@@ -104,9 +108,9 @@ def make(name: str, N: int, seed: int | None = None):
     return swarms.SWARMS[name](N, seed=0 if seed is None else seed)
 
 
-def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0, progress: int = 0) -> dict:
+def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0, progress: int = 0, **options) -> dict:
     t0, c0 = time.perf_counter(), time.process_time()
-    ctrl = DNMPC(sc, scheme=scheme)
+    ctrl = DNMPC(sc, scheme=scheme, **options)
     build, build_cpu = time.perf_counter() - t0, time.process_time() - c0
     # the compile time of the structures built by the constructor (the rest is per agent)
     compile_s = sum({id(o.structure): o.structure.build_s for o in ctrl._ocp_table.values()}.values())
@@ -140,6 +144,8 @@ def run_dnmpc(sc, periods: int, scheme: str = "round_robin", seed: int = 0, prog
         "compile_s": compile_s, "build_cpu_s": build_cpu, "solve_cpu_ms_per_agent": cpu.s * 1e3 / max(steps * N, 1),
         "act_cpu_ms_per_agent": act_cpu * 1e3 / max(steps * N, 1), "structures0": structures0, "per_agent_build_ms": (build - compile_s) * 1e3 / N,
         "lazy_build_s": ctrl.lazy_build_s, "structures": ctrl.n_structures, "slots": ctrl.slots,
+        "obstacle_slots": ctrl.obstacle_slots, "neighbour_slots": ctrl.neighbour_slots,
+        "n_obstacles": len(sc.obstacles), "rows": max(o.n_g for o in ctrl._ocp_table.values()),
         "periods": steps, "t_end": float(env.t), "duration": sc.duration,
         "solve_ms_per_agent": float(np.sum(ctrl.solve_ms)) / agent_periods,
         "recovery_ms_per_agent": rec.ms / agent_periods,
@@ -220,7 +226,7 @@ def time_env(env, steps: int, seed: int = 0) -> float:
 
 
 def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, progress: int = 0,
-                  seed: int | None = None) -> None:
+                  seed: int | None = None, peer_all_rows: bool = False) -> None:
     shown = (5353 if name == "random" else 0) if seed is None else seed
     print(f"DNMPC on {f'scenarios.random(N, 3, seed={shown})' if name == 'random' else f'swarms.{name}(N, seed={shown})'}, "
           f"round robin, {periods or 'whole episodes'}{' periods' if periods else ''}; load average "
@@ -232,6 +238,8 @@ def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, pr
         gen = time.perf_counter() - t0
         r = run_dnmpc(sc, periods, progress=progress)
         rows.append(r)
+        if peer_all_rows:
+            r["peer"] = run_dnmpc(sc, periods, progress=progress, obstacle_rows="all", neighbour_rows="all")
         print(f"  N={N:4d} generate {gen:.2f} s, build {r['build_s']:.2f} s (CPU {r['build_cpu_s']:.2f}; compiling {r['structures0']} FHOCP "
               f"structure(s) {r['compile_s']:.2f}, the rest {r['per_agent_build_ms']:.2f} ms per agent; guidance "
               f"{r['guidance_s']:.2f} [{r['mode']}]), lazy {r['lazy_build_s']:.2f} s ({r['structures']} structures "
@@ -240,8 +248,17 @@ def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, pr
               f"{r['median_solve_ms']:.3f} ms; CPU {r['solve_cpu_ms_per_agent']:.3f}), act {r['act_ms_per_agent']:.3f} "
               f"ms/agent (CPU {r['act_cpu_ms_per_agent']:.3f}) | violations {r['violations']} "
               f"failures {r['failures']} fallbacks {r['fallbacks']} recoveries {r['recoveries']} deadlocks {r['deadlocks']} | arrived "
-              f"{r['arrived']}/{N}, final error mean {r['mean_final_error_m']:.2f} m, max {r['max_final_error_m']:.2f} m",
+              f"{r['arrived']}/{N}, final error mean {r['mean_final_error_m']:.2f} m, max {r['max_final_error_m']:.2f} m | "
+              f"rows: {r['n_obstacles']} obstacles in {r['obstacle_slots'] or 'all'} slots, keep-in rows in "
+              f"{r['neighbour_slots'] if r['neighbour_slots'] is not None else 'all'} slots, largest FHOCP {r['rows']} rows",
               flush=True)
+        if peer_all_rows:
+            q = r["peer"]
+            print(f"         peer with every row (obstacle_rows='all', neighbour_rows='all'): build {q['build_s']:.2f} s "
+                  f"(CPU {q['build_cpu_s']:.2f}), lazy {q['lazy_build_s']:.2f} s, {q['periods']} periods: solve "
+                  f"{q['solve_ms_per_agent']:.3f} ms/agent/period (CPU {q['solve_cpu_ms_per_agent']:.3f}), violations "
+                  f"{q['violations']}, arrived {q['arrived']}/{N}, largest FHOCP {q['rows']} rows | solve CPU, row "
+                  f"selection / every row: {r['solve_cpu_ms_per_agent'] / q['solve_cpu_ms_per_agent']:.2f}", flush=True)
     base = rows[0]
     print(f"\n  per-agent cost against N (ratios to N = {base['N']} in this run; CPU: process time, robust to load)")
     print(f"  | N | build s | / N={base['N']} | build CPU s | / N={base['N']} | structures at t=0 | compile s | "
@@ -273,13 +290,16 @@ def main() -> None:
     parser.add_argument("--scenario", default="random", choices=["random", *sorted(swarms.SWARMS)])
     parser.add_argument("--only", choices=["dnmpc", "filter", "env", "generators"], default=None)
     parser.add_argument("--progress", type=int, default=0, help="print a DNMPC progress line every so many periods")
+    parser.add_argument("--peer-all-rows", action="store_true",
+                        help="also run every DNMPC size with every obstacle's rows and every slot's keep-in row")
     parser.add_argument("--seed", type=int, default=None,
                         help="the DNMPC scenario's seed (default 5353 for random, 0 for the swarm generators)")
     args = parser.parse_args()
     sizes = args.sizes or ([10, 50, 100] if args.quick else [10, 50, 100, 200])
     periods = args.periods if args.periods is not None else (15 if args.quick else 60)
     if args.only in (None, "dnmpc"):
-        dnmpc_section(args.scenario, sizes, periods, colouring=args.only is None, progress=args.progress, seed=args.seed)
+        dnmpc_section(args.scenario, sizes, periods, colouring=args.only is None, progress=args.progress, seed=args.seed,
+                      peer_all_rows=args.peer_all_rows)
     if args.only in (None, "filter"):
         print(f"\nSafety filter, random actions (N = 10 as the peer in this run); load average "
               f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}")

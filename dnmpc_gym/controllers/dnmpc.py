@@ -110,8 +110,19 @@ from dnmpc_gym.controllers.deadlock import DeadlockHandling
 from dnmpc_gym.controllers.exchange import Plan, PlanExchange
 from dnmpc_gym.controllers.fallback import FallbackChain
 from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
-from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
-from dnmpc_gym.controllers.ocp import AgentOCP
+from dnmpc_gym.controllers.neighbourhood import (
+    Neighbourhood,
+    ReachableObstacles,
+    neighbour_lists,
+    packing_bound,
+)
+from dnmpc_gym.controllers.ocp import (
+    AgentOCP,
+    constraint_point_times,
+    obstacle_reach_margin,
+    own_tube_bound,
+    smooth_gain_bound,
+)
 from dnmpc_gym.controllers.recovery import RecoveryOCP, verify_round
 from dnmpc_gym.controllers.schedule import RoundSchedule
 from dnmpc_gym.controllers.tightening import (
@@ -191,6 +202,29 @@ class DNMPCConfig:
         unseen_guard: bound the displacement when some agent is out of range.
         allow_empty_tightened_set: run even if the certificate finds an
             empty tightened set (every solve will then fail and fall back).
+        obstacle_rows: which obstacles each FHOCP holds rows for. ``"all"``: every obstacle of
+            the scenario at every constraint point (the centres compiled in; the paper's problem).
+            ``"reachable"``: obstacle slots filled every period with the obstacles that can bind
+            over the horizon from the agent's position (the input bound, the horizon, the own tube
+            and the inter-sample terms bound how far a row can reach:
+            :func:`~dnmpc_gym.controllers.ocp.obstacle_reach_margin`; every other obstacle's rows
+            hold strictly for every plan in the input ball, so leaving them out changes no
+            feasible set), as many slots as the most obstacles within reach of any one position
+            (:meth:`~dnmpc_gym.controllers.neighbourhood.ReachableObstacles.bound`, from the
+            obstacles' density). ``"auto"`` (default): ``"reachable"`` when the scenario has more than
+            ``AUTO_OBSTACLE_ROWS`` (8) obstacles, the model a speed bound and the slot count is
+            below the obstacle count; else ``"all"`` (so scenarios with few obstacles, the paper's
+            and random teams, solve the same FHOCP as before). Measured on
+            ``swarms.obstacle_field`` (see BENCHMARKS.md): the rows of obstacles out of reach were
+            most of the FHOCP's at N = 200 (50 obstacles).
+        neighbour_rows: which slots of an FHOCP hold a keep-in (connectivity) row. ``"all"``:
+            every slot (a slot without a neighbour has an inactive bound, ``10 FAR``). ``"neighbours"``:
+            only the first ``max_i |N_i|`` slots (the slots are filled neighbours first, so every
+            neighbour is in one of them; the rows left out are the inactive ones, the feasible set is
+            the same). ``"auto"`` (default): ``"neighbours"`` when the scenario has more than
+            ``AUTO_NEIGHBOUR_ROWS`` (8) agents, else ``"all"`` (the FHOCP of before for the paper's
+            and the random teams). On the swarm generators most slots hold agents in range that are
+            not neighbours (``obstacle_field``: one or two neighbours per agent, 8 to 16 slots).
         repass_on_stop: when an agent falls back to a backup or recovery plan
             (level 2 or 3) after agents earlier in the round planned against
             its previous plan, solve the round again with that plan published
@@ -222,6 +256,8 @@ class DNMPCConfig:
     solver_options: dict[str, Any] = field(default_factory=dict)
     workers: int | None = None
     share_solvers: bool = True
+    obstacle_rows: str = "auto"
+    neighbour_rows: str = "auto"
     repass_on_stop: bool = True
 
     def to_dict(self) -> dict[str, Any]:
@@ -230,6 +266,19 @@ class DNMPCConfig:
 
 #: the coordinator's schemes (see :class:`DNMPCConfig`).
 SCHEMES = ("round_robin", "colouring", "concurrent")
+
+#: ``obstacle_rows="auto"`` uses obstacle slots above this many obstacles (the paper scenario has 2,
+#: the random teams of the safety benchmarks at most 4: they keep every obstacle's rows).
+AUTO_OBSTACLE_ROWS = 8
+
+#: the values of ``obstacle_rows`` (see :class:`DNMPCConfig`).
+OBSTACLE_ROWS = ("auto", "all", "reachable")
+
+#: ``neighbour_rows="auto"`` keeps keep-in rows for neighbour slots only above this many agents.
+AUTO_NEIGHBOUR_ROWS = 8
+
+#: the values of ``neighbour_rows`` (see :class:`DNMPCConfig`).
+NEIGHBOUR_ROWS = ("auto", "all", "neighbours")
 
 
 def slot_classes(slots: int, smallest: int = 4) -> list[int]:
@@ -256,6 +305,12 @@ def _check_config(cfg: Any, scenario: Scenario) -> None:
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
             raise ValueError(f"{name} must be a positive integer, got {v!r}")
+    rows = getattr(cfg, "obstacle_rows", "all")
+    if rows not in OBSTACLE_ROWS:
+        raise ValueError(f"obstacle_rows must be one of {OBSTACLE_ROWS}, got {rows!r}")
+    rows = getattr(cfg, "neighbour_rows", "all")
+    if rows not in NEIGHBOUR_ROWS:
+        raise ValueError(f"neighbour_rows must be one of {NEIGHBOUR_ROWS}, got {rows!r}")
     if cfg.slots is not None:
         v = cfg.slots
         if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0:
@@ -361,7 +416,17 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
         # slots) compiled at construction cost more than the rest of the build (see BENCHMARKS.md).
         self._shared: dict = {}
         self._ocp_table: dict[tuple[int, int], AgentOCP] = {}
+        self.w_norm = np.array(
+            [self.disturbance.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in sc.agents]
+        )
         t0 = time.perf_counter()
+        #: obstacle slots per FHOCP (None: every obstacle's rows) and per agent the own tube bound (m)
+        #: their reach is computed with (see ``obstacle_rows`` in :class:`DNMPCConfig`)
+        self.obstacle_slots, self._obstacle_tube = self._plan_obstacle_rows()
+        rows = getattr(cfg, "neighbour_rows", "all")  # coordinators without the field: every slot's rows
+        #: slots with a keep-in row (None: every slot; see ``neighbour_rows`` in :class:`DNMPCConfig`)
+        self.neighbour_slots = (max((len(nb) for nb in self._neighbour_lists), default=0)
+                                if rows == "neighbours" or (rows == "auto" and N > AUTO_NEIGHBOUR_ROWS) else None)
         start = Neighbourhood(sc.start_positions(), self.cs.sensing_ranges, self._neighbour_lists)
         n_start = [len(start.seen(i)[0]) for i in range(N)]
         self.slot_classes = slot_classes(self.slots, max(n_start, default=0))
@@ -371,9 +436,6 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
         self.lazy_build_s = 0.0
         self._pool: ThreadPoolExecutor | None = None
         self._workers = int(getattr(cfg, "workers", None) or os.cpu_count() or 1)
-        self.w_norm = np.array(
-            [self.disturbance.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in sc.agents]
-        )
         #: the agent's own tube at its constraint points as the FHOCP's ``c`` ``(2, P)``: a fixed tube
         #: ``c_i(s)`` in row 0; the dynamics tube ``w s`` in row 0 and ``w`` in row 1 (times the plan's
         #: speed integral, see :class:`~dnmpc_gym.controllers.tightening.DynamicsTube`)
@@ -413,6 +475,50 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
         """Cost-specific keyword arguments of :class:`AgentOCP`."""
         return {}
 
+    def _row_options(self, i: int, slots: int) -> dict[str, Any]:
+        """Agent i's :class:`AgentOCP` arguments for the obstacle slots and the keep-in rows of an FHOCP
+        of ``slots`` slots (none with every row, see ``obstacle_rows`` and ``neighbour_rows``):
+        FHOCPs made for the same rows and parameters (e.g. with other solver options) pass them too."""
+        out: dict[str, Any] = {}
+        if self.obstacle_slots is not None:
+            out.update(obstacle_slots=self.obstacle_slots, obstacle_tube=float(self._obstacle_tube[i]))
+        if self.neighbour_slots is not None:
+            out["neighbour_slots"] = min(self.neighbour_slots, int(slots))
+        return out
+
+    def _plan_obstacle_rows(self) -> tuple[int | None, np.ndarray | None]:
+        """The obstacle slot count and the per-agent own tube bounds (m) for ``obstacle_rows``, or
+        ``(None, None)`` for every obstacle's rows. Coordinators whose config has no
+        ``obstacle_rows`` keep every obstacle's rows."""
+        sc, cfg = self.scenario, self.config
+        mode = getattr(cfg, "obstacle_rows", "all")
+        L = len(self.cs.obstacle_radii)
+        if mode == "all" or L == 0 or (mode == "auto" and L <= AUTO_OBSTACLE_ROWS):
+            return None, None
+        h = sc.sampling_time
+        times = constraint_point_times(h, self.K, cfg.points_first, cfg.points_later)
+        centres = self.cs.obstacle_centres.reshape(L, self.n)
+        tubes = np.zeros(sc.n_agents)
+        bound_of: dict[tuple, int] = {}  # agents with the same bounds and reach share the count
+        count = 0
+        for i, a in enumerate(sc.agents):
+            tubes[i] = own_tube_bound(self._own_tube_param(i, times), times,
+                                      smooth_gain_bound(a.dynamics, a.input_bound))
+            margin = obstacle_reach_margin(a.dynamics, a.input_bound, times, tubes[i])
+            if margin is None:
+                if mode == "reachable":
+                    raise ValueError(f"obstacle_rows='reachable': {a.name}'s model {a.dynamics!r} has no speed "
+                                     "bound (neighbourhood.position_speed_bound); use obstacle_rows='all'")
+                return None, None
+            b_obst, _ = self.cs.agent_bounds(i, sc.margin)
+            key = (np.asarray(b_obst, float).tobytes(), margin)
+            if key not in bound_of:
+                bound_of[key] = ReachableObstacles(centres, b_obst, margin).bound()
+            count = max(count, bound_of[key])
+        if mode == "auto" and count >= L:
+            return None, None
+        return max(min(count, L), 1), tubes
+
     def _own_tube_param(self, i: int, times: np.ndarray) -> np.ndarray:
         """The FHOCP's ``c`` ``(2, P)`` of agent i at its constraint ``times`` (s)."""
         w = float(self.w_norm[i])
@@ -448,7 +554,7 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
             ocp = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, S, self.cost,
                            solver=cfg.solver, solver_options=cfg.solver_options, max_iter=cfg.max_iter,
                            shared=self._shared if getattr(cfg, "share_solvers", True) else None,
-                           **self._ocp_options())
+                           **self._ocp_options(), **self._row_options(i, S))
             self._ocp_table[(i, S)] = ocp
             if "lazy_build_s" in self.__dict__:
                 self.lazy_build_s += time.perf_counter() - t0
@@ -506,6 +612,7 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
         self.last_info: dict[str, dict[str, Any]] = {}
         for o in self._ocp_table.values():
             o.reset_memory()  # fresh solver state: an episode does not depend on the ones before it
+            o.reset_obstacle_slots()
 
     # -- helpers -----------------------------------------------------------
     def split_state(self, state: np.ndarray) -> list[np.ndarray]:
@@ -564,6 +671,8 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
             "lazy_build_s": self.lazy_build_s,
             "structures": self.n_structures,
             "slot_classes": list(self.slot_classes),
+            "obstacle_slots": self.obstacle_slots,
+            "neighbour_slots": self.neighbour_slots,
         }
 
 

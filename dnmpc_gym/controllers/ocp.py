@@ -59,10 +59,12 @@ import casadi as ca
 import numpy as np
 
 from dnmpc_gym.constraints import Spec, tighten
-from dnmpc_gym.dynamics import SmoothCasadiOps
+from dnmpc_gym.controllers.neighbourhood import ReachableObstacles, position_speed_bound
+from dnmpc_gym.dynamics import SmoothCasadiOps, SmoothNumpyOps
 from dnmpc_gym.scenario import Scenario
 
-__all__ = ["AgentOCP", "FHOCPStructure", "SolveResult", "FAR", "quiet_stdout", "structure_key"]
+__all__ = ["AgentOCP", "FHOCPStructure", "SolveResult", "FAR", "quiet_stdout", "structure_key",
+           "constraint_point_times", "obstacle_reach_margin", "own_tube_bound", "smooth_gain_bound"]
 
 
 class quiet_stdout:  # noqa: N801 - used like contextlib helpers
@@ -150,6 +152,73 @@ def structure_key(scenario: Scenario, index: int, **options: Any) -> tuple:
     )
 
 
+def constraint_point_times(h: float, K: int, points_first: int, points_later: int) -> np.ndarray:
+    """The FHOCP's constraint points (s after now): ``points_first`` in the applied interval,
+    ``points_later`` in each later one, each interval's last point at its end."""
+    return np.concatenate(
+        [h / points_first * np.arange(1, points_first + 1)]
+        + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)]
+    )
+
+
+def _box_corners(m: int, bound: float) -> list[np.ndarray]:
+    """The ``3^m`` points of ``{-bound, 0, bound}^m``: corners, edge midpoints, centre."""
+    return [bound * (np.array(idx, dtype=float) - 1.0) for idx in np.ndindex(*([3] * m))]
+
+
+def _smooth_max(fn: Any, m: int, bound: float) -> float:
+    """The largest of ``fn(u, SmoothNumpyOps)`` over the corners, edge midpoints and centre of the
+    box ``[-bound, bound]^m`` (0 where the model gives ``None``). For the shipped models' gains and
+    path accelerations (products of smooth ``|u_k|``, each increasing in ``|u_k|``) the largest over
+    the box is at a corner."""
+    vals = [fn(list(u), SmoothNumpyOps) for u in _box_corners(m, bound)]
+    return float(max((float(v) for v in vals if v is not None), default=0.0))
+
+
+def smooth_gain_bound(dynamics: Any, input_bound: float) -> float:
+    """The largest smooth tube gain (1/s, the FHOCP's ``tube_gain`` with :class:`SmoothNumpyOps`)
+    over the input box ``[-u~, u~]^m``; 0 if the model has none (the FHOCP then uses 0)."""
+    return _smooth_max(dynamics.tube_gain, dynamics.input_dim, float(input_bound))
+
+
+def own_tube_bound(c: np.ndarray, point_times: np.ndarray, gain_bound: float) -> float:
+    """The largest the FHOCP's own tube ``c[0, p] + c[1, p] * int_0^{t_p} g(u) tau dtau`` (m) can be
+    at any constraint point for any plan in the input box: ``g`` (the smooth tube gain the FHOCP
+    uses) at most ``gain_bound`` (:func:`smooth_gain_bound`), and ``int_0^t tau dtau = t^2 / 2``.
+    ``c`` ``(2, P)`` or ``(P,)`` (a fixed tube); negative entries count as 0."""
+    c = np.asarray(c, dtype=float)
+    if c.ndim == 1:
+        c = np.vstack([c, np.zeros_like(c)])
+    g = float(gain_bound)
+    t = np.asarray(point_times, dtype=float)
+    return float(np.max(np.maximum(c[0], 0.0) + np.maximum(c[1], 0.0) * g * t * t / 2.0, initial=0.0))
+
+
+def obstacle_reach_margin(dynamics: Any, input_bound: float, point_times: np.ndarray, tube_bound: float
+                          ) -> float | None:
+    """How far (m) beyond its bound ``beta_l = r_i + r_l + eps`` an obstacle row of the FHOCP can
+    bind, from the agent's position now; ``None`` if the model has no speed bound
+    (:func:`~dnmpc_gym.controllers.neighbourhood.position_speed_bound`).
+
+    The row at a point ``x_p`` is ``|x_p - o|^2 - lam_p - (beta + tau_p + nu_p)^2 >= 0`` (now: ``beta
+    - eps`` and ``tau = 0``), with the own tube ``0 <= tau_p <= C`` (``tube_bound``, see
+    :func:`own_tube_bound`), the arc's deviation ``nu_p = (dt_p^2 + dt_{p+1}^2) / 8 a <= Dt^2 A / 4``
+    (``A`` the largest smooth path acceleration over the input box, ``Dt`` the longest interval
+    between points) and the chords' term ``lam_p = (|s_p|^2 + |s_{p+1}|^2) / 4 <= (v Dt)^2 / 2``
+    (``v`` the speed bound, ``|s| <= v Dt``). The nominal point is within ``v t_p <= v T`` of the
+    position now ``x_0``. So if ``|x_0 - o| > beta + m`` with ``m = v T + C + Dt^2 A / 4 + v Dt``
+    (the value returned), then ``|x_p - o| > beta + C + nu + v Dt >= 0`` and ``|x_p - o|^2 > (beta +
+    C + nu)^2 + (v Dt)^2 >= (beta + tau_p + nu_p)^2 + lam_p``: the row holds strictly at every point
+    for every plan in the input bound, and can be left out."""
+    v = position_speed_bound(dynamics, input_bound)
+    if v is None:
+        return None
+    t = np.asarray(point_times, dtype=float)
+    dt = float(np.max(np.diff(np.concatenate([[0.0], t]))))
+    a = _smooth_max(dynamics.path_acceleration, dynamics.input_dim, float(input_bound))
+    return float(v * t[-1] + max(float(tube_bound), 0.0) + dt * dt * a / 4.0 + v * dt)
+
+
 class AgentOCP:
     """The FHOCP of one agent.
 
@@ -166,6 +235,21 @@ class AgentOCP:
         filter_regularisation: weight of the later inputs in the filter cost.
         shared: a dict of compiled structures (see the module docstring); ``None``
             builds a solver for this agent alone.
+        obstacle_slots: ``None`` (default): a row for every obstacle of the scenario at every
+            point, the centres compiled in as constants. A number ``S_o``: rows for ``S_o``
+            obstacle *slots* (centres and bounds are parameters), filled by :meth:`params` with
+            the obstacles that can bind over the horizon from the agent's position now (the
+            others provably hold, see :func:`obstacle_reach_margin`); unused slots are parked
+            ``FAR`` away. ``S_o`` must be at least
+            :meth:`~dnmpc_gym.controllers.neighbourhood.ReachableObstacles.bound` (a position
+            with more reachable obstacles raises).
+        obstacle_tube: with ``obstacle_slots``, the largest own tube (m, :func:`own_tube_bound`)
+            of any ``c`` passed to :meth:`params` (a larger one raises): it sets the reach.
+        neighbour_slots: ``None`` (default): a keep-in (connectivity) row for every slot. A number
+            ``S_n <= slots``: keep-in rows for the first ``S_n`` slots only (the coordinator fills
+            the slots neighbours first, and an agent has at most ``S_n`` neighbours); the other
+            slots' keep-in bound must be inactive (``>= 10 FAR``, a slot without a neighbour: the
+            row ``b^2 - |d|^2`` then holds for every plan), else :meth:`params` raises.
     """
 
     def __init__(
@@ -185,6 +269,9 @@ class AgentOCP:
         filter_regularisation: float = 1e-3,
         max_iter: int = 30,
         shared: dict | None = None,
+        obstacle_slots: int | None = None,
+        obstacle_tube: float | None = None,
+        neighbour_slots: int | None = None,
     ) -> None:
         if terminal_set not in ("off", "soft", "hard"):
             raise ValueError(f"terminal_set must be 'off', 'soft' or 'hard', got {terminal_set!r}")
@@ -199,12 +286,14 @@ class AgentOCP:
         self.K = K = int(horizon_steps)
         h = scenario.sampling_time
         self.slots = S = int(slots)
+        #: slots with a keep-in row (None: all)
+        self.neighbour_slots = None if neighbour_slots is None else int(neighbour_slots)
+        if self.neighbour_slots is not None and not 0 <= self.neighbour_slots <= S:
+            raise ValueError(f"{agent.name}'s FHOCP: neighbour_slots must be between 0 and slots = {S}, "
+                             f"got {neighbour_slots!r}")
         cs = scenario.constraint_set()
         eps = scenario.margin
-        self.point_times = np.concatenate(
-            [h / points_first * np.arange(1, points_first + 1)]
-            + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)]
-        )
+        self.point_times = constraint_point_times(h, K, points_first, points_later)
         self.n_points = len(self.point_times)
         self.n_first = points_first
 
@@ -212,9 +301,30 @@ class AgentOCP:
         self.solver_name = solver
         b_obstacles, b_boundary = cs.agent_bounds(index, eps)  # O(L): no (N, N) array per agent
         L = len(cs.obstacle_radii)
-        #: this agent's constants in ``p``: obstacle bounds (L,), boundary bound, u~, vec Q, R, P
+        #: obstacle slots (None: a row for every obstacle, see the class docstring)
+        self.obstacle_slots = None if obstacle_slots is None else int(obstacle_slots)
+        self.obstacle_bounds = np.asarray(b_obstacles, float).reshape(L)
+        if self.obstacle_slots is not None:
+            if self.obstacle_slots < 1:
+                raise ValueError(f"{agent.name}'s FHOCP: obstacle_slots must be a positive integer or None, "
+                                 f"got {obstacle_slots!r}")
+            margin = obstacle_reach_margin(dyn, agent.input_bound, self.point_times,
+                                           0.0 if obstacle_tube is None else float(obstacle_tube))
+            if margin is None:
+                raise ValueError(f"{agent.name}'s FHOCP: obstacle_slots needs a speed bound of the model "
+                                 f"{dyn!r} (see neighbourhood.position_speed_bound); use obstacle_slots=None")
+            #: the own tube bound (m) the reach was computed with, and the tube gain bound (1/s)
+            self.obstacle_tube = 0.0 if obstacle_tube is None else float(obstacle_tube)
+            self._gain_bound = smooth_gain_bound(dyn, agent.input_bound)
+            #: which obstacles can bind from a position (see :func:`obstacle_reach_margin`)
+            self.reachable = ReachableObstacles(cs.obstacle_centres.reshape(L, n), self.obstacle_bounds, margin)
+            #: the obstacle held by each slot (-1: parked), kept while it stays within reach
+            self.obstacle_slot_ids = np.full(self.obstacle_slots, -1, dtype=np.intp)
+            self._obstacle_cache: tuple[bytes, np.ndarray] | None = None
+        #: this agent's constants in ``p``: obstacle bounds (L,; none with obstacle slots), boundary
+        #: bound, u~, vec Q, R, P
         self.constants = np.concatenate([
-            np.asarray(b_obstacles, float).reshape(L), [b_boundary],
+            self.obstacle_bounds if self.obstacle_slots is None else np.zeros(0), [b_boundary],
             [agent.input_bound], np.asarray(agent.Q, float).reshape(-1, order="F"),
             np.asarray(agent.R, float).reshape(-1, order="F"), np.asarray(agent.P, float).reshape(-1, order="F"),
         ])
@@ -222,6 +332,10 @@ class AgentOCP:
                        terminal_set=terminal_set, eps_omega=eps_omega, terminal_penalty=terminal_penalty,
                        solver=solver, solver_options=solver_options or {},
                        filter_regularisation=filter_regularisation, max_iter=max_iter)
+        if self.obstacle_slots is not None:  # a key of its own (and None keeps the keys of before)
+            options["obstacle_slots"] = self.obstacle_slots
+        if self.neighbour_slots is not None:
+            options["neighbour_slots"] = self.neighbour_slots
         key = structure_key(scenario, index, **options)
         st = None if shared is None else shared.get(key)
         #: seconds this constructor spent building the solver (0 when it reused a shared one)
@@ -249,7 +363,8 @@ class AgentOCP:
         self._retired: list[Any] = []
 
     def _build(self, K, points_first, points_later, slots, cost, terminal_set, eps_omega, terminal_penalty,
-               solver, solver_options, filter_regularisation, max_iter) -> FHOCPStructure:
+               solver, solver_options, filter_regularisation, max_iter, obstacle_slots=None,
+               neighbour_slots=None) -> FHOCPStructure:
         """Build the NLP (agent constants as parameters) and its solver."""
         t0 = time.perf_counter()
         dyn, cs = self.dyn, self.scenario.constraint_set()
@@ -262,9 +377,16 @@ class AgentOCP:
         Pq = P + 1  # "now" (column 0) and the constraint points
         q = ca.SX.sym("q", n, S * Pq)  # slot s, point p (0 = now) at column s * (P + 1) + p
         b_out = ca.SX.sym("b_out", S, Pq)  # slot s's keep-out bound at point p (0: now, untightened), metres
-        b_in = ca.SX.sym("b_in", S, Pq)  # and its keep-in bound (parked slots: far, inactive)
+        S_n = S if neighbour_slots is None else int(neighbour_slots)  # slots with a keep-in row
+        b_in = ca.SX.sym("b_in", S_n, Pq)  # and its keep-in bound (parked slots: far, inactive)
         c = ca.SX.sym("c", 2, P)  # own tube at point p: c[0, p] + c[1, p] * (speed integral of the plan)
         delta = ca.SX.sym("delta")
+        if obstacle_slots is None:  # every obstacle, its centre a constant
+            obst_c = [cs.obstacle_centres[l_i] for l_i in range(L)]
+        else:  # obstacle slots: centre (n) and bound per slot are parameters
+            L = int(obstacle_slots)
+            obst_cm = ca.SX.sym("obstacle_centres", n, L)
+            obst_c = [obst_cm[:, l_i] for l_i in range(L)]
         obst_b = ca.SX.sym("b_obstacles", L)
         bnd_b = ca.SX.sym("b_boundary")
         ub = ca.SX.sym("u_bound")
@@ -334,7 +456,7 @@ class AgentOCP:
             l2 = sum(ca.sumsqr(v) for v in ln) / 4.0
             for l_i in range(L):
                 b = tighten(Spec.OBSTACLES, obst_b[l_i], -eps if p_i < 0 else c_p)
-                g.append(ca.sumsqr(pt - cs.obstacle_centres[l_i]) - l2 - (b + dv) ** 2)
+                g.append(ca.sumsqr(pt - obst_c[l_i]) - l2 - (b + dv) ** 2)
                 kinds.append((Spec.OBSTACLES, p_i, l_i))
             b = tighten(Spec.BOUNDARY, bnd_b, -eps if p_i < 0 else c_p)
             g.append(keep_in(b - dv, pt - cs.workspace_centre))
@@ -351,8 +473,9 @@ class AgentOCP:
                 l2r = sum(ca.sumsqr(v) for v in lr) / 4.0
                 g.append(ca.sumsqr(rel) - l2r - (tighten(Spec.AGENTS, b_out[s, p_i + 1], c_p) + dv) ** 2)
                 kinds.append((Spec.AGENTS, p_i, s))
-                g.append(keep_in(tighten(Spec.NEIGHBOURS, b_in[s, p_i + 1], c_p) - dv, rel))
-                kinds.append((Spec.NEIGHBOURS, p_i, s))
+                if s < S_n:
+                    g.append(keep_in(tighten(Spec.NEIGHBOURS, b_in[s, p_i + 1], c_p) - dv, rel))
+                    kinds.append((Spec.NEIGHBOURS, p_i, s))
         # Unseen agents (Assumption 2 gives no information about them): bound the
         # displacement over the applied interval, see DNMPC docs.
         for p_i in range(points_first):
@@ -378,8 +501,9 @@ class AgentOCP:
         keep = np.array([k[0] not in ("terminal", "slack") for k in kinds])
         gv = ca.vertcat(*g)
         wv = ca.vertcat(*w)
+        obst_p = [obst_b] if obstacle_slots is None else [ca.vec(obst_cm), obst_b]
         pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), ca.vec(b_out), ca.vec(b_in), ca.vec(c), delta,
-                        obst_b, bnd_b, ub, ca.vec(Q), ca.vec(R), ca.vec(Pm), u_prop, ca.vec(u_tail))
+                        *obst_p, bnd_b, ub, ca.vec(Q), ca.vec(R), ca.vec(Pm), u_prop, ca.vec(u_tail))
         nlp = {"x": wv, "p": pv, "f": J, "g": gv}
         name = f"fhocp_{self.agent.name}"
         if solver == "ipopt":
@@ -436,7 +560,8 @@ class AgentOCP:
         the agent's own tube (see ``_Coordinator._slot_data``); ``c`` ``(2, P)``: the agent's own
         tube, ``c[0] + c[1] * int_0^s g(u) tau dtau`` at each point (a ``(P,)`` fixed tube is
         ``c[1] = 0``), also for the obstacle and boundary rows; ``delta``: the unseen-agent
-        displacement bound."""
+        displacement bound. With obstacle slots, the slots are filled with the obstacles within
+        reach of ``x0`` (:meth:`obstacle_params`)."""
         shape = (self.slots, self.n_points + 1)
         for what, arr in (("b_out", b_out), ("b_in", b_in)):
             if np.shape(arr) != shape:
@@ -452,11 +577,68 @@ class AgentOCP:
             raise ValueError(f"{self.agent.name}'s FHOCP: c must have shape (2, {self.n_points}) or "
                              f"({self.n_points},), got {c.shape}")
         q = np.transpose(slot_positions, (2, 0, 1)).reshape(self.n, -1)  # (n, S*(P+1))
+        if self.neighbour_slots is not None:
+            rest = np.asarray(b_in)[self.neighbour_slots:]
+            if rest.size and not np.all(rest >= 10 * FAR - 1e-6):
+                s = self.neighbour_slots + int(np.argmax(np.any(rest < 10 * FAR - 1e-6, axis=1)))
+                raise ValueError(f"{self.agent.name}'s FHOCP: slot {s} has a keep-in bound "
+                                 f"{float(np.min(np.asarray(b_in)[s])):.3f} m, but only slots 0 to "
+                                 f"{self.neighbour_slots - 1} have keep-in rows (neighbours fill the first slots)")
+            b_in = np.asarray(b_in)[: self.neighbour_slots]
+        if self.obstacle_slots is None:
+            obst = np.zeros(0)
+        else:
+            tube = own_tube_bound(c, self.point_times, self._gain_bound)
+            if tube > self.obstacle_tube + 1e-9:
+                raise ValueError(f"{self.agent.name}'s FHOCP: the own tube reaches {tube:.4f} m, more than the "
+                                 f"{self.obstacle_tube:.4f} m its obstacle slots were chosen for")
+            obst = self.obstacle_params(x0)
         return np.concatenate(
             [x0, ref.reshape(-1), q.reshape(-1, order="F"), np.ravel(b_out, order="F"), np.ravel(b_in, order="F"),
-             np.ravel(c, order="F"), [delta], self.constants,
+             np.ravel(c, order="F"), [delta], obst, self.constants,
              np.zeros(self.nu) if u_prop is None else u_prop, np.zeros(self.nu * (self.K - 1))]
         )
+
+    def obstacle_params(self, x0: np.ndarray) -> np.ndarray:
+        """The obstacle slots' part of ``p`` for the state ``x0``: the centres ``(n, S_o)`` column-major,
+        then the bounds ``(S_o,)`` (m). The obstacles within reach of ``x0``'s position
+        (:meth:`~dnmpc_gym.controllers.neighbourhood.ReachableObstacles.select`) keep the slots they
+        held at the previous call (the solver's multipliers and active set stay with their rows),
+        new ones take the free slots in order; free slots are parked ``FAR`` away (bound 0).
+
+        Raises:
+            RuntimeError: more obstacles within reach than slots (the slot count is below the
+                bound of :meth:`~dnmpc_gym.controllers.neighbourhood.ReachableObstacles.bound`)."""
+        n, S_o = self.n, self.obstacle_slots
+        pos = np.asarray(x0, dtype=float)[:n]
+        key = pos.tobytes()
+        if self._obstacle_cache is not None and self._obstacle_cache[0] == key:
+            return self._obstacle_cache[1]
+        ids = self.reachable.select(pos)
+        if len(ids) > S_o:
+            d = np.linalg.norm(self.reachable.centres[ids] - pos, axis=1)
+            raise RuntimeError(
+                f"{self.agent.name} at {np.round(pos, 3).tolist()} has {len(ids)} obstacles within reach "
+                f"({', '.join(f'obstacle_{k} at {dk:.2f} m' for k, dk in zip(ids, d, strict=True))}), "
+                f"more than its FHOCP's {S_o} obstacle slots")
+        slot_ids = self.obstacle_slot_ids
+        slot_ids[~np.isin(slot_ids, ids)] = -1
+        new = ids[~np.isin(ids, slot_ids)]
+        slot_ids[np.flatnonzero(slot_ids < 0)[: len(new)]] = new
+        centres = np.tile(pos + FAR, (S_o, 1))  # parked: far away, inactive
+        bounds = np.zeros(S_o)
+        used = slot_ids >= 0
+        centres[used] = self.reachable.centres[slot_ids[used]]
+        bounds[used] = self.obstacle_bounds[slot_ids[used]]
+        out = np.concatenate([centres.T.reshape(-1, order="F"), bounds])
+        self._obstacle_cache = (key, out)
+        return out
+
+    def reset_obstacle_slots(self) -> None:
+        """Forget which obstacle held which slot (an episode does not depend on the ones before it)."""
+        if self.obstacle_slots is not None:
+            self.obstacle_slot_ids[:] = -1
+            self._obstacle_cache = None
 
     def with_tail_reference(self, p: np.ndarray, tail: np.ndarray | None) -> np.ndarray:
         """``p`` with the filter cost's reference of the later inputs ``u_1 .. u_{K-1}`` set to
