@@ -88,6 +88,12 @@ def test_presets_and_held_out_teams():
     # 8.5 min of BC + PPO: with the demos' recording inside the 10-minute budget
     assert cfg["max_minutes"] == 8.5 and cfg["torch_threads"] == 1
     assert preset_config("random")["max_minutes"] == 10.0
+    # the random presets' budgets are timesteps (the same model on any machine), ending on a rollout boundary:
+    # 16 team shapes x n_envs copies x N agents slots x n_steps samples per PPO rollout
+    for name in ("random", "random-filter"):
+        rc = preset_config(name)
+        slots = sum(rc["n_envs"] * n for n, _ in rc["shapes"])
+        assert rc["timesteps"] < 10**6 and rc["timesteps"] % (slots * rc["hyperparams"]["n_steps"]) == 0, name
     # each training seed records its own demos; --hp keys merge into the preset's batched configuration
     assert cfg["demos"]["seed"] == 3000 and preset_config("paper", seed=0)["demos"]["seed"] == 0
     merged = preset_config("paper", hyperparams={"n_epochs": 5})

@@ -39,8 +39,9 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     violation penalty 20, a time-out cost :data:`RANDOM_TIMEOUT_PENALTY` (a
     time-out is not free: without it PPO became timid), the action cap
     :data:`RANDOM_ACTION_LIMIT` and a small clearance-margin term
-    (:data:`RANDOM_MARGIN`, penalty 0.05). No behaviour cloning: 10 minutes of
-    PPO. Progress in the shaped reward is Euclidean, not geodesic: a fresh
+    (:data:`RANDOM_MARGIN`, penalty 0.05). No behaviour cloning; a **timestep
+    budget** (:data:`RANDOM_TIMESTEPS`, the same model on any machine and backend),
+    the 10 minutes only as a guard. Progress in the shaped reward is Euclidean, not geodesic: a fresh
     scenario per episode would build a new geodesic field at every reset
     (0.11 s each; measured: 0.62 s per step of the 72 slots with it, 0.029 s
     without). Results: RESULTS.md, section 0.6 (the prior alone is its own
@@ -108,6 +109,10 @@ RANDOM_MARGIN = (0.5, 0.3, 0.5, 0.3)
 RANDOM_PRIOR: dict[str, Any] = {"name": "potential_field", "v_max": 1.5}
 #: the random preset's time-out cost (training reward units, per agent): waiting out the clock is not free.
 RANDOM_TIMEOUT_PENALTY = 10.0
+#: the random preset's timestep budget (SB3 timesteps = agent-steps, the 30 k critic warm-up included): 20 PPO
+#: rollouts of 18,432 samples. A budget in timesteps, not minutes, so that a seed trains the same model on any
+#: machine and in any sweep backend (RESULTS.md 0.6.3: the wall time it takes); the 10 minutes stay as a guard.
+RANDOM_TIMESTEPS = 20 * 18_432
 
 #: the random-filter preset's correction penalty (training reward units per unit of ||u_applied - u_proposed|| / u~).
 RANDOM_FILTER_CORRECTION_PENALTY = 0.5
@@ -136,7 +141,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         **_COMMON, "scenario": "random", "shapes": [list(s) for s in SHAPES], "ego_frame": True,
         "env_kwargs": {"disturbance": WORST_CASE_MIX},
         "prior": dict(RANDOM_PRIOR), "timeout_penalty": RANDOM_TIMEOUT_PENALTY,
-        "action_limit": RANDOM_ACTION_LIMIT,
+        "action_limit": RANDOM_ACTION_LIMIT, "timesteps": RANDOM_TIMESTEPS,
         "reward_kwargs": {"progress_metric": "euclidean", "success_bonus": 20.0, "violation_penalty": 20.0,
                           "margin": list(RANDOM_MARGIN), "margin_penalty": 0.05},
         **RANDOM_BATCHED,
