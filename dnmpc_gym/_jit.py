@@ -14,3 +14,14 @@ def njit_cached(fn: Callable) -> Callable:  # pragma: no cover - depends on the 
         return numba.njit(cache=True, nogil=True)(fn)
     except RuntimeError:  # no cache locator (read-only install)
         return numba.njit(cache=False, nogil=True)(fn)
+
+
+def njit_free(fn: Callable) -> Callable:  # pragma: no cover - depends on the environment
+    """:func:`njit_cached` without numba's reference counts (``_nrt=False``), for a kernel that allocates
+    nothing and sees only arrays its caller holds for the whole call: each array argument, view or
+    tuple element of a compiled function otherwise costs two atomic updates per call (numba refuses to
+    compile an allocation in such a kernel)."""
+    try:
+        return numba.njit(cache=True, nogil=True, _nrt=False)(fn)
+    except RuntimeError:  # no cache locator (read-only install)
+        return numba.njit(cache=False, nogil=True, _nrt=False)(fn)

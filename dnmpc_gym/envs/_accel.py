@@ -22,7 +22,7 @@ from typing import Any
 import numba
 import numpy as np
 
-from dnmpc_gym._jit import njit_cached
+from dnmpc_gym._jit import njit_cached, njit_free
 from dnmpc_gym.envs import _pairs
 
 __all__ = ["HAVE_NUMBA", "resolve_accelerator", "entry", "period_check", "post_kernel", "post_rows", "post_scratch",
@@ -54,6 +54,7 @@ def entry(dispatcher: Any, *args: Any) -> Any:
 
 
 _jit = njit_cached
+_jit_free = njit_free  # (for a kernel that allocates nothing)
 
 
 @_jit
@@ -86,7 +87,7 @@ def period_check(traj, cidx, targets, offset, sign, source, starts, ends, party,
     return clear, s_first, who, finite
 
 
-@_jit
+@_jit_free
 def period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, party, D_last, P, D2,
                       clear, s_first, who):  # pragma: no cover
     """:func:`period_check` writing into preallocated outputs; returns ``finite``.

@@ -419,8 +419,14 @@ def _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
                             e += 1
                         else:
                             state[i, c] = 0
-        _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign, source, starts, ends, party,
-                          ttol, scratch, clear, t_first, who_first)
+        hit = False  # the first-violation search only where a spec is violated
+        for q in range(4):
+            for i in range(N):
+                if clear[q, i] <= 0.0:
+                    hit = True
+        if hit:
+            _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign, source, starts, ends,
+                              party, ttol, scratch, clear, t_first, who_first)
         for q in range(4):
             for i in range(N):
                 tf = t_first[q, i]

@@ -324,7 +324,7 @@ def _refine(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, tol, U, tU, A, r
     return U, tU, improved
 
 
-def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp, stk_t, stk_r):
+def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp, stk_t, stk_r, y0, y1, y2):
     """Earliest time (s, from the start of sub-step ``s``) at which the column's clearance is ``<= 0``.
 
     Left-first search with certified advances, to ``ttol`` seconds. On an interval ``[a, b]`` whose
@@ -340,7 +340,8 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
     ``ttol`` late) and is dropped otherwise (a dip smaller than the motion over ``ttol``). ``-1.0``
     if there is none in the sub-step.
 
-    Arguments as :func:`_refine`'s; ``A`` the curvature bound, ``vp`` bounds the speed of the relative
+    Arguments as :func:`_refine`'s, ``y`` the relative position at the sub-step's end (the exact motion's,
+    :func:`_rel` at ``dt``); ``A`` the curvature bound, ``vp`` bounds the speed of the relative
     position (m/s): an interval whose end values ``v_a``, ``v_b`` give ``(v_a + v_b - vp w) / 2 >
     _SCREEN_MARGIN`` (the lowest the clearance can reach between them) holds no violation and is
     dropped at once (the same result).
@@ -363,7 +364,6 @@ def _first_time(model, mot, s, i, src, N, fx, fy, fz, dt, sgn, off, ttol, A, vp,
         x0, x1, x2 = p0 - q0, p1 - q1, p2 - q2
     if sgn * _norm3(x0, x1, x2) + off <= 0.0:
         return 0.0
-    y0, y1, y2 = _rel(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx, fy, fz, dt)
     if sgn * off < 0.0 and sgn * _norm3(y0, y1, y2) + off <= 0.0:  # a crossing: Newton's method, certified
         tv = _first_newton(ki, a0, a1, a2, a3, a4, a5, a6, a7, a8, kj, b0, b1, b2, b3, b4, b5, b6, b7, b8, fixed, fx,
                            fy, fz, dt, sgn, off, ttol, A, vp, x0, x1, x2, y0, y1, y2)

@@ -234,7 +234,10 @@ def _first_violations(model, traj, U, W, j, b, nx, nu, dt, targets, offset, sign
                                 fy = targets[b, t - N, 1]
                             if n > 2:
                                 fz = targets[b, t - N, 2]
-                        tf = _first_time(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, ttol, A, vps, stk_t, stk_r)
+                        tf = _first_time(model, mot, s, i, t, N, fx, fy, fz, dt, sg, off, ttol, A, vps, stk_t, stk_r,
+                                         P1[s, i, 0] - (P1[s, t, 0] if ag else fx),
+                                         P1[s, i, 1] - (P1[s, t, 1] if ag else fy),
+                                         P1[s, i, 2] - (P1[s, t, 2] if ag else fz))
                         if ag:
                             k = _pair_store(fkeys, fvals, ncache[1], s, r, u, sg, off)
                             if k >= 0:

@@ -17,8 +17,12 @@ def _half_arc(v, omega, tau):
     ``v tau sinc(omega tau / 2)`` (a series below a half-angle of 1e-3) and the half-angle's sine and cosine,
     which turn the heading onto the chord's direction."""
     half = 0.5 * omega * tau
-    sh = math.sin(half)
-    ch = math.cos(half)
+    if half == 0.0:  # (a sub-step's start, or no turn): sin(+-0) = +-0 and cos(+-0) = 1 exactly, no libm call
+        sh = half
+        ch = 1.0
+    else:
+        sh = math.sin(half)
+        ch = math.cos(half)
     if abs(half) < 1e-3:
         a2 = half * half
         sinc = 1.0 - a2 / 6.0 * (1.0 - a2 / 20.0)
