@@ -146,17 +146,17 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     ``targets`` ``(B, L + 1, n)`` and ``offset`` ``(B, N, M)`` per copy; results into rows ``idx`` of the
     ``(B, 4, N)`` outputs, with ``vtime_o`` the absolute time of the first violation (``t0[b]`` + the time in the
     period, ``inf`` where none) and ``fsub_o`` its sub-step (1..S, -1 where none). Copies with a non-finite entry
-    are skipped (their rows keep what the caller put there). ``scratch``: the caller's :func:`_scratch`, kept
-    between calls (a new one is made if its shapes do not fit).
+    are skipped (their rows keep what the caller put there). ``scratch``: the caller's :func:`_scratch` for these
+    shapes, kept between calls (``ValueError`` if it does not fit). Compiled without reference counts (it
+    allocates nothing: "all pairs" is an empty view of ``idx``).
     """
     N = offset.shape[1]
     S = W.shape[1]
     L1 = targets.shape[1]
     if scratch[0].shape != (N, N + L1, S + 1) or scratch[3].shape != (S, N, offset.shape[2]):
-        scratch = _scratch(S, N, offset.shape[2], targets.shape[2], L1)
+        raise ValueError("the continuous check's scratch does not fit the batch's shapes (make it with _scratch)")
     _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
-                ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o,
-                np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+                ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o, idx[:0], idx[:0])
 
 
 def _pairs_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
@@ -166,7 +166,7 @@ def _pairs_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     S = W.shape[1]
     L1 = targets.shape[1]
     if scratch[0].shape != (N, N + L1, S + 1) or scratch[3].shape != (S, N, offset.shape[2]):
-        scratch = _scratch(S, N, offset.shape[2], targets.shape[2], L1)
+        raise ValueError("the continuous check's scratch does not fit the batch's shapes (make it with _scratch)")
     _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
                 ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o, cptr, clst)
 
@@ -177,11 +177,11 @@ _SCALARS = ("_first_newton", "_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_t
 #: small helpers inlined into their callers on the fast path
 _INLINE = frozenset(("_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor_lower", "_start", "_start_holds", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
                      "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_motion", "_finite", "_first_violations", "_column"))
-#: the functions that allocate (the entry points and the scratch): compiled with numba's reference counts;
+#: the functions that allocate (the one-copy entry point, a new scratch): compiled with numba's reference counts;
 #: every other one allocates nothing and sees only arrays its caller owns for the whole call, so it is
 #: compiled without them (each array passed to an inlined helper, unpacked from the scratch or viewed
 #: otherwise costs two atomic updates: about a fifth of the check's time on the paper's periods)
-_ALLOCATING = frozenset(("_scratch", "_one", "_period_loop", "_batch_loop", "_pairs_loop"))
+_ALLOCATING = frozenset(("_scratch", "_one", "_period_loop"))
 _FAST = None
 
 

@@ -249,8 +249,9 @@ class BatchChecker:
             if not _FAST_BATCH:  # e.g. unpickled in a new process
                 _fast()
             scratch = self.__dict__.get("_scratch")
-            if scratch is None or scratch[0].shape[0] != B:  # the kernel's unused outputs and scratch, kept
-                S = W.shape[1]
+            S = W.shape[1]
+            if (scratch is None or scratch[0].shape[0] != B or scratch[2][0].shape != (N, N + targets.shape[1], S + 1)
+                    or scratch[2][3].shape != (S, N, offset.shape[2])):  # the kernel's unused outputs and scratch, kept
                 scratch = self._scratch = (np.empty((B, 4, N)), np.empty((B, 4, N), dtype=np.int64),
                                            _scratch(S, N, offset.shape[2], targets.shape[2], targets.shape[1]))
             if not (type(idx) is np.ndarray and type(t0) is np.ndarray and idx.dtype == np.int64
