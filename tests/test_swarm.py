@@ -81,19 +81,22 @@ def test_default_slots_hold_every_agent_in_range():
     start = Neighbourhood(sc.start_positions(), cs.sensing_ranges, neighbour_lists(cs.neighbour_mask))
     assert max(len(start.seen(i)[0]) for i in range(30)) == 5  # one agent sees 5 others at the start
     # the smallest class holds every start neighbourhood: one compiled structure at construction
-    assert ctrl.slots == 29 and ctrl.slot_classes == [5, 8, 16, 29]
+    assert ctrl.slots == 29 and ctrl.slot_classes == [5, 8, 12, 16, 24, 29]
     assert ctrl.n_structures == 1 and {o.slots for o in ctrl.ocps} == {5}
     _closed_loop_actions(sc, ctrl, 3)
     assert ctrl.stats()["slot_overflows"] == 0
 
 
 def test_slot_classes_by_hand():
-    assert slot_classes(51) == [4, 8, 16, 32, 51]
-    assert slot_classes(51, 5) == [5, 8, 16, 32, 51]
-    assert slot_classes(51, 2) == [4, 8, 16, 32, 51]  # never below 4
-    assert slot_classes(51, 8) == [8, 16, 32, 51]
+    # doubling up to 8, then the powers of two and 1.5 times them
+    assert slot_classes(51) == [4, 8, 12, 16, 24, 32, 48, 51]
+    assert slot_classes(51, 5) == [5, 8, 12, 16, 24, 32, 48, 51]
+    assert slot_classes(51, 2) == [4, 8, 12, 16, 24, 32, 48, 51]  # never below 4
+    assert slot_classes(51, 8) == [8, 12, 16, 24, 32, 48, 51]
     assert slot_classes(51, 60) == [51]  # capped at slots
     assert slot_classes(9) == [4, 8, 9] and slot_classes(3) == [3] and slot_classes(16, 16) == [16]
+    # teams of up to 9 agents (at most 8 slots) keep the classes of before
+    assert slot_classes(7) == [4, 7] and slot_classes(7, 5) == [5, 7] and slot_classes(8) == [4, 8]
 
 
 # -- the neighbourhood -----------------------------------------------------------------------

@@ -26,7 +26,7 @@ solved in parallel threads; the same guarantee, see
    have published for t_k, later ones still hold the plan of t_{k-1}, shifted
    and corrected by the measured offset. The nearest ``slots`` of them enter
    the FHOCP, neighbours first (by default every agent that can be in range:
-   FHOCPs of slot classes 4, 8, 16, ... shared by all agents, see
+   FHOCPs of slot classes 4, 8, 12, 16, 24, ... shared by all agents, see
    :class:`DNMPCConfig`). Who sees whom comes from one k-d tree per period.
 2. **FHOCP** (:class:`~dnmpc_gym.controllers.ocp.AgentOCP`): the paper's cost
    with the reference from :mod:`~dnmpc_gym.controllers.guidance` (the goal
@@ -171,8 +171,8 @@ class DNMPCConfig:
             be in an agent's sensing range at once given the radii
             (:func:`~dnmpc_gym.controllers.neighbourhood.packing_bound`), so no
             agent in range is ever left out. FHOCPs are built for slot classes
-            4, 8, 16, ... up to it (the smallest class holds every agent's start
-            neighbourhood: one class at the start, e.g. 5, 8, 16, ... when some
+            4, 8, 12, 16, 24, 32, ... up to it (the smallest class holds every agent's start
+            neighbourhood: one class at the start, e.g. 5, 8, 12, ... when some
             agent sees 5 others), shared by all agents of a structure, and each
             agent solves, every period, the smallest class that holds the agents
             it sees (classes are built when first needed).
@@ -214,9 +214,9 @@ class DNMPCConfig:
             obstacles' density). ``"auto"`` (default): ``"reachable"`` when the scenario has more than
             ``AUTO_OBSTACLE_ROWS`` (8) obstacles, the model a speed bound and the slot count is
             below the obstacle count; else ``"all"`` (so scenarios with few obstacles, the paper's
-            and random teams, solve the same FHOCP as before). Measured on
-            ``swarms.obstacle_field`` (see BENCHMARKS.md): the rows of obstacles out of reach were
-            most of the FHOCP's at N = 200 (50 obstacles).
+            and random teams, solve the same FHOCP as before). On
+            ``swarms.obstacle_field(200)`` (50 obstacles) every obstacle's rows are 1,050 of the
+            1,759 rows of a 16-slot FHOCP; 4 to 6 obstacles are ever within reach (BENCHMARKS.md).
         neighbour_rows: which slots of an FHOCP hold a keep-in (connectivity) row. ``"all"``:
             every slot (a slot without a neighbour has an inactive bound, ``10 FAR``). ``"neighbours"``:
             only the first ``max_i |N_i|`` slots (the slots are filled neighbours first, so every
@@ -282,19 +282,25 @@ NEIGHBOUR_ROWS = ("auto", "all", "neighbours")
 
 
 def slot_classes(slots: int, smallest: int = 4) -> list[int]:
-    """The slot counts FHOCPs are built for: 4, 8, 16, ... below ``slots``, then ``slots``.
+    """The slot counts FHOCPs are built for: 4, 8, then 12, 16, 24, 32, 48, ... (powers of two
+    and the midway 1.5 times) below ``slots``, then ``slots``.
 
     ``smallest`` (at least 4): the smallest class; the coordinator passes the most agents any
     agent sees at the start, so that every agent starts in one class (one compiled structure
     at construction, not one per class of the start neighbourhoods): classes below it are dropped
-    (``slot_classes(51, 5)`` is ``[5, 8, 16, 32, 51]``)."""
+    (``slot_classes(51, 5)`` is ``[5, 8, 12, 16, 24, 32, 48, 51]``). The steps above 8 are half
+    as wide as below it: in a swarm most agents see 8 to 24 others, and an FHOCP's solve
+    time grows with its rows (about 21 per slot), so an agent seeing 10 solves 12 slots, not
+    16 (``swarms.formation_swap(50)``: agents spend most periods seeing 9 to 16 others). Classes
+    up to 8 are those of before (teams of up to 9 agents solve the same FHOCPs)."""
     slots = int(slots)
     first = min(max(int(smallest), 4), slots)
     out = [first]
     c = 4
     while c < slots:
-        if c > first:
-            out.append(c)
+        for k in ((c,) if c < 8 else (c, c + c // 2)):
+            if first < k < slots:
+                out.append(k)
         c *= 2
     return out if out[-1] == slots else [*out, slots]
 
