@@ -14,10 +14,12 @@ rows on the same episodes; across-seed means with 95 % stratified bootstrap
 intervals in ``results/rl/seeds_*/summary.md``. ``--legacy`` adds the earlier
 single-seed steps of sections 1-3 (:data:`LEGACY_STEPS`, ~85 min).
 
-Cost on the 2-core machine, not measured end to end: 15 trainings of at most 10
-minutes (75 min on 2 cores) plus about 1,500 filtered random-team episodes at
-3-15 s each on the loaded machine (RESULTS.md 0.6.2), so **more than the 2 hours
-the issue asks for** unless the machine is quiet; every step resumes where it
+Cost on the 2-core machine, not measured end to end: 5 paper trainings of ~10
+minutes, 5 random trainings of a fixed 368,640 timesteps (1.5-2.5 min each at load
+4-7, RESULTS.md 0.6.3), 5 random-filter trainings (timestep budget), plus about
+1,500 filtered random-team episodes at 4-8 s each (a time-out 40-150 s) on the
+loaded machine (RESULTS.md 0.6.2-0.6.3), so **more than the 2 hours the issue
+asks for** unless the machine is quiet; every step resumes where it
 stopped (finished runs and finished episodes are kept), so it can be run in pieces.
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
