@@ -253,7 +253,8 @@ def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
 
 #: every how many samples the schedule's coarse gap check looks first
 _STRIDE = 10
-#: others per block of the schedule's coarse check (rows that fail a block skip the rest)
+#: others in the first block of the schedule's coarse check (rows that fail a block skip the rest;
+#: each next block twice as large)
 _BLOCK = 4
 #: start-delay granularity of the group schedule, seconds
 _GROUP_DELAY_STEP = 0.5
@@ -276,16 +277,30 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
     """
     cc = cand[:, ::_STRIDE] if rows_of is None else cand  # (D, T', n)
     # coarse gaps ``(D, J)`` in blocks of the others, rows that already failed skipped (their
-    # gaps stay inf: unused, the row is false)
-    gap = np.full((len(cc), len(coarse)), np.inf)
+    # gaps stay inf: unused, the row is false). The others in the order of the first row's
+    # coarse gap less need (smallest first: those most likely to fail the neighbouring rows
+    # too, so the rows fail in the first blocks). The result does not depend on the order: a
+    # row is true iff every gap passes, and the gaps are the same numbers in any order.
+    J = len(coarse)
+    if J > _BLOCK and len(cc) > 1:
+        perm = np.argsort(_min_norm(cc[0][None] - coarse, axis=1) - need, kind="stable")
+        coarse_p, need_p = coarse[perm], need[perm]
+    else:
+        perm, coarse_p, need_p = None, coarse, need
+    gap = np.full((len(cc), J), np.inf)
     rows = np.ones(len(cc), dtype=bool)
-    for b0 in range(0, len(coarse), _BLOCK):
+    b0, size = 0, _BLOCK
+    while b0 < J:  # blocks of _BLOCK others, then twice as many each time (rows that pass stay few calls)
         alive = np.flatnonzero(rows)
         if not len(alive):
             break
-        g = _min_norm(cc[alive][:, None] - coarse[None, b0 : b0 + _BLOCK], axis=2)
-        gap[alive, b0 : b0 + _BLOCK] = g
-        rows[alive] &= (g >= need[None, b0 : b0 + _BLOCK]).all(axis=1)
+        g = _min_norm(cc[alive][:, None] - coarse_p[None, b0 : b0 + size], axis=2)
+        gap[alive, b0 : b0 + size] = g
+        rows[alive] &= (g >= need_p[None, b0 : b0 + size]).all(axis=1)
+        b0, size = b0 + size, 2 * size
+    if perm is not None:  # back to the others' order
+        gap_p, gap = gap, np.empty_like(gap)
+        gap[:, perm] = gap_p
     ok = gap >= need[None]
     unsure = ok & (gap - (_STRIDE - 1) * step[None] < need[None]) & rows[:, None]
     for j in np.flatnonzero(unsure.any(axis=0)):
