@@ -705,6 +705,7 @@ class Guidance:
             orders = [tuple(range(N))] + [tuple(rng.permutation(N)) for _ in range(cfg.max_orders - 1)]
             orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
         best = None
+        chunks = [(0, 1)] + [(lo, hi) for lo, hi in ((1, 17), (17, len(shifts))) if lo < len(shifts)]
         for order in orders:
             delays = np.zeros(N)
             traj: dict[int, np.ndarray] = {}
@@ -717,19 +718,21 @@ class Guidance:
                 # without a delay, i meets j's samples at most j's delay apart in time
                 now = [j for j in placed if j in close_now[i] or shift_of[j] > _NEAR_LAG]
                 # the shortest clear delay: no delay alone first (against ``now``: the others
-                # stay farther than need), then chunks of 16
-                for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
+                # stay farther than need), then the next 16, then all the rest at once (the
+                # first clear one is the same whatever the chunks)
+                for lo, hi in chunks:
                     js = now if lo == 0 else placed
                     if not js:
                         break  # nobody to meet: this chunk's first delay is clear
-                    if lo > 0 and lo + 16 >= len(shifts):
+                    if lo > 0 and hi >= len(shifts):
                         stuck.add(i)  # the last chunk: if it is not clear either, i starts at once
-                    others = [traj[j] for j in js]
-                    coarse = coarse_all[js]  # (J, T / stride, n)
-                    step = (self.speeds[i] + self.speeds[js]) * dt
+                    if lo <= 1:  # the others of this chunk (the same for every chunk after the first)
+                        others = [traj[j] for j in js]
+                        coarse = coarse_all[js]  # (J, T / stride, n)
+                        step = (self.speeds[i] + self.speeds[js]) * dt
                     if lo == 0:
                         ok = _clear(base[i][None], others, coarse, need[i, js], step)
-                    else:  # only the coarse samples of the 16 delayed copies, full rows when needed
+                    else:  # only the coarse samples of the delayed copies, full rows when needed
                         ok = _clear(base[i][idx[lo:hi, ::_STRIDE]], others, coarse, need[i, js], step,
                                     rows_of=lambda d, i=i, lo=lo: base[i][idx[lo + d]])
                     if ok.any():
