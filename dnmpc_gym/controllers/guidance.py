@@ -256,6 +256,8 @@ _STRIDE = 10
 #: others in the first block of the schedule's coarse check (rows that fail a block skip the rest;
 #: each next block twice as large)
 _BLOCK = 4
+#: coarse samples per window of the schedule's box test (others far from a candidate in every window are dropped)
+_WINDOW = 4
 #: start-delay granularity of the group schedule, seconds
 _GROUP_DELAY_STEP = 0.5
 #: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
@@ -263,7 +265,7 @@ _NEAR_LAG = 20
 
 
 def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need: np.ndarray,
-           step: np.ndarray, rows_of=None) -> np.ndarray:
+           step: np.ndarray, rows_of=None, drop_far: bool = False) -> np.ndarray:
     """Whether ``min_t ||cand[d, t] - others[j][t]|| >= need[j]`` for every j, per row d of
     ``cand`` ``(D, T, n)``; ``others[j]`` ``(T, n)``, ``coarse`` their samples
     ``0, _STRIDE, 2 _STRIDE, ...`` stacked ``(J, T', n)``. With ``rows_of`` (a function of
@@ -273,9 +275,28 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
     Coarse first: those samples are a subset (a gap below ``need`` there fails), and the
     distance to j moves at most ``step[j]`` metres per sample (the two speeds times the
     sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
-    coarse gap that large passes). Only the rest is checked sample by sample.
+    coarse gap that large passes). Only the rest is checked sample by sample. With ``drop_far``,
+    the others that a box test shows far from every row at every coarse sample are left out
+    first (the same result: every row passes them).
     """
     cc = cand[:, ::_STRIDE] if rows_of is None else cand  # (D, T', n)
+    if drop_far and len(coarse) > 2 * _BLOCK:
+        # Drop the others that stay far from every row at every coarse sample: their coarse gap
+        # is at least need + (_STRIDE - 1) step, so every row passes them without a fine check.
+        # Bounded from below per window of _WINDOW coarse samples by the distance between the
+        # boxes of the rows' and that other's samples (O((D + J) T') work, no pairs).
+        starts = np.arange(0, cc.shape[1], _WINDOW)
+        lo_c = np.minimum.reduceat(cc.min(axis=0), starts, axis=0)  # (W, n)
+        hi_c = np.maximum.reduceat(cc.max(axis=0), starts, axis=0)
+        lo_j = np.minimum.reduceat(coarse, starts, axis=1)  # (J, W, n)
+        hi_j = np.maximum.reduceat(coarse, starts, axis=1)
+        apart = np.maximum(np.maximum(lo_j - hi_c[None], lo_c[None] - hi_j), 0.0)
+        box = np.sqrt((apart * apart).sum(axis=2)).min(axis=1)  # (J,) m, at most every coarse gap
+        far = need + (_STRIDE - 1) * step
+        keep = np.flatnonzero(box <= far * (1 + 1e-9) + 1e-9)
+        if len(keep) < len(coarse):
+            others = [others[j] for j in keep.tolist()]
+            coarse, need, step = coarse[keep], need[keep], step[keep]
     # coarse gaps ``(D, J)`` in blocks of the others, rows that already failed skipped (their
     # gaps stay inf: unused, the row is false). The others in the order of the first row's
     # coarse gap less need (smallest first: those most likely to fail the neighbouring rows
@@ -800,16 +821,18 @@ class Guidance:
             stuck = 0
             for g in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
+                met: dict[int, tuple] = {}  # per member: the placed groups' agents it may meet (the same in every chunk)
                 for lo in range(0, len(shifts), 16):
                     ok = np.ones(len(shifts[lo : lo + 16]), dtype=bool)
                     for i in members[g].tolist():
-                        js = [j for j in close[i] if j in traj]
+                        if i not in met:
+                            js = [j for j in close[i] if j in traj]
+                            met[i] = (js, [traj[j] for j in js], np.stack([coarse_of[j] for j in js]) if js else None,
+                                      (self.speeds[i] + self.speeds[js]) * dt)
+                        js, others, coarse, step = met[i]
                         if not js:
                             continue
-                        others = [traj[j] for j in js]
-                        coarse = np.stack([coarse_of[j] for j in js])
-                        step = (self.speeds[i] + self.speeds[js]) * dt
-                        ok &= _clear(base[i][idx[lo : lo + 16]], others, coarse, need[i, js], step)
+                        ok &= _clear(base[i][idx[lo : lo + 16]], others, coarse, need[i, js], step, drop_far=True)
                         if not ok.any():
                             break
                     if ok.any():
