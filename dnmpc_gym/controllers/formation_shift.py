@@ -128,16 +128,25 @@ def shift_round_obstacles(
     near_any = (np.linalg.norm(pts[:, :, None] - centres[None, None], axis=-1) < band[:, None] + longest).any(axis=(1, 2))
     Pn_all, bn, kn = per_sample[:, near_any], band[near_any], keep_out[near_any]  # only these can meet one
 
-    def segments_clear(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def segments_clear(a: np.ndarray, b: np.ndarray, P: np.ndarray, P_prev: np.ndarray, shift: float) -> np.ndarray:
         """``a`` ``(A, N', n)``, ``b`` ``(B, N', n)``: ``(A, B)`` whether every agent's segment from
-        a to b keeps its ``keep_out`` from every obstacle."""
-        d = b[None] - a[:, None]  # (A, B, N', n)
+        a to b keeps its ``keep_out`` from every obstacle. Every point of agent i's segments is
+        within ``|P_prev_i - P_i| + shift`` of ``P_i`` (``a = P_prev + a shift``, ``b = P + a
+        shift``, no shift longer than ``shift``): only the agents and obstacles of the pairs
+        nearer than that plus ``keep_out`` are checked (the others keep clear with that margin)."""
+        reach = np.linalg.norm(P - P_prev, axis=-1) + shift + 1e-6  # (N',) m
+        near = np.linalg.norm(P[:, None] - centres[None], axis=-1) < kn + reach[:, None]  # (N', L)
+        ai, ol = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
+        if not len(ai):
+            return np.ones((len(a), len(b)), dtype=bool)
+        a, b, cen, kk_n = a[:, ai], b[:, ai], centres[ol], kn[np.ix_(ai, ol)]
+        d = b[None] - a[:, None]  # (A, B, N'', n)
         dd = np.maximum(np.einsum("abkd,abkd->abk", d, d), 1e-12)
-        rel = centres[None, None, None] - a[:, None, :, None]  # (A, 1, N', L, n)
+        rel = cen[None, None, None] - a[:, None, :, None]  # (A, 1, N'', L', n)
         tt = np.clip(np.einsum("abkld,abkd->abkl", np.broadcast_to(rel, (*d.shape[:3], *rel.shape[3:])), d)
                      / dd[..., None], 0.0, 1.0)
         closest = a[:, None, :, None] + tt[..., None] * d[:, :, :, None]
-        return (np.linalg.norm(closest - centres, axis=-1) >= kn).all(axis=(2, 3))
+        return (np.linalg.norm(closest - cen, axis=-1) >= kk_n).all(axis=(2, 3))
 
     V = np.zeros((K, n))
     k = 0
@@ -178,7 +187,9 @@ def shift_round_obstacles(
                 if not len(opt):
                     return None
             jump = np.linalg.norm(opt[:, None] - prev_opt[None], axis=-1)  # (O, O_prev)
-            reach = segments_clear(P[None] - Pn_all[kk] + Pn_all[kk - 1] + prev_opt[:, None], P[None] + opt[:, None]).T
+            shift = max(float(np.max(np.linalg.norm(opt, axis=1))), float(np.max(np.linalg.norm(prev_opt, axis=1))))
+            reach = segments_clear(P[None] - Pn_all[kk] + Pn_all[kk - 1] + prev_opt[:, None], P[None] + opt[:, None],
+                                   P, Pn_all[kk - 1], shift).T
             total = np.where(reach, prev_cost[None] + smooth * jump, np.inf)
             back.append(np.argmin(total, axis=1))
             prev_cost = np.linalg.norm(opt, axis=1) + total.min(axis=1)
