@@ -253,8 +253,11 @@ def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
 
 #: every how many samples the schedule's coarse gap check looks first
 _STRIDE = 10
-#: others per block of the schedule's coarse check (rows that fail a block skip the rest)
+#: others in the first block of the schedule's coarse check (rows that fail a block skip the rest;
+#: each next block twice as large)
 _BLOCK = 4
+#: coarse samples per window of the schedule's box test (others far from a candidate in every window are dropped)
+_WINDOW = 4
 #: start-delay granularity of the group schedule, seconds
 _GROUP_DELAY_STEP = 0.5
 #: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
@@ -262,7 +265,7 @@ _NEAR_LAG = 20
 
 
 def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need: np.ndarray,
-           step: np.ndarray, rows_of=None) -> np.ndarray:
+           step: np.ndarray, rows_of=None, drop_far: bool = False) -> np.ndarray:
     """Whether ``min_t ||cand[d, t] - others[j][t]|| >= need[j]`` for every j, per row d of
     ``cand`` ``(D, T, n)``; ``others[j]`` ``(T, n)``, ``coarse`` their samples
     ``0, _STRIDE, 2 _STRIDE, ...`` stacked ``(J, T', n)``. With ``rows_of`` (a function of
@@ -272,20 +275,53 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
     Coarse first: those samples are a subset (a gap below ``need`` there fails), and the
     distance to j moves at most ``step[j]`` metres per sample (the two speeds times the
     sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
-    coarse gap that large passes). Only the rest is checked sample by sample.
+    coarse gap that large passes). Only the rest is checked sample by sample. With ``drop_far``,
+    the others that a box test shows far from every row at every coarse sample are left out
+    first (the same result: every row passes them).
     """
     cc = cand[:, ::_STRIDE] if rows_of is None else cand  # (D, T', n)
+    if drop_far and len(coarse) > 2 * _BLOCK:
+        # Drop the others that stay far from every row at every coarse sample: their coarse gap
+        # is at least need + (_STRIDE - 1) step, so every row passes them without a fine check.
+        # Bounded from below per window of _WINDOW coarse samples by the distance between the
+        # boxes of the rows' and that other's samples (O((D + J) T') work, no pairs).
+        starts = np.arange(0, cc.shape[1], _WINDOW)
+        lo_c = np.minimum.reduceat(cc.min(axis=0), starts, axis=0)  # (W, n)
+        hi_c = np.maximum.reduceat(cc.max(axis=0), starts, axis=0)
+        lo_j = np.minimum.reduceat(coarse, starts, axis=1)  # (J, W, n)
+        hi_j = np.maximum.reduceat(coarse, starts, axis=1)
+        apart = np.maximum(np.maximum(lo_j - hi_c[None], lo_c[None] - hi_j), 0.0)
+        box = np.sqrt((apart * apart).sum(axis=2)).min(axis=1)  # (J,) m, at most every coarse gap
+        far = need + (_STRIDE - 1) * step
+        keep = np.flatnonzero(box <= far * (1 + 1e-9) + 1e-9)
+        if len(keep) < len(coarse):
+            others = [others[j] for j in keep.tolist()]
+            coarse, need, step = coarse[keep], need[keep], step[keep]
     # coarse gaps ``(D, J)`` in blocks of the others, rows that already failed skipped (their
-    # gaps stay inf: unused, the row is false)
-    gap = np.full((len(cc), len(coarse)), np.inf)
+    # gaps stay inf: unused, the row is false). The others in the order of the first row's
+    # coarse gap less need (smallest first: those most likely to fail the neighbouring rows
+    # too, so the rows fail in the first blocks). The result does not depend on the order: a
+    # row is true iff every gap passes, and the gaps are the same numbers in any order.
+    J = len(coarse)
+    if J > _BLOCK and len(cc) > 1:
+        perm = np.argsort(_min_norm(cc[0][None] - coarse, axis=1) - need, kind="stable")
+        coarse_p, need_p = coarse[perm], need[perm]
+    else:
+        perm, coarse_p, need_p = None, coarse, need
+    gap = np.full((len(cc), J), np.inf)
     rows = np.ones(len(cc), dtype=bool)
-    for b0 in range(0, len(coarse), _BLOCK):
+    b0, size = 0, _BLOCK
+    while b0 < J:  # blocks of _BLOCK others, then twice as many each time (rows that pass stay few calls)
         alive = np.flatnonzero(rows)
         if not len(alive):
             break
-        g = _min_norm(cc[alive][:, None] - coarse[None, b0 : b0 + _BLOCK], axis=2)
-        gap[alive, b0 : b0 + _BLOCK] = g
-        rows[alive] &= (g >= need[None, b0 : b0 + _BLOCK]).all(axis=1)
+        g = _min_norm(cc[alive][:, None] - coarse_p[None, b0 : b0 + size], axis=2)
+        gap[alive, b0 : b0 + size] = g
+        rows[alive] &= (g >= need_p[None, b0 : b0 + size]).all(axis=1)
+        b0, size = b0 + size, 2 * size
+    if perm is not None:  # back to the others' order
+        gap_p, gap = gap, np.empty_like(gap)
+        gap[:, perm] = gap_p
     ok = gap >= need[None]
     unsure = ok & (gap - (_STRIDE - 1) * step[None] < need[None]) & rows[:, None]
     for j in np.flatnonzero(unsure.any(axis=0)):
@@ -690,6 +726,7 @@ class Guidance:
             orders = [tuple(range(N))] + [tuple(rng.permutation(N)) for _ in range(cfg.max_orders - 1)]
             orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
         best = None
+        chunks = [(0, 1)] + [(lo, hi) for lo, hi in ((1, 17), (17, len(shifts))) if lo < len(shifts)]
         for order in orders:
             delays = np.zeros(N)
             traj: dict[int, np.ndarray] = {}
@@ -702,19 +739,21 @@ class Guidance:
                 # without a delay, i meets j's samples at most j's delay apart in time
                 now = [j for j in placed if j in close_now[i] or shift_of[j] > _NEAR_LAG]
                 # the shortest clear delay: no delay alone first (against ``now``: the others
-                # stay farther than need), then chunks of 16
-                for lo, hi in [(0, 1)] + [(a, a + 16) for a in range(1, len(shifts), 16)]:
+                # stay farther than need), then the next 16, then all the rest at once (the
+                # first clear one is the same whatever the chunks)
+                for lo, hi in chunks:
                     js = now if lo == 0 else placed
                     if not js:
                         break  # nobody to meet: this chunk's first delay is clear
-                    if lo > 0 and lo + 16 >= len(shifts):
+                    if lo > 0 and hi >= len(shifts):
                         stuck.add(i)  # the last chunk: if it is not clear either, i starts at once
-                    others = [traj[j] for j in js]
-                    coarse = coarse_all[js]  # (J, T / stride, n)
-                    step = (self.speeds[i] + self.speeds[js]) * dt
+                    if lo <= 1:  # the others of this chunk (the same for every chunk after the first)
+                        others = [traj[j] for j in js]
+                        coarse = coarse_all[js]  # (J, T / stride, n)
+                        step = (self.speeds[i] + self.speeds[js]) * dt
                     if lo == 0:
                         ok = _clear(base[i][None], others, coarse, need[i, js], step)
-                    else:  # only the coarse samples of the 16 delayed copies, full rows when needed
+                    else:  # only the coarse samples of the delayed copies, full rows when needed
                         ok = _clear(base[i][idx[lo:hi, ::_STRIDE]], others, coarse, need[i, js], step,
                                     rows_of=lambda d, i=i, lo=lo: base[i][idx[lo + d]])
                     if ok.any():
@@ -782,16 +821,18 @@ class Guidance:
             stuck = 0
             for g in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
+                met: dict[int, tuple] = {}  # per member: the placed groups' agents it may meet (the same in every chunk)
                 for lo in range(0, len(shifts), 16):
                     ok = np.ones(len(shifts[lo : lo + 16]), dtype=bool)
                     for i in members[g].tolist():
-                        js = [j for j in close[i] if j in traj]
+                        if i not in met:
+                            js = [j for j in close[i] if j in traj]
+                            met[i] = (js, [traj[j] for j in js], np.stack([coarse_of[j] for j in js]) if js else None,
+                                      (self.speeds[i] + self.speeds[js]) * dt)
+                        js, others, coarse, step = met[i]
                         if not js:
                             continue
-                        others = [traj[j] for j in js]
-                        coarse = np.stack([coarse_of[j] for j in js])
-                        step = (self.speeds[i] + self.speeds[js]) * dt
-                        ok &= _clear(base[i][idx[lo : lo + 16]], others, coarse, need[i, js], step)
+                        ok &= _clear(base[i][idx[lo : lo + 16]], others, coarse, need[i, js], step, drop_far=True)
                         if not ok.any():
                             break
                     if ok.any():
