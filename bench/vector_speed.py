@@ -41,8 +41,9 @@ process, so other load on a shared machine affects the figures less),
 ``--clock wall`` for wall time. Memory: the bytes held by
 the engine's arrays (``Engine.memory_bytes()``: state, per-copy parameters,
 buffers, outputs) and the peak ``tracemalloc`` growth of building, resetting
-and stepping a vector env of ``--memory-envs`` copies of ``random(10, 2)``.
-Nothing passes or fails on time: it prints figures.
+and stepping a vector env of ``--memory-envs`` copies of ``random(10, 2)``,
+and the bytes of one step's returned arrays (the compiled step allocates
+them itself, outside ``tracemalloc``'s view). Nothing passes or fails on time: it prints figures.
 """
 
 from __future__ import annotations
@@ -113,10 +114,20 @@ def _memory(num_envs: int, accelerator: str) -> tuple[float, float]:
     tracemalloc.start()
     venv = navigation_v0.vector_env(num_envs=num_envs, scenario=sc, accelerator=accelerator)
     venv.reset(seed=0)
-    venv.step(np.zeros((num_envs, 10, 2)))
+    out = venv.step(np.zeros((num_envs, 10, 2)))
     _, peak = tracemalloc.get_traced_memory()
     tracemalloc.stop()
-    return venv.engine.memory_bytes() / 1e6, peak / 1e6
+    blocks: dict[int, int] = {}  # the step's outputs: the compiled step allocates them outside tracemalloc's view
+    todo = list(out)
+    while todo:
+        a = todo.pop()
+        if isinstance(a, dict):
+            todo += list(a.values())
+        elif isinstance(a, np.ndarray):
+            while a.base is not None and isinstance(a.base, np.ndarray):
+                a = a.base
+            blocks[id(a)] = a.nbytes
+    return venv.engine.memory_bytes() / 1e6, peak / 1e6, sum(blocks.values()) / 1e6
 
 
 def main() -> None:
@@ -174,9 +185,10 @@ def main() -> None:
             if args.continuous_share:
                 row += f"[w/o continuous check {best[-1]:,.0f}: the check is {1 - best[0] / best[-1]:.0%} of the step]  "
             print(row + name, flush=True)
-    held, peak = _memory(args.memory_envs, args.accelerator)
+    held, peak, outs = _memory(args.memory_envs, args.accelerator)
     print(f"\nmemory, random(10, 2) x {args.memory_envs} copies: engine arrays {held:.1f} MB "
-          f"(Engine.memory_bytes), tracemalloc peak of build + reset + step {peak:.1f} MB")
+          f"(Engine.memory_bytes), tracemalloc peak of build + reset + step {peak:.1f} MB, "
+          f"one step's returned arrays {outs:.1f} MB")
 
 
 if __name__ == "__main__":

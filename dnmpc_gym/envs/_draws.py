@@ -5,7 +5,8 @@ draws for a single env from the same generator state, so copy b of a vector
 env equals a single env with the same seed, bit for bit. The paper's
 sinusoid and zero disturbance use no RNG and are evaluated for all copies at
 once (same element-wise operations as their ``sample_period``); other models
-are sampled copy by copy.
+are sampled copy by copy. :func:`sinusoid_kept` is the compiled engine's
+sinusoid, its values kept per period start (copies at the same step share them).
 """
 
 from __future__ import annotations
@@ -14,9 +15,10 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym._jit import njit_cached
 from dnmpc_gym.disturbances import Disturbance, PaperSinusoid, ZeroDisturbance
 
-__all__ = ["draw_period", "draw_substep"]
+__all__ = ["draw_period", "draw_substep", "sinusoid_kept"]
 
 
 def draw_period(dist: Disturbance, rngs: list[np.random.Generator], t0: np.ndarray, offsets_t: np.ndarray,
@@ -65,3 +67,24 @@ def draw_substep(dist: Disturbance, rngs: list[np.random.Generator], t: np.ndarr
             xi = X[b, xo[i] : xo[i + 1]][None, :]
             out[b, xo[i] : xo[i + 1]] = dist.sample(rngs[b], float(t[b]), xi, w_tilde[b, i : i + 1],
                                                     names[i : i + 1])[0]
+
+
+@njit_cached
+def sinusoid_kept(t0, offsets_t, frequency, w_tilde, d, out, steps, sin_t, sin_v):  # pragma: no cover - jitted
+    """:func:`~dnmpc_gym.envs._accel.sinusoid_kernel` with its ``sin(omega (t0 + s dt))`` kept per period start:
+    slot ``steps % C`` of ``sin_t`` ``(C,)`` holds the start time its row of ``sin_v`` ``(C, S)`` was computed
+    for (the same expression of the same numbers: the same values; copies at the same step share them)."""
+    C = sin_t.shape[0]
+    for b in range(out.shape[0]):
+        tb = t0[b]
+        slot = steps[b] % C
+        if not sin_t[slot] == tb:  # (nan: never equal, computed)
+            for s in range(out.shape[1]):
+                sin_v[slot, s] = np.sin(frequency * (tb + offsets_t[s]))
+            sin_t[slot] = tb
+        for s in range(out.shape[1]):
+            v = sin_v[slot, s]
+            for i in range(w_tilde.shape[1]):
+                a = v * w_tilde[b, i]
+                for k in range(d):
+                    out[b, s, i * d + k] = a

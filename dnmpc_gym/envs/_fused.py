@@ -38,7 +38,7 @@ import numpy as np
 from numba import types
 from numba.experimental import structref
 
-from dnmpc_gym.envs import _accel, _ct_loops, _pairs, _pcg
+from dnmpc_gym.envs import _accel, _ct_loops, _draws, _pairs, _pcg
 from dnmpc_gym.envs._accel import entry
 
 __all__ = ["EngineState", "new_state", "entry", "advance_kernel", "geometry_kernel", "reset_kernel", "reset_template",
@@ -70,7 +70,7 @@ class EngineState(structref.StructRefProxy):
     * ``dyn``: ``traj, U, W, t0, offsets_t, all`` (``all``: the copy indices); ``grp``: ``gx, gu, gn`` (RK4 groups);
     * ``sc``: ``h, dt, penalty, terminating, frequency``;
     * ``ct``: the continuous check's arguments and scratch; ``rng``: PCG64 states and buffers, then the
-      sinusoid's values per period start (:func:`_sinusoid`);
+      sinusoid's values per period start (:func:`~dnmpc_gym.envs._draws.sinusoid_kept`);
     * ``info``: ``cost, spec_rows, spec_violated`` (see :class:`~dnmpc_gym.envs._params.StepGeometry`);
     * ``scr``: the scratch arrays of :func:`~dnmpc_gym.envs._accel.post_rows`;
     * ``tpl``: ``flags`` (valid, allowed) and one copy's rows right after a reset (:func:`reset_kernel`);
@@ -97,7 +97,7 @@ def _jit(fn, name: str | None = None):  # pragma: no cover - depends on the envi
 def _digest() -> str:
     """A digest of the sources the kernels link (their cache entry changes with any of them)."""
     h = hashlib.sha1(_ct_loops._digest().encode())
-    for mod in (_accel, _pairs, _pcg):
+    for mod in (_accel, _draws, _pairs, _pcg):
         try:
             h.update(Path(mod.__file__).read_bytes())
         except OSError:  # pragma: no cover - sources not on disk
@@ -135,31 +135,11 @@ def _advance(st, U_in, kind):  # pragma: no cover - jitted
     if kind == 0:
         W[...] = 0.0
     elif kind == 1:
-        _sinusoid(t0, offsets_t, st.sc[4], w_tilde, X.shape[1] // w_tilde.shape[1], W, st.fin[0], st.rng[3],
+        _draws.sinusoid_kept(t0, offsets_t, st.sc[4], w_tilde, X.shape[1] // w_tilde.shape[1], W, st.fin[0], st.rng[3],
                   st.rng[4])
     elif kind == 2:
         pcg, g, u = st.rng[0], st.rng[1], st.rng[2]
         _pcg._ball_low_dim(pcg, w_tilde, g, u, W)
-
-
-def _sinusoid(t0, offsets_t, frequency, w_tilde, d, out, steps, sin_t, sin_v):  # pragma: no cover - jitted
-    """:func:`~dnmpc_gym.envs._accel.sinusoid_kernel` with its ``sin(omega (t0 + s dt))`` kept per period start:
-    slot ``steps % C`` of ``sin_t`` ``(C,)`` holds the start time its row of ``sin_v`` ``(C, S)`` was computed
-    for (the same expression of the same numbers: the same values; copies at the same step share them)."""
-    C = sin_t.shape[0]
-    for b in range(out.shape[0]):
-        tb = t0[b]
-        slot = steps[b] % C
-        if not sin_t[slot] == tb:  # (nan: never equal, computed)
-            for s in range(out.shape[1]):
-                sin_v[slot, s] = np.sin(frequency * (tb + offsets_t[s]))
-            sin_t[slot] = tb
-        for s in range(out.shape[1]):
-            v = sin_v[slot, s]
-            for i in range(w_tilde.shape[1]):
-                a = v * w_tilde[b, i]
-                for k in range(d):
-                    out[b, s, i * d + k] = a
 
 
 def _geometry(st, use_ct):  # pragma: no cover - jitted
@@ -362,7 +342,6 @@ _CT_BATCH = _ct_loops._FAST_BATCH[0]
 _CT_PAIRS = _ct_loops._FAST_BATCH[1]
 _D = _digest()
 _info_rows = _jit(_info_rows)
-_sinusoid = _jit(_sinusoid)
 _row1 = _jit(_row1)
 _row2 = _jit(_row2)
 _row3 = _jit(_row3)
@@ -421,7 +400,7 @@ def state_for(engine: Any) -> EngineState:
         pcg = (e.streams.st, *e._ball_buffers())
     else:
         pcg = (e.streams.st, np.zeros((1, 1, 1, 1)), np.zeros((1, 1, 1)))
-    C = 256 if e._draw_kind == DRAW_SINUSOID else 1  # the sinusoid's values per period start (_sinusoid)
+    C = 256 if e._draw_kind == DRAW_SINUSOID else 1  # the sinusoid's values per period start (_draws.sinusoid_kept)
     pcg = (*pcg, np.full(C, np.nan), np.zeros((C, e.S)))
     fields = (
         tuple(e._team_args),

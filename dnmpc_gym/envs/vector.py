@@ -139,6 +139,8 @@ class NavigationVectorEnv:
         U, projected = self._actions.from_array(actions, eng.B)
         if self._fast is None:
             return self._step_reference(U, projected)
+        if projected.dtype != np.bool_ or not projected.flags.c_contiguous:  # the kernel's exact type
+            projected = np.ascontiguousarray(projected, dtype=np.bool_)
         eng.period(U)
         outputs, main = self._fast
         st = eng._state
