@@ -128,8 +128,10 @@ def _period_numpy(model, states, inputs, dists, dt, fixed, offset, sign, source,
                 True, scratch)
 
 
-def _jit(fn, inline: bool = False):  # pragma: no cover - depends on the environment
-    opts = {"inline": "always"} if inline else {}
+def _jit(fn, inline: bool = False, nrt: bool = True):  # pragma: no cover - depends on the environment
+    opts: dict = {"inline": "always"} if inline else {}
+    if not nrt:  # numba's flag for "no reference counting" (no array may be allocated then)
+        opts["_nrt"] = False
     try:
         return numba.njit(cache=True, nogil=True, **opts)(fn)
     except RuntimeError:  # no cache locator (read-only install): compile per process
@@ -144,17 +146,17 @@ def _batch_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     ``targets`` ``(B, L + 1, n)`` and ``offset`` ``(B, N, M)`` per copy; results into rows ``idx`` of the
     ``(B, 4, N)`` outputs, with ``vtime_o`` the absolute time of the first violation (``t0[b]`` + the time in the
     period, ``inf`` where none) and ``fsub_o`` its sub-step (1..S, -1 where none). Copies with a non-finite entry
-    are skipped (their rows keep what the caller put there). ``scratch``: the caller's :func:`_scratch`, kept
-    between calls (a new one is made if its shapes do not fit).
+    are skipped (their rows keep what the caller put there). ``scratch``: the caller's :func:`_scratch` for these
+    shapes, kept between calls (``ValueError`` if it does not fit). Compiled without reference counts (it
+    allocates nothing: "all pairs" is an empty view of ``idx``).
     """
     N = offset.shape[1]
     S = W.shape[1]
     L1 = targets.shape[1]
     if scratch[0].shape != (N, N + L1, S + 1) or scratch[3].shape != (S, N, offset.shape[2]):
-        scratch = _scratch(S, N, offset.shape[2], targets.shape[2], L1)
+        raise ValueError("the continuous check's scratch does not fit the batch's shapes (make it with _scratch)")
     _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
-                ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o,
-                np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64))
+                ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o, idx[:0], idx[:0])
 
 
 def _pairs_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
@@ -164,7 +166,7 @@ def _pairs_loop(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, sourc
     S = W.shape[1]
     L1 = targets.shape[1]
     if scratch[0].shape != (N, N + L1, S + 1) or scratch[3].shape != (S, N, offset.shape[2]):
-        scratch = _scratch(S, N, offset.shape[2], targets.shape[2], L1)
+        raise ValueError("the continuous check's scratch does not fit the batch's shapes (make it with _scratch)")
     _batch_core(idx, traj, U, W, dt, model, nx, nu, targets, offset, sign, source, block, starts, ends, party, tol,
                 ttol, t0, False, scratch, clear_o, tfirst_o, whofirst_o, whomin_o, vtime_o, fsub_o, cptr, clst)
 
@@ -175,6 +177,11 @@ _SCALARS = ("_first_newton", "_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_t
 #: small helpers inlined into their callers on the fast path
 _INLINE = frozenset(("_half_arc", "_pos", "_pos3", "_jerk", "_rel3", "_taylor_lower", "_start", "_start_holds", "_norm3", "_chord_lower", "_pair_accel_free", "_jump", "_rel",
                      "_pair_curvature", "_pair_lookup", "_pair_store", "_chord_clear", "_chord_ends", "_motion", "_finite", "_first_violations", "_column"))
+#: the functions that allocate (the one-copy entry point, a new scratch): compiled with numba's reference counts;
+#: every other one allocates nothing and sees only arrays its caller owns for the whole call, so it is
+#: compiled without them (each array passed to an inlined helper, unpacked from the scratch or viewed
+#: otherwise costs two atomic updates: about a fifth of the check's time on the paper's periods)
+_ALLOCATING = frozenset(("_scratch", "_one", "_period_loop"))
 _FAST = None
 
 
@@ -203,7 +210,7 @@ def _fast():
             fn = globals()[name]
             f = types.FunctionType(fn.__code__, ns, f"{name}_{tag}")
             f.__qualname__ = f"{name}_{tag}"
-            ns[name] = _jit(f, inline=name in _INLINE)
+            ns[name] = _jit(f, inline=name in _INLINE, nrt=name in _ALLOCATING)
         _FAST = ns["_period_loop"]
         _FAST_BATCH.append(ns["_batch_loop"])
         _FAST_BATCH.append(ns["_pairs_loop"])
