@@ -1,17 +1,13 @@
 """The compiled (numba) back-end of the engine's per-period geometry.
 
-:func:`period_check` is the per-copy spec check (one separable function of
-the period's sub-step states, see :mod:`dnmpc_gym.envs.checks` for its
-numpy twin); :func:`post_kernel` runs it for a batch of copies and builds
-the observations, the goal errors and the running cost in the same loop.
-Same floating-point operations in the same order as the numpy reference
-(:mod:`dnmpc_gym.envs._reference`), so the results are bit-identical (the
-tests compare them with ``np.array_equal``). Compiled on first use and cached
-on disk where a cache can be written.
+:func:`period_check` is the per-copy spec check (one separable function of the period's sub-step states, see
+:mod:`dnmpc_gym.envs.checks` for its numpy twin); :func:`post_kernel` runs it for a batch of copies and builds
+the observations, the goal errors and the running cost in the same loop. Same floating-point operations in the
+same order as the numpy reference (:mod:`dnmpc_gym.envs._reference`), so the results are bit-identical (the
+tests compare them with ``np.array_equal``). Compiled on first use and cached on disk where a cache can be written.
 
-``accelerator="numba"`` (the default; numba is a core dependency) or
-``"numpy"`` (the reference) selects the back-end; the environment variable
-``DNMPC_GYM_ACCELERATOR`` sets the default.
+``accelerator="numba"`` (the default; numba is a core dependency) or ``"numpy"`` (the reference) selects the
+back-end; the environment variable ``DNMPC_GYM_ACCELERATOR`` sets the default.
 """
 
 from __future__ import annotations
@@ -24,6 +20,7 @@ import numpy as np
 
 from dnmpc_gym._jit import njit_cached, njit_free
 from dnmpc_gym.envs import _pairs
+from dnmpc_gym.envs._laststep import continuous_finite, last_substep_into
 
 __all__ = ["HAVE_NUMBA", "resolve_accelerator", "entry", "period_check", "post_kernel", "post_rows", "post_scratch",
            "finish_kernel", "sinusoid_kernel"]
@@ -251,7 +248,9 @@ def post_rows(
 
     ``W`` ``(J, S, sum n_x)`` the disturbances, ``pairs`` the broad phase's arguments
     (:func:`~dnmpc_gym.envs._pairs.period`). Returns ``(used, ptr, lst)`` of the last copy: whether it took
-    the candidates, and their lists."""
+    the candidates, and their lists. With ``pairs[1]`` (the continuous check runs next), a copy that check
+    decides gets only the last sub-step's distances and positions (:mod:`~dnmpc_gym.envs._laststep`): its
+    clearance, first sub-step and other-party rows are left for that check to write."""
     ptr = np.zeros(1, np.int64)
     lst = ptr
     used = False
@@ -289,8 +288,13 @@ def post_rows(
         if N >= pairs[0]:
             used, ptr, lst = _pairs.period(traj, U, W, j, b, cidx, targets, offset, sign, source, starts, ends, party,
                                            nb_idx, nvalid, mask, pairs, D_last, P, clear_o, sfirst_o, who_o, key)
-        finite_o[b] = used or period_check_into(traj[j], cidx, targets[b], offset[b], sign, source, starts,
-                                                ends, party, D_last, P, D2, clear_o[b], sfirst_o[b], who_o[b])
+        if used or (pairs[1] and continuous_finite(traj, U, W, j)):  # (the continuous check decides the specs)
+            finite_o[b] = True
+            if not used:
+                last_substep_into(traj, j, cidx, targets[b], D_last, P)
+        else:
+            finite_o[b] = period_check_into(traj[j], cidx, targets[b], offset[b], sign, source, starts, ends,
+                                            party, D_last, P, D2, clear_o[b], sfirst_o[b], who_o[b])
         for c in range(traj.shape[2]):
             X[b, c] = traj[j, S, c]
         for i in range(N):

@@ -38,7 +38,7 @@ import numpy as np
 from numba import types
 from numba.experimental import structref
 
-from dnmpc_gym.envs import _accel, _ct_loops, _draws, _pairs, _pcg
+from dnmpc_gym.envs import _accel, _ct_loops, _draws, _laststep, _pairs, _pcg
 from dnmpc_gym.envs._accel import entry
 
 __all__ = ["EngineState", "new_state", "entry", "advance_kernel", "geometry_kernel", "reset_kernel", "reset_template",
@@ -97,7 +97,7 @@ def _jit(fn, name: str | None = None):  # pragma: no cover - depends on the envi
 def _digest() -> str:
     """A digest of the sources the kernels link (their cache entry changes with any of them)."""
     h = hashlib.sha1(_ct_loops._digest().encode())
-    for mod in (_accel, _draws, _pairs, _pcg):
+    for mod in (_accel, _draws, _laststep, _pairs, _pcg):
         try:
             h.update(Path(mod.__file__).read_bytes())
         except OSError:  # pragma: no cover - sources not on disk
