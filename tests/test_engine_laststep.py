@@ -83,11 +83,6 @@ def test_every_output_equals_the_reference_with_violations_and_non_finite_copies
         runs.append(out)
     fast, ref = runs
     assert fast[0][0].shape == ref[0][0].shape
-    for run in runs:  # the one known difference (test_non_finite_clearance_...): masked, in both runs alike
-        for o in run[2::2]:
-            if "final_info" in o[4]:
-                fi = o[4]["final_info"]
-                fi["clearance"][fi["numerical_error"]] = 0.0
     for k, (x, y) in enumerate(zip(fast, ref, strict=True)):
         assert _same(x, y), f"entry {k} differs"
     steps = fast[2::2]
@@ -113,12 +108,6 @@ def test_parallel_env_violation_records_equal_the_reference():
             out.append(env.step({a: rng.uniform(-25, 25, 2) for a in env.agents}))
             out.append((env.state(), env.last_violations, env.episode_violations))
         recs.append(out)
-    for run in recs:  # the known difference (test_non_finite_clearance_...) masked, in both runs alike
-        for o in run:
-            if isinstance(o, tuple) and len(o) == 5:
-                for info in o[4].values():
-                    if info["numerical_error"]:
-                        info["clearance"][...] = 0.0
     for x, y in zip(*recs, strict=True):
         assert _same(x, y)
     assert any(isinstance(o, tuple) and len(o) == 5 and any(i["numerical_error"] for i in o[4].values())
@@ -139,8 +128,6 @@ def test_an_ended_copy_stepped_again_takes_the_whole_sub_step_check():
         U = np.ascontiguousarray(rng.uniform(-4, 4, engines[0].U.shape))
         outs = [e.step(U) for e in engines]
         assert _same(outs[0], outs[1]), f"step {k}"
-        for e in engines:  # the known difference (test_non_finite_clearance_...) masked, in both alike
-            e.geo.clearance[~e.geo.finite] = 0.0
         for key in ("clearance", "first_substep", "other", "violation_time", "observations", "finite"):
             assert _same(getattr(engines[0].geo, key), getattr(engines[1].geo, key)), f"step {k}: {key}"
     assert not engines[0].geo.finite.any()
@@ -187,8 +174,6 @@ def test_continuous_finite_is_the_continuous_checks_own_test():
     assert cases == 45
 
 
-@pytest.mark.xfail(strict=True, reason="known, before this path: the compiled sub-step check takes the minimum "
-                   "over the finite values of a non-finite period (+inf where none), the numpy reference NaN")
 @pytest.mark.parametrize("partial", [False, True], ids=["whole-period", "one-entry"])
 def test_non_finite_clearance_equals_the_reference(partial):
     runs = []

@@ -23,7 +23,7 @@ from dnmpc_gym.envs import _pairs
 from dnmpc_gym.envs._laststep import continuous_finite, last_substep_into
 
 __all__ = ["HAVE_NUMBA", "resolve_accelerator", "entry", "period_check", "post_kernel", "post_rows", "post_scratch",
-           "finish_kernel", "sinusoid_kernel"]
+           "finish_kernel"]
 
 HAVE_NUMBA = True
 
@@ -134,12 +134,12 @@ def period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, p
                     D2[lo_, i, t] = D2[0, i, t]
                     D2[hi_, i, t] = D2[0, i, t]
             else:
-                for t in range(T):
+                for t in range(T):  # (NaN-propagating, as numpy's min and max: a NaN stays once it is in)
                     v = D2[s, i, t]
                     m1 = D2[lo_, i, t]
-                    D2[lo_, i, t] = v if v < m1 else m1
+                    D2[lo_, i, t] = m1 if (m1 <= v or m1 != m1) else v
                     m2 = D2[hi_, i, t]
-                    D2[hi_, i, t] = v if v > m2 else m2
+                    D2[hi_, i, t] = m2 if (m2 >= v or m2 != m2) else v
     clear[...] = np.inf
     for b in range(4):
         for c in range(starts[b], ends[b]):
@@ -148,7 +148,9 @@ def period_check_into(traj, cidx, targets, offset, sign, source, starts, ends, p
             r = lo_ if sg > 0 else hi_
             for i in range(N):
                 cval = np.sqrt(D2[r, i, src]) * sg + offset[i, c]
-                if cval < clear[b, i]:
+                if cval != cval:  # a NaN column makes the spec's minimum NaN (numpy's, positive)
+                    clear[b, i] = np.nan
+                elif cval < clear[b, i]:
                     clear[b, i] = cval
     for i in range(N):
         for t in range(T):
@@ -314,9 +316,9 @@ def post_rows(
             hmax = 0.0
             for q in range(nas[i]):
                 v = abs(err_o[b, i, angl[i, q]])
-                if q == 0 or v > hmax:
+                if q == 0 or v > hmax or v != v:
                     hmax = v
-            herr_o[b, i] = hmax
+            herr_o[b, i] = hmax if hmax == hmax else np.nan  # (NaN propagated, positive, as numpy's max)
             # -- the observation of agent i
             col = 0
             for k in range(n):
@@ -344,7 +346,7 @@ def post_rows(
                     continue
                 dj = D_last[i, jj]
                 pos = m
-                while pos > 0 and key[pos - 1] > dj:
+                while pos > 0 and (key[pos - 1] > dj or (key[pos - 1] != key[pos - 1] and dj == dj)):  # NaN last
                     key[pos] = key[pos - 1]
                     order[pos] = order[pos - 1]
                     pos -= 1
@@ -435,15 +437,3 @@ def finish_kernel(
                         obs[b, i, c] = 0.0
         terminated[b] = stop or ok or not finite[b]
         truncated[b] = (not terminated[b]) and steps[b] >= max_steps[b]
-
-
-@_jit
-def sinusoid_kernel(t0, offsets_t, frequency, w_tilde, d, out):  # pragma: no cover
-    """The paper's ``w~_i sin(omega t) [1, ..., 1]`` for every copy, sub-step and agent (``d`` = n_x)."""
-    for b in range(out.shape[0]):
-        for s in range(out.shape[1]):
-            v = np.sin(frequency * (t0[b] + offsets_t[s]))
-            for i in range(w_tilde.shape[1]):
-                a = v * w_tilde[b, i]
-                for k in range(d):
-                    out[b, s, i * d + k] = a

@@ -18,7 +18,7 @@ import numpy as np
 from dnmpc_gym._jit import njit_cached
 from dnmpc_gym.disturbances import Disturbance, PaperSinusoid, ZeroDisturbance
 
-__all__ = ["draw_period", "draw_substep", "sinusoid_kept"]
+__all__ = ["draw_period", "draw_substep", "sinusoid_kernel", "sinusoid_kept"]
 
 
 def draw_period(dist: Disturbance, rngs: list[np.random.Generator], t0: np.ndarray, offsets_t: np.ndarray,
@@ -71,7 +71,7 @@ def draw_substep(dist: Disturbance, rngs: list[np.random.Generator], t: np.ndarr
 
 @njit_cached
 def sinusoid_kept(t0, offsets_t, frequency, w_tilde, d, out, steps, sin_t, sin_v):  # pragma: no cover - jitted
-    """:func:`~dnmpc_gym.envs._accel.sinusoid_kernel` with its ``sin(omega (t0 + s dt))`` kept per period start:
+    """:func:`sinusoid_kernel` with its ``sin(omega (t0 + s dt))`` kept per period start:
     slot ``steps % C`` of ``sin_t`` ``(C,)`` holds the start time its row of ``sin_v`` ``(C, S)`` was computed
     for (the same expression of the same numbers: the same values; copies at the same step share them)."""
     C = sin_t.shape[0]
@@ -84,6 +84,18 @@ def sinusoid_kept(t0, offsets_t, frequency, w_tilde, d, out, steps, sin_t, sin_v
             sin_t[slot] = tb
         for s in range(out.shape[1]):
             v = sin_v[slot, s]
+            for i in range(w_tilde.shape[1]):
+                a = v * w_tilde[b, i]
+                for k in range(d):
+                    out[b, s, i * d + k] = a
+
+
+@njit_cached
+def sinusoid_kernel(t0, offsets_t, frequency, w_tilde, d, out):  # pragma: no cover
+    """The paper's ``w~_i sin(omega t) [1, ..., 1]`` for every copy, sub-step and agent (``d`` = n_x)."""
+    for b in range(out.shape[0]):
+        for s in range(out.shape[1]):
+            v = np.sin(frequency * (t0[b] + offsets_t[s]))
             for i in range(w_tilde.shape[1]):
                 a = v * w_tilde[b, i]
                 for k in range(d):

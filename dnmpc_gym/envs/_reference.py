@@ -89,11 +89,15 @@ def post_numpy(
             acc = acc + ep[:, k] * ep[:, k]
         perr_o[b] = np.sqrt(acc)
         absang = np.where(avalid, np.abs(np.take_along_axis(e, np.where(avalid, angl, 0), axis=1)), 0.0)
-        herr_o[b] = absang.max(axis=1) if amax else 0.0
+        hmax = absang.max(axis=1) if amax else np.zeros(N)
+        herr_o[b] = np.where(np.isnan(hmax), np.nan, hmax)  # (one NaN, positive)
         # -- the dynamics-independent part (others, neighbours, obstacles, boundary)
-        pair = D_last[:, :N] + np.where(np.eye(N, dtype=bool), np.inf, 0.0)
-        order = np.argsort(pair, axis=1, kind="stable")[:, :K]
-        dsel = np.take_along_axis(pair, order, axis=1)
+        # the other agents of each agent (ascending), nearest first, NaN last (stable: ties by index)
+        others = np.arange(K)[None, :] + (np.arange(K)[None, :] >= rows[:, None])  # (N, K): j != i
+        pair = np.take_along_axis(D_last[:, :N], others, axis=1)
+        rank = np.argsort(pair, axis=1, kind="stable")
+        order = np.take_along_axis(others, rank, axis=1)
+        dsel = np.take_along_axis(pair, rank, axis=1)
         present = dsel < sensing[b][:, None]
         pres_f = present.astype(float)
         rel = (P[:, order] - P[:, :, None]) * pres_f + 0.0  # (n, N, K); out of range: +0.0

@@ -271,6 +271,7 @@ def period_check(
     for b in range(4):
         if ends[b] > starts[b]:
             clear[b] = C_min[:, starts[b] : ends[b]].min(axis=1)
+    clear[np.isnan(clear)] = np.nan  # (one NaN, positive, whatever the payload of the NaN that came in)
     s_first = np.full((4, N), -1, dtype=np.int64)
     who = np.full((4, N), -1, dtype=np.int64)
     bad = clear <= 0.0

@@ -47,7 +47,7 @@ import numpy as np
 from dnmpc_gym.constraints import SAFETY_SPECS
 from dnmpc_gym.disturbances import PaperSinusoid, UniformBall, ZeroDisturbance, make_disturbance
 from dnmpc_gym.envs import _accel, _fused, _pcg
-from dnmpc_gym.envs._draws import draw_period, draw_substep
+from dnmpc_gym.envs._draws import draw_period, draw_substep, sinusoid_kernel
 from dnmpc_gym.envs._integrate import TeamLayout, rk4_numpy, rk4_state_kernel
 from dnmpc_gym.envs._params import (
     CopyParams,
@@ -176,7 +176,7 @@ class Engine:
         self._ball_fn = None  # (built on first use: _ball_draw)
         self._post = _accel.post_kernel if numba else post_numpy
         self._finish = _accel.finish_kernel if numba else finish_numpy
-        self._sinusoid = _accel.sinusoid_kernel if numba else None
+        self._sinusoid = sinusoid_kernel if numba else None
         self._args()
         self._geometry, self._reset_rows = self._geometry_calls, self._reset_calls
         if numba:
