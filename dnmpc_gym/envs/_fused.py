@@ -21,24 +21,22 @@ compiled entry point directly (no type dispatch). A step is
 
 :func:`reset_kernel` resets a set of copies. The kernels call the same
 compiled functions as the separate calls did, so the results are unchanged
-bit for bit. Cached on disk under a name that includes a digest of the
-sources they link (numba checks only the caller's own file for changes).
+bit for bit. Cached on disk, each entry keyed on every source file the kernel links
+(:mod:`dnmpc_gym._jit`: numba itself checks only the kernel's own file for changes).
 """
 
 from __future__ import annotations
 
-import hashlib
 import math
 import types as pytypes
-from pathlib import Path
 from typing import Any
 
-import numba
 import numpy as np
 from numba import types
 from numba.experimental import structref
 
-from dnmpc_gym.envs import _accel, _ct_loops, _draws, _laststep, _pairs, _pcg
+from dnmpc_gym._jit import njit_cached
+from dnmpc_gym.envs import _accel, _ct_loops, _draws, _pairs, _pcg
 from dnmpc_gym.envs._accel import entry
 
 __all__ = ["EngineState", "new_state", "entry", "advance_kernel", "geometry_kernel", "reset_kernel", "reset_template",
@@ -85,24 +83,11 @@ structref.define_boxing(EngineStateType, EngineState)
 
 
 def _jit(fn, name: str | None = None):  # pragma: no cover - depends on the environment
+    """:func:`~dnmpc_gym._jit.njit_cached` (its cache keyed on every file the kernel links), named ``name``."""
     if name is not None:
         fn = pytypes.FunctionType(fn.__code__, fn.__globals__, name)
         fn.__qualname__ = name
-    try:
-        return numba.njit(cache=True, nogil=True)(fn)
-    except RuntimeError:  # no cache locator (read-only install)
-        return numba.njit(cache=False, nogil=True)(fn)
-
-
-def _digest() -> str:
-    """A digest of the sources the kernels link (their cache entry changes with any of them)."""
-    h = hashlib.sha1(_ct_loops._digest().encode())
-    for mod in (_accel, _draws, _laststep, _pairs, _pcg):
-        try:
-            h.update(Path(mod.__file__).read_bytes())
-        except OSError:  # pragma: no cover - sources not on disk
-            h.update(mod.__name__.encode())
-    return h.hexdigest()[:12]
+    return njit_cached(fn)
 
 
 def _new_state(team, obsl, par, geo, fin, dyn, grp, sc, ct, rng, info, scr, tpl, brd):  # pragma: no cover - jitted
@@ -340,7 +325,6 @@ def _reset_compute(st, idx):  # pragma: no cover - jitted
 _ct_loops._fast()
 _CT_BATCH = _ct_loops._FAST_BATCH[0]
 _CT_PAIRS = _ct_loops._FAST_BATCH[1]
-_D = _digest()
 _info_rows = _jit(_info_rows)
 _row1 = _jit(_row1)
 _row2 = _jit(_row2)
@@ -348,9 +332,9 @@ _row3 = _jit(_row3)
 _tpl_copy = _jit(_tpl_copy)
 _reset_compute = _jit(_reset_compute)
 new_state = _jit(_new_state)
-advance_kernel = _jit(_advance, f"advance_kernel_{_D}")
-geometry_kernel = _jit(_geometry, f"geometry_kernel_{_D}")
-reset_kernel = _jit(_reset, f"reset_kernel_{_D}")
+advance_kernel = _jit(_advance, "advance_kernel")
+geometry_kernel = _jit(_geometry, "geometry_kernel")
+reset_kernel = _jit(_reset, "reset_kernel")
 
 
 def _ct_fields(checker: Any, B: int, N: int, S: int, M: int, n: int, L1: int) -> tuple:

@@ -22,8 +22,6 @@ tests compare the two).
 
 from __future__ import annotations
 
-import hashlib
-from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -195,20 +193,9 @@ def _main(st, proj, f, q, o, done):  # pragma: no cover - jitted
     _rows(st, proj, f, q, o, done, False)
 
 
-def _digest() -> str:
-    """The engine kernels' digest and :mod:`~dnmpc_gym.envs._fused`'s source (the reset kernel is linked in)."""
-    h = hashlib.sha1(_fused._D.encode())
-    try:
-        h.update(Path(_fused.__file__).read_bytes())
-    except OSError:  # pragma: no cover - sources not on disk
-        h.update(_fused.__name__.encode())
-    return h.hexdigest()[:12]
-
-
-_D = _digest()
 _rows = _fused._jit(_rows)
-outputs_kernel = _fused._jit(_outputs, f"vector_outputs_{_D}")
-main_kernel = _fused._jit(_main, f"vector_main_{_D}")
+outputs_kernel = _fused._jit(_outputs, "vector_outputs")
+main_kernel = _fused._jit(_main, "vector_main")
 
 
 def bind(engine: Any, layout: Layout) -> tuple[Any, Any]:
