@@ -6,6 +6,7 @@ Usage::
     python bench/vector_speed.py --sizes 1 64 1024 4096 --seconds 2
     python bench/vector_speed.py --accelerator numpy      # the numpy reference engine
     python bench/vector_speed.py --sizes 1024 --policy zero --continuous-share   # benign inputs; check's share
+    python bench/vector_speed.py --sizes 1024 --no-vmas --breakdown   # the stages of one step, per copy
 
 What is measured: env-steps per second = copies x ``step`` calls per second,
 with random actions (a bank of 8 batches drawn beforehand, cycled; a third of
@@ -105,6 +106,66 @@ def _rate(step, num_envs: int, seconds: float, clock) -> float:
             return n * num_envs / el
 
 
+def _breakdown(scenario: Any, num_envs: int, seconds: float, clock, **kwargs: Any) -> dict[str, float]:
+    """CPU microseconds per copy-step of each stage of ``vector_env.step`` (compiled engine), random actions:
+    the action check and projection, the disturbance draws done outside the compiled advance (the "ball"
+    of a team with more than 2 states per agent), the advance kernel (inputs, the other draws), the RK4,
+    the geometry kernel (the sub-step check's last distances, observations, running cost, the continuous
+    check, the finish) and the outputs (final rows, auto-reset, infos); then the geometry kernel again on
+    a twin engine without the continuous check (its difference: what the continuous check costs)."""
+    from dnmpc_gym.envs import _fused, navigation_v0
+
+    out: dict[str, float] = {}
+    for cont in (True, False):
+        venv = navigation_v0.vector_env(num_envs=num_envs, scenario=scenario, **kwargs)
+        if not cont:
+            venv.engine._continuous = None
+        venv.reset(seed=0)
+        eng = venv.engine
+        if venv._fast is None or not eng.compiled_step:
+            raise SystemExit("--breakdown needs the compiled engine (numba)")
+        rng = np.random.default_rng(0)
+        hi = venv.single_action_space.high
+        bank = [rng.uniform(-1, 1, (num_envs, venv.num_agents, hi.size)) * hi * 1.1 for _ in range(8)]
+        names = ("actions", "draws outside the kernels", "advance kernel", "RK4", "geometry kernel", "outputs")
+        tot = dict.fromkeys(names, 0.0)
+        outputs, _ = venv._fast
+        n, t_start = 0, clock()
+        while clock() - t_start < seconds or n < 13:
+            t = [clock()]
+            U, projected = venv._actions.from_array(bank[n % 8], num_envs)
+            t.append(clock())
+            kind = eng._draw_kind
+            if kind == _fused.DRAW_BALL and not (eng.streams.all_hot or eng.streams.heat()):
+                kind = _fused.DRAW_GIVEN
+            if kind == _fused.DRAW_GIVEN and not eng.state_dependent:
+                eng._draw()
+            t.append(clock())
+            eng._k_adv(eng._state, np.ascontiguousarray(U, dtype=np.float64), kind)
+            t.append(clock())
+            if eng.state_dependent:
+                eng._substeps()
+            else:
+                eng._k_rk4(eng._state, 0, eng.S)
+            t.append(clock())
+            eng._geometry()
+            t.append(clock())
+            count, done, f, q, o = outputs(eng._state, np.ascontiguousarray(projected, dtype=np.bool_), 2,
+                                           *venv._sizes)
+            venv._layout.views(f, q, o, count > 0)
+            t.append(clock())
+            n += 1
+            if n > 3:  # (warm-up)
+                for k, name in enumerate(names):
+                    tot[name] += t[k + 1] - t[k]
+        per = {k: v / (n - 3) / num_envs * 1e6 for k, v in tot.items()}
+        if cont:
+            out = per
+        else:
+            out["continuous check (geometry kernel with it - without it)"] = out["geometry kernel"] - per["geometry kernel"]
+    return out
+
+
 def _memory(num_envs: int, accelerator: str) -> tuple[float, float]:
     from dnmpc_gym import scenarios
     from dnmpc_gym.envs import navigation_v0
@@ -143,6 +204,8 @@ def main() -> None:
                          "disturbance alone moves the agents, few violations and resets)")
     ap.add_argument("--continuous-share", action="store_true",
                     help="also time ours without the continuous-time check (sub-step check only) and print its share")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="also print the CPU time per copy-step of each stage of the step at the largest size")
     ap.add_argument("--clock", choices=["cpu", "wall"], default="cpu",
                     help="cpu: this process's CPU time (time.process_time; steadier on a shared machine); wall")
     args = ap.parse_args()
@@ -185,6 +248,14 @@ def main() -> None:
             if args.continuous_share:
                 row += f"[w/o continuous check {best[-1]:,.0f}: the check is {1 - best[0] / best[-1]:.0%} of the step]  "
             print(row + name, flush=True)
+    if args.breakdown:
+        B = max(args.sizes)
+        for name, _, sc, kw in cases[::2]:
+            parts = _breakdown(sc, B, args.seconds, clock, accelerator=args.accelerator, **kw)
+            total = sum(v for k, v in parts.items() if not k.startswith("continuous"))
+            print(f"\nstages of one step, {name}, {B} copies (CPU us per copy-step; total {total:.2f}):")
+            for k, v in parts.items():
+                print(f"  {k:<58} {v:6.2f}  {v / total:4.0%}")
     held, peak, outs = _memory(args.memory_envs, args.accelerator)
     print(f"\nmemory, random(10, 2) x {args.memory_envs} copies: engine arrays {held:.1f} MB "
           f"(Engine.memory_bytes), tracemalloc peak of build + reset + step {peak:.1f} MB, "

@@ -129,3 +129,39 @@ def test_the_broken_copies_end_and_the_others_go_on(bad, substep, dependent):
             if not env.agents:
                 assert k == PERIOD and infos["agent_0"]["numerical_error"]
                 break
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_compiled_sub_step_check_equals_the_reference_on_non_finite_periods(seed):
+    # random layouts (keep-out and keep-in columns, columns with nothing to check), NaN/+inf/-inf anywhere
+    from dnmpc_gym.envs import _accel
+    from dnmpc_gym.envs.checks import period_check
+
+    rng = np.random.default_rng(seed)
+    cases = 0
+    for _ in range(40):
+        N, n, S, L1 = int(rng.integers(1, 6)), int(rng.integers(2, 4)), int(rng.integers(1, 11)), int(rng.integers(0, 4))
+        nx = n + 1
+        T, M = N + L1, 2 * N + L1
+        traj = rng.normal(0, 3, (S + 1, N * nx))
+        for _ in range(int(rng.integers(0, 4))):
+            traj[rng.integers(0, S + 1), rng.integers(0, N * nx)] = rng.choice([np.nan, np.inf, -np.inf])
+        cidx = (np.arange(N)[None, :] * nx + np.arange(n)[:, None]).astype(np.int64)
+        targets = rng.normal(0, 3, (L1, n))
+        source = np.concatenate([np.arange(N), np.arange(N), N + np.arange(L1)]).astype(np.int64)
+        sign = np.where(rng.random(M) < 0.3, -1.0, 1.0)
+        offset = rng.normal(0, 2, (N, M))
+        offset[rng.random((N, M)) < 0.2] = np.inf
+        starts = np.array([0, N, 2 * N, M], dtype=np.int64)
+        ends = np.array([N, 2 * N, M - 1, M], dtype=np.int64) if L1 else np.array([N, 2 * N, 2 * N, M], np.int64)
+        party = source.copy()
+        ref = period_check(traj, cidx, targets, offset, sign, source, starts, ends, party)
+        D, P = np.empty((N, T)), np.empty((n, N))
+        got = _accel.period_check(traj, cidx, targets, offset, sign, source, starts, ends, party, D, P)
+        for k, (x, y) in enumerate(zip((*got, D, P), ref, strict=True)):
+            if k < 4:  # clearances (one positive NaN), sub-steps, parties, finiteness: bit for bit
+                assert _same(np.asarray(x), np.asarray(y)), f"output {k}"
+            else:  # the scratch distances and positions the observations read (NaN payloads may differ)
+                assert np.array_equal(x, y, equal_nan=True), f"output {k}"
+        cases += not ref[3]
+    assert cases > 10  # non-finite periods were checked

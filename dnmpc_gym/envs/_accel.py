@@ -384,7 +384,18 @@ def post_rows(
             col += 1
             for c in range(col, obs_o.shape[2]):
                 obs_o[b, i, c] = 0.0
+        if not finite_o[b]:  # one NaN (positive) in the state and errors: NaN payloads follow no order
+            _one_nan(X[b])
+            _one_nan(perr_o[b])
+            _one_nan(err_o[b].reshape(-1))
     return used, ptr, lst
+
+
+@_jit
+def _one_nan(a):  # pragma: no cover
+    for c in range(a.shape[0]):
+        if a[c] != a[c]:
+            a[c] = np.nan
 
 
 @_jit

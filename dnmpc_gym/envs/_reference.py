@@ -121,6 +121,9 @@ def post_numpy(
             obs_o[b, i, :w] = _clip32(vec, lo[i, :w], hi[i, :w])
             obs_o[b, i, w:] = 0.0
         del C
+        if not finite:  # one NaN (positive) in the state and errors, as the compiled kernel
+            for a in (X[b], perr_o[b], err_o[b]):
+                a[np.isnan(a)] = np.nan
 
 
 def finish_numpy(
