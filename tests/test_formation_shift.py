@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dnmpc_gym import scenarios
+from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers.formation_shift import shift_round_obstacles
 from dnmpc_gym.controllers.guidance import Guidance
@@ -94,3 +94,52 @@ def test_the_dnmpc_brings_the_whole_team_of_seed_5353_home():
     d = np.linalg.norm(P[:, :, None] - P[:, None], axis=-1)
     iu = np.triu_indices(sc.n_agents, 1)
     assert d[:, iu[0], iu[1]].min() > 0.8  # r_i + r_j
+
+
+def _inside_bands_dense(pts: np.ndarray, centres: np.ndarray, band: np.ndarray, tree=None) -> np.ndarray:
+    """Every point against every obstacle (what the k-d tree replaced): ``(N, K)``."""
+    d = np.linalg.norm(pts[:, :, None] - centres[None, None], axis=-1)  # (N, K, L)
+    return (d < band[:, None]).any(axis=2)
+
+
+@pytest.mark.parametrize("n, seed", [(2, 0), (2, 1), (3, 2)])
+def test_inside_bands_equals_every_point_against_every_obstacle(n, seed):
+    """The k-d tree's pairs decide what the dense check decides, points on a band's rim included
+    (a point exactly at distance ``band`` is outside: ``<``, not ``<=``)."""
+    from dnmpc_gym.controllers.formation_shift import inside_bands
+
+    rng = np.random.default_rng(seed)
+    N, K, L = 7, 40, 9
+    pts = rng.uniform(-5, 5, (N, K, n))
+    centres = rng.uniform(-5, 5, (L, n))
+    band = rng.uniform(0.2, 2.0, (N, L))
+    # some points exactly on a rim, some just inside
+    u = rng.normal(size=(N, n))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    pts[:, 0] = centres[0] + band[:, :1] * u
+    pts[:, 1] = centres[1] + np.nextafter(band[:, 1:2], 0) * u
+    got = inside_bands(pts, centres, band)
+    np.testing.assert_array_equal(got, _inside_bands_dense(pts, centres, band))
+    assert got.any() and not got.all()
+    assert inside_bands(pts, centres[:0], band[:, :0]).sum() == 0
+
+
+@pytest.mark.parametrize("make", [lambda: swarms.obstacle_field(30, seed=2), lambda: swarms.obstacle_field(40, seed=0),
+                                  lambda: scenarios.random(10, 3, seed=5353)])
+def test_formation_paths_with_the_kd_tree_are_the_dense_checks_paths(make, monkeypatch):
+    """The formation mode's references (shifted round obstacles) are the same to the last bit with
+    the dense point-in-band checks."""
+    import dnmpc_gym.controllers.formation_shift as fs
+    import dnmpc_gym.controllers.guidance as guidance_module
+
+    sc = make()
+    fast = Guidance(sc)
+    assert fast.mode == "formation"
+    monkeypatch.setattr(fs, "inside_bands", _inside_bands_dense)
+    monkeypatch.setattr(guidance_module, "inside_bands", _inside_bands_dense)
+    dense = Guidance(sc)
+    assert fast.shifted == dense.shifted
+    assert fast.shifted or sc.n_agents == 40  # a formation shifted round an obstacle (and one that needs none)
+    for a, b in zip(fast.paths, dense.paths, strict=True):
+        np.testing.assert_array_equal(a.points, b.points)
+        np.testing.assert_array_equal(a.times, b.times)

@@ -8,8 +8,18 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from dnmpc_gym import scenarios, swarms
+from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers import guidance as guidance_module
-from dnmpc_gym.controllers.guidance import Guidance, _close_pairs, _segment_clear, shortest_path
+from dnmpc_gym.controllers.guidance import (
+    Guidance,
+    GuidanceConfig,
+    _close_pairs,
+    _segment_clear,
+    shortest_path,
+)
+
+#: the schedules first at every size (large teams otherwise take the formation mode first)
+SCHEDULES = GuidanceConfig(formation_first_above=None)
 
 
 def test_segment_clear_hand_cases():
@@ -163,10 +173,10 @@ def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):
     sc = make()
     # the schedule itself (not its shortcut to the formation mode, tested below)
     monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: (0.0, False))
-    fast = Guidance(sc)
+    fast = Guidance(sc, SCHEDULES)
     monkeypatch.setattr(guidance_module, "_close_pairs",
                         lambda paths, reach, lag=None: [[j for j in range(len(paths)) if j != i] for i in range(len(paths))])
-    full = Guidance(sc)
+    full = Guidance(sc, SCHEDULES)
     assert max(fast.schedule_report["delays_s"]) > 0  # some agent waits: the pruned check decided it
     assert fast.schedule_report == full.schedule_report and fast.order == full.order and fast.mode == full.mode
     np.testing.assert_array_equal(fast.delays, full.delays)
@@ -183,10 +193,10 @@ def test_formation_shortcut_is_what_the_schedule_would_choose(make, monkeypatch)
     every link, and the guidance takes the formation mode without running the schedule: the
     same mode, paths and times to the last bit as running it (shortcut switched off)."""
     sc = make()
-    fast = Guidance(sc)
+    fast = Guidance(sc, SCHEDULES)
     assert fast.schedule_report.get("schedule") == "skipped" and fast.schedule_report["connectivity_shortfall_m_s"] > 0
     monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: (0.0, False))
-    full = Guidance(sc)
+    full = Guidance(sc, SCHEDULES)
     assert "schedule" not in full.schedule_report
     assert full.mode == fast.mode == "formation"
     # the bound is a lower bound of what the schedule found
@@ -224,7 +234,7 @@ def test_crossing_flows_take_turns_in_the_group_schedule():
     the timed references keep every pair of agents r_i + r_j + eps + 0.05 apart, checked on a
     dense time grid independently of the schedule's own sampling."""
     sc = swarms.crossing_flows(30, seed=2)
-    g = Guidance(sc)
+    g = Guidance(sc)  # several groups in the open: the schedules first at every size
     flow = np.repeat([0, 1], [15, 15])
     assert g.schedule_report["groups"] == 2 and g.schedule_report["connectivity_shortfall_m_s"] == 0
     for f in (0, 1):
@@ -257,3 +267,43 @@ def test_a_formation_that_swaps_sides_turns_on_the_way():
     assert d.min() >= 2 * 0.4 + sc.margin + 0.05
     speed = np.linalg.norm(np.diff(P, axis=0), axis=-1) / 0.01
     assert speed.max() <= g.speeds.min() + 1e-6  # the rim is no faster than the formation speed bound
+
+
+@pytest.mark.parametrize("make", [lambda: swarms.formation_swap(20, seed=1), lambda: swarms.obstacle_field(30, seed=1),
+                                  lambda: scenarios.random(30, 3, seed=0), lambda: scenarios.random(12, 3, seed=1)])
+def test_a_large_team_takes_the_formation_mode_first(make):
+    """Above ``formation_first_above`` agents the formation mode is tried first: the paths are
+    the formation mode's that the schedules reach (when they end there: the same draws, the same
+    bits), without the agents' own roadmap paths; with the schedules first (random(12, 3, seed=1):
+    an individual schedule) the mode may differ, and the formation first keeps every pair apart
+    and every link in range on a dense time grid."""
+    sc = make()
+    g = Guidance(sc)
+    assert g.mode == "formation" and g.schedule_report["schedule"] == "formation first"
+    assert g.schedule_report["connectivity_shortfall_m_s"] is None
+    blocked = np.flatnonzero(g._blocked)
+    assert not any(int(i) in g._waypoints for i in blocked)  # no roadmap path was made
+    ref = Guidance(sc, SCHEDULES)
+    if ref.mode == "formation":
+        assert ref.turn == g.turn and ref.shifted == g.shifted
+        for a, b in zip(g.paths, ref.paths, strict=True):
+            np.testing.assert_array_equal(a.points, b.points)
+            np.testing.assert_array_equal(a.times, b.times)
+    cs = sc.constraint_set()
+    t = np.arange(0.0, max(p.arrival for p in g.paths) + 0.5, 0.02)
+    P = np.stack([p.position(t) for p in g.paths], axis=1)
+    np.testing.assert_allclose(P[-1], sc.goal_positions(), atol=1e-9)
+    d = np.linalg.norm(P[:, :, None] - P[:, None], axis=-1)
+    d[:, np.arange(sc.n_agents), np.arange(sc.n_agents)] = np.inf
+    assert (d >= cs.bounds(sc.margin)[Spec.AGENTS] - 1e-9).all()
+
+
+def test_small_teams_run_the_schedules_first():
+    """Up to 8 agents (the default ``formation_first_above``) nothing changes: the paper's gap
+    schedule and an 8-agent random team's guidance equal the schedules-first ones to the bit."""
+    for sc in (scenarios.paper(), scenarios.random(8, 3, seed=1)):
+        a, b = Guidance(sc), Guidance(sc, SCHEDULES)
+        assert a.schedule_report == b.schedule_report and a.mode == b.mode
+        for p, q in zip(a.paths, b.paths, strict=True):
+            np.testing.assert_array_equal(p.points, q.points)
+            np.testing.assert_array_equal(p.times, q.times)

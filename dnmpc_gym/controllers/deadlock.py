@@ -104,7 +104,10 @@ class DeadlockHandling:
                         agents=[dc_replace(a, start=x) for a, x in zip(sc.agents, states, strict=True)],
                         neighbours=sc.neighbours,
                     )
-                    gcfg = dc_replace(cfg.guidance_config, seed=cfg.guidance_config.seed + len(self.replans) + 1)
+                    # from the measured states the schedules first, as before (formation first is
+                    # the initial guidance's build-time shortcut: ``GuidanceConfig.formation_first_above``)
+                    gcfg = dc_replace(cfg.guidance_config, seed=cfg.guidance_config.seed + len(self.replans) + 1,
+                                      formation_first_above=None)
                     self.guidance = Guidance(now, gcfg)
                     # agents at (or parked near) their goals keep them: a replanned formation would
                     # draw them in toward its centroid (measured: arrived agents pulled 0.15 m off)

@@ -21,8 +21,9 @@ within range exactly as the blended formation does.
 from __future__ import annotations
 
 import numpy as np
+from scipy.spatial import cKDTree
 
-__all__ = ["shift_round_obstacles"]
+__all__ = ["shift_round_obstacles", "inside_bands", "points_tree"]
 
 
 def _directions(n: int, count: int) -> np.ndarray:
@@ -42,29 +43,84 @@ def _inside(pts: np.ndarray, centres: np.ndarray, band: np.ndarray) -> np.ndarra
     return (d < band).any(axis=-1)
 
 
+def points_tree(pts: np.ndarray) -> cKDTree:
+    """A k-d tree of every point of ``pts`` ``(N, K, n)`` (row ``i K + k``), built for few queries
+    (sliding midpoint, leaves of 64 points: a third of the default build time on the formation's
+    200 x 1,000 reference points)."""
+    return cKDTree(pts.reshape(-1, pts.shape[-1]), leafsize=64, balanced_tree=False, compact_nodes=False)
+
+
+def inside_bands(pts: np.ndarray, centres: np.ndarray, band: np.ndarray, tree: cKDTree | None = None) -> np.ndarray:
+    """``pts`` ``(N, K, n)``: ``(N, K)`` True where agent i's point k is inside some obstacle's band
+    ``band[i]`` ``(N, L)`` (``|p - c_l| < band[i, l]``), the numbers of :func:`_inside` on
+    ``pts.transpose(1, 0, 2)``, transposed: a k-d tree of the points gives each obstacle the points
+    within its largest band (memory and time ``O(N K + pairs)``, not ``O(N K L)``), and those
+    pairs get the same norm and comparison. ``tree``: :func:`points_tree` of ``pts`` if the
+    caller has one (made here otherwise)."""
+    N, K, n = pts.shape
+    out = np.zeros((N, K), dtype=bool)
+    L = len(centres)
+    if L == 0 or N * K == 0:
+        return out
+    flat = pts.reshape(N * K, n)
+    reach = band.max(axis=0)  # (L,) the largest band of each obstacle
+    tree = points_tree(pts) if tree is None else tree
+    hits = tree.query_ball_point(centres, reach * (1 + 1e-9) + 1e-9)  # a superset of the pairs
+    counts = np.array([len(h) for h in hits])
+    if not counts.sum():
+        return out
+    q = np.concatenate([np.asarray(h, dtype=np.intp) for h in hits])
+    ol = np.repeat(np.arange(L), counts)
+    d = np.linalg.norm(flat[q] - centres[ol], axis=-1)
+    inside = d < band[q // K, ol]
+    out.reshape(-1)[q[inside]] = True
+    return out
+
+
 def _shortest_clear(P: np.ndarray, centres: np.ndarray, band: np.ndarray, dirs: np.ndarray,
                     longest: float) -> np.ndarray:
     """Per direction ``dirs[d]``, the shortest shift ``m >= 0`` (m, at most ``longest``, else inf)
     that takes every point ``P`` ``(N, n)`` out of every band (``|P_i + m d - c_l| >= band[i, l]``).
     A band holds the shifts in an open interval of m (the roots of a quadratic); the answer is 0
-    or the upper end of some interval, the least such that no interval holds it."""
-    rel = P[:, None, :] - centres[None]  # (N, L, n)
-    b = np.einsum("nld,kd->knl", rel, dirs)  # (D, N, L): d . (P - c)
-    c = np.einsum("nld,nld->nl", rel, rel) - band**2  # (N, L)
+    or the upper end of some interval, the least such that no interval holds it. Only the pairs
+    nearer than ``band + longest`` (and 1e-6 m) can hold a shift up to ``longest`` (the others'
+    intervals start beyond it), so only theirs are computed."""
+    rel_all = P[:, None, :] - centres[None]  # (N, L, n)
+    ai, ol = np.nonzero(np.sqrt(np.einsum("nld,nld->nl", rel_all, rel_all)) < band + (longest + 1e-6))
+    out = np.full(len(dirs), np.inf)
+    if not len(ai):
+        out[:] = 0.0
+        return out
+    rel = rel_all[ai, ol]  # (I, n)
+    b = np.einsum("id,kd->ki", rel, dirs)  # (D, I): d . (P - c)
+    c = np.einsum("id,id->i", rel, rel) - band[ai, ol] ** 2  # (I,)
     disc = b * b - c[None]
     hit = disc > 0
     root = np.sqrt(np.where(hit, disc, 0.0))
-    lo = np.where(hit, -b - root, np.inf).reshape(len(dirs), -1)  # (D, I): shifts inside for lo < m < hi
-    hi = np.where(hit, -b + root, -np.inf).reshape(len(dirs), -1)
-    cand = np.concatenate([np.zeros((len(dirs), 1)), np.maximum(hi, 0.0) + 1e-9], axis=1)  # (D, C)
-    out = np.full(len(dirs), np.inf)
-    for k in range(len(dirs)):
-        keep = hi[k] > 0  # intervals that reach the positive shifts
-        ck = np.unique(cand[k][np.concatenate([[True], keep])])
-        inside = ((lo[k][keep][None] < ck[:, None]) & (ck[:, None] < hi[k][keep][None])).any(axis=1)
-        free = ck[~inside]
-        if len(free) and free[0] <= longest:
-            out[k] = free[0]
+    lo = np.where(hit, -b - root, np.inf)  # (D, I): shifts inside for lo < m < hi
+    hi = np.where(hit, -b + root, -np.inf)
+    # per direction the candidates 0 and hi + 1e-9 of the intervals that reach the positive shifts,
+    # up to ``longest`` (a shift beyond it is no answer; inf marks none), sorted
+    keep = hi > 0
+    cand = np.concatenate([np.zeros((len(dirs), 1)), np.where(keep, np.maximum(hi, 0.0) + 1e-9, np.inf)], axis=1)
+    cand = np.sort(np.where(cand <= longest, cand, np.inf), axis=1)  # (D, C)
+    # a candidate m is inside an interval iff the largest hi of the intervals with lo < m exceeds m:
+    # the intervals by lo, the running largest hi, and per candidate how many lo are below it (the
+    # candidates merged with the lo, a tie counting the lo as not below)
+    lo_k = np.where(keep, lo, np.inf)
+    by_lo = np.argsort(lo_k, axis=1, kind="stable")
+    lo_s = np.take_along_axis(lo_k, by_lo, axis=1)
+    hi_max = np.maximum.accumulate(np.take_along_axis(np.where(keep, hi, -np.inf), by_lo, axis=1), axis=1)
+    C = cand.shape[1]
+    merged = np.argsort(np.concatenate([cand, lo_s], axis=1), axis=1, kind="stable")
+    pos = np.empty_like(merged)
+    np.put_along_axis(pos, merged, np.arange(merged.shape[1])[None], axis=1)
+    below = pos[:, :C] - np.arange(C)[None]  # (D, C): the lo below each candidate
+    inside = (below > 0) & (np.take_along_axis(hi_max, np.maximum(below - 1, 0), axis=1) > cand)
+    free = ~inside & np.isfinite(cand)
+    first = np.argmax(free, axis=1)
+    found = free[np.arange(len(dirs)), first]
+    out[found] = cand[np.arange(len(dirs)), first][found]
     return out
 
 
@@ -79,6 +135,8 @@ def shift_round_obstacles(
     ramp: int = 10,
     directions: int = 48,
     smooth: float = 3.0,
+    inside: np.ndarray | None = None,
+    tree: cKDTree | None = None,
 ) -> tuple[np.ndarray, np.ndarray] | None:
     """The formation's references translated round the obstacles.
 
@@ -97,6 +155,8 @@ def shift_round_obstacles(
         directions: directions of shift tried.
         smooth: weight of the change of the shift between samples against its length (the
             shifts are chosen by dynamic programming over each run).
+        inside: ``inside_bands(pts, centres, band)`` ``(N, K)`` if the caller has it (computed here otherwise).
+        tree: :func:`points_tree` of ``pts`` if the caller has one (for :func:`inside_bands`).
 
     Returns:
         ``(times, pts)`` of the shifted references (the first and last samples unshifted),
@@ -110,7 +170,8 @@ def shift_round_obstacles(
     if len(centres) == 0 or n not in (2, 3):
         return times, pts
     per_sample = pts.transpose(1, 0, 2)  # (K, N, n)
-    need = _inside(per_sample, centres, band).any(axis=1)  # (K,)
+    tree = points_tree(pts) if tree is None else tree
+    need = (inside_bands(pts, centres, band, tree) if inside is None else inside).any(axis=0)  # (K,)
     if not need.any():
         return times, pts
     if need[0] or need[-1]:
@@ -125,7 +186,7 @@ def shift_round_obstacles(
         grown[:-j] |= need[j:]
         grown[j:] |= need[:-j]
     grown[0] = grown[-1] = False
-    near_any = (np.linalg.norm(pts[:, :, None] - centres[None, None], axis=-1) < band[:, None] + longest).any(axis=(1, 2))
+    near_any = inside_bands(pts, centres, band + longest, tree).any(axis=1)  # (N,)
     Pn_all, bn, kn = per_sample[:, near_any], band[near_any], keep_out[near_any]  # only these can meet one
 
     def segments_clear(a: np.ndarray, b: np.ndarray, P: np.ndarray, P_prev: np.ndarray, shift: float) -> np.ndarray:

@@ -50,7 +50,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
-from dnmpc_gym.controllers.formation_shift import shift_round_obstacles
+from dnmpc_gym.controllers.formation_shift import inside_bands, points_tree, shift_round_obstacles
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["Guidance", "GuidanceConfig", "shortest_path"]
@@ -69,6 +69,17 @@ class GuidanceConfig:
         max_orders: priority orders tried when N > 4.
         max_delay: longest start delay considered, seconds.
         seed: seeds the sampling (3-D sphere points, random orders).
+        formation_first_above: teams of more than this many agents that are one group of the
+            neighbour graph, or in which an obstacle blocks some agent's straight segment, try the
+            formation mode first and take it when it fits (:meth:`Guidance._formation_paths`
+            returns paths), without the agents' own roadmap paths, the unavoidable-shortfall bound
+            or the schedules; ``None``: the schedules first at every size. Teams of several groups
+            in the open (flows that can take turns) keep the schedules. The default (8) keeps
+            teams of up to 8 agents as before; above it the schedules' cost grows with N (at N =
+            200: 0.7 to 14 s CPU, most of it the roadmap paths of agents that the formation mode
+            never uses), and on large teams they ended in formation mode anyway
+            (``scenarios.random(N, 3)``, N = 9 to 40, seeds 0-5: 32 of 42; ``swarms.formation_swap``
+            and ``swarms.obstacle_field`` at N = 10 to 200, seeds 0-2: 23 of 24).
     """
 
     speed: float | None = None
@@ -79,6 +90,7 @@ class GuidanceConfig:
     max_orders: int = 4
     max_delay: float = 10.0
     seed: int = 0
+    formation_first_above: int | None = 8
 
 
 def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -491,6 +503,11 @@ class Guidance:
         self.turn = 0.0
         #: whether the formation was moved sideways round an obstacle (:func:`~dnmpc_gym.controllers.formation_shift.shift_round_obstacles`)
         self.shifted = False
+        # a large team: the formation mode first (see ``formation_first_above``)
+        first = cfg.formation_first_above
+        if (first is not None and scenario.n_agents > first and (self._blocked.any() or self._n_groups() < 2)
+                and self._formation_without_schedule(rng, None)):
+            return
         # No schedule keeps every link (a pair breaks for every delay difference, and for the
         # group schedule's shared delays too): the formation mode, without running the schedules.
         bound, groups_break = self._unavoidable_shortfall()
@@ -669,11 +686,13 @@ class Guidance:
                 return lb, group
         return 0.0, False
 
-    def _formation_without_schedule(self, rng: np.random.Generator, bound: float) -> bool:
+    def _formation_without_schedule(self, rng: np.random.Generator, bound: float | None) -> bool:
         """Take the formation mode at once when no schedule can keep every neighbour link
         (:meth:`_unavoidable_shortfall`), as :meth:`_schedule` followed by the formation test
         would (the same draws of ``rng``); ``False`` (and ``rng`` as it was) when that is not
-        certain or no formation fits. ``bound``: :meth:`_unavoidable_shortfall`, positive."""
+        certain or no formation fits. ``bound``: :meth:`_unavoidable_shortfall`, positive, or
+        ``None`` for a large team's formation first (``formation_first_above``, no bound
+        computed: the report's shortfall is ``None``)."""
         sc = self.scenario
         N = sc.n_agents
         state = rng.bit_generator.state
@@ -691,8 +710,8 @@ class Guidance:
         self.schedule_report = {
             "order": list(sc.agent_names), "delays_s": [float(p.delay) for p in formation],
             "makespan_s": float(max(p.arrival for p in formation)),
-            "connectivity_shortfall_m_s": bound, "unresolved": 0, "schedule": "skipped",
-            "mode": "formation",
+            "connectivity_shortfall_m_s": bound, "unresolved": 0,
+            "schedule": "skipped" if bound is not None else "formation first", "mode": "formation",
         }
         return True
 
@@ -932,20 +951,15 @@ class Guidance:
             # faster than the formation speed
             step = np.max(np.linalg.norm(np.diff(pts_all, axis=1), axis=2), axis=0)
             times = np.concatenate([[0.0], np.cumsum(np.maximum(step, np.diff(s_k)) / speed)])
-        inside = np.zeros((sc.n_agents, len(times)), dtype=bool)  # reference points inside an obstacle
-        L = len(cs.obstacle_radii)
-        if L:
-            radii = self._bounds[Spec.OBSTACLES] + cfg.clearance / 2  # (N, L)
-            step = max(1, _CHUNK // (len(times) * L))
-            for a in range(0, sc.n_agents, step):  # agents in chunks: memory O(_CHUNK)
-                P = pts_all[a : a + step]  # (A, K, n)
-                dist = np.linalg.norm(P[:, :, None] - cs.obstacle_centres[None, None], axis=-1)  # (A, K, L)
-                inside[a : a + step] = (dist < radii[a : a + step, None]).any(axis=2)
+        # reference points inside an obstacle (a k-d tree: memory and time O(N K + pairs))
+        radii = self._bounds[Spec.OBSTACLES] + cfg.clearance / 2  # (N, L)
+        tree = points_tree(pts_all) if len(radii[0]) else None
+        inside = inside_bands(pts_all, cs.obstacle_centres.reshape(-1, sc.position_dim), radii, tree)  # (N, K)
         if inside.any():
             # the whole formation moved sideways round the obstacle (every pair distance kept); each
             # agent round it on its own way only where no shift clears it
             shifted = shift_round_obstacles(times, pts_all, cs.obstacle_centres, radii, self._bounds[Spec.OBSTACLES],
-                                            speed)
+                                            speed, inside=inside, tree=tree)
             if shifted is not None:
                 self.shifted = True
                 return [_TimedPath(shifted[0], shifted[1][i]) for i in range(sc.n_agents)]

@@ -166,13 +166,31 @@ def _box_corners(m: int, bound: float) -> list[np.ndarray]:
     return [bound * (np.array(idx, dtype=float) - 1.0) for idx in np.ndindex(*([3] * m))]
 
 
+#: :func:`_smooth_max` of a model's method (model, method, m, bound) -> value: agents of one model
+#: and input bound share it (a pure function of them; at most ``_SMOOTH_MAX_SIZE`` entries)
+_SMOOTH_MAX: dict[tuple, float] = {}
+_SMOOTH_MAX_SIZE = 1024
+
+
 def _smooth_max(fn: Any, m: int, bound: float) -> float:
     """The largest of ``fn(u, SmoothNumpyOps)`` over the corners, edge midpoints and centre of the
     box ``[-bound, bound]^m`` (0 where the model gives ``None``). For the shipped models' gains and
     path accelerations (products of smooth ``|u_k|``, each increasing in ``|u_k|``) the largest over
-    the box is at a corner."""
+    the box is at a corner. Remembered per model (its ``to_dict``), method, ``m`` and ``bound``
+    when ``fn`` is a model's method."""
+    model = getattr(fn, "__self__", None)
+    key = None
+    if model is not None and hasattr(model, "to_dict"):
+        key = (type(model).__qualname__, repr(sorted(model.to_dict().items())), fn.__name__, int(m), float(bound))
+        if key in _SMOOTH_MAX:
+            return _SMOOTH_MAX[key]
     vals = [fn(list(u), SmoothNumpyOps) for u in _box_corners(m, bound)]
-    return float(max((float(v) for v in vals if v is not None), default=0.0))
+    out = float(max((float(v) for v in vals if v is not None), default=0.0))
+    if key is not None:
+        if len(_SMOOTH_MAX) >= _SMOOTH_MAX_SIZE:
+            _SMOOTH_MAX.clear()
+        _SMOOTH_MAX[key] = out
+    return out
 
 
 def smooth_gain_bound(dynamics: Any, input_bound: float) -> float:
