@@ -276,8 +276,16 @@ _GROUP_DELAY_STEP = 0.5
 _NEAR_LAG = 20
 
 
+def _window_boxes(coarse: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """The least and largest coordinates of ``coarse`` samples per window of ``_WINDOW`` samples along
+    ``axis`` (the box test of :func:`_clear`)."""
+    starts = np.arange(0, coarse.shape[axis], _WINDOW)
+    return np.minimum.reduceat(coarse, starts, axis=axis), np.maximum.reduceat(coarse, starts, axis=axis)
+
+
 def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need: np.ndarray,
-           step: np.ndarray, rows_of=None, drop_far: bool = False) -> np.ndarray:
+           step: np.ndarray, rows_of=None, drop_far: bool = False,
+           boxes: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Whether ``min_t ||cand[d, t] - others[j][t]|| >= need[j]`` for every j, per row d of
     ``cand`` ``(D, T, n)``; ``others[j]`` ``(T, n)``, ``coarse`` their samples
     ``0, _STRIDE, 2 _STRIDE, ...`` stacked ``(J, T', n)``. With ``rows_of`` (a function of
@@ -289,7 +297,8 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
     sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
     coarse gap that large passes). Only the rest is checked sample by sample. With ``drop_far``,
     the others that a box test shows far from every row at every coarse sample are left out
-    first (the same result: every row passes them).
+    first (the same result: every row passes them); ``boxes``: the others' window boxes
+    ``_window_boxes(coarse, 1)`` if the caller keeps them (computed here otherwise).
     """
     cc = cand[:, ::_STRIDE] if rows_of is None else cand  # (D, T', n)
     if drop_far and len(coarse) > 2 * _BLOCK:
@@ -300,8 +309,7 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
         starts = np.arange(0, cc.shape[1], _WINDOW)
         lo_c = np.minimum.reduceat(cc.min(axis=0), starts, axis=0)  # (W, n)
         hi_c = np.maximum.reduceat(cc.max(axis=0), starts, axis=0)
-        lo_j = np.minimum.reduceat(coarse, starts, axis=1)  # (J, W, n)
-        hi_j = np.maximum.reduceat(coarse, starts, axis=1)
+        lo_j, hi_j = _window_boxes(coarse, 1) if boxes is None else boxes  # (J, W, n)
         apart = np.maximum(np.maximum(lo_j - hi_c[None], lo_c[None] - hi_j), 0.0)
         box = np.sqrt((apart * apart).sum(axis=2)).min(axis=1)  # (J,) m, at most every coarse gap
         far = need + (_STRIDE - 1) * step
@@ -663,7 +671,11 @@ class Guidance:
             return worst, group
 
         def undelayed(e: np.ndarray) -> np.ndarray:  # the pairs' shortfall without delays (E',)
-            diff = np.stack([sampled(int(ii[k]))[tt] - sampled(int(jj[k]))[tt] for k in e.tolist()], axis=1)
+            ends = np.unique(np.concatenate([ii[e], jj[e]]))  # the agents of these pairs, sampled once
+            at = np.zeros(int(ends.max()) + 1, dtype=np.intp)  # e is never empty (pairs exist)
+            at[ends] = np.arange(len(ends))
+            S = np.stack([sampled(int(k))[tt] for k in ends.tolist()], axis=1)  # (T', A, n)
+            diff = S[:, at[ii[e]]] - S[:, at[jj[e]]]  # (T', E', n): the same differences
             return np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _norm(diff), bound[ii[e]]), 0.0).sum(axis=0)
 
         # the pairs one of whose straight segments is blocked, then those with both blocked (round
@@ -832,11 +844,21 @@ class Guidance:
         orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
         orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
         ii, jj = np.nonzero(cs.neighbour_mask)
+        # Neighbours are in one group and start with one delay: the pair's distance at sample t is
+        # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
+        # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
+        stacked = np.stack(base, axis=1)  # (T, N, n)
+        short0 = np.maximum(-clearance_from_distance(
+            Spec.NEIGHBOURS, _norm(stacked[:, ii] - stacked[:, jj]),
+            cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][ii]), 0.0)
+        del stacked
         best = None
         for order in orders:
             delays = np.zeros(sc.n_agents)
+            shift_k = np.zeros(sc.n_agents, dtype=np.intp)  # each agent's delay index
             traj: dict[int, np.ndarray] = {}
-            coarse_of: dict[int, np.ndarray] = {}  # every _STRIDE-th sample of the placed paths
+            coarse_all = np.zeros((sc.n_agents, *base[0][::_STRIDE].shape))  # every _STRIDE-th sample of the placed paths
+            box_lo = box_hi = None  # their window boxes (_window_boxes), (N, W, n) each
             stuck = 0
             for g in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
@@ -846,12 +868,14 @@ class Guidance:
                     for i in members[g].tolist():
                         if i not in met:
                             js = [j for j in close[i] if j in traj]
-                            met[i] = (js, [traj[j] for j in js], np.stack([coarse_of[j] for j in js]) if js else None,
-                                      (self.speeds[i] + self.speeds[js]) * dt)
-                        js, others, coarse, step = met[i]
+                            met[i] = (js, [traj[j] for j in js], coarse_all[js] if js else None,
+                                      (self.speeds[i] + self.speeds[js]) * dt, (box_lo[js], box_hi[js]) if js else None)
+                        js, others, coarse, step, boxes = met[i]
                         if not js:
                             continue
-                        ok &= _clear(base[i][idx[lo : lo + 16]], others, coarse, need[i, js], step, drop_far=True)
+                        # the delayed copies' coarse samples, full rows only for the fine check
+                        ok &= _clear(base[i][idx[lo : lo + 16, ::_STRIDE]], others, coarse, need[i, js], step,
+                                     rows_of=lambda d, i=i, lo=lo: base[i][idx[lo + d]], drop_far=True, boxes=boxes)
                         if not ok.any():
                             break
                     if ok.any():
@@ -861,12 +885,14 @@ class Guidance:
                     stuck += 1
                 for i in members[g].tolist():
                     delays[i] = shifts[k] * dt
+                    shift_k[i] = k
                     traj[i] = base[i][idx[k]]
-                    coarse_of[i] = traj[i][::_STRIDE]
-            P = np.stack([traj[i] for i in range(sc.n_agents)], axis=1)
-            slack = clearance_from_distance(Spec.NEIGHBOURS, _norm(P[:, ii] - P[:, jj]),
-                                            cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][ii])
-            broken = float(np.sum(np.maximum(-slack, 0.0)) * dt)
+                    coarse_all[i] = traj[i][::_STRIDE]
+                    lo_i, hi_i = _window_boxes(coarse_all[i], 0)
+                    if box_lo is None:
+                        box_lo, box_hi = np.zeros((sc.n_agents, *lo_i.shape)), np.zeros((sc.n_agents, *lo_i.shape))
+                    box_lo[i], box_hi[i] = lo_i, hi_i
+            broken = float(np.sum(short0[idx[shift_k[ii]].T, np.arange(len(ii))[None]]) * dt)
             makespan = max(delays[i] + untimed[i].arrival for i in range(sc.n_agents))
             key = (stuck, round(broken, 3), makespan)
             if best is None or key < best[0]:
