@@ -15,6 +15,8 @@ from dnmpc_gym.controllers.ocp import (
     FAR,
     AgentOCP,
     constraint_point_times,
+)
+from dnmpc_gym.controllers.row_selection import (
     obstacle_reach_margin,
     own_tube_bound,
     smooth_gain_bound,

@@ -119,11 +119,13 @@ from dnmpc_gym.controllers.neighbourhood import (
 from dnmpc_gym.controllers.ocp import (
     AgentOCP,
     constraint_point_times,
+)
+from dnmpc_gym.controllers.recovery import RecoveryOCP, verify_round
+from dnmpc_gym.controllers.row_selection import (
     obstacle_reach_margin,
     own_tube_bound,
     smooth_gain_bound,
 )
-from dnmpc_gym.controllers.recovery import RecoveryOCP, verify_round
 from dnmpc_gym.controllers.schedule import RoundSchedule
 from dnmpc_gym.controllers.tightening import (
     DynamicsTube,
@@ -207,7 +209,7 @@ class DNMPCConfig:
             ``"reachable"``: obstacle slots filled every period with the obstacles that can bind
             over the horizon from the agent's position (the input bound, the horizon, the own tube
             and the inter-sample terms bound how far a row can reach:
-            :func:`~dnmpc_gym.controllers.ocp.obstacle_reach_margin`; every other obstacle's rows
+            :func:`~dnmpc_gym.controllers.row_selection.obstacle_reach_margin`; every other obstacle's rows
             hold strictly for every plan in the input ball, so leaving them out changes no
             feasible set), as many slots as the most obstacles within reach of any one position
             (:meth:`~dnmpc_gym.controllers.neighbourhood.ReachableObstacles.bound`, from the

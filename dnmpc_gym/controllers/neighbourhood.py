@@ -150,7 +150,7 @@ class ReachableObstacles:
         centres: ``(L, n)`` obstacle centres, metres.
         bounds: ``(L,)`` the agent's keep-out bounds ``beta_l = r_i + r_l + eps`` (m).
         margin: metres added to every bound: how far the FHOCP's row can reach beyond its
-            bound over the horizon (:func:`~dnmpc_gym.controllers.ocp.obstacle_reach_margin`:
+            bound over the horizon (:func:`~dnmpc_gym.controllers.row_selection.obstacle_reach_margin`:
             the nominal motion ``v T``, the own tube, the inter-sample terms).
 
     Obstacle l can bind only if the agent's position ``p`` has ``|p - o_l| <= rho_l = beta_l +

@@ -59,8 +59,13 @@ import casadi as ca
 import numpy as np
 
 from dnmpc_gym.constraints import Spec, tighten
-from dnmpc_gym.controllers.neighbourhood import ReachableObstacles, position_speed_bound
-from dnmpc_gym.dynamics import SmoothCasadiOps, SmoothNumpyOps
+from dnmpc_gym.controllers.neighbourhood import ReachableObstacles
+from dnmpc_gym.controllers.row_selection import (
+    obstacle_reach_margin,
+    own_tube_bound,
+    smooth_gain_bound,
+)
+from dnmpc_gym.dynamics import SmoothCasadiOps
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["AgentOCP", "FHOCPStructure", "SolveResult", "FAR", "quiet_stdout", "structure_key",
@@ -159,82 +164,6 @@ def constraint_point_times(h: float, K: int, points_first: int, points_later: in
         [h / points_first * np.arange(1, points_first + 1)]
         + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)]
     )
-
-
-def _box_corners(m: int, bound: float) -> list[np.ndarray]:
-    """The ``3^m`` points of ``{-bound, 0, bound}^m``: corners, edge midpoints, centre."""
-    return [bound * (np.array(idx, dtype=float) - 1.0) for idx in np.ndindex(*([3] * m))]
-
-
-#: :func:`_smooth_max` of a model's method (model, method, m, bound) -> value: agents of one model
-#: and input bound share it (a pure function of them; at most ``_SMOOTH_MAX_SIZE`` entries)
-_SMOOTH_MAX: dict[tuple, float] = {}
-_SMOOTH_MAX_SIZE = 1024
-
-
-def _smooth_max(fn: Any, m: int, bound: float) -> float:
-    """The largest of ``fn(u, SmoothNumpyOps)`` over the corners, edge midpoints and centre of the
-    box ``[-bound, bound]^m`` (0 where the model gives ``None``). For the shipped models' gains and
-    path accelerations (products of smooth ``|u_k|``, each increasing in ``|u_k|``) the largest over
-    the box is at a corner. Remembered per model (its ``to_dict``), method, ``m`` and ``bound``
-    when ``fn`` is a model's method."""
-    model = getattr(fn, "__self__", None)
-    key = None
-    if model is not None and hasattr(model, "to_dict"):
-        key = (type(model).__qualname__, repr(sorted(model.to_dict().items())), fn.__name__, int(m), float(bound))
-        if key in _SMOOTH_MAX:
-            return _SMOOTH_MAX[key]
-    vals = [fn(list(u), SmoothNumpyOps) for u in _box_corners(m, bound)]
-    out = float(max((float(v) for v in vals if v is not None), default=0.0))
-    if key is not None:
-        if len(_SMOOTH_MAX) >= _SMOOTH_MAX_SIZE:
-            _SMOOTH_MAX.clear()
-        _SMOOTH_MAX[key] = out
-    return out
-
-
-def smooth_gain_bound(dynamics: Any, input_bound: float) -> float:
-    """The largest smooth tube gain (1/s, the FHOCP's ``tube_gain`` with :class:`SmoothNumpyOps`)
-    over the input box ``[-u~, u~]^m``; 0 if the model has none (the FHOCP then uses 0)."""
-    return _smooth_max(dynamics.tube_gain, dynamics.input_dim, float(input_bound))
-
-
-def own_tube_bound(c: np.ndarray, point_times: np.ndarray, gain_bound: float) -> float:
-    """The largest the FHOCP's own tube ``c[0, p] + c[1, p] * int_0^{t_p} g(u) tau dtau`` (m) can be
-    at any constraint point for any plan in the input box: ``g`` (the smooth tube gain the FHOCP
-    uses) at most ``gain_bound`` (:func:`smooth_gain_bound`), and ``int_0^t tau dtau = t^2 / 2``.
-    ``c`` ``(2, P)`` or ``(P,)`` (a fixed tube); negative entries count as 0."""
-    c = np.asarray(c, dtype=float)
-    if c.ndim == 1:
-        c = np.vstack([c, np.zeros_like(c)])
-    g = float(gain_bound)
-    t = np.asarray(point_times, dtype=float)
-    return float(np.max(np.maximum(c[0], 0.0) + np.maximum(c[1], 0.0) * g * t * t / 2.0, initial=0.0))
-
-
-def obstacle_reach_margin(dynamics: Any, input_bound: float, point_times: np.ndarray, tube_bound: float
-                          ) -> float | None:
-    """How far (m) beyond its bound ``beta_l = r_i + r_l + eps`` an obstacle row of the FHOCP can
-    bind, from the agent's position now; ``None`` if the model has no speed bound
-    (:func:`~dnmpc_gym.controllers.neighbourhood.position_speed_bound`).
-
-    The row at a point ``x_p`` is ``|x_p - o|^2 - lam_p - (beta + tau_p + nu_p)^2 >= 0`` (now: ``beta
-    - eps`` and ``tau = 0``), with the own tube ``0 <= tau_p <= C`` (``tube_bound``, see
-    :func:`own_tube_bound`), the arc's deviation ``nu_p = (dt_p^2 + dt_{p+1}^2) / 8 a <= Dt^2 A / 4``
-    (``A`` the largest smooth path acceleration over the input box, ``Dt`` the longest interval
-    between points) and the chords' term ``lam_p = (|s_p|^2 + |s_{p+1}|^2) / 4 <= (v Dt)^2 / 2``
-    (``v`` the speed bound, ``|s| <= v Dt``). The nominal point is within ``v t_p <= v T`` of the
-    position now ``x_0``. So if ``|x_0 - o| > beta + m`` with ``m = v T + C + Dt^2 A / 4 + v Dt``
-    (the value returned), then ``|x_p - o| > beta + C + nu + v Dt >= 0`` and ``|x_p - o|^2 > (beta +
-    C + nu)^2 + (v Dt)^2 >= (beta + tau_p + nu_p)^2 + lam_p``: the row holds strictly at every point
-    for every plan in the input bound, and can be left out."""
-    v = position_speed_bound(dynamics, input_bound)
-    if v is None:
-        return None
-    t = np.asarray(point_times, dtype=float)
-    dt = float(np.max(np.diff(np.concatenate([[0.0], t]))))
-    a = _smooth_max(dynamics.path_acceleration, dynamics.input_dim, float(input_bound))
-    return float(v * t[-1] + max(float(tube_bound), 0.0) + dt * dt * a / 4.0 + v * dt)
 
 
 class AgentOCP:
