@@ -257,6 +257,17 @@ def _norm(diff: np.ndarray) -> np.ndarray:
     return np.sqrt(_sq_norm(diff))
 
 
+def _pair_norms(P: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``_norm(P[:, a] - P[:, b])`` ``(T, E)`` for points ``P`` ``(T, M, n)`` and index pairs ``a, b``
+    ``(E,)``, each unordered pair computed once: a pair listed both ways (a symmetric neighbour
+    mask) has differences that are each other's negatives exactly, so the same norms."""
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    _, first, inv = np.unique(lo * (int(max(hi.max(initial=0), 0)) + 1) + hi, return_index=True, return_inverse=True)
+    if len(first) == len(a):
+        return _norm(P[:, a] - P[:, b])
+    return _norm(P[:, a[first]] - P[:, b[first]])[:, inv.reshape(-1)]
+
+
 def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
     """``_norm(diff).min(axis)`` with one root per result: the correctly rounded root is
     monotone, so the root of the least square is the least root (the same numbers)."""
@@ -500,6 +511,7 @@ class Guidance:
         )
         self._bounds = cs.bounds(scenario.margin)
         self._waypoints: dict[int, np.ndarray] = {}
+        self._shortfall: np.ndarray | None = None  # see _neighbour_shortfall
         if scenario.position_dim > 3:  # the roadmap draws from rng: every path now, in order
             #: agents whose straight segment is blocked (their paths go round an obstacle)
             self._blocked = np.array([len(self._waypoints_of(i, rng)) > 2 for i in range(scenario.n_agents)])
@@ -522,9 +534,11 @@ class Guidance:
         tried = False
         if bound > 0 and (groups_break or self._n_groups() < 2):
             if self._formation_without_schedule(rng, bound):
+                self._shortfall = None  # (T, E) samples, no longer needed
                 return
             tried = True
         grouped = self._group_schedule()
+        self._shortfall = None
         if grouped is not None and grouped[2]["connectivity_shortfall_m_s"] == 0 and grouped[2]["unresolved"] == 0:
             self.order, delays, self.schedule_report = grouped
         elif (bound > 0 and not tried and grouped is not None and grouped[2]["connectivity_shortfall_m_s"] > 0
@@ -675,8 +689,8 @@ class Guidance:
             at = np.zeros(int(ends.max()) + 1, dtype=np.intp)  # e is never empty (pairs exist)
             at[ends] = np.arange(len(ends))
             S = np.stack([sampled(int(k))[tt] for k in ends.tolist()], axis=1)  # (T', A, n)
-            diff = S[:, at[ii[e]]] - S[:, at[jj[e]]]  # (T', E', n): the same differences
-            return np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _norm(diff), bound[ii[e]]), 0.0).sum(axis=0)
+            dist = _pair_norms(S, at[ii[e]], at[jj[e]])  # (T', E'): the same distances
+            return np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, dist, bound[ii[e]]), 0.0).sum(axis=0)
 
         # the pairs one of whose straight segments is blocked, then those with both blocked (round
         # different obstacles or sides), if they break without delays
@@ -688,7 +702,9 @@ class Guidance:
                 if lb > 0:
                     return lb, group
         # then the pairs that break most without delays (every path needed)
-        short0 = undelayed(np.arange(len(ii)))
+        if self._n_groups() >= 2:  # the group schedule runs next, on a longer grid: sampled once, shared
+            self._neighbour_shortfall(self._group_times())
+        short0 = self._neighbour_shortfall(times)[: len(tt)].sum(axis=0)  # = undelayed(every pair)
         tried = set(first.tolist())
         for e in [e for e in np.argsort(-short0, kind="stable").tolist() if e not in tried][:tries]:
             if short0[e] <= 0:
@@ -749,7 +765,7 @@ class Guidance:
         # the neighbour pairs' distances without delays: the same in every order for the
         # pairs whose agents both start at once (recomputed below only for the others)
         stacked = np.stack(base, axis=1)  # (T, N, n)
-        dist0 = _norm(stacked[:, ii] - stacked[:, jj])  # (T, E)
+        dist0 = _pair_norms(stacked, ii, jj)  # (T, E)
         del stacked
         if N <= 4:
             orders = list(itertools.permutations(range(N)))
@@ -833,7 +849,7 @@ class Guidance:
         dt = cfg.delay_step / 2
         longest = max(p.arrival for p in untimed)
         max_delay = max(cfg.max_delay, longest)
-        times = np.arange(0.0, longest + max_delay + 1.0, dt)
+        times = self._group_times()
         base = [p.position(times) for p in untimed]
         step_samples = int(round(_GROUP_DELAY_STEP / dt))
         shifts = np.arange(0, int(max_delay / _GROUP_DELAY_STEP) + 1) * step_samples
@@ -847,11 +863,7 @@ class Guidance:
         # Neighbours are in one group and start with one delay: the pair's distance at sample t is
         # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
         # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
-        stacked = np.stack(base, axis=1)  # (T, N, n)
-        short0 = np.maximum(-clearance_from_distance(
-            Spec.NEIGHBOURS, _norm(stacked[:, ii] - stacked[:, jj]),
-            cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][ii]), 0.0)
-        del stacked
+        short0 = self._neighbour_shortfall(times)
         best = None
         for order in orders:
             delays = np.zeros(sc.n_agents)
@@ -903,6 +915,29 @@ class Guidance:
                   "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": stuck,
                   "groups": int(n_groups)}
         return agent_order, delays, report
+
+    def _group_times(self) -> np.ndarray:
+        """The group schedule's sample times (s): every ``delay_step / 2`` up to the longest path's
+        time plus the longest delay (the longer of ``max_delay`` and that time) and 1 s."""
+        cfg = self.config
+        longest = max(_TimedPath.at_speed(w, s, 0.0).arrival for w, s in zip(self.waypoints, self.speeds, strict=True))
+        return np.arange(0.0, longest + max(cfg.max_delay, longest) + 1.0, cfg.delay_step / 2)
+
+    def _neighbour_shortfall(self, times: np.ndarray) -> np.ndarray:
+        """Per sample of ``times`` (``0, dt, 2 dt, ...``, ``dt = delay_step / 2``) and neighbour pair
+        (the neighbour mask's nonzeros in order), the undelayed paths' keep-in shortfall (m, ``>=
+        0``) against ``d - eps - separation / 2``, ``(T, E)``. Computed once on the longest grid
+        asked for: a shorter grid's samples are its first rows (the same times, the same numbers)."""
+        if self._shortfall is not None and len(self._shortfall) >= len(times):
+            return self._shortfall[: len(times)]
+        sc, cfg = self.scenario, self.config
+        cs = sc.constraint_set()
+        ii, jj = np.nonzero(cs.neighbour_mask)
+        P = np.stack([_TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
+                      for k in range(sc.n_agents)], axis=1)  # (T, N, n)
+        bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
+        self._shortfall = np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _pair_norms(P, ii, jj), bound[ii]), 0.0)
+        return self._shortfall
 
     def _need(self) -> np.ndarray:
         """The pair distances (m) the schedule keeps: ``r_i + r_j + eps + separation``, at most
