@@ -5,6 +5,7 @@
     python bench/swarm.py --periods 0 --sizes 10 50 100 --only dnmpc   # whole DNMPC episodes
     python bench/swarm.py --scenario crossing_flows --periods 0 --sizes 50 --only dnmpc
     python bench/swarm.py --scenario obstacle_field --periods 0 --sizes 50 100 200 --only dnmpc --peer-all-rows
+    python bench/swarm.py --only build --scenario obstacle_field --seeds 0 1 2   # the build alone, several seeds
 
 DNMPC on ``scenarios.random(N, 3, seed=5353)`` (the issue's case) or a swarm
 generator (seed 0): build time (the constructor: certificate, guidance, the
@@ -23,6 +24,9 @@ timed at N = 100 and 500 on ``swarms.formation_swap`` next to mpe2's
 ``simple_spread_v4`` at N = 100 in the same run, with the engine's broad phase (the default from N = 40)
 and over all agent pairs (the same results); then the engine step alone by N, both ways (where the
 broad phase starts paying); the generators at N = 500.
+``--only build`` times the constructor alone (process CPU seconds, the guidance's share, its mode) at
+every size for every seed of ``--seeds`` and prints the ratio to the first size of the same seed in the
+same run (the issue's "within 2x of the build at N = 10"); on every family with ``--scenario all``.
 ``--peer-all-rows`` also runs every size with ``obstacle_rows="all", neighbour_rows="all"`` (every
 obstacle's rows and a keep-in row in every slot: the FHOCP before the row selection) and prints the
 ratio of the solve CPU time, row selection / all rows, in the same run.
@@ -282,13 +286,36 @@ def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, pr
               f"arrived {col['arrived']}/100", flush=True)
 
 
+def build_section(names: list[str], sizes: list[int], seeds: list[int]) -> None:
+    """The DNMPC constructor alone, per family, seed and size: CPU seconds and the ratio to the first size."""
+    print(f"DNMPC build (the constructor: certificate, guidance, the FHOCPs of t = 0), process CPU s; load average "
+          f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}")
+    print(f"  | scenario | seed | {' | '.join(f'N={N}' for N in sizes)} | largest / N={sizes[0]} | guidance wall s at N={sizes[-1]} | mode |")
+    print("  |---|---|" + "---|" * (len(sizes) + 3))
+    DNMPC(make(names[0], sizes[0], seeds[0]))  # one-time costs (imports, plugin loading) out of the first figure
+    for name in names:
+        for seed in seeds:
+            cpu, last = [], None
+            for N in sizes:
+                sc = make(name, N, seed)
+                c0 = time.process_time()
+                ctrl = DNMPC(sc)
+                cpu.append(time.process_time() - c0)
+                last = ctrl
+            ratios = [c / cpu[0] for c in cpu[1:]] or [1.0]
+            print(f"  | {name} | {seed} | {' | '.join(f'{c:.2f}' for c in cpu)} | {max(ratios):.2f} | "
+                  f"{last.guidance_s:.2f} | {last.guidance.mode if last.guidance else '-'} |", flush=True)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="N = 10, 50, 100 and 15 periods")
     parser.add_argument("--periods", type=int, default=None, help="periods per DNMPC episode (0: whole episodes)")
     parser.add_argument("--sizes", type=int, nargs="+", default=None, help="agent counts of the DNMPC runs")
-    parser.add_argument("--scenario", default="random", choices=["random", *sorted(swarms.SWARMS)])
-    parser.add_argument("--only", choices=["dnmpc", "filter", "env", "generators"], default=None)
+    parser.add_argument("--scenario", default="random", choices=["random", *sorted(swarms.SWARMS), "all"],
+                        help="the DNMPC's and the filter's scenario family ('all': every family, --only build alone)")
+    parser.add_argument("--only", choices=["dnmpc", "build", "filter", "env", "generators"], default=None)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="the seeds of --only build")
     parser.add_argument("--progress", type=int, default=0, help="print a DNMPC progress line every so many periods")
     parser.add_argument("--peer-all-rows", action="store_true",
                         help="also run every DNMPC size with every obstacle's rows and every slot's keep-in row")
@@ -297,6 +324,12 @@ def main() -> None:
     args = parser.parse_args()
     sizes = args.sizes or ([10, 50, 100] if args.quick else [10, 50, 100, 200])
     periods = args.periods if args.periods is not None else (15 if args.quick else 60)
+    if args.scenario == "all" and args.only != "build":
+        parser.error("--scenario all goes with --only build")
+    if args.only == "build":
+        names = ["random", *sorted(swarms.SWARMS)] if args.scenario == "all" else [args.scenario]
+        build_section(names, sizes, args.seeds)
+        return
     if args.only in (None, "dnmpc"):
         dnmpc_section(args.scenario, sizes, periods, colouring=args.only is None, progress=args.progress, seed=args.seed,
                       peer_all_rows=args.peer_all_rows)
