@@ -307,3 +307,16 @@ def test_small_teams_run_the_schedules_first():
         for p, q in zip(a.paths, b.paths, strict=True):
             np.testing.assert_array_equal(p.points, q.points)
             np.testing.assert_array_equal(p.times, q.times)
+
+
+@pytest.mark.parametrize("lag", [None, 7])
+def test_close_pairs_table_equals_the_sorted_pair_codes(lag, monkeypatch):
+    """Up to ``_PAIR_MATRIX`` agents the close pairs are marked in an (N, N) table; the sorted pair
+    codes (the path for more agents) give the same lists."""
+    rng = np.random.default_rng(3)
+    paths = [np.cumsum(rng.normal(scale=0.3, size=(60, 2)), axis=0) + rng.uniform(-6, 6, 2) for _ in range(40)]
+    table = _close_pairs(paths, 1.0, lag=lag)
+    monkeypatch.setattr(guidance_module, "_PAIR_MATRIX", 0)
+    codes = _close_pairs(paths, 1.0, lag=lag)
+    assert table == codes
+    assert sum(map(len, table)) > 0 and any(len(t) < 39 for t in table)

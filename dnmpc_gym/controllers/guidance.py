@@ -283,6 +283,8 @@ _BLOCK = 4
 _WINDOW = 4
 #: start-delay granularity of the group schedule, seconds
 _GROUP_DELAY_STEP = 0.5
+#: most agents whose close pairs are marked in an (N, N) table (more: sorted pair codes, O(pairs) memory)
+_PAIR_MATRIX = 2048
 #: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
 _NEAR_LAG = 20
 
@@ -391,6 +393,8 @@ def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) 
     both = np.unique(key * N + agent)
     key, agent = both // N, both % N
     pairs = []
+    # up to _PAIR_MATRIX agents the pairs are marked in an (N, N) table (no sort of the pair list)
+    mark = np.zeros((N, N), dtype=bool) if N <= _PAIR_MATRIX else None
     for off in offsets[offsets >= 0].tolist():  # half the offsets: the other half mirrors them
         q = key + off
         left, right = np.searchsorted(key, q, "left"), np.searchsorted(key, q, "right")
@@ -401,7 +405,14 @@ def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) 
         src = np.repeat(agent[has], count[has])
         start = np.repeat(left[has] - np.concatenate([[0], np.cumsum(count[has])[:-1]]), count[has])
         dst = agent[start + np.arange(len(src))]
-        pairs += [src * N + dst, dst * N + src]
+        if mark is not None:
+            mark[src, dst] = True
+            mark[dst, src] = True
+        else:
+            pairs += [src * N + dst, dst * N + src]
+    if mark is not None:
+        np.fill_diagonal(mark, False)
+        return [np.flatnonzero(row).tolist() for row in mark]
     flat = np.unique(np.concatenate(pairs)) if pairs else np.zeros(0, np.int64)
     src, dst = flat // N, flat % N
     keep = src != dst
@@ -904,7 +915,16 @@ class Guidance:
                     if box_lo is None:
                         box_lo, box_hi = np.zeros((sc.n_agents, *lo_i.shape)), np.zeros((sc.n_agents, *lo_i.shape))
                     box_lo[i], box_hi[i] = lo_i, hi_i
-            broken = float(np.sum(short0[idx[shift_k[ii]].T, np.arange(len(ii))[None]]) * dt)
+            # each pair's column at its delayed copy's samples (gathered by delay: whole rows, then columns)
+            pair_k = shift_k[ii]
+            if not pair_k.any():
+                shifted = short0
+            else:
+                shifted = np.empty_like(short0)
+                for k in np.unique(pair_k).tolist():
+                    cols = np.flatnonzero(pair_k == k)
+                    shifted[:, cols] = short0[idx[k]][:, cols]
+            broken = float(np.sum(shifted) * dt)
             makespan = max(delays[i] + untimed[i].arrival for i in range(sc.n_agents))
             key = (stuck, round(broken, 3), makespan)
             if best is None or key < best[0]:
