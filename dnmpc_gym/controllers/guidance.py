@@ -35,6 +35,12 @@ FHOCP's, liveness is the guidance's.
   straight blend brings two agents together (a formation that ends turned half
   a turn), the formation turns on the way instead (in the plane).
 
+* **Large teams first as a formation.** Above ``formation_first_above`` agents (8), a team that
+  is one group of the neighbour graph, or in which an obstacle blocks some agent's straight
+  segment, tries the formation mode first and takes it when it fits, without the agents' own
+  roadmap paths or the schedules (whose cost grows with N; on such teams they ended in formation
+  mode anyway). Flows in the open (several groups, no obstacle in the way) keep the schedules.
+
 Everything is computed once, from the scenario that every agent
 knows (starts, goals, obstacles): it is a shared plan, like a traffic rule,
 not run-time communication.
