@@ -320,3 +320,24 @@ def test_close_pairs_table_equals_the_sorted_pair_codes(lag, monkeypatch):
     codes = _close_pairs(paths, 1.0, lag=lag)
     assert table == codes
     assert sum(map(len, table)) > 0 and any(len(t) < 39 for t in table)
+
+
+@pytest.mark.slow
+def test_a_team_moved_to_formation_first_still_gets_home():
+    """random(12, 3, seed=1) ran an individual schedule before ``formation_first_above``; taking the
+    formation first, the DNMPC brings every agent home in continuous time without a violation (the
+    env's check) and every pair of agents keeps r_i + r_j at every sampling time."""
+    from dnmpc_gym.controllers import DNMPC
+    from dnmpc_gym.reproduce import run_closed_loop, summarise
+
+    sc = scenarios.random(12, 3, seed=1)
+    assert Guidance(sc, SCHEDULES).mode == "individual"
+    ctrl = DNMPC(sc)
+    assert ctrl.guidance.mode == "formation" and ctrl.guidance.schedule_report["schedule"] == "formation first"
+    run = run_closed_loop(sc, ctrl, full_duration=False)
+    res = summarise(sc, run, ctrl)
+    assert res["success"] and sum(res["violations"].values()) == 0
+    P = np.asarray(run["positions"])  # (T+1, N, 2)
+    d = np.linalg.norm(P[:, :, None] - P[:, None], axis=-1)
+    iu = np.triu_indices(sc.n_agents, 1)
+    assert d[:, iu[0], iu[1]].min() > 0.8  # r_i + r_j
