@@ -20,6 +20,8 @@ from dnmpc_gym.controllers.guidance import (
 
 #: the schedules first at every size (large teams otherwise take the formation mode first)
 SCHEDULES = GuidanceConfig(formation_first_above=None)
+#: the formation first above 8 agents (the default: above 40)
+FIRST_ABOVE_8 = GuidanceConfig(formation_first_above=8)
 
 
 def test_segment_clear_hand_cases():
@@ -269,16 +271,19 @@ def test_a_formation_that_swaps_sides_turns_on_the_way():
     assert speed.max() <= g.speeds.min() + 1e-6  # the rim is no faster than the formation speed bound
 
 
-@pytest.mark.parametrize("make", [lambda: swarms.formation_swap(20, seed=1), lambda: swarms.obstacle_field(30, seed=1),
-                                  lambda: scenarios.random(30, 3, seed=0), lambda: scenarios.random(12, 3, seed=1)])
-def test_a_large_team_takes_the_formation_mode_first(make):
-    """Above ``formation_first_above`` agents the formation mode is tried first: the paths are
-    the formation mode's that the schedules reach (when they end there: the same draws, the same
-    bits), without the agents' own roadmap paths; with the schedules first (random(12, 3, seed=1):
-    an individual schedule) the mode may differ, and the formation first keeps every pair apart
-    and every link in range on a dense time grid."""
+@pytest.mark.parametrize("make, config", [(lambda: swarms.formation_swap(20, seed=1), FIRST_ABOVE_8),
+                                          (lambda: swarms.obstacle_field(30, seed=1), FIRST_ABOVE_8),
+                                          (lambda: scenarios.random(30, 3, seed=0), FIRST_ABOVE_8),
+                                          (lambda: scenarios.random(12, 3, seed=1), FIRST_ABOVE_8),
+                                          (lambda: swarms.formation_swap(50, seed=2), None)])
+def test_a_large_team_takes_the_formation_mode_first(make, config):
+    """Above ``formation_first_above`` agents (40 by default) the formation mode is tried first:
+    the paths are the formation mode's that the schedules reach (when they end there: the same
+    draws, the same bits), without the agents' own roadmap paths; with the schedules first
+    (random(12, 3, seed=1): an individual schedule) the mode may differ, and the formation first
+    keeps every pair apart on a dense time grid and ends at the goals."""
     sc = make()
-    g = Guidance(sc)
+    g = Guidance(sc, config)
     assert g.mode == "formation" and g.schedule_report["schedule"] == "formation first"
     assert g.schedule_report["connectivity_shortfall_m_s"] is None
     blocked = np.flatnonzero(g._blocked)
@@ -299,9 +304,11 @@ def test_a_large_team_takes_the_formation_mode_first(make):
 
 
 def test_small_teams_run_the_schedules_first():
-    """Up to 8 agents (the default ``formation_first_above``) nothing changes: the paper's gap
-    schedule and an 8-agent random team's guidance equal the schedules-first ones to the bit."""
-    for sc in (scenarios.paper(), scenarios.random(8, 3, seed=1)):
+    """Up to 40 agents (the default ``formation_first_above``) nothing changes: the paper's gap
+    schedule, random teams (one on individual paths) and a 30-agent obstacle field equal the
+    schedules-first ones to the bit."""
+    for sc in (scenarios.paper(), scenarios.random(8, 3, seed=1), scenarios.random(12, 3, seed=1),
+               swarms.obstacle_field(30, seed=1)):
         a, b = Guidance(sc), Guidance(sc, SCHEDULES)
         assert a.schedule_report == b.schedule_report and a.mode == b.mode
         for p, q in zip(a.paths, b.paths, strict=True):
@@ -324,15 +331,15 @@ def test_close_pairs_table_equals_the_sorted_pair_codes(lag, monkeypatch):
 
 @pytest.mark.slow
 def test_a_team_moved_to_formation_first_still_gets_home():
-    """random(12, 3, seed=1) ran an individual schedule before ``formation_first_above``; taking the
-    formation first, the DNMPC brings every agent home in continuous time without a violation (the
+    """random(12, 3, seed=1) runs an individual schedule by default; taking the formation first
+    (``formation_first_above=8``), the DNMPC brings every agent home in continuous time without a violation (the
     env's check) and every pair of agents keeps r_i + r_j at every sampling time."""
     from dnmpc_gym.controllers import DNMPC
     from dnmpc_gym.reproduce import run_closed_loop, summarise
 
     sc = scenarios.random(12, 3, seed=1)
-    assert Guidance(sc, SCHEDULES).mode == "individual"
-    ctrl = DNMPC(sc)
+    assert Guidance(sc).mode == "individual"  # the default keeps the schedules up to 40 agents
+    ctrl = DNMPC(sc, guidance_config=FIRST_ABOVE_8)
     assert ctrl.guidance.mode == "formation" and ctrl.guidance.schedule_report["schedule"] == "formation first"
     run = run_closed_loop(sc, ctrl, full_duration=False)
     res = summarise(sc, run, ctrl)

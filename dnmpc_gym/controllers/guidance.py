@@ -35,7 +35,7 @@ FHOCP's, liveness is the guidance's.
   straight blend brings two agents together (a formation that ends turned half
   a turn), the formation turns on the way instead (in the plane).
 
-* **Large teams first as a formation.** Above ``formation_first_above`` agents (8), a team that
+* **Large teams first as a formation.** Above ``formation_first_above`` agents (40), a team that
   is one group of the neighbour graph, or in which an obstacle blocks some agent's straight
   segment, tries the formation mode first and takes it when it fits, without the agents' own
   roadmap paths or the schedules (whose cost grows with N; on such teams they ended in formation
@@ -80,12 +80,15 @@ class GuidanceConfig:
             formation mode first and take it when it fits (:meth:`Guidance._formation_paths`
             returns paths), without the agents' own roadmap paths, the unavoidable-shortfall bound
             or the schedules; ``None``: the schedules first at every size. Teams of several groups
-            in the open (flows that can take turns) keep the schedules. The default (8) keeps
-            teams of up to 8 agents as before; above it the schedules' cost grows with N (at N =
-            200: 0.7 to 14 s CPU, most of it the roadmap paths of agents that the formation mode
-            never uses), and on large teams they ended in formation mode anyway
-            (``scenarios.random(N, 3)``, N = 9 to 40, seeds 0-5: 32 of 42; ``swarms.formation_swap``
-            and ``swarms.obstacle_field`` at N = 10 to 200, seeds 0-2: 23 of 24).
+            in the open (flows that can take turns) keep the schedules. Above the default (40)
+            the schedules' cost grows with N (at N = 200: 0.7 to 14 s CPU, most of it the roadmap
+            paths of agents that the formation mode never uses) and large teams ended in formation
+            mode anyway (``scenarios.random(N, 3)``: N = 40, seeds 0-5, 6 of 6; N = 50 to 200,
+            seeds 0-2, 8 of 9; ``swarms.formation_swap`` and ``swarms.obstacle_field`` at N = 50 to
+            200, seeds 0-2, 18 of 18). Up to it teams keep the schedules: where they send a random
+            team on individual paths, the formation arrives later and costs more per solve
+            (random(10, 3, seed=0), (12, 3, 1), (16, 3, 2): 27-31 s against 20-22 s, 1.02-1.17
+            against 0.64-0.76 ms CPU per agent and period; every agent home, 0 violations both ways).
     """
 
     speed: float | None = None
@@ -96,7 +99,7 @@ class GuidanceConfig:
     max_orders: int = 4
     max_delay: float = 10.0
     seed: int = 0
-    formation_first_above: int | None = 8
+    formation_first_above: int | None = 40
 
 
 def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
