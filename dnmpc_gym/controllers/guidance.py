@@ -35,6 +35,12 @@ FHOCP's, liveness is the guidance's.
   straight blend brings two agents together (a formation that ends turned half
   a turn), the formation turns on the way instead (in the plane).
 
+* **Large teams first as a formation.** Above ``formation_first_above`` agents (40), a team that
+  is one group of the neighbour graph, or in which an obstacle blocks some agent's straight
+  segment, tries the formation mode first and takes it when it fits, without the agents' own
+  roadmap paths or the schedules (whose cost grows with N; on such teams they ended in formation
+  mode anyway). Flows in the open (several groups, no obstacle in the way) keep the schedules.
+
 Everything is computed once, from the scenario that every agent
 knows (starts, goals, obstacles): it is a shared plan, like a traffic rule,
 not run-time communication.
@@ -50,7 +56,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
-from dnmpc_gym.controllers.formation_shift import shift_round_obstacles
+from dnmpc_gym.controllers.formation_shift import inside_bands, points_tree, shift_round_obstacles
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["Guidance", "GuidanceConfig", "shortest_path"]
@@ -69,6 +75,20 @@ class GuidanceConfig:
         max_orders: priority orders tried when N > 4.
         max_delay: longest start delay considered, seconds.
         seed: seeds the sampling (3-D sphere points, random orders).
+        formation_first_above: teams of more than this many agents that are one group of the
+            neighbour graph, or in which an obstacle blocks some agent's straight segment, try the
+            formation mode first and take it when it fits (:meth:`Guidance._formation_paths`
+            returns paths), without the agents' own roadmap paths, the unavoidable-shortfall bound
+            or the schedules; ``None``: the schedules first at every size. Teams of several groups
+            in the open (flows that can take turns) keep the schedules. Above the default (40)
+            the schedules' cost grows with N (at N = 200: 0.7 to 14 s CPU, most of it the roadmap
+            paths of agents that the formation mode never uses) and large teams ended in formation
+            mode anyway (``scenarios.random(N, 3)``: N = 40, seeds 0-5, 6 of 6; N = 50 to 200,
+            seeds 0-2, 8 of 9; ``swarms.formation_swap`` and ``swarms.obstacle_field`` at N = 50 to
+            200, seeds 0-2, 18 of 18). Up to it teams keep the schedules: where they send a random
+            team on individual paths, the formation arrives later and costs more per solve
+            (random(10, 3, seed=0), (12, 3, 1), (16, 3, 2): 27-31 s against 20-22 s, 1.02-1.17
+            against 0.64-0.76 ms CPU per agent and period; every agent home, 0 violations both ways).
     """
 
     speed: float | None = None
@@ -79,6 +99,7 @@ class GuidanceConfig:
     max_orders: int = 4
     max_delay: float = 10.0
     seed: int = 0
+    formation_first_above: int | None = 40
 
 
 def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -245,6 +266,17 @@ def _norm(diff: np.ndarray) -> np.ndarray:
     return np.sqrt(_sq_norm(diff))
 
 
+def _pair_norms(P: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``_norm(P[:, a] - P[:, b])`` ``(T, E)`` for points ``P`` ``(T, M, n)`` and index pairs ``a, b``
+    ``(E,)``, each unordered pair computed once: a pair listed both ways (a symmetric neighbour
+    mask) has differences that are each other's negatives exactly, so the same norms."""
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    _, first, inv = np.unique(lo * (int(max(hi.max(initial=0), 0)) + 1) + hi, return_index=True, return_inverse=True)
+    if len(first) == len(a):
+        return _norm(P[:, a] - P[:, b])
+    return _norm(P[:, a[first]] - P[:, b[first]])[:, inv.reshape(-1)]
+
+
 def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
     """``_norm(diff).min(axis)`` with one root per result: the correctly rounded root is
     monotone, so the root of the least square is the least root (the same numbers)."""
@@ -260,12 +292,22 @@ _BLOCK = 4
 _WINDOW = 4
 #: start-delay granularity of the group schedule, seconds
 _GROUP_DELAY_STEP = 0.5
+#: most agents whose close pairs are marked in an (N, N) table (more: sorted pair codes, O(pairs) memory)
+_PAIR_MATRIX = 2048
 #: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
 _NEAR_LAG = 20
 
 
+def _window_boxes(coarse: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
+    """The least and largest coordinates of ``coarse`` samples per window of ``_WINDOW`` samples along
+    ``axis`` (the box test of :func:`_clear`)."""
+    starts = np.arange(0, coarse.shape[axis], _WINDOW)
+    return np.minimum.reduceat(coarse, starts, axis=axis), np.maximum.reduceat(coarse, starts, axis=axis)
+
+
 def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need: np.ndarray,
-           step: np.ndarray, rows_of=None, drop_far: bool = False) -> np.ndarray:
+           step: np.ndarray, rows_of=None, drop_far: bool = False,
+           boxes: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
     """Whether ``min_t ||cand[d, t] - others[j][t]|| >= need[j]`` for every j, per row d of
     ``cand`` ``(D, T, n)``; ``others[j]`` ``(T, n)``, ``coarse`` their samples
     ``0, _STRIDE, 2 _STRIDE, ...`` stacked ``(J, T', n)``. With ``rows_of`` (a function of
@@ -277,7 +319,8 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
     sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
     coarse gap that large passes). Only the rest is checked sample by sample. With ``drop_far``,
     the others that a box test shows far from every row at every coarse sample are left out
-    first (the same result: every row passes them).
+    first (the same result: every row passes them); ``boxes``: the others' window boxes
+    ``_window_boxes(coarse, 1)`` if the caller keeps them (computed here otherwise).
     """
     cc = cand[:, ::_STRIDE] if rows_of is None else cand  # (D, T', n)
     if drop_far and len(coarse) > 2 * _BLOCK:
@@ -288,8 +331,7 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
         starts = np.arange(0, cc.shape[1], _WINDOW)
         lo_c = np.minimum.reduceat(cc.min(axis=0), starts, axis=0)  # (W, n)
         hi_c = np.maximum.reduceat(cc.max(axis=0), starts, axis=0)
-        lo_j = np.minimum.reduceat(coarse, starts, axis=1)  # (J, W, n)
-        hi_j = np.maximum.reduceat(coarse, starts, axis=1)
+        lo_j, hi_j = _window_boxes(coarse, 1) if boxes is None else boxes  # (J, W, n)
         apart = np.maximum(np.maximum(lo_j - hi_c[None], lo_c[None] - hi_j), 0.0)
         box = np.sqrt((apart * apart).sum(axis=2)).min(axis=1)  # (J,) m, at most every coarse gap
         far = need + (_STRIDE - 1) * step
@@ -360,6 +402,8 @@ def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) 
     both = np.unique(key * N + agent)
     key, agent = both // N, both % N
     pairs = []
+    # up to _PAIR_MATRIX agents the pairs are marked in an (N, N) table (no sort of the pair list)
+    mark = np.zeros((N, N), dtype=bool) if N <= _PAIR_MATRIX else None
     for off in offsets[offsets >= 0].tolist():  # half the offsets: the other half mirrors them
         q = key + off
         left, right = np.searchsorted(key, q, "left"), np.searchsorted(key, q, "right")
@@ -370,7 +414,14 @@ def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) 
         src = np.repeat(agent[has], count[has])
         start = np.repeat(left[has] - np.concatenate([[0], np.cumsum(count[has])[:-1]]), count[has])
         dst = agent[start + np.arange(len(src))]
-        pairs += [src * N + dst, dst * N + src]
+        if mark is not None:
+            mark[src, dst] = True
+            mark[dst, src] = True
+        else:
+            pairs += [src * N + dst, dst * N + src]
+    if mark is not None:
+        np.fill_diagonal(mark, False)
+        return [np.flatnonzero(row).tolist() for row in mark]
     flat = np.unique(np.concatenate(pairs)) if pairs else np.zeros(0, np.int64)
     src, dst = flat // N, flat % N
     keep = src != dst
@@ -480,6 +531,7 @@ class Guidance:
         )
         self._bounds = cs.bounds(scenario.margin)
         self._waypoints: dict[int, np.ndarray] = {}
+        self._shortfall: np.ndarray | None = None  # see _neighbour_shortfall
         if scenario.position_dim > 3:  # the roadmap draws from rng: every path now, in order
             #: agents whose straight segment is blocked (their paths go round an obstacle)
             self._blocked = np.array([len(self._waypoints_of(i, rng)) > 2 for i in range(scenario.n_agents)])
@@ -491,15 +543,22 @@ class Guidance:
         self.turn = 0.0
         #: whether the formation was moved sideways round an obstacle (:func:`~dnmpc_gym.controllers.formation_shift.shift_round_obstacles`)
         self.shifted = False
+        # a large team: the formation mode first (see ``formation_first_above``)
+        first = cfg.formation_first_above
+        if (first is not None and scenario.n_agents > first and (self._blocked.any() or self._n_groups() < 2)
+                and self._formation_without_schedule(rng, None)):
+            return
         # No schedule keeps every link (a pair breaks for every delay difference, and for the
         # group schedule's shared delays too): the formation mode, without running the schedules.
         bound, groups_break = self._unavoidable_shortfall()
         tried = False
         if bound > 0 and (groups_break or self._n_groups() < 2):
             if self._formation_without_schedule(rng, bound):
+                self._shortfall = None  # (T, E) samples, no longer needed
                 return
             tried = True
         grouped = self._group_schedule()
+        self._shortfall = None
         if grouped is not None and grouped[2]["connectivity_shortfall_m_s"] == 0 and grouped[2]["unresolved"] == 0:
             self.order, delays, self.schedule_report = grouped
         elif (bound > 0 and not tried and grouped is not None and grouped[2]["connectivity_shortfall_m_s"] > 0
@@ -646,8 +705,12 @@ class Guidance:
             return worst, group
 
         def undelayed(e: np.ndarray) -> np.ndarray:  # the pairs' shortfall without delays (E',)
-            diff = np.stack([sampled(int(ii[k]))[tt] - sampled(int(jj[k]))[tt] for k in e.tolist()], axis=1)
-            return np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _norm(diff), bound[ii[e]]), 0.0).sum(axis=0)
+            ends = np.unique(np.concatenate([ii[e], jj[e]]))  # the agents of these pairs, sampled once
+            at = np.zeros(int(ends.max()) + 1, dtype=np.intp)  # e is never empty (pairs exist)
+            at[ends] = np.arange(len(ends))
+            S = np.stack([sampled(int(k))[tt] for k in ends.tolist()], axis=1)  # (T', A, n)
+            dist = _pair_norms(S, at[ii[e]], at[jj[e]])  # (T', E'): the same distances
+            return np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, dist, bound[ii[e]]), 0.0).sum(axis=0)
 
         # the pairs one of whose straight segments is blocked, then those with both blocked (round
         # different obstacles or sides), if they break without delays
@@ -659,7 +722,9 @@ class Guidance:
                 if lb > 0:
                     return lb, group
         # then the pairs that break most without delays (every path needed)
-        short0 = undelayed(np.arange(len(ii)))
+        if self._n_groups() >= 2:  # the group schedule runs next, on a longer grid: sampled once, shared
+            self._neighbour_shortfall(self._group_times())
+        short0 = self._neighbour_shortfall(times)[: len(tt)].sum(axis=0)  # = undelayed(every pair)
         tried = set(first.tolist())
         for e in [e for e in np.argsort(-short0, kind="stable").tolist() if e not in tried][:tries]:
             if short0[e] <= 0:
@@ -669,11 +734,13 @@ class Guidance:
                 return lb, group
         return 0.0, False
 
-    def _formation_without_schedule(self, rng: np.random.Generator, bound: float) -> bool:
+    def _formation_without_schedule(self, rng: np.random.Generator, bound: float | None) -> bool:
         """Take the formation mode at once when no schedule can keep every neighbour link
         (:meth:`_unavoidable_shortfall`), as :meth:`_schedule` followed by the formation test
         would (the same draws of ``rng``); ``False`` (and ``rng`` as it was) when that is not
-        certain or no formation fits. ``bound``: :meth:`_unavoidable_shortfall`, positive."""
+        certain or no formation fits. ``bound``: :meth:`_unavoidable_shortfall`, positive, or
+        ``None`` for a large team's formation first (``formation_first_above``, no bound
+        computed: the report's shortfall is ``None``)."""
         sc = self.scenario
         N = sc.n_agents
         state = rng.bit_generator.state
@@ -691,8 +758,8 @@ class Guidance:
         self.schedule_report = {
             "order": list(sc.agent_names), "delays_s": [float(p.delay) for p in formation],
             "makespan_s": float(max(p.arrival for p in formation)),
-            "connectivity_shortfall_m_s": bound, "unresolved": 0, "schedule": "skipped",
-            "mode": "formation",
+            "connectivity_shortfall_m_s": bound, "unresolved": 0,
+            "schedule": "skipped" if bound is not None else "formation first", "mode": "formation",
         }
         return True
 
@@ -718,7 +785,7 @@ class Guidance:
         # the neighbour pairs' distances without delays: the same in every order for the
         # pairs whose agents both start at once (recomputed below only for the others)
         stacked = np.stack(base, axis=1)  # (T, N, n)
-        dist0 = _norm(stacked[:, ii] - stacked[:, jj])  # (T, E)
+        dist0 = _pair_norms(stacked, ii, jj)  # (T, E)
         del stacked
         if N <= 4:
             orders = list(itertools.permutations(range(N)))
@@ -802,7 +869,7 @@ class Guidance:
         dt = cfg.delay_step / 2
         longest = max(p.arrival for p in untimed)
         max_delay = max(cfg.max_delay, longest)
-        times = np.arange(0.0, longest + max_delay + 1.0, dt)
+        times = self._group_times()
         base = [p.position(times) for p in untimed]
         step_samples = int(round(_GROUP_DELAY_STEP / dt))
         shifts = np.arange(0, int(max_delay / _GROUP_DELAY_STEP) + 1) * step_samples
@@ -813,11 +880,17 @@ class Guidance:
         orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
         orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
         ii, jj = np.nonzero(cs.neighbour_mask)
+        # Neighbours are in one group and start with one delay: the pair's distance at sample t is
+        # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
+        # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
+        short0 = self._neighbour_shortfall(times)
         best = None
         for order in orders:
             delays = np.zeros(sc.n_agents)
+            shift_k = np.zeros(sc.n_agents, dtype=np.intp)  # each agent's delay index
             traj: dict[int, np.ndarray] = {}
-            coarse_of: dict[int, np.ndarray] = {}  # every _STRIDE-th sample of the placed paths
+            coarse_all = np.zeros((sc.n_agents, *base[0][::_STRIDE].shape))  # every _STRIDE-th sample of the placed paths
+            box_lo = box_hi = None  # their window boxes (_window_boxes), (N, W, n) each
             stuck = 0
             for g in order:
                 k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
@@ -827,12 +900,14 @@ class Guidance:
                     for i in members[g].tolist():
                         if i not in met:
                             js = [j for j in close[i] if j in traj]
-                            met[i] = (js, [traj[j] for j in js], np.stack([coarse_of[j] for j in js]) if js else None,
-                                      (self.speeds[i] + self.speeds[js]) * dt)
-                        js, others, coarse, step = met[i]
+                            met[i] = (js, [traj[j] for j in js], coarse_all[js] if js else None,
+                                      (self.speeds[i] + self.speeds[js]) * dt, (box_lo[js], box_hi[js]) if js else None)
+                        js, others, coarse, step, boxes = met[i]
                         if not js:
                             continue
-                        ok &= _clear(base[i][idx[lo : lo + 16]], others, coarse, need[i, js], step, drop_far=True)
+                        # the delayed copies' coarse samples, full rows only for the fine check
+                        ok &= _clear(base[i][idx[lo : lo + 16, ::_STRIDE]], others, coarse, need[i, js], step,
+                                     rows_of=lambda d, i=i, lo=lo: base[i][idx[lo + d]], drop_far=True, boxes=boxes)
                         if not ok.any():
                             break
                     if ok.any():
@@ -842,12 +917,23 @@ class Guidance:
                     stuck += 1
                 for i in members[g].tolist():
                     delays[i] = shifts[k] * dt
+                    shift_k[i] = k
                     traj[i] = base[i][idx[k]]
-                    coarse_of[i] = traj[i][::_STRIDE]
-            P = np.stack([traj[i] for i in range(sc.n_agents)], axis=1)
-            slack = clearance_from_distance(Spec.NEIGHBOURS, _norm(P[:, ii] - P[:, jj]),
-                                            cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS][ii])
-            broken = float(np.sum(np.maximum(-slack, 0.0)) * dt)
+                    coarse_all[i] = traj[i][::_STRIDE]
+                    lo_i, hi_i = _window_boxes(coarse_all[i], 0)
+                    if box_lo is None:
+                        box_lo, box_hi = np.zeros((sc.n_agents, *lo_i.shape)), np.zeros((sc.n_agents, *lo_i.shape))
+                    box_lo[i], box_hi[i] = lo_i, hi_i
+            # each pair's column at its delayed copy's samples (gathered by delay: whole rows, then columns)
+            pair_k = shift_k[ii]
+            if not pair_k.any():
+                shifted = short0
+            else:
+                shifted = np.empty_like(short0)
+                for k in np.unique(pair_k).tolist():
+                    cols = np.flatnonzero(pair_k == k)
+                    shifted[:, cols] = short0[idx[k]][:, cols]
+            broken = float(np.sum(shifted) * dt)
             makespan = max(delays[i] + untimed[i].arrival for i in range(sc.n_agents))
             key = (stuck, round(broken, 3), makespan)
             if best is None or key < best[0]:
@@ -858,6 +944,29 @@ class Guidance:
                   "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": stuck,
                   "groups": int(n_groups)}
         return agent_order, delays, report
+
+    def _group_times(self) -> np.ndarray:
+        """The group schedule's sample times (s): every ``delay_step / 2`` up to the longest path's
+        time plus the longest delay (the longer of ``max_delay`` and that time) and 1 s."""
+        cfg = self.config
+        longest = max(_TimedPath.at_speed(w, s, 0.0).arrival for w, s in zip(self.waypoints, self.speeds, strict=True))
+        return np.arange(0.0, longest + max(cfg.max_delay, longest) + 1.0, cfg.delay_step / 2)
+
+    def _neighbour_shortfall(self, times: np.ndarray) -> np.ndarray:
+        """Per sample of ``times`` (``0, dt, 2 dt, ...``, ``dt = delay_step / 2``) and neighbour pair
+        (the neighbour mask's nonzeros in order), the undelayed paths' keep-in shortfall (m, ``>=
+        0``) against ``d - eps - separation / 2``, ``(T, E)``. Computed once on the longest grid
+        asked for: a shorter grid's samples are its first rows (the same times, the same numbers)."""
+        if self._shortfall is not None and len(self._shortfall) >= len(times):
+            return self._shortfall[: len(times)]
+        sc, cfg = self.scenario, self.config
+        cs = sc.constraint_set()
+        ii, jj = np.nonzero(cs.neighbour_mask)
+        P = np.stack([_TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
+                      for k in range(sc.n_agents)], axis=1)  # (T, N, n)
+        bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
+        self._shortfall = np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _pair_norms(P, ii, jj), bound[ii]), 0.0)
+        return self._shortfall
 
     def _need(self) -> np.ndarray:
         """The pair distances (m) the schedule keeps: ``r_i + r_j + eps + separation``, at most
@@ -932,20 +1041,15 @@ class Guidance:
             # faster than the formation speed
             step = np.max(np.linalg.norm(np.diff(pts_all, axis=1), axis=2), axis=0)
             times = np.concatenate([[0.0], np.cumsum(np.maximum(step, np.diff(s_k)) / speed)])
-        inside = np.zeros((sc.n_agents, len(times)), dtype=bool)  # reference points inside an obstacle
-        L = len(cs.obstacle_radii)
-        if L:
-            radii = self._bounds[Spec.OBSTACLES] + cfg.clearance / 2  # (N, L)
-            step = max(1, _CHUNK // (len(times) * L))
-            for a in range(0, sc.n_agents, step):  # agents in chunks: memory O(_CHUNK)
-                P = pts_all[a : a + step]  # (A, K, n)
-                dist = np.linalg.norm(P[:, :, None] - cs.obstacle_centres[None, None], axis=-1)  # (A, K, L)
-                inside[a : a + step] = (dist < radii[a : a + step, None]).any(axis=2)
+        # reference points inside an obstacle (a k-d tree: memory and time O(N K + pairs))
+        radii = self._bounds[Spec.OBSTACLES] + cfg.clearance / 2  # (N, L)
+        tree = points_tree(pts_all) if len(radii[0]) else None
+        inside = inside_bands(pts_all, cs.obstacle_centres.reshape(-1, sc.position_dim), radii, tree)  # (N, K)
         if inside.any():
             # the whole formation moved sideways round the obstacle (every pair distance kept); each
             # agent round it on its own way only where no shift clears it
             shifted = shift_round_obstacles(times, pts_all, cs.obstacle_centres, radii, self._bounds[Spec.OBSTACLES],
-                                            speed)
+                                            speed, inside=inside, tree=tree)
             if shifted is not None:
                 self.shifted = True
                 return [_TimedPath(shifted[0], shifted[1][i]) for i in range(sc.n_agents)]
