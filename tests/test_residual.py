@@ -310,3 +310,46 @@ def test_residual_training_with_the_filter_in_the_loop_forecasts_prior_plus_resi
         np.testing.assert_allclose(a[k], b[k], rtol=0, atol=1e-6)
     with pytest.raises(ValueError, match="padding"):
         TrainingForecast(pol.model.policy, None, 2.0, None, pol.prior)
+
+
+def test_warm_start_from_a_preset_starts_from_its_weights_and_statistics(tmp_path, monkeypatch) -> None:
+    """``warm_start="preset:NAME"`` trains NAME with the same seed into ``out/warm_start`` first and starts
+    from its weights (the action layer is not zeroed again) and observation statistics; a finished warm
+    start is reused, not retrained; a finished one of another config is refused, not overwritten."""
+    import torch
+
+    from dnmpc_gym.training import presets
+
+    tiny = {k: v for k, v in _cfg(tmp_path, timesteps=768, bc_kwargs={"critic_warmup": 256}).to_dict().items()
+            if k not in ("out", "seed", "progress_bar")}
+    monkeypatch.setitem(presets.PRESETS, "tiny", tiny)
+    # only the critic warm-up (the actor frozen): the actor must stay exactly the warm start's
+    cfg = _cfg(tmp_path, warm_start="preset:tiny", timesteps=128, seed=3,
+               hyperparams={"n_steps": 64, "batch_size": 128, "n_epochs": 1}, bc_kwargs={"critic_warmup": 128})
+    rec = train(cfg)
+    warm = rec["warm_start"]
+    assert warm["preset"] == "tiny" and warm["trained_now"] and warm["num_timesteps"] >= 768
+    assert rec["wall_time_s_with_warm_start"] > rec["wall_time_s"]
+    from stable_baselines3 import PPO
+
+    base = PPO.load(str(tmp_path / "run" / "warm_start" / "model.zip"), device="cpu")
+    assert json.loads((tmp_path / "run" / "warm_start" / "config.json").read_text())["config"]["seed"] == 3
+    after = PPO.load(str(tmp_path / "run" / "model.zip"), device="cpu")
+    b, a = base.policy.state_dict(), after.policy.state_dict()
+    assert torch.count_nonzero(b["action_net.weight"]) > 0  # the base learned a residual: not the prior
+    for k in b:
+        if k.startswith(("mlp_extractor.policy_net", "action_net", "log_std")):
+            assert torch.equal(a[k], b[k]), k
+    assert any(not torch.equal(a[k], b[k]) for k in b if k.startswith(("value_net", "mlp_extractor.value_net")))
+    # the run's statistics continue the warm start's (count grows from the base's, not from 0)
+    with np.load(tmp_path / "run" / "warm_start" / "vecnormalize.npz") as d0, \
+            np.load(tmp_path / "run" / "vecnormalize.npz") as d1:
+        assert float(d1["obs_count"]) > float(d0["obs_count"]) > 700
+    # reused when finished (not retrained); refused when it is of another config
+    rec2 = train(TrainConfig(**{**cfg.to_dict(), "out": str(tmp_path / "run")}))
+    assert not rec2["warm_start"]["trained_now"]
+    monkeypatch.setitem(presets.PRESETS, "tiny", {**tiny, "timeout_penalty": 1.0})
+    with pytest.raises(FileExistsError, match="another config"):
+        train(cfg)
+    with pytest.raises(ValueError, match="warm_start must be"):
+        _cfg(tmp_path, warm_start="run:x")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 
 import pytest
@@ -13,13 +14,58 @@ from dnmpc_gym.training import rl_results  # noqa: E402
 
 def test_current_steps_cover_the_three_presets_and_the_reference_rows() -> None:
     names = [n for n, _ in rl_results.STEPS]
-    assert names == ["seed_sweep_paper", "seed_sweep_random", "seed_sweep_random_filter", "random_reference"]
-    presets = {step[step.index("--presets") + 1] for _, step in rl_results.STEPS}
-    assert presets == {"paper", "random", "random-filter"}
-    for _, step in rl_results.STEPS[1:]:  # the random presets: 100 held-out episodes per seed, filtered too
-        assert step[step.index("--episodes") + 1] == "100" and step[step.index("--filter-episodes") + 1] == "100"
-        assert "worst_case" in step[step.index("--disturbances") + 1]
+    assert names == ["seed_sweep"]
+    step = rl_results.STEPS[0][1]
+    assert set(step[step.index("--presets") + 1].split(",")) == {"paper", "random", "random-filter"}
+    assert "--prior" in step and "--reference" in step and step[step.index("--seeds") + 1] == "0-4"
+    assert step[step.index("--episodes") + 1] == "100" and step[step.index("--filter-episodes") + 1] == "preset"
+    assert "worst_case" in step[step.index("--disturbances") + 1]
     assert not set(names) & {n for n, _ in rl_results.LEGACY_STEPS}
+    # every held-out evaluation of the random presets has >= 100 filtered episodes per seed under the ball
+    from dnmpc_gym.training import sweep
+
+    p = argparse.ArgumentParser()
+    sweep.add_arguments(p)
+    specs = sweep.specs_from_args(p.parse_args(step[1:]))
+    assert [s.get("reference", False) or "prior" in s for s in specs[:2]] == [True, True]  # long untrained first
+    trained = [s for s in specs if "recipe" in s]
+    assert len(trained) == 15 and all(s["train"] == {} for s in trained)  # the presets' own timestep budgets
+    for s in trained:
+        if s["preset"] != "paper":
+            assert sweep.episodes_of(s["eval"], "ppo+filter", "ball") == 100
+            assert sweep.episodes_of(s["eval"], "ppo", "worst_case") == 100
+
+
+def test_the_pipeline_fits_the_two_hour_budget_by_its_measured_costs() -> None:
+    """The estimate is built from the measured per-task costs, scheduled in submission order on 2 cores."""
+    est = rl_results.estimate()
+    assert est["cores"] == 2 and est["wall_s"] <= rl_results.BUDGET_S, est
+    st = est["steps"]["seed_sweep"]
+    assert st["tasks"] == 17 and st["core_s"] / 2 <= st["wall_s"] <= st["core_s"]
+    # the schedule: FIFO on the first free core (hand-computed)
+    assert rl_results._makespan([3.0, 1.0, 1.0, 1.0], 2) == 3.0 and rl_results._makespan([1.0, 1.0, 3.0], 2) == 4.0
+    assert est["wall_s"] >= rl_results.estimate(cores=4)["wall_s"]
+    # a setting without a measured cost is an error naming it, not a silent zero
+    bad = [("x", ["sweep", "--presets", "random", "--seeds", "0", "--settings", "ppo",
+                  "--disturbances", "adversarial:lateral"])]
+    with pytest.raises(KeyError, match="adversarial:lateral"):
+        rl_results.estimate(bad)
+
+
+def test_filter_episodes_per_disturbance_and_per_preset() -> None:
+    from dnmpc_gym.training import sweep
+
+    assert sweep.parse_filter_episodes("20") == 20 and sweep.parse_filter_episodes("preset") == "preset"
+    assert sweep.parse_filter_episodes("ball=100,worst_case=20") == {"ball": 100, "worst_case": 20}
+    with pytest.raises(ValueError, match="part 'ball'"):
+        sweep.parse_filter_episodes("ball,worst_case=3")
+    ev = sweep.run_spec("random", 0, "r", episodes=50, filter_episodes="preset")["eval"]
+    assert [sweep.episodes_of(ev, "ppo+filter", d) for d in ("ball", "worst_case", "paper")] == [50, 10, 5]
+    assert sweep.episodes_of(ev, "ppo", "paper") == 50
+    ev = sweep.run_spec("paper", 0, "r", filter_episodes={"ball": 7})["eval"]
+    assert sweep.episodes_of(ev, "ppo+filter", "ball") == 7 and sweep.episodes_of(ev, "ppo+filter", "paper") == 100
+    with pytest.raises(ValueError, match="0..episodes"):
+        sweep.run_spec("paper", 0, "r", episodes=5, filter_episodes={"ball": 7})
 
 
 def test_one_tiny_step_runs_once_and_is_resumed(tmp_path, monkeypatch, capsys) -> None:

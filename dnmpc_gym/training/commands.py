@@ -175,8 +175,10 @@ def _train(args: argparse.Namespace) -> int:
         prepare_demos(cfg)
         record = train(cfg)
         seg = record["segments"][-1]
+        warm = (f" after the warm start ({record['warm_start']['preset']}, {record['warm_start']['num_timesteps']} "
+                f"timesteps; {record['wall_time_s_with_warm_start']:.0f} s with it)") if record.get("warm_start") else ""
         print(f"saved {Path(cfg.out) / 'model.zip'} (preset {args.preset}): {record['num_timesteps']} timesteps "
-              f"in {record['wall_time_s']:.0f} s of training; {record['final_stats']}")
+              f"in {record['wall_time_s']:.0f} s of training{warm}; {record['final_stats']}")
         return 0
     args.out = args.out or "runs/ppo_paper"
     if not args.resume:

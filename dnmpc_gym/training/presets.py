@@ -20,7 +20,8 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     the shaped reward with a clearance margin term (:data:`PAPER_MARGIN`: without it
     3 of 4 seeds violated in every episode under the worst-case disturbance, and
     the filter corrected most of their steps);
-    8.5 minutes of BC + PPO, so that the demos' recording fits in the 10 minutes;
+    a timestep budget (:data:`PAPER_TIMESTEPS`: the same model on any machine), with 8.5 minutes
+    of BC + PPO as a guard, so that the demos' recording fits in the 10 minutes;
     no time feature (the demos record the env's own observations).
 ``random``
     Fresh random scenarios every episode, N = 3..6 agents and L = 1..4
@@ -48,14 +49,19 @@ budget of 10 minutes of training per seed on one core (``torch_threads=1``,
     row: most of the success is the prior's).
 ``random-filter``
     The ``random`` recipe (residual PPO over the same prior, the same observations, reward and
-    disturbance mixture) **with the safety filter in the training loop**: one per-copy env per
-    team shape (16 copies, 72 agent slots, in-process) behind ``SafetyFilterWrapper``, the policy
-    hook on (at every rollout the filter is handed the policy being trained, prior plus residual,
+    disturbance mixture) **continued with the safety filter in the training loop**: first the
+    ``random`` preset itself with the same seed (``warm_start="preset:random"``, trained into
+    ``<out>/warm_start`` unless finished there: its fixed :data:`RANDOM_TIMESTEPS`), then, from its
+    policy, value function and observation statistics, one per-copy env per team shape (16 copies,
+    72 agent slots, in-process) behind ``SafetyFilterWrapper``, the policy hook on (at every
+    rollout the filter is handed the policy being trained, prior plus residual,
     :class:`~dnmpc_gym.training.filter_hook.TrainingForecast`, so it forecasts the policy's own
     tail) and a correction penalty :data:`RANDOM_FILTER_CORRECTION_PENALTY` per unit of
-    ``||u_applied - u_proposed|| / u~``. A timestep budget (:data:`RANDOM_FILTER_TIMESTEPS`,
-    critic warm-up :data:`RANDOM_FILTER_CRITIC_WARMUP`) so that the model does not depend on the
-    machine's load; the 10 minutes stay as a guard. Results: RESULTS.md, section 0.6.
+    ``||u_applied - u_proposed|| / u~``; a stall behind the filter ends in the time-out cost. A
+    timestep budget (:data:`RANDOM_FILTER_TIMESTEPS`, critic warm-up
+    :data:`RANDOM_FILTER_CRITIC_WARMUP`: the value function re-fitted to the filtered returns first)
+    so that the model does not depend on the machine's load; the 10 minutes (the warm start
+    included) stay as a guard. Results: RESULTS.md, section 0.6.4.
 """
 
 from __future__ import annotations
@@ -83,8 +89,15 @@ TRAIN_MIX = "mix:paper,ball"
 #: the training mixture of the random presets: the paper preset's plus the worst-case models.
 WORST_CASE_MIX = "mix:paper,ball,worst_case,adversarial:toward_obstacles,adversarial:away_from_neighbours"
 
-#: minutes of BC + PPO of the paper preset: with the demos' recording within PRESET_BUDGET_MINUTES.
+#: minutes of BC + PPO of the paper preset: with the demos' recording within PRESET_BUDGET_MINUTES (a guard:
+#: the budget is :data:`PAPER_TIMESTEPS`).
 PAPER_TRAIN_MINUTES = 8.5
+#: the paper preset's timestep budget (SB3 timesteps, the 30 k critic warm-up's three rollouts included): 80 PPO
+#: rollouts of 64 copies x 3 agents x 64 steps = 12,288 samples. A budget in timesteps, so that a seed trains the
+#: same model on any machine and backend (as the random preset); RESULTS.md 0.4.1: all 5 seeds trained to
+#: 0.97-2.74 M timesteps reached 100 % success under the ball and the sinusoid; 0.98 M takes 180-490 s at the
+#: 2,000-5,500 timesteps per second measured on one core of the 2-core machine (loaded to quiet).
+PAPER_TIMESTEPS = 80 * 12_288
 #: the batched PPO configuration of the engine presets: 64 copies x 3 agents x 64 steps = 12,288 samples
 #: per update, minibatches of 4096, 3 epochs (bench/train_throughput.py: ~9x the per-copy stack's env
 #: steps per CPU second at the default 4 copies x 256 steps, batch 512, 10 epochs, which is update-bound).
@@ -116,10 +129,13 @@ RANDOM_TIMESTEPS = 20 * 18_432
 
 #: the random-filter preset's correction penalty (training reward units per unit of ||u_applied - u_proposed|| / u~).
 RANDOM_FILTER_CORRECTION_PENALTY = 0.5
-#: the random-filter preset's timestep budget: six rollouts of one copy per team shape (72 agent slots x 64 steps)
-#: behind the filter (measured 35 timesteps per second at load average 11 on the 2-core machine: 13 min).
-RANDOM_FILTER_TIMESTEPS = 27_648
-#: its critic warm-up on the prior (timesteps): one rollout of 72 slots x 64 steps.
+#: the random-filter preset's timestep budget behind the filter, after the warm start on the ``random`` preset:
+#: eight rollouts of one copy per team shape (72 agent slots x 64 steps = 4,608), the critic warm-up's included
+#: (measured 110-240 timesteps per second behind the filter on one core at load average 3-5, 35 at load 11; with
+#: the warm start's ~2 minutes and two env builds of ~1 minute each, ~8 minutes per seed at load 4-5).
+RANDOM_FILTER_TIMESTEPS = 8 * 4_608
+#: its critic warm-up (timesteps, the actor frozen): one rollout of 72 slots x 64 steps, the value function
+#: re-fitted to the returns behind the filter.
 RANDOM_FILTER_CRITIC_WARMUP = 4_608
 
 _COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes": PRESET_BUDGET_MINUTES,
@@ -128,8 +144,9 @@ _COMMON: dict[str, Any] = {"algo": "ppo", "timesteps": 50_000_000, "max_minutes"
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         **_COMMON, "scenario": "paper", "env_kwargs": {"disturbance": TRAIN_MIX},
-        # BC + PPO within the 10 minutes, the demos' recording (60-90 s) included
-        "max_minutes": PAPER_TRAIN_MINUTES,
+        # a timestep budget (the same model on any machine); BC + PPO within the 10 minutes as a guard,
+        # the demos' recording (60-105 s) included
+        "timesteps": PAPER_TIMESTEPS, "max_minutes": PAPER_TRAIN_MINUTES,
         "time_feature": False,  # the BC demos carry the env's observations
         "init": "bc:{out}/demos.npz", "bc_kwargs": {"epochs": 50, "log_std": -2.5},
         "demos": {"episodes": 60, "action_noise": 0.1, "only_success": True, "seed": 0,
@@ -158,6 +175,8 @@ PRESETS: dict[str, dict[str, Any]] = {
                           "margin": list(RANDOM_MARGIN), "margin_penalty": 0.05,
                           "correction_penalty": RANDOM_FILTER_CORRECTION_PENALTY},
         "safety_filter": True, "filter_forecast": True, "engine": False, "subprocess": False,
+        # continued from the random preset of the same seed (its weights and observation statistics)
+        "warm_start": "preset:random",
         # a timestep budget (the same model on any machine), the 10 minutes only as a guard
         "timesteps": RANDOM_FILTER_TIMESTEPS, "n_envs": 1,
         "bc_kwargs": {"critic_warmup": RANDOM_FILTER_CRITIC_WARMUP},

@@ -2,25 +2,28 @@
 
 Runs, in order, the ``dnmpc-gym`` commands listed in :data:`STEPS` (printing
 each before it runs) and writes everything under ``runs/`` (models;
-gitignored) and ``results/rl/`` (tables, JSON, learning curves). The steps are
-the current recipes of RESULTS.md section 0: the ``paper``, ``random`` and
-``random-filter`` presets x 5 training seeds (:mod:`dnmpc_gym.training.sweep`,
+gitignored) and ``results/rl/`` (tables, JSON, learning curves). The current
+recipes of RESULTS.md section 0 are **one** seed sweep (:mod:`dnmpc_gym.training.sweep`,
 Ray tasks on both local cores; ``--address`` for a cluster, ``--backend
-sequential`` without Ray), each evaluated on 100 held-out episodes per seed,
-unfiltered and behind the filter given the policy (the random presets under the
-ball, the worst case at the bound and the paper's sinusoid; the paper preset's
-filtered rows on the first 20), the random preset's prior alone, and the DNMPC
-rows on the same episodes; across-seed means with 95 % stratified bootstrap
-intervals in ``results/rl/seeds_*/summary.md``. ``--legacy`` adds the earlier
-single-seed steps of sections 1-3 (:data:`LEGACY_STEPS`, ~85 min).
+sequential`` without Ray): the ``random-filter``, ``paper`` and ``random`` presets x
+5 training seeds, each on a **timestep budget** (the same models on any machine and
+backend), evaluated on 100 held-out episodes per seed unfiltered under the ball,
+the worst case at the bound and the paper's sinusoid, and behind the filter given
+the policy on each preset's :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES`
+(random teams: 100 under the ball, 10 under the worst case, 5 under the sinusoid);
+the random presets' prior alone and the DNMPC rows on the first held-out episodes;
+across-seed means with 95 % stratified bootstrap intervals in
+``results/rl/seeds/summary.md``. ``--legacy`` adds the earlier single-seed steps of
+sections 1-3 (:data:`LEGACY_STEPS`, ~85 min).
 
-Cost on the 2-core machine, not measured end to end: 5 paper trainings of ~10
-minutes, 5 random trainings of a fixed 368,640 timesteps (1.5-2.5 min each at load
-4-7, RESULTS.md 0.6.3), 5 random-filter trainings (timestep budget), plus about
-1,500 filtered random-team episodes at 4-8 s each (a time-out 40-150 s) on the
-loaded machine (RESULTS.md 0.6.2-0.6.3), so **more than the 2 hours the issue
-asks for** unless the machine is quiet; every step resumes where it
-stopped (finished runs and finished episodes are kept), so it can be run in pieces.
+**The 2-hour budget by construction.** ``--dry-run`` prints the commands and an
+estimate (:func:`estimate`) from the measured costs per training and per held-out
+episode (:data:`TRAIN_COST_S`, :data:`EPISODE_COST_S`, measured on one core of the
+2-core machine with the other core loaded, RESULTS.md 0.6.5): the sweep's tasks
+scheduled in submission order on 2 cores (the long untrained rows first), and what
+is still to run given the finished trainings and episodes; a test keeps the
+estimate within :data:`BUDGET_S` (2 hours). Not run end to end: the estimate is the
+figure, measured costs times counts, not a timing of the whole pipeline.
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
 the commands only. Every step is an ordinary CLI call, so any of them can be
@@ -50,26 +53,118 @@ _BALL = json.dumps({"disturbance": "ball"})
 #: and from the training copies' first resets (0 .. n_envs - 1).
 EVAL_SEED = "10000"
 
-#: the held-out evaluation of the random presets: 100 episodes per seed for every setting (the filtered ones
-#: included), under the ball, the worst case at the bound and the paper's sinusoid.
-RANDOM_EVAL = ["--episodes", "100", "--filter-episodes", "100", "--disturbances", "ball,worst_case,paper"]
+#: the held-out evaluation of every trained run (RESULTS.md 0.6.5): 100 episodes per seed unfiltered under the
+#: ball, the worst case at the bound and the paper's sinusoid; behind the filter given the policy the preset's
+#: :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES` (random teams: 100 under the ball, 10 under the worst
+#: case, 5 under the sinusoid; the paper scenario: 20, 5, 5, its sinusoid and worst case being deterministic),
+#: the filter costing a median 2.7 s, a mean 3.5 s and ~10 s for a time-out per random-team episode (0.6.4).
+SWEEP_EVAL = ["--episodes", "100", "--filter-episodes", "preset", "--disturbances", "ball,worst_case,paper"]
+#: the rows without training on the random presets' first held-out episodes, under the ball: the DNMPC (20),
+#: the DNMPC + filter (10), the prior alone (20) and behind the filter (10); the DNMPC costs ~50 ms per step.
+REFERENCE_EVAL = ["--reference", "--reference-disturbances", "ball", "--reference-episodes", "20",
+                  "--reference-filter-episodes", "10"]
 
-#: the current recipes (RESULTS.md, section 0): the three presets x 5 training seeds on Ray, their held-out
-#: evaluations, and the reference rows. Every sweep step is resumable run by run and episode by episode.
+#: the current recipes (RESULTS.md, section 0) in **one** Ray sweep, so that the 17 tasks (the three presets x 5
+#: training seeds, the prior's rows, the DNMPC rows) keep both cores busy; the longest tasks (random-filter:
+#: the random preset's training, then the filter in the loop) are submitted first. Every preset trains on a
+#: timestep budget (the same models on any machine); resumable run by run and episode by episode.
 STEPS: list[tuple[str, list[str]]] = [
-    # the paper preset (sections 0.1-0.4.1): 100 held-out episodes per seed, the first 20 behind the filter
-    ("seed_sweep_paper", ["sweep", "--presets", "paper", "--seeds", "0-4", "--episodes", "100",
-                          "--filter-episodes", "20", "--root", "runs/sweep", "--results", "results/rl/seeds_paper"]),
-    # the random preset (residual PPO over the potential-field prior, section 0.6.0) and its prior alone
-    ("seed_sweep_random", ["sweep", "--presets", "random", "--seeds", "0-4", *RANDOM_EVAL, "--prior",
-                           "--root", "runs/sweep", "--results", "results/rl/seeds_random"]),
-    # the random-filter preset: the same residual recipe with the filter in the training loop
-    ("seed_sweep_random_filter", ["sweep", "--presets", "random-filter", "--seeds", "0-4", *RANDOM_EVAL,
-                                  "--root", "runs/sweep", "--results", "results/rl/seeds_random_filter"]),
-    # the DNMPC and DNMPC + filter rows on the random presets' held-out episodes (once: the same for every seed)
-    ("random_reference", ["sweep", "--presets", "random", "--seeds", "none", "--reference", *RANDOM_EVAL,
-                          "--root", "runs/sweep", "--results", "results/rl/random_reference"]),
+    ("seed_sweep", ["sweep", "--presets", "random-filter,paper,random", "--seeds", "0-4", *SWEEP_EVAL, "--prior",
+                    *REFERENCE_EVAL, "--root", "runs/sweep", "--results", "results/rl/seeds"]),
 ]
+
+#: measured costs on one core of the reference 2-core machine (``nice``, torch 1 thread, the other core loaded
+#: by other jobs: load average 3-5), what ``--dry-run`` estimates from. Training: wall seconds per seed, env
+#: builds included (``config.json`` ``wall_time_s`` plus the build). Evaluation: mean wall seconds per held-out
+#: episode (``wall_s`` of the sweep's episode files), by (scenario kind, setting, disturbance). The source of
+#: each figure is RESULTS.md 0.6.5 unless noted.
+TRAIN_COST_S: dict[str, float] = {
+    # not measured this round: demos 105 s + BC 10 s + 0.98 M timesteps at 3,000/s (0.4.1, at load 13-22:
+    # 0.97-2.74 M timesteps in 467-502 s, 2,000-5,500/s) + the build
+    "paper": 450.0,
+    "random": 150.0,  # 368,640 timesteps: learn 89-135 s (0.6.3) + the engine build
+    # the whole recipe, warm start included: 328-604 s per seed at load 4-8, mean 440 s (0.6.4; 604: the guard)
+    "random-filter": 450.0,
+}
+EPISODE_COST_S: dict[tuple[str, str, str], float] = {
+    ("random", "ppo", "ball"): 0.5, ("random", "ppo", "worst_case"): 0.6, ("random", "ppo", "paper"): 0.6,
+    ("random", "ppo+filter", "ball"): 4.0, ("random", "ppo+filter", "worst_case"): 4.0,
+    ("random", "ppo+filter", "paper"): 5.0,
+    ("random", "prior", "ball"): 0.3, ("random", "prior", "worst_case"): 0.3, ("random", "prior", "paper"): 0.3,
+    ("random", "prior+filter", "ball"): 4.0, ("random", "prior+filter", "worst_case"): 4.0,
+    ("random", "prior+filter", "paper"): 5.0,
+    ("random", "dnmpc", "ball"): 20.0, ("random", "dnmpc", "worst_case"): 20.0, ("random", "dnmpc", "paper"): 20.0,
+    ("random", "dnmpc+filter", "ball"): 40.0, ("random", "dnmpc+filter", "worst_case"): 40.0,
+    ("random", "dnmpc+filter", "paper"): 40.0,
+    ("paper", "ppo", "ball"): 0.3, ("paper", "ppo", "worst_case"): 0.3, ("paper", "ppo", "paper"): 0.3,
+    ("paper", "ppo+filter", "ball"): 4.0, ("paper", "ppo+filter", "worst_case"): 5.0,
+    ("paper", "ppo+filter", "paper"): 4.0,
+}
+#: the 2-hour budget of issue 10 (seconds, both cores).
+BUDGET_S = 7200.0
+#: cores of the reference machine (the local Ray cluster's ``--num-cpus``).
+CORES = 2
+#: seconds to start and stop a local Ray cluster, per sweep step.
+RAY_OVERHEAD_S = 30.0
+
+
+def _task_cost(spec: dict, finished_only: bool = False) -> float:
+    """Seconds of one sweep task on one core: training (unless finished) plus every held-out episode not yet
+    in its episode files. A (kind, setting, disturbance) without a measured cost raises ``KeyError`` naming it."""
+    from dnmpc_gym.training import sweep
+
+    ev, kind = spec["eval"], "paper" if spec["preset"] == "paper" else "random"
+    total = 0.0
+    if not (spec.get("reference") or spec.get("prior")):
+        done = finished_only and sweep._trained(sweep._train_config(spec))
+        total += 0.0 if done else TRAIN_COST_S[spec["preset"]]
+    for dist in ev["disturbances"]:
+        for setting in ev["settings"]:
+            n = sweep.episodes_of(ev, setting, dist)
+            if finished_only:
+                path = Path(spec["out"]) / "episodes" / f"{setting}|{dist}.jsonl"
+                n -= max(0, len(path.read_text().splitlines()) - 1) if path.exists() else 0
+            key = (kind, setting, dist)
+            if key not in EPISODE_COST_S:
+                raise KeyError(f"no measured cost per episode for {key} (spec {spec['out']}); add it to "
+                               "EPISODE_COST_S with its source")
+            total += max(n, 0) * EPISODE_COST_S[key]
+    return total
+
+
+def _makespan(costs: list[float], cores: int) -> float:
+    """Wall time of tasks started in order on ``cores`` workers, each task on the first free one (Ray's FIFO)."""
+    free = [0.0] * cores
+    for c in costs:
+        k = min(range(cores), key=free.__getitem__)
+        free[k] += c
+    return max(free) if costs else 0.0
+
+
+def estimate(steps: list[tuple[str, list[str]]] | None = None, cores: int = CORES,
+             remaining: bool = False) -> dict:
+    """The estimated wall time of ``steps`` (default :data:`STEPS`) on ``cores`` from the measured costs.
+
+    Per sweep step: its tasks' costs (:func:`_task_cost`) scheduled in submission order on ``cores`` workers,
+    plus :data:`RAY_OVERHEAD_S`; ``remaining=True`` leaves out finished trainings and episodes. Returns
+    ``{"steps": {name: {"tasks", "core_s", "wall_s"}}, "wall_s": total}``.
+    """
+    from dnmpc_gym.training import sweep
+
+    out: dict = {"steps": {}, "wall_s": 0.0, "cores": cores}
+    for name, step in steps if steps is not None else STEPS:
+        if step[0] != "sweep":
+            raise ValueError(f"step {name}: no measured costs for `{step[0]}` steps (only sweep steps)")
+        p = argparse.ArgumentParser()
+        sweep.add_arguments(p)
+        specs = sweep.specs_from_args(p.parse_args(step[1:]))
+        costs = [_task_cost(sp, finished_only=remaining) for sp in specs]
+        wall = _makespan(costs, cores) + (RAY_OVERHEAD_S if any(costs) else 0.0)
+        out["steps"][name] = {"tasks": len(specs), "core_s": sum(costs), "wall_s": wall,
+                              "longest_task_s": max(costs, default=0.0)}
+        out["wall_s"] += wall
+    return out
+
 
 #: the earlier single-seed record (RESULTS.md, sections 1-3; ``--legacy`` runs them, after the current steps).
 LEGACY_STEPS: list[tuple[str, list[str]]] = [
@@ -145,6 +240,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--backend", choices=["ray", "sequential"], default="ray", help="seed sweep backend")
     p.add_argument("--force", default="", help="comma list of finished steps to run again")
     p.add_argument("--legacy", action="store_true", help="also the earlier single-seed steps (sections 1-3)")
+    p.add_argument("--cores", type=int, default=CORES, help="cores the --dry-run estimate schedules on")
     args = p.parse_args(argv)
     steps = STEPS + (LEGACY_STEPS if args.legacy or args.only else [])
     force = {n for n in args.force.split(",") if n}
@@ -153,6 +249,11 @@ def main(argv: list[str] | None = None) -> int:
     if unknown:
         raise SystemExit(f"unknown steps {sorted(unknown)}; steps: {[n for n, _ in steps]}")
     done_dir = Path(STEP_DIR)
+    if args.dry_run:
+        sweeps = [(n, st) for n, st in steps if st[0] == "sweep" and (names is None or n in names)]
+        total = estimate(sweeps, cores=args.cores)["wall_s"] if sweeps else 0.0
+        print(f"# estimated from the measured costs (RESULTS.md 0.6.5): {total / 60:.0f} min on {args.cores} cores "
+              f"for the sweep steps (budget {BUDGET_S / 60:.0f} min); legacy steps not estimated", flush=True)
     for name, step in steps:
         if names is not None and name not in names:
             continue
@@ -169,6 +270,12 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(f"# {name}\ndnmpc-gym {shlex.join(step)}", flush=True)
         if args.dry_run:
+            if step[0] == "sweep":
+                full = estimate([(name, step)], cores=args.cores)["steps"][name]
+                left = estimate([(name, step)], cores=args.cores, remaining=True)["steps"][name]
+                print(f"#   estimate: {full['tasks']} tasks, {full['core_s'] / 60:.0f} core-minutes, "
+                      f"{full['wall_s'] / 60:.0f} min on {args.cores} cores (longest task "
+                      f"{full['longest_task_s'] / 60:.0f} min); still to run: {left['wall_s'] / 60:.0f} min", flush=True)
             continue
         t0 = time.time()
         rc = cli(step)

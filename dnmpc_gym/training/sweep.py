@@ -52,7 +52,8 @@ import time
 from pathlib import Path
 from typing import Any
 
-__all__ = ["EpisodeCache", "collect", "run_spec", "reference_spec", "prior_rows_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS"]
+__all__ = ["EpisodeCache", "collect", "run_spec", "reference_spec", "prior_rows_spec", "run_one", "run_sweep", "aggregate", "plot_seed_curves", "main", "EVAL_SEED", "METRICS",
+           "episodes_of", "parse_filter_episodes", "specs_from_args"]
 
 #: held-out evaluation seeds start here (training copies reset with seed + c, c < n_envs; demos use 0..59).
 EVAL_SEED = 555_000
@@ -60,19 +61,41 @@ EVAL_SEED = 555_000
 METRICS = ("success", "violated", "interventions", "mpc_cost", "compute_ms", "final_position_error")
 #: evaluation disturbances per preset (the issue's rows: sinusoid, ball, the worst case at the bound).
 EVAL_DISTURBANCES = {p: ["paper", "ball", "worst_case"] for p in ("paper", "random", "random-filter")}
+#: filtered held-out episodes per seed and disturbance with ``--filter-episodes preset`` (RESULTS.md 0.6.5): on
+#: the paper scenario the sinusoid and the worst case are deterministic (one episode repeated) and PPO passes
+#: behind the filter uncorrected under the ball (0.4.1); on random teams the ball row carries the issue's
+#: >= 100 episodes per seed.
+PRESET_FILTER_EPISODES: dict[str, dict[str, int]] = {
+    "paper": {"ball": 20, "worst_case": 5, "paper": 5},
+    "random": {"ball": 100, "worst_case": 10, "paper": 5},
+    "random-filter": {"ball": 100, "worst_case": 10, "paper": 5},
+}
 
 
 def run_spec(preset: str, seed: int, root: str | Path, episodes: int = 100, eval_seed: int = EVAL_SEED,
              disturbances: list[str] | None = None, settings: tuple[str, ...] = ("ppo", "ppo+filter"),
-             filter_episodes: int | None = None, **train_overrides: Any) -> dict[str, Any]:
+             filter_episodes: int | dict[str, int] | str | None = None, **train_overrides: Any) -> dict[str, Any]:
     """The JSON spec of one run (what :func:`run_one` takes; its result is keyed by it).
 
-    ``filter_episodes``: held-out episodes of the ``ppo+filter`` setting (the first ones of the
-    ``episodes``; default all of them): the filter costs 2-5 s per episode on the paper scenario.
+    ``filter_episodes``: held-out episodes of the filtered settings (the first ones of the
+    ``episodes``; default all of them), one number or one per disturbance (``{"ball": 100,
+    "worst_case": 20}``; a disturbance not named gets ``episodes``), or ``"preset"`` for the preset's
+    :data:`PRESET_FILTER_EPISODES`: the filter costs 2-5 s per episode
+    on the paper scenario, a median 3 s and up to 2 minutes (a time-out) on random teams.
     """
     ev = {"episodes": int(episodes), "eval_seed": int(eval_seed),
           "disturbances": list(disturbances or EVAL_DISTURBANCES.get(preset, ["ball"])), "settings": list(settings)}
-    if filter_episodes is not None and int(filter_episodes) != int(episodes):
+    if filter_episodes == "preset":  # the preset's table, capped at the episodes
+        filter_episodes = {d: min(int(n), int(episodes)) for d, n in PRESET_FILTER_EPISODES.get(preset, {}).items()
+                           if d in ev["disturbances"]}
+    if isinstance(filter_episodes, dict):
+        bad = {d: n for d, n in filter_episodes.items() if int(n) < 0 or int(n) > int(episodes)}
+        if bad:
+            raise ValueError(f"filter_episodes {bad}: each must be 0..episodes = {episodes}")
+        per = {d: int(n) for d, n in filter_episodes.items() if int(n) != int(episodes)}
+        if per:
+            ev["filter_episodes"] = per
+    elif filter_episodes is not None and int(filter_episodes) != int(episodes):
         ev["filter_episodes"] = int(filter_episodes)
     from dnmpc_gym.training.presets import PRESETS
 
@@ -89,7 +112,7 @@ REFERENCE_SETTINGS = ("dnmpc", "dnmpc+filter")
 
 
 def reference_spec(preset: str, root: str | Path, episodes: int = 100, eval_seed: int = EVAL_SEED,
-                   disturbances: list[str] | None = None, filter_episodes: int | None = None,
+                   disturbances: list[str] | None = None, filter_episodes: int | dict[str, int] | None = None,
                    settings: tuple[str, ...] = REFERENCE_SETTINGS) -> dict[str, Any]:
     """The spec of the DNMPC rows on the held-out episodes of ``preset``'s runs (no training; ``seed`` -1).
 
@@ -110,7 +133,8 @@ PRIOR_SETTINGS = ("prior", "prior+filter")
 
 
 def prior_rows_spec(preset: str, root: str | Path, episodes: int = 100, eval_seed: int = EVAL_SEED,
-                    disturbances: list[str] | None = None, filter_episodes: int | None = None) -> dict[str, Any]:
+                    disturbances: list[str] | None = None,
+                    filter_episodes: int | dict[str, int] | None = None) -> dict[str, Any]:
     """The spec of the rows of ``preset``'s scripted prior alone (no learning) on its held-out episodes."""
     from dnmpc_gym.training.presets import PRESETS
 
@@ -122,6 +146,32 @@ def prior_rows_spec(preset: str, root: str | Path, episodes: int = 100, eval_see
     spec["out"] = str(Path(root) / preset / "prior")
     spec["prior"] = json.loads(json.dumps(PRESETS[preset]["prior"]))
     return spec
+
+
+def episodes_of(ev: dict[str, Any], setting: str, dist: str) -> int:
+    """Held-out episodes of ``setting`` under ``dist`` in a spec's ``eval`` (see :func:`run_spec`)."""
+    if not setting.endswith("+filter") or "filter_episodes" not in ev:
+        return int(ev["episodes"])
+    fe = ev["filter_episodes"]
+    return int(fe.get(dist, ev["episodes"])) if isinstance(fe, dict) else int(fe)
+
+
+def parse_filter_episodes(text: str | None) -> int | dict[str, int] | str | None:
+    """``--filter-episodes``: ``"20"`` (every disturbance), ``"ball=100,worst_case=20"`` (per disturbance) or
+    ``"preset"`` (:data:`PRESET_FILTER_EPISODES`)."""
+    if text is None or str(text).strip() == "":
+        return None
+    if str(text).strip() == "preset":
+        return "preset"
+    if "=" not in str(text):
+        return int(text)
+    out: dict[str, int] = {}
+    for part in str(text).split(","):
+        name, _, n = part.partition("=")
+        if not name or not n.strip().isdigit():
+            raise ValueError(f"--filter-episodes {text!r}: expected N or DISTURBANCE=N,..., got the part {part!r}")
+        out[name.strip()] = int(n)
+    return out
 
 
 def _prior_policy(spec: dict[str, Any]) -> Any:
@@ -190,7 +240,7 @@ def evaluate_run(spec: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
                 env = SafetyFilterWrapper(env, policy=policy)
             elif setting == "dnmpc+filter":  # the DNMPC hands the filter its plans (proposed_plans)
                 env = SafetyFilterWrapper(env)
-            n_episodes = ev.get("filter_episodes", ev["episodes"]) if setting.endswith("+filter") else ev["episodes"]
+            n_episodes = episodes_of(ev, setting, dist)
             cache = EpisodeCache(Path(spec["out"]) / "episodes" / f"{setting}|{dist}.jsonl",
                                  _cache_key(spec, setting, dist))
             eps = []
@@ -276,7 +326,7 @@ def collect(spec: dict[str, Any]) -> dict[str, Any]:
     for dist in ev["disturbances"]:
         for setting in ev["settings"]:
             path = Path(spec["out"]) / "episodes" / f"{setting}|{dist}.jsonl"
-            want = ev.get("filter_episodes", ev["episodes"]) if setting.endswith("+filter") else ev["episodes"]
+            want = episodes_of(ev, setting, dist)
             if not path.exists():
                 partial.append(f"{setting}|{dist}: 0 of {want}")
                 continue
@@ -479,8 +529,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--presets", default="paper,random,random-filter")
     p.add_argument("--seeds", default="0-4", help="e.g. 0-4 or 0,2,7 ('none': only the --reference rows)")
     p.add_argument("--episodes", type=int, default=100, help="held-out evaluation episodes per seed")
-    p.add_argument("--filter-episodes", type=int, default=None,
-                   help="held-out episodes of the filtered setting per seed (default: --episodes)")
+    p.add_argument("--filter-episodes", type=parse_filter_episodes, default=None,
+                   help="held-out episodes of the filtered settings per seed: N, per disturbance "
+                        "(ball=100,worst_case=20; a disturbance not named: --episodes), or 'preset' (each preset's "
+                        "PRESET_FILTER_EPISODES; default: --episodes)")
     p.add_argument("--eval-seed", type=int, default=EVAL_SEED)
     p.add_argument("--root", default="runs/sweep")
     p.add_argument("--results", default="results/rl/seeds")
@@ -494,6 +546,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", action="store_true",
                    help="also evaluate the DNMPC and the DNMPC behind the filter on the random presets' held-out "
                         "episodes (once per preset: the episodes do not depend on the training seed)")
+    p.add_argument("--reference-episodes", type=int, default=None,
+                   help="held-out episodes of the rows without training (--reference, --prior; default: "
+                        "--episodes; the DNMPC costs ~50 ms per step on random teams)")
+    p.add_argument("--reference-filter-episodes", type=parse_filter_episodes, default=None,
+                   help="held-out episodes of their filtered rows (N or per disturbance; default: "
+                        "--filter-episodes)")
+    p.add_argument("--reference-disturbances", default=None,
+                   help="their evaluation disturbances (comma list; default: --disturbances)")
     p.add_argument("--settings", default="ppo,ppo+filter",
                    help="evaluation settings of the trained runs (comma list of ppo, ppo+filter)")
     p.add_argument("--prior", action="store_true",
@@ -511,27 +571,45 @@ def main(argv: list[str] | None = None) -> int:
     return run_from_args(p.parse_args(argv))
 
 
-def run_from_args(args: argparse.Namespace) -> int:
-    """Run the sweep the parsed options describe."""
+def specs_from_args(args: argparse.Namespace) -> list[dict[str, Any]]:
+    """The run specs the parsed sweep options describe: the rows without training first (the DNMPC's, the
+    prior's: one long task each, started first so that it does not end the sweep alone), then the trained runs."""
     dists = args.disturbances.split(",") if getattr(args, "disturbances", None) else None
     settings = tuple(x for x in str(getattr(args, "settings", "ppo,ppo+filter")).split(",") if x)
     bad = sorted(set(settings) - {"ppo", "ppo+filter"})
     if bad:
         raise ValueError(f"--settings {bad} are not settings of a trained run; use ppo and/or ppo+filter")
-    specs = [run_spec(pr, s, args.root, episodes=args.episodes, eval_seed=args.eval_seed, disturbances=dists,
-                      settings=settings, filter_episodes=args.filter_episodes, timesteps=args.timesteps,
-                      max_minutes=args.max_minutes)
-             for pr in args.presets.split(",") for s in _seeds(args.seeds)]
+    untrained: list[dict[str, Any]] = []
+    # the rows without training (the DNMPC's, the prior's): their own episode counts if given
+    ref_eps = getattr(args, "reference_episodes", None) or args.episodes
+    ref_filter = getattr(args, "reference_filter_episodes", None)
+    ref_filter = ref_filter if ref_filter is not None else args.filter_episodes
+    ref_dists = getattr(args, "reference_disturbances", None)
+    ref_dists = ref_dists.split(",") if ref_dists else dists
     if getattr(args, "reference", False):
-        specs += [reference_spec(pr, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
-                                 disturbances=dists, filter_episodes=args.filter_episodes)
-                  for pr in [p for p in args.presets.split(",") if p != "paper"][:1]]  # the random presets share them
+        untrained += [reference_spec(pr, args.root, episodes=ref_eps, eval_seed=args.eval_seed,
+                                     disturbances=ref_dists, filter_episodes=ref_filter)
+                      for pr in [p for p in args.presets.split(",") if p != "paper"][:1]]  # the random presets share
     if getattr(args, "prior", False):
         from dnmpc_gym.training.presets import PRESETS
 
-        specs += [prior_rows_spec(pr, args.root, episodes=args.episodes, eval_seed=args.eval_seed,
-                                  disturbances=dists, filter_episodes=args.filter_episodes)
-                  for pr in args.presets.split(",") if PRESETS.get(pr, {}).get("prior")]
+        seen: list[Any] = []  # presets with the same prior share its rows (the same held-out episodes)
+        for pr in args.presets.split(","):
+            prior = PRESETS.get(pr, {}).get("prior")
+            if prior and prior not in seen:
+                seen.append(prior)
+                untrained.append(prior_rows_spec(pr, args.root, episodes=ref_eps, eval_seed=args.eval_seed,
+                                                 disturbances=ref_dists, filter_episodes=ref_filter))
+    trained = [run_spec(pr, s, args.root, episodes=args.episodes, eval_seed=args.eval_seed, disturbances=dists,
+                        settings=settings, filter_episodes=args.filter_episodes, timesteps=args.timesteps,
+                        max_minutes=args.max_minutes)
+               for pr in args.presets.split(",") for s in _seeds(args.seeds)]
+    return untrained + trained
+
+
+def run_from_args(args: argparse.Namespace) -> int:
+    """Run the sweep the parsed options describe."""
+    specs = specs_from_args(args)
     for s in specs:
         print(json.dumps(s))
     if args.dry_run:

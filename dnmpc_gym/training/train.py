@@ -162,6 +162,11 @@ class TrainConfig:
             whose action layer starts at zero, so the untrained policy is the prior.
         timeout_penalty: with ``prior``, subtracted from each agent's training reward when an
             episode ends without success and without a violation.
+        warm_start: ``None`` or ``"preset:NAME"``: first train preset ``NAME`` with this run's seed into
+            ``out/warm_start`` (unless a finished run of the same config is there), then start this run
+            from its policy and value weights (``model.zip``) and its observation statistics
+            (``vecnormalize.npz``); the warm start's wall time counts in this run's ``wall_time_s``
+            (:func:`warm_start_from`). The two runs must have the same observation width and network.
     """
 
     algo: str = "ppo"
@@ -195,6 +200,7 @@ class TrainConfig:
     demos: dict[str, Any] | None = None
     prior: dict[str, Any] | None = None
     timeout_penalty: float = 0.0
+    warm_start: str | None = None
 
     def __post_init__(self) -> None:
         if self.prior is not None and not (self.shapes and self.ego_frame):
@@ -209,6 +215,11 @@ class TrainConfig:
                              f"got {self.n_envs}, {self.timesteps}")
         if self.init is not None and not str(self.init).startswith("bc:"):
             raise ValueError(f"init must be 'bc:PATH', got {self.init!r}")
+        if self.warm_start is not None:
+            if not str(self.warm_start).startswith("preset:"):
+                raise ValueError(f"warm_start must be 'preset:NAME', got {self.warm_start!r}")
+            if self.init is not None:
+                raise ValueError(f"warm_start {self.warm_start!r} and init {self.init!r} both set: choose one")
 
     def resolved_hyperparams(self) -> dict[str, Any]:
         """Defaults for ``algo`` updated with ``hyperparams`` (``policy_kwargs`` merged)."""
@@ -398,6 +409,50 @@ def _actor_parameters(model: Any) -> list:
     return params
 
 
+def warm_start_from(config: TrainConfig) -> dict[str, Any]:
+    """Train (unless finished) the ``warm_start`` preset with ``config.seed`` into ``out/warm_start``.
+
+    Returns its record: ``preset``, ``out``, ``num_timesteps``, ``wall_time_s`` (of this call: 0 for a
+    finished run read back), ``trained_now``. A run there with another config is retrained only if
+    unfinished; a finished one of another config raises ``FileExistsError`` naming both (never overwritten).
+    """
+    from dnmpc_gym.training.presets import preset_config
+
+    name = str(config.warm_start).split(":", 1)[1]
+    out = Path(config.out) / "warm_start"
+    base = TrainConfig(**preset_config(name, seed=config.seed, out=str(out), progress_bar=False,
+                                       torch_threads=config.torch_threads))
+    t0 = time.time()
+    path = out / "config.json"
+    rec = json.loads(path.read_text()) if path.exists() and (out / "model.zip").exists() else None
+    trained_now = False
+    if rec is None or rec.get("status") == "running":
+        rec = train(base)
+        trained_now = True
+    elif rec.get("config") != json.loads(json.dumps(base.to_dict(), default=str)):
+        raise FileExistsError(f"{out} holds a finished run of another config than preset {name!r} with seed "
+                              f"{config.seed} ({rec.get('config')}); delete it or choose another --out")
+    return {"preset": name, "out": str(out), "num_timesteps": int(rec["num_timesteps"]),
+            "wall_time_s": time.time() - t0, "trained_now": trained_now}
+
+
+def _load_warm_start(model: Any, venv: Any, record: dict[str, Any]) -> None:
+    """Start ``model`` from the warm start's weights and ``venv`` from its observation statistics."""
+    out = Path(record["out"])
+    model.set_parameters(str(out / "model.zip"), exact_match=True, device="cpu")
+    stats = out / "vecnormalize.npz"
+    if hasattr(venv, "obs_rms"):
+        if not stats.exists():
+            raise FileNotFoundError(f"warm start {out}: no observation statistics {stats}")
+        with np.load(stats, allow_pickle=False) as d:
+            if d["obs_mean"].shape != venv.obs_rms.mean.shape:
+                raise ValueError(f"warm start {out}: observation width {d['obs_mean'].shape} != this run's "
+                                 f"{venv.obs_rms.mean.shape}")
+            venv.obs_rms.mean = np.array(d["obs_mean"], dtype=np.float64)
+            venv.obs_rms.var = np.array(d["obs_var"], dtype=np.float64)
+            venv.obs_rms.count = float(d["obs_count"])
+
+
 def _brief(d: dict[str, Any]) -> dict[str, Any]:
     return {k: v for k, v in d.items() if k != "demo_meta"}
 
@@ -436,9 +491,10 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
 
     run_start = time.time()
     torch.set_num_threads(int(config.torch_threads))
-    set_random_seed(config.seed)
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
+    warm = warm_start_from(config) if config.warm_start and not resume else None
+    set_random_seed(config.seed)
     venv, monitor, n_agents = make_vec_env(config)
     record: dict[str, Any] = {"config": config.to_dict(), "hyperparams": config.resolved_hyperparams(),
                               "versions": _versions(), "command": sys.argv, "n_agents": n_agents,
@@ -475,8 +531,12 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
         print(f"resuming from {model_path} at {start_steps} timesteps")
     else:
         model = build_model(config, venv, tensorboard_log=str(out / "tb"))
-        if config.prior is not None:  # the residual starts at exactly zero: the untrained policy is the prior
+        if warm is not None:  # the warm start's policy, value function and observation statistics
+            _load_warm_start(model, venv, warm)
+            record["warm_start"] = warm
+        elif config.prior is not None:  # the residual starts at exactly zero: the untrained policy is the prior
             zero_residual(model)
+        if config.prior is not None:
             record["prior"] = prior_spec(config.to_dict())
         if config.init:
             from dnmpc_gym.training.bc import pretrain
@@ -548,6 +608,8 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     record.update(status="stopped at max_minutes" if stopper is not None and stopper.stopped else "done",
                   num_timesteps=int(model.num_timesteps),
                   wall_time_s=sum(s["wall_time_s"] for s in record["segments"]), final_stats=stats)
+    if record.get("warm_start"):  # the whole recipe's wall time: the warm start's training included
+        record["wall_time_s_with_warm_start"] = record["wall_time_s"] + float(record["warm_start"]["wall_time_s"])
     _write_json(out / "config.json", record)
     return record
 
