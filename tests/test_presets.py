@@ -94,6 +94,10 @@ def test_presets_and_held_out_teams():
         rc = preset_config(name)
         slots = sum(rc["n_envs"] * n for n, _ in rc["shapes"])
         assert rc["timesteps"] < 10**6 and rc["timesteps"] % (slots * rc["hyperparams"]["n_steps"]) == 0, name
+    # the paper preset too, on its 64 copies x 3 agents x 64 steps; random-filter continues the random preset
+    pc = preset_config("paper")
+    assert pc["timesteps"] % (pc["n_envs"] * 3 * pc["hyperparams"]["n_steps"]) == 0 and pc["timesteps"] < 2 * 10**6
+    assert preset_config("random-filter")["warm_start"] == "preset:random"
     # each training seed records its own demos; --hp keys merge into the preset's batched configuration
     assert cfg["demos"]["seed"] == 3000 and preset_config("paper", seed=0)["demos"]["seed"] == 0
     merged = preset_config("paper", hyperparams={"n_epochs": 5})
