@@ -60,7 +60,7 @@ def test_filter_episodes_per_disturbance_and_per_preset() -> None:
     with pytest.raises(ValueError, match="part 'ball'"):
         sweep.parse_filter_episodes("ball,worst_case=3")
     ev = sweep.run_spec("random", 0, "r", episodes=50, filter_episodes="preset")["eval"]
-    assert [sweep.episodes_of(ev, "ppo+filter", d) for d in ("ball", "worst_case", "paper")] == [50, 10, 5]
+    assert [sweep.episodes_of(ev, "ppo+filter", d) for d in ("ball", "worst_case", "paper")] == [50, 20, 10]
     assert sweep.episodes_of(ev, "ppo", "paper") == 50
     ev = sweep.run_spec("paper", 0, "r", filter_episodes={"ball": 7})["eval"]
     assert sweep.episodes_of(ev, "ppo+filter", "ball") == 7 and sweep.episodes_of(ev, "ppo+filter", "paper") == 100

@@ -10,7 +10,7 @@ sequential`` without Ray): the ``random-filter``, ``paper`` and ``random`` prese
 backend), evaluated on 100 held-out episodes per seed unfiltered under the ball,
 the worst case at the bound and the paper's sinusoid, and behind the filter given
 the policy on each preset's :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES`
-(random teams: 100 under the ball, 10 under the worst case, 5 under the sinusoid);
+(random teams: 100 under the ball, 20 under the worst case, 10 under the sinusoid);
 the random presets' prior alone and the DNMPC rows on the first held-out episodes;
 across-seed means with 95 % stratified bootstrap intervals in
 ``results/rl/seeds/summary.md``. ``--legacy`` adds the earlier single-seed steps of
@@ -55,8 +55,8 @@ EVAL_SEED = "10000"
 
 #: the held-out evaluation of every trained run (RESULTS.md 0.6.5): 100 episodes per seed unfiltered under the
 #: ball, the worst case at the bound and the paper's sinusoid; behind the filter given the policy the preset's
-#: :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES` (random teams: 100 under the ball, 10 under the worst
-#: case, 5 under the sinusoid; the paper scenario: 20, 5, 5, its sinusoid and worst case being deterministic),
+#: :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES` (random teams: 100 under the ball, 20 under the worst
+#: case, 10 under the sinusoid; the paper scenario: 20, 5, 5, its sinusoid and worst case being deterministic),
 #: the filter costing a median 2.7 s, a mean 3.5 s and ~10 s for a time-out per random-team episode (0.6.4).
 SWEEP_EVAL = ["--episodes", "100", "--filter-episodes", "preset", "--disturbances", "ball,worst_case,paper"]
 #: the rows without training on the random presets' first held-out episodes, under the ball: the DNMPC (20),
@@ -65,9 +65,10 @@ REFERENCE_EVAL = ["--reference", "--reference-disturbances", "ball", "--referenc
                   "--reference-filter-episodes", "10"]
 
 #: the current recipes (RESULTS.md, section 0) in **one** Ray sweep, so that the 17 tasks (the three presets x 5
-#: training seeds, the prior's rows, the DNMPC rows) keep both cores busy; the longest tasks (random-filter:
-#: the random preset's training, then the filter in the loop) are submitted first. Every preset trains on a
-#: timestep budget (the same models on any machine); resumable run by run and episode by episode.
+#: training seeds, the prior's rows, the DNMPC rows) keep both cores busy; the rows without training, then the
+#: longest tasks (random-filter: the random preset's training, then the filter in the loop) are submitted first.
+#: Every preset trains on a timestep budget (the same models on any machine); resumable run by run and episode
+#: by episode.
 STEPS: list[tuple[str, list[str]]] = [
     ("seed_sweep", ["sweep", "--presets", "random-filter,paper,random", "--seeds", "0-4", *SWEEP_EVAL, "--prior",
                     *REFERENCE_EVAL, "--root", "runs/sweep", "--results", "results/rl/seeds"]),
@@ -87,15 +88,23 @@ TRAIN_COST_S: dict[str, float] = {
     "random-filter": 450.0,
 }
 EPISODE_COST_S: dict[tuple[str, str, str], float] = {
-    ("random", "ppo", "ball"): 0.5, ("random", "ppo", "worst_case"): 0.6, ("random", "ppo", "paper"): 0.6,
-    ("random", "ppo+filter", "ball"): 4.0, ("random", "ppo+filter", "worst_case"): 4.0,
-    ("random", "ppo+filter", "paper"): 5.0,
-    ("random", "prior", "ball"): 0.3, ("random", "prior", "worst_case"): 0.3, ("random", "prior", "paper"): 0.3,
-    ("random", "prior+filter", "ball"): 4.0, ("random", "prior+filter", "worst_case"): 4.0,
-    ("random", "prior+filter", "paper"): 5.0,
-    ("random", "dnmpc", "ball"): 20.0, ("random", "dnmpc", "worst_case"): 20.0, ("random", "dnmpc", "paper"): 20.0,
-    ("random", "dnmpc+filter", "ball"): 40.0, ("random", "dnmpc+filter", "worst_case"): 40.0,
-    ("random", "dnmpc+filter", "paper"): 40.0,
+    # random teams, PPO alone: 0.10-0.11 s mean over 5 x 100 ball episodes (0.6.4; the sinusoid and the worst case
+    # are the same env steps)
+    ("random", "ppo", "ball"): 0.15, ("random", "ppo", "worst_case"): 0.15, ("random", "ppo", "paper"): 0.15,
+    # behind the filter given the policy: ball 3.7 s mean over 5 x 100 episodes (median 1.8, max 54; 5.7 s over
+    # the first 150 at load 6-8), worst case 2.7 s (5 x 20), sinusoid not measured this round (0.6.3: median 6.0 s)
+    ("random", "ppo+filter", "ball"): 4.0, ("random", "ppo+filter", "worst_case"): 3.0,
+    ("random", "ppo+filter", "paper"): 6.0,
+    # the prior alone is cheaper than PPO (no network); behind the filter as PPO's
+    ("random", "prior", "ball"): 0.15, ("random", "prior", "worst_case"): 0.15, ("random", "prior", "paper"): 0.15,
+    ("random", "prior+filter", "ball"): 4.0, ("random", "prior+filter", "worst_case"): 3.0,
+    ("random", "prior+filter", "paper"): 6.0,
+    # the DNMPC on random teams: 1.0-1.2 s per episode (3 episodes, 129-139 steps), behind the filter with its
+    # plans 1.6 s (2 episodes), at load 3 (0.6.5); rounded up
+    ("random", "dnmpc", "ball"): 1.5, ("random", "dnmpc", "worst_case"): 1.5, ("random", "dnmpc", "paper"): 1.5,
+    ("random", "dnmpc+filter", "ball"): 2.5, ("random", "dnmpc+filter", "worst_case"): 2.5,
+    ("random", "dnmpc+filter", "paper"): 2.5,
+    # the paper scenario (100 steps): not measured this round; 0.1-0.4.1: 15.5-18.9 ms per filtered step
     ("paper", "ppo", "ball"): 0.3, ("paper", "ppo", "worst_case"): 0.3, ("paper", "ppo", "paper"): 0.3,
     ("paper", "ppo+filter", "ball"): 4.0, ("paper", "ppo+filter", "worst_case"): 5.0,
     ("paper", "ppo+filter", "paper"): 4.0,

@@ -67,8 +67,8 @@ EVAL_DISTURBANCES = {p: ["paper", "ball", "worst_case"] for p in ("paper", "rand
 #: >= 100 episodes per seed.
 PRESET_FILTER_EPISODES: dict[str, dict[str, int]] = {
     "paper": {"ball": 20, "worst_case": 5, "paper": 5},
-    "random": {"ball": 100, "worst_case": 10, "paper": 5},
-    "random-filter": {"ball": 100, "worst_case": 10, "paper": 5},
+    "random": {"ball": 100, "worst_case": 20, "paper": 10},
+    "random-filter": {"ball": 100, "worst_case": 20, "paper": 10},
 }
 
 
@@ -573,7 +573,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def specs_from_args(args: argparse.Namespace) -> list[dict[str, Any]]:
     """The run specs the parsed sweep options describe: the rows without training first (the DNMPC's, the
-    prior's: one long task each, started first so that it does not end the sweep alone), then the trained runs."""
+    prior's: one task each, started first so that a long one does not end the sweep alone), then the trained runs."""
     dists = args.disturbances.split(",") if getattr(args, "disturbances", None) else None
     settings = tuple(x for x in str(getattr(args, "settings", "ppo,ppo+filter")).split(",") if x)
     bad = sorted(set(settings) - {"ppo", "ppo+filter"})
