@@ -348,3 +348,52 @@ def test_a_team_moved_to_formation_first_still_gets_home():
     d = np.linalg.norm(P[:, :, None] - P[:, None], axis=-1)
     iu = np.triu_indices(sc.n_agents, 1)
     assert d[:, iu[0], iu[1]].min() > 0.8  # r_i + r_j
+
+
+def _dense_neighbour_shortfall(g: Guidance, times: np.ndarray) -> np.ndarray:
+    """The neighbour shortfall at every sample of every neighbour pair, no screen (the reference)."""
+    sc, cs = g.scenario, g.scenario.constraint_set()
+    ii, jj = np.nonzero(cs.neighbour_mask)
+    P = np.stack([guidance_module._TimedPath.at_speed(g._waypoints_of(k), float(g.speeds[k]), 0.0).position(times)
+                  for k in range(sc.n_agents)], axis=1)  # (T, N, n)
+    dist = np.linalg.norm(P[:, ii] - P[:, jj], axis=-1)
+    bound = cs.bounds(sc.margin + g.config.separation / 2)[Spec.NEIGHBOURS][ii]
+    return np.maximum(dist - bound, 0.0)
+
+
+@pytest.mark.parametrize("make", [lambda: scenarios.random(8, 3, seed=1), lambda: scenarios.random(6, 5, seed=2),
+                                  lambda: swarms.crossing_flows(60, seed=1), lambda: swarms.obstacle_field(40, seed=2)])
+def test_screened_neighbour_shortfall_equals_every_sample(make):
+    """The speed-margin screen skips only pairs that never fall short: the same (T, E) numbers as
+    every sample of every pair, bit for bit, on grids long and short (including pairs that do fall short)."""
+    g = Guidance(make(), SCHEDULES)
+    for times in (g._group_times(), np.arange(0.0, 3.7, g.config.delay_step / 2)):
+        g._shortfall = None
+        got = g._neighbour_shortfall(times)
+        want = _dense_neighbour_shortfall(g, times)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got, want)
+    assert np.isfinite(got).all()
+
+
+def test_neighbour_shortfall_screen_keeps_a_pair_that_falls_short_between_coarse_samples():
+    """Two neighbours, one holding still and one running out and back past the keep-in bound, its
+    farthest point (sample 15) between the screen's coarse samples (every tenth, where the pair stays
+    inside the bound): the speed margin keeps the pair and its shortfall is exact."""
+    sc = scenarios.random(2, 0, seed=0)
+    cs = sc.constraint_set()
+    assert cs.neighbour_mask[0, 1] or cs.neighbour_mask[1, 0]
+    g = Guidance(sc, SCHEDULES)
+    dt = g.config.delay_step / 2
+    times = np.arange(0.0, 40 * dt, dt)
+    bound = float(cs.bounds(sc.margin + g.config.separation / 2)[Spec.NEIGHBOURS].min())
+    reach = bound + 0.2  # m, the farthest point of the out-and-back run
+    p0 = sc.agents[0].position
+    g._waypoints = {0: np.stack([p0, p0]), 1: np.stack([p0, p0 + [0.0, reach], p0])}
+    g.speeds = np.array([g.speeds[0], reach / (15 * dt)])  # out in 15 samples, back in 15
+    g._shortfall = None
+    got = g._neighbour_shortfall(times)
+    want = _dense_neighbour_shortfall(g, times)
+    np.testing.assert_array_equal(got, want)
+    assert got[15].max() == pytest.approx(0.2)  # it falls short at the peak by reach - bound
+    assert (got[::10] == 0).all()  # and not at a coarse sample: only the margin keeps it

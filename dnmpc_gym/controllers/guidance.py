@@ -267,14 +267,17 @@ def _norm(diff: np.ndarray) -> np.ndarray:
 
 
 def _pair_norms(P: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``_norm(P[:, a] - P[:, b])`` ``(T, E)`` for points ``P`` ``(T, M, n)`` and index pairs ``a, b``
-    ``(E,)``, each unordered pair computed once: a pair listed both ways (a symmetric neighbour
-    mask) has differences that are each other's negatives exactly, so the same norms."""
+    """``_norm(P[:, a] - P[:, b])`` ``(T, E)`` (C-contiguous) for points ``P`` ``(T, M, n)`` and index
+    pairs ``a, b`` ``(E,)``, each unordered pair computed once: a pair listed both ways (a symmetric
+    neighbour mask) has differences that are each other's negatives exactly, so the same norms.
+    Gathered per agent from ``P`` laid out ``(M, T, n)`` (whole rows, no strided gathers): the
+    same numbers."""
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     _, first, inv = np.unique(lo * (int(max(hi.max(initial=0), 0)) + 1) + hi, return_index=True, return_inverse=True)
+    Q = np.ascontiguousarray(P.transpose(1, 0, 2))  # (M, T, n)
     if len(first) == len(a):
-        return _norm(P[:, a] - P[:, b])
-    return _norm(P[:, a[first]] - P[:, b[first]])[:, inv.reshape(-1)]
+        return np.ascontiguousarray(_norm(Q[a] - Q[b]).T)
+    return np.ascontiguousarray(_norm(Q[a[first]] - Q[b[first]]).T)[:, inv.reshape(-1)]
 
 
 def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
@@ -884,6 +887,7 @@ class Guidance:
         # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
         # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
         short0 = self._neighbour_shortfall(times)
+        live = np.flatnonzero(short0.any(axis=0))  # the pairs that fall short at some sample
         best = None
         for order in orders:
             delays = np.zeros(sc.n_agents)
@@ -925,14 +929,15 @@ class Guidance:
                         box_lo, box_hi = np.zeros((sc.n_agents, *lo_i.shape)), np.zeros((sc.n_agents, *lo_i.shape))
                     box_lo[i], box_hi[i] = lo_i, hi_i
             # each pair's column at its delayed copy's samples (gathered by delay: whole rows, then columns)
+            # (only the columns with a nonzero sample: a zero column stays zero in every gather)
             pair_k = shift_k[ii]
-            if not pair_k.any():
+            if not pair_k[live].any():
                 shifted = short0
             else:
-                shifted = np.empty_like(short0)
-                for k in np.unique(pair_k).tolist():
-                    cols = np.flatnonzero(pair_k == k)
-                    shifted[:, cols] = short0[idx[k]][:, cols]
+                shifted = np.zeros_like(short0)
+                for k in np.unique(pair_k[live]).tolist():
+                    cols = live[pair_k[live] == k]
+                    shifted[:, cols] = short0[idx[k][:, None], cols[None]]
             broken = float(np.sum(shifted) * dt)
             makespan = max(delays[i] + untimed[i].arrival for i in range(sc.n_agents))
             key = (stuck, round(broken, 3), makespan)
@@ -956,17 +961,50 @@ class Guidance:
         """Per sample of ``times`` (``0, dt, 2 dt, ...``, ``dt = delay_step / 2``) and neighbour pair
         (the neighbour mask's nonzeros in order), the undelayed paths' keep-in shortfall (m, ``>=
         0``) against ``d - eps - separation / 2``, ``(T, E)``. Computed once on the longest grid
-        asked for: a shorter grid's samples are its first rows (the same times, the same numbers)."""
+        asked for: a shorter grid's samples are its first rows (the same times, the same numbers).
+
+        Only the pairs that can fall short are computed sample by sample: a pair's distance moves
+        at most ``(v_i + v_j) dt`` per sample (paths at their speeds, held at their ends), so it is
+        at most its largest distance on every ``_STRIDE``-th sample (and the last) plus
+        ``(_STRIDE // 2) (v_i + v_j) dt`` at every sample; a pair whose bound stays (with a margin
+        for rounding) at or below ``d - eps - separation / 2`` has shortfall 0 at every sample
+        (the same zeros as computed). The others are computed as before (the same numbers)."""
         if self._shortfall is not None and len(self._shortfall) >= len(times):
             return self._shortfall[: len(times)]
         sc, cfg = self.scenario, self.config
         cs = sc.constraint_set()
         ii, jj = np.nonzero(cs.neighbour_mask)
-        P = np.stack([_TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
-                      for k in range(sc.n_agents)], axis=1)  # (T, N, n)
+        Q = np.stack([_TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
+                      for k in range(sc.n_agents)], axis=0)  # (N, T, n)
         bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
-        self._shortfall = np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _pair_norms(P, ii, jj), bound[ii]), 0.0)
-        return self._shortfall
+        T = len(times)
+        out = np.zeros((T, len(ii)))
+        if not len(ii) or not T:
+            self._shortfall = out
+            return out
+        # the screen, per unordered pair (its largest coarse distance plus the speed margin)
+        lo, hi = np.minimum(ii, jj), np.maximum(ii, jj)
+        _, first, inv = np.unique(lo * (int(hi.max()) + 1) + hi, return_index=True, return_inverse=True)
+        inv = inv.reshape(-1)
+        ua, ub = ii[first], jj[first]
+        coarse = np.unique(np.concatenate([np.arange(0, T, _STRIDE), [T - 1]]))
+        Qc = Q[:, coarse]  # (N, T', n)
+        far = _norm(Qc[ua] - Qc[ub]).max(axis=1)  # (U,) m
+        dt = float(times[1] - times[0]) if T > 1 else 0.0
+        reach = far + (_STRIDE // 2) * (self.speeds[ua] + self.speeds[ub]) * dt
+        # a pair listed both ways is screened against either end's bound (both columns exact if either may bind)
+        lim = np.minimum(bound[ua], bound[ub])
+        may = reach * (1 + 1e-9) + 1e-9 > lim  # (U,)
+        cols = np.flatnonzero(may[inv])  # the neighbour pairs (columns) computed sample by sample
+        if len(cols):
+            m = np.flatnonzero(may)
+            at = np.zeros(len(may), dtype=np.intp)
+            at[m] = np.arange(len(m))
+            dist = _norm(Q[ua[m]] - Q[ub[m]])  # (M, T): each unordered pair once (the same norms)
+            out[:, cols] = np.maximum(
+                -clearance_from_distance(Spec.NEIGHBOURS, dist[at[inv[cols]]].T, bound[ii[cols]]), 0.0)
+        self._shortfall = out
+        return out
 
     def _need(self) -> np.ndarray:
         """The pair distances (m) the schedule keeps: ``r_i + r_j + eps + separation``, at most
