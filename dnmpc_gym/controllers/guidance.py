@@ -535,6 +535,7 @@ class Guidance:
         self._bounds = cs.bounds(scenario.margin)
         self._waypoints: dict[int, np.ndarray] = {}
         self._shortfall: np.ndarray | None = None  # see _neighbour_shortfall
+        self._sampled: np.ndarray | None = None  # (N, T, n), the paths it sampled
         if scenario.position_dim > 3:  # the roadmap draws from rng: every path now, in order
             #: agents whose straight segment is blocked (their paths go round an obstacle)
             self._blocked = np.array([len(self._waypoints_of(i, rng)) > 2 for i in range(scenario.n_agents)])
@@ -557,11 +558,11 @@ class Guidance:
         tried = False
         if bound > 0 and (groups_break or self._n_groups() < 2):
             if self._formation_without_schedule(rng, bound):
-                self._shortfall = None  # (T, E) samples, no longer needed
+                self._shortfall = self._sampled = None  # (T, E) samples, no longer needed
                 return
             tried = True
         grouped = self._group_schedule()
-        self._shortfall = None
+        self._shortfall = self._sampled = None
         if grouped is not None and grouped[2]["connectivity_shortfall_m_s"] == 0 and grouped[2]["unresolved"] == 0:
             self.order, delays, self.schedule_report = grouped
         elif (bound > 0 and not tried and grouped is not None and grouped[2]["connectivity_shortfall_m_s"] > 0
@@ -873,7 +874,14 @@ class Guidance:
         longest = max(p.arrival for p in untimed)
         max_delay = max(cfg.max_delay, longest)
         times = self._group_times()
-        base = [p.position(times) for p in untimed]
+        # Neighbours are in one group and start with one delay: the pair's distance at sample t is
+        # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
+        # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
+        short0 = self._neighbour_shortfall(times)
+        live = np.flatnonzero(short0.any(axis=0))  # the pairs that fall short at some sample
+        # the untimed paths' samples that the shortfall sampled (a prefix of its grid: the same numbers)
+        base = [q[: len(times)] for q in self._sampled] if self._sampled is not None else [
+            p.position(times) for p in untimed]
         step_samples = int(round(_GROUP_DELAY_STEP / dt))
         shifts = np.arange(0, int(max_delay / _GROUP_DELAY_STEP) + 1) * step_samples
         idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
@@ -883,11 +891,6 @@ class Guidance:
         orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
         orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
         ii, jj = np.nonzero(cs.neighbour_mask)
-        # Neighbours are in one group and start with one delay: the pair's distance at sample t is
-        # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
-        # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
-        short0 = self._neighbour_shortfall(times)
-        live = np.flatnonzero(short0.any(axis=0))  # the pairs that fall short at some sample
         best = None
         for order in orders:
             delays = np.zeros(sc.n_agents)
@@ -909,9 +912,12 @@ class Guidance:
                         js, others, coarse, step, boxes = met[i]
                         if not js:
                             continue
-                        # the delayed copies' coarse samples, full rows only for the fine check
-                        ok &= _clear(base[i][idx[lo : lo + 16, ::_STRIDE]], others, coarse, need[i, js], step,
-                                     rows_of=lambda d, i=i, lo=lo: base[i][idx[lo + d]], drop_far=True, boxes=boxes)
+                        # the delayed copies' coarse samples, full rows only for the fine check; only the
+                        # delays every member before kept clear (each row's answer is its own)
+                        rows = np.flatnonzero(ok)
+                        ok[rows] = _clear(base[i][idx[lo + rows, ::_STRIDE]], others, coarse, need[i, js], step,
+                                          rows_of=lambda d, i=i, lo=lo, rows=rows: base[i][idx[lo + rows[d]]],
+                                          drop_far=True, boxes=boxes)
                         if not ok.any():
                             break
                     if ok.any():
@@ -978,6 +984,7 @@ class Guidance:
                       for k in range(sc.n_agents)], axis=0)  # (N, T, n)
         bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
         T = len(times)
+        self._sampled = Q  # the untimed paths on the grid (the group schedule's samples)
         out = np.zeros((T, len(ii)))
         if not len(ii) or not T:
             self._shortfall = out
