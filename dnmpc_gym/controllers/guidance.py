@@ -267,14 +267,17 @@ def _norm(diff: np.ndarray) -> np.ndarray:
 
 
 def _pair_norms(P: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``_norm(P[:, a] - P[:, b])`` ``(T, E)`` for points ``P`` ``(T, M, n)`` and index pairs ``a, b``
-    ``(E,)``, each unordered pair computed once: a pair listed both ways (a symmetric neighbour
-    mask) has differences that are each other's negatives exactly, so the same norms."""
+    """``_norm(P[:, a] - P[:, b])`` ``(T, E)`` (C-contiguous) for points ``P`` ``(T, M, n)`` and index
+    pairs ``a, b`` ``(E,)``, each unordered pair computed once: a pair listed both ways (a symmetric
+    neighbour mask) has differences that are each other's negatives exactly, so the same norms.
+    Gathered per agent from ``P`` laid out ``(M, T, n)`` (whole rows, no strided gathers): the
+    same numbers."""
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     _, first, inv = np.unique(lo * (int(max(hi.max(initial=0), 0)) + 1) + hi, return_index=True, return_inverse=True)
+    Q = np.ascontiguousarray(P.transpose(1, 0, 2))  # (M, T, n)
     if len(first) == len(a):
-        return _norm(P[:, a] - P[:, b])
-    return _norm(P[:, a[first]] - P[:, b[first]])[:, inv.reshape(-1)]
+        return np.ascontiguousarray(_norm(Q[a] - Q[b]).T)
+    return np.ascontiguousarray(_norm(Q[a[first]] - Q[b[first]]).T)[:, inv.reshape(-1)]
 
 
 def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
@@ -532,6 +535,7 @@ class Guidance:
         self._bounds = cs.bounds(scenario.margin)
         self._waypoints: dict[int, np.ndarray] = {}
         self._shortfall: np.ndarray | None = None  # see _neighbour_shortfall
+        self._sampled: np.ndarray | None = None  # (N, T, n), the paths it sampled
         if scenario.position_dim > 3:  # the roadmap draws from rng: every path now, in order
             #: agents whose straight segment is blocked (their paths go round an obstacle)
             self._blocked = np.array([len(self._waypoints_of(i, rng)) > 2 for i in range(scenario.n_agents)])
@@ -554,11 +558,11 @@ class Guidance:
         tried = False
         if bound > 0 and (groups_break or self._n_groups() < 2):
             if self._formation_without_schedule(rng, bound):
-                self._shortfall = None  # (T, E) samples, no longer needed
+                self._shortfall = self._sampled = None  # (T, E) samples, no longer needed
                 return
             tried = True
         grouped = self._group_schedule()
-        self._shortfall = None
+        self._shortfall = self._sampled = None
         if grouped is not None and grouped[2]["connectivity_shortfall_m_s"] == 0 and grouped[2]["unresolved"] == 0:
             self.order, delays, self.schedule_report = grouped
         elif (bound > 0 and not tried and grouped is not None and grouped[2]["connectivity_shortfall_m_s"] > 0
@@ -870,7 +874,14 @@ class Guidance:
         longest = max(p.arrival for p in untimed)
         max_delay = max(cfg.max_delay, longest)
         times = self._group_times()
-        base = [p.position(times) for p in untimed]
+        # Neighbours are in one group and start with one delay: the pair's distance at sample t is
+        # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
+        # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
+        short0 = self._neighbour_shortfall(times)
+        live = np.flatnonzero(short0.any(axis=0))  # the pairs that fall short at some sample
+        # the untimed paths' samples that the shortfall sampled (a prefix of its grid: the same numbers)
+        base = [q[: len(times)] for q in self._sampled] if self._sampled is not None else [
+            p.position(times) for p in untimed]
         step_samples = int(round(_GROUP_DELAY_STEP / dt))
         shifts = np.arange(0, int(max_delay / _GROUP_DELAY_STEP) + 1) * step_samples
         idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
@@ -880,10 +891,6 @@ class Guidance:
         orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
         orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
         ii, jj = np.nonzero(cs.neighbour_mask)
-        # Neighbours are in one group and start with one delay: the pair's distance at sample t is
-        # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
-        # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
-        short0 = self._neighbour_shortfall(times)
         best = None
         for order in orders:
             delays = np.zeros(sc.n_agents)
@@ -905,9 +912,12 @@ class Guidance:
                         js, others, coarse, step, boxes = met[i]
                         if not js:
                             continue
-                        # the delayed copies' coarse samples, full rows only for the fine check
-                        ok &= _clear(base[i][idx[lo : lo + 16, ::_STRIDE]], others, coarse, need[i, js], step,
-                                     rows_of=lambda d, i=i, lo=lo: base[i][idx[lo + d]], drop_far=True, boxes=boxes)
+                        # the delayed copies' coarse samples, full rows only for the fine check; only the
+                        # delays every member before kept clear (each row's answer is its own)
+                        rows = np.flatnonzero(ok)
+                        ok[rows] = _clear(base[i][idx[lo + rows, ::_STRIDE]], others, coarse, need[i, js], step,
+                                          rows_of=lambda d, i=i, lo=lo, rows=rows: base[i][idx[lo + rows[d]]],
+                                          drop_far=True, boxes=boxes)
                         if not ok.any():
                             break
                     if ok.any():
@@ -925,14 +935,15 @@ class Guidance:
                         box_lo, box_hi = np.zeros((sc.n_agents, *lo_i.shape)), np.zeros((sc.n_agents, *lo_i.shape))
                     box_lo[i], box_hi[i] = lo_i, hi_i
             # each pair's column at its delayed copy's samples (gathered by delay: whole rows, then columns)
+            # (only the columns with a nonzero sample: a zero column stays zero in every gather)
             pair_k = shift_k[ii]
-            if not pair_k.any():
+            if not pair_k[live].any():
                 shifted = short0
             else:
-                shifted = np.empty_like(short0)
-                for k in np.unique(pair_k).tolist():
-                    cols = np.flatnonzero(pair_k == k)
-                    shifted[:, cols] = short0[idx[k]][:, cols]
+                shifted = np.zeros_like(short0)
+                for k in np.unique(pair_k[live]).tolist():
+                    cols = live[pair_k[live] == k]
+                    shifted[:, cols] = short0[idx[k][:, None], cols[None]]
             broken = float(np.sum(shifted) * dt)
             makespan = max(delays[i] + untimed[i].arrival for i in range(sc.n_agents))
             key = (stuck, round(broken, 3), makespan)
@@ -956,17 +967,51 @@ class Guidance:
         """Per sample of ``times`` (``0, dt, 2 dt, ...``, ``dt = delay_step / 2``) and neighbour pair
         (the neighbour mask's nonzeros in order), the undelayed paths' keep-in shortfall (m, ``>=
         0``) against ``d - eps - separation / 2``, ``(T, E)``. Computed once on the longest grid
-        asked for: a shorter grid's samples are its first rows (the same times, the same numbers)."""
+        asked for: a shorter grid's samples are its first rows (the same times, the same numbers).
+
+        Only the pairs that can fall short are computed sample by sample: a pair's distance moves
+        at most ``(v_i + v_j) dt`` per sample (paths at their speeds, held at their ends), so it is
+        at most its largest distance on every ``_STRIDE``-th sample (and the last) plus
+        ``(_STRIDE // 2) (v_i + v_j) dt`` at every sample; a pair whose bound stays (with a margin
+        for rounding) at or below ``d - eps - separation / 2`` has shortfall 0 at every sample
+        (the same zeros as computed). The others are computed as before (the same numbers)."""
         if self._shortfall is not None and len(self._shortfall) >= len(times):
             return self._shortfall[: len(times)]
         sc, cfg = self.scenario, self.config
         cs = sc.constraint_set()
         ii, jj = np.nonzero(cs.neighbour_mask)
-        P = np.stack([_TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
-                      for k in range(sc.n_agents)], axis=1)  # (T, N, n)
+        Q = np.stack([_TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
+                      for k in range(sc.n_agents)], axis=0)  # (N, T, n)
         bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
-        self._shortfall = np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _pair_norms(P, ii, jj), bound[ii]), 0.0)
-        return self._shortfall
+        T = len(times)
+        self._sampled = Q  # the untimed paths on the grid (the group schedule's samples)
+        out = np.zeros((T, len(ii)))
+        if not len(ii) or not T:
+            self._shortfall = out
+            return out
+        # the screen, per unordered pair (its largest coarse distance plus the speed margin)
+        lo, hi = np.minimum(ii, jj), np.maximum(ii, jj)
+        _, first, inv = np.unique(lo * (int(hi.max()) + 1) + hi, return_index=True, return_inverse=True)
+        inv = inv.reshape(-1)
+        ua, ub = ii[first], jj[first]
+        coarse = np.unique(np.concatenate([np.arange(0, T, _STRIDE), [T - 1]]))
+        Qc = Q[:, coarse]  # (N, T', n)
+        far = _norm(Qc[ua] - Qc[ub]).max(axis=1)  # (U,) m
+        dt = float(times[1] - times[0]) if T > 1 else 0.0
+        reach = far + (_STRIDE // 2) * (self.speeds[ua] + self.speeds[ub]) * dt
+        # a pair listed both ways is screened against either end's bound (both columns exact if either may bind)
+        lim = np.minimum(bound[ua], bound[ub])
+        may = reach * (1 + 1e-9) + 1e-9 > lim  # (U,)
+        cols = np.flatnonzero(may[inv])  # the neighbour pairs (columns) computed sample by sample
+        if len(cols):
+            m = np.flatnonzero(may)
+            at = np.zeros(len(may), dtype=np.intp)
+            at[m] = np.arange(len(m))
+            dist = _norm(Q[ua[m]] - Q[ub[m]])  # (M, T): each unordered pair once (the same norms)
+            out[:, cols] = np.maximum(
+                -clearance_from_distance(Spec.NEIGHBOURS, dist[at[inv[cols]]].T, bound[ii[cols]]), 0.0)
+        self._shortfall = out
+        return out
 
     def _need(self) -> np.ndarray:
         """The pair distances (m) the schedule keeps: ``r_i + r_j + eps + separation``, at most
