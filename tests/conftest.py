@@ -74,3 +74,13 @@ def velocity_to(env, targets: dict[str, Sequence[float]]) -> dict[str, np.ndarra
 @pytest.fixture(params=ACCELERATORS)
 def accelerator(request) -> str:
     return request.param
+
+
+def same_bits(x, y) -> bool:
+    """``x`` and ``y`` equal to the bit (dicts, tuples, lists and arrays; shapes, dtypes and NaN payloads too)."""
+    if isinstance(x, dict):
+        return x.keys() == y.keys() and all(same_bits(x[k], y[k]) for k in x)
+    if isinstance(x, (tuple, list)):
+        return len(x) == len(y) and all(same_bits(a, b) for a, b in zip(x, y, strict=True))
+    x, y = np.asarray(x), np.asarray(y)
+    return x.shape == y.shape and x.dtype == y.dtype and x.tobytes() == y.tobytes()

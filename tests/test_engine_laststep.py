@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import same_bits
 
 from dnmpc_gym import scenarios
 from dnmpc_gym.disturbances import Disturbance
@@ -36,15 +37,6 @@ class _SometimesBroken(Disturbance):
             else:
                 w[...] = self.bad
         return w
-
-
-def _same(x, y) -> bool:
-    if isinstance(x, dict):
-        return x.keys() == y.keys() and all(_same(x[k], y[k]) for k in x)
-    if isinstance(x, (tuple, list)):
-        return len(x) == len(y) and all(_same(a, b) for a, b in zip(x, y, strict=True))
-    x, y = np.asarray(x), np.asarray(y)
-    return x.shape == y.shape and x.dtype == y.dtype and x.tobytes() == y.tobytes()  # (NaN payloads too)
 
 
 def _geometry(venv) -> tuple:
@@ -84,7 +76,7 @@ def test_every_output_equals_the_reference_with_violations_and_non_finite_copies
     fast, ref = runs
     assert fast[0][0].shape == ref[0][0].shape
     for k, (x, y) in enumerate(zip(fast, ref, strict=True)):
-        assert _same(x, y), f"entry {k} differs"
+        assert same_bits(x, y), f"entry {k} differs"
     steps = fast[2::2]
     numerr = sum(int(s[4]["final_info"]["numerical_error"].sum()) for s in steps if "final_info" in s[4])
     violated = sum(int(s[4]["violated"].sum()) + (int(s[4]["final_info"]["violated"].sum())
@@ -109,7 +101,7 @@ def test_parallel_env_violation_records_equal_the_reference():
             out.append((env.state(), env.last_violations, env.episode_violations))
         recs.append(out)
     for x, y in zip(*recs, strict=True):
-        assert _same(x, y)
+        assert same_bits(x, y)
     assert any(isinstance(o, tuple) and len(o) == 5 and any(i["numerical_error"] for i in o[4].values())
                for o in recs[0])
     records = [r[1] for r in recs[0] if isinstance(r, tuple) and len(r) == 3]
@@ -127,9 +119,9 @@ def test_an_ended_copy_stepped_again_takes_the_whole_sub_step_check():
     for k in range(12):
         U = np.ascontiguousarray(rng.uniform(-4, 4, engines[0].U.shape))
         outs = [e.step(U) for e in engines]
-        assert _same(outs[0], outs[1]), f"step {k}"
+        assert same_bits(outs[0], outs[1]), f"step {k}"
         for key in ("clearance", "first_substep", "other", "violation_time", "observations", "finite"):
-            assert _same(getattr(engines[0].geo, key), getattr(engines[1].geo, key)), f"step {k}: {key}"
+            assert same_bits(getattr(engines[0].geo, key), getattr(engines[1].geo, key)), f"step {k}: {key}"
     assert not engines[0].geo.finite.any()
 
 
@@ -184,4 +176,4 @@ def test_non_finite_clearance_equals_the_reference(partial):
         venv.reset(seed=4)
         runs.append([venv.step(rng.uniform(-1, 1, (5, 3, 2)) * 20) for _ in range(10)])
     assert any("final_info" in o[4] and o[4]["final_info"]["numerical_error"].any() for o in runs[0])
-    assert _same(*runs)
+    assert same_bits(*runs)

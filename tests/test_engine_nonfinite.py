@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import same_bits
 
 from dnmpc_gym import scenarios
 from dnmpc_gym.disturbances import Disturbance
@@ -44,15 +45,6 @@ class _BadAt(Disturbance):
         if k == PERIOD and s == self.substep and rng.random() < self.p:  # (the copy's own stream decides)
             w[self.agent, self.comp] = self.bad
         return w
-
-
-def _same(x, y) -> bool:
-    if isinstance(x, dict):
-        return x.keys() == y.keys() and all(_same(x[k], y[k]) for k in x)
-    if isinstance(x, (tuple, list)):
-        return len(x) == len(y) and all(_same(a, b) for a, b in zip(x, y, strict=True))
-    x, y = np.asarray(x), np.asarray(y)
-    return x.shape == y.shape and x.dtype == y.dtype and x.tobytes() == y.tobytes()
 
 
 SCENARIOS = {"paper": lambda: scenarios.paper(),
@@ -88,7 +80,7 @@ def test_a_non_finite_substep_ends_the_copy_with_numerical_error(scn, bad, subst
         env.reset(seed=12)  # a reset recovers
         _, _, term, _, infos = env.step(act)
         assert not any(i["numerical_error"] for i in infos.values()) and np.isfinite(env.state()).all()
-    assert _same(runs["numba"], runs["numpy"])
+    assert same_bits(runs["numba"], runs["numpy"])
 
 
 @pytest.mark.parametrize("bad, substep, dependent", [(np.nan, 3, False), (np.inf, 7, True), (-np.inf, 0, True)])
@@ -113,7 +105,7 @@ def test_the_broken_copies_end_and_the_others_go_on(bad, substep, dependent):
         assert np.isfinite(venv.state()).all()  # the broken copies auto-reset
         for k in range(1, PERIOD + 1):  # no copy ended before
             assert not out[k][2].any()
-    assert _same(res["numba"], res["numpy"])
+    assert same_bits(res["numba"], res["numpy"])
     # copy b equals parallel_env seeded with 40 + b, its ending step included
     for b in range(B):
         env = navigation_v0.parallel_env(scenario=sc, terminate_on=None,
@@ -160,7 +152,7 @@ def test_the_compiled_sub_step_check_equals_the_reference_on_non_finite_periods(
         got = _accel.period_check(traj, cidx, targets, offset, sign, source, starts, ends, party, D, P)
         for k, (x, y) in enumerate(zip((*got, D, P), ref, strict=True)):
             if k < 4:  # clearances (one positive NaN), sub-steps, parties, finiteness: bit for bit
-                assert _same(np.asarray(x), np.asarray(y)), f"output {k}"
+                assert same_bits(np.asarray(x), np.asarray(y)), f"output {k}"
             else:  # the scratch distances and positions the observations read (NaN payloads may differ)
                 assert np.array_equal(x, y, equal_nan=True), f"output {k}"
         cases += not ref[3]
