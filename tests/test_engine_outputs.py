@@ -8,19 +8,11 @@ import copy
 
 import numpy as np
 import pytest
+from conftest import same_bits
 
 from dnmpc_gym import scenarios
 from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.engine import Engine
-
-
-def _same(x, y) -> bool:
-    if isinstance(x, dict):
-        return x.keys() == y.keys() and all(_same(x[k], y[k]) for k in x)
-    if isinstance(x, (tuple, list)):
-        return len(x) == len(y) and all(_same(a, b) for a, b in zip(x, y, strict=True))
-    x, y = np.asarray(x), np.asarray(y)
-    return x.shape == y.shape and x.dtype == y.dtype and np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
 
 
 def _arrays(x):
@@ -47,7 +39,7 @@ def test_returned_vector_outputs_are_fresh_and_never_change_later():
         frozen.append(copy.deepcopy(kept[-1]))
         ended += int("final_obs" in kept[-1][4])
         for k, f in zip(kept, frozen, strict=True):
-            assert _same(k, f)
+            assert same_bits(k, f)
     assert ended >= 2  # steps with copies that ended and were reset
     obs, rew, term, trunc, infos = kept[-1]
     assert obs.dtype == np.float32 and obs.shape == (5, 3, venv.single_observation_space.shape[0])
@@ -74,7 +66,7 @@ def test_compiled_outputs_equal_the_reference_as_copies_end(kw):
         for _ in range(12):
             out.append(venv.step(rng.uniform(-30, 30, (6, venv.num_agents, 2))))
         runs.append(out)
-    assert _same(runs[0], runs[1])
+    assert same_bits(runs[0], runs[1])
     ended = [o[4]["_final_obs"].sum() for o in runs[0][1:] if "final_obs" in o[4]]
     assert (max(ended) == 6) if kw.get("terminate_on", "any") is None else (0 < min(ended) < 6)
 
