@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["ObservationNormalizer", "save_normalization", "load_normalization", "convert_pickle", "npz_path",
-           "freeze_observation_statistics"]
+__all__ = ["ObservationNormalizer", "save_normalization", "load_normalization", "restore_normalization",
+           "convert_pickle", "npz_path", "freeze_observation_statistics"]
 
 
 def npz_path(pkl_path: str | Path) -> Path:
@@ -59,6 +59,18 @@ def load_normalization(path: str | Path) -> ObservationNormalizer:
     with np.load(Path(path), allow_pickle=False) as d:
         return ObservationNormalizer(d["obs_mean"], d["obs_var"], float(d["clip_obs"]), float(d["epsilon"]),
                                      bool(d["norm_obs"]))
+
+
+def restore_normalization(vecnorm: Any, path: str | Path) -> None:
+    """Set a ``VecNormalize``'s observation statistics (mean, var, count) from a file written by
+    :func:`save_normalization` (no pickle is loaded); ``ValueError`` if its observation width differs."""
+    with np.load(Path(path), allow_pickle=False) as d:
+        if d["obs_mean"].shape != vecnorm.obs_rms.mean.shape:
+            raise ValueError(f"{path}: observation width {d['obs_mean'].shape} != the env's "
+                             f"{vecnorm.obs_rms.mean.shape}")
+        vecnorm.obs_rms.mean = np.array(d["obs_mean"], dtype=np.float64)
+        vecnorm.obs_rms.var = np.array(d["obs_var"], dtype=np.float64)
+        vecnorm.obs_rms.count = float(d["obs_count"])
 
 
 def convert_pickle(pkl_path: str | Path) -> Path:

@@ -46,6 +46,7 @@ import numpy as np
 from dnmpc_gym.training.normalization import (
     checkpoint_callback,
     freeze_observation_statistics,
+    restore_normalization,
     save_normalization,
 )
 from dnmpc_gym.training.run_files import latest_checkpoint, load_config
@@ -444,13 +445,10 @@ def _load_warm_start(model: Any, venv: Any, record: dict[str, Any]) -> None:
     if hasattr(venv, "obs_rms"):
         if not stats.exists():
             raise FileNotFoundError(f"warm start {out}: no observation statistics {stats}")
-        with np.load(stats, allow_pickle=False) as d:
-            if d["obs_mean"].shape != venv.obs_rms.mean.shape:
-                raise ValueError(f"warm start {out}: observation width {d['obs_mean'].shape} != this run's "
-                                 f"{venv.obs_rms.mean.shape}")
-            venv.obs_rms.mean = np.array(d["obs_mean"], dtype=np.float64)
-            venv.obs_rms.var = np.array(d["obs_var"], dtype=np.float64)
-            venv.obs_rms.count = float(d["obs_count"])
+        try:
+            restore_normalization(venv, stats)
+        except ValueError as e:
+            raise ValueError(f"warm start {out}: {e}") from None
 
 
 def _brief(d: dict[str, Any]) -> dict[str, Any]:
