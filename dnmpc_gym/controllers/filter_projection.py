@@ -1,0 +1,179 @@
+"""The filter's projection of one agent's proposal.
+
+A part of :class:`~dnmpc_gym.controllers.safety_filter.SafetyFilter`.
+
+Pass-through candidates, the held first input, the FHOCP solve from its warm starts and its
+retries (second convexification, second QP solver, IPOPT), and the filter's recovery weights;
+see the module docstring of :mod:`dnmpc_gym.controllers.safety_filter`.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+import numpy as np
+
+from dnmpc_gym.controllers.filter_config import PASS_THROUGH_TOL
+from dnmpc_gym.controllers.ocp import AgentOCP, SolveResult
+from dnmpc_gym.controllers.recovery import APPLIED_WEIGHT, RecoveryOCP
+
+__all__ = ["FilterProjection"]
+
+
+def _ball(u: np.ndarray, bound: float) -> np.ndarray:
+    """Radial projection onto ``||u|| <= bound`` (the env's projection)."""
+    nrm = float(np.linalg.norm(u))
+    return u * (bound / nrm) if nrm > bound * (1 + 1e-9) else u
+
+
+class FilterProjection:
+    """One agent's projection with its solves and retries (a part of the safety filter)."""
+
+    def _solve(self, i: int, p: np.ndarray, u_prop: np.ndarray | None) -> SolveResult:
+        ocp = self.ocps[i]
+        assert u_prop is not None
+        u0 = _ball(u_prop, self.scenario.agents[i].input_bound)
+        t0 = time.perf_counter()
+        own = getattr(self, "_proposed_tails", {}).get(i)
+        if own is not None and self.config.tail_reference == "proposal":
+            p = ocp.with_tail_reference(p, own)  # the cost only: every row is the same
+        cfg = self.config
+        held_tried = False
+
+        def passes(tail: np.ndarray) -> SolveResult | None:
+            cand = np.vstack([u0[None], tail])
+            if ocp.is_feasible(cand, p, tol=PASS_THROUGH_TOL):
+                return SolveResult(cand, True, "pass_through", (time.perf_counter() - t0) * 1e3, 0)
+            return None
+
+        def held() -> SolveResult | None:
+            # the proposal held as u_0, the later inputs solved for (toward the tail reference):
+            # if a checked continuation exists, the proposal is applied exactly
+            nonlocal held_tried
+            held_tried = True
+            start = self.warm[i].copy() if own is None else np.vstack([u0[None], own])
+            start[0] = u0
+            res = ocp.solve(p, start, first_input=u0)
+            if not res.success:
+                return None
+            cand = res.inputs.copy()
+            cand[0] = u0  # held by its bounds; written back so that applied == proposed bit for bit
+            if not ocp.is_feasible(cand, p, tol=PASS_THROUGH_TOL):
+                return None
+            return SolveResult(cand, True, "held_first_input", (time.perf_counter() - t0) * 1e3,
+                               max(res.iterations, 0), res.lam_g)
+
+        if cfg.pass_through:
+            candidates: list[Any] = []
+            if own is not None:  # the proposer's own plan, else the continuation nearest to it
+                candidates += [own] + ([held] if cfg.hold_first_input else [])
+            candidates.append(np.zeros((self.K - 1, ocp.nu)))
+            prev = self._prev_inputs.get(i)
+            if prev is not None and np.any(prev[1:]):
+                candidates.append(prev[1:])
+            for cand in candidates:
+                out = cand() if callable(cand) else passes(cand)
+                if out is not None:
+                    return out
+        if cfg.hold_first_input and not held_tried:
+            out = held()
+            if out is not None:
+                return out
+        check_ms = (time.perf_counter() - t0) * 1e3
+        mode = self.config.warm_start
+        with_prop = self.warm[i].copy()
+        with_prop[0] = u0
+        res = ocp.solve(p, with_prop if mode == "proposal" else self.warm[i])
+        if not res.success and mode == "previous_then_proposal":
+            first = res
+            res = ocp.solve(p, with_prop)
+            res.solve_ms += first.solve_ms
+            res.iterations += max(first.iterations, 0)
+            if not res.success:
+                res.status = f"{first.status}; retry: {res.status}"
+        cfg = self.config
+        retries = ((cfg.second_convexification, self._second_ocp, cfg.second_convexification, False),
+                   (cfg.second_qpsol, self._qpsol_ocp, cfg.second_qpsol, False),
+                   (cfg.robust_retry, self._robust_ocp, "ipopt", True))
+        for enabled, ocp_of, label, robust in retries:  # the sqp's retries in order, each after a failure
+            if res.success or not enabled or cfg.solver != "sqp":
+                continue
+            first = res
+            res = ocp_of(i).solve(p, self.warm[i])
+            res.solve_ms += first.solve_ms
+            res.iterations += max(first.iterations, 0)
+            res.status = f"{first.status}; {label}: {res.status}"
+            if robust:
+                self.robust_retries += 1
+                self.robust_successes += res.success
+        res.solve_ms += check_ms
+        return res
+
+    def _recover(self, i, p, p_eps, prev, res, backups):
+        """The coordinator's recovery (level 3) with the applied interval's rows first: the filter's
+        recovery problem weighs a violation of the true specs until the next sampling time
+        ``APPLIED_WEIGHT`` times a violation of the later rows at eps (the DNMPC's weighs them alike)."""
+        ocp = self.ocps[i]
+        key = (i, ocp.slots)
+        rec = self._recovery.get(key)
+        if rec is None or rec.ocp is not ocp:
+            self._recovery[key] = RecoveryOCP(ocp, applied_weight=APPLIED_WEIGHT)
+        return super()._recover(i, p, p_eps, prev, res, backups)
+
+    def _reseed(self, i: int, p: np.ndarray, backups: list[Any]) -> np.ndarray | None:
+        """The coordinator's re-solve from the least-violating move-away backup, then (if it fails)
+        the same with the second convexification (``second_convexification``)."""
+        out = super()._reseed(i, p, backups)
+        if out is not None or not self.config.second_convexification or self.config.solver != "sqp":
+            return out
+        if not any(b.name != "stop" for b in backups):
+            return None
+        return super()._reseed(i, p, backups, solve_with=self._second_ocp(i))
+
+    def _second_ocp(self, i: int) -> AgentOCP:
+        """Agent i's FHOCP of its current slot class with sqpmethod's ``second_convexification``
+        (same rows, parameters and cost), made at its first use and shared per structure."""
+        ocp = self.ocps[i]
+        table = self.__dict__.setdefault("_second", {})
+        alt = table.get((i, ocp.slots))
+        if alt is None:
+            cfg = self.config
+            shared = self.__dict__.setdefault("_second_shared", {})
+            opts = {**cfg.solver_options, "convexify_strategy": cfg.second_convexification}
+            alt = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
+                           solver="sqp", solver_options=opts, max_iter=cfg.max_iter, shared=shared,
+                           **self._ocp_options())
+            table[(i, ocp.slots)] = alt
+        return alt
+
+    def _qpsol_ocp(self, i: int) -> AgentOCP:
+        """Agent i's FHOCP of its current slot class solved by sqpmethod with the QP solver
+        ``second_qpsol`` (same rows, parameters and cost), made at its first use and shared per structure."""
+        ocp = self.ocps[i]
+        table = self.__dict__.setdefault("_qpsol", {})
+        alt = table.get((i, ocp.slots))
+        if alt is None:
+            cfg = self.config
+            shared = self.__dict__.setdefault("_qpsol_shared", {})
+            opts = {**cfg.solver_options, "qpsol": cfg.second_qpsol, "qpsol_options": {"error_on_fail": False}}
+            alt = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
+                           solver="sqp", solver_options=opts, max_iter=cfg.max_iter, shared=shared,
+                           **self._ocp_options())
+            table[(i, ocp.slots)] = alt
+        return alt
+
+    def _robust_ocp(self, i: int) -> AgentOCP:
+        """Agent i's FHOCP of its current slot class with IPOPT (same rows and parameters), made
+        at its first use and shared by the agents of one structure."""
+        ocp = self.ocps[i]
+        table = self.__dict__.setdefault("_robust", {})
+        rob = table.get((i, ocp.slots))
+        if rob is None:
+            cfg = self.config
+            shared = self.__dict__.setdefault("_robust_shared", {})
+            rob = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
+                           solver="ipopt", max_iter=int(cfg.robust_max_iter), shared=shared,
+                           **self._ocp_options())
+            table[(i, ocp.slots)] = rob
+        return rob
