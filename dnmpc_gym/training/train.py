@@ -1,9 +1,10 @@
 """Train an SB3 policy (PPO or SAC) on ``navigation_v0`` with parameter sharing.
 
-Read top to bottom: a :class:`TrainConfig`, :func:`make_env` (one env copy
-with the training wrappers), :func:`make_vec_env` (copies -> one SB3 VecEnv
-with a slot per agent, monitored and normalised), :func:`build_model`, and
-:func:`train`, which optionally pre-trains the actor on DNMPC demonstrations
+Read in order: a :class:`TrainConfig` (:mod:`~dnmpc_gym.training.train_config`),
+:func:`make_env` (one env copy with the training wrappers) and :func:`make_vec_env`
+(copies -> one SB3 VecEnv with a slot per agent, monitored and normalised; both in
+:mod:`~dnmpc_gym.training.train_envs`), :func:`build_model` (:mod:`~dnmpc_gym.training.models`),
+and :func:`train` here, which optionally pre-trains the actor on DNMPC demonstrations
 (:mod:`dnmpc_gym.training.bc`), then learns with a progress bar, TensorBoard
 logs and periodic checkpoints, and saves beside the model everything needed
 to reload it (``config.json``, ``vecnormalize.pkl``).
@@ -33,7 +34,6 @@ rewards are normalised by ``VecNormalize`` (clip 10), saved beside the model.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import platform
 import sys
@@ -43,13 +43,29 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.training.models import _ACTIVATIONS as _ACTIVATIONS  # re-exported
+from dnmpc_gym.training.models import (
+    _actor_parameters,
+    _algo_class,
+    _load_warm_start,
+    build_model,
+    zero_residual,
+)
+from dnmpc_gym.training.models import _policy_kwargs as _policy_kwargs  # re-exported
 from dnmpc_gym.training.normalization import (
     checkpoint_callback,
     freeze_observation_statistics,
-    restore_normalization,
     save_normalization,
 )
 from dnmpc_gym.training.run_files import latest_checkpoint, load_config
+from dnmpc_gym.training.train_config import DEFAULT_CRITIC_WARMUP, DEFAULT_HYPERPARAMS, TrainConfig
+from dnmpc_gym.training.train_envs import _action_high as _action_high  # re-exported
+from dnmpc_gym.training.train_envs import _EnvFactory as _EnvFactory  # re-exported
+from dnmpc_gym.training.train_envs import (
+    _safety_filter_wrapper as _safety_filter_wrapper,  # re-exported
+)
+from dnmpc_gym.training.train_envs import has_safety_filter as has_safety_filter  # re-exported
+from dnmpc_gym.training.train_envs import make_engine_vec_env, make_env, make_vec_env, prior_spec
 
 __all__ = [
     "TrainConfig",
@@ -64,350 +80,6 @@ __all__ = [
     "prior_spec",
     "zero_residual",
 ]
-
-#: Default algorithm hyperparameters (SB3 keyword arguments); ``--hp`` overrides keys.
-DEFAULT_HYPERPARAMS: dict[str, dict[str, Any]] = {
-    "ppo": {
-        "n_steps": 256,  # per slot; x 12 slots = 3072 samples per update
-        "batch_size": 512,
-        "n_epochs": 10,
-        "learning_rate": 3e-4,
-        "gamma": 0.99,  # horizon ~100 steps = one 10 s episode
-        "gae_lambda": 0.95,
-        "clip_range": 0.2,
-        "ent_coef": 0.0,
-        "vf_coef": 0.5,
-        "max_grad_norm": 0.5,
-        "policy_kwargs": {"net_arch": {"pi": [128, 128], "vf": [128, 128]}, "activation_fn": "tanh",
-                          "log_std_init": -1.0},
-    },
-    "sac": {
-        "learning_rate": 3e-4,
-        "buffer_size": 300_000,
-        "learning_starts": 5_000,
-        "batch_size": 256,
-        "tau": 0.005,
-        "gamma": 0.99,
-        "train_freq": 1,  # every vec step (12 samples with 4 copies x 3 agents)
-        "gradient_steps": 2,  # 2 updates per 12 samples: CPU-bound compromise
-        "ent_coef": "auto",
-        "policy_kwargs": {"net_arch": [256, 256], "activation_fn": "relu"},
-    },
-}
-
-_ACTIVATIONS = {"tanh": "Tanh", "relu": "ReLU", "elu": "ELU"}
-
-
-@dataclasses.dataclass
-class TrainConfig:
-    """Everything a training run depends on; saved as ``config.json``.
-
-    Args:
-        algo: ``"ppo"`` or ``"sac"``.
-        scenario: ``"paper"`` or ``"random"`` (a new random scenario every
-            episode, :func:`dnmpc_gym.scenarios.random` with ``random_kwargs``).
-        timesteps: total SB3 timesteps (agent-steps), see module docstring;
-            0 with ``init`` saves the behaviour-cloned policy without RL.
-        seed: seeds torch, numpy and env copy ``c`` with ``seed + c``.
-        n_envs: env copies (each contributes one slot per agent).
-        subprocess: run copies in worker processes (``None``: only with the filter;
-            per-copy stack only).
-        engine: step the copies in one batched engine call
-            (:class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv` over
-            ``navigation_v0.vector_env``); ``None``: the engine unless the safety
-            filter is in the loop, which runs per copy
-            (:class:`~dnmpc_gym.training.vec_env.MultiAgentVecEnv`). Both give the
-            same slots, spaces, rewards and episode summaries.
-        out: output directory.
-        safety_filter: wrap each copy in ``SafetyFilterWrapper`` (filter in the loop).
-        filter_config: keyword arguments for ``SafetyFilterWrapper``.
-        reward: ``"shaped"`` or ``"mpc"``, see :class:`~dnmpc_gym.envs.wrappers.TrainingReward`.
-        reward_kwargs: coefficients for ``TrainingReward`` (progress, mpc_coef,
-            success_bonus, violation_penalty, correction_penalty).
-        env_kwargs: keyword arguments for ``navigation_v0.parallel_env``.
-        random_kwargs: keyword arguments for the random scenario generator.
-        init: ``None`` or ``"bc:PATH"`` (behaviour cloning from demos first).
-        bc_kwargs: options for :func:`dnmpc_gym.training.bc.pretrain`, plus
-            ``critic_warmup`` (timesteps of RL with the actor frozen after BC,
-            default :data:`DEFAULT_CRITIC_WARMUP`), ``log_std`` (reset the
-            PPO action log-std after BC; default: keep the initial value) and
-            ``freeze_normalization`` (default on: keep the observation
-            statistics of the demos for the whole run, see
-            :func:`~dnmpc_gym.training.normalization.freeze_observation_statistics`).
-        hyperparams: overrides of :data:`DEFAULT_HYPERPARAMS`.
-        action_limit: cap (env units) on the policy's action box, see
-            :class:`~dnmpc_gym.envs.wrappers.ScaleActions`; ``None`` for
-            the env's full ``u~`` box. 4.0 keeps the paper's agents below
-            4 m/s (0.4 m per step) and leaves the random scenarios' 3.0 alone.
-        normalize: ``VecNormalize`` observations and rewards.
-        checkpoint_freq: checkpoint every this many timesteps.
-        progress_bar: tqdm/rich progress bar.
-        torch_threads: ``torch.set_num_threads`` (1 on a shared machine).
-        max_minutes: wall-time budget for the whole run segment (BC included);
-            training stops early and saves when it is used up.
-        shapes: ``[[N, L], ...]``: train on random teams of these shapes at once
-            (one sub-VecEnv per shape, observations padded to the largest;
-            :mod:`dnmpc_gym.training.mixed_shapes`); ``None``: the one scenario.
-        time_feature: append ``[t / T, sin 2t, cos 2t]`` to the observations.
-        ego_frame: with ``shapes``: planar vectors of the observations in the agent's body frame,
-            obstacles nearest first (:class:`~dnmpc_gym.training.mixed_shapes.ObservationPadding`).
-        filter_forecast: with ``safety_filter``, the filter forecasts the policy
-            being trained (:mod:`dnmpc_gym.training.filter_hook`).
-        preset: the name of the recipe this config came from
-            (:mod:`dnmpc_gym.training.presets`), for the record.
-        demos: for a preset with BC: how to record the demos if the file is missing.
-        prior: residual policy learning (needs ``shapes`` and ``ego_frame``): the
-            :class:`~dnmpc_gym.training.residual.PotentialFieldPrior` configuration
-            (``{"name": "potential_field", **PriorConfig fields}``); the policy's action is
-            the prior's plus the network's (:class:`~dnmpc_gym.training.residual.ResidualVecEnv`),
-            whose action layer starts at zero, so the untrained policy is the prior.
-        timeout_penalty: with ``prior``, subtracted from each agent's training reward when an
-            episode ends without success and without a violation.
-        warm_start: ``None`` or ``"preset:NAME"``: first train preset ``NAME`` with this run's seed into
-            ``out/warm_start`` (unless a finished run of the same config is there), then start this run
-            from its policy and value weights (``model.zip``) and its observation statistics
-            (``vecnormalize.npz``); the warm start's wall time counts in this run's ``wall_time_s``
-            (:func:`warm_start_from`). The two runs must have the same observation width and network.
-    """
-
-    algo: str = "ppo"
-    scenario: str = "paper"
-    timesteps: int = 300_000
-    seed: int = 0
-    n_envs: int = 4
-    subprocess: bool | None = None
-    engine: bool | None = None
-    out: str = "runs/ppo_paper"
-    safety_filter: bool = False
-    filter_config: dict[str, Any] = dataclasses.field(default_factory=dict)
-    reward: str = "shaped"
-    reward_kwargs: dict[str, float] = dataclasses.field(default_factory=dict)
-    env_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
-    random_kwargs: dict[str, Any] = dataclasses.field(default_factory=lambda: {"n_agents": 3, "n_obstacles": 2})
-    init: str | None = None
-    bc_kwargs: dict[str, Any] = dataclasses.field(default_factory=dict)
-    hyperparams: dict[str, Any] = dataclasses.field(default_factory=dict)
-    action_limit: float | None = 4.0
-    normalize: bool = True
-    checkpoint_freq: int = 50_000
-    progress_bar: bool = True
-    torch_threads: int = 1
-    max_minutes: float | None = None
-    shapes: list[list[int]] | None = None
-    time_feature: bool = False
-    ego_frame: bool = False
-    filter_forecast: bool = False
-    preset: str | None = None
-    demos: dict[str, Any] | None = None
-    prior: dict[str, Any] | None = None
-    timeout_penalty: float = 0.0
-    warm_start: str | None = None
-
-    def __post_init__(self) -> None:
-        if self.prior is not None and not (self.shapes and self.ego_frame):
-            raise ValueError(f"prior {self.prior!r} needs padded body-frame observations: set shapes and "
-                             f"ego_frame (got shapes={self.shapes}, ego_frame={self.ego_frame})")
-        if self.algo not in DEFAULT_HYPERPARAMS:
-            raise ValueError(f"algo must be one of {sorted(DEFAULT_HYPERPARAMS)}, got {self.algo!r}")
-        if self.scenario not in ("paper", "random") and not str(self.scenario).endswith(".json"):
-            raise ValueError(f"scenario must be 'paper', 'random' or a .json path, got {self.scenario!r}")
-        if self.n_envs <= 0 or self.timesteps < 0 or (self.timesteps == 0 and not self.init):
-            raise ValueError(f"n_envs must be positive and timesteps positive (or 0 with --init: BC only), "
-                             f"got {self.n_envs}, {self.timesteps}")
-        if self.init is not None and not str(self.init).startswith("bc:"):
-            raise ValueError(f"init must be 'bc:PATH', got {self.init!r}")
-        if self.warm_start is not None:
-            if not str(self.warm_start).startswith("preset:"):
-                raise ValueError(f"warm_start must be 'preset:NAME', got {self.warm_start!r}")
-            if self.init is not None:
-                raise ValueError(f"warm_start {self.warm_start!r} and init {self.init!r} both set: choose one")
-
-    def resolved_hyperparams(self) -> dict[str, Any]:
-        """Defaults for ``algo`` updated with ``hyperparams`` (``policy_kwargs`` merged)."""
-        hp = json.loads(json.dumps(DEFAULT_HYPERPARAMS[self.algo]))
-        for key, value in self.hyperparams.items():
-            if key == "policy_kwargs" and isinstance(value, dict):
-                hp.setdefault("policy_kwargs", {}).update(value)
-            else:
-                hp[key] = value
-        return hp
-
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-
-def _safety_filter_wrapper():
-    try:
-        from dnmpc_gym.envs.wrappers import SafetyFilterWrapper  # noqa: PLC0415
-    except ImportError as exc:  # pragma: no cover - depends on the filter landing
-        raise RuntimeError(
-            "--safety-filter needs dnmpc_gym.envs.wrappers.SafetyFilterWrapper, which is not "
-            "available in this checkout"
-        ) from exc
-    return SafetyFilterWrapper
-
-
-def has_safety_filter() -> bool:
-    """Whether ``SafetyFilterWrapper`` can be imported (it is built in parallel)."""
-    try:
-        _safety_filter_wrapper()
-    except RuntimeError:
-        return False
-    return True
-
-
-def make_env(config: TrainConfig | dict[str, Any], training: bool = True) -> Any:
-    """One env copy with the training wrappers (see :mod:`dnmpc_gym.envs.wrappers`).
-
-    With ``training=False`` the reward is the env's own (no ``TrainingReward``),
-    used by evaluation; actions are still scaled to ``[-1, 1]``.
-    """
-    from dnmpc_gym.envs import navigation_v0
-    from dnmpc_gym.envs.wrappers import EpisodeSummary, ScaleActions, TrainingReward
-
-    cfg = config if isinstance(config, dict) else config.to_dict()
-    env_kwargs = dict(cfg.get("env_kwargs") or {})
-    if cfg["scenario"] == "random":
-        env_kwargs.setdefault("random_kwargs", dict(cfg.get("random_kwargs") or {}))
-    env = navigation_v0.parallel_env(scenario=cfg["scenario"], **env_kwargs)
-    if cfg.get("safety_filter"):
-        env = _safety_filter_wrapper()(env, **dict(cfg.get("filter_config") or {}))
-    if training:
-        env = TrainingReward(env, kind=cfg.get("reward", "shaped"), **dict(cfg.get("reward_kwargs") or {}))
-    env = EpisodeSummary(env)
-    return ScaleActions(env, limit=cfg.get("action_limit"))
-
-
-class _EnvFactory:
-    """Picklable ``make_env`` closure (for subprocess workers)."""
-
-    def __init__(self, cfg: dict[str, Any]) -> None:
-        self.cfg = cfg
-
-    def __call__(self) -> Any:
-        return make_env(self.cfg)
-
-
-def make_engine_vec_env(config: TrainConfig | dict[str, Any], training: bool = True) -> Any:
-    """``n_envs`` copies in one ``navigation_v0.vector_env`` as an SB3 VecEnv with the training reward."""
-    from dnmpc_gym.envs import navigation_v0
-    from dnmpc_gym.envs.wrappers.shaped_reward import RewardConfig
-    from dnmpc_gym.training.engine_vec_env import EngineVecEnv
-
-    cfg = config if isinstance(config, dict) else config.to_dict()
-    env_kwargs = dict(cfg.get("env_kwargs") or {})
-    if cfg["scenario"] == "random":
-        env_kwargs.setdefault("random_kwargs", dict(cfg.get("random_kwargs") or {}))
-    venv = navigation_v0.vector_env(num_envs=int(cfg["n_envs"]), scenario=cfg["scenario"], **env_kwargs)
-    reward = (RewardConfig(kind=cfg.get("reward", "shaped"), **dict(cfg.get("reward_kwargs") or {}))
-              if training else None)
-    return EngineVecEnv(venv, action_limit=cfg.get("action_limit"), reward=reward)
-
-
-def make_vec_env(config: TrainConfig) -> tuple[Any, Any, int]:
-    """``config.n_envs`` copies as one SB3 VecEnv (monitored, optionally normalised).
-
-    Returns ``(vec_env, monitor_env, n_agents)``; ``vec_env`` is the
-    ``VecNormalize`` (or the monitor when ``normalize`` is off).
-    """
-    from stable_baselines3.common.vec_env import VecMonitor, VecNormalize
-
-    from dnmpc_gym.training.vec_env import MultiAgentVecEnv
-
-    use_engine = config.engine if config.engine is not None else not config.safety_filter
-    if config.shapes or config.time_feature:
-        from dnmpc_gym.training.presets import make_mixed_vec_env
-
-        venv = make_mixed_vec_env(config.to_dict(), _EnvFactory, make_engine_vec_env)
-        if config.prior is not None:
-            from dnmpc_gym.training.residual import ResidualVecEnv, make_prior
-
-            high = _action_high(venv.venvs[0], config.action_limit)
-            prior = make_prior(venv.padding, prior_spec(config.to_dict()))
-            venv = ResidualVecEnv(venv, prior, high, timeout_penalty=config.timeout_penalty)
-    elif use_engine:
-        if config.safety_filter:
-            raise ValueError("engine=True cannot run the safety filter (it runs per copy); use engine=False")
-        venv = make_engine_vec_env(config.to_dict())
-    else:
-        subprocess = config.subprocess if config.subprocess is not None else config.safety_filter
-        venv = MultiAgentVecEnv([_EnvFactory(config.to_dict()) for _ in range(config.n_envs)],
-                                subprocess=bool(subprocess) and config.n_envs > 1)
-    n_agents = venv.n_agents
-    monitor = VecMonitor(venv)
-    gamma = float(config.resolved_hyperparams().get("gamma", 0.99))
-    if config.normalize:
-        return VecNormalize(monitor, norm_obs=True, norm_reward=True, clip_obs=10.0, gamma=gamma), monitor, n_agents
-    return monitor, monitor, n_agents
-
-
-def _action_high(sub: Any, action_limit: float | None) -> np.ndarray:
-    """The env-unit scale of a sub-VecEnv's ``[-1, 1]`` actions: the engine's ``high``, or for the per-copy
-    stack (the filter in the loop) ``min(u~, action_limit)`` of its first copy (what ``ScaleActions`` applies)."""
-    if hasattr(sub, "high"):
-        return np.asarray(sub.high, dtype=float)
-    from dnmpc_gym.envs.actions import action_box
-
-    env = sub._runners[0].env
-    return action_box(env, env.unwrapped.possible_agents[0], action_limit)
-
-
-def prior_spec(cfg: dict[str, Any]) -> dict[str, Any]:
-    """A run's ``prior`` with its ``action_limit`` (the prior saturates where the policy's box does)."""
-    spec = dict(cfg.get("prior") or {})
-    if cfg.get("action_limit") is not None:
-        spec.setdefault("action_limit", float(cfg["action_limit"]))
-    return spec
-
-
-def _policy_kwargs(hp: dict[str, Any]) -> dict[str, Any]:
-    import torch
-
-    pk = dict(hp.get("policy_kwargs") or {})
-    act = pk.get("activation_fn")
-    if isinstance(act, str):
-        pk["activation_fn"] = getattr(torch.nn, _ACTIVATIONS.get(act, act))
-    return pk
-
-
-def _algo_class(algo: str):
-    from stable_baselines3 import PPO, SAC
-
-    return {"ppo": PPO, "sac": SAC}[algo]
-
-
-def build_model(config: TrainConfig, venv: Any, tensorboard_log: str | None = None) -> Any:
-    """A fresh SB3 model for ``config`` on ``venv``."""
-    hp = config.resolved_hyperparams()
-    hp["policy_kwargs"] = _policy_kwargs(hp)
-    return _algo_class(config.algo)("MlpPolicy", venv, seed=config.seed, device="cpu",
-                                    tensorboard_log=tensorboard_log, verbose=0, **hp)
-
-
-#: timesteps of critic-only learning after behaviour cloning (``bc_kwargs["critic_warmup"]``).
-DEFAULT_CRITIC_WARMUP = 30_000
-
-
-def zero_residual(model: Any) -> None:
-    """Set the policy's action layer (weights and bias) to zero: the mean action is 0 for every observation."""
-    import torch
-
-    net = getattr(model.policy, "action_net", None)
-    if net is None:
-        raise ValueError(f"{type(model).__name__}'s policy has no action_net to start the residual at zero")
-    with torch.no_grad():
-        for p in net.parameters():
-            p.zero_()
-
-
-def _actor_parameters(model: Any) -> list:
-    """The parameters that define the policy's actions (actor network, log-std)."""
-    from dnmpc_gym.training.bc import actor_parameters as actor_params
-
-    params = actor_params(model)
-    if hasattr(model.policy, "log_std"):
-        params.append(model.policy.log_std)
-    return params
 
 
 def warm_start_from(config: TrainConfig) -> dict[str, Any]:
@@ -435,20 +107,6 @@ def warm_start_from(config: TrainConfig) -> dict[str, Any]:
                               f"{config.seed} ({rec.get('config')}); delete it or choose another --out")
     return {"preset": name, "out": str(out), "num_timesteps": int(rec["num_timesteps"]),
             "wall_time_s": time.time() - t0, "trained_now": trained_now}
-
-
-def _load_warm_start(model: Any, venv: Any, record: dict[str, Any]) -> None:
-    """Start ``model`` from the warm start's weights and ``venv`` from its observation statistics."""
-    out = Path(record["out"])
-    model.set_parameters(str(out / "model.zip"), exact_match=True, device="cpu")
-    stats = out / "vecnormalize.npz"
-    if hasattr(venv, "obs_rms"):
-        if not stats.exists():
-            raise FileNotFoundError(f"warm start {out}: no observation statistics {stats}")
-        try:
-            restore_normalization(venv, stats)
-        except ValueError as e:
-            raise ValueError(f"warm start {out}: {e}") from None
 
 
 def _brief(d: dict[str, Any]) -> dict[str, Any]:
