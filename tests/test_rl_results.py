@@ -14,7 +14,7 @@ from dnmpc_gym.training import rl_results  # noqa: E402
 
 def test_current_steps_cover_the_three_presets_and_the_reference_rows() -> None:
     names = [n for n, _ in rl_results.STEPS]
-    assert names == ["seed_sweep"]
+    assert names == ["seed_sweep", "results_md"]
     step = rl_results.STEPS[0][1]
     assert set(step[step.index("--presets") + 1].split(",")) == {"paper", "random", "random-filter"}
     assert "--prior" in step and "--reference" in step and step[step.index("--seeds") + 1] == "0-4"

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from dnmpc_gym.outputs import positive_int, refuse_existing
+from dnmpc_gym.training.results_md import add_arguments as results_md_arguments
 from dnmpc_gym.training.sweep import add_arguments as sweep_arguments
 
 __all__ = ["add_subcommands"]
@@ -159,6 +160,11 @@ def add_subcommands(sub: argparse._SubParsersAction) -> None:
     sweep_arguments(w)
     w.set_defaults(func=_sweep)
 
+    r = sub.add_parser("results-md", help="write RESULTS.md's generated section from the seed sweep's tables "
+                       "(dnmpc_gym.training.results_md)")
+    results_md_arguments(r)
+    r.set_defaults(func=_results_md)
+
 
 def _train(args: argparse.Namespace) -> int:
     from dnmpc_gym.training.train import TrainConfig, load_config, train
@@ -260,6 +266,12 @@ def _evaluate(args: argparse.Namespace) -> int:
              dnmpc_config=args.dnmpc_config, action_limit=args.action_limit, plots=not args.no_plots)
     print(Path(args.out, "summary.md").read_text())
     return 0
+
+
+def _results_md(args: argparse.Namespace) -> int:
+    from dnmpc_gym.training.results_md import main as results_md
+
+    return results_md(args)
 
 
 def _sweep(args: argparse.Namespace) -> int:

@@ -46,7 +46,7 @@ import shlex
 import time
 from pathlib import Path
 
-__all__ = ["STEPS", "LEGACY_STEPS", "main"]
+__all__ = ["STEPS", "LEGACY_STEPS", "REPORT_STEPS", "main"]
 
 _BALL = json.dumps({"disturbance": "ball"})
 #: evaluation seeds start here: disjoint from the demo seeds (0-59, 1000-1059)
@@ -72,7 +72,11 @@ REFERENCE_EVAL = ["--reference", "--reference-disturbances", "ball", "--referenc
 STEPS: list[tuple[str, list[str]]] = [
     ("seed_sweep", ["sweep", "--presets", "random-filter,paper,random", "--seeds", "0-4", *SWEEP_EVAL, "--prior",
                     *REFERENCE_EVAL, "--root", "runs/sweep", "--results", "results/rl/seeds"]),
+    ("results_md", ["results-md", "--results", "results/rl/seeds", "--steps", "results/rl/steps", "--out",
+                    "RESULTS.md", "--docs", "docs/rl"]),
 ]
+#: steps that only read finished results and write a report: run every time (no marker, nothing to resume).
+REPORT_STEPS = frozenset({"results_md"})
 
 #: measured costs on one core of the reference 2-core machine (``nice``, torch 1 thread, the other core loaded
 #: by other jobs: load average 3-5), what ``--dry-run`` estimates from. Training: wall seconds per seed, env
@@ -162,6 +166,8 @@ def estimate(steps: list[tuple[str, list[str]]] | None = None, cores: int = CORE
 
     out: dict = {"steps": {}, "wall_s": 0.0, "cores": cores}
     for name, step in steps if steps is not None else STEPS:
+        if name in REPORT_STEPS:  # reads finished files only: seconds
+            continue
         if step[0] != "sweep":
             raise ValueError(f"step {name}: no measured costs for `{step[0]}` steps (only sweep steps)")
         p = argparse.ArgumentParser()
@@ -270,6 +276,13 @@ def main(argv: list[str] | None = None) -> int:
         if step[0] == "sweep":
             step += ["--backend", args.backend] + (["--address", args.address] if args.address else [])
         marker = done_dir / f"{name}.json"
+        if name in REPORT_STEPS:
+            print(f"# {name}\ndnmpc-gym {shlex.join(step)}", flush=True)
+            if not args.dry_run:
+                rc = cli(step)
+                if rc:
+                    return rc
+            continue
         if marker.exists() and name not in force:
             old = json.loads(marker.read_text())
             if old.get("command") != step:
