@@ -85,6 +85,17 @@ def test_one_tiny_step_runs_once_and_is_resumed(tmp_path, monkeypatch, capsys) -
     capsys.readouterr()
     assert rl_results.main(["--backend", "sequential"]) == 0  # finished: skipped
     assert "finished before" in capsys.readouterr().out
+    # the marker records the runs the command stood for: the same command with other specs (a preset edited in
+    # the code) is run again, the sweep reusing its finished runs
+    assert marker["specs_digest"] == rl_results._specs_digest(marker["command"]) is not None
+    assert rl_results._specs_digest([*tiny[:7], "3", *tiny[8:]]) != marker["specs_digest"]
+    real = rl_results._specs_digest
+    monkeypatch.setattr(rl_results, "_specs_digest", lambda step: "edited" if step[0] == "sweep" else real(step))
+    assert rl_results.main(["--backend", "sequential"]) == 0
+    assert "finished before with other specs" in capsys.readouterr().out
+    assert json.loads((tmp_path / "steps" / "tiny.json").read_text())["specs_digest"] == "edited"
+    assert json.loads((res / "summary.json").read_text()) == table
+    monkeypatch.setattr(rl_results, "_specs_digest", real)
     monkeypatch.setattr(rl_results, "STEPS", [("tiny", [*tiny[:-1], str(tmp_path / "other")])])
     with pytest.raises(SystemExit, match="another command"):
         rl_results.main(["--backend", "sequential"])

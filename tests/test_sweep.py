@@ -45,15 +45,24 @@ def test_sequential_run_is_resumable_and_never_overwrites(tmp_path):
     assert not first.get("skipped") and first["num_timesteps"] >= 256
     again = run_one(spec)
     assert again["skipped"] and strip(again) == strip(first)
+    # more held-out episodes of the same run: the finished ones from the cache, the old result kept beside
     other = json.loads(json.dumps(spec))
     other["eval"]["episodes"] = 3
-    with pytest.raises(FileExistsError, match="different spec"):
-        run_one(other)
+    more = run_one(other)
+    assert not more.get("skipped") and more["num_timesteps"] == first["num_timesteps"]
+    for key, eps in strip(first)["episodes"].items():
+        assert strip(more)["episodes"][key][:2] == eps and len(strip(more)["episodes"][key]) == 3
+    assert json.loads((tmp_path / "paper" / "seed3" / "sweep_result.previous.json").read_text())["spec"] == spec
+    fewer = json.loads(json.dumps(spec))  # a second change while the previous result is still there: refused
+    fewer["eval"]["episodes"] = 1
+    with pytest.raises(FileExistsError, match="already extended once"):
+        run_one(fewer)
+    assert run_one(other)["skipped"]
     changed = json.loads(json.dumps(spec))  # an edited preset: its old result is not reused
     changed["recipe"]["reward_kwargs"] = {}
     with pytest.raises(FileExistsError, match="different spec"):
         run_one(changed)
-    table = aggregate([first], tmp_path / "res")
+    table = aggregate([more], tmp_path / "res")
     assert (tmp_path / "res" / "summary.md").exists()
     assert table["paper|ppo+filter|ball"]["violated"]["value"] == 0.0
     assert np.isfinite(table["paper|ppo|ball"]["mpc_cost"]["value"])

@@ -41,6 +41,7 @@ finished held-out episodes (``runs/sweep/PRESET/seedS/episodes/*.jsonl``).
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import shlex
 import time
@@ -245,6 +246,19 @@ LEGACY_STEPS: list[tuple[str, list[str]]] = [
 STEP_DIR = "results/rl/steps"
 
 
+def _specs_digest(step: list[str]) -> str | None:
+    """A digest of the runs a sweep step stands for (its specs: recipes, seeds, evaluation counts), so that a
+    finished step whose presets changed in the code is not taken as finished; ``None`` for other steps."""
+    if step[0] != "sweep":
+        return None
+    from dnmpc_gym.training import sweep
+
+    p = argparse.ArgumentParser()
+    sweep.add_arguments(p)
+    specs = sweep.specs_from_args(p.parse_args(step[1:]))
+    return hashlib.sha256(json.dumps(specs, sort_keys=True, default=str).encode()).hexdigest()
+
+
 def main(argv: list[str] | None = None) -> int:
     from dnmpc_gym.cli import main as cli
 
@@ -283,13 +297,19 @@ def main(argv: list[str] | None = None) -> int:
                 if rc:
                     return rc
             continue
+        digest = _specs_digest(step)
         if marker.exists() and name not in force:
             old = json.loads(marker.read_text())
             if old.get("command") != step:
                 raise SystemExit(f"step {name} finished with another command ({shlex.join(old.get('command', []))}); "
                                  f"its results are not overwritten: rerun with --force {name}")
-            print(f"# {name}: finished before ({marker}), skipped", flush=True)
-            continue
+            if old.get("specs_digest", digest) == digest:
+                print(f"# {name}: finished before ({marker}), skipped", flush=True)
+                continue
+            # the same command now means other runs (a preset's recipe or evaluation counts changed in the code):
+            # rerun it; the sweep reuses what still applies and refuses to overwrite what does not
+            print(f"# {name}: finished before with other specs (the presets changed since); running it again",
+                  flush=True)
         print(f"# {name}\ndnmpc-gym {shlex.join(step)}", flush=True)
         if args.dry_run:
             if step[0] == "sweep":
@@ -305,7 +325,8 @@ def main(argv: list[str] | None = None) -> int:
         if rc:
             return rc
         done_dir.mkdir(parents=True, exist_ok=True)
-        marker.write_text(json.dumps({"command": step, "exit": rc, "wall_time_s": time.time() - t0}, indent=1))
+        marker.write_text(json.dumps({"command": step, "exit": rc, "wall_time_s": time.time() - t0,
+                                      "specs_digest": digest}, indent=1))
     return 0
 
 

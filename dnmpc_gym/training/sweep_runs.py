@@ -104,6 +104,17 @@ def evaluate_run(spec: dict[str, Any]) -> dict[str, list[dict[str, Any]]]:
     return out
 
 
+def _more_episodes_of_the_same_run(old: dict[str, Any] | None, new: dict[str, Any]) -> bool:
+    """Whether ``new`` is ``old`` with other held-out episode counts only (``episodes``, ``filter_episodes``):
+    the same training and the same episodes from the same seeds, so the cached episodes carry over."""
+    if not old or "eval" not in old or "eval" not in new:
+        return False
+    counts = ("episodes", "filter_episodes")
+    rest_old = {**old, "eval": {k: v for k, v in old["eval"].items() if k not in counts}}
+    rest_new = {**new, "eval": {k: v for k, v in new["eval"].items() if k not in counts}}
+    return rest_old == rest_new
+
+
 def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     """Train (unless finished) and evaluate (unless finished) one run; returns its result (see :mod:`dnmpc_gym.training.sweep`)."""
     import torch
@@ -113,11 +124,21 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     result_path = out / "sweep_result.json"
     if result_path.exists():
         old = json.loads(result_path.read_text())
-        if old.get("spec") != spec:
+        if old.get("spec") == spec:
+            return {**old, "skipped": True}
+        if not _more_episodes_of_the_same_run(old.get("spec"), spec):
             raise FileExistsError(
                 f"{result_path} holds a finished result for a different spec ({old.get('spec')}), not {spec}: "
                 "delete it or choose another --root; it is not overwritten")
-        return {**old, "skipped": True}
+        # the same run asked for more (or fewer) held-out episodes: the finished ones come from the episode
+        # cache, the previous result is kept beside the new one
+        kept = out / "sweep_result.previous.json"
+        if kept.exists():
+            raise FileExistsError(f"{kept} exists: the evaluation of {out} was already extended once; move it away "
+                                  "to extend it again (it is not overwritten)")
+        result_path.rename(kept)
+        print(f"{out}: the evaluation counts changed ({old['spec']['eval']} -> {spec['eval']}); the finished "
+              f"episodes are reused from the cache, the previous result kept in {kept}", flush=True)
     if spec.get("reference"):
         out.mkdir(parents=True, exist_ok=True)
         t1 = time.time()
