@@ -59,9 +59,12 @@ def test_filter_episodes_per_disturbance_and_per_preset() -> None:
     assert sweep.parse_filter_episodes("ball=100,worst_case=20") == {"ball": 100, "worst_case": 20}
     with pytest.raises(ValueError, match="part 'ball'"):
         sweep.parse_filter_episodes("ball,worst_case=3")
-    ev = sweep.run_spec("random", 0, "r", episodes=50, filter_episodes="preset")["eval"]
+    ev = sweep.run_spec("random-filter", 0, "r", episodes=50, filter_episodes="preset")["eval"]
     assert [sweep.episodes_of(ev, "ppo+filter", d) for d in ("ball", "worst_case", "paper")] == [50, 20, 10]
     assert sweep.episodes_of(ev, "ppo", "paper") == 50
+    for preset in ("paper", "random"):  # the issue's >= 100 held-out episodes per seed on every row
+        full = sweep.run_spec(preset, 0, "r", filter_episodes="preset")["eval"]
+        assert {sweep.episodes_of(full, s, d) for s in ("ppo", "ppo+filter") for d in full["disturbances"]} == {100}
     ev = sweep.run_spec("paper", 0, "r", filter_episodes={"ball": 7})["eval"]
     assert sweep.episodes_of(ev, "ppo+filter", "ball") == 7 and sweep.episodes_of(ev, "ppo+filter", "paper") == 100
     with pytest.raises(ValueError, match="0..episodes"):

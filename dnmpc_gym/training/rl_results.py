@@ -10,8 +10,8 @@ sequential`` without Ray): the ``random-filter``, ``paper`` and ``random`` prese
 backend), evaluated on 100 held-out episodes per seed unfiltered under the ball,
 the worst case at the bound and the paper's sinusoid, and behind the filter given
 the policy on each preset's :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES`
-(random teams: 100 under the ball, 20 under the worst case, 10 under the sinusoid);
-the random presets' prior alone and the DNMPC rows on the first held-out episodes;
+(100 per row for ``paper`` and ``random``; ``random-filter``: 100 under the ball, 20 under the worst
+case, 10 under the sinusoid); the random presets' prior alone and the DNMPC rows on the same 100 episodes;
 across-seed means with 95 % stratified bootstrap intervals in
 ``results/rl/seeds/summary.md``. ``--legacy`` adds the earlier single-seed steps of
 sections 1-3 (:data:`LEGACY_STEPS`, ~85 min).
@@ -22,8 +22,8 @@ episode (:data:`TRAIN_COST_S`, :data:`EPISODE_COST_S`, measured on one core of t
 2-core machine with the other core loaded, RESULTS.md 0.6.5): the sweep's tasks
 scheduled in submission order on 2 cores (the long untrained rows first), and what
 is still to run given the finished trainings and episodes; a test keeps the
-estimate within :data:`BUDGET_S` (2 hours). Not run end to end: the estimate is the
-figure, measured costs times counts, not a timing of the whole pipeline.
+estimate within :data:`BUDGET_S` (2 hours). The costs are those of the first end-to-end
+run (70.5 minutes on the 2 cores with the earlier, smaller evaluation counts).
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
 the commands only. Every step is an ordinary CLI call, so any of them can be
@@ -54,16 +54,15 @@ _BALL = json.dumps({"disturbance": "ball"})
 #: and from the training copies' first resets (0 .. n_envs - 1).
 EVAL_SEED = "10000"
 
-#: the held-out evaluation of every trained run (RESULTS.md 0.6.5): 100 episodes per seed unfiltered under the
-#: ball, the worst case at the bound and the paper's sinusoid; behind the filter given the policy the preset's
-#: :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES` (random teams: 100 under the ball, 20 under the worst
-#: case, 10 under the sinusoid; the paper scenario: 20, 5, 5, its sinusoid and worst case being deterministic),
-#: the filter costing a median 2.7 s, a mean 3.5 s and ~10 s for a time-out per random-team episode (0.6.4).
+#: the held-out evaluation of every trained run: 100 episodes per seed unfiltered under the ball, the worst case
+#: at the bound and the paper's sinusoid; behind the filter given the policy the preset's
+#: :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES` (100 on every row of ``paper`` and ``random``;
+#: ``random-filter``: 100 under the ball, 20 under the worst case, 10 under the sinusoid).
 SWEEP_EVAL = ["--episodes", "100", "--filter-episodes", "preset", "--disturbances", "ball,worst_case,paper"]
-#: the rows without training on the random presets' first held-out episodes, under the ball: the DNMPC (20),
-#: the DNMPC + filter (10), the prior alone (20) and behind the filter (10); the DNMPC costs ~50 ms per step.
-REFERENCE_EVAL = ["--reference", "--reference-disturbances", "ball", "--reference-episodes", "20",
-                  "--reference-filter-episodes", "10"]
+#: the rows without training on the random presets' 100 held-out episodes, under the ball: the DNMPC and the
+#: DNMPC + filter, the prior alone and behind the filter (the same episodes as the PPO rows).
+REFERENCE_EVAL = ["--reference", "--reference-disturbances", "ball", "--reference-episodes", "100",
+                  "--reference-filter-episodes", "100"]
 
 #: the current recipes (RESULTS.md, section 0) in **one** Ray sweep, so that the 17 tasks (the three presets x 5
 #: training seeds, the prior's rows, the DNMPC rows) keep both cores busy; the rows without training, then the
@@ -85,34 +84,33 @@ REPORT_STEPS = frozenset({"results_md"})
 #: episode (``wall_s`` of the sweep's episode files), by (scenario kind, setting, disturbance). The source of
 #: each figure is RESULTS.md 0.6.5 unless noted.
 TRAIN_COST_S: dict[str, float] = {
-    # not measured this round: demos 105 s + BC 10 s + 0.98 M timesteps at 3,000/s (0.4.1, at load 13-22:
-    # 0.97-2.74 M timesteps in 467-502 s, 2,000-5,500/s) + the build
-    "paper": 450.0,
-    "random": 150.0,  # 368,640 timesteps: learn 89-135 s (0.6.3) + the engine build
-    # the whole recipe, warm start included: 328-604 s per seed at load 4-8, mean 440 s (0.6.4; 604: the guard)
-    "random-filter": 450.0,
+    # measured in the first end-to-end run (RESULTS.md, generated section; the machine at load 5-9 from other
+    # jobs): the task's training time, the engine build and the demos included
+    "paper": 70.0,  # demos + BC + 983,040 timesteps: 54-64 s per seed (learn 30-33 s)
+    "random": 70.0,  # 368,640 timesteps: 52-59 s per seed
+    "random-filter": 600.0,  # the warm start + 36,864 timesteps behind the filter: 292-601 s (two seeds at the guard)
 }
 EPISODE_COST_S: dict[tuple[str, str, str], float] = {
-    # random teams, PPO alone: 0.10-0.11 s mean over 5 x 100 ball episodes (0.6.4; the sinusoid and the worst case
-    # are the same env steps)
-    ("random", "ppo", "ball"): 0.15, ("random", "ppo", "worst_case"): 0.15, ("random", "ppo", "paper"): 0.15,
-    # behind the filter given the policy: ball 3.7 s mean over 5 x 100 episodes (median 1.8, max 54; 5.7 s over
-    # the first 150 at load 6-8), worst case 2.7 s (5 x 20), sinusoid not measured this round (0.6.3: median 6.0 s)
-    ("random", "ppo+filter", "ball"): 4.0, ("random", "ppo+filter", "worst_case"): 3.0,
-    ("random", "ppo+filter", "paper"): 6.0,
-    # the prior alone is cheaper than PPO (no network); behind the filter as PPO's
-    ("random", "prior", "ball"): 0.15, ("random", "prior", "worst_case"): 0.15, ("random", "prior", "paper"): 0.15,
-    ("random", "prior+filter", "ball"): 4.0, ("random", "prior+filter", "worst_case"): 3.0,
-    ("random", "prior+filter", "paper"): 6.0,
-    # the DNMPC on random teams: 1.0-1.2 s per episode (3 episodes, 129-139 steps), behind the filter with its
-    # plans 1.6 s (2 episodes), at load 3 (0.6.5); rounded up
-    ("random", "dnmpc", "ball"): 1.5, ("random", "dnmpc", "worst_case"): 1.5, ("random", "dnmpc", "paper"): 1.5,
-    ("random", "dnmpc+filter", "ball"): 2.5, ("random", "dnmpc+filter", "worst_case"): 2.5,
-    ("random", "dnmpc+filter", "paper"): 2.5,
-    # the paper scenario (100 steps): not measured this round; 0.1-0.4.1: 15.5-18.9 ms per filtered step
-    ("paper", "ppo", "ball"): 0.3, ("paper", "ppo", "worst_case"): 0.3, ("paper", "ppo", "paper"): 0.3,
-    ("paper", "ppo+filter", "ball"): 4.0, ("paper", "ppo+filter", "worst_case"): 5.0,
-    ("paper", "ppo+filter", "paper"): 4.0,
+    # mean wall seconds per held-out episode in the first end-to-end run (``wall_s`` of the episode files),
+    # rounded up; random teams, PPO alone: ball 0.15, worst case 0.37, sinusoid 0.12 (5 x 100 each, two presets)
+    ("random", "ppo", "ball"): 0.2, ("random", "ppo", "worst_case"): 0.4, ("random", "ppo", "paper"): 0.2,
+    # behind the filter given the policy: ball 3.1 s (median 1.6, max 66; 1,000 episodes), worst case 4.1 s
+    # (median 2.1, max 102; 200), sinusoid 2.4 s (median 1.8; 100)
+    ("random", "ppo+filter", "ball"): 3.2, ("random", "ppo+filter", "worst_case"): 4.2,
+    ("random", "ppo+filter", "paper"): 2.5,
+    # the prior alone (0.10 s, 20 episodes) and behind the filter (1.4 s, 10)
+    ("random", "prior", "ball"): 0.2, ("random", "prior", "worst_case"): 0.4, ("random", "prior", "paper"): 0.2,
+    ("random", "prior+filter", "ball"): 1.5, ("random", "prior+filter", "worst_case"): 4.2,
+    ("random", "prior+filter", "paper"): 2.5,
+    # the DNMPC on random teams: 0.99 s per episode (20), behind the filter with its plans 1.64 s (10)
+    ("random", "dnmpc", "ball"): 1.0, ("random", "dnmpc", "worst_case"): 1.0, ("random", "dnmpc", "paper"): 1.0,
+    ("random", "dnmpc+filter", "ball"): 1.7, ("random", "dnmpc+filter", "worst_case"): 1.7,
+    ("random", "dnmpc+filter", "paper"): 1.7,
+    # the paper scenario (100 steps): PPO alone 0.01-0.04 s; behind the filter ball 0.16 s, worst case 1.38 s,
+    # sinusoid 0.17 s (5 x 20, 5 x 5, 5 x 5)
+    ("paper", "ppo", "ball"): 0.05, ("paper", "ppo", "worst_case"): 0.05, ("paper", "ppo", "paper"): 0.05,
+    ("paper", "ppo+filter", "ball"): 0.2, ("paper", "ppo+filter", "worst_case"): 1.5,
+    ("paper", "ppo+filter", "paper"): 0.2,
 }
 #: the 2-hour budget of issue 10 (seconds, both cores).
 BUDGET_S = 7200.0

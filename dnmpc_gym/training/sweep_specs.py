@@ -18,13 +18,14 @@ __all__ = ["EVAL_DISTURBANCES", "EVAL_SEED", "PRESET_FILTER_EPISODES", "PRIOR_SE
 EVAL_SEED = 555_000
 #: evaluation disturbances per preset (the issue's rows: sinusoid, ball, the worst case at the bound).
 EVAL_DISTURBANCES = {p: ["paper", "ball", "worst_case"] for p in ("paper", "random", "random-filter")}
-#: filtered held-out episodes per seed and disturbance with ``--filter-episodes preset`` (RESULTS.md 0.6.5): on
-#: the paper scenario the sinusoid and the worst case are deterministic (one episode repeated) and PPO passes
-#: behind the filter uncorrected under the ball (0.4.1); on random teams the ball row carries the issue's
-#: >= 100 episodes per seed.
+#: filtered held-out episodes per seed and disturbance with ``--filter-episodes preset``: the issue's >= 100
+#: episodes per seed on every row of the ``paper`` and ``random`` presets (the paper scenario's filtered episodes
+#: cost 0.2-1.5 s, a random team's 2.4-4.1 s on average); ``random-filter``'s filtered rows under the worst case
+#: and the sinusoid keep 20 and 10 (its training alone costs up to its 10-minute guard per seed, so 100 there
+#: would take the pipeline past its 2 hours).
 PRESET_FILTER_EPISODES: dict[str, dict[str, int]] = {
-    "paper": {"ball": 20, "worst_case": 5, "paper": 5},
-    "random": {"ball": 100, "worst_case": 20, "paper": 10},
+    "paper": {"ball": 100, "worst_case": 100, "paper": 100},
+    "random": {"ball": 100, "worst_case": 100, "paper": 100},
     "random-filter": {"ball": 100, "worst_case": 20, "paper": 10},
 }
 
