@@ -59,9 +59,12 @@ def test_filter_episodes_per_disturbance_and_per_preset() -> None:
     assert sweep.parse_filter_episodes("ball=100,worst_case=20") == {"ball": 100, "worst_case": 20}
     with pytest.raises(ValueError, match="part 'ball'"):
         sweep.parse_filter_episodes("ball,worst_case=3")
-    ev = sweep.run_spec("random", 0, "r", episodes=50, filter_episodes="preset")["eval"]
+    ev = sweep.run_spec("random-filter", 0, "r", episodes=50, filter_episodes="preset")["eval"]
     assert [sweep.episodes_of(ev, "ppo+filter", d) for d in ("ball", "worst_case", "paper")] == [50, 20, 10]
     assert sweep.episodes_of(ev, "ppo", "paper") == 50
+    for preset in ("paper", "random"):  # the issue's >= 100 held-out episodes per seed on every row
+        full = sweep.run_spec(preset, 0, "r", filter_episodes="preset")["eval"]
+        assert {sweep.episodes_of(full, s, d) for s in ("ppo", "ppo+filter") for d in full["disturbances"]} == {100}
     ev = sweep.run_spec("paper", 0, "r", filter_episodes={"ball": 7})["eval"]
     assert sweep.episodes_of(ev, "ppo+filter", "ball") == 7 and sweep.episodes_of(ev, "ppo+filter", "paper") == 100
     with pytest.raises(ValueError, match="0..episodes"):
@@ -85,6 +88,17 @@ def test_one_tiny_step_runs_once_and_is_resumed(tmp_path, monkeypatch, capsys) -
     capsys.readouterr()
     assert rl_results.main(["--backend", "sequential"]) == 0  # finished: skipped
     assert "finished before" in capsys.readouterr().out
+    # the marker records the runs the command stood for: the same command with other specs (a preset edited in
+    # the code) is run again, the sweep reusing its finished runs
+    assert marker["specs_digest"] == rl_results._specs_digest(marker["command"]) is not None
+    assert rl_results._specs_digest([*tiny[:7], "3", *tiny[8:]]) != marker["specs_digest"]
+    real = rl_results._specs_digest
+    monkeypatch.setattr(rl_results, "_specs_digest", lambda step: "edited" if step[0] == "sweep" else real(step))
+    assert rl_results.main(["--backend", "sequential"]) == 0
+    assert "finished before with other specs" in capsys.readouterr().out
+    assert json.loads((tmp_path / "steps" / "tiny.json").read_text())["specs_digest"] == "edited"
+    assert json.loads((res / "summary.json").read_text()) == table
+    monkeypatch.setattr(rl_results, "_specs_digest", real)
     monkeypatch.setattr(rl_results, "STEPS", [("tiny", [*tiny[:-1], str(tmp_path / "other")])])
     with pytest.raises(SystemExit, match="another command"):
         rl_results.main(["--backend", "sequential"])
