@@ -14,7 +14,11 @@ from dnmpc_gym.controllers.guidance import (
     Guidance,
     GuidanceConfig,
     _close_pairs,
+    _close_pairs_strided,
+    _sample_untimed,
     _segment_clear,
+    _strided_reach,
+    _TimedPath,
     shortest_path,
 )
 
@@ -165,6 +169,68 @@ def test_close_pairs_never_misses_a_close_pair(n, T, dim, lag, seed):
                 d = np.where(apart <= lag, d, np.inf)
             if i != j and d.min() < 1.0:
                 assert j in got[i], (i, j)
+
+
+@settings(max_examples=150, deadline=None)
+@given(st.integers(2, 10), st.integers(5, 60), st.sampled_from([2, 3]), st.integers(0, 30), st.integers(2, 7),
+       st.integers(0, 10_000))
+def test_strided_close_pairs_never_miss_a_close_pair(n, T, dim, lag, stride, seed):
+    """From every ``stride``-th sample (the reach and the lag widened by the longest step), the pair
+    lists still hold every pair that two samples at most ``lag`` apart bring within ``reach``
+    (brute force over all sample pairs); paths that stand still part of the time included."""
+    rng = np.random.default_rng(seed)
+    if seed % 2:  # random walks that stand still part of the time
+        steps = rng.normal(scale=0.4, size=(n, T, dim)) * (rng.uniform(size=(n, T, 1)) < 0.7)
+        paths = [rng.uniform(-4, 4, dim) + np.cumsum(steps[k], axis=0) for k in range(n)]
+    else:  # straight lines at one speed after a wait (every step as long as the longest: tight widening)
+        t = np.arange(T)[:, None]
+        paths = []
+        for _ in range(n):
+            u = rng.normal(size=dim)
+            paths.append(rng.uniform(-2, 2, dim) + 0.3 * np.maximum(t - rng.integers(0, T), 0) * u / np.linalg.norm(u))
+    got = _close_pairs_strided(paths, 1.0, lag, stride=stride)
+    # the widened reach and lag themselves, by brute force over the kept samples (the hash grid
+    # is generous, so this is the check that fails if the widening falls short)
+    kept, wider, kept_lag = _strided_reach(paths, 1.0, lag, stride)
+    apart = np.abs(np.arange(T)[:, None] - np.arange(T)[None])
+    apart_kept = np.abs(np.arange(len(kept[0]))[:, None] - np.arange(len(kept[0]))[None])
+    for i in range(n):
+        assert i not in got[i]
+        for j in range(n):
+            d = np.where(apart <= lag, np.linalg.norm(paths[i][:, None] - paths[j][None], axis=-1), np.inf)
+            if i != j and d.min() < 1.0:
+                assert j in got[i], (i, j, stride)
+                dk = np.where(apart_kept <= kept_lag, np.linalg.norm(kept[i][:, None] - kept[j][None], axis=-1), np.inf)
+                assert dk.min() <= wider, (i, j, stride, dk.min(), wider)
+
+
+def test_sampled_untimed_paths_equal_each_path_sampled_alone():
+    """The two-vertex paths sampled all at once give each path's own ``position`` to the last bit
+    (a held point, a segment, a polyline, a zero-length segment, times before and after the path)."""
+    rng = np.random.default_rng(3)
+    paths = [_TimedPath.at_speed(rng.uniform(-5, 5, (k, 2)), float(rng.uniform(0.5, 2.0)), 0.0) for k in (2, 3, 2, 5, 2)]
+    paths.append(_TimedPath(np.array([0.0]), np.array([[1.0, 2.0]])))
+    paths.append(_TimedPath.at_speed(np.array([[1.0, 1.0], [1.0, 1.0]]), 1.0, 0.0))
+    times = np.arange(-0.5, 12.0, 0.05)
+    got = _sample_untimed(paths, times)
+    for p, row in zip(paths, got, strict=True):
+        assert row.tobytes() == p.position(times).tobytes()
+
+
+@pytest.mark.parametrize("make", [lambda: swarms.crossing_flows(40, seed=1), lambda: swarms.crossing_flows(45, seed=2, n_flows=3)])
+def test_group_schedule_strided_pairs_change_nothing(make, monkeypatch):
+    """The group schedule hashes its close pairs from every tenth sample; with every pair checked
+    instead the order, delays and paths are the same to the last bit (a flow waits: the check decided)."""
+    sc = make()
+    fast = Guidance(sc, SCHEDULES)
+    assert fast.schedule_report.get("groups", 0) >= 2 and max(fast.schedule_report["delays_s"]) > 0
+    monkeypatch.setattr(guidance_module, "_close_pairs_strided",
+                        lambda paths, reach, lag, stride=10: [[j for j in range(len(paths)) if j != i]
+                                                              for i in range(len(paths))])
+    full = Guidance(sc, SCHEDULES)
+    assert fast.schedule_report == full.schedule_report and fast.order == full.order and fast.mode == full.mode
+    for a, b in zip(fast.paths, full.paths, strict=True):
+        assert a.points.tobytes() == b.points.tobytes() and a.times.tobytes() == b.times.tobytes()
 
 
 @pytest.mark.parametrize("make", [lambda: scenarios.random(14, 3, seed=0), lambda: scenarios.random(6, 3, seed=4),

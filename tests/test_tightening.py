@@ -60,6 +60,30 @@ def test_certificate_pair_band_holds_both_tubes_by_hand(paper):
     assert cert["agents"][0]["largest_feasible_pair_c"] == pytest.approx((1.99 - 1.01) / 2)
 
 
+@pytest.mark.parametrize("make, scheme", [(scenarios.paper, "round_robin"), (scenarios.paper, "concurrent"),
+                                          (lambda: scenarios.random(6, 2, seed=3), "round_robin"),
+                                          (lambda: scenarios.random(8, 3, seed=1), "colouring")])
+def test_certificate_bands_are_the_per_step_pair_bounds_to_the_last_bit(make, scheme):
+    """The certificate computes each neighbour's band over the K steps at once; every entry is
+    ``cs.pair_bounds(i, j, eps + c + c_j)`` of that step's numbers, bit for bit, and ``empty`` is
+    ``lower >= upper`` (the dynamics tube and a fixed tube)."""
+    sc = make()
+    cs = sc.constraint_set()
+    for tube in ("dynamics", "lipschitz:L=1,w=0.1"):
+        cert = certificate(sc, tube, 0.6, scheme=scheme)
+        index = {a.name: k for k, a in enumerate(sc.agents)}
+        checked = 0
+        for i, agent in enumerate(cert["agents"]):
+            for step in agent["steps"]:
+                for band in step["neighbour_band"]:
+                    j = index[band["neighbour"]]
+                    lo, hi = cs.pair_bounds(i, j, sc.margin + step["c"] + band["c_other"])
+                    assert (band["lower"], band["upper"]) == (float(lo), float(hi))
+                    assert band["empty"] is (float(lo) >= float(hi))
+                    checked += 1
+        assert checked > 0
+
+
 def test_certificate_flags_goals_outside_the_pair_tube(paper):
     """A constant tube of 0.1 m per agent: lower bound 1.01 + 0.2 = 1.21 m > the 1.2 m between the goals."""
     cert = certificate(paper, "constant:c=0.1", 0.6)

@@ -297,6 +297,8 @@ _WINDOW = 4
 _GROUP_DELAY_STEP = 0.5
 #: most agents whose close pairs are marked in an (N, N) table (more: sorted pair codes, O(pairs) memory)
 _PAIR_MATRIX = 2048
+#: every how many samples the group schedule hashes its close pairs (:func:`_close_pairs_strided`)
+_CLOSE_STRIDE = 10
 #: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
 _NEAR_LAG = 20
 
@@ -433,6 +435,32 @@ def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) 
     return [dst[bounds[i] : bounds[i + 1]].tolist() for i in range(N)]
 
 
+def _close_pairs_strided(paths: list[np.ndarray], reach: float, lag: int, stride: int = _CLOSE_STRIDE
+                         ) -> list[list[int]]:
+    """A superset of the pairs of :func:`_close_pairs` ``(paths, reach, lag)`` that come within
+    ``reach`` metres at points at most ``lag`` samples apart, from every ``stride``-th sample
+    alone (``stride`` times fewer points to hash). A sample ``t`` is within ``(stride - 1) l_i``
+    of the kept sample ``stride floor(t / stride)`` (``l_i`` the longest step between two
+    samples of path i), and two samples at most ``lag`` apart keep samples at most
+    ``ceil((lag + stride - 1) / stride)`` kept samples apart: so pairs within ``reach`` are
+    within ``reach + (stride - 1) (l_i + l_j)`` at kept samples that close in time. Every pair
+    it adds stays farther than ``reach`` at every time: a schedule's clearance check passes it
+    (the same schedule, less hashing)."""
+    if not paths or stride <= 1 or len(paths[0]) <= stride:
+        return _close_pairs(paths, reach, lag)
+    kept, wider, kept_lag = _strided_reach(paths, reach, lag, stride)
+    return _close_pairs(kept, wider, lag=kept_lag)
+
+
+def _strided_reach(paths: list[np.ndarray], reach: float, lag: int, stride: int
+                   ) -> tuple[list[np.ndarray], float, int]:
+    """:func:`_close_pairs_strided`'s kept samples (every ``stride``-th), reach (m) and lag (kept samples)."""
+    P = np.stack(paths)  # (N, T, n)
+    longest = float(_norm(np.diff(P, axis=1)).max(initial=0.0))  # m per sample, every path
+    wider = (reach + 2 * (stride - 1) * longest) * (1 + 1e-9) + 1e-9
+    return list(P[:, ::stride]), wider, -(-(int(lag) + stride - 1) // stride)
+
+
 def _offset_pairs(offs: np.ndarray, need: np.ndarray, reach: float, test) -> bool:
     """Whether ``test(dist, need)`` holds for the pairs ``i < j`` of some row of ``offs``
     ``(M, N, n)`` closer than ``reach`` metres (found with a k-d tree per row; ``dist`` computed
@@ -517,6 +545,27 @@ class _TimedPath:
         return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
 
 
+def _sample_untimed(paths: list[_TimedPath], times: np.ndarray) -> np.ndarray:
+    """``np.stack([p.position(times) for p in paths])`` ``(N, T, n)``, the two-vertex paths (straight
+    segments, most of a swarm's) all at once: the same floating-point operations as
+    :meth:`_TimedPath.position` (segment 0, ``w = clip((t - t_0) / max(t_1 - t_0, 1e-12), 0, 1)``,
+    ``p_0 (1 - w) + p_1 w``), so the same numbers."""
+    times = np.asarray(times, float)
+    n = paths[0].points.shape[1]
+    out = np.empty((len(paths), len(times), n))
+    two = np.array([len(p.times) == 2 for p in paths], dtype=bool)
+    if two.any():
+        k = np.flatnonzero(two)
+        t01 = np.array([paths[i].times for i in k.tolist()])  # (M, 2)
+        p01 = np.array([paths[i].points for i in k.tolist()])  # (M, 2, n)
+        dt = np.maximum(t01[:, 1] - t01[:, 0], 1e-12)
+        w = np.clip((times[None, :] - t01[:, :1]) / dt[:, None], 0.0, 1.0)[..., None]  # (M, T, 1)
+        out[k] = p01[:, None, 0] * (1.0 - w) + p01[:, None, 1] * w
+    for i in np.flatnonzero(~two).tolist():
+        out[i] = paths[i].position(times)
+    return out
+
+
 class Guidance:
     """Reference paths and schedule for every agent of a scenario.
 
@@ -536,6 +585,7 @@ class Guidance:
         self._waypoints: dict[int, np.ndarray] = {}
         self._shortfall: np.ndarray | None = None  # see _neighbour_shortfall
         self._sampled: np.ndarray | None = None  # (N, T, n), the paths it sampled
+        self._untimed_paths: tuple | None = None  # see _untimed
         if scenario.position_dim > 3:  # the roadmap draws from rng: every path now, in order
             #: agents whose straight segment is blocked (their paths go round an obstacle)
             self._blocked = np.array([len(self._waypoints_of(i, rng)) > 2 for i in range(scenario.n_agents)])
@@ -623,17 +673,26 @@ class Guidance:
         p = self.paths[i]
         return p.position(times), p.tangent(times)
 
+    def _untimed(self) -> list[_TimedPath]:
+        """Every agent's path at its speed without delay (made once per waypoints and speeds)."""
+        waypoints = self.waypoints  # every agent's (made on first use)
+        key = (id(self._waypoints), len(self._waypoints), self.speeds.tobytes())
+        if self._untimed_paths is None or self._untimed_paths[0] != key:
+            paths = [_TimedPath.at_speed(w, s, 0.0) for w, s in zip(waypoints, self.speeds, strict=True)]
+            self._untimed_paths = (key, paths)
+        return self._untimed_paths[1]
+
     def _schedule_samples(self):
         """The schedule's sampling: the untimed paths, the sample time ``dt`` (s), the sampled
         paths without delay ``(T, n)`` each, the delays in samples ``(D,)`` and the sample
         indices of each delayed copy ``(D, T)``."""
         cfg = self.config
-        untimed = [_TimedPath.at_speed(w, s, 0.0) for w, s in zip(self.waypoints, self.speeds, strict=True)]
+        untimed = self._untimed()
         dt = cfg.delay_step / 2
         max_delay = min(sum(p.arrival for p in untimed) + 2.0, cfg.max_delay)
         horizon = max(p.arrival for p in untimed) + max_delay + 1.0
         times = np.arange(0.0, horizon, dt)
-        base = [p.position(times) for p in untimed]  # (T, n) each, no delay
+        base = list(_sample_untimed(untimed, times))  # (T, n) each, no delay
         shifts = np.arange(0, int(max_delay / cfg.delay_step) + 1) * 2  # delay k*delay_step = 2k samples
         idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
         return untimed, dt, base, shifts, idx
@@ -849,7 +908,8 @@ class Guidance:
             if best is None or key < best[0]:
                 best = (key, order, delays.copy(), len(stuck))
         (broken, makespan), order, delays, n_stuck = best
-        report = {"order": [sc.agent_names[i] for i in order], "delays_s": [float(d) for d in delays],
+        names = sc.agent_names  # a tuple made per call: once, not once per agent
+        report = {"order": [names[i] for i in order], "delays_s": [float(d) for d in delays],
                   "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": n_stuck}
         return list(order), delays, report
 
@@ -869,7 +929,7 @@ class Guidance:
         if n_groups < 2:
             return None
         rng = np.random.default_rng([cfg.seed, 7919])
-        untimed = [_TimedPath.at_speed(w, s, 0.0) for w, s in zip(self.waypoints, self.speeds, strict=True)]
+        untimed = self._untimed()
         dt = cfg.delay_step / 2
         longest = max(p.arrival for p in untimed)
         max_delay = max(cfg.max_delay, longest)
@@ -886,7 +946,7 @@ class Guidance:
         shifts = np.arange(0, int(max_delay / _GROUP_DELAY_STEP) + 1) * step_samples
         idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
         need = self._need()
-        close = _close_pairs(base, float(need.max()), lag=int(shifts[-1]))
+        close = _close_pairs_strided(base, float(need.max()), lag=int(shifts[-1]))
         members = [np.flatnonzero(label == g) for g in range(n_groups)]
         orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
         orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
@@ -951,7 +1011,8 @@ class Guidance:
                 best = (key, order, delays.copy())
         (stuck, broken, makespan), order, delays = best
         agent_order = [int(i) for g in order for i in members[g]]
-        report = {"order": [sc.agent_names[i] for i in agent_order], "delays_s": [float(d) for d in delays],
+        names = sc.agent_names  # a tuple made per call: once, not once per agent
+        report = {"order": [names[i] for i in agent_order], "delays_s": [float(d) for d in delays],
                   "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": stuck,
                   "groups": int(n_groups)}
         return agent_order, delays, report
@@ -960,7 +1021,7 @@ class Guidance:
         """The group schedule's sample times (s): every ``delay_step / 2`` up to the longest path's
         time plus the longest delay (the longer of ``max_delay`` and that time) and 1 s."""
         cfg = self.config
-        longest = max(_TimedPath.at_speed(w, s, 0.0).arrival for w, s in zip(self.waypoints, self.speeds, strict=True))
+        longest = max(p.arrival for p in self._untimed())
         return np.arange(0.0, longest + max(cfg.max_delay, longest) + 1.0, cfg.delay_step / 2)
 
     def _neighbour_shortfall(self, times: np.ndarray) -> np.ndarray:
@@ -980,8 +1041,7 @@ class Guidance:
         sc, cfg = self.scenario, self.config
         cs = sc.constraint_set()
         ii, jj = np.nonzero(cs.neighbour_mask)
-        Q = np.stack([_TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
-                      for k in range(sc.n_agents)], axis=0)  # (N, T, n)
+        Q = _sample_untimed(self._untimed(), times)  # (N, T, n)
         bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
         T = len(times)
         self._sampled = Q  # the untimed paths on the grid (the group schedule's samples)

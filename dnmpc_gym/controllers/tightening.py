@@ -340,15 +340,19 @@ def certificate(
     for i, a in enumerate(scenario.agents):
         neighbours = [index[j_name] for j_name in scenario.neighbour_sets[a.name]]
         ages = {j: 0.0 if (scheme == "round_robin" and j < i) else h for j in neighbours}
+        # per neighbour, the K steps at once: the same sums (eps + c) + c_j and bounds as one
+        # pair_bounds call per step (elementwise, the same floating-point operations)
+        c_all = np.asarray(own[i], dtype=float)
+        rows = []
+        for j in neighbours:
+            c_j = np.asarray(other[j][ages[j]], dtype=float)
+            lo, hi = cs.pair_bounds(i, j, eps + c_all + c_j)
+            rows.append((names[j], c_j.tolist(), np.asarray(lo, float).tolist(), np.asarray(hi, float).tolist()))
         steps = []
         for k in range(K):
             c = float(own[i][k])
-            band = []
-            for j in neighbours:
-                c_j = float(other[j][ages[j]][k])
-                lo, hi = (float(v) for v in cs.pair_bounds(i, j, eps + c + c_j))
-                band.append({"neighbour": names[j], "c_other": c_j, "lower": lo, "upper": hi,
-                             "empty": bool(lo >= hi)})
+            band = [{"neighbour": name, "c_other": cj[k], "lower": lo[k], "upper": hi[k], "empty": lo[k] >= hi[k]}
+                    for name, cj, lo, hi in rows]
             boundary = cs.agent_bounds(i, eps + c)[1]
             is_empty = any(b["empty"] for b in band) or boundary <= 0
             if is_empty:
