@@ -17,6 +17,7 @@ from dnmpc_gym.controllers.colouring import constraint_edges, greedy_colouring, 
 from dnmpc_gym.controllers.dnmpc import slot_classes
 from dnmpc_gym.controllers.exchange import Plan
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists, packing_bound
+from dnmpc_gym.controllers.ocp import AgentOCP
 from dnmpc_gym.dynamics import SmoothNumpyOps
 from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.pair_check import all_pairs_agent_clearances, swept_agent_clearances
@@ -49,6 +50,44 @@ def test_shared_solver_gives_the_plans_of_per_agent_solvers_bit_for_bit():
     np.testing.assert_array_equal(a, b)
     for pa, pb in zip(shared.plans, alone.plans, strict=True):
         np.testing.assert_array_equal(pa.inputs, pb.inputs)
+
+
+@pytest.mark.parametrize("cost, S, S_n, obstacle_slots, terminal", [
+    ("track", 4, 4, None, "off"), ("track", 8, 3, None, "soft"), ("filter", 5, 0, None, "off"),
+    ("track", 6, 2, 2, "hard")])
+def test_mapped_slot_rows_are_the_unrolled_rows_to_the_last_bit(cost, S, S_n, obstacle_slots, terminal):
+    """The slot rows written once (one slot's SX function, mapped over the slots) are the rows
+    written out per slot and point: the same row kinds in the same order, the same values bit for
+    bit at random inputs and parameters (keep-in rows in some slots or none, obstacle slots, a
+    terminal set), and the same number of rows."""
+    sc = scenarios.random(6, 3, seed=2)
+    kw = dict(neighbour_slots=S_n, terminal_set=terminal, obstacle_slots=obstacle_slots,
+              obstacle_tube=0.5 if obstacle_slots else None)
+    mapped = AgentOCP(sc, 1, 6, 10, 2, S, cost, **kw)
+    unrolled = AgentOCP(sc, 1, 6, 10, 2, S, cost, mapped_slots=False, **kw)
+    assert mapped.structure is not unrolled.structure
+    assert mapped.kinds == unrolled.kinds and mapped.n_g == unrolled.n_g
+    assert sum(k[0] == Spec.AGENTS for k in mapped.kinds) == S * 21  # now and 20 constraint points per slot
+    assert sum(k[0] == Spec.NEIGHBOURS for k in mapped.kinds) == S_n * 21
+    rng = np.random.default_rng(0)
+    for _ in range(10):
+        U, p = rng.uniform(-4, 4, (6, 2)), rng.uniform(-3, 3, mapped.n_p)
+        assert mapped.constraint_values(U, p).tobytes() == unrolled.constraint_values(U, p).tobytes()
+
+
+def test_mapped_slot_rows_give_the_plans_of_the_unrolled_rows_bit_for_bit(monkeypatch):
+    """A closed loop (every agent in a slot class with keep-in rows in some slots) plans the same
+    inputs to the last bit with the mapped slot rows as with the rows written out per slot."""
+    import dnmpc_gym.controllers.ocp as ocp_module
+
+    sc = swarms.crossing_flows(12, seed=1)
+    a = _closed_loop_actions(sc, DNMPC(sc), 15)
+    init = ocp_module.AgentOCP.__init__
+    monkeypatch.setattr(ocp_module.AgentOCP, "__init__", lambda self, *args, **kw: init(self, *args, **kw, mapped_slots=False))
+    ctrl = DNMPC(sc)
+    assert ctrl._shared and all("mapped_slots" in key[-1] for key in ctrl._shared)  # every FHOCP unrolled
+    b = _closed_loop_actions(sc, ctrl, 15)
+    assert a.tobytes() == b.tobytes()
 
 
 def test_agents_of_one_structure_share_one_compiled_solver():

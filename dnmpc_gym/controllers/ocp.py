@@ -33,6 +33,12 @@ the agent's own constants (its obstacle and boundary bounds, input bound u~
 and the weights Q, R, P), and (for the safety filter) the proposed first input
 and the reference of the later inputs (the proposer's own tail; zero: a stop).
 
+Slot rows written once: the rows of one slot (its keep-out and keep-in rows at every point) are
+one SX function, called for every slot at once (``Function.map``, evaluated on SX), so the
+Python that builds the FHOCP does not grow with the slot count; the rows are put back in the
+order of the rows written out per slot and point (``mapped_slots=False``, the reference): the same
+expression graph, the same plans to the last bit.
+
 Build once, solve many: everything agent-specific is a parameter, so agents
 with the same dynamics, horizon, constraint points, slot count and options
 share one compiled solver. Pass the same ``shared`` dict to their
@@ -192,6 +198,9 @@ class AgentOCP:
             with more reachable obstacles raises).
         obstacle_tube: with ``obstacle_slots``, the largest own tube (m, :func:`own_tube_bound`)
             of any ``c`` passed to :meth:`params` (a larger one raises): it sets the reach.
+        mapped_slots: build the slot rows from one slot's SX function mapped over the slots (the
+            default) or write them out per slot and point (``False``: the reference, the same rows
+            and plans bit for bit, slower to build at many slots).
         neighbour_slots: ``None`` (default): a keep-in (connectivity) row for every slot. A number
             ``S_n <= slots``: keep-in rows for the first ``S_n`` slots only (the coordinator fills
             the slots neighbours first, and an agent has at most ``S_n`` neighbours); the other
@@ -219,6 +228,7 @@ class AgentOCP:
         obstacle_slots: int | None = None,
         obstacle_tube: float | None = None,
         neighbour_slots: int | None = None,
+        mapped_slots: bool = True,
     ) -> None:
         if terminal_set not in ("off", "soft", "hard"):
             raise ValueError(f"terminal_set must be 'off', 'soft' or 'hard', got {terminal_set!r}")
@@ -283,6 +293,8 @@ class AgentOCP:
             options["obstacle_slots"] = self.obstacle_slots
         if self.neighbour_slots is not None:
             options["neighbour_slots"] = self.neighbour_slots
+        if not mapped_slots:  # the reference build: a key of its own (the default keeps the keys of before)
+            options["mapped_slots"] = False
         key = structure_key(scenario, index, **options)
         st = None if shared is None else shared.get(key)
         #: seconds this constructor spent building the solver (0 when it reused a shared one)
@@ -311,7 +323,7 @@ class AgentOCP:
 
     def _build(self, K, points_first, points_later, slots, cost, terminal_set, eps_omega, terminal_penalty,
                solver, solver_options, filter_regularisation, max_iter, obstacle_slots=None,
-               neighbour_slots=None) -> FHOCPStructure:
+               neighbour_slots=None, mapped_slots=True) -> FHOCPStructure:
         """Build the NLP (agent constants as parameters) and its solver."""
         t0 = time.perf_counter()
         dyn, cs = self.dyn, self.scenario.constraint_set()
@@ -391,6 +403,7 @@ class AgentOCP:
 
         g = []
         kinds = []
+        point_data = []  # per point (now first): position, inter-sample term, own tube
         for p_i in range(-1, P):  # -1: now (the first interval's left end, untightened: the true specs)
             if p_i < 0:
                 pt, dv, ln, c_p = x0[:n], dev[0], [step[0]], 0
@@ -401,6 +414,7 @@ class AgentOCP:
                 ln = [step[p_i], step[p_i + 1]] if right else [step[p_i]]
                 c_p = c_own[p_i]
             l2 = sum(ca.sumsqr(v) for v in ln) / 4.0
+            point_data.append((pt, dv, c_p))
             for l_i in range(L):
                 b = tighten(Spec.OBSTACLES, obst_b[l_i], -eps if p_i < 0 else c_p)
                 g.append(ca.sumsqr(pt - obst_c[l_i]) - l2 - (b + dv) ** 2)
@@ -408,7 +422,7 @@ class AgentOCP:
             b = tighten(Spec.BOUNDARY, bnd_b, -eps if p_i < 0 else c_p)
             g.append(keep_in(b - dv, pt - cs.workspace_centre))
             kinds.append((Spec.BOUNDARY, p_i, -1))
-            for s in range(S):
+            for s in range(0 if mapped_slots else S):
                 col = s * Pq + p_i + 1
                 rel = pt - q[:, col]
                 if p_i < 0:
@@ -423,6 +437,15 @@ class AgentOCP:
                 if s < S_n:
                     g.append(keep_in(tighten(Spec.NEIGHBOURS, b_in[s, p_i + 1], c_p) - dv, rel))
                     kinds.append((Spec.NEIGHBOURS, p_i, s))
+        slot_rows = None
+        if mapped_slots and S > 0:  # every slot's rows at once, slot-major (put in order below)
+            slot_rows = self._slot_rows(point_data, step, q, b_out, b_in, P, S, S_n, keep_in)
+            for s_ in range(S):
+                for p_i in range(-1, P):
+                    kinds.append((Spec.AGENTS, p_i, s_))
+                    if s_ < S_n:
+                        kinds.append((Spec.NEIGHBOURS, p_i, s_))
+        n_main = len(g)
         # Unseen agents (Assumption 2 gives no information about them): bound the
         # displacement over the applied interval, see DNMPC docs.
         for p_i in range(points_first):
@@ -445,12 +468,28 @@ class AgentOCP:
             g.append(sigma)
             kinds.append(("slack", K, -1))
             J += terminal_penalty * sigma
-        keep = np.array([k[0] not in ("terminal", "slack") for k in kinds])
-        gv = ca.vertcat(*g)
         wv = ca.vertcat(*w)
         obst_p = [obst_b] if obstacle_slots is None else [ca.vec(obst_cm), obst_b]
         pv = ca.vertcat(x0, ca.vec(ref), ca.vec(q), ca.vec(b_out), ca.vec(b_in), ca.vec(c), delta,
                         *obst_p, bnd_b, ub, ca.vec(Q), ca.vec(R), ca.vec(Pm), u_prop, ca.vec(u_tail))
+        if slot_rows is None:
+            gv = ca.vertcat(*g)
+        else:
+            # the unrolled rows' order: per point its obstacle and boundary rows, then per slot its
+            # keep-out and keep-in rows; then the rest
+            gv = ca.vertcat(*g[:n_main], slot_rows, *g[n_main:])
+            at = {k: r for r, k in enumerate(kinds)}
+            order = []
+            for p_i in range(-1, P):
+                order += [at[(Spec.OBSTACLES, p_i, l_i)] for l_i in range(L)] + [at[(Spec.BOUNDARY, p_i, -1)]]
+                for s_ in range(S):
+                    order.append(at[(Spec.AGENTS, p_i, s_)])
+                    if s_ < S_n:
+                        order.append(at[(Spec.NEIGHBOURS, p_i, s_)])
+            order += list(range(n_main + slot_rows.numel(), len(kinds)))
+            kinds = [kinds[r] for r in order]
+            gv = gv[order]
+        keep = np.array([k[0] not in ("terminal", "slack") for k in kinds])
         nlp = {"x": wv, "p": pv, "f": J, "g": gv}
         name = f"fhocp_{self.agent.name}"
         if solver == "ipopt":
@@ -487,6 +526,53 @@ class AgentOCP:
         self_tube = ca.Function("own_tube", [ca.vec(U), ca.vec(c)], [ca.vertcat(*c_own)])
         return FHOCPStructure(nlp_solver, plugin, opts, g_fun, traj_fun, kinds, keep, self.point_times,
                               int(gv.numel()), int(pv.numel()), n_slack, time.perf_counter() - t0, tube_fun=self_tube)
+
+    @staticmethod
+    def _slot_rows(point_data: list, step: list, q: Any, b_out: Any, b_in: Any, P: int, S: int, S_n: int,
+                   keep_in: Any) -> Any:
+        """Every slot's rows, slot-major (slot s: per point, now first, its keep-out row and, for
+        ``s < S_n``, its keep-in row), as one SX column. The rows of one slot are written once, as an
+        SX function of the own trajectory's terms (positions ``(n, P+1)`` now first, inter-sample
+        terms ``(P+1,)``, own tube ``(P,)``, chords ``(n, P)``) and the slot's parameters (positions
+        ``(n, P+1)``, keep-out and keep-in bounds ``(1, P+1)``), and called for all slots at once
+        (``Function.map``, evaluated on SX: CasADi writes out the same expressions in C++), instead
+        of once per slot and point in Python: the same rows, built in a time that hardly grows with
+        ``S``."""
+        n, Pq = point_data[0][0].numel(), P + 1
+        pt = ca.SX.sym("pt", n, Pq)
+        dv = ca.SX.sym("dv", Pq)
+        cp = ca.SX.sym("cp", P)
+        st = ca.SX.sym("st", n, P)
+        qs = ca.SX.sym("q", n, Pq)
+        bo = ca.SX.sym("b_out", 1, Pq)
+        bi = ca.SX.sym("b_in", 1, Pq)
+        out_rows, in_rows = [], []
+        for p_i in range(-1, P):  # the expressions of the unrolled rows (see _build), one slot
+            col = p_i + 1
+            c_p = 0 if p_i < 0 else cp[p_i]
+            rel = pt[:, col] - qs[:, col]
+            if p_i < 0:
+                lr = [st[:, 0] - (qs[:, col + 1] - qs[:, col])]
+            else:
+                lr = [st[:, p_i] - (qs[:, col] - qs[:, col - 1])]
+                if p_i + 1 < P:
+                    lr.append(st[:, p_i + 1] - (qs[:, col + 1] - qs[:, col]))
+            l2r = sum(ca.sumsqr(v) for v in lr) / 4.0
+            out_rows.append(ca.sumsqr(rel) - l2r - (tighten(Spec.AGENTS, bo[col], c_p) + dv[col]) ** 2)
+            in_rows.append(keep_in(tighten(Spec.NEIGHBOURS, bi[col], c_p) - dv[col], rel))
+        terms = [ca.horzcat(*[ca.SX(d[0]) for d in point_data]), ca.vertcat(*[ca.SX(d[1]) for d in point_data]),
+                 ca.vertcat(*[ca.SX(d[2]) for d in point_data[1:]]), ca.horzcat(*[ca.SX(v) for v in step])]
+        parts = []
+        if S_n:
+            both = [r for pair in zip(out_rows, in_rows, strict=True) for r in pair]
+            f_in = ca.Function("slot_rows", [pt, dv, cp, st, qs, bo, bi], [ca.vertcat(*both)])
+            parts.append(ca.vec(f_in.map(S_n)(*terms, q[:, : S_n * Pq], ca.reshape(b_out[:S_n, :].T, 1, S_n * Pq),
+                                              ca.reshape(b_in.T, 1, S_n * Pq))))
+        if S > S_n:
+            f_out = ca.Function("slot_rows_out", [pt, dv, cp, st, qs, bo], [ca.vertcat(*out_rows)])
+            parts.append(ca.vec(f_out.map(S - S_n)(*terms, q[:, S_n * Pq:],
+                                                   ca.reshape(b_out[S_n:, :].T, 1, (S - S_n) * Pq))))
+        return ca.vertcat(*parts)
 
     # -- parameters ------------------------------------------------------
     def params(
