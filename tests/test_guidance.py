@@ -9,7 +9,9 @@ from hypothesis import strategies as st
 
 from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.constraints import Spec
+from dnmpc_gym.controllers import group_schedule as group_schedule_module
 from dnmpc_gym.controllers import guidance as guidance_module
+from dnmpc_gym.controllers import path_checks as path_checks_module
 from dnmpc_gym.controllers.guidance import (
     Guidance,
     GuidanceConfig,
@@ -224,7 +226,7 @@ def test_group_schedule_strided_pairs_change_nothing(make, monkeypatch):
     sc = make()
     fast = Guidance(sc, SCHEDULES)
     assert fast.schedule_report.get("groups", 0) >= 2 and max(fast.schedule_report["delays_s"]) > 0
-    monkeypatch.setattr(guidance_module, "_close_pairs_strided",
+    monkeypatch.setattr(group_schedule_module, "_close_pairs_strided",
                         lambda paths, reach, lag, stride=10: [[j for j in range(len(paths)) if j != i]
                                                               for i in range(len(paths))])
     full = Guidance(sc, SCHEDULES)
@@ -242,8 +244,9 @@ def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):
     # the schedule itself (not its shortcut to the formation mode, tested below)
     monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: (0.0, False))
     fast = Guidance(sc, SCHEDULES)
-    monkeypatch.setattr(guidance_module, "_close_pairs",
-                        lambda paths, reach, lag=None: [[j for j in range(len(paths)) if j != i] for i in range(len(paths))])
+    every_pair = lambda paths, reach, lag=None: [[j for j in range(len(paths)) if j != i] for i in range(len(paths))]  # noqa: E731
+    for module in (guidance_module, path_checks_module):  # the schedule's and the group schedule's pair lists
+        monkeypatch.setattr(module, "_close_pairs", every_pair)
     full = Guidance(sc, SCHEDULES)
     assert max(fast.schedule_report["delays_s"]) > 0  # some agent waits: the pruned check decided it
     assert fast.schedule_report == full.schedule_report and fast.order == full.order and fast.mode == full.mode
@@ -389,7 +392,7 @@ def test_close_pairs_table_equals_the_sorted_pair_codes(lag, monkeypatch):
     rng = np.random.default_rng(3)
     paths = [np.cumsum(rng.normal(scale=0.3, size=(60, 2)), axis=0) + rng.uniform(-6, 6, 2) for _ in range(40)]
     table = _close_pairs(paths, 1.0, lag=lag)
-    monkeypatch.setattr(guidance_module, "_PAIR_MATRIX", 0)
+    monkeypatch.setattr(path_checks_module, "_PAIR_MATRIX", 0)
     codes = _close_pairs(paths, 1.0, lag=lag)
     assert table == codes
     assert sum(map(len, table)) > 0 and any(len(t) < 39 for t in table)

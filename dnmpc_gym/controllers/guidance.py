@@ -56,7 +56,32 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
+from dnmpc_gym.controllers.formation_first import formation_without_schedule, unavoidable_shortfall
 from dnmpc_gym.controllers.formation_shift import inside_bands, points_tree, shift_round_obstacles
+from dnmpc_gym.controllers.group_schedule import (
+    group_schedule,
+    group_times,
+    neighbour_shortfall,
+)
+from dnmpc_gym.controllers.path_checks import (  # noqa: F401 - names of this module before the move
+    _BLOCK,
+    _CLOSE_STRIDE,
+    _NEAR_LAG,
+    _PAIR_MATRIX,
+    _STRIDE,
+    _WINDOW,
+    _clear,
+    _close_pairs,
+    _close_pairs_strided,
+    _min_norm,
+    _norm,
+    _pair_norms,
+    _sample_untimed,
+    _sq_norm,
+    _strided_reach,
+    _TimedPath,
+    _window_boxes,
+)
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["Guidance", "GuidanceConfig", "shortest_path"]
@@ -252,215 +277,6 @@ def shortest_path(
     return pts[path[::-1]]
 
 
-def _sq_norm(diff: np.ndarray) -> np.ndarray:
-    """The squares of ``diff``'s last axis summed in order (the sum inside ``np.linalg.norm``)."""
-    sq = diff[..., 0] * diff[..., 0]
-    for k in range(1, diff.shape[-1]):
-        sq += diff[..., k] * diff[..., k]
-    return sq
-
-
-def _norm(diff: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(diff, axis=-1)`` for a short last axis, the same floating-point
-    operations (squares summed in order, then the root) without a reduction over it."""
-    return np.sqrt(_sq_norm(diff))
-
-
-def _pair_norms(P: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``_norm(P[:, a] - P[:, b])`` ``(T, E)`` (C-contiguous) for points ``P`` ``(T, M, n)`` and index
-    pairs ``a, b`` ``(E,)``, each unordered pair computed once: a pair listed both ways (a symmetric
-    neighbour mask) has differences that are each other's negatives exactly, so the same norms.
-    Gathered per agent from ``P`` laid out ``(M, T, n)`` (whole rows, no strided gathers): the
-    same numbers."""
-    lo, hi = np.minimum(a, b), np.maximum(a, b)
-    _, first, inv = np.unique(lo * (int(max(hi.max(initial=0), 0)) + 1) + hi, return_index=True, return_inverse=True)
-    Q = np.ascontiguousarray(P.transpose(1, 0, 2))  # (M, T, n)
-    if len(first) == len(a):
-        return np.ascontiguousarray(_norm(Q[a] - Q[b]).T)
-    return np.ascontiguousarray(_norm(Q[a[first]] - Q[b[first]]).T)[:, inv.reshape(-1)]
-
-
-def _min_norm(diff: np.ndarray, axis: int) -> np.ndarray:
-    """``_norm(diff).min(axis)`` with one root per result: the correctly rounded root is
-    monotone, so the root of the least square is the least root (the same numbers)."""
-    return np.sqrt(_sq_norm(diff).min(axis=axis))
-
-
-#: every how many samples the schedule's coarse gap check looks first
-_STRIDE = 10
-#: others in the first block of the schedule's coarse check (rows that fail a block skip the rest;
-#: each next block twice as large)
-_BLOCK = 4
-#: coarse samples per window of the schedule's box test (others far from a candidate in every window are dropped)
-_WINDOW = 4
-#: start-delay granularity of the group schedule, seconds
-_GROUP_DELAY_STEP = 0.5
-#: most agents whose close pairs are marked in an (N, N) table (more: sorted pair codes, O(pairs) memory)
-_PAIR_MATRIX = 2048
-#: every how many samples the group schedule hashes its close pairs (:func:`_close_pairs_strided`)
-_CLOSE_STRIDE = 10
-#: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
-_NEAR_LAG = 20
-
-
-def _window_boxes(coarse: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
-    """The least and largest coordinates of ``coarse`` samples per window of ``_WINDOW`` samples along
-    ``axis`` (the box test of :func:`_clear`)."""
-    starts = np.arange(0, coarse.shape[axis], _WINDOW)
-    return np.minimum.reduceat(coarse, starts, axis=axis), np.maximum.reduceat(coarse, starts, axis=axis)
-
-
-def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need: np.ndarray,
-           step: np.ndarray, rows_of=None, drop_far: bool = False,
-           boxes: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
-    """Whether ``min_t ||cand[d, t] - others[j][t]|| >= need[j]`` for every j, per row d of
-    ``cand`` ``(D, T, n)``; ``others[j]`` ``(T, n)``, ``coarse`` their samples
-    ``0, _STRIDE, 2 _STRIDE, ...`` stacked ``(J, T', n)``. With ``rows_of`` (a function of
-    row indices returning those rows of the full candidates), ``cand`` holds only the coarse
-    samples ``(D, T', n)`` and full rows are made for the fine check alone.
-
-    Coarse first: those samples are a subset (a gap below ``need`` there fails), and the
-    distance to j moves at most ``step[j]`` metres per sample (the two speeds times the
-    sample time), so every sample is within ``(_STRIDE - 1) step`` of the coarse gap (a
-    coarse gap that large passes). Only the rest is checked sample by sample. With ``drop_far``,
-    the others that a box test shows far from every row at every coarse sample are left out
-    first (the same result: every row passes them); ``boxes``: the others' window boxes
-    ``_window_boxes(coarse, 1)`` if the caller keeps them (computed here otherwise).
-    """
-    cc = cand[:, ::_STRIDE] if rows_of is None else cand  # (D, T', n)
-    if drop_far and len(coarse) > 2 * _BLOCK:
-        # Drop the others that stay far from every row at every coarse sample: their coarse gap
-        # is at least need + (_STRIDE - 1) step, so every row passes them without a fine check.
-        # Bounded from below per window of _WINDOW coarse samples by the distance between the
-        # boxes of the rows' and that other's samples (O((D + J) T') work, no pairs).
-        starts = np.arange(0, cc.shape[1], _WINDOW)
-        lo_c = np.minimum.reduceat(cc.min(axis=0), starts, axis=0)  # (W, n)
-        hi_c = np.maximum.reduceat(cc.max(axis=0), starts, axis=0)
-        lo_j, hi_j = _window_boxes(coarse, 1) if boxes is None else boxes  # (J, W, n)
-        apart = np.maximum(np.maximum(lo_j - hi_c[None], lo_c[None] - hi_j), 0.0)
-        box = np.sqrt((apart * apart).sum(axis=2)).min(axis=1)  # (J,) m, at most every coarse gap
-        far = need + (_STRIDE - 1) * step
-        keep = np.flatnonzero(box <= far * (1 + 1e-9) + 1e-9)
-        if len(keep) < len(coarse):
-            others = [others[j] for j in keep.tolist()]
-            coarse, need, step = coarse[keep], need[keep], step[keep]
-    # coarse gaps ``(D, J)`` in blocks of the others, rows that already failed skipped (their
-    # gaps stay inf: unused, the row is false). The others in the order of the first row's
-    # coarse gap less need (smallest first: those most likely to fail the neighbouring rows
-    # too, so the rows fail in the first blocks). The result does not depend on the order: a
-    # row is true iff every gap passes, and the gaps are the same numbers in any order.
-    J = len(coarse)
-    if J > _BLOCK and len(cc) > 1:
-        perm = np.argsort(_min_norm(cc[0][None] - coarse, axis=1) - need, kind="stable")
-        coarse_p, need_p = coarse[perm], need[perm]
-    else:
-        perm, coarse_p, need_p = None, coarse, need
-    gap = np.full((len(cc), J), np.inf)
-    rows = np.ones(len(cc), dtype=bool)
-    b0, size = 0, _BLOCK
-    while b0 < J:  # blocks of _BLOCK others, then twice as many each time (rows that pass stay few calls)
-        alive = np.flatnonzero(rows)
-        if not len(alive):
-            break
-        g = _min_norm(cc[alive][:, None] - coarse_p[None, b0 : b0 + size], axis=2)
-        gap[alive, b0 : b0 + size] = g
-        rows[alive] &= (g >= need_p[None, b0 : b0 + size]).all(axis=1)
-        b0, size = b0 + size, 2 * size
-    if perm is not None:  # back to the others' order
-        gap_p, gap = gap, np.empty_like(gap)
-        gap[:, perm] = gap_p
-    ok = gap >= need[None]
-    unsure = ok & (gap - (_STRIDE - 1) * step[None] < need[None]) & rows[:, None]
-    for j in np.flatnonzero(unsure.any(axis=0)):
-        d = np.flatnonzero(unsure[:, j] & rows)
-        if len(d):
-            full = cand[d] if rows_of is None else rows_of(d)
-            rows[d] &= _min_norm(full - others[j][None], axis=1) >= need[j]
-    return rows
-
-
-def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) -> list[list[int]]:
-    """Per agent i, the agents j (increasing) some point of whose sampled path ``(T, n)`` is
-    within ``reach`` metres of some point of i's, and with ``lag`` only of points at most
-    ``lag`` samples apart in time. A superset: points in cells that are not adjacent in a grid
-    of cell size ``reach`` (and ``lag`` samples in time) are farther apart. O(N T log) with a
-    sorted hash grid, no Python loop over cells.
-
-    With ``lag`` the largest start delay in samples, the pairs left out cannot come within
-    ``reach`` of each other at one time for any delays: agents that follow each other along
-    one lane, far apart in time, are not paired."""
-    if not paths:
-        return []
-    N = len(paths)
-    cells = [np.floor(p / reach).astype(np.int64) for p in paths]
-    if lag is not None:
-        tc = (np.arange(len(paths[0])) // max(int(lag), 1)).astype(np.int64)[:, None]
-        cells = [np.hstack([c, tc]) for c in cells]  # time as one more (integer) coordinate
-    dim = cells[0].shape[1]
-    lo = np.min([c.min(axis=0) for c in cells], axis=0) - 1
-    extent = np.max([c.max(axis=0) for c in cells], axis=0) - lo + 2
-    strides = np.cumprod(np.concatenate([[1], extent[:-1]]))  # a cell's integer key: sum (c - lo) * stride
-    offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim) @ strides
-    # every (cell, agent) once, sorted by cell
-    key = np.concatenate([(c - lo) @ strides for c in cells])
-    agent = np.repeat(np.arange(N), [len(c) for c in cells])
-    both = np.unique(key * N + agent)
-    key, agent = both // N, both % N
-    pairs = []
-    # up to _PAIR_MATRIX agents the pairs are marked in an (N, N) table (no sort of the pair list)
-    mark = np.zeros((N, N), dtype=bool) if N <= _PAIR_MATRIX else None
-    for off in offsets[offsets >= 0].tolist():  # half the offsets: the other half mirrors them
-        q = key + off
-        left, right = np.searchsorted(key, q, "left"), np.searchsorted(key, q, "right")
-        count = right - left
-        has = count > 0
-        if not has.any():
-            continue
-        src = np.repeat(agent[has], count[has])
-        start = np.repeat(left[has] - np.concatenate([[0], np.cumsum(count[has])[:-1]]), count[has])
-        dst = agent[start + np.arange(len(src))]
-        if mark is not None:
-            mark[src, dst] = True
-            mark[dst, src] = True
-        else:
-            pairs += [src * N + dst, dst * N + src]
-    if mark is not None:
-        np.fill_diagonal(mark, False)
-        return [np.flatnonzero(row).tolist() for row in mark]
-    flat = np.unique(np.concatenate(pairs)) if pairs else np.zeros(0, np.int64)
-    src, dst = flat // N, flat % N
-    keep = src != dst
-    src, dst = src[keep], dst[keep]
-    bounds = np.searchsorted(src, np.arange(N + 1))
-    return [dst[bounds[i] : bounds[i + 1]].tolist() for i in range(N)]
-
-
-def _close_pairs_strided(paths: list[np.ndarray], reach: float, lag: int, stride: int = _CLOSE_STRIDE
-                         ) -> list[list[int]]:
-    """A superset of the pairs of :func:`_close_pairs` ``(paths, reach, lag)`` that come within
-    ``reach`` metres at points at most ``lag`` samples apart, from every ``stride``-th sample
-    alone (``stride`` times fewer points to hash). A sample ``t`` is within ``(stride - 1) l_i``
-    of the kept sample ``stride floor(t / stride)`` (``l_i`` the longest step between two
-    samples of path i), and two samples at most ``lag`` apart keep samples at most
-    ``ceil((lag + stride - 1) / stride)`` kept samples apart: so pairs within ``reach`` are
-    within ``reach + (stride - 1) (l_i + l_j)`` at kept samples that close in time. Every pair
-    it adds stays farther than ``reach`` at every time: a schedule's clearance check passes it
-    (the same schedule, less hashing)."""
-    if not paths or stride <= 1 or len(paths[0]) <= stride:
-        return _close_pairs(paths, reach, lag)
-    kept, wider, kept_lag = _strided_reach(paths, reach, lag, stride)
-    return _close_pairs(kept, wider, lag=kept_lag)
-
-
-def _strided_reach(paths: list[np.ndarray], reach: float, lag: int, stride: int
-                   ) -> tuple[list[np.ndarray], float, int]:
-    """:func:`_close_pairs_strided`'s kept samples (every ``stride``-th), reach (m) and lag (kept samples)."""
-    P = np.stack(paths)  # (N, T, n)
-    longest = float(_norm(np.diff(P, axis=1)).max(initial=0.0))  # m per sample, every path
-    wider = (reach + 2 * (stride - 1) * longest) * (1 + 1e-9) + 1e-9
-    return list(P[:, ::stride]), wider, -(-(int(lag) + stride - 1) // stride)
-
-
 def _offset_pairs(offs: np.ndarray, need: np.ndarray, reach: float, test) -> bool:
     """Whether ``test(dist, need)`` holds for the pairs ``i < j`` of some row of ``offs``
     ``(M, N, n)`` closer than ``reach`` metres (found with a k-d tree per row; ``dist`` computed
@@ -506,64 +322,6 @@ def _blend(o0: np.ndarray, o1: np.ndarray, lam: np.ndarray, turn: float) -> np.n
     ca, sa = np.cos(a)[:, None], np.sin(a)[:, None]
     turned = np.stack([ca * o0[None, :, 0] - sa * o0[None, :, 1], sa * o0[None, :, 0] + ca * o0[None, :, 1]], axis=-1)
     return turned + lam[:, None, None] * rest[None]
-
-
-class _TimedPath:
-    """A polyline with a time at every vertex (seconds); held at its ends."""
-
-    def __init__(self, times: np.ndarray, points: np.ndarray) -> None:
-        self.times = np.asarray(times, float)
-        self.points = np.asarray(points, float)
-
-    @classmethod
-    def at_speed(cls, waypoints: np.ndarray, speed: float, delay: float) -> _TimedPath:
-        seg = np.linalg.norm(np.diff(waypoints, axis=0), axis=1)
-        return cls(delay + np.concatenate([[0.0], np.cumsum(seg)]) / speed, waypoints)
-
-    @property
-    def delay(self) -> float:
-        return float(self.times[0])
-
-    @property
-    def arrival(self) -> float:
-        return float(self.times[-1])
-
-    def position(self, t: np.ndarray) -> np.ndarray:
-        t = np.asarray(t, float)
-        if len(self.times) < 2:
-            return np.broadcast_to(self.points[0], (*t.shape, self.points.shape[1])).copy()
-        k = np.clip(np.searchsorted(self.times, t, side="right") - 1, 0, len(self.times) - 2)
-        dt = np.maximum(self.times[k + 1] - self.times[k], 1e-12)
-        w = np.clip((t - self.times[k]) / dt, 0.0, 1.0)[..., None]
-        return self.points[k] * (1.0 - w) + self.points[k + 1] * w
-
-    def tangent(self, t: np.ndarray) -> np.ndarray:
-        if len(self.times) < 2:
-            return np.zeros((*np.shape(t), self.points.shape[1]))
-        k = np.clip(np.searchsorted(self.times, np.asarray(t, float), side="right") - 1, 0, len(self.times) - 2)
-        d = self.points[k + 1] - self.points[k]
-        return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
-
-
-def _sample_untimed(paths: list[_TimedPath], times: np.ndarray) -> np.ndarray:
-    """``np.stack([p.position(times) for p in paths])`` ``(N, T, n)``, the two-vertex paths (straight
-    segments, most of a swarm's) all at once: the same floating-point operations as
-    :meth:`_TimedPath.position` (segment 0, ``w = clip((t - t_0) / max(t_1 - t_0, 1e-12), 0, 1)``,
-    ``p_0 (1 - w) + p_1 w``), so the same numbers."""
-    times = np.asarray(times, float)
-    n = paths[0].points.shape[1]
-    out = np.empty((len(paths), len(times), n))
-    two = np.array([len(p.times) == 2 for p in paths], dtype=bool)
-    if two.any():
-        k = np.flatnonzero(two)
-        t01 = np.array([paths[i].times for i in k.tolist()])  # (M, 2)
-        p01 = np.array([paths[i].points for i in k.tolist()])  # (M, 2, n)
-        dt = np.maximum(t01[:, 1] - t01[:, 0], 1e-12)
-        w = np.clip((times[None, :] - t01[:, :1]) / dt[:, None], 0.0, 1.0)[..., None]  # (M, T, 1)
-        out[k] = p01[:, None, 0] * (1.0 - w) + p01[:, None, 1] * w
-    for i in np.flatnonzero(~two).tolist():
-        out[i] = paths[i].position(times)
-    return out
 
 
 class Guidance:
@@ -701,130 +459,9 @@ class Guidance:
         cs = self.scenario.constraint_set()
         return int(connected_components(cs.neighbour_mask | cs.neighbour_mask.T, directed=False)[0])
 
-    def _unavoidable_shortfall(self, tries: int = 8) -> tuple[float, bool]:
-        """A lower bound (m s) on the connectivity shortfall of every schedule :meth:`_schedule`
-        can return, whatever the order and the delays (0 if none was found), and whether the
-        group schedule (:meth:`_group_schedule`) breaks a link in every order too.
-
-        A neighbour pair's shortfall under delays ``s_i, s_j`` (samples) sums the same
-        non-negative terms as the one with both delays less ``min(s_i, s_j)``, plus terms of its
-        own: so over the first ``T - max delay`` samples the shortfall at the delay difference
-        alone is a lower bound. A pair whose shortfall is positive for every delay difference
-        (paths that part round an obstacle, say) breaks a link in every schedule. Sampled as the
-        schedule samples (the same floating-point operations, on fewer samples: the horizon
-        from the straight lines, which paths never beat, and every delay up to ``max_delay``),
-        so a positive bound means the schedule's shortfall is positive too. Tried on up to
-        ``2 tries`` neighbour pairs of which one agent's straight segment is blocked and the
-        other's is not (their paths differ) or both are, then on those with the largest shortfall without
-        delays; the first pair that breaks for every delay difference gives the bound.
-
-        Neighbours are in one group, so the group schedule delays both alike: their shortfall
-        there holds the undelayed terms on the samples that no delay pushes past its horizon
-        (at least those before ``(longest path's time + 1) / dt`` less one group delay step,
-        the straight lines bounding the longest path's time from below); a positive undelayed
-        term of the pair there breaks the group schedule as well."""
-        sc = self.scenario
-        cs = sc.constraint_set()
-        cfg = self.config
-        ii, jj = np.nonzero(cs.neighbour_mask)
-        if not len(ii):
-            return 0.0, False
-        blocked = self._blocked
-        straight = np.linalg.norm(sc.goal_positions() - sc.start_positions(), axis=1) / self.speeds  # s, at most
-        dt = cfg.delay_step / 2
-        max_delay = min(float(straight.sum()) + 2.0, cfg.max_delay)
-        times = np.arange(0.0, float(straight.max()) + max_delay + 1.0, dt)  # a prefix of the schedule's
-        shifts = np.arange(0, int(cfg.max_delay / cfg.delay_step) + 1) * 2  # every delay it may try
-        tt = np.arange(max(len(times) - 1 - int(shifts[-1]), 0))  # one sample spare for rounding
-        if not len(tt):
-            return 0.0, False
-        # the group schedule's samples that stay inside its horizon under every delay (see above)
-        longest = float(straight.max())
-        group_max = max(cfg.max_delay, longest)
-        group_step = int(round(_GROUP_DELAY_STEP / dt))
-        group_t = (len(np.arange(0.0, longest + group_max + 1.0, dt))
-                   - int(group_max / _GROUP_DELAY_STEP) * group_step - group_step - 2)
-        lagged = np.clip(tt[None, :] - shifts[:, None], 0, None)  # (D, T'): the delayed one's samples
-        bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
-        base: dict[int, np.ndarray] = {}
-
-        def sampled(k: int) -> np.ndarray:
-            if k not in base:
-                base[k] = _TimedPath.at_speed(self._waypoints_of(k), float(self.speeds[k]), 0.0).position(times)
-            return base[k]
-
-        def pair_bound(i: int, j: int) -> tuple[float, bool]:
-            worst, group = np.inf, False
-            for late in (i, j):  # the late one waits Delta >= 0 samples, the other starts at once
-                if late == i:
-                    diff = sampled(i)[lagged] - sampled(j)[tt][None]
-                else:
-                    diff = sampled(i)[tt][None] - sampled(j)[lagged]
-                sf = np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, _norm(diff), bound[i]), 0.0)
-                worst = min(worst, float(sf.sum(axis=1).min()) * dt)
-                group = bool(np.any(sf[0, : max(group_t, 0)] > 0))  # row 0: no delay difference
-                if worst <= 0:
-                    break
-            return worst, group
-
-        def undelayed(e: np.ndarray) -> np.ndarray:  # the pairs' shortfall without delays (E',)
-            ends = np.unique(np.concatenate([ii[e], jj[e]]))  # the agents of these pairs, sampled once
-            at = np.zeros(int(ends.max()) + 1, dtype=np.intp)  # e is never empty (pairs exist)
-            at[ends] = np.arange(len(ends))
-            S = np.stack([sampled(int(k))[tt] for k in ends.tolist()], axis=1)  # (T', A, n)
-            dist = _pair_norms(S, at[ii[e]], at[jj[e]])  # (T', E'): the same distances
-            return np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, dist, bound[ii[e]]), 0.0).sum(axis=0)
-
-        # the pairs one of whose straight segments is blocked, then those with both blocked (round
-        # different obstacles or sides), if they break without delays
-        first = np.concatenate([np.flatnonzero(blocked[ii] != blocked[jj]),
-                                np.flatnonzero(blocked[ii] & blocked[jj])])[: 2 * tries]
-        for e in first.tolist():
-            if undelayed(np.array([e]))[0] > 0:
-                lb, group = pair_bound(int(ii[e]), int(jj[e]))
-                if lb > 0:
-                    return lb, group
-        # then the pairs that break most without delays (every path needed)
-        if self._n_groups() >= 2:  # the group schedule runs next, on a longer grid: sampled once, shared
-            self._neighbour_shortfall(self._group_times())
-        short0 = self._neighbour_shortfall(times)[: len(tt)].sum(axis=0)  # = undelayed(every pair)
-        tried = set(first.tolist())
-        for e in [e for e in np.argsort(-short0, kind="stable").tolist() if e not in tried][:tries]:
-            if short0[e] <= 0:
-                break
-            lb, group = pair_bound(int(ii[e]), int(jj[e]))
-            if lb > 0:
-                return lb, group
-        return 0.0, False
-
-    def _formation_without_schedule(self, rng: np.random.Generator, bound: float | None) -> bool:
-        """Take the formation mode at once when no schedule can keep every neighbour link
-        (:meth:`_unavoidable_shortfall`), as :meth:`_schedule` followed by the formation test
-        would (the same draws of ``rng``); ``False`` (and ``rng`` as it was) when that is not
-        certain or no formation fits. ``bound``: :meth:`_unavoidable_shortfall`, positive, or
-        ``None`` for a large team's formation first (``formation_first_above``, no bound
-        computed: the report's shortfall is ``None``)."""
-        sc = self.scenario
-        N = sc.n_agents
-        state = rng.bit_generator.state
-        if N > 4:  # the schedule's priority orders
-            for _ in range(self.config.max_orders - 1):
-                rng.permutation(N)
-        formation = self._formation_paths(rng)
-        if formation is None:
-            rng.bit_generator.state = state
-            self.turn = 0.0
-            return False
-        self.mode = "formation"
-        self.paths = formation
-        self.order = list(range(N))
-        self.schedule_report = {
-            "order": list(sc.agent_names), "delays_s": [float(p.delay) for p in formation],
-            "makespan_s": float(max(p.arrival for p in formation)),
-            "connectivity_shortfall_m_s": bound, "unresolved": 0,
-            "schedule": "skipped" if bound is not None else "formation first", "mode": "formation",
-        }
-        return True
+    # the formation-first shortcuts (:mod:`~dnmpc_gym.controllers.formation_first`)
+    _unavoidable_shortfall = unavoidable_shortfall
+    _formation_without_schedule = formation_without_schedule
 
     def _schedule(self, rng: np.random.Generator):
         sc = self.scenario
@@ -913,165 +550,10 @@ class Guidance:
                   "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": n_stuck}
         return list(order), delays, report
 
-    def _group_schedule(self):
-        """The schedule by groups: each connected group of the neighbour graph (a flow, a pair)
-        starts with one delay, so no neighbour link is stretched by the schedule; groups are
-        placed greedily in a priority order, each with the shortest delay (multiples of
-        ``_GROUP_DELAY_STEP`` s, up to the longer of ``max_delay`` and the longest path's travel
-        time: a flow may wait for a whole other flow to pass) that keeps its timed paths
-        ``need`` clear of the groups placed before. ``None`` with fewer than two groups.
-        Draws from its own generator (the scenario's other guidance draws stay the same)."""
-        sc = self.scenario
-        cs = sc.constraint_set()
-        cfg = self.config
-        mask = cs.neighbour_mask | cs.neighbour_mask.T
-        n_groups, label = connected_components(mask, directed=False)
-        if n_groups < 2:
-            return None
-        rng = np.random.default_rng([cfg.seed, 7919])
-        untimed = self._untimed()
-        dt = cfg.delay_step / 2
-        longest = max(p.arrival for p in untimed)
-        max_delay = max(cfg.max_delay, longest)
-        times = self._group_times()
-        # Neighbours are in one group and start with one delay: the pair's distance at sample t is
-        # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
-        # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
-        short0 = self._neighbour_shortfall(times)
-        live = np.flatnonzero(short0.any(axis=0))  # the pairs that fall short at some sample
-        # the untimed paths' samples that the shortfall sampled (a prefix of its grid: the same numbers)
-        base = [q[: len(times)] for q in self._sampled] if self._sampled is not None else [
-            p.position(times) for p in untimed]
-        step_samples = int(round(_GROUP_DELAY_STEP / dt))
-        shifts = np.arange(0, int(max_delay / _GROUP_DELAY_STEP) + 1) * step_samples
-        idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
-        need = self._need()
-        close = _close_pairs_strided(base, float(need.max()), lag=int(shifts[-1]))
-        members = [np.flatnonzero(label == g) for g in range(n_groups)]
-        orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
-        orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
-        ii, jj = np.nonzero(cs.neighbour_mask)
-        best = None
-        for order in orders:
-            delays = np.zeros(sc.n_agents)
-            shift_k = np.zeros(sc.n_agents, dtype=np.intp)  # each agent's delay index
-            traj: dict[int, np.ndarray] = {}
-            coarse_all = np.zeros((sc.n_agents, *base[0][::_STRIDE].shape))  # every _STRIDE-th sample of the placed paths
-            box_lo = box_hi = None  # their window boxes (_window_boxes), (N, W, n) each
-            stuck = 0
-            for g in order:
-                k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
-                met: dict[int, tuple] = {}  # per member: the placed groups' agents it may meet (the same in every chunk)
-                for lo in range(0, len(shifts), 16):
-                    ok = np.ones(len(shifts[lo : lo + 16]), dtype=bool)
-                    for i in members[g].tolist():
-                        if i not in met:
-                            js = [j for j in close[i] if j in traj]
-                            met[i] = (js, [traj[j] for j in js], coarse_all[js] if js else None,
-                                      (self.speeds[i] + self.speeds[js]) * dt, (box_lo[js], box_hi[js]) if js else None)
-                        js, others, coarse, step, boxes = met[i]
-                        if not js:
-                            continue
-                        # the delayed copies' coarse samples, full rows only for the fine check; only the
-                        # delays every member before kept clear (each row's answer is its own)
-                        rows = np.flatnonzero(ok)
-                        ok[rows] = _clear(base[i][idx[lo + rows, ::_STRIDE]], others, coarse, need[i, js], step,
-                                          rows_of=lambda d, i=i, lo=lo, rows=rows: base[i][idx[lo + rows[d]]],
-                                          drop_far=True, boxes=boxes)
-                        if not ok.any():
-                            break
-                    if ok.any():
-                        k = lo + int(np.argmax(ok))
-                        break
-                else:
-                    stuck += 1
-                for i in members[g].tolist():
-                    delays[i] = shifts[k] * dt
-                    shift_k[i] = k
-                    traj[i] = base[i][idx[k]]
-                    coarse_all[i] = traj[i][::_STRIDE]
-                    lo_i, hi_i = _window_boxes(coarse_all[i], 0)
-                    if box_lo is None:
-                        box_lo, box_hi = np.zeros((sc.n_agents, *lo_i.shape)), np.zeros((sc.n_agents, *lo_i.shape))
-                    box_lo[i], box_hi[i] = lo_i, hi_i
-            # each pair's column at its delayed copy's samples (gathered by delay: whole rows, then columns)
-            # (only the columns with a nonzero sample: a zero column stays zero in every gather)
-            pair_k = shift_k[ii]
-            if not pair_k[live].any():
-                shifted = short0
-            else:
-                shifted = np.zeros_like(short0)
-                for k in np.unique(pair_k[live]).tolist():
-                    cols = live[pair_k[live] == k]
-                    shifted[:, cols] = short0[idx[k][:, None], cols[None]]
-            broken = float(np.sum(shifted) * dt)
-            makespan = max(delays[i] + untimed[i].arrival for i in range(sc.n_agents))
-            key = (stuck, round(broken, 3), makespan)
-            if best is None or key < best[0]:
-                best = (key, order, delays.copy())
-        (stuck, broken, makespan), order, delays = best
-        agent_order = [int(i) for g in order for i in members[g]]
-        names = sc.agent_names  # a tuple made per call: once, not once per agent
-        report = {"order": [names[i] for i in agent_order], "delays_s": [float(d) for d in delays],
-                  "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": stuck,
-                  "groups": int(n_groups)}
-        return agent_order, delays, report
-
-    def _group_times(self) -> np.ndarray:
-        """The group schedule's sample times (s): every ``delay_step / 2`` up to the longest path's
-        time plus the longest delay (the longer of ``max_delay`` and that time) and 1 s."""
-        cfg = self.config
-        longest = max(p.arrival for p in self._untimed())
-        return np.arange(0.0, longest + max(cfg.max_delay, longest) + 1.0, cfg.delay_step / 2)
-
-    def _neighbour_shortfall(self, times: np.ndarray) -> np.ndarray:
-        """Per sample of ``times`` (``0, dt, 2 dt, ...``, ``dt = delay_step / 2``) and neighbour pair
-        (the neighbour mask's nonzeros in order), the undelayed paths' keep-in shortfall (m, ``>=
-        0``) against ``d - eps - separation / 2``, ``(T, E)``. Computed once on the longest grid
-        asked for: a shorter grid's samples are its first rows (the same times, the same numbers).
-
-        Only the pairs that can fall short are computed sample by sample: a pair's distance moves
-        at most ``(v_i + v_j) dt`` per sample (paths at their speeds, held at their ends), so it is
-        at most its largest distance on every ``_STRIDE``-th sample (and the last) plus
-        ``(_STRIDE // 2) (v_i + v_j) dt`` at every sample; a pair whose bound stays (with a margin
-        for rounding) at or below ``d - eps - separation / 2`` has shortfall 0 at every sample
-        (the same zeros as computed). The others are computed as before (the same numbers)."""
-        if self._shortfall is not None and len(self._shortfall) >= len(times):
-            return self._shortfall[: len(times)]
-        sc, cfg = self.scenario, self.config
-        cs = sc.constraint_set()
-        ii, jj = np.nonzero(cs.neighbour_mask)
-        Q = _sample_untimed(self._untimed(), times)  # (N, T, n)
-        bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
-        T = len(times)
-        self._sampled = Q  # the untimed paths on the grid (the group schedule's samples)
-        out = np.zeros((T, len(ii)))
-        if not len(ii) or not T:
-            self._shortfall = out
-            return out
-        # the screen, per unordered pair (its largest coarse distance plus the speed margin)
-        lo, hi = np.minimum(ii, jj), np.maximum(ii, jj)
-        _, first, inv = np.unique(lo * (int(hi.max()) + 1) + hi, return_index=True, return_inverse=True)
-        inv = inv.reshape(-1)
-        ua, ub = ii[first], jj[first]
-        coarse = np.unique(np.concatenate([np.arange(0, T, _STRIDE), [T - 1]]))
-        Qc = Q[:, coarse]  # (N, T', n)
-        far = _norm(Qc[ua] - Qc[ub]).max(axis=1)  # (U,) m
-        dt = float(times[1] - times[0]) if T > 1 else 0.0
-        reach = far + (_STRIDE // 2) * (self.speeds[ua] + self.speeds[ub]) * dt
-        # a pair listed both ways is screened against either end's bound (both columns exact if either may bind)
-        lim = np.minimum(bound[ua], bound[ub])
-        may = reach * (1 + 1e-9) + 1e-9 > lim  # (U,)
-        cols = np.flatnonzero(may[inv])  # the neighbour pairs (columns) computed sample by sample
-        if len(cols):
-            m = np.flatnonzero(may)
-            at = np.zeros(len(may), dtype=np.intp)
-            at[m] = np.arange(len(m))
-            dist = _norm(Q[ua[m]] - Q[ub[m]])  # (M, T): each unordered pair once (the same norms)
-            out[:, cols] = np.maximum(
-                -clearance_from_distance(Spec.NEIGHBOURS, dist[at[inv[cols]]].T, bound[ii[cols]]), 0.0)
-        self._shortfall = out
-        return out
+    # the group schedule (:mod:`~dnmpc_gym.controllers.group_schedule`)
+    _group_schedule = group_schedule
+    _group_times = group_times
+    _neighbour_shortfall = neighbour_shortfall
 
     def _need(self) -> np.ndarray:
         """The pair distances (m) the schedule keeps: ``r_i + r_j + eps + separation``, at most

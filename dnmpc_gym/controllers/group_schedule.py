@@ -1,0 +1,196 @@
+"""The guidance's group schedule: each group of the neighbour graph (a flow, a pair) starts with
+one delay.
+
+Groups are placed greedily in a few priority orders, each with the shortest delay (multiples of
+``_GROUP_DELAY_STEP`` s) that keeps its timed paths clear of the groups placed before, so no
+neighbour link is stretched by the schedule (:func:`group_schedule`); its sample times
+(:func:`group_times`) and the undelayed neighbour pairs' keep-in shortfall on them
+(:func:`neighbour_shortfall`, shared with the formation-first bound of
+:mod:`~dnmpc_gym.controllers.formation_first`). Functions of the
+:class:`~dnmpc_gym.controllers.guidance.Guidance` they serve (its methods ``_group_schedule``,
+``_group_times`` and ``_neighbour_shortfall``), moved out of
+:mod:`~dnmpc_gym.controllers.guidance` unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.sparse.csgraph import connected_components
+
+from dnmpc_gym.constraints import Spec, clearance_from_distance
+from dnmpc_gym.controllers.path_checks import (
+    _STRIDE,
+    _clear,
+    _close_pairs_strided,
+    _norm,
+    _sample_untimed,
+    _window_boxes,
+)
+
+#: start-delay granularity of the group schedule, seconds
+_GROUP_DELAY_STEP = 0.5
+
+
+def group_schedule(gd: Any):
+    """The schedule by groups: each connected group of the neighbour graph (a flow, a pair)
+    starts with one delay, so no neighbour link is stretched by the schedule; groups are
+    placed greedily in a priority order, each with the shortest delay (multiples of
+    ``_GROUP_DELAY_STEP`` s, up to the longer of ``max_delay`` and the longest path's travel
+    time: a flow may wait for a whole other flow to pass) that keeps its timed paths
+    ``need`` clear of the groups placed before. ``None`` with fewer than two groups.
+    Draws from its own generator (the scenario's other guidance draws stay the same)."""
+    sc = gd.scenario
+    cs = sc.constraint_set()
+    cfg = gd.config
+    mask = cs.neighbour_mask | cs.neighbour_mask.T
+    n_groups, label = connected_components(mask, directed=False)
+    if n_groups < 2:
+        return None
+    rng = np.random.default_rng([cfg.seed, 7919])
+    untimed = gd._untimed()
+    dt = cfg.delay_step / 2
+    longest = max(p.arrival for p in untimed)
+    max_delay = max(cfg.max_delay, longest)
+    times = gd._group_times()
+    # Neighbours are in one group and start with one delay: the pair's distance at sample t is
+    # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
+    # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
+    short0 = gd._neighbour_shortfall(times)
+    live = np.flatnonzero(short0.any(axis=0))  # the pairs that fall short at some sample
+    # the untimed paths' samples that the shortfall sampled (a prefix of its grid: the same numbers)
+    base = [q[: len(times)] for q in gd._sampled] if gd._sampled is not None else [
+        p.position(times) for p in untimed]
+    step_samples = int(round(_GROUP_DELAY_STEP / dt))
+    shifts = np.arange(0, int(max_delay / _GROUP_DELAY_STEP) + 1) * step_samples
+    idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
+    need = gd._need()
+    close = _close_pairs_strided(base, float(need.max()), lag=int(shifts[-1]))
+    members = [np.flatnonzero(label == g) for g in range(n_groups)]
+    orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
+    orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
+    ii, jj = np.nonzero(cs.neighbour_mask)
+    best = None
+    for order in orders:
+        delays = np.zeros(sc.n_agents)
+        shift_k = np.zeros(sc.n_agents, dtype=np.intp)  # each agent's delay index
+        traj: dict[int, np.ndarray] = {}
+        coarse_all = np.zeros((sc.n_agents, *base[0][::_STRIDE].shape))  # every _STRIDE-th sample of the placed paths
+        box_lo = box_hi = None  # their window boxes (_window_boxes), (N, W, n) each
+        stuck = 0
+        for g in order:
+            k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
+            met: dict[int, tuple] = {}  # per member: the placed groups' agents it may meet (the same in every chunk)
+            for lo in range(0, len(shifts), 16):
+                ok = np.ones(len(shifts[lo : lo + 16]), dtype=bool)
+                for i in members[g].tolist():
+                    if i not in met:
+                        js = [j for j in close[i] if j in traj]
+                        met[i] = (js, [traj[j] for j in js], coarse_all[js] if js else None,
+                                  (gd.speeds[i] + gd.speeds[js]) * dt, (box_lo[js], box_hi[js]) if js else None)
+                    js, others, coarse, step, boxes = met[i]
+                    if not js:
+                        continue
+                    # the delayed copies' coarse samples, full rows only for the fine check; only the
+                    # delays every member before kept clear (each row's answer is its own)
+                    rows = np.flatnonzero(ok)
+                    ok[rows] = _clear(base[i][idx[lo + rows, ::_STRIDE]], others, coarse, need[i, js], step,
+                                      rows_of=lambda d, i=i, lo=lo, rows=rows: base[i][idx[lo + rows[d]]],
+                                      drop_far=True, boxes=boxes)
+                    if not ok.any():
+                        break
+                if ok.any():
+                    k = lo + int(np.argmax(ok))
+                    break
+            else:
+                stuck += 1
+            for i in members[g].tolist():
+                delays[i] = shifts[k] * dt
+                shift_k[i] = k
+                traj[i] = base[i][idx[k]]
+                coarse_all[i] = traj[i][::_STRIDE]
+                lo_i, hi_i = _window_boxes(coarse_all[i], 0)
+                if box_lo is None:
+                    box_lo, box_hi = np.zeros((sc.n_agents, *lo_i.shape)), np.zeros((sc.n_agents, *lo_i.shape))
+                box_lo[i], box_hi[i] = lo_i, hi_i
+        # each pair's column at its delayed copy's samples (gathered by delay: whole rows, then columns)
+        # (only the columns with a nonzero sample: a zero column stays zero in every gather)
+        pair_k = shift_k[ii]
+        if not pair_k[live].any():
+            shifted = short0
+        else:
+            shifted = np.zeros_like(short0)
+            for k in np.unique(pair_k[live]).tolist():
+                cols = live[pair_k[live] == k]
+                shifted[:, cols] = short0[idx[k][:, None], cols[None]]
+        broken = float(np.sum(shifted) * dt)
+        makespan = max(delays[i] + untimed[i].arrival for i in range(sc.n_agents))
+        key = (stuck, round(broken, 3), makespan)
+        if best is None or key < best[0]:
+            best = (key, order, delays.copy())
+    (stuck, broken, makespan), order, delays = best
+    agent_order = [int(i) for g in order for i in members[g]]
+    names = sc.agent_names  # a tuple made per call: once, not once per agent
+    report = {"order": [names[i] for i in agent_order], "delays_s": [float(d) for d in delays],
+              "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": stuck,
+              "groups": int(n_groups)}
+    return agent_order, delays, report
+
+
+def group_times(gd: Any) -> np.ndarray:
+    """The group schedule's sample times (s): every ``delay_step / 2`` up to the longest path's
+    time plus the longest delay (the longer of ``max_delay`` and that time) and 1 s."""
+    cfg = gd.config
+    longest = max(p.arrival for p in gd._untimed())
+    return np.arange(0.0, longest + max(cfg.max_delay, longest) + 1.0, cfg.delay_step / 2)
+
+
+def neighbour_shortfall(gd: Any, times: np.ndarray) -> np.ndarray:
+    """Per sample of ``times`` (``0, dt, 2 dt, ...``, ``dt = delay_step / 2``) and neighbour pair
+    (the neighbour mask's nonzeros in order), the undelayed paths' keep-in shortfall (m, ``>=
+    0``) against ``d - eps - separation / 2``, ``(T, E)``. Computed once on the longest grid
+    asked for: a shorter grid's samples are its first rows (the same times, the same numbers).
+
+    Only the pairs that can fall short are computed sample by sample: a pair's distance moves
+    at most ``(v_i + v_j) dt`` per sample (paths at their speeds, held at their ends), so it is
+    at most its largest distance on every ``_STRIDE``-th sample (and the last) plus
+    ``(_STRIDE // 2) (v_i + v_j) dt`` at every sample; a pair whose bound stays (with a margin
+    for rounding) at or below ``d - eps - separation / 2`` has shortfall 0 at every sample
+    (the same zeros as computed). The others are computed as before (the same numbers)."""
+    if gd._shortfall is not None and len(gd._shortfall) >= len(times):
+        return gd._shortfall[: len(times)]
+    sc, cfg = gd.scenario, gd.config
+    cs = sc.constraint_set()
+    ii, jj = np.nonzero(cs.neighbour_mask)
+    Q = _sample_untimed(gd._untimed(), times)  # (N, T, n)
+    bound = cs.bounds(sc.margin + cfg.separation / 2)[Spec.NEIGHBOURS]
+    T = len(times)
+    gd._sampled = Q  # the untimed paths on the grid (the group schedule's samples)
+    out = np.zeros((T, len(ii)))
+    if not len(ii) or not T:
+        gd._shortfall = out
+        return out
+    # the screen, per unordered pair (its largest coarse distance plus the speed margin)
+    lo, hi = np.minimum(ii, jj), np.maximum(ii, jj)
+    _, first, inv = np.unique(lo * (int(hi.max()) + 1) + hi, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    ua, ub = ii[first], jj[first]
+    coarse = np.unique(np.concatenate([np.arange(0, T, _STRIDE), [T - 1]]))
+    Qc = Q[:, coarse]  # (N, T', n)
+    far = _norm(Qc[ua] - Qc[ub]).max(axis=1)  # (U,) m
+    dt = float(times[1] - times[0]) if T > 1 else 0.0
+    reach = far + (_STRIDE // 2) * (gd.speeds[ua] + gd.speeds[ub]) * dt
+    # a pair listed both ways is screened against either end's bound (both columns exact if either may bind)
+    lim = np.minimum(bound[ua], bound[ub])
+    may = reach * (1 + 1e-9) + 1e-9 > lim  # (U,)
+    cols = np.flatnonzero(may[inv])  # the neighbour pairs (columns) computed sample by sample
+    if len(cols):
+        m = np.flatnonzero(may)
+        at = np.zeros(len(may), dtype=np.intp)
+        at[m] = np.arange(len(m))
+        dist = _norm(Q[ua[m]] - Q[ub[m]])  # (M, T): each unordered pair once (the same norms)
+        out[:, cols] = np.maximum(
+            -clearance_from_distance(Spec.NEIGHBOURS, dist[at[inv[cols]]].T, bound[ii[cols]]), 0.0)
+    gd._shortfall = out
+    return out
