@@ -292,7 +292,8 @@ def build_section(names: list[str], sizes: list[int], seeds: list[int]) -> None:
           f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}")
     print(f"  | scenario | seed | {' | '.join(f'N={N}' for N in sizes)} | largest / N={sizes[0]} | guidance wall s at N={sizes[-1]} | mode |")
     print("  |---|---|" + "---|" * (len(sizes) + 3))
-    DNMPC(make(names[0], sizes[0], seeds[0]))  # one-time costs (imports, plugin loading) out of the first figure
+    for name in names:  # one-time costs (imports, plugin loading, compiled kernels' caches) out of the figures
+        DNMPC(make(name, sizes[0], seeds[0]))
     for name in names:
         for seed in seeds:
             cpu, last = [], None

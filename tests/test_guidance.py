@@ -235,6 +235,51 @@ def test_group_schedule_strided_pairs_change_nothing(make, monkeypatch):
         assert a.points.tobytes() == b.points.tobytes() and a.times.tobytes() == b.times.tobytes()
 
 
+@pytest.mark.parametrize("make", [lambda: swarms.crossing_flows(40, seed=3), lambda: swarms.crossing_flows(60, seed=0, n_flows=3),
+                                  lambda: swarms.crossing_flows(24, seed=5, jitter=0.0)])
+def test_group_schedule_compiled_chunk_check_is_the_loop_over_members(make, monkeypatch):
+    """The group schedule checks a chunk of delays for every member in one compiled loop; the loop
+    over the members with one ``_clear`` call each (the reference) gives the same order, delays and
+    paths to the last bit (a flow waits, so the check decided)."""
+    sc = make()
+    fast = Guidance(sc, SCHEDULES)
+    assert fast.schedule_report.get("groups", 0) >= 2 and max(fast.schedule_report["delays_s"]) > 0
+    monkeypatch.setattr(group_schedule_module, "_COMPILED", False)
+    ref = Guidance(sc, SCHEDULES)
+    assert fast.schedule_report == ref.schedule_report and fast.order == ref.order and fast.mode == ref.mode
+    for a, b in zip(fast.paths, ref.paths, strict=True):
+        assert a.points.tobytes() == b.points.tobytes() and a.times.tobytes() == b.times.tobytes()
+
+
+def test_group_schedule_chunk_check_by_hand():
+    """Two agents crossing at right angles, one placed at delay 0 (through the crossing at t = 2 s):
+    the other, checked for delays 0, 0.5, ..., 7.5 s, is clear only once its own crossing time is
+    far enough from the first's (both loops give the same answer)."""
+    dt, T = 0.05, 400
+    t = np.arange(T) * dt
+    a = np.stack([np.clip(t, 0, 8) * 1.0 - 2.0, np.zeros(T)], axis=1)  # along x, at (0, 0) at t = 2 s
+    b = np.stack([np.zeros(T), np.clip(t, 0, 8) * 1.0 - 2.0], axis=1)  # along y, the same without delay
+    base = [a, b]
+    shifts = np.arange(16) * 10
+    idx = np.clip(np.arange(T)[None, :] - shifts[:, None], 0, None)
+    need = np.full((2, 2), 1.0)
+    speeds = np.ones(2)
+    placed = np.array([True, False])
+    trajs = np.stack([a, np.zeros_like(b)])
+    coarse = trajs[:, ::10].copy()
+    starts = np.arange(0, coarse.shape[1], 4)
+    box_lo, box_hi = np.minimum.reduceat(coarse, starts, axis=1), np.maximum.reduceat(coarse, starts, axis=1)
+    close = [[1], [0]]
+    got = group_schedule_module.chunk_clear(0, 16, np.array([1]), np.array([0, 1, 2]), np.array([1, 0]), placed,
+                                            np.stack(base), idx, trajs, coarse, box_lo, box_hi, need, speeds, dt, 10, 4, 4)
+    ref = group_schedule_module._chunk_clear_loop(0, 16, np.array([1]), close, placed, base, idx, trajs, coarse,
+                                                  box_lo, box_hi, need, speeds, dt, {})
+    # b delayed by s: |(t - 2, t - s - 2)| is least at t = 2 + s / 2, s / sqrt(2) (both at unit speed,
+    # at right angles; before b starts they are at least sqrt(2) m apart): clear of 1 m from s = 1.5 s on
+    want = shifts * dt / np.sqrt(2) >= 1.0
+    assert got.tolist() == ref.tolist() == want.tolist()
+
+
 @pytest.mark.parametrize("make", [lambda: scenarios.random(14, 3, seed=0), lambda: scenarios.random(6, 3, seed=4),
                                   scenarios.paper])
 def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):

@@ -14,23 +14,29 @@ neighbour link is stretched by the schedule (:func:`group_schedule`); its sample
 
 from __future__ import annotations
 
+import itertools
 from typing import Any
 
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
+from dnmpc_gym.controllers._group_kernel import chunk_clear
 from dnmpc_gym.controllers.path_checks import (
+    _BLOCK,
     _STRIDE,
+    _WINDOW,
     _clear,
     _close_pairs_strided,
     _norm,
     _sample_untimed,
-    _window_boxes,
 )
 
 #: start-delay granularity of the group schedule, seconds
 _GROUP_DELAY_STEP = 0.5
+#: check a chunk of delays with the compiled loop (:func:`~dnmpc_gym.controllers._group_kernel.chunk_clear`);
+#: ``False``: the loop over the members in Python (the reference, the same delays)
+_COMPILED = True
 
 
 def group_schedule(gd: Any):
@@ -71,49 +77,46 @@ def group_schedule(gd: Any):
     orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
     orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
     ii, jj = np.nonzero(cs.neighbour_mask)
+    base_all = np.ascontiguousarray(np.stack(base))  # (N, T, n)
+    close_ptr = np.concatenate([[0], np.cumsum([len(c) for c in close])]).astype(np.intp)
+    close_idx = np.fromiter(itertools.chain.from_iterable(close), dtype=np.intp, count=int(close_ptr[-1]))
+    window_starts = np.arange(0, len(base[0][::_STRIDE]), _WINDOW)  # the windows of _window_boxes
+    n_windows = len(range(0, len(base[0][::_STRIDE]), _WINDOW))
     best = None
     for order in orders:
         delays = np.zeros(sc.n_agents)
         shift_k = np.zeros(sc.n_agents, dtype=np.intp)  # each agent's delay index
-        traj: dict[int, np.ndarray] = {}
+        placed = np.zeros(sc.n_agents, dtype=bool)
+        trajs = np.zeros_like(base_all)  # the placed agents' timed paths
         coarse_all = np.zeros((sc.n_agents, *base[0][::_STRIDE].shape))  # every _STRIDE-th sample of the placed paths
-        box_lo = box_hi = None  # their window boxes (_window_boxes), (N, W, n) each
+        box_lo = np.zeros((sc.n_agents, n_windows, base_all.shape[2]))  # their window boxes (_window_boxes)
+        box_hi = np.zeros_like(box_lo)
         stuck = 0
         for g in order:
             k = 0  # no delay if none is clear (the FHOCP's constraints still hold)
             met: dict[int, tuple] = {}  # per member: the placed groups' agents it may meet (the same in every chunk)
             for lo in range(0, len(shifts), 16):
-                ok = np.ones(len(shifts[lo : lo + 16]), dtype=bool)
-                for i in members[g].tolist():
-                    if i not in met:
-                        js = [j for j in close[i] if j in traj]
-                        met[i] = (js, [traj[j] for j in js], coarse_all[js] if js else None,
-                                  (gd.speeds[i] + gd.speeds[js]) * dt, (box_lo[js], box_hi[js]) if js else None)
-                    js, others, coarse, step, boxes = met[i]
-                    if not js:
-                        continue
-                    # the delayed copies' coarse samples, full rows only for the fine check; only the
-                    # delays every member before kept clear (each row's answer is its own)
-                    rows = np.flatnonzero(ok)
-                    ok[rows] = _clear(base[i][idx[lo + rows, ::_STRIDE]], others, coarse, need[i, js], step,
-                                      rows_of=lambda d, i=i, lo=lo, rows=rows: base[i][idx[lo + rows[d]]],
-                                      drop_far=True, boxes=boxes)
-                    if not ok.any():
-                        break
+                n_rows = len(shifts[lo : lo + 16])
+                if _COMPILED:  # every member of the chunk in one compiled loop (the same delays)
+                    ok = chunk_clear(lo, n_rows, members[g].astype(np.intp), close_ptr, close_idx, placed, base_all,
+                                     idx, trajs, coarse_all, box_lo, box_hi, need, gd.speeds, dt, _STRIDE, _WINDOW,
+                                     _BLOCK)
+                else:
+                    ok = _chunk_clear_loop(lo, n_rows, members[g], close, placed, base, idx, trajs, coarse_all,
+                                           box_lo, box_hi, need, gd.speeds, dt, met)
                 if ok.any():
                     k = lo + int(np.argmax(ok))
                     break
             else:
                 stuck += 1
-            for i in members[g].tolist():
-                delays[i] = shifts[k] * dt
-                shift_k[i] = k
-                traj[i] = base[i][idx[k]]
-                coarse_all[i] = traj[i][::_STRIDE]
-                lo_i, hi_i = _window_boxes(coarse_all[i], 0)
-                if box_lo is None:
-                    box_lo, box_hi = np.zeros((sc.n_agents, *lo_i.shape)), np.zeros((sc.n_agents, *lo_i.shape))
-                box_lo[i], box_hi[i] = lo_i, hi_i
+            mem = members[g]  # the group placed with delay k: its timed paths, coarse samples and window boxes
+            delays[mem] = shifts[k] * dt
+            shift_k[mem] = k
+            trajs[mem] = base_all[mem][:, idx[k]]
+            placed[mem] = True
+            coarse_all[mem] = trajs[mem][:, ::_STRIDE]
+            box_lo[mem] = np.minimum.reduceat(coarse_all[mem], window_starts, axis=1)
+            box_hi[mem] = np.maximum.reduceat(coarse_all[mem], window_starts, axis=1)
         # each pair's column at its delayed copy's samples (gathered by delay: whole rows, then columns)
         # (only the columns with a nonzero sample: a zero column stays zero in every gather)
         pair_k = shift_k[ii]
@@ -136,6 +139,33 @@ def group_schedule(gd: Any):
               "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": stuck,
               "groups": int(n_groups)}
     return agent_order, delays, report
+
+
+def _chunk_clear_loop(lo: int, n_rows: int, members: np.ndarray, close: list[list[int]], placed: np.ndarray,
+                      base: list[np.ndarray], idx: np.ndarray, trajs: np.ndarray, coarse_all: np.ndarray,
+                      box_lo: np.ndarray, box_hi: np.ndarray, need: np.ndarray, speeds: np.ndarray, dt: float,
+                      met: dict) -> np.ndarray:
+    """:func:`~dnmpc_gym.controllers._group_kernel.chunk_clear` as the loop over the members with one
+    :func:`~dnmpc_gym.controllers.path_checks._clear` call each (the reference; ``met`` caches each
+    member's placed agents it may meet over the chunks of one group)."""
+    ok = np.ones(n_rows, dtype=bool)
+    for i in members.tolist():
+        if i not in met:
+            js = [j for j in close[i] if placed[j]]
+            met[i] = (js, [trajs[j] for j in js], coarse_all[js] if js else None,
+                      (speeds[i] + speeds[js]) * dt, (box_lo[js], box_hi[js]) if js else None)
+        js, others, coarse, step, boxes = met[i]
+        if not js:
+            continue
+        # the delayed copies' coarse samples, full rows only for the fine check; only the
+        # delays every member before kept clear (each row's answer is its own)
+        rows = np.flatnonzero(ok)
+        ok[rows] = _clear(base[i][idx[lo + rows, ::_STRIDE]], others, coarse, need[i, js], step,
+                          rows_of=lambda d, i=i, lo=lo, rows=rows: base[i][idx[lo + rows[d]]],
+                          drop_far=True, boxes=boxes)
+        if not ok.any():
+            break
+    return ok
 
 
 def group_times(gd: Any) -> np.ndarray:

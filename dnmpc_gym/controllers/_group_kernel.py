@@ -1,0 +1,132 @@
+"""The group schedule's clearance check of one chunk of delays, compiled (numba).
+
+:func:`chunk_clear` is the loop of :func:`~dnmpc_gym.controllers.group_schedule.group_schedule`
+over a group's members for one chunk of candidate delays, each member checked with
+:func:`~dnmpc_gym.controllers.path_checks._clear` against the placed agents it may meet, written
+as one compiled loop: the same screens in the same floating-point operations (squares summed in
+order, the root of the least square; the window boxes; ``need + (_STRIDE - 1) step``), so the
+same delays, without a numpy call per member.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from dnmpc_gym._jit import njit_cached
+
+__all__ = ["chunk_clear"]
+
+
+@njit_cached
+def chunk_clear(lo, n_rows, meeting, close_ptr, close_idx, placed, base, idx, trajs, coarse, box_lo, box_hi,
+                need, speeds, dt, stride, window, block):  # pragma: no cover - compiled
+    """Per delay ``lo .. lo + n_rows - 1`` of the chunk, whether every member in ``meeting`` (in
+    order) delayed by it keeps ``need`` clear of every placed agent it may meet (``close_idx
+    [close_ptr[i]:close_ptr[i + 1]]`` with ``placed``), as the per-member ``_clear`` calls decide it:
+    the members' delayed samples ``base[i][idx[k]]``, the placed agents' timed paths ``trajs``,
+    their every ``stride``-th sample ``coarse`` and window boxes ``box_lo``/``box_hi`` (``window``
+    coarse samples each); with more than ``2 block`` others the ones the box test puts farther than
+    ``need + (stride - 1) step`` from the member's remaining delays are left out first; a coarse gap
+    below need fails, one at least ``need + (stride - 1) step`` passes, the rest is checked at every
+    sample. A delay that fails a member is not tried on the next ones; the loop stops when none is
+    left."""
+    T = base.shape[1]
+    n = base.shape[2]
+    Tc = coarse.shape[1]
+    W = box_lo.shape[1]
+    ok = np.ones(n_rows, dtype=np.bool_)
+    js = np.empty(close_idx.shape[0], dtype=np.intp)
+    keep = np.empty(close_idx.shape[0], dtype=np.bool_)
+    lo_c = np.empty((W, n))
+    hi_c = np.empty((W, n))
+    for m in range(meeting.shape[0]):
+        i = meeting[m]
+        nj = 0
+        for q in range(close_ptr[i], close_ptr[i + 1]):
+            j = close_idx[q]
+            if placed[j]:
+                js[nj] = j
+                nj += 1
+        if nj == 0:
+            continue
+        for a in range(nj):
+            keep[a] = True
+        if nj > 2 * block:  # the box test: the boxes of the member's remaining delays per window
+            for w in range(W):
+                for d in range(n):
+                    lo_c[w, d] = np.inf
+                    hi_c[w, d] = -np.inf
+            for r in range(n_rows):
+                if not ok[r]:
+                    continue
+                for u in range(Tc):
+                    t = idx[lo + r, u * stride]
+                    w = u // window
+                    for d in range(n):
+                        v = base[i, t, d]
+                        if v < lo_c[w, d]:
+                            lo_c[w, d] = v
+                        if v > hi_c[w, d]:
+                            hi_c[w, d] = v
+            for a in range(nj):
+                j = js[a]
+                box = np.inf
+                for w in range(W):
+                    s = 0.0
+                    for d in range(n):
+                        g = max(max(box_lo[j, w, d] - hi_c[w, d], lo_c[w, d] - box_hi[j, w, d]), 0.0)
+                        if d == 0:
+                            s = g * g
+                        else:
+                            s += g * g
+                    s = np.sqrt(s)
+                    if s < box:
+                        box = s
+                far = need[i, j] + (stride - 1) * ((speeds[i] + speeds[j]) * dt)
+                keep[a] = box <= far * (1 + 1e-9) + 1e-9
+        any_ok = False
+        for r in range(n_rows):
+            if not ok[r]:
+                continue
+            for a in range(nj):
+                if not keep[a]:
+                    continue
+                j = js[a]
+                nd = need[i, j]
+                mn = np.inf
+                for u in range(Tc):
+                    t = idx[lo + r, u * stride]
+                    s = 0.0
+                    for d in range(n):
+                        e = base[i, t, d] - coarse[j, u, d]
+                        if d == 0:
+                            s = e * e
+                        else:
+                            s += e * e
+                    if s < mn:
+                        mn = s
+                gap = np.sqrt(mn)
+                if not gap >= nd:
+                    ok[r] = False
+                    break
+                if gap - (stride - 1) * ((speeds[i] + speeds[j]) * dt) < nd:  # unsure: every sample
+                    mn = np.inf
+                    for t in range(T):
+                        tt = idx[lo + r, t]
+                        s = 0.0
+                        for d in range(n):
+                            e = base[i, tt, d] - trajs[j, t, d]
+                            if d == 0:
+                                s = e * e
+                            else:
+                                s += e * e
+                        if s < mn:
+                            mn = s
+                    if not np.sqrt(mn) >= nd:
+                        ok[r] = False
+                        break
+            if ok[r]:
+                any_ok = True
+        if not any_ok:
+            break
+    return ok
