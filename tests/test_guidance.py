@@ -9,12 +9,18 @@ from hypothesis import strategies as st
 
 from dnmpc_gym import scenarios, swarms
 from dnmpc_gym.constraints import Spec
+from dnmpc_gym.controllers import group_schedule as group_schedule_module
 from dnmpc_gym.controllers import guidance as guidance_module
+from dnmpc_gym.controllers import path_checks as path_checks_module
 from dnmpc_gym.controllers.guidance import (
     Guidance,
     GuidanceConfig,
     _close_pairs,
+    _close_pairs_strided,
+    _sample_untimed,
     _segment_clear,
+    _strided_reach,
+    _TimedPath,
     shortest_path,
 )
 
@@ -167,6 +173,113 @@ def test_close_pairs_never_misses_a_close_pair(n, T, dim, lag, seed):
                 assert j in got[i], (i, j)
 
 
+@settings(max_examples=150, deadline=None)
+@given(st.integers(2, 10), st.integers(5, 60), st.sampled_from([2, 3]), st.integers(0, 30), st.integers(2, 7),
+       st.integers(0, 10_000))
+def test_strided_close_pairs_never_miss_a_close_pair(n, T, dim, lag, stride, seed):
+    """From every ``stride``-th sample (the reach and the lag widened by the longest step), the pair
+    lists still hold every pair that two samples at most ``lag`` apart bring within ``reach``
+    (brute force over all sample pairs); paths that stand still part of the time included."""
+    rng = np.random.default_rng(seed)
+    if seed % 2:  # random walks that stand still part of the time
+        steps = rng.normal(scale=0.4, size=(n, T, dim)) * (rng.uniform(size=(n, T, 1)) < 0.7)
+        paths = [rng.uniform(-4, 4, dim) + np.cumsum(steps[k], axis=0) for k in range(n)]
+    else:  # straight lines at one speed after a wait (every step as long as the longest: tight widening)
+        t = np.arange(T)[:, None]
+        paths = []
+        for _ in range(n):
+            u = rng.normal(size=dim)
+            paths.append(rng.uniform(-2, 2, dim) + 0.3 * np.maximum(t - rng.integers(0, T), 0) * u / np.linalg.norm(u))
+    got = _close_pairs_strided(paths, 1.0, lag, stride=stride)
+    # the widened reach and lag themselves, by brute force over the kept samples (the hash grid
+    # is generous, so this is the check that fails if the widening falls short)
+    kept, wider, kept_lag = _strided_reach(paths, 1.0, lag, stride)
+    apart = np.abs(np.arange(T)[:, None] - np.arange(T)[None])
+    apart_kept = np.abs(np.arange(len(kept[0]))[:, None] - np.arange(len(kept[0]))[None])
+    for i in range(n):
+        assert i not in got[i]
+        for j in range(n):
+            d = np.where(apart <= lag, np.linalg.norm(paths[i][:, None] - paths[j][None], axis=-1), np.inf)
+            if i != j and d.min() < 1.0:
+                assert j in got[i], (i, j, stride)
+                dk = np.where(apart_kept <= kept_lag, np.linalg.norm(kept[i][:, None] - kept[j][None], axis=-1), np.inf)
+                assert dk.min() <= wider, (i, j, stride, dk.min(), wider)
+
+
+def test_sampled_untimed_paths_equal_each_path_sampled_alone():
+    """The two-vertex paths sampled all at once give each path's own ``position`` to the last bit
+    (a held point, a segment, a polyline, a zero-length segment, times before and after the path)."""
+    rng = np.random.default_rng(3)
+    paths = [_TimedPath.at_speed(rng.uniform(-5, 5, (k, 2)), float(rng.uniform(0.5, 2.0)), 0.0) for k in (2, 3, 2, 5, 2)]
+    paths.append(_TimedPath(np.array([0.0]), np.array([[1.0, 2.0]])))
+    paths.append(_TimedPath.at_speed(np.array([[1.0, 1.0], [1.0, 1.0]]), 1.0, 0.0))
+    times = np.arange(-0.5, 12.0, 0.05)
+    got = _sample_untimed(paths, times)
+    for p, row in zip(paths, got, strict=True):
+        assert row.tobytes() == p.position(times).tobytes()
+
+
+@pytest.mark.parametrize("make", [lambda: swarms.crossing_flows(40, seed=1), lambda: swarms.crossing_flows(45, seed=2, n_flows=3)])
+def test_group_schedule_strided_pairs_change_nothing(make, monkeypatch):
+    """The group schedule hashes its close pairs from every tenth sample; with every pair checked
+    instead the order, delays and paths are the same to the last bit (a flow waits: the check decided)."""
+    sc = make()
+    fast = Guidance(sc, SCHEDULES)
+    assert fast.schedule_report.get("groups", 0) >= 2 and max(fast.schedule_report["delays_s"]) > 0
+    monkeypatch.setattr(group_schedule_module, "_close_pairs_strided",
+                        lambda paths, reach, lag, stride=10: [[j for j in range(len(paths)) if j != i]
+                                                              for i in range(len(paths))])
+    full = Guidance(sc, SCHEDULES)
+    assert fast.schedule_report == full.schedule_report and fast.order == full.order and fast.mode == full.mode
+    for a, b in zip(fast.paths, full.paths, strict=True):
+        assert a.points.tobytes() == b.points.tobytes() and a.times.tobytes() == b.times.tobytes()
+
+
+@pytest.mark.parametrize("make", [lambda: swarms.crossing_flows(40, seed=3), lambda: swarms.crossing_flows(60, seed=0, n_flows=3),
+                                  lambda: swarms.crossing_flows(24, seed=5, jitter=0.0)])
+def test_group_schedule_compiled_chunk_check_is_the_loop_over_members(make, monkeypatch):
+    """The group schedule checks a chunk of delays for every member in one compiled loop; the loop
+    over the members with one ``_clear`` call each (the reference) gives the same order, delays and
+    paths to the last bit (a flow waits, so the check decided)."""
+    sc = make()
+    fast = Guidance(sc, SCHEDULES)
+    assert fast.schedule_report.get("groups", 0) >= 2 and max(fast.schedule_report["delays_s"]) > 0
+    monkeypatch.setattr(group_schedule_module, "_COMPILED", False)
+    ref = Guidance(sc, SCHEDULES)
+    assert fast.schedule_report == ref.schedule_report and fast.order == ref.order and fast.mode == ref.mode
+    for a, b in zip(fast.paths, ref.paths, strict=True):
+        assert a.points.tobytes() == b.points.tobytes() and a.times.tobytes() == b.times.tobytes()
+
+
+def test_group_schedule_chunk_check_by_hand():
+    """Two agents crossing at right angles, one placed at delay 0 (through the crossing at t = 2 s):
+    the other, checked for delays 0, 0.5, ..., 7.5 s, is clear only once its own crossing time is
+    far enough from the first's (both loops give the same answer)."""
+    dt, T = 0.05, 400
+    t = np.arange(T) * dt
+    a = np.stack([np.clip(t, 0, 8) * 1.0 - 2.0, np.zeros(T)], axis=1)  # along x, at (0, 0) at t = 2 s
+    b = np.stack([np.zeros(T), np.clip(t, 0, 8) * 1.0 - 2.0], axis=1)  # along y, the same without delay
+    base = [a, b]
+    shifts = np.arange(16) * 10
+    idx = np.clip(np.arange(T)[None, :] - shifts[:, None], 0, None)
+    need = np.full((2, 2), 1.0)
+    speeds = np.ones(2)
+    placed = np.array([True, False])
+    trajs = np.stack([a, np.zeros_like(b)])
+    coarse = trajs[:, ::10].copy()
+    starts = np.arange(0, coarse.shape[1], 4)
+    box_lo, box_hi = np.minimum.reduceat(coarse, starts, axis=1), np.maximum.reduceat(coarse, starts, axis=1)
+    close = [[1], [0]]
+    got = group_schedule_module.chunk_clear(0, 16, np.array([1]), np.array([0, 1, 2]), np.array([1, 0]), placed,
+                                            np.stack(base), idx, trajs, coarse, box_lo, box_hi, need, speeds, dt, 10, 4, 4)
+    ref = group_schedule_module._chunk_clear_loop(0, 16, np.array([1]), close, placed, base, idx, trajs, coarse,
+                                                  box_lo, box_hi, need, speeds, dt, {})
+    # b delayed by s: |(t - 2, t - s - 2)| is least at t = 2 + s / 2, s / sqrt(2) (both at unit speed,
+    # at right angles; before b starts they are at least sqrt(2) m apart): clear of 1 m from s = 1.5 s on
+    want = shifts * dt / np.sqrt(2) >= 1.0
+    assert got.tolist() == ref.tolist() == want.tolist()
+
+
 @pytest.mark.parametrize("make", [lambda: scenarios.random(14, 3, seed=0), lambda: scenarios.random(6, 3, seed=4),
                                   scenarios.paper])
 def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):
@@ -176,8 +289,9 @@ def test_schedule_pair_pruning_changes_nothing(make, monkeypatch):
     # the schedule itself (not its shortcut to the formation mode, tested below)
     monkeypatch.setattr(Guidance, "_unavoidable_shortfall", lambda self, tries=8: (0.0, False))
     fast = Guidance(sc, SCHEDULES)
-    monkeypatch.setattr(guidance_module, "_close_pairs",
-                        lambda paths, reach, lag=None: [[j for j in range(len(paths)) if j != i] for i in range(len(paths))])
+    every_pair = lambda paths, reach, lag=None: [[j for j in range(len(paths)) if j != i] for i in range(len(paths))]  # noqa: E731
+    for module in (guidance_module, path_checks_module):  # the schedule's and the group schedule's pair lists
+        monkeypatch.setattr(module, "_close_pairs", every_pair)
     full = Guidance(sc, SCHEDULES)
     assert max(fast.schedule_report["delays_s"]) > 0  # some agent waits: the pruned check decided it
     assert fast.schedule_report == full.schedule_report and fast.order == full.order and fast.mode == full.mode
@@ -323,7 +437,7 @@ def test_close_pairs_table_equals_the_sorted_pair_codes(lag, monkeypatch):
     rng = np.random.default_rng(3)
     paths = [np.cumsum(rng.normal(scale=0.3, size=(60, 2)), axis=0) + rng.uniform(-6, 6, 2) for _ in range(40)]
     table = _close_pairs(paths, 1.0, lag=lag)
-    monkeypatch.setattr(guidance_module, "_PAIR_MATRIX", 0)
+    monkeypatch.setattr(path_checks_module, "_PAIR_MATRIX", 0)
     codes = _close_pairs(paths, 1.0, lag=lag)
     assert table == codes
     assert sum(map(len, table)) > 0 and any(len(t) < 39 for t in table)
