@@ -353,3 +353,33 @@ def test_warm_start_from_a_preset_starts_from_its_weights_and_statistics(tmp_pat
         train(cfg)
     with pytest.raises(ValueError, match="warm_start must be"):
         _cfg(tmp_path, warm_start="run:x")
+
+
+def test_episode_log_counts_one_row_per_team_on_mixed_team_sizes(tmp_path) -> None:
+    """Teams of 3 and 2 agents in one VecEnv (slots 0-2 and 3-4): one row per team episode with the team's
+    summed MPC cost, not one row per agent slot."""
+    import csv
+    from types import SimpleNamespace
+
+    from stable_baselines3.common.logger import Logger
+
+    from dnmpc_gym.training.callbacks import InfoStatsCallback
+
+    venv, _, _ = make_vec_env(_cfg(tmp_path))  # the real stack exposes the team layout through its wrappers
+    assert len(venv.team_sizes) == venv.num_envs and venv.team_starts[0] and sum(venv.team_starts) >= 1
+    assert all(venv.team_sizes[i] == venv.team_sizes[i - 1] for i in range(1, venv.num_envs)
+               if not venv.team_starts[i])
+    venv.close()
+    cb = InfoStatsCallback(1, csv_path=tmp_path / "episodes.csv")
+    env = SimpleNamespace(num_envs=5, team_sizes=np.array([3, 3, 3, 2, 2]),
+                          team_starts=np.array([True, False, False, True, False]))
+    cb.model = SimpleNamespace(get_env=lambda: env, get_vec_normalize_env=lambda: None, logger=Logger(None, []))
+    cb._on_training_start()
+    summary = {"success": 1.0, "violated": 0.0, "interventions": 0.0, "length": 7}
+    cb.num_timesteps = 35
+    cb.locals = {"infos": [{"mpc_cost": c, "episode_summary": dict(summary)} for c in (1.0, 2.0, 3.0, 10.0, 20.0)],
+                 "dones": np.ones(5, dtype=bool), "rewards": np.zeros(5)}
+    cb._on_step()
+    cb._on_training_end()
+    rows = list(csv.DictReader(open(tmp_path / "episodes.csv")))
+    assert [(r["copy"], float(r["mpc_cost"])) for r in rows] == [("0", 6.0), ("1", 30.0)]

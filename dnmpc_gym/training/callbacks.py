@@ -28,7 +28,9 @@ class InfoStatsCallback(BaseCallback):
     :class:`~dnmpc_gym.training.engine_vec_env.EngineVecEnv`) on the last step of an
     episode; the episode's MPC cost is the summary's ``mpc_cost`` if it has one
     (the engine's VecEnv), else the sum of the slots' per-step ``infos[slot]["mpc_cost"]``. Every agent slot of an env copy carries the same summary, so only
-    the first slot of each copy counts. Appends one row per episode to
+    the first slot of each copy counts: copies of ``n_agents`` slots, or, on a VecEnv whose
+    ``team_sizes`` / ``team_starts`` say where each team's slots begin and how many there are (the
+    mixed-shape VecEnv of the random presets, read through its wrappers), one row per team episode. Appends one row per episode to
     ``csv_path`` (kept across ``--resume``; ``timesteps`` is SB3's
     ``num_timesteps``, i.e. agent-steps) and records rolling means over the
     last ``window`` episodes as ``rollout/success_rate``,
@@ -48,12 +50,21 @@ class InfoStatsCallback(BaseCallback):
         self.window = int(window)
         self._recent: dict[str, deque] = {k: deque(maxlen=self.window) for k in EPISODE_COLUMNS}
         self._returns: np.ndarray | None = None
+        self._team_sizes: np.ndarray | None = None
+        self._team_starts: np.ndarray | None = None
+        self._team_index: np.ndarray | None = None
         self._costs: np.ndarray | None = None
         self._file = None
         self._writer = None
 
     def _on_training_start(self) -> None:
         n = self.training_env.num_envs
+        # teams of different sizes in one VecEnv (the mixed-shape VecEnv, through its wrappers): one row per team
+        sizes = getattr(self.training_env, "team_sizes", None)
+        starts = getattr(self.training_env, "team_starts", None)
+        self._team_sizes = None if sizes is None or starts is None else np.asarray(sizes, dtype=int)
+        self._team_starts = None if self._team_sizes is None else np.asarray(starts, dtype=bool)
+        self._team_index = None if self._team_starts is None else np.cumsum(self._team_starts) - 1
         self._returns = np.zeros(n)
         self._costs = np.zeros(n)
         if self.csv_path is not None:
@@ -76,18 +87,24 @@ class InfoStatsCallback(BaseCallback):
             self._returns += np.asarray(raw_r, dtype=float)
         self._costs += np.array([float(i.get("mpc_cost", 0.0)) for i in infos])
         for slot in np.flatnonzero(dones):
-            if slot % self.n_agents != 0:
-                continue
             base = int(slot)
+            if self._team_sizes is not None:
+                if not self._team_starts[base]:
+                    continue
+                size, copy = int(self._team_sizes[base]), int(self._team_index[base])
+            else:
+                if base % self.n_agents != 0:
+                    continue
+                size, copy = self.n_agents, base // self.n_agents
             summary = infos[base].get("episode_summary")
             if summary is None:
                 continue
-            copy_slots = slice(base, base + self.n_agents)
+            copy_slots = slice(base, base + size)
             # the engine's VecEnv sums the team's cost itself (its per-step slot infos are empty)
             cost = summary.get("mpc_cost")
             row = {
                 "timesteps": int(self.num_timesteps),
-                "copy": base // self.n_agents,
+                "copy": copy,
                 "return": float(self._returns[copy_slots].mean()),
                 "mpc_cost": float(self._costs[copy_slots].sum()) if cost is None else float(cost),
                 **{k: summary.get(k, 0.0) for k in EPISODE_COLUMNS[4:]},

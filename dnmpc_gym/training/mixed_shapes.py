@@ -193,6 +193,12 @@ class MixedShapeVecEnv(VecEnv):
         obs_space = gymnasium.spaces.Box(-np.inf, np.inf, (padding.width,), np.float32)
         super().__init__(int(self.offsets[-1]), obs_space, act)
         self.n_agents = 1  # slots are agents; episodes are counted per sub-VecEnv copy by the monitor
+        #: per slot: its team's agent count, and whether it is its team's first slot (a sub-VecEnv's slots are
+        #: its copies' agents in order), so an episode log counts one row per team episode
+        self.team_sizes = np.concatenate([np.full(n, s[0], dtype=int) for n, s in zip(self.sizes, self.shapes,
+                                                                                      strict=True)])
+        self.team_starts = np.concatenate([np.arange(n) % s[0] == 0 for n, s in zip(self.sizes, self.shapes,
+                                                                                    strict=True)])
         self._prev_t = [np.zeros(s) for s in self.sizes]
 
     def _pad(self, k: int, obs: np.ndarray, t: np.ndarray) -> np.ndarray:
