@@ -18,6 +18,26 @@ __all__ = ["chunk_clear"]
 
 
 @njit_cached
+def _least_square(base, i, idx, row, step, other, j, count):  # pragma: no cover - compiled
+    """The least squared distance between member ``i``'s delayed samples ``base[i, idx[row, u * step]]``
+    and ``other[j, u]`` over ``u < count`` (squares summed in coordinate order, as numpy's ``sum``)."""
+    n = base.shape[2]
+    mn = np.inf
+    for u in range(count):
+        t = idx[row, u * step]
+        s = 0.0
+        for d in range(n):
+            e = base[i, t, d] - other[j, u, d]
+            if d == 0:
+                s = e * e
+            else:
+                s += e * e
+        if s < mn:
+            mn = s
+    return mn
+
+
+@njit_cached
 def chunk_clear(lo, n_rows, meeting, close_ptr, close_idx, placed, base, idx, trajs, coarse, box_lo, box_hi,
                 need, speeds, dt, stride, window, block):  # pragma: no cover - compiled
     """Per delay ``lo .. lo + n_rows - 1`` of the chunk, whether every member in ``meeting`` (in
@@ -93,36 +113,12 @@ def chunk_clear(lo, n_rows, meeting, close_ptr, close_idx, placed, base, idx, tr
                     continue
                 j = js[a]
                 nd = need[i, j]
-                mn = np.inf
-                for u in range(Tc):
-                    t = idx[lo + r, u * stride]
-                    s = 0.0
-                    for d in range(n):
-                        e = base[i, t, d] - coarse[j, u, d]
-                        if d == 0:
-                            s = e * e
-                        else:
-                            s += e * e
-                    if s < mn:
-                        mn = s
-                gap = np.sqrt(mn)
+                gap = np.sqrt(_least_square(base, i, idx, lo + r, stride, coarse, j, Tc))
                 if not gap >= nd:
                     ok[r] = False
                     break
                 if gap - (stride - 1) * ((speeds[i] + speeds[j]) * dt) < nd:  # unsure: every sample
-                    mn = np.inf
-                    for t in range(T):
-                        tt = idx[lo + r, t]
-                        s = 0.0
-                        for d in range(n):
-                            e = base[i, tt, d] - trajs[j, t, d]
-                            if d == 0:
-                                s = e * e
-                            else:
-                                s += e * e
-                        if s < mn:
-                            mn = s
-                    if not np.sqrt(mn) >= nd:
+                    if not np.sqrt(_least_square(base, i, idx, lo + r, 1, trajs, j, T)) >= nd:
                         ok[r] = False
                         break
             if ok[r]:
