@@ -161,17 +161,13 @@ def estimate(steps: list[tuple[str, list[str]]] | None = None, cores: int = CORE
     plus :data:`RAY_OVERHEAD_S`; ``remaining=True`` leaves out finished trainings and episodes. Returns
     ``{"steps": {name: {"tasks", "core_s", "wall_s"}}, "wall_s": total}``.
     """
-    from dnmpc_gym.training import sweep
-
     out: dict = {"steps": {}, "wall_s": 0.0, "cores": cores}
     for name, step in steps if steps is not None else STEPS:
         if name in REPORT_STEPS:  # reads finished files only: seconds
             continue
         if step[0] != "sweep":
             raise ValueError(f"step {name}: no measured costs for `{step[0]}` steps (only sweep steps)")
-        p = argparse.ArgumentParser()
-        sweep.add_arguments(p)
-        specs = sweep.specs_from_args(p.parse_args(step[1:]))
+        specs = _sweep_specs(step)
         costs = [_task_cost(sp, finished_only=remaining) for sp in specs]
         wall = _makespan(costs, cores) + (RAY_OVERHEAD_S if any(costs) else 0.0)
         out["steps"][name] = {"tasks": len(specs), "core_s": sum(costs), "wall_s": wall,
@@ -249,12 +245,16 @@ def _specs_digest(step: list[str]) -> str | None:
     finished step whose presets changed in the code is not taken as finished; ``None`` for other steps."""
     if step[0] != "sweep":
         return None
+    return hashlib.sha256(json.dumps(_sweep_specs(step), sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _sweep_specs(step: list[str]) -> list[dict]:
+    """The runs (specs) a ``sweep`` step's command line stands for, as ``dnmpc-gym sweep`` builds them."""
     from dnmpc_gym.training import sweep
 
     p = argparse.ArgumentParser()
     sweep.add_arguments(p)
-    specs = sweep.specs_from_args(p.parse_args(step[1:]))
-    return hashlib.sha256(json.dumps(specs, sort_keys=True, default=str).encode()).hexdigest()
+    return sweep.specs_from_args(p.parse_args(step[1:]))
 
 
 def main(argv: list[str] | None = None) -> int:
