@@ -126,3 +126,95 @@ def chunk_clear(lo, n_rows, meeting, close_ptr, close_idx, placed, base, idx, tr
         if not any_ok:
             break
     return ok
+
+
+@njit_cached
+def sample_segments(t01, p01, dt, times, rows, out):  # pragma: no cover - compiled
+    """``out[rows[m], t] = p01[m, 0] (1 - w) + p01[m, 1] w`` with ``w = clip((times[t] - t01[m, 0]) / dt[m],
+    0, 1)`` (numpy's ``clip``: the bound where the ratio is not beyond it, a NaN kept): the two-vertex
+    paths of :func:`~dnmpc_gym.controllers.path_checks._sample_untimed` sampled element by element with
+    numpy's floating-point operations, without its ``(M, T, n)`` temporaries."""
+    n = out.shape[2]
+    for m in range(rows.shape[0]):
+        i = rows[m]
+        t0 = t01[m, 0]
+        span = dt[m]
+        for t in range(times.shape[0]):
+            w = (times[t] - t0) / span
+            if not np.isnan(w):
+                w = w if w > 0.0 else 0.0  # numpy's clip: max(a, b) = a > b ? a : b, then the min
+                w = w if w < 1.0 else 1.0
+            v = 1.0 - w
+            for d in range(n):
+                out[i, t, d] = p01[m, 0, d] * v + p01[m, 1, d] * w
+
+
+@njit_cached
+def longest_step_sq(P):  # pragma: no cover - compiled
+    """The largest squared step ``max_{i, t} |P[i, t + 1] - P[i, t]|^2`` of paths ``P`` ``(N, T, n)`` (squares
+    summed in coordinate order, as :func:`~dnmpc_gym.controllers.path_checks._sq_norm`), at least 0; NaN if
+    some step is NaN (as numpy's ``max``)."""
+    n = P.shape[2]
+    mx = 0.0
+    for i in range(P.shape[0]):
+        for t in range(P.shape[1] - 1):
+            s = 0.0
+            for d in range(n):
+                e = P[i, t + 1, d] - P[i, t, d]
+                if d == 0:
+                    s = e * e
+                else:
+                    s += e * e
+            if np.isnan(s):
+                return s
+            if s > mx:
+                mx = s
+    return mx
+
+
+@njit_cached
+def mark_cell_pairs(key, agent, offsets, mark):  # pragma: no cover - compiled
+    """``mark[a, b] = mark[b, a] = True`` for every two entries ``(key, agent)`` whose keys differ by one of
+    ``offsets`` (``key`` sorted): the hash grid's pairs of
+    :func:`~dnmpc_gym.controllers.path_checks._close_pairs` (its diagonal is cleared by the caller)."""
+    E = key.shape[0]
+    for o in range(offsets.shape[0]):
+        off = offsets[o]
+        for e in range(E):
+            q = key[e] + off
+            left = np.searchsorted(key, q, side="left")
+            right = np.searchsorted(key, q, side="right")
+            a = agent[e]
+            for f in range(left, right):
+                b = agent[f]
+                mark[a, b] = True
+                mark[b, a] = True
+
+
+@njit_cached
+def pair_coarse_far(Q, coarse, ua, ub):  # pragma: no cover - compiled
+    """Per pair ``(ua[p], ub[p])`` the largest distance over the samples ``coarse`` of paths ``Q`` ``(N, T, n)``:
+    ``_norm(Q[ua][:, coarse] - Q[ub][:, coarse]).max(axis=1)`` as the root of the largest square (squares
+    summed in coordinate order; the correctly rounded root is monotone: the same numbers; NaN kept)."""
+    n = Q.shape[2]
+    out = np.empty(ua.shape[0])
+    for p in range(ua.shape[0]):
+        a = ua[p]
+        b = ub[p]
+        mx = -np.inf
+        for c in range(coarse.shape[0]):
+            t = coarse[c]
+            s = 0.0
+            for d in range(n):
+                e = Q[a, t, d] - Q[b, t, d]
+                if d == 0:
+                    s = e * e
+                else:
+                    s += e * e
+            if np.isnan(s):
+                mx = s
+                break
+            if s > mx:
+                mx = s
+        out[p] = np.sqrt(mx)
+    return out

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
-from dnmpc_gym.controllers.group_schedule import _GROUP_DELAY_STEP
+from dnmpc_gym.controllers.group_schedule import _GROUP_DELAY_STEP, shortfall_written
 from dnmpc_gym.controllers.path_checks import _norm, _pair_norms, _TimedPath
 
 
@@ -106,7 +106,12 @@ def unavoidable_shortfall(gd: Any, tries: int = 8) -> tuple[float, bool]:
     # then the pairs that break most without delays (every path needed)
     if gd._n_groups() >= 2:  # the group schedule runs next, on a longer grid: sampled once, shared
         gd._neighbour_shortfall(gd._group_times())
-    short0 = gd._neighbour_shortfall(times)[: len(tt)].sum(axis=0)  # = undelayed(every pair)
+    short = gd._neighbour_shortfall(times)
+    if shortfall_written(gd) is not None and not len(shortfall_written(gd)) and (
+            short.base is gd._shortfall or short is gd._shortfall):
+        short0 = np.zeros(short.shape[1])  # +0.0 throughout: its column sums (the same numbers)
+    else:
+        short0 = short[: len(tt)].sum(axis=0)  # = undelayed(every pair)
     tried = set(first.tolist())
     for e in [e for e in np.argsort(-short0, kind="stable").tolist() if e not in tried][:tries]:
         if short0[e] <= 0:

@@ -18,10 +18,9 @@ import itertools
 from typing import Any
 
 import numpy as np
-from scipy.sparse.csgraph import connected_components
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
-from dnmpc_gym.controllers._group_kernel import chunk_clear
+from dnmpc_gym.controllers._group_kernel import chunk_clear, pair_coarse_far
 from dnmpc_gym.controllers.path_checks import (
     _BLOCK,
     _STRIDE,
@@ -50,8 +49,7 @@ def group_schedule(gd: Any):
     sc = gd.scenario
     cs = sc.constraint_set()
     cfg = gd.config
-    mask = cs.neighbour_mask | cs.neighbour_mask.T
-    n_groups, label = connected_components(mask, directed=False)
+    n_groups, label = gd._components()
     if n_groups < 2:
         return None
     rng = np.random.default_rng([cfg.seed, 7919])
@@ -64,30 +62,39 @@ def group_schedule(gd: Any):
     # the undelayed one at the delayed copy's sample idx[k, t]. So each neighbour pair's
     # shortfall per undelayed sample (T, E), once; each order gathers it (the same numbers).
     short0 = gd._neighbour_shortfall(times)
-    live = np.flatnonzero(short0.any(axis=0))  # the pairs that fall short at some sample
+    written = shortfall_written(gd)
+    if written is None or short0.base is not gd._shortfall and short0 is not gd._shortfall:
+        written = None
+        live = np.flatnonzero(short0.any(axis=0))  # the pairs that fall short at some sample
+    else:  # the other columns are zero throughout: the same pairs
+        live = written[short0[:, written].any(axis=0)]
     # the untimed paths' samples that the shortfall sampled (a prefix of its grid: the same numbers)
-    base = [q[: len(times)] for q in gd._sampled] if gd._sampled is not None else [
-        p.position(times) for p in untimed]
+    # (N, T, n), contiguous: the shortfall's own array when its grid is this one (no copy)
+    base_all = np.ascontiguousarray(gd._sampled[:, : len(times)] if gd._sampled is not None else np.stack(
+        [p.position(times) for p in untimed]))
+    base = list(base_all)  # (T, n) views, for the reference loop
     step_samples = int(round(_GROUP_DELAY_STEP / dt))
     shifts = np.arange(0, int(max_delay / _GROUP_DELAY_STEP) + 1) * step_samples
     idx = np.clip(np.arange(len(times))[None, :] - shifts[:, None], 0, None)  # (D, T)
     need = gd._need()
-    close = _close_pairs_strided(base, float(need.max()), lag=int(shifts[-1]))
+    close = _close_pairs_strided(base_all, float(need.max()), lag=int(shifts[-1]))
     members = [np.flatnonzero(label == g) for g in range(n_groups)]
     orders = [tuple(range(n_groups))] + [tuple(rng.permutation(n_groups)) for _ in range(cfg.max_orders - 1)]
     orders = list(dict.fromkeys(orders))  # a repeated order gives the same schedule (the first one wins ties)
     ii, jj = np.nonzero(cs.neighbour_mask)
-    base_all = np.ascontiguousarray(np.stack(base))  # (N, T, n)
     close_ptr = np.concatenate([[0], np.cumsum([len(c) for c in close])]).astype(np.intp)
     close_idx = np.fromiter(itertools.chain.from_iterable(close), dtype=np.intp, count=int(close_ptr[-1]))
     window_starts = np.arange(0, len(base[0][::_STRIDE]), _WINDOW)  # the windows of _window_boxes
     n_windows = len(range(0, len(base[0][::_STRIDE]), _WINDOW))
+    # the placed agents' timed paths (rows of agents not yet placed in an order are never read:
+    # one array for every order)
+    trajs = np.zeros_like(base_all)
     best = None
+    undelayed_sum = None  # np.sum(short0), once: every order whose pairs all start at once has it
     for order in orders:
         delays = np.zeros(sc.n_agents)
         shift_k = np.zeros(sc.n_agents, dtype=np.intp)  # each agent's delay index
         placed = np.zeros(sc.n_agents, dtype=bool)
-        trajs = np.zeros_like(base_all)  # the placed agents' timed paths
         coarse_all = np.zeros((sc.n_agents, *base[0][::_STRIDE].shape))  # every _STRIDE-th sample of the placed paths
         box_lo = np.zeros((sc.n_agents, n_windows, base_all.shape[2]))  # their window boxes (_window_boxes)
         box_hi = np.zeros_like(box_lo)
@@ -112,22 +119,28 @@ def group_schedule(gd: Any):
             mem = members[g]  # the group placed with delay k: its timed paths, coarse samples and window boxes
             delays[mem] = shifts[k] * dt
             shift_k[mem] = k
-            trajs[mem] = base_all[mem][:, idx[k]]
+            if _COMPILED:
+                _delay_rows(trajs, base_all, mem, int(shifts[k]))
+                coarse_all[mem] = trajs[mem, ::_STRIDE]
+            else:  # the gather (the reference)
+                trajs[mem] = base_all[mem][:, idx[k]]
+                coarse_all[mem] = trajs[mem][:, ::_STRIDE]
             placed[mem] = True
-            coarse_all[mem] = trajs[mem][:, ::_STRIDE]
             box_lo[mem] = np.minimum.reduceat(coarse_all[mem], window_starts, axis=1)
             box_hi[mem] = np.maximum.reduceat(coarse_all[mem], window_starts, axis=1)
         # each pair's column at its delayed copy's samples (gathered by delay: whole rows, then columns)
         # (only the columns with a nonzero sample: a zero column stays zero in every gather)
         pair_k = shift_k[ii]
         if not pair_k[live].any():
-            shifted = short0
+            if undelayed_sum is None:  # +0.0 throughout (no column written) sums to +0.0 in any order
+                undelayed_sum = np.sum(short0) if written is None or len(written) else 0.0
+            broken = float(undelayed_sum * dt)
         else:
             shifted = np.zeros_like(short0)
             for k in np.unique(pair_k[live]).tolist():
                 cols = live[pair_k[live] == k]
                 shifted[:, cols] = short0[idx[k][:, None], cols[None]]
-        broken = float(np.sum(shifted) * dt)
+            broken = float(np.sum(shifted) * dt)
         makespan = max(delays[i] + untimed[i].arrival for i in range(sc.n_agents))
         key = (stuck, round(broken, 3), makespan)
         if best is None or key < best[0]:
@@ -139,6 +152,16 @@ def group_schedule(gd: Any):
               "makespan_s": float(makespan), "connectivity_shortfall_m_s": broken, "unresolved": stuck,
               "groups": int(n_groups)}
     return agent_order, delays, report
+
+
+def _delay_rows(trajs: np.ndarray, base_all: np.ndarray, mem: np.ndarray, shift: int) -> None:
+    """``trajs[mem] = base_all[mem][:, idx]`` with ``idx = max(arange(T) - shift, 0)`` (the rows ``mem``
+    delayed by ``shift`` samples: the start held for the first ``shift`` samples, then the path), by two
+    slices instead of a gather (the same numbers)."""
+    T = base_all.shape[1]
+    s = min(max(int(shift), 0), T)
+    trajs[mem, :s] = base_all[mem, :1]
+    trajs[mem, s:] = base_all[mem, : T - s]
 
 
 def _chunk_clear_loop(lo: int, n_rows: int, members: np.ndarray, close: list[list[int]], placed: np.ndarray,
@@ -207,8 +230,11 @@ def neighbour_shortfall(gd: Any, times: np.ndarray) -> np.ndarray:
     inv = inv.reshape(-1)
     ua, ub = ii[first], jj[first]
     coarse = np.unique(np.concatenate([np.arange(0, T, _STRIDE), [T - 1]]))
-    Qc = Q[:, coarse]  # (N, T', n)
-    far = _norm(Qc[ua] - Qc[ub]).max(axis=1)  # (U,) m
+    if Q.dtype == np.float64 and len(ua):  # _norm(Q[:, coarse][ua] - Q[:, coarse][ub]).max(axis=1), compiled
+        far = pair_coarse_far(Q, coarse.astype(np.intp), ua.astype(np.intp), ub.astype(np.intp))  # (U,) m
+    else:
+        Qc = Q[:, coarse]  # (N, T', n)
+        far = _norm(Qc[ua] - Qc[ub]).max(axis=1)  # (U,) m
     dt = float(times[1] - times[0]) if T > 1 else 0.0
     reach = far + (_STRIDE // 2) * (gd.speeds[ua] + gd.speeds[ub]) * dt
     # a pair listed both ways is screened against either end's bound (both columns exact if either may bind)
@@ -220,7 +246,22 @@ def neighbour_shortfall(gd: Any, times: np.ndarray) -> np.ndarray:
         at = np.zeros(len(may), dtype=np.intp)
         at[m] = np.arange(len(m))
         dist = _norm(Q[ua[m]] - Q[ub[m]])  # (M, T): each unordered pair once (the same norms)
-        out[:, cols] = np.maximum(
-            -clearance_from_distance(Spec.NEIGHBOURS, dist[at[inv[cols]]].T, bound[ii[cols]]), 0.0)
+        vals = np.maximum(-clearance_from_distance(Spec.NEIGHBOURS, dist[at[inv[cols]]].T, bound[ii[cols]]), 0.0)
+        # only the columns that are not +0.0 throughout (a nonzero, a NaN or a -0.0): the others hold
+        # np.zeros's +0.0 already (the same array, without touching every row of it)
+        keep = (vals != 0).any(axis=0) | np.signbit(vals).any(axis=0)
+        written = cols[keep]
+        out[:, written] = vals[:, keep]
+    else:
+        written = cols
     gd._shortfall = out
+    #: the columns of ``_shortfall`` written (every other is +0.0 throughout), with the array they belong to
+    gd._shortfall_written = (out, written)
     return out
+
+
+def shortfall_written(gd: Any) -> np.ndarray | None:
+    """The columns of ``gd._shortfall`` that :func:`neighbour_shortfall` wrote (increasing; every other
+    column is +0.0 at every sample), or ``None`` if not known for the current array."""
+    rec = getattr(gd, "_shortfall_written", None)
+    return rec[1] if rec is not None and gd._shortfall is not None and rec[0] is gd._shortfall else None

@@ -76,6 +76,7 @@ from dnmpc_gym.controllers.path_checks import (  # noqa: F401 - names of this mo
     _min_norm,
     _norm,
     _pair_norms,
+    _paths_at_speed,
     _sample_untimed,
     _sq_norm,
     _strided_reach,
@@ -381,7 +382,7 @@ class Guidance:
             if grouped is not None and (round(grouped[2]["connectivity_shortfall_m_s"], 3), grouped[2]["makespan_s"]) < (
                     round(self.schedule_report["connectivity_shortfall_m_s"], 3), self.schedule_report["makespan_s"]):
                 self.order, delays, self.schedule_report = grouped
-        self.paths = [_TimedPath.at_speed(w, s, d) for w, s, d in zip(self.waypoints, self.speeds, delays, strict=True)]
+        self.paths = _paths_at_speed(self.waypoints, self.speeds, delays)  # = _TimedPath.at_speed each
         # formation mode when the timed paths break a neighbour link, or when no delay clears
         # the paths of most agents (over three quarters: e.g. a formation that swaps sides)
         hopeless = self.schedule_report.get("unresolved", 0) > 0.75 * scenario.n_agents
@@ -419,8 +420,10 @@ class Guidance:
             k = np.flatnonzero(todo & np.all(inflated == inflated[np.argmax(todo)], axis=1))
             clear[k] = _segment_clear(S[k], G[k], cs.obstacle_centres, inflated[k[0]])
             todo[k] = False
+        SG = np.stack([S, G], axis=1)  # (N, 2, n): np.stack([S[i], G[i]]) per agent (each gets its own copy)
         for i in np.flatnonzero(clear).tolist():
-            self._waypoints.setdefault(i, np.stack([S[i], G[i]]))
+            if i not in self._waypoints:
+                self._waypoints[i] = SG[i].copy()
         return ~clear
 
     @property
@@ -436,7 +439,7 @@ class Guidance:
         waypoints = self.waypoints  # every agent's (made on first use)
         key = (id(self._waypoints), len(self._waypoints), self.speeds.tobytes())
         if self._untimed_paths is None or self._untimed_paths[0] != key:
-            paths = [_TimedPath.at_speed(w, s, 0.0) for w, s in zip(waypoints, self.speeds, strict=True)]
+            paths = _paths_at_speed(waypoints, self.speeds, 0.0)  # = _TimedPath.at_speed(w, s, 0.0) each
             self._untimed_paths = (key, paths)
         return self._untimed_paths[1]
 
@@ -456,8 +459,17 @@ class Guidance:
         return untimed, dt, base, shifts, idx
 
     def _n_groups(self) -> int:
+        return self._components()[0]
+
+    def _components(self) -> tuple[int, np.ndarray]:
+        """The connected groups of the neighbour graph: their count and each agent's label (computed
+        once per constraint set)."""
         cs = self.scenario.constraint_set()
-        return int(connected_components(cs.neighbour_mask | cs.neighbour_mask.T, directed=False)[0])
+        hit = self.__dict__.get("_components_of")
+        if hit is None or hit[0] is not cs.neighbour_mask:
+            n, label = connected_components(cs.neighbour_mask | cs.neighbour_mask.T, directed=False)
+            hit = self._components_of = (cs.neighbour_mask, int(n), label)
+        return hit[1], hit[2]
 
     # the formation-first shortcuts (:mod:`~dnmpc_gym.controllers.formation_first`)
     _unavoidable_shortfall = unavoidable_shortfall
@@ -560,8 +572,9 @@ class Guidance:
         what the starts and goals have (less 0.1 m), at least ``r_i + r_j + eps + 0.05``."""
         sc = self.scenario
         cs = sc.constraint_set()
-        start_d = np.linalg.norm(sc.start_positions()[:, None] - sc.start_positions()[None], axis=-1)
-        goal_d = np.linalg.norm(sc.goal_positions()[:, None] - sc.goal_positions()[None], axis=-1)
+        S, G = sc.start_positions(), sc.goal_positions()
+        start_d = _norm(S[:, None] - S[None])  # np.linalg.norm(., axis=-1): the same operations
+        goal_d = _norm(G[:, None] - G[None])
         need = cs.bounds(sc.margin + self.config.separation)[Spec.AGENTS]
         floor = cs.bounds(sc.margin + 0.05)[Spec.AGENTS]
         return np.maximum(np.minimum(need, np.minimum(start_d, goal_d) - 0.1), floor)

@@ -14,6 +14,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from dnmpc_gym.controllers._group_kernel import longest_step_sq, mark_cell_pairs, sample_segments
+
 
 def _sq_norm(diff: np.ndarray) -> np.ndarray:
     """The squares of ``diff``'s last axis summed in order (the sum inside ``np.linalg.norm``)."""
@@ -62,6 +64,12 @@ _PAIR_MATRIX = 2048
 _CLOSE_STRIDE = 10
 #: time cell (samples) of the schedule's second pair list (pairs that meet at nearly one time)
 _NEAR_LAG = 20
+#: mark the hash grid's pairs with the compiled loop (:func:`~dnmpc_gym.controllers._group_kernel.mark_cell_pairs`);
+#: ``False``: the loop over the cell offsets in numpy (the reference, the same pairs)
+_COMPILED_PAIRS = True
+#: sample the two-vertex paths and find the longest step with the compiled loops
+#: (:mod:`~dnmpc_gym.controllers._group_kernel`); ``False``: numpy's (the reference, the same numbers)
+_COMPILED_SAMPLES = True
 
 
 def _window_boxes(coarse: np.ndarray, axis: int) -> tuple[np.ndarray, np.ndarray]:
@@ -140,37 +148,58 @@ def _clear(cand: np.ndarray, others: list[np.ndarray], coarse: np.ndarray, need:
     return rows
 
 
-def _close_pairs(paths: list[np.ndarray], reach: float, lag: int | None = None) -> list[list[int]]:
+def _close_pairs(paths: list[np.ndarray] | np.ndarray, reach: float, lag: int | None = None) -> list[list[int]]:
     """Per agent i, the agents j (increasing) some point of whose sampled path ``(T, n)`` is
     within ``reach`` metres of some point of i's, and with ``lag`` only of points at most
     ``lag`` samples apart in time. A superset: points in cells that are not adjacent in a grid
     of cell size ``reach`` (and ``lag`` samples in time) are farther apart. O(N T log) with a
-    sorted hash grid, no Python loop over cells.
+    sorted hash grid, no Python loop over cells. ``paths``: a list of ``(T, n)`` arrays or one
+    ``(N, T, n)`` array (the same pairs).
 
     With ``lag`` the largest start delay in samples, the pairs left out cannot come within
     ``reach`` of each other at one time for any delays: agents that follow each other along
     one lane, far apart in time, are not paired."""
-    if not paths:
+    if not len(paths):
         return []
     N = len(paths)
-    cells = [np.floor(p / reach).astype(np.int64) for p in paths]
-    if lag is not None:
-        tc = (np.arange(len(paths[0])) // max(int(lag), 1)).astype(np.int64)[:, None]
-        cells = [np.hstack([c, tc]) for c in cells]  # time as one more (integer) coordinate
-    dim = cells[0].shape[1]
-    lo = np.min([c.min(axis=0) for c in cells], axis=0) - 1
-    extent = np.max([c.max(axis=0) for c in cells], axis=0) - lo + 2
-    strides = np.cumprod(np.concatenate([[1], extent[:-1]]))  # a cell's integer key: sum (c - lo) * stride
+    if isinstance(paths, np.ndarray) or all(p.shape == paths[0].shape for p in paths):
+        # every path at once: the same cells, bounds and keys as path by path (integers, exact)
+        P = np.asarray(paths)
+        cells3 = np.floor(P / reach).astype(np.int64)  # (N, T, n)
+        if lag is not None:
+            tc = (np.arange(P.shape[1]) // max(int(lag), 1)).astype(np.int64)
+            cells3 = np.concatenate([cells3, np.broadcast_to(tc[None, :, None], (N, P.shape[1], 1))], axis=2)
+        dim = cells3.shape[2]
+        lo = cells3.reshape(-1, dim).min(axis=0) - 1
+        extent = cells3.reshape(-1, dim).max(axis=0) - lo + 2
+        strides = np.cumprod(np.concatenate([[1], extent[:-1]]))
+        key = ((cells3 - lo) @ strides).reshape(-1)
+        agent = np.repeat(np.arange(N), P.shape[1])
+    else:
+        cells = [np.floor(p / reach).astype(np.int64) for p in paths]
+        if lag is not None:
+            tc = (np.arange(len(paths[0])) // max(int(lag), 1)).astype(np.int64)[:, None]
+            cells = [np.hstack([c, tc]) for c in cells]  # time as one more (integer) coordinate
+        dim = cells[0].shape[1]
+        lo = np.min([c.min(axis=0) for c in cells], axis=0) - 1
+        extent = np.max([c.max(axis=0) for c in cells], axis=0) - lo + 2
+        strides = np.cumprod(np.concatenate([[1], extent[:-1]]))  # a cell's integer key: sum (c - lo) * stride
+        key = np.concatenate([(c - lo) @ strides for c in cells])
+        agent = np.repeat(np.arange(N), [len(c) for c in cells])
     offsets = np.stack(np.meshgrid(*[[-1, 0, 1]] * dim, indexing="ij"), -1).reshape(-1, dim) @ strides
     # every (cell, agent) once, sorted by cell
-    key = np.concatenate([(c - lo) @ strides for c in cells])
-    agent = np.repeat(np.arange(N), [len(c) for c in cells])
     both = np.unique(key * N + agent)
     key, agent = both // N, both % N
+    half = offsets[offsets >= 0]  # half the offsets: the other half mirrors them
+    if N <= _PAIR_MATRIX and _COMPILED_PAIRS:
+        # up to _PAIR_MATRIX agents the pairs are marked in an (N, N) table, by one compiled loop
+        mark = np.zeros((N, N), dtype=bool)
+        mark_cell_pairs(key, agent, half.astype(np.int64), mark)
+        np.fill_diagonal(mark, False)
+        return [np.flatnonzero(row).tolist() for row in mark]
     pairs = []
-    # up to _PAIR_MATRIX agents the pairs are marked in an (N, N) table (no sort of the pair list)
     mark = np.zeros((N, N), dtype=bool) if N <= _PAIR_MATRIX else None
-    for off in offsets[offsets >= 0].tolist():  # half the offsets: the other half mirrors them
+    for off in half.tolist():
         q = key + off
         left, right = np.searchsorted(key, q, "left"), np.searchsorted(key, q, "right")
         count = right - left
@@ -207,19 +236,24 @@ def _close_pairs_strided(paths: list[np.ndarray], reach: float, lag: int, stride
     within ``reach + (stride - 1) (l_i + l_j)`` at kept samples that close in time. Every pair
     it adds stays farther than ``reach`` at every time: a schedule's clearance check passes it
     (the same schedule, less hashing)."""
-    if not paths or stride <= 1 or len(paths[0]) <= stride:
+    if not len(paths) or stride <= 1 or len(paths[0]) <= stride:
         return _close_pairs(paths, reach, lag)
     kept, wider, kept_lag = _strided_reach(paths, reach, lag, stride)
     return _close_pairs(kept, wider, lag=kept_lag)
 
 
-def _strided_reach(paths: list[np.ndarray], reach: float, lag: int, stride: int
-                   ) -> tuple[list[np.ndarray], float, int]:
-    """:func:`_close_pairs_strided`'s kept samples (every ``stride``-th), reach (m) and lag (kept samples)."""
-    P = np.stack(paths)  # (N, T, n)
-    longest = float(_norm(np.diff(P, axis=1)).max(initial=0.0))  # m per sample, every path
+def _strided_reach(paths: list[np.ndarray] | np.ndarray, reach: float, lag: int, stride: int
+                   ) -> tuple[np.ndarray, float, int]:
+    """:func:`_close_pairs_strided`'s kept samples (every ``stride``-th, ``(N, T', n)``), reach (m) and lag
+    (kept samples). ``paths``: a list of ``(T, n)`` arrays or one ``(N, T, n)`` array."""
+    P = paths if isinstance(paths, np.ndarray) else np.stack(paths)  # (N, T, n)
+    if _COMPILED_SAMPLES and P.dtype == np.float64 and P.shape[1] > 1:
+        # the root of the largest square: the correctly rounded root is monotone (the same number)
+        longest = float(np.sqrt(longest_step_sq(np.ascontiguousarray(P))))
+    else:
+        longest = float(_norm(np.diff(P, axis=1)).max(initial=0.0))  # m per sample, every path
     wider = (reach + 2 * (stride - 1) * longest) * (1 + 1e-9) + 1e-9
-    return list(P[:, ::stride]), wider, -(-(int(lag) + stride - 1) // stride)
+    return P[:, ::stride], wider, -(-(int(lag) + stride - 1) // stride)
 
 
 class _TimedPath:
@@ -259,6 +293,27 @@ class _TimedPath:
         return d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
 
 
+def _paths_at_speed(waypoints: list[np.ndarray], speeds: np.ndarray, delays) -> list[_TimedPath]:
+    """``[_TimedPath.at_speed(w, s, d) for w, s, d in zip(waypoints, speeds, delays)]``, the two-vertex
+    paths (straight segments, most of a swarm's) timed all at once with the same floating-point
+    operations (the segment's length ``sqrt(d_0^2 + d_1^2 + ...)``, then ``d + [0, length] / s``),
+    so the same numbers; each path keeps its waypoint array as its points, as ``at_speed`` does."""
+    out: list[_TimedPath | None] = [None] * len(waypoints)
+    two = [i for i, w in enumerate(waypoints) if len(w) == 2 and w.ndim == 2 and w.dtype == np.float64]
+    if len(two) > 1:
+        W = np.stack([waypoints[i] for i in two])  # (M, 2, n)
+        sp = np.asarray(speeds, dtype=float)[two]
+        dl = np.broadcast_to(np.asarray(delays, dtype=float), (len(waypoints),))[two]
+        seg = _norm(W[:, 1] - W[:, 0])  # = np.linalg.norm(np.diff(w, axis=0), axis=1)[0] per path
+        times = dl[:, None] + np.stack([np.zeros(len(two)), seg], axis=1) / sp[:, None]  # (M, 2)
+        for m, i in enumerate(two):
+            out[i] = _TimedPath(times[m].copy(), waypoints[i])
+    for i, (w, s, d) in enumerate(zip(waypoints, speeds, np.broadcast_to(delays, (len(waypoints),)), strict=True)):
+        if out[i] is None:
+            out[i] = _TimedPath.at_speed(w, s, d)
+    return out
+
+
 def _sample_untimed(paths: list[_TimedPath], times: np.ndarray) -> np.ndarray:
     """``np.stack([p.position(times) for p in paths])`` ``(N, T, n)``, the two-vertex paths (straight
     segments, most of a swarm's) all at once: the same floating-point operations as
@@ -273,8 +328,11 @@ def _sample_untimed(paths: list[_TimedPath], times: np.ndarray) -> np.ndarray:
         t01 = np.array([paths[i].times for i in k.tolist()])  # (M, 2)
         p01 = np.array([paths[i].points for i in k.tolist()])  # (M, 2, n)
         dt = np.maximum(t01[:, 1] - t01[:, 0], 1e-12)
-        w = np.clip((times[None, :] - t01[:, :1]) / dt[:, None], 0.0, 1.0)[..., None]  # (M, T, 1)
-        out[k] = p01[:, None, 0] * (1.0 - w) + p01[:, None, 1] * w
+        if _COMPILED_SAMPLES and p01.dtype == np.float64:  # element by element, the same operations
+            sample_segments(t01, p01, dt, times, k.astype(np.intp), out)
+        else:
+            w = np.clip((times[None, :] - t01[:, :1]) / dt[:, None], 0.0, 1.0)[..., None]  # (M, T, 1)
+            out[k] = p01[:, None, 0] * (1.0 - w) + p01[:, None, 1] * w
     for i in np.flatnonzero(~two).tolist():
         out[i] = paths[i].position(times)
     return out
