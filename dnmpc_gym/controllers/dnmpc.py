@@ -128,10 +128,8 @@ from dnmpc_gym.controllers.row_selection import (
 )
 from dnmpc_gym.controllers.schedule import RoundSchedule
 from dnmpc_gym.controllers.tightening import (
+    CertificateReport,
     DynamicsTube,
-    EmptyTightenedSetError,
-    certificate,
-    describe_empty,
     make_tightening,
     max_tube_gain,
     warn_invalid_tube,
@@ -358,7 +356,7 @@ def _max_path_acceleration(dynamics: Any, input_bound: float, samples: int = 64)
     return float(max(float(v) for v in vals)) if all(v is not None for v in vals) else 0.0
 
 
-class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
+class _Coordinator(RoundSchedule, FallbackChain, PlanExchange, CertificateReport):
     """The per-agent loop shared by :class:`DNMPC` and the safety filter
     (:class:`~dnmpc_gym.controllers.safety_filter.SafetyFilter`).
 
@@ -405,9 +403,9 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
             raise ValueError(f"horizon {cfg.horizon} s must be a positive multiple of h = {h} s")
         self.tightening = make_tightening(cfg.tightening)
         self.disturbance = make_disturbance(cfg.disturbance if cfg.disturbance is not None else sc.disturbance)
-        self.certificate = certificate(sc, self.tightening, cfg.horizon, h, self.disturbance, scheme=cfg.scheme)
-        if not self.certificate["feasible"] and not cfg.allow_empty_tightened_set:
-            raise EmptyTightenedSetError(describe_empty(self.certificate))
+        # the feasibility and the tube's validity now; ``self.certificate``'s report when first read
+        self.tube_validity = self._check_certificate(sc, self.tightening, cfg.horizon, h, self.disturbance,
+                                                     cfg.scheme, cfg.allow_empty_tightened_set)
         self.cs = sc.constraint_set()
         N = sc.n_agents
         self.n = sc.position_dim
@@ -449,7 +447,6 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange):
         #: speed integral, see :class:`~dnmpc_gym.controllers.tightening.DynamicsTube`)
         self.c = [self._own_tube_param(i, o.point_times) for i, o in enumerate(self.ocps)]
         self._other_tube: dict[tuple[int, float], np.ndarray] = {}
-        self.tube_validity = self.certificate["tube_validity"]
         warn_invalid_tube(self.tube_validity, self.tightening)
         b = self.cs.bounds(sc.margin)
         self.b_agents = b[Spec.AGENTS]

@@ -76,9 +76,138 @@ __all__ = [
     "InvalidTighteningError",
     "TubeValidityWarning",
     "tube_validity",
+    "tightened_set_feasible",
+    "CertificateReport",
     "speed_integral",
     "max_tube_gain",
 ]
+
+
+def _certificate_tubes(scenario: Scenario, tight: Tightening, h: float, K: int, dist: Any, steps_s: np.ndarray
+                       ) -> tuple[list[float], list[np.ndarray], list[dict[float, np.ndarray]]]:
+    """:func:`certificate`'s disturbance bounds and tubes per agent: ``w_i``, ``c_i(kh)`` ``(K,)`` and
+    ``c_j(a + min(kh, h))`` per plan age ``a`` in ``(0, h)`` (the dynamics tube: at rest); agents of one model
+    and bound share them.
+
+    Raises:
+        InvalidTighteningError: the tube is negative or not finite somewhere.
+    """
+    w_norm = [dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in scenario.agents]
+    own, other = [], []  # c_i(kh); c_j(a + min(kh, h)) for a = 0 and a = h (the dynamics tube: at rest)
+    tubes: dict[tuple, tuple[np.ndarray, dict[float, np.ndarray]]] = {}  # agents of one model and bound share them
+    for a, w in zip(scenario.agents, w_norm, strict=True):
+        key = (_model_key(a.dynamics), float(w))
+        if key in tubes:
+            own.append(tubes[key][0])
+            other.append(tubes[key][1])
+            continue
+        c = np.asarray(tight(steps_s, w=w), dtype=float)
+        if isinstance(tight, DynamicsTube):
+            c_other = {age: tight.other(steps_s, np.zeros(K), h, age, w=w) for age in (0.0, h)}
+        else:
+            c_other = {age: np.asarray(tight(age + np.minimum(steps_s, h), w=w), dtype=float) for age in (0.0, h)}
+        for what, values in (("c", c), ("c_other", np.concatenate(list(c_other.values())))):
+            bad = ~np.isfinite(values) | (values < 0)
+            if bad.any():
+                raise InvalidTighteningError(
+                    f"tightening {tight.to_dict()} gives {a.name} a tube {what} = {values[bad][0]!r} m "
+                    f"(must be finite and >= 0)"
+                )
+        own.append(c)
+        other.append(c_other)
+        tubes[key] = (c, c_other)
+    return w_norm, own, other
+
+
+def tightened_set_feasible(
+    scenario: Scenario,
+    tightening: Tightening | str | None,
+    horizon: float,
+    sampling_time: float | None = None,
+    disturbance: Any = None,
+    scheme: str = "round_robin",
+) -> bool:
+    """:func:`certificate`'s ``feasible`` (no agent's tightened set is empty at any horizon step) without
+    its report, from :func:`_tightened_bounds` (the same numbers).
+
+    Raises:
+        InvalidTighteningError: the tube is negative or not finite somewhere (as :func:`certificate`).
+    """
+    boundary, _, lower, upper = _tightened_bounds(scenario, tightening, horizon, sampling_time, disturbance, scheme)
+    return not (bool(np.any(boundary <= 0)) or bool(np.any(lower >= upper)))
+
+
+def _tightened_bounds(scenario: Scenario, tightening: Tightening | str | None, horizon: float,
+                      sampling_time: float | None, disturbance: Any, scheme: str
+                      ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], np.ndarray, np.ndarray]:
+    """The bounds :func:`certificate` reports, for every agent, neighbour and step at once: the boundary
+    bounds ``(r_D - r_i) - (eps + c_i)`` ``(N, K)``, the neighbour pairs ``(i, j)`` in the report's order
+    and their bands' ``lower = (r_i + r_j) + m`` and ``upper = d_i - m`` (``inf`` without a keep-in row)
+    ``(E, K)``, ``m = (eps + c_i) + c_j`` (the same floating-point operations as the report's)."""
+    tight = make_tightening(tightening)
+    if scheme not in ("round_robin", "colouring", "concurrent"):
+        raise ValueError(f"scheme must be 'round_robin', 'colouring' or 'concurrent', got {scheme!r}")
+    h = float(sampling_time or scenario.sampling_time)
+    K = int(round(horizon / h))
+    dist = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
+    cs = scenario.constraint_set()
+    eps = scenario.margin
+    _, own, other = _certificate_tubes(scenario, tight, h, K, dist, h * np.arange(1, K + 1))
+    c = np.array([np.asarray(o, dtype=float) for o in own]).reshape(scenario.n_agents, K)  # (N, K)
+    boundary = (cs.workspace_radius - cs.radii)[:, None] - (eps + c)  # cs.agent_bounds(i, eps + c)[1]
+    index = {name: k for k, name in enumerate(scenario.agent_names)}
+    pairs = [(i, index[j]) for i, a in enumerate(scenario.agents) for j in scenario.neighbour_sets[a.name]]
+    ii, jj = np.array(pairs, dtype=np.intp).reshape(-1, 2).T
+    at_once = (jj < ii) if scheme == "round_robin" else np.zeros(len(ii), dtype=bool)  # plan age 0, else h
+    c0 = np.array([np.asarray(o[0.0], dtype=float) for o in other]).reshape(scenario.n_agents, K)  # (N, K)
+    ch = np.array([np.asarray(o[h], dtype=float) for o in other]).reshape(scenario.n_agents, K)
+    m = (eps + c[ii]) + np.where(at_once[:, None], c0[jj], ch[jj])  # (E, K): eps + c_all + c_j
+    b = cs.bounds(0.0)
+    lower = b[Spec.AGENTS][ii, jj][:, None] + m  # cs.pair_bounds(i, j, m)
+    upper = np.where(cs.neighbour_mask[ii, jj][:, None], b[Spec.NEIGHBOURS][ii][:, None] - m, np.inf)
+    return boundary, (ii, jj), lower, upper
+
+
+class CertificateReport:
+    """A controller's tightening certificate, made when first read (a part of the coordinator,
+    :class:`~dnmpc_gym.controllers.dnmpc._Coordinator`).
+
+    :meth:`_check_certificate` checks at construction what the build needs: the tightened set's
+    feasibility (:func:`tightened_set_feasible`, the numbers of :func:`certificate`) and the tube's
+    validity (:func:`tube_validity`, the certificate's ``tube_validity``). The report itself
+    (:attr:`certificate`: a dict per agent, step and neighbour, thousands at N = 200) is
+    :func:`certificate`'s dict, made on first read and kept."""
+
+    def _check_certificate(self, scenario: Scenario, tightening: Tightening, horizon: float, h: float,
+                           disturbance: Any, scheme: str, allow_empty: bool) -> list[dict[str, Any]]:
+        """Keep the certificate's arguments, refuse an empty tightened set (unless ``allow_empty``) and
+        return the tube validity (the certificate's ``tube_validity``).
+
+        Raises:
+            EmptyTightenedSetError: the tightened set is empty at some step (:func:`describe_empty`).
+            InvalidTighteningError: the tube is negative or not finite somewhere.
+        """
+        self._certificate_args = (scenario, tightening, horizon, h, disturbance, scheme)
+        self._certificate: dict[str, Any] | None = None
+        if not tightened_set_feasible(scenario, tightening, horizon, h, disturbance, scheme=scheme) and not allow_empty:
+            raise EmptyTightenedSetError(describe_empty(self.certificate))
+        if self._certificate is not None:
+            return self._certificate["tube_validity"]
+        return tube_validity(scenario, tightening, horizon, h, disturbance)
+
+    @property
+    def certificate(self) -> dict[str, Any]:
+        """:func:`certificate` of the controller's scenario, tightening, horizon, sampling time, disturbance
+        and scheme (made on first read, then kept)."""
+        cert = self.__dict__.get("_certificate")
+        if cert is None:
+            scenario, tightening, horizon, h, disturbance, scheme = self._certificate_args
+            cert = self._certificate = certificate(scenario, tightening, horizon, h, disturbance, scheme=scheme)
+        return cert
+
+    @certificate.setter
+    def certificate(self, value: dict[str, Any]) -> None:
+        self._certificate = value
 
 
 def certificate(
@@ -124,30 +253,7 @@ def certificate(
     names = scenario.agent_names
     index = {name: k for k, name in enumerate(names)}
     steps_s = h * np.arange(1, K + 1)
-    w_norm = [dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in scenario.agents]
-    own, other = [], []  # c_i(kh); c_j(a + min(kh, h)) for a = 0 and a = h (the dynamics tube: at rest)
-    tubes: dict[tuple, tuple[np.ndarray, dict[float, np.ndarray]]] = {}  # agents of one model and bound share them
-    for a, w in zip(scenario.agents, w_norm, strict=True):
-        key = (_model_key(a.dynamics), float(w))
-        if key in tubes:
-            own.append(tubes[key][0])
-            other.append(tubes[key][1])
-            continue
-        c = np.asarray(tight(steps_s, w=w), dtype=float)
-        if isinstance(tight, DynamicsTube):
-            c_other = {age: tight.other(steps_s, np.zeros(K), h, age, w=w) for age in (0.0, h)}
-        else:
-            c_other = {age: np.asarray(tight(age + np.minimum(steps_s, h), w=w), dtype=float) for age in (0.0, h)}
-        for what, values in (("c", c), ("c_other", np.concatenate(list(c_other.values())))):
-            bad = ~np.isfinite(values) | (values < 0)
-            if bad.any():
-                raise InvalidTighteningError(
-                    f"tightening {tight.to_dict()} gives {a.name} a tube {what} = {values[bad][0]!r} m "
-                    f"(must be finite and >= 0)"
-                )
-        own.append(c)
-        other.append(c_other)
-        tubes[key] = (c, c_other)
+    w_norm, own, other = _certificate_tubes(scenario, tight, h, K, dist, steps_s)
     # the dynamics tube of a plan at the input bound's gain over the whole horizon (reported only)
     fast = None
     if isinstance(tight, DynamicsTube):
