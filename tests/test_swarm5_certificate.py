@@ -121,3 +121,4 @@ def test_certificate_can_be_set():
     mark = {"feasible": True, "note": np.float64(1.0)}
     ctrl.certificate = mark
     assert ctrl.certificate is mark
+

@@ -95,6 +95,7 @@ solved in parallel threads; the same guarantee, see
 
 from __future__ import annotations
 
+import itertools
 import logging
 import os
 import time
@@ -103,6 +104,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import Spec
 from dnmpc_gym.controllers.certify import certify_round
@@ -111,7 +113,6 @@ from dnmpc_gym.controllers.exchange import Plan, PlanExchange
 from dnmpc_gym.controllers.fallback import FallbackChain
 from dnmpc_gym.controllers.guidance import Guidance, GuidanceConfig
 from dnmpc_gym.controllers.neighbourhood import (
-    Neighbourhood,
     ReachableObstacles,
     neighbour_lists,
     packing_bound,
@@ -336,6 +337,24 @@ def config_dict(cfg: Any) -> dict[str, Any]:
 
 
 
+def _seen_counts(positions: np.ndarray, sensing_ranges: np.ndarray, neighbour_mask: np.ndarray) -> list[int]:
+    """Per agent, ``len(Neighbourhood(positions, sensing_ranges, neighbour_lists(neighbour_mask)).seen(i)[0])``:
+    the agents in its range (closer than d_i, the same distances) or among its neighbours, counted for
+    every agent at once from one k-d tree."""
+    p = np.asarray(positions, dtype=float)
+    d = np.asarray(sensing_ranges, dtype=float)
+    balls = cKDTree(p).query_ball_point(p, r=d, return_sorted=False)
+    rows = np.repeat(np.arange(len(p)), [len(b) for b in balls])
+    cols = np.fromiter(itertools.chain.from_iterable(balls), dtype=np.intp, count=len(rows))
+    dist = np.sqrt(np.sum((p[cols] - p[rows]) ** 2, axis=1))  # Neighbourhood.seen's distances
+    seen = (dist < d[rows]) & (cols != rows)
+    mask = np.asarray(neighbour_mask, dtype=bool)
+    # |R_i U N_i| = |R_i| + |N_i| - |R_i n N_i|
+    both = np.bincount(rows[seen], weights=mask[rows[seen], cols[seen]], minlength=len(p))
+    counts = np.bincount(rows[seen], minlength=len(p)) + mask.sum(axis=1) - both.astype(np.intp)
+    return [int(c) for c in counts]
+
+
 def _max_path_acceleration(dynamics: Any, input_bound: float, samples: int = 64) -> float:
     """The largest :meth:`~dnmpc_gym.dynamics.Dynamics.path_acceleration` over the input sphere
     of radius ``u~`` (m/s^2), from the axes, the diagonals and ``samples`` directions per pair
@@ -433,8 +452,7 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange, CertificateReport
         #: slots with a keep-in row (None: every slot; see ``neighbour_rows`` in :class:`DNMPCConfig`)
         self.neighbour_slots = (max((len(nb) for nb in self._neighbour_lists), default=0)
                                 if rows == "neighbours" or (rows == "auto" and N > AUTO_NEIGHBOUR_ROWS) else None)
-        start = Neighbourhood(sc.start_positions(), self.cs.sensing_ranges, self._neighbour_lists)
-        n_start = [len(start.seen(i)[0]) for i in range(N)]
+        n_start = _seen_counts(sc.start_positions(), self.cs.sensing_ranges, self.cs.neighbour_mask)
         self.slot_classes = slot_classes(self.slots, max(n_start, default=0))
         self.ocps = [self._ocp_for(i, n_start[i]) for i in range(N)]
         self.build_s = time.perf_counter() - t0
