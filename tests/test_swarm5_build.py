@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dnmpc_gym import scenarios, swarms
-from dnmpc_gym.controllers.dnmpc import _seen_counts
+from dnmpc_gym.controllers.dnmpc import DNMPC, _seen_counts
 from dnmpc_gym.controllers.neighbourhood import Neighbourhood, neighbour_lists
 
 
@@ -30,3 +30,16 @@ def test_start_counts_at_once_are_the_neighbourhoods(make):
     p[1] = p[0] + np.eye(sc.position_dim)[0] * cs.sensing_ranges[0]
     nb = Neighbourhood(p, cs.sensing_ranges, neighbour_lists(cs.neighbour_mask))
     assert _seen_counts(p, cs.sensing_ranges, cs.neighbour_mask) == [len(nb.seen(i)[0]) for i in range(sc.n_agents)]
+
+
+@pytest.mark.parametrize("make", [scenarios.paper, lambda: swarms.crossing_flows(40, seed=2),
+                                  lambda: scenarios.random(5, 2, seed=3)])
+def test_per_agent_arrays_made_once_are_each_agents_own(make):
+    """The own tubes ``c`` and the warm starts made once per w (per input size and bound) are each agent's
+    own arrays, equal to the ones made agent by agent (``_own_tube_param``; the small first input)."""
+    ctrl = DNMPC(make())
+    for i, (o, a) in enumerate(zip(ctrl.ocps, ctrl.scenario.agents, strict=True)):
+        assert ctrl.c[i].tobytes() == ctrl._own_tube_param(i, o.point_times).tobytes()
+        want = np.tile(np.eye(a.dynamics.input_dim)[0] * 1e-2 * a.input_bound, (ctrl.K, 1))
+        assert ctrl.warm[i].tobytes() == want.tobytes()
+    assert len({id(c) for c in ctrl.c}) == len(ctrl.c) and len({id(w) for w in ctrl.warm}) == len(ctrl.warm)

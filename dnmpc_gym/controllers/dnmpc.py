@@ -280,7 +280,13 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange, CertificateReport
         #: the agent's own tube at its constraint points as the FHOCP's ``c`` ``(2, P)``: a fixed tube
         #: ``c_i(s)`` in row 0; the dynamics tube ``w s`` in row 0 and ``w`` in row 1 (times the plan's
         #: speed integral, see :class:`~dnmpc_gym.controllers.tightening.DynamicsTube`)
-        self.c = [self._own_tube_param(i, o.point_times) for i, o in enumerate(self.ocps)]
+        tube_of: dict[tuple, np.ndarray] = {}  # agents of one w and constraint points: one computation, own copies
+        self.c = []
+        for i, o in enumerate(self.ocps):
+            key = (float(self.w_norm[i]), o.point_times.tobytes())
+            if key not in tube_of:
+                tube_of[key] = self._own_tube_param(i, o.point_times)
+            self.c.append(tube_of[key].copy())
         self._other_tube: dict[tuple[int, float], np.ndarray] = {}
         warn_invalid_tube(self.tube_validity, self.tightening)
         b = self.cs.bounds(sc.margin)
@@ -293,13 +299,12 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange, CertificateReport
         #: deviation of each agent from its plan over one period: its tube c_i(h), at least w_i h
         #: (computed once per model, input bound and w: agents that share them share it)
         deviation_of: dict[tuple, float] = {}
-        for i, a in enumerate(sc.agents):
-            key = (repr(sorted(a.dynamics.to_dict().items())), float(a.input_bound), float(self.w_norm[i]))
+        keys = [(repr(sorted(a.dynamics.to_dict().items())), float(a.input_bound), float(self.w_norm[i]))
+                for i, a in enumerate(sc.agents)]
+        for i, key in enumerate(keys):
             if key not in deviation_of:
                 deviation_of[key] = self._period_deviation(i)
-        self.period_deviation = np.array([
-            deviation_of[(repr(sorted(a.dynamics.to_dict().items())), float(a.input_bound), float(self.w_norm[i]))]
-            for i, a in enumerate(sc.agents)])
+        self.period_deviation = np.array([deviation_of[key] for key in keys])
         delta = (d_min - worst_pair) / 2 - self.period_deviation
         for i in np.flatnonzero(delta < 1e-3):
             _log.warning("%s: the unseen-agent displacement bound (d_min - (r_i + r_j + eps)) / 2 - c_i(h) = "
@@ -427,8 +432,13 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange, CertificateReport
         N = self.scenario.n_agents
         self.plans: list[Plan | None] = [None] * N
         # A small first input component avoids the unicycle's rank-deficient linearisation at v = 0.
-        self.warm = [np.tile(np.eye(a.dynamics.input_dim)[0] * 1e-2 * a.input_bound, (self.K, 1))
-                     for a in self.scenario.agents]
+        warm_of: dict[tuple, np.ndarray] = {}  # one per input size and bound; each agent its own copy
+        self.warm = []
+        for a in self.scenario.agents:
+            key = (a.dynamics.input_dim, float(a.input_bound))
+            if key not in warm_of:
+                warm_of[key] = np.tile(np.eye(a.dynamics.input_dim)[0] * 1e-2 * a.input_bound, (self.K, 1))
+            self.warm.append(warm_of[key].copy())
         #: per agent, the inputs of its last applied plan shifted by one period and completed with a stop.
         self._prev_inputs: dict[int, np.ndarray] = {}
         self.solve_ms: list[float] = []
