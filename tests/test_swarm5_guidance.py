@@ -186,8 +186,9 @@ def test_delayed_rows_by_slices_are_the_gather():
     for shift in (0, 1, 13, 39, 40, 57):
         for mem in (np.arange(9), np.array([0, 4, 5, 8])):
             idx = np.clip(np.arange(40) - shift, 0, None)
-            got = np.full_like(base, np.nan)
-            group_schedule_module._delay_rows(got, base, mem, shift)
             ref = np.full_like(base, np.nan)
             ref[mem] = base[mem][:, idx]
-            assert got.tobytes() == ref.tobytes(), (shift, mem)
+            for layout in (np.ascontiguousarray, np.asfortranarray):  # the compiled copy, then the two slices
+                got = layout(np.full_like(base, np.nan))
+                group_schedule_module._delay_rows(got, base, mem, shift)
+                assert np.ascontiguousarray(got).tobytes() == ref.tobytes(), (shift, mem, layout)

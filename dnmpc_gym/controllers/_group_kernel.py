@@ -218,3 +218,19 @@ def pair_coarse_far(Q, coarse, ua, ub):  # pragma: no cover - compiled
                 mx = s
         out[p] = np.sqrt(mx)
     return out
+
+
+@njit_cached
+def delay_rows(trajs, base, mem, shift):  # pragma: no cover - compiled
+    """``trajs[mem] = base[mem][:, idx]`` with ``idx[t] = max(t - shift, 0)``: the rows ``mem`` delayed by
+    ``shift`` samples (the start held, then the path), copied element by element."""
+    T = base.shape[1]
+    n = base.shape[2]
+    for m in range(mem.shape[0]):
+        i = mem[m]
+        for t in range(T):
+            src = t - shift
+            if src < 0:
+                src = 0
+            for d in range(n):
+                trajs[i, t, d] = base[i, src, d]

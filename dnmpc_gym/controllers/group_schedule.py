@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
-from dnmpc_gym.controllers._group_kernel import chunk_clear, pair_coarse_far
+from dnmpc_gym.controllers._group_kernel import chunk_clear, delay_rows, pair_coarse_far
 from dnmpc_gym.controllers.path_checks import (
     _BLOCK,
     _STRIDE,
@@ -156,8 +156,11 @@ def group_schedule(gd: Any):
 
 def _delay_rows(trajs: np.ndarray, base_all: np.ndarray, mem: np.ndarray, shift: int) -> None:
     """``trajs[mem] = base_all[mem][:, idx]`` with ``idx = max(arange(T) - shift, 0)`` (the rows ``mem``
-    delayed by ``shift`` samples: the start held for the first ``shift`` samples, then the path), by two
-    slices instead of a gather (the same numbers)."""
+    delayed by ``shift`` samples: the start held for the first ``shift`` samples, then the path), by a
+    compiled copy (or two slices) instead of a gather (the same numbers)."""
+    if trajs.dtype == base_all.dtype == np.float64 and trajs.flags.c_contiguous and base_all.flags.c_contiguous:
+        delay_rows(trajs, base_all, np.asarray(mem, dtype=np.intp), max(int(shift), 0))  # the same copies, compiled
+        return
     T = base_all.shape[1]
     s = min(max(int(shift), 0), T)
     trajs[mem, :s] = base_all[mem, :1]
