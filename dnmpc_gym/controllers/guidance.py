@@ -343,6 +343,7 @@ class Guidance:
         self._bounds = cs.bounds(scenario.margin)
         self._waypoints: dict[int, np.ndarray] = {}
         self._shortfall: np.ndarray | None = None  # see _neighbour_shortfall
+        self._shortfall_written: tuple | None = None  # its written columns (see group_schedule.shortfall_written)
         self._sampled: np.ndarray | None = None  # (N, T, n), the paths it sampled
         self._untimed_paths: tuple | None = None  # see _untimed
         if scenario.position_dim > 3:  # the roadmap draws from rng: every path now, in order
@@ -367,11 +368,11 @@ class Guidance:
         tried = False
         if bound > 0 and (groups_break or self._n_groups() < 2):
             if self._formation_without_schedule(rng, bound):
-                self._shortfall = self._sampled = None  # (T, E) samples, no longer needed
+                self._shortfall = self._sampled = self._shortfall_written = None  # (T, E) samples, no longer needed
                 return
             tried = True
         grouped = self._group_schedule()
-        self._shortfall = self._sampled = None
+        self._shortfall = self._sampled = self._shortfall_written = None  # (T, E) samples, no longer needed
         if grouped is not None and grouped[2]["connectivity_shortfall_m_s"] == 0 and grouped[2]["unresolved"] == 0:
             self.order, delays, self.schedule_report = grouped
         elif (bound > 0 and not tried and grouped is not None and grouped[2]["connectivity_shortfall_m_s"] > 0
