@@ -43,12 +43,24 @@ unicycle only up to ``|v| = 1`` m/s, against ``u~ = 15``).
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from dnmpc_gym.constraints import Spec
+from dnmpc_gym.controllers.tubes import (  # the models, moved there unchanged
+    ConstantTube,
+    DynamicsTube,
+    EmptyTightenedSetError,
+    InvalidTighteningError,
+    LipschitzTube,
+    NoTightening,
+    Tightening,
+    TubeValidityWarning,
+    make_tightening,
+    max_tube_gain,
+    speed_integral,
+)
 from dnmpc_gym.disturbances import make_disturbance
 from dnmpc_gym.scenario import Scenario
 
@@ -64,196 +76,138 @@ __all__ = [
     "InvalidTighteningError",
     "TubeValidityWarning",
     "tube_validity",
+    "tightened_set_feasible",
+    "CertificateReport",
     "speed_integral",
     "max_tube_gain",
 ]
 
 
-class EmptyTightenedSetError(ValueError):
-    """The tightened constraint set of some agent is empty at some horizon step."""
+def _certificate_tubes(scenario: Scenario, tight: Tightening, h: float, K: int, dist: Any, steps_s: np.ndarray
+                       ) -> tuple[list[float], list[np.ndarray], list[dict[float, np.ndarray]]]:
+    """:func:`certificate`'s disturbance bounds and tubes per agent: ``w_i``, ``c_i(kh)`` ``(K,)`` and
+    ``c_j(a + min(kh, h))`` per plan age ``a`` in ``(0, h)`` (the dynamics tube: at rest); agents of one model
+    and bound share them.
 
-
-class InvalidTighteningError(ValueError):
-    """A tightening with a negative, non-finite or malformed parameter or value."""
-
-
-class TubeValidityWarning(UserWarning):
-    """A fixed tube smaller than the agent model's tube somewhere in the horizon: the
-    robustness argument does not hold for plans faster than the speed the message names."""
-
-
-def _check_param(model: str, field: str, value: Any, positive: bool = False) -> None:
-    ok = isinstance(value, (int, float, np.floating, np.integer)) and np.isfinite(value)
-    ok = ok and (value > 0 if positive else value >= 0)
-    if not ok:
-        need = "finite and > 0" if positive else "finite and >= 0"
-        raise InvalidTighteningError(f"tightening {model!r}: {field} must be {need}, got {value!r}")
-
-
-class Tightening:
-    """Base class: ``c(s)`` in metres for prediction times ``s`` (seconds)."""
-
-    def __call__(self, s: np.ndarray) -> np.ndarray:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-    def to_dict(self) -> dict[str, Any]:  # pragma: no cover - abstract
-        raise NotImplementedError
-
-
-def speed_integral(t: np.ndarray, gains: np.ndarray, h: float) -> np.ndarray:
-    """``G(t) = int_0^t g(tau) tau dtau`` (s^2 times the gain) for the piecewise-constant
-    gain ``g = gains[k]`` on ``[k h, (k+1) h)`` and 0 after the last interval (the stop)."""
-    t = np.asarray(t, dtype=float)
-    gains = np.asarray(gains, dtype=float).reshape(-1)
-    k = np.arange(len(gains))
-    lo = k * h
-    hi = np.minimum(t[..., None], (k + 1) * h)
-    part = np.where(hi > lo, 0.5 * (hi * hi - lo * lo), 0.0)
-    return part @ gains
-
-
-def max_tube_gain(dynamics: Any, input_bound: float) -> float:
-    """The largest :meth:`~dnmpc_gym.dynamics.Dynamics.tube_gain` over the input ball
-    (checked at ``+-u~`` along each input axis and at 0; the shipped gains are norms of
-    input components, largest on an axis). ``nan`` if the model provides no gain."""
-    m = dynamics.input_dim
-    pts = [np.zeros(m)] + [s * input_bound * np.eye(m)[k] for k in range(m) for s in (1.0, -1.0)]
-    vals = [dynamics.tube_gain(list(u)) for u in pts]
-    if any(v is None for v in vals):
-        return float("nan")
-    return float(max(float(v) for v in vals))
-
-
-@dataclass(frozen=True)
-class DynamicsTube(Tightening):
-    """The tube of the agent's own model: ``c(s) = w s + w int_0^s g(u(tau)) tau dtau`` (m),
-    ``g`` the model's :meth:`~dnmpc_gym.dynamics.Dynamics.tube_gain` of the plan's input
-    (``|v|`` for the unicycle, 0 for the single integrator).
-
-    Why: with the same input, the non-position components (the heading) drift from the
-    nominal by at most ``w t`` (their rates do not depend on the state), the position rate
-    then differs by at most ``g(u) w t`` plus the disturbance's own ``w``; integrating gives
-    ``c``. ``c`` is 0 at ``s = 0`` and convex on every control interval (``c' = w + w g s``
-    grows while ``u`` is held), which the FHOCP's inter-sample rows use.
-
-    Called as a function of ``s`` alone, it is the tube at rest (``g = 0``), the smallest
-    one: what the certificate's bands use. :meth:`own` and :meth:`other` give it for a plan.
-    ``w=None`` takes each agent's bound.
+    Raises:
+        InvalidTighteningError: the tube is negative or not finite somewhere.
     """
-
-    w: float | None = None
-
-    def __post_init__(self) -> None:
-        if self.w is not None:
-            _check_param("dynamics", "w (m/s)", self.w)
-
-    def _w(self, w: float | None) -> float:
-        w_ = self.w if self.w is not None else w
-        if w_ is None:
-            raise ValueError("DynamicsTube needs a disturbance bound w")
-        return float(w_)
-
-    def __call__(self, s, w: float | None = None):
-        return self._w(w) * np.asarray(s, dtype=float)
-
-    def own(self, s: np.ndarray, gains: np.ndarray, h: float, w: float | None = None) -> np.ndarray:
-        """The tube of a plan with per-interval gains ``gains`` (K,) made now, at times ``s`` (s)."""
-        w_ = self._w(w)
-        s = np.asarray(s, dtype=float)
-        return w_ * s + w_ * speed_integral(s, gains, h)
-
-    def other(self, s: np.ndarray, gains: np.ndarray, h: float, age: float, w: float | None = None) -> np.ndarray:
-        """How far another agent's true position can be, ``s`` seconds after now (held after
-        ``h``), from its plan made ``age`` seconds ago and shifted by its measured offset: the
-        heading is off by up to ``w age`` now, so ``w s' + w (G(age + s') - G(age))``, ``s' = min(s, h)``."""
-        w_ = self._w(w)
-        s1 = np.minimum(np.asarray(s, dtype=float), h)
-        return w_ * s1 + w_ * (speed_integral(age + s1, gains, h) - speed_integral(np.asarray(age), gains, h))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"model": "dynamics", "w": self.w}
-
-
-@dataclass(frozen=True)
-class LipschitzTube(Tightening):
-    """``c(s) = (w / L)(exp(L s) - 1)``; ``w`` is the disturbance norm bound (m/s),
-    ``L`` a Lipschitz constant (1/s). ``w=None`` takes each agent's bound."""
-
-    L: float = 1.0
-    w: float | None = None
-
-    def __post_init__(self) -> None:
-        _check_param("lipschitz", "L (1/s)", self.L, positive=True)
-        if self.w is not None:
-            _check_param("lipschitz", "w (m/s)", self.w)
-
-    def __call__(self, s, w: float | None = None):
-        w_ = self.w if self.w is not None else w
-        if w_ is None:
-            raise ValueError("LipschitzTube needs a disturbance bound w")
-        s = np.asarray(s, dtype=float)
-        return (w_ / self.L) * np.expm1(self.L * s)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"model": "lipschitz", "L": self.L, "w": self.w}
-
-
-@dataclass(frozen=True)
-class ConstantTube(Tightening):
-    """``c(s) = c`` metres at every prediction time."""
-
-    c: float = 0.02
-
-    def __post_init__(self) -> None:
-        _check_param("constant", "c (m)", self.c)
-
-    def __call__(self, s, w: float | None = None):
-        return np.full(np.shape(s), float(self.c))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"model": "constant", "c": self.c}
-
-
-@dataclass(frozen=True)
-class NoTightening(Tightening):
-    """No tightening: only the margin eps."""
-
-    def __call__(self, s, w: float | None = None):
-        return np.zeros(np.shape(s))
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"model": "none"}
-
-
-def make_tightening(spec: Tightening | str | dict | None) -> Tightening:
-    """From an instance, ``"dynamics"``, ``"none"``, ``"constant:c=0.02"``, ``"lipschitz:L=1"``
-    (``,w=...`` optional) or a ``to_dict()`` mapping."""
-    if spec is None:
-        return NoTightening()
-    if isinstance(spec, Tightening):
-        return spec
-    if isinstance(spec, str):
-        name, _, rest = spec.partition(":")
-        kw = {}
-        for part in filter(None, rest.split(",")):
-            k, _, v = part.partition("=")
-            try:
-                kw[k.strip()] = float(v)
-            except ValueError:
+    w_norm = [dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in scenario.agents]
+    own, other = [], []  # c_i(kh); c_j(a + min(kh, h)) for a = 0 and a = h (the dynamics tube: at rest)
+    tubes: dict[tuple, tuple[np.ndarray, dict[float, np.ndarray]]] = {}  # agents of one model and bound share them
+    for a, w in zip(scenario.agents, w_norm, strict=True):
+        key = (_model_key(a.dynamics), float(w))
+        if key in tubes:
+            own.append(tubes[key][0])
+            other.append(tubes[key][1])
+            continue
+        c = np.asarray(tight(steps_s, w=w), dtype=float)
+        if isinstance(tight, DynamicsTube):
+            c_other = {age: tight.other(steps_s, np.zeros(K), h, age, w=w) for age in (0.0, h)}
+        else:
+            c_other = {age: np.asarray(tight(age + np.minimum(steps_s, h), w=w), dtype=float) for age in (0.0, h)}
+        for what, values in (("c", c), ("c_other", np.concatenate(list(c_other.values())))):
+            bad = ~np.isfinite(values) | (values < 0)
+            if bad.any():
                 raise InvalidTighteningError(
-                    f"tightening {spec!r}: {k.strip()!r} needs a number, got {v.strip()!r}"
-                ) from None
-        spec = {"model": name.strip(), **kw}
-    spec = dict(spec)
-    model = spec.pop("model", None)
-    table = {"dynamics": DynamicsTube, "lipschitz": LipschitzTube, "constant": ConstantTube, "none": NoTightening}
-    if model not in table:
-        raise ValueError(f"unknown tightening {model!r}; choose one of {sorted(table)}")
-    fields = set(table[model].__dataclass_fields__)
-    unknown = sorted(set(spec) - fields)
-    if unknown:
-        raise InvalidTighteningError(f"tightening {model!r} has no parameter {unknown}; parameters: {sorted(fields)}")
-    return table[model](**spec)
+                    f"tightening {tight.to_dict()} gives {a.name} a tube {what} = {values[bad][0]!r} m "
+                    f"(must be finite and >= 0)"
+                )
+        own.append(c)
+        other.append(c_other)
+        tubes[key] = (c, c_other)
+    return w_norm, own, other
+
+
+def tightened_set_feasible(
+    scenario: Scenario,
+    tightening: Tightening | str | None,
+    horizon: float,
+    sampling_time: float | None = None,
+    disturbance: Any = None,
+    scheme: str = "round_robin",
+) -> bool:
+    """:func:`certificate`'s ``feasible`` (no agent's tightened set is empty at any horizon step) without
+    its report, from :func:`_tightened_bounds` (the same numbers).
+
+    Raises:
+        InvalidTighteningError: the tube is negative or not finite somewhere (as :func:`certificate`).
+    """
+    boundary, _, lower, upper = _tightened_bounds(scenario, tightening, horizon, sampling_time, disturbance, scheme)
+    return not (bool(np.any(boundary <= 0)) or bool(np.any(lower >= upper)))
+
+
+def _tightened_bounds(scenario: Scenario, tightening: Tightening | str | None, horizon: float,
+                      sampling_time: float | None, disturbance: Any, scheme: str
+                      ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], np.ndarray, np.ndarray]:
+    """The bounds :func:`certificate` reports, for every agent, neighbour and step at once: the boundary
+    bounds ``(r_D - r_i) - (eps + c_i)`` ``(N, K)``, the neighbour pairs ``(i, j)`` in the report's order
+    and their bands' ``lower = (r_i + r_j) + m`` and ``upper = d_i - m`` (``inf`` without a keep-in row)
+    ``(E, K)``, ``m = (eps + c_i) + c_j`` (the same floating-point operations as the report's)."""
+    tight = make_tightening(tightening)
+    if scheme not in ("round_robin", "colouring", "concurrent"):
+        raise ValueError(f"scheme must be 'round_robin', 'colouring' or 'concurrent', got {scheme!r}")
+    h = float(sampling_time or scenario.sampling_time)
+    K = int(round(horizon / h))
+    dist = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
+    cs = scenario.constraint_set()
+    eps = scenario.margin
+    _, own, other = _certificate_tubes(scenario, tight, h, K, dist, h * np.arange(1, K + 1))
+    c = np.array([np.asarray(o, dtype=float) for o in own]).reshape(scenario.n_agents, K)  # (N, K)
+    boundary = (cs.workspace_radius - cs.radii)[:, None] - (eps + c)  # cs.agent_bounds(i, eps + c)[1]
+    index = {name: k for k, name in enumerate(scenario.agent_names)}
+    pairs = [(i, index[j]) for i, a in enumerate(scenario.agents) for j in scenario.neighbour_sets[a.name]]
+    ii, jj = np.array(pairs, dtype=np.intp).reshape(-1, 2).T
+    at_once = (jj < ii) if scheme == "round_robin" else np.zeros(len(ii), dtype=bool)  # plan age 0, else h
+    c0 = np.array([np.asarray(o[0.0], dtype=float) for o in other]).reshape(scenario.n_agents, K)  # (N, K)
+    ch = np.array([np.asarray(o[h], dtype=float) for o in other]).reshape(scenario.n_agents, K)
+    m = (eps + c[ii]) + np.where(at_once[:, None], c0[jj], ch[jj])  # (E, K): eps + c_all + c_j
+    b = cs.bounds(0.0)
+    lower = b[Spec.AGENTS][ii, jj][:, None] + m  # cs.pair_bounds(i, j, m)
+    upper = np.where(cs.neighbour_mask[ii, jj][:, None], b[Spec.NEIGHBOURS][ii][:, None] - m, np.inf)
+    return boundary, (ii, jj), lower, upper
+
+
+class CertificateReport:
+    """A controller's tightening certificate, made when first read (a part of the coordinator,
+    :class:`~dnmpc_gym.controllers.dnmpc._Coordinator`).
+
+    :meth:`_check_certificate` checks at construction what the build needs: the tightened set's
+    feasibility (:func:`tightened_set_feasible`, the numbers of :func:`certificate`) and the tube's
+    validity (:func:`tube_validity`, the certificate's ``tube_validity``). The report itself
+    (:attr:`certificate`: a dict per agent, step and neighbour, thousands at N = 200) is
+    :func:`certificate`'s dict, made on first read and kept."""
+
+    def _check_certificate(self, scenario: Scenario, tightening: Tightening, horizon: float, h: float,
+                           disturbance: Any, scheme: str, allow_empty: bool) -> list[dict[str, Any]]:
+        """Keep the certificate's arguments, refuse an empty tightened set (unless ``allow_empty``) and
+        return the tube validity (the certificate's ``tube_validity``).
+
+        Raises:
+            EmptyTightenedSetError: the tightened set is empty at some step (:func:`describe_empty`).
+            InvalidTighteningError: the tube is negative or not finite somewhere.
+        """
+        self._certificate_args = (scenario, tightening, horizon, h, disturbance, scheme)
+        self._certificate: dict[str, Any] | None = None
+        if not tightened_set_feasible(scenario, tightening, horizon, h, disturbance, scheme=scheme) and not allow_empty:
+            raise EmptyTightenedSetError(describe_empty(self.certificate))
+        if self._certificate is not None:
+            return self._certificate["tube_validity"]
+        return tube_validity(scenario, tightening, horizon, h, disturbance)
+
+    @property
+    def certificate(self) -> dict[str, Any]:
+        """:func:`certificate` of the controller's scenario, tightening, horizon, sampling time, disturbance
+        and scheme (made on first read, then kept)."""
+        cert = self.__dict__.get("_certificate")
+        if cert is None:
+            scenario, tightening, horizon, h, disturbance, scheme = self._certificate_args
+            cert = self._certificate = certificate(scenario, tightening, horizon, h, disturbance, scheme=scheme)
+        return cert
+
+    @certificate.setter
+    def certificate(self, value: dict[str, Any]) -> None:
+        self._certificate = value
 
 
 def certificate(
@@ -299,30 +253,7 @@ def certificate(
     names = scenario.agent_names
     index = {name: k for k, name in enumerate(names)}
     steps_s = h * np.arange(1, K + 1)
-    w_norm = [dist.norm_bound(a.disturbance_bound, a.dynamics.state_dim) for a in scenario.agents]
-    own, other = [], []  # c_i(kh); c_j(a + min(kh, h)) for a = 0 and a = h (the dynamics tube: at rest)
-    tubes: dict[tuple, tuple[np.ndarray, dict[float, np.ndarray]]] = {}  # agents of one model and bound share them
-    for a, w in zip(scenario.agents, w_norm, strict=True):
-        key = (_model_key(a.dynamics), float(w))
-        if key in tubes:
-            own.append(tubes[key][0])
-            other.append(tubes[key][1])
-            continue
-        c = np.asarray(tight(steps_s, w=w), dtype=float)
-        if isinstance(tight, DynamicsTube):
-            c_other = {age: tight.other(steps_s, np.zeros(K), h, age, w=w) for age in (0.0, h)}
-        else:
-            c_other = {age: np.asarray(tight(age + np.minimum(steps_s, h), w=w), dtype=float) for age in (0.0, h)}
-        for what, values in (("c", c), ("c_other", np.concatenate(list(c_other.values())))):
-            bad = ~np.isfinite(values) | (values < 0)
-            if bad.any():
-                raise InvalidTighteningError(
-                    f"tightening {tight.to_dict()} gives {a.name} a tube {what} = {values[bad][0]!r} m "
-                    f"(must be finite and >= 0)"
-                )
-        own.append(c)
-        other.append(c_other)
-        tubes[key] = (c, c_other)
+    w_norm, own, other = _certificate_tubes(scenario, tight, h, K, dist, steps_s)
     # the dynamics tube of a plan at the input bound's gain over the whole horizon (reported only)
     fast = None
     if isinstance(tight, DynamicsTube):
