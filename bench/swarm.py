@@ -40,6 +40,7 @@ whole episodes that may not finish).
 from __future__ import annotations
 
 import argparse
+import gc
 import os
 import time
 
@@ -286,26 +287,60 @@ def dnmpc_section(name: str, sizes: list[int], periods: int, colouring: bool, pr
               f"arrived {col['arrived']}/100", flush=True)
 
 
-def build_section(names: list[str], sizes: list[int], seeds: list[int]) -> None:
-    """The DNMPC constructor alone, per family, seed and size: CPU seconds and the ratio to the first size."""
-    print(f"DNMPC build (the constructor: certificate, guidance, the FHOCPs of t = 0), process CPU s; load average "
-          f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}")
-    print(f"  | scenario | seed | {' | '.join(f'N={N}' for N in sizes)} | largest / N={sizes[0]} | guidance wall s at N={sizes[-1]} | mode |")
-    print("  |---|---|" + "---|" * (len(sizes) + 3))
+class FullCollections:
+    """CPU seconds the interpreter spends in full (generation-2) garbage collections while active (``gc.callbacks``).
+
+    A full collection traverses every live object of the process (numba's and CasADi's included), so it costs
+    ~0.1 s here whichever build the allocation count happens to trigger it in (one build in ~3 at N = 200)."""
+
+    def __init__(self) -> None:
+        self.s, self.n, self._t0, self.active = 0.0, 0, 0.0, False
+        gc.callbacks.append(self._callback)
+
+    def _callback(self, phase: str, info: dict) -> None:
+        if not self.active or info.get("generation") != 2:
+            return
+        if phase == "start":
+            self._t0 = time.process_time()
+        else:
+            self.s += time.process_time() - self._t0
+            self.n += 1
+
+
+def build_section(names: list[str], sizes: list[int], seeds: list[int], repeats: int = 3) -> None:
+    """The DNMPC constructor alone, per family, seed and size: CPU seconds (the median of ``repeats`` builds) and
+    the ratio to the first size; the full collections that landed in the timed builds are reported apart."""
+    print(f"DNMPC build (the constructor: certificate, guidance, the FHOCPs of t = 0), process CPU s, median of "
+          f"{repeats} builds; load average {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
+    print(f"  | scenario | seed | {' | '.join(f'N={N}' for N in sizes)} | largest / N={sizes[0]} | slowest build at "
+          f"N={sizes[-1]} | full collections in the timed builds (CPU s) | guidance wall s at N={sizes[-1]} | mode |")
+    print("  |---|---|" + "---|" * (len(sizes) + 5))
     for name in names:  # one-time costs (imports, plugin loading, compiled kernels' caches) out of the figures
         DNMPC(make(name, sizes[0], seeds[0]))
+    full = FullCollections()
     for name in names:
         for seed in seeds:
-            cpu, last = [], None
+            cpu, slowest, last = [], 0.0, None
+            full.s, full.n = 0.0, 0
             for N in sizes:
                 sc = make(name, N, seed)
-                c0 = time.process_time()
-                ctrl = DNMPC(sc)
-                cpu.append(time.process_time() - c0)
-                last = ctrl
+                runs = []
+                for _ in range(repeats):
+                    last = None
+                    gc.collect()  # the earlier builds' garbage collected before the timing, not inside a later build
+                    full.active = True
+                    c0 = time.process_time()
+                    ctrl = DNMPC(sc)
+                    runs.append(time.process_time() - c0)
+                    full.active = False
+                    last = ctrl
+                    del ctrl
+                cpu.append(float(np.median(runs)))
+                slowest = max(runs)
             ratios = [c / cpu[0] for c in cpu[1:]] or [1.0]
-            print(f"  | {name} | {seed} | {' | '.join(f'{c:.2f}' for c in cpu)} | {max(ratios):.2f} | "
-                  f"{last.guidance_s:.2f} | {last.guidance.mode if last.guidance else '-'} |", flush=True)
+            print(f"  | {name} | {seed} | {' | '.join(f'{c:.2f}' for c in cpu)} | {max(ratios):.2f} | {slowest:.2f} | "
+                  f"{full.n} ({full.s:.2f}) | {last.guidance_s:.2f} | {last.guidance.mode if last.guidance else '-'} |",
+                  flush=True)
 
 
 def main() -> None:
