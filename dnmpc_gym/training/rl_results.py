@@ -10,8 +10,7 @@ sequential`` without Ray): the ``random-filter``, ``paper`` and ``random`` prese
 backend), evaluated on 100 held-out episodes per seed unfiltered under the ball,
 the worst case at the bound and the paper's sinusoid, and behind the filter given
 the policy on each preset's :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES`
-(100 per row for ``paper`` and ``random``; ``random-filter``: 100 under the ball, 20 under the worst
-case, 10 under the sinusoid); the random presets' prior alone and the DNMPC rows on the same 100 episodes;
+(100 on every row of every preset); the random presets' prior alone and the DNMPC rows on the same 100 episodes;
 across-seed means with 95 % stratified bootstrap intervals in
 ``results/rl/seeds/summary.md``. ``--legacy`` adds the earlier single-seed steps of
 sections 1-3 (:data:`LEGACY_STEPS`, ~85 min).
@@ -19,11 +18,11 @@ sections 1-3 (:data:`LEGACY_STEPS`, ~85 min).
 **The 2-hour budget by construction.** ``--dry-run`` prints the commands and an
 estimate (:func:`estimate`) from the measured costs per training and per held-out
 episode (:data:`TRAIN_COST_S`, :data:`EPISODE_COST_S`, measured on one core of the
-2-core machine with the other core loaded, RESULTS.md 0.6.5): the sweep's tasks
+2-core machine in the end-to-end runs, with the other core loaded): the sweep's tasks
 scheduled in submission order on 2 cores (the long untrained rows first), and what
 is still to run given the finished trainings and episodes; a test keeps the
-estimate within :data:`BUDGET_S` (2 hours). The costs are those of the first end-to-end
-run (70.5 minutes on the 2 cores with the earlier, smaller evaluation counts).
+estimate within :data:`BUDGET_S` (2 hours). The costs are those of the seventh and eighth sessions'
+end-to-end runs (per preset: ``random-filter``'s filtered episodes cost more than ``random``'s).
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
 the commands only. Every step is an ordinary CLI call, so any of them can be
@@ -56,8 +55,7 @@ EVAL_SEED = "10000"
 
 #: the held-out evaluation of every trained run: 100 episodes per seed unfiltered under the ball, the worst case
 #: at the bound and the paper's sinusoid; behind the filter given the policy the preset's
-#: :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES` (100 on every row of ``paper`` and ``random``;
-#: ``random-filter``: 100 under the ball, 20 under the worst case, 10 under the sinusoid).
+#: :data:`~dnmpc_gym.training.sweep.PRESET_FILTER_EPISODES` (100 on every row of every preset).
 SWEEP_EVAL = ["--episodes", "100", "--filter-episodes", "preset", "--disturbances", "ball,worst_case,paper"]
 #: the rows without training on the random presets' 100 held-out episodes, under the ball: the DNMPC and the
 #: DNMPC + filter, the prior alone and behind the filter (the same episodes as the PPO rows).
@@ -78,39 +76,45 @@ STEPS: list[tuple[str, list[str]]] = [
 #: steps that only read finished results and write a report: run every time (no marker, nothing to resume).
 REPORT_STEPS = frozenset({"results_md"})
 
-#: measured costs on one core of the reference 2-core machine (``nice``, torch 1 thread, the other core loaded
-#: by other jobs: load average 3-5), what ``--dry-run`` estimates from. Training: wall seconds per seed, env
-#: builds included (``config.json`` ``wall_time_s`` plus the build). Evaluation: mean wall seconds per held-out
-#: episode (``wall_s`` of the sweep's episode files), by (scenario kind, setting, disturbance). The source of
-#: each figure is RESULTS.md 0.6.5 unless noted.
+#: measured costs on one core of the reference 2-core machine (torch 1 thread, the sweep's Ray workers on both
+#: cores beside other jobs: load average 4-9), what ``--dry-run`` estimates from. Training: wall seconds per seed
+#: of the sweep task (``train_task_s`` of ``sweep_result.json``: env builds, demos and the warm start included).
+#: Evaluation: mean wall seconds per held-out episode (``wall_s`` of the sweep's episode files), by (preset,
+#: setting, disturbance), else by (scenario kind, setting, disturbance). Every figure is from the end-to-end runs
+#: of the seventh and eighth sessions (RESULTS.md, "Current results"), rounded up.
 TRAIN_COST_S: dict[str, float] = {
-    # measured in the first end-to-end run (RESULTS.md, generated section; the machine at load 5-9 from other
-    # jobs): the task's training time, the engine build and the demos included
     "paper": 70.0,  # demos + BC + 983,040 timesteps: 54-64 s per seed (learn 30-33 s)
     "random": 70.0,  # 368,640 timesteps: 52-59 s per seed
-    "random-filter": 600.0,  # the warm start + 36,864 timesteps behind the filter: 292-601 s (two seeds at the guard)
+    # the warm start + 36,864 timesteps behind the filter: 292 / 446 / 376 / 600 / 601 s for seeds 0-4 (mean 463;
+    # seeds 3 and 4 stopped by the 10-minute guard at load 5-9, at 31,104 and 35,784 timesteps)
+    "random-filter": 470.0,
 }
 EPISODE_COST_S: dict[tuple[str, str, str], float] = {
-    # mean wall seconds per held-out episode in the first end-to-end run (``wall_s`` of the episode files),
-    # rounded up; random teams, PPO alone: ball 0.15, worst case 0.37, sinusoid 0.12 (5 x 100 each, two presets)
-    ("random", "ppo", "ball"): 0.2, ("random", "ppo", "worst_case"): 0.4, ("random", "ppo", "paper"): 0.2,
-    # behind the filter given the policy: ball 3.1 s (median 1.6, max 66; 1,000 episodes), worst case 4.1 s
-    # (median 2.1, max 102; 200), sinusoid 2.4 s (median 1.8; 100)
-    ("random", "ppo+filter", "ball"): 3.2, ("random", "ppo+filter", "worst_case"): 4.2,
-    ("random", "ppo+filter", "paper"): 2.5,
-    # the prior alone (0.10 s, 20 episodes) and behind the filter (1.4 s, 10)
-    ("random", "prior", "ball"): 0.2, ("random", "prior", "worst_case"): 0.4, ("random", "prior", "paper"): 0.2,
-    ("random", "prior+filter", "ball"): 1.5, ("random", "prior+filter", "worst_case"): 4.2,
-    ("random", "prior+filter", "paper"): 2.5,
-    # the DNMPC on random teams: 0.99 s per episode (20), behind the filter with its plans 1.64 s (10)
-    ("random", "dnmpc", "ball"): 1.0, ("random", "dnmpc", "worst_case"): 1.0, ("random", "dnmpc", "paper"): 1.0,
-    ("random", "dnmpc+filter", "ball"): 1.7, ("random", "dnmpc+filter", "worst_case"): 1.7,
-    ("random", "dnmpc+filter", "paper"): 1.7,
-    # the paper scenario (100 steps): PPO alone 0.01-0.04 s; behind the filter ball 0.16 s, worst case 1.38 s,
-    # sinusoid 0.17 s (5 x 20, 5 x 5, 5 x 5)
+    # 5 x 100 episodes each unless noted (mean; median in the comment where the time-outs make the mean)
+    ("random", "ppo", "ball"): 0.1, ("random", "ppo", "worst_case"): 0.25, ("random", "ppo", "paper"): 0.1,
+    ("random", "ppo+filter", "ball"): 2.4,  # median 1.33, max 23
+    ("random", "ppo+filter", "worst_case"): 3.9,  # median 1.38, max 102
+    ("random", "ppo+filter", "paper"): 2.3,  # median 1.20, max 34
+    ("random-filter", "ppo", "ball"): 0.25, ("random-filter", "ppo", "worst_case"): 0.55,
+    ("random-filter", "ppo", "paper"): 0.15,
+    ("random-filter", "ppo+filter", "ball"): 4.0,  # median 2.11, max 66
+    ("random-filter", "ppo+filter", "worst_case"): 6.0,  # median 2.11, max 160
+    ("random-filter", "ppo+filter", "paper"): 3.4,  # median 1.64, max 64
+    # the rows without training (1 x 100, under the ball): the prior alone and behind the filter, the DNMPC
+    # alone and behind the filter with its plans
+    ("random", "prior", "ball"): 0.1, ("random", "prior+filter", "ball"): 1.8,
+    ("random", "dnmpc", "ball"): 1.2, ("random", "dnmpc+filter", "ball"): 2.4,
+    # not in the pipeline's rows (other disturbances of the rows without training): the seventh session's
+    # figures of the same kind
+    ("random", "prior", "worst_case"): 0.4, ("random", "prior", "paper"): 0.2,
+    ("random", "prior+filter", "worst_case"): 4.2, ("random", "prior+filter", "paper"): 2.5,
+    ("random", "dnmpc", "worst_case"): 1.0, ("random", "dnmpc", "paper"): 1.0,
+    ("random", "dnmpc+filter", "worst_case"): 1.7, ("random", "dnmpc+filter", "paper"): 1.7,
+    # the paper scenario (100 steps): PPO alone 0.01-0.04 s; behind the filter ball 0.20 s, worst case 1.58 s,
+    # sinusoid 0.21 s
     ("paper", "ppo", "ball"): 0.05, ("paper", "ppo", "worst_case"): 0.05, ("paper", "ppo", "paper"): 0.05,
-    ("paper", "ppo+filter", "ball"): 0.2, ("paper", "ppo+filter", "worst_case"): 1.5,
-    ("paper", "ppo+filter", "paper"): 0.2,
+    ("paper", "ppo+filter", "ball"): 0.2, ("paper", "ppo+filter", "worst_case"): 1.6,
+    ("paper", "ppo+filter", "paper"): 0.25,
 }
 #: the 2-hour budget of issue 10 (seconds, both cores).
 BUDGET_S = 7200.0
@@ -136,7 +140,8 @@ def _task_cost(spec: dict, finished_only: bool = False) -> float:
             if finished_only:
                 path = Path(spec["out"]) / "episodes" / f"{setting}|{dist}.jsonl"
                 n -= max(0, len(path.read_text().splitlines()) - 1) if path.exists() else 0
-            key = (kind, setting, dist)
+            key = (spec["preset"], setting, dist)
+            key = key if key in EPISODE_COST_S else (kind, setting, dist)
             if key not in EPISODE_COST_S:
                 raise KeyError(f"no measured cost per episode for {key} (spec {spec['out']}); add it to "
                                "EPISODE_COST_S with its source")
@@ -279,7 +284,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.dry_run:
         sweeps = [(n, st) for n, st in steps if st[0] == "sweep" and (names is None or n in names)]
         total = estimate(sweeps, cores=args.cores)["wall_s"] if sweeps else 0.0
-        print(f"# estimated from the measured costs (RESULTS.md 0.6.5): {total / 60:.0f} min on {args.cores} cores "
+        print(f"# estimated from the measured costs (TRAIN_COST_S, EPISODE_COST_S): {total / 60:.0f} min on {args.cores} cores "
               f"for the sweep steps (budget {BUDGET_S / 60:.0f} min); legacy steps not estimated", flush=True)
     for name, step in steps:
         if names is not None and name not in names:

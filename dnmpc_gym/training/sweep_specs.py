@@ -19,14 +19,14 @@ EVAL_SEED = 555_000
 #: evaluation disturbances per preset (the issue's rows: sinusoid, ball, the worst case at the bound).
 EVAL_DISTURBANCES = {p: ["paper", "ball", "worst_case"] for p in ("paper", "random", "random-filter")}
 #: filtered held-out episodes per seed and disturbance with ``--filter-episodes preset``: the issue's >= 100
-#: episodes per seed on every row of the ``paper`` and ``random`` presets (the paper scenario's filtered episodes
-#: cost 0.2-1.5 s, a random team's 2.4-4.1 s on average); ``random-filter``'s filtered rows under the worst case
-#: and the sinusoid keep 20 and 10 (its training alone costs up to its 10-minute guard per seed, so 100 there
-#: would take the pipeline past its 2 hours).
+#: episodes per seed on every row of every preset (the paper scenario's filtered episodes cost 0.2-1.5 s, a random
+#: team's 2.4-4.1 s on average). ``random-filter``'s filtered rows under the worst case and the sinusoid were 20
+#: and 10 until the eighth session; at 100 the ``--dry-run`` estimate of a run from scratch is past the 2 hours
+#: (RESULTS.md says by how much).
 PRESET_FILTER_EPISODES: dict[str, dict[str, int]] = {
     "paper": {"ball": 100, "worst_case": 100, "paper": 100},
     "random": {"ball": 100, "worst_case": 100, "paper": 100},
-    "random-filter": {"ball": 100, "worst_case": 20, "paper": 10},
+    "random-filter": {"ball": 100, "worst_case": 100, "paper": 100},
 }
 
 
