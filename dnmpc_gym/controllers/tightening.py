@@ -137,6 +137,19 @@ def tightened_set_feasible(
     return not (bool(np.any(boundary <= 0)) or bool(np.any(lower >= upper)))
 
 
+def _certificate_setup(scenario: Scenario, tightening: Tightening | str | None, horizon: float,
+                       sampling_time: float | None, disturbance: Any, scheme: str) -> tuple[Tightening, float, int, Any]:
+    """The certificate's tightening, sampling time ``h`` (s), horizon steps ``K`` and disturbance model, the scheme
+    checked (shared by :func:`certificate` and :func:`_tightened_bounds`)."""
+    tight = make_tightening(tightening)
+    if scheme not in ("round_robin", "colouring", "concurrent"):
+        raise ValueError(f"scheme must be 'round_robin', 'colouring' or 'concurrent', got {scheme!r}")
+    h = float(sampling_time or scenario.sampling_time)
+    K = int(round(horizon / h))
+    dist = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
+    return tight, h, K, dist
+
+
 def _tightened_bounds(scenario: Scenario, tightening: Tightening | str | None, horizon: float,
                       sampling_time: float | None, disturbance: Any, scheme: str
                       ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], np.ndarray, np.ndarray]:
@@ -144,12 +157,7 @@ def _tightened_bounds(scenario: Scenario, tightening: Tightening | str | None, h
     bounds ``(r_D - r_i) - (eps + c_i)`` ``(N, K)``, the neighbour pairs ``(i, j)`` in the report's order
     and their bands' ``lower = (r_i + r_j) + m`` and ``upper = d_i - m`` (``inf`` without a keep-in row)
     ``(E, K)``, ``m = (eps + c_i) + c_j`` (the same floating-point operations as the report's)."""
-    tight = make_tightening(tightening)
-    if scheme not in ("round_robin", "colouring", "concurrent"):
-        raise ValueError(f"scheme must be 'round_robin', 'colouring' or 'concurrent', got {scheme!r}")
-    h = float(sampling_time or scenario.sampling_time)
-    K = int(round(horizon / h))
-    dist = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
+    tight, h, K, dist = _certificate_setup(scenario, tightening, horizon, sampling_time, disturbance, scheme)
     cs = scenario.constraint_set()
     eps = scenario.margin
     _, own, other = _certificate_tubes(scenario, tight, h, K, dist, h * np.arange(1, K + 1))
@@ -242,12 +250,7 @@ def certificate(
     Raises:
         InvalidTighteningError: the tube is negative or not finite somewhere.
     """
-    tight = make_tightening(tightening)
-    if scheme not in ("round_robin", "colouring", "concurrent"):
-        raise ValueError(f"scheme must be 'round_robin', 'colouring' or 'concurrent', got {scheme!r}")
-    h = float(sampling_time or scenario.sampling_time)
-    K = int(round(horizon / h))
-    dist = make_disturbance(disturbance if disturbance is not None else scenario.disturbance)
+    tight, h, K, dist = _certificate_setup(scenario, tightening, horizon, sampling_time, disturbance, scheme)
     cs = scenario.constraint_set()
     eps = scenario.margin
     names = scenario.agent_names
