@@ -9,6 +9,15 @@ K - 1 = 5 extra times per step, so it added up. :class:`FastActor` runs the same
 modules on the same float32 tensor (the same operations, so the same numbers: tested with
 ``np.array_equal`` against ``predict``) and falls back to ``predict`` for anything else
 (SAC, squashed or state-dependent-noise policies, images, dict observations, sampled actions).
+
+When the actor is SB3's own ``MlpExtractor`` with a ``Sequential`` of ``Linear`` layers and
+``Tanh`` / ``ReLU`` activations (every shipped preset) and no module has hooks, the layers'
+``forward`` bodies are called directly (``torch.nn.functional.linear(x, weight, bias)``,
+``torch.tanh``, ``torch.relu``: exactly what ``Linear.forward``, ``Tanh.forward`` and
+``ReLU.forward`` call, on the same tensors, so the same kernels and numbers), without
+``nn.Module.__call__``'s hook bookkeeping per layer (about half of what is left per call for a
+team). The weights are read from the modules at every call, so a model being trained is
+followed.
 """
 
 from __future__ import annotations
@@ -18,6 +27,41 @@ from typing import Any
 import numpy as np
 
 __all__ = ["FastActor"]
+
+#: torch's process-wide module hooks: if any is set, the modules are called as modules
+_GLOBAL_HOOKS = ("_global_forward_hooks", "_global_forward_pre_hooks")
+
+
+def _direct_layers(policy: Any) -> tuple[list[tuple[str, Any]], list[Any]] | None:
+    """The actor's layers as ``(kind, module)`` for the direct calls of the module docstring and every
+    module whose ``__call__`` they skip, or None."""
+    from stable_baselines3.common.torch_layers import MlpExtractor
+    from torch import nn
+    from torch.nn.modules import module as torch_module
+
+    ext = policy.mlp_extractor
+    if type(ext).forward_actor is not MlpExtractor.forward_actor or type(ext.policy_net) is not nn.Sequential:
+        return None
+    flatten = policy.pi_features_extractor.flatten
+    if type(flatten) is not nn.Flatten or (flatten.start_dim, flatten.end_dim) != (1, -1):
+        return None
+    if any(getattr(torch_module, g, None) for g in _GLOBAL_HOOKS):
+        return None
+    layers: list[tuple[str, Any]] = []
+    for m in [*ext.policy_net, policy.action_net]:
+        if type(m) is nn.Linear:
+            kind = "linear"
+        elif type(m) is nn.Tanh:
+            kind = "tanh"
+        elif type(m) is nn.ReLU and not m.inplace:
+            kind = "relu"
+        else:
+            return None
+        layers.append((kind, m))
+    modules = [ext, ext.policy_net, policy.pi_features_extractor, flatten, *[m for _, m in layers]]
+    if any(m._forward_hooks or m._forward_pre_hooks for m in modules):
+        return None
+    return layers, modules
 
 
 def _fast_path(policy: Any) -> bool:
@@ -48,6 +92,8 @@ class FastActor:
             self._low = np.asarray(policy.action_space.low)
             self._high = np.asarray(policy.action_space.high)
             self._shape = policy.observation_space.shape
+            direct = _direct_layers(policy)
+            self._layers, self._skipped = direct if direct is not None else (None, [])
 
     def predict(self, observation: np.ndarray, deterministic: bool = True) -> tuple[np.ndarray, None]:
         """The model's actions for a batch ``(M, *obs_shape)`` of observations (``predict``'s first output)."""
@@ -61,6 +107,26 @@ class FastActor:
             pol.set_training_mode(False)
         with torch.no_grad():
             x = torch.as_tensor(obs, device=pol.device).float()
-            latent = pol.mlp_extractor.forward_actor(pol.pi_features_extractor(x))
-            mean = pol.action_net(latent).cpu().numpy().reshape((-1, *pol.action_space.shape))
+            layers = self._layers if self._layers is not None and not self._hooked() else None
+            if layers is None:
+                latent = pol.mlp_extractor.forward_actor(pol.pi_features_extractor(x))
+                mean = pol.action_net(latent)
+            else:  # the same calls as the modules' forward (see the module docstring)
+                mean = torch.flatten(x, 1)
+                linear = torch.nn.functional.linear
+                for kind, m in layers:
+                    if kind == "linear":
+                        mean = linear(mean, m.weight, m.bias)
+                    elif kind == "tanh":
+                        mean = torch.tanh(mean)
+                    else:
+                        mean = torch.relu(mean)
+            mean = mean.cpu().numpy().reshape((-1, *pol.action_space.shape))
         return np.clip(mean, self._low, self._high), None
+
+    def _hooked(self) -> bool:
+        """Whether a hook was registered since construction (then the modules are called as modules)."""
+        from torch.nn.modules import module as torch_module
+
+        return any(m._forward_hooks or m._forward_pre_hooks for m in self._skipped) or any(
+            getattr(torch_module, g, None) for g in _GLOBAL_HOOKS)

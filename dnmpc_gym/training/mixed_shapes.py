@@ -137,24 +137,28 @@ class ObservationPadding:
 
     def _to_ego(self, out: np.ndarray) -> None:
         """Rotate the planar vectors of padded observations ``out`` into the body frame; obstacles nearest first."""
-        c, s = out[:, 2].astype(np.float64), out[:, 3].astype(np.float64)  # cos, sin of the heading
-
-        def rot(col: int) -> None:
-            x, y = out[:, col].astype(np.float64), out[:, col + 1].astype(np.float64)
-            out[:, col], out[:, col + 1] = c * x + s * y, -s * x + c * y
-
-        rest = (self.own - 7) // 2
-        rot(0)  # own position relative to the workspace centre
-        rot(4 + rest)  # goal position error
+        c, s = out[:, 2:3].astype(np.float64), out[:, 3:4].astype(np.float64)  # cos, sin of the heading
+        cols = self._ego_columns()
+        # every planar vector (x, y) at once, in float64: the same products and sums per element
+        x, y = out[:, cols].astype(np.float64), out[:, cols + 1].astype(np.float64)
+        out[:, cols], out[:, cols + 1] = c * x + s * y, -s * x + c * y
         Km, n = self.n_max - 1, self.n
-        for k in range(Km):
-            rot(self.own + k * (n + 2))
         d = self.own + Km * (n + 2) + Km
-        for k in range(self.l_max):
-            rot(d + k * (n + 1))
         ob = out[:, d : d + self.l_max * (n + 1)].reshape(len(out), self.l_max, n + 1)
         order = np.argsort(ob[:, :, n], axis=1, kind="stable")
         out[:, d : d + self.l_max * (n + 1)] = np.take_along_axis(ob, order[:, :, None], axis=1).reshape(len(out), -1)
+
+    def _ego_columns(self) -> np.ndarray:
+        """The first columns of the planar vectors :meth:`_to_ego` rotates: the own position (relative to
+        the workspace centre), the goal position error, every agent slot, every obstacle."""
+        cols = self.__dict__.get("_ego_cols")
+        if cols is None:
+            rest = (self.own - 7) // 2
+            Km, n = self.n_max - 1, self.n
+            d = self.own + Km * (n + 2) + Km
+            cols = self._ego_cols = np.array([0, 4 + rest] + [self.own + k * (n + 2) for k in range(Km)]
+                                             + [d + k * (n + 1) for k in range(self.l_max)], dtype=np.intp)
+        return cols
 
     def pad_dict(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
         """The observations of one env (``env.unwrapped.scenario``, ``.t``), padded, per agent."""

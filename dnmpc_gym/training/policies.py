@@ -124,7 +124,15 @@ class SB3Policy(PolicyBase):
         return self
 
     def __call__(self, observations: dict[str, np.ndarray], env: Any) -> dict[str, np.ndarray]:
-        agents = [a for a in env.unwrapped.possible_agents if a in observations and a in env.agents]
+        base = env.unwrapped
+        agents = [a for a in base.possible_agents if a in observations and a in env.agents]
+        if self.padding is not None and self.prior is not None and agents:
+            # a residual run on padded observations: the padded rows go to the network and the prior as
+            # one array (what pad_dict would give, row by row)
+            sc = base.scenario
+            rows = self.padding.pad(np.stack([observations[a] for a in agents]), sc.n_agents, len(sc.obstacles),
+                                    float(base.t), float(sc.duration))
+            return self._residual_rows(rows, agents, env)
         if self.padding is not None:  # a run trained on several team shapes and/or with the time feature
             observations = self.padding.pad_dict({a: observations[a] for a in agents}, env)
         if self.prior is not None:  # a residual policy: the prior's action plus the network's
@@ -132,18 +140,33 @@ class SB3Policy(PolicyBase):
         return predict_in_box(self.actor, observations, agents, env, self.action_limit, self.vecnorm,
                               self.deterministic)
 
-
     def _residual(self, observations: dict[str, np.ndarray], agents: list[str], env: Any) -> dict[str, np.ndarray]:
-        from dnmpc_gym.training.residual import residual_action
-
         if not agents:
             return {}
-        obs = np.stack([observations[a] for a in agents]).astype(np.float32)
+        return self._residual_rows(np.stack([observations[a] for a in agents]), agents, env)
+
+    def _residual_rows(self, rows: np.ndarray, agents: list[str], env: Any) -> dict[str, np.ndarray]:
+        """The residual policy's actions for the observation rows ``(M, width)`` of ``agents`` (env units)."""
+        from dnmpc_gym.training.residual import residual_action
+
+        obs = np.asarray(rows, dtype=np.float32)  # read only below (normalised into a new array)
         net_in = self.vecnorm.normalize_obs(obs) if self.vecnorm is not None else obs
         res, _ = self.actor.predict(net_in, deterministic=self.deterministic)
-        high = np.stack([action_box(env, a, self.action_limit) for a in agents])
-        act = residual_action(self.prior, obs, np.clip(np.asarray(res, float), -1.0, 1.0), high)
+        act = residual_action(self.prior, obs, np.clip(np.asarray(res, float), -1.0, 1.0), self._high(env, agents))
         return {a: act[k] for k, a in enumerate(agents)}
+
+    def _high(self, env: Any, agents: list[str]) -> np.ndarray:
+        """``(M, m)``: :func:`action_box` of each agent, kept while the agents' action spaces are the same
+        objects (a forecast asks for them at every horizon step)."""
+        spaces = [env.action_space(a) for a in agents]
+        hit = self.__dict__.get("_high_cache")
+        if (hit is not None and hit[0] == agents and len(hit[1]) == len(spaces)
+                and all(x is y for x, y in zip(hit[1], spaces, strict=True))):
+            return hit[2]
+        high = np.stack([action_box(env, a, self.action_limit) for a in agents])
+        high.flags.writeable = False
+        self._high_cache = (list(agents), spaces, high)
+        return high
 
 
 def _prior(padding: Any, spec: dict[str, Any] | None) -> Any:
