@@ -111,11 +111,13 @@ class PlanExchange:
             rates = plan.derived[key] = (gain, acc)
         return rates
 
-    def _plan_at(self, j: int, plan: Plan, times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _plan_at(self, j: int, plan: Plan, times: np.ndarray, times_key: bytes | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
         """j's plan at a round's ``times`` (now, then an agent's constraint points): the
         interpolated positions ``(P+1, n)`` and the arc deviation per interval ``(P,)``
-        (:meth:`_arc_deviation`), kept on the plan for the other agents with the same times."""
-        key = ("at", j, times.tobytes())
+        (:meth:`_arc_deviation`), kept on the plan for the other agents with the same times
+        (``times_key``: ``times.tobytes()``, if the caller has it)."""
+        key = ("at", j, times.tobytes() if times_key is None else times_key)
         hit = plan.derived.get(key)
         if hit is None:
             hit = plan.derived[key] = (plan.positions_at(times), self._arc_deviation(j, plan, times))
@@ -135,6 +137,37 @@ class PlanExchange:
         dt = plan.times[seg + 1] - plan.times[seg]
         k = np.minimum(np.maximum(((mid - plan.times[0]) // self.scenario.sampling_time).astype(int), 0), len(acc) - 1)
         return np.where(inside, dt * dt / 8.0 * acc[k], 0.0)
+
+    def _tube_points(self, point_times: np.ndarray, tube: bool, tube_until: float | None) -> tuple[np.ndarray, bytes]:
+        """The constraint points ``(P,)`` where the pair tube applies (all; none without ``tube``; those up to
+        ``tube_until`` s) and their bytes, kept per point times (read only)."""
+        cache = self.__dict__.setdefault("_tube_points_cache", {})
+        key = (id(point_times), bool(tube), tube_until)
+        hit = cache.get(key)
+        if hit is None or hit[0] is not point_times:
+            on = np.ones(len(point_times), dtype=bool) if tube_until is None else point_times <= tube_until + 1e-9
+            if not tube:
+                on[:] = False
+            on.flags.writeable = False
+            hit = cache[key] = (point_times, on, on.tobytes())
+        return hit[1], hit[2]
+
+    def _pair_margin(self, j: int, plan: Plan | None, times: np.ndarray, on: np.ndarray, t: float,
+                     times_key: bytes | None = None) -> np.ndarray:
+        """The tightening ``(P+1,)`` (m) of a row against j's plan at a round's ``times``: column 0 (now)
+        j's arc deviation on the first interval, then at each constraint point eps, the arc deviation of
+        both intervals and, where ``on``, j's tube (see :meth:`_slot_data`)."""
+        if plan is None:
+            age = 0.0
+            arc = self._arc_deviation(j, plan, times)
+        else:
+            arc = self._plan_at(j, plan, times, times_key)[1]  # arc (P,): interval m ends at point m + 1
+            age = t - float(plan.times[0])
+        arc_at = arc + np.concatenate([arc[1:], [0.0]])  # both intervals at each point
+        eps = self.scenario.margin
+        margin = np.concatenate([[arc[0]], eps + arc_at + np.where(on, self.other_tube(j, age, plan), 0.0)])
+        margin.flags.writeable = False  # kept on the plan
+        return margin
 
     def _slot_data(self, i: int, positions: np.ndarray, t: float, published: list[Plan | None], tube: bool = True,
                    tube_until: float | None = None):
@@ -175,27 +208,28 @@ class PlanExchange:
         chosen = cand[:S]
         # the agents that do not see i (their problems do not hold i): the pair needs the guard too
         unseen = nb.n_unseen(i) > 0 or nb.n_unseen_by(i) > 0 or len(cand) > S
-        on = np.ones(P, dtype=bool) if tube_until is None else ocp.point_times <= tube_until + 1e-9
-        if not tube:
-            on[:] = False
+        on, on_key = self._tube_points(ocp.point_times, tube, tube_until)
         q = np.zeros((S, P + 1, n))
         q[:] = positions[i] + FAR  # parked far away: inactive
         b_out = np.zeros((S, P + 1))
         b_in = np.full((S, P + 1), 10 * FAR)
         times = np.concatenate([[t], t + ocp.point_times])  # now, then the constraint points
-        eps = self.scenario.margin
+        # j's margin (below) depends on j's plan, these times and ``on`` only: every agent that sees j at
+        # this round computes the same one, so it is kept on the plan with the same key
+        times_key = times.tobytes()
+        margin_key = ("margin", id(self), times_key, on_key)
         for s, j in enumerate(chosen):
             plan = published[j]
             if plan is None:
                 q[s] = positions[j]  # no plan yet: standing where it is measured
-                age = 0.0
-                arc = self._arc_deviation(j, plan, times)
+                margin = self._pair_margin(j, None, times, on, t)
             else:
-                pred, arc = self._plan_at(j, plan, times)  # arc (P,): interval m ends at point m + 1
+                pred, _ = self._plan_at(j, plan, times, times_key)
                 q[s] = pred + (positions[j] - pred[0])  # shifted by the measured offset
-                age = t - float(plan.times[0])
-            arc_at = arc + np.concatenate([arc[1:], [0.0]])  # both intervals at each point
-            margin = np.concatenate([[arc[0]], eps + arc_at + np.where(on, self.other_tube(j, age, plan), 0.0)])
+                key = (margin_key, j, id(self.ocps[j].point_times))
+                margin = plan.derived.get(key)
+                if margin is None:
+                    margin = plan.derived[key] = self._pair_margin(j, plan, times, on, t, times_key)
             out, keep_in = self.cs.pair_bounds(i, j, margin)
             b_out[s] = out
             if neigh[s]:
