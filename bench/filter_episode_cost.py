@@ -119,6 +119,7 @@ def main() -> None:
     ap.add_argument("--disturbances", default="ball,worst_case,paper")
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--start", type=int, default=555000, help="first held-out seed")
+    ap.add_argument("--verbose", action="store_true", help="one line per episode pair")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--disturbance", help=argparse.SUPPRESS)
     args = ap.parse_args()
@@ -142,6 +143,11 @@ def main() -> None:
                 order = (("old", old), ("new", new)) if k % 2 == 0 else (("new", new), ("old", old))
                 for name, w in order:
                     res[name].append(w.run(s))
+                if args.verbose:
+                    a, b = res["old"][-1], res["new"][-1]
+                    print(f"  {dist} seed {s} N={b['n_agents']} {b['length']} steps: wall {a['wall_s']:.2f} -> "
+                          f"{b['wall_s']:.2f} s, cpu {a['cpu_s']:.2f} -> {b['cpu_s']:.2f} s, "
+                          f"same {a['digest'] == b['digest']}", flush=True)
         finally:
             old.close()
             new.close()
