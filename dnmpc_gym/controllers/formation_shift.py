@@ -26,6 +26,18 @@ from scipy.spatial import cKDTree
 __all__ = ["shift_round_obstacles", "inside_bands", "points_tree"]
 
 
+def _norm(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` of a float array, the same arithmetic (``sqrt`` of the sum
+    of ``x * x`` along the last axis, added in order) without its checks, and with the 2 or 3
+    components added as whole arrays (a reduction along an axis of 2 or 3 is slow)."""
+    s = x * x
+    if x.shape[-1] == 2:
+        return np.sqrt(s[..., 0] + s[..., 1])
+    if x.shape[-1] == 3:
+        return np.sqrt(s[..., 0] + s[..., 1] + s[..., 2])
+    return np.sqrt(np.add.reduce(s, axis=-1))
+
+
 def _directions(n: int, count: int) -> np.ndarray:
     """``(count, n)`` unit vectors spread over the circle (n = 2) or the sphere (n = 3)."""
     if n == 2:
@@ -39,7 +51,7 @@ def _directions(n: int, count: int) -> np.ndarray:
 
 def _inside(pts: np.ndarray, centres: np.ndarray, band: np.ndarray) -> np.ndarray:
     """``pts`` ``(..., N, n)``: True where agent i's point is inside some obstacle's band ``band[i]`` ``(N, L)``."""
-    d = np.linalg.norm(pts[..., None, :] - centres, axis=-1)  # (..., N, L)
+    d = _norm(pts[..., None, :] - centres)  # (..., N, L)
     return (d < band).any(axis=-1)
 
 
@@ -71,22 +83,27 @@ def inside_bands(pts: np.ndarray, centres: np.ndarray, band: np.ndarray, tree: c
         return out
     q = np.concatenate([np.asarray(h, dtype=np.intp) for h in hits])
     ol = np.repeat(np.arange(L), counts)
-    d = np.linalg.norm(flat[q] - centres[ol], axis=-1)
+    d = _norm(flat[q] - centres[ol])
     inside = d < band[q // K, ol]
     out.reshape(-1)[q[inside]] = True
     return out
 
 
 def _shortest_clear(P: np.ndarray, centres: np.ndarray, band: np.ndarray, dirs: np.ndarray,
-                    longest: float) -> np.ndarray:
+                    longest: float, rel_all: np.ndarray | None = None, dist: np.ndarray | None = None) -> np.ndarray:
     """Per direction ``dirs[d]``, the shortest shift ``m >= 0`` (m, at most ``longest``, else inf)
     that takes every point ``P`` ``(N, n)`` out of every band (``|P_i + m d - c_l| >= band[i, l]``).
     A band holds the shifts in an open interval of m (the roots of a quadratic); the answer is 0
     or the upper end of some interval, the least such that no interval holds it. Only the pairs
     nearer than ``band + longest`` (and 1e-6 m) can hold a shift up to ``longest`` (the others'
-    intervals start beyond it), so only theirs are computed."""
-    rel_all = P[:, None, :] - centres[None]  # (N, L, n)
-    ai, ol = np.nonzero(np.sqrt(np.einsum("nld,nld->nl", rel_all, rel_all)) < band + (longest + 1e-6))
+    intervals start beyond it), so only theirs are computed. ``rel_all`` ``(N, L, n)``: ``P_i - c_l``
+    and ``dist`` ``(N, L)``: their lengths (``sqrt`` of the ``einsum`` of the squares) if the caller
+    has them for a run of samples (computed here otherwise)."""
+    if rel_all is None:
+        rel_all = P[:, None, :] - centres[None]  # (N, L, n)
+    if dist is None:
+        dist = np.sqrt(np.einsum("nld,nld->nl", rel_all, rel_all))
+    ai, ol = np.nonzero(dist < band + (longest + 1e-6))
     out = np.full(len(dirs), np.inf)
     if not len(ai):
         out[:] = 0.0
@@ -189,14 +206,13 @@ def shift_round_obstacles(
     near_any = inside_bands(pts, centres, band + longest, tree).any(axis=1)  # (N,)
     Pn_all, bn, kn = per_sample[:, near_any], band[near_any], keep_out[near_any]  # only these can meet one
 
-    def segments_clear(a: np.ndarray, b: np.ndarray, P: np.ndarray, P_prev: np.ndarray, shift: float) -> np.ndarray:
+    def segments_clear(a: np.ndarray, b: np.ndarray, near: np.ndarray) -> np.ndarray:
         """``a`` ``(A, N', n)``, ``b`` ``(B, N', n)``: ``(A, B)`` whether every agent's segment from
-        a to b keeps its ``keep_out`` from every obstacle. Every point of agent i's segments is
-        within ``|P_prev_i - P_i| + shift`` of ``P_i`` (``a = P_prev + a shift``, ``b = P + a
-        shift``, no shift longer than ``shift``): only the agents and obstacles of the pairs
-        nearer than that plus ``keep_out`` are checked (the others keep clear with that margin)."""
-        reach = np.linalg.norm(P - P_prev, axis=-1) + shift + 1e-6  # (N',) m
-        near = np.linalg.norm(P[:, None] - centres[None], axis=-1) < kn + reach[:, None]  # (N', L)
+        a to b keeps its ``keep_out`` from every obstacle. Every point of agent i's segments (from
+        ``P_prev + a shift`` to ``P + a shift``) is within ``|P_prev_i - P_i| + shift`` of ``P_i``
+        (no shift longer than ``shift``): only the agents and obstacles of the pairs nearer than
+        that plus ``keep_out`` (``near`` ``(N', L)``) are checked (the others keep clear with that
+        margin)."""
         ai, ol = np.flatnonzero(near.any(axis=1)), np.flatnonzero(near.any(axis=0))
         if not len(ai):
             return np.ones((len(a), len(b)), dtype=bool)
@@ -207,7 +223,7 @@ def shift_round_obstacles(
         tt = np.clip(np.einsum("abkld,abkd->abkl", np.broadcast_to(rel, (*d.shape[:3], *rel.shape[3:])), d)
                      / dd[..., None], 0.0, 1.0)
         closest = a[:, None, :, None] + tt[..., None] * d[:, :, :, None]
-        return (np.linalg.norm(closest - cen, axis=-1) >= kk_n).all(axis=(2, 3))
+        return (_norm(closest - cen) >= kk_n).all(axis=(2, 3))
 
     V = np.zeros((K, n))
     k = 0
@@ -219,20 +235,27 @@ def shift_round_obstacles(
         a = k
         while grown[k]:
             k += 1
+        # the run's samples a - 1 .. k: each agent's offsets from each obstacle and their lengths
+        # (the same numbers, per sample, as computed one sample at a time)
+        rel_run = Pn_all[a - 1:k + 1, :, None, :] - centres  # (k - a + 2, N', L, n)
+        dist_run = _norm(rel_run)  # (k - a + 2, N', L): |P_i - c_l| for the segment and band checks
+        step_run = _norm(Pn_all[a:k + 1] - Pn_all[a - 1:k])  # (k - a + 1, N'): |P_i - P_prev_i|
+        ein_run = np.sqrt(np.einsum("knld,knld->knl", rel_run[1:-1], rel_run[1:-1]))  # for _shortest_clear
         # per sample and direction the shortest clear shift, sideways or ahead, never back along the
         # formation's way (a shift back that grows while the formation goes on holds it behind the
         # obstacle, then jumps to one side)
         mags = np.empty((k - a, len(dirs)))
         for kk in range(a, k):
-            mags[kk - a] = _shortest_clear(Pn_all[kk], centres, bn, dirs, longest)
+            mags[kk - a] = _shortest_clear(Pn_all[kk], centres, bn, dirs, longest, rel_run[kk - a + 1], ein_run[kk - a])
             travel = centroid[min(kk + 1, K - 1)] - centroid[max(kk - 1, 0)]
             if np.linalg.norm(travel) > 1e-9:
                 mags[kk - a, dirs @ travel < -1e-9] = np.inf
         needed = np.flatnonzero(need[a:k])
         options, back = [], []
-        prev_opt, prev_cost = zero, np.zeros(1)
+        prev_opt, prev_cost, prev_len = zero, np.zeros(1), np.zeros(1)
         for kk in range(a, k + 1):
             P = Pn_all[kk]  # (N', n)
+            dist = dist_run[kk - a + 1]  # (N', L)
             if kk == k:  # the sample after the run: no shift
                 opt = zero
             else:
@@ -243,18 +266,20 @@ def shift_round_obstacles(
                     m = np.maximum(m, w * mags[near])
                 has = np.isfinite(m) & (m > 0)
                 opt = dirs[has] * m[has, None]
-                if not need[kk] and not _inside(P[None], centres, bn).any():
+                if not need[kk] and not (dist < bn).any():
                     opt = np.vstack([zero, opt])  # a sample of the ramp may stay where it is
                 if not len(opt):
                     return None
-            jump = np.linalg.norm(opt[:, None] - prev_opt[None], axis=-1)  # (O, O_prev)
-            shift = max(float(np.max(np.linalg.norm(opt, axis=1))), float(np.max(np.linalg.norm(prev_opt, axis=1))))
-            reach = segments_clear(P[None] - Pn_all[kk] + Pn_all[kk - 1] + prev_opt[:, None], P[None] + opt[:, None],
-                                   P, Pn_all[kk - 1], shift).T
-            total = np.where(reach, prev_cost[None] + smooth * jump, np.inf)
+            opt_len = _norm(opt)  # (O,)
+            jump = _norm(opt[:, None] - prev_opt[None])  # (O, O_prev)
+            shift = max(float(np.max(opt_len)), float(np.max(prev_len)))
+            reach = step_run[kk - a] + shift + 1e-6  # (N',) m
+            clear = segments_clear(P[None] - P + Pn_all[kk - 1] + prev_opt[:, None], P[None] + opt[:, None],
+                                   dist < kn + reach[:, None]).T
+            total = np.where(clear, prev_cost[None] + smooth * jump, np.inf)
             back.append(np.argmin(total, axis=1))
-            prev_cost = np.linalg.norm(opt, axis=1) + total.min(axis=1)
-            prev_opt = opt
+            prev_cost = opt_len + total.min(axis=1)
+            prev_opt, prev_len = opt, opt_len
             options.append(opt)
         if not np.isfinite(prev_cost[0]):
             return None
@@ -265,6 +290,6 @@ def shift_round_obstacles(
             j = int(back[kk - a][j])
     shifted = pts + V[None]  # (N, K, n)
     # no reference faster than the formation speed
-    moved = np.max(np.linalg.norm(np.diff(shifted, axis=1), axis=2), axis=0)  # (K-1,)
+    moved = np.max(_norm(np.diff(shifted, axis=1)), axis=0)  # (K-1,)
     new_times = times[0] + np.concatenate([[0.0], np.cumsum(np.maximum(np.diff(times), moved / speed))])
     return new_times, shifted
