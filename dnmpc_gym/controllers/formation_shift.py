@@ -26,16 +26,21 @@ from scipy.spatial import cKDTree
 __all__ = ["shift_round_obstacles", "inside_bands", "points_tree"]
 
 
-def _norm(x: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(x, axis=-1)`` of a float array, the same arithmetic (``sqrt`` of the sum
-    of ``x * x`` along the last axis, added in order) without its checks, and with the 2 or 3
-    components added as whole arrays (a reduction along an axis of 2 or 3 is slow)."""
+def _squared_norm(x: np.ndarray) -> np.ndarray:
+    """The sum of ``x * x`` along the last axis, added in order (what ``np.linalg.norm(x, axis=-1)``
+    takes the root of), with the 2 or 3 components added as whole arrays (a reduction along an
+    axis of 2 or 3 is slow)."""
     s = x * x
     if x.shape[-1] == 2:
-        return np.sqrt(s[..., 0] + s[..., 1])
+        return s[..., 0] + s[..., 1]
     if x.shape[-1] == 3:
-        return np.sqrt(s[..., 0] + s[..., 1] + s[..., 2])
-    return np.sqrt(np.add.reduce(s, axis=-1))
+        return s[..., 0] + s[..., 1] + s[..., 2]
+    return np.add.reduce(s, axis=-1)
+
+
+def _norm(x: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(x, axis=-1)`` of a float array, bit for bit, without its checks."""
+    return np.sqrt(_squared_norm(x))
 
 
 def _directions(n: int, count: int) -> np.ndarray:
@@ -290,6 +295,7 @@ def shift_round_obstacles(
             j = int(back[kk - a][j])
     shifted = pts + V[None]  # (N, K, n)
     # no reference faster than the formation speed
-    moved = np.max(_norm(np.diff(shifted, axis=1)), axis=0)  # (K-1,)
+    # (K-1,): the root of the largest square (the root is monotone: the largest root, bit for bit)
+    moved = np.sqrt(np.max(_squared_norm(np.diff(shifted, axis=1)), axis=0))
     new_times = times[0] + np.concatenate([[0.0], np.cumsum(np.maximum(np.diff(times), moved / speed))])
     return new_times, shifted
