@@ -332,8 +332,8 @@ def test_the_norm_is_numpys_norm_bit_for_bit():
 def test_a_broken_shift_is_caught(monkeypatch):
     """The comparison can fail: a shift one ulp off at one sample is told apart."""
     args, kwargs = _calls(lambda: swarms.obstacle_field(100, seed=0), monkeypatch)[0]
-    real = fs._norm
-    monkeypatch.setattr(fs, "_norm", lambda v: np.nextafter(real(v), np.inf))
+    real = fs._squared_norm
+    monkeypatch.setattr(fs, "_squared_norm", lambda v: np.nextafter(real(v), np.inf))
     with pytest.raises(AssertionError):
         _check(args, kwargs)
 
