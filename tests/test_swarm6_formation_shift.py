@@ -321,7 +321,7 @@ def test_constructed_3d_and_edge_cases_give_the_references_numbers():
 
 def test_the_norm_is_numpys_norm_bit_for_bit():
     rng = np.random.default_rng(4)
-    for n in (1, 2, 3, 4):
+    for n in (1, 2, 3, 4, 7, 8, 9, 12):
         x = rng.normal(size=(40, 9, n)) * 10.0 ** rng.uniform(-150, 150, size=(40, 9, 1))
         x[rng.random(x.shape) < 0.1] = -0.0
         x[rng.random(x.shape) < 0.02] = 5e-324
@@ -332,8 +332,8 @@ def test_the_norm_is_numpys_norm_bit_for_bit():
 def test_a_broken_shift_is_caught(monkeypatch):
     """The comparison can fail: a shift one ulp off at one sample is told apart."""
     args, kwargs = _calls(lambda: swarms.obstacle_field(100, seed=0), monkeypatch)[0]
-    real = fs._squared_norm
-    monkeypatch.setattr(fs, "_squared_norm", lambda v: np.nextafter(real(v), np.inf))
+    real = fs._sq_norm
+    monkeypatch.setattr(fs, "_sq_norm", lambda v: np.nextafter(real(v), np.inf))
     with pytest.raises(AssertionError):
         _check(args, kwargs)
 

@@ -23,24 +23,23 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dnmpc_gym.controllers import path_checks
+
 __all__ = ["shift_round_obstacles", "inside_bands", "points_tree"]
 
 
-def _squared_norm(x: np.ndarray) -> np.ndarray:
-    """The sum of ``x * x`` along the last axis, added in order (what ``np.linalg.norm(x, axis=-1)``
-    takes the root of), with the 2 or 3 components added as whole arrays (a reduction along an
-    axis of 2 or 3 is slow)."""
-    s = x * x
-    if x.shape[-1] == 2:
-        return s[..., 0] + s[..., 1]
-    if x.shape[-1] == 3:
-        return s[..., 0] + s[..., 1] + s[..., 2]
-    return np.add.reduce(s, axis=-1)
+def _sq_norm(x: np.ndarray) -> np.ndarray:
+    """The sum of ``x * x`` along the last axis as ``np.linalg.norm(x, axis=-1)`` adds it, bit for
+    bit: in order for fewer than 8 components (:func:`~dnmpc_gym.controllers.path_checks._sq_norm`,
+    no reduction over a short axis), numpy's own (pairwise) reduction for more (``x`` real)."""
+    if x.dtype.kind != "f":  # as norm: integers (and booleans) as floats
+        x = x.astype(float)
+    return path_checks._sq_norm(x) if x.shape[-1] < 8 else np.add.reduce(x * x, axis=-1)
 
 
 def _norm(x: np.ndarray) -> np.ndarray:
     """``np.linalg.norm(x, axis=-1)`` of a float array, bit for bit, without its checks."""
-    return np.sqrt(_squared_norm(x))
+    return np.sqrt(_sq_norm(x))
 
 
 def _directions(n: int, count: int) -> np.ndarray:
@@ -296,6 +295,6 @@ def shift_round_obstacles(
     shifted = pts + V[None]  # (N, K, n)
     # no reference faster than the formation speed
     # (K-1,): the root of the largest square (the root is monotone: the largest root, bit for bit)
-    moved = np.sqrt(np.max(_squared_norm(np.diff(shifted, axis=1)), axis=0))
+    moved = np.sqrt(np.max(_sq_norm(np.diff(shifted, axis=1)), axis=0))
     new_times = times[0] + np.concatenate([[0.0], np.cumsum(np.maximum(np.diff(times), moved / speed))])
     return new_times, shifted

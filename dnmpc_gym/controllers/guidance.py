@@ -57,6 +57,7 @@ from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
 from dnmpc_gym.controllers.formation_first import formation_without_schedule, unavoidable_shortfall
+from dnmpc_gym.controllers.formation_shift import _norm as _vector_norm
 from dnmpc_gym.controllers.formation_shift import inside_bands, points_tree, shift_round_obstacles
 from dnmpc_gym.controllers.group_schedule import (
     group_schedule,
@@ -137,7 +138,7 @@ def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.
     rel = centres[None, :, :] - a[:, None, :]  # (K, L, n)
     t = np.clip(np.einsum("kln,kn->kl", rel, d) / dd[:, None], 0.0, 1.0)
     closest = a[:, None, :] + t[..., None] * d[:, None, :]
-    dist = np.linalg.norm(closest - centres[None], axis=-1)
+    dist = _vector_norm(closest - centres[None])  # np.linalg.norm(., axis=-1): the same operations
     return np.all(dist > radii[None, :], axis=1)
 
 
@@ -165,7 +166,7 @@ def _points_clear(pts: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np
         return out
     step = max(1, _CHUNK // len(radii))
     for k in range(0, len(pts), step):
-        d = np.linalg.norm(pts[k : k + step, None] - centres[None], axis=-1)
+        d = _vector_norm(pts[k : k + step, None] - centres[None])
         out[k : k + step] = ~(d < radii[None]).any(axis=1)
     return out
 
@@ -191,7 +192,7 @@ def _roadmap_search(
     pred = np.full(n, -1)
     done = np.zeros(n, dtype=bool)
     dist[source] = 0.0
-    to_target = np.linalg.norm(pts - pts[target], axis=1)  # straight-line lower bound to the target
+    to_target = _vector_norm(pts - pts[target])  # straight-line lower bound to the target
     key_offset = to_target if a_star else np.zeros(n)
     for _ in range(n):
         u = int(np.argmin(np.where(done, np.inf, dist + key_offset)))
@@ -202,14 +203,14 @@ def _roadmap_search(
             break
         cand = np.flatnonzero(~done)
         lo, hi = np.minimum(cand, u), np.maximum(cand, u)
-        length = np.linalg.norm(pts[lo] - pts[hi], axis=1)  # as the dense graph: from the lower index
+        length = _vector_norm(pts[lo] - pts[hi])  # as the dense graph: from the lower index
         better = dist[u] + length < dist[cand]
         limit = min(bound, dist[target])
         if np.isfinite(limit):  # no path through v can beat it
             better &= dist[u] + length + to_target[cand] <= limit * (1 + 1e-12)
         cand, lo, hi, length = cand[better], lo[better], hi[better], length[better]
         if len(cand) and len(radii):
-            gap = np.linalg.norm(centres - pts[u], axis=1) - radii  # obstacles nearest u block most
+            gap = _vector_norm(centres - pts[u]) - radii  # obstacles nearest u block most
             order = np.argsort(gap)
             order = order[gap[order] < length.max() + 1e-9]  # farther than every segment is long: cannot block
             clear = np.ones(len(cand), dtype=bool)
