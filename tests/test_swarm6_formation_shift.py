@@ -339,3 +339,37 @@ def test_a_broken_shift_is_caught(monkeypatch):
 
 
 assert cKDTree and _directions  # the reference's names
+
+
+def _ref_segment_clear(a, b, centres, radii):
+    """``guidance._segment_clear`` before the per-coordinate version: the distances it compares."""
+    d = b - a
+    dd = np.maximum(np.einsum("kn,kn->k", d, d), 1e-12)
+    rel = centres[None, :, :] - a[:, None, :]
+    t = np.clip(np.einsum("kln,kn->kl", rel, d) / dd[:, None], 0.0, 1.0)
+    closest = a[:, None, :] + t[..., None] * d[:, None, :]
+    return np.linalg.norm(closest - centres[None], axis=-1)  # (K, L)
+
+
+@pytest.mark.parametrize("n", [1, 2, 3, 4])
+def test_segment_clear_compares_the_references_distances(n):
+    """Per segment, obstacle radii at the reference distance and one ulp below it: the new
+    ``_segment_clear`` says blocked / clear exactly where the reference's distances do, which holds
+    only if its distances are the reference's to the last bit."""
+    rng = np.random.default_rng(n)
+    for _ in range(60):
+        K, L = int(rng.integers(1, 20)), int(rng.integers(1, 12))
+        scale = 10.0 ** rng.uniform(-3, 3)
+        a = rng.normal(size=(K, n)) * scale
+        b = a + rng.normal(size=(K, n)) * scale * rng.choice([0.0, 1e-7, 1.0])
+        a[rng.random(a.shape) < 0.1] = -0.0
+        centres = rng.normal(size=(L, n)) * scale
+        dist = _ref_segment_clear(a, b, centres, np.zeros(L))
+        for k in range(K):
+            ob = int(rng.integers(L))
+            on = np.zeros(L)
+            on[ob] = dist[k, ob]  # touching obstacle ob: not clear
+            below = np.zeros(L)
+            below[ob] = np.nextafter(dist[k, ob], -np.inf)  # one ulp smaller: clear
+            assert not guidance_module._segment_clear(a[k:k + 1], b[k:k + 1], centres, on)[0]
+            assert guidance_module._segment_clear(a[k:k + 1], b[k:k + 1], centres, below)[0] == (np.delete(dist[k], ob) > 0).all()

@@ -135,11 +135,24 @@ def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.
         return np.ones(len(a), dtype=bool)
     d = b - a  # (K, n)
     dd = np.maximum(np.einsum("kn,kn->k", d, d), 1e-12)
-    rel = centres[None, :, :] - a[:, None, :]  # (K, L, n)
-    t = np.clip(np.einsum("kln,kn->kl", rel, d) / dd[:, None], 0.0, 1.0)
-    closest = a[:, None, :] + t[..., None] * d[:, None, :]
-    dist = _vector_norm(closest - centres[None])  # np.linalg.norm(., axis=-1): the same operations
-    return np.all(dist > radii[None, :], axis=1)
+    n = d.shape[1]
+    if n > 2:  # numpy's einsum adds three or more products in its own order: its numbers
+        rel = centres[None, :, :] - a[:, None, :]  # (K, L, n)
+        t = np.clip(np.einsum("kln,kn->kl", rel, d) / dd[:, None], 0.0, 1.0)
+        closest = a[:, None, :] + t[..., None] * d[:, None, :]
+        dist = _vector_norm(closest - centres[None])  # np.linalg.norm(., axis=-1): the same operations
+        return np.all(dist > radii[None, :], axis=1)
+    # in the plane, per coordinate (K, L) arrays: the two products added as the einsum and the norm
+    # add them (the same numbers, no (K, L, n) temporaries)
+    dot = (centres[None, :, 0] - a[:, :1]) * d[:, :1]
+    for j in range(1, n):
+        dot += (centres[None, :, j] - a[:, j : j + 1]) * d[:, j : j + 1]
+    t = np.clip(dot / dd[:, None], 0.0, 1.0)  # (K, L)
+    sq = None
+    for j in range(n):
+        e = a[:, j : j + 1] + t * d[:, j : j + 1] - centres[None, :, j]
+        sq = e * e if sq is None else sq + e * e
+    return np.all(np.sqrt(sq) > radii[None, :], axis=1)
 
 
 def _sphere_points(n_dim: int, count: int, rng: np.random.Generator) -> np.ndarray:
