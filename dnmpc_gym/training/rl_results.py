@@ -15,13 +15,14 @@ across-seed means with 95 % stratified bootstrap intervals in
 ``results/rl/seeds/summary.md``. ``--legacy`` adds the earlier single-seed steps of
 sections 1-3 (:data:`LEGACY_STEPS`, ~85 min).
 
-**The 2-hour budget by construction.** ``--dry-run`` prints the commands and an
+**The 2-hour budget.** ``--dry-run`` prints the commands and an
 estimate (:func:`estimate`) from the measured costs per training and per held-out
 episode (:data:`TRAIN_COST_S`, :data:`EPISODE_COST_S`, measured on one core of the
 2-core machine in the end-to-end runs, with the other core loaded): the sweep's tasks
 scheduled in submission order on 2 cores (the long untrained rows first), and what
-is still to run given the finished trainings and episodes; a test keeps the
-estimate within :data:`BUDGET_S` (2 hours). The costs are those of the seventh and eighth sessions'
+is still to run given the finished trainings and episodes; a test checks the
+estimate against :data:`BUDGET_S` (2 hours): with 100 held-out episodes per seed on every row it is
+143 minutes, over the budget, and that test is a strict ``xfail`` saying so. The costs are those of the seventh and eighth sessions'
 end-to-end runs (per preset: ``random-filter``'s filtered episodes cost more than ``random``'s).
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
