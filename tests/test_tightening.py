@@ -387,8 +387,6 @@ def test_filter_keeps_standing_agents_apart_under_the_push(paper, w):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(reason="issue 9 item 3: the sqp filter's QP fails for a standing unicycle (no lateral "
-                          "motion at v = 0) and the unchecked stop lets the push through", strict=False)
 def test_sqp_filter_keeps_standing_agents_apart_under_the_push(paper):
     zeros = {a: np.zeros(2) for a in paper.agent_names}
 
