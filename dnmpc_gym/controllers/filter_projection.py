@@ -131,49 +131,34 @@ class FilterProjection:
             return None
         return super()._reseed(i, p, backups, solve_with=self._second_ocp(i))
 
-    def _second_ocp(self, i: int) -> AgentOCP:
-        """Agent i's FHOCP of its current slot class with sqpmethod's ``second_convexification``
-        (same rows, parameters and cost), made at its first use and shared per structure."""
+    def _alt_ocp(self, i: int, name: str, solver: str, **options: Any) -> AgentOCP:
+        """Agent i's FHOCP of its current slot class (same rows, parameters and cost) with another
+        ``solver`` and ``options``, made at its first use, kept in ``self._<name>`` per (agent, slots) and
+        shared per structure through ``self._<name>_shared``."""
         ocp = self.ocps[i]
-        table = self.__dict__.setdefault("_second", {})
+        table = self.__dict__.setdefault(f"_{name}", {})
         alt = table.get((i, ocp.slots))
         if alt is None:
             cfg = self.config
-            shared = self.__dict__.setdefault("_second_shared", {})
-            opts = {**cfg.solver_options, "convexify_strategy": cfg.second_convexification}
+            shared = self.__dict__.setdefault(f"_{name}_shared", {})
             alt = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
-                           solver="sqp", solver_options=opts, max_iter=cfg.max_iter, shared=shared,
-                           **self._ocp_options())
+                           solver=solver, shared=shared, **options, **self._ocp_options())
             table[(i, ocp.slots)] = alt
         return alt
+
+    def _second_ocp(self, i: int) -> AgentOCP:
+        """Agent i's FHOCP with sqpmethod's ``second_convexification``."""
+        cfg = self.config
+        return self._alt_ocp(i, "second", "sqp", max_iter=cfg.max_iter,
+                             solver_options={**cfg.solver_options, "convexify_strategy": cfg.second_convexification})
 
     def _qpsol_ocp(self, i: int) -> AgentOCP:
-        """Agent i's FHOCP of its current slot class solved by sqpmethod with the QP solver
-        ``second_qpsol`` (same rows, parameters and cost), made at its first use and shared per structure."""
-        ocp = self.ocps[i]
-        table = self.__dict__.setdefault("_qpsol", {})
-        alt = table.get((i, ocp.slots))
-        if alt is None:
-            cfg = self.config
-            shared = self.__dict__.setdefault("_qpsol_shared", {})
-            opts = {**cfg.solver_options, "qpsol": cfg.second_qpsol, "qpsol_options": {"error_on_fail": False}}
-            alt = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
-                           solver="sqp", solver_options=opts, max_iter=cfg.max_iter, shared=shared,
-                           **self._ocp_options())
-            table[(i, ocp.slots)] = alt
-        return alt
+        """Agent i's FHOCP solved by sqpmethod with the QP solver ``second_qpsol``."""
+        cfg = self.config
+        return self._alt_ocp(i, "qpsol", "sqp", max_iter=cfg.max_iter,
+                             solver_options={**cfg.solver_options, "qpsol": cfg.second_qpsol,
+                                             "qpsol_options": {"error_on_fail": False}})
 
     def _robust_ocp(self, i: int) -> AgentOCP:
-        """Agent i's FHOCP of its current slot class with IPOPT (same rows and parameters), made
-        at its first use and shared by the agents of one structure."""
-        ocp = self.ocps[i]
-        table = self.__dict__.setdefault("_robust", {})
-        rob = table.get((i, ocp.slots))
-        if rob is None:
-            cfg = self.config
-            shared = self.__dict__.setdefault("_robust_shared", {})
-            rob = AgentOCP(self.scenario, i, self.K, cfg.points_first, cfg.points_later, ocp.slots, self.cost,
-                           solver="ipopt", max_iter=int(cfg.robust_max_iter), shared=shared,
-                           **self._ocp_options())
-            table[(i, ocp.slots)] = rob
-        return rob
+        """Agent i's FHOCP with IPOPT."""
+        return self._alt_ocp(i, "robust", "ipopt", max_iter=int(self.config.robust_max_iter))
