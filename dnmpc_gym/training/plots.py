@@ -12,7 +12,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-__all__ = ["plot_rates", "plot_trajectories", "plot_learning_curves", "read_episodes", "rolling"]
+__all__ = ["plot_rates", "plot_trajectories", "plot_learning_curves", "read_episodes", "rolling",
+           "style_curve_axes"]
 
 _SPECS = ("agents", "neighbours", "obstacles", "boundary")
 
@@ -116,6 +117,22 @@ def rolling(x: np.ndarray, window: int) -> np.ndarray:
     return (c[idx] - c[start]) / (idx - start)
 
 
+#: the learning-curve panels that are rates (drawn on [0, 1]).
+RATE_PANELS = ("success", "violated", "interventions")
+
+
+def style_curve_axes(axes: Any, panels: list[tuple[str, str]]) -> None:
+    """The learning curves' panels: rates on [0, 1], titles, the timestep axis, grid, the legend on the first."""
+    for ax, (key, name) in zip(axes, panels, strict=True):
+        if key in RATE_PANELS:
+            ax.set_ylim(-0.03, 1.03)
+        ax.set_title(name, fontsize=10)
+        ax.set_xlabel("SB3 timesteps (agent-steps)")
+        ax.tick_params(labelsize=7)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+
+
 def plot_learning_curves(runs: dict[str, str | Path], path: str | Path, window: int = 200,
                          x: str = "timesteps") -> Path:
     """Rolling success and violation rates, return, MPC cost, episode length (and filter
@@ -137,14 +154,7 @@ def plot_learning_curves(runs: dict[str, str | Path], path: str | Path, window: 
         xs = data[x]
         for ax, (key, _) in zip(axes, panels, strict=True):
             ax.plot(xs, rolling(data[key], window), label=_short(label), lw=1.2)
-    for ax, (key, name) in zip(axes, panels, strict=True):
-        if key in ("success", "violated", "interventions"):
-            ax.set_ylim(-0.03, 1.03)
-        ax.set_title(name, fontsize=10)
-        ax.set_xlabel("SB3 timesteps (agent-steps)")
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    style_curve_axes(axes, panels)
     fig.suptitle(f"training curves (rolling mean over {window} episodes)", fontsize=10)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

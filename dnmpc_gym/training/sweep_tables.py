@@ -68,7 +68,7 @@ def plot_seed_curves(runs: dict[str, list[str | Path]], path: str | Path, window
     seed; panels success, violations, filter interventions, MPC cost. ``None`` if no run has episodes."""
     import numpy as np
 
-    from dnmpc_gym.training.plots import plt, read_episodes, rolling
+    from dnmpc_gym.training.plots import plt, read_episodes, rolling, style_curve_axes
 
     panels = [("success", "success rate"), ("violated", "violation rate"),
               ("interventions", "filter intervention rate"), ("mpc_cost", "MPC cost (team sum F h)")]
@@ -89,14 +89,7 @@ def plot_seed_curves(runs: dict[str, list[str | Path]], path: str | Path, window
     if not drawn:
         plt.close(fig)
         return None
-    for ax, (key, name) in zip(axes, panels, strict=True):
-        if key != "mpc_cost":
-            ax.set_ylim(-0.03, 1.03)
-        ax.set_title(name, fontsize=10)
-        ax.set_xlabel("SB3 timesteps (agent-steps)")
-        ax.tick_params(labelsize=7)
-        ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7)
+    style_curve_axes(axes, panels)
     fig.suptitle(f"training curves across seeds (rolling mean over {window} episodes; band: min-max over seeds)",
                  fontsize=10)
     fig.tight_layout()
