@@ -332,8 +332,17 @@ def test_the_norm_is_numpys_norm_bit_for_bit():
 def test_a_broken_shift_is_caught(monkeypatch):
     """The comparison can fail: a shift one ulp off at one sample is told apart."""
     args, kwargs = _calls(lambda: swarms.obstacle_field(100, seed=0), monkeypatch)[0]
-    real = fs._sq_norm
-    monkeypatch.setattr(fs, "_sq_norm", lambda v: np.nextafter(real(v), np.inf))
+    # (in the plane the norms are compiled: see tests/test_swarm7_shift_kernel.py for the norm's
+    # breakage) the compiled run (formation_shift's run_shifts): one shift 1e-12 m off (an ulp of
+    # the shift is lost in the reference's position)
+    real_run = fs.run_shifts
+
+    def nudged(*a):
+        ok = real_run(*a)
+        a[-1][len(a[-1]) // 2] += 1e-12
+        return ok
+
+    monkeypatch.setattr(fs, "run_shifts", nudged)
     with pytest.raises(AssertionError):
         _check(args, kwargs)
 

@@ -24,8 +24,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from dnmpc_gym.controllers import path_checks
+from dnmpc_gym.controllers._shift_kernel import inside_bands_flags, run_shifts, shifted_and_moved
 
 __all__ = ["shift_round_obstacles", "inside_bands", "points_tree"]
+
+#: the compiled paths (:mod:`~dnmpc_gym.controllers._shift_kernel`): the plane's runs of the shift, the
+#: band flags below 8 dimensions, the shifted references' steps; False: the numpy code (the
+#: reference the tests compare them with, and the code for the other cases)
+COMPILED = True
 
 
 def _sq_norm(x: np.ndarray) -> np.ndarray:
@@ -72,11 +78,18 @@ def inside_bands(pts: np.ndarray, centres: np.ndarray, band: np.ndarray, tree: c
     ``pts.transpose(1, 0, 2)``, transposed: a k-d tree of the points gives each obstacle the points
     within its largest band (memory and time ``O(N K + pairs)``, not ``O(N K L)``), and those
     pairs get the same norm and comparison. ``tree``: :func:`points_tree` of ``pts`` if the
-    caller has one (made here otherwise)."""
+    caller has one (made here otherwise). Below 8 dimensions (the norm's squares summed in order)
+    compiled instead (:func:`~dnmpc_gym.controllers._shift_kernel.inside_bands_flags`: a box of
+    each sample's points instead of the tree, the same norm and comparison on every pair it
+    leaves; ``tree`` unused)."""
     N, K, n = pts.shape
     out = np.zeros((N, K), dtype=bool)
     L = len(centres)
     if L == 0 or N * K == 0:
+        return out
+    if COMPILED and n < 8 and pts.dtype == np.float64:
+        inside_bands_flags(np.ascontiguousarray(pts), np.ascontiguousarray(centres, dtype=float),
+                           np.ascontiguousarray(band, dtype=float), out)
         return out
     flat = pts.reshape(N * K, n)
     reach = band.max(axis=0)  # (L,) the largest band of each obstacle
@@ -191,7 +204,6 @@ def shift_round_obstacles(
     if len(centres) == 0 or n not in (2, 3):
         return times, pts
     per_sample = pts.transpose(1, 0, 2)  # (K, N, n)
-    tree = points_tree(pts) if tree is None else tree
     need = (inside_bands(pts, centres, band, tree) if inside is None else inside).any(axis=0)  # (K,)
     if not need.any():
         return times, pts
@@ -241,6 +253,19 @@ def shift_round_obstacles(
             k += 1
         # the run's samples a - 1 .. k: each agent's offsets from each obstacle and their lengths
         # (the same numbers, per sample, as computed one sample at a time)
+        if COMPILED and n == 2:  # the run compiled (see _shift_kernel.run_shifts): the same numbers
+            back_mask = np.zeros((k - a, len(dirs)), dtype=bool)
+            for kk in range(a, k):
+                travel = centroid[min(kk + 1, K - 1)] - centroid[max(kk - 1, 0)]
+                if np.linalg.norm(travel) > 1e-9:
+                    back_mask[kk - a] = dirs @ travel < -1e-9
+            V_run = np.zeros((k - a + 1, n))
+            if not run_shifts(np.ascontiguousarray(Pn_all[a - 1:k + 1]), np.ascontiguousarray(centres, dtype=float),
+                              np.ascontiguousarray(bn), np.ascontiguousarray(kn, dtype=float), dirs, longest,
+                              back_mask, np.ascontiguousarray(need[a:k]), int(ramp), float(smooth), V_run):
+                return None
+            V[a:k + 1] = V_run
+            continue
         rel_run = Pn_all[a - 1:k + 1, :, None, :] - centres  # (k - a + 2, N', L, n)
         dist_run = _norm(rel_run)  # (k - a + 2, N', L): |P_i - c_l| for the segment and band checks
         step_run = _norm(Pn_all[a:k + 1] - Pn_all[a - 1:k])  # (k - a + 1, N'): |P_i - P_prev_i|
@@ -292,9 +317,15 @@ def shift_round_obstacles(
         for kk in range(k, a - 1, -1):
             V[kk] = options[kk - a][j]
             j = int(back[kk - a][j])
-    shifted = pts + V[None]  # (N, K, n)
     # no reference faster than the formation speed
     # (K-1,): the root of the largest square (the root is monotone: the largest root, bit for bit)
-    moved = np.sqrt(np.max(_sq_norm(np.diff(shifted, axis=1)), axis=0))
+    if COMPILED and pts.dtype == np.float64:  # one compiled pass: the same numbers
+        shifted = np.empty_like(pts, order="C")
+        moved_sq = np.empty(K - 1)
+        shifted_and_moved(np.ascontiguousarray(pts), V, shifted, moved_sq)
+        moved = np.sqrt(moved_sq)
+    else:
+        shifted = pts + V[None]  # (N, K, n)
+        moved = np.sqrt(np.max(_sq_norm(np.diff(shifted, axis=1)), axis=0))
     new_times = times[0] + np.concatenate([[0.0], np.cumsum(np.maximum(np.diff(times), moved / speed))])
     return new_times, shifted

@@ -502,7 +502,8 @@ class Guidance:
             times = np.concatenate([[0.0], np.cumsum(np.maximum(step, np.diff(s_k)) / speed)])
         # reference points inside an obstacle (a k-d tree: memory and time O(N K + pairs))
         radii = self._bounds[Spec.OBSTACLES] + cfg.clearance / 2  # (N, L)
-        tree = points_tree(pts_all) if len(radii[0]) else None
+        # (below 8 dimensions the checks are compiled without it: no tree of the N K points)
+        tree = points_tree(pts_all) if len(radii[0]) and sc.position_dim >= 8 else None
         inside = inside_bands(pts_all, cs.obstacle_centres.reshape(-1, sc.position_dim), radii, tree)  # (N, K)
         if inside.any():
             # the whole formation moved sideways round the obstacle (every pair distance kept); each
