@@ -6,9 +6,14 @@ from __future__ import annotations
 
 import numpy as np
 
+from dnmpc_gym.controllers._roadmap_kernel import roadmap_search_2d
 from dnmpc_gym.controllers.formation_shift import _norm as _vector_norm
 
 __all__ = ["shortest_path"]
+
+#: the planar search compiled (:func:`~dnmpc_gym.controllers._roadmap_kernel.roadmap_search_2d`, the
+#: same distances and predecessors); False: the numpy code (the tests' reference, and the code in 3-D)
+COMPILED = True
 
 
 def _segment_clear(a: np.ndarray, b: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray:
@@ -85,6 +90,11 @@ def _roadmap_search(
     n = len(pts)
     dist = np.full(n, np.inf)
     pred = np.full(n, -1)
+    if COMPILED and pts.ndim == 2 and pts.shape[1] == 2 and pts.dtype == np.float64 and n:
+        roadmap_search_2d(np.ascontiguousarray(pts), np.ascontiguousarray(centres, dtype=float).reshape(-1, 2),
+                          np.ascontiguousarray(radii, dtype=float), int(source), int(target), bool(a_star),
+                          float(bound), dist, pred)
+        return dist, pred
     done = np.zeros(n, dtype=bool)
     dist[source] = 0.0
     to_target = _vector_norm(pts - pts[target])  # straight-line lower bound to the target
@@ -151,11 +161,9 @@ def shortest_path(
     if _segment_clear(start[None], goal[None], centres, radii + clearance / 2)[0]:
         return np.stack([start, goal])
     dirs = _sphere_points(n_dim, samples_per_obstacle, rng)
-    pts = [start, goal]
-    for c, r in zip(centres, radii, strict=True):
-        ring = c + dirs * (r + clearance) / np.cos(np.pi / samples_per_obstacle)
-        pts.extend(ring)
-    pts = np.array(pts)
+    # every obstacle's ring at once: per point c + dirs * (r + clearance) / cos(pi / samples)
+    rings = centres[:, None, :] + dirs[None] * (radii + clearance)[:, None, None] / np.cos(np.pi / samples_per_obstacle)
+    pts = np.concatenate([start[None], goal[None], rings.reshape(-1, n_dim)])
     inside_ws = np.linalg.norm(pts - workspace_centre, axis=1) < workspace_radius - clearance / 2
     ok = inside_ws & _points_clear(pts, centres, radii + clearance / 2)
     ok[:2] = True
