@@ -346,9 +346,13 @@ class _Coordinator(RoundSchedule, FallbackChain, PlanExchange, CertificateReport
         tubes = np.zeros(sc.n_agents)
         bound_of: dict[tuple, int] = {}  # agents with the same bounds and reach share the count
         count = 0
+        tube_of: dict[tuple, float] = {}  # the tube bound is a function of w_i and the gain bound: once per pair
         for i, a in enumerate(sc.agents):
-            tubes[i] = own_tube_bound(self._own_tube_param(i, times), times,
-                                      smooth_gain_bound(a.dynamics, a.input_bound))
+            gain = smooth_gain_bound(a.dynamics, a.input_bound)
+            tube_key = (float(self.w_norm[i]), gain)
+            if tube_key not in tube_of:
+                tube_of[tube_key] = own_tube_bound(self._own_tube_param(i, times), times, gain)
+            tubes[i] = tube_of[tube_key]
             margin = obstacle_reach_margin(a.dynamics, a.input_bound, times, tubes[i])
             if margin is None:
                 if mode == "reachable":

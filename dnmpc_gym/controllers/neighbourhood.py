@@ -143,6 +143,24 @@ def position_speed_bound(dynamics, input_bound: float) -> float | None:
     return None
 
 
+#: the k-d trees of obstacle centres made by :class:`ReachableObstacles` (every agent of a scenario has
+#: the same centres; a tree is never changed after it is made, so the agents share it)
+_CENTRE_TREES: dict[tuple, cKDTree] = {}
+_CENTRE_TREES_SIZE = 8
+
+
+def _centres_tree(centres: np.ndarray) -> cKDTree:
+    """``cKDTree(centres)``, made once per array of centres (shape, dtype and bytes)."""
+    key = (centres.shape, centres.dtype.str, centres.tobytes())
+    tree = _CENTRE_TREES.get(key)
+    if tree is None:
+        tree = cKDTree(centres)
+        if len(_CENTRE_TREES) >= _CENTRE_TREES_SIZE:
+            _CENTRE_TREES.clear()
+        _CENTRE_TREES[key] = tree
+    return tree
+
+
 class ReachableObstacles:
     """Which obstacles' rows can bind in an agent's FHOCP, from its position.
 
@@ -168,7 +186,7 @@ class ReachableObstacles:
             raise ValueError(f"ReachableObstacles: the reach radii must be finite and >= 0, got "
                              f"bounds {np.asarray(bounds).tolist()} and margin {margin}")
         self._rho_max = float(self.reach.max()) if len(self.reach) else 0.0
-        self._tree = cKDTree(self.centres) if len(self.centres) else None
+        self._tree = _centres_tree(self.centres) if len(self.centres) else None
 
     def select(self, position: np.ndarray) -> np.ndarray:
         """The obstacles (increasing indices) within reach of ``position`` ``(n,)``: ``|p - o_l| <= rho_l``."""

@@ -100,10 +100,23 @@ def structure_key(scenario: Scenario, index: int, **options: Any) -> tuple:
     )
 
 
+#: :func:`constraint_point_times` per ``(h, K, points_first, points_later)`` (a pure function of them:
+#: every agent of a build asks for the same; each caller gets its own copy)
+_POINT_TIMES: dict[tuple, np.ndarray] = {}
+_POINT_TIMES_SIZE = 64
+
+
 def constraint_point_times(h: float, K: int, points_first: int, points_later: int) -> np.ndarray:
     """The FHOCP's constraint points (s after now): ``points_first`` in the applied interval,
-    ``points_later`` in each later one, each interval's last point at its end."""
-    return np.concatenate(
-        [h / points_first * np.arange(1, points_first + 1)]
-        + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)]
-    )
+    ``points_later`` in each later one, each interval's last point at its end (a new array)."""
+    key = (type(h), h, type(K), K, type(points_first), points_first, type(points_later), points_later)
+    out = _POINT_TIMES.get(key)
+    if out is None:
+        out = np.concatenate(
+            [h / points_first * np.arange(1, points_first + 1)]
+            + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)]
+        )
+        if len(_POINT_TIMES) >= _POINT_TIMES_SIZE:
+            _POINT_TIMES.clear()
+        _POINT_TIMES[key] = out
+    return out.copy()

@@ -88,10 +88,32 @@ def obstacle_reach_margin(dynamics: Any, input_bound: float, point_times: np.nda
     (the value returned), then ``|x_p - o| > beta + C + nu + v Dt >= 0`` and ``|x_p - o|^2 > (beta +
     C + nu)^2 + (v Dt)^2 >= (beta + tau_p + nu_p)^2 + lam_p``: the row holds strictly at every point
     for every plan in the input bound, and can be left out."""
+    t = np.asarray(point_times, dtype=float)
+    key = None
+    if hasattr(dynamics, "to_dict"):  # a pure function of the model, the bound, the points and the tube
+        # (the value uses the bounds as floats only)
+        key = (type(dynamics), repr(sorted(dynamics.to_dict().items())), float(input_bound), t.shape, t.tobytes(),
+               float(tube_bound))
+        if key in _REACH_MARGIN:
+            return _REACH_MARGIN[key]
+    out = _reach_margin(dynamics, input_bound, t, tube_bound)
+    if key is not None:
+        if len(_REACH_MARGIN) >= _SMOOTH_MAX_SIZE:
+            _REACH_MARGIN.clear()
+        _REACH_MARGIN[key] = out
+    return out
+
+
+#: :func:`obstacle_reach_margin` per model, input bound, constraint points and tube bound (agents of one
+#: model share it; at most ``_SMOOTH_MAX_SIZE`` entries)
+_REACH_MARGIN: dict[tuple, float | None] = {}
+
+
+def _reach_margin(dynamics: Any, input_bound: float, t: np.ndarray, tube_bound: float) -> float | None:
+    """:func:`obstacle_reach_margin`'s value (``t`` the constraint points, s)."""
     v = position_speed_bound(dynamics, input_bound)
     if v is None:
         return None
-    t = np.asarray(point_times, dtype=float)
     dt = float(np.max(np.diff(np.concatenate([[0.0], t]))))
     a = _smooth_max(dynamics.path_acceleration, dynamics.input_dim, float(input_bound))
     return float(v * t[-1] + max(float(tube_bound), 0.0) + dt * dt * a / 4.0 + v * dt)
