@@ -175,3 +175,45 @@ def test_guidance_with_the_compiled_paths_is_the_numpy_codes():
         assert (ref.mode, ref.shifted, ref.turn) == (new.mode, new.shifted, new.turn)
         for p, q in zip(ref.paths, new.paths, strict=True):
             assert p.times.tobytes() == q.times.tobytes() and p.points.tobytes() == q.points.tobytes()
+
+
+def _ref_largest_need_ratio(offs, need):
+    """``guidance._largest_need_ratio`` before the shared trees (a tree per row per pass)."""
+    from scipy.spatial import cKDTree
+
+    if offs.shape[1] < 2:
+        return 0.0
+    best = 0.0
+    for row in offs:
+        _, nn = cKDTree(row).query(row, k=2)
+        i, j = np.arange(len(row)), nn[:, 1]
+        best = max(best, float(np.max(need[i, j] / fs._norm(row[i] - row[j]))))
+    if best <= 0.0:
+        return best
+    reach = float(need.max()) / best
+    for row in offs:
+        ij = cKDTree(row).query_pairs(reach * (1 + 1e-9) + 1e-12, output_type="ndarray")
+        if len(ij):
+            best = max(best, float(np.max(need[ij[:, 0], ij[:, 1]] / fs._norm(row[ij[:, 0]] - row[ij[:, 1]]))))
+    return best
+
+
+def test_need_ratio_with_shared_trees_is_the_references():
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        M, N = int(rng.integers(1, 8)), int(rng.integers(2, 40))
+        offs = rng.normal(size=(M, N, 2)) * rng.uniform(0.5, 5)
+        need = rng.uniform(0.2, 1.0, (N, N))
+        need = (need + need.T) / 2
+        trees = guidance_module._row_trees(offs)
+        want = _ref_largest_need_ratio(offs, need)
+        assert guidance_module._largest_need_ratio(offs, need, trees) == want
+        assert guidance_module._largest_need_ratio(offs, need) == want
+    # trees that are not the rows' (one point moved away): the closest pair is missed, told apart
+    grid = np.stack(np.meshgrid(np.arange(6.0), np.arange(5.0)), -1).reshape(1, -1, 2)
+    grid[0, 1] = grid[0, 0] + [0.1, 0.0]
+    need = np.full((30, 30), 0.5)
+    moved = grid.copy()
+    moved[0, 1] += 100.0
+    assert guidance_module._largest_need_ratio(grid, need, guidance_module._row_trees(grid)) == pytest.approx(5.0)
+    assert guidance_module._largest_need_ratio(grid, need, guidance_module._row_trees(moved)) < 1.0

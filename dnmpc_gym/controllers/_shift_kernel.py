@@ -12,7 +12,8 @@ ties of the programme to the first option, as ``np.argmin``. :func:`inside_bands
 ``inside_bands`` (a point inside an obstacle's band) by a box per sample instead of a k-d tree of
 every point: the same norm (squares summed in coordinate order, the root) and comparison on every
 pair the box test leaves (a superset of the pairs within reach). :func:`shifted_and_moved` adds the
-shifts and takes the longest step per sample in one pass.
+shifts and takes the longest step per sample in one pass; :func:`blend_points` makes the formation's
+references from the centroid and the offsets in one pass.
 """
 
 from __future__ import annotations
@@ -21,7 +22,7 @@ import numpy as np
 
 from dnmpc_gym._jit import njit_cached
 
-__all__ = ["run_shifts", "inside_bands_flags", "shifted_and_moved"]
+__all__ = ["run_shifts", "inside_bands_flags", "shifted_and_moved", "blend_points"]
 
 
 @njit_cached
@@ -333,3 +334,16 @@ def shifted_and_moved(pts, V, shifted, moved_sq):  # pragma: no cover - compiled
             elif s > mx:
                 mx = s
         moved_sq[k] = mx
+
+
+@njit_cached
+def blend_points(centre, scale, rest, lam, o0, o1, out):  # pragma: no cover - compiled
+    """``out[i, k] = centre[k] + scale[k] * (rest[k] * o0[i] + lam[k] * o1[i])`` (the formation's
+    references: the centroid plus the scaled blend of the start and goal offsets, ``rest = 1 - lam``),
+    each number with numpy's operations on the broadcast arrays."""
+    N, n = o0.shape
+    K = centre.shape[0]
+    for i in range(N):
+        for k in range(K):
+            for c in range(n):
+                out[i, k, c] = centre[k, c] + scale[k] * (rest[k] * o0[i, c] + lam[k] * o1[i, c])

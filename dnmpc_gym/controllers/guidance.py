@@ -56,6 +56,8 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
+from dnmpc_gym.controllers import formation_shift
+from dnmpc_gym.controllers._shift_kernel import blend_points
 from dnmpc_gym.controllers.formation_first import formation_without_schedule, unavoidable_shortfall
 from dnmpc_gym.controllers.formation_shift import inside_bands, points_tree, shift_round_obstacles
 from dnmpc_gym.controllers.group_schedule import (
@@ -136,33 +138,43 @@ class GuidanceConfig:
     formation_first_above: int | None = 40
 
 
-def _offset_pairs(offs: np.ndarray, need: np.ndarray, reach: float, test) -> bool:
+def _row_trees(offs: np.ndarray) -> list[cKDTree]:
+    """A k-d tree of each row of ``offs`` ``(M, N, n)`` (shared by :func:`_offset_pairs` and
+    :func:`_largest_need_ratio`: the same trees they made for themselves)."""
+    return [cKDTree(row) for row in offs]
+
+
+def _offset_pairs(offs: np.ndarray, need: np.ndarray, reach: float, test, trees: list | None = None) -> bool:
     """Whether ``test(dist, need)`` holds for the pairs ``i < j`` of some row of ``offs``
-    ``(M, N, n)`` closer than ``reach`` metres (found with a k-d tree per row; ``dist`` computed
-    as :func:`_norm` of the difference, ``need`` the pairs' entries of the ``(N, N)`` array)."""
-    for row in offs:
-        ij = cKDTree(row).query_pairs(reach * (1 + 1e-9) + 1e-12, output_type="ndarray")
+    ``(M, N, n)`` closer than ``reach`` metres (found with a k-d tree per row, ``trees`` if the
+    caller has them (:func:`_row_trees`); ``dist`` computed as :func:`_norm` of the difference,
+    ``need`` the pairs' entries of the ``(N, N)`` array)."""
+    for m, row in enumerate(offs):
+        tree = cKDTree(row) if trees is None else trees[m]
+        ij = tree.query_pairs(reach * (1 + 1e-9) + 1e-12, output_type="ndarray")
         if len(ij) and test(_norm(row[ij[:, 0]] - row[ij[:, 1]]), need[ij[:, 0], ij[:, 1]]):
             return True
     return False
 
 
-def _largest_need_ratio(offs: np.ndarray, need: np.ndarray) -> float:
+def _largest_need_ratio(offs: np.ndarray, need: np.ndarray, trees: list | None = None) -> float:
     """``max (need[i, j] / ||offs[m, i] - offs[m, j]||)`` over rows m and pairs ``i != j``, the
-    distances computed as :func:`_norm` does: first from each row's nearest pairs (a k-d tree),
-    which bounds the distance of every pair that can do better, then exactly over the pairs within it."""
+    distances computed as :func:`_norm` does: first from each row's nearest pairs (a k-d tree per
+    row, ``trees`` if the caller has them), which bounds the distance of every pair that can do
+    better, then exactly over the pairs within it."""
     if offs.shape[1] < 2:
         return 0.0
+    trees = _row_trees(offs) if trees is None else trees
     best = 0.0
-    for row in offs:
-        _, nn = cKDTree(row).query(row, k=2)
+    for m, row in enumerate(offs):
+        _, nn = trees[m].query(row, k=2)
         i, j = np.arange(len(row)), nn[:, 1]
         best = max(best, float(np.max(need[i, j] / _norm(row[i] - row[j]))))
     if best <= 0.0:
         return best
     reach = float(need.max()) / best  # a pair farther apart has a smaller ratio than best
-    for row in offs:
-        ij = cKDTree(row).query_pairs(reach * (1 + 1e-9) + 1e-12, output_type="ndarray")
+    for m, row in enumerate(offs):
+        ij = trees[m].query_pairs(reach * (1 + 1e-9) + 1e-12, output_type="ndarray")
         if len(ij):
             best = max(best, float(np.max(need[ij[:, 0], ij[:, 1]] / _norm(row[ij[:, 0]] - row[ij[:, 1]]))))
     return best
@@ -454,8 +466,9 @@ class Guidance:
         need_max = float(need.max())
         turn = 0.0  # the blend: offsets (1 - lam) o0 + lam o1, or turning with the formation
         offs = _blend(o0, o1, lam, turn)  # (41, N, n)
+        trees = _row_trees(offs)  # (one k-d tree per row, for the pairs and the need ratio)
         # pairs closer than need (only pairs within need_max of each other can be: k-d trees)
-        if _offset_pairs(offs, need, need_max, lambda dist, nd: bool(np.any(dist < nd))):
+        if _offset_pairs(offs, need, need_max, lambda dist, nd: bool(np.any(dist < nd)), trees):
             # The straight blend brings agents together (e.g. a formation that ends turned half
             # a turn): in the plane, turn the formation by the angle that best maps o0 onto o1
             # (least squares) and blend only what the turn leaves.
@@ -463,12 +476,13 @@ class Guidance:
                 return None
             turn = float(np.arctan2(np.sum(o0[:, 0] * o1[:, 1] - o0[:, 1] * o1[:, 0]), np.sum(o0 * o1)))
             offs = _blend(o0, o1, lam, turn)
-            if _offset_pairs(offs, need, need_max, lambda dist, nd: bool(np.any(dist < nd))):
+            trees = _row_trees(offs)
+            if _offset_pairs(offs, need, need_max, lambda dist, nd: bool(np.any(dist < nd)), trees):
                 return None
         # Travel compressed: scale the offsets by sigma (as tight as the agents' sizes allow,
         # plus 0.1 m) between the first and last 20 % of the way, so the formation fits
         # between obstacles instead of straddling them.
-        sigma = min(1.0, _largest_need_ratio(offs, need + 0.1))
+        sigma = min(1.0, _largest_need_ratio(offs, need + 0.1, trees))
         full = sigma * float(np.max(np.linalg.norm(offs, axis=-1))) + float(cs.radii.max()) + sc.margin
         # Clear the obstacles by the whole formation if possible, else by part of it (the
         # FHOCP's constraints then bend the formation round the obstacle, on one side).
@@ -489,7 +503,12 @@ class Guidance:
         speed = 0.7 * float(self.speeds.min())
         times = s_k / speed
         scale = 1.0 - (1.0 - sigma) * np.minimum(1.0, np.minimum(lam_k, 1.0 - lam_k) / 0.2)
-        if turn == 0.0:
+        if turn == 0.0 and formation_shift.COMPILED:  # (N, K, n), in one compiled pass: the same numbers
+            pts_all = np.empty((sc.n_agents, len(s_k), sc.position_dim))
+            blend_points(np.ascontiguousarray(centre, dtype=float), np.ascontiguousarray(scale, dtype=float),
+                         1 - lam_k, lam_k, np.ascontiguousarray(o0, dtype=float), np.ascontiguousarray(o1, dtype=float),
+                         pts_all)
+        elif turn == 0.0:
             pts_all = centre[None] + scale[None, :, None] * (
                 (1 - lam_k)[None, :, None] * o0[:, None] + lam_k[None, :, None] * o1[:, None])  # (N, K, n)
         else:
