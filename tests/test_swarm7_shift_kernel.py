@@ -207,13 +207,24 @@ def test_need_ratio_with_shared_trees_is_the_references():
         need = (need + need.T) / 2
         trees = guidance_module._row_trees(offs)
         want = _ref_largest_need_ratio(offs, need)
-        assert guidance_module._largest_need_ratio(offs, need, trees) == want
+        assert _reference(guidance_module._largest_need_ratio, offs, need, trees) == want  # the shared trees
+        assert guidance_module._largest_need_ratio(offs, need, trees) == want  # every pair, compiled
         assert guidance_module._largest_need_ratio(offs, need) == want
+        offs[0, 1] = offs[0, 0]  # two agents at one point: an infinite ratio both ways
+        assert guidance_module._largest_need_ratio(offs, need) == _ref_largest_need_ratio(offs, need) == np.inf
     # trees that are not the rows' (one point moved away): the closest pair is missed, told apart
     grid = np.stack(np.meshgrid(np.arange(6.0), np.arange(5.0)), -1).reshape(1, -1, 2)
     grid[0, 1] = grid[0, 0] + [0.1, 0.0]
     need = np.full((30, 30), 0.5)
     moved = grid.copy()
     moved[0, 1] += 100.0
-    assert guidance_module._largest_need_ratio(grid, need, guidance_module._row_trees(grid)) == pytest.approx(5.0)
-    assert guidance_module._largest_need_ratio(grid, need, guidance_module._row_trees(moved)) < 1.0
+    ratio = guidance_module._largest_need_ratio
+    assert _reference(ratio, grid, need, guidance_module._row_trees(grid)) == pytest.approx(5.0) == ratio(grid, need)
+    assert _reference(ratio, grid, need, guidance_module._row_trees(moved)) < 1.0
+    # the compiled maximum over every pair: a pair's ratio changed is told apart
+    real = guidance_module.largest_need_ratio
+    try:
+        guidance_module.largest_need_ratio = lambda o, nd: real(o[:, 2:], nd[2:, 2:])  # the closest pair left out
+        assert ratio(grid, need) < 1.0
+    finally:
+        guidance_module.largest_need_ratio = real

@@ -13,7 +13,8 @@ ties of the programme to the first option, as ``np.argmin``. :func:`inside_bands
 every point: the same norm (squares summed in coordinate order, the root) and comparison on every
 pair the box test leaves (a superset of the pairs within reach). :func:`shifted_and_moved` adds the
 shifts and takes the longest step per sample in one pass; :func:`blend_points` makes the formation's
-references from the centroid and the offsets in one pass.
+references from the centroid and the offsets in one pass; :func:`largest_need_ratio` the formation's
+largest pair need ratio over every pair (the k-d trees' value: the pairs they leave out have smaller ratios).
 """
 
 from __future__ import annotations
@@ -22,7 +23,7 @@ import numpy as np
 
 from dnmpc_gym._jit import njit_cached
 
-__all__ = ["run_shifts", "inside_bands_flags", "shifted_and_moved", "blend_points"]
+__all__ = ["run_shifts", "inside_bands_flags", "shifted_and_moved", "blend_points", "largest_need_ratio"]
 
 
 @njit_cached
@@ -347,3 +348,35 @@ def blend_points(centre, scale, rest, lam, o0, o1, out):  # pragma: no cover - c
         for k in range(K):
             for c in range(n):
                 out[i, k, c] = centre[k, c] + scale[k] * (rest[k] * o0[i, c] + lam[k] * o1[i, c])
+
+
+@njit_cached
+def largest_need_ratio(offs, need):  # pragma: no cover - compiled
+    """``max need[i, j] / |offs[m, i] - offs[m, j]|`` over the rows m and the pairs ``i < j`` (the
+    squares summed in coordinate order, the root, the quotient), by every pair."""
+    M, N, n = offs.shape
+    best = -np.inf
+    for m in range(M):
+        for i in range(N):
+            for j in range(i + 1, N):
+                s = 0.0
+                for c in range(n):
+                    e = offs[m, i, c] - offs[m, j, c]
+                    if c == 0:
+                        s = e * e
+                    else:
+                        s += e * e
+                d = np.sqrt(s)
+                if d > 0:
+                    r = need[i, j] / d
+                elif need[i, j] > 0:  # numpy's quotients by zero
+                    r = np.inf
+                elif need[i, j] < 0:
+                    r = -np.inf
+                else:
+                    r = np.nan
+                if np.isnan(r):
+                    return np.nan
+                if r > best:
+                    best = r
+    return best

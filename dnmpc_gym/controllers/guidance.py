@@ -57,7 +57,7 @@ from scipy.spatial import cKDTree
 
 from dnmpc_gym.constraints import Spec, clearance_from_distance
 from dnmpc_gym.controllers import formation_shift
-from dnmpc_gym.controllers._shift_kernel import blend_points
+from dnmpc_gym.controllers._shift_kernel import blend_points, largest_need_ratio
 from dnmpc_gym.controllers.formation_first import formation_without_schedule, unavoidable_shortfall
 from dnmpc_gym.controllers.formation_shift import inside_bands, points_tree, shift_round_obstacles
 from dnmpc_gym.controllers.group_schedule import (
@@ -157,6 +157,10 @@ def _offset_pairs(offs: np.ndarray, need: np.ndarray, reach: float, test, trees:
     return False
 
 
+#: the most agents whose need ratio is taken over every pair (compiled; more: the k-d trees)
+_BRUTE_RATIO_MAX = 400
+
+
 def _largest_need_ratio(offs: np.ndarray, need: np.ndarray, trees: list | None = None) -> float:
     """``max (need[i, j] / ||offs[m, i] - offs[m, j]||)`` over rows m and pairs ``i != j``, the
     distances computed as :func:`_norm` does: first from each row's nearest pairs (a k-d tree per
@@ -164,6 +168,14 @@ def _largest_need_ratio(offs: np.ndarray, need: np.ndarray, trees: list | None =
     better, then exactly over the pairs within it."""
     if offs.shape[1] < 2:
         return 0.0
+    N = offs.shape[1]
+    if (formation_shift.COMPILED and N <= _BRUTE_RATIO_MAX and offs.shape[2] < 8 and offs.dtype == need.dtype == np.float64
+            and np.array_equal(need, need.T) and bool(np.all((need > 0) | np.eye(N, dtype=bool)))):
+        # every pair, compiled: the same maximum (the pairs the trees leave out have smaller ratios;
+        # a symmetric, positive need: the trees' nearest pairs in either order are pairs i < j)
+        best = largest_need_ratio(np.ascontiguousarray(offs), np.ascontiguousarray(need))
+        if not np.isnan(best):
+            return max(0.0, float(best))
     trees = _row_trees(offs) if trees is None else trees
     best = 0.0
     for m, row in enumerate(offs):

@@ -86,6 +86,10 @@ __all__ = ["AgentOCP", "FHOCPStructure", "SolveResult", "FAR", "quiet_stdout", "
 
 
 
+#: the solver bounds ``(lbx, ubx, lbg, ubg)`` per (input size, horizon, input bound, slack and row counts)
+_BOUNDS: dict[tuple, tuple] = {}
+
+
 class AgentOCP(FHOCPBuilder):
     """The FHOCP of one agent.
 
@@ -228,10 +232,17 @@ class AgentOCP(FHOCPBuilder):
         #: silence qpOASES' printf output during solves (set False to debug the QP solver)
         self.quiet = solver == "sqp"
         ub = agent.input_bound
-        self.lbx = np.concatenate([np.full(nu * K, -ub), np.zeros(self.n_slack)])
-        self.ubx = np.concatenate([np.full(nu * K, ub), np.full(self.n_slack, np.inf)])
-        self.lbg = np.zeros(self.n_g)
-        self.ubg = np.full(self.n_g, np.inf)
+        # the solver's bounds: made once per input size, horizon, bound and row counts, each agent its own copies
+        bkey = (nu, K, type(ub), ub, self.n_slack, self.n_g)
+        made = _BOUNDS.get(bkey)
+        if made is None:
+            made = (np.concatenate([np.full(nu * K, -ub), np.zeros(self.n_slack)]),
+                    np.concatenate([np.full(nu * K, ub), np.full(self.n_slack, np.inf)]),
+                    np.zeros(self.n_g), np.full(self.n_g, np.inf))
+            if len(_BOUNDS) >= 64:
+                _BOUNDS.clear()
+            _BOUNDS[bkey] = made
+        self.lbx, self.ubx, self.lbg, self.ubg = (a.copy() for a in made)
         self._lam = None
         self._retired: list[Any] = []
 
