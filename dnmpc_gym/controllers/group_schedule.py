@@ -33,6 +33,8 @@ from dnmpc_gym.controllers.path_checks import (
 
 #: start-delay granularity of the group schedule, seconds
 _GROUP_DELAY_STEP = 0.5
+#: delays checked by one compiled call within a chunk of 16 (the chunk's later part only if none is clear)
+_SUB_CHUNK = 8
 #: check a chunk of delays with the compiled loop (:func:`~dnmpc_gym.controllers._group_kernel.chunk_clear`);
 #: ``False``: the loop over the members in Python (the reference, the same delays)
 _COMPILED = True
@@ -104,10 +106,19 @@ def group_schedule(gd: Any):
             met: dict[int, tuple] = {}  # per member: the placed groups' agents it may meet (the same in every chunk)
             for lo in range(0, len(shifts), 16):
                 n_rows = len(shifts[lo : lo + 16])
-                if _COMPILED:  # every member of the chunk in one compiled loop (the same delays)
-                    ok = chunk_clear(lo, n_rows, members[g].astype(np.intp), close_ptr, close_idx, placed, base_all,
-                                     idx, trajs, coarse_all, box_lo, box_hi, need, gd.speeds, dt, _STRIDE, _WINDOW,
-                                     _BLOCK)
+                if _COMPILED:  # every member in one compiled loop (the same delays), _SUB_CHUNK delays at a time:
+                    # only the chunk's first clear delay is used, so the later part is not checked once the first
+                    # part has one (each delay's verdict is its own: the box test over a part's delays leaves
+                    # out only others that pass, as over the whole chunk's)
+                    ok = np.zeros(n_rows, dtype=bool)
+                    mem_i = members[g].astype(np.intp)
+                    for s0 in range(0, n_rows, _SUB_CHUNK):
+                        part = chunk_clear(lo + s0, min(_SUB_CHUNK, n_rows - s0), mem_i, close_ptr, close_idx, placed,
+                                           base_all, idx, trajs, coarse_all, box_lo, box_hi, need, gd.speeds, dt, _STRIDE,
+                                           _WINDOW, _BLOCK)
+                        if part.any():
+                            ok[s0:s0 + len(part)] = part
+                            break
                 else:
                     ok = _chunk_clear_loop(lo, n_rows, members[g], close, placed, base, idx, trajs, coarse_all,
                                            box_lo, box_hi, need, gd.speeds, dt, met)
