@@ -101,3 +101,25 @@ def test_coordinator_tube_bounds_are_each_agents(make):
             for i, a in enumerate(sc.agents)]
     assert ctrl._obstacle_tube.tolist() == want
     assert len(set(want)) > 1
+
+
+def test_options_repr_remembered_is_the_formula(monkeypatch):
+    """The structure key's options part remembered per options is the formula's string, also for
+    values equal but of other types or reprs (1, 1.0, True; 0.0 and -0.0; dicts)."""
+    base = dict(K=6, points_first=10, points_later=2, slots=9, cost="track", terminal_set="off", eps_omega=0.0035,
+                terminal_penalty=100.0, solver="sqp", solver_options={}, filter_regularisation=1e-3, max_iter=30)
+    variants = [{}, {"eps_omega": 0.0}, {"eps_omega": -0.0}, {"max_iter": 30.0}, {"max_iter": True}, {"max_iter": 1},
+                {"solver_options": {"qpsol": "qpoases"}}, {"solver_options": {"qpsol": "qrqp"}}, {"neighbour_slots": 5},
+                {"obstacle_slots": np.int64(3)}, {"obstacle_slots": 3}, {"eps_omega": np.float64(0.0035)}]
+    for _ in range(2):  # computed, then remembered
+        for v in variants:
+            opts = {**base, **v}
+            assert ocp_parts._options_repr(opts) == repr(sorted((k, repr(x)) for k, x in opts.items()))
+    keys = {ocp_parts._options_repr({**base, **v}) for v in variants}
+    assert len(keys) == len(variants)  # (numpy 2 prints np.int64(3), not 3)
+    # a memo keyed by value alone would give 0.0 and -0.0 (or 1 and True) one string: told apart
+    monkeypatch.setattr(ocp_parts, "_EXACT_TYPES", (int, str, bool, type(None), float))
+    ocp_parts._OPTIONS_REPR.clear()
+    ocp_parts._options_repr({**base, "eps_omega": 0.0})
+    assert ocp_parts._options_repr({**base, "eps_omega": -0.0}) != repr(sorted((k, repr(x)) for k, x in {**base, "eps_omega": -0.0}.items()))
+    ocp_parts._OPTIONS_REPR.clear()

@@ -242,7 +242,7 @@ class AgentOCP(FHOCPBuilder):
             if len(_BOUNDS) >= 64:
                 _BOUNDS.clear()
             _BOUNDS[bkey] = made
-        self.lbx, self.ubx, self.lbg, self.ubg = (a.copy() for a in made)
+        self.lbx, self.ubx, self.lbg, self.ubg = made[0].copy(), made[1].copy(), made[2].copy(), made[3].copy()
         self._lam = None
         self._retired: list[Any] = []
 

@@ -96,8 +96,27 @@ def structure_key(scenario: Scenario, index: int, **options: Any) -> tuple:
         scenario.margin,
         cs.obstacle_centres.tobytes(),
         cs.workspace_centre.tobytes(),
-        repr(sorted((k, repr(v)) for k, v in options.items())),
+        _options_repr(options),
     )
+
+
+#: :func:`_options_repr` per options (their names, value types and values or, for other types, reprs)
+_OPTIONS_REPR: dict[tuple, str] = {}
+_EXACT_TYPES = (int, str, bool, type(None))
+
+
+def _options_repr(options: dict[str, Any]) -> str:
+    """``repr(sorted((k, repr(v)) for k, v in options.items()))``, remembered per the options: values of
+    ``int``, ``str``, ``bool`` or ``None`` (whose repr their type and value decide) by value, any other by
+    its repr (every agent of a build passes the same options)."""
+    key = tuple((k, type(v), v) if type(v) in _EXACT_TYPES else (k, type(v), repr(v)) for k, v in options.items())
+    out = _OPTIONS_REPR.get(key)
+    if out is None:
+        out = repr(sorted((k, repr(v)) for k, v in options.items()))
+        if len(_OPTIONS_REPR) >= 256:
+            _OPTIONS_REPR.clear()
+        _OPTIONS_REPR[key] = out
+    return out
 
 
 #: :func:`constraint_point_times` per ``(h, K, points_first, points_later)`` (a pure function of them:
