@@ -15,6 +15,8 @@ Usage::
 
     git worktree add /tmp/old main            # the code to compare against
     PYTHONPATH=. python bench/filter_episode_cost.py --old /tmp/old --model RUN_DIR --episodes 10
+    PYTHONPATH=. python bench/filter_episode_cost.py --old /tmp/old --model RUN_DIR --disturbances worst_case \
+        --seeds 555049,555042            # chosen episodes (e.g. the longest of a run's episodes cache)
 """
 
 from __future__ import annotations
@@ -119,6 +121,8 @@ def main() -> None:
     ap.add_argument("--disturbances", default="ball,worst_case,paper")
     ap.add_argument("--episodes", type=int, default=10)
     ap.add_argument("--start", type=int, default=555000, help="first held-out seed")
+    ap.add_argument("--seeds", help="comma-separated held-out seeds to run instead of --start/--episodes "
+                    "(e.g. the long episodes of a run's episode cache)")
     ap.add_argument("--verbose", action="store_true", help="one line per episode pair")
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--disturbance", help=argparse.SUPPRESS)
@@ -129,7 +133,8 @@ def main() -> None:
     if not args.old:
         ap.error("--old is required (a checkout of the code to compare against)")
     old_root = Path(args.old).resolve()
-    seeds = list(range(args.start, args.start + args.episodes))
+    seeds = ([int(s) for s in args.seeds.split(",")] if args.seeds
+             else list(range(args.start, args.start + args.episodes)))
     print(f"old: {old_root}\nnew: {HERE}\nmodel: {args.model}; seeds {seeds[0]}..{seeds[-1]}; "
           "s per episode (mean), ratio old / new")
     rows = []
@@ -137,7 +142,7 @@ def main() -> None:
         old, new = Worker(old_root, args.model, dist), Worker(HERE, args.model, dist)
         try:
             for w in (old, new):
-                w.run(seeds[0])  # warm up: compilation, model load, the first filter build
+                w.run(args.start)  # warm up: compilation, model load, the first filter build
             res: dict[str, list[dict]] = {"old": [], "new": []}
             for k, s in enumerate(seeds):
                 order = (("old", old), ("new", new)) if k % 2 == 0 else (("new", new), ("old", old))

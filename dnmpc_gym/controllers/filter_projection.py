@@ -21,6 +21,52 @@ from dnmpc_gym.controllers.recovery import APPLIED_WEIGHT, RecoveryOCP
 __all__ = ["FilterProjection"]
 
 
+#: margin (m^2) beyond the solver's tolerances by which a row of the applied interval must miss at the
+#: held first input for the held solve to be known to fail (see :func:`held_solve_fails`)
+HELD_FAIL_MARGIN = 1e-4
+
+
+def first_input_rows(ocp: AgentOCP) -> np.ndarray:
+    """Indices of ``ocp``'s kept rows that depend on the first input ``u_0`` alone (and on ``p``):
+    the rows whose structural Jacobian (CasADi's sparsity of ``g_fun``) has no entry in the columns of
+    ``u_1 .. u_{K-1}`` and the slacks. Cached per FHOCP structure."""
+    st = ocp.structure
+    rows = st.__dict__.get("_first_input_rows")
+    if rows is None:
+        sp = ocp.g_fun.sparsity_jac(0, 0)  # (n_g, nu K + n_slack)
+        later = np.zeros(ocp.n_g, dtype=bool)
+        row, col = (np.asarray(v, dtype=int) for v in sp.get_triplet())
+        later[row[col >= ocp.nu]] = True
+        rows = st.__dict__["_first_input_rows"] = np.flatnonzero(np.asarray(ocp._keep, bool) & ~later)
+    return rows
+
+
+def held_solve_fails(ocp: AgentOCP, p: np.ndarray, start: np.ndarray) -> bool:
+    """Whether :meth:`AgentOCP.solve` from ``start`` with ``first_input=start[0]`` is known to fail
+    before it runs: a kept row that depends on ``u_0`` alone misses at ``start[0]`` by more than
+    ``1e-6 + HELD_FAIL_MARGIN`` m^2.
+
+    Why it cannot succeed: sqpmethod reports success only when its primal infeasibility over the
+    bounds and the rows is below ``tol_pr`` (1e-6), so a successful iterate has ``u_0`` within 1e-6 of
+    the held input (its bounds) and every row above -1e-6, and :meth:`AgentOCP.solve` checks the
+    returned rows at 1e-6 again; a row of ``u_0`` alone changes by far less than ``HELD_FAIL_MARGIN``
+    when ``u_0`` moves by 1e-6 (squared distances over one sampling interval)."""
+    rows = first_input_rows(ocp)
+    if not len(rows):
+        return False
+    g = ocp.constraint_values(start, p)[rows]
+    return bool(np.min(g) < -1e-6 - HELD_FAIL_MARGIN)
+
+
+def as_failed_solve(ocp: AgentOCP) -> None:
+    """Leave ``ocp``'s solver state as a failed :meth:`AgentOCP.solve` leaves it (a memory checked
+    out, then retired; no multipliers kept), without solving."""
+    if "_ev" not in ocp.__dict__:
+        ocp._bind()
+    ocp._lam = None
+    ocp.reset_memory()
+
+
 def _ball(u: np.ndarray, bound: float) -> np.ndarray:
     """Radial projection onto ``||u|| <= bound`` (the env's projection)."""
     nrm = float(np.linalg.norm(u))
@@ -54,6 +100,10 @@ class FilterProjection:
             held_tried = True
             start = self.warm[i].copy() if own is None else np.vstack([u0[None], own])
             start[0] = u0
+            if held_solve_fails(ocp, p, start):  # u_0 itself breaks a row of the applied interval
+                self.held_skipped = self.__dict__.get("held_skipped", 0) + 1
+                as_failed_solve(ocp)
+                return None
             res = ocp.solve(p, start, first_input=u0)
             if not res.success:
                 return None

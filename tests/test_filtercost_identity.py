@@ -1,0 +1,132 @@
+"""The filter's skipped held solves take the decisions of the solves they skip, bit for bit.
+
+Before the held solve (the proposal held as ``u_0``, the later inputs solved for), the filter checks
+the rows that depend on ``u_0`` alone at the proposal
+(:func:`~dnmpc_gym.controllers.filter_projection.held_solve_fails`); when one misses by more than the
+solver's tolerances, the solve cannot succeed, so it is skipped and the solver left as a failed solve
+leaves it (:func:`~dnmpc_gym.controllers.filter_projection.as_failed_solve`). Checked here: every
+skipped solve does fail when it is run (on a solver of its own), and a filtered episode with the skips
+takes the decisions of the same episode with every held solve run (per step: proposed and applied
+actions, interventions, states, every filter info; the episode's counts); a deliberately broken skip
+(the solver's multipliers and memory kept) is caught by the same comparison.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dnmpc_gym import scenarios
+from dnmpc_gym.controllers import filter_projection
+from dnmpc_gym.controllers.ocp import AgentOCP
+from dnmpc_gym.envs import navigation_v0
+from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
+from dnmpc_gym.rollout import rollout
+
+TIMING = {"solve_ms", "filter_ms"}
+
+
+def _equal(a, b) -> bool:
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a if k not in TIMING)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, (np.ndarray, np.generic, float)) or isinstance(b, (np.ndarray, np.generic, float)):
+        x, y = np.asarray(a), np.asarray(b)
+        return x.shape == y.shape and np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
+    return a == b
+
+
+def _greedy(obs):
+    """Straight at the goal from the observation (unicycles): the filter must correct it near the gap."""
+    out = {}
+    for a, o in obs.items():
+        delta = -np.asarray(o[4:6], float)
+        alpha = (np.arctan2(delta[1], delta[0]) - np.arctan2(o[3], o[2]) + np.pi) % (2 * np.pi) - np.pi
+        out[a] = np.clip(np.array([1.2 * np.linalg.norm(delta) * np.cos(alpha), 3.0 * alpha]), -2.0, 2.0)
+    return out
+
+
+def _episode(steps: int = 45):
+    env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario=scenarios.paper(), disturbance="paper"),
+                              policy=_greedy)
+    record = []
+    ep = rollout(env, lambda obs, e: _greedy(obs), seed=7, max_steps=steps,
+                 on_step=lambda e, rec, infos: record.append({a: infos[a]["safety_filter"] for a in sorted(infos)}))
+    return ep, record, env.episode_stats(), env.filter
+
+
+def _same(a, b) -> bool:
+    (ea, ra, sa, _), (eb, rb, sb, _) = a, b
+    counts = [k for k in sa if "ms" not in k and not k.endswith("_s")]
+    return (ea.length == eb.length and np.array_equal(ea.actions, eb.actions)
+            and np.array_equal(ea.applied, eb.applied) and np.array_equal(ea.interventions, eb.interventions)
+            and np.array_equal(ea.states, eb.states) and _equal(ra, rb)
+            and _equal({k: sa[k] for k in counts}, {k: sb[k] for k in counts}))
+
+
+def test_first_input_rows_are_the_rows_of_the_applied_interval_without_the_later_inputs() -> None:
+    sc = scenarios.paper()
+    ocp = AgentOCP(sc, 0, 10, slots=2, cost="filter")
+    rows = filter_projection.first_input_rows(ocp)
+    assert len(rows) > 0 and np.all(ocp._keep[rows])
+    # numerically: moving u_1 .. u_{K-1} leaves these rows, and moving u_0 moves some of them
+    rng = np.random.default_rng(0)
+    p = np.zeros(ocp.n_p)
+    p[: ocp.nx] = [0.3, -0.2, 0.4]
+    u = rng.uniform(-0.5, 0.5, (ocp.K, ocp.nu))
+    g = ocp.constraint_values(u, p)
+    later = u.copy()
+    later[1:] = rng.uniform(-0.5, 0.5, (ocp.K - 1, ocp.nu))
+    assert np.array_equal(ocp.constraint_values(later, p)[rows], g[rows])
+    first = u.copy()
+    first[0] += 0.3
+    assert not np.array_equal(ocp.constraint_values(first, p)[rows], g[rows])
+    # the rows of the applied interval's points that look at u_1 (the chord to the next point) are not in
+    kinds = [ocp.kinds[r] for r in rows]
+    assert all(pt < ocp.n_first for _, pt, _ in kinds if _ != "input")
+    assert len(rows) < sum(1 for r, (k, pt, _) in enumerate(ocp.kinds) if ocp._keep[r] and pt < ocp.n_first)
+
+
+def test_every_skipped_held_solve_fails_when_it_is_run(monkeypatch) -> None:
+    checked = []
+    fresh: dict = {}
+    real = filter_projection.held_solve_fails
+
+    def checking(ocp, p, start):
+        out = real(ocp, p, start)
+        if out:  # run it on a solver of its own (a fresh memory): it must fail there too
+            key = (ocp.index, ocp.slots)
+            if key not in fresh:
+                fresh[key] = AgentOCP(ocp.scenario, ocp.index, ocp.K, ocp.n_first, 2, ocp.slots, "filter")
+            res = fresh[key].solve(p, start, first_input=start[0])
+            checked.append((res.success, res.status))
+        return out
+
+    monkeypatch.setattr(filter_projection, "held_solve_fails", checking)
+    _episode(30)
+    assert len(checked) >= 10
+    assert not any(ok for ok, _ in checked), [s for ok, s in checked if ok]
+
+
+def test_filtered_episode_with_skipped_held_solves_takes_the_decisions_of_every_solve_run(monkeypatch) -> None:
+    fast = _episode()
+    assert fast[3].held_skipped >= 20  # skips happened in the compared episode
+    with monkeypatch.context() as m:
+        m.setattr(filter_projection, "held_solve_fails", lambda ocp, p, start: False)
+        ref = _episode()
+    assert "held_skipped" not in ref[3].__dict__
+    assert _same(fast, ref)
+    assert np.ptp(fast[0].actions) > 0.1 and np.any(fast[0].interventions)
+
+
+@pytest.mark.parametrize("broken", ["multipliers_kept", "no_margin_for_the_tolerance"])
+def test_a_broken_skip_is_caught_by_the_comparison(monkeypatch, broken) -> None:
+    ref = _episode()
+    with monkeypatch.context() as m:
+        if broken == "multipliers_kept":  # skipped without leaving the solver as a failed solve does
+            m.setattr(filter_projection, "as_failed_solve", lambda ocp: None)
+        else:  # every held solve skipped whatever the rows say
+            m.setattr(filter_projection, "held_solve_fails", lambda ocp, p, start: True)
+        bad = _episode()
+    assert not _same(bad, ref)
