@@ -18,6 +18,7 @@ import pytest
 
 from dnmpc_gym import scenarios
 from dnmpc_gym.controllers import filter_projection
+from dnmpc_gym.controllers import ocp as ocp_module
 from dnmpc_gym.controllers.ocp import AgentOCP
 from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
@@ -130,3 +131,60 @@ def test_a_broken_skip_is_caught_by_the_comparison(monkeypatch, broken) -> None:
             m.setattr(filter_projection, "held_solve_fails", lambda ocp, p, start: True)
         bad = _episode()
     assert not _same(bad, ref)
+
+
+# -- the shared solver rebuilt from its own derivative functions ---------------------------------------------
+def _recorded_problems(n: int = 40):
+    """``(ocp, p, warm, first_input)`` of the filter's solves in a corrected episode (failures among them)."""
+    calls = []
+    real = AgentOCP.solve
+
+    def recording(self, p, warm, first_input=None):
+        if self.index == 0 and self.solver_name == "sqp" and len(calls) < n:
+            calls.append((self, np.array(p), np.array(warm), None if first_input is None else np.array(first_input)))
+        return real(self, p, warm, first_input)
+
+    with pytest.MonkeyPatch.context() as m:
+        m.setattr(AgentOCP, "solve", recording)
+        _episode(30)
+    return calls
+
+
+def _solve_all(solver, calls):
+    out = []
+    for ocp, p, warm, u0 in calls:
+        lbx, ubx = ocp.lbx.copy(), ocp.ubx.copy()
+        x0 = np.concatenate([warm.reshape(-1), np.zeros(ocp.n_slack)])
+        if u0 is not None:
+            lbx[: ocp.nu] = ubx[: ocp.nu] = x0[: ocp.nu] = u0
+        with ocp_module.quiet_stdout():
+            sol = solver(x0=x0, p=p, lbx=lbx, ubx=ubx, lbg=ocp.lbg, ubg=ocp.ubg)
+        try:
+            st = solver.stats()
+        except RuntimeError:  # sqpmethod can leave return_status unset after a failed QP (as AgentOCP.solve)
+            st = {"return_status": "no_status", "iter_count": -1}
+        out.append((np.asarray(sol["x"]).copy(), np.asarray(sol["lam_g"]).copy(), st["return_status"],
+                    st["iter_count"]))
+    return out
+
+
+def test_solver_rebuilt_from_its_derivative_functions_solves_as_one_built_from_the_nlp() -> None:
+    import casadi as ca
+
+    calls = _recorded_problems()
+    st = calls[0][0].structure
+    assert st.plugin == "sqpmethod"
+    with ocp_module.quiet_stdout():
+        ref = ca.nlpsol(st.solver.name(), st.plugin, st.solver.oracle(), st.opts)  # the derivatives generated again
+        fast = ocp_module.rebuilt_solver(st.solver, st.plugin, st.opts)
+        again = ocp_module.rebuilt_solver(fast, st.plugin, st.opts)  # a rebuild of a rebuild
+        other = ca.nlpsol("other", st.plugin, st.solver.oracle(), {**st.opts, "convexify_strategy": "eigen-reflect"})
+    assert fast.get_function("nlp_hess_l") is not None and ref.get_function("nlp_hess_l") is not None
+    a, b, c, d = (_solve_all(s, calls) for s in (ref, fast, again, other))
+    statuses = {r[2] for r in a}
+    assert "Solve_Succeeded" in statuses and len(statuses) > 1  # successes and failures compared
+    for x, y, z in zip(a, b, c, strict=True):
+        assert np.array_equal(x[0], y[0]) and np.array_equal(x[1], y[1]) and x[2:] == y[2:]
+        assert np.array_equal(x[0], z[0]) and np.array_equal(x[1], z[1]) and x[2:] == z[2:]
+    # the comparison sees a solver that differs (another convexification)
+    assert not all(np.array_equal(x[0], w[0]) for x, w in zip(a, d, strict=True))

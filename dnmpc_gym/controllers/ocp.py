@@ -84,6 +84,16 @@ __all__ = ["AgentOCP", "FHOCPStructure", "SolveResult", "FAR", "quiet_stdout", "
            "constraint_point_times", "obstacle_reach_margin", "own_tube_bound", "smooth_gain_bound"]
 
 
+def rebuilt_solver(solver: Any, plugin: str, opts: dict[str, Any]) -> Any:
+    """A new solver of ``solver``'s NLP (``solver.oracle()``) with the options ``opts``: new memories, the
+    same iterates. sqpmethod is handed the derivative functions ``solver`` generated (its options
+    ``hess_lag`` and ``jac_fg``: the same CasADi functions, evaluated alike) instead of generating them
+    again from the NLP (11 ms instead of 53 ms for a 6-agent team's FHOCP)."""
+    if plugin == "sqpmethod":
+        made = {opt: solver.get_function(name) for opt, name in (("hess_lag", "nlp_hess_l"), ("jac_fg", "nlp_jac_fg"))
+                if opt not in opts and solver.has_function(name)}
+        opts = {**opts, **made}
+    return ca.nlpsol(solver.name(), plugin, solver.oracle(), opts)
 
 
 class AgentOCP(FHOCPBuilder):
@@ -463,7 +473,7 @@ class AgentOCP(FHOCPBuilder):
         mine = sum(r[2] is st.solver for r in retired)
         if mine >= self.MAX_RETIRED or st.n_retired >= self.MAX_RETIRED_SHARED:
             with _SHARED_LOCK, quiet_stdout():
-                st.solver = ca.nlpsol(st.solver.name(), st.plugin, st.solver.oracle(), st.opts)
+                st.solver = rebuilt_solver(st.solver, st.plugin, st.opts)
                 st.n_retired = 0
         # a buffer keeps its solver alive; only memories of the current solver must stay checked out
         retired[:] = [r for r in retired if r[2] is st.solver]
