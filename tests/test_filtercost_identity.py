@@ -188,3 +188,39 @@ def test_solver_rebuilt_from_its_derivative_functions_solves_as_one_built_from_t
         assert np.array_equal(x[0], z[0]) and np.array_equal(x[1], z[1]) and x[2:] == z[2:]
     # the comparison sees a solver that differs (another convexification)
     assert not all(np.array_equal(x[0], w[0]) for x, w in zip(a, d, strict=True))
+
+
+# -- the recovery problem built once per FHOCP structure ------------------------------------------------------
+def _recovering_episode():
+    from dnmpc_gym.training.presets import random_team
+
+    env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario=random_team(555049), disturbance="worst_case"),
+                              policy=_greedy)
+    record = []
+    ep = rollout(env, lambda obs, e: _greedy(obs), seed=7, max_steps=40,
+                 on_step=lambda e, rec, infos: record.append({a: infos[a]["safety_filter"] for a in sorted(infos)}))
+    return ep, record, env.episode_stats(), env.filter
+
+
+def test_recovery_problem_shared_per_structure_takes_the_decisions_of_one_per_agent(monkeypatch) -> None:
+    from dnmpc_gym.controllers import recovery
+
+    solves = []
+    real = recovery.RecoveryOCP.solve
+
+    def counting(self, *args):
+        solves.append(self)
+        return real(self, *args)
+
+    with monkeypatch.context() as m:
+        m.setattr(recovery.RecoveryOCP, "solve", counting)
+        fast = _recovering_episode()
+    recs = {id(r): r for r in solves}.values()
+    assert len(solves) >= 5 and len(recs) >= 2
+    assert len({id(r.solver) for r in recs}) < len(recs)  # agents solved on one shared build
+    build = recovery._build_recovery
+    with monkeypatch.context() as m:  # the reference: a build of its own for every agent's problem
+        m.setattr(recovery, "_build_recovery", lambda ocp, *a: (ocp.structure.__dict__.pop("_recovery_problems", None),
+                                                                build(ocp, *a))[1])
+        ref = _recovering_episode()
+    assert _same(fast, ref)

@@ -93,44 +93,19 @@ class RecoveryOCP:
                  applied_weight: float = 1.0) -> None:
         self.ocp = ocp
         K, nu = ocp.K, ocp.nu
-        U = ca.SX.sym("u", nu * K)
-        p = ca.SX.sym("p", ocp.n_p)
-        p0 = ca.SX.sym("p0", ocp.n_p)  # the same rows with the tube in the applied interval, at eps after it
-        w_full = ca.vertcat(U, ca.DM.ones(ocp.n_slack) * 1e9) if ocp.n_slack else U
-        g = ocp.g_fun(w_full, p)
-        g0 = ocp.g_fun(w_full, p0)
-        keep = np.flatnonzero(ocp._keep)
-        soft = np.array([i for i in keep if ocp.kinds[i][0] in SOFT_KINDS])
-        hard = np.array([i for i in keep if ocp.kinds[i][0] not in SOFT_KINDS])
-        self.soft_rows, self.hard_rows = soft, hard
-        #: which soft rows are collision rows (obstacles, boundary, agents); the others keep connectivity
-        self.collision = np.array([ocp.kinds[i][0] in COLLISION_KINDS for i in soft], dtype=bool)
-        #: per soft row, the weight of its first-tier violation (``applied_weight`` in the applied interval)
-        self.tier0_weights = np.array([applied_weight if ocp.kinds[i][1] < ocp.n_first else 1.0 for i in soft])
-        ns = len(soft)
-        s = ca.SX.sym("s", ns)  # violation of the tube-tightened rows
-        s0 = ca.SX.sym("s0", ns)  # violation of the rows at margin eps: the true specs' side, weighted far more
-        if ocp.n_slack == 0:
-            J = ocp.solver.oracle()(U, p)[0]  # the FHOCP's own cost
-        else:
-            J = ca.sumsqr(U)
-        kind_w = np.where(self.collision, COLLISION_WEIGHT, 1.0)  # collision rows before connectivity
-        f = (rho * (ca.dot(kind_w, s) + EPS_WEIGHT * ca.dot(kind_w * self.tier0_weights, s0))
-             + 1e-3 * rho * (ca.sumsqr(s) + ca.sumsqr(s0))
-             + mu * J)  # the small quadratic keeps the problem strictly convex in the slacks
-        parts = [g[soft.tolist()] + s, g0[soft.tolist()] + s0]
-        if len(hard):
-            parts.append(g[hard.tolist()])
-        nlp = {"x": ca.vertcat(U, s, s0), "p": ca.vertcat(p, p0), "f": f, "g": ca.vertcat(*parts)}
-        # IPOPT: the interior point method handles the many slacks robustly (sqpmethod's
-        # qpOASES fails on this problem's first QP); recovery is rare, so its cost matters little.
-        opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.max_iter": int(max_iter),
-                "ipopt.tol": 1e-6}
-        self.solver = ca.nlpsol(f"recovery_{ocp.agent.name}", "ipopt", nlp, opts)
+        # the problem depends on the FHOCP's structure (rows, kinds, cost) and the weights alone: agents of
+        # one structure share it (one IPOPT build, 0.12 s for a 6-agent team's FHOCP, instead of one each)
+        key = (float(rho), float(mu), int(max_iter), float(applied_weight))
+        table = ocp.structure.__dict__.setdefault("_recovery_problems", {})
+        built = table.get(key)
+        if built is None:
+            built = table[key] = _build_recovery(ocp, rho, mu, max_iter, applied_weight)
+        self.solver, self.soft_rows, self.hard_rows, self.collision, self.tier0_weights = built
+        ns = len(self.soft_rows)
         ub = ocp.agent.input_bound
         self.lbx = np.concatenate([np.full(nu * K, -ub), np.zeros(2 * ns)])
         self.ubx = np.concatenate([np.full(nu * K, ub), np.full(2 * ns, np.inf)])
-        self.n_g = 2 * ns + len(hard)
+        self.n_g = 2 * ns + len(self.hard_rows)
 
     def violation(self, inputs: np.ndarray, p: np.ndarray) -> float:
         """Sum of the state-row violations (m^2) of ``inputs`` ``(K, m)``; 0 when every row holds."""
@@ -185,6 +160,47 @@ class RecoveryOCP:
         if ok and not self.hard_ok(inputs, p):
             ok, status = False, f"hard rows violated ({status})"
         return SolveResult(inputs, ok, f"recovery: {status}", ms, int(st.get("iter_count", -1)))
+
+
+def _build_recovery(ocp: AgentOCP, rho: float, mu: float, max_iter: int,
+                    applied_weight: float) -> tuple[Any, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The recovery problem of ``ocp``'s structure (see :class:`RecoveryOCP`): ``(IPOPT solver, soft rows,
+    hard rows, collision flags of the soft rows, first-tier weights of the soft rows)``."""
+    K, nu = ocp.K, ocp.nu
+    U = ca.SX.sym("u", nu * K)
+    p = ca.SX.sym("p", ocp.n_p)
+    p0 = ca.SX.sym("p0", ocp.n_p)  # the same rows with the tube in the applied interval, at eps after it
+    w_full = ca.vertcat(U, ca.DM.ones(ocp.n_slack) * 1e9) if ocp.n_slack else U
+    g = ocp.g_fun(w_full, p)
+    g0 = ocp.g_fun(w_full, p0)
+    keep = np.flatnonzero(ocp._keep)
+    soft = np.array([i for i in keep if ocp.kinds[i][0] in SOFT_KINDS])
+    hard = np.array([i for i in keep if ocp.kinds[i][0] not in SOFT_KINDS])
+    #: which soft rows are collision rows (obstacles, boundary, agents); the others keep connectivity
+    collision = np.array([ocp.kinds[i][0] in COLLISION_KINDS for i in soft], dtype=bool)
+    #: per soft row, the weight of its first-tier violation (``applied_weight`` in the applied interval)
+    tier0_weights = np.array([applied_weight if ocp.kinds[i][1] < ocp.n_first else 1.0 for i in soft])
+    ns = len(soft)
+    s = ca.SX.sym("s", ns)  # violation of the tube-tightened rows
+    s0 = ca.SX.sym("s0", ns)  # violation of the rows at margin eps: the true specs' side, weighted far more
+    if ocp.n_slack == 0:
+        J = ocp.solver.oracle()(U, p)[0]  # the FHOCP's own cost
+    else:
+        J = ca.sumsqr(U)
+    kind_w = np.where(collision, COLLISION_WEIGHT, 1.0)  # collision rows before connectivity
+    f = (rho * (ca.dot(kind_w, s) + EPS_WEIGHT * ca.dot(kind_w * tier0_weights, s0))
+         + 1e-3 * rho * (ca.sumsqr(s) + ca.sumsqr(s0))
+         + mu * J)  # the small quadratic keeps the problem strictly convex in the slacks
+    parts = [g[soft.tolist()] + s, g0[soft.tolist()] + s0]
+    if len(hard):
+        parts.append(g[hard.tolist()])
+    nlp = {"x": ca.vertcat(U, s, s0), "p": ca.vertcat(p, p0), "f": f, "g": ca.vertcat(*parts)}
+    # IPOPT: the interior point method handles the many slacks robustly (sqpmethod's
+    # qpOASES fails on this problem's first QP); recovery is rare, so its cost matters little.
+    opts = {"ipopt.print_level": 0, "print_time": 0, "ipopt.sb": "yes", "ipopt.max_iter": int(max_iter),
+            "ipopt.tol": 1e-6}
+    solver = ca.nlpsol(f"recovery_{ocp.agent.name}", "ipopt", nlp, opts)
+    return solver, soft, hard, collision, tier0_weights
 
 
 #: row tolerance (m^2, on the squared-distance rows) of the round's check: the tolerance of the check of
