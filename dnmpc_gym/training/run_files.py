@@ -12,10 +12,15 @@ from __future__ import annotations
 
 import json
 import re
+import shutil
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-__all__ = ["load_config", "latest_checkpoint", "vecnormalize_path"]
+__all__ = ["copy_finished_twin", "load_config", "latest_checkpoint", "vecnormalize_path"]
+
+#: the statuses of a finished training run's ``config.json``
+FINISHED = ("done", "stopped at max_minutes")
 
 _CKPT = re.compile(r"model_(\d+)_steps\.zip$")
 
@@ -53,3 +58,42 @@ def latest_checkpoint(out: str | Path) -> tuple[Path, Path | None, int] | None:
     steps, path = max(found)
     vn = vecnormalize_path(path)
     return path, (vn if vn.exists() else None), steps
+
+
+def copy_finished_twin(config: dict[str, Any], twins: Iterable[str | Path]) -> Path | None:
+    """Copy a finished run of the same training as ``config`` (a ``TrainConfig.to_dict()``) into its empty ``out``.
+
+    A twin is a run directory whose ``config.json`` holds ``config`` but for ``out`` and a finished status: the
+    same preset, seed and every setting, so the same training (SB3 with a fixed seed, one torch thread and a
+    timestep budget; measured on the sweep: the ``random`` preset's runs and the ``random-filter`` preset's warm
+    starts of seeds 0-4 have byte-identical ``policy.pth``, optimizer state and ``vecnormalize.npz``). A stopped
+    run (``stopped at max_minutes``) is no twin: where it stopped depends on the machine's load. The first twin
+    found is copied (model, statistics, checkpoints, logs), its ``config.json`` with ``out`` set to this run's
+    and ``copied_from`` naming the twin. Returns the twin, or ``None`` (nothing copied) when none is finished
+    or ``out`` already holds files (never overwritten)."""
+    out = Path(config["out"])
+    if out.exists() and any(out.iterdir()):
+        return None
+    want = json.loads(json.dumps({k: v for k, v in config.items() if k != "out"}, default=str))
+    for twin in twins:
+        twin = Path(twin)
+        path = twin / "config.json"
+        if twin.resolve() == out.resolve() or not path.exists() or not (twin / "model.zip").exists():
+            continue
+        rec = json.loads(path.read_text())
+        got = {k: v for k, v in (rec.get("config") or {}).items() if k != "out"}
+        if rec.get("status") != "done" or got != want:
+            continue
+        tmp = out.with_name(out.name + ".copying")
+        if tmp.exists():
+            shutil.rmtree(tmp)
+        shutil.copytree(twin, tmp, ignore=shutil.ignore_patterns(  # the twin's own evaluation and warm start stay
+            "warm_start", "episodes", "sweep_result*.json", "*.per_slot.csv", "*.tmp"))
+        rec["config"]["out"] = config["out"]
+        rec["copied_from"] = str(twin)
+        (tmp / "config.json").write_text(json.dumps(rec, indent=2, default=str))
+        if out.exists():
+            out.rmdir()  # empty (checked above)
+        tmp.rename(out)
+        return twin
+    return None

@@ -44,6 +44,22 @@ def _train_config(spec: dict[str, Any]) -> Any:
                                        progress_bar=False, **spec["train"]))
 
 
+def _twins(spec: dict[str, Any], cfg: Any) -> tuple[list[Path], list[Path]]:
+    """The sweep's runs that may hold this spec's training finished elsewhere, and those that may hold its warm
+    start's (the sweep's layout ``ROOT/PRESET/seedS``): the warm starts (``ROOT/P/seedS/warm_start``) of the
+    presets ``P`` that warm-start from this spec's preset, and the run of the preset this one warm-starts from
+    (``ROOT/NAME/seedS``). Copied only when finished with the same config but ``out``
+    (:func:`~dnmpc_gym.training.run_files.copy_finished_twin`)."""
+    from dnmpc_gym.training.presets import PRESETS
+
+    root, seed = Path(spec["out"]).parent.parent, f"seed{int(spec['seed'])}"
+    twins = [root / name / seed / "warm_start" for name, p in sorted(PRESETS.items())
+             if p.get("warm_start") == f"preset:{spec['preset']}"]
+    warm = str(getattr(cfg, "warm_start", None) or "")
+    warm_twins = [root / warm.split(":", 1)[1] / seed] if warm.startswith("preset:") else []
+    return twins, warm_twins
+
+
 def _trained(cfg: Any) -> bool:
     path = Path(cfg.out) / "config.json"
     if not (Path(cfg.out) / "model.zip").exists() or not path.exists():
@@ -150,12 +166,18 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     cfg = _train_config(spec)
     t0 = time.time()
     trained_now = False
+    copied_from = None
+    twins, warm_twins = _twins(spec, cfg)
+    if not _trained(cfg) and twins:
+        from dnmpc_gym.training.run_files import copy_finished_twin
+
+        copied_from = copy_finished_twin(cfg.to_dict(), twins)
     if not _trained(cfg):
         from dnmpc_gym.training.presets import prepare_demos
         from dnmpc_gym.training.train import train
 
         prepare_demos(cfg)
-        train(cfg)
+        train(cfg, warm_start_twins=warm_twins)
         trained_now = True
     train_s = time.time() - t0
     record = json.loads((out / "config.json").read_text())
@@ -164,7 +186,7 @@ def run_one(spec: dict[str, Any]) -> dict[str, Any]:
     result = {"spec": spec, "num_timesteps": record.get("num_timesteps"),
               "train_wall_time_s": record.get("wall_time_s"), "trained_now": trained_now,
               "train_task_s": train_s, "eval_s": time.time() - t1, "episodes": episodes,
-              "pid": os.getpid()}
+              "pid": os.getpid(), **({"copied_from": str(copied_from)} if copied_from is not None else {})}
     _write_json(result_path, result)
     return result
 

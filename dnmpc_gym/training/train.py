@@ -57,7 +57,7 @@ from dnmpc_gym.training.normalization import (
     freeze_observation_statistics,
     save_normalization,
 )
-from dnmpc_gym.training.run_files import latest_checkpoint, load_config
+from dnmpc_gym.training.run_files import copy_finished_twin, latest_checkpoint, load_config
 from dnmpc_gym.training.train_config import DEFAULT_CRITIC_WARMUP, DEFAULT_HYPERPARAMS, TrainConfig
 from dnmpc_gym.training.train_envs import _action_high as _action_high  # re-exported
 from dnmpc_gym.training.train_envs import _EnvFactory as _EnvFactory  # re-exported
@@ -82,8 +82,12 @@ __all__ = [
 ]
 
 
-def warm_start_from(config: TrainConfig) -> dict[str, Any]:
+def warm_start_from(config: TrainConfig, twins: list[Path] | None = None) -> dict[str, Any]:
     """Train (unless finished) the ``warm_start`` preset with ``config.seed`` into ``out/warm_start``.
+
+    ``twins``: run directories that may hold a finished run of that same training (e.g. the sweep's run of
+    the warm-start preset with this seed); the first one is copied instead of training again
+    (:func:`~dnmpc_gym.training.run_files.copy_finished_twin`; ``copied_now`` in the record).
 
     Returns its record: ``preset``, ``out``, ``num_timesteps``, ``wall_time_s`` (of this call: 0 for a
     finished run read back), ``trained_now``. A run there with another config is retrained only if
@@ -98,7 +102,9 @@ def warm_start_from(config: TrainConfig) -> dict[str, Any]:
     t0 = time.time()
     path = out / "config.json"
     rec = json.loads(path.read_text()) if path.exists() and (out / "model.zip").exists() else None
-    trained_now = False
+    trained_now = copied_now = False
+    if rec is None and twins and copy_finished_twin(base.to_dict(), twins) is not None:
+        rec, copied_now = json.loads(path.read_text()), True
     if rec is None or rec.get("status") == "running":
         rec = train(base)
         trained_now = True
@@ -106,7 +112,8 @@ def warm_start_from(config: TrainConfig) -> dict[str, Any]:
         raise FileExistsError(f"{out} holds a finished run of another config than preset {name!r} with seed "
                               f"{config.seed} ({rec.get('config')}); delete it or choose another --out")
     return {"preset": name, "out": str(out), "num_timesteps": int(rec["num_timesteps"]),
-            "wall_time_s": time.time() - t0, "trained_now": trained_now}
+            "wall_time_s": time.time() - t0, "trained_now": trained_now,
+            **({"copied_from": rec["copied_from"]} if copied_now else {})}
 
 
 def _brief(d: dict[str, Any]) -> dict[str, Any]:
@@ -130,8 +137,10 @@ def _write_json(path: Path, data: dict[str, Any]) -> None:
     tmp.replace(path)
 
 
-def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
+def train(config: TrainConfig, resume: bool = False, warm_start_twins: list[Path] | None = None) -> dict[str, Any]:
     """Train, checkpoint and save; returns the saved ``config.json`` content.
+
+    ``warm_start_twins``: passed to :func:`warm_start_from` (runs of the warm-start preset to copy if finished).
 
     With ``resume=True`` the newest checkpoint in ``out/checkpoints`` (or the
     final ``out/model.zip``) is loaded with its ``VecNormalize`` statistics
@@ -149,7 +158,7 @@ def train(config: TrainConfig, resume: bool = False) -> dict[str, Any]:
     torch.set_num_threads(int(config.torch_threads))
     out = Path(config.out)
     out.mkdir(parents=True, exist_ok=True)
-    warm = warm_start_from(config) if config.warm_start and not resume else None
+    warm = warm_start_from(config, warm_start_twins) if config.warm_start and not resume else None
     set_random_seed(config.seed)
     venv, monitor, n_agents = make_vec_env(config)
     record: dict[str, Any] = {"config": config.to_dict(), "hyperparams": config.resolved_hyperparams(),
