@@ -121,3 +121,24 @@ def test_one_tiny_step_runs_once_and_is_resumed(tmp_path, monkeypatch, capsys) -
     assert "partial:" in out and "prior|ball: 2 of 3" in out
     again = json.loads((tmp_path / "collected" / "summary.json").read_text())
     assert again["random|prior|ball"]["success"] == table["random|prior|ball"]["success"]
+
+
+def test_estimate_counts_no_training_for_a_run_copied_from_an_earlier_warm_start() -> None:
+    from dnmpc_gym.training import sweep
+
+    p = argparse.ArgumentParser()
+    sweep.add_arguments(p)
+    specs = sweep.specs_from_args(p.parse_args(rl_results.STEPS[0][1][1:]))
+    copied = rl_results.warm_started_before(specs)
+    # the random preset's runs: their training is the random-filter preset's warm start, submitted before them
+    assert sorted((s["preset"], s["seed"]) for s, c in zip(specs, copied, strict=True) if c) == [
+        ("random", k) for k in range(5)]
+    first_rf = min(k for k, s in enumerate(specs) if s["preset"] == "random-filter" and "recipe" in s)
+    assert all(k > first_rf for k, c in enumerate(copied) if c)
+    # in the other order nothing is copied: the random runs would be trained first
+    assert not any(rl_results.warm_started_before(list(reversed(specs))))
+    # a run with its own training overrides is never a copy of the preset's warm start
+    tweaked = [dict(s, train={"timesteps": 256}) if s["preset"] == "random" else s for s in specs]
+    assert not any(rl_results.warm_started_before(tweaked))
+    one = specs[copied.index(True)]
+    assert rl_results._task_cost(one) - rl_results._task_cost(one, copied=True) == rl_results.TRAIN_COST_S["random"]

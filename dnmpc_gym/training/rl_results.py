@@ -125,14 +125,15 @@ CORES = 2
 RAY_OVERHEAD_S = 30.0
 
 
-def _task_cost(spec: dict, finished_only: bool = False) -> float:
-    """Seconds of one sweep task on one core: training (unless finished) plus every held-out episode not yet
-    in its episode files. A (kind, setting, disturbance) without a measured cost raises ``KeyError`` naming it."""
+def _task_cost(spec: dict, finished_only: bool = False, copied: bool = False) -> float:
+    """Seconds of one sweep task on one core: training (unless finished, or ``copied``: a warm start of the same
+    training made by a task submitted before it, see :func:`warm_started_before`) plus every held-out episode not
+    yet in its episode files. A (kind, setting, disturbance) without a measured cost raises ``KeyError`` naming it."""
     from dnmpc_gym.training import sweep
 
     ev, kind = spec["eval"], "paper" if spec["preset"] == "paper" else "random"
     total = 0.0
-    if not (spec.get("reference") or spec.get("prior")):
+    if not (spec.get("reference") or spec.get("prior") or copied):
         done = finished_only and sweep._trained(sweep._train_config(spec))
         total += 0.0 if done else TRAIN_COST_S[spec["preset"]]
     for dist in ev["disturbances"]:
@@ -148,6 +149,24 @@ def _task_cost(spec: dict, finished_only: bool = False) -> float:
                                "EPISODE_COST_S with its source")
             total += max(n, 0) * EPISODE_COST_S[key]
     return total
+
+
+def warm_started_before(specs: list[dict]) -> list[bool]:
+    """Per spec, whether its training is the warm start of a task submitted before it: a task of a preset with
+    ``warm_start="preset:NAME"`` and the same seed trains ``NAME`` first (its first minute), and the ``NAME``
+    task copies that run instead of training again (:func:`~dnmpc_gym.training.run_files.copy_finished_twin`;
+    submitted later, it starts after that minute on the reference machine's FIFO schedule)."""
+    from dnmpc_gym.training.presets import PRESETS
+
+    warmed: set[tuple[str, int]] = set()
+    out = []
+    for sp in specs:
+        trained = not (sp.get("reference") or sp.get("prior")) and not sp.get("train")
+        out.append(trained and (sp["preset"], int(sp["seed"])) in warmed)
+        warm = str(PRESETS.get(sp["preset"], {}).get("warm_start") or "")
+        if trained and warm.startswith("preset:"):
+            warmed.add((warm.split(":", 1)[1], int(sp["seed"])))
+    return out
 
 
 def _makespan(costs: list[float], cores: int) -> float:
@@ -174,7 +193,8 @@ def estimate(steps: list[tuple[str, list[str]]] | None = None, cores: int = CORE
         if step[0] != "sweep":
             raise ValueError(f"step {name}: no measured costs for `{step[0]}` steps (only sweep steps)")
         specs = _sweep_specs(step)
-        costs = [_task_cost(sp, finished_only=remaining) for sp in specs]
+        costs = [_task_cost(sp, finished_only=remaining, copied=c) for sp, c in zip(specs, warm_started_before(specs),
+                                                                                   strict=True)]
         wall = _makespan(costs, cores) + (RAY_OVERHEAD_S if any(costs) else 0.0)
         out["steps"][name] = {"tasks": len(specs), "core_s": sum(costs), "wall_s": wall,
                               "longest_task_s": max(costs, default=0.0)}
