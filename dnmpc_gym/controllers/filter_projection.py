@@ -50,7 +50,13 @@ def held_solve_fails(ocp: AgentOCP, p: np.ndarray, start: np.ndarray) -> bool:
     bounds and the rows is below ``tol_pr`` (1e-6), so a successful iterate has ``u_0`` within 1e-6 of
     the held input (its bounds) and every row above -1e-6, and :meth:`AgentOCP.solve` checks the
     returned rows at 1e-6 again; a row of ``u_0`` alone changes by far less than ``HELD_FAIL_MARGIN``
-    when ``u_0`` moves by 1e-6 (squared distances over one sampling interval)."""
+    when ``u_0`` moves by 1e-6 (squared distances of positions over one sampling interval ``h``: their
+    gradient in ``u_0`` is at most about ``2 d h`` for distances ``d``, 4e-6 m^2 for d = 20 m and h = 0.1 s;
+    the input-ball row's ``2 sqrt(2) u~`` times 1e-6, 4e-5 m^2 for u~ = 15). Only for sqpmethod with ``tol_pr <= 1e-6`` (the
+    FHOCP's own setting); ``False`` otherwise."""
+    st = ocp.structure
+    if st.plugin != "sqpmethod" or float(st.opts.get("tol_pr", 1e-6)) > 1e-6:  # the argument is sqpmethod's at 1e-6
+        return False
     rows = first_input_rows(ocp)
     if not len(rows):
         return False
