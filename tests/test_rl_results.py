@@ -37,8 +37,8 @@ def test_current_steps_cover_the_three_presets_and_the_reference_rows() -> None:
 
 
 @pytest.mark.xfail(strict=True, reason="issue 10, not met: with 100 held-out episodes per seed on every row of "
-                   "every preset the estimate from the measured costs is 143 min on 2 cores (RESULTS.md); strict, "
-                   "so that it fails the suite once the pipeline fits again")
+                   "every preset the estimate from the measured costs is 132 min on 2 cores (RESULTS.md: 143); "
+                   "strict, so that it fails the suite once the pipeline fits again")
 def test_the_pipeline_fits_the_two_hour_budget_by_its_measured_costs() -> None:
     est = rl_results.estimate()
     assert est["cores"] == 2 and est["wall_s"] <= rl_results.BUDGET_S, est

@@ -22,8 +22,10 @@ episode (:data:`TRAIN_COST_S`, :data:`EPISODE_COST_S`, measured on one core of t
 scheduled in submission order on 2 cores (the long untrained rows first), and what
 is still to run given the finished trainings and episodes; a test checks the
 estimate against :data:`BUDGET_S` (2 hours): with 100 held-out episodes per seed on every row it is
-143 minutes, over the budget, and that test is a strict ``xfail`` saying so. The costs are those of the seventh and eighth sessions'
-end-to-end runs (per preset: ``random-filter``'s filtered episodes cost more than ``random``'s).
+132 minutes (143 before the ninth session's filter speed-ups and the copied warm starts), over the budget,
+and that test is a strict ``xfail`` saying so. The costs are those of the seventh and eighth sessions'
+end-to-end runs (per preset: ``random-filter``'s filtered episodes cost more than ``random``'s), the filtered
+ones scaled by the measured speed-ups of the ninth (the same decisions; see the comments).
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
 the commands only. Every step is an ordinary CLI call, so any of them can be
@@ -87,20 +89,25 @@ TRAIN_COST_S: dict[str, float] = {
     "paper": 70.0,  # demos + BC + 983,040 timesteps: 54-64 s per seed (learn 30-33 s)
     "random": 70.0,  # 368,640 timesteps: 52-59 s per seed
     # the warm start + 36,864 timesteps behind the filter: 292 / 446 / 376 / 600 / 601 s for seeds 0-4 (mean 463;
-    # seeds 3 and 4 stopped by the 10-minute guard at load 5-9, at 31,104 and 35,784 timesteps)
-    "random-filter": 470.0,
+    # seeds 3 and 4 stopped by the 10-minute guard at load 5-9, at 31,104 and 35,784 timesteps): 470 s, scaled
+    # for the ninth session's filter speed-ups (the same model bit for bit): the warm start (56 s) as it was,
+    # the filtered part / 1.13 (its CPU time old / new, seed 0, 97.0 / 85.9 s): 56 + 414 / 1.13 = 422 s
+    "random-filter": 422.0,
 }
 EPISODE_COST_S: dict[tuple[str, str, str], float] = {
     # 5 x 100 episodes each unless noted (mean; median in the comment where the time-outs make the mean)
     ("random", "ppo", "ball"): 0.1, ("random", "ppo", "worst_case"): 0.25, ("random", "ppo", "paper"): 0.1,
-    ("random", "ppo+filter", "ball"): 2.4,  # median 1.33, max 23
-    ("random", "ppo+filter", "worst_case"): 3.9,  # median 1.38, max 102
-    ("random", "ppo+filter", "paper"): 2.3,  # median 1.20, max 34
+    # the ppo+filter rows: the end-to-end runs' means (2.4 / 3.9 / 2.3 s; medians and maxima in the comments)
+    # scaled by the ninth session's filter speed-ups, which take the same decisions: new = old / (old / new CPU s
+    # per episode of bench/filter_episode_cost.py, seed 0's model, held-out seeds 555000-555019, in alternation)
+    ("random", "ppo+filter", "ball"): 2.2,  # 2.4 / 1.08; median 1.33, max 23
+    ("random", "ppo+filter", "worst_case"): 3.8,  # 3.9 / 1.03; median 1.38, max 102
+    ("random", "ppo+filter", "paper"): 2.1,  # 2.3 / 1.07; median 1.20, max 34
     ("random-filter", "ppo", "ball"): 0.25, ("random-filter", "ppo", "worst_case"): 0.55,
     ("random-filter", "ppo", "paper"): 0.15,
-    ("random-filter", "ppo+filter", "ball"): 4.0,  # median 2.11, max 66
-    ("random-filter", "ppo+filter", "worst_case"): 6.0,  # median 2.11, max 160
-    ("random-filter", "ppo+filter", "paper"): 3.4,  # median 1.64, max 64
+    ("random-filter", "ppo+filter", "ball"): 3.6,  # 4.0 / 1.12 (as the random rows); median 2.11, max 66
+    ("random-filter", "ppo+filter", "worst_case"): 5.6,  # 6.0 / 1.08; median 2.11, max 160
+    ("random-filter", "ppo+filter", "paper"): 3.2,  # 3.4 / 1.06; median 1.64, max 64
     # the rows without training (1 x 100, under the ball): the prior alone and behind the filter, the DNMPC
     # alone and behind the filter with its plans
     ("random", "prior", "ball"): 0.1, ("random", "prior+filter", "ball"): 1.8,
