@@ -22,8 +22,10 @@ episode (:data:`TRAIN_COST_S`, :data:`EPISODE_COST_S`, measured on one core of t
 scheduled in submission order on 2 cores (the long untrained rows first), and what
 is still to run given the finished trainings and episodes; a test checks the
 estimate against :data:`BUDGET_S` (2 hours): with 100 held-out episodes per seed on every row it is
-143 minutes, over the budget, and that test is a strict ``xfail`` saying so. The costs are those of the seventh and eighth sessions'
-end-to-end runs (per preset: ``random-filter``'s filtered episodes cost more than ``random``'s).
+132 minutes (143 before the ninth session's filter speed-ups and the copied warm starts), over the budget,
+and that test is a strict ``xfail`` saying so. The costs are those of the seventh and eighth sessions'
+end-to-end runs (per preset: ``random-filter``'s filtered episodes cost more than ``random``'s), the filtered
+ones scaled by the measured speed-ups of the ninth (the same decisions; see the comments).
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
 the commands only. Every step is an ordinary CLI call, so any of them can be
@@ -87,20 +89,25 @@ TRAIN_COST_S: dict[str, float] = {
     "paper": 70.0,  # demos + BC + 983,040 timesteps: 54-64 s per seed (learn 30-33 s)
     "random": 70.0,  # 368,640 timesteps: 52-59 s per seed
     # the warm start + 36,864 timesteps behind the filter: 292 / 446 / 376 / 600 / 601 s for seeds 0-4 (mean 463;
-    # seeds 3 and 4 stopped by the 10-minute guard at load 5-9, at 31,104 and 35,784 timesteps)
-    "random-filter": 470.0,
+    # seeds 3 and 4 stopped by the 10-minute guard at load 5-9, at 31,104 and 35,784 timesteps): 470 s, scaled
+    # for the ninth session's filter speed-ups (the same model bit for bit): the warm start (56 s) as it was,
+    # the filtered part / 1.13 (its CPU time old / new, seed 0, 97.0 / 85.9 s): 56 + 414 / 1.13 = 422 s
+    "random-filter": 422.0,
 }
 EPISODE_COST_S: dict[tuple[str, str, str], float] = {
     # 5 x 100 episodes each unless noted (mean; median in the comment where the time-outs make the mean)
     ("random", "ppo", "ball"): 0.1, ("random", "ppo", "worst_case"): 0.25, ("random", "ppo", "paper"): 0.1,
-    ("random", "ppo+filter", "ball"): 2.4,  # median 1.33, max 23
-    ("random", "ppo+filter", "worst_case"): 3.9,  # median 1.38, max 102
-    ("random", "ppo+filter", "paper"): 2.3,  # median 1.20, max 34
+    # the ppo+filter rows: the end-to-end runs' means (2.4 / 3.9 / 2.3 s; medians and maxima in the comments)
+    # scaled by the ninth session's filter speed-ups, which take the same decisions: new = old / (old / new CPU s
+    # per episode of bench/filter_episode_cost.py, seed 0's model, held-out seeds 555000-555019, in alternation)
+    ("random", "ppo+filter", "ball"): 2.2,  # 2.4 / 1.08; median 1.33, max 23
+    ("random", "ppo+filter", "worst_case"): 3.8,  # 3.9 / 1.03; median 1.38, max 102
+    ("random", "ppo+filter", "paper"): 2.1,  # 2.3 / 1.07; median 1.20, max 34
     ("random-filter", "ppo", "ball"): 0.25, ("random-filter", "ppo", "worst_case"): 0.55,
     ("random-filter", "ppo", "paper"): 0.15,
-    ("random-filter", "ppo+filter", "ball"): 4.0,  # median 2.11, max 66
-    ("random-filter", "ppo+filter", "worst_case"): 6.0,  # median 2.11, max 160
-    ("random-filter", "ppo+filter", "paper"): 3.4,  # median 1.64, max 64
+    ("random-filter", "ppo+filter", "ball"): 3.6,  # 4.0 / 1.12 (as the random rows); median 2.11, max 66
+    ("random-filter", "ppo+filter", "worst_case"): 5.6,  # 6.0 / 1.08; median 2.11, max 160
+    ("random-filter", "ppo+filter", "paper"): 3.2,  # 3.4 / 1.06; median 1.64, max 64
     # the rows without training (1 x 100, under the ball): the prior alone and behind the filter, the DNMPC
     # alone and behind the filter with its plans
     ("random", "prior", "ball"): 0.1, ("random", "prior+filter", "ball"): 1.8,
@@ -125,14 +132,15 @@ CORES = 2
 RAY_OVERHEAD_S = 30.0
 
 
-def _task_cost(spec: dict, finished_only: bool = False) -> float:
-    """Seconds of one sweep task on one core: training (unless finished) plus every held-out episode not yet
-    in its episode files. A (kind, setting, disturbance) without a measured cost raises ``KeyError`` naming it."""
+def _task_cost(spec: dict, finished_only: bool = False, copied: bool = False) -> float:
+    """Seconds of one sweep task on one core: training (unless finished, or ``copied``: a warm start of the same
+    training made by a task submitted before it, see :func:`warm_started_before`) plus every held-out episode not
+    yet in its episode files. A (kind, setting, disturbance) without a measured cost raises ``KeyError`` naming it."""
     from dnmpc_gym.training import sweep
 
     ev, kind = spec["eval"], "paper" if spec["preset"] == "paper" else "random"
     total = 0.0
-    if not (spec.get("reference") or spec.get("prior")):
+    if not (spec.get("reference") or spec.get("prior") or copied):
         done = finished_only and sweep._trained(sweep._train_config(spec))
         total += 0.0 if done else TRAIN_COST_S[spec["preset"]]
     for dist in ev["disturbances"]:
@@ -148,6 +156,24 @@ def _task_cost(spec: dict, finished_only: bool = False) -> float:
                                "EPISODE_COST_S with its source")
             total += max(n, 0) * EPISODE_COST_S[key]
     return total
+
+
+def warm_started_before(specs: list[dict]) -> list[bool]:
+    """Per spec, whether its training is the warm start of a task submitted before it: a task of a preset with
+    ``warm_start="preset:NAME"`` and the same seed trains ``NAME`` first (its first minute), and the ``NAME``
+    task copies that run instead of training again (:func:`~dnmpc_gym.training.run_files.copy_finished_twin`;
+    submitted later, it starts after that minute on the reference machine's FIFO schedule)."""
+    from dnmpc_gym.training.presets import PRESETS
+
+    warmed: set[tuple[str, int]] = set()
+    out = []
+    for sp in specs:
+        trained = not (sp.get("reference") or sp.get("prior")) and not sp.get("train")
+        out.append(trained and (sp["preset"], int(sp["seed"])) in warmed)
+        warm = str(PRESETS.get(sp["preset"], {}).get("warm_start") or "")
+        if trained and warm.startswith("preset:"):
+            warmed.add((warm.split(":", 1)[1], int(sp["seed"])))
+    return out
 
 
 def _makespan(costs: list[float], cores: int) -> float:
@@ -174,7 +200,8 @@ def estimate(steps: list[tuple[str, list[str]]] | None = None, cores: int = CORE
         if step[0] != "sweep":
             raise ValueError(f"step {name}: no measured costs for `{step[0]}` steps (only sweep steps)")
         specs = _sweep_specs(step)
-        costs = [_task_cost(sp, finished_only=remaining) for sp in specs]
+        costs = [_task_cost(sp, finished_only=remaining, copied=c) for sp, c in zip(specs, warm_started_before(specs),
+                                                                                   strict=True)]
         wall = _makespan(costs, cores) + (RAY_OVERHEAD_S if any(costs) else 0.0)
         out["steps"][name] = {"tasks": len(specs), "core_s": sum(costs), "wall_s": wall,
                               "longest_task_s": max(costs, default=0.0)}
