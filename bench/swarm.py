@@ -309,9 +309,14 @@ class FullCollections:
 
 def build_section(names: list[str], sizes: list[int], seeds: list[int], repeats: int = 3) -> None:
     """The DNMPC constructor alone, per family, seed and size: CPU seconds (the median of ``repeats`` builds) and
-    the ratio to the first size; the full collections that landed in the timed builds are reported apart."""
+    the ratio to the first size; the full collections that landed in the timed builds are reported apart.
+
+    The builds of one family and seed run in rounds, one build of every size per round (N = 10, 50, 100, 200,
+    N = 10, ...), so that a slow stretch of the machine (this VM's CPU time per build varies by up to ~1.8x over
+    seconds) falls on every size of the ratio alike instead of on the consecutive builds of one size."""
     print(f"DNMPC build (the constructor: certificate, guidance, the FHOCPs of t = 0), process CPU s, median of "
-          f"{repeats} builds; load average {' '.join(f'{v:.1f}' for v in os.getloadavg())}")
+          f"{repeats} builds per size, the sizes interleaved round by round; load average "
+          f"{' '.join(f'{v:.1f}' for v in os.getloadavg())}")
     print(f"  | scenario | seed | {' | '.join(f'N={N}' for N in sizes)} | largest / N={sizes[0]} | slowest build at "
           f"N={sizes[-1]} | full collections in the timed builds (CPU s) | guidance wall s at N={sizes[-1]} | mode |")
     print("  |---|---|" + "---|" * (len(sizes) + 5))
@@ -320,23 +325,23 @@ def build_section(names: list[str], sizes: list[int], seeds: list[int], repeats:
     full = FullCollections()
     for name in names:
         for seed in seeds:
-            cpu, slowest, last = [], 0.0, None
             full.s, full.n = 0.0, 0
-            for N in sizes:
-                sc = make(name, N, seed)
-                runs = []
-                for _ in range(repeats):
+            scs = [make(name, N, seed) for N in sizes]
+            runs: list[list[float]] = [[] for _ in sizes]
+            last = None
+            for _ in range(repeats):
+                for k, sc in enumerate(scs):
                     last = None
                     gc.collect()  # the earlier builds' garbage collected before the timing, not inside a later build
                     full.active = True
                     c0 = time.process_time()
                     ctrl = DNMPC(sc)
-                    runs.append(time.process_time() - c0)
+                    runs[k].append(time.process_time() - c0)
                     full.active = False
                     last = ctrl
                     del ctrl
-                cpu.append(float(np.median(runs)))
-                slowest = max(runs)
+            cpu = [float(np.median(r)) for r in runs]
+            slowest = max(runs[-1])
             ratios = [c / cpu[0] for c in cpu[1:]] or [1.0]
             print(f"  | {name} | {seed} | {' | '.join(f'{c:.2f}' for c in cpu)} | {max(ratios):.2f} | {slowest:.2f} | "
                   f"{full.n} ({full.s:.2f}) | {last.guidance_s:.2f} | {last.guidance.mode if last.guidance else '-'} |",
@@ -352,6 +357,8 @@ def main() -> None:
                         help="the DNMPC's and the filter's scenario family ('all': every family, --only build alone)")
     parser.add_argument("--only", choices=["dnmpc", "build", "filter", "env", "generators"], default=None)
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1, 2], help="the seeds of --only build")
+    parser.add_argument("--build-repeats", type=int, default=3,
+                        help="builds per size of --only build (the median is reported)")
     parser.add_argument("--progress", type=int, default=0, help="print a DNMPC progress line every so many periods")
     parser.add_argument("--peer-all-rows", action="store_true",
                         help="also run every DNMPC size with every obstacle's rows and every slot's keep-in row")
@@ -364,7 +371,9 @@ def main() -> None:
         parser.error("--scenario all goes with --only build")
     if args.only == "build":
         names = ["random", *sorted(swarms.SWARMS)] if args.scenario == "all" else [args.scenario]
-        build_section(names, sizes, args.seeds)
+        if args.build_repeats < 1:
+            parser.error(f"--build-repeats must be at least 1, got {args.build_repeats}")
+        build_section(names, sizes, args.seeds, args.build_repeats)
         return
     if args.only in (None, "dnmpc"):
         dnmpc_section(args.scenario, sizes, periods, colouring=args.only is None, progress=args.progress, seed=args.seed,

@@ -37,7 +37,7 @@ def test_current_steps_cover_the_three_presets_and_the_reference_rows() -> None:
 
 
 @pytest.mark.xfail(strict=True, reason="issue 10, not met: with 100 held-out episodes per seed on every row of "
-                   "every preset the estimate from the measured costs is 132 min on 2 cores (RESULTS.md: 143); "
+                   "every preset the estimate from the measured costs is 126 min on 2 cores (RESULTS.md: 143 before the ninth session); "
                    "strict, so that it fails the suite once the pipeline fits again")
 def test_the_pipeline_fits_the_two_hour_budget_by_its_measured_costs() -> None:
     est = rl_results.estimate()

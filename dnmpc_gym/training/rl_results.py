@@ -22,10 +22,11 @@ episode (:data:`TRAIN_COST_S`, :data:`EPISODE_COST_S`, measured on one core of t
 scheduled in submission order on 2 cores (the long untrained rows first), and what
 is still to run given the finished trainings and episodes; a test checks the
 estimate against :data:`BUDGET_S` (2 hours): with 100 held-out episodes per seed on every row it is
-132 minutes (143 before the ninth session's filter speed-ups and the copied warm starts), over the budget,
-and that test is a strict ``xfail`` saying so. The costs are those of the seventh and eighth sessions'
-end-to-end runs (per preset: ``random-filter``'s filtered episodes cost more than ``random``'s), the filtered
-ones scaled by the measured speed-ups of the ninth (the same decisions; see the comments).
+126 minutes (143 before the ninth session's filter speed-ups, the copied warm starts and the re-measured
+filtered training), over the budget, and that test is a strict ``xfail`` saying so. The episode costs are
+those of the seventh and eighth sessions' end-to-end runs (per preset: ``random-filter``'s filtered episodes
+cost more than ``random``'s), the filtered ones scaled by the measured speed-ups of the ninth (the same
+decisions; see the comments); ``random-filter``'s training was re-measured in the ninth.
 
 ``--only NAME[,NAME]`` runs a subset of steps by name; ``--dry-run`` prints
 the commands only. Every step is an ordinary CLI call, so any of them can be
@@ -88,11 +89,14 @@ REPORT_STEPS = frozenset({"results_md"})
 TRAIN_COST_S: dict[str, float] = {
     "paper": 70.0,  # demos + BC + 983,040 timesteps: 54-64 s per seed (learn 30-33 s)
     "random": 70.0,  # 368,640 timesteps: 52-59 s per seed
-    # the warm start + 36,864 timesteps behind the filter: 292 / 446 / 376 / 600 / 601 s for seeds 0-4 (mean 463;
-    # seeds 3 and 4 stopped by the 10-minute guard at load 5-9, at 31,104 and 35,784 timesteps): 470 s, scaled
-    # for the ninth session's filter speed-ups (the same model bit for bit): the warm start (56 s) as it was,
-    # the filtered part / 1.13 (its CPU time old / new, seed 0, 97.0 / 85.9 s): 56 + 414 / 1.13 = 422 s
-    "random-filter": 422.0,
+    # the warm start + 36,864 timesteps behind the filter. The seventh session's pipeline run (load 5-9: other
+    # jobs on the 2 cores) took 292 / 446 / 376 / 600 / 601 s for seeds 0-4, seeds 3 and 4 stopped by the
+    # 10-minute guard at 31,104 and 35,784 timesteps. Re-measured in the ninth session on the code with its filter
+    # speed-ups, `dnmpc-gym train --preset random-filter --seed S` as its own process with the other core busy
+    # (a second training or a bench: the pipeline's two workers): 148 / 202 / 175 / 385 / 297 s wall, every seed
+    # the full 36,864 timesteps (seeds 0-2 give the pipeline's models byte for byte; 3 and 4 train further than
+    # the guard let them): mean 241 s, rounded up
+    "random-filter": 250.0,
 }
 EPISODE_COST_S: dict[tuple[str, str, str], float] = {
     # 5 x 100 episodes each unless noted (mean; median in the comment where the time-outs make the mean)
