@@ -15,6 +15,50 @@ from dnmpc_gym.envs import _accel
 ACCELERATORS = ["numpy"] + (["numba"] if _accel.HAVE_NUMBA else [])
 
 
+#: wall-time fields of the filter's infos: left out when two runs' records are compared for identity.
+TIMING_KEYS = {"solve_ms", "filter_ms"}
+
+
+def records_equal(a: Any, b: Any) -> bool:
+    """Two nested records (dicts, lists, arrays, numbers) equal bit for bit, wall-time keys left out."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(records_equal(a[k], b[k]) for k in a if k not in TIMING_KEYS)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(records_equal(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, (np.ndarray, np.generic, float)) or isinstance(b, (np.ndarray, np.generic, float)):
+        x, y = np.asarray(a), np.asarray(b)
+        return x.shape == y.shape and np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
+    return a == b
+
+
+def greedy_unicycle_policy(obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """A plain callable ``obs -> actions``: straight at the goal from the observation (unicycles); the filter
+    must correct it near obstacles and other agents."""
+    out = {}
+    for a, o in obs.items():
+        delta = -np.asarray(o[4:6], float)
+        alpha = (np.arctan2(delta[1], delta[0]) - np.arctan2(o[3], o[2]) + np.pi) % (2 * np.pi) - np.pi
+        out[a] = np.clip(np.array([1.2 * np.linalg.norm(delta) * np.cos(alpha), 3.0 * alpha]), -2.0, 2.0)
+    return out
+
+
+def record_calls(module: Any, name: str, build: Any, monkeypatch: Any, skip: Sequence[str] = ("tree",)) -> list:
+    """The calls of ``module.name`` made while ``build()`` runs, as (args, kwargs) with the arrays copied
+    (keyword arguments named in ``skip`` left out); the real function still runs."""
+    calls = []
+    real = getattr(module, name)
+
+    def record(*args, **kwargs):
+        calls.append(([np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in args],
+                      {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in kwargs.items()
+                       if k not in skip}))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(module, name, record)
+    build()
+    return calls
+
+
 def tiny_scenario(
     starts: Sequence[Sequence[float]],
     goals: Sequence[Sequence[float]] | None = None,

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import greedy_unicycle_policy, records_equal
 
 from dnmpc_gym import scenarios
 from dnmpc_gym.controllers import filter_projection
@@ -24,35 +25,12 @@ from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
 from dnmpc_gym.rollout import rollout
 
-TIMING = {"solve_ms", "filter_ms"}
-
-
-def _equal(a, b) -> bool:
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a if k not in TIMING)
-    if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, (np.ndarray, np.generic, float)) or isinstance(b, (np.ndarray, np.generic, float)):
-        x, y = np.asarray(a), np.asarray(b)
-        return x.shape == y.shape and np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
-    return a == b
-
-
-def _greedy(obs):
-    """Straight at the goal from the observation (unicycles): the filter must correct it near the gap."""
-    out = {}
-    for a, o in obs.items():
-        delta = -np.asarray(o[4:6], float)
-        alpha = (np.arctan2(delta[1], delta[0]) - np.arctan2(o[3], o[2]) + np.pi) % (2 * np.pi) - np.pi
-        out[a] = np.clip(np.array([1.2 * np.linalg.norm(delta) * np.cos(alpha), 3.0 * alpha]), -2.0, 2.0)
-    return out
-
 
 def _episode(steps: int = 45):
     env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario=scenarios.paper(), disturbance="paper"),
-                              policy=_greedy)
+                              policy=greedy_unicycle_policy)
     record = []
-    ep = rollout(env, lambda obs, e: _greedy(obs), seed=7, max_steps=steps,
+    ep = rollout(env, lambda obs, e: greedy_unicycle_policy(obs), seed=7, max_steps=steps,
                  on_step=lambda e, rec, infos: record.append({a: infos[a]["safety_filter"] for a in sorted(infos)}))
     return ep, record, env.episode_stats(), env.filter
 
@@ -62,8 +40,8 @@ def _same(a, b) -> bool:
     counts = [k for k in sa if "ms" not in k and not k.endswith("_s")]
     return (ea.length == eb.length and np.array_equal(ea.actions, eb.actions)
             and np.array_equal(ea.applied, eb.applied) and np.array_equal(ea.interventions, eb.interventions)
-            and np.array_equal(ea.states, eb.states) and _equal(ra, rb)
-            and _equal({k: sa[k] for k in counts}, {k: sb[k] for k in counts}))
+            and np.array_equal(ea.states, eb.states) and records_equal(ra, rb)
+            and records_equal({k: sa[k] for k in counts}, {k: sb[k] for k in counts}))
 
 
 def test_first_input_rows_are_the_rows_of_the_applied_interval_without_the_later_inputs() -> None:
@@ -195,9 +173,9 @@ def _recovering_episode():
     from dnmpc_gym.training.presets import random_team
 
     env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario=random_team(555049), disturbance="worst_case"),
-                              policy=_greedy)
+                              policy=greedy_unicycle_policy)
     record = []
-    ep = rollout(env, lambda obs, e: _greedy(obs), seed=7, max_steps=40,
+    ep = rollout(env, lambda obs, e: greedy_unicycle_policy(obs), seed=7, max_steps=40,
                  on_step=lambda e, rec, infos: record.append({a: infos[a]["safety_filter"] for a in sorted(infos)}))
     return ep, record, env.episode_stats(), env.filter
 

@@ -16,6 +16,7 @@ import pytest
 pytest.importorskip("stable_baselines3")
 torch = pytest.importorskip("torch")
 
+from conftest import greedy_unicycle_policy, records_equal  # noqa: E402
 from stable_baselines3 import PPO  # noqa: E402
 
 from dnmpc_gym import scenarios  # noqa: E402
@@ -185,30 +186,6 @@ def test_residual_policy_on_one_array_equals_the_dict_composition() -> None:
 
 
 # -- whole episodes behind the filter -------------------------------------------------------------
-TIMING = {"solve_ms", "filter_ms"}
-
-
-def _equal(a, b) -> bool:
-    if isinstance(a, dict):
-        return a.keys() == b.keys() and all(_equal(a[k], b[k]) for k in a if k not in TIMING)
-    if isinstance(a, (list, tuple)):
-        return len(a) == len(b) and all(_equal(x, y) for x, y in zip(a, b, strict=True))
-    if isinstance(a, (np.ndarray, np.generic, float)) or isinstance(b, (np.ndarray, np.generic, float)):
-        x, y = np.asarray(a), np.asarray(b)
-        return x.shape == y.shape and np.array_equal(x, y, equal_nan=x.dtype.kind == "f")
-    return a == b
-
-
-def _greedy_from_observations(obs):
-    """A plain callable ``obs -> actions``: straight at the goal from the observation (unicycles)."""
-    out = {}
-    for a, o in obs.items():
-        delta = -np.asarray(o[4:6], float)
-        alpha = (np.arctan2(delta[1], delta[0]) - np.arctan2(o[3], o[2]) + np.pi) % (2 * np.pi) - np.pi
-        out[a] = np.clip(np.array([1.2 * np.linalg.norm(delta) * np.cos(alpha), 3.0 * alpha]), -2.0, 2.0)
-    return out
-
-
 def _episode(scenario, disturbance, policy, seed, steps):
     env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario=scenario, disturbance=disturbance), policy=policy)
     record = []
@@ -227,7 +204,7 @@ def test_filtered_episode_takes_the_decisions_of_the_definitions(monkeypatch, ca
         make = lambda: _residual_policy(3)  # noqa: E731
     else:
         args = (scenarios.paper(), "paper")
-        make = lambda: _greedy_from_observations  # noqa: E731
+        make = lambda: greedy_unicycle_policy  # noqa: E731
     fast, fast_rec, fast_stats = _episode(*args, make(), seed=7, steps=45)
     with monkeypatch.context() as m:
         _definitions(m)
@@ -236,9 +213,9 @@ def test_filtered_episode_takes_the_decisions_of_the_definitions(monkeypatch, ca
     assert np.array_equal(fast.actions, ref.actions) and np.array_equal(fast.applied, ref.applied)
     assert np.array_equal(fast.interventions, ref.interventions)
     assert np.array_equal(fast.states, ref.states) and np.array_equal(fast.mpc_cost, ref.mpc_cost)
-    assert _equal(fast_rec, ref_rec)
+    assert records_equal(fast_rec, ref_rec)
     counts = [k for k in fast_stats if "ms" not in k and not k.endswith("_s")]  # not the wall times
-    assert _equal({k: fast_stats[k] for k in counts}, {k: ref_stats[k] for k in counts})
+    assert records_equal({k: fast_stats[k] for k in counts}, {k: ref_stats[k] for k in counts})
     assert np.ptp(fast.actions) > 0.1  # moving agents compared
 
 
@@ -248,8 +225,8 @@ def test_slot_data_with_kept_margins_equals_the_definition() -> None:
     from dnmpc_gym.training.presets import random_team
 
     env = SafetyFilterWrapper(navigation_v0.parallel_env(scenario=random_team(555001), disturbance="ball"),
-                              policy=_greedy_from_observations)
-    rollout(env, lambda obs, e: _greedy_from_observations(obs), seed=3, max_steps=12)
+                              policy=greedy_unicycle_policy)
+    rollout(env, lambda obs, e: greedy_unicycle_policy(obs), seed=3, max_steps=12)
     sf = env.filter
     h = sf.scenario.sampling_time
     states = sf.split_state(env.unwrapped.state())

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import record_calls
 from scipy.spatial import cKDTree
 
 import dnmpc_gym.controllers.formation_shift as fs
@@ -254,18 +255,7 @@ def _same(ref, new) -> bool:
 
 def _calls(make, monkeypatch) -> list:
     """The ``shift_round_obstacles`` calls of the guidance's build of ``make()`` (inputs copied)."""
-    calls = []
-    real = guidance_module.shift_round_obstacles
-
-    def record(*args, **kwargs):
-        calls.append(([np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in args],
-                      {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in kwargs.items()
-                       if k != "tree"}))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(guidance_module, "shift_round_obstacles", record)
-    DNMPC(make())
-    return calls
+    return record_calls(guidance_module, "shift_round_obstacles", lambda: DNMPC(make()), monkeypatch)
 
 
 def _check(args, kwargs) -> bool:

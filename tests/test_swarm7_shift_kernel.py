@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import record_calls
 
 import dnmpc_gym.controllers.formation_shift as fs
 import dnmpc_gym.controllers.guidance as guidance_module
@@ -43,18 +44,8 @@ def _check(args, kwargs) -> bool:
 
 
 def _calls(make, monkeypatch) -> list:
-    calls = []
-    real = guidance_module.shift_round_obstacles
-
-    def record(*args, **kwargs):
-        calls.append(([np.array(a, copy=True) if isinstance(a, np.ndarray) else a for a in args],
-                      {k: (np.array(v, copy=True) if isinstance(v, np.ndarray) else v) for k, v in kwargs.items()
-                       if k != "tree"}))
-        return real(*args, **kwargs)
-
-    monkeypatch.setattr(guidance_module, "shift_round_obstacles", record)
-    Guidance(make())
-    return calls
+    """The ``shift_round_obstacles`` calls of the guidance's build of ``make()`` (inputs copied)."""
+    return record_calls(guidance_module, "shift_round_obstacles", lambda: Guidance(make()), monkeypatch)
 
 
 @pytest.mark.parametrize("make", [lambda: swarms.obstacle_field(200, seed=5), lambda: swarms.obstacle_field(200, seed=4),
