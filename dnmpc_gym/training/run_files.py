@@ -19,9 +19,6 @@ from typing import Any
 
 __all__ = ["copy_finished_twin", "load_config", "latest_checkpoint", "vecnormalize_path"]
 
-#: the statuses of a finished training run's ``config.json``
-FINISHED = ("done", "stopped at max_minutes")
-
 _CKPT = re.compile(r"model_(\d+)_steps\.zip$")
 
 
