@@ -30,11 +30,19 @@ at the scenario's own bound ``w~_i``, one episode of ``navigation_v0`` with
 * ``adversarial+filter``: each agent proposes the full-norm input that drives
   it into its nearest constraint (the ``worst_case`` direction of
   :class:`~dnmpc_gym.disturbances.Adversarial`; the unicycle turns toward it
-  and drives forward or in reverse), through the filter.
+  and drives forward or in reverse), through the filter;
+* ``ppo+filter``: a trained SB3 run (``--ppo RUN_DIR``, e.g. a ``random`` preset's
+  seed) through the filter given the policy (``SafetyFilterWrapper(env,
+  policy=SB3Policy(RUN_DIR))``, as the RL pipeline's ``ppo+filter`` rows), on the
+  held-out random teams of ``--teams`` only (the teams such a run is trained for).
+  ``model.zip`` is unpickled by SB3: pass only a run directory you trust.
 
 Scenarios: ``scenarios.paper()`` and ``scenarios.random(N, L, seed)`` for seeds
 0 .. ``--random`` - 1 with ``N = 3 + seed % 6`` (3 to 8), ``L = 1 + seed % 4``,
-the unicycle for even seeds and the 2-D single integrator for odd ones.
+the unicycle for even seeds and the 2-D single integrator for odd ones; and
+``--teams K`` held-out random teams ``training.teams.random_team(seed)`` (the RL
+presets' evaluation teams: N = 3 to 6, 1 to 4 obstacles, unicycles) for seeds
+``--teams-start`` .. ``--teams-start + K - 1``.
 
 **Violations are counted at continuous-time resolution by a check independent
 of the env's own checker**: every control period is rebuilt from the
@@ -78,9 +86,10 @@ from dnmpc_gym.disturbances import ADVERSARIAL_MODES, Adversarial
 from dnmpc_gym.envs import navigation_v0
 from dnmpc_gym.envs.wrappers import SafetyFilterWrapper
 from dnmpc_gym.jsonutil import jsonable
+from dnmpc_gym.training.teams import random_team
 
 SPECS = [s.value for s in SAFETY_SPECS]
-POLICIES = ("dnmpc", "dnmpc+filter", "random+filter", "adversarial+filter")
+POLICIES = ("dnmpc", "dnmpc+filter", "random+filter", "adversarial+filter", "ppo+filter")
 MODELS = tuple("worst_case" if m == "worst_case" else f"adversarial:{m}" for m in ADVERSARIAL_MODES)
 
 
@@ -146,10 +155,19 @@ def filter_overrides(convexify: str | None) -> dict[str, Any]:
 
 
 def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int | None, points: int,
-                filter_convexify: str | None = None) -> dict[str, Any]:
+                filter_convexify: str | None = None, ppo: str | None = None) -> dict[str, Any]:
     base = navigation_v0.parallel_env(scenario=sc, disturbance=model, terminate_on=None, max_steps=max_steps)
-    env = SafetyFilterWrapper(base, **filter_overrides(filter_convexify)) if policy.endswith("+filter") else base
-    env.reset(seed=seed)
+    learned = None
+    if policy == "ppo+filter":
+        if ppo is None:
+            raise ValueError("policy 'ppo+filter' needs a trained run directory (--ppo RUN_DIR)")
+        from dnmpc_gym.training.policies import SB3Policy  # torch and SB3: the train extra
+
+        learned = SB3Policy(ppo)
+        env = SafetyFilterWrapper(base, policy=learned, **filter_overrides(filter_convexify))
+    else:
+        env = SafetyFilterWrapper(base, **filter_overrides(filter_convexify)) if policy.endswith("+filter") else base
+    obs, _ = env.reset(seed=seed)
     ctrl = DNMPC(sc, disturbance=model) if policy.startswith("dnmpc") else None
     pusher = Adversarial("worst_case")
     pusher.bind(sc)
@@ -173,11 +191,13 @@ def run_episode(sc: Scenario, policy: str, model: str, seed: int, max_steps: int
             actions = {a: env.action_space(a).sample() for a in env.agents}
         elif policy == "adversarial+filter":
             actions = adversarial_actions(env, pusher)
+        elif policy == "ppo+filter":
+            actions = learned(obs, env)
         elif policy == "standing+filter":
             actions = {a: np.zeros(env.action_space(a).shape) for a in env.agents}
         else:
             raise ValueError(f"unknown policy {policy!r}")
-        _, _, _, _, infos = env.step(actions)
+        obs, _, _, _, infos = env.step(actions)
         steps += 1
         dense = dense_period_clearances(base.sim, cs, last_period(base), points)
         for k, s in enumerate(SPECS):
@@ -225,11 +245,13 @@ def drift_scenario() -> Scenario:
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
     groups: dict[tuple, list[dict[str, Any]]] = {}
     for r in rows:
-        key = ("paper" if r["scenario"] == "paper" else ("drift" if r["scenario"] == "drift" else "random"),
-               r["policy"], r["disturbance"])
+        kind = str(r.get("key", "")).split("|")[0]
+        sset = "teams" if kind == "team" else ("paper" if r["scenario"] == "paper" else
+                                               ("drift" if r["scenario"] == "drift" else "random"))
+        key = (sset, r["policy"], r["disturbance"])
         groups.setdefault(key, []).append(r)
     out = []
-    order = {"paper": 0, "random": 1, "drift": 2}
+    order = {"paper": 0, "random": 1, "teams": 2, "drift": 3}
     for (sset, pol, model), rs in sorted(groups.items(), key=lambda kv: (order[kv[0][0]], kv[0][1], kv[0][2])):
         rec = [r["recovering"] for r in rs if r["recovering"] is not None]
         out.append({
@@ -271,7 +293,9 @@ def random_case(seed: int) -> Scenario:
 
 
 def make_case(kind: str, seed: int) -> Scenario:
-    """``("paper", 0)``, ``("random", seed)`` or ``("drift", 0)``."""
+    """``("paper", 0)``, ``("random", seed)``, ``("team", seed)`` (``random_team(seed)``) or ``("drift", 0)``."""
+    if kind == "team":
+        return random_team(seed)
     return {"paper": lambda: scenarios.paper(), "drift": drift_scenario}.get(kind, lambda: random_case(seed))()
 
 
@@ -293,9 +317,9 @@ def code_version() -> str:
 
 
 def run_task(task: tuple) -> dict[str, Any]:
-    """One episode in a worker process: ``(kind, seed, policy, model, max_steps, points, code, convexify)``."""
-    kind, seed, policy, model, max_steps, points, code, convexify = task
-    r = run_episode(make_case(kind, seed), policy, model, seed, max_steps, points, convexify)
+    """One episode in a worker process: ``(kind, seed, policy, model, max_steps, points, code, convexify, ppo)``."""
+    kind, seed, policy, model, max_steps, points, code, convexify, ppo = task
+    r = run_episode(make_case(kind, seed), policy, model, seed, max_steps, points, convexify, ppo)
     r["key"] = episode_key(kind, seed, policy, model)
     r["code"] = code
     return r
@@ -306,6 +330,7 @@ def tasks_for(args: argparse.Namespace, n_random: int, max_steps: int | None) ->
     code = code_version()
     cases: list[tuple[str, int]] = [] if args.no_paper else [("paper", 0)]
     cases += [("random", seed) for seed in range(args.start, args.start + n_random)]
+    cases += [("team", seed) for seed in range(args.teams_start, args.teams_start + args.teams)]
     out = []
     for kind, seed in cases:
         sc = make_case(kind, seed)
@@ -315,13 +340,15 @@ def tasks_for(args: argparse.Namespace, n_random: int, max_steps: int | None) ->
             except ValueError:  # the heading modes on the single integrator
                 continue
             for pol in args.policies:
+                if (pol == "ppo+filter") != (kind == "team"):  # a learned run on the teams it is trained for only
+                    continue
                 steps = max_steps
                 if pol in ("random+filter", "adversarial+filter") and args.proposer_steps is not None:
                     steps = args.proposer_steps if steps is None else min(steps, args.proposer_steps)
-                out.append((kind, seed, pol, model, steps, args.points, code, args.filter_convexify))
+                out.append((kind, seed, pol, model, steps, args.points, code, args.filter_convexify, args.ppo))
     if not args.no_drift:  # first: three short episodes
         drift = [("drift", 0, pol, "adversarial:toward_obstacles", 100, args.points, code,  # the issue's 100 steps
-                  args.filter_convexify)
+                  args.filter_convexify, None)
                  for pol in ("standing+filter", "random+filter", "adversarial+filter")]
         out = drift + out
     return out
@@ -374,6 +401,11 @@ def main() -> None:
     ap.add_argument("--policies", nargs="*", default=list(POLICIES), choices=list(POLICIES))
     ap.add_argument("--models", nargs="*", default=list(MODELS), choices=list(MODELS))
     ap.add_argument("--no-drift", action="store_true", help="skip the drift case")
+    ap.add_argument("--teams", type=int, default=0, help="number of held-out random teams (random_team(seed); "
+                    "the episodes of ppo+filter; default 0)")
+    ap.add_argument("--teams-start", type=int, default=556000, help="first held-out team seed (default 556000)")
+    ap.add_argument("--ppo", default=None, help="a trained SB3 run directory for ppo+filter (model.zip is "
+                    "unpickled by SB3: only a directory you trust)")
     ap.add_argument("--filter-convexify", default=None, help="sqpmethod's convexify_strategy for every filter "
                     "FHOCP, without the second convexification (e.g. eigen-reflect, the filter's before "
                     "'regularize'); default: the filter's own")
@@ -387,16 +419,22 @@ def main() -> None:
     args = ap.parse_args()
     n_random = args.random if args.random is not None else (2 if args.quick else 50)
     max_steps = args.max_steps if args.max_steps is not None else (40 if args.quick else None)
-    if (n_random < 0 or args.start < 0 or (max_steps is not None and max_steps < 1) or args.points < 1
+    if "ppo+filter" in args.policies and args.teams and args.ppo is None:
+        ap.error("--policies ppo+filter on --teams needs --ppo RUN_DIR (a trained run)")
+    if args.ppo is not None and not (Path(args.ppo) / "model.zip").exists():
+        ap.error(f"--ppo {args.ppo}: no model.zip there")
+    if (args.teams < 0 or args.teams_start < 0 or n_random < 0 or args.start < 0 or (max_steps is not None and max_steps < 1) or args.points < 1
             or args.workers < 1 or (args.proposer_steps is not None and args.proposer_steps < 1)):
-        ap.error(f"--scenarios and --start must be >= 0, --max-steps, --proposer-steps, --points and --workers "
-                 f">= 1 (got {n_random}, {args.start}, {max_steps}, {args.proposer_steps}, {args.points}, "
-                 f"{args.workers})")
+        ap.error(f"--teams, --teams-start, --scenarios and --start must be >= 0, --max-steps, --proposer-steps, "
+                 f"--points and --workers >= 1 (got {args.teams}, {args.teams_start}, {n_random}, {args.start}, "
+                 f"{max_steps}, {args.proposer_steps}, {args.points}, {args.workers})")
     out = Path(args.out)
     if out.exists() and not args.overwrite:
         ap.error(f"{out} exists; pass --overwrite to replace it or choose another --out")
     ep_path = Path(args.episodes_file) if args.episodes_file else out.with_suffix(".episodes.jsonl")
     settings = {"points": args.points, "max_steps": max_steps, "proposer_steps": args.proposer_steps}
+    if args.ppo is not None:  # only then: the episodes files of the runs without a learned policy stay valid
+        settings["ppo"] = str(Path(args.ppo).resolve())
     if args.filter_convexify is not None:  # only then: the episodes files of the default settings stay valid
         settings["filter_convexify"] = args.filter_convexify
     done = read_episodes(ep_path, settings)
