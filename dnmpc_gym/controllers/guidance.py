@@ -59,7 +59,7 @@ from dnmpc_gym.constraints import Spec, clearance_from_distance
 from dnmpc_gym.controllers import formation_shift
 from dnmpc_gym.controllers._shift_kernel import blend_points, largest_need_ratio
 from dnmpc_gym.controllers.formation_first import formation_without_schedule, unavoidable_shortfall
-from dnmpc_gym.controllers.formation_shift import inside_bands, points_tree, shift_round_obstacles
+from dnmpc_gym.controllers.formation_shift import inside_bands, shift_round_obstacles
 from dnmpc_gym.controllers.group_schedule import (
     group_schedule,
     group_times,
@@ -531,16 +531,15 @@ class Guidance:
             # faster than the formation speed
             step = np.max(np.linalg.norm(np.diff(pts_all, axis=1), axis=2), axis=0)
             times = np.concatenate([[0.0], np.cumsum(np.maximum(step, np.diff(s_k)) / speed)])
-        # reference points inside an obstacle (a k-d tree: memory and time O(N K + pairs))
+        # reference points inside an obstacle (compiled below 8 dimensions, else a k-d tree of the N K
+        # points: memory and time O(N K + pairs); inside_bands chooses)
         radii = self._bounds[Spec.OBSTACLES] + cfg.clearance / 2  # (N, L)
-        # (below 8 dimensions the checks are compiled without it: no tree of the N K points)
-        tree = points_tree(pts_all) if len(radii[0]) and sc.position_dim >= 8 else None
-        inside = inside_bands(pts_all, cs.obstacle_centres.reshape(-1, sc.position_dim), radii, tree)  # (N, K)
+        inside = inside_bands(pts_all, cs.obstacle_centres.reshape(-1, sc.position_dim), radii)  # (N, K)
         if inside.any():
             # the whole formation moved sideways round the obstacle (every pair distance kept); each
             # agent round it on its own way only where no shift clears it
             shifted = shift_round_obstacles(times, pts_all, cs.obstacle_centres, radii, self._bounds[Spec.OBSTACLES],
-                                            speed, inside=inside, tree=tree)
+                                            speed, inside=inside)
             if shifted is not None:
                 self.shifted = True
                 return [_TimedPath(shifted[0], shifted[1][i]) for i in range(sc.n_agents)]
