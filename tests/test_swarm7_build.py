@@ -123,3 +123,15 @@ def test_options_repr_remembered_is_the_formula(monkeypatch):
     ocp_parts._options_repr({**base, "eps_omega": 0.0})
     assert ocp_parts._options_repr({**base, "eps_omega": -0.0}) != repr(sorted((k, repr(x)) for k, x in {**base, "eps_omega": -0.0}.items()))
     ocp_parts._OPTIONS_REPR.clear()
+
+
+def test_the_bounded_memo_keeps_none_and_empties_when_full():
+    from dnmpc_gym.controllers.memo import BoundedMemo
+
+    memo, calls = BoundedMemo(2), []
+    make = lambda v: (lambda: calls.append(v) or v)  # noqa: E731
+    assert memo.get_or_make("a", make(None)) is None and memo.get_or_make("a", make(1)) is None  # None kept
+    assert memo.get_or_make("b", make(2)) == 2 and calls == [None, 2]
+    assert memo.get_or_make("c", make(3)) == 3 and set(memo) == {"c"}  # full: emptied, then stored
+    with pytest.raises(ValueError, match="size must be at least 1, got 0"):
+        BoundedMemo(0)

@@ -25,6 +25,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from dnmpc_gym.controllers.memo import BoundedMemo
 from dnmpc_gym.dynamics import SingleIntegrator, Unicycle
 
 __all__ = ["Neighbourhood", "neighbour_lists", "packing_bound", "ReachableObstacles", "position_speed_bound",
@@ -145,20 +146,12 @@ def position_speed_bound(dynamics, input_bound: float) -> float | None:
 
 #: the k-d trees of obstacle centres made by :class:`ReachableObstacles` (every agent of a scenario has
 #: the same centres; a tree is never changed after it is made, so the agents share it)
-_CENTRE_TREES: dict[tuple, cKDTree] = {}
-_CENTRE_TREES_SIZE = 8
+_CENTRE_TREES = BoundedMemo(8)
 
 
 def _centres_tree(centres: np.ndarray) -> cKDTree:
     """``cKDTree(centres)``, made once per array of centres (shape, dtype and bytes)."""
-    key = (centres.shape, centres.dtype.str, centres.tobytes())
-    tree = _CENTRE_TREES.get(key)
-    if tree is None:
-        tree = cKDTree(centres)
-        if len(_CENTRE_TREES) >= _CENTRE_TREES_SIZE:
-            _CENTRE_TREES.clear()
-        _CENTRE_TREES[key] = tree
-    return tree
+    return _CENTRE_TREES.get_or_make((centres.shape, centres.dtype.str, centres.tobytes()), lambda: cKDTree(centres))
 
 
 class ReachableObstacles:

@@ -62,6 +62,7 @@ from typing import Any
 import casadi as ca
 import numpy as np
 
+from dnmpc_gym.controllers.memo import BoundedMemo
 from dnmpc_gym.controllers.neighbourhood import ReachableObstacles
 from dnmpc_gym.controllers.ocp_build import FHOCPBuilder
 from dnmpc_gym.controllers.ocp_parts import (
@@ -97,7 +98,7 @@ def rebuilt_solver(solver: Any, plugin: str, opts: dict[str, Any]) -> Any:
 
 
 #: the solver bounds ``(lbx, ubx, lbg, ubg)`` per (input size, horizon, input bound, slack and row counts)
-_BOUNDS: dict[tuple, tuple] = {}
+_BOUNDS = BoundedMemo(64)
 
 
 class AgentOCP(FHOCPBuilder):
@@ -244,14 +245,9 @@ class AgentOCP(FHOCPBuilder):
         ub = agent.input_bound
         # the solver's bounds: made once per input size, horizon, bound and row counts, each agent its own copies
         bkey = (nu, K, type(ub), ub, self.n_slack, self.n_g)
-        made = _BOUNDS.get(bkey)
-        if made is None:
-            made = (np.concatenate([np.full(nu * K, -ub), np.zeros(self.n_slack)]),
-                    np.concatenate([np.full(nu * K, ub), np.full(self.n_slack, np.inf)]),
-                    np.zeros(self.n_g), np.full(self.n_g, np.inf))
-            if len(_BOUNDS) >= 64:
-                _BOUNDS.clear()
-            _BOUNDS[bkey] = made
+        made = _BOUNDS.get_or_make(bkey, lambda: (np.concatenate([np.full(nu * K, -ub), np.zeros(self.n_slack)]),
+                                                  np.concatenate([np.full(nu * K, ub), np.full(self.n_slack, np.inf)]),
+                                                  np.zeros(self.n_g), np.full(self.n_g, np.inf)))
         self.lbx, self.ubx, self.lbg, self.ubg = made[0].copy(), made[1].copy(), made[2].copy(), made[3].copy()
         self._lam = None
         self._retired: list[Any] = []

@@ -10,6 +10,7 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.controllers.memo import BoundedMemo
 from dnmpc_gym.scenario import Scenario
 
 __all__ = ["FAR", "FHOCPStructure", "SolveResult", "constraint_point_times", "quiet_stdout", "structure_key"]
@@ -101,7 +102,7 @@ def structure_key(scenario: Scenario, index: int, **options: Any) -> tuple:
 
 
 #: :func:`_options_repr` per options (their names, value types and values or, for other types, reprs)
-_OPTIONS_REPR: dict[tuple, str] = {}
+_OPTIONS_REPR = BoundedMemo(256)
 _EXACT_TYPES = (int, str, bool, type(None))
 
 
@@ -110,32 +111,19 @@ def _options_repr(options: dict[str, Any]) -> str:
     ``int``, ``str``, ``bool`` or ``None`` (whose repr their type and value decide) by value, any other by
     its repr (every agent of a build passes the same options)."""
     key = tuple((k, type(v), v) if type(v) in _EXACT_TYPES else (k, type(v), repr(v)) for k, v in options.items())
-    out = _OPTIONS_REPR.get(key)
-    if out is None:
-        out = repr(sorted((k, repr(v)) for k, v in options.items()))
-        if len(_OPTIONS_REPR) >= 256:
-            _OPTIONS_REPR.clear()
-        _OPTIONS_REPR[key] = out
-    return out
+    return _OPTIONS_REPR.get_or_make(key, lambda: repr(sorted((k, repr(v)) for k, v in options.items())))
 
 
 #: :func:`constraint_point_times` per ``(h, K, points_first, points_later)`` (a pure function of them:
 #: every agent of a build asks for the same; each caller gets its own copy)
-_POINT_TIMES: dict[tuple, np.ndarray] = {}
-_POINT_TIMES_SIZE = 64
+_POINT_TIMES = BoundedMemo(64)
 
 
 def constraint_point_times(h: float, K: int, points_first: int, points_later: int) -> np.ndarray:
     """The FHOCP's constraint points (s after now): ``points_first`` in the applied interval,
     ``points_later`` in each later one, each interval's last point at its end (a new array)."""
     key = (type(h), h, type(K), K, type(points_first), points_first, type(points_later), points_later)
-    out = _POINT_TIMES.get(key)
-    if out is None:
-        out = np.concatenate(
-            [h / points_first * np.arange(1, points_first + 1)]
-            + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)]
-        )
-        if len(_POINT_TIMES) >= _POINT_TIMES_SIZE:
-            _POINT_TIMES.clear()
-        _POINT_TIMES[key] = out
-    return out.copy()
+    return _POINT_TIMES.get_or_make(key, lambda: np.concatenate(
+        [h / points_first * np.arange(1, points_first + 1)]
+        + [k * h + h / points_later * np.arange(1, points_later + 1) for k in range(1, K)]
+    )).copy()

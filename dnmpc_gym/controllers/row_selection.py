@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from dnmpc_gym.controllers.memo import BoundedMemo
 from dnmpc_gym.controllers.neighbourhood import position_speed_bound
 from dnmpc_gym.dynamics import SmoothNumpyOps
 
@@ -28,8 +29,8 @@ def _box_corners(m: int, bound: float) -> list[np.ndarray]:
 
 #: :func:`_smooth_max` of a model's method (model, method, m, bound) -> value: agents of one model
 #: and input bound share it (a pure function of them; at most ``_SMOOTH_MAX_SIZE`` entries)
-_SMOOTH_MAX: dict[tuple, float] = {}
 _SMOOTH_MAX_SIZE = 1024
+_SMOOTH_MAX = BoundedMemo(_SMOOTH_MAX_SIZE)
 
 
 def _smooth_max(fn: Any, m: int, bound: float) -> float:
@@ -38,19 +39,15 @@ def _smooth_max(fn: Any, m: int, bound: float) -> float:
     path accelerations (products of smooth ``|u_k|``, each increasing in ``|u_k|``) the largest over
     the box is at a corner. Remembered per model (its ``to_dict``), method, ``m`` and ``bound``
     when ``fn`` is a model's method."""
+    def make() -> float:
+        vals = [fn(list(u), SmoothNumpyOps) for u in _box_corners(m, bound)]
+        return float(max((float(v) for v in vals if v is not None), default=0.0))
+
     model = getattr(fn, "__self__", None)
-    key = None
-    if model is not None and hasattr(model, "to_dict"):
-        key = (type(model).__qualname__, repr(sorted(model.to_dict().items())), fn.__name__, int(m), float(bound))
-        if key in _SMOOTH_MAX:
-            return _SMOOTH_MAX[key]
-    vals = [fn(list(u), SmoothNumpyOps) for u in _box_corners(m, bound)]
-    out = float(max((float(v) for v in vals if v is not None), default=0.0))
-    if key is not None:
-        if len(_SMOOTH_MAX) >= _SMOOTH_MAX_SIZE:
-            _SMOOTH_MAX.clear()
-        _SMOOTH_MAX[key] = out
-    return out
+    if model is None or not hasattr(model, "to_dict"):
+        return make()
+    key = (type(model).__qualname__, repr(sorted(model.to_dict().items())), fn.__name__, int(m), float(bound))
+    return _SMOOTH_MAX.get_or_make(key, make)
 
 
 def smooth_gain_bound(dynamics: Any, input_bound: float) -> float:
@@ -89,24 +86,17 @@ def obstacle_reach_margin(dynamics: Any, input_bound: float, point_times: np.nda
     C + nu)^2 + (v Dt)^2 >= (beta + tau_p + nu_p)^2 + lam_p``: the row holds strictly at every point
     for every plan in the input bound, and can be left out."""
     t = np.asarray(point_times, dtype=float)
-    key = None
-    if hasattr(dynamics, "to_dict"):  # a pure function of the model, the bound, the points and the tube
-        # (the value uses the bounds as floats only)
-        key = (type(dynamics), repr(sorted(dynamics.to_dict().items())), float(input_bound), t.shape, t.tobytes(),
-               float(tube_bound))
-        if key in _REACH_MARGIN:
-            return _REACH_MARGIN[key]
-    out = _reach_margin(dynamics, input_bound, t, tube_bound)
-    if key is not None:
-        if len(_REACH_MARGIN) >= _SMOOTH_MAX_SIZE:
-            _REACH_MARGIN.clear()
-        _REACH_MARGIN[key] = out
-    return out
+    if not hasattr(dynamics, "to_dict"):
+        return _reach_margin(dynamics, input_bound, t, tube_bound)
+    # a pure function of the model, the bound, the points and the tube (the value uses the bounds as floats only)
+    key = (type(dynamics), repr(sorted(dynamics.to_dict().items())), float(input_bound), t.shape, t.tobytes(),
+           float(tube_bound))
+    return _REACH_MARGIN.get_or_make(key, lambda: _reach_margin(dynamics, input_bound, t, tube_bound))
 
 
 #: :func:`obstacle_reach_margin` per model, input bound, constraint points and tube bound (agents of one
 #: model share it; at most ``_SMOOTH_MAX_SIZE`` entries)
-_REACH_MARGIN: dict[tuple, float | None] = {}
+_REACH_MARGIN = BoundedMemo(_SMOOTH_MAX_SIZE)
 
 
 def _reach_margin(dynamics: Any, input_bound: float, t: np.ndarray, tube_bound: float) -> float | None:
